@@ -1,0 +1,304 @@
+"""Label maps in, structures out: every scheme mapped to the SPINEPS/VerSe numbering.
+
+The canonical label volume that leaves this module holds vertebra ``X`` as label
+``X`` (C1-C7 = 1-7, T1-T12 = 8-19, L1-L6 = 20-25, S1 = 26, coccyx = 27, T13 = 28)
+and the intervertebral disc below vertebra ``X`` as label ``100 + X``. Endplate
+voxels (SPINEPS ``200 + X``) are already resolved by the endplate policy.
+The affine maps voxel indices (i, j, k) to world coordinates in millimetres.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+from scipy import ndimage
+
+SCHEMES = ("spineps", "verse", "totalsegmentator")
+ENDPLATE_POLICIES = ("disc", "vertebra", "ignore")
+
+VERTEBRA_LABELS = frozenset(range(1, 29))
+DISC_LABELS = frozenset(100 + x for x in VERTEBRA_LABELS)
+ENDPLATE_LABELS = frozenset(200 + x for x in VERTEBRA_LABELS)
+
+# Cranial-to-caudal order of the SPINEPS/VerSe vertebra labels (T13 = 28 after T12,
+# L6 = 25 after L5, coccyx last).
+CRANIOCAUDAL_ORDER = tuple(list(range(1, 20)) + [28] + list(range(20, 28)))
+
+LEVEL_NAMES = {**{i: f"C{i}" for i in range(1, 8)}, **{i + 7: f"T{i}" for i in range(1, 13)},
+               **{i + 19: f"L{i}" for i in range(1, 7)}, 26: "S1", 27: "Co", 28: "T13"}
+
+# TotalSegmentator v2 "total" task class ids -> SPINEPS/VerSe vertebra labels.
+TOTALSEGMENTATOR_VERTEBRAE = {25: 26, 26: 26, 27: 24, 28: 23, 29: 22, 30: 21, 31: 20,
+                              **{32 + i: 19 - i for i in range(12)},   # T12..T1 -> 19..8
+                              **{44 + i: 7 - i for i in range(7)}}     # C7..C1 -> 7..1
+TOTALSEGMENTATOR_DISC_CLASS = 2  # "vertebrae_body" task: 1 = body, 2 = disc
+
+
+class SubjectInputError(ValueError):
+    """A subject's input cannot be used. The message names subject, file and problem."""
+
+    def __init__(self, subject: str | None, path: str | os.PathLike | None, problem: str):
+        self.subject = subject
+        self.path = None if path is None else str(path)
+        self.problem = problem
+        super().__init__(f"subject {subject or '?'}: {self.path or '?'}: {problem}")
+
+
+@dataclass
+class LabelMap:
+    """A canonical instance label volume.
+
+    Attributes
+    ----------
+    labels : (I, J, K) int16, vertebra X = X, disc below X = 100 + X, background 0.
+    affine : (4, 4) float64, voxel index -> world mm.
+    scheme : the input scheme it was read with.
+    notes : what was assumed, merged or dropped while reading.
+    """
+
+    labels: np.ndarray
+    affine: np.ndarray
+    scheme: str
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def spacing_mm(self) -> np.ndarray:
+        """Voxel edge lengths in mm along i, j, k, shape (3,)."""
+        return np.linalg.norm(self.affine[:3, :3], axis=0)
+
+    def structure_labels(self) -> list[int]:
+        """Labels present, vertebrae first, each group sorted."""
+        present = set(np.unique(self.labels).tolist()) - {0}
+        return sorted(present & VERTEBRA_LABELS) + sorted(present & DISC_LABELS)
+
+
+def structure_name(label: int) -> str:
+    """``vertebra-20`` for a vertebra label, ``disc-120`` for a disc label."""
+    if label in VERTEBRA_LABELS:
+        return f"vertebra-{label}"
+    if label in DISC_LABELS:
+        return f"disc-{label}"
+    raise ValueError(f"label {label} is neither a vertebra (1-28) nor a disc (101-128)")
+
+
+def parse_structure_name(name: str) -> tuple[str, int]:
+    """``'disc-120'`` -> ``('disc', 120)``."""
+    kind, _, number = name.partition("-")
+    if kind not in ("vertebra", "disc") or not number.isdigit():
+        raise ValueError(f"not a structure name: {name!r}")
+    return kind, int(number)
+
+
+def vertebra_above(label: int) -> int | None:
+    """The next cranial vertebra label in the anatomical order, or None for C1."""
+    index = CRANIOCAUDAL_ORDER.index(label)
+    return CRANIOCAUDAL_ORDER[index - 1] if index > 0 else None
+
+
+def vertebra_below(label: int) -> int | None:
+    """The next caudal vertebra label in the anatomical order, or None for the coccyx."""
+    index = CRANIOCAUDAL_ORDER.index(label)
+    return CRANIOCAUDAL_ORDER[index + 1] if index + 1 < len(CRANIOCAUDAL_ORDER) else None
+
+
+def disc_neighbours(disc_label: int) -> tuple[int, int | None]:
+    """(vertebra above, vertebra below) of disc ``100 + X``: X and the next caudal label."""
+    above = disc_label - 100
+    return above, vertebra_below(above)
+
+
+def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Read a 3-D integral label image; return (integer labels, affine voxel -> world mm).
+
+    Raises
+    ------
+    SubjectInputError
+        Missing or unreadable file, not 3-D, non-integral or non-finite values,
+        a singular or non-finite affine, or zero/NaN spacing.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SubjectInputError(subject, path, "file does not exist")
+    try:
+        image = nib.load(str(path))
+    except Exception as error:  # nibabel raises many types for non-NIfTI input
+        raise SubjectInputError(subject, path, f"not a readable NIfTI image ({error})") from None
+    if not isinstance(image, (nib.Nifti1Image, nib.Nifti2Image)):
+        raise SubjectInputError(subject, path, f"not a NIfTI image ({type(image).__name__})")
+    shape = image.shape
+    if len(shape) > 3 and all(s == 1 for s in shape[3:]):
+        shape = shape[:3]
+    if len(shape) != 3:
+        raise SubjectInputError(subject, path, f"image is {len(image.shape)}-D {image.shape}, "
+                                               "expected a 3-D label map")
+    zooms = np.asarray(image.header.get_zooms()[:3], dtype=float)
+    if not np.all(np.isfinite(zooms)) or np.any(zooms <= 0):
+        raise SubjectInputError(subject, path, f"voxel spacing {zooms.tolist()} is not positive "
+                                               "and finite")
+    affine = np.asarray(image.affine, dtype=np.float64)
+    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
+        raise SubjectInputError(subject, path, "affine is singular or not finite")
+    try:
+        data = np.asanyarray(image.dataobj).reshape(shape)
+    except Exception as error:  # truncated gzip streams surface here
+        raise SubjectInputError(subject, path, f"image data cannot be read ({error})") from None
+    if data.dtype.kind == "f":
+        if not np.all(np.isfinite(data)):
+            raise SubjectInputError(subject, path, "labels contain NaN or infinite values")
+        rounded = np.rint(data)
+        bad = rounded != data
+        if bad.any():
+            examples = np.unique(data[bad])[:5].tolist()
+            raise SubjectInputError(subject, path, f"labels are not integral ({int(bad.sum())} "
+                                                   f"voxels, e.g. {examples})")
+        data = rounded
+    elif data.dtype.kind not in "iub":
+        raise SubjectInputError(subject, path, f"unsupported voxel type {data.dtype}")
+    if data.size and (data.min() < 0 or data.max() > 32767):
+        raise SubjectInputError(subject, path, f"labels outside 0..32767 "
+                                               f"(min {data.min()}, max {data.max()})")
+    return data.astype(np.int16), affine
+
+
+def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
+                   discs_path: str | os.PathLike | None = None, endplates: str = "disc",
+                   subject: str | None = None) -> LabelMap:
+    """Read one subject's segmentation in any supported scheme into a canonical :class:`LabelMap`.
+
+    Parameters
+    ----------
+    path : the instance label map (SPINEPS ``seg-vert``, VerSe mask, or TotalSegmentator
+        ``total`` task file).
+    scheme : ``'spineps'`` (default), ``'verse'`` or ``'totalsegmentator'``.
+    discs_path : TotalSegmentator ``vertebrae_body`` file (optional, only for that scheme).
+    endplates : SPINEPS endplate voxels (200 + X) join the disc (``'disc'``, default), the
+        nearest vertebra (``'vertebra'``), or are dropped (``'ignore'``).
+    subject : subject id, for error messages.
+    """
+    if scheme not in SCHEMES:
+        raise SubjectInputError(subject, path, f"unknown scheme {scheme!r} (known: {', '.join(SCHEMES)})")
+    if endplates not in ENDPLATE_POLICIES:
+        raise ValueError(f"endplates must be one of {ENDPLATE_POLICIES}, got {endplates!r}")
+    data, affine = read_nifti(path, subject)
+    if discs_path is not None and scheme != "totalsegmentator":
+        raise SubjectInputError(subject, discs_path, "a discs file is only used with scheme "
+                                                     "'totalsegmentator'")
+    if scheme == "spineps":
+        label_map = _from_spineps(data, affine, endplates, subject, path)
+    elif scheme == "verse":
+        label_map = _from_verse(data, affine, subject, path)
+    else:
+        discs = None
+        if discs_path is not None:
+            discs, discs_affine = read_nifti(discs_path, subject)
+            if discs.shape != data.shape or not np.allclose(discs_affine, affine, atol=1e-3):
+                raise SubjectInputError(subject, discs_path, "discs file is not on the same grid "
+                                                             f"as {Path(path).name}")
+        label_map = _from_totalsegmentator(data, affine, discs, subject, path)
+    if not label_map.structure_labels():
+        raise SubjectInputError(subject, path, "no vertebra or disc label in the image (empty mask)")
+    return label_map
+
+
+def _check_known(data: np.ndarray, known: frozenset[int], scheme: str, subject, path) -> None:
+    present = set(np.unique(data).tolist()) - {0}
+    unknown = sorted(present - known)
+    if unknown:
+        raise SubjectInputError(subject, path, f"labels {unknown[:10]} are outside the {scheme} "
+                                               "scheme")
+
+
+def _from_spineps(data, affine, endplates, subject, path) -> LabelMap:
+    _check_known(data, VERTEBRA_LABELS | DISC_LABELS | ENDPLATE_LABELS, "spineps", subject, path)
+    labels = data.copy()
+    notes: list[str] = []
+    endplate = labels >= 200
+    if endplate.any():
+        count = int(endplate.sum())
+        if endplates == "disc":
+            present = np.unique(labels)
+            has_disc = np.isin(labels - 100, present) & endplate
+            labels[has_disc] -= 100
+            orphans = endplate & ~has_disc
+            notes.append(f"{int(has_disc.sum())} endplate voxels (200+X) merged into their disc (100+X)")
+            if orphans.any():
+                _assign_to_nearest_vertebra(labels, orphans, affine)
+                notes.append(f"{int(orphans.sum())} endplate voxels whose disc is not in the image "
+                             "assigned to the nearest vertebra")
+        elif endplates == "ignore":
+            labels[endplate] = 0
+            notes.append(f"{count} endplate voxels (200+X) dropped")
+        else:
+            _assign_to_nearest_vertebra(labels, endplate, affine)
+            notes.append(f"{count} endplate voxels (200+X) assigned to the nearest vertebra")
+    return LabelMap(labels, affine, "spineps", notes)
+
+
+def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: np.ndarray) -> None:
+    """Relabel ``voxels`` (bool mask) in place with the label of the nearest vertebra voxel (mm)."""
+    vertebra = (labels > 0) & (labels < 100) & ~voxels
+    if not vertebra.any():
+        labels[voxels] = 0
+        return
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    _, nearest = ndimage.distance_transform_edt(~vertebra, sampling=spacing, return_indices=True)
+    labels[voxels] = labels[tuple(index[voxels] for index in nearest)]
+
+
+def _from_verse(data, affine, subject, path) -> LabelMap:
+    _check_known(data, VERTEBRA_LABELS, "verse", subject, path)
+    return LabelMap(data.copy(), affine, "verse", ["VerSe masks have no discs: no endplate selection"])
+
+
+def _from_totalsegmentator(data, affine, discs, subject, path) -> LabelMap:
+    labels = np.zeros(data.shape, dtype=np.int16)
+    for class_id, vertebra in TOTALSEGMENTATOR_VERTEBRAE.items():
+        labels[data == class_id] = vertebra
+    notes = ["TotalSegmentator v2 class ids mapped to SPINEPS/VerSe vertebra labels; "
+             "other classes ignored"]
+    if discs is None:
+        notes.append("no vertebrae_body file: no discs")
+        return LabelMap(labels, affine, "totalsegmentator", notes)
+    disc_mask = discs == TOTALSEGMENTATOR_DISC_CLASS
+    components, count = ndimage.label(disc_mask, structure=np.ones((3, 3, 3)))
+    superior = np.array([0.0, 0.0, 1.0])  # NIfTI world space is RAS+: superior is +z
+    for index, region in enumerate(ndimage.find_objects(components), start=1):
+        if region is None:
+            continue
+        grown = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in region)
+        component = components[grown] == index
+        shell = ndimage.binary_dilation(component, structure=np.ones((3, 3, 3))) & ~component
+        touching, contact = np.unique(labels[grown][shell], return_counts=True)
+        keep = touching > 0
+        touching, contact = touching[keep], contact[keep]
+        if len(touching) == 0:
+            notes.append(f"disc component {index} ({int(component.sum())} voxels) touches no "
+                         "vertebra: dropped")
+            continue
+        order = np.argsort(-contact)[:2]
+        pair = sorted(touching[order].tolist(), key=CRANIOCAUDAL_ORDER.index)
+        if len(pair) == 2:
+            above = pair[0]
+        else:
+            only = pair[0]
+            world = _centroid_world(component, grown, affine)
+            vertebra_world = _centroid_world(labels[grown] == only, grown, affine)
+            is_above = (world - vertebra_world) @ superior > 0
+            above = vertebra_above(only) if is_above else only
+            if above is None:
+                notes.append(f"disc component {index} lies above C1: dropped")
+                continue
+        target = component & (labels[grown] == 0)
+        labels[grown][target] = 100 + above
+    notes.append(f"{count} disc components from the vertebrae_body file, each named after the "
+                 "vertebra above it")
+    return LabelMap(labels, affine, "totalsegmentator", notes)
+
+
+def _centroid_world(mask: np.ndarray, region: tuple[slice, ...], affine: np.ndarray) -> np.ndarray:
+    index = np.argwhere(mask).mean(axis=0) + np.array([s.start for s in region])
+    return affine[:3, :3] @ index + affine[:3, 3]

@@ -1,0 +1,147 @@
+"""Marching cubes per structure: closed, outward surfaces in world millimetres.
+
+Each structure is meshed on a padded bounding-box crop of its binary mask, so a
+structure touching the field of view still closes. Vertices of a binary mask at
+level 0.5 sit at the midpoint of a voxel edge between an inside voxel and an
+outside voxel; each vertex records the label of that outside voxel
+(``outside_label``: 0 background, another structure's label where they touch) and
+the voxel axis of its edge (``edge_axis``: 0, 1, 2 for i, j, k). Two structures
+that touch get bit-identical vertices on their shared voxel faces.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from skimage import measure
+
+from .labels import LabelMap, structure_name
+from .mesh import SurfaceMesh
+
+CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
+
+
+@dataclass
+class FragmentRecord:
+    """What the fragment policy kept and dropped for one structure (voxel counts)."""
+
+    kept_voxels: int
+    dropped_voxels: int = 0
+    dropped_components: int = 0
+    filled_cavity_voxels: int = 0
+    touches_field_of_view: bool = False
+    notes: list[str] = field(default_factory=list)
+
+
+def clean_mask(mask: np.ndarray, min_fragment_fraction: float = 0.05,
+               fill_cavities: bool = True) -> tuple[np.ndarray, FragmentRecord]:
+    """Drop small fragments of ``mask`` and fill its enclosed cavities.
+
+    Policy: 26-connected components with fewer than ``min_fragment_fraction`` times the
+    voxels of the largest component are noise and dropped; larger ones are all kept
+    (a vertebra cut by the field of view can fall apart into body and arch, and each
+    part becomes its own closed shell of the same mesh). Enclosed cavities are filled.
+    Returns the cleaned boolean mask (same shape) and a record of what changed.
+    """
+    components, count = ndimage.label(mask, structure=CONNECTIVITY_26)
+    if count == 0:
+        return mask.astype(bool), FragmentRecord(kept_voxels=0)
+    sizes = np.bincount(components.ravel())[1:]
+    keep = sizes >= min_fragment_fraction * sizes.max()
+    kept = np.isin(components, np.flatnonzero(keep) + 1)
+    record = FragmentRecord(kept_voxels=int(sizes[keep].sum()),
+                            dropped_voxels=int(sizes[~keep].sum()),
+                            dropped_components=int((~keep).sum()))
+    if record.dropped_components:
+        record.notes.append(f"dropped {record.dropped_components} fragment(s) of "
+                            f"{record.dropped_voxels} voxels in all (each < "
+                            f"{min_fragment_fraction:.0%} of the largest component)")
+    if keep.sum() > 1:
+        record.notes.append(f"{int(keep.sum())} separate components kept as separate shells")
+    if fill_cavities:
+        filled = ndimage.binary_fill_holes(kept)
+        record.filled_cavity_voxels = int(filled.sum() - kept.sum())
+        if record.filled_cavity_voxels:
+            record.notes.append(f"filled {record.filled_cavity_voxels} enclosed cavity voxels")
+        kept = filled
+        record.kept_voxels = int(kept.sum())
+    return kept, record
+
+
+def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None = None,
+                 outside_labels: np.ndarray | None = None) -> SurfaceMesh:
+    """Closed outward marching-cubes surface of a boolean mask, in world mm.
+
+    Parameters
+    ----------
+    mask : (I, J, K) bool, the structure; it is padded by one voxel here.
+    affine : (4, 4) voxel index -> world mm of the full image.
+    offset : (3,) int, index of ``mask[0, 0, 0]`` in the full image (for crops).
+    outside_labels : (I, J, K) int labels around the mask (same crop), to record the
+        label of the voxel outside each vertex; background where omitted.
+
+    Returns
+    -------
+    SurfaceMesh with vertex properties ``outside_label`` (int32) and ``edge_axis`` (uint8).
+    """
+    offset = np.zeros(3, dtype=np.int64) if offset is None else np.asarray(offset, dtype=np.int64)
+    padded = np.pad(mask.astype(np.float32), 1)
+    vertices_index, faces, _, _ = measure.marching_cubes(padded, level=0.5,
+                                                         allow_degenerate=False,
+                                                         method="lewiner")
+    faces = faces[:, ::-1]  # skimage winds faces inward
+    vertices_index = vertices_index.astype(np.float64) - 1.0  # back to mask index space
+    fractional = np.abs(vertices_index - np.round(vertices_index))
+    edge_axis = np.argmax(fractional, axis=1).astype(np.uint8)
+    outside_label = np.zeros(len(vertices_index), dtype=np.int32)
+    if outside_labels is not None and len(vertices_index):
+        low = np.floor(vertices_index).astype(np.int64)
+        high = low.copy()
+        rows = np.arange(len(low))
+        high[rows, edge_axis] += 1
+        padded_mask = np.pad(mask, 1)
+        padded_labels = np.pad(outside_labels, 1)
+        low_inside = padded_mask[tuple((low + 1).T)]
+        outside_index = np.where(low_inside[:, None], high, low) + 1
+        outside_label = padded_labels[tuple(outside_index.T)].astype(np.int32)
+    vertices_world = (vertices_index + offset) @ affine[:3, :3].T + affine[:3, 3]
+    if np.linalg.det(affine[:3, :3]) < 0:
+        faces = faces[:, ::-1]  # a mirroring affine turns outward faces inward
+    return SurfaceMesh(vertices_world, faces.astype(np.int64),
+                       {"outside_label": outside_label, "edge_axis": edge_axis})
+
+
+def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
+                       min_structure_voxels: int = 100, fill_cavities: bool = True
+                       ) -> tuple[dict[str, SurfaceMesh], dict[str, FragmentRecord]]:
+    """One raw marching-cubes surface per vertebra and disc of ``label_map``, in world mm.
+
+    Structures with fewer than ``min_structure_voxels`` voxels after fragment removal
+    are not meshed (their record says so); see :func:`clean_mask` for fragments.
+    Returns ``{name: mesh}`` and ``{name: FragmentRecord}`` (the records include the
+    structures that were not meshed), names as in :func:`spineflow.labels.structure_name`.
+    """
+    labels = label_map.labels
+    regions = ndimage.find_objects(labels.astype(np.int32))
+    meshes: dict[str, SurfaceMesh] = {}
+    records: dict[str, FragmentRecord] = {}
+    for label in label_map.structure_labels():
+        region = regions[label - 1]
+        crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
+                     for s, n in zip(region, labels.shape))
+        crop_labels = labels[crop]
+        mask, record = clean_mask(crop_labels == label, min_fragment_fraction, fill_cavities)
+        record.touches_field_of_view = any(s.start == 0 or s.stop == n
+                                           for s, n in zip(region, labels.shape))
+        name = structure_name(label)
+        records[name] = record
+        if record.kept_voxels < min_structure_voxels:
+            record.notes.append(f"not meshed: {record.kept_voxels} voxels < "
+                                f"min_structure_voxels {min_structure_voxels}")
+            continue
+        offset = np.array([s.start for s in crop])
+        outside = np.where(crop_labels == label, 0, crop_labels)  # dropped fragments: background
+        meshes[name] = mask_surface(mask, label_map.affine, offset, outside)
+    return meshes, records
