@@ -92,3 +92,74 @@ def hc_laplace_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int =
     if result.vertex_number() != len(vertices):
         raise RuntimeError("pymeshlab changed the vertex count during HC Laplace smoothing")
     return np.asarray(result.vertex_matrix(), dtype=np.float64)
+
+
+def kind_averaging(adjacency: sp.csr_matrix, kind: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Averaging over neighbours of the same kind, the rim line only along itself.
+
+    ``kind`` (n,) int labels each vertex's surface part (e.g. the label of the voxel
+    outside it). A rim vertex has a neighbour of another kind; it averages only over
+    its rim neighbours of its own kind, every other vertex over its neighbours of its
+    own kind. Returns the row-normalised operator (n, n) (a vertex without such
+    neighbours maps to itself) and the rim mask (n,) bool.
+    """
+    adjacency = adjacency.tocoo()
+    rows, cols = adjacency.row, adjacency.col
+    same = kind[rows] == kind[cols]
+    rim = np.zeros(len(kind), dtype=bool)
+    rim[rows[~same]] = True
+    keep = same & (~rim[rows] | rim[cols])
+    n = len(kind)
+    matrix = sp.csr_matrix((np.ones(int(keep.sum())), (rows[keep], cols[keep])), shape=(n, n))
+    degree = np.asarray(matrix.sum(axis=1)).ravel()
+    lonely = degree == 0
+    scale = np.where(lonely, 0.0, 1.0 / np.maximum(degree, 1.0))
+    return (sp.diags(scale) @ matrix + sp.diags(lonely.astype(np.float64))).tocsr(), rim
+
+
+def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
+                         bound: float, row_weights: np.ndarray | None = None,
+                         movable: np.ndarray | None = None) -> np.ndarray:
+    """Fairest surface with every vertex kept on its own segment: bounded least squares.
+
+    Each vertex moves only along its direction, ``v_i = r_i + t_i d_i`` with
+    ``|t_i| <= bound``, and ``sum_i w_i |v_i - (M v)_i|^2`` is minimised (``M`` =
+    ``average``, an umbrella operator from :func:`uniform_laplacian` or
+    :func:`kind_averaging`). For marching-cubes vertices ``d_i`` is one voxel edge
+    (world mm) along the vertex's edge axis: the true surface crosses that edge within
+    half a voxel of the vertex, so ``bound`` 0.5 keeps the solution consistent with the
+    voxels. Solved with ``scipy.optimize.lsq_linear`` (trust region reflective).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64 raw positions r, world mm.
+    directions : (n, 3) float64 d, world mm per unit of t.
+    average : (n, n) sparse row-normalised averaging operator.
+    bound : largest |t|.
+    row_weights : (n,) float, w_i (default 1).
+    movable : (n,) bool; vertices with False stay bit-identical (t = 0).
+
+    Returns
+    -------
+    (n, 3) float64 faired vertices, world mm.
+    """
+    from scipy.optimize import lsq_linear
+
+    vertices = np.asarray(vertices, dtype=np.float64)
+    n = len(vertices)
+    index = np.arange(n) if movable is None else np.flatnonzero(movable)
+    if len(index) == 0 or bound <= 0:
+        return vertices.copy()
+    laplacian = (sp.identity(n, format="csr") - average).tocsr()
+    weights = np.ones(n) if row_weights is None else np.asarray(row_weights, dtype=np.float64)
+    rows = np.flatnonzero(weights > 0)
+    rows = rows[np.asarray(abs(laplacian[rows][:, index]).sum(axis=1)).ravel() > 0]
+    operator = sp.diags(np.sqrt(weights[rows])) @ laplacian[rows]
+    blocks = [operator[:, index] @ sp.diags(directions[index, axis]) for axis in range(3)]
+    system = sp.vstack(blocks).tocsr()
+    target = -np.concatenate([operator @ vertices[:, axis] for axis in range(3)])
+    solution = lsq_linear(system, target, bounds=(-bound, bound), method="trf",
+                          lsmr_tol="auto", max_iter=200)
+    faired = vertices.copy()
+    faired[index] += solution.x[:, None] * directions[index]
+    return faired

@@ -5,7 +5,9 @@ structure touching the field of view still closes. Vertices of a binary mask at
 level 0.5 sit at the midpoint of a voxel edge between an inside voxel and an
 outside voxel; each vertex records the label of that outside voxel
 (``outside_label``: 0 background, another structure's label where they touch) and
-the voxel axis of its edge (``edge_axis``: 0, 1, 2 for i, j, k). Two structures
+the voxel axis of its edge (``edge_axis``: 0, 1, 2 for i, j, k; 3 for the few vertices
+that Lewiner's method places inside a cube to resolve an ambiguous case, whose
+``outside_label`` is the most common label of the outside corners). Two structures
 that touch get bit-identical vertices on their shared voxel faces.
 """
 
@@ -21,6 +23,7 @@ from .labels import LabelMap, structure_name
 from .mesh import SurfaceMesh
 
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
+CUBE_CENTRE = 3  # edge_axis of a vertex Lewiner's marching cubes adds inside a cube
 
 
 @dataclass
@@ -93,24 +96,36 @@ def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None
                                                          method="lewiner")
     faces = faces[:, ::-1]  # skimage winds faces inward
     vertices_index = vertices_index.astype(np.float64) - 1.0  # back to mask index space
-    fractional = np.abs(vertices_index - np.round(vertices_index))
-    edge_axis = np.argmax(fractional, axis=1).astype(np.uint8)
+    fractional = np.abs(vertices_index - np.round(vertices_index)) > 0.25
+    on_edge = fractional.sum(axis=1) == 1
+    edge_axis = np.where(on_edge, np.argmax(fractional, axis=1), CUBE_CENTRE).astype(np.uint8)
     outside_label = np.zeros(len(vertices_index), dtype=np.int32)
     if outside_labels is not None and len(vertices_index):
-        low = np.floor(vertices_index).astype(np.int64)
-        high = low.copy()
-        rows = np.arange(len(low))
-        high[rows, edge_axis] += 1
         padded_mask = np.pad(mask, 1)
         padded_labels = np.pad(outside_labels, 1)
-        low_inside = padded_mask[tuple((low + 1).T)]
-        outside_index = np.where(low_inside[:, None], high, low) + 1
-        outside_label = padded_labels[tuple(outside_index.T)].astype(np.int32)
+        # the 8 voxel corners around each vertex (2 distinct ones for an edge vertex)
+        low = np.floor(vertices_index + 1.0).astype(np.int64)
+        corners = np.stack([low + np.array(c) * fractional for c in np.ndindex(2, 2, 2)], axis=1)
+        corner_index = tuple(np.moveaxis(corners, 2, 0))
+        corner_outside = ~padded_mask[corner_index]
+        corner_labels = np.where(corner_outside, padded_labels[corner_index], -1)
+        outside_label = _most_common_per_row(corner_labels)
     vertices_world = (vertices_index + offset) @ affine[:3, :3].T + affine[:3, 3]
     if np.linalg.det(affine[:3, :3]) < 0:
         faces = faces[:, ::-1]  # a mirroring affine turns outward faces inward
     return SurfaceMesh(vertices_world, faces.astype(np.int64),
                        {"outside_label": outside_label, "edge_axis": edge_axis})
+
+
+def _most_common_per_row(values: np.ndarray) -> np.ndarray:
+    """Most frequent value >= 0 in each row of an (n, 8) int array (ties: smallest)."""
+    result = np.zeros(len(values), dtype=np.int32)
+    best = np.zeros(len(values), dtype=np.int64)
+    for candidate in np.unique(values[values >= 0]):
+        count = (values == candidate).sum(axis=1)
+        better = count > best
+        result[better], best[better] = candidate, count[better]
+    return result
 
 
 def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,

@@ -1,0 +1,50 @@
+"""Configuration: repository defaults merged under the user's values, checked by schema."""
+
+from __future__ import annotations
+
+import copy
+import os
+from pathlib import Path
+
+import jsonschema
+import yaml
+
+
+class ConfigError(ValueError):
+    """The configuration has an unknown key or a bad value; the message says which."""
+
+
+def deep_merge(defaults: dict, override: dict | None) -> dict:
+    """``defaults`` with ``override`` laid over it, nested dicts merged key by key."""
+    merged = copy.deepcopy(defaults)
+    for key, value in (override or {}).items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def load_yaml(path: str | os.PathLike) -> dict:
+    with open(path) as stream:
+        return yaml.safe_load(stream) or {}
+
+
+def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
+    """Raise :class:`ConfigError` naming every offending key path and its problem."""
+    schema = load_yaml(schema_path)
+    validator = jsonschema.Draft202012Validator(schema)
+    problems = []
+    for error in sorted(validator.iter_errors(config), key=lambda e: list(e.absolute_path)):
+        where = ".".join(str(p) for p in error.absolute_path) or "(top level)"
+        problems.append(f"config {where}: {error.message}")
+    if problems:
+        raise ConfigError("invalid configuration:\n  " + "\n  ".join(problems))
+
+
+def workflow_config(user_config: dict, repository: str | os.PathLike) -> dict:
+    """The repository's ``config/config.yaml`` with ``user_config`` over it, validated."""
+    repository = Path(repository)
+    merged = deep_merge(load_yaml(repository / "config" / "config.yaml"), user_config)
+    validate_config(merged, repository / "workflow" / "schemas" / "config.schema.yaml")
+    return merged

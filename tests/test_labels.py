@@ -1,0 +1,84 @@
+import nibabel as nib
+import numpy as np
+import pytest
+
+from conftest import MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004
+from spineflow.labels import (SubjectInputError, disc_neighbours, load_label_map, structure_name,
+                              vertebra_above, vertebra_below)
+
+
+def test_spineps_endplates_join_their_disc():
+    raw = np.asanyarray(nib.load(MRI).dataobj)
+    label_map = load_label_map(MRI, "spineps")
+    assert label_map.structure_labels() == [5, 6, 7, 105, 106]
+    # every 205 voxel is now disc 105, every 206 voxel disc 106
+    assert np.all(label_map.labels[raw == 205] == 105)
+    assert np.all(label_map.labels[raw == 206] == 106)
+    # 207 has no disc 107 in the image: it joins the nearest vertebra, which is 7
+    assert set(np.unique(label_map.labels[raw == 207])) == {7}
+    assert (label_map.labels == 105).sum() == (raw == 105).sum() + (raw == 205).sum()
+
+
+@pytest.mark.parametrize("policy", ["vertebra", "ignore"])
+def test_endplate_policies(policy):
+    raw = np.asanyarray(nib.load(MRI).dataobj)
+    label_map = load_label_map(MRI, "spineps", endplates=policy)
+    values = set(np.unique(label_map.labels[raw >= 200]).tolist())
+    assert values <= ({5, 6, 7} if policy == "vertebra" else {0})
+    assert (label_map.labels == 105).sum() == (raw == 105).sum()
+
+
+def test_totalsegmentator_levels_and_discs():
+    label_map = load_label_map(TOTALSEG, "totalsegmentator", TOTALSEG_DISCS)
+    vertebrae = [l for l in label_map.structure_labels() if l < 100]
+    discs = [l for l in label_map.structure_labels() if l > 100]
+    assert vertebrae == [18, 19, 20, 21, 22, 23, 24, 26]  # T11..L5, S1
+    assert discs == [119, 120, 121, 122, 123, 124]  # T12/L1 .. L5/S1
+    # each disc touches the vertebra it is named after
+    from scipy import ndimage
+    for disc in discs:
+        grown = ndimage.binary_dilation(label_map.labels == disc)
+        assert np.any(label_map.labels[grown] == disc - 100)
+
+
+def test_verse_float_labels_accepted():
+    label_map = load_label_map(VERSE004, "verse")
+    assert label_map.structure_labels() == list(range(16, 25))
+    assert label_map.labels.dtype == np.int16
+
+
+def _write(tmp_path, data, affine=np.diag([1.0, 1.0, 1.0, 1.0]), name="x.nii.gz"):
+    path = tmp_path / name
+    nib.save(nib.Nifti1Image(data, affine), path)
+    return path
+
+
+def test_bad_inputs_are_named(tmp_path):
+    good = np.zeros((8, 8, 8), np.uint8)
+    good[2:6, 2:6, 2:6] = 20
+    cases = {
+        "non_integral": (good.astype(np.float32) + 0.5, "not integral"),
+        "empty": (np.zeros((8, 8, 8), np.uint8), "empty mask"),
+        "four_d": (np.stack([good, good], axis=-1), "4-D"),
+        "outside_scheme": (np.where(good > 0, 77, 0).astype(np.uint8), "outside the spineps"),
+    }
+    for name, (data, message) in cases.items():
+        path = _write(tmp_path, data, name=f"{name}.nii.gz")
+        with pytest.raises(SubjectInputError) as error:
+            load_label_map(path, subject="s-1")
+        assert "s-1" in str(error.value) and path.name in str(error.value)
+        assert message in str(error.value)
+    text = tmp_path / "text.nii.gz"
+    text.write_text("not an image")
+    with pytest.raises(SubjectInputError, match="not a readable NIfTI"):
+        load_label_map(text, subject="s-2")
+    with pytest.raises(SubjectInputError, match="does not exist"):
+        load_label_map(tmp_path / "missing.nii.gz", subject="s-3")
+
+
+def test_anatomical_order():
+    assert vertebra_below(19) == 28 and vertebra_above(20) == 28
+    assert vertebra_below(24) == 25 and vertebra_below(25) == 26
+    assert vertebra_above(1) is None
+    assert disc_neighbours(120) == (20, 21)
+    assert structure_name(120) == "disc-120" and structure_name(7) == "vertebra-7"

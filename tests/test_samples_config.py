@@ -1,0 +1,81 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spineflow.config import ConfigError, deep_merge, workflow_config
+from spineflow.mesh import SurfaceMesh, read_ply, write_ply
+from spineflow.samples import SampleSheetError, read_sample_sheet
+from spineflow.stage import atomic_folder, read_manifest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_sample_sheet_rows_checked_one_by_one(tmp_path):
+    sheet = tmp_path / "sheets" / "cohort.tsv"
+    sheet.parent.mkdir()
+    sheet.write_text("subject\tsegmentation\tscheme\tdiscs\n"
+                     "a\tdata/a.nii.gz\t\t\n"
+                     "b\t/abs/b.nii.gz\ttotalsegmentator\tdata/b_body.nii.gz\n"
+                     "dup\tx.nii.gz\t\t\n"
+                     "dup\ty.nii.gz\t\t\n"
+                     "../up\tx.nii.gz\t\t\n"
+                     "with space\tx.nii.gz\t\t\n"
+                     "<b>html</b>\tx.nii.gz\t\t\n"
+                     "a/b\tx.nii.gz\t\t\n"
+                     "c\tx.nii.gz\tnifty\t\n")
+    samples, rejected = read_sample_sheet(sheet)
+    assert [s.subject for s in samples] == ["a", "b"]
+    assert samples[0].segmentation == str(sheet.parent.resolve() / "data/a.nii.gz")
+    assert samples[0].scheme == "spineps" and samples[0].discs is None
+    assert samples[1].segmentation == "/abs/b.nii.gz"
+    assert samples[1].discs == str(sheet.parent.resolve() / "data/b_body.nii.gz")
+    reasons = {r.subject: r.reason for r in rejected}
+    assert set(reasons) == {"dup", "../up", "with space", "<b>html</b>", "a/b", "c"}
+    assert "2 times" in reasons["dup"] and "'..'" in reasons["../up"]
+    assert "unknown scheme 'nifty'" in reasons["c"]
+
+
+def test_sample_sheet_errors(tmp_path):
+    with pytest.raises(SampleSheetError, match="does not exist"):
+        read_sample_sheet(tmp_path / "none.tsv")
+    bad = tmp_path / "bad.tsv"
+    bad.write_text("id\tpath\nx\ty\n")
+    with pytest.raises(SampleSheetError, match="lacks column"):
+        read_sample_sheet(bad)
+
+
+def test_config_defaults_and_validation():
+    config = workflow_config({"samples": "s.tsv", "meshing": {"min_structure_voxels": 10}}, REPO)
+    assert config["samples"] == "s.tsv"
+    assert config["meshing"] == {"min_fragment_fraction": 0.05, "min_structure_voxels": 10,
+                                 "fill_cavities": True}
+    with pytest.raises(ConfigError, match="meshing.min_fragment_fraction"):
+        workflow_config({"samples": "s.tsv", "meshing": {"min_fragment_fraction": 2}}, REPO)
+    assert deep_merge({"a": {"b": 1, "c": 2}}, {"a": {"c": 3}}) == {"a": {"b": 1, "c": 3}}
+
+
+def test_ply_round_trip_keeps_bits_and_properties(tmp_path):
+    rng = np.random.default_rng(0)
+    mesh = SurfaceMesh(rng.normal(size=(10, 3)) * 100, rng.integers(0, 10, (7, 3)),
+                       {"endplate": rng.random(10) > 0.5, "outside_label": rng.integers(0, 200, 10)})
+    write_ply(tmp_path / "m.ply", mesh)
+    back = read_ply(tmp_path / "m.ply")
+    assert np.array_equal(back.vertices, mesh.vertices) and np.array_equal(back.faces, mesh.faces)
+    assert np.array_equal(back.vertex_data["endplate"] != 0, mesh.vertex_data["endplate"])
+    assert np.array_equal(back.vertex_data["outside_label"], mesh.vertex_data["outside_label"])
+    assert list(tmp_path.iterdir()) == [tmp_path / "m.ply"]
+
+
+def test_atomic_folder_leaves_nothing_on_failure(tmp_path):
+    final = tmp_path / "out"
+    with pytest.raises(RuntimeError):
+        with atomic_folder(final) as folder:
+            (folder / "half.ply").write_text("x")
+            raise RuntimeError("killed")
+    assert list(tmp_path.iterdir()) == []
+    with atomic_folder(final) as folder:
+        (folder / "manifest.json").write_text(json.dumps({"status": "ok"}))
+    assert read_manifest(final)["status"] == "ok"
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]

@@ -1,0 +1,19 @@
+rule mesh:
+    """Label map -> one raw marching-cubes surface per vertebra and disc (world mm)."""
+    input:
+        subject_inputs,
+    output:
+        directory(f"{RESULTS}/{{subject}}/meshes/raw"),
+    log:
+        f"{RESULTS}/{{subject}}/logs/mesh.log",
+    params:
+        segmentation=subject_param("segmentation"),
+        scheme=subject_param("scheme"),
+        discs=subject_param("discs"),
+        config=lambda wildcards: {k: config[k] for k in ("endplates", "meshing")},
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    script:
+        "../scripts/mesh.py"

@@ -1,0 +1,30 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: spineflow configuration (defaults in config/config.yaml)
+type: object
+additionalProperties: false
+properties:
+  samples:
+    type: string
+    minLength: 1
+    description: sample sheet (TSV), relative to the working directory
+  results:
+    type: string
+    minLength: 1
+  report:
+    type: object
+    additionalProperties: false
+    properties:
+      html: {type: string, minLength: 1}
+      csv: {type: string, minLength: 1}
+    required: [html, csv]
+  endplates:
+    enum: [disc, vertebra, ignore]
+  meshing:
+    type: object
+    additionalProperties: false
+    properties:
+      min_fragment_fraction: {type: number, minimum: 0, maximum: 1}
+      min_structure_voxels: {type: integer, minimum: 1}
+      fill_cavities: {type: boolean}
+    required: [min_fragment_fraction, min_structure_voxels, fill_cavities]
+required: [samples, results, report, endplates, meshing]
