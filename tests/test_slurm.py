@@ -1,0 +1,98 @@
+"""The cohort on a real one-node SLURM cluster (Debian's slurmctld/slurmd/munge on localhost)
+through ``snakemake --executor slurm`` gives the same outputs as a local run.
+
+Needs root and apt (CI runs as root on a fresh Debian machine): ``scripts/slurm/up.sh``
+installs and starts the cluster, ``scripts/slurm/down.sh`` stops exactly the daemons it
+started. Deselect with ``-m "not slurm"`` on a machine where neither is available.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import re
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from cohort_helpers import REPO, assert_nothing_partial, assert_same_outputs, run_snakemake, \
+    write_cohort
+from conftest import CT, MRI, VERSE014
+
+pytestmark = [pytest.mark.slurm, pytest.mark.workflow]
+SCRIPTS = REPO / "scripts" / "slurm"
+LOCK = Path("/run/lock/spineflow-slurm.lock")  # one test cluster per machine at a time
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def slurm_cluster(tmp_path_factory):
+    """A running one-node cluster for the module; every daemon it started is stopped after."""
+    if os.geteuid() != 0:
+        pytest.fail("the SLURM test needs root (it installs and starts slurmctld/slurmd/munged); "
+                    "deselect it with -m 'not slurm'")
+    LOCK.parent.mkdir(parents=True, exist_ok=True)
+    lock = open(LOCK, "w")
+    deadline = time.monotonic() + 600
+    while True:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            assert time.monotonic() < deadline, f"{LOCK} held by another SLURM test for 10 min"
+            time.sleep(2)
+    state = tmp_path_factory.mktemp("slurm-state")
+    pids: list[int] = []
+    try:
+        up = subprocess.run(["timeout", "-k", "10", "240", "bash", str(SCRIPTS / "up.sh"),
+                             str(state)], capture_output=True, text=True, timeout=260)
+        if (state / "pids").is_file():
+            pids = [int(line.split()[1]) for line in (state / "pids").read_text().split("\n")
+                    if line.strip()]
+        assert up.returncode == 0, f"cluster bring-up failed:\n{up.stdout}\n{up.stderr}"
+        yield state
+    finally:
+        subprocess.run(["timeout", "-k", "5", "60", "bash", str(SCRIPTS / "down.sh"), str(state)],
+                       capture_output=True, text=True, timeout=80)
+        lock.close()
+        left = [pid for pid in pids if _alive(pid)]
+        assert not left, f"daemons still running after down.sh: {left}"
+        conf = Path("/etc/slurm/slurm.conf")
+        assert not (conf.is_file() and str(state) in conf.read_text()), "slurm.conf left behind"
+
+
+def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
+    rows = [("mri", MRI, "spineps"), ("ct", CT, "spineps"), ("verse014", VERSE014, "verse")]
+    local, cluster = tmp_path / "local", tmp_path / "slurm"   # same length: same report paths
+    write_cohort(local, rows)
+    write_cohort(cluster, rows)
+
+    result = run_snakemake(local, "--cores", "2")
+    assert result.returncode == 0, result.stderr[-3000:]
+    result = run_snakemake(cluster, "--jobs", "3", "--slurm-init-seconds-before-status-checks",
+                           "1", "--slurm-status-command", "squeue", profile="slurm", limit_s=400)
+    log = result.stdout + result.stderr
+    assert result.returncode == 0, log[-4000:]
+
+    job_ids = re.findall(r"submitted with SLURM jobid (\d+)", log)
+    assert len(job_ids) >= len(rows), log[-3000:]   # at least one SLURM job per subject
+    states = subprocess.run(["squeue", "--states=all", "--noheader", "--format=%i %T",
+                             "--jobs", ",".join(job_ids)], capture_output=True, text=True,
+                            timeout=30).stdout.split("\n")
+    completed = {line.split()[0] for line in states if line.strip().endswith("COMPLETED")}
+    assert completed == set(job_ids), states
+
+    count = assert_same_outputs(local, cluster)
+    assert count >= 3 * 5   # every subject's meshes and manifests at least
+    for subject in ("mri", "ct", "verse014"):
+        assert list((cluster / "results" / subject / "meshes" / "raw").glob("vertebra-*.ply"))
+    assert_nothing_partial(cluster)
