@@ -1,0 +1,420 @@
+"""Adaptive disc smoothing with exact shared nodes at the vertebra-disc interface.
+
+Two methods, chosen by :class:`DiscParams` ``method``:
+
+``paper`` (the paper's section 2.2, preset ``paper``)
+    Taubin (0.5, -0.53) on the whole disc, 5 % dilation about the vertex centroid,
+    interface vertices = disc vertices within the level's threshold (Table 2) of a smoothed
+    adjacent vertebra surface, each moved onto its nearest vertebra vertex (several disc
+    vertices may land on one vertebra vertex: the paper's failure, reproduced), then a Taubin
+    post-pass with the snapped vertices pinned.
+
+``conforming`` (preset ``default``)
+    Marching cubes of two touching masks puts a disc vertex and a vertebra vertex at the
+    same voxel-edge midpoint for every voxel face they share, so the raw contact vertices
+    (``outside_label`` = the vertebra) correspond one-to-one and bit-identically to raw
+    vertebra vertices. Each such disc vertex takes the smoothed position of its vertebra
+    vertex (smoothing keeps vertebra vertex order), is pinned, and only the other disc
+    vertices are Taubin-smoothed, each kept within ``max_displacement_voxels`` of its raw
+    position along every voxel axis. No dilation. Free disc vertices that end inside a
+    vertebra by more than half the tolerance are projected onto its surface and pinned, and
+    the free vertices are smoothed again, for ``repair_rounds`` rounds; after the last round
+    any offender left is projected without further smoothing.
+
+Faces and vertex order of the disc never change, so disc vertex ``i`` is raw disc vertex
+``i`` and per-vertex properties of the raw mesh carry over.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .interface import exact_matches, surface_distance
+from .labels import disc_neighbours
+from .mesh import SurfaceMesh, atomic_path
+from .smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
+
+METHODS = ("paper", "conforming")
+
+# Table 2 of the paper: (first label, last label, contact distance threshold in mm).
+PAPER_THRESHOLDS = ((5, 7, 0.6), (8, 16, 0.7), (17, 23, 0.8))
+
+
+@dataclass(frozen=True)
+class DiscParams:
+    """Parameters of adaptive disc smoothing (lengths in mm).
+
+    Attributes
+    ----------
+    method : ``'paper'`` or ``'conforming'`` (see the module docstring).
+    taubin_lambda, taubin_mu : Taubin factors (uniform weights) of both passes.
+    iterations : Taubin iterations of the main pass (whole disc for ``paper``; the
+        non-interface vertices for ``conforming``).
+    dilation : linear scale-up about the vertex centroid after the main pass (0.05 = 5 %).
+    post_iterations : ``paper`` only: Taubin iterations after snapping, snapped vertices pinned.
+    thresholds : rows (first label, last label, mm) of the contact distance threshold by
+        vertebra label; a label outside every row takes the nearest row.
+    threshold_overrides : (label, mm) pairs that replace the table for single labels.
+    max_displacement_voxels : ``conforming`` only: bound on each free vertex's displacement
+        from its raw position along every voxel axis, in voxels (None: unbounded).
+    penetration_tolerance : depth in mm inside a vertebra that counts as penetration.
+    repair_rounds : ``conforming`` only: project-and-resmooth rounds against penetration.
+    """
+
+    method: str = "conforming"
+    taubin_lambda: float = 0.5
+    taubin_mu: float = -0.53
+    iterations: int = 10
+    dilation: float = 0.0
+    post_iterations: int = 0
+    thresholds: tuple[tuple[int, int, float], ...] = PAPER_THRESHOLDS
+    threshold_overrides: tuple[tuple[int, float], ...] = ()
+    max_displacement_voxels: float | None = 0.5
+    penetration_tolerance: float = 0.05
+    repair_rounds: int = 3
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"disc method must be one of {METHODS}, got {self.method!r}")
+        if not self.taubin_lambda > 0 or not self.taubin_mu < -self.taubin_lambda:
+            raise ValueError("Taubin needs lambda > 0 and mu < -lambda")
+        if min(self.iterations, self.post_iterations, self.repair_rounds) < 0:
+            raise ValueError("iterations and rounds must be >= 0")
+        if self.dilation <= -1:
+            raise ValueError("dilation must be > -1")
+
+    def threshold(self, vertebra_label: int) -> float:
+        """Contact distance threshold in mm for ``vertebra_label``."""
+        return contact_threshold(vertebra_label, self.thresholds, dict(self.threshold_overrides))
+
+    @classmethod
+    def from_config(cls, section: dict) -> "DiscParams":
+        """``DiscParams`` from a ``discs:`` config section ({preset, presets} as in
+        :data:`DEFAULT_DISC_CONFIG`), optional ``overrides`` applied on top of the preset."""
+        preset = dict(section["presets"][section["preset"]])
+        preset.update(section.get("overrides") or {})
+        preset["thresholds"] = tuple(tuple(row) for row in preset.get("thresholds",
+                                                                      PAPER_THRESHOLDS))
+        overrides = preset.get("threshold_overrides", ())
+        if isinstance(overrides, dict):
+            overrides = overrides.items()
+        preset["threshold_overrides"] = tuple((int(k), float(v)) for k, v in overrides)
+        return cls(**preset)
+
+
+PRESETS: dict[str, DiscParams] = {
+    "paper": DiscParams(method="paper", iterations=30, dilation=0.05, post_iterations=10,
+                        max_displacement_voxels=None, repair_rounds=0),
+    "default": DiscParams(),
+}
+
+
+def _as_config(params: DiscParams) -> dict:
+    values = asdict(params)
+    values["thresholds"] = [list(row) for row in params.thresholds]
+    values["threshold_overrides"] = {int(k): v for k, v in params.threshold_overrides}
+    return values
+
+
+DEFAULT_DISC_CONFIG: dict = {"preset": "default",
+                             "presets": {name: _as_config(p) for name, p in PRESETS.items()}}
+
+_PRESET_SCHEMA = {
+    "type": "object",
+    "additionalProperties": False,
+    "properties": {
+        "method": {"enum": list(METHODS)},
+        "taubin_lambda": {"type": "number", "exclusiveMinimum": 0},
+        "taubin_mu": {"type": "number", "exclusiveMaximum": 0},
+        "iterations": {"type": "integer", "minimum": 0},
+        "dilation": {"type": "number", "exclusiveMinimum": -1},
+        "post_iterations": {"type": "integer", "minimum": 0},
+        "thresholds": {"type": "array", "minItems": 1, "items": {
+            "type": "array", "minItems": 3, "maxItems": 3,
+            "items": {"type": "number", "minimum": 0}}},
+        "threshold_overrides": {"type": "object", "additionalProperties": {
+            "type": "number", "exclusiveMinimum": 0}},
+        "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0},
+        "penetration_tolerance": {"type": "number", "minimum": 0},
+        "repair_rounds": {"type": "integer", "minimum": 0},
+    },
+}
+
+DISC_CONFIG_SCHEMA: dict = {
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["preset", "presets"],
+    "properties": {
+        "preset": {"type": "string"},
+        "presets": {"type": "object", "additionalProperties": _PRESET_SCHEMA},
+        "overrides": _PRESET_SCHEMA,
+    },
+}
+
+
+def contact_threshold(vertebra_label: int,
+                      table: tuple[tuple[int, int, float], ...] = PAPER_THRESHOLDS,
+                      overrides: dict[int, float] | None = None) -> float:
+    """Contact distance threshold (mm) of Table 2 for a vertebra label; nearest row outside."""
+    if overrides and vertebra_label in overrides:
+        return float(overrides[vertebra_label])
+    gaps = [max(first - vertebra_label, vertebra_label - last, 0) for first, last, _ in table]
+    return float(table[int(np.argmin(gaps))][2])
+
+
+@dataclass
+class InterfaceRecord:
+    """Which disc vertex equals which smoothed vertebra vertex (exactly equal coordinates).
+
+    Attributes
+    ----------
+    disc_label, vertebra_label : the pair, e.g. 120 and 20.
+    disc_vertex : (k,) int64 indices into the smoothed disc mesh.
+    vertebra_vertex : (k,) int64 indices into the smoothed vertebra mesh, with
+        ``disc.vertices[disc_vertex] == vertebra.vertices[vertebra_vertex]`` exactly.
+    coordinates : (k, 3) float64 world mm of the shared nodes.
+    """
+
+    disc_label: int
+    vertebra_label: int
+    disc_vertex: np.ndarray
+    vertebra_vertex: np.ndarray
+    coordinates: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    def __len__(self) -> int:
+        return len(self.disc_vertex)
+
+
+INTERFACE_COLUMNS = ("disc_label", "vertebra_label", "disc_vertex", "vertebra_vertex",
+                     "x", "y", "z")
+
+
+def write_interface(path: str | os.PathLike, record: InterfaceRecord) -> None:
+    """Write one interface record as CSV, atomically (temporary name, then ``os.replace``).
+
+    Format: a header row ``disc_label,vertebra_label,disc_vertex,vertebra_vertex,x,y,z``,
+    then one row per shared node: the two labels, the 0-based vertex index in the disc PLY
+    and in the vertebra PLY (``meshes/smoothed/``), and the node's world coordinates in mm
+    printed with 17 significant digits, so they parse back to the exact float64 values.
+    A pair without shared nodes gives a header-only file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    table = np.column_stack([np.full(len(record), record.disc_label),
+                             np.full(len(record), record.vertebra_label),
+                             record.disc_vertex, record.vertebra_vertex]).astype(np.int64)
+    temporary = atomic_path(path)
+    try:
+        with open(temporary, "w", encoding="ascii") as handle:
+            handle.write(",".join(INTERFACE_COLUMNS) + "\n")
+            for ints, xyz in zip(table, np.asarray(record.coordinates, dtype=np.float64)):
+                handle.write(",".join(str(int(v)) for v in ints) + ","
+                             + ",".join(repr(float(c)) for c in xyz) + "\n")
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+
+
+def read_interface(path: str | os.PathLike) -> InterfaceRecord:
+    """Read a CSV written by :func:`write_interface` (labels from its rows, or its name)."""
+    path = Path(path)
+    with open(path, encoding="ascii") as handle:
+        header = handle.readline().strip().split(",")
+        rows = [line.strip().split(",") for line in handle if line.strip()]
+    if tuple(header) != INTERFACE_COLUMNS:
+        raise ValueError(f"{path}: not an interface record (header {header})")
+    if not rows:
+        empty = np.zeros(0, dtype=np.int64)
+        return InterfaceRecord(-1, -1, empty, empty.copy(), np.zeros((0, 3)))
+    ints = np.array([[int(v) for v in row[:4]] for row in rows], dtype=np.int64)
+    xyz = np.array([[float(v) for v in row[4:]] for row in rows], dtype=np.float64)
+    return InterfaceRecord(int(ints[0, 0]), int(ints[0, 1]), ints[:, 2], ints[:, 3], xyz)
+
+
+def _closest_points(points: np.ndarray, mesh: SurfaceMesh) -> np.ndarray:
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    answer = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
+    return answer["points"].numpy().astype(np.float64)
+
+
+def _bounded_taubin(vertices: np.ndarray, raw: np.ndarray, average, params: DiscParams,
+                    movable: np.ndarray, affine: np.ndarray | None) -> np.ndarray:
+    """Taubin on ``movable`` vertices, each iteration clamped to the raw voxel box."""
+    if params.max_displacement_voxels is None or affine is None:
+        return taubin_smooth(vertices, average, params.taubin_lambda, params.taubin_mu,
+                             params.iterations, movable)
+    to_voxel = np.linalg.inv(affine[:3, :3])
+    raw_voxel = raw @ to_voxel.T
+    bound = params.max_displacement_voxels
+    smoothed = vertices
+    index = np.flatnonzero(movable)
+    for _ in range(params.iterations):
+        smoothed = taubin_smooth(smoothed, average, params.taubin_lambda, params.taubin_mu, 1,
+                                 movable)
+        voxel = smoothed[index] @ to_voxel.T
+        clamped = np.clip(voxel, raw_voxel[index] - bound, raw_voxel[index] + bound)
+        smoothed[index] = clamped @ affine[:3, :3].T
+    return smoothed
+
+
+def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, info):
+    n = len(raw.vertices)
+    outside = raw.vertex_data.get("outside_label", np.zeros(n, dtype=np.int32))
+    positions = raw.vertices.copy()
+    pinned = np.zeros(n, dtype=bool)
+    owner = np.zeros(n, dtype=np.int32)
+    partner = np.full(n, -1, dtype=np.int64)
+    for label, (vertebra_raw, vertebra_smooth) in vertebrae.items():
+        contact = np.flatnonzero(outside == label)
+        match = exact_matches(raw.vertices[contact], vertebra_raw.vertices)
+        unmatched = contact[match < 0]
+        contact, match = contact[match >= 0], match[match >= 0]
+        if len(unmatched):
+            info["notes"].append(f"{len(unmatched)} disc vertices facing vertebra {label} have "
+                                 "no bit-identical raw vertebra vertex; smoothed as free wall")
+        info["unmatched_contact_vertices"][label] = int(len(unmatched))
+        positions[contact] = vertebra_smooth.vertices[match]
+        pinned[contact] = True
+        owner[contact] = label
+        partner[contact] = match
+    interface = pinned.copy()
+    average = uniform_laplacian(vertex_adjacency(raw.faces, n))
+    projected = np.zeros(n, dtype=bool)
+    smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
+    rounds = 0
+    while True:
+        offenders = _project_offenders(smoothed, ~pinned, vertebrae, params)
+        if not offenders.any() or rounds == params.repair_rounds:
+            break
+        rounds += 1
+        projected |= offenders
+        pinned |= offenders
+        positions[offenders] = smoothed[offenders]
+        smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
+    projected |= offenders
+    info["repair_rounds"] = rounds
+    info["projected_vertices"] = int(projected.sum())
+    return smoothed, interface, owner, partner
+
+
+def _project_offenders(smoothed, free, vertebrae, params) -> np.ndarray:
+    """Move free vertices deeper than half the tolerance inside a vertebra onto its surface."""
+    offenders = np.zeros(len(smoothed), dtype=bool)
+    index = np.flatnonzero(free)
+    for _, vertebra in vertebrae.values():
+        depth = -surface_distance(smoothed[index], vertebra, signed=True)
+        inside = index[depth > params.penetration_tolerance / 2]
+        if len(inside):
+            smoothed[inside] = _closest_points(smoothed[inside], vertebra)
+            offenders[inside] = True
+    return offenders
+
+
+def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, params, info):
+    n = len(raw.vertices)
+    average = uniform_laplacian(vertex_adjacency(raw.faces, n))
+    smoothed = taubin_smooth(raw.vertices, average, params.taubin_lambda, params.taubin_mu,
+                             params.iterations)
+    centroid = smoothed.mean(axis=0)
+    smoothed = centroid + (1.0 + params.dilation) * (smoothed - centroid)
+    best = np.full(n, np.inf)
+    owner = np.zeros(n, dtype=np.int32)
+    partner = np.full(n, -1, dtype=np.int64)
+    for label, (_, vertebra_smooth) in vertebrae.items():
+        distance = surface_distance(smoothed, vertebra_smooth)
+        chosen = np.flatnonzero((distance <= params.threshold(label)) & (distance < best))
+        if len(chosen) == 0:
+            continue
+        _, nearest = cKDTree(vertebra_smooth.vertices).query(smoothed[chosen])
+        best[chosen] = distance[chosen]
+        owner[chosen] = label
+        partner[chosen] = nearest
+    interface = owner != 0
+    for label, (_, vertebra_smooth) in vertebrae.items():
+        here = owner == label
+        smoothed[here] = vertebra_smooth.vertices[partner[here]]
+    smoothed = taubin_smooth(smoothed, average, params.taubin_lambda, params.taubin_mu,
+                             params.post_iterations, ~interface)
+    return smoothed, interface, owner, partner
+
+
+def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
+                vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
+                params: DiscParams | None = None, affine: np.ndarray | None = None
+                ) -> tuple[SurfaceMesh, list[InterfaceRecord], dict]:
+    """Smooth one disc and make its contact vertices the smoothed vertebrae's own nodes.
+
+    Parameters
+    ----------
+    raw_disc : raw marching-cubes disc (world mm) with vertex property ``outside_label``.
+    disc_label : 100 + X, the disc below vertebra X.
+    vertebrae : vertebra label -> (raw mesh, smoothed mesh) of the vertebrae present next to
+        the disc (usually X and the one below); a smoothed vertebra has the faces and vertex
+        order of its raw mesh. Missing neighbours are simply absent.
+    params : :class:`DiscParams` (default preset when None).
+    affine : (4, 4) voxel -> world mm of the label map; needed for the displacement bound in
+        voxels (without it the bound is not applied).
+
+    Returns
+    -------
+    mesh : smoothed disc, same faces and vertex order as ``raw_disc``, vertex properties of the
+        raw mesh plus ``interface`` (uint8, 1 where the vertex equals a vertebra vertex) and
+        ``interface_vertebra`` (int32 vertebra label, 0 elsewhere).
+    records : one :class:`InterfaceRecord` per vertebra in ``vertebrae``.
+    info : what happened: ``disc``, ``method``, ``neighbours`` (expected above/below),
+        ``present`` and ``missing`` neighbour labels, ``single_neighbour`` (bool),
+        ``interface_vertices`` (label -> count), ``unmatched_contact_vertices`` (conforming),
+        ``collapsed_vertices`` (paper: disc vertices sharing a vertebra vertex with another),
+        ``projected_vertices`` and ``repair_rounds`` (conforming), ``notes`` (list of str).
+    """
+    params = PRESETS["default"] if params is None else params
+    above, below = disc_neighbours(disc_label)
+    expected = [label for label in (above, below) if label is not None]
+    info: dict = {"disc": disc_label, "method": params.method, "neighbours": expected,
+                  "present": sorted(vertebrae), "missing": [x for x in expected
+                                                            if x not in vertebrae],
+                  "interface_vertices": {}, "unmatched_contact_vertices": {},
+                  "collapsed_vertices": 0, "projected_vertices": 0, "repair_rounds": 0,
+                  "notes": []}
+    info["single_neighbour"] = len([x for x in expected if x in vertebrae]) == 1
+    for label in info["missing"]:
+        info["notes"].append(f"vertebra {label} next to disc {disc_label} is missing: that side "
+                             "is smoothed as free wall, no interface record")
+    if not vertebrae:
+        info["notes"].append("no adjacent vertebra: disc smoothed without interface")
+    outside = raw_disc.vertex_data.get("outside_label")
+    if outside is not None:
+        for label in sorted(set(np.unique(outside).tolist()) - {0} - set(vertebrae)):
+            if label < 100:
+                info["notes"].append(f"disc touches vertebra {label} but no mesh of it was given")
+    if params.method == "paper":
+        vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, params, info)
+    else:
+        vertices, interface, owner, partner = _conforming(raw_disc, disc_label, vertebrae,
+                                                          params, affine, info)
+    records = []
+    for label in sorted(vertebrae):
+        index = np.flatnonzero(interface & (owner == label))
+        records.append(InterfaceRecord(disc_label, label, index, partner[index].copy(),
+                                       vertices[index].copy()))
+        info["interface_vertices"][label] = int(len(index))
+        used = partner[index]
+        info["collapsed_vertices"] += int(len(used) - len(np.unique(used)))
+    mesh = raw_disc.with_vertices(vertices, interface=interface.astype(np.uint8),
+                                  interface_vertebra=owner.astype(np.int32))
+    return mesh, records, info
+
+
+__all__ = ["DiscParams", "PRESETS", "DEFAULT_DISC_CONFIG", "DISC_CONFIG_SCHEMA",
+           "InterfaceRecord", "contact_threshold", "smooth_disc", "write_interface",
+           "read_interface"]

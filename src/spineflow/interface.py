@@ -1,0 +1,200 @@
+"""QC numbers for the interface of a smoothed disc with its smoothed adjacent vertebrae.
+
+:func:`interface_metrics` returns one flat dict of numbers per disc (keys in
+:data:`INTERFACE_METRICS`), so the QC stage can put them in its metrics table. All
+distances are in mm, areas in mm^2, angles in degrees.
+
+The contact zone is defined by the segmentation, not by the smoothing method: the disc
+vertices whose raw marching-cubes vertex sat on a voxel face shared with vertebra ``X``
+(vertex property ``outside_label == X``, carried unchanged through smoothing because
+smoothing never changes faces or vertex order). Without that property the zone falls back
+to the disc vertices within the level's distance threshold of the vertebra surface. The
+``near_*`` keys score the distance-defined zone as well, for comparison with the paper.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .mesh import SurfaceMesh
+
+PENETRATION_TOLERANCE_MM = 0.05
+ZERO_AREA_MM2 = 1e-10
+
+INTERFACE_METRICS: dict[str, str] = {
+    "contact_vertices": "disc vertices in the contact zone (raw outside_label is an adjacent "
+                        "vertebra), count",
+    "shared_vertices": "contact-zone disc vertices whose coordinates equal a vertex of that "
+                       "vertebra exactly, count",
+    "shared_fraction": "shared_vertices / contact_vertices (1.0 when there is no contact zone)",
+    "max_gap_mm": "largest distance from a contact-zone disc vertex to the vertebra surface, mm",
+    "mean_gap_mm": "mean distance from contact-zone disc vertices to the vertebra surface, mm",
+    "near_vertices": "disc vertices within the level threshold of an adjacent vertebra surface, "
+                     "count (the paper's interface definition)",
+    "near_shared_fraction": "fraction of near_vertices that equal a vertebra vertex exactly",
+    "penetrating_vertices": "disc vertices inside any given vertebra by more than 0.05 mm "
+                            "(open3d signed distance), count",
+    "max_penetration_mm": "deepest disc vertex inside a vertebra, mm (0 if none inside)",
+    "duplicate_collapses": "disc vertices sharing one vertebra vertex with another disc vertex "
+                           "(all but one per vertebra vertex), count",
+    "coincident_vertices": "disc vertices whose coordinates equal another disc vertex's, count",
+    "min_face_area_mm2": "smallest disc triangle area, mm^2",
+    "zero_area_faces": "disc triangles with area <= 1e-10 mm^2, count",
+    "min_face_angle_deg": "smallest triangle angle on the disc, degrees",
+    "flipped_faces": "disc triangles whose normal turned by more than 90 degrees against the "
+                     "raw mesh (needs ``raw``), count; -1 without a raw mesh",
+    "boundary_edges": "edges with one face after merging coincident vertices, count",
+    "nonmanifold_edges": "edges with more than two faces after merging coincident vertices, count",
+}
+
+
+def _scene(mesh: SurfaceMesh):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    return scene
+
+
+def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False) -> np.ndarray:
+    """Point-to-surface distance (n,) in mm from ``points`` (n, 3) to ``mesh``.
+
+    With ``signed``, points inside the (closed) mesh get negative values (open3d's ray-
+    parity test, 3 rays voted).
+    """
+    import open3d as o3d
+
+    if len(points) == 0:
+        return np.zeros(0)
+    query = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
+    scene = _scene(mesh)
+    if signed:
+        return scene.compute_signed_distance(query, nsamples=3).numpy().astype(np.float64)
+    return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                        np.ndarray]:
+    """Per-face (m, 3) non-unit normal, (m,) area in mm^2, (m,) smallest angle in degrees."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    normal = np.cross(b - a, c - a)
+    area = 0.5 * np.linalg.norm(normal, axis=1)
+    angles = []
+    for p, q, r in ((a, b, c), (b, c, a), (c, a, b)):
+        u, v = q - p, r - p
+        denominator = np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)
+        cosine = np.einsum("ij,ij->i", u, v) / np.where(denominator > 0, denominator, 1.0)
+        angles.append(np.where(denominator > 0, np.degrees(np.arccos(np.clip(cosine, -1, 1))),
+                               0.0))
+    return normal, area, np.min(angles, axis=0)
+
+
+def flipped_faces(vertices: np.ndarray, raw_vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Bool (m,): faces whose normal points against the same face's normal on the raw mesh."""
+    normal, _, _ = face_geometry(vertices, faces)
+    raw_normal, _, _ = face_geometry(raw_vertices, faces)
+    return np.einsum("ij,ij->i", normal, raw_normal) < 0
+
+
+def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
+    """(boundary, non-manifold) edge counts after merging vertices with equal coordinates.
+
+    This is what a finite-element tool sees after merging nodes: collapsed triangles
+    (two corners at one point) are dropped, and the rest must still close.
+    """
+    _, merged = np.unique(vertices, axis=0, return_inverse=True)
+    merged = merged.ravel()[faces]
+    keep = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & \
+           (merged[:, 2] != merged[:, 0])
+    merged = merged[keep]
+    edges = np.sort(np.concatenate([merged[:, [0, 1]], merged[:, [1, 2]], merged[:, [2, 0]]]),
+                    axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return int((counts == 1).sum()), int((counts > 2).sum())
+
+
+def exact_matches(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Int (n,): index of the row of ``targets`` with exactly equal coordinates, or -1."""
+    lookup = {row.tobytes(): i for i, row in enumerate(np.asarray(targets, np.float64) + 0.0)}
+    return np.array([lookup.get(row.tobytes(), -1) for row in np.asarray(points, np.float64) + 0.0],
+                    dtype=np.int64)
+
+
+def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
+                      thresholds: Mapping[int, float] | Callable[[int], float],
+                      raw: SurfaceMesh | None = None,
+                      tolerance: float = PENETRATION_TOLERANCE_MM) -> dict[str, float]:
+    """Interface QC numbers of one smoothed disc against its smoothed vertebrae.
+
+    Parameters
+    ----------
+    disc : smoothed disc, world mm; vertex property ``outside_label`` (raw marching cubes)
+        defines the contact zone, else the distance threshold does.
+    vertebrae : vertebra label -> smoothed vertebra mesh (world mm), the disc's neighbours
+        (any others given are checked for penetration too).
+    thresholds : vertebra label -> contact distance threshold in mm (a mapping or a function),
+        e.g. :func:`spineflow.discs.contact_threshold`.
+    raw : the raw disc mesh (same faces and vertex order) for the flipped-face count.
+    tolerance : penetration depth in mm below which a vertex does not count as inside.
+
+    Returns
+    -------
+    dict, keys and meaning in :data:`INTERFACE_METRICS`; counts as int, others float.
+    """
+    threshold_of = thresholds if callable(thresholds) else thresholds.__getitem__
+    n = len(disc.vertices)
+    outside = disc.vertex_data.get("outside_label")
+    contact = np.zeros(n, dtype=bool)
+    near = np.zeros(n, dtype=bool)
+    shared = np.zeros(n, dtype=bool)
+    gap = np.full(n, np.inf)
+    depth = np.zeros(n)
+    matched_to: list[np.ndarray] = []
+    offset = 0
+    for label, vertebra in vertebrae.items():
+        distance = surface_distance(disc.vertices, vertebra, signed=True)
+        depth = np.maximum(depth, -distance)
+        gap = np.minimum(gap, np.abs(distance))
+        near_here = np.abs(distance) <= threshold_of(label)
+        near |= near_here
+        contact_here = (np.asarray(outside) == label) if outside is not None else near_here
+        contact |= contact_here
+        match = exact_matches(disc.vertices, vertebra.vertices)
+        shared |= match >= 0
+        matched_to.append(np.where(match >= 0, match + offset, -1))
+        offset += len(vertebra.vertices)
+    gap[shared] = 0.0
+    all_matches = np.concatenate(matched_to) if matched_to else np.zeros(0, dtype=np.int64)
+    all_matches = all_matches[all_matches >= 0]
+    duplicates = len(all_matches) - len(np.unique(all_matches))
+    _, inverse, counts = np.unique(disc.vertices, axis=0, return_inverse=True, return_counts=True)
+    coincident = int((counts[inverse.ravel()] > 1).sum())
+    _, area, angle = face_geometry(disc.vertices, disc.faces)
+    boundary, nonmanifold = merged_edge_counts(disc.vertices, disc.faces)
+    flipped = -1 if raw is None else int(flipped_faces(disc.vertices, raw.vertices,
+                                                       disc.faces).sum())
+    n_contact = int(contact.sum())
+    n_near = int(near.sum())
+    return {
+        "contact_vertices": n_contact,
+        "shared_vertices": int((contact & shared).sum()),
+        "shared_fraction": float((contact & shared).sum() / n_contact) if n_contact else 1.0,
+        "max_gap_mm": float(gap[contact].max()) if n_contact else 0.0,
+        "mean_gap_mm": float(gap[contact].mean()) if n_contact else 0.0,
+        "near_vertices": n_near,
+        "near_shared_fraction": float((near & shared).sum() / n_near) if n_near else 1.0,
+        "penetrating_vertices": int((depth > tolerance).sum()),
+        "max_penetration_mm": float(depth.max()) if n else 0.0,
+        "duplicate_collapses": int(duplicates),
+        "coincident_vertices": coincident,
+        "min_face_area_mm2": float(area.min()) if len(area) else 0.0,
+        "zero_area_faces": int((area <= ZERO_AREA_MM2).sum()),
+        "min_face_angle_deg": float(angle.min()) if len(angle) else 0.0,
+        "flipped_faces": flipped,
+        "boundary_edges": boundary,
+        "nonmanifold_edges": nonmanifold,
+    }

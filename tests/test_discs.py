@@ -1,0 +1,202 @@
+"""Adaptive disc smoothing: exact shared nodes, no penetration, valid closed discs."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from spineflow.discs import (DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA, PRESETS, DiscParams,
+                             InterfaceRecord, contact_threshold, read_interface, smooth_disc,
+                             write_interface)
+from spineflow.interface import (face_geometry, flipped_faces, merged_edge_counts,
+                                 surface_distance)
+from spineflow.labels import disc_neighbours, load_label_map, vertebra_above
+from spineflow.params import resolve_vertebra_params
+from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
+from spineflow.surface import structure_surfaces
+from spineflow.vertebra import smooth_vertebra
+
+TPTBOX_MRI = Path(__file__).parent / "data" / "real" / "tptbox_mri" / \
+    "sub-mri_seg-vert_label-6_msk.nii.gz"
+
+
+def smoothed_spine(label_map, preset):
+    """Raw meshes and {vertebra label: (raw, smoothed)} with the vertebra preset ``preset``."""
+    meshes, _ = structure_surfaces(label_map)
+    vertebrae = {}
+    for name, raw in meshes.items():
+        if not name.startswith("vertebra-"):
+            continue
+        label = int(name.split("-")[1])
+        above = vertebra_above(label)
+        discs = [meshes[f"disc-{d}"] for d in (100 + label, None if above is None else 100 + above)
+                 if d is not None and f"disc-{d}" in meshes]
+        params = resolve_vertebra_params(None, label, preset=preset)
+        vertebrae[label] = (raw, smooth_vertebra(raw, label, discs, params, label_map.affine)[0])
+    return meshes, vertebrae
+
+
+@pytest.fixture(scope="module")
+def tptbox():
+    label_map = load_label_map(TPTBOX_MRI)
+    meshes, vertebrae = smoothed_spine(label_map, "default")
+    return label_map, meshes, vertebrae
+
+
+def neighbours_of(disc_label, vertebrae):
+    return {x: vertebrae[x] for x in disc_neighbours(disc_label) if x in vertebrae}
+
+
+def assert_valid_closed(mesh, raw):
+    faces = mesh.faces
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2), "disc is not watertight and manifold"
+    assert merged_edge_counts(mesh.vertices, faces) == (0, 0)
+    assert len(np.unique(mesh.vertices, axis=0)) == len(mesh.vertices), "collapsed vertices"
+    _, area, angle = face_geometry(mesh.vertices, faces)
+    assert area.min() > 1e-3, f"near-zero face area {area.min()} mm^2"
+    assert angle.min() > 1.0
+    assert not flipped_faces(mesh.vertices, raw.vertices, faces).any()
+
+
+@pytest.mark.parametrize("disc_label", [105, 106])
+def test_default_shares_every_contact_vertex_exactly(tptbox, disc_label):
+    label_map, meshes, vertebrae = tptbox
+    raw = meshes[f"disc-{disc_label}"]
+    nearby = neighbours_of(disc_label, vertebrae)
+    assert len(nearby) == 2
+    disc, records, info = smooth_disc(raw, disc_label, nearby, PRESETS["default"],
+                                      label_map.affine)
+    assert [r.vertebra_label for r in records] == sorted(nearby)
+    for record in records:
+        smoothed_vertebra = nearby[record.vertebra_label][1]
+        contact = np.flatnonzero(raw.vertex_data["outside_label"] == record.vertebra_label)
+        assert len(contact) > 500
+        assert np.array_equal(np.sort(record.disc_vertex), contact)
+        assert np.array_equal(disc.vertices[record.disc_vertex],
+                              smoothed_vertebra.vertices[record.vertebra_vertex])
+        assert np.array_equal(record.coordinates, disc.vertices[record.disc_vertex])
+        assert len(np.unique(record.vertebra_vertex)) == len(record)
+        assert np.all(disc.vertex_data["interface_vertebra"][contact] == record.vertebra_label)
+    interface = disc.vertex_data["interface"] == 1
+    assert interface.sum() == sum(len(r) for r in records)
+    assert not np.array_equal(disc.vertices[~interface], raw.vertices[~interface])
+    assert info["collapsed_vertices"] == 0 and info["missing"] == []
+
+
+@pytest.mark.parametrize("disc_label", [105, 106])
+def test_default_disc_stays_outside_vertebrae_and_valid(tptbox, disc_label):
+    label_map, meshes, vertebrae = tptbox
+    raw = meshes[f"disc-{disc_label}"]
+    disc, _, _ = smooth_disc(raw, disc_label, neighbours_of(disc_label, vertebrae),
+                             PRESETS["default"], label_map.affine)
+    for _, smoothed_vertebra in vertebrae.values():
+        signed = surface_distance(disc.vertices, smoothed_vertebra, signed=True)
+        assert signed.min() > -0.05
+    assert_valid_closed(disc, raw)
+
+
+def test_penetration_repair_projects_onto_the_vertebra(tptbox):
+    label_map, meshes, vertebrae = tptbox
+    raw = meshes["disc-105"]
+    nearby = neighbours_of(105, vertebrae)
+    # a vertebra 5 inflated by 1.5 mm along its normals swallows part of the disc wall
+    raw5, smooth5 = nearby[5]
+    normals = np.zeros_like(smooth5.vertices)
+    a, b, c = (smooth5.vertices[smooth5.faces[:, k]] for k in range(3))
+    for k in range(3):
+        np.add.at(normals, smooth5.faces[:, k], np.cross(b - a, c - a))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    fat5 = smooth5.with_vertices(smooth5.vertices + 1.5 * normals)
+    nearby = {5: (raw5, fat5), 6: nearby[6]}
+    disc, records, info = smooth_disc(raw, 105, nearby, PRESETS["default"], label_map.affine)
+    assert info["projected_vertices"] > 0
+    assert surface_distance(disc.vertices, fat5, signed=True).min() > -0.05
+    record = records[0]
+    assert np.array_equal(disc.vertices[record.disc_vertex], fat5.vertices[record.vertebra_vertex])
+
+
+def test_paper_preset_reproduces_the_papers_steps(tptbox):
+    label_map, meshes, vertebrae = tptbox
+    raw = meshes["disc-105"]
+    nearby = neighbours_of(105, vertebrae)
+    params = DiscParams(**{**PRESETS["paper"].__dict__, "post_iterations": 0})
+    disc, records, info = smooth_disc(raw, 105, nearby, params, label_map.affine)
+    average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
+    expected = taubin_smooth(raw.vertices, average, 0.5, -0.53, 30)
+    centroid = expected.mean(axis=0)
+    expected = centroid + 1.05 * (expected - centroid)
+    interface = disc.vertex_data["interface"] == 1
+    np.testing.assert_allclose(disc.vertices[~interface], expected[~interface], atol=1e-12)
+    snapped = np.zeros(len(raw.vertices), dtype=bool)
+    for label, (_, smoothed_vertebra) in nearby.items():
+        near = surface_distance(expected, smoothed_vertebra) <= contact_threshold(label)
+        snapped |= near
+        record = next(r for r in records if r.vertebra_label == label)
+        _, nearest = cKDTree(smoothed_vertebra.vertices).query(expected[record.disc_vertex])
+        assert np.array_equal(record.vertebra_vertex, nearest)
+        assert np.array_equal(disc.vertices[record.disc_vertex],
+                              smoothed_vertebra.vertices[record.vertebra_vertex])
+    assert np.array_equal(interface, snapped) and interface.sum() > 500
+    # the post-pass keeps every snapped vertex exactly where it was snapped
+    post, _, _ = smooth_disc(raw, 105, nearby, PRESETS["paper"], label_map.affine)
+    assert np.array_equal(post.vertices[interface], disc.vertices[interface])
+    assert not np.allclose(post.vertices[~interface], disc.vertices[~interface])
+    assert info["collapsed_vertices"] > 0  # the paper's many-to-one snapping, reproduced
+
+
+def test_end_of_field_of_view_and_missing_vertebra(tptbox):
+    label_map, meshes, vertebrae = tptbox
+    raw = meshes["disc-106"]
+    disc, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, PRESETS["default"],
+                                      label_map.affine)
+    assert info["missing"] == [7] and info["single_neighbour"]
+    assert any("vertebra 7" in note for note in info["notes"])
+    assert [r.vertebra_label for r in records] == [6]
+    facing7 = raw.vertex_data["outside_label"] == 7
+    assert not disc.vertex_data["interface"][facing7].any()
+    assert np.all(disc.vertex_data["interface"][raw.vertex_data["outside_label"] == 6] == 1)
+    assert_valid_closed(disc, raw)
+    alone, records, info = smooth_disc(raw, 106, {}, PRESETS["default"], label_map.affine)
+    assert records == [] and info["missing"] == [6, 7] and not alone.vertex_data["interface"].any()
+    assert_valid_closed(alone, raw)
+    paper, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, PRESETS["paper"],
+                                       label_map.affine)
+    assert info["missing"] == [7] and [r.vertebra_label for r in records] == [6]
+
+
+def test_interface_record_round_trips_exactly(tmp_path):
+    rng = np.random.default_rng(4)
+    coordinates = rng.normal(scale=80.0, size=(50, 3))
+    record = InterfaceRecord(120, 20, np.arange(50) * 3, np.arange(50)[::-1].copy(), coordinates)
+    path = tmp_path / "interfaces" / "disc-120_vertebra-20.csv"
+    write_interface(path, record)
+    back = read_interface(path)
+    assert (back.disc_label, back.vertebra_label) == (120, 20)
+    assert np.array_equal(back.disc_vertex, record.disc_vertex)
+    assert np.array_equal(back.vertebra_vertex, record.vertebra_vertex)
+    assert np.array_equal(back.coordinates, coordinates)
+    assert [p.name for p in path.parent.iterdir()] == [path.name]
+
+
+def test_config_presets_and_thresholds():
+    import jsonschema
+
+    jsonschema.validate(DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA)
+    assert DiscParams.from_config(DEFAULT_DISC_CONFIG) == PRESETS["default"]
+    paper = DiscParams.from_config({**DEFAULT_DISC_CONFIG, "preset": "paper"})
+    assert paper == PRESETS["paper"]
+    assert (paper.method, paper.dilation, paper.taubin_lambda, paper.taubin_mu) == \
+        ("paper", 0.05, 0.5, -0.53)
+    bad = {**DEFAULT_DISC_CONFIG, "overrides": {"dilaton": 0.1}}
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, DISC_CONFIG_SCHEMA)
+    with pytest.raises(ValueError):
+        DiscParams(method="snap")
+    assert [contact_threshold(x) for x in (3, 5, 7, 8, 16, 17, 23, 24, 28)] == \
+        [0.6, 0.6, 0.6, 0.7, 0.7, 0.8, 0.8, 0.8, 0.8]
+    custom = DiscParams.from_config({**DEFAULT_DISC_CONFIG,
+                                     "overrides": {"threshold_overrides": {6: 0.9}}})
+    assert custom.threshold(6) == 0.9 and custom.threshold(7) == 0.6
