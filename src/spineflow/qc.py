@@ -1,0 +1,578 @@
+"""Quality metrics of triangle surface meshes, one row per structure and mesh variant.
+
+Every function takes plain arrays: ``vertices`` float64 (n, 3) in world mm and
+``faces`` int64 (m, 3) counter-clockwise from outside. The metrics, their units and
+meanings are listed once in :data:`METRICS` (rendered into the README and the report
+with :func:`metrics_markdown` / :func:`metrics_html`). Flags come from per-metric
+thresholds (:data:`DEFAULT_THRESHOLDS`, overridable from config) via :func:`flag_rows`.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
+
+from .labels import CRANIOCAUDAL_ORDER, parse_structure_name
+from .mesh import SurfaceMesh, atomic_path, read_ply
+
+VARIANTS = ("raw", "smoothed", "conventional")
+ZERO_AREA_MM2 = 1e-10
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One QC column: its name, unit, meaning and the mesh variants that have it."""
+
+    name: str
+    unit: str
+    meaning: str
+    variants: tuple[str, ...] = VARIANTS
+
+
+_VS_RAW = ("smoothed", "conventional")
+
+METRICS: tuple[Metric, ...] = (
+    Metric("n_vertices", "count", "vertices of the mesh"),
+    Metric("n_faces", "count", "triangles of the mesh"),
+    Metric("boundary_edges", "count", "edges used by one face only (holes); 0 when closed"),
+    Metric("nonmanifold_edges", "count", "edges used by more than two faces"),
+    Metric("nonmanifold_vertices", "count",
+           "vertices whose faces form more than one fan (two surfaces touching at a point)"),
+    Metric("inconsistent_edges", "count",
+           "edges whose two faces traverse them in the same direction (inconsistent orientation)"),
+    Metric("components", "count", "connected components of faces (1 for one closed structure)"),
+    Metric("watertight", "bool", "every edge is used by exactly two faces"),
+    Metric("manifold", "bool", "no non-manifold edge or vertex and a consistent orientation"),
+    Metric("volume_mm3", "mm^3", "signed enclosed volume (positive when faces point outward)"),
+    Metric("area_mm2", "mm^2", "surface area"),
+    Metric("volume_change_pct", "%", "volume change against the raw mesh", _VS_RAW),
+    Metric("area_change_pct", "%", "area change against the raw mesh", _VS_RAW),
+    Metric("self_intersecting_faces", "count",
+           "faces intersecting another face of the same mesh (pymeshlab)"),
+    Metric("zero_area_faces", "count", f"faces with area below {ZERO_AREA_MM2:g} mm^2"),
+    Metric("flipped_faces", "count",
+           "faces whose normal points against the same face's normal on the raw mesh "
+           "(only when the faces are the raw faces)", _VS_RAW),
+    Metric("mean_distance_to_raw_mm", "mm",
+           "mean distance of the vertices to the raw surface (point to surface)", _VS_RAW),
+    Metric("max_distance_to_raw_mm", "mm",
+           "largest distance of a vertex to the raw surface (point to surface)", _VS_RAW),
+    Metric("endplate_vertices", "count",
+           "vertices of the endplate contact selection (vertebrae) or of the disc interface (discs)"),
+    Metric("endplate_abs_h_mean", "1/mm",
+           "mean |H| (mean curvature, quadric fitting) on the endplate / interface vertices; "
+           "stair-steps make it large"),
+    Metric("endplate_h_std", "1/mm",
+           "standard deviation of signed H on the endplate / interface vertices (stair-step "
+           "ridges alternate convex and concave)"),
+    Metric("rest_abs_h_mean", "1/mm", "mean |H| on the other vertices"),
+    Metric("rest_h_std", "1/mm", "standard deviation of signed H on the other vertices"),
+    Metric("min_angle_deg", "deg", "smallest triangle angle of the mesh"),
+    Metric("min_angle_p5_deg", "deg", "5th percentile of the per-triangle smallest angle"),
+    Metric("max_aspect_ratio", "1",
+           "largest triangle aspect ratio, circumradius / (2 inradius): 1 for equilateral"),
+    Metric("interface_shared_fraction", "1",
+           "fraction of the disc's contact-zone vertices equal to a vertebra vertex", ("smoothed",)),
+    Metric("interface_max_gap_mm", "mm",
+           "largest distance from a contact-zone disc vertex to the adjacent vertebra", ("smoothed",)),
+    Metric("interface_penetrating_vertices", "count",
+           "disc vertices inside a vertebra by more than the tolerance", ("smoothed",)),
+    Metric("interface_worst_face", "deg",
+           "smallest triangle angle among the disc's interface faces", ("smoothed",)),
+)
+METRIC_NAMES = tuple(metric.name for metric in METRICS)
+INTERFACE_METRICS = tuple(name for name in METRIC_NAMES if name.startswith("interface_"))
+ID_COLUMNS = ("subject", "structure", "kind", "label", "variant")
+
+# A rule: compare the value (or |value| with "abs") against warn/fail bounds, on the listed
+# variants (all when omitted). NaN values (metric not defined for that row) never flag.
+DEFAULT_THRESHOLDS: dict[str, dict] = {
+    "boundary_edges": {"fail_above": 0},
+    "nonmanifold_edges": {"fail_above": 0},
+    "nonmanifold_vertices": {"warn_above": 0},
+    "inconsistent_edges": {"fail_above": 0},
+    "components": {"warn_above": 1},
+    "volume_mm3": {"fail_below": 0},
+    "zero_area_faces": {"fail_above": 0, "variants": ["smoothed"]},
+    "flipped_faces": {"fail_above": 0, "variants": ["smoothed"]},
+    "self_intersecting_faces": {"warn_above": 0, "fail_above": 20, "variants": ["smoothed"]},
+    "volume_change_pct": {"abs": True, "warn_above": 2.0, "fail_above": 5.0, "variants": ["smoothed"]},
+    "max_distance_to_raw_mm": {"warn_above": 1.0, "fail_above": 2.0, "variants": ["smoothed"]},
+    "min_angle_deg": {"warn_below": 5.0, "fail_below": 0.5, "variants": ["smoothed"]},
+    "max_aspect_ratio": {"warn_above": 20.0, "variants": ["smoothed"]},
+    "interface_shared_fraction": {"warn_below": 1.0, "fail_below": 0.95},
+    "interface_max_gap_mm": {"warn_above": 0.05, "fail_above": 0.5},
+    "interface_penetrating_vertices": {"fail_above": 0},
+    "interface_worst_face": {"warn_below": 5.0, "fail_below": 0.5},
+}
+_RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "variants"}
+
+
+# --- topology -------------------------------------------------------------------------------
+
+def _corner(faces: np.ndarray, face: np.ndarray, vertex: np.ndarray) -> np.ndarray:
+    """Corner ids ``3 * face + k`` with ``faces[face, k] == vertex``."""
+    return 3 * face + np.argmax(faces[face] == vertex[:, None], axis=1)
+
+
+def _directed_edges(faces: np.ndarray) -> np.ndarray:
+    """(3m, 2) directed edges a->b of every face, in face order (face i gives rows i, m+i, 2m+i)."""
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
+def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[str, int | bool]:
+    """Edge and vertex topology of a triangle mesh, in O(m log m).
+
+    Parameters
+    ----------
+    faces : (m, 3) int vertex indices.
+    n_vertices : number of vertices (default: ``faces.max() + 1``).
+
+    Returns
+    -------
+    dict with ``boundary_edges`` (edges of one face), ``nonmanifold_edges`` (edges of more
+    than two faces), ``inconsistent_edges`` (two-face edges traversed in the same direction
+    by both), ``nonmanifold_vertices`` (vertices whose incident faces form more than one
+    edge-connected fan), ``components`` (edge-connected face components), ``watertight``
+    (no boundary or non-manifold edge) and ``manifold`` (no non-manifold edge or vertex, and
+    consistently oriented).
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    m = len(faces)
+    if m == 0:
+        return {"boundary_edges": 0, "nonmanifold_edges": 0, "inconsistent_edges": 0,
+                "nonmanifold_vertices": 0, "components": 0, "watertight": False,
+                "manifold": False}
+    n = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
+    directed = _directed_edges(faces)
+    lo, hi = directed.min(axis=1), directed.max(axis=1)
+    key = lo * n + hi
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+    counts = np.diff(np.r_[starts, len(sorted_key)])
+    boundary = int(np.sum(counts == 1))
+    nonmanifold = int(np.sum(counts > 2))
+
+    pair_starts = starts[counts == 2]
+    first, second = order[pair_starts], order[pair_starts + 1]
+    inconsistent = int(np.sum(directed[first, 0] == directed[second, 0]))
+
+    # Corners (face, vertex) joined across every two-face edge; a vertex whose corners fall
+    # into more than one group is a pinch point (non-manifold vertex).
+    face_of = np.arange(3 * m) % m
+    f1, f2 = face_of[first], face_of[second]
+    links = []
+    for end in (0, 1):
+        vertex = directed[first, end]
+        links.append(np.stack([_corner(faces, f1, vertex), _corner(faces, f2, vertex)], axis=1))
+    links = np.concatenate(links)
+    graph = sparse.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
+    _, corner_group = connected_components(graph, directed=False)
+    fans = np.unique(np.stack([faces.reshape(-1), corner_group], axis=1), axis=0)
+    fans_per_vertex = np.bincount(fans[:, 0], minlength=n)
+    nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
+
+    face_graph = sparse.coo_matrix((np.ones(len(first)), (f1, f2)),
+                                   shape=(m, m))
+    components = int(connected_components(face_graph, directed=False)[0])
+    return {
+        "boundary_edges": boundary,
+        "nonmanifold_edges": nonmanifold,
+        "inconsistent_edges": inconsistent,
+        "nonmanifold_vertices": nonmanifold_vertices,
+        "components": components,
+        "watertight": boundary == 0 and nonmanifold == 0,
+        "manifold": nonmanifold == 0 and nonmanifold_vertices == 0 and inconsistent == 0,
+    }
+
+
+# --- geometry -------------------------------------------------------------------------------
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) unnormalised face normals (cross products; length = 2 x area, mm^2)."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return np.cross(b - a, c - a)
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) triangle areas in mm^2."""
+    return 0.5 * np.linalg.norm(face_normals(vertices, faces), axis=1)
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume in mm^3 by the divergence theorem; positive for outward faces."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+
+
+def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Total area in mm^2."""
+    return float(face_areas(vertices, faces).sum())
+
+
+def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float]:
+    """Triangle angles and aspect ratios.
+
+    Returns
+    -------
+    dict with ``min_angle_deg`` (smallest angle of any face, degrees), ``min_angle_p5_deg``
+    (5th percentile of each face's smallest angle) and ``max_aspect_ratio`` (largest
+    circumradius / (2 inradius), 1 for an equilateral triangle, inf for a degenerate one).
+    """
+    if len(faces) == 0:
+        return {"min_angle_deg": math.nan, "min_angle_p5_deg": math.nan, "max_aspect_ratio": math.nan}
+    p = [vertices[faces[:, k]] for k in range(3)]
+    lengths = np.stack([np.linalg.norm(p[(k + 2) % 3] - p[(k + 1) % 3], axis=1) for k in range(3)],
+                       axis=1)  # lengths[:, k] is the side opposite corner k
+    angles = []
+    for k in range(3):
+        u, v = p[(k + 1) % 3] - p[k], p[(k + 2) % 3] - p[k]
+        angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
+    min_angle = np.degrees(np.min(np.stack(angles, axis=1), axis=1))
+    a, b, c = lengths.T
+    s = 0.5 * (a + b + c)
+    area = np.sqrt(np.clip(s * (s - a) * (s - b) * (s - c), 0.0, None))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        aspect = (a * b * c) * s / (8.0 * area * area)  # R / (2 r) with R = abc/4A, r = A/s
+    aspect = np.where(area > 0, aspect, np.inf)
+    return {"min_angle_deg": float(min_angle.min()),
+            "min_angle_p5_deg": float(np.percentile(min_angle, 5)),
+            "max_aspect_ratio": float(aspect.max())}
+
+
+def zero_area_faces(vertices: np.ndarray, faces: np.ndarray, tolerance_mm2: float = ZERO_AREA_MM2) -> int:
+    """Number of faces with area below ``tolerance_mm2`` (repeated vertices included)."""
+    return int(np.sum(face_areas(vertices, faces) < tolerance_mm2))
+
+
+def flipped_faces(vertices: np.ndarray, reference_vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Faces whose normal points against the same face's normal on the reference positions.
+
+    ``vertices`` and ``reference_vertices`` are (n, 3) positions of the same mesh (same
+    ``faces``), e.g. smoothed and raw. Faces of zero area on either are not counted.
+    """
+    now = face_normals(vertices, faces)
+    before = face_normals(reference_vertices, faces)
+    return int(np.sum(np.einsum("ij,ij->i", now, before) < 0))
+
+
+def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Faces intersecting another face of the same mesh (pymeshlab's per-face selection)."""
+    import pymeshlab
+
+    meshset = pymeshlab.MeshSet()
+    meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
+    meshset.compute_selection_by_self_intersections_per_face()
+    return int(meshset.current_mesh().selected_face_number())
+
+
+def distance_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(k,) unsigned distance in mm from each point to the triangle surface (open3d raycasting)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
+                        o3d.core.Tensor(faces.astype(np.uint32)))
+    query = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
+    return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def mean_curvature(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n,) mean curvature H in 1/mm by quadric fitting (pymeshlab, 2-ring).
+
+    Sign: positive where the surface is convex seen from outside (a sphere of radius R
+    with outward faces gives H = +1/R). Vertices pymeshlab cannot fit come back NaN.
+    """
+    import pymeshlab
+
+    meshset = pymeshlab.MeshSet()
+    meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
+    meshset.compute_curvature_principal_directions_per_vertex(
+        method="Quadric Fitting", curvcolormethod="Mean Curvature", autoclean=False)
+    mesh = meshset.current_mesh()
+    values = mesh.vertex_scalar_array().astype(np.float64)
+    if len(values) != len(vertices):
+        raise RuntimeError(f"pymeshlab returned {len(values)} curvatures for {len(vertices)} vertices")
+    values[~np.isfinite(values)] = np.nan
+    return values
+
+
+def curvature_summary(curvature: np.ndarray, endplate: np.ndarray | None) -> dict[str, float]:
+    """Mean |H| and std of H on the endplate vertices and on the rest (1/mm, NaN if empty)."""
+    endplate = np.zeros(len(curvature), bool) if endplate is None else np.asarray(endplate) != 0
+    result: dict[str, float] = {"endplate_vertices": int(endplate.sum())}
+    for prefix, mask in (("endplate", endplate), ("rest", ~endplate)):
+        values = curvature[mask]
+        values = values[np.isfinite(values)]
+        result[f"{prefix}_abs_h_mean"] = float(np.mean(np.abs(values))) if len(values) else math.nan
+        result[f"{prefix}_h_std"] = float(np.std(values)) if len(values) else math.nan
+    return result
+
+
+# --- rows -----------------------------------------------------------------------------------
+
+def _percent_change(value: float, reference: float) -> float:
+    return 100.0 * (value - reference) / reference if reference else math.nan
+
+
+def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, raw: SurfaceMesh | None = None,
+                 endplate: np.ndarray | None = None,
+                 curvature: np.ndarray | None = None) -> dict[str, float | int | bool]:
+    """All per-mesh metrics of :data:`METRICS` except the interface ones.
+
+    Parameters
+    ----------
+    vertices, faces : the mesh (world mm).
+    raw : the raw mesh of the same structure; gives the changes, distances and flips
+        (flips only when its faces equal ``faces``). None for the raw variant itself.
+    endplate : (n,) mask of endplate / interface vertices, or None.
+    curvature : (n,) precomputed mean curvature (1/mm), else computed here.
+    """
+    row: dict[str, float | int | bool] = {name: math.nan for name in METRIC_NAMES}
+    row["n_vertices"], row["n_faces"] = len(vertices), len(faces)
+    row.update(topology_counts(faces, len(vertices)))
+    row["volume_mm3"] = signed_volume(vertices, faces)
+    row["area_mm2"] = surface_area(vertices, faces)
+    row["self_intersecting_faces"] = self_intersecting_faces(vertices, faces)
+    row["zero_area_faces"] = zero_area_faces(vertices, faces)
+    row.update(triangle_quality(vertices, faces))
+    if curvature is None:
+        curvature = mean_curvature(vertices, faces)
+    row.update(curvature_summary(curvature, endplate))
+    if raw is not None:
+        raw_volume = signed_volume(raw.vertices, raw.faces)
+        row["volume_change_pct"] = _percent_change(row["volume_mm3"], raw_volume)
+        row["area_change_pct"] = _percent_change(row["area_mm2"], surface_area(raw.vertices, raw.faces))
+        if raw.faces.shape == faces.shape and np.array_equal(raw.faces, faces):
+            row["flipped_faces"] = flipped_faces(vertices, raw.vertices, faces)
+        distances = distance_to_surface(vertices, raw.vertices, raw.faces)
+        row["mean_distance_to_raw_mm"] = float(distances.mean())
+        row["max_distance_to_raw_mm"] = float(distances.max())
+    return row
+
+
+def contact_mask(structure: str, meshes: dict[str, SurfaceMesh]) -> np.ndarray | None:
+    """The endplate (vertebra) or interface (disc) vertex mask of the smoothed mesh, if any."""
+    smoothed = meshes.get("smoothed")
+    if smoothed is None:
+        return None
+    key = "endplate" if structure.startswith("vertebra") else "interface"
+    values = smoothed.vertex_data.get(key)
+    return None if values is None else np.asarray(values) != 0
+
+
+def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMesh],
+                      interface: dict[str, float] | None = None,
+                      curvatures: dict[str, np.ndarray] | None = None) -> list[dict]:
+    """One row per mesh variant of one structure.
+
+    Parameters
+    ----------
+    subject : subject id.
+    structure : ``vertebra-20`` or ``disc-120``.
+    meshes : variant (``raw``, ``smoothed``, ``conventional``) -> mesh; missing variants skipped.
+    interface : interface numbers of a disc (keys of :data:`INTERFACE_METRICS`), put on the
+        smoothed row.
+    curvatures : variant -> precomputed (n,) mean curvature, filled in here when given.
+
+    Notes
+    -----
+    The endplate mask of the smoothed vertebra (``interface`` of a smoothed disc) is applied to
+    the raw and conventional variants too when they have the same vertex count (smoothing moves
+    vertices, it does not renumber them), so the curvature columns compare like with like.
+    """
+    kind, label = parse_structure_name(structure)
+    mask = contact_mask(structure, meshes)
+    raw = meshes.get("raw")
+    rows = []
+    for variant in VARIANTS:
+        mesh = meshes.get(variant)
+        if mesh is None:
+            continue
+        variant_mask = mask if mask is not None and len(mask) == len(mesh.vertices) else None
+        curvature = mean_curvature(mesh.vertices, mesh.faces)
+        if curvatures is not None:
+            curvatures[variant] = curvature
+        row = {"subject": subject, "structure": structure, "kind": kind, "label": label,
+               "variant": variant}
+        row.update(mesh_metrics(mesh.vertices, mesh.faces, raw if variant != "raw" else None,
+                                variant_mask, curvature))
+        if variant == "smoothed" and interface:
+            unknown = set(interface) - set(INTERFACE_METRICS)
+            if unknown:
+                raise ValueError(f"unknown interface metrics {sorted(unknown)}")
+            row.update(interface)
+        rows.append(row)
+    return rows
+
+
+def subject_meshes(subject_dir: str | os.PathLike) -> dict[str, dict[str, SurfaceMesh]]:
+    """structure name -> variant -> mesh, for every PLY under ``{subject_dir}/meshes/*/``."""
+    subject_dir = Path(subject_dir)
+    found: dict[str, dict[str, SurfaceMesh]] = {}
+    for variant in VARIANTS:
+        for path in sorted((subject_dir / "meshes" / variant).glob("*.ply")):
+            try:
+                parse_structure_name(path.stem)
+            except ValueError:
+                continue
+            found.setdefault(path.stem, {})[variant] = read_ply(path)
+    return found
+
+
+def structure_sort_key(structure: str) -> tuple[int, int]:
+    """Craniocaudal order: vertebra X and the disc below it together (X, 0/1)."""
+    kind, label = parse_structure_name(structure)
+    vertebra = label if kind == "vertebra" else label - 100
+    return CRANIOCAUDAL_ORDER.index(vertebra), int(kind == "disc")
+
+
+def subject_metrics(subject_dir: str | os.PathLike, subject: str | None = None,
+                    interface: dict[str, dict[str, float]] | None = None) -> pd.DataFrame:
+    """QC rows of every structure and variant of one subject's results folder.
+
+    Parameters
+    ----------
+    subject_dir : ``results/{subject}`` holding ``meshes/{raw,smoothed,conventional}/*.ply``.
+    subject : id written in the ``subject`` column (default: the folder name).
+    interface : disc structure name -> interface numbers (see :data:`INTERFACE_METRICS`).
+
+    Returns
+    -------
+    DataFrame with columns :data:`ID_COLUMNS` + :data:`METRIC_NAMES`, one row per structure
+    and variant, in craniocaudal order (empty with these columns when there are no meshes).
+    """
+    subject_dir = Path(subject_dir)
+    subject = subject_dir.name if subject is None else subject
+    rows: list[dict] = []
+    meshes = subject_meshes(subject_dir)
+    for structure in sorted(meshes, key=structure_sort_key):
+        rows += structure_metrics(subject, structure, meshes[structure],
+                                  (interface or {}).get(structure))
+    return metrics_frame(rows)
+
+
+def metrics_frame(rows: list[dict]) -> pd.DataFrame:
+    """Rows -> DataFrame with the identifier and metric columns in the documented order."""
+    frame = pd.DataFrame(rows, columns=list(ID_COLUMNS) + list(METRIC_NAMES))
+    extra = [c for c in pd.DataFrame(rows).columns if c not in frame.columns] if rows else []
+    for column in extra:
+        frame[column] = [row.get(column) for row in rows]
+    return frame
+
+
+# --- flags ----------------------------------------------------------------------------------
+
+FLAG_LEVELS = ("ok", "warn", "fail")
+
+
+def check_thresholds(thresholds: dict[str, dict]) -> None:
+    """Raise ValueError on an unknown metric or rule key."""
+    for metric, rule in thresholds.items():
+        if metric not in METRIC_NAMES:
+            raise ValueError(f"QC threshold for unknown metric {metric!r}")
+        unknown = set(rule) - _RULE_KEYS
+        if unknown:
+            raise ValueError(f"QC threshold {metric!r}: unknown keys {sorted(unknown)}")
+
+
+def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) -> pd.DataFrame:
+    """Copy of ``frame`` with ``flag`` (ok / warn / fail) and ``flag_reason`` columns.
+
+    Parameters
+    ----------
+    frame : QC rows (columns of :func:`subject_metrics`).
+    thresholds : metric -> rule with any of ``warn_above``, ``fail_above``, ``warn_below``,
+        ``fail_below`` (strict comparisons), ``abs`` (compare |value|) and ``variants`` (the
+        variants the rule applies to, default all). Default :data:`DEFAULT_THRESHOLDS`.
+
+    ``flag_reason`` lists every broken bound as ``metric=value > bound (level)``, joined by
+    ``"; "``; it is empty for ok rows. A metric missing from the frame or NaN never flags.
+    """
+    thresholds = DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    check_thresholds(thresholds)
+    frame = frame.copy()
+    level = np.zeros(len(frame), dtype=np.int64)
+    reasons: list[list[str]] = [[] for _ in range(len(frame))]
+    variant = frame["variant"].to_numpy() if "variant" in frame else np.full(len(frame), "")
+    for metric, rule in thresholds.items():
+        if metric not in frame:
+            continue
+        values = pd.to_numeric(frame[metric], errors="coerce").to_numpy(dtype=np.float64)
+        compared = np.abs(values) if rule.get("abs") else values
+        applies = np.isin(variant, list(rule.get("variants", VARIANTS))) & np.isfinite(values)
+        for bound_level, side in ((2, "fail"), (1, "warn")):
+            for direction, symbol in (("above", ">"), ("below", "<")):
+                bound = rule.get(f"{side}_{direction}")
+                if bound is None:
+                    continue
+                broken = applies & (compared > bound if direction == "above" else compared < bound)
+                for i in np.flatnonzero(broken):
+                    if side == "warn" and any(_reason_metric(r) == metric for r in reasons[i]):
+                        continue  # already failed on this metric
+                    name = f"|{metric}|" if rule.get("abs") else metric
+                    reasons[i].append(f"{name}={_format(compared[i])} {symbol} {bound:g} ({side})")
+                    level[i] = max(level[i], bound_level)
+    frame["flag"] = [FLAG_LEVELS[k] for k in level]
+    frame["flag_reason"] = ["; ".join(r) for r in reasons]
+    return frame
+
+
+def _format(value: float) -> str:
+    return f"{value:.4g}"
+
+
+def _reason_metric(reason: str) -> str:
+    return reason.split("=", 1)[0].strip("|")
+
+
+# --- documentation and files ----------------------------------------------------------------
+
+def metrics_markdown() -> str:
+    """The :data:`METRICS` table as Markdown (for the README)."""
+    lines = ["| metric | unit | meaning | variants |", "|---|---|---|---|"]
+    for metric in METRICS:
+        lines.append(f"| `{metric.name}` | {metric.unit} | {metric.meaning} | "
+                     f"{', '.join(metric.variants)} |")
+    return "\n".join(lines) + "\n"
+
+
+def metrics_html() -> str:
+    """The :data:`METRICS` table as an HTML ``<table>`` (for the report)."""
+    rows = "".join(
+        f"<tr><td><code>{html.escape(m.name)}</code></td><td>{html.escape(m.unit)}</td>"
+        f"<td>{html.escape(m.meaning)}</td><td>{html.escape(', '.join(m.variants))}</td></tr>"
+        for m in METRICS)
+    return ("<table class=\"metrics\"><thead><tr><th>metric</th><th>unit</th><th>meaning</th>"
+            f"<th>variants</th></tr></thead><tbody>{rows}</tbody></table>")
+
+
+def write_csv_atomic(frame: pd.DataFrame, path: str | os.PathLike) -> None:
+    """Write ``frame`` as CSV (no index) through a temporary sibling and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = atomic_path(path)
+    try:
+        frame.to_csv(temporary, index=False)
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+
+
+def read_interface_json(path: str | os.PathLike) -> dict[str, dict[str, float]]:
+    """Interface numbers file ``{disc name: {metric: value}}`` (missing file -> {})."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    return json.loads(path.read_text())

@@ -1,0 +1,519 @@
+"""The cohort QC report: one self-contained HTML file and the cohort metrics CSV.
+
+The HTML embeds its stylesheet, its JavaScript and its data; a Content-Security-Policy
+``default-src 'none'`` (scripts and styles allowed by hash only) keeps it from loading
+anything, so it opens offline and an injected ``<script>`` would not run even if escaping
+failed. Every user-supplied string (subject ids, paths, errors) is HTML-escaped, and the
+embedded JSON escapes ``<``, ``>`` and ``&`` so no string can close its ``<script>`` block.
+
+Size: interactive 3D data is embedded for at most ``max_3d_subjects`` subjects (subjects
+with the most failing, then warning, structures first; ties in cohort order), each structure
+and variant decimated to about ``faces_per_structure`` triangles; tables are capped at
+``max_table_rows`` rows (the CSV always has every row).
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import html
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .. import qc
+from ..mesh import atomic_path
+from .plots import level_box_plot, level_name
+from .view import structure_flags, subject_qc, subject_view
+
+KEY_PLOTS = (  # metric, kind, variants, title
+    ("endplate_abs_h_mean", "vertebra", ("raw", "smoothed", "conventional"),
+     "Vertebra endplate mean |H| (stair-step signal)"),
+    ("endplate_h_std", "vertebra", ("raw", "smoothed", "conventional"),
+     "Vertebra endplate std of H"),
+    ("rest_abs_h_mean", "vertebra", ("raw", "smoothed", "conventional"),
+     "Vertebra mean |H| away from the endplates"),
+    ("volume_change_pct", "vertebra", ("smoothed", "conventional"), "Vertebra volume change vs raw"),
+    ("max_distance_to_raw_mm", "vertebra", ("smoothed", "conventional"),
+     "Vertebra max distance to raw"),
+    ("min_angle_deg", "vertebra", ("raw", "smoothed", "conventional"), "Vertebra min triangle angle"),
+    ("volume_change_pct", "disc", ("smoothed",), "Disc volume change vs raw"),
+    ("interface_shared_fraction", "disc", ("smoothed",), "Disc interface shared fraction"),
+    ("interface_max_gap_mm", "disc", ("smoothed",), "Disc interface max gap"),
+    ("interface_penetrating_vertices", "disc", ("smoothed",), "Disc vertices inside a vertebra"),
+)
+TABLE_METRICS = ("volume_change_pct", "max_distance_to_raw_mm", "self_intersecting_faces",
+                 "flipped_faces", "boundary_edges", "min_angle_deg", "interface_max_gap_mm")
+VERDICT_VARIANTS = ("raw", "smoothed")
+
+
+@dataclass
+class SubjectRecord:
+    """What the report knows of one subject."""
+
+    subject: str
+    folder: Path | None
+    status: str  # ok, failed, missing (no status and no results)
+    stage: str = ""
+    error: str = ""
+    notes: list[str] = field(default_factory=list)
+    metrics: pd.DataFrame | None = None
+    view: dict | None = None
+
+
+@dataclass
+class ReportSummary:
+    """Numbers shown in the report's summary (returned for logging and tests)."""
+
+    subjects: int
+    subjects_ok: int
+    subjects_failed: int
+    subjects_missing: int
+    structures: int
+    rows: int
+    verdicts: dict[str, int]
+    flags_by_variant: dict[str, dict[str, int]]
+    subjects_3d: list[str]
+    html_bytes: int = 0
+
+
+def esc(value: object) -> str:
+    """HTML-escape any value (quotes too), for text and attribute values."""
+    return html.escape("" if value is None else str(value), quote=True)
+
+
+def json_for_script(data: object) -> str:
+    """JSON text safe inside ``<script type="application/json">`` (no ``</``, ``<!--``)."""
+    text = json.dumps(data, separators=(",", ":"), allow_nan=False)
+    return (text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+            .replace("\u2028", "\\u2028").replace("\u2029", "\\u2029"))
+
+
+def _asset(name: str) -> str:
+    return resources.files("spineflow.report").joinpath(name).read_text(encoding="utf-8")
+
+
+def _csp_hash(text: str) -> str:
+    return "'sha256-" + base64.b64encode(hashlib.sha256(text.encode("utf-8")).digest()).decode() + "'"
+
+
+def read_status(folder: Path) -> dict:
+    """``status.json`` of a subject folder ({} when missing or unreadable)."""
+    path = folder / "status.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _one_line(value: object, limit: int = 500) -> str:
+    text = " ".join(str(value or "").split())
+    return text if len(text) <= limit else text[: limit - 1] + "\u2026"
+
+
+def collect_subjects(results_dir: Path, subjects: list[str] | None = None,
+                     statuses: dict[str, dict] | None = None) -> list[SubjectRecord]:
+    """Every subject folder under ``results_dir`` plus any expected subject without one.
+
+    The subject id is ``status.json``'s ``subject`` when present, else the folder name;
+    ``statuses`` (subject -> status dict) overrides the files.
+    """
+    records: dict[str, SubjectRecord] = {}
+    folders = sorted(p for p in results_dir.iterdir() if p.is_dir()) if results_dir.is_dir() else []
+    for folder in folders:
+        if not any((folder / name).exists() for name in ("status.json", "meshes", "qc")):
+            continue
+        status = read_status(folder)
+        subject = str(status.get("subject") or folder.name)
+        records[subject] = SubjectRecord(subject, folder, "", notes=[])
+        records[subject].stage = str(status.get("stage") or "")
+        records[subject].error = _one_line(status.get("error"))
+        records[subject].notes = [_one_line(n) for n in status.get("notes") or []]
+        records[subject].status = str(status.get("status") or "")
+    for subject in subjects or []:
+        if subject not in records:
+            folder = results_dir / subject
+            records[subject] = SubjectRecord(subject, folder if folder.is_dir() else None, "")
+    for subject, status in (statuses or {}).items():
+        record = records.setdefault(subject, SubjectRecord(subject, None, ""))
+        record.status = str(status.get("status") or record.status)
+        record.stage = str(status.get("stage") or record.stage)
+        record.error = _one_line(status.get("error") or record.error)
+        record.notes = [_one_line(n) for n in status.get("notes") or record.notes]
+    order = {s: i for i, s in enumerate(subjects or [])}
+    return sorted(records.values(), key=lambda r: (order.get(r.subject, len(order)), r.subject))
+
+
+def _has_meshes(folder: Path | None) -> bool:
+    return folder is not None and any((folder / "meshes").glob("*/*.ply"))
+
+
+def load_metrics(record: SubjectRecord, thresholds: dict, compute_missing: bool) -> None:
+    """Fill ``record.metrics`` from ``qc/metrics.csv`` (or compute it from the meshes), flagged."""
+    frame = None
+    csv = record.folder / "qc" / "metrics.csv" if record.folder else None
+    if csv is not None and csv.exists():
+        try:
+            frame = pd.read_csv(csv)
+        except (OSError, ValueError, pd.errors.EmptyDataError):
+            frame = None
+    if frame is None and compute_missing and _has_meshes(record.folder):
+        frame, record.view = subject_qc(record.folder, record.subject, thresholds=thresholds)
+    if frame is not None:
+        frame = frame.drop(columns=[c for c in ("flag", "flag_reason") if c in frame])
+        frame["subject"] = record.subject
+        record.metrics = qc.flag_rows(frame, thresholds)
+    if not record.status:
+        record.status = "ok" if record.metrics is not None else "missing"
+
+
+def load_view(record: SubjectRecord, faces_per_structure: int) -> None:
+    """Fill ``record.view`` from ``qc/view.json``, else compute it from the meshes."""
+    if record.view is not None or record.folder is None:
+        return
+    path = record.folder / "qc" / "view.json"
+    if path.exists():
+        try:
+            record.view = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            record.view = None
+    if record.view is None and _has_meshes(record.folder):
+        meshes = qc.subject_meshes(record.folder)
+        curvatures = {name: {variant: qc.mean_curvature(m.vertices, m.faces)
+                             for variant, m in variants.items()}
+                      for name, variants in meshes.items()}
+        flags = structure_flags(record.metrics) if record.metrics is not None else {}
+        record.view = subject_view(record.subject, meshes, curvatures, flags, faces_per_structure)
+    if record.view is not None:
+        record.view["subject"] = record.subject
+        if record.metrics is not None:
+            flags = structure_flags(record.metrics)
+            for structure in record.view.get("structures", []):
+                structure["flag"] = flags.get(structure["name"], structure.get("flag", "ok"))
+
+
+def _flag_counts(frame: pd.DataFrame) -> tuple[dict[str, int], dict[str, dict[str, int]]]:
+    verdict = {level: 0 for level in qc.FLAG_LEVELS}
+    by_variant = {v: {level: 0 for level in qc.FLAG_LEVELS} for v in qc.VARIANTS}
+    if frame.empty:
+        return verdict, by_variant
+    rank = {level: i for i, level in enumerate(qc.FLAG_LEVELS)}
+    rows = frame[frame["variant"].isin(VERDICT_VARIANTS)]
+    worst = rows.groupby(["subject", "structure"])["flag"].agg(lambda s: max(s, key=rank.__getitem__))
+    for level, count in worst.value_counts().items():
+        verdict[level] = int(count)
+    for (variant, level), count in frame.groupby(["variant", "flag"]).size().items():
+        by_variant.setdefault(variant, {lv: 0 for lv in qc.FLAG_LEVELS})[level] = int(count)
+    return verdict, by_variant
+
+
+def _number(value: object) -> str:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return esc(value)
+    if not math.isfinite(number):
+        return ""
+    return f"{number:.4g}"
+
+
+def _card(ident: str, label: str, value: int, css: str = "") -> str:
+    return (f'<div class="card {css}"><span class="value" id="{ident}">{value}</span>'
+            f'{esc(label)}</div>')
+
+
+def _summary_html(summary: ReportSummary) -> str:
+    cards = [
+        _card("summary-subjects", "subjects", summary.subjects),
+        _card("summary-subjects-ok", "subjects ok", summary.subjects_ok),
+        _card("summary-subjects-failed", "subjects failed", summary.subjects_failed, "fail"),
+        _card("summary-subjects-missing", "subjects without results", summary.subjects_missing, "warn"),
+        _card("summary-structures", "structures", summary.structures),
+        _card("summary-rows", "metric rows", summary.rows),
+        _card("summary-verdict-ok", "structures ok", summary.verdicts["ok"]),
+        _card("summary-verdict-warn", "structures warn", summary.verdicts["warn"], "warn"),
+        _card("summary-verdict-fail", "structures fail", summary.verdicts["fail"], "fail"),
+    ]
+    rows = "".join(
+        f'<tr><td>{esc(variant)}</td>' + "".join(
+            f'<td class="num {level}" id="flags-{esc(variant)}-{level}">{counts.get(level, 0)}</td>'
+            for level in qc.FLAG_LEVELS) + "</tr>"
+        for variant, counts in summary.flags_by_variant.items())
+    table = ("<table><thead><tr><th>variant</th><th>ok</th><th>warn</th><th>fail</th></tr></thead>"
+             f"<tbody>{rows}</tbody></table>")
+    return (f'<div class="cards">{"".join(cards)}</div><p>A structure\'s verdict is its worst flag '
+            f'over the {" and ".join(VERDICT_VARIANTS)} meshes. Rows per variant:</p>{table}')
+
+
+def _failed_html(records: list[SubjectRecord]) -> str:
+    bad = [r for r in records if r.status != "ok"]
+    if not bad:
+        return "<p>No failed subjects.</p>"
+    rows = "".join(
+        f'<tr class="failed-subject"><td>{esc(r.subject)}</td><td class="{"fail" if r.status == "failed" else "warn"}">'
+        f'{esc(r.status)}</td><td>{esc(r.stage)}</td><td class="error">{esc(r.error)}</td></tr>'
+        for r in bad)
+    return ('<div class="scroll"><table class="sortable" id="failed-subjects"><thead><tr><th>subject</th><th>status</th>'
+            f'<th>stage</th><th>error</th></tr></thead><tbody>{rows}</tbody></table></div>')
+
+
+def _flagged_html(frame: pd.DataFrame, max_rows: int) -> str:
+    if frame.empty:
+        return "<p>No metrics.</p>"
+    flagged = frame[frame["flag"] != "ok"].copy()
+    if flagged.empty:
+        return "<p>No flagged structures.</p>"
+    flagged["_rank"] = flagged["flag"].map({"fail": 0, "warn": 1})
+    flagged = flagged.sort_values(["_rank", "subject", "structure", "variant"], kind="stable")
+    shown = flagged.head(max_rows)
+    header = ("<tr><th>subject</th><th>structure</th><th>level</th><th>variant</th><th>flag</th>"
+              "<th>reason</th>" + "".join(f"<th>{esc(m)}</th>" for m in TABLE_METRICS) + "</tr>")
+    body = []
+    for row in shown.itertuples(index=False):
+        values = row._asdict()
+        cells = "".join(f'<td class="num" data-v="{_number(values.get(m))}">{_number(values.get(m))}</td>'
+                        for m in TABLE_METRICS)
+        body.append(
+            f'<tr><td>{esc(values["subject"])}</td><td>{esc(values["structure"])}</td>'
+            f'<td>{esc(level_name(values["kind"], int(values["label"])))}</td><td>{esc(values["variant"])}</td>'
+            f'<td class="{esc(values["flag"])}" data-v="{0 if values["flag"] == "fail" else 1}">'
+            f'{esc(values["flag"])}</td><td>{esc(values["flag_reason"])}</td>{cells}</tr>')
+    note = (f"<p>Showing {len(shown)} of {len(flagged)} flagged rows (fail first); "
+            "the CSV has all.</p>" if len(shown) < len(flagged) else
+            f"<p>{len(flagged)} flagged rows (click a header to sort).</p>")
+    return (note + '<div class="scroll"><table class="sortable" id="flagged"><thead>'
+            f'{header}</thead><tbody>{"".join(body)}</tbody></table></div>')
+
+
+def _subjects_html(records: list[SubjectRecord], anchors: dict[str, str], max_rows: int) -> str:
+    body = []
+    for record in records[:max_rows]:
+        frame = record.metrics if record.metrics is not None else pd.DataFrame()
+        verdicts, _ = _flag_counts(frame) if not frame.empty else ({"ok": 0, "warn": 0, "fail": 0}, {})
+        structures = int(frame["structure"].nunique()) if not frame.empty else 0
+        link = (f'<a href="#{anchors[record.subject]}">3D</a>' if record.subject in anchors else "")
+        body.append(
+            f'<tr><td>{esc(record.subject)}</td><td class="{"ok" if record.status == "ok" else "fail"}">'
+            f'{esc(record.status)}</td><td class="num" data-v="{structures}">{structures}</td>'
+            f'<td class="num fail" data-v="{verdicts["fail"]}">{verdicts["fail"]}</td>'
+            f'<td class="num warn" data-v="{verdicts["warn"]}">{verdicts["warn"]}</td>'
+            f'<td>{esc("; ".join(record.notes))}</td><td>{link}</td></tr>')
+    note = (f"<p>Showing {max_rows} of {len(records)} subjects.</p>" if len(records) > max_rows else "")
+    return (note + '<div class="scroll"><table class="sortable" id="subjects"><thead><tr><th>subject</th>'
+            "<th>status</th><th>structures</th><th>fail</th><th>warn</th><th>notes</th><th>view</th>"
+            f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>')
+
+
+def _view_section(index: int, anchor: str, record: SubjectRecord) -> str:
+    view = record.view or {}
+    structures = view.get("structures", [])
+    variants = [v for v in qc.VARIANTS if any(v in s["variants"] for s in structures)]
+    def variant_select(panel: int, default: str) -> str:
+        options = "".join(f'<option value="{v}"{" selected" if v == default else ""}>{v}</option>'
+                          for v in variants)
+        return f'<select data-control="variant-{panel}">{options}</select>'
+    left = "smoothed" if "smoothed" in variants else (variants[0] if variants else "raw")
+    right = "conventional" if "conventional" in variants else ("raw" if "raw" in variants else left)
+    structure_options = '<option value="all">all structures</option>' + "".join(
+        f'<option value="{esc(s["name"])}">{esc(s["name"])} ({esc(s.get("flag", "ok"))})</option>'
+        for s in structures)
+    frame = record.metrics
+    table = ""
+    if frame is not None and not frame.empty:
+        rows = frame[frame["variant"] == "smoothed"]
+        columns = ("endplate_abs_h_mean", "rest_abs_h_mean", "volume_change_pct",
+                   "max_distance_to_raw_mm", "interface_shared_fraction", "interface_max_gap_mm")
+        body = "".join(
+            f'<tr><td>{esc(r["structure"])}</td><td class="{esc(r["flag"])}">{esc(r["flag"])}</td>'
+            + "".join(f'<td class="num" data-v="{_number(r.get(c))}">{_number(r.get(c))}</td>' for c in columns)
+            + f'<td>{esc(r["flag_reason"])}</td></tr>'
+            for _, r in rows.iterrows())
+        table = ('<details><summary>smoothed structures of this subject</summary><table class="sortable">'
+                 "<thead><tr><th>structure</th><th>flag</th>" + "".join(f"<th>{esc(c)}</th>" for c in columns)
+                 + f"<th>reason</th></tr></thead><tbody>{body}</tbody></table></details>")
+    return f"""
+<section class="subject-view" id="{anchor}" data-view="{index}">
+<h3>{esc(record.subject)}</h3>
+<div class="controls">
+<label>colour <select data-control="colour">
+<option value="curvature">mean curvature H</option>
+<option value="selection">endplate selection / disc interface</option>
+<option value="flag">QC flag</option></select></label>
+<label>|H| range <select data-control="hrange"><option value="0.1">0.1</option>
+<option value="0.25">0.25</option><option value="0.5" selected>0.5</option>
+<option value="1">1.0</option></select> 1/mm</label>
+<label>show <select data-control="structure">{structure_options}</select></label>
+<label><input type="checkbox" data-control="vertebrae" checked> vertebrae</label>
+<label><input type="checkbox" data-control="discs" checked> discs</label>
+<button type="button" data-yaw="-1.5708">lateral</button>
+<button type="button" data-yaw="0">anterior</button>
+</div>
+<div class="legend"><span><span class="swatch sw-concave"></span>H &lt; 0 (concave)</span>
+<span><span class="swatch sw-flat"></span>H = 0</span><span><span class="swatch sw-convex"></span>H &gt; 0 (convex)</span>
+<span><span class="swatch sw-bone"></span>vertebra</span><span><span class="swatch sw-endplate"></span>endplate selection</span>
+<span><span class="swatch sw-disc"></span>disc</span><span><span class="swatch sw-interface"></span>disc interface (shared with a vertebra)</span>
+<span>drag: rotate, wheel: zoom, double-click: reset</span></div>
+<div class="panels">
+<div class="panel"><label>left {variant_select(0, left)}</label><canvas class="view3d" data-panel="0"></canvas></div>
+<div class="panel"><label>right {variant_select(1, right)}</label><canvas class="view3d" data-panel="1"></canvas></div>
+</div>
+{table}
+</section>"""
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = atomic_path(path)
+    try:
+        temporary.write_text(text, encoding="utf-8")
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+
+
+def cohort_frame(records: list[SubjectRecord]) -> pd.DataFrame:
+    """All QC rows of all subjects, documented columns first, then flag and extras."""
+    frames = [r.metrics for r in records if r.metrics is not None and not r.metrics.empty]
+    columns = list(qc.ID_COLUMNS) + list(qc.METRIC_NAMES) + ["flag", "flag_reason"]
+    if not frames:
+        return pd.DataFrame(columns=columns)
+    frame = pd.concat(frames, ignore_index=True)
+    return frame[columns + [c for c in frame.columns if c not in columns]]
+
+
+def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.PathLike,
+                        output_csv: str | os.PathLike, *, subjects: list[str] | None = None,
+                        statuses: dict[str, dict] | None = None,
+                        thresholds: dict[str, dict] | None = None, max_3d_subjects: int = 8,
+                        faces_per_structure: int = 1500, max_table_rows: int = 5000,
+                        compute_missing: bool = True, title: str = "spineflow cohort QC",
+                        notes: list[str] | None = None) -> ReportSummary:
+    """Write the cohort HTML report and the cohort metrics CSV; never fails on a bad subject.
+
+    Parameters
+    ----------
+    results_dir : folder of ``{subject}/`` result folders (``status.json``, ``meshes/``,
+        ``qc/metrics.csv``, ``qc/view.json``).
+    output_html, output_csv : files written (atomically).
+    subjects : expected subject ids (the sample sheet), so subjects that produced nothing are
+        listed as missing; default: the folders found.
+    statuses : subject -> ``{"status", "stage", "error", "notes"}`` overriding ``status.json``.
+    thresholds : flag rules (default :data:`spineflow.qc.DEFAULT_THRESHOLDS`); flags are
+        recomputed here, so changing thresholds needs no QC rerun.
+    max_3d_subjects : subjects with an embedded 3D view (worst first; see the module docstring).
+    faces_per_structure : decimation target of views computed here (``qc/view.json`` is used
+        as it is).
+    max_table_rows : cap of the flagged-rows and subjects tables.
+    compute_missing : compute metrics from the meshes of a subject without ``qc/metrics.csv``.
+    title : page title. notes : extra lines shown under the title (e.g. the label scheme).
+
+    Returns
+    -------
+    ReportSummary with the numbers shown in the summary.
+    """
+    results_dir = Path(results_dir)
+    thresholds = qc.DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    qc.check_thresholds(thresholds)
+    records = collect_subjects(results_dir, subjects, statuses)
+    for record in records:
+        try:
+            load_metrics(record, thresholds, compute_missing)
+        except Exception as error:  # one broken subject must not block the report
+            record.status = "failed"
+            record.stage = record.stage or "qc"
+            record.error = _one_line(f"{type(error).__name__}: {error}")
+    frame = cohort_frame(records)
+    qc.write_csv_atomic(frame, output_csv)
+
+    verdicts, by_variant = _flag_counts(frame)
+    rank = {level: i for i, level in enumerate(qc.FLAG_LEVELS)}
+    def badness(record: SubjectRecord) -> tuple[int, int]:
+        counts, _ = _flag_counts(record.metrics) if record.metrics is not None and not record.metrics.empty \
+            else ({"fail": 0, "warn": 0}, {})
+        return -counts["fail"], -counts["warn"]
+    candidates = [r for r in records if _has_meshes(r.folder)
+                  or (r.folder is not None and (r.folder / "qc" / "view.json").exists())]
+    chosen = sorted(candidates, key=badness)[:max(0, max_3d_subjects)]
+    views, anchors, sections = [], {}, []
+    for record in chosen:
+        try:
+            load_view(record, faces_per_structure)
+        except Exception as error:
+            record.notes.append(_one_line(f"3D view failed: {type(error).__name__}: {error}"))
+            continue
+        if not record.view or not record.view.get("structures"):
+            continue
+        anchor = f"subject-{records.index(record)}"
+        anchors[record.subject] = anchor
+        sections.append(_view_section(len(views), anchor, record))
+        views.append(record.view)
+    del rank
+
+    summary = ReportSummary(
+        subjects=len(records),
+        subjects_ok=sum(r.status == "ok" for r in records),
+        subjects_failed=sum(r.status == "failed" for r in records),
+        subjects_missing=sum(r.status not in ("ok", "failed") for r in records),
+        structures=int(frame[["subject", "structure"]].drop_duplicates().shape[0]) if not frame.empty else 0,
+        rows=len(frame), verdicts=verdicts, flags_by_variant=by_variant,
+        subjects_3d=[r.subject for r in chosen if r.subject in anchors])
+
+    plots = "".join(level_box_plot(frame, metric, kind, variants, title_,
+                                   next(m.unit for m in qc.METRICS if m.name == metric))
+                    for metric, kind, variants, title_ in KEY_PLOTS) if not frame.empty else ""
+    script = _asset("viewer.js")
+    style = _asset("report.css")
+    csp = (f"default-src 'none'; script-src {_csp_hash(script)}; style-src {_csp_hash(style)}; "
+           "img-src data:; base-uri 'none'; form-action 'none'")
+    generated = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    threshold_rows = "".join(f"<tr><td><code>{esc(k)}</code></td><td><code>{esc(json.dumps(v))}</code></td></tr>"
+                             for k, v in thresholds.items())
+    note_lines = "".join(f"<p class=\"meta\">{esc(n)}</p>" for n in notes or [])
+    three_d_note = (f"3D views for {len(views)} of {len(records)} subjects (at most {max_3d_subjects}, "
+                    "the subjects with the most failing then warning structures first), meshes "
+                    f"decimated by vertex clustering to about {faces_per_structure} triangles; mean "
+                    "curvature is computed on the full meshes (quadric fitting) and averaged per cluster.")
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8">
+<meta http-equiv="Content-Security-Policy" content="{esc(csp)}">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{esc(title)}</title>
+<style>{style}</style></head>
+<body>
+<h1>{esc(title)}</h1>
+<p class="meta">Generated {esc(generated)} from <code>{esc(results_dir)}</code>.</p>{note_lines}
+<h2 id="summary">Cohort summary</h2>
+{_summary_html(summary)}
+<h2 id="failed">Failed and missing subjects</h2>
+{_failed_html(records)}
+<h2 id="distributions">Metrics per vertebral level</h2>
+<p>Box: quartiles and median; whiskers: min and max over the cohort. Hover a box for its numbers.</p>
+<div class="plots">{plots or "<p>No metrics.</p>"}</div>
+<h2 id="flagged-structures">Flagged structures</h2>
+{_flagged_html(frame, max_table_rows)}
+<h2 id="subjects-list">Subjects</h2>
+{_subjects_html(records, anchors, max_table_rows)}
+<h2 id="views">3D views</h2>
+<p>{esc(three_d_note)} Left and right panels share the camera: selective smoothing (smoothed)
+beside the conventional HC Laplace baseline, or raw beside smoothed to see the stair-steps go.</p>
+{"".join(sections) or "<p>No meshes to show.</p>"}
+<h2 id="metrics-reference">Metrics reference</h2>
+{qc.metrics_html()}
+<h3>Flag thresholds</h3>
+<table><thead><tr><th>metric</th><th>rule</th></tr></thead><tbody>{threshold_rows}</tbody></table>
+<script type="application/json" id="spineflow-data">{json_for_script({"views": views})}</script>
+<script>{script}</script>
+</body></html>
+"""
+    _write_atomic(Path(output_html), page)
+    summary.html_bytes = len(page.encode("utf-8"))
+    return summary

@@ -1,0 +1,96 @@
+"""A tiny synthetic results folder (two vertebrae and a disc per subject) for tests and docs.
+
+It mimics the pipeline's layout: ``{subject}/meshes/{raw,smoothed,conventional}/*.ply``
+with the ``endplate`` / ``interface`` vertex masks, and ``{subject}/status.json``.
+The smoothing here is a stand-in (uniform Taubin, HC Laplace), not the pipeline's method.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..mesh import SurfaceMesh, write_ply
+from ..smoothing import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
+from ..surface import mask_surface
+
+SPACING_MM = (1.0, 1.0, 2.0)
+
+
+def sample_labels(radius: float = 9.0, tilt: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Label volume (vertebra 20, disc 120, vertebra 21 stacked along k) and its affine."""
+    i, j, k = np.meshgrid(np.arange(28), np.arange(28), np.arange(26), indexing="ij")
+    r = np.hypot(i - 13.5, j - 13.5)
+    height = k + tilt * (i - 13.5) / 13.5
+    labels = np.zeros(i.shape, dtype=np.int16)
+    labels[(r < radius) & (height >= 2) & (height < 10)] = 20
+    labels[(r < radius - 1) & (height >= 10) & (height < 13)] = 120
+    labels[(r < radius) & (height >= 13) & (height < 22)] = 21
+    return labels, np.diag([*SPACING_MM, 1.0])
+
+
+def sample_meshes(radius: float = 9.0, tilt: float = 0.0) -> dict[str, dict[str, SurfaceMesh]]:
+    """structure -> variant -> mesh of one synthetic subject."""
+    labels, affine = sample_labels(radius, tilt)
+    result: dict[str, dict[str, SurfaceMesh]] = {}
+    for label in (20, 120, 21):
+        mask = labels == label
+        raw = mask_surface(mask, affine, outside_labels=np.where(mask, 0, labels))
+        outside = raw.vertex_data["outside_label"]
+        average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
+        if label < 100:
+            contact = outside >= 100
+            smoothed = taubin_smooth(raw.vertices, average, 0.5, -0.53, 30)
+            name = f"vertebra-{label}"
+            result[name] = {
+                "raw": raw,
+                "smoothed": raw.with_vertices(smoothed, endplate=contact.astype(np.uint8)),
+                "conventional": raw.with_vertices(hc_laplace_smooth(raw.vertices, raw.faces, 10)),
+            }
+        else:
+            contact = (outside > 0) & (outside < 100)
+            smoothed = taubin_smooth(raw.vertices, average, 0.5, -0.53, 30, movable=~contact)
+            result[f"disc-{label}"] = {
+                "raw": raw, "smoothed": raw.with_vertices(smoothed, interface=contact.astype(np.uint8))}
+    return result
+
+
+def write_status(folder: Path, status: dict) -> None:
+    """Write ``status.json`` (atomically)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    temporary = folder / ".status.json.tmp"
+    temporary.write_text(json.dumps(status))
+    os.replace(temporary, folder / "status.json")
+
+
+def write_sample_results(results_dir: str | os.PathLike, subjects: tuple[str, ...] = ("sub-01", "sub-02"),
+                         failed: dict[str, str] | None = None, spike_mm: float = 4.0) -> Path:
+    """Write synthetic subjects (and failed ones: folder name -> subject id) under ``results_dir``.
+
+    The last subject's smoothed ``vertebra-21`` gets one vertex pushed ``spike_mm`` outward,
+    so it is flagged (distance to raw). Failed subjects get only a ``status.json``.
+    """
+    results_dir = Path(results_dir)
+    for index, subject in enumerate(subjects):
+        folder = results_dir / subject
+        meshes = sample_meshes(radius=8.0 + index, tilt=0.8 * index)
+        if index == len(subjects) - 1 and spike_mm:
+            smoothed = meshes["vertebra-21"]["smoothed"]
+            vertices = smoothed.vertices.copy()
+            top = int(np.argmax(vertices[:, 0]))
+            vertices[top, 0] += spike_mm
+            meshes["vertebra-21"]["smoothed"] = smoothed.with_vertices(vertices)
+        for name, variants in meshes.items():
+            for variant, mesh in variants.items():
+                write_ply(folder / "meshes" / variant / f"{name}.ply", mesh)
+        write_status(folder, {"subject": subject, "status": "ok", "stage": "done", "error": "",
+                              "notes": [f"synthetic subject {index + 1}"]})
+    for folder_name, subject in (failed or {}).items():
+        write_status(results_dir / folder_name,
+                     {"subject": subject, "status": "failed", "stage": "mesh",
+                      "error": f"SubjectInputError: cannot read {subject}.nii.gz <b>bold</b>",
+                      "notes": []})
+    return results_dir

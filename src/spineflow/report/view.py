@@ -1,0 +1,192 @@
+"""Decimated, quantised meshes for the report's 3D viewer, and one-pass subject QC.
+
+A subject view is a JSON-ready dict: for every structure and variant a mesh decimated by
+vertex clustering, its vertex positions quantised to uint16 on the subject's bounding box,
+per-vertex mean curvature (computed on the full-resolution mesh, averaged per cluster)
+quantised to int8, and the endplate / interface mask, each as base64 little-endian bytes.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .. import qc
+from ..mesh import SurfaceMesh, atomic_path
+
+CURVATURE_LIMIT = 1.0  # 1/mm, |H| clipped here before int8 quantisation
+
+
+def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell_mm: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertex clustering on a grid of ``cell_mm`` cubes.
+
+    Returns
+    -------
+    new_vertices : (k, 3) float64, mean position of each occupied cell's vertices (mm).
+    new_faces : (q, 3) int64, faces whose three corners fall in three different cells,
+        duplicates removed, orientation kept.
+    cluster : (n,) int64, the new vertex of each input vertex (-1 for unreferenced).
+    """
+    cells = np.floor((vertices - vertices.min(axis=0)) / cell_mm).astype(np.int64)
+    _, cluster, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    cluster = cluster.reshape(-1)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, cluster, vertices)
+    new_vertices = sums / counts[:, None]
+    mapped = cluster[faces]
+    keep = ((mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2])
+            & (mapped[:, 0] != mapped[:, 2]))
+    mapped = mapped[keep]
+    canonical = np.sort(mapped, axis=1)
+    _, first = np.unique(canonical, axis=0, return_index=True)
+    mapped = mapped[np.sort(first)]
+    used = np.unique(mapped)
+    renumber = np.full(len(new_vertices), -1, dtype=np.int64)
+    renumber[used] = np.arange(len(used))
+    return new_vertices[used], renumber[mapped], renumber[cluster]
+
+
+def cluster_mean(values: np.ndarray, cluster: np.ndarray, n_clusters: int) -> np.ndarray:
+    """Mean of ``values`` (n,) per cluster id (vertices with cluster -1 or NaN ignored)."""
+    ok = (cluster >= 0) & np.isfinite(values)
+    sums = np.bincount(cluster[ok], weights=values[ok], minlength=n_clusters)
+    counts = np.bincount(cluster[ok], minlength=n_clusters)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, sums / np.maximum(counts, 1), 0.0)
+
+
+def _b64(array: np.ndarray, dtype: str) -> str:
+    return base64.b64encode(np.ascontiguousarray(array, dtype=dtype).tobytes()).decode("ascii")
+
+
+def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray | None,
+              origin: np.ndarray, scale: float, faces_target: int) -> dict:
+    """One decimated, quantised mesh of the viewer (see the module docstring)."""
+    area = qc.surface_area(mesh.vertices, mesh.faces)
+    cell = math.sqrt(2.0 * area / max(faces_target, 4)) if area > 0 else 1.0
+    vertices, faces, cluster = cluster_decimate(mesh.vertices, mesh.faces, cell)
+    n = len(vertices)
+    curvature = np.zeros(len(mesh.vertices)) if curvature is None else curvature
+    h = cluster_mean(curvature, cluster, n)
+    m = cluster_mean(np.zeros(len(mesh.vertices)) if mask is None else mask.astype(float), cluster, n)
+    quantised = np.clip(np.round((vertices - origin) / scale), 0, 65535)
+    return {
+        "n": int(n),
+        "p": _b64(quantised, "<u2"),
+        "f": _b64(faces, "<u4"),
+        "h": _b64(np.round(np.clip(h / CURVATURE_LIMIT, -1, 1) * 127), "i1"),
+        "m": _b64(m >= 0.5, "u1"),
+    }
+
+
+def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
+                 curvatures: dict[str, dict[str, np.ndarray]], flags: dict[str, str] | None = None,
+                 faces_per_structure: int = 1500) -> dict:
+    """Viewer data of one subject.
+
+    Parameters
+    ----------
+    subject : subject id.
+    meshes : structure -> variant -> full-resolution mesh.
+    curvatures : structure -> variant -> (n,) mean curvature in 1/mm (missing: zeros).
+    flags : structure -> ok / warn / fail, shown by the viewer's flag colouring.
+    faces_per_structure : target triangle count of each decimated mesh.
+
+    Returns
+    -------
+    dict ``{"subject", "origin" (3,) mm, "scale" mm per uint16 step, "h_limit" 1/mm,
+    "structures": [{"name", "kind", "flag", "variants": {variant: mesh_view}}]}``.
+    """
+    points = [m.vertices for variants in meshes.values() for m in variants.values() if len(m.vertices)]
+    if not points:
+        return {"subject": subject, "origin": [0.0, 0.0, 0.0], "scale": 1.0,
+                "h_limit": CURVATURE_LIMIT, "structures": []}
+    stacked = np.concatenate(points)
+    origin = stacked.min(axis=0)
+    scale = max(float((stacked.max(axis=0) - origin).max()) / 65535.0, 1e-6)
+    structures = []
+    for name in sorted(meshes, key=qc.structure_sort_key):
+        mask = qc.contact_mask(name, meshes[name])
+        views = {}
+        for variant, mesh in meshes[name].items():
+            variant_mask = mask if mask is not None and len(mask) == len(mesh.vertices) else None
+            views[variant] = mesh_view(mesh, curvatures.get(name, {}).get(variant), variant_mask,
+                                       origin, scale, faces_per_structure)
+        structures.append({"name": name, "kind": name.split("-")[0],
+                           "flag": (flags or {}).get(name, "ok"), "variants": views})
+    return {"subject": subject, "origin": origin.tolist(), "scale": scale,
+            "h_limit": CURVATURE_LIMIT, "structures": structures}
+
+
+def structure_flags(frame: pd.DataFrame, variants: tuple[str, ...] = ("raw", "smoothed")) -> dict[str, str]:
+    """structure -> worst flag over the rows of ``variants`` (the structure's verdict)."""
+    if "flag" not in frame or frame.empty:
+        return {}
+    rank = {level: i for i, level in enumerate(qc.FLAG_LEVELS)}
+    rows = frame[frame["variant"].isin(variants)]
+    worst = rows.groupby("structure")["flag"].agg(lambda s: max(s, key=rank.__getitem__))
+    return worst.to_dict()
+
+
+def subject_qc(subject_dir: str | os.PathLike, subject: str | None = None,
+               interface: dict[str, dict[str, float]] | None = None,
+               thresholds: dict[str, dict] | None = None,
+               faces_per_structure: int = 1500) -> tuple[pd.DataFrame, dict]:
+    """Metrics (flagged) and viewer data of one subject, with one curvature pass per mesh.
+
+    Parameters
+    ----------
+    subject_dir : ``results/{subject}``.
+    subject : subject id (default: folder name).
+    interface : disc name -> interface numbers (:data:`spineflow.qc.INTERFACE_METRICS`).
+    thresholds : flag rules (default :data:`spineflow.qc.DEFAULT_THRESHOLDS`).
+    faces_per_structure : viewer decimation target.
+
+    Returns
+    -------
+    (metrics DataFrame with ``flag`` / ``flag_reason``, subject view dict)
+    """
+    subject_dir = Path(subject_dir)
+    subject = subject_dir.name if subject is None else subject
+    meshes = qc.subject_meshes(subject_dir)
+    curvatures: dict[str, dict[str, np.ndarray]] = {}
+    rows: list[dict] = []
+    for name in sorted(meshes, key=qc.structure_sort_key):
+        curvatures[name] = {}
+        rows += qc.structure_metrics(subject, name, meshes[name], (interface or {}).get(name),
+                                     curvatures[name])
+    frame = qc.flag_rows(qc.metrics_frame(rows), thresholds)
+    view = subject_view(subject, meshes, curvatures, structure_flags(frame), faces_per_structure)
+    return frame, view
+
+
+def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
+    """Write ``data`` as compact JSON through a temporary sibling and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = atomic_path(path)
+    try:
+        temporary.write_text(json.dumps(data, separators=(",", ":"), allow_nan=False))
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+
+
+def write_subject_qc(subject_dir: str | os.PathLike, metrics_csv: str | os.PathLike,
+                     view_json: str | os.PathLike, subject: str | None = None,
+                     interface: dict[str, dict[str, float]] | None = None,
+                     thresholds: dict[str, dict] | None = None,
+                     faces_per_structure: int = 1500) -> pd.DataFrame:
+    """Run :func:`subject_qc` and write ``qc/metrics.csv`` and ``qc/view.json`` atomically."""
+    frame, view = subject_qc(subject_dir, subject, interface, thresholds, faces_per_structure)
+    qc.write_csv_atomic(frame, metrics_csv)
+    write_json_atomic(view, view_json)
+    return frame
