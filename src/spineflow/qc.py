@@ -10,9 +10,9 @@ thresholds (:data:`DEFAULT_THRESHOLDS`, overridable from config) via :func:`flag
 from __future__ import annotations
 
 import html
-import json
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +21,9 @@ import pandas as pd
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from .labels import CRANIOCAUDAL_ORDER, parse_structure_name
+from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
+from .interface import interface_metrics
+from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .mesh import SurfaceMesh, atomic_path, read_ply
 
 VARIANTS = ("raw", "smoothed", "conventional")
@@ -80,15 +82,19 @@ METRICS: tuple[Metric, ...] = (
     Metric("min_angle_p5_deg", "deg", "5th percentile of the per-triangle smallest angle"),
     Metric("max_aspect_ratio", "1",
            "largest triangle aspect ratio, circumradius / (2 inradius): 1 for equilateral"),
-    Metric("interface_shared_fraction", "1",
-           "fraction of the disc's contact-zone vertices equal to a vertebra vertex", ("smoothed",)),
-    Metric("interface_max_gap_mm", "mm",
-           "largest distance from a contact-zone disc vertex to the adjacent vertebra", ("smoothed",)),
-    Metric("interface_penetrating_vertices", "count",
-           "disc vertices inside a vertebra by more than the tolerance", ("smoothed",)),
-    Metric("interface_worst_face", "deg",
-           "smallest triangle angle among the disc's interface faces", ("smoothed",)),
 )
+
+
+def _interface_unit(key: str) -> str:
+    for suffix, unit in (("_mm2", "mm^2"), ("_mm", "mm"), ("_deg", "deg"), ("_fraction", "1")):
+        if key.endswith(suffix):
+            return unit
+    return "count"
+
+
+# Disc interface numbers (spineflow.interface.interface_metrics), on the smoothed disc rows.
+METRICS += tuple(Metric(f"interface_{key}", _interface_unit(key), meaning, ("smoothed",))
+                 for key, meaning in _DISC_INTERFACE_METRICS.items())
 METRIC_NAMES = tuple(metric.name for metric in METRICS)
 INTERFACE_METRICS = tuple(name for name in METRIC_NAMES if name.startswith("interface_"))
 ID_COLUMNS = ("subject", "structure", "kind", "label", "variant")
@@ -112,7 +118,12 @@ DEFAULT_THRESHOLDS: dict[str, dict] = {
     "interface_shared_fraction": {"warn_below": 1.0, "fail_below": 0.95},
     "interface_max_gap_mm": {"warn_above": 0.05, "fail_above": 0.5},
     "interface_penetrating_vertices": {"fail_above": 0},
-    "interface_worst_face": {"warn_below": 5.0, "fail_below": 0.5},
+    "interface_duplicate_collapses": {"fail_above": 0},
+    "interface_zero_area_faces": {"fail_above": 0},
+    "interface_flipped_faces": {"fail_above": 0},
+    "interface_boundary_edges": {"fail_above": 0},
+    "interface_nonmanifold_edges": {"fail_above": 0},
+    "interface_min_face_angle_deg": {"warn_below": 5.0, "fail_below": 0.5},
 }
 _RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "variants"}
 
@@ -156,7 +167,7 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
     directed = _directed_edges(faces)
     lo, hi = directed.min(axis=1), directed.max(axis=1)
     key = lo * n + hi
-    order = np.argsort(key, kind="stable")
+    order = np.argsort(key)
     sorted_key = key[order]
     starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
     counts = np.diff(np.r_[starts, len(sorted_key)])
@@ -178,8 +189,8 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
     links = np.concatenate(links)
     graph = sparse.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
     _, corner_group = connected_components(graph, directed=False)
-    fans = np.unique(np.stack([faces.reshape(-1), corner_group], axis=1), axis=0)
-    fans_per_vertex = np.bincount(fans[:, 0], minlength=n)
+    fans = np.unique(faces.reshape(-1) * (3 * m) + corner_group)  # (vertex, group) pairs
+    fans_per_vertex = np.bincount(fans // (3 * m), minlength=n)
     nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
 
     face_graph = sparse.coo_matrix((np.ones(len(first)), (f1, f2)),
@@ -381,8 +392,8 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
     subject : subject id.
     structure : ``vertebra-20`` or ``disc-120``.
     meshes : variant (``raw``, ``smoothed``, ``conventional``) -> mesh; missing variants skipped.
-    interface : interface numbers of a disc (keys of :data:`INTERFACE_METRICS`), put on the
-        smoothed row.
+    interface : interface numbers of a disc (:func:`spineflow.interface.interface_metrics`,
+        keys with or without the ``interface_`` prefix), put on the smoothed row.
     curvatures : variant -> precomputed (n,) mean curvature, filled in here when given.
 
     Notes
@@ -408,12 +419,36 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
         row.update(mesh_metrics(mesh.vertices, mesh.faces, raw if variant != "raw" else None,
                                 variant_mask, curvature))
         if variant == "smoothed" and interface:
-            unknown = set(interface) - set(INTERFACE_METRICS)
+            prefixed = {k if k.startswith("interface_") else f"interface_{k}": v
+                        for k, v in interface.items()}
+            unknown = set(prefixed) - set(INTERFACE_METRICS)
             if unknown:
                 raise ValueError(f"unknown interface metrics {sorted(unknown)}")
-            row.update(interface)
+            row.update(prefixed)
         rows.append(row)
     return rows
+
+
+def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
+                   threshold: Callable[[int], float] | None = None) -> dict[str, float] | None:
+    """Interface numbers of a smoothed disc against its smoothed neighbour vertebrae.
+
+    ``meshes`` is structure -> variant -> mesh of the whole subject; ``threshold`` maps a
+    vertebra label to its contact distance in mm (default: the paper's Table 2 via
+    :func:`spineflow.discs.contact_threshold`). None when the disc is not smoothed or has no
+    smoothed neighbour vertebra.
+    """
+    kind, label = parse_structure_name(structure)
+    disc = meshes.get(structure, {}).get("smoothed")
+    if kind != "disc" or disc is None:
+        return None
+    vertebrae = {v: meshes[f"vertebra-{v}"]["smoothed"] for v in disc_neighbours(label)
+                 if v is not None and "smoothed" in meshes.get(f"vertebra-{v}", {})}
+    if not vertebrae:
+        return None
+    if threshold is None:
+        from .discs import contact_threshold as threshold
+    return interface_metrics(disc, vertebrae, threshold, raw=meshes[structure].get("raw"))
 
 
 def subject_meshes(subject_dir: str | os.PathLike) -> dict[str, dict[str, SurfaceMesh]]:
@@ -438,7 +473,8 @@ def structure_sort_key(structure: str) -> tuple[int, int]:
 
 
 def subject_metrics(subject_dir: str | os.PathLike, subject: str | None = None,
-                    interface: dict[str, dict[str, float]] | None = None) -> pd.DataFrame:
+                    interface: dict[str, dict[str, float]] | None = None,
+                    compute_interface: bool = True) -> pd.DataFrame:
     """QC rows of every structure and variant of one subject's results folder.
 
     Parameters
@@ -446,6 +482,7 @@ def subject_metrics(subject_dir: str | os.PathLike, subject: str | None = None,
     subject_dir : ``results/{subject}`` holding ``meshes/{raw,smoothed,conventional}/*.ply``.
     subject : id written in the ``subject`` column (default: the folder name).
     interface : disc structure name -> interface numbers (see :data:`INTERFACE_METRICS`).
+    compute_interface : compute them with :func:`disc_interface` for discs not in ``interface``.
 
     Returns
     -------
@@ -457,8 +494,10 @@ def subject_metrics(subject_dir: str | os.PathLike, subject: str | None = None,
     rows: list[dict] = []
     meshes = subject_meshes(subject_dir)
     for structure in sorted(meshes, key=structure_sort_key):
-        rows += structure_metrics(subject, structure, meshes[structure],
-                                  (interface or {}).get(structure))
+        numbers = (interface or {}).get(structure)
+        if numbers is None and compute_interface:
+            numbers = disc_interface(structure, meshes)
+        rows += structure_metrics(subject, structure, meshes[structure], numbers)
     return metrics_frame(rows)
 
 
@@ -568,11 +607,3 @@ def write_csv_atomic(frame: pd.DataFrame, path: str | os.PathLike) -> None:
     finally:
         if temporary.exists():
             temporary.unlink()
-
-
-def read_interface_json(path: str | os.PathLike) -> dict[str, dict[str, float]]:
-    """Interface numbers file ``{disc name: {metric: value}}`` (missing file -> {})."""
-    path = Path(path)
-    if not path.exists():
-        return {}
-    return json.loads(path.read_text())

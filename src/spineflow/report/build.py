@@ -394,7 +394,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
                         output_csv: str | os.PathLike, *, subjects: list[str] | None = None,
                         statuses: dict[str, dict] | None = None,
                         thresholds: dict[str, dict] | None = None, max_3d_subjects: int = 8,
-                        faces_per_structure: int = 1500, max_table_rows: int = 5000,
+                        faces_per_structure: int = 1200, max_table_rows: int = 5000,
                         compute_missing: bool = True, title: str = "spineflow cohort QC",
                         notes: list[str] | None = None) -> ReportSummary:
     """Write the cohort HTML report and the cohort metrics CSV; never fails on a bad subject.

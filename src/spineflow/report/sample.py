@@ -2,7 +2,8 @@
 
 It mimics the pipeline's layout: ``{subject}/meshes/{raw,smoothed,conventional}/*.ply``
 with the ``endplate`` / ``interface`` vertex masks, and ``{subject}/status.json``.
-The smoothing here is a stand-in (uniform Taubin, HC Laplace), not the pipeline's method.
+Vertebrae get a stand-in smoothing (uniform Taubin; HC Laplace as conventional), discs the
+pipeline's :func:`spineflow.discs.smooth_disc` against them.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..discs import smooth_disc
 from ..mesh import SurfaceMesh, write_ply
 from ..smoothing import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
 from ..surface import mask_surface
@@ -36,25 +38,21 @@ def sample_meshes(radius: float = 9.0, tilt: float = 0.0) -> dict[str, dict[str,
     """structure -> variant -> mesh of one synthetic subject."""
     labels, affine = sample_labels(radius, tilt)
     result: dict[str, dict[str, SurfaceMesh]] = {}
-    for label in (20, 120, 21):
-        mask = labels == label
-        raw = mask_surface(mask, affine, outside_labels=np.where(mask, 0, labels))
-        outside = raw.vertex_data["outside_label"]
-        average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
-        if label < 100:
-            contact = outside >= 100
-            smoothed = taubin_smooth(raw.vertices, average, 0.5, -0.53, 30)
-            name = f"vertebra-{label}"
-            result[name] = {
-                "raw": raw,
-                "smoothed": raw.with_vertices(smoothed, endplate=contact.astype(np.uint8)),
-                "conventional": raw.with_vertices(hc_laplace_smooth(raw.vertices, raw.faces, 10)),
-            }
-        else:
-            contact = (outside > 0) & (outside < 100)
-            smoothed = taubin_smooth(raw.vertices, average, 0.5, -0.53, 30, movable=~contact)
-            result[f"disc-{label}"] = {
-                "raw": raw, "smoothed": raw.with_vertices(smoothed, interface=contact.astype(np.uint8))}
+    raw = {label: mask_surface(labels == label, affine, outside_labels=np.where(labels == label, 0, labels))
+           for label in (20, 120, 21)}
+    for label in (20, 21):
+        mesh = raw[label]
+        average = uniform_laplacian(vertex_adjacency(mesh.faces, len(mesh.vertices)))
+        contact = mesh.vertex_data["outside_label"] >= 100
+        smoothed = taubin_smooth(mesh.vertices, average, 0.5, -0.53, 30)
+        result[f"vertebra-{label}"] = {
+            "raw": mesh,
+            "smoothed": mesh.with_vertices(smoothed, endplate=contact.astype(np.uint8)),
+            "conventional": mesh.with_vertices(hc_laplace_smooth(mesh.vertices, mesh.faces, 10)),
+        }
+    neighbours = {v: (raw[v], result[f"vertebra-{v}"]["smoothed"]) for v in (20, 21)}
+    disc, _, _ = smooth_disc(raw[120], 120, neighbours, affine=affine)
+    result["disc-120"] = {"raw": raw[120], "smoothed": disc}
     return result
 
 

@@ -3,7 +3,8 @@
 A subject view is a JSON-ready dict: for every structure and variant a mesh decimated by
 vertex clustering, its vertex positions quantised to uint16 on the subject's bounding box,
 per-vertex mean curvature (computed on the full-resolution mesh, averaged per cluster)
-quantised to int8, and the endplate / interface mask, each as base64 little-endian bytes.
+quantised to int8, and the endplate / interface mask, each as base64 little-endian bytes
+(faces as uint16 when the decimated mesh has at most 65536 vertices, else uint32: ``fi``).
 """
 
 from __future__ import annotations
@@ -80,7 +81,8 @@ def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray 
     return {
         "n": int(n),
         "p": _b64(quantised, "<u2"),
-        "f": _b64(faces, "<u4"),
+        "fi": "u2" if n <= 65536 else "u4",
+        "f": _b64(faces, "<u2" if n <= 65536 else "<u4"),
         "h": _b64(np.round(np.clip(h / CURVATURE_LIMIT, -1, 1) * 127), "i1"),
         "m": _b64(m >= 0.5, "u1"),
     }
@@ -88,7 +90,7 @@ def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray 
 
 def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
                  curvatures: dict[str, dict[str, np.ndarray]], flags: dict[str, str] | None = None,
-                 faces_per_structure: int = 1500) -> dict:
+                 faces_per_structure: int = 1200) -> dict:
     """Viewer data of one subject.
 
     Parameters
@@ -138,14 +140,15 @@ def structure_flags(frame: pd.DataFrame, variants: tuple[str, ...] = ("raw", "sm
 def subject_qc(subject_dir: str | os.PathLike, subject: str | None = None,
                interface: dict[str, dict[str, float]] | None = None,
                thresholds: dict[str, dict] | None = None,
-               faces_per_structure: int = 1500) -> tuple[pd.DataFrame, dict]:
+               faces_per_structure: int = 1200) -> tuple[pd.DataFrame, dict]:
     """Metrics (flagged) and viewer data of one subject, with one curvature pass per mesh.
 
     Parameters
     ----------
     subject_dir : ``results/{subject}``.
     subject : subject id (default: folder name).
-    interface : disc name -> interface numbers (:data:`spineflow.qc.INTERFACE_METRICS`).
+    interface : disc name -> interface numbers (:data:`spineflow.qc.INTERFACE_METRICS`);
+        discs not in it get :func:`spineflow.qc.disc_interface` (default contact thresholds).
     thresholds : flag rules (default :data:`spineflow.qc.DEFAULT_THRESHOLDS`).
     faces_per_structure : viewer decimation target.
 
@@ -160,8 +163,10 @@ def subject_qc(subject_dir: str | os.PathLike, subject: str | None = None,
     rows: list[dict] = []
     for name in sorted(meshes, key=qc.structure_sort_key):
         curvatures[name] = {}
-        rows += qc.structure_metrics(subject, name, meshes[name], (interface or {}).get(name),
-                                     curvatures[name])
+        numbers = (interface or {}).get(name)
+        if numbers is None:
+            numbers = qc.disc_interface(name, meshes)
+        rows += qc.structure_metrics(subject, name, meshes[name], numbers, curvatures[name])
     frame = qc.flag_rows(qc.metrics_frame(rows), thresholds)
     view = subject_view(subject, meshes, curvatures, structure_flags(frame), faces_per_structure)
     return frame, view
@@ -184,7 +189,7 @@ def write_subject_qc(subject_dir: str | os.PathLike, metrics_csv: str | os.PathL
                      view_json: str | os.PathLike, subject: str | None = None,
                      interface: dict[str, dict[str, float]] | None = None,
                      thresholds: dict[str, dict] | None = None,
-                     faces_per_structure: int = 1500) -> pd.DataFrame:
+                     faces_per_structure: int = 1200) -> pd.DataFrame:
     """Run :func:`subject_qc` and write ``qc/metrics.csv`` and ``qc/view.json`` atomically."""
     frame, view = subject_qc(subject_dir, subject, interface, thresholds, faces_per_structure)
     qc.write_csv_atomic(frame, metrics_csv)

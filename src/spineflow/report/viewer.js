@@ -58,7 +58,7 @@
     }
     var h8 = decode(mesh.h, Int8Array), h = new Float32Array(n);
     for (var j = 0; j < n; j++) { h[j] = h8[j] / 127 * view.h_limit; }
-    mesh.decoded = { p: p, f: decode(mesh.f, Uint32Array), h: h, m: decode(mesh.m, Uint8Array) };
+    mesh.decoded = { p: p, f: decode(mesh.f, mesh.fi === "u4" ? Uint32Array : Uint16Array), h: h, m: decode(mesh.m, Uint8Array) };
     return mesh.decoded;
   }
 
