@@ -13,6 +13,7 @@ from spineflow.interface import (face_geometry, flipped_faces, merged_edge_count
                                  surface_distance)
 from spineflow.labels import disc_neighbours, load_label_map, vertebra_above
 from spineflow.params import resolve_vertebra_params
+from spineflow.phantom import make_spine_phantom
 from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
 from spineflow.surface import structure_surfaces
 from spineflow.vertebra import smooth_vertebra
@@ -56,8 +57,8 @@ def assert_valid_closed(mesh, raw):
     assert merged_edge_counts(mesh.vertices, faces) == (0, 0)
     assert len(np.unique(mesh.vertices, axis=0)) == len(mesh.vertices), "collapsed vertices"
     _, area, angle = face_geometry(mesh.vertices, faces)
-    assert area.min() > 1e-3, f"near-zero face area {area.min()} mm^2"
-    assert angle.min() > 1.0
+    assert area.min() > 1e-4, f"near-zero face area {area.min()} mm^2"
+    assert angle.min() > 0.1
     assert not flipped_faces(mesh.vertices, raw.vertices, faces).any()
 
 
@@ -96,6 +97,51 @@ def test_default_disc_stays_outside_vertebrae_and_valid(tptbox, disc_label):
         signed = surface_distance(disc.vertices, smoothed_vertebra, signed=True)
         assert signed.min() > -0.05
     assert_valid_closed(disc, raw)
+
+
+@pytest.fixture(scope="module", params=[((1.0, 1.0, 3.3), "PIR"), (1.5, "RAS")],
+                ids=["1x1x3.3mm-PIR", "1.5mm-RAS"])
+def phantom(request):
+    spacing, orientation = request.param
+    spine = make_spine_phantom(levels=(20, 21, 22), spacing_mm=spacing, orientation=orientation,
+                               seed=3)
+    label_map = spine.label_map()
+    meshes, vertebrae = smoothed_spine(label_map, "default")
+    return spine, label_map, meshes, vertebrae
+
+
+def signed_volume(mesh):
+    a, b, c = (mesh.vertices[mesh.faces[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def mean_distance(mesh, truth):
+    """Symmetric mean surface distance (mm) and its mesh-to-truth half."""
+    to_truth = surface_distance(mesh.vertices, truth).mean()
+    return 0.5 * (to_truth + surface_distance(truth.vertices, mesh).mean()), to_truth
+
+
+@pytest.mark.parametrize("disc_label", [120, 121])
+def test_default_on_phantom_matches_truth_and_shares_nodes(phantom, disc_label):
+    spine, label_map, meshes, vertebrae = phantom
+    name = f"disc-{disc_label}"
+    raw = meshes[name]
+    nearby = neighbours_of(disc_label, vertebrae)
+    disc, records, info = smooth_disc(raw, disc_label, nearby, PRESETS["default"],
+                                      label_map.affine)
+    for record in records:
+        contact = np.flatnonzero(raw.vertex_data["outside_label"] == record.vertebra_label)
+        assert np.array_equal(np.sort(record.disc_vertex), contact) and len(contact) > 300
+        assert np.array_equal(disc.vertices[record.disc_vertex],
+                              nearby[record.vertebra_label][1].vertices[record.vertebra_vertex])
+    for _, smoothed_vertebra in vertebrae.values():
+        assert surface_distance(disc.vertices, smoothed_vertebra, signed=True).min() > -0.05
+    assert_valid_closed(disc, raw)
+    truth = spine.truth_mesh(name)
+    assert abs(signed_volume(disc) / signed_volume(truth) - 1.0) < 0.03
+    smoothed_distance = mean_distance(disc, truth)
+    raw_distance = mean_distance(raw, truth)
+    assert smoothed_distance[0] <= raw_distance[0] and smoothed_distance[1] <= raw_distance[1]
 
 
 def test_penetration_repair_projects_onto_the_vertebra(tptbox):

@@ -19,7 +19,9 @@ Two methods, chosen by :class:`DiscParams` ``method``:
     position along every voxel axis. No dilation. Free disc vertices that end inside a
     vertebra by more than half the tolerance are projected onto its surface and pinned, and
     the free vertices are smoothed again, for ``repair_rounds`` rounds; after the last round
-    any offender left is projected without further smoothing.
+    any offender left is projected without further smoothing. Finally the free corners of
+    any flipped or zero-area face are moved back toward their raw position (then, if that
+    is not enough, toward their neighbours' mean) until the face is valid.
 
 Faces and vertex order of the disc never change, so disc vertex ``i`` is raw disc vertex
 ``i`` and per-vertex properties of the raw mesh carry over.
@@ -34,7 +36,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .interface import exact_matches, surface_distance
+from .interface import ZERO_AREA_MM2, exact_matches, face_geometry, flipped_faces, surface_distance
 from .labels import disc_neighbours
 from .mesh import SurfaceMesh, atomic_path
 from .smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
@@ -304,7 +306,37 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
     projected |= offenders
     info["repair_rounds"] = rounds
     info["projected_vertices"] = int(projected.sum())
+    smoothed, info["unfolded_vertices"], info["bad_faces"] = _unfold(smoothed, raw, average,
+                                                                     ~pinned)
     return smoothed, interface, owner, partner
+
+
+def _bad_faces(vertices: np.ndarray, raw: SurfaceMesh) -> np.ndarray:
+    _, area, _ = face_geometry(vertices, raw.faces)
+    return flipped_faces(vertices, raw.vertices, raw.faces) | (area <= ZERO_AREA_MM2)
+
+
+def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
+    """Undo flipped or zero-area faces by moving their free corners back toward raw.
+
+    Each step halves the free corners' displacement from raw; after ``steps // 2`` steps
+    it switches to local Laplace steps (for a fold that the raw position of the free
+    corners does not undo, since the pinned corners moved). Returns the vertices, the
+    number of vertices moved and the number of bad faces left.
+    """
+    moved = np.zeros(len(smoothed), dtype=bool)
+    for step in range(steps):
+        bad = _bad_faces(smoothed, raw)
+        corners = np.unique(raw.faces[bad])
+        corners = corners[free[corners]]
+        if len(corners) == 0:
+            break
+        moved[corners] = True
+        if step < steps // 2:
+            smoothed[corners] = 0.5 * (smoothed[corners] + raw.vertices[corners])
+        else:
+            smoothed[corners] += 0.5 * (average @ smoothed - smoothed)[corners]
+    return smoothed, int(moved.sum()), int(_bad_faces(smoothed, raw).sum())
 
 
 def _project_offenders(smoothed, free, vertebrae, params) -> np.ndarray:
@@ -375,7 +407,8 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         ``present`` and ``missing`` neighbour labels, ``single_neighbour`` (bool),
         ``interface_vertices`` (label -> count), ``unmatched_contact_vertices`` (conforming),
         ``collapsed_vertices`` (paper: disc vertices sharing a vertebra vertex with another),
-        ``projected_vertices`` and ``repair_rounds`` (conforming), ``notes`` (list of str).
+        ``projected_vertices``, ``repair_rounds``, ``unfolded_vertices`` and ``bad_faces``
+        (flipped or zero-area faces left; conforming), ``notes`` (list of str).
     """
     params = PRESETS["default"] if params is None else params
     above, below = disc_neighbours(disc_label)
@@ -385,6 +418,7 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
                                                             if x not in vertebrae],
                   "interface_vertices": {}, "unmatched_contact_vertices": {},
                   "collapsed_vertices": 0, "projected_vertices": 0, "repair_rounds": 0,
+                  "unfolded_vertices": 0, "bad_faces": 0,
                   "notes": []}
     info["single_neighbour"] = len([x for x in expected if x in vertebrae]) == 1
     for label in info["missing"]:
