@@ -7,9 +7,12 @@ min_version("9.0")
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/mesh.smk"
+include: "workflow/rules/smooth.smk"
+include: "workflow/rules/qc.smk"
 
 
 rule all:
     input:
-        expand(f"{RESULTS}/{{subject}}/meshes/raw", subject=SUBJECTS),
+        config["report"]["html"],
+        config["report"]["csv"],
     default_target: True

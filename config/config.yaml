@@ -27,3 +27,129 @@ meshing:
   min_structure_voxels: 100
   # Fill cavities enclosed inside a structure before meshing.
   fill_cavities: true
+
+# ---- Sections below repeat the package defaults (spineflow.params.DEFAULT_CONFIG,
+# spineflow.discs.DEFAULT_DISC_CONFIG, spineflow.qc.DEFAULT_THRESHOLDS); a test keeps them equal.
+smoothing:
+  preset: default
+  presets:
+    paper:
+      method: selective_laplace
+      order: taubin_first
+      contact_threshold_mm:
+      - labels: [5, 7]
+        value: 0.6
+      - labels: [8, 16]
+        value: 0.7
+      - labels: [17, 23]
+        value: 0.8
+      taubin_lambda:
+      - labels: [5, 14]
+        value: 0.5
+      - labels: [15, 23]
+        value: 0.6
+      taubin_mu:
+      - labels: [5, 14]
+        value: -0.53
+      - labels: [15, 23]
+        value: -0.63
+      taubin_iterations: 30
+      endplate_lambda:
+      - labels: [5, 15]
+        value: 0.2
+      - labels: [16, 21]
+        value: 0.15
+      - labels: [22, 23]
+        value: 0.2
+      endplate_iterations: 80
+    default:
+      method: bounded_fairing
+      contact_threshold_mm:
+      - labels: [5, 7]
+        value: 0.6
+      - labels: [8, 16]
+        value: 0.7
+      - labels: [17, 23]
+        value: 0.8
+      bound_voxels: 0.5
+      rim_weight: 1.0
+    conventional: {method: hc_laplace, hc_iterations: 10}
+  overrides: {}
+discs:
+  preset: default
+  presets:
+    paper:
+      method: paper
+      taubin_lambda: 0.5
+      taubin_mu: -0.53
+      iterations: 30
+      dilation: 0.05
+      post_iterations: 10
+      thresholds:
+      - [5, 7, 0.6]
+      - [8, 16, 0.7]
+      - [17, 23, 0.8]
+      threshold_overrides: {}
+      max_displacement_voxels: null
+      penetration_tolerance: 0.05
+      repair_rounds: 0
+    default:
+      method: conforming
+      taubin_lambda: 0.5
+      taubin_mu: -0.53
+      iterations: 10
+      dilation: 0.0
+      post_iterations: 0
+      thresholds:
+      - [5, 7, 0.6]
+      - [8, 16, 0.7]
+      - [17, 23, 0.8]
+      threshold_overrides: {}
+      max_displacement_voxels: 0.5
+      penetration_tolerance: 0.05
+      repair_rounds: 3
+qc:
+  thresholds:
+    boundary_edges: {fail_above: 0}
+    nonmanifold_edges: {fail_above: 0}
+    nonmanifold_vertices: {warn_above: 0}
+    inconsistent_edges: {fail_above: 0}
+    components: {warn_above: 1}
+    volume_mm3: {fail_below: 0}
+    zero_area_faces:
+      fail_above: 0
+      variants: [smoothed]
+    flipped_faces:
+      fail_above: 0
+      variants: [smoothed]
+    self_intersecting_faces:
+      warn_above: 0
+      fail_above: 20
+      variants: [smoothed]
+    volume_change_pct:
+      abs: true
+      warn_above: 2.0
+      fail_above: 5.0
+      variants: [smoothed]
+    max_distance_to_raw_mm:
+      warn_above: 1.0
+      fail_above: 2.0
+      variants: [smoothed]
+    min_angle_deg:
+      warn_below: 5.0
+      fail_below: 0.5
+      variants: [smoothed]
+    max_aspect_ratio:
+      warn_above: 20.0
+      variants: [smoothed]
+    interface_shared_fraction: {warn_below: 1.0, fail_below: 0.95}
+    interface_max_gap_mm: {warn_above: 0.05, fail_above: 0.5}
+    interface_penetrating_vertices: {fail_above: 0}
+    interface_duplicate_collapses: {fail_above: 0}
+    interface_zero_area_faces: {fail_above: 0}
+    interface_flipped_faces: {fail_above: 0}
+    interface_boundary_edges: {fail_above: 0}
+    interface_nonmanifold_edges: {fail_above: 0}
+    interface_min_face_angle_deg: {warn_below: 5.0, fail_below: 0.5}
+  view_faces_per_structure: 1500
+  report_3d_subjects: 8

@@ -30,14 +30,54 @@ def load_yaml(path: str | os.PathLike) -> dict:
         return yaml.safe_load(stream) or {}
 
 
+def section_schemas() -> dict[str, dict]:
+    """JSON schemas of the sections whose shape the package defines."""
+    from .discs import DISC_CONFIG_SCHEMA
+    from .params import SMOOTHING_SCHEMA
+
+    return {"smoothing": SMOOTHING_SCHEMA, "discs": DISC_CONFIG_SCHEMA}
+
+
+def package_defaults() -> dict:
+    """The package's defaults for ``smoothing``, ``discs`` and ``qc.thresholds``.
+
+    ``config/config.yaml`` repeats them (a test keeps the two equal).
+    """
+    from .discs import DEFAULT_DISC_CONFIG
+    from .params import DEFAULT_CONFIG
+    from .qc import DEFAULT_THRESHOLDS
+
+    return {"smoothing": DEFAULT_CONFIG, "discs": DEFAULT_DISC_CONFIG,
+            "qc": {"thresholds": DEFAULT_THRESHOLDS}}
+
+
 def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
-    """Raise :class:`ConfigError` naming every offending key path and its problem."""
+    """Raise :class:`ConfigError` naming every offending key path and its problem.
+
+    The schema file describes the top level; the package's own schemas describe the
+    smoothing and disc sections, and every vertebra label's parameters must resolve.
+    """
+    from .discs import DiscParams
+    from .params import resolve_vertebra_params
+    from .qc import check_thresholds
+
     schema = load_yaml(schema_path)
+    schema["properties"].update(section_schemas())
     validator = jsonschema.Draft202012Validator(schema)
     problems = []
     for error in sorted(validator.iter_errors(config), key=lambda e: list(e.absolute_path)):
         where = ".".join(str(p) for p in error.absolute_path) or "(top level)"
         problems.append(f"config {where}: {error.message}")
+    if not problems:
+        semantic_checks = [("smoothing", lambda: [resolve_vertebra_params(config["smoothing"], label)
+                                                  for label in range(1, 29)]),
+                           ("discs", lambda: DiscParams.from_config(config["discs"])),
+                           ("qc.thresholds", lambda: check_thresholds(config["qc"]["thresholds"]))]
+        for where, check in semantic_checks:
+            try:
+                check()
+            except (ValueError, TypeError, KeyError) as error:
+                problems.append(f"config {where}: {error}")
     if problems:
         raise ConfigError("invalid configuration:\n  " + "\n  ".join(problems))
 

@@ -14,10 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .labels import SubjectInputError, load_label_map
-from .mesh import write_ply
-from .stage import MANIFEST, atomic_folder, recorded_failure, write_json
+from .contact import surface_scene
+from .discs import DiscParams, smooth_disc, write_interface
+from .labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
+                     vertebra_above)
+from .mesh import SurfaceMesh, read_ply, write_ply
+from .params import resolve_vertebra_params
+from .report import build_cohort_report, write_subject_qc
+from .stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, write_json
 from .surface import structure_surfaces
+from .vertebra import conventional_vertebra, smooth_vertebra
 
 log = logging.getLogger("spineflow")
 
@@ -78,3 +84,158 @@ def mesh_paths(folder: str | os.PathLike) -> dict[str, Path]:
         kind, _, number = name.partition("-")
         return (0 if kind == "vertebra" else 1, int(number))
     return {name: paths[name] for name in sorted(paths, key=order)}
+
+
+def read_meshes(folder: str | os.PathLike) -> dict[str, SurfaceMesh]:
+    """Every structure mesh of a stage output folder, ``{name: mesh}``."""
+    return {name: read_ply(path) for name, path in mesh_paths(folder).items()}
+
+
+def _upstream_failed(manifest: dict, upstream: dict, stage: str) -> bool:
+    if upstream.get("status") == "ok":
+        return False
+    manifest["status"] = "skipped"
+    manifest["error"] = upstream.get("error", f"an earlier stage before {stage} failed")
+    return True
+
+
+def _disc_above(vertebra: int) -> int | None:
+    above = vertebra_above(vertebra)
+    return None if above is None else 100 + above
+
+
+def smooth_subject(subject: str, raw_folder: str | os.PathLike,
+                   smoothed_folder: str | os.PathLike, conventional_folder: str | os.PathLike,
+                   interfaces_folder: str | os.PathLike, config: dict | None = None) -> dict:
+    """Selective vertebra smoothing, conventional baseline, then disc smoothing and snapping.
+
+    Reads the raw meshes of :func:`mesh_subject`; writes ``smoothed_folder/{name}.ply``
+    (vertebrae with vertex property ``endplate``, discs with ``interface`` and
+    ``interface_vertebra``), ``conventional_folder/vertebra-{L}.ply`` (HC Laplace x10) and
+    ``interfaces_folder/disc-{D}_vertebra-{L}.csv`` (shared nodes, see
+    :func:`spineflow.discs.write_interface`). Each folder gets a manifest; the smoothed
+    one records per-structure parameters and what happened. Returns that manifest.
+    """
+    config = config or {}
+    raw_manifest = read_manifest(raw_folder)
+    manifest: dict = {"subject": subject, "stage": "smooth", "status": "ok", "structures": {}}
+    with atomic_folder(smoothed_folder) as smoothed_out, \
+            atomic_folder(conventional_folder) as conventional_out, \
+            atomic_folder(interfaces_folder) as interfaces_out:
+        if not _upstream_failed(manifest, raw_manifest, "smooth"):
+            with recorded_failure(manifest, subject, "smooth"):
+                _smooth_structures(read_meshes(raw_folder), affine_from_manifest(raw_manifest),
+                                   config, manifest, smoothed_out, conventional_out,
+                                   interfaces_out)
+        for folder in (smoothed_out, conventional_out, interfaces_out):
+            write_json(folder / MANIFEST, manifest if folder is smoothed_out else
+                       {"subject": subject, "stage": "smooth", "status": manifest["status"]})
+    return manifest
+
+
+def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: dict,
+                       manifest: dict, smoothed_out: Path, conventional_out: Path,
+                       interfaces_out: Path) -> None:
+    smoothing_config = config.get("smoothing")
+    disc_params = DiscParams.from_config(config["discs"]) if "discs" in config else None
+    disc_scenes = {name: surface_scene(mesh) for name, mesh in raw.items()
+                   if name.startswith("disc-")}
+    smoothed: dict[int, tuple[SurfaceMesh, SurfaceMesh]] = {}
+    for name, mesh in raw.items():
+        kind, label = parse_structure_name(name)
+        if kind != "vertebra":
+            continue
+        neighbours = [f"disc-{d}" for d in (_disc_above(label), 100 + label) if d is not None]
+        adjacent = [disc_scenes[n] for n in neighbours if n in disc_scenes]
+        params = resolve_vertebra_params(smoothing_config, label)
+        result, record = smooth_vertebra(mesh, label, adjacent, params, affine)
+        record["adjacent_disc_names"] = [n for n in neighbours if n in disc_scenes]
+        write_ply(smoothed_out / f"{name}.ply", result)
+        write_ply(conventional_out / f"{name}.ply", conventional_vertebra(mesh))
+        smoothed[label] = (mesh, result)
+        manifest["structures"][name] = record
+    for name, mesh in raw.items():
+        kind, label = parse_structure_name(name)
+        if kind != "disc":
+            continue
+        neighbours = {v: smoothed[v] for v in disc_neighbours(label) if v in smoothed}
+        result, records, info = smooth_disc(mesh, label, neighbours, disc_params, affine)
+        write_ply(smoothed_out / f"{name}.ply", result)
+        for record in records:
+            write_interface(interfaces_out / f"{name}_vertebra-{record.vertebra_label}.csv",
+                            record)
+        manifest["structures"][name] = info
+
+
+def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str | os.PathLike,
+               status_path: str | os.PathLike, config: dict | None = None) -> dict:
+    """QC metrics and viewer data of one subject, then its overall ``status.json``.
+
+    Writes ``qc_folder/metrics.csv`` (one row per structure and variant, flagged with the
+    config's ``qc.thresholds``), ``qc_folder/view.json`` (decimated meshes for the report)
+    and ``status_path``: ``{subject, status, stage, error, notes}`` where ``stage`` is the
+    first stage that failed. Returns the status.
+    """
+    config = config or {}
+    subject_folder = Path(subject_folder)
+    meshes = subject_folder / "meshes"
+    stages = {"mesh": read_manifest(meshes / "raw"), "smooth": read_manifest(meshes / "smoothed")}
+    status: dict = {"subject": subject, "status": "ok", "stage": None, "error": None,
+                    "notes": list(stages["mesh"].get("notes", []))}
+    for stage, manifest in stages.items():
+        if manifest.get("status") != "ok":
+            status.update(status="failed", stage=manifest.get("stage", stage),
+                          error=manifest.get("error"))
+            break
+    if status["status"] == "ok":
+        status["notes"] += _structure_notes(stages)
+    qc_config = config.get("qc", {})
+    manifest: dict = {"subject": subject, "stage": "qc", "status": status["status"]}
+    with atomic_folder(qc_folder) as folder:
+        if status["status"] == "ok":
+            with recorded_failure(manifest, subject, "qc"):
+                write_subject_qc(subject_folder, folder / "metrics.csv", folder / "view.json",
+                                 subject, thresholds=qc_config.get("thresholds"),
+                                 faces_per_structure=qc_config.get("view_faces_per_structure",
+                                                                   1500))
+            if manifest["status"] != "ok":
+                status.update(status="failed", stage="qc", error=manifest["error"])
+        if not (folder / "metrics.csv").exists():
+            write_subject_qc(subject_folder / "no-meshes", folder / "metrics.csv",
+                             folder / "view.json", subject)
+        write_json(folder / MANIFEST, manifest)
+    write_json(status_path, status)
+    return status
+
+
+def _structure_notes(stages: dict[str, dict]) -> list[str]:
+    """Human-readable notes on what meshing and smoothing recorded per structure."""
+    notes = []
+    for name, record in stages["mesh"].get("structures", {}).items():
+        for note in record.get("notes", []):
+            notes.append(f"{name}: {note}")
+        if record.get("touches_field_of_view"):
+            notes.append(f"{name}: touches the field of view (closed by padding)")
+    for name, record in stages["smooth"].get("structures", {}).items():
+        if record.get("note"):
+            notes.append(f"{name}: {record['note']}")
+        for note in record.get("notes", []):
+            notes.append(f"{name}: {note}")
+    return notes
+
+
+def cohort_report(results_folder: str | os.PathLike, html_path: str | os.PathLike,
+                  csv_path: str | os.PathLike, subjects: list[str],
+                  rejected: list[dict] | None = None, config: dict | None = None):
+    """Build the cohort report over ``subjects``; rejected sheet rows are listed as failed.
+
+    ``rejected`` rows are ``{subject, row, reason}``; their ids are never used as paths.
+    """
+    config = config or {}
+    statuses = {row["subject"]: {"status": "failed", "stage": "sample sheet",
+                                 "error": f"sample sheet row {row['row']}: {row['reason']}"}
+                for row in rejected or []}
+    qc_config = config.get("qc", {})
+    return build_cohort_report(results_folder, html_path, csv_path, subjects=list(subjects),
+                               statuses=statuses, thresholds=qc_config.get("thresholds"),
+                               max_3d_subjects=qc_config.get("report_3d_subjects", 8))

@@ -27,4 +27,20 @@ properties:
       min_structure_voxels: {type: integer, minimum: 1}
       fill_cavities: {type: boolean}
     required: [min_fragment_fraction, min_structure_voxels, fill_cavities]
-required: [samples, results, report, endplates, meshing]
+  smoothing:
+    description: vertebra smoothing presets (schema from spineflow.params.SMOOTHING_SCHEMA)
+    type: object
+  discs:
+    description: disc smoothing presets (schema from spineflow.discs.DISC_CONFIG_SCHEMA)
+    type: object
+  qc:
+    type: object
+    additionalProperties: false
+    properties:
+      thresholds:
+        description: metric -> {warn_above, fail_above, warn_below, fail_below, abs, variants}
+        type: object
+      view_faces_per_structure: {type: integer, minimum: 100}
+      report_3d_subjects: {type: integer, minimum: 0}
+    required: [thresholds, view_faces_per_structure, report_3d_subjects]
+required: [samples, results, report, endplates, meshing, smoothing, discs, qc]

@@ -1,0 +1,93 @@
+"""Mean curvature by quadric fitting, vectorised over all vertices (world mm, 1/mm).
+
+For each vertex, the neighbours within ``rings`` edge rings are expressed in a local
+frame (tangent u, v; outward normal w) and the height function
+``w = a u^2 + b u v + c v^2 + d u + e v`` is fitted by least squares; the mean
+curvature of that graph at the vertex is returned, positive where the surface is
+convex (a sphere of radius R gives +1/R), negative where concave.
+
+pymeshlab's 'Quadric Fitting' filter computes the same quantity but crashed
+(``double free or corruption``) on raw marching-cubes meshes of the TPTBox CT sample
+here, so spineflow fits the quadrics itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .smoothing import vertex_adjacency
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (n, 3) of an outward-oriented mesh."""
+    triangles = vertices[faces]
+    face_normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    normals = np.zeros_like(vertices)
+    for corner in range(3):
+        np.add.at(normals, faces[:, corner], face_normals)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+
+
+def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangents per normal, (n, 3) each, completing a right-handed frame."""
+    helper = np.where(np.abs(normals[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    first = np.cross(normals, helper)
+    first /= np.maximum(np.linalg.norm(first, axis=1, keepdims=True), 1e-300)
+    return first, np.cross(normals, first)
+
+
+def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2) -> np.ndarray:
+    """Mean curvature (1/mm) at every vertex by quadric fitting over ``rings`` edge rings.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64, world mm.
+    faces : (m, 3) int, outward (counter-clockwise from outside).
+    rings : neighbourhood size in edge rings (2, as MeshLab's 'Quadric Fitting').
+
+    Returns
+    -------
+    (n,) float64: +1/R on a sphere of radius R; NaN where a vertex has fewer than five
+    neighbours or the fit is degenerate (unreferenced vertices included).
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    adjacency = vertex_adjacency(faces, n)
+    reach = adjacency.copy()
+    for _ in range(rings - 1):
+        reach = reach + reach @ adjacency
+    reach = (reach - sp.diags(reach.diagonal())).tocsr()
+    reach.eliminate_zeros()
+    owner = np.repeat(np.arange(n), np.diff(reach.indptr))
+    neighbour = reach.indices
+    normals = vertex_normals(vertices, faces)
+    tangent_u, tangent_v = _tangent_frames(normals)
+    offset = vertices[neighbour] - vertices[owner]
+    u = np.einsum("ij,ij->i", offset, tangent_u[owner])
+    v = np.einsum("ij,ij->i", offset, tangent_v[owner])
+    w = np.einsum("ij,ij->i", offset, normals[owner])
+    basis = np.stack([u * u, u * v, v * v, u, v], axis=1)
+    # normal equations per vertex, summed over its neighbours
+    normal_matrix = np.zeros((n, 5, 5))
+    right = np.zeros((n, 5))
+    for row in range(5):
+        right[:, row] = np.bincount(owner, basis[:, row] * w, minlength=n)
+        for col in range(row, 5):
+            total = np.bincount(owner, basis[:, row] * basis[:, col], minlength=n)
+            normal_matrix[:, row, col] = total
+            normal_matrix[:, col, row] = total
+    counts = np.bincount(owner, minlength=n)
+    scale = np.trace(normal_matrix, axis1=1, axis2=2)
+    usable = (counts >= 5) & (scale > 0) & (np.linalg.norm(normals, axis=1) > 0)
+    ridge = 1e-12 * np.maximum(scale, 1e-300)
+    normal_matrix[:, range(5), range(5)] += ridge[:, None]
+    curvature = np.full(n, np.nan)
+    if usable.any():
+        coefficients = np.linalg.solve(normal_matrix[usable], right[usable][:, :, None])[:, :, 0]
+        a, b, c, d, e = coefficients.T
+        numerator = (1 + e * e) * a - d * e * b + (1 + d * d) * c
+        curvature[usable] = -numerator / (1 + d * d + e * e) ** 1.5
+    return curvature

@@ -1,0 +1,18 @@
+rule smooth:
+    """Selective vertebra smoothing + conventional baseline, then disc smoothing with shared nodes."""
+    input:
+        raw=f"{RESULTS}/{{subject}}/meshes/raw",
+    output:
+        smoothed=directory(f"{RESULTS}/{{subject}}/meshes/smoothed"),
+        conventional=directory(f"{RESULTS}/{{subject}}/meshes/conventional"),
+        interfaces=directory(f"{RESULTS}/{{subject}}/interfaces"),
+    log:
+        f"{RESULTS}/{{subject}}/logs/smooth.log",
+    params:
+        config=lambda wildcards: {k: config[k] for k in ("smoothing", "discs")},
+    threads: 1
+    resources:
+        mem_mb=1500,
+        runtime=20,
+    script:
+        "../scripts/smooth.py"
