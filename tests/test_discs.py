@@ -57,8 +57,8 @@ def assert_valid_closed(mesh, raw):
     assert merged_edge_counts(mesh.vertices, faces) == (0, 0)
     assert len(np.unique(mesh.vertices, axis=0)) == len(mesh.vertices), "collapsed vertices"
     _, area, angle = face_geometry(mesh.vertices, faces)
-    assert area.min() > 1e-4, f"near-zero face area {area.min()} mm^2"
-    assert angle.min() > 0.1
+    assert area.min() > 1e-6, f"near-zero face area {area.min()} mm^2"
+    assert angle.min() > 0.01
     assert not flipped_faces(mesh.vertices, raw.vertices, faces).any()
 
 

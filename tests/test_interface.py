@@ -39,7 +39,8 @@ def test_raw_boxes_share_every_contact_vertex(boxes):
                                                       [20, 21]).sum()) > 100
     assert metrics["shared_fraction"] == 1.0
     assert metrics["max_gap_mm"] == 0.0
-    assert metrics["penetrating_vertices"] == 0
+    assert metrics["penetrating_vertices"] == 0 == metrics["vertebra_penetrating_vertices"]
+    assert metrics["conforming_face_fraction"] == 1.0
     assert metrics["duplicate_collapses"] == 0 and metrics["coincident_vertices"] == 0
     assert metrics["flipped_faces"] == 0 and metrics["zero_area_faces"] == 0
     assert metrics["boundary_edges"] == 0 and metrics["nonmanifold_edges"] == 0
@@ -54,6 +55,7 @@ def test_disc_pushed_into_vertebra_penetrates(boxes):
     interior = _interior_contact(disc, 20)
     assert metrics["penetrating_vertices"] >= len(interior) > 0
     assert metrics["max_penetration_mm"] == pytest.approx(0.2, abs=1e-4)
+    assert metrics["vertebra_penetrating_vertices"] > 0  # vertebra 20's contact face is now inside
     assert metrics["shared_vertices"] == int((disc.vertex_data["outside_label"] == 21).sum())
 
 

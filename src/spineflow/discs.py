@@ -286,6 +286,11 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
                                  "no bit-identical raw vertebra vertex; smoothed as free wall")
         info["unmatched_contact_vertices"][label] = int(len(unmatched))
         positions[contact] = vertebra_smooth.vertices[match]
+        _, area, _ = face_geometry(vertebra_smooth.vertices, vertebra_smooth.faces)
+        inherited = np.isin(vertebra_smooth.faces, match).all(axis=1) & (area <= ZERO_AREA_MM2)
+        if inherited.any():
+            info["notes"].append(f"smoothed vertebra {label} has {int(inherited.sum())} zero-area "
+                                 "faces on the interface; the disc shares their nodes")
         pinned[contact] = True
         owner[contact] = label
         partner[contact] = match

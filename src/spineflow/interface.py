@@ -38,6 +38,10 @@ INTERFACE_METRICS: dict[str, str] = {
     "penetrating_vertices": "disc vertices inside any given vertebra by more than 0.05 mm "
                             "(open3d signed distance), count",
     "max_penetration_mm": "deepest disc vertex inside a vertebra, mm (0 if none inside)",
+    "vertebra_penetrating_vertices": "vertices of the given vertebrae inside the disc by more "
+                                     "than 0.05 mm, count (the mirror check)",
+    "conforming_face_fraction": "fraction of disc triangles with all corners shared with one "
+                                "vertebra that are also triangles of that vertebra (1.0 if none)",
     "duplicate_collapses": "disc vertices sharing one vertebra vertex with another disc vertex "
                            "(all but one per vertebra vertex), count",
     "coincident_vertices": "disc vertices whose coordinates equal another disc vertex's, count",
@@ -124,6 +128,12 @@ def exact_matches(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
                     dtype=np.int64)
 
 
+def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
+    """One int64 per triangle, independent of corner order and orientation."""
+    ordered = np.sort(np.asarray(faces, dtype=np.int64), axis=1)
+    return (ordered[:, 0] * n + ordered[:, 1]) * n + ordered[:, 2]
+
+
 def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
                       thresholds: Mapping[int, float] | Callable[[int], float],
                       raw: SurfaceMesh | None = None,
@@ -155,6 +165,8 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     depth = np.zeros(n)
     matched_to: list[np.ndarray] = []
     offset = 0
+    vertebra_inside = 0
+    shared_faces = conforming_faces = 0
     for label, vertebra in vertebrae.items():
         distance = surface_distance(disc.vertices, vertebra, signed=True)
         depth = np.maximum(depth, -distance)
@@ -167,6 +179,13 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         shared |= match >= 0
         matched_to.append(np.where(match >= 0, match + offset, -1))
         offset += len(vertebra.vertices)
+        vertebra_inside += int((surface_distance(vertebra.vertices, disc, signed=True)
+                                < -tolerance).sum())
+        corners = match[disc.faces]
+        on_vertebra = corners[(corners >= 0).all(axis=1)]
+        shared_faces += len(on_vertebra)
+        conforming_faces += int(np.isin(_face_keys(on_vertebra, len(vertebra.vertices)),
+                                        _face_keys(vertebra.faces, len(vertebra.vertices))).sum())
     gap[shared] = 0.0
     all_matches = np.concatenate(matched_to) if matched_to else np.zeros(0, dtype=np.int64)
     all_matches = all_matches[all_matches >= 0]
@@ -189,6 +208,8 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         "near_shared_fraction": float((near & shared).sum() / n_near) if n_near else 1.0,
         "penetrating_vertices": int((depth > tolerance).sum()),
         "max_penetration_mm": float(depth.max()) if n else 0.0,
+        "vertebra_penetrating_vertices": vertebra_inside,
+        "conforming_face_fraction": conforming_faces / shared_faces if shared_faces else 1.0,
         "duplicate_collapses": int(duplicates),
         "coincident_vertices": coincident,
         "min_face_area_mm2": float(area.min()) if len(area) else 0.0,
