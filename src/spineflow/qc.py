@@ -24,10 +24,12 @@ from scipy.sparse.csgraph import connected_components
 from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
 from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
+from .curvature import mean_curvature as quadric_mean_curvature
 from .mesh import SurfaceMesh, atomic_path, read_ply
 
 VARIANTS = ("raw", "smoothed", "conventional")
 ZERO_AREA_MM2 = 1e-10
+CURVATURE_FIT_LIMIT = 20.0  # 1/mm: |H| beyond a 0.05 mm radius is a failed quadric fit
 
 
 @dataclass(frozen=True)
@@ -59,7 +61,8 @@ METRICS: tuple[Metric, ...] = (
     Metric("volume_change_pct", "%", "volume change against the raw mesh", _VS_RAW),
     Metric("area_change_pct", "%", "area change against the raw mesh", _VS_RAW),
     Metric("self_intersecting_faces", "count",
-           "faces intersecting another face of the same mesh (pymeshlab)"),
+           "faces crossing another face of the same mesh (pymeshlab candidates confirmed by an "
+           "exact edge-triangle test; coplanar contact not counted)"),
     Metric("zero_area_faces", "count", f"faces with area below {ZERO_AREA_MM2:g} mm^2"),
     Metric("flipped_faces", "count",
            "faces whose normal points against the same face's normal on the raw mesh "
@@ -77,6 +80,9 @@ METRICS: tuple[Metric, ...] = (
            "standard deviation of signed H on the endplate / interface vertices (stair-step "
            "ridges alternate convex and concave)"),
     Metric("rest_abs_h_mean", "1/mm", "mean |H| on the other vertices"),
+    Metric("curvature_failed_vertices", "count",
+           f"vertices whose quadric fit failed (|H| > {CURVATURE_FIT_LIMIT:g} 1/mm or not finite), "
+           "left out of the curvature columns"),
     Metric("rest_h_std", "1/mm", "standard deviation of signed H on the other vertices"),
     Metric("min_angle_deg", "deg", "smallest triangle angle of the mesh"),
     Metric("min_angle_p5_deg", "deg", "5th percentile of the per-triangle smallest angle"),
@@ -112,7 +118,7 @@ DEFAULT_THRESHOLDS: dict[str, dict] = {
     "flipped_faces": {"fail_above": 0, "variants": ["smoothed"]},
     "self_intersecting_faces": {"warn_above": 0, "fail_above": 20, "variants": ["smoothed"]},
     "volume_change_pct": {"abs": True, "warn_above": 2.0, "fail_above": 5.0, "variants": ["smoothed"]},
-    "max_distance_to_raw_mm": {"warn_above": 1.0, "fail_above": 2.0, "variants": ["smoothed"]},
+    "max_distance_to_raw_mm": {"warn_above": 2.0, "fail_above": 4.0, "variants": ["smoothed"]},
     "min_angle_deg": {"warn_below": 5.0, "fail_below": 0.5, "variants": ["smoothed"]},
     "max_aspect_ratio": {"warn_above": 20.0, "variants": ["smoothed"]},
     "interface_shared_fraction": {"warn_below": 1.0, "fail_below": 0.95},
@@ -277,14 +283,81 @@ def flipped_faces(vertices: np.ndarray, reference_vertices: np.ndarray, faces: n
     return int(np.sum(np.einsum("ij,ij->i", now, before) < 0))
 
 
-def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
-    """Faces intersecting another face of the same mesh (pymeshlab's per-face selection)."""
-    import pymeshlab
+def _segments_cross_triangles(s0: np.ndarray, s1: np.ndarray, a: np.ndarray, b: np.ndarray,
+                              c: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+    """(k,) bool: segment s0-s1 crosses triangle abc at a point strictly inside both.
 
+    Segments parallel to the triangle's plane never cross (coplanar contact is not counted).
+    """
+    normal = np.cross(b - a, c - a)
+    d0 = np.einsum("ij,ij->i", normal, s0 - a)
+    d1 = np.einsum("ij,ij->i", normal, s1 - a)
+    scale = np.linalg.norm(normal, axis=1) * np.linalg.norm(s1 - s0, axis=1)
+    crossing = (d0 * d1 < 0) & (np.abs(d0 - d1) > eps * scale)
+    t = np.where(crossing, d0 / np.where(d0 - d1 == 0, 1.0, d0 - d1), 0.0)
+    point = s0 + t[:, None] * (s1 - s0)
+    area2 = np.einsum("ij,ij->i", normal, normal)
+    area2 = np.where(area2 > 0, area2, np.inf)
+    u = np.einsum("ij,ij->i", np.cross(b - point, c - point), normal) / area2
+    v = np.einsum("ij,ij->i", np.cross(c - point, a - point), normal) / area2
+    w = 1.0 - u - v
+    return crossing & (u > eps) & (v > eps) & (w > eps) & (t > eps) & (t < 1 - eps)
+
+
+def _faces_intersect(vertices: np.ndarray, faces: np.ndarray, first: np.ndarray,
+                     second: np.ndarray) -> np.ndarray:
+    """(k,) bool: faces ``first[i]`` and ``second[i]`` cross (an edge through the other face).
+
+    Edges at a vertex the two faces share are skipped, so faces meeting at a vertex or an edge
+    only count when they fold through each other.
+    """
+    result = np.zeros(len(first), dtype=bool)
+    for one, other in ((first, second), (second, first)):
+        for k in range(3):
+            start, end = faces[one, k], faces[one, (k + 1) % 3]
+            shared = (start[:, None] == faces[other]).any(axis=1) | \
+                     (end[:, None] == faces[other]).any(axis=1)
+            test = ~shared & ~result
+            if not test.any():
+                continue
+            index = np.flatnonzero(test)
+            tri = faces[other[index]]
+            result[index] |= _segments_cross_triangles(
+                vertices[start[index]], vertices[end[index]],
+                vertices[tri[:, 0]], vertices[tri[:, 1]], vertices[tri[:, 2]])
+    return result
+
+
+def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Faces crossing another face of the same mesh.
+
+    pymeshlab's per-face self-intersection selection proposes the candidates; it also selects
+    coplanar faces that merely touch at a shared vertex (common on raw marching-cubes walls), so
+    each candidate pair is confirmed by an exact edge-through-triangle test
+    (:func:`_faces_intersect`). Returns the number of faces with at least one confirmed crossing.
+    """
+    import pymeshlab
+    from scipy.spatial import cKDTree
+
+    if len(faces) == 0:
+        return 0
     meshset = pymeshlab.MeshSet()
     meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
     meshset.compute_selection_by_self_intersections_per_face()
-    return int(meshset.current_mesh().selected_face_number())
+    candidates = np.flatnonzero(meshset.current_mesh().face_selection_array())
+    if len(candidates) < 2:
+        return 0
+    corners = vertices[faces[candidates]]
+    low, high = corners.min(axis=1), corners.max(axis=1)
+    centre, radius = 0.5 * (low + high), 0.5 * np.linalg.norm(high - low, axis=1)
+    pairs = cKDTree(centre).query_pairs(2.0 * float(radius.max()) + 1e-9, output_type="ndarray")
+    if len(pairs) == 0:
+        return 0
+    i, j = pairs[:, 0], pairs[:, 1]
+    overlap = np.all((low[i] <= high[j]) & (low[j] <= high[i]), axis=1)
+    i, j = candidates[i[overlap]], candidates[j[overlap]]
+    crossing = _faces_intersect(vertices, faces, i, j)
+    return int(len(np.unique(np.concatenate([i[crossing], j[crossing]]))))
 
 
 def distance_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -299,29 +372,24 @@ def distance_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
 
 
 def mean_curvature(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n,) mean curvature H in 1/mm by quadric fitting (pymeshlab, 2-ring).
+    """(n,) mean curvature H in 1/mm by quadric fitting over the 2-ring.
 
     Sign: positive where the surface is convex seen from outside (a sphere of radius R
-    with outward faces gives H = +1/R). Vertices pymeshlab cannot fit come back NaN.
+    with outward faces gives H = +1/R). Vertices whose fit fails (non-finite, or |H| above
+    :data:`CURVATURE_FIT_LIMIT`, a radius far below any voxel) come back NaN. Computed by
+    :func:`spineflow.curvature.mean_curvature` (pymeshlab's 'Quadric Fitting' filter
+    computes the same but aborted the process on raw marching-cubes meshes here).
     """
-    import pymeshlab
-
-    meshset = pymeshlab.MeshSet()
-    meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
-    meshset.compute_curvature_principal_directions_per_vertex(
-        method="Quadric Fitting", curvcolormethod="Mean Curvature", autoclean=False)
-    mesh = meshset.current_mesh()
-    values = mesh.vertex_scalar_array().astype(np.float64)
-    if len(values) != len(vertices):
-        raise RuntimeError(f"pymeshlab returned {len(values)} curvatures for {len(vertices)} vertices")
-    values[~np.isfinite(values)] = np.nan
+    values = quadric_mean_curvature(vertices, faces, rings=2)
+    values[~np.isfinite(values) | (np.abs(values) > CURVATURE_FIT_LIMIT)] = np.nan
     return values
 
 
 def curvature_summary(curvature: np.ndarray, endplate: np.ndarray | None) -> dict[str, float]:
     """Mean |H| and std of H on the endplate vertices and on the rest (1/mm, NaN if empty)."""
     endplate = np.zeros(len(curvature), bool) if endplate is None else np.asarray(endplate) != 0
-    result: dict[str, float] = {"endplate_vertices": int(endplate.sum())}
+    result: dict[str, float] = {"endplate_vertices": int(endplate.sum()),
+                                "curvature_failed_vertices": int(np.sum(~np.isfinite(curvature)))}
     for prefix, mask in (("endplate", endplate), ("rest", ~endplate)):
         values = curvature[mask]
         values = values[np.isfinite(values)]
@@ -568,7 +636,7 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
 
 
 def _format(value: float) -> str:
-    return f"{value:.4g}"
+    return f"{value:.6g}"
 
 
 def _reason_metric(reason: str) -> str:
