@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 
 from spineflow import qc
 from spineflow.mesh import SurfaceMesh
@@ -167,12 +169,23 @@ def test_nonmanifold_edges_vertices_and_components():
 
 def test_two_intersecting_spheres_self_intersect():
     v1, f1 = icosphere(10.0, 3)
-    v2, f2 = icosphere(10.0, 3, centre=(10.0, 0, 0))
+    v2, f2 = icosphere(10.0, 3, centre=(10.3, 0.17, 0.11))  # generic position: no shared points
     v, f = np.vstack([v1, v2]), np.vstack([f1, f2 + len(v1)])
-    assert qc.self_intersecting_faces(v, f) > 0
+    crossing = qc.self_intersecting_faces(v, f)
+    # faces near the intersection circle (radius ~8.6 mm, faces ~1.2 mm): dozens on each sphere
+    assert 40 < crossing < 400
+    assert qc.self_intersecting_faces(v1, f1) == 0
     v3, f3 = icosphere(10.0, 3, centre=(30.0, 0, 0))
     apart = qc.self_intersecting_faces(np.vstack([v1, v3]), np.vstack([f1, f3 + len(v1)]))
     assert apart == 0
+
+
+def test_coplanar_faces_touching_at_a_vertex_do_not_count_but_a_fold_does():
+    # two coplanar triangles sharing vertex 0 (pymeshlab flags these), and a fan folded over
+    touching = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], float)
+    assert qc.self_intersecting_faces(touching, np.array([[0, 1, 2], [0, 3, 4]])) == 0
+    folded = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0], [1, 0.2, -1], [0.2, 1, 1]], float)
+    assert qc.self_intersecting_faces(folded, np.array([[0, 1, 2], [0, 3, 4]])) == 2
 
 
 def test_triangle_quality_and_zero_area():
@@ -217,6 +230,13 @@ def test_metrics_table_documents_every_column():
         assert f"`{name}`" in markdown and f"<code>{name}</code>" in page
     assert set(qc.DEFAULT_THRESHOLDS) <= set(qc.METRIC_NAMES)
     assert len(set(qc.METRIC_NAMES)) == len(qc.METRIC_NAMES)
+
+
+def test_docs_metrics_page_is_in_sync():
+    page = Path(__file__).resolve().parents[1] / "docs" / "qc-metrics.md"
+    assert page.read_text() == qc.metrics_doc()
+    assert yaml.safe_load(page.read_text().split("```yaml\n")[1].split("```")[0]) == {
+        "qc": {"thresholds": qc.DEFAULT_THRESHOLDS}}
 
 
 def test_subject_metrics_on_a_synthetic_subject(tmp_path):

@@ -335,6 +335,35 @@ def test_3d_view_draws_a_non_blank_canvas(browser):
         assert colours > 30, (canvas, colours)  # shaded, not a flat fill
 
 
+def test_dragging_rotates_both_panels_together(browser):
+    tools = browser["tools"]
+    tools.evaluate("document.querySelector('section.subject-view').scrollIntoView()")
+    canvases = tools.evaluate(CANVASES)[:2]
+    before = [_read_png(tools.screenshot(c["x"], c["y"], c["w"], c["h"])) for c in canvases]
+    view = tools.evaluate("[scrollX, scrollY]")
+    x, y = canvases[0]["x"] - view[0] + canvases[0]["w"] / 2, canvases[0]["y"] - view[1] + canvases[0]["h"] / 2
+    tools.send("Input.dispatchMouseEvent", type="mousePressed", x=x, y=y, button="left", clickCount=1)
+    for step in range(1, 6):
+        tools.send("Input.dispatchMouseEvent", type="mouseMoved", x=x + 30 * step, y=y + 5 * step,
+                   button="left", buttons=1)
+    tools.send("Input.dispatchMouseEvent", type="mouseReleased", x=x + 150, y=y + 25, button="left",
+               clickCount=1)
+    after = [_read_png(tools.screenshot(c["x"], c["y"], c["w"], c["h"])) for c in canvases]
+    for old, new in zip(before, after):
+        assert old.shape == new.shape
+        assert np.mean(np.any(old != new, axis=2)) > 0.01  # both panels redrawn, rotated
+
+
+def test_flagged_table_sorts_on_click(browser):
+    tools = browser["tools"]
+    column = """Array.from(document.querySelectorAll('#flagged tbody tr')).map(r => r.cells[1].textContent)"""
+    tools.evaluate("document.querySelectorAll('#flagged thead th')[1].click()")
+    ascending = tools.evaluate(column)
+    assert ascending == sorted(ascending) and len(ascending) >= 2
+    tools.evaluate("document.querySelectorAll('#flagged thead th')[1].click()")
+    assert tools.evaluate(column) == sorted(ascending, reverse=True)
+
+
 def test_2d_canvas_fallback_draws_too(browser):
     tools = browser["tools"]
     tools.open(browser["report"].as_uri() + "?renderer=2d", READY)

@@ -654,6 +654,31 @@ def metrics_markdown() -> str:
     return "\n".join(lines) + "\n"
 
 
+def metrics_doc() -> str:
+    """``docs/qc-metrics.md``: the metrics table and the default thresholds as config YAML.
+
+    Regenerate with ``python -c "from spineflow.qc import metrics_doc; print(metrics_doc(), end='')"
+    > docs/qc-metrics.md`` (a test keeps the file in sync).
+    """
+    import yaml
+
+    thresholds = yaml.safe_dump({"qc": {"thresholds": DEFAULT_THRESHOLDS}}, sort_keys=False,
+                                default_flow_style=None)
+    return ("# QC metrics\n\n"
+            "One row per structure (`vertebra-L`, `disc-D`) and mesh variant (raw, smoothed, "
+            "conventional) in `results/{subject}/qc/metrics.csv` and `reports/cohort_metrics.csv`, "
+            "after the identifier columns `subject, structure, kind, label, variant` and followed by "
+            "`flag` (ok / warn / fail) and `flag_reason`. Generated from `spineflow.qc.METRICS`.\n\n"
+            + metrics_markdown() +
+            "\n## Flags\n\n"
+            "Each rule compares a metric (its absolute value with `abs: true`) with strict bounds "
+            "`warn_above`, `fail_above`, `warn_below`, `fail_below`, on the listed `variants` (all "
+            "when omitted); NaN (metric not defined for the row) never flags. A row's flag is its "
+            "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
+            "and smoothed rows. Defaults (`spineflow.qc.DEFAULT_THRESHOLDS`):\n\n"
+            "```yaml\n" + thresholds + "```\n")
+
+
 def metrics_html() -> str:
     """The :data:`METRICS` table as an HTML ``<table>`` (for the report)."""
     rows = "".join(
@@ -671,6 +696,7 @@ def write_csv_atomic(frame: pd.DataFrame, path: str | os.PathLike) -> None:
     temporary = atomic_path(path)
     try:
         frame.to_csv(temporary, index=False)
+        os.chmod(temporary, 0o644)  # mkstemp makes 0600
         os.replace(temporary, path)
     finally:
         if temporary.exists():

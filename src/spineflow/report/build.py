@@ -25,7 +25,6 @@ from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from .. import qc
@@ -54,7 +53,7 @@ TABLE_METRICS = ("volume_change_pct", "max_distance_to_raw_mm", "self_intersecti
 VERDICT_VARIANTS = ("raw", "smoothed")
 
 
-@dataclass
+@dataclass(eq=False)
 class SubjectRecord:
     """What the report knows of one subject."""
 
@@ -66,6 +65,8 @@ class SubjectRecord:
     notes: list[str] = field(default_factory=list)
     metrics: pd.DataFrame | None = None
     view: dict | None = None
+    verdicts: dict[str, int] = field(default_factory=lambda: {"ok": 0, "warn": 0, "fail": 0})
+    structures: int = 0
 
 
 @dataclass
@@ -171,6 +172,9 @@ def load_metrics(record: SubjectRecord, thresholds: dict, compute_missing: bool)
         frame = frame.drop(columns=[c for c in ("flag", "flag_reason") if c in frame])
         frame["subject"] = record.subject
         record.metrics = qc.flag_rows(frame, thresholds)
+        if not record.metrics.empty:
+            record.verdicts = _flag_counts(record.metrics)[0]
+            record.structures = int(record.metrics["structure"].nunique())
     if not record.status:
         record.status = "ok" if record.metrics is not None else "missing"
 
@@ -296,9 +300,7 @@ def _flagged_html(frame: pd.DataFrame, max_rows: int) -> str:
 def _subjects_html(records: list[SubjectRecord], anchors: dict[str, str], max_rows: int) -> str:
     body = []
     for record in records[:max_rows]:
-        frame = record.metrics if record.metrics is not None else pd.DataFrame()
-        verdicts, _ = _flag_counts(frame) if not frame.empty else ({"ok": 0, "warn": 0, "fail": 0}, {})
-        structures = int(frame["structure"].nunique()) if not frame.empty else 0
+        verdicts, structures = record.verdicts, record.structures
         link = (f'<a href="#{anchors[record.subject]}">3D</a>' if record.subject in anchors else "")
         body.append(
             f'<tr><td>{esc(record.subject)}</td><td class="{"ok" if record.status == "ok" else "fail"}">'
@@ -374,6 +376,7 @@ def _write_atomic(path: Path, text: str) -> None:
     temporary = atomic_path(path)
     try:
         temporary.write_text(text, encoding="utf-8")
+        os.chmod(temporary, 0o644)  # a report is for sharing (mkstemp makes 0600)
         os.replace(temporary, path)
     finally:
         if temporary.exists():
@@ -431,18 +434,16 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
             record.status = "failed"
             record.stage = record.stage or "qc"
             record.error = _one_line(f"{type(error).__name__}: {error}")
-    frame = cohort_frame(records)
-    qc.write_csv_atomic(frame, output_csv)
-
-    verdicts, by_variant = _flag_counts(frame)
-    rank = {level: i for i, level in enumerate(qc.FLAG_LEVELS)}
-    def badness(record: SubjectRecord) -> tuple[int, int]:
-        counts, _ = _flag_counts(record.metrics) if record.metrics is not None and not record.metrics.empty \
-            else ({"fail": 0, "warn": 0}, {})
-        return -counts["fail"], -counts["warn"]
     candidates = [r for r in records if _has_meshes(r.folder)
                   or (r.folder is not None and (r.folder / "qc" / "view.json").exists())]
-    chosen = sorted(candidates, key=badness)[:max(0, max_3d_subjects)]
+    chosen = sorted(candidates, key=lambda r: (-r.verdicts["fail"], -r.verdicts["warn"]))
+    chosen = chosen[:max(0, max_3d_subjects)]
+    frame = cohort_frame(records)
+    qc.write_csv_atomic(frame, output_csv)
+    for record in records:  # only the 3D subjects need their own rows again
+        if record not in chosen:
+            record.metrics = None
+    verdicts, by_variant = _flag_counts(frame)
     views, anchors, sections = [], {}, []
     for record in chosen:
         try:
@@ -456,7 +457,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
         anchors[record.subject] = anchor
         sections.append(_view_section(len(views), anchor, record))
         views.append(record.view)
-    del rank
+        record.view = None
 
     summary = ReportSummary(
         subjects=len(records),
@@ -478,9 +479,11 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
     threshold_rows = "".join(f"<tr><td><code>{esc(k)}</code></td><td><code>{esc(json.dumps(v))}</code></td></tr>"
                              for k, v in thresholds.items())
     note_lines = "".join(f"<p class=\"meta\">{esc(n)}</p>" for n in notes or [])
+    targets = sorted({int(v.get("faces_per_structure", faces_per_structure)) for v in views})
     three_d_note = (f"3D views for {len(views)} of {len(records)} subjects (at most {max_3d_subjects}, "
                     "the subjects with the most failing then warning structures first), meshes "
-                    f"decimated by vertex clustering to about {faces_per_structure} triangles; mean "
+                    "decimated by vertex clustering to about "
+                    f"{' / '.join(map(str, targets or [faces_per_structure]))} triangles; mean "
                     "curvature is computed on the full meshes (quadric fitting) and averaged per cluster.")
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">

@@ -27,7 +27,8 @@ def _nice_ticks(low: float, high: float, count: int = 5) -> list[float]:
     if not math.isfinite(low) or not math.isfinite(high):
         return [0.0]
     if high <= low:
-        high = low + (abs(low) or 1.0)
+        pad = 0.05 * max(abs(low), 1.0)
+        low, high = low - pad, high + pad
     step = 10 ** math.floor(math.log10((high - low) / count))
     for factor in (1, 2, 5, 10):
         if (high - low) / (step * factor) <= count:
@@ -56,7 +57,7 @@ def level_box_plot(frame: pd.DataFrame, metric: str, kind: str, variants: tuple[
     labels = sorted(rows["label"].astype(int).unique(), key=order)
     present = [v for v in variants if (rows["variant"] == v).any()]
     box, gap = 10, 8
-    group = len(present) * box + gap
+    group = max(len(present) * box + gap, 44 if kind == "disc" else 28)  # room for the level name
     left, top, bottom = 56, 10, 34
     width = left + max(len(labels) * group, 110 * len(present)) + 10
     height = 200
@@ -75,7 +76,7 @@ def level_box_plot(frame: pd.DataFrame, metric: str, kind: str, variants: tuple[
     parts.append(f'<text x="12" y="{(height - bottom) / 2:.0f}" transform="rotate(-90 12 '
                  f'{(height - bottom) / 2:.0f})" text-anchor="middle">{html.escape(unit)}</text>')
     for i, label in enumerate(labels):
-        x_group = left + i * group + gap / 2
+        x_group = left + i * group + (group - len(present) * box) / 2
         parts.append(f'<text x="{x_group + len(present) * box / 2:.1f}" y="{height - bottom + 14}" '
                      f'text-anchor="middle">{html.escape(level_name(kind, int(label)))}</text>')
         for j, variant in enumerate(present):

@@ -104,7 +104,8 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
     Returns
     -------
     dict ``{"subject", "origin" (3,) mm, "scale" mm per uint16 step, "h_limit" 1/mm,
-    "structures": [{"name", "kind", "flag", "variants": {variant: mesh_view}}]}``.
+    "faces_per_structure", "structures": [{"name", "kind", "flag", "variants": {variant:
+    mesh_view}}]}``.
     """
     points = [m.vertices for variants in meshes.values() for m in variants.values() if len(m.vertices)]
     if not points:
@@ -124,7 +125,8 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
         structures.append({"name": name, "kind": name.split("-")[0],
                            "flag": (flags or {}).get(name, "ok"), "variants": views})
     return {"subject": subject, "origin": origin.tolist(), "scale": scale,
-            "h_limit": CURVATURE_LIMIT, "structures": structures}
+            "h_limit": CURVATURE_LIMIT, "faces_per_structure": faces_per_structure,
+            "structures": structures}
 
 
 def structure_flags(frame: pd.DataFrame, variants: tuple[str, ...] = ("raw", "smoothed")) -> dict[str, str]:
@@ -179,6 +181,7 @@ def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
     temporary = atomic_path(path)
     try:
         temporary.write_text(json.dumps(data, separators=(",", ":"), allow_nan=False))
+        os.chmod(temporary, 0o644)  # mkstemp makes 0600
         os.replace(temporary, path)
     finally:
         if temporary.exists():
