@@ -246,3 +246,20 @@ def test_config_presets_and_thresholds():
     custom = DiscParams.from_config({**DEFAULT_DISC_CONFIG,
                                      "overrides": {"threshold_overrides": {6: 0.9}}})
     assert custom.threshold(6) == 0.9 and custom.threshold(7) == 0.6
+
+
+def test_contact_vertex_without_partner_goes_onto_the_vertebra_surface(tptbox):
+    label_map, meshes, vertebrae = tptbox
+    raw = meshes["disc-105"]
+    contact = np.flatnonzero(raw.vertex_data["outside_label"] == 6)
+    lonely = contact[len(contact) // 2]
+    vertices = raw.vertices.copy()
+    vertices[lonely] += 1e-9  # no longer bit-identical to its vertebra vertex
+    raw = raw.with_vertices(vertices)
+    nearby = neighbours_of(105, vertebrae)
+    disc, records, info = smooth_disc(raw, 105, nearby, PRESETS["default"], label_map.affine)
+    assert info["unmatched_contact_vertices"] == {5: 0, 6: 1}
+    assert info["surface_pinned_vertices"] == 1
+    assert lonely not in records[1].disc_vertex and len(records[1]) == len(contact) - 1
+    gap = surface_distance(disc.vertices[[lonely]], nearby[6][1])
+    assert gap[0] < 1e-4

@@ -276,15 +276,17 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
     pinned = np.zeros(n, dtype=bool)
     owner = np.zeros(n, dtype=np.int32)
     partner = np.full(n, -1, dtype=np.int64)
+    unmatched: dict[int, np.ndarray] = {}
     for label, (vertebra_raw, vertebra_smooth) in vertebrae.items():
         contact = np.flatnonzero(outside == label)
         match = exact_matches(raw.vertices[contact], vertebra_raw.vertices)
-        unmatched = contact[match < 0]
+        unmatched[label] = contact[match < 0]
         contact, match = contact[match >= 0], match[match >= 0]
-        if len(unmatched):
-            info["notes"].append(f"{len(unmatched)} disc vertices facing vertebra {label} have "
-                                 "no bit-identical raw vertebra vertex; smoothed as free wall")
-        info["unmatched_contact_vertices"][label] = int(len(unmatched))
+        if len(unmatched[label]):
+            info["notes"].append(f"{len(unmatched[label])} disc vertices facing vertebra {label} "
+                                 "have no bit-identical raw vertebra vertex (cube-centre vertices "
+                                 "of an ambiguous marching-cubes case): put on its surface")
+        info["unmatched_contact_vertices"][label] = int(len(unmatched[label]))
         positions[contact] = vertebra_smooth.vertices[match]
         _, area, _ = face_geometry(vertebra_smooth.vertices, vertebra_smooth.faces)
         inherited = np.isin(vertebra_smooth.faces, match).all(axis=1) & (area <= ZERO_AREA_MM2)
@@ -296,8 +298,16 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
         partner[contact] = match
     interface = pinned.copy()
     average = uniform_laplacian(vertex_adjacency(raw.faces, n))
-    projected = np.zeros(n, dtype=bool)
     smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
+    on_surface = np.zeros(n, dtype=bool)
+    for label, index in unmatched.items():
+        if len(index):
+            positions[index] = _closest_points(smoothed[index], vertebrae[label][1])
+            on_surface[index] = pinned[index] = True
+    if on_surface.any():
+        smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
+    info["surface_pinned_vertices"] = int(on_surface.sum())
+    projected = np.zeros(n, dtype=bool)
     rounds = 0
     while True:
         offenders = _project_offenders(smoothed, ~pinned, vertebrae, params)
@@ -314,6 +324,19 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
     smoothed, info["unfolded_vertices"], info["bad_faces"] = _unfold(smoothed, raw, average,
                                                                      ~pinned)
     return smoothed, interface, owner, partner
+
+
+def _project_offenders(smoothed, free, vertebrae, params) -> np.ndarray:
+    """Move free vertices deeper than half the tolerance inside a vertebra onto its surface."""
+    offenders = np.zeros(len(smoothed), dtype=bool)
+    index = np.flatnonzero(free)
+    for _, vertebra in vertebrae.values():
+        depth = -surface_distance(smoothed[index], vertebra, signed=True)
+        inside = index[depth > params.penetration_tolerance / 2]
+        if len(inside):
+            smoothed[inside] = _closest_points(smoothed[inside], vertebra)
+            offenders[inside] = True
+    return offenders
 
 
 def _bad_faces(vertices: np.ndarray, raw: SurfaceMesh) -> np.ndarray:
@@ -342,19 +365,6 @@ def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
         else:
             smoothed[corners] += 0.5 * (average @ smoothed - smoothed)[corners]
     return smoothed, int(moved.sum()), int(_bad_faces(smoothed, raw).sum())
-
-
-def _project_offenders(smoothed, free, vertebrae, params) -> np.ndarray:
-    """Move free vertices deeper than half the tolerance inside a vertebra onto its surface."""
-    offenders = np.zeros(len(smoothed), dtype=bool)
-    index = np.flatnonzero(free)
-    for _, vertebra in vertebrae.values():
-        depth = -surface_distance(smoothed[index], vertebra, signed=True)
-        inside = index[depth > params.penetration_tolerance / 2]
-        if len(inside):
-            smoothed[inside] = _closest_points(smoothed[inside], vertebra)
-            offenders[inside] = True
-    return offenders
 
 
 def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, params, info):
@@ -410,7 +420,9 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
     records : one :class:`InterfaceRecord` per vertebra in ``vertebrae``.
     info : what happened: ``disc``, ``method``, ``neighbours`` (expected above/below),
         ``present`` and ``missing`` neighbour labels, ``single_neighbour`` (bool),
-        ``interface_vertices`` (label -> count), ``unmatched_contact_vertices`` (conforming),
+        ``interface_vertices`` (label -> count), ``unmatched_contact_vertices`` (conforming:
+        contact vertices without a bit-identical vertebra vertex, label -> count; they are
+        put on the vertebra surface and pinned, ``surface_pinned_vertices`` in all),
         ``collapsed_vertices`` (paper: disc vertices sharing a vertebra vertex with another),
         ``projected_vertices``, ``repair_rounds``, ``unfolded_vertices`` and ``bad_faces``
         (flipped or zero-area faces left; conforming), ``notes`` (list of str).
@@ -423,7 +435,7 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
                                                             if x not in vertebrae],
                   "interface_vertices": {}, "unmatched_contact_vertices": {},
                   "collapsed_vertices": 0, "projected_vertices": 0, "repair_rounds": 0,
-                  "unfolded_vertices": 0, "bad_faces": 0,
+                  "unfolded_vertices": 0, "bad_faces": 0, "surface_pinned_vertices": 0,
                   "notes": []}
     info["single_neighbour"] = len([x for x in expected if x in vertebrae]) == 1
     for label in info["missing"]:
