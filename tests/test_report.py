@@ -172,3 +172,15 @@ def test_report_on_an_empty_results_folder(tmp_path):
     assert summary.subjects == 1 and summary.subjects_missing == 1 and summary.rows == 0
     assert list(pd.read_csv(tmp_path / "e.csv").columns[:5]) == list(qc.ID_COLUMNS)
     assert "No meshes to show." in (tmp_path / "e.html").read_text()
+
+
+def test_failed_subject_with_empty_qc_files_takes_no_3d_slot(tmp_path):
+    results = write_sample_results(tmp_path / "results", subjects=("sub-b",), spike_mm=0)
+    failed = results / "sub-a"
+    write_subject_qc(failed / "no-meshes", failed / "qc" / "metrics.csv", failed / "qc" / "view.json",
+                     "sub-a")  # what the pipeline writes for a subject whose meshing failed
+    write_status(failed, {"subject": "sub-a", "status": "failed", "stage": "mesh", "error": "bad"})
+    # no flags anywhere, so only the ordering (sub-a first) could give sub-a the one slot
+    summary = build_cohort_report(results, tmp_path / "r.html", tmp_path / "r.csv",
+                                  thresholds={}, max_3d_subjects=1)
+    assert summary.subjects_3d == ["sub-b"] and summary.subjects_failed == 1

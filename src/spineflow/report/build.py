@@ -434,8 +434,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
             record.status = "failed"
             record.stage = record.stage or "qc"
             record.error = _one_line(f"{type(error).__name__}: {error}")
-    candidates = [r for r in records if _has_meshes(r.folder)
-                  or (r.folder is not None and (r.folder / "qc" / "view.json").exists())]
+    candidates = [r for r in records if r.structures > 0 or _has_meshes(r.folder)]
     chosen = sorted(candidates, key=lambda r: (-r.verdicts["fail"], -r.verdicts["warn"]))
     chosen = chosen[:max(0, max_3d_subjects)]
     frame = cohort_frame(records)
