@@ -119,7 +119,10 @@ def kind_averaging(adjacency: sp.csr_matrix, kind: np.ndarray) -> tuple[sp.csr_m
 
 def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
                          bound: float, row_weights: np.ndarray | None = None,
-                         movable: np.ndarray | None = None) -> np.ndarray:
+                         movable: np.ndarray | None = None, normals: np.ndarray | None = None,
+                         constraints: np.ndarray | None = None,
+                         constraint_values: np.ndarray | None = None, iterations: int = 300,
+                         tolerance: float = 1e-4) -> np.ndarray:
     """Fairest surface with every vertex kept on its own segment: bounded least squares.
 
     Each vertex moves only along its direction, ``v_i = r_i + t_i d_i`` with
@@ -128,7 +131,9 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     :func:`kind_averaging`). For marching-cubes vertices ``d_i`` is one voxel edge
     (world mm) along the vertex's edge axis: the true surface crosses that edge within
     half a voxel of the vertex, so ``bound`` 0.5 keeps the solution consistent with the
-    voxels. Solved with ``scipy.optimize.lsq_linear`` (trust region reflective).
+    voxels. Solved by ADMM on ``t`` with one sparse LU factorisation; stops when the
+    box residual is below ``tolerance`` (units of t) or after ``iterations``. The
+    result always satisfies the bound exactly.
 
     Parameters
     ----------
@@ -138,12 +143,19 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     bound : largest |t|.
     row_weights : (n,) float, w_i (default 1).
     movable : (n,) bool; vertices with False stay bit-identical (t = 0).
+    normals : (n, 3) unit normals; where given (a non-zero row), only the normal
+        component of that vertex's Laplacian is penalised, ``n_i . (v_i - (M v)_i)``
+        (no tangential pull); zero rows keep the full 3-D residual.
+    constraints : (n, k) float ``G``; the solution keeps ``G[movable].T @ t = c`` (e.g.
+        ``G`` the linearised volume change of a surface part, see :func:`volume_gradient`),
+        exactly in every ADMM step, at convergence up to ``tolerance``.
+    constraint_values : (k,) float ``c`` (default zeros).
 
     Returns
     -------
     (n, 3) float64 faired vertices, world mm.
     """
-    from scipy.optimize import lsq_linear
+    from scipy.sparse.linalg import splu
 
     vertices = np.asarray(vertices, dtype=np.float64)
     n = len(vertices)
@@ -152,14 +164,60 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
         return vertices.copy()
     laplacian = (sp.identity(n, format="csr") - average).tocsr()
     weights = np.ones(n) if row_weights is None else np.asarray(row_weights, dtype=np.float64)
-    rows = np.flatnonzero(weights > 0)
-    rows = rows[np.asarray(abs(laplacian[rows][:, index]).sum(axis=1)).ravel() > 0]
-    operator = sp.diags(np.sqrt(weights[rows])) @ laplacian[rows]
+    operator = sp.diags(np.sqrt(weights)) @ laplacian
     blocks = [operator[:, index] @ sp.diags(directions[index, axis]) for axis in range(3)]
-    system = sp.vstack(blocks).tocsr()
-    target = -np.concatenate([operator @ vertices[:, axis] for axis in range(3)])
-    solution = lsq_linear(system, target, bounds=(-bound, bound), method="trf",
-                          lsmr_tol="auto", max_iter=200)
+    targets = [-(operator @ vertices[:, axis]) for axis in range(3)]
+    projected = np.zeros(n, dtype=bool) if normals is None else np.any(normals != 0, axis=1)
+    full = np.flatnonzero(~projected)
+    system_rows = [block[full] for block in blocks]
+    target_rows = [value[full] for value in targets]
+    if projected.any():
+        system_rows.append(sum(sp.diags(normals[projected, axis]) @ blocks[axis][projected]
+                               for axis in range(3)))
+        target_rows.append(sum(normals[projected, axis] * targets[axis][projected]
+                               for axis in range(3)))
+    system = sp.vstack(system_rows).tocsr()
+    target = np.concatenate(target_rows)
+    normal = (system.T @ system).tocsc()
+    rho = max(float(normal.diagonal().mean()), 1e-12)
+    solve = splu((normal + rho * sp.identity(len(index), format="csc")).tocsc()).solve
+    if constraints is not None:
+        gradient = np.asarray(constraints, dtype=np.float64).reshape(n, -1)[index]
+        values = (np.zeros(gradient.shape[1]) if constraint_values is None
+                  else np.asarray(constraint_values, dtype=np.float64).ravel())
+        used = np.abs(gradient).sum(axis=0) > 0
+        gradient, values = gradient[:, used], values[used]
+        if gradient.size:
+            solved_gradient = np.column_stack([solve(g) for g in gradient.T])
+            schur = np.linalg.inv(gradient.T @ solved_gradient)
+            unconstrained = solve
+
+            def solve(right_hand_side):
+                x = unconstrained(right_hand_side)
+                return x - solved_gradient @ (schur @ (gradient.T @ x - values))
+    rhs = system.T @ target
+    z = np.zeros(len(index))
+    u = np.zeros(len(index))
+    for _ in range(iterations):
+        t = solve(rhs + rho * (z - u))
+        z_old = z
+        z = np.clip(t + u, -bound, bound)
+        u += t - z
+        if max(np.abs(t - z).max(), np.abs(z - z_old).max()) < tolerance:
+            break
     faired = vertices.copy()
-    faired[index] += solution.x[:, None] * directions[index]
+    faired[index] += z[:, None] * directions[index]
     return faired
+
+
+def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Change of the enclosed volume (mm^3) per unit move of each vertex along its direction.
+
+    ``dV/dt_i = d_i . (1/6) sum over faces f at i of (v1 - v0) x (v2 - v0)``, shape (n,).
+    """
+    corners = vertices[faces]
+    doubled_area = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    per_vertex = np.zeros_like(np.asarray(vertices, dtype=np.float64))
+    for corner in range(3):
+        np.add.at(per_vertex, faces[:, corner], doubled_area)
+    return np.einsum("ij,ij->i", per_vertex, directions) / 6.0

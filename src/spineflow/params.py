@@ -1,0 +1,330 @@
+"""Per-level vertebra smoothing parameters: presets, per-label overrides, validation.
+
+The ``smoothing:`` section of the workflow config holds the name of the preset to
+use, every preset's parameters and per-label overrides (:data:`DEFAULT_CONFIG`).
+A preset parameter is either one value for every label or a level table, a list of
+rows ``{"labels": [first, last], "value": v}``; a label outside every row takes the
+row nearest to it by label number (the paper's table covers labels 5-23 only).
+Labels are the SPINEPS/VerSe vertebra labels (or instance numbers, which then apply
+by number). :func:`resolve_vertebra_params` turns the section into one
+:class:`VertebraParams` per label.
+
+Presets
+-------
+``paper``
+    The paper's Approach 3c, Table 2: uniform Taubin on the whole vertebra, then a
+    uniform Laplace on the endplate contact vertices only (all others held exactly),
+    contact = vertebra vertices within the level's threshold of an adjacent disc.
+``default``
+    Bounded fairing (see :func:`spineflow.vertebra.smooth_vertebra`): every vertex
+    moves only along its marching-cubes edge, at most ``bound_voxels`` of a voxel,
+    each surface part (facing a disc, facing background, the rim line) faired only
+    with neighbours of its own kind.
+``conventional``
+    The paper's comparison: 10 iterations of HC Laplace on the whole vertebra.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+METHODS = ("selective_laplace", "bounded_fairing", "hc_laplace")
+ORDERS = ("taubin_first", "endplate_first")
+
+
+def _rows(*rows: tuple[int, int, float]) -> list[dict[str, Any]]:
+    return [{"labels": [first, last], "value": value} for first, last, value in rows]
+
+
+PAPER_CONTACT_THRESHOLD_MM = _rows((5, 7, 0.6), (8, 16, 0.7), (17, 23, 0.8))
+
+PAPER_PRESET: dict[str, Any] = {
+    "method": "selective_laplace",
+    "order": "taubin_first",
+    "contact_threshold_mm": PAPER_CONTACT_THRESHOLD_MM,
+    "taubin_lambda": _rows((5, 14, 0.5), (15, 23, 0.6)),
+    "taubin_mu": _rows((5, 14, -0.53), (15, 23, -0.63)),
+    "taubin_iterations": 30,
+    "endplate_lambda": _rows((5, 15, 0.2), (16, 21, 0.15), (22, 23, 0.2)),
+    "endplate_iterations": 80,
+}
+
+DEFAULT_PRESET: dict[str, Any] = {
+    "method": "bounded_fairing",
+    "contact_threshold_mm": PAPER_CONTACT_THRESHOLD_MM,
+    "bound_voxels": 0.5,
+    "rim_weight": 1.0,
+    "volume_tolerance": 0.01,
+}
+
+CONVENTIONAL_PRESET: dict[str, Any] = {
+    "method": "hc_laplace",
+    "hc_iterations": 10,
+}
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    "preset": "default",
+    "presets": {
+        "paper": PAPER_PRESET,
+        "default": DEFAULT_PRESET,
+        "conventional": CONVENTIONAL_PRESET,
+    },
+    "overrides": {},
+}
+
+# Parameters of each method: name -> (kind, description). Kinds are checked by _check.
+_COMMON = {
+    "method": ("method", "smoothing method"),
+}
+_METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
+    "selective_laplace": {
+        "order": ("order", "'taubin_first' (whole vertebra, then endplate) or 'endplate_first'"),
+        "contact_threshold_mm": ("positive", "contact selection distance to the disc, mm"),
+        "taubin_lambda": ("unit", "Taubin shrink factor, 0 < lambda <= 1"),
+        "taubin_mu": ("negative", "Taubin inflate factor, mu < -lambda"),
+        "taubin_iterations": ("count", "Taubin iterations (each a lambda and a mu step)"),
+        "endplate_lambda": ("unit", "endplate Laplace factor, 0 < lambda <= 1"),
+        "endplate_iterations": ("count", "endplate Laplace iterations"),
+    },
+    "bounded_fairing": {
+        "contact_threshold_mm": ("positive", "contact selection distance to the disc, mm "
+                                             "(the saved endplate mask)"),
+        "bound_voxels": ("unit", "largest move along the marching-cubes edge, in voxels"),
+        "rim_weight": ("nonnegative", "weight of the rim-line fairing terms"),
+        "volume_tolerance": ("fraction", "largest volume change of the walls, fraction of the "
+                                         "raw volume"),
+    },
+    "hc_laplace": {
+        "hc_iterations": ("count", "HC Laplace iterations (pymeshlab)"),
+    },
+}
+PARAMETER_NAMES = tuple(sorted({name for table in _METHOD_PARAMETERS.values() for name in table}))
+
+
+@dataclass(frozen=True)
+class VertebraParams:
+    """Resolved smoothing parameters of one vertebra.
+
+    Only the fields of ``method`` are set; the others are None.
+
+    Attributes
+    ----------
+    label : vertebra label the values were resolved for.
+    preset : preset name.
+    method : one of :data:`METHODS`.
+    order : pass order of ``selective_laplace``, one of :data:`ORDERS`.
+    contact_threshold_mm : endplate contact selection distance to the adjacent disc(s), mm.
+    taubin_lambda, taubin_mu, taubin_iterations : uniform Taubin on the whole vertebra.
+    endplate_lambda, endplate_iterations : uniform Laplace on the contact vertices only.
+    bound_voxels : ``bounded_fairing``: largest move along a vertex's voxel edge, voxels.
+    rim_weight : ``bounded_fairing``: weight of the rim-line fairing rows.
+    volume_tolerance : ``bounded_fairing``: largest wall volume change, fraction of raw.
+    hc_iterations : ``hc_laplace``: iterations.
+    """
+
+    label: int
+    preset: str
+    method: str
+    order: str | None = None
+    contact_threshold_mm: float | None = None
+    taubin_lambda: float | None = None
+    taubin_mu: float | None = None
+    taubin_iterations: int | None = None
+    endplate_lambda: float | None = None
+    endplate_iterations: int | None = None
+    bound_voxels: float | None = None
+    rim_weight: float | None = None
+    volume_tolerance: float | None = None
+    hc_iterations: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The set fields as a plain dict (for QC records)."""
+        return {name: value for name, value in self.__dict__.items() if value is not None}
+
+
+def _level_value(value: Any, label: int, where: str) -> Any:
+    """One value from a scalar or a level table (nearest row by label number)."""
+    if not isinstance(value, list):
+        return value
+    if not value:
+        raise ValueError(f"{where}: level table is empty")
+    best = None
+    for row in value:
+        if not isinstance(row, Mapping) or set(row) != {"labels", "value"}:
+            raise ValueError(f"{where}: each level row must be {{labels: [first, last], value: v}}, "
+                             f"got {row!r}")
+        labels = row["labels"]
+        if (not isinstance(labels, (list, tuple)) or len(labels) != 2
+                or not all(isinstance(x, int) and not isinstance(x, bool) for x in labels)
+                or labels[0] > labels[1]):
+            raise ValueError(f"{where}: row labels must be [first, last] integers with "
+                             f"first <= last, got {labels!r}")
+        gap = max(labels[0] - label, label - labels[1], 0)
+        if best is None or gap < best[0]:
+            best = (gap, row["value"])
+    return best[1]
+
+
+def _check(kind: str, value: Any, where: str) -> Any:
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind == "method":
+        if value not in METHODS:
+            raise ValueError(f"{where}: unknown method {value!r} (known: {', '.join(METHODS)})")
+        return value
+    if kind == "order":
+        if value not in ORDERS:
+            raise ValueError(f"{where}: order must be one of {', '.join(ORDERS)}, got {value!r}")
+        return value
+    if kind == "count":
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ValueError(f"{where}: must be a non-negative integer, got {value!r}")
+        return int(value)
+    if not is_number or value != value:
+        raise ValueError(f"{where}: must be a number, got {value!r}")
+    value = float(value)
+    if kind == "positive" and not value > 0:
+        raise ValueError(f"{where}: must be > 0, got {value}")
+    if kind == "nonnegative" and not value >= 0:
+        raise ValueError(f"{where}: must be >= 0, got {value}")
+    if kind == "fraction" and not 0 <= value < 1:
+        raise ValueError(f"{where}: must be in [0, 1), got {value}")
+    if kind == "unit" and not 0 < value <= 1:
+        raise ValueError(f"{where}: must be in (0, 1], got {value}")
+    if kind == "negative" and not value < 0:
+        raise ValueError(f"{where}: must be < 0, got {value}")
+    return value
+
+
+def _label_overrides(overrides: Mapping, label: int) -> Mapping:
+    if not isinstance(overrides, Mapping):
+        raise ValueError(f"smoothing.overrides must be a mapping label -> parameters, "
+                         f"got {type(overrides).__name__}")
+    found: Mapping = {}
+    for key, values in overrides.items():
+        try:
+            key_label = int(key)
+        except (TypeError, ValueError):
+            raise ValueError(f"smoothing.overrides: key {key!r} is not a vertebra label") from None
+        if not isinstance(values, Mapping):
+            raise ValueError(f"smoothing.overrides.{key}: must be a mapping of parameters")
+        unknown = set(values) - set(PARAMETER_NAMES)
+        if unknown:
+            raise ValueError(f"smoothing.overrides.{key}: unknown parameter(s) {sorted(unknown)} "
+                             f"(known: {', '.join(PARAMETER_NAMES)}; the method is set per preset)")
+        if key_label == label:
+            found = values
+    return found
+
+
+def resolve_vertebra_params(config_section: Mapping | None, label: int,
+                            preset: str | None = None) -> VertebraParams:
+    """Parameters of vertebra ``label`` from the ``smoothing:`` config section.
+
+    Per-label overrides replace the preset's value of every parameter the preset's
+    method uses; override names another method uses are ignored for this preset.
+
+    Parameters
+    ----------
+    config_section : the section (as :data:`DEFAULT_CONFIG`); None means the defaults.
+        Missing keys of a known preset fall back to that preset's defaults.
+    label : vertebra label (1-28, or an instance number).
+    preset : preset to resolve instead of ``config_section['preset']`` (e.g.
+        ``'conventional'`` for the baseline meshes).
+
+    Raises
+    ------
+    ValueError
+        Unknown preset, method, order or key; a value of the wrong type or range
+        (e.g. a negative threshold, mu >= -lambda); a malformed level table.
+    """
+    section = {} if config_section is None else config_section
+    if not isinstance(section, Mapping):
+        raise ValueError(f"smoothing section must be a mapping, got {type(section).__name__}")
+    unknown = set(section) - set(DEFAULT_CONFIG)
+    if unknown:
+        raise ValueError(f"smoothing: unknown key(s) {sorted(unknown)} "
+                         f"(known: {', '.join(DEFAULT_CONFIG)})")
+    name = preset if preset is not None else section.get("preset", DEFAULT_CONFIG["preset"])
+    presets = section.get("presets", {})
+    if not isinstance(presets, Mapping):
+        raise ValueError("smoothing.presets must be a mapping name -> parameters")
+    if name not in presets and name not in DEFAULT_CONFIG["presets"]:
+        known = sorted(set(presets) | set(DEFAULT_CONFIG["presets"]))
+        raise ValueError(f"smoothing: unknown preset {name!r} (known: {', '.join(known)})")
+    values = copy.deepcopy(DEFAULT_CONFIG["presets"].get(name, {}))
+    given = presets.get(name, {})
+    if not isinstance(given, Mapping):
+        raise ValueError(f"smoothing.presets.{name} must be a mapping of parameters")
+    values.update(given)
+    where = f"smoothing.presets.{name}"
+    if "method" not in values:
+        raise ValueError(f"{where}: no method given (one of {', '.join(METHODS)})")
+    method = _check("method", values["method"], f"{where}.method")
+    allowed = _METHOD_PARAMETERS[method]
+    override = _label_overrides(section.get("overrides", {}), label)
+    values.update({key: value for key, value in override.items() if key in allowed})
+    extra = set(values) - set(allowed) - {"method"}
+    if extra:
+        raise ValueError(f"{where}: parameter(s) {sorted(extra)} do not apply to method "
+                         f"{method!r} (it takes: {', '.join(sorted(allowed))})")
+    missing = set(allowed) - set(values)
+    if missing:
+        raise ValueError(f"{where}: missing parameter(s) {sorted(missing)} for method {method!r}")
+    resolved: dict[str, Any] = {}
+    for key, (kind, _) in allowed.items():
+        source = "overrides" if key in override else where
+        value = _level_value(values[key], label, f"{source}.{key}")
+        resolved[key] = _check(kind, value, f"{source}.{key} (label {label})")
+    if method == "selective_laplace" and not resolved["taubin_mu"] < -resolved["taubin_lambda"]:
+        raise ValueError(f"{where}: Taubin needs mu < -lambda (label {label}: lambda "
+                         f"{resolved['taubin_lambda']}, mu {resolved['taubin_mu']})")
+    return VertebraParams(label=int(label), preset=str(name), **resolved, method=method)
+
+
+def _value_schema(kind: str) -> dict[str, Any]:
+    scalar: dict[str, Any] = {
+        "method": {"enum": list(METHODS)},
+        "order": {"enum": list(ORDERS)},
+        "count": {"type": "integer", "minimum": 0},
+        "positive": {"type": "number", "exclusiveMinimum": 0},
+        "nonnegative": {"type": "number", "minimum": 0},
+        "unit": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+        "fraction": {"type": "number", "minimum": 0, "exclusiveMaximum": 1},
+        "negative": {"type": "number", "exclusiveMaximum": 0},
+    }[kind]
+    if kind in ("method", "order"):
+        return scalar
+    row = {"type": "object", "additionalProperties": False, "required": ["labels", "value"],
+           "properties": {"labels": {"type": "array", "items": {"type": "integer"},
+                                     "minItems": 2, "maxItems": 2},
+                          "value": scalar}}
+    return {"oneOf": [scalar, {"type": "array", "minItems": 1, "items": row}]}
+
+
+def _parameters_schema() -> dict[str, Any]:
+    kinds = {"method": "method"}
+    descriptions = {"method": "smoothing method"}
+    for table in _METHOD_PARAMETERS.values():
+        for key, (kind, text) in table.items():
+            kinds[key] = kind
+            descriptions[key] = text
+    return {"type": "object", "additionalProperties": False,
+            "properties": {key: {**_value_schema(kind), "description": descriptions[key]}
+                           for key, kind in sorted(kinds.items())}}
+
+
+SMOOTHING_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "additionalProperties": False,
+    "description": "vertebra smoothing: preset to use, the presets, per-label overrides",
+    "properties": {
+        "preset": {"type": "string", "minLength": 1},
+        "presets": {"type": "object", "additionalProperties": _parameters_schema()},
+        "overrides": {"type": "object",
+                      "propertyNames": {"pattern": "^[0-9]+$"},
+                      "additionalProperties": _parameters_schema()},
+    },
+    "required": ["preset", "presets", "overrides"],
+}

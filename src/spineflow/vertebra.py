@@ -1,0 +1,254 @@
+"""Selective vertebra smoothing: smooth endplates, keep rims and posterior elements.
+
+Every function here only moves vertices: the smoothed mesh has the raw mesh's faces
+and vertex order, so smoothed vertex ``i`` is raw vertex ``i``. The disc stage
+relies on this: a disc's raw contact vertex is bit-identical to a raw vertebra
+vertex, and the same index gives that vertex's smoothed position.
+
+Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
+
+``selective_laplace`` (``paper`` preset, Approach 3c)
+    Uniform Taubin on the whole vertebra and uniform Laplace on the endplate contact
+    vertices only (every other vertex bit-identical), in the configured order. The
+    contact selection is made on the raw vertebra against the raw disc meshes.
+``bounded_fairing`` (``default`` preset)
+    One bounded least-squares fairing of the whole vertebra. Each vertex moves only
+    along its marching-cubes edge, by at most ``bound_voxels`` of that voxel edge
+    (the true surface crosses the edge within half a voxel of the vertex). The
+    fairing energy is the umbrella Laplacian with neighbours of the vertex's own
+    kind (``outside_label``: facing a disc, background or another vertebra), and on
+    the rim line, where two kinds meet, only along the rim line itself, so the
+    endplate rim stays sharp while the stair-steps on either side are removed. On
+    the disc-facing patch only the normal component of the Laplacian counts (normals
+    of a Taubin-smoothed copy), so the lattice's uneven tangential spacing does not
+    bend it. The endplate mask (contact selection by distance, as the paper) is
+    recorded; the fairing itself needs no selection. A last step pulls the corners
+    of any face that turned over back toward raw. Flattening within the bounds can
+    swell or shrink the walls: if the linearised volume change of the wall vertices
+    exceeds ``volume_tolerance`` of the raw volume, the fairing is solved again with
+    that change held at the tolerance.
+``hc_laplace`` (``conventional`` preset)
+    10 iterations of HC Laplace on the whole mesh (pymeshlab).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from .contact import Scene, contact_mask
+from .labels import DISC_LABELS
+from .mesh import SurfaceMesh
+from .params import VertebraParams
+from .smoothing import (bounded_edge_fairing, hc_laplace_smooth, kind_averaging, laplace_smooth,
+                        taubin_smooth, uniform_laplacian, vertex_adjacency, volume_gradient)
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unnormalised face normals (m, 3) (cross product, twice the area), mm^2."""
+    corners = vertices[faces]
+    return np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+
+
+def enclosed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed enclosed volume (mm^3) of a closed mesh, positive for outward faces."""
+    corners = vertices[faces]
+    return float(np.einsum("ij,ij->i", corners[:, 0],
+                           np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0)
+
+
+def flipped_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                  min_area_ratio: float = 0.0) -> np.ndarray:
+    """Faces turned over (or collapsed) against the raw mesh, bool (m,).
+
+    A face counts where ``dot(n_raw, n_smoothed) <= min_area_ratio * |n_raw|^2`` (``n``
+    the area vectors): with 0, faces turned by 90 degrees or more and degenerate ones;
+    with e.g. 0.01 also faces whose area seen along the raw normal fell below 1 %.
+    """
+    raw_normals = face_normals(raw_vertices, faces)
+    return (np.einsum("ij,ij->i", raw_normals, face_normals(vertices, faces))
+            <= min_area_ratio * np.einsum("ij,ij->i", raw_normals, raw_normals))
+
+
+def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                 min_area_ratio: float = 0.01, rounds: int = 30) -> tuple[np.ndarray, int]:
+    """Pull the corners of flipped or collapsed faces back toward raw until none is left.
+
+    Each round halves the displacement of every vertex of a face caught by
+    :func:`flipped_faces` with ``min_area_ratio``; the raw mesh has none, so this ends
+    with none unless ``rounds`` run out, when those vertices are reset to raw. Moves
+    stay on the segment from raw to the given position (bounds are kept). Returns the
+    repaired vertices (n, 3) and the number of vertices touched.
+    """
+    vertices = np.array(vertices, dtype=np.float64, copy=True)
+    touched = np.zeros(len(vertices), dtype=bool)
+    for round_ in range(rounds + 1):
+        flipped = flipped_faces(raw_vertices, vertices, faces, min_area_ratio)
+        if not flipped.any():
+            break
+        corners = np.unique(faces[flipped])
+        touched[corners] = True
+        if round_ == rounds:
+            vertices[corners] = raw_vertices[corners]
+        else:
+            vertices[corners] = raw_vertices[corners] + 0.5 * (vertices[corners] -
+                                                               raw_vertices[corners])
+    return vertices, int(touched.sum())
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (n, 3); zero for a vertex without area."""
+    normals = np.zeros_like(np.asarray(vertices, dtype=np.float64))
+    per_face = face_normals(vertices, faces)
+    for corner in range(3):
+        np.add.at(normals, faces[:, corner], per_face)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+
+
+def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """World vector (n, 3) of one voxel step along each vertex's marching-cubes edge axis, mm.
+
+    Vertices that marching cubes put inside a cube (``edge_axis`` 3) get a zero vector.
+    """
+    steps = np.vstack([np.asarray(affine, dtype=np.float64)[:3, :3].T, np.zeros((1, 3))])
+    return steps[np.minimum(np.asarray(edge_axis, dtype=np.int64), 3)]
+
+
+def conventional_vertebra(raw: SurfaceMesh, iterations: int = 10) -> SurfaceMesh:
+    """The paper's conventional baseline: HC Laplace (pymeshlab) ``iterations`` times.
+
+    Same faces and vertex order as ``raw``; vertex properties are carried over.
+    """
+    return raw.with_vertices(hc_laplace_smooth(raw.vertices, raw.faces, iterations))
+
+
+def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[SurfaceMesh | Scene],
+                    params: VertebraParams, affine: np.ndarray) -> tuple[SurfaceMesh, dict[str, Any]]:
+    """Smooth one raw marching-cubes vertebra.
+
+    Parameters
+    ----------
+    raw : the vertebra from :func:`spineflow.surface.structure_surfaces` (world mm), with
+        vertex properties ``outside_label`` and ``edge_axis`` (needed by
+        ``bounded_fairing``).
+    label : vertebra label (must equal ``params.label``).
+    adjacent_discs : raw disc meshes above and below (or their scenes from
+        :func:`spineflow.contact.surface_scene`); empty for VerSe input or a vertebra
+        with no disc in the image: then only the whole-vertebra pass runs.
+    params : from :func:`spineflow.params.resolve_vertebra_params`.
+    affine : (4, 4) voxel index -> world mm of the label map the mesh came from.
+
+    Returns
+    -------
+    mesh : same faces and vertex order as ``raw``, vertex property ``endplate`` (uint8,
+        1 = contact selection) added to the raw properties.
+    record : ``preset``, ``method``, ``label``, ``has_adjacent_disc``, ``adjacent_discs``,
+        ``contact_vertices``, ``passes`` (list of dicts, in the order run), ``flipped_faces``,
+        ``max_displacement_mm``, ``mean_displacement_mm``.
+    """
+    if label != params.label:
+        raise ValueError(f"params were resolved for label {params.label}, not {label}")
+    affine = np.asarray(affine, dtype=np.float64)
+    if affine.shape != (4, 4):
+        raise ValueError(f"affine must be (4, 4), got {affine.shape}")
+    discs = list(adjacent_discs)
+    record: dict[str, Any] = {"preset": params.preset, "method": params.method, "label": int(label),
+                              "has_adjacent_disc": bool(discs), "adjacent_discs": len(discs),
+                              "passes": []}
+    if params.contact_threshold_mm is not None and discs:
+        endplate = contact_mask(raw.vertices, discs, params.contact_threshold_mm)
+    else:
+        endplate = np.zeros(len(raw.vertices), dtype=bool)
+    record["contact_vertices"] = int(endplate.sum())
+    if not discs:
+        record["note"] = "no adjacent disc: whole-vertebra pass only, no endplate selection"
+
+    if params.method == "selective_laplace":
+        vertices = _selective_laplace(raw, endplate, params, record)
+    elif params.method == "bounded_fairing":
+        vertices = _bounded_fairing(raw, params, affine, record)
+    elif params.method == "hc_laplace":
+        vertices = hc_laplace_smooth(raw.vertices, raw.faces, params.hc_iterations)
+        record["passes"].append({"name": "hc_laplace", "vertices": "all",
+                                 "iterations": params.hc_iterations})
+    else:
+        raise ValueError(f"unknown smoothing method {params.method!r}")
+
+    displacement = np.linalg.norm(vertices - raw.vertices, axis=1)
+    record["flipped_faces"] = int(flipped_faces(raw.vertices, vertices, raw.faces).sum())
+    record["max_displacement_mm"] = float(displacement.max(initial=0.0))
+    record["mean_displacement_mm"] = float(displacement.mean()) if len(displacement) else 0.0
+    return raw.with_vertices(vertices, endplate=endplate.astype(np.uint8)), record
+
+
+def _selective_laplace(raw: SurfaceMesh, endplate: np.ndarray, params: VertebraParams,
+                       record: dict[str, Any]) -> np.ndarray:
+    average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
+    vertices = raw.vertices
+    order = ("taubin", "endplate") if params.order == "taubin_first" else ("endplate", "taubin")
+    record["order"] = params.order
+    for name in order:
+        if name == "taubin":
+            vertices = taubin_smooth(vertices, average, params.taubin_lambda, params.taubin_mu,
+                                     params.taubin_iterations)
+            record["passes"].append({"name": "taubin", "vertices": "all",
+                                     "lambda": params.taubin_lambda, "mu": params.taubin_mu,
+                                     "iterations": params.taubin_iterations})
+        elif endplate.any():
+            vertices = laplace_smooth(vertices, average, params.endplate_lambda,
+                                      params.endplate_iterations, movable=endplate)
+            record["passes"].append({"name": "endplate_laplace", "vertices": int(endplate.sum()),
+                                     "lambda": params.endplate_lambda,
+                                     "iterations": params.endplate_iterations})
+    return vertices
+
+
+def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarray,
+                     record: dict[str, Any]) -> np.ndarray:
+    for needed in ("outside_label", "edge_axis"):
+        if needed not in raw.vertex_data:
+            raise ValueError(f"bounded_fairing needs the raw mesh's vertex property {needed!r} "
+                             "(from spineflow.surface.structure_surfaces)")
+    kind = np.asarray(raw.vertex_data["outside_label"], dtype=np.int64)
+    adjacency = vertex_adjacency(raw.faces, len(raw.vertices))
+    average, rim = kind_averaging(adjacency, kind)
+    weights = np.where(rim, params.rim_weight, 1.0)
+    directions = edge_directions(raw.vertex_data["edge_axis"], affine)
+    on_edge = np.asarray(raw.vertex_data["edge_axis"]) < 3
+    # On the disc-facing patch only the normal part of the Laplacian is faired (the
+    # lattice fixes the tangential spacing); normals from a Taubin-smoothed copy.
+    contact = np.isin(kind, sorted(DISC_LABELS)) & ~rim
+    normals = np.zeros_like(raw.vertices)
+    if contact.any():
+        reference = taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53, 30)
+        normals[contact] = vertex_normals(reference, raw.faces)[contact]
+    vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels, weights,
+                                    movable=on_edge, normals=normals)
+    # Fairing the walls can swell or shrink the vertebra (it flattens within the bounds);
+    # a volume change of the walls beyond the tolerance is clamped to it.
+    wall_gradient = np.where(contact | rim, 0.0, volume_gradient(raw.vertices, raw.faces,
+                                                                 directions))
+    raw_volume = abs(enclosed_volume(raw.vertices, raw.faces))
+    step = np.einsum("ij,ij->i", vertices - raw.vertices, directions) / np.maximum(
+        np.einsum("ij,ij->i", directions, directions), 1e-300)
+    change = float(wall_gradient @ step)
+    limit = params.volume_tolerance * raw_volume
+    clamped = abs(change) > limit
+    if clamped:
+        vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels,
+                                        weights, movable=on_edge, normals=normals,
+                                        constraints=wall_gradient[:, None],
+                                        constraint_values=[np.sign(change) * limit])
+    vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces)
+    record["passes"].append({"name": "bounded_fairing", "vertices": "all",
+                             "flip_repaired_vertices": repaired,
+                             "kinds": sorted(set(np.unique(kind).tolist())),
+                             "rim_vertices": int(rim.sum()),
+                             "normal_faired_vertices": int(contact.sum()),
+                             "bound_voxels": params.bound_voxels,
+                             "wall_volume_change_unclamped": change / raw_volume if raw_volume else 0.0,
+                             "wall_volume_clamped": bool(clamped),
+                             "rim_weight": params.rim_weight})
+    return vertices

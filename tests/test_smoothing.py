@@ -1,0 +1,93 @@
+"""Smoothing filters: masked passes, kind-aware averaging, bounded edge fairing."""
+
+import numpy as np
+import scipy.sparse as sp
+
+from spineflow.labels import LabelMap
+from spineflow.smoothing import (bounded_edge_fairing, kind_averaging, laplace_smooth,
+                                 taubin_smooth, uniform_laplacian, vertex_adjacency)
+from spineflow.surface import structure_surfaces
+from spineflow.vertebra import edge_directions
+
+
+def grid_mesh(n: int = 8, noise: float = 0.0, seed: int = 0):
+    """An n x n vertex planar grid z = 0 (+ noise), two triangles per cell, and its faces."""
+    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float), indexing="ij")
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    vertices[:, 2] += np.random.default_rng(seed).uniform(-noise, noise, n * n)
+    index = np.arange(n * n).reshape(n, n)
+    a, b, c, d = index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    return vertices, faces
+
+
+def test_masked_passes_leave_unselected_vertices_bit_identical():
+    vertices, faces = grid_mesh(noise=0.3)
+    average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
+    movable = np.zeros(len(vertices), dtype=bool)
+    movable[::3] = True
+    for smoothed in (laplace_smooth(vertices, average, 0.2, 80, movable),
+                     taubin_smooth(vertices, average, 0.5, -0.53, 30, movable)):
+        assert np.array_equal(smoothed[~movable], vertices[~movable])
+        assert np.abs(smoothed[movable] - vertices[movable]).max() > 1e-3
+
+
+def test_kind_averaging_keeps_kinds_apart_and_rims_along_themselves():
+    vertices, faces = grid_mesh(6)
+    kind = (vertices[:, 0] >= 3).astype(int)  # two halves meeting between x = 2 and x = 3
+    adjacency = vertex_adjacency(faces, len(vertices))
+    average, rim = kind_averaging(adjacency, kind)
+    assert rim.tolist() == np.isin(vertices[:, 0], [2, 3]).tolist()
+    coo = sp.coo_matrix(average - sp.diags(average.diagonal()))
+    assert np.all(kind[coo.row] == kind[coo.col])
+    on_rim_rows = rim[coo.row]
+    assert np.all(rim[coo.col[on_rim_rows]])  # rim vertices average along the rim only
+    # a rim vertex's neighbours along the rim lie on the same line x = const
+    assert np.all(vertices[coo.row[on_rim_rows], 0] == vertices[coo.col[on_rim_rows], 0])
+    np.testing.assert_allclose(np.asarray(average.sum(axis=1)).ravel(), 1.0)
+
+
+def test_bounded_fairing_moves_along_directions_within_the_bound_and_pins():
+    vertices, faces = grid_mesh(10, noise=0.4, seed=3)
+    directions = np.tile([0.0, 0.0, 2.0], (len(vertices), 1))  # one "voxel" = 2 mm along z
+    average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
+    movable = np.ones(len(vertices), dtype=bool)
+    movable[:10] = False
+    faired = bounded_edge_fairing(vertices, directions, average, 0.1, movable=movable)
+    assert np.array_equal(faired[~movable], vertices[~movable])
+    assert np.array_equal(faired[:, :2], vertices[:, :2])
+    assert np.abs(faired[:, 2] - vertices[:, 2]).max() <= 0.2 + 1e-12
+    assert np.abs(faired[:, 2] - vertices[:, 2]).max() > 0.19  # the bound is active somewhere
+
+
+def test_bounded_fairing_recovers_a_tilted_plane_from_its_voxels():
+    # ground truth: the plane n . x = 24.3 mm, voxelised at 1 x 1 x 2 mm, "vertebra" below it
+    spacing = np.array([1.0, 1.0, 2.0])
+    shape = (30, 30, 20)
+    index = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1)
+    normal = np.array([np.sin(np.radians(12.0)), 0.1, 1.0])
+    normal /= np.linalg.norm(normal)
+    height = (index * spacing) @ normal
+    labels = np.zeros(shape, dtype=np.int16)
+    labels[(height < 24.3) & np.all((index >= 3) & (index <= np.array(shape) - 4), axis=-1)] = 5
+    affine = np.diag([*spacing, 1.0])
+    raw = structure_surfaces(LabelMap(labels, affine, "spineps"))[0]["vertebra-5"]
+    top = (np.abs(raw.vertices @ normal - 24.3) < 2.0) & np.all((raw.vertices[:, :2] > 6)
+                                                  & (raw.vertices[:, :2] < 24), axis=1)
+    directions = edge_directions(raw.vertex_data["edge_axis"], affine)
+    # the top face is its own kind (as a disc-facing patch), the walls another
+    kind = (np.abs(raw.vertices @ normal - 24.3) < 2.0).astype(int)
+    average, rim = kind_averaging(vertex_adjacency(raw.faces, len(raw.vertices)), kind)
+    movable = raw.vertex_data["edge_axis"] < 3
+    full = bounded_edge_fairing(raw.vertices, directions, average, 0.5, movable=movable)
+    normals = np.zeros_like(raw.vertices)
+    normals[top & ~rim] = normal  # penalise only the normal part of the Laplacian on the plane
+    projected = bounded_edge_fairing(raw.vertices, directions, average, 0.5, movable=movable,
+                                     normals=normals)
+    raw_error = np.abs(raw.vertices[top] @ normal - 24.3).mean()
+    full_error = np.abs(full[top] @ normal - 24.3).mean()
+    projected_error = np.abs(projected[top] @ normal - 24.3).mean()
+    assert raw_error > 0.2
+    assert full_error < 0.3 * raw_error
+    assert projected_error < 0.3 * raw_error

@@ -1,0 +1,181 @@
+"""Selective vertebra smoothing on the TPTBox MRI sample (SPINEPS, discs 105/106) and on voxels
+of a known plane."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from conftest import MRI, edge_counts, signed_volume
+from spineflow.contact import surface_scene
+from spineflow.labels import LabelMap, load_label_map
+from spineflow.params import resolve_vertebra_params
+from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
+from spineflow.surface import structure_surfaces
+from spineflow.vertebra import (conventional_vertebra, face_normals, flipped_faces,
+                                smooth_vertebra)
+
+ADJACENT = {5: (105,), 6: (105, 106), 7: (106,)}
+
+
+@pytest.fixture(scope="module")
+def sample():
+    label_map = load_label_map(MRI)
+    meshes, _ = structure_surfaces(label_map)
+    scenes = {label: surface_scene(meshes[f"disc-{label}"]) for label in (105, 106)}
+    return label_map, meshes, scenes
+
+
+def run(sample, label, preset="paper", section=None, discs=None):
+    label_map, meshes, scenes = sample
+    params = resolve_vertebra_params(section, label, preset)
+    discs = [scenes[d] for d in ADJACENT[label]] if discs is None else discs
+    return smooth_vertebra(meshes[f"vertebra-{label}"], label, discs, params, label_map.affine)
+
+
+@pytest.mark.parametrize("label", [5, 6, 7])
+def test_endplate_pass_leaves_unselected_vertices_bit_identical(sample, label):
+    raw = sample[1][f"vertebra-{label}"]
+    params = resolve_vertebra_params(None, label, "paper")
+    smoothed, record = run(sample, label)
+    selected = smoothed.vertex_data["endplate"] == 1
+    average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
+    taubin = taubin_smooth(raw.vertices, average, params.taubin_lambda, params.taubin_mu,
+                           params.taubin_iterations)
+    assert np.array_equal(smoothed.vertices[~selected], taubin[~selected])
+    assert np.abs(smoothed.vertices[selected] - taubin[selected]).max() > 0.05
+    assert [p["name"] for p in record["passes"]] == ["taubin", "endplate_laplace"]
+    # endplate first, without the whole-vertebra pass: unselected vertices stay raw
+    section = {"preset": "paper", "overrides": {},
+               "presets": {"paper": {"order": "endplate_first", "taubin_iterations": 0}}}
+    smoothed, _ = run(sample, label, section=section)
+    assert np.array_equal(smoothed.vertices[~selected], raw.vertices[~selected])
+
+
+@pytest.mark.parametrize("label", [5, 6, 7])
+def test_selection_is_the_surface_facing_the_discs(sample, label):
+    label_map, meshes, _ = sample
+    raw = meshes[f"vertebra-{label}"]
+    smoothed, record = run(sample, label)
+    selected = smoothed.vertex_data["endplate"] == 1
+    assert record["contact_vertices"] == selected.sum() > 500
+    outside = raw.vertex_data["outside_label"]
+    facing = np.isin(outside, ADJACENT[label])
+    # within one voxel of a disc voxel (voxel-index distance at the vertex)
+    disc_voxels = np.isin(label_map.labels, ADJACENT[label])
+    distance = ndimage.distance_transform_edt(~disc_voxels)
+    inverse = np.linalg.inv(label_map.affine)
+    index = raw.vertices @ inverse[:3, :3].T + inverse[:3, 3]
+    near = ndimage.map_coordinates(distance, index.T, order=1) <= 1.0
+    assert (facing | near)[selected].mean() >= 0.9
+    for disc in ADJACENT[label]:  # each disc's facing surface is covered
+        assert selected[outside == disc].mean() >= 0.95
+    # nothing on the posterior elements: world +y is anterior (RAS); no selected vertex lies
+    # more than one voxel (1.5 mm) posterior of the discs' posterior-most point
+    disc_back = min(meshes[f"disc-{d}"].vertices[:, 1].min() for d in ADJACENT[label])
+    assert raw.vertices[:, 1].min() < disc_back - 20.0  # the arch reaches far behind the discs
+    assert raw.vertices[selected, 1].min() >= disc_back - 1.5
+
+
+@pytest.mark.parametrize("preset", ["paper", "default"])
+@pytest.mark.parametrize("label", [5, 6, 7])
+def test_mesh_stays_closed_same_topology_and_vertex_order(sample, label, preset):
+    raw = sample[1][f"vertebra-{label}"]
+    smoothed, record = run(sample, label, preset)
+    assert np.array_equal(smoothed.faces, raw.faces)
+    assert edge_counts(smoothed.faces) == (0, 0, 0)
+    for name in ("outside_label", "edge_axis"):
+        assert np.array_equal(smoothed.vertex_data[name], raw.vertex_data[name])
+    assert smoothed.vertex_data["endplate"].dtype == np.uint8
+    flipped = flipped_faces(raw.vertices, smoothed.vertices, raw.faces)
+    assert record["flipped_faces"] == int(flipped.sum())
+    assert record["max_displacement_mm"] > 0.1
+    if preset == "default":
+        assert not flipped.any()
+        area = np.linalg.norm(face_normals(smoothed.vertices, smoothed.faces), axis=1) / 2
+        assert area.min() > 1e-6
+        volume = signed_volume(smoothed.vertices, smoothed.faces)
+        assert abs(volume / signed_volume(raw.vertices, raw.faces) - 1) < 0.02
+
+
+@pytest.mark.parametrize("label", [5, 6, 7])
+def test_default_moves_each_vertex_along_its_voxel_edge_by_at_most_half_a_voxel(sample, label):
+    label_map, meshes, _ = sample
+    raw = meshes[f"vertebra-{label}"]
+    smoothed, _ = run(sample, label, "default")
+    step = (smoothed.vertices - raw.vertices) @ np.linalg.inv(label_map.affine[:3, :3]).T
+    axis = raw.vertex_data["edge_axis"].astype(int)
+    on_edge = axis < 3
+    along = step[on_edge, axis[on_edge]]
+    assert np.abs(along).max() <= 0.5 + 1e-9
+    assert np.abs(along).max() > 0.4
+    across = step[on_edge].copy()
+    across[np.arange(len(across)), axis[on_edge]] = 0.0
+    assert np.abs(across).max() < 1e-9
+    assert np.array_equal(smoothed.vertices[~on_edge], raw.vertices[~on_edge])
+
+
+def test_pass_orders_differ(sample):
+    first, record_first = run(sample, 6)
+    section = {"preset": "paper", "overrides": {6: {"order": "endplate_first"}}, "presets": {}}
+    second, record_second = run(sample, 6, section=section)
+    assert [p["name"] for p in record_second["passes"]] == ["endplate_laplace", "taubin"]
+    assert record_first["order"] == "taubin_first" and record_second["order"] == "endplate_first"
+    assert np.abs(first.vertices - second.vertices).max() > 0.05
+
+
+@pytest.mark.parametrize("preset, passes", [("paper", ["taubin"]), ("default", ["bounded_fairing"])])
+def test_without_adjacent_disc_only_the_whole_vertebra_pass_runs(sample, preset, passes):
+    smoothed, record = run(sample, 5, preset, discs=[])
+    assert record["has_adjacent_disc"] is False
+    assert record["contact_vertices"] == 0 and "no adjacent disc" in record["note"]
+    assert [p["name"] for p in record["passes"]] == passes
+    assert not smoothed.vertex_data["endplate"].any()
+    with_disc, _ = run(sample, 5, preset)
+    assert with_disc.vertex_data["endplate"].sum() > 500
+
+
+def test_conventional_baseline_is_hc_laplace_on_every_vertex(sample):
+    raw = sample[1]["vertebra-6"]
+    conventional = conventional_vertebra(raw)
+    assert np.array_equal(conventional.faces, raw.faces)
+    moved = np.linalg.norm(conventional.vertices - raw.vertices, axis=1) > 1e-6
+    assert moved.mean() > 0.9
+    assert signed_volume(conventional.vertices, raw.faces) < signed_volume(raw.vertices, raw.faces)
+    smoothed, record = run(sample, 6, "conventional")
+    assert np.array_equal(smoothed.vertices, conventional.vertices)
+    assert record["passes"] == [{"name": "hc_laplace", "vertices": "all", "iterations": 10}]
+
+
+def test_label_must_match_params(sample):
+    label_map, meshes, scenes = sample
+    with pytest.raises(ValueError, match="resolved for label 6"):
+        smooth_vertebra(meshes["vertebra-5"], 5, [], resolve_vertebra_params(None, 6),
+                        label_map.affine)
+
+
+def test_default_flattens_the_stairs_of_a_tilted_disc_contact():
+    # vertebra below the plane n . x = 24.3 mm, disc above it, voxels 1 x 1 x 2 mm
+    spacing = np.array([1.0, 1.0, 2.0])
+    shape = (30, 30, 20)
+    index = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1)
+    normal = np.array([np.sin(np.radians(12.0)), 0.1, 1.0])
+    normal /= np.linalg.norm(normal)
+    height = (index * spacing) @ normal
+    inner = np.all((index >= 3) & (index <= np.array(shape) - 4), axis=-1)
+    labels = np.zeros(shape, dtype=np.int16)
+    labels[inner & (height < 24.3)] = 5
+    labels[inner & (height >= 24.3)] = 105
+    affine = np.diag([*spacing, 1.0])
+    meshes, _ = structure_surfaces(LabelMap(labels, affine, "spineps"))
+    raw = meshes["vertebra-5"]
+    patch = (raw.vertex_data["outside_label"] == 105) & np.all(
+        (raw.vertices[:, :2] > 6) & (raw.vertices[:, :2] < 24), axis=1)
+    errors = {}
+    for preset in ("default", "paper"):
+        smoothed, record = smooth_vertebra(raw, 5, [meshes["disc-105"]],
+                                           resolve_vertebra_params(None, 5, preset), affine)
+        assert record["contact_vertices"] >= patch.sum() > 200
+        errors[preset] = np.abs(smoothed.vertices[patch] @ normal - 24.3).mean()
+    raw_error = np.abs(raw.vertices[patch] @ normal - 24.3).mean()
+    assert errors["default"] < 0.25 * raw_error
+    assert errors["default"] < 0.7 * errors["paper"]
