@@ -7,9 +7,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from spineflow.discs import (DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA, PRESETS, DiscParams,
-                             InterfaceRecord, contact_threshold, read_interface, smooth_disc,
-                             write_interface)
-from spineflow.interface import (face_geometry, flipped_faces, merged_edge_counts,
+                             InterfaceRecord, conform_contact_faces, contact_threshold,
+                             read_interface, smooth_disc, write_interface)
+from spineflow.interface import (face_geometry, interface_metrics, flipped_faces, merged_edge_counts,
                                  surface_distance)
 from spineflow.labels import disc_neighbours, load_label_map, vertebra_above
 from spineflow.params import resolve_vertebra_params
@@ -59,7 +59,8 @@ def assert_valid_closed(mesh, raw):
     _, area, angle = face_geometry(mesh.vertices, faces)
     assert area.min() > 1e-6, f"near-zero face area {area.min()} mm^2"
     assert angle.min() > 0.01
-    assert not flipped_faces(mesh.vertices, raw.vertices, faces).any()
+    old = (faces < len(raw.vertices)).all(axis=1)  # faces on vertices appended to the disc
+    assert not flipped_faces(mesh.vertices, raw.vertices, faces[old]).any()
 
 
 @pytest.mark.parametrize("disc_label", [105, 106])
@@ -75,7 +76,8 @@ def test_default_shares_every_contact_vertex_exactly(tptbox, disc_label):
         smoothed_vertebra = nearby[record.vertebra_label][1]
         contact = np.flatnonzero(raw.vertex_data["outside_label"] == record.vertebra_label)
         assert len(contact) > 500
-        assert np.array_equal(np.sort(record.disc_vertex), contact)
+        own = record.disc_vertex[record.disc_vertex < len(raw.vertices)]
+        assert np.array_equal(np.sort(own), contact)
         assert np.array_equal(disc.vertices[record.disc_vertex],
                               smoothed_vertebra.vertices[record.vertebra_vertex])
         assert np.array_equal(record.coordinates, disc.vertices[record.disc_vertex])
@@ -131,12 +133,17 @@ def test_default_on_phantom_matches_truth_and_shares_nodes(phantom, disc_label):
                                       label_map.affine)
     for record in records:
         contact = np.flatnonzero(raw.vertex_data["outside_label"] == record.vertebra_label)
-        assert np.array_equal(np.sort(record.disc_vertex), contact) and len(contact) > 300
+        own = record.disc_vertex[record.disc_vertex < len(raw.vertices)]
+        assert np.array_equal(np.sort(own), contact) and len(contact) > 300
         assert np.array_equal(disc.vertices[record.disc_vertex],
                               nearby[record.vertebra_label][1].vertices[record.vertebra_vertex])
     for _, smoothed_vertebra in vertebrae.values():
         assert surface_distance(disc.vertices, smoothed_vertebra, signed=True).min() > -0.05
     assert_valid_closed(disc, raw)
+    metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()}, contact_threshold,
+                                raw=raw)
+    assert metrics["shared_fraction"] == 1.0 and metrics["max_gap_mm"] == 0.0
+    assert metrics["conforming_face_fraction"] > 0.98
     truth = spine.truth_mesh(name)
     assert abs(signed_volume(disc) / signed_volume(truth) - 1.0) < 0.03
     smoothed_distance = mean_distance(disc, truth)
@@ -263,3 +270,33 @@ def test_contact_vertex_without_partner_goes_onto_the_vertebra_surface(tptbox):
     assert lonely not in records[1].disc_vertex and len(records[1]) == len(contact) - 1
     gap = surface_distance(disc.vertices[[lonely]], nearby[6][1])
     assert gap[0] < 1e-4
+
+
+def test_conform_contact_faces_restores_the_vertebra_triangulation(tptbox):
+    label_map, meshes, vertebrae = tptbox
+    raw = meshes["disc-106"]
+    nearby = neighbours_of(106, vertebrae)
+    disc, records, _ = smooth_disc(raw, 106, nearby, PRESETS["default"], label_map.affine)
+    partner = np.full(len(disc.vertices), -1, dtype=np.int64)
+    for record in records:
+        partner[record.disc_vertex] = record.vertebra_vertex
+    interface = disc.vertex_data["interface"] == 1
+    patch = np.flatnonzero(interface[disc.faces].all(axis=1)
+                           & (disc.vertex_data["interface_vertebra"][disc.faces] == 7).all(axis=1))
+    # flip the diagonal of one interior quad of the contact patch
+    faces = disc.faces.copy()
+    first = patch[len(patch) // 2]
+    a, b, c = faces[first]
+    second = next(f for f in patch if f != first and {int(b), int(a)} <= set(faces[f].tolist())
+                  and list(faces[f]).index(a) == (list(faces[f]).index(b) + 1) % 3)
+    d = next(v for v in faces[second] if v not in (a, b))
+    faces[first], faces[second] = [a, d, c], [d, b, c]
+    flipped = type(disc)(disc.vertices, faces, disc.vertex_data)
+    before = interface_metrics(flipped, {7: nearby[7][1]}, contact_threshold)
+    fixed, _, patches, appended = conform_contact_faces(flipped, 106, 7, nearby[7][1], partner)
+    after = interface_metrics(fixed, {7: nearby[7][1]}, contact_threshold)
+    assert patches >= 1 and appended == 0
+    assert after["conforming_face_fraction"] > before["conforming_face_fraction"]
+    key = np.array([len(disc.vertices) ** 2, len(disc.vertices), 1])
+    assert set((np.sort(fixed.faces, axis=1) @ key).tolist()) == \
+        set((np.sort(disc.faces, axis=1) @ key).tolist())

@@ -66,6 +66,10 @@ class DiscParams:
         from its raw position along every voxel axis, in voxels (None: unbounded).
     penetration_tolerance : depth in mm inside a vertebra that counts as penetration.
     repair_rounds : ``conforming`` only: project-and-resmooth rounds against penetration.
+    conform_faces : ``conforming`` only: where the disc's contact triangles differ from the
+        vertebra's (about 0.5 % of them, from marching-cubes ambiguities), take the
+        vertebra's triangles, appending its cube-centre vertices to the disc, so both
+        meshes have the same nodes and the same triangles on the contact patch.
     """
 
     method: str = "conforming"
@@ -79,6 +83,7 @@ class DiscParams:
     max_displacement_voxels: float | None = 0.5
     penetration_tolerance: float = 0.05
     repair_rounds: int = 3
+    conform_faces: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -111,7 +116,7 @@ class DiscParams:
 
 PRESETS: dict[str, DiscParams] = {
     "paper": DiscParams(method="paper", iterations=30, dilation=0.05, post_iterations=10,
-                        max_displacement_voxels=None, repair_rounds=0),
+                        max_displacement_voxels=None, repair_rounds=0, conform_faces=False),
     "default": DiscParams(),
 }
 
@@ -144,6 +149,7 @@ _PRESET_SCHEMA = {
         "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0},
         "penetration_tolerance": {"type": "number", "minimum": 0},
         "repair_rounds": {"type": "integer", "minimum": 0},
+        "conform_faces": {"type": "boolean"},
     },
 }
 
@@ -395,6 +401,137 @@ def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, params, info):
     return smoothed, interface, owner, partner
 
 
+def _oriented_boundary(faces: np.ndarray) -> set[tuple[int, int]]:
+    directed = {(int(a), int(b)) for f in faces for a, b in ((f[0], f[1]), (f[1], f[2]),
+                                                           (f[2], f[0]))}
+    return {edge for edge in directed if (edge[1], edge[0]) not in directed}
+
+
+def _swappable(mine: np.ndarray, other: np.ndarray) -> bool:
+    """Same oriented boundary, and no vertex of ``mine`` left out of ``other``."""
+    return (_oriented_boundary(mine) == _oriented_boundary(other)
+            and set(np.unique(mine).tolist()) <= set(np.unique(other).tolist()))
+
+
+def _quads(faces: np.ndarray) -> dict[tuple[int, ...], np.ndarray]:
+    """Pairs of ``faces`` sharing an edge, keyed by their four sorted vertices."""
+    by_edge: dict[tuple[int, int], list[int]] = {}
+    for i, f in enumerate(faces):
+        for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
+            by_edge.setdefault((min(a, b), max(a, b)), []).append(i)
+    quads = {}
+    for pair in by_edge.values():
+        if len(pair) == 2:
+            key = tuple(sorted(set(faces[pair].ravel().tolist())))
+            if len(key) == 4:
+                quads[key] = faces[pair]
+    return quads
+
+
+def _closed_and_oriented(faces: np.ndarray) -> bool:
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    _, counts = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)
+    _, directed_counts = np.unique(directed, axis=0, return_counts=True)
+    return bool(np.all(counts == 2) and np.all(directed_counts == 1))
+
+
+def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
+                          vertebra: SurfaceMesh, partner: np.ndarray
+                          ) -> tuple[SurfaceMesh, np.ndarray, int, int]:
+    """Give the disc the vertebra's own triangles on their shared contact patch.
+
+    Disc triangles whose corners are all shared with ``vertebra`` and vertebra triangles
+    whose corners all face the disc (``outside_label == disc_label``) differ in a few places
+    (marching-cubes ambiguities resolved differently, cube-centre vertices on one side only).
+    Each connected region of differing triangles is replaced by the vertebra's triangles
+    (reversed, so they face out of the disc) when both have the same oriented boundary and
+    no disc vertex is left unused; vertebra vertices it needs are appended to the disc
+    (shared, ``interface`` 1, ``edge_axis`` 3). The result is kept only if the whole disc is
+    still closed, manifold and consistently oriented; otherwise the disc is returned as is.
+
+    Parameters
+    ----------
+    disc : smoothed disc with vertex properties ``interface`` and ``interface_vertebra``.
+    vertebra : the smoothed vertebra (vertex property ``outside_label``).
+    partner : (n,) vertebra vertex index of each disc vertex (-1 where none).
+
+    Returns
+    -------
+    (disc, partner, regions replaced, vertices appended); vertices ``0..n-1`` are unchanged.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(disc.vertices)
+    shared = (disc.vertex_data["interface"] == 1) & \
+        (disc.vertex_data["interface_vertebra"] == vertebra_label)
+    facing = vertebra.vertex_data.get("outside_label")
+    if facing is None or not shared.any():
+        return disc, partner, 0, 0
+    to_disc = np.full(len(vertebra.vertices), -1, dtype=np.int64)
+    to_disc[partner[shared]] = np.flatnonzero(shared)
+    facing = np.asarray(facing) == disc_label
+    extra = np.flatnonzero(facing & (to_disc < 0))
+    to_disc[extra] = n + np.arange(len(extra))
+    ours = disc.faces[shared[disc.faces].all(axis=1)]
+    theirs = to_disc[vertebra.faces[facing[vertebra.faces].all(axis=1)]][:, ::-1]
+    if np.any(theirs < 0):
+        theirs = theirs[(theirs >= 0).all(axis=1)]
+    size = n + len(extra)
+    key_ours = np.sort(ours, axis=1) @ np.array([size * size, size, 1])
+    key_theirs = np.sort(theirs, axis=1) @ np.array([size * size, size, 1])
+    ours_only = ours[~np.isin(key_ours, key_theirs)]
+    theirs_only = theirs[~np.isin(key_theirs, key_ours)]
+    if len(ours_only) == 0 and len(theirs_only) == 0:
+        return disc, partner, 0, 0
+    candidates = np.concatenate([ours_only, theirs_only])
+    side = np.r_[np.zeros(len(ours_only), bool), np.ones(len(theirs_only), bool)]
+    edges = np.sort(np.concatenate([candidates[:, [0, 1]], candidates[:, [1, 2]],
+                                    candidates[:, [2, 0]]]), axis=1)
+    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+    face_id = np.tile(np.arange(len(candidates)), 3)
+    incidence = coo_matrix((np.ones(len(face_id)), (face_id, edge_id.ravel()))).tocsr()
+    _, component = connected_components(incidence @ incidence.T, directed=False)
+    remove, add = [], []
+    for c in np.unique(component):
+        mine, other = candidates[(component == c) & ~side], candidates[(component == c) & side]
+        if _swappable(mine, other):
+            remove.append(mine)
+            add.append(other)
+        else:  # a region touching the rim: swap the quads inside it that match
+            mine_quads, other_quads = _quads(mine), _quads(other)
+            for quad in mine_quads.keys() & other_quads.keys():
+                if _swappable(mine_quads[quad], other_quads[quad]):
+                    remove.append(mine_quads[quad])
+                    add.append(other_quads[quad])
+    if not add:
+        return disc, partner, 0, 0
+    drop = np.isin(np.sort(disc.faces, axis=1) @ np.array([size * size, size, 1]),
+                   np.sort(np.concatenate(remove), axis=1) @ np.array([size * size, size, 1]))
+    faces = np.concatenate([disc.faces[~drop], np.concatenate(add)])
+    used = np.unique(faces[faces >= n])
+    renumber = np.full(size, -1, dtype=np.int64)
+    renumber[:n] = np.arange(n)
+    renumber[used] = n + np.arange(len(used))
+    faces = renumber[faces]
+    if not _closed_and_oriented(faces):
+        return disc, partner, 0, 0
+    appended = extra[used - n]
+    vertices = np.concatenate([disc.vertices, vertebra.vertices[appended]])
+    data = {}
+    for name, values in disc.vertex_data.items():
+        values = np.asarray(values)
+        data[name] = np.concatenate([values, np.zeros(len(appended), dtype=values.dtype)])
+    data["interface"][n:] = 1
+    data["interface_vertebra"][n:] = vertebra_label
+    if "outside_label" in data:
+        data["outside_label"][n:] = vertebra_label
+    if "edge_axis" in data:
+        data["edge_axis"][n:] = 3
+    partner = np.concatenate([partner, appended])
+    return SurfaceMesh(vertices, faces, data), partner, len(add), len(appended)
+
+
 def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
                 vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
                 params: DiscParams | None = None, affine: np.ndarray | None = None
@@ -453,6 +590,18 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
     else:
         vertices, interface, owner, partner = _conforming(raw_disc, disc_label, vertebrae,
                                                           params, affine, info)
+    mesh = raw_disc.with_vertices(vertices, interface=interface.astype(np.uint8),
+                                  interface_vertebra=owner.astype(np.int32))
+    info["conformed_patches"] = info["appended_vertices"] = 0
+    if params.method == "conforming" and params.conform_faces:
+        for label in sorted(vertebrae):
+            mesh, partner, patches, appended = conform_contact_faces(
+                mesh, disc_label, label, vertebrae[label][1], partner)
+            info["conformed_patches"] += patches
+            info["appended_vertices"] += appended
+        vertices = mesh.vertices
+        interface = mesh.vertex_data["interface"] == 1
+        owner = mesh.vertex_data["interface_vertebra"]
     records = []
     for label in sorted(vertebrae):
         index = np.flatnonzero(interface & (owner == label))
@@ -461,8 +610,6 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         info["interface_vertices"][label] = int(len(index))
         used = partner[index]
         info["collapsed_vertices"] += int(len(used) - len(np.unique(used)))
-    mesh = raw_disc.with_vertices(vertices, interface=interface.astype(np.uint8),
-                                  interface_vertebra=owner.astype(np.int32))
     return mesh, records, info
 
 

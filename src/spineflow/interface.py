@@ -49,7 +49,8 @@ INTERFACE_METRICS: dict[str, str] = {
     "zero_area_faces": "disc triangles with area <= 1e-10 mm^2, count",
     "min_face_angle_deg": "smallest triangle angle on the disc, degrees",
     "flipped_faces": "disc triangles whose normal turned by more than 90 degrees against the "
-                     "raw mesh (needs ``raw``), count; -1 without a raw mesh",
+                     "same corners on the raw mesh (needs ``raw``; triangles using vertices "
+                     "appended to the disc are skipped), count; -1 without a raw mesh",
     "boundary_edges": "edges with one face after merging coincident vertices, count",
     "nonmanifold_edges": "edges with more than two faces after merging coincident vertices, count",
 }
@@ -148,7 +149,8 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         (any others given are checked for penetration too).
     thresholds : vertebra label -> contact distance threshold in mm (a mapping or a function),
         e.g. :func:`spineflow.discs.contact_threshold`.
-    raw : the raw disc mesh (same faces and vertex order) for the flipped-face count.
+    raw : the raw disc mesh (same vertex order; the smoothed disc may have vertices appended)
+        for the flipped-face count.
     tolerance : penetration depth in mm below which a vertex does not count as inside.
 
     Returns
@@ -194,8 +196,10 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     coincident = int((counts[inverse.ravel()] > 1).sum())
     _, area, angle = face_geometry(disc.vertices, disc.faces)
     boundary, nonmanifold = merged_edge_counts(disc.vertices, disc.faces)
-    flipped = -1 if raw is None else int(flipped_faces(disc.vertices, raw.vertices,
-                                                       disc.faces).sum())
+    flipped = -1
+    if raw is not None:
+        old = (disc.faces < len(raw.vertices)).all(axis=1)
+        flipped = int(flipped_faces(disc.vertices, raw.vertices, disc.faces[old]).sum())
     n_contact = int(contact.sum())
     n_near = int(near.sum())
     return {
