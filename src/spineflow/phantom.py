@@ -476,34 +476,40 @@ def banded_field(function: Callable[[np.ndarray], np.ndarray], affine: np.ndarra
     step = np.linalg.norm(linear, axis=0).max()
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
     half_diagonal = 0.5 * np.linalg.norm(corners @ linear.T, axis=1).max()
-    values = near = None
-    previous = 1
-    for size in (*blocks, 1):
+    sizes = (*blocks, 1)
+    counts = tuple(-(-n // sizes[0]) for n in shape)
+    candidates = np.argwhere(np.ones(counts, dtype=bool))
+    values = None
+    for level, size in enumerate(sizes):
         counts = tuple(-(-n // size) for n in shape)
-        if values is None:
-            candidates = np.argwhere(np.ones(counts, dtype=bool))
-        else:
-            factor = previous // size
-
-            def grow(array):
-                return array.repeat(factor, 0).repeat(factor, 1).repeat(factor, 2)[
-                    :counts[0], :counts[1], :counts[2]]
-            values, near = grow(values), grow(near)
-            candidates = np.argwhere(near)
+        if level:
+            factor = sizes[level - 1] // size
+            values = _upsample(values, factor, counts)
+            offsets = np.argwhere(np.ones((factor,) * 3, dtype=bool))
+            children = (candidates[:, None, :] * factor + offsets[None]).reshape(-1, 3)
+            candidates = children[np.all(children < np.array(counts), axis=1)]
         lengths = np.minimum(size, np.array(shape) - candidates * size)
         exact = (function(_grid_points(affine, candidates * size + (lengths - 1) / 2.0))
                  if len(candidates) else np.zeros(0))
-        far_value = np.where(exact > 0, 1e3, -1e3).astype(np.float32)
         if values is None:
-            values = (far_value if size > 1 else exact.astype(np.float32)).reshape(counts)
-        else:
-            values[tuple(candidates.T)] = far_value if size > 1 else exact
+            values = np.empty(counts, dtype=np.float32)
+        values[tuple(candidates.T)] = np.where(exact > 0, 1e3, -1e3) if size > 1 else exact
         if size > 1:
             limit = lipschitz * (half_diagonal * (size - 1) + step) + 1e-6
-            near = np.zeros(counts, dtype=bool)
-            near[tuple(candidates[np.abs(exact) <= limit].T)] = True
-        previous = size
+            candidates = candidates[np.abs(exact) <= limit]
     return values
+
+
+def _upsample(array: np.ndarray, factor: int, counts: tuple[int, int, int]) -> np.ndarray:
+    """Each element of ``array`` repeated ``factor`` times along every axis, cropped to
+    ``counts``."""
+    n0, n1, n2 = array.shape
+    out = np.empty((n0, factor, n1, factor, n2, factor), dtype=array.dtype)
+    out[...] = array[:, None, :, None, :, None]
+    out = out.reshape(n0 * factor, n1 * factor, n2 * factor)
+    if out.shape != tuple(counts):
+        out = out[:counts[0], :counts[1], :counts[2]]
+    return out
 
 
 def voxelise(structures: dict[str, Structure], spacing_mm, orientation: str = "PIR",
