@@ -300,3 +300,18 @@ def test_conform_contact_faces_restores_the_vertebra_triangulation(tptbox):
     key = np.array([len(disc.vertices) ** 2, len(disc.vertices), 1])
     assert set((np.sort(fixed.faces, axis=1) @ key).tolist()) == \
         set((np.sort(disc.faces, axis=1) @ key).tolist())
+
+
+def test_default_disc_on_paper_smoothed_vertebrae():
+    label_map = load_label_map(TPTBOX_MRI)
+    meshes, vertebrae = smoothed_spine(label_map, "paper")
+    for disc_label in (105, 106):
+        raw = meshes[f"disc-{disc_label}"]
+        nearby = neighbours_of(disc_label, vertebrae)
+        disc, records, _ = smooth_disc(raw, disc_label, nearby, PRESETS["default"],
+                                       label_map.affine)
+        metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()},
+                                    contact_threshold, raw=raw)
+        assert metrics["shared_fraction"] == 1.0 and metrics["penetrating_vertices"] == 0
+        assert metrics["duplicate_collapses"] == 0 and metrics["zero_area_faces"] == 0
+        assert_valid_closed(disc, raw)

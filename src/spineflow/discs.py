@@ -284,10 +284,12 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
     partner = np.full(n, -1, dtype=np.int64)
     unmatched: dict[int, np.ndarray] = {}
     for label, (vertebra_raw, vertebra_smooth) in vertebrae.items():
-        contact = np.flatnonzero(outside == label)
-        match = exact_matches(raw.vertices[contact], vertebra_raw.vertices)
-        unmatched[label] = contact[match < 0]
-        contact, match = contact[match >= 0], match[match >= 0]
+        # a raw disc vertex equal to a raw vertebra vertex sits on a voxel face they share
+        match = exact_matches(raw.vertices, vertebra_raw.vertices)
+        contact = np.flatnonzero(match >= 0)
+        match = match[contact]
+        unmatched[label] = np.flatnonzero((outside == label) & (partner < 0))
+        unmatched[label] = unmatched[label][~np.isin(unmatched[label], contact)]
         if len(unmatched[label]):
             info["notes"].append(f"{len(unmatched[label])} disc vertices facing vertebra {label} "
                                  "have no bit-identical raw vertebra vertex (cube-centre vertices "
@@ -540,7 +542,9 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
 
     Parameters
     ----------
-    raw_disc : raw marching-cubes disc (world mm) with vertex property ``outside_label``.
+    raw_disc : raw marching-cubes disc (world mm); its vertices bit-identical to a raw
+        vertebra vertex are the contact vertices. Vertex property ``outside_label`` (optional)
+        finds contact vertices without such a partner.
     disc_label : 100 + X, the disc below vertebra X.
     vertebrae : vertebra label -> (raw mesh, smoothed mesh) of the vertebrae present next to
         the disc (usually X and the one below); a smoothed vertebra has the faces and vertex
@@ -565,6 +569,11 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         (flipped or zero-area faces left; conforming), ``notes`` (list of str).
     """
     params = PRESETS["default"] if params is None else params
+    for label, (vertebra_raw, vertebra_smooth) in vertebrae.items():
+        if vertebra_raw.vertices.shape != vertebra_smooth.vertices.shape:
+            raise ValueError(f"vertebra {label}: smoothed mesh has {len(vertebra_smooth.vertices)}"
+                             f" vertices, raw {len(vertebra_raw.vertices)}; smoothing must keep "
+                             "the vertex order")
     above, below = disc_neighbours(disc_label)
     expected = [label for label in (above, below) if label is not None]
     info: dict = {"disc": disc_label, "method": params.method, "neighbours": expected,
