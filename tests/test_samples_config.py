@@ -79,3 +79,19 @@ def test_atomic_folder_leaves_nothing_on_failure(tmp_path):
         (folder / "manifest.json").write_text(json.dumps({"status": "ok"}))
     assert read_manifest(final)["status"] == "ok"
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+def test_demo_cohort_sheet_is_complete(tmp_path):
+    from spineflow.cli import DEMO_REAL, write_demo_cohort
+    from spineflow.labels import load_label_map
+
+    config = write_demo_cohort(tmp_path, synthetic=1)
+    samples, rejected = read_sample_sheet(tmp_path / "samples.tsv")
+    assert rejected == []
+    assert len(samples) == len(DEMO_REAL) + 1
+    for sample in samples:
+        label_map = load_label_map(sample.segmentation, sample.scheme, sample.discs, subject=sample.subject)
+        assert label_map.structure_labels()
+    synthetic = load_label_map(samples[-1].segmentation)
+    assert any(label > 100 for label in synthetic.structure_labels())  # discs between vertebrae
+    assert "samples: samples.tsv" in config.read_text()

@@ -1,4 +1,4 @@
-"""Command line: ``spineflow demo-cohort DIR`` writes the bundled demo cohort."""
+"""Command line: ``spineflow demo-cohort DIR`` writes the demo cohort (real + synthetic)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 
 import yaml
+
+from .phantom import write_demo_phantoms
 
 REPO = Path(__file__).resolve().parents[2]
 REAL_SAMPLES = REPO / "tests" / "data" / "real"
@@ -20,17 +22,20 @@ DEMO_REAL = [
 ]
 
 
-def write_demo_cohort(folder: Path) -> Path:
+def write_demo_cohort(folder: Path, synthetic: int = 3) -> Path:
     """Write ``samples.tsv`` and ``config.yaml`` for the demo cohort into ``folder``.
 
     The cohort is the bundled real samples (see tests/data/real/README.md for their
-    provenance and licences). Returns the config path.
+    provenance and licences) plus synthetic spines from :mod:`spineflow.phantom`, written
+    to ``folder/synthetic/{subject}/labels.nii.gz``. Returns the config path.
     """
     folder.mkdir(parents=True, exist_ok=True)
     rows = ["subject\tsegmentation\tscheme\tdiscs"]
     for subject, segmentation, scheme, discs in DEMO_REAL:
         rows.append("\t".join([subject, str(REAL_SAMPLES / segmentation), scheme,
                                str(REAL_SAMPLES / discs) if discs else ""]))
+    for subject, labels in (write_demo_phantoms(folder / "synthetic", n=synthetic) if synthetic else []):
+        rows.append("\t".join([subject, str(labels.resolve()), "spineps", ""]))
     (folder / "samples.tsv").write_text("\n".join(rows) + "\n")
     config = folder / "config.yaml"
     config.write_text(yaml.safe_dump({"samples": "samples.tsv"}))
@@ -42,9 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command", required=True)
     demo = commands.add_parser("demo-cohort", help="write the demo cohort's sheet and config")
     demo.add_argument("folder", type=Path)
+    demo.add_argument("--synthetic", type=int, default=3, help="synthetic spines (0-3)")
     arguments = parser.parse_args(argv)
     if arguments.command == "demo-cohort":
-        print(write_demo_cohort(arguments.folder))
+        print(write_demo_cohort(arguments.folder, arguments.synthetic))
     return 0
 
 
