@@ -12,19 +12,33 @@ Two methods, chosen by :class:`DiscParams` ``method``:
 ``conforming`` (preset ``default``)
     Marching cubes of two touching masks puts a disc vertex and a vertebra vertex at the
     same voxel-edge midpoint for every voxel face they share, so the raw contact vertices
-    (``outside_label`` = the vertebra) correspond one-to-one and bit-identically to raw
-    vertebra vertices. Each such disc vertex takes the smoothed position of its vertebra
-    vertex (smoothing keeps vertebra vertex order), is pinned, and only the other disc
-    vertices are Taubin-smoothed, each kept within ``max_displacement_voxels`` of its raw
-    position along every voxel axis. No dilation. Free disc vertices that end inside a
-    vertebra by more than half the tolerance are projected onto its surface and pinned, and
-    the free vertices are smoothed again, for ``repair_rounds`` rounds; after the last round
-    any offender left is projected without further smoothing. Finally the free corners of
-    any flipped or zero-area face are moved back toward their raw position (then, if that
-    is not enough, toward their neighbours' mean) until the face is valid.
+    correspond one-to-one and bit-identically to raw vertebra vertices. Each such disc
+    vertex takes the smoothed position of its vertebra vertex (smoothing keeps vertebra
+    vertex order), is pinned, and only the other disc vertices are Taubin-smoothed, each
+    kept within ``max_displacement_voxels`` of its raw position along every voxel axis. No
+    dilation. A contact vertex without a partner (``outside_label`` names the vertebra, but
+    it is a cube-centre vertex of an ambiguous marching-cubes case that the vertebra
+    resolved without one; rare) is put on the vertebra surface and pinned. Free disc
+    vertices that end inside a vertebra by more than half the tolerance are projected onto
+    its surface and pinned, and the free vertices are smoothed again, for ``repair_rounds``
+    rounds; after the last round any offender left is projected without further smoothing.
+    Then the free corners of any flipped or zero-area face are moved back toward their raw
+    position (then, if that is not enough, toward their neighbours' mean) until the face
+    is valid. Finally (``conform_faces``) the disc takes the vertebra's own triangles where
+    the two triangulations of the shared patch differ (:func:`conform_contact_faces`).
 
-Faces and vertex order of the disc never change, so disc vertex ``i`` is raw disc vertex
-``i`` and per-vertex properties of the raw mesh carry over.
+Measured (``benchmarks/disc_interface.py``, phantoms at 1 x 1 x 3.3 mm and 1.5 mm, seeds
+0-2, 24 discs, and the TPTBox MRI sample): the default shares every contact vertex except
+one cube-centre vertex in one disc (which lies on the vertebra surface), no disc vertex
+inside a vertebra, no zero-area or flipped face, volume -1.5 % to 0 % of the truth (raw
+-1.5 % to +0.2 %), symmetric mean distance to the true disc surface 0.13-0.20 mm (raw
+0.25-0.30 mm). The paper preset: 61-90 % shared, gaps up to 2.5 mm, up to 404 vertices
+inside a vertebra by up to 1.6 mm, up to 100 collapsed vertex pairs and 198 zero-area
+faces, volume +13 % to +16 %, distance 0.54-0.68 mm.
+
+Vertex order never changes, so disc vertex ``i`` is raw disc vertex ``i`` and per-vertex
+properties of the raw mesh carry over; faces change only where ``conform_faces`` swaps in
+the vertebra's contact triangles, and vertices it needs from the vertebra are appended.
 """
 
 from __future__ import annotations
@@ -555,9 +569,11 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
 
     Returns
     -------
-    mesh : smoothed disc, same faces and vertex order as ``raw_disc``, vertex properties of the
-        raw mesh plus ``interface`` (uint8, 1 where the vertex equals a vertebra vertex) and
-        ``interface_vertebra`` (int32 vertebra label, 0 elsewhere).
+    mesh : smoothed disc; vertices ``0..n-1`` are ``raw_disc``'s in the same order (faces the
+        same except contact triangles swapped by ``conform_faces``, whose appended vertebra
+        vertices follow), vertex properties of the raw mesh plus ``interface`` (uint8, 1
+        where the vertex equals a vertebra vertex) and ``interface_vertebra`` (int32
+        vertebra label, 0 elsewhere).
     records : one :class:`InterfaceRecord` per vertebra in ``vertebrae``.
     info : what happened: ``disc``, ``method``, ``neighbours`` (expected above/below),
         ``present`` and ``missing`` neighbour labels, ``single_neighbour`` (bool),
@@ -566,7 +582,8 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         put on the vertebra surface and pinned, ``surface_pinned_vertices`` in all),
         ``collapsed_vertices`` (paper: disc vertices sharing a vertebra vertex with another),
         ``projected_vertices``, ``repair_rounds``, ``unfolded_vertices`` and ``bad_faces``
-        (flipped or zero-area faces left; conforming), ``notes`` (list of str).
+        (flipped or zero-area faces left; conforming), ``conformed_patches`` and
+        ``appended_vertices`` (``conform_faces``), ``notes`` (list of str).
     """
     params = PRESETS["default"] if params is None else params
     for label, (vertebra_raw, vertebra_smooth) in vertebrae.items():
