@@ -214,6 +214,8 @@ METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
 def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels) -> None:
     started = time.perf_counter()
     phantom = make_spine_phantom(levels=levels, **spec)
+    case_name = case
+    case = f"{case} s{spec['seed']}"
     label_map = phantom.label_map()
     raw, _ = structure_surfaces(label_map)
     names = _vertebrae(raw)
@@ -231,14 +233,14 @@ def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels) -> 
         seconds = time.perf_counter() - started
         for name in names:
             scores = score_surface(meshes[name], truth[name], truth_scene=scenes[name])
-            rows.append({"case": case, "method": method, "structure": name,
+            rows.append({"case": case_name, "seed": spec["seed"], "method": method, "structure": name,
                          "vertices": len(meshes[name].vertices), "seconds": seconds,
                          **{key: scores.get(key, float("nan")) for key in METRICS}})
         print(f"[{case}] {method}: {seconds:.2f} s", file=sys.stderr)
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """Means over the vertebrae of each case and method, one table row each."""
+    """Means over the vertebrae (of every seed) of each case and method, one row each."""
     header = ["case", "method", "endplate mean", "endplate p95", "rim mean", "rim p95",
               "overall mean", "overall p95", "volume %"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -264,12 +266,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", default=",".join(CASES),
                         help="comma-separated subset of: " + ", ".join(CASES))
     parser.add_argument("--levels", default="20,21,22,23,24", help="vertebra labels of the phantom")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="phantoms per case (seeds: the case's seed, +10, +20, ...)")
     args = parser.parse_args(argv)
     methods = {name: METHODS[name] for name in args.methods.split(",")}
     levels = tuple(int(x) for x in args.levels.split(","))
     rows: list[dict] = []
     for case in args.cases.split(","):
-        run_case(case, CASES[case], methods, rows, levels)
+        for extra in range(args.seeds):
+            spec = dict(CASES[case], seed=CASES[case]["seed"] + 10 * extra)
+            run_case(case, spec, methods, rows, levels)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
