@@ -17,7 +17,6 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .mesh import SurfaceMesh
 
