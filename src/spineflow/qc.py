@@ -608,16 +608,23 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
     """
     thresholds = DEFAULT_THRESHOLDS if thresholds is None else thresholds
     check_thresholds(thresholds)
-    frame = frame.copy()
+    frame = frame.copy(deep=False)  # new columns only; the caller's frame is left as it is
     level = np.zeros(len(frame), dtype=np.int64)
     reasons: list[list[str]] = [[] for _ in range(len(frame))]
     variant = frame["variant"].to_numpy() if "variant" in frame else np.full(len(frame), "")
+    of_variants: dict[tuple, np.ndarray] = {}
     for metric, rule in thresholds.items():
         if metric not in frame:
             continue
-        values = pd.to_numeric(frame[metric], errors="coerce").to_numpy(dtype=np.float64)
+        try:
+            values = frame[metric].to_numpy(dtype=np.float64, na_value=np.nan)
+        except (TypeError, ValueError):
+            values = pd.to_numeric(frame[metric], errors="coerce").to_numpy(dtype=np.float64)
         compared = np.abs(values) if rule.get("abs") else values
-        applies = np.isin(variant, list(rule.get("variants", VARIANTS))) & np.isfinite(values)
+        variants = tuple(rule.get("variants", VARIANTS))
+        if variants not in of_variants:
+            of_variants[variants] = np.isin(variant, list(variants))
+        applies = of_variants[variants] & np.isfinite(values)
         for bound_level, side in ((2, "fail"), (1, "warn")):
             for direction, symbol in (("above", ">"), ("below", "<")):
                 bound = rule.get(f"{side}_{direction}")

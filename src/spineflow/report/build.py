@@ -25,6 +25,7 @@ from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from .. import qc
@@ -158,7 +159,7 @@ def _has_meshes(folder: Path | None) -> bool:
 
 
 def load_metrics(record: SubjectRecord, thresholds: dict, compute_missing: bool) -> None:
-    """Fill ``record.metrics`` from ``qc/metrics.csv`` (or compute it from the meshes), flagged."""
+    """Fill ``record.metrics`` from ``qc/metrics.csv`` (or compute it from the meshes), unflagged."""
     frame = None
     csv = record.folder / "qc" / "metrics.csv" if record.folder else None
     if csv is not None and csv.exists():
@@ -171,10 +172,7 @@ def load_metrics(record: SubjectRecord, thresholds: dict, compute_missing: bool)
     if frame is not None:
         frame = frame.drop(columns=[c for c in ("flag", "flag_reason") if c in frame])
         frame["subject"] = record.subject
-        record.metrics = qc.flag_rows(frame, thresholds)
-        if not record.metrics.empty:
-            record.verdicts = _flag_counts(record.metrics)[0]
-            record.structures = int(record.metrics["structure"].nunique())
+        record.metrics = frame
     if not record.status:
         record.status = "ok" if record.metrics is not None else "missing"
 
@@ -202,21 +200,6 @@ def load_view(record: SubjectRecord, faces_per_structure: int) -> None:
             flags = structure_flags(record.metrics)
             for structure in record.view.get("structures", []):
                 structure["flag"] = flags.get(structure["name"], structure.get("flag", "ok"))
-
-
-def _flag_counts(frame: pd.DataFrame) -> tuple[dict[str, int], dict[str, dict[str, int]]]:
-    verdict = {level: 0 for level in qc.FLAG_LEVELS}
-    by_variant = {v: {level: 0 for level in qc.FLAG_LEVELS} for v in qc.VARIANTS}
-    if frame.empty:
-        return verdict, by_variant
-    rank = {level: i for i, level in enumerate(qc.FLAG_LEVELS)}
-    rows = frame[frame["variant"].isin(VERDICT_VARIANTS)]
-    worst = rows.groupby(["subject", "structure"])["flag"].agg(lambda s: max(s, key=rank.__getitem__))
-    for level, count in worst.value_counts().items():
-        verdict[level] = int(count)
-    for (variant, level), count in frame.groupby(["variant", "flag"]).size().items():
-        by_variant.setdefault(variant, {lv: 0 for lv in qc.FLAG_LEVELS})[level] = int(count)
-    return verdict, by_variant
 
 
 def _number(value: object) -> str:
@@ -269,15 +252,9 @@ def _failed_html(records: list[SubjectRecord]) -> str:
             f'<th>stage</th><th>error</th></tr></thead><tbody>{rows}</tbody></table></div>')
 
 
-def _flagged_html(frame: pd.DataFrame, max_rows: int) -> str:
-    if frame.empty:
-        return "<p>No metrics.</p>"
-    flagged = frame[frame["flag"] != "ok"].copy()
-    if flagged.empty:
+def _flagged_html(shown: pd.DataFrame, total: int) -> str:
+    if total == 0:
         return "<p>No flagged structures.</p>"
-    flagged["_rank"] = flagged["flag"].map({"fail": 0, "warn": 1})
-    flagged = flagged.sort_values(["_rank", "subject", "structure", "variant"], kind="stable")
-    shown = flagged.head(max_rows)
     header = ("<tr><th>subject</th><th>structure</th><th>level</th><th>variant</th><th>flag</th>"
               "<th>reason</th>" + "".join(f"<th>{esc(m)}</th>" for m in TABLE_METRICS) + "</tr>")
     body = []
@@ -290,9 +267,9 @@ def _flagged_html(frame: pd.DataFrame, max_rows: int) -> str:
             f'<td>{esc(level_name(values["kind"], int(values["label"])))}</td><td>{esc(values["variant"])}</td>'
             f'<td class="{esc(values["flag"])}" data-v="{0 if values["flag"] == "fail" else 1}">'
             f'{esc(values["flag"])}</td><td>{esc(values["flag_reason"])}</td>{cells}</tr>')
-    note = (f"<p>Showing {len(shown)} of {len(flagged)} flagged rows (fail first); "
-            "the CSV has all.</p>" if len(shown) < len(flagged) else
-            f"<p>{len(flagged)} flagged rows (click a header to sort).</p>")
+    note = (f"<p>Showing {len(shown)} of {total} flagged rows (fail first); "
+            "the CSV has all.</p>" if len(shown) < total else
+            f"<p>{total} flagged rows (click a header to sort).</p>")
     return (note + '<div class="scroll"><table class="sortable" id="flagged"><thead>'
             f'{header}</thead><tbody>{"".join(body)}</tbody></table></div>')
 
@@ -383,14 +360,90 @@ def _write_atomic(path: Path, text: str) -> None:
             temporary.unlink()
 
 
-def cohort_frame(records: list[SubjectRecord]) -> pd.DataFrame:
-    """All QC rows of all subjects, documented columns first, then flag and extras."""
-    frames = [r.metrics for r in records if r.metrics is not None and not r.metrics.empty]
-    columns = list(qc.ID_COLUMNS) + list(qc.METRIC_NAMES) + ["flag", "flag_reason"]
-    if not frames:
-        return pd.DataFrame(columns=columns)
-    frame = pd.concat(frames, ignore_index=True)
-    return frame[columns + [c for c in frame.columns if c not in columns]]
+CSV_COLUMNS = list(qc.ID_COLUMNS) + list(qc.METRIC_NAMES) + ["flag", "flag_reason"]
+_PLOT_COLUMNS = sorted({metric for metric, *_ in KEY_PLOTS})
+_FLAGGED_COLUMNS = ["subject", "structure", "kind", "label", "variant", "flag", "flag_reason",
+                    *TABLE_METRICS]
+_RANK = {level: i for i, level in enumerate(qc.FLAG_LEVELS)}
+_VARIANT_INDEX = {variant: i for i, variant in enumerate(qc.VARIANTS)}
+
+
+class CohortRows:
+    """One pass over the subjects' flagged QC rows: streams the cohort CSV, keeps only what
+    the page needs (counts, compact plot columns, the first flagged rows).
+
+    Memory stays near 50 bytes per row (float32 plot metrics, categorical ids) instead of the
+    whole table, so a cohort of 30,000 subjects x 120 rows fits a small report job.
+    """
+
+    def __init__(self, handle, max_flagged: int) -> None:
+        self.handle = handle
+        self.max_flagged = max_flagged
+        handle.write(",".join(CSV_COLUMNS) + "\n")
+        self.rows = 0
+        self.structures = 0
+        self.verdicts = {level: 0 for level in qc.FLAG_LEVELS}
+        self.by_variant = {v: {level: 0 for level in qc.FLAG_LEVELS} for v in qc.VARIANTS}
+        self.flagged = {"fail": [], "warn": []}
+        self.flagged_kept = {"fail": 0, "warn": 0}
+        self.flagged_total = 0
+        self._plots: list[tuple[np.ndarray, ...]] = []
+
+    def add(self, frame: pd.DataFrame) -> dict[str, int]:
+        """Add one subject's flagged rows; returns its structure verdict counts."""
+        if list(frame.columns) != CSV_COLUMNS:
+            frame = frame.reindex(columns=CSV_COLUMNS)
+        frame.to_csv(self.handle, header=False, index=False)
+        self.rows += len(frame)
+        rank = frame["flag"].map(_RANK).to_numpy()
+        variant = frame["variant"].to_numpy()
+        codes, names = pd.factorize(frame["structure"])
+        worst = np.full(len(names), -1)
+        chosen = np.isin(variant, VERDICT_VARIANTS)
+        np.maximum.at(worst, codes[chosen], rank[chosen])
+        counts = np.bincount(worst[worst >= 0], minlength=3)
+        verdicts = {level: int(counts[i]) for i, level in enumerate(qc.FLAG_LEVELS)}
+        for level, count in verdicts.items():
+            self.verdicts[level] += count
+        self.structures += len(names)
+        for name in np.unique(variant):
+            per = np.bincount(rank[variant == name], minlength=3)
+            counts_of = self.by_variant.setdefault(str(name), {lv: 0 for lv in qc.FLAG_LEVELS})
+            for i, level in enumerate(qc.FLAG_LEVELS):
+                counts_of[level] += int(per[i])
+        n = len(frame)
+        self._plots.append((
+            (frame["kind"].to_numpy() == "disc").astype(np.int8),
+            frame["label"].to_numpy(dtype=np.int16),
+            np.array([_VARIANT_INDEX.get(v, -1) for v in variant], dtype=np.int8),
+            np.column_stack([frame[c].to_numpy(dtype=np.float32, na_value=np.nan) if c in frame
+                             else np.full(n, np.nan, np.float32) for c in _PLOT_COLUMNS])))
+        for level in ("fail", "warn"):
+            rows = frame[frame["flag"] == level]
+            self.flagged_total += len(rows)
+            room = self.max_flagged - self.flagged_kept[level]
+            if room > 0 and len(rows):
+                self.flagged[level].append(rows.reindex(columns=_FLAGGED_COLUMNS).head(room))
+                self.flagged_kept[level] += min(room, len(rows))
+        return verdicts
+
+    def plot_frame(self) -> pd.DataFrame:
+        """Compact rows (kind, label, variant, plotted metrics) of the whole cohort."""
+        if not self._plots:
+            return pd.DataFrame(columns=["kind", "label", "variant", *_PLOT_COLUMNS])
+        kind, label, variant, values = (np.concatenate(parts) for parts in zip(*self._plots))
+        frame = pd.DataFrame(values, columns=_PLOT_COLUMNS)
+        frame.insert(0, "kind", np.array(["vertebra", "disc"])[kind])
+        frame.insert(1, "label", label)
+        frame.insert(2, "variant", np.array([*qc.VARIANTS, ""])[variant])
+        return frame
+
+    def flagged_frame(self) -> pd.DataFrame:
+        """The first flagged rows, failing before warning, in cohort order."""
+        parts = self.flagged["fail"] + self.flagged["warn"]
+        if not parts:
+            return pd.DataFrame(columns=_FLAGGED_COLUMNS)
+        return pd.concat(parts, ignore_index=True).head(self.max_flagged)
 
 
 def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.PathLike,
@@ -427,22 +480,42 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
     thresholds = qc.DEFAULT_THRESHOLDS if thresholds is None else thresholds
     qc.check_thresholds(thresholds)
     records = collect_subjects(results_dir, subjects, statuses)
-    for record in records:
-        try:
-            load_metrics(record, thresholds, compute_missing)
-        except Exception as error:  # one broken subject must not block the report
-            record.status = "failed"
-            record.stage = record.stage or "qc"
-            record.error = _one_line(f"{type(error).__name__}: {error}")
+    output_csv = Path(output_csv)
+    output_csv.parent.mkdir(parents=True, exist_ok=True)
+    temporary_csv = atomic_path(output_csv)
+    try:
+        with open(temporary_csv, "w", encoding="utf-8", newline="") as handle:
+            cohort = CohortRows(handle, max_table_rows)
+            for record in records:
+                try:
+                    load_metrics(record, thresholds, compute_missing)
+                    if record.metrics is not None and not record.metrics.empty:
+                        flagged = qc.flag_rows(record.metrics, thresholds)
+                        record.verdicts = cohort.add(flagged)
+                        record.structures = int(flagged["structure"].nunique())
+                        # keep rows only where a view was computed with them (no CSV to re-read)
+                        record.metrics = flagged if record.view is not None else None
+                except Exception as error:  # one broken subject must not block the report
+                    record.metrics = None
+                    record.status = "failed"
+                    record.stage = record.stage or "qc"
+                    record.error = _one_line(f"{type(error).__name__}: {error}")
+        os.chmod(temporary_csv, 0o644)
+        os.replace(temporary_csv, output_csv)
+    finally:
+        if temporary_csv.exists():
+            temporary_csv.unlink()
     candidates = [r for r in records if r.structures > 0 or _has_meshes(r.folder)]
     chosen = sorted(candidates, key=lambda r: (-r.verdicts["fail"], -r.verdicts["warn"]))
     chosen = chosen[:max(0, max_3d_subjects)]
-    frame = cohort_frame(records)
-    qc.write_csv_atomic(frame, output_csv)
-    for record in records:  # only the 3D subjects need their own rows again
-        if record not in chosen:
-            record.metrics = None
-    verdicts, by_variant = _flag_counts(frame)
+    for record in chosen:
+        if record.metrics is None:
+            try:
+                load_metrics(record, thresholds, compute_missing)
+                if record.metrics is not None:
+                    record.metrics = qc.flag_rows(record.metrics, thresholds)
+            except Exception:
+                record.metrics = None
     views, anchors, sections = [], {}, []
     for record in chosen:
         try:
@@ -463,13 +536,14 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
         subjects_ok=sum(r.status == "ok" for r in records),
         subjects_failed=sum(r.status == "failed" for r in records),
         subjects_missing=sum(r.status not in ("ok", "failed") for r in records),
-        structures=int(frame[["subject", "structure"]].drop_duplicates().shape[0]) if not frame.empty else 0,
-        rows=len(frame), verdicts=verdicts, flags_by_variant=by_variant,
+        structures=cohort.structures, rows=cohort.rows, verdicts=cohort.verdicts,
+        flags_by_variant=cohort.by_variant,
         subjects_3d=[r.subject for r in chosen if r.subject in anchors])
 
-    plots = "".join(level_box_plot(frame, metric, kind, variants, title_,
+    plot_rows = cohort.plot_frame()
+    plots = "".join(level_box_plot(plot_rows, metric, kind, variants, title_,
                                    next(m.unit for m in qc.METRICS if m.name == metric))
-                    for metric, kind, variants, title_ in KEY_PLOTS) if not frame.empty else ""
+                    for metric, kind, variants, title_ in KEY_PLOTS) if len(plot_rows) else ""
     script = _asset("viewer.js")
     style = _asset("report.css")
     csp = (f"default-src 'none'; script-src {_csp_hash(script)}; style-src {_csp_hash(style)}; "
@@ -501,7 +575,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
 <p>Box: quartiles and median; whiskers: min and max over the cohort. Hover a box for its numbers.</p>
 <div class="plots">{plots or "<p>No metrics.</p>"}</div>
 <h2 id="flagged-structures">Flagged structures</h2>
-{_flagged_html(frame, max_table_rows)}
+{_flagged_html(cohort.flagged_frame(), cohort.flagged_total)}
 <h2 id="subjects-list">Subjects</h2>
 {_subjects_html(records, anchors, max_table_rows)}
 <h2 id="views">3D views</h2>

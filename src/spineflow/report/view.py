@@ -133,10 +133,10 @@ def structure_flags(frame: pd.DataFrame, variants: tuple[str, ...] = ("raw", "sm
     """structure -> worst flag over the rows of ``variants`` (the structure's verdict)."""
     if "flag" not in frame or frame.empty:
         return {}
-    rank = {level: i for i, level in enumerate(qc.FLAG_LEVELS)}
     rows = frame[frame["variant"].isin(variants)]
-    worst = rows.groupby("structure")["flag"].agg(lambda s: max(s, key=rank.__getitem__))
-    return worst.to_dict()
+    rank = rows["flag"].map({level: i for i, level in enumerate(qc.FLAG_LEVELS)})
+    worst = rank.groupby(rows["structure"]).max()
+    return {name: qc.FLAG_LEVELS[int(level)] for name, level in worst.items()}
 
 
 def subject_qc(subject_dir: str | os.PathLike, subject: str | None = None,
