@@ -7,7 +7,10 @@ phantoms, against its true surface (volume change and symmetric mean surface dis
 marching cubes beside it).
 
     .venv/bin/python benchmarks/disc_interface.py [--seeds 0 1] [--levels 20 21 22 23]
-        [--csv out.csv]
+        [--demo] [--csv out.csv]
+
+``--demo`` scores the demo cohort's synthetic spines (:data:`spineflow.phantom.DEMO_SUBJECTS`)
+instead of the seeded phantoms.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from spineflow.discs import PRESETS, contact_threshold, smooth_disc
 from spineflow.interface import interface_metrics, surface_distance
 from spineflow.labels import disc_neighbours, load_label_map, parse_structure_name, vertebra_above
 from spineflow.params import resolve_vertebra_params
-from spineflow.phantom import make_spine_phantom
+from spineflow.phantom import DEMO_SUBJECTS, make_spine_phantom
 from spineflow.surface import structure_surfaces
 from spineflow.vertebra import smooth_vertebra
 
@@ -85,10 +88,17 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--levels", type=int, nargs="+", default=[20, 21, 22, 23])
+    parser.add_argument("--demo", action="store_true")
     parser.add_argument("--csv", type=Path)
     args = parser.parse_args(argv)
     rows = score("tptbox_mri", load_label_map(TPTBOX))
-    for seed in args.seeds:
+    if args.demo:
+        for spec in DEMO_SUBJECTS:
+            spec = dict(spec)
+            subject = spec.pop("subject")
+            spine = make_spine_phantom(**spec)
+            rows += score(subject, spine.label_map(), spine.truth_mesh)
+    for seed in ([] if args.demo else args.seeds):
         for spacing, orientation in (((1.0, 1.0, 3.3), "PIR"), (1.5, "RAS")):
             spine = make_spine_phantom(levels=tuple(args.levels), spacing_mm=spacing,
                                        orientation=orientation, seed=seed)
