@@ -14,7 +14,6 @@ here, so spineflow fits the quadrics itself.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 from .smoothing import vertex_adjacency
 
@@ -59,27 +58,38 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2) -> n
     reach = adjacency.copy()
     for _ in range(rings - 1):
         reach = reach + reach @ adjacency
-    reach = (reach - sp.diags(reach.diagonal())).tocsr()
-    reach.eliminate_zeros()
-    owner = np.repeat(np.arange(n), np.diff(reach.indptr))
-    neighbour = reach.indices
+    reach = reach.tocsr()
+    rows = np.repeat(np.arange(n), np.diff(reach.indptr))
+    off_diagonal = reach.indices != rows
+    owner, neighbour = rows[off_diagonal], reach.indices[off_diagonal]
+    counts = np.bincount(owner, minlength=n)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     normals = vertex_normals(vertices, faces)
     tangent_u, tangent_v = _tangent_frames(normals)
     offset = vertices[neighbour] - vertices[owner]
     u = np.einsum("ij,ij->i", offset, tangent_u[owner])
     v = np.einsum("ij,ij->i", offset, tangent_v[owner])
     w = np.einsum("ij,ij->i", offset, normals[owner])
-    basis = np.stack([u * u, u * v, v * v, u, v], axis=1)
-    # normal equations per vertex, summed over its neighbours
+    basis = (u * u, u * v, v * v, u, v)
+    # normal equations per vertex, summed over its neighbours (contiguous in CSR order)
+    starts = np.minimum(first, max(len(owner) - 1, 0))
+    lonely = counts == 0
+
+    def per_vertex(values: np.ndarray) -> np.ndarray:
+        if len(values) == 0:
+            return np.zeros(n)
+        total = np.add.reduceat(values, starts)
+        total[lonely] = 0.0
+        return total
+
     normal_matrix = np.zeros((n, 5, 5))
     right = np.zeros((n, 5))
     for row in range(5):
-        right[:, row] = np.bincount(owner, basis[:, row] * w, minlength=n)
+        right[:, row] = per_vertex(basis[row] * w)
         for col in range(row, 5):
-            total = np.bincount(owner, basis[:, row] * basis[:, col], minlength=n)
+            total = per_vertex(basis[row] * basis[col])
             normal_matrix[:, row, col] = total
             normal_matrix[:, col, row] = total
-    counts = np.bincount(owner, minlength=n)
     scale = np.trace(normal_matrix, axis1=1, axis2=2)
     usable = (counts >= 5) & (scale > 0) & (np.linalg.norm(normals, axis=1) > 0)
     ridge = 1e-12 * np.maximum(scale, 1e-300)

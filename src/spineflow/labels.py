@@ -72,8 +72,38 @@ class LabelMap:
 
     def structure_labels(self) -> list[int]:
         """Labels present, vertebrae first, each group sorted."""
-        present = set(np.unique(self.labels).tolist()) - {0}
-        return sorted(present & VERTEBRA_LABELS) + sorted(present & DISC_LABELS)
+        return ordered_structures(present_labels(self.labels))
+
+
+def label_regions(labels: np.ndarray) -> list[tuple[slice, ...] | None]:
+    """``scipy.ndimage.find_objects`` of an integer volume: bounding box of label ``i`` at
+    index ``i - 1`` (None where absent), read in memory order.
+
+    NIfTI volumes arrive Fortran-ordered; find_objects walks them in C order, ten times
+    slower on a 0.5 mm spine, so such a volume is scanned through its transpose.
+    """
+    if labels.flags.f_contiguous and not labels.flags.c_contiguous:
+        return [None if region is None else region[::-1]
+                for region in ndimage.find_objects(labels.T)]
+    return ndimage.find_objects(labels)
+
+
+def present_labels(labels: np.ndarray) -> set[int]:
+    """The positive labels that occur in an integer volume.
+
+    One pass of :func:`label_regions`, without sorting or copying the volume
+    (``np.unique`` sorts a flattened copy: seconds on a 0.5 mm spine).
+    """
+    if labels.size == 0:
+        return set()
+    if labels.dtype.kind == "b":
+        return {1} if labels.any() else set()
+    return {index + 1 for index, region in enumerate(label_regions(labels)) if region is not None}
+
+
+def ordered_structures(present: set[int]) -> list[int]:
+    """Vertebra labels of ``present`` sorted, then disc labels sorted (others dropped)."""
+    return sorted(present & VERTEBRA_LABELS) + sorted(present & DISC_LABELS)
 
 
 def structure_name(label: int) -> str:
@@ -205,7 +235,7 @@ def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
 
 
 def _check_known(data: np.ndarray, known: frozenset[int], scheme: str, subject, path) -> None:
-    present = set(np.unique(data).tolist()) - {0}
+    present = present_labels(data)
     unknown = sorted(present - known)
     if unknown:
         raise SubjectInputError(subject, path, f"labels {unknown[:10]} are outside the {scheme} "
@@ -214,13 +244,13 @@ def _check_known(data: np.ndarray, known: frozenset[int], scheme: str, subject, 
 
 def _from_spineps(data, affine, endplates, subject, path) -> LabelMap:
     _check_known(data, VERTEBRA_LABELS | DISC_LABELS | ENDPLATE_LABELS, "spineps", subject, path)
-    labels = data.copy()
+    labels = data  # read_nifti's own array: relabelled in place
     notes: list[str] = []
     endplate = labels >= 200
     if endplate.any():
         count = int(endplate.sum())
         if endplates == "disc":
-            present = np.unique(labels)
+            present = sorted(present_labels(labels))
             has_disc = np.isin(labels - 100, present) & endplate
             labels[has_disc] -= 100
             orphans = endplate & ~has_disc
@@ -251,7 +281,7 @@ def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: 
 
 def _from_verse(data, affine, subject, path) -> LabelMap:
     _check_known(data, VERTEBRA_LABELS, "verse", subject, path)
-    return LabelMap(data.copy(), affine, "verse", ["VerSe masks have no discs: no endplate selection"])
+    return LabelMap(data, affine, "verse", ["VerSe masks have no discs: no endplate selection"])
 
 
 def _from_totalsegmentator(data, affine, discs, subject, path) -> LabelMap:

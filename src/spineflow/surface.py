@@ -19,7 +19,7 @@ import numpy as np
 from scipy import ndimage
 from skimage import measure
 
-from .labels import LabelMap, structure_name
+from .labels import LabelMap, label_regions, ordered_structures, structure_name
 from .mesh import SurfaceMesh
 
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
@@ -64,13 +64,30 @@ def clean_mask(mask: np.ndarray, min_fragment_fraction: float = 0.05,
     if keep.sum() > 1:
         record.notes.append(f"{int(keep.sum())} separate components kept as separate shells")
     if fill_cavities:
-        filled = ndimage.binary_fill_holes(kept)
+        filled = fill_holes(kept)
         record.filled_cavity_voxels = int(filled.sum() - kept.sum())
         if record.filled_cavity_voxels:
             record.notes.append(f"filled {record.filled_cavity_voxels} enclosed cavity voxels")
         kept = filled
         record.kept_voxels = int(kept.sum())
     return kept, record
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` with every background region that does not reach the array border filled.
+
+    Same result as ``scipy.ndimage.binary_fill_holes`` (6-connected background), by one
+    labelling pass instead of its dilation to convergence.
+    """
+    background, count = ndimage.label(~mask)
+    if count == 0:
+        return mask.copy()
+    border = np.concatenate([np.unique(np.take(background, index, axis=axis))
+                             for axis in range(mask.ndim) for index in (0, -1)])
+    outside = np.zeros(count + 1, dtype=bool)
+    outside[border] = True
+    outside[0] = False
+    return ~outside[background]
 
 
 def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None = None,
@@ -139,10 +156,11 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
     structures that were not meshed), names as in :func:`spineflow.labels.structure_name`.
     """
     labels = label_map.labels
-    regions = ndimage.find_objects(labels.astype(np.int32))
+    regions = label_regions(labels)
+    present = {index + 1 for index, region in enumerate(regions) if region is not None}
     meshes: dict[str, SurfaceMesh] = {}
     records: dict[str, FragmentRecord] = {}
-    for label in label_map.structure_labels():
+    for label in ordered_structures(present):
         region = regions[label - 1]
         crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
                      for s, n in zip(region, labels.shape))
