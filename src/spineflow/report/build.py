@@ -240,15 +240,17 @@ def _summary_html(summary: ReportSummary) -> str:
             f'over the {" and ".join(VERDICT_VARIANTS)} meshes. Rows per variant:</p>{table}')
 
 
-def _failed_html(records: list[SubjectRecord]) -> str:
+def _failed_html(records: list[SubjectRecord], max_rows: int) -> str:
     bad = [r for r in records if r.status != "ok"]
     if not bad:
         return "<p>No failed subjects.</p>"
+    note = (f"<p>Showing {max_rows} of {len(bad)} subjects.</p>" if len(bad) > max_rows else "")
+    bad = bad[:max_rows]
     rows = "".join(
         f'<tr class="failed-subject"><td>{esc(r.subject)}</td><td class="{"fail" if r.status == "failed" else "warn"}">'
         f'{esc(r.status)}</td><td>{esc(r.stage)}</td><td class="error">{esc(r.error)}</td></tr>'
         for r in bad)
-    return ('<div class="scroll"><table class="sortable" id="failed-subjects"><thead><tr><th>subject</th><th>status</th>'
+    return (note + '<div class="scroll"><table class="sortable" id="failed-subjects"><thead><tr><th>subject</th><th>status</th>'
             f'<th>stage</th><th>error</th></tr></thead><tbody>{rows}</tbody></table></div>')
 
 
@@ -570,7 +572,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
 <h2 id="summary">Cohort summary</h2>
 {_summary_html(summary)}
 <h2 id="failed">Failed and missing subjects</h2>
-{_failed_html(records)}
+{_failed_html(records, max_table_rows)}
 <h2 id="distributions">Metrics per vertebral level</h2>
 <p>Box: quartiles and median; whiskers: min and max over the cohort. Hover a box for its numbers.</p>
 <div class="plots">{plots or "<p>No metrics.</p>"}</div>
