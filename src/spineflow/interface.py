@@ -74,11 +74,18 @@ def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False
 
     if len(points) == 0:
         return np.zeros(0)
-    query = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
+    points = np.asarray(points, dtype=np.float32)
     scene = _scene(mesh)
+    distance = scene.compute_distance(o3d.core.Tensor(points)).numpy().astype(np.float64)
     if signed:
-        return scene.compute_signed_distance(query, nsamples=3).numpy().astype(np.float64)
-    return scene.compute_distance(query).numpy().astype(np.float64)
+        # only points inside the mesh's bounding box can be inside it
+        low, high = mesh.vertices.min(axis=0) - 1e-3, mesh.vertices.max(axis=0) + 1e-3
+        boxed = np.flatnonzero(np.all((points >= low) & (points <= high), axis=1))
+        if len(boxed):
+            inside = scene.compute_signed_distance(o3d.core.Tensor(points[boxed]),
+                                                   nsamples=3).numpy()
+            distance[boxed] = inside.astype(np.float64)
+    return distance
 
 
 def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
