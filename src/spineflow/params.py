@@ -56,6 +56,7 @@ DEFAULT_PRESET: dict[str, Any] = {
     "contact_threshold_mm": PAPER_CONTACT_THRESHOLD_MM,
     "bound_voxels": 0.5,
     "rim_weight": 1.0,
+    "data_weight": 0.003,
     "volume_tolerance": 0.01,
 }
 
@@ -93,6 +94,8 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
                                              "(the saved endplate mask)"),
         "bound_voxels": ("unit", "largest move along the marching-cubes edge, in voxels"),
         "rim_weight": ("nonnegative", "weight of the rim-line fairing terms"),
+        "data_weight": ("nonnegative", "weight of staying near the raw position (keeps the "
+                                       "curvature the voxels show)"),
         "volume_tolerance": ("fraction", "largest volume change of the walls, fraction of the "
                                          "raw volume"),
     },
@@ -120,6 +123,7 @@ class VertebraParams:
     endplate_lambda, endplate_iterations : uniform Laplace on the contact vertices only.
     bound_voxels : ``bounded_fairing``: largest move along a vertex's voxel edge, voxels.
     rim_weight : ``bounded_fairing``: weight of the rim-line fairing rows.
+    data_weight : ``bounded_fairing``: weight of the distance to the raw position.
     volume_tolerance : ``bounded_fairing``: largest wall volume change, fraction of raw.
     hc_iterations : ``hc_laplace``: iterations.
     """
@@ -136,6 +140,7 @@ class VertebraParams:
     endplate_iterations: int | None = None
     bound_voxels: float | None = None
     rim_weight: float | None = None
+    data_weight: float | None = None
     volume_tolerance: float | None = None
     hc_iterations: int | None = None
 

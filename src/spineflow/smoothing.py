@@ -120,20 +120,20 @@ def kind_averaging(adjacency: sp.csr_matrix, kind: np.ndarray) -> tuple[sp.csr_m
 def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
                          bound: float, row_weights: np.ndarray | None = None,
                          movable: np.ndarray | None = None, normals: np.ndarray | None = None,
-                         constraints: np.ndarray | None = None,
-                         constraint_values: np.ndarray | None = None, iterations: int = 300,
-                         tolerance: float = 1e-4) -> np.ndarray:
+                         data_weight: float | np.ndarray = 0.003, constraints: np.ndarray | None = None,
+                         constraint_values: np.ndarray | None = None,
+                         start: np.ndarray | None = None, max_iterations: int = 50) -> np.ndarray:
     """Fairest surface with every vertex kept on its own segment: bounded least squares.
 
     Each vertex moves only along its direction, ``v_i = r_i + t_i d_i`` with
-    ``|t_i| <= bound``, and ``sum_i w_i |v_i - (M v)_i|^2`` is minimised (``M`` =
-    ``average``, an umbrella operator from :func:`uniform_laplacian` or
-    :func:`kind_averaging`). For marching-cubes vertices ``d_i`` is one voxel edge
-    (world mm) along the vertex's edge axis: the true surface crosses that edge within
-    half a voxel of the vertex, so ``bound`` 0.5 keeps the solution consistent with the
-    voxels. Solved by ADMM on ``t`` with one sparse LU factorisation; stops when the
-    box residual is below ``tolerance`` (units of t) or after ``iterations``. The
-    result always satisfies the bound exactly.
+    ``|t_i| <= bound``, minimising ``sum_i w_i |v_i - (M v)_i|^2 + alpha |t_i d_i|^2``
+    (``M`` = ``average``, an umbrella operator from :func:`uniform_laplacian` or
+    :func:`kind_averaging`; ``alpha`` = ``data_weight``). For marching-cubes vertices
+    ``d_i`` is one voxel edge (world mm) along the vertex's edge axis: the true surface
+    crosses that edge within half a voxel of the vertex, so ``bound`` 0.5 keeps the
+    solution consistent with the voxels. Solved exactly by a primal-dual active-set
+    method (one sparse symmetric solve of the free variables per iteration, typically
+    2-5 iterations).
 
     Parameters
     ----------
@@ -146,17 +146,20 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     normals : (n, 3) unit normals; where given (a non-zero row), only the normal
         component of that vertex's Laplacian is penalised, ``n_i . (v_i - (M v)_i)``
         (no tangential pull); zero rows keep the full 3-D residual.
+    data_weight : ``alpha`` > 0, one value or one per vertex (n,); keeps curvature the voxels show (the plain fairest
+        surface flattens whatever the bounds allow) and makes the problem definite.
     constraints : (n, k) float ``G``; the solution keeps ``G[movable].T @ t = c`` (e.g.
-        ``G`` the linearised volume change of a surface part, see :func:`volume_gradient`),
-        exactly in every ADMM step, at convergence up to ``tolerance``.
+        ``G`` the linearised volume change of a surface part, see :func:`volume_gradient`).
     constraint_values : (k,) float ``c`` (default zeros).
+    start : (n,) float, a guess of ``t`` (e.g. an earlier solution of a similar problem):
+        the active set starts from it, which saves iterations.
+    max_iterations : active-set iterations; if the active set still changes after them,
+        the last iterate, clipped to the bound, is returned.
 
     Returns
     -------
     (n, 3) float64 faired vertices, world mm.
     """
-    from scipy.sparse.linalg import splu
-
     vertices = np.asarray(vertices, dtype=np.float64)
     n = len(vertices)
     index = np.arange(n) if movable is None else np.flatnonzero(movable)
@@ -178,36 +181,67 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
                                for axis in range(3)))
     system = sp.vstack(system_rows).tocsr()
     target = np.concatenate(target_rows)
-    normal = (system.T @ system).tocsc()
-    rho = max(float(normal.diagonal().mean()), 1e-12)
-    solve = splu((normal + rho * sp.identity(len(index), format="csc")).tocsc()).solve
-    if constraints is not None:
+    length2 = np.einsum("ij,ij->i", directions[index], directions[index])
+    alpha = np.broadcast_to(np.asarray(data_weight, dtype=np.float64), (n,))[index]
+    hessian = (system.T @ system + sp.diags(alpha * length2 + 1e-12 * (length2 + 1.0))).tocsc()
+    gradient_target = system.T @ target
+    if constraints is None:
+        gradient, values = np.zeros((len(index), 0)), np.zeros(0)
+    else:
         gradient = np.asarray(constraints, dtype=np.float64).reshape(n, -1)[index]
         values = (np.zeros(gradient.shape[1]) if constraint_values is None
                   else np.asarray(constraint_values, dtype=np.float64).ravel())
         used = np.abs(gradient).sum(axis=0) > 0
         gradient, values = gradient[:, used], values[used]
-        if gradient.size:
-            solved_gradient = np.column_stack([solve(g) for g in gradient.T])
-            schur = np.linalg.inv(gradient.T @ solved_gradient)
-            unconstrained = solve
-
-            def solve(right_hand_side):
-                x = unconstrained(right_hand_side)
-                return x - solved_gradient @ (schur @ (gradient.T @ x - values))
-    rhs = system.T @ target
-    z = np.zeros(len(index))
-    u = np.zeros(len(index))
-    for _ in range(iterations):
-        t = solve(rhs + rho * (z - u))
-        z_old = z
-        z = np.clip(t + u, -bound, bound)
-        u += t - z
-        if max(np.abs(t - z).max(), np.abs(z - z_old).max()) < tolerance:
-            break
+    scale = float(hessian.diagonal().mean())
+    t = np.zeros(len(index)) if start is None else np.clip(np.asarray(start, float)[index],
+                                                           -bound, bound)
+    upper, lower = t >= bound * (1 - 1e-9), t <= -bound * (1 - 1e-9)
+    multiplier = np.zeros(gradient.shape[1])
+    for iteration in range(max_iterations + 1):
+        if iteration:
+            dual = gradient_target - hessian @ t - gradient @ multiplier
+            new_upper, new_lower = t + dual / scale > bound, t + dual / scale < -bound
+            if np.array_equal(new_upper, upper) and np.array_equal(new_lower, lower):
+                break
+            upper, lower = new_upper, new_lower
+        fixed = upper | lower
+        free = np.flatnonzero(~fixed)
+        previous = t[free]
+        t = np.where(upper, bound, np.where(lower, -bound, 0.0))
+        if len(free):
+            solve = _spd_solver(hessian[free][:, free].tocsr())
+            x = solve(gradient_target[free] - hessian[free] @ t, previous)
+            if gradient.shape[1]:
+                g_free = gradient[free]
+                solved = np.column_stack([solve(column, None) for column in g_free.T])
+                remaining = values - gradient[fixed].T @ t[fixed]
+                multiplier = np.linalg.lstsq(g_free.T @ solved, g_free.T @ x - remaining,
+                                             rcond=None)[0]
+                x = x - solved @ multiplier
+            t[free] = x
     faired = vertices.copy()
-    faired[index] += z[:, None] * directions[index]
+    faired[index] += np.clip(t, -bound, bound)[:, None] * directions[index]
     return faired
+
+
+def _spd_solver(matrix: sp.csr_matrix):
+    """``solve(rhs, start)`` for a sparse symmetric positive definite matrix: Jacobi-
+    preconditioned conjugate gradients, sparse LU where they do not converge."""
+    from scipy.sparse.linalg import cg, splu
+
+    inverse_diagonal = sp.diags(1.0 / matrix.diagonal())
+    factor = []
+
+    def solve(rhs: np.ndarray, start: np.ndarray | None) -> np.ndarray:
+        x, info = cg(matrix, rhs, x0=start, rtol=1e-9, atol=0.0, maxiter=5000, M=inverse_diagonal)
+        if info == 0:
+            return x
+        if not factor:
+            factor.append(splu(matrix.tocsc(), permc_spec="MMD_AT_PLUS_A"))
+        return factor[0].solve(rhs)
+
+    return solve
 
 
 def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:

@@ -225,7 +225,8 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
         reference = taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53, 30)
         normals[contact] = vertex_normals(reference, raw.faces)[contact]
     vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels, weights,
-                                    movable=on_edge, normals=normals)
+                                    movable=on_edge, normals=normals,
+                                    data_weight=params.data_weight)
     # Fairing the walls can swell or shrink the vertebra (it flattens within the bounds);
     # a volume change of the walls beyond the tolerance is clamped to it.
     wall_gradient = np.where(contact | rim, 0.0, volume_gradient(raw.vertices, raw.faces,
@@ -239,8 +240,9 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     if clamped:
         vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels,
                                         weights, movable=on_edge, normals=normals,
+                                        data_weight=params.data_weight,
                                         constraints=wall_gradient[:, None],
-                                        constraint_values=[np.sign(change) * limit])
+                                        constraint_values=[np.sign(change) * limit], start=step)
     vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces)
     record["passes"].append({"name": "bounded_fairing", "vertices": "all",
                              "flip_repaired_vertices": repaired,
@@ -250,5 +252,5 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
                              "bound_voxels": params.bound_voxels,
                              "wall_volume_change_unclamped": change / raw_volume if raw_volume else 0.0,
                              "wall_volume_clamped": bool(clamped),
-                             "rim_weight": params.rim_weight})
+                             "rim_weight": params.rim_weight, "data_weight": params.data_weight})
     return vertices
