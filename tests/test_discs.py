@@ -250,6 +250,10 @@ def test_config_presets_and_thresholds():
         DiscParams(method="snap")
     assert [contact_threshold(x) for x in (3, 5, 7, 8, 16, 17, 23, 24, 28)] == \
         [0.6, 0.6, 0.6, 0.7, 0.7, 0.8, 0.8, 0.8, 0.8]
+    partial = DiscParams.from_config({"preset": "paper", "presets": {"paper": {"iterations": 20}}})
+    assert partial == DiscParams(**{**PRESETS["paper"].__dict__, "iterations": 20})
+    with pytest.raises(ValueError, match="unknown preset"):
+        DiscParams.from_config({"preset": "nope", "presets": {}})
     custom = DiscParams.from_config({**DEFAULT_DISC_CONFIG,
                                      "overrides": {"threshold_overrides": {6: 0.9}}})
     assert custom.threshold(6) == 0.9 and custom.threshold(7) == 0.6

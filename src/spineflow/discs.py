@@ -116,8 +116,18 @@ class DiscParams:
     @classmethod
     def from_config(cls, section: dict) -> "DiscParams":
         """``DiscParams`` from a ``discs:`` config section ({preset, presets} as in
-        :data:`DEFAULT_DISC_CONFIG`), optional ``overrides`` applied on top of the preset."""
-        preset = dict(section["presets"][section["preset"]])
+        :data:`DEFAULT_DISC_CONFIG`), optional ``overrides`` applied on top of the preset.
+
+        Keys a preset leaves out take the built-in preset of the same name (``paper`` or
+        ``default``; the ``default`` one for a new name).
+        """
+        name = section.get("preset", "default")
+        presets = section.get("presets") or {}
+        if name not in presets and name not in PRESETS:
+            raise ValueError(f"discs: unknown preset {name!r} "
+                             f"(known: {', '.join(sorted(set(presets) | set(PRESETS)))})")
+        preset = _as_config(PRESETS.get(name, PRESETS["default"]))
+        preset.update(presets.get(name) or {})
         preset.update(section.get("overrides") or {})
         preset["thresholds"] = tuple(tuple(row) for row in preset.get("thresholds",
                                                                       PAPER_THRESHOLDS))
