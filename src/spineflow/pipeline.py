@@ -2,7 +2,9 @@
 
 Stages: :func:`mesh_subject` (label map -> raw meshes), then the smoothing stage and
 QC stage. Each writes one output folder atomically with a ``manifest.json`` (see
-:mod:`spineflow.stage`). Nothing here knows about Snakemake.
+:mod:`spineflow.stage`). Nothing here knows about Snakemake. Each stage imports the
+modules only it needs (open3d, pymeshlab, pandas: about 1.3 s of CPU per process), so
+the mesh job of a cohort does not pay for them.
 """
 
 from __future__ import annotations
@@ -14,16 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .contact import surface_scene
-from .discs import DiscParams, smooth_disc, write_interface
 from .labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
                      vertebra_above)
 from .mesh import SurfaceMesh, read_ply, write_ply
-from .params import resolve_vertebra_params
-from .report import build_cohort_report, write_subject_qc
 from .stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, write_json
 from .surface import structure_surfaces
-from .vertebra import conventional_vertebra, smooth_vertebra
 
 log = logging.getLogger("spineflow")
 
@@ -136,6 +133,11 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
 def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: dict,
                        manifest: dict, smoothed_out: Path, conventional_out: Path,
                        interfaces_out: Path) -> None:
+    from .contact import surface_scene
+    from .discs import DiscParams, smooth_disc, write_interface
+    from .params import resolve_vertebra_params
+    from .vertebra import conventional_vertebra, smooth_vertebra
+
     smoothing_config = config.get("smoothing")
     disc_params = DiscParams.from_config(config["discs"]) if "discs" in config else None
     disc_scenes = {name: surface_scene(mesh) for name, mesh in raw.items()
@@ -176,6 +178,8 @@ def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str |
     and ``status_path``: ``{subject, status, stage, error, notes}`` where ``stage`` is the
     first stage that failed. Returns the status.
     """
+    from .report import write_subject_qc
+
     config = config or {}
     subject_folder = Path(subject_folder)
     meshes = subject_folder / "meshes"
@@ -231,6 +235,8 @@ def cohort_report(results_folder: str | os.PathLike, html_path: str | os.PathLik
 
     ``rejected`` rows are ``{subject, row, reason}``; their ids are never used as paths.
     """
+    from .report import build_cohort_report
+
     config = config or {}
     statuses = {row["subject"]: {"status": "failed", "stage": "sample sheet",
                                  "error": f"sample sheet row {row['row']}: {row['reason']}"}
