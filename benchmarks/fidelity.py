@@ -211,9 +211,10 @@ METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
 
 # --------------------------------------------------------------------------- running
 
-def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels) -> None:
+def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels,
+             osteophyte_mm: float = 0.0) -> None:
     started = time.perf_counter()
-    phantom = make_spine_phantom(levels=levels, **spec)
+    phantom = make_spine_phantom(levels=levels, osteophyte_mm=osteophyte_mm, **spec)
     case_name = case
     case = f"{case} s{spec['seed']}"
     label_map = phantom.label_map()
@@ -266,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", default=",".join(CASES),
                         help="comma-separated subset of: " + ", ".join(CASES))
     parser.add_argument("--levels", default="20,21,22,23,24", help="vertebra labels of the phantom")
+    parser.add_argument("--osteophyte-mm", type=float, default=0.0,
+                        help="give every endplate rim a sharp osteophyte this long (0: none)")
     parser.add_argument("--seeds", type=int, default=1,
                         help="phantoms per case (seeds: the case's seed, +10, +20, ...)")
     args = parser.parse_args(argv)
@@ -275,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     for case in args.cases.split(","):
         for extra in range(args.seeds):
             spec = dict(CASES[case], seed=CASES[case]["seed"] + 10 * extra)
-            run_case(case, spec, methods, rows, levels)
+            run_case(case, spec, methods, rows, levels, args.osteophyte_mm)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))

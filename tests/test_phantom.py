@@ -187,3 +187,32 @@ def test_demo_phantoms_are_readable_label_maps(tmp_path):
     assert first.structure_labels() == second.structure_labels() == [20, 21, 22, 23, 24, 120, 121,
                                                                      122, 123]
     assert np.allclose(first.spacing_mm, [1.0, 1.0, 3.3]) and np.allclose(second.spacing_mm, 1.5)
+
+
+def test_osteophytes_are_sharp_closed_and_keep_the_contact_exact():
+    phantom = make_spine_phantom(levels=(21, 22), spacing_mm=1.0, orientation="RAS", seed=4,
+                                 osteophyte_mm=3.0)
+    plain = make_spine_phantom(levels=(21, 22), spacing_mm=1.0, orientation="RAS", seed=4)
+    bounds = [s.bounds() for s in plain.structures.values()]
+    lower = np.min([b[0] for b in bounds], axis=0) - 6.0
+    upper = np.max([b[1] for b in bounds], axis=0) + 6.0
+    spurred, _ = voxelise(phantom.structures, 1.0, "RAS", lower=lower, upper=upper)
+    assert spurred.shape == plain.labels.shape
+    assert (spurred == 21).sum() > (plain.labels == 21).sum()
+    assert np.array_equal(spurred == 121, plain.labels == 121)
+    structure = phantom.structures["vertebra-21"]
+    spurs = structure.parts[5:]
+    assert len(spurs) == 2
+    mesh = phantom.truth_mesh("vertebra-21")
+    f = mesh.faces
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    assert np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2)
+    region = mesh.vertex_data["region"]
+    # spur tips: on the spur's surface where it has thinned to nothing
+    for spur in spurs:
+        values = spur.values(mesh.vertices)
+        tip = (np.abs(values.max(axis=1)) < 0.05) & (values[:, 1] > -0.5)
+        assert tip.sum() > 50
+        assert np.all(region[tip] == REGION_RIDGE)
+    endplate = mesh.vertices[region == REGION_ENDPLATE]
+    assert _distance(phantom.truth_mesh("disc-121"), endplate).max() < 0.05

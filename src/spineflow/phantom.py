@@ -3,11 +3,11 @@
 Every structure is an implicit function ``f(x)`` of world points (mm, RAS+: x right,
 y anterior, z superior) that is negative inside and approximately the signed distance
 near its surface. A vertebra is a union of parts (body, neural arch, spinous process,
-two transverse processes); each part is an intersection of constraints
-(``f_part = max_k g_k``). The body has concave upper and lower endplates that meet its
-wall at a sharp rim; a disc is bounded above and below by exactly the same endplate
-functions as the vertebrae it touches, so true disc and vertebra surfaces coincide at
-the contact.
+two transverse processes, optional rim osteophytes); each part is an intersection of
+constraints (``f_part = max_k g_k``). The body has concave upper and lower endplates
+that meet its wall at a sharp rim; a disc is bounded above and below by exactly the
+same endplate functions as the vertebrae it touches, so true disc and vertebra
+surfaces coincide at the contact.
 
 * label map: voxel centres classified by the implicit functions, on a grid of any
   spacing and orientation code (``'PIR'``, ``'RAS'``, ``'LPS'``...), same world geometry;
@@ -16,7 +16,7 @@ the contact.
 * truth regions per true vertebra vertex (``region``): 0 other wall, 1 endplate (in
   contact with a disc), 2 within ``ridge_mm`` of a sharp edge (endplate rims, the
   edges of the arch, spinous and transverse processes). True disc vertices get 1 where
-  they touch a vertebra.
+  they touch a vertebra (2 near the vertebrae's rims).
 """
 
 from __future__ import annotations
@@ -233,15 +233,19 @@ class Structure:
             out[start:start + chunk] = value
         return out
 
-    def ridge_mask(self, points: np.ndarray, ridge_mm: float) -> np.ndarray:
-        """True where a surface point lies within ~``ridge_mm`` of a sharp edge of its part."""
+    def ridge_mask(self, points: np.ndarray, ridge_mm: float, shared_mm: float = 0.05) -> np.ndarray:
+        """True where a surface point lies within ~``ridge_mm`` of a sharp edge of its part:
+        two exposed constraints of the part nearest to zero there, and no other part's
+        surface passes through the point (within ``shared_mm``: a seam, not an edge)."""
         part_values = [part.values(points) for part in self.parts]
-        owner = np.argmin(np.stack([_row_max(v) for v in part_values], axis=1), axis=1)
+        value = np.stack([_row_max(v) for v in part_values], axis=1)
+        owner = np.argmin(value, axis=1)
+        on_surface = (np.abs(value) < shared_mm).sum(axis=1)
         ridge = np.zeros(len(points), dtype=bool)
         for index, (part, values) in enumerate(zip(self.parts, part_values)):
             active = (np.abs(values) < ridge_mm) & part.exposed
             ridge |= (owner == index) & (active.sum(axis=1) >= 2)
-        return ridge
+        return ridge & (on_surface <= 1)
 
 
 def _rotation(axis: np.ndarray, degrees: float) -> np.ndarray:
@@ -260,8 +264,44 @@ def _endplate(centre, normal, frame, sizes, dish) -> Endplate:
                     _POSTERIOR_DEPTH * sizes["body_b"], sizes["dish"], dish)
 
 
-def _vertebra(label, centre, frame, sizes, upper: Endplate, lower: Endplate) -> Structure:
-    """Vertebral body between ``upper`` and ``lower`` endplates, plus posterior elements."""
+def _osteophyte(endplate: Endplate, centre, frame, sizes, length: float, angle_deg: float,
+                half_width_deg: float) -> Part:
+    """A sharp lip on the rim of ``endplate``: flush with the endplate plane, reaching
+    ``length`` mm past the body wall over the sector ``angle_deg`` +- ``half_width_deg``
+    (0 = right, 90 = anterior), tapering to a sharp edge (thickness 0.6 ``length`` at the
+    wall)."""
+    a0, b0 = sizes["body_a"], sizes["body_b"]
+    thickness = 0.6 * length
+    slope = np.hypot(1.0, thickness / length)
+    side = -endplate.dish  # +1: the vertebra lies below this endplate (an upper endplate)
+    directions = []
+    for sign in (1.0, -1.0):
+        edge = np.radians(angle_deg + sign * half_width_deg)
+        # outward normal of the sector's side plane through the body axis
+        directions.append(sign * np.array([-np.sin(edge), np.cos(edge)]))
+
+    def function(p):
+        q = _local(p - centre, frame)
+        b = np.where(q[:, 1] >= 0.0, b0, _POSTERIOR_DEPTH * b0)
+        radial = _ellipse_distance(q[:, 0], q[:, 1], a0, b)
+        height = side * endplate.height(p)
+        return np.stack([height, radial - length, -radial - 1.5,
+                         (-height - thickness * (1.0 - radial / length)) / slope,
+                         q[:, 0] * directions[0][0] + q[:, 1] * directions[0][1],
+                         q[:, 0] * directions[1][0] + q[:, 1] * directions[1][1]], axis=1)
+
+    reach = max(a0, b0) + length + 1.0
+    level = (endplate.centre - centre) @ frame[:, 2]
+    return Part(function, np.array([True, True, False, True, True, True]),
+                _frame_corners(centre, frame, np.array([-reach, -reach, level - thickness - 3.0]),
+                               np.array([reach, reach, level + thickness + 3.0])))
+
+
+def _vertebra(label, centre, frame, sizes, upper: Endplate, lower: Endplate,
+              osteophytes: tuple[dict, ...] = ()) -> Structure:
+    """Vertebral body between ``upper`` and ``lower`` endplates, plus posterior elements
+    and optional rim osteophytes (keyword arguments of :func:`_osteophyte` plus
+    ``endplate``: ``'upper'`` or ``'lower'``)."""
     a0, b0, height = sizes["body_a"], sizes["body_b"], sizes["body_h"]
     half = height / 2.0
 
@@ -318,7 +358,10 @@ def _vertebra(label, centre, frame, sizes, upper: Endplate, lower: Endplate) -> 
         local_centre = np.array([side * (medial + tp_half[0]), t_ring, w_mid + 0.05 * height])
         transverse.append(_box(centre + frame @ local_centre, frame, tp_half,
                                buried=(1,) if side > 0 else (0,)))
-    return Structure(label, [body, arch, spinous, *transverse], (upper, lower))
+    spurs = [_osteophyte(upper if spec["endplate"] == "upper" else lower, centre, frame, sizes,
+                         spec["length"], spec["angle_deg"], spec["half_width_deg"])
+             for spec in osteophytes]
+    return Structure(label, [body, arch, spinous, *transverse, *spurs], (upper, lower))
 
 
 def _disc(label, upper_vertebra: Endplate, lower_vertebra: Endplate,
@@ -359,7 +402,7 @@ def _disc(label, upper_vertebra: Endplate, lower_vertebra: Endplate,
 
 def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float = 3.5,
                 coronal_tilt_deg: float = 8.0, jitter_deg: float = 2.0,
-                size_jitter: float = 0.04) -> dict[str, Structure]:
+                size_jitter: float = 0.04, osteophyte_mm: float = 0.0) -> dict[str, Structure]:
     """The implicit structures of a spine: ``{'vertebra-20': Structure, 'disc-120': ...}``.
 
     Parameters
@@ -375,6 +418,8 @@ def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float 
         tilted against every voxel axis (with lordosis and jitter: 5-15 degrees).
     jitter_deg : random tilt of each endplate against its body axis (uniform +-).
     size_jitter : relative random variation of the sizes (uniform +-).
+    osteophyte_mm : if > 0, every endplate rim gets a sharp lip (osteophyte) reaching
+        0.7-1 times this far past the body wall over an anterior or lateral sector.
     """
     levels = tuple(int(x) for x in levels)
     order = [x for x in CRANIOCAUDAL_ORDER]
@@ -383,6 +428,7 @@ def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float 
         if order.index(below) <= order.index(above) or any(x not in (25, 28) for x in between):
             raise ValueError(f"levels must be consecutive cranial to caudal, got {above} then {below}")
     rng = np.random.default_rng(seed)
+    spur_rng = np.random.default_rng([seed, 1])  # osteophytes leave the rest of the shape alone
     scale = 1.0 + rng.uniform(-size_jitter, size_jitter)
     sizes = []
     for label in levels:
@@ -422,7 +468,11 @@ def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float 
         if previous is not None:
             disc = _disc(100 + prev_label, prev_lower, upper, prev_size, size, prev_frame, frame)
             structures[disc.name] = disc
-        vertebra = _vertebra(label, centre, frame, size, upper, lower)
+        spurs = tuple({"endplate": which, "length": osteophyte_mm * spur_rng.uniform(0.7, 1.0),
+                       "angle_deg": spur_rng.uniform(20.0, 160.0),
+                       "half_width_deg": spur_rng.uniform(20.0, 40.0)}
+                      for which in ("upper", "lower")) if osteophyte_mm > 0 else ()
+        vertebra = _vertebra(label, centre, frame, size, upper, lower, spurs)
         structures[vertebra.name] = vertebra
         previous = (label, size, frame, lower)
     return structures
@@ -647,14 +697,16 @@ def make_spine_phantom(levels=(20, 21, 22, 23, 24), spacing_mm=(1.0, 1.0, 3.3),
                        orientation: str = "PIR", seed: int = 0, lordosis_deg: float = 3.5,
                        coronal_tilt_deg: float = 8.0, jitter_deg: float = 2.0,
                        size_jitter: float = 0.04, truth_step_mm: float = 0.2,
-                       ridge_mm: float = 1.0, margin_mm: float = 6.0) -> SpinePhantom:
+                       ridge_mm: float = 1.0, margin_mm: float = 6.0,
+                       osteophyte_mm: float = 0.0) -> SpinePhantom:
     """A synthetic spine voxelised at ``spacing_mm`` (per voxel axis) in ``orientation``.
 
     See :func:`build_spine` for the shape parameters. The world geometry depends only on
     the shape parameters and ``seed``, not on spacing or orientation. True surfaces are
     computed on first use of :meth:`SpinePhantom.truth_mesh`.
     """
-    structures = build_spine(levels, seed, lordosis_deg, coronal_tilt_deg, jitter_deg, size_jitter)
+    structures = build_spine(levels, seed, lordosis_deg, coronal_tilt_deg, jitter_deg, size_jitter,
+                             osteophyte_mm)
     labels, affine = voxelise(structures, spacing_mm, orientation, margin_mm)
     return SpinePhantom(labels, affine, structures, truth_step_mm, ridge_mm)
 
