@@ -165,7 +165,7 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
     if len(shape) != 3:
         raise SubjectInputError(subject, path, f"image is {len(image.shape)}-D {image.shape}, "
                                                "expected a 3-D label map")
-    zooms = np.asarray(image.header.get_zooms()[:3], dtype=float)
+    zooms = _stored_spacing(path, image)
     if not np.all(np.isfinite(zooms)) or np.any(zooms <= 0):
         raise SubjectInputError(subject, path, f"voxel spacing {zooms.tolist()} is not positive "
                                                "and finite")
@@ -192,6 +192,17 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
         raise SubjectInputError(subject, path, f"labels outside 0..32767 "
                                                f"(min {data.min()}, max {data.max()})")
     return data.astype(np.int16), affine
+
+
+def _stored_spacing(path: Path, image) -> np.ndarray:
+    """Voxel spacing (mm, shape (3,)) as stored in the header: nibabel's loader silently
+    replaces a zero ``pixdim`` by 1, which would hide a corrupt header."""
+    try:
+        with nib.openers.ImageOpener(str(path)) as stream:
+            raw = type(image.header).from_fileobj(stream, check=False)
+        return np.asarray(raw["pixdim"][1:4], dtype=float)
+    except Exception:  # fall back to nibabel's (checked) view of the header
+        return np.asarray(image.header.get_zooms()[:3], dtype=float)
 
 
 def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
