@@ -1,0 +1,142 @@
+"""Memory (MB) and run-time (minutes) requests of the per-subject stages, from input size.
+
+The workflow calls these from each rule's ``resources:`` (``mem_mb=lambda wc, input: ...``),
+so a workstation never runs more jobs than fit in ``--resources mem_mb=...`` and SLURM gets
+``--mem``/``--time`` per job. Every function is cheap (a NIfTI header read, a folder listing)
+and never raises: unreadable or missing input falls back to the smallest request, and the
+stage itself reports the bad input.
+
+Fitted to peak RSS measured with ``/usr/bin/time -v``, one fresh process per stage
+(``.venv/bin/python benchmarks/stage_memory.py --big``; 2-core machine, 2026-12-12):
+
+==========================================  ==========  =====  ======  ======  ======  =====
+input                                        voxels      bytes  mesh    raw     smooth  qc
+                                                          /vox   MB      PLY MB  MB      MB
+==========================================  ==========  =====  ======  ======  ======  =====
+TPTBox MRI (spineps, 1.5 mm)                 236,912    1      302     1.2     355     361
+TPTBox CT (spineps, 1.5 mm)                  250,463    1      299     1.2     353     (a)
+VerSe 014 (verse, 1 x 1 x 2 mm)              1,383,840  1      315     3.8     422     370
+VerSe 004 (verse, float64 storage)           3,319,498  8      342     5.2     407     381
+TotalSegmentator example (3 mm)              1,380,064  1      300     0.8     346     (a)
+TPTBox MRI upsampled x4 (0.375 mm)           15,162,368 1      1124    19.2    739     769
+VerSe 004 upsampled x2, uint8                26,555,984 1      436     20.9    696     606
+VerSe 004 upsampled x2, float64              26,555,984 8      715     20.9    695     605
+==========================================  ==========  =====  ======  ======  ======  =====
+
+(a) the qc stage aborted in pymeshlab's curvature filter on these (reported to the lead).
+Wall times on that (heavily shared) machine: mesh <= 18 s, smooth <= 209 s, qc <= 63 s for
+the largest inputs above. A Python process with the stage's imports is ~300-360 MB. Mesh
+memory grows with the voxel count: ~(stored bytes + 10) B per voxel for VerSe and
+TotalSegmentator input, ~60 B per voxel for SPINEPS input whose endplates have no disc in
+the image (a full-volume distance transform in ``labels._assign_to_nearest_vertebra``).
+Smooth and qc memory grow with the meshes: ~22 MB per MB of raw PLY, ~8 MB per MB of the
+three mesh folders qc reads. Requests add 25 % to the fit and round up to 256 MB.
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+import os
+import struct
+from pathlib import Path
+from typing import Iterable
+
+PYTHON_BASE_MB = 360.0
+MIN_MEM_MB = 512
+SAFETY = 1.25
+# bytes of stage memory per voxel on top of the stored bytes (see the table above)
+MESH_BYTES_PER_VOXEL = {"spineps": 60.0, "verse": 10.0, "totalsegmentator": 10.0}
+SMOOTH_MB_PER_INPUT_MB = 22.0
+QC_MB_PER_INPUT_MB = 8.0
+
+_NIFTI_DTYPE_BYTES = {2: 1, 4: 2, 8: 4, 16: 4, 64: 8, 256: 1, 512: 2, 768: 4, 1024: 8,
+                      1280: 8, 32: 8, 128: 3, 1536: 16, 1792: 16, 2048: 32, 2304: 4}
+
+
+def _paths(paths: str | os.PathLike | Iterable) -> list[Path]:
+    if isinstance(paths, (str, os.PathLike)):
+        return [Path(paths)]
+    return [Path(p) for p in paths if p is not None]
+
+
+def nifti_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(voxels in the first three dimensions, bytes per stored voxel) from a NIfTI-1/2
+    header (``.nii`` or ``.nii.gz``), or None if the file is not a readable NIfTI."""
+    try:
+        opener = gzip.open if str(path).endswith(".gz") else open
+        with opener(path, "rb") as stream:
+            header = stream.read(540)
+        for endian in "<>":
+            size = struct.unpack(endian + "i", header[:4])[0]
+            if size == 348:
+                dims = struct.unpack(endian + "8h", header[40:56])
+                datatype = struct.unpack(endian + "h", header[70:72])[0]
+                break
+            if size == 540:
+                datatype = struct.unpack(endian + "h", header[12:14])[0]
+                dims = struct.unpack(endian + "8q", header[16:80])
+                break
+        else:
+            return None
+        voxels = math.prod(max(int(d), 1) for d in dims[1:4])
+        return voxels, _NIFTI_DTYPE_BYTES.get(datatype, 8)
+    except (OSError, EOFError, struct.error, ValueError):
+        return None
+
+
+def _request(mb: float) -> int:
+    """A memory request: the estimate plus the safety margin, rounded up to 256 MB."""
+    return max(MIN_MEM_MB, int(math.ceil(mb * SAFETY / 256.0)) * 256)
+
+
+def mesh_mem_mb(paths, scheme: str = "spineps") -> int:
+    """Memory request (MB) of the mesh stage for the label map(s) ``paths``."""
+    per_voxel = MESH_BYTES_PER_VOXEL.get(scheme, max(MESH_BYTES_PER_VOXEL.values()))
+    total = PYTHON_BASE_MB
+    for path in _paths(paths):
+        size = nifti_size(path)
+        if size is not None:
+            voxels, stored = size
+            total += voxels * (stored + per_voxel) / 2**20
+    return _request(total)
+
+
+def mesh_runtime_min(paths) -> int:
+    """Wall-time request (minutes) of the mesh stage: 5 min + 1 min per 5 million voxels."""
+    voxels = sum((nifti_size(p) or (0, 0))[0] for p in _paths(paths))
+    return int(5 + math.ceil(voxels / 5e6))
+
+
+def folder_mb(paths) -> float:
+    """Total size (MB) of the files in or at ``paths`` (stage output folders or files)."""
+    total = 0
+    for path in _paths(paths):
+        try:
+            if path.is_dir():
+                total += sum(entry.stat().st_size for entry in os.scandir(path) if entry.is_file())
+            elif path.is_file():
+                total += path.stat().st_size
+        except OSError:
+            continue
+    return total / 2**20
+
+
+def smooth_mem_mb(paths) -> int:
+    """Memory request (MB) of the smooth stage for the raw mesh folder(s) ``paths``."""
+    return _request(PYTHON_BASE_MB + SMOOTH_MB_PER_INPUT_MB * folder_mb(paths))
+
+
+def smooth_runtime_min(paths) -> int:
+    """Wall-time request (minutes) of the smooth stage: 10 min + 1 min per MB of raw PLY."""
+    return int(10 + math.ceil(folder_mb(paths)))
+
+
+def qc_mem_mb(paths) -> int:
+    """Memory request (MB) of the qc stage for the mesh folders (raw, smoothed, conventional)."""
+    return _request(PYTHON_BASE_MB + QC_MB_PER_INPUT_MB * folder_mb(paths))
+
+
+def qc_runtime_min(paths) -> int:
+    """Wall-time request (minutes) of the qc stage: 10 min + 0.5 min per MB of meshes."""
+    return int(10 + math.ceil(0.5 * folder_mb(paths)))
