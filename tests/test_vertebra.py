@@ -25,11 +25,19 @@ def sample():
     return label_map, meshes, scenes
 
 
+_RESULTS: dict = {}
+
+
 def run(sample, label, preset="paper", section=None, discs=None):
+    """smooth_vertebra on the sample, memoised (the tests only read the results)."""
     label_map, meshes, scenes = sample
-    params = resolve_vertebra_params(section, label, preset)
-    discs = [scenes[d] for d in ADJACENT[label]] if discs is None else discs
-    return smooth_vertebra(meshes[f"vertebra-{label}"], label, discs, params, label_map.affine)
+    key = (label, preset, repr(section), discs is None, id(sample))
+    if key not in _RESULTS:
+        params = resolve_vertebra_params(section, label, preset)
+        chosen = [scenes[d] for d in ADJACENT[label]] if discs is None else discs
+        _RESULTS[key] = smooth_vertebra(meshes[f"vertebra-{label}"], label, chosen, params,
+                                        label_map.affine)
+    return _RESULTS[key]
 
 
 @pytest.mark.parametrize("label", [5, 6, 7])

@@ -16,10 +16,12 @@ Presets
     uniform Laplace on the endplate contact vertices only (all others held exactly),
     contact = vertebra vertices within the level's threshold of an adjacent disc.
 ``default``
-    Bounded fairing (see :func:`spineflow.vertebra.smooth_vertebra`): every vertex
-    moves only along its marching-cubes edge, at most ``bound_voxels`` of a voxel,
-    each surface part (facing a disc, facing background, the rim line) faired only
-    with neighbours of its own kind.
+    Bounded fairing (see :mod:`spineflow.vertebra`): every vertex moves only along
+    its marching-cubes edge, at most ``bound_voxels`` of a voxel, each surface part
+    (facing a disc, facing background, the rim line) faired only with neighbours of
+    its own kind, ``data_weight`` pulling toward the raw position, the walls' volume
+    change held within ``volume_tolerance``. Closest to the ground truth on the
+    synthetic phantoms' endplates of all methods measured (benchmarks/fidelity.py).
 ``conventional``
     The paper's comparison: 10 iterations of HC Laplace on the whole vertebra.
 """

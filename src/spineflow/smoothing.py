@@ -198,19 +198,23 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
                                                            -bound, bound)
     upper, lower = t >= bound * (1 - 1e-9), t <= -bound * (1 - 1e-9)
     multiplier = np.zeros(gradient.shape[1])
+    tolerance = 1e-5  # loose while the active set settles, then tight
     for iteration in range(max_iterations + 1):
         if iteration:
             dual = gradient_target - hessian @ t - gradient @ multiplier
             new_upper, new_lower = t + dual / scale > bound, t + dual / scale < -bound
-            if np.array_equal(new_upper, upper) and np.array_equal(new_lower, lower):
+            settled = np.array_equal(new_upper, upper) and np.array_equal(new_lower, lower)
+            if settled and tolerance <= 1e-9:
                 break
+            if settled:
+                tolerance = 1e-9
             upper, lower = new_upper, new_lower
         fixed = upper | lower
         free = np.flatnonzero(~fixed)
         previous = t[free]
         t = np.where(upper, bound, np.where(lower, -bound, 0.0))
         if len(free):
-            solve = _spd_solver(hessian[free][:, free].tocsr())
+            solve = _spd_solver(hessian[free][:, free].tocsr(), tolerance)
             x = solve(gradient_target[free] - hessian[free] @ t, previous)
             if gradient.shape[1]:
                 g_free = gradient[free]
@@ -225,18 +229,32 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     return faired
 
 
-def _spd_solver(matrix: sp.csr_matrix):
+def _spd_solver(matrix: sp.csr_matrix, tolerance: float = 1e-9):
     """``solve(rhs, start)`` for a sparse symmetric positive definite matrix: Jacobi-
-    preconditioned conjugate gradients, sparse LU where they do not converge."""
-    from scipy.sparse.linalg import cg, splu
+    preconditioned conjugate gradients to relative residual ``tolerance``, sparse LU
+    where they do not converge in 5000 iterations."""
+    from scipy.sparse.linalg import splu
 
-    inverse_diagonal = sp.diags(1.0 / matrix.diagonal())
+    inverse_diagonal = 1.0 / matrix.diagonal()
     factor = []
 
     def solve(rhs: np.ndarray, start: np.ndarray | None) -> np.ndarray:
-        x, info = cg(matrix, rhs, x0=start, rtol=1e-9, atol=0.0, maxiter=5000, M=inverse_diagonal)
-        if info == 0:
-            return x
+        x = np.zeros_like(rhs) if start is None else np.array(start, dtype=np.float64)
+        residual = rhs - matrix @ x
+        goal = tolerance * max(float(np.linalg.norm(rhs)), 1e-300)
+        z = inverse_diagonal * residual
+        direction = z.copy()
+        rz = float(residual @ z)
+        for _ in range(5000):
+            if np.linalg.norm(residual) <= goal:
+                return x
+            image = matrix @ direction
+            step = rz / float(direction @ image)
+            x += step * direction
+            residual -= step * image
+            z = inverse_diagonal * residual
+            rz, rz_old = float(residual @ z), rz
+            direction = z + (rz / rz_old) * direction
         if not factor:
             factor.append(splu(matrix.tocsc(), permc_spec="MMD_AT_PLUS_A"))
         return factor[0].solve(rhs)
