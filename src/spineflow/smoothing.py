@@ -122,7 +122,8 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
                          movable: np.ndarray | None = None, normals: np.ndarray | None = None,
                          data_weight: float | np.ndarray = 0.003, constraints: np.ndarray | None = None,
                          constraint_values: np.ndarray | None = None,
-                         start: np.ndarray | None = None, max_iterations: int = 50) -> np.ndarray:
+                         start: np.ndarray | None = None, max_iterations: int = 50,
+                         settle_fraction: float = 5e-4) -> np.ndarray:
     """Fairest surface with every vertex kept on its own segment: bounded least squares.
 
     Each vertex moves only along its direction, ``v_i = r_i + t_i d_i`` with
@@ -131,9 +132,8 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     :func:`kind_averaging`; ``alpha`` = ``data_weight``). For marching-cubes vertices
     ``d_i`` is one voxel edge (world mm) along the vertex's edge axis: the true surface
     crosses that edge within half a voxel of the vertex, so ``bound`` 0.5 keeps the
-    solution consistent with the voxels. Solved exactly by a primal-dual active-set
-    method (one sparse symmetric solve of the free variables per iteration, typically
-    2-5 iterations).
+    solution consistent with the voxels. Solved by a primal-dual active-set method
+    (one sparse LU of the free variables per iteration, typically 3-8 iterations).
 
     Parameters
     ----------
@@ -155,11 +155,15 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
         the active set starts from it, which saves iterations.
     max_iterations : active-set iterations; if the active set still changes after them,
         the last iterate, clipped to the bound, is returned.
+    settle_fraction : stop once no more than this fraction of the vertices (at least 2)
+        would change between free and bound; those few are clipped to the bound.
 
     Returns
     -------
     (n, 3) float64 faired vertices, world mm.
     """
+    from scipy.sparse.linalg import splu
+
     vertices = np.asarray(vertices, dtype=np.float64)
     n = len(vertices)
     index = np.arange(n) if movable is None else np.flatnonzero(movable)
@@ -198,27 +202,24 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
                                                            -bound, bound)
     upper, lower = t >= bound * (1 - 1e-9), t <= -bound * (1 - 1e-9)
     multiplier = np.zeros(gradient.shape[1])
-    tolerance = 1e-5  # loose while the active set settles, then tight
+    settle = max(2, int(settle_fraction * len(index)))
     for iteration in range(max_iterations + 1):
         if iteration:
             dual = gradient_target - hessian @ t - gradient @ multiplier
             new_upper, new_lower = t + dual / scale > bound, t + dual / scale < -bound
-            settled = np.array_equal(new_upper, upper) and np.array_equal(new_lower, lower)
-            if settled and tolerance <= 1e-9:
+            changes = int((new_upper != upper).sum() + (new_lower != lower).sum())
+            if changes == 0 or (changes <= settle and iteration > 1):
                 break
-            if settled:
-                tolerance = 1e-9
             upper, lower = new_upper, new_lower
         fixed = upper | lower
         free = np.flatnonzero(~fixed)
-        previous = t[free]
         t = np.where(upper, bound, np.where(lower, -bound, 0.0))
         if len(free):
-            solve = _spd_solver(hessian[free][:, free].tocsr(), tolerance)
-            x = solve(gradient_target[free] - hessian[free] @ t, previous)
+            solve = splu(hessian[free][:, free].tocsc(), permc_spec="COLAMD").solve
+            x = solve(gradient_target[free] - hessian[free] @ t)
             if gradient.shape[1]:
                 g_free = gradient[free]
-                solved = np.column_stack([solve(column, None) for column in g_free.T])
+                solved = solve(np.ascontiguousarray(g_free))
                 remaining = values - gradient[fixed].T @ t[fixed]
                 multiplier = np.linalg.lstsq(g_free.T @ solved, g_free.T @ x - remaining,
                                              rcond=None)[0]
@@ -227,39 +228,6 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     faired = vertices.copy()
     faired[index] += np.clip(t, -bound, bound)[:, None] * directions[index]
     return faired
-
-
-def _spd_solver(matrix: sp.csr_matrix, tolerance: float = 1e-9):
-    """``solve(rhs, start)`` for a sparse symmetric positive definite matrix: Jacobi-
-    preconditioned conjugate gradients to relative residual ``tolerance``, sparse LU
-    where they do not converge in 5000 iterations."""
-    from scipy.sparse.linalg import splu
-
-    inverse_diagonal = 1.0 / matrix.diagonal()
-    factor = []
-
-    def solve(rhs: np.ndarray, start: np.ndarray | None) -> np.ndarray:
-        x = np.zeros_like(rhs) if start is None else np.array(start, dtype=np.float64)
-        residual = rhs - matrix @ x
-        goal = tolerance * max(float(np.linalg.norm(rhs)), 1e-300)
-        z = inverse_diagonal * residual
-        direction = z.copy()
-        rz = float(residual @ z)
-        for _ in range(5000):
-            if np.linalg.norm(residual) <= goal:
-                return x
-            image = matrix @ direction
-            step = rz / float(direction @ image)
-            x += step * direction
-            residual -= step * image
-            z = inverse_diagonal * residual
-            rz, rz_old = float(residual @ z), rz
-            direction = z + (rz / rz_old) * direction
-        if not factor:
-            factor.append(splu(matrix.tocsc(), permc_spec="MMD_AT_PLUS_A"))
-        return factor[0].solve(rhs)
-
-    return solve
 
 
 def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
