@@ -153,7 +153,8 @@ def test_full_spine_voxelises_without_overlap():
 
 
 def test_save_and_load_round_trip(tmp_path):
-    phantom = make_spine_phantom(levels=(23, 24), spacing_mm=1.5, orientation="RAS", seed=3)
+    phantom = make_spine_phantom(levels=(23, 24), spacing_mm=1.5, orientation="RAS", seed=3,
+                                 truth_step_mm=0.5)  # coarse truth: this test is about I/O
     phantom.save(tmp_path / "subject")
     label_map, truth = load_phantom_truth(tmp_path / "subject")
     assert np.array_equal(label_map.labels, phantom.labels)
