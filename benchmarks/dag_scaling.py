@@ -6,8 +6,8 @@ For each cohort size writes a sample sheet of that many subjects that all point 
 real label map, runs ``snakemake --dry-run`` on it (a fresh working directory, so every job
 is pending) under ``/usr/bin/time -v`` and prints wall time, peak memory (max RSS) and the
 job counts per rule from Snakemake's job table. CPU time (user + system) is the number to
-compare on a shared machine; wall time grows with the machine's load. ``--profile`` also writes a cProfile of the
-largest run (``dag_profile.txt``: top functions by cumulative time).
+compare on a shared machine; wall time grows with the machine's load. ``--profile`` also
+writes a cProfile of the largest run (``dag_profile.txt``: top functions by cumulative time).
 """
 
 from __future__ import annotations
@@ -65,8 +65,8 @@ def dry_run(subjects: int, folder: Path, profile_to: Path | None = None) -> dict
             pstats.Stats(str(folder / "dag.prof"), stream=stream).sort_stats(
                 "cumulative").print_stats(40)
     return {"subjects": subjects, "jobs": counts.get("total"), "jobs_per_subject":
-            round(sum(per_subject.values()), 3), "per_rule": counts, "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
-            "max_rss_mb": round(rss_kb / 1024)}
+            round(sum(per_subject.values()), 3), "per_rule": counts, "wall_s": round(wall, 1),
+            "cpu_s": round(cpu, 1), "max_rss_mb": round(rss_kb / 1024)}
 
 
 def main() -> None:
@@ -82,7 +82,8 @@ def main() -> None:
             row = dry_run(subjects, Path(tmp), profile)
             print(f"{row['subjects']:>6} subjects: {row['jobs']} jobs "
                   f"({row['jobs_per_subject']} per subject; {row['per_rule']}), "
-                  f"snakemake -n {row['wall_s']} s wall, {row['cpu_s']} s CPU, max RSS {row['max_rss_mb']} MB",
+                  f"snakemake -n {row['wall_s']} s wall, {row['cpu_s']} s CPU, "
+                  f"max RSS {row['max_rss_mb']} MB",
                   flush=True)
 
 

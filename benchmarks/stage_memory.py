@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import re
 import subprocess
 import sys
@@ -21,6 +22,8 @@ from pathlib import Path
 
 import nibabel as nib
 import numpy as np
+
+from spineflow.config import workflow_config
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO / "tests" / "data" / "real"
@@ -37,9 +40,8 @@ STAGES = {
               "f'{a[2]}/meshes/conventional', f'{a[2]}/interfaces', c)",
     "qc": "m = P.qc_subject('bench', a[2], f'{a[2]}/qc', f'{a[2]}/status.json', c)",
 }
-PRELUDE = ("import sys; from pathlib import Path; import spineflow.pipeline as P; "
-           "from spineflow.config import workflow_config; a = sys.argv; "
-           f"c = workflow_config({{'samples': 'none.tsv'}}, Path({str(REPO)!r})); ")
+# as the workflow's scripts do: import the pipeline module, config arrives ready-made
+PRELUDE = "import json, sys; import spineflow.pipeline as P; a = sys.argv; c = json.loads(a[4]); "
 
 
 def upsampled(source: Path, factor: int, dtype: str, folder: Path) -> Path:
@@ -69,7 +71,7 @@ def timed(code: str, *args: str) -> tuple[int | str, float | str]:
     return round(rss_kb / 1024), round(seconds, 1)
 
 
-def measure(path: Path, scheme: str, folder: Path, stages: list[str]) -> dict:
+def measure(path: Path, scheme: str, folder: Path, stages: list[str], config: str) -> dict:
     subject = folder / f"out-{path.name.split('.')[0]}"
     header = nib.load(str(path)).header
     row = {"input": path.name, "voxels": int(np.prod(header.get_data_shape()[:3])),
@@ -77,7 +79,7 @@ def measure(path: Path, scheme: str, folder: Path, stages: list[str]) -> dict:
     for stage in stages:
         check = "assert m['status'] == 'ok', m"
         row[f"{stage}_rss_mb"], row[f"{stage}_wall_s"] = timed(
-            PRELUDE + STAGES[stage] + "; " + check, str(path), str(subject), scheme)
+            PRELUDE + STAGES[stage] + "; " + check, str(path), str(subject), scheme, config)
         if stage == "mesh":
             row["raw_mb"] = round(sum(p.stat().st_size for p in
                                       (subject / "meshes" / "raw").glob("*.ply")) / 2**20, 2)
@@ -91,6 +93,7 @@ def main() -> None:
     parser.add_argument("--stages", default="mesh,smooth,qc", help="comma-separated stages")
     args = parser.parse_args()
     rows = []
+    config = json.dumps(workflow_config({"samples": "none.tsv"}, REPO))
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         inputs = [(path, scheme) for path, scheme in SAMPLES.values()]
@@ -100,7 +103,7 @@ def main() -> None:
                        (upsampled(verse004, 2, "uint8", folder), "verse"),
                        (upsampled(verse004, 2, "float64", folder), "verse")]
         for path, scheme in inputs:
-            rows.append(measure(path, scheme, folder, args.stages.split(",")))
+            rows.append(measure(path, scheme, folder, args.stages.split(","), config))
             print(rows[-1], flush=True)
     if args.out:
         with open(args.out, "w", newline="") as stream:

@@ -28,15 +28,15 @@ def test_requests_grow_with_input_and_survive_bad_input(tmp_path):
     assert resources.mesh_mem_mb([]) == resources.MIN_MEM_MB
     big = tmp_path / "big.nii"
     nib.save(nib.Nifti1Image(np.zeros((300, 300, 300), np.uint8), np.eye(4)), str(big))
-    # 27 M voxels of SPINEPS input: 360 MB + 27e6 * 61 B = 1931 MB, +25 % -> 2560 MB
-    assert resources.mesh_mem_mb([big], "spineps") == 2560
+    # 27 M voxels of SPINEPS uint8 input: 80 MB + 27e6 * 58 B = 1573 MB, +25 % -> 2048 MB
+    assert resources.mesh_mem_mb([big], "spineps") == 2048
     assert resources.mesh_mem_mb([big], "verse") < resources.mesh_mem_mb([big], "spineps")
     assert resources.mesh_runtime_min([big]) == 5 + 6
     folder = tmp_path / "raw"
     folder.mkdir()
     (folder / "vertebra-20.ply").write_bytes(b"\0" * 40 * 2**20)
     assert resources.folder_mb([folder]) == 40.0
-    assert resources.smooth_mem_mb([folder]) == 1792     # (360 + 22 * 40) * 1.25 = 1550
+    assert resources.smooth_mem_mb([folder]) == 1792     # (330 + 26 * 40) * 1.25 = 1712
     assert resources.smooth_mem_mb([tmp_path / "not-yet"]) == resources.MIN_MEM_MB
     assert resources.qc_mem_mb([folder]) == 1024         # (360 + 8 * 40) * 1.25 = 850
     assert resources.smooth_runtime_min([folder]) == 50 and resources.qc_runtime_min([folder]) == 30

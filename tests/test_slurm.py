@@ -19,7 +19,7 @@ import pytest
 
 from cohort_helpers import REPO, assert_nothing_partial, assert_same_outputs, run_snakemake, \
     write_cohort
-from conftest import CT, MRI, VERSE014
+from conftest import CT, MRI, TOTALSEG
 
 pytestmark = [pytest.mark.slurm, pytest.mark.workflow]
 SCRIPTS = REPO / "scripts" / "slurm"
@@ -71,7 +71,8 @@ def slurm_cluster(tmp_path_factory):
 
 
 def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
-    rows = [("mri", MRI, "spineps"), ("ct", CT, "spineps"), ("verse014", VERSE014, "verse")]
+    rows = [("mri", MRI, "spineps"), ("ct", CT, "spineps"),
+            ("totalseg", TOTALSEG, "totalsegmentator")]
     local, cluster = tmp_path / "local", tmp_path / "slurm"   # same length: same report paths
     write_cohort(local, rows)
     write_cohort(cluster, rows)
@@ -93,6 +94,6 @@ def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
 
     count = assert_same_outputs(local, cluster)
     assert count >= 3 * 5   # every subject's meshes and manifests at least
-    for subject in ("mri", "ct", "verse014"):
+    for subject in ("mri", "ct", "totalseg"):
         assert list((cluster / "results" / subject / "meshes" / "raw").glob("vertebra-*.ply"))
     assert_nothing_partial(cluster)

@@ -6,31 +6,30 @@ so a workstation never runs more jobs than fit in ``--resources mem_mb=...`` and
 and never raises: unreadable or missing input falls back to the smallest request, and the
 stage itself reports the bad input.
 
-Fitted to peak RSS measured with ``/usr/bin/time -v``, one fresh process per stage
-(``.venv/bin/python benchmarks/stage_memory.py --big``; 2-core machine, 2026-12-12):
+Fitted to peak RSS measured with ``/usr/bin/time -v``, one fresh process per stage importing
+what the workflow's scripts import (``.venv/bin/python benchmarks/stage_memory.py --big``;
+2-core machine shared with other work, 2026-12-12, after commit f86a612):
 
-==========================================  ==========  =====  ======  ======  ======  =====
-input                                        voxels      bytes  mesh    raw     smooth  qc
-                                                          /vox   MB      PLY MB  MB      MB
-==========================================  ==========  =====  ======  ======  ======  =====
-TPTBox MRI (spineps, 1.5 mm)                 236,912    1      302     1.2     355     361
-TPTBox CT (spineps, 1.5 mm)                  250,463    1      299     1.2     353     (a)
-VerSe 014 (verse, 1 x 1 x 2 mm)              1,383,840  1      315     3.8     422     370
-VerSe 004 (verse, float64 storage)           3,319,498  8      342     5.2     407     381
-TotalSegmentator example (3 mm)              1,380,064  1      300     0.8     346     (a)
-TPTBox MRI upsampled x4 (0.375 mm)           15,162,368 1      1124    19.2    739     769
-VerSe 004 upsampled x2, uint8                26,555,984 1      436     20.9    696     606
-VerSe 004 upsampled x2, float64              26,555,984 8      715     20.9    695     605
-==========================================  ==========  =====  ======  ======  ======  =====
+=====================================  ==========  =====  =====  ======  ======  =====
+input                                  voxels      bytes  mesh   raw     smooth  qc
+                                                   /vox   MB     PLY MB  MB      MB
+=====================================  ==========  =====  =====  ======  ======  =====
+TPTBox MRI (spineps, 1.5 mm)           236,912     1      81     1.2     324     359
+TPTBox CT (spineps, 1.5 mm)            250,463     1      77     1.2     319     361
+VerSe 014 (verse, 1 x 1 x 2 mm)        1,383,840   1      88     3.8     339     397
+VerSe 004 (verse, float64 storage)     3,319,498   8      125    5.2     336     393
+TotalSegmentator example (3 mm)        1,380,064   1      73     0.8     311     345
+TPTBox MRI upsampled x4 (0.375 mm)     15,162,368  1      879    19.2    566     761
+VerSe 004 upsampled x2, uint8          26,555,984  1      194    20.9    867     587
+VerSe 004 upsampled x2, float64        26,555,984  8      498    20.9    867     589
+=====================================  ==========  =====  =====  ======  ======  =====
 
-(a) the qc stage aborted in pymeshlab's curvature filter on these (reported to the lead).
-Wall times on that (heavily shared) machine: mesh <= 18 s, smooth <= 209 s, qc <= 63 s for
-the largest inputs above. A Python process with the stage's imports is ~300-360 MB. Mesh
-memory grows with the voxel count: ~(stored bytes + 10) B per voxel for VerSe and
-TotalSegmentator input, ~60 B per voxel for SPINEPS input whose endplates have no disc in
-the image (a full-volume distance transform in ``labels._assign_to_nearest_vertebra``).
-Smooth and qc memory grow with the meshes: ~22 MB per MB of raw PLY, ~8 MB per MB of the
-three mesh folders qc reads. Requests add 25 % to the fit and round up to 256 MB.
+Longest wall times there: mesh 8 s, smooth 187 s, qc 28 s. The fit: mesh = 80 MB +
+(2 x stored bytes + 4) B per voxel for VerSe and TotalSegmentator input, + 56 B per voxel for
+SPINEPS input (its endplates without a disc in the image go through a full-volume distance
+transform in ``labels._assign_to_nearest_vertebra``: 690 MB of the 879 MB above); smooth =
+330 MB + 26 MB per MB of raw PLY; qc = 360 MB + 8 MB per MB of the three mesh folders it reads
+(raw + smoothed + conventional is ~2.8 x raw). Requests add 25 % and round up to 256 MB.
 """
 
 from __future__ import annotations
@@ -42,13 +41,13 @@ import struct
 from pathlib import Path
 from typing import Iterable
 
-PYTHON_BASE_MB = 360.0
 MIN_MEM_MB = 512
 SAFETY = 1.25
-# bytes of stage memory per voxel on top of the stored bytes (see the table above)
-MESH_BYTES_PER_VOXEL = {"spineps": 60.0, "verse": 10.0, "totalsegmentator": 10.0}
-SMOOTH_MB_PER_INPUT_MB = 22.0
-QC_MB_PER_INPUT_MB = 8.0
+MESH_BASE_MB = 80.0
+# mesh stage bytes per voxel on top of twice the stored bytes (see the table above)
+MESH_EXTRA_BYTES_PER_VOXEL = {"spineps": 56.0, "verse": 4.0, "totalsegmentator": 4.0}
+SMOOTH_BASE_MB, SMOOTH_MB_PER_INPUT_MB = 330.0, 26.0
+QC_BASE_MB, QC_MB_PER_INPUT_MB = 360.0, 8.0
 
 _NIFTI_DTYPE_BYTES = {2: 1, 4: 2, 8: 4, 16: 4, 64: 8, 256: 1, 512: 2, 768: 4, 1024: 8,
                       1280: 8, 32: 8, 128: 3, 1536: 16, 1792: 16, 2048: 32, 2304: 4}
@@ -92,13 +91,13 @@ def _request(mb: float) -> int:
 
 def mesh_mem_mb(paths, scheme: str = "spineps") -> int:
     """Memory request (MB) of the mesh stage for the label map(s) ``paths``."""
-    per_voxel = MESH_BYTES_PER_VOXEL.get(scheme, max(MESH_BYTES_PER_VOXEL.values()))
-    total = PYTHON_BASE_MB
+    extra = MESH_EXTRA_BYTES_PER_VOXEL.get(scheme, max(MESH_EXTRA_BYTES_PER_VOXEL.values()))
+    total = MESH_BASE_MB
     for path in _paths(paths):
         size = nifti_size(path)
         if size is not None:
             voxels, stored = size
-            total += voxels * (stored + per_voxel) / 2**20
+            total += voxels * (2 * stored + extra) / 2**20
     return _request(total)
 
 
@@ -124,7 +123,7 @@ def folder_mb(paths) -> float:
 
 def smooth_mem_mb(paths) -> int:
     """Memory request (MB) of the smooth stage for the raw mesh folder(s) ``paths``."""
-    return _request(PYTHON_BASE_MB + SMOOTH_MB_PER_INPUT_MB * folder_mb(paths))
+    return _request(SMOOTH_BASE_MB + SMOOTH_MB_PER_INPUT_MB * folder_mb(paths))
 
 
 def smooth_runtime_min(paths) -> int:
@@ -134,7 +133,7 @@ def smooth_runtime_min(paths) -> int:
 
 def qc_mem_mb(paths) -> int:
     """Memory request (MB) of the qc stage for the mesh folders (raw, smoothed, conventional)."""
-    return _request(PYTHON_BASE_MB + QC_MB_PER_INPUT_MB * folder_mb(paths))
+    return _request(QC_BASE_MB + QC_MB_PER_INPUT_MB * folder_mb(paths))
 
 
 def qc_runtime_min(paths) -> int:
