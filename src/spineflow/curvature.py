@@ -66,10 +66,13 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2) -> n
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     normals = vertex_normals(vertices, faces)
     tangent_u, tangent_v = _tangent_frames(normals)
-    offset = vertices[neighbour] - vertices[owner]
-    u = np.einsum("ij,ij->i", offset, tangent_u[owner])
-    v = np.einsum("ij,ij->i", offset, tangent_v[owner])
-    w = np.einsum("ij,ij->i", offset, normals[owner])
+    def per_pair(values: np.ndarray) -> np.ndarray:  # values[owner], owner being sorted
+        return np.repeat(values, counts, axis=0)
+
+    offset = vertices[neighbour] - per_pair(vertices)
+    u = np.einsum("ij,ij->i", offset, per_pair(tangent_u))
+    v = np.einsum("ij,ij->i", offset, per_pair(tangent_v))
+    w = np.einsum("ij,ij->i", offset, per_pair(normals))
     basis = (u * u, u * v, v * v, u, v)
     # normal equations per vertex, summed over its neighbours (contiguous in CSR order)
     starts = np.minimum(first, max(len(owner) - 1, 0))
