@@ -78,9 +78,6 @@ DEFAULT_CONFIG: dict[str, Any] = {
 }
 
 # Parameters of each method: name -> (kind, description). Kinds are checked by _check.
-_COMMON = {
-    "method": ("method", "smoothing method"),
-}
 _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
     "selective_laplace": {
         "order": ("order", "'taubin_first' (whole vertebra, then endplate) or 'endplate_first'"),
