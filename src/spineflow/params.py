@@ -59,6 +59,7 @@ DEFAULT_PRESET: dict[str, Any] = {
     "bound_voxels": 0.5,
     "rim_weight": 1.0,
     "data_weight": 0.003,
+    "fairing_passes": 2,
     "volume_tolerance": 0.01,
 }
 
@@ -95,6 +96,8 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
         "rim_weight": ("nonnegative", "weight of the rim-line fairing terms"),
         "data_weight": ("nonnegative", "weight of staying near the raw position (keeps the "
                                        "curvature the voxels show)"),
+        "fairing_passes": ("count", "fairing solves (at least 1); each further one takes "
+                                    "the endplate normals from the previous result"),
         "volume_tolerance": ("fraction", "largest volume change of the walls, fraction of the "
                                          "raw volume"),
     },
@@ -123,6 +126,7 @@ class VertebraParams:
     bound_voxels : ``bounded_fairing``: largest move along a vertex's voxel edge, voxels.
     rim_weight : ``bounded_fairing``: weight of the rim-line fairing rows.
     data_weight : ``bounded_fairing``: weight of the distance to the raw position.
+    fairing_passes : ``bounded_fairing``: solves, normals re-estimated between them.
     volume_tolerance : ``bounded_fairing``: largest wall volume change, fraction of raw.
     hc_iterations : ``hc_laplace``: iterations.
     """
@@ -140,6 +144,7 @@ class VertebraParams:
     bound_voxels: float | None = None
     rim_weight: float | None = None
     data_weight: float | None = None
+    fairing_passes: int | None = None
     volume_tolerance: float | None = None
     hc_iterations: int | None = None
 

@@ -20,8 +20,8 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
     the rim line, where two kinds meet, only along the rim line itself, so the
     endplate rim stays sharp while the stair-steps on either side are removed. On
     the disc-facing patch only the normal component of the Laplacian counts (normals
-    of a Taubin-smoothed copy), so the lattice's uneven tangential spacing does not
-    bend it. The endplate mask (contact selection by distance, as the paper) is
+    of a Taubin-smoothed copy, then of the previous pass's result, ``fairing_passes``
+    solves), so the lattice's uneven tangential spacing does not bend it. The endplate mask (contact selection by distance, as the paper) is
     recorded; the fairing itself needs no selection. A last step pulls the corners
     of any face that turned over back toward raw. Flattening within the bounds can
     swell or shrink the walls: if the linearised volume change of the wall vertices
@@ -205,6 +205,12 @@ def _selective_laplace(raw: SurfaceMesh, endplate: np.ndarray, params: VertebraP
     return vertices
 
 
+def _edge_steps(displacement: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Displacements (n, 3) along ``directions`` expressed in units of them, (n,)."""
+    return np.einsum("ij,ij->i", displacement, directions) / np.maximum(
+        np.einsum("ij,ij->i", directions, directions), 1e-300)
+
+
 def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarray,
                      record: dict[str, Any]) -> np.ndarray:
     for needed in ("outside_label", "edge_axis"):
@@ -219,21 +225,25 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     on_edge = np.asarray(raw.vertex_data["edge_axis"]) < 3
     # On the disc-facing patch only the normal part of the Laplacian is faired (the
     # lattice fixes the tangential spacing); normals from a Taubin-smoothed copy.
+    # Each further pass takes the patch normals from the previous pass's result.
     contact = np.isin(kind, sorted(DISC_LABELS)) & ~rim
     normals = np.zeros_like(raw.vertices)
-    if contact.any():
-        reference = taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53, 30)
-        normals[contact] = vertex_normals(reference, raw.faces)[contact]
-    vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels, weights,
-                                    movable=on_edge, normals=normals,
-                                    data_weight=params.data_weight)
+    step = None
+    passes = max(1, params.fairing_passes) if contact.any() else 1
+    for _ in range(passes):
+        if contact.any():
+            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53, 30)
+                         if step is None else vertices)
+            normals[contact] = vertex_normals(reference, raw.faces)[contact]
+        vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels,
+                                        weights, movable=on_edge, normals=normals,
+                                        data_weight=params.data_weight, start=step)
+        step = _edge_steps(vertices - raw.vertices, directions)
     # Fairing the walls can swell or shrink the vertebra (it flattens within the bounds);
     # a volume change of the walls beyond the tolerance is clamped to it.
     wall_gradient = np.where(contact | rim, 0.0, volume_gradient(raw.vertices, raw.faces,
                                                                  directions))
     raw_volume = abs(enclosed_volume(raw.vertices, raw.faces))
-    step = np.einsum("ij,ij->i", vertices - raw.vertices, directions) / np.maximum(
-        np.einsum("ij,ij->i", directions, directions), 1e-300)
     change = float(wall_gradient @ step)
     limit = params.volume_tolerance * raw_volume
     clamped = abs(change) > limit
@@ -249,6 +259,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
                              "kinds": sorted(set(np.unique(kind).tolist())),
                              "rim_vertices": int(rim.sum()),
                              "normal_faired_vertices": int(contact.sum()),
+                             "fairing_passes": passes,
                              "bound_voxels": params.bound_voxels,
                              "wall_volume_change_unclamped": change / raw_volume if raw_volume else 0.0,
                              "wall_volume_clamped": bool(clamped),
