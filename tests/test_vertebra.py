@@ -189,3 +189,15 @@ def test_default_flattens_the_stairs_of_a_tilted_disc_contact():
     # a plane is the paper's best case (the masked Laplace relaxes the patch to a membrane);
     # the default is still closer, and on concave endplates far closer (benchmarks/fidelity.py)
     assert errors["default"] < errors["paper"]
+
+
+def test_raw_mesh_read_back_from_ply_smooths_identically(sample, tmp_path):
+    from spineflow.mesh import read_ply, write_ply
+
+    label_map, meshes, scenes = sample
+    write_ply(tmp_path / "vertebra-6.ply", meshes["vertebra-6"])
+    again = read_ply(tmp_path / "vertebra-6.ply")
+    params = resolve_vertebra_params(None, 6)
+    from_file, _ = smooth_vertebra(again, 6, [scenes[105], scenes[106]], params, label_map.affine)
+    in_memory, _ = run(sample, 6, "default")
+    assert np.array_equal(from_file.vertices, in_memory.vertices)
