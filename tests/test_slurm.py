@@ -34,9 +34,32 @@ def _alive(pid: int) -> bool:
     return True
 
 
+class Cluster:
+    """``scripts/slurm/up.sh`` running in the background (apt + daemons)."""
+
+    def __init__(self, state: Path):
+        self.state = state
+        self.up = subprocess.Popen(["timeout", "-k", "10", "300", "bash", str(SCRIPTS / "up.sh"),
+                                    str(state)], stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, text=True)
+        self.output: str | None = None
+
+    def wait_ready(self) -> None:
+        """Block until the node is idle; fail with up.sh's output if it could not start."""
+        if self.output is None:
+            self.output, _ = self.up.communicate(timeout=330)
+        assert self.up.returncode == 0, f"cluster bring-up failed:\n{self.output}"
+
+    def pids(self) -> list[int]:
+        listing = self.state / "pids"
+        return [int(line.split()[1]) for line in listing.read_text().split("\n")
+                if line.strip()] if listing.is_file() else []
+
+
 @pytest.fixture(scope="module")
 def slurm_cluster(tmp_path_factory):
-    """A running one-node cluster for the module; every daemon it started is stopped after."""
+    """A one-node cluster coming up in the background while the test runs its local
+    reference; every daemon it started is stopped after, by pid."""
     if os.geteuid() != 0:
         pytest.fail("the SLURM test needs root (it installs and starts slurmctld/slurmd/munged); "
                     "deselect it with -m 'not slurm'")
@@ -51,16 +74,17 @@ def slurm_cluster(tmp_path_factory):
             assert time.monotonic() < deadline, f"{LOCK} held by another SLURM test for 10 min"
             time.sleep(2)
     state = tmp_path_factory.mktemp("slurm-state")
+    cluster = Cluster(state)
     pids: list[int] = []
     try:
-        up = subprocess.run(["timeout", "-k", "10", "240", "bash", str(SCRIPTS / "up.sh"),
-                             str(state)], capture_output=True, text=True, timeout=260)
-        if (state / "pids").is_file():
-            pids = [int(line.split()[1]) for line in (state / "pids").read_text().split("\n")
-                    if line.strip()]
-        assert up.returncode == 0, f"cluster bring-up failed:\n{up.stdout}\n{up.stderr}"
-        yield state
+        yield cluster
     finally:
+        if cluster.up.poll() is None:
+            try:
+                cluster.up.communicate(timeout=330)
+            except subprocess.TimeoutExpired:
+                cluster.up.kill()
+        pids = cluster.pids()
         subprocess.run(["timeout", "-k", "5", "60", "bash", str(SCRIPTS / "down.sh"), str(state)],
                        capture_output=True, text=True, timeout=80)
         lock.close()
@@ -79,6 +103,8 @@ def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
 
     result = run_snakemake(local, "--cores", "2")
     assert result.returncode == 0, result.stderr[-3000:]
+    slurm_cluster.wait_ready()
+    print(slurm_cluster.output)
     result = run_snakemake(cluster, "--jobs", "3", "--slurm-init-seconds-before-status-checks",
                            "1", "--slurm-status-command", "squeue", profile="slurm", limit_s=400)
     log = result.stdout + result.stderr

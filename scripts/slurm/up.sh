@@ -45,12 +45,13 @@ if [ ${#missing[@]} -gt 0 ]; then
     made_policy=1
   fi
   export DEBIAN_FRONTEND=noninteractive
+  apt_start=$SECONDS
   apt-get install -y -qq --no-install-recommends "${missing[@]}" >"$state/log/apt.log" 2>&1 || {
     apt-get update -qq >>"$state/log/apt.log" 2>&1
     apt-get install -y -qq --no-install-recommends "${missing[@]}" >>"$state/log/apt.log" 2>&1
   }
   [ -z "$made_policy" ] || rm -f /usr/sbin/policy-rc.d
-  echo "$(date -u +%T) installed ${missing[*]}"
+  echo "$(date -u +%T) installed ${missing[*]} in $(( SECONDS - apt_start )) s"
 fi
 
 # --- configuration ------------------------------------------------------------------
