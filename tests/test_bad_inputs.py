@@ -6,10 +6,13 @@ the workflow has a report rule) lists every failure, escaped."""
 
 from __future__ import annotations
 
+import faulthandler
 import gzip
 import html
 import json
+import os
 import re
+import signal
 import struct
 from pathlib import Path
 
@@ -20,6 +23,7 @@ import pytest
 from cohort_helpers import REPO, assert_nothing_partial, manifests, run_snakemake, write_cohort
 from conftest import MRI, edge_counts
 from spineflow.mesh import read_ply
+from spineflow.stage import MANIFEST, atomic_folder, run_isolated, write_json
 
 pytestmark = pytest.mark.workflow
 
@@ -184,3 +188,31 @@ def test_bad_inputs_one_cohort(tmp_path):
             assert any(e in text for e in escaped), f"{subject!r} not listed (escaped) in report"
         assert "<img src=x onerror" not in visible
         assert "</script><b>bold</b>" not in text
+
+
+def _abort(folder: str) -> None:
+    Path(folder).parent.mkdir(parents=True, exist_ok=True)
+    (Path(folder).parent / ".raw.half.tmp").mkdir()   # as a stage killed mid-write leaves it
+    faulthandler.disable()   # pytest's traceback dump of the abort is noise here
+    os.abort()
+
+
+def _ok(folder: str) -> None:
+    with atomic_folder(folder) as out:
+        write_json(out / MANIFEST, {"status": "ok"})
+
+
+def test_native_crash_is_recorded_not_fatal(tmp_path):
+    raw = tmp_path / "results" / "s1" / "meshes" / "raw"
+    status = tmp_path / "results" / "s1" / "status.json"
+    code = run_isolated(_abort, str(raw), subject="s1", stage="mesh", folders=[raw],
+                        status_files=[status])
+    assert code == -signal.SIGABRT
+    manifest = json.loads((raw / MANIFEST).read_text())
+    assert manifest["status"] == "failed"
+    assert manifest["error"] == ("subject s1: internal error: the mesh stage process killed by "
+                                 "signal SIGABRT")
+    assert json.loads(status.read_text())["error"] == manifest["error"]
+    assert not list(tmp_path.rglob("*.tmp"))
+    assert run_isolated(_ok, str(raw), subject="s1", stage="mesh", folders=[raw]) == 0
+    assert json.loads((raw / MANIFEST).read_text()) == {"status": "ok"}

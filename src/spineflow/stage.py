@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import os
 import shutil
+import signal
 import tempfile
 import traceback
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 from .labels import SubjectInputError
 
@@ -106,3 +108,38 @@ def recorded_failure(manifest: dict, subject: str, stage: str) -> Iterator[None]
         manifest["error"] = one_line(error)
         log.error("subject %s: stage %s failed: %s\n%s", subject, stage, manifest["error"],
                   traceback.format_exc())
+
+
+def run_isolated(stage_function: Callable[..., Any], *args: Any, subject: str, stage: str,
+                 folders: Sequence[str | os.PathLike] = (),
+                 status_files: Sequence[str | os.PathLike] = (), **kwargs: Any) -> int:
+    """Run ``stage_function(*args, **kwargs)`` in a forked child process.
+
+    A crash that no ``except`` can catch (a native abort or segfault in a mesh library, the
+    kernel's OOM killer) then kills only the child: the parent records the subject as
+    ``failed`` in a manifest in each of ``folders`` (written atomically, replacing whatever
+    the child left) and in each JSON ``status_files``, and returns normally, so the job
+    succeeds and the cohort and its report go on. Returns the child's exit code (0: the
+    stage ran; its own outputs stand).
+    """
+    child = multiprocessing.get_context("fork").Process(
+        target=stage_function, args=args, kwargs=kwargs, name=f"{stage}-{subject}")
+    child.start()
+    child.join()
+    if child.exitcode == 0:
+        return 0
+    if child.exitcode is not None and child.exitcode < 0:
+        how = f"killed by signal {signal.Signals(-child.exitcode).name}"
+        if -child.exitcode == signal.SIGKILL:
+            how += " (out of memory?)"
+    else:
+        how = f"exited with code {child.exitcode}"
+    error = f"subject {subject}: internal error: the {stage} stage process {how}"
+    log.error("%s", error)
+    record = {"subject": subject, "stage": stage, "status": "failed", "error": error}
+    for final in folders:
+        with atomic_folder(final) as folder:
+            write_json(folder / MANIFEST, record)
+    for path in status_files:
+        write_json(path, {**record, "notes": []})
+    return child.exitcode if child.exitcode is not None else 1
