@@ -30,6 +30,15 @@ meshing:
 
 # ---- Sections below repeat the package defaults (spineflow.params.DEFAULT_CONFIG,
 # spineflow.discs.DEFAULT_DISC_CONFIG, spineflow.qc.DEFAULT_THRESHOLDS); a test keeps them equal.
+# smoothing: vertebra presets. `preset` picks one; `overrides: {LABEL: {param: value}}` changes
+# single labels. A parameter is one value or a level table of rows {labels: [first, last], value}
+# (a label outside every row takes the nearest row). `paper` = the paper's Table 2 (Approach 3c);
+# `default` = bounded fairing (see README); `conventional` = HC Laplace x10 baseline.
+# discs: disc presets (`paper` = Taubin, 5 % dilation, nearest-vertex snapping, Taubin post-pass;
+# `default` = conforming interface with exact shared nodes).
+# qc.thresholds: metric -> {warn_above, fail_above, warn_below, fail_below, abs, variants};
+# see docs/qc-metrics.md. view_faces_per_structure: decimation of the report's 3D view;
+# report_3d_subjects: how many subjects (worst first) get an embedded 3D view.
 smoothing:
   preset: default
   presets:
@@ -73,6 +82,9 @@ smoothing:
         value: 0.8
       bound_voxels: 0.5
       rim_weight: 1.0
+      data_weight: 0.003
+      fairing_passes: 2
+      volume_tolerance: 0.01
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
 discs:
@@ -93,6 +105,7 @@ discs:
       max_displacement_voxels: null
       penetration_tolerance: 0.05
       repair_rounds: 0
+      conform_faces: false
     default:
       method: conforming
       taubin_lambda: 0.5
@@ -108,6 +121,7 @@ discs:
       max_displacement_voxels: 0.5
       penetration_tolerance: 0.05
       repair_rounds: 3
+      conform_faces: true
 qc:
   thresholds:
     boundary_edges: {fail_above: 0}
@@ -132,8 +146,8 @@ qc:
       fail_above: 5.0
       variants: [smoothed]
     max_distance_to_raw_mm:
-      warn_above: 1.0
-      fail_above: 2.0
+      warn_above: 2.0
+      fail_above: 4.0
       variants: [smoothed]
     min_angle_deg:
       warn_below: 5.0

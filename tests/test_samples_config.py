@@ -95,3 +95,14 @@ def test_demo_cohort_sheet_is_complete(tmp_path):
     synthetic = load_label_map(samples[-1].segmentation)
     assert any(label > 100 for label in synthetic.structure_labels())  # discs between vertebrae
     assert "samples: samples.tsv" in config.read_text()
+
+
+def test_config_yaml_repeats_the_package_defaults():
+    import yaml
+    from spineflow.config import package_defaults
+
+    repository = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    defaults = package_defaults()
+    assert repository["smoothing"] == defaults["smoothing"]
+    assert repository["discs"] == defaults["discs"]
+    assert repository["qc"]["thresholds"] == defaults["qc"]["thresholds"]
