@@ -234,6 +234,8 @@ def cohort_report(results_folder: str | os.PathLike, html_path: str | os.PathLik
     """Build the cohort report over ``subjects``; rejected sheet rows are listed as failed.
 
     ``rejected`` rows are ``{subject, row, reason}``; their ids are never used as paths.
+    The report only reads what the QC stage wrote: it computes nothing from meshes, so a
+    subject whose QC crashed is listed as failed instead of crashing the report too.
     """
     from .report import build_cohort_report
 
@@ -244,4 +246,5 @@ def cohort_report(results_folder: str | os.PathLike, html_path: str | os.PathLik
     qc_config = config.get("qc", {})
     return build_cohort_report(results_folder, html_path, csv_path, subjects=list(subjects),
                                statuses=statuses, thresholds=qc_config.get("thresholds"),
-                               max_3d_subjects=qc_config.get("report_3d_subjects", 8))
+                               max_3d_subjects=qc_config.get("report_3d_subjects", 8),
+                               compute_missing=False)

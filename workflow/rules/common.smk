@@ -2,6 +2,7 @@
 # and the input functions. Per-subject rules read paths from SAMPLES by wildcard.
 from pathlib import Path
 
+from spineflow import resources as sizing
 from spineflow.config import ConfigError, workflow_config
 from spineflow.samples import SampleSheetError, read_sample_sheet
 

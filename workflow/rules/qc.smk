@@ -14,8 +14,8 @@ rule qc:
         config=lambda wildcards: {"qc": config["qc"]},
     threads: 1
     resources:
-        mem_mb=1500,
-        runtime=20,
+        mem_mb=lambda wildcards, input: sizing.qc_mem_mb([input.raw, input.smoothed, input.conventional]),
+        runtime=lambda wildcards, input: sizing.qc_runtime_min([input.raw, input.smoothed, input.conventional]),
     script:
         "../scripts/qc.py"
 

@@ -12,7 +12,7 @@ rule smooth:
         config=lambda wildcards: {k: config[k] for k in ("smoothing", "discs")},
     threads: 1
     resources:
-        mem_mb=1500,
-        runtime=20,
+        mem_mb=lambda wildcards, input: sizing.smooth_mem_mb(input.raw),
+        runtime=lambda wildcards, input: sizing.smooth_runtime_min(input.raw),
     script:
         "../scripts/smooth.py"

@@ -1,6 +1,9 @@
-from spineflow.workflow_support import logged
 from spineflow.pipeline import mesh_subject
+from spineflow.stage import run_isolated
+from spineflow.workflow_support import logged
 
+subject = snakemake.wildcards.subject
 with logged(snakemake.log[0]):
-    mesh_subject(snakemake.wildcards.subject, snakemake.params.segmentation, snakemake.output[0],
-                 snakemake.params.scheme, snakemake.params.discs, snakemake.params.config)
+    run_isolated(mesh_subject, subject, snakemake.params.segmentation, snakemake.output[0],
+                 snakemake.params.scheme, snakemake.params.discs, snakemake.params.config,
+                 subject=subject, stage="mesh", folders=[snakemake.output[0]])

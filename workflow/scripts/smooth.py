@@ -1,7 +1,9 @@
 from spineflow.pipeline import smooth_subject
+from spineflow.stage import run_isolated
 from spineflow.workflow_support import logged
 
+subject = snakemake.wildcards.subject
+outputs = [snakemake.output.smoothed, snakemake.output.conventional, snakemake.output.interfaces]
 with logged(snakemake.log[0]):
-    smooth_subject(snakemake.wildcards.subject, snakemake.input.raw, snakemake.output.smoothed,
-                   snakemake.output.conventional, snakemake.output.interfaces,
-                   snakemake.params.config)
+    run_isolated(smooth_subject, subject, snakemake.input.raw, *outputs, snakemake.params.config,
+                 subject=subject, stage="smooth", folders=outputs)

@@ -177,8 +177,8 @@ def load_metrics(record: SubjectRecord, thresholds: dict, compute_missing: bool)
         record.status = "ok" if record.metrics is not None else "missing"
 
 
-def load_view(record: SubjectRecord, faces_per_structure: int) -> None:
-    """Fill ``record.view`` from ``qc/view.json``, else compute it from the meshes."""
+def load_view(record: SubjectRecord, faces_per_structure: int, compute_missing: bool = True) -> None:
+    """Fill ``record.view`` from ``qc/view.json``, else (``compute_missing``) from the meshes."""
     if record.view is not None or record.folder is None:
         return
     path = record.folder / "qc" / "view.json"
@@ -187,7 +187,7 @@ def load_view(record: SubjectRecord, faces_per_structure: int) -> None:
             record.view = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             record.view = None
-    if record.view is None and _has_meshes(record.folder):
+    if record.view is None and compute_missing and _has_meshes(record.folder):
         meshes = qc.subject_meshes(record.folder)
         curvatures = {name: {variant: qc.mean_curvature(m.vertices, m.faces)
                              for variant, m in variants.items()}
@@ -521,7 +521,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
     views, anchors, sections = [], {}, []
     for record in chosen:
         try:
-            load_view(record, faces_per_structure)
+            load_view(record, faces_per_structure, compute_missing)
         except Exception as error:
             record.notes.append(_one_line(f"3D view failed: {type(error).__name__}: {error}"))
             continue
