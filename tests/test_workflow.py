@@ -60,6 +60,14 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
     assert sheet_dir.exists()
     # nothing half written anywhere
     assert not list(work.rglob("*.tmp"))
+    # the cohort report lists the failures; Snakemake's own report embeds it
+    html = (work / "reports" / "cohort_qc.html").read_text()
+    assert "broken" in html and "does not exist" in html
+    report = snakemake(work, "--report", "snakemake-report.zip")
+    assert report.returncode == 0, report.stderr[-2000:]
+    import zipfile
+    with zipfile.ZipFile(work / "snakemake-report.zip") as archive:
+        assert any(name.endswith("cohort_qc.html") for name in archive.namelist())
 
 
 def test_unknown_config_key_is_a_clear_error(tmp_path):
