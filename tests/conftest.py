@@ -32,6 +32,20 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
                            np.cross(triangles[:, 1], triangles[:, 2])).sum() / 6.0)
 
 
+def tilted_plane_grid():
+    """A 30 x 30 x 20 grid of 1 x 1 x 2 mm voxels and the plane tilted 12 degrees through it.
+
+    Returns (spacing mm (3,), shape, voxel indices (30, 30, 20, 3), unit plane normal (3,),
+    height of each voxel centre along the normal in mm (30, 30, 20)).
+    """
+    spacing = np.array([1.0, 1.0, 2.0])
+    shape = (30, 30, 20)
+    index = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1)
+    normal = np.array([np.sin(np.radians(12.0)), 0.1, 1.0])
+    normal /= np.linalg.norm(normal)
+    return spacing, shape, index, normal, (index * spacing) @ normal
+
+
 @pytest.fixture(scope="session")
 def real_samples():
     return {"mri": MRI, "ct": CT, "totalseg": TOTALSEG, "totalseg_discs": TOTALSEG_DISCS,

@@ -3,6 +3,8 @@
 import numpy as np
 import scipy.sparse as sp
 
+from conftest import tilted_plane_grid
+
 from spineflow.labels import LabelMap
 from spineflow.smoothing import (bounded_edge_fairing, kind_averaging, laplace_smooth,
                                  taubin_smooth, uniform_laplacian, vertex_adjacency)
@@ -63,12 +65,7 @@ def test_bounded_fairing_moves_along_directions_within_the_bound_and_pins():
 
 def test_bounded_fairing_recovers_a_tilted_plane_from_its_voxels():
     # ground truth: the plane n . x = 24.3 mm, voxelised at 1 x 1 x 2 mm, "vertebra" below it
-    spacing = np.array([1.0, 1.0, 2.0])
-    shape = (30, 30, 20)
-    index = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1)
-    normal = np.array([np.sin(np.radians(12.0)), 0.1, 1.0])
-    normal /= np.linalg.norm(normal)
-    height = (index * spacing) @ normal
+    spacing, shape, index, normal, height = tilted_plane_grid()
     labels = np.zeros(shape, dtype=np.int16)
     labels[(height < 24.3) & np.all((index >= 3) & (index <= np.array(shape) - 4), axis=-1)] = 5
     affine = np.diag([*spacing, 1.0])

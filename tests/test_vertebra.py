@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from conftest import MRI, edge_counts, signed_volume
+from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
 from spineflow.contact import surface_scene
 from spineflow.labels import LabelMap, load_label_map
 from spineflow.params import resolve_vertebra_params
@@ -163,12 +163,7 @@ def test_label_must_match_params(sample):
 
 def test_default_flattens_the_stairs_of_a_tilted_disc_contact():
     # vertebra below the plane n . x = 24.3 mm, disc above it, voxels 1 x 1 x 2 mm
-    spacing = np.array([1.0, 1.0, 2.0])
-    shape = (30, 30, 20)
-    index = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1)
-    normal = np.array([np.sin(np.radians(12.0)), 0.1, 1.0])
-    normal /= np.linalg.norm(normal)
-    height = (index * spacing) @ normal
+    spacing, shape, index, normal, height = tilted_plane_grid()
     inner = np.all((index >= 3) & (index <= np.array(shape) - 4), axis=-1)
     labels = np.zeros(shape, dtype=np.int16)
     labels[inner & (height < 24.3)] = 5

@@ -11,27 +11,11 @@ from typing import Sequence
 import numpy as np
 import open3d as o3d
 
+from .geometry import surface_distance, surface_scene
 from .mesh import SurfaceMesh
 
 Scene = o3d.t.geometry.RaycastingScene
 TOLERANCE_MM = 1e-5  # float32 rounding of the distance query at spine coordinates
-
-
-def surface_scene(mesh: SurfaceMesh) -> Scene:
-    """A raycasting scene of one closed mesh (world mm), to reuse for many queries."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)))
-    return scene
-
-
-def surface_distance(points: np.ndarray, surface: SurfaceMesh | Scene) -> np.ndarray:
-    """Unsigned distance (mm) of ``points`` (n, 3) to ``surface``'s triangles, shape (n,)."""
-    scene = surface if isinstance(surface, Scene) else surface_scene(surface)
-    if len(points) == 0:
-        return np.zeros(0)
-    query = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
-    return scene.compute_distance(query).numpy().astype(np.float64)
 
 
 def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | Scene],

@@ -53,12 +53,14 @@ from scipy.spatial import cKDTree
 from .interface import ZERO_AREA_MM2, exact_matches, face_geometry, flipped_faces, surface_distance
 from .labels import disc_neighbours
 from .mesh import SurfaceMesh, atomic_path
+from .params import PAPER_CONTACT_THRESHOLD_MM
 from .smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
 
 METHODS = ("paper", "conforming")
 
 # Table 2 of the paper: (first label, last label, contact distance threshold in mm).
-PAPER_THRESHOLDS = ((5, 7, 0.6), (8, 16, 0.7), (17, 23, 0.8))
+PAPER_THRESHOLDS = tuple((row["labels"][0], row["labels"][1], row["value"])
+                         for row in PAPER_CONTACT_THRESHOLD_MM)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from . import geometry
 from .mesh import SurfaceMesh
 
 REGIONS = {"wall": 0, "endplate": 1, "rim": 2}
@@ -31,8 +32,7 @@ REGIONS = {"wall": 0, "endplate": 1, "rim": 2}
 
 def face_areas(mesh: SurfaceMesh) -> np.ndarray:
     """(m,) triangle areas in mm^2."""
-    v = mesh.vertices[mesh.faces]
-    return 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    return geometry.face_areas(mesh.vertices, mesh.faces)
 
 
 def vertex_areas(mesh: SurfaceMesh) -> np.ndarray:
@@ -43,8 +43,7 @@ def vertex_areas(mesh: SurfaceMesh) -> np.ndarray:
 
 def mesh_volume(mesh: SurfaceMesh) -> float:
     """Signed enclosed volume in mm^3 (positive for a closed mesh with outward faces)."""
-    v = mesh.vertices[mesh.faces]
-    return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)
+    return geometry.signed_volume(mesh.vertices, mesh.faces)
 
 
 def weighted_percentile(values: np.ndarray, weights: np.ndarray, percent: float) -> float:

@@ -18,6 +18,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
+from .geometry import flipped_face_mask, surface_scene
 from .mesh import SurfaceMesh
 
 PENETRATION_TOLERANCE_MM = 0.05
@@ -55,15 +56,6 @@ INTERFACE_METRICS: dict[str, str] = {
 }
 
 
-def _scene(mesh: SurfaceMesh):
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-    return scene
-
-
 def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False) -> np.ndarray:
     """Point-to-surface distance (n,) in mm from ``points`` (n, 3) to ``mesh``.
 
@@ -75,7 +67,7 @@ def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False
     if len(points) == 0:
         return np.zeros(0)
     points = np.asarray(points, dtype=np.float32)
-    scene = _scene(mesh)
+    scene = surface_scene(mesh)
     distance = scene.compute_distance(o3d.core.Tensor(points)).numpy().astype(np.float64)
     if signed:
         # only points inside the mesh's bounding box can be inside it
@@ -106,9 +98,7 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
 
 def flipped_faces(vertices: np.ndarray, raw_vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Bool (m,): faces whose normal points against the same face's normal on the raw mesh."""
-    normal, _, _ = face_geometry(vertices, faces)
-    raw_normal, _, _ = face_geometry(raw_vertices, faces)
-    return np.einsum("ij,ij->i", normal, raw_normal) < 0
+    return flipped_face_mask(raw_vertices, vertices, faces)
 
 
 def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:

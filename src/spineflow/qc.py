@@ -25,6 +25,8 @@ from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
 from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
+from .geometry import (face_areas, face_normals, flipped_face_mask, signed_volume,
+                       surface_distance)
 from .mesh import SurfaceMesh, atomic_path, read_ply
 
 VARIANTS = ("raw", "smoothed", "conventional")
@@ -215,23 +217,6 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
 
 # --- geometry -------------------------------------------------------------------------------
 
-def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m, 3) unnormalised face normals (cross products; length = 2 x area, mm^2)."""
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return np.cross(b - a, c - a)
-
-
-def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) triangle areas in mm^2."""
-    return 0.5 * np.linalg.norm(face_normals(vertices, faces), axis=1)
-
-
-def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Enclosed volume in mm^3 by the divergence theorem; positive for outward faces."""
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
-
-
 def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Total area in mm^2."""
     return float(face_areas(vertices, faces).sum())
@@ -278,9 +263,7 @@ def flipped_faces(vertices: np.ndarray, reference_vertices: np.ndarray, faces: n
     ``vertices`` and ``reference_vertices`` are (n, 3) positions of the same mesh (same
     ``faces``), e.g. smoothed and raw. Faces of zero area on either are not counted.
     """
-    now = face_normals(vertices, faces)
-    before = face_normals(reference_vertices, faces)
-    return int(np.sum(np.einsum("ij,ij->i", now, before) < 0))
+    return int(flipped_face_mask(reference_vertices, vertices, faces).sum())
 
 
 def _segments_cross_triangles(s0: np.ndarray, s1: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -362,13 +345,7 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
 
 def distance_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(k,) unsigned distance in mm from each point to the triangle surface (open3d raycasting)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                        o3d.core.Tensor(faces.astype(np.uint32)))
-    query = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
-    return scene.compute_distance(query).numpy().astype(np.float64)
+    return surface_distance(points, SurfaceMesh(vertices, faces))
 
 
 def mean_curvature(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -38,24 +38,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from .contact import Scene, contact_mask
+from .geometry import face_normals, signed_volume, vertex_normals
 from .labels import DISC_LABELS
 from .mesh import SurfaceMesh
 from .params import VertebraParams
 from .smoothing import (bounded_edge_fairing, hc_laplace_smooth, kind_averaging, laplace_smooth,
                         taubin_smooth, uniform_laplacian, vertex_adjacency, volume_gradient)
-
-
-def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unnormalised face normals (m, 3) (cross product, twice the area), mm^2."""
-    corners = vertices[faces]
-    return np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-
-
-def enclosed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed enclosed volume (mm^3) of a closed mesh, positive for outward faces."""
-    corners = vertices[faces]
-    return float(np.einsum("ij,ij->i", corners[:, 0],
-                           np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0)
 
 
 def flipped_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
@@ -95,16 +83,6 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
             vertices[corners] = raw_vertices[corners] + 0.5 * (vertices[corners] -
                                                                raw_vertices[corners])
     return vertices, int(touched.sum())
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (n, 3); zero for a vertex without area."""
-    normals = np.zeros_like(np.asarray(vertices, dtype=np.float64))
-    per_face = face_normals(vertices, faces)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], per_face)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
 
 
 def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
@@ -243,7 +221,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     # a volume change of the walls beyond the tolerance is clamped to it.
     wall_gradient = np.where(contact | rim, 0.0, volume_gradient(raw.vertices, raw.faces,
                                                                  directions))
-    raw_volume = abs(enclosed_volume(raw.vertices, raw.faces))
+    raw_volume = abs(signed_volume(raw.vertices, raw.faces))
     change = float(wall_gradient @ step)
     limit = params.volume_tolerance * raw_volume
     clamped = abs(change) > limit

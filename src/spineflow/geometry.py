@@ -1,0 +1,72 @@
+"""Basic triangle-mesh geometry in world millimetres, shared by every module.
+
+``vertices`` (n, 3) float64 in mm, ``faces`` (m, 3) int, counter-clockwise from outside.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .mesh import SurfaceMesh
+
+if TYPE_CHECKING:  # open3d is imported where a scene is built: it is heavy
+    from open3d.t.geometry import RaycastingScene as Scene
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) unnormalised face normals (cross products; length = 2 x area, mm^2)."""
+    corners = vertices[faces]
+    return np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) triangle areas in mm^2."""
+    return 0.5 * np.linalg.norm(face_normals(vertices, faces), axis=1)
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume in mm^3 by the divergence theorem; positive for outward faces."""
+    corners = vertices[faces]
+    return float(np.einsum("ij,ij->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) / 6.0)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n, 3) area-weighted unit vertex normals; zero for a vertex without area."""
+    normals = np.zeros_like(np.asarray(vertices, dtype=np.float64))
+    per_face = face_normals(vertices, faces)
+    for corner in range(3):
+        np.add.at(normals, faces[:, corner], per_face)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+
+
+def flipped_face_mask(reference_vertices: np.ndarray, vertices: np.ndarray,
+                      faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: faces whose normal points against the same face's normal at the reference
+    positions (e.g. smoothed against raw; same ``faces``). Zero-area faces do not count."""
+    return np.einsum("ij,ij->i", face_normals(vertices, faces),
+                     face_normals(reference_vertices, faces)) < 0
+
+
+def surface_scene(mesh: SurfaceMesh) -> "Scene":
+    """An open3d raycasting scene of one mesh (world mm), to reuse for many queries."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)))
+    return scene
+
+
+def surface_distance(points: np.ndarray, surface: "SurfaceMesh | Scene") -> np.ndarray:
+    """(k,) unsigned point-to-surface distance in mm from ``points`` (k, 3) to ``surface``
+    (a mesh, or its scene from :func:`surface_scene` to reuse)."""
+    import open3d as o3d
+
+    if len(points) == 0:
+        return np.zeros(0)
+    scene = surface_scene(surface) if isinstance(surface, SurfaceMesh) else surface
+    query = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+    return scene.compute_distance(query).numpy().astype(np.float64)
