@@ -82,3 +82,24 @@ def test_anatomical_order():
     assert vertebra_above(1) is None
     assert disc_neighbours(120) == (20, 21)
     assert structure_name(120) == "disc-120" and structure_name(7) == "vertebra-7"
+
+
+def test_nearest_vertebra_on_a_crop_equals_the_full_volume():
+    from scipy import ndimage
+    from spineflow.labels import _assign_to_nearest_vertebra
+
+    labels = np.zeros((80, 24, 24), np.int16)
+    labels[5:10], labels[60:66] = 5, 6
+    voxels = np.zeros(labels.shape, bool)
+    voxels[11:13] = True          # next to vertebra 5
+    voxels[34, 4, 4] = True       # far from both: the crop answer is not trusted
+    voxels[58, 2, 2] = True
+    affine = np.diag([1.0, 0.8, 2.5, 1.0])
+    expected = labels.copy()
+    vertebra = (labels > 0) & ~voxels
+    _, nearest = ndimage.distance_transform_edt(~vertebra, sampling=[1.0, 0.8, 2.5],
+                                                return_indices=True)
+    expected[voxels] = labels[tuple(i[voxels] for i in nearest)]
+    _assign_to_nearest_vertebra(labels, voxels, affine, margin_voxels=4)
+    assert np.array_equal(labels, expected)
+    assert labels[34, 4, 4] == 5 and labels[58, 2, 2] == 6

@@ -279,15 +279,30 @@ def _from_spineps(data, affine, endplates, subject, path) -> LabelMap:
     return LabelMap(labels, affine, "spineps", notes)
 
 
-def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: np.ndarray) -> None:
-    """Relabel ``voxels`` (bool mask) in place with the label of the nearest vertebra voxel (mm)."""
-    vertebra = (labels > 0) & (labels < 100) & ~voxels
-    if not vertebra.any():
-        labels[voxels] = 0
-        return
+def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: np.ndarray,
+                                margin_voxels: int = 8) -> None:
+    """Relabel ``voxels`` (bool mask) in place with the label of the nearest vertebra voxel (mm).
+
+    The distance transform runs on the voxels' bounding box grown by ``margin_voxels``; a
+    vertebra voxel outside it is at least that margin away, so the crop's answer is exact
+    wherever it is nearer than the margin, and the full volume is used otherwise.
+    """
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
-    _, nearest = ndimage.distance_transform_edt(~vertebra, sampling=spacing, return_indices=True)
-    labels[voxels] = labels[tuple(index[voxels] for index in nearest)]
+    region = ndimage.find_objects(voxels.astype(np.uint8))[0]
+    crop = tuple(slice(max(s.start - margin_voxels, 0), min(s.stop + margin_voxels, n))
+                 for s, n in zip(region, labels.shape))
+    for window in (crop, tuple(slice(0, n) for n in labels.shape)):
+        window_labels, window_voxels = labels[window], voxels[window]
+        vertebra = (window_labels > 0) & (window_labels < 100) & ~window_voxels
+        if not vertebra.any():
+            continue
+        distance, nearest = ndimage.distance_transform_edt(~vertebra, sampling=spacing,
+                                                           return_indices=True)
+        if window is crop and distance[window_voxels].max() > margin_voxels * spacing.min():
+            continue
+        window_labels[window_voxels] = window_labels[tuple(i[window_voxels] for i in nearest)]
+        return
+    labels[voxels] = 0
 
 
 def _from_verse(data, affine, subject, path) -> LabelMap:
