@@ -31,7 +31,7 @@ rule report:
     log:
         "logs/report.log",
     params:
-        results=RESULTS,
+        results=lambda wildcards: RESULTS,
         subjects=SUBJECTS,
         rejected=[{"subject": r.subject, "row": r.row, "reason": r.reason} for r in REJECTED],
         config=lambda wildcards: {"qc": config["qc"]},
