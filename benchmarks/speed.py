@@ -439,6 +439,13 @@ def machine() -> dict[str, str]:
         blas_name = f"{blas.get('name')} {blas.get('version', '')}".strip()
     except Exception:  # numpy builds differ in what they record
         blas_name = "unknown"
+    return {"cpu_model": cpu_model, "cores": str(os.cpu_count()), "ram_gb": ram_gb,
+            "python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "vtk": vtk_version, "blas": blas_name}
+
+
+def code_version() -> str:
+    """Git commit of the repository, with a note when ``src/`` has uncommitted changes."""
     commit = ""
     with contextlib.suppress(OSError, subprocess.SubprocessError):
         commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
@@ -446,10 +453,7 @@ def machine() -> dict[str, str]:
         dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "src"],
                                capture_output=True, text=True, timeout=10).stdout.strip()
         commit += "+uncommitted src changes" if dirty else ""
-    return {"commit": commit, "cpu_model": cpu_model, "cores": str(os.cpu_count()),
-            "ram_gb": ram_gb,
-            "python": platform.python_version(), "numpy": np.__version__,
-            "scipy": scipy.__version__, "vtk": vtk_version, "blas": blas_name}
+    return commit
 
 
 def child_environment() -> dict[str, str]:
@@ -554,7 +558,7 @@ def measure_input(name: str, repeats: int, cache: Path, cpu: int | None, profile
     """CSV rows of both pipelines on one input, the two alternating ``repeats`` times;
     spineflow with smoothing and disc preset ``preset``."""
     spec = {**prepare_input(name, cache), "preset": preset}
-    before = load_average()
+    before, version = load_average(), code_version()
     runs: dict[str, list[dict]] = {"spineflow": [], "reference": []}
     with tempfile.TemporaryDirectory(prefix=f"speed-{name}-") as tmp:
         for repeat in range(repeats):
@@ -572,6 +576,8 @@ def measure_input(name: str, repeats: int, cache: Path, cpu: int | None, profile
                                   "profile": str(profile_dir / f"profile-{name}-{preset}.txt")},
                       cpu, nice)
     after = load_average()
+    if code_version() != version:
+        version += " (code changed during the measurement)"
     rows = []
     threads = " ".join(f"{v}=1" for v in THREAD_VARIABLES)
     reference = None
@@ -597,7 +603,8 @@ def measure_input(name: str, repeats: int, cache: Path, cpu: int | None, profile
                          "threads": threads, "pinned_cpu": "" if cpu is None else cpu,
                          "nice": nice,
                          "loadavg_before": before, "loadavg_after": after,
-                         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+                         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                         "commit": version})
     return rows
 
 
@@ -698,6 +705,30 @@ def print_summary(rows: list[dict]) -> None:
             print(f"  {'met   ' if ok else 'MISSED'} {text}: {value:.3f}")
 
 
+def markdown_tables(rows: list[dict]) -> str:
+    """Markdown table of a results CSV: one row per input and preset, median wall seconds
+    per spineflow stage, the whole chain's CPU seconds, the reference's wall time, the
+    ratio (wall; CPU) and the child process's peak RSS."""
+    stages = ("load", "mesh", "vertebra", "conventional", "disc", "smooth_io", "qc", "report",
+              "total", "mesh_smooth_snap")
+    table = {(r["input"], r["preset"], r["pipeline"], r["stage"]): r for r in rows}
+    keys = list(dict.fromkeys((r["input"], r["preset"]) for r in rows))
+    lines = ["| input | preset | " + " | ".join(stages) + " | total CPU | reference | ratio "
+             "(wall; CPU) | peak RSS MB |", "|---" * (len(stages) + 6) + "|"]
+    for name, preset in keys:
+        def get(pipeline, stage, column="wall_s"):
+            row = table.get((name, preset, pipeline, stage))
+            digits = 0 if column == "peak_rss_mb" else 2
+            return "" if row is None else f"{float(row[column]):.{digits}f}"
+        snap = table.get((name, preset, "spineflow", "mesh_smooth_snap"), {})
+        lines.append(f"| {name} | {preset} | " + " | ".join(get("spineflow", s) for s in stages)
+                     + f" | {get('spineflow', 'total', 'cpu_s')} | {get('reference', 'total')} | "
+                     f"{snap.get('ratio_to_reference', '')}; "
+                     f"{snap.get('cpu_ratio_to_reference', '')} | "
+                     f"{get('spineflow', 'process', 'peak_rss_mb')} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--inputs", default=",".join(INPUTS),
@@ -724,10 +755,15 @@ def main(argv: list[str] | None = None) -> int:
                              "shared machine, -20 gives them the pinned core nearly alone")
     parser.add_argument("--profile", action="store_true",
                         help="also profile one spineflow chain per input (cProfile)")
+    parser.add_argument("--table", type=Path, metavar="CSV",
+                        help="print the markdown tables of a results CSV and exit")
     parser.add_argument("--child", nargs=2, metavar=("KIND", "SPEC"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         child_main(*args.child)
+        return 0
+    if args.table:
+        print(markdown_tables(read_csv(args.table)))
         return 0
     names = [n.strip() for n in args.inputs.split(",") if n.strip()]
     unknown = [n for n in names if n not in INPUTS]
