@@ -77,10 +77,15 @@ def test_bad_inputs_are_named(tmp_path):
 
 
 def test_anatomical_order():
-    assert vertebra_below(19) == 28 and vertebra_above(20) == 28
-    assert vertebra_below(24) == 25 and vertebra_below(25) == 26
-    assert vertebra_above(1) is None
+    # T13 (28) and L6 (25) are transitional: they count only when the subject has them
+    assert vertebra_below(19) == 20 and vertebra_above(20) == 19
+    assert vertebra_below(19, present={19, 20, 28}) == 28 and vertebra_above(20, {28}) == 28
+    assert vertebra_below(24) == 26 and vertebra_below(24, present={24, 25, 26}) == 25
+    assert vertebra_below(25, present={25}) == 26 and vertebra_above(26) == 24
+    assert vertebra_above(1) is None and vertebra_below(27) is None
     assert disc_neighbours(120) == (20, 21)
+    assert disc_neighbours(119) == (19, 20) and disc_neighbours(119, {19, 28}) == (19, 28)
+    assert disc_neighbours(124) == (24, 26)
     assert structure_name(120) == "disc-120" and structure_name(7) == "vertebra-7"
 
 

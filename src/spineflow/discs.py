@@ -603,7 +603,7 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
             raise ValueError(f"vertebra {label}: smoothed mesh has {len(vertebra_smooth.vertices)}"
                              f" vertices, raw {len(vertebra_raw.vertices)}; smoothing must keep "
                              "the vertex order")
-    above, below = disc_neighbours(disc_label)
+    above, below = disc_neighbours(disc_label, set(vertebrae))
     expected = [label for label in (above, below) if label is not None]
     info: dict = {"disc": disc_label, "method": params.method, "neighbours": expected,
                   "present": sorted(vertebrae), "missing": [x for x in expected

@@ -10,6 +10,7 @@ The affine maps voxel indices (i, j, k) to world coordinates in millimetres.
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +28,7 @@ ENDPLATE_LABELS = frozenset(200 + x for x in VERTEBRA_LABELS)
 # Cranial-to-caudal order of the SPINEPS/VerSe vertebra labels (T13 = 28 after T12,
 # L6 = 25 after L5, coccyx last).
 CRANIOCAUDAL_ORDER = tuple(list(range(1, 20)) + [28] + list(range(20, 28)))
+TRANSITIONAL_LABELS = frozenset({25, 28})  # L6 and T13: most spines have neither
 
 LEVEL_NAMES = {**{i: f"C{i}" for i in range(1, 8)}, **{i + 7: f"T{i}" for i in range(1, 13)},
                **{i + 19: f"L{i}" for i in range(1, 7)}, 26: "S1", 27: "Co", 28: "T13"}
@@ -123,22 +125,39 @@ def parse_structure_name(name: str) -> tuple[str, int]:
     return kind, int(number)
 
 
-def vertebra_above(label: int) -> int | None:
-    """The next cranial vertebra label in the anatomical order, or None for C1."""
-    index = CRANIOCAUDAL_ORDER.index(label)
-    return CRANIOCAUDAL_ORDER[index - 1] if index > 0 else None
+def _step(label: int, step: int, present) -> int | None:
+    index = CRANIOCAUDAL_ORDER.index(label) + step
+    while 0 <= index < len(CRANIOCAUDAL_ORDER):
+        candidate = CRANIOCAUDAL_ORDER[index]
+        if candidate not in TRANSITIONAL_LABELS or (present is not None and candidate in present):
+            return candidate
+        index += step
+    return None
 
 
-def vertebra_below(label: int) -> int | None:
-    """The next caudal vertebra label in the anatomical order, or None for the coccyx."""
-    index = CRANIOCAUDAL_ORDER.index(label)
-    return CRANIOCAUDAL_ORDER[index + 1] if index + 1 < len(CRANIOCAUDAL_ORDER) else None
+def vertebra_above(label: int, present: Collection[int] | None = None) -> int | None:
+    """The next cranial vertebra label in the anatomical order, or None above C1.
+
+    The transitional vertebrae T13 (28) and L6 (25) count only when ``present`` (the
+    vertebra labels of the subject) holds them: above L1 is T12 unless T13 is present.
+    """
+    return _step(label, -1, present)
 
 
-def disc_neighbours(disc_label: int) -> tuple[int, int | None]:
-    """(vertebra above, vertebra below) of disc ``100 + X``: X and the next caudal label."""
+def vertebra_below(label: int, present: Collection[int] | None = None) -> int | None:
+    """The next caudal vertebra label in the anatomical order, or None below the coccyx.
+
+    T13 (28) and L6 (25) count only when ``present`` holds them (see :func:`vertebra_above`).
+    """
+    return _step(label, +1, present)
+
+
+def disc_neighbours(disc_label: int, present: Collection[int] | None = None
+                    ) -> tuple[int, int | None]:
+    """(vertebra above, vertebra below) of disc ``100 + X``: X and the next caudal vertebra
+    (T13 and L6 only if in ``present``, the subject's vertebra labels)."""
     above = disc_label - 100
-    return above, vertebra_below(above)
+    return above, vertebra_below(above, present)
 
 
 def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -96,8 +96,8 @@ def _upstream_failed(manifest: dict, upstream: dict, stage: str) -> bool:
     return True
 
 
-def _disc_above(vertebra: int) -> int | None:
-    above = vertebra_above(vertebra)
+def _disc_above(vertebra: int, present: set[int]) -> int | None:
+    above = vertebra_above(vertebra, present)
     return None if above is None else 100 + above
 
 
@@ -142,12 +142,14 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
     disc_params = DiscParams.from_config(config["discs"]) if "discs" in config else None
     disc_scenes = {name: surface_scene(mesh) for name, mesh in raw.items()
                    if name.startswith("disc-")}
+    present = {parse_structure_name(name)[1] for name in raw if name.startswith("vertebra-")}
     smoothed: dict[int, tuple[SurfaceMesh, SurfaceMesh]] = {}
     for name, mesh in raw.items():
         kind, label = parse_structure_name(name)
         if kind != "vertebra":
             continue
-        neighbours = [f"disc-{d}" for d in (_disc_above(label), 100 + label) if d is not None]
+        neighbours = [f"disc-{d}" for d in (_disc_above(label, present), 100 + label)
+                      if d is not None]
         adjacent = [disc_scenes[n] for n in neighbours if n in disc_scenes]
         params = resolve_vertebra_params(smoothing_config, label)
         result, record = smooth_vertebra(mesh, label, adjacent, params, affine)
@@ -160,7 +162,7 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
         kind, label = parse_structure_name(name)
         if kind != "disc":
             continue
-        neighbours = {v: smoothed[v] for v in disc_neighbours(label) if v in smoothed}
+        neighbours = {v: smoothed[v] for v in disc_neighbours(label, present) if v in smoothed}
         result, records, info = smooth_disc(mesh, label, neighbours, disc_params, affine)
         write_ply(smoothed_out / f"{name}.ply", result)
         for record in records:

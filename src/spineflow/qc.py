@@ -487,7 +487,8 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     disc = meshes.get(structure, {}).get("smoothed")
     if kind != "disc" or disc is None:
         return None
-    vertebrae = {v: meshes[f"vertebra-{v}"]["smoothed"] for v in disc_neighbours(label)
+    present = {parse_structure_name(n)[1] for n in meshes if n.startswith("vertebra-")}
+    vertebrae = {v: meshes[f"vertebra-{v}"]["smoothed"] for v in disc_neighbours(label, present)
                  if v is not None and "smoothed" in meshes.get(f"vertebra-{v}", {})}
     if not vertebrae:
         return None
