@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from ..labels import CRANIOCAUDAL_ORDER, LEVEL_NAMES
+from ..labels import CRANIOCAUDAL_ORDER, LEVEL_NAMES, vertebra_below
 
 VARIANT_COLOURS = {"raw": "#8c8c8c", "smoothed": "#1f77b4", "conventional": "#d62728"}
 
@@ -18,8 +18,7 @@ def level_name(kind: str, label: int) -> str:
     if kind == "vertebra":
         return LEVEL_NAMES.get(label, str(label))
     above = label - 100
-    index = CRANIOCAUDAL_ORDER.index(above) if above in CRANIOCAUDAL_ORDER else -1
-    below = CRANIOCAUDAL_ORDER[index + 1] if 0 <= index < len(CRANIOCAUDAL_ORDER) - 1 else None
+    below = vertebra_below(above) if above in CRANIOCAUDAL_ORDER else None
     return f"{LEVEL_NAMES.get(above, above)}-{LEVEL_NAMES.get(below, '?') if below else '?'}"
 
 
