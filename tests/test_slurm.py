@@ -11,15 +11,15 @@ from __future__ import annotations
 import fcntl
 import os
 import re
+import shutil
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
 
-from cohort_helpers import REPO, assert_nothing_partial, assert_same_outputs, run_snakemake, \
-    write_cohort
-from conftest import CT, MRI, TOTALSEG
+from cohort_helpers import REPO, assert_nothing_partial, assert_same_outputs, run_snakemake
+from spineflow.cli import write_demo_cohort
 
 pytestmark = [pytest.mark.slurm, pytest.mark.workflow]
 SCRIPTS = REPO / "scripts" / "slurm"
@@ -95,11 +95,16 @@ def slurm_cluster(tmp_path_factory):
 
 
 def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
-    rows = [("mri", MRI, "spineps"), ("ct", CT, "spineps"),
-            ("totalseg", TOTALSEG, "totalsegmentator")]
+    """The whole demo cohort (5 real samples, 3 synthetic spines) on SLURM and locally."""
+    demo = tmp_path / "demo"
+    write_demo_cohort(demo)          # one copy of the inputs: manifests name the same paths
+    subjects = [line.split("\t")[0] for line in
+                (demo / "samples.tsv").read_text().splitlines()[1:]]
     local, cluster = tmp_path / "local", tmp_path / "slurm"   # same length: same report paths
-    write_cohort(local, rows)
-    write_cohort(cluster, rows)
+    for folder in (local, cluster):
+        folder.mkdir()
+        shutil.copy(demo / "samples.tsv", folder / "samples.tsv")
+        shutil.copy(demo / "config.yaml", folder / "config.yaml")
 
     result = run_snakemake(local, "--cores", "2")
     assert result.returncode == 0, result.stderr[-3000:]
@@ -111,7 +116,7 @@ def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
     assert result.returncode == 0, log[-4000:]
 
     job_ids = re.findall(r"submitted with SLURM jobid (\d+)", log)
-    assert len(job_ids) >= len(rows), log[-3000:]   # at least one SLURM job per subject
+    assert len(job_ids) >= 3 * len(subjects), log[-3000:]   # mesh, smooth, qc per subject
     states = subprocess.run(["squeue", "--states=all", "--noheader", "--format=%i %T",
                              "--jobs", ",".join(job_ids)], capture_output=True, text=True,
                             timeout=30).stdout.split("\n")
@@ -119,7 +124,7 @@ def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
     assert completed == set(job_ids), states
 
     count = assert_same_outputs(local, cluster)
-    assert count >= 3 * 5   # every subject's meshes and manifests at least
-    for subject in ("mri", "ct", "totalseg"):
+    assert count >= 5 * len(subjects)   # every subject's meshes and manifests at least
+    for subject in subjects:
         assert list((cluster / "results" / subject / "meshes" / "raw").glob("vertebra-*.ply"))
     assert_nothing_partial(cluster)
