@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from cohort_helpers import write_cohort
 from conftest import MRI, VERSE014
 
 REPO = Path(__file__).resolve().parents[1]
@@ -17,16 +18,11 @@ pytestmark = pytest.mark.workflow
 
 
 def snakemake(workdir: Path, *extra: str) -> subprocess.CompletedProcess:
+    """The README's plain command (no profile) for ``workdir``."""
     command = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "--directory",
                str(workdir), "--configfile", str(workdir / "config.yaml"), "--cores", "2",
                "--keep-going", *extra]
     return subprocess.run(command, capture_output=True, text=True, timeout=600)
-
-
-def write_cohort(folder: Path, rows: list[str], config: str = "samples: samples.tsv\n") -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "samples.tsv").write_text("subject\tsegmentation\tscheme\n" + "\n".join(rows) + "\n")
-    (folder / "config.yaml").write_text(config)
 
 
 def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
@@ -35,15 +31,13 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
     shutil.copy(MRI, inputs / "mri.nii.gz")
     (inputs / "broken.nii.gz").write_bytes(b"\x1f\x8b\x08 truncated")
     work = tmp_path / "work"
-    write_cohort(work, ["mri\t../inputs/mri.nii.gz\tspineps",
-                        f"verse\t{VERSE014}\tverse",
-                        "broken\t../inputs/broken.nii.gz\tspineps",
-                        "missing\t../inputs/nothing.nii.gz\tspineps",
-                        "../escape\t../inputs/mri.nii.gz\tspineps"])
+    write_cohort(work, [("mri", "../inputs/mri.nii.gz", "spineps"),
+                        ("verse", VERSE014, "verse"),
+                        ("broken", "../inputs/broken.nii.gz", "spineps"),
+                        ("missing", "../inputs/nothing.nii.gz", "spineps"),
+                        ("../escape", "../inputs/mri.nii.gz", "spineps")])
     (work / "samples.tsv").rename(work / "sheet.tsv")
     (work / "config.yaml").write_text("samples: sheet.tsv\n")
-    # the sheet's relative paths resolve against the sheet's folder, not the working dir
-    sheet_dir = tmp_path / "work"
     result = snakemake(work)
     assert result.returncode == 0, result.stderr[-3000:]
     raw = work / "results" / "mri" / "meshes" / "raw"
@@ -57,7 +51,6 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
     assert missing["status"] == "failed" and "does not exist" in missing["error"]
     assert "rejected" in result.stderr and "'..'" in result.stderr
     assert not (tmp_path / "escape").exists() and not (work / "escape").exists()
-    assert sheet_dir.exists()
     # nothing half written anywhere
     assert not list(work.rglob("*.tmp"))
     # the cohort report lists the failures; Snakemake's own report embeds it
@@ -70,17 +63,14 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
         assert any(name.endswith("cohort_qc.html") for name in archive.namelist())
 
 
-def test_unknown_config_key_is_a_clear_error(tmp_path):
+@pytest.mark.parametrize("line, message", [
+    ("smoothnig: 3", "'smoothnig' was unexpected"),
+    ("endplates: discs", "config endplates: 'discs' is not one of"),
+    ("smoothing: {preset: papr}", "unknown preset 'papr'"),
+])
+def test_bad_config_is_a_clear_error(tmp_path, line, message):
     work = tmp_path / "work"
-    write_cohort(work, [f"mri\t{MRI}\tspineps"], "samples: samples.tsv\nsmoothnig: 3\n")
+    write_cohort(work, [("mri", MRI, "spineps")], f"samples: samples.tsv\n{line}\n")
     result = snakemake(work, "-n")
     assert result.returncode != 0
-    assert "'smoothnig' was unexpected" in result.stdout + result.stderr
-
-
-def test_bad_config_value_is_a_clear_error(tmp_path):
-    work = tmp_path / "work"
-    write_cohort(work, [f"mri\t{MRI}\tspineps"], "samples: samples.tsv\nendplates: discs\n")
-    result = snakemake(work, "-n")
-    assert result.returncode != 0
-    assert "config endplates: 'discs' is not one of" in result.stdout + result.stderr
+    assert message in result.stdout + result.stderr
