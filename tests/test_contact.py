@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from spineflow.contact import contact_mask, surface_distance, surface_scene
+from spineflow.contact import contact_mask
+from spineflow.geometry import surface_distance, surface_scene
 from spineflow.mesh import SurfaceMesh
 
 

@@ -55,7 +55,6 @@ def test_same_world_geometry_in_two_orientations():
     data = np.asanyarray(image.dataobj)
     target = nib.orientations.axcodes2ornt(("R", "A", "S"))
     transform = nib.orientations.ornt_transform(nib.orientations.io_orientation(image.affine), target)
-    ras = nib.orientations.apply_orientation(data, transform)
     ras_affine = image.affine @ nib.orientations.inv_ornt_aff(transform, data.shape)
     assert nib.aff2axcodes(ras_affine) == ("R", "A", "S")
     first, _ = structure_surfaces(LabelMap(load_label_map(MRI).labels, image.affine, "spineps"))

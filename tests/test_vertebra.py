@@ -6,7 +6,7 @@ import pytest
 from scipy import ndimage
 
 from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
-from spineflow.contact import surface_scene
+from spineflow.geometry import surface_scene
 from spineflow.labels import LabelMap, load_label_map
 from spineflow.params import resolve_vertebra_params
 from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 import open3d as o3d
 
-from .geometry import surface_distance, surface_scene
+from .geometry import surface_distance
 from .mesh import SurfaceMesh
 
 Scene = o3d.t.geometry.RaycastingScene
@@ -26,7 +26,7 @@ def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | Scene],
     ----------
     vertices : (n, 3) float64, the vertebra's vertices, world mm.
     discs : the adjacent disc meshes (above and below), or their scenes from
-        :func:`surface_scene` (build each once and pass it to both of its vertebrae).
+        :func:`spineflow.geometry.surface_scene` (build each once and pass it to both of its vertebrae).
     threshold_mm : the level's contact threshold (mm), inclusive (up to float32
         rounding, :data:`TOLERANCE_MM`).
 

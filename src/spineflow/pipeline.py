@@ -133,7 +133,7 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
 def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: dict,
                        manifest: dict, smoothed_out: Path, conventional_out: Path,
                        interfaces_out: Path) -> None:
-    from .contact import surface_scene
+    from .geometry import surface_scene
     from .discs import DiscParams, smooth_disc, write_interface
     from .params import resolve_vertebra_params
     from .vertebra import conventional_vertebra, smooth_vertebra

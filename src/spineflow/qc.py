@@ -25,8 +25,7 @@ from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
 from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
-from .geometry import (face_areas, face_normals, flipped_face_mask, signed_volume,
-                       surface_distance)
+from .geometry import face_areas, flipped_face_mask, signed_volume, surface_distance
 from .mesh import SurfaceMesh, atomic_path, read_ply
 
 VARIANTS = ("raw", "smoothed", "conventional")

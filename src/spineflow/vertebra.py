@@ -113,7 +113,7 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         ``bounded_fairing``).
     label : vertebra label (must equal ``params.label``).
     adjacent_discs : raw disc meshes above and below (or their scenes from
-        :func:`spineflow.contact.surface_scene`); empty for VerSe input or a vertebra
+        :func:`spineflow.geometry.surface_scene`); empty for VerSe input or a vertebra
         with no disc in the image: then only the whole-vertebra pass runs.
     params : from :func:`spineflow.params.resolve_vertebra_params`.
     affine : (4, 4) voxel index -> world mm of the label map the mesh came from.
