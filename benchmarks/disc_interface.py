@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from spineflow import geometry
 from spineflow.discs import PRESETS, contact_threshold, smooth_disc
 from spineflow.interface import interface_metrics, surface_distance
 from spineflow.labels import disc_neighbours, load_label_map, parse_structure_name, vertebra_above
@@ -39,8 +40,7 @@ COLUMNS = ["shared_fraction", "near_shared_fraction", "max_gap_mm", "penetrating
 
 
 def signed_volume(mesh) -> float:
-    a, b, c = (mesh.vertices[mesh.faces[:, k]] for k in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+    return geometry.signed_volume(mesh.vertices, mesh.faces)
 
 
 def mean_distance(mesh, truth) -> float:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from conftest import signed_volume
 from spineflow.discs import (DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA, PRESETS, DiscParams,
                              InterfaceRecord, conform_contact_faces, contact_threshold,
                              read_interface, smooth_disc, write_interface)
@@ -112,11 +113,6 @@ def phantom(request):
     return spine, label_map, meshes, vertebrae
 
 
-def signed_volume(mesh):
-    a, b, c = (mesh.vertices[mesh.faces[:, k]] for k in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
-
 def mean_distance(mesh, truth):
     """Symmetric mean surface distance (mm) and its mesh-to-truth half."""
     to_truth = surface_distance(mesh.vertices, truth).mean()
@@ -145,7 +141,7 @@ def test_default_on_phantom_matches_truth_and_shares_nodes(phantom, disc_label):
     assert metrics["shared_fraction"] == 1.0 and metrics["max_gap_mm"] == 0.0
     assert metrics["conforming_face_fraction"] > 0.98
     truth = spine.truth_mesh(name)
-    assert abs(signed_volume(disc) / signed_volume(truth) - 1.0) < 0.03
+    assert abs(signed_volume(disc.vertices, disc.faces) / signed_volume(truth.vertices, truth.faces) - 1.0) < 0.03
     smoothed_distance = mean_distance(disc, truth)
     raw_distance = mean_distance(raw, truth)
     assert smoothed_distance[0] <= raw_distance[0] and smoothed_distance[1] <= raw_distance[1]

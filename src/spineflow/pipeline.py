@@ -207,8 +207,7 @@ def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str |
             if manifest["status"] != "ok":
                 status.update(status="failed", stage="qc", error=manifest["error"])
         if not (folder / "metrics.csv").exists():
-            write_subject_qc(subject_folder / "no-meshes", folder / "metrics.csv",
-                             folder / "view.json", subject)
+            write_subject_qc(None, folder / "metrics.csv", folder / "view.json", subject)
         write_json(folder / MANIFEST, manifest)
     write_json(status_path, status)
     return status

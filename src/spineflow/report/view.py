@@ -139,7 +139,7 @@ def structure_flags(frame: pd.DataFrame, variants: tuple[str, ...] = ("raw", "sm
     return {name: qc.FLAG_LEVELS[int(level)] for name, level in worst.items()}
 
 
-def subject_qc(subject_dir: str | os.PathLike, subject: str | None = None,
+def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None,
                interface: dict[str, dict[str, float]] | None = None,
                thresholds: dict[str, dict] | None = None,
                faces_per_structure: int = 1200) -> tuple[pd.DataFrame, dict]:
@@ -147,7 +147,7 @@ def subject_qc(subject_dir: str | os.PathLike, subject: str | None = None,
 
     Parameters
     ----------
-    subject_dir : ``results/{subject}``.
+    subject_dir : ``results/{subject}``; None for a subject without meshes (empty outputs).
     subject : subject id (default: folder name).
     interface : disc name -> interface numbers (:data:`spineflow.qc.INTERFACE_METRICS`);
         discs not in it get :func:`spineflow.qc.disc_interface` (default contact thresholds).
@@ -158,9 +158,12 @@ def subject_qc(subject_dir: str | os.PathLike, subject: str | None = None,
     -------
     (metrics DataFrame with ``flag`` / ``flag_reason``, subject view dict)
     """
-    subject_dir = Path(subject_dir)
-    subject = subject_dir.name if subject is None else subject
-    meshes = qc.subject_meshes(subject_dir)
+    if subject_dir is None:  # a failed subject: empty, well-formed outputs
+        meshes = {}
+    else:
+        subject_dir = Path(subject_dir)
+        subject = subject_dir.name if subject is None else subject
+        meshes = qc.subject_meshes(subject_dir)
     curvatures: dict[str, dict[str, np.ndarray]] = {}
     rows: list[dict] = []
     for name in sorted(meshes, key=qc.structure_sort_key):
@@ -188,7 +191,7 @@ def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
             temporary.unlink()
 
 
-def write_subject_qc(subject_dir: str | os.PathLike, metrics_csv: str | os.PathLike,
+def write_subject_qc(subject_dir: str | os.PathLike | None, metrics_csv: str | os.PathLike,
                      view_json: str | os.PathLike, subject: str | None = None,
                      interface: dict[str, dict[str, float]] | None = None,
                      thresholds: dict[str, dict] | None = None,
