@@ -220,6 +220,7 @@ def spineflow_rows(meter: Meter) -> dict[str, dict[str, float]]:
 def child_spineflow(spec: dict) -> dict:
     """One spineflow chain on ``spec`` (segmentation, scheme, discs, work folder)."""
     wall, cpu = time.perf_counter(), time.process_time()
+    import open3d  # noqa: F401  (imported lazily by the smooth and QC stages)
     import spineflow.contact as contact
     import spineflow.discs as discs
     import spineflow.pipeline as pipeline
@@ -232,7 +233,7 @@ def child_spineflow(spec: dict) -> dict:
     # (looked up in these modules at call time) are timed, never a module's inner calls.
     meter = Meter()
     meter.wrap(pipeline, "load_label_map", "load", within="mesh_subject")
-    for module, attribute, name in ((contact, "surface_scene", "vertebra"),
+    for module, attribute, name in ((contact, "surface_index", "vertebra"),
                                     (vertebra, "smooth_vertebra", "vertebra"),
                                     (vertebra, "conventional_vertebra", "conventional"),
                                     (discs, "smooth_disc", "disc"),

@@ -1,13 +1,17 @@
 """Smoothing filters: masked passes, kind-aware averaging, bounded edge fairing."""
 
 import numpy as np
+import pytest
 import scipy.sparse as sp
 
 from conftest import tilted_plane_grid
 
 from spineflow.labels import LabelMap
-from spineflow.smoothing import (bounded_edge_fairing, kind_averaging, laplace_smooth,
-                                 taubin_smooth, uniform_laplacian, vertex_adjacency)
+from scipy.optimize import lsq_linear
+
+from spineflow.smoothing import (_box_slab_projection, bounded_edge_fairing, kind_averaging,
+                                 laplace_smooth, taubin_smooth, uniform_laplacian,
+                                 vertex_adjacency, volume_gradient)
 from spineflow.surface import structure_surfaces
 from spineflow.vertebra import edge_directions
 
@@ -56,7 +60,7 @@ def test_bounded_fairing_moves_along_directions_within_the_bound_and_pins():
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
     movable = np.ones(len(vertices), dtype=bool)
     movable[:10] = False
-    faired = bounded_edge_fairing(vertices, directions, average, 0.1, movable=movable)
+    faired, _, _ = bounded_edge_fairing(vertices, directions, average, 0.1, movable=movable)
     assert np.array_equal(faired[~movable], vertices[~movable])
     assert np.array_equal(faired[:, :2], vertices[:, :2])
     assert np.abs(faired[:, 2] - vertices[:, 2]).max() <= 0.2 + 1e-12
@@ -77,14 +81,71 @@ def test_bounded_fairing_recovers_a_tilted_plane_from_its_voxels():
     kind = (np.abs(raw.vertices @ normal - 24.3) < 2.0).astype(int)
     average, rim = kind_averaging(vertex_adjacency(raw.faces, len(raw.vertices)), kind)
     movable = raw.vertex_data["edge_axis"] < 3
-    full = bounded_edge_fairing(raw.vertices, directions, average, 0.5, movable=movable)
+    full, _, _ = bounded_edge_fairing(raw.vertices, directions, average, 0.5, movable=movable)
     normals = np.zeros_like(raw.vertices)
     normals[top & ~rim] = normal  # penalise only the normal part of the Laplacian on the plane
-    projected = bounded_edge_fairing(raw.vertices, directions, average, 0.5, movable=movable,
-                                     normals=normals)
+    projected, _, _ = bounded_edge_fairing(raw.vertices, directions, average, 0.5, movable=movable,
+                                           normals=normals)
     raw_error = np.abs(raw.vertices[top] @ normal - 24.3).mean()
     full_error = np.abs(full[top] @ normal - 24.3).mean()
     projected_error = np.abs(projected[top] @ normal - 24.3).mean()
     assert raw_error > 0.2
     assert full_error < 0.4 * raw_error
     assert projected_error < 0.4 * raw_error
+
+
+def _fairing_oracle(vertices, directions, average, bound, data_weight):
+    """The bounded least-squares fairing written out densely, solved by scipy's lsq_linear."""
+    laplacian = np.eye(len(vertices)) - average.toarray()
+    # residual of vertex i along axis a: sum_j L_ij (r_j,a + t_j d_j,a)
+    system = np.concatenate([laplacian * directions[:, axis] for axis in range(3)])
+    target = np.concatenate([-(laplacian @ vertices[:, axis]) for axis in range(3)])
+    data = np.diag(np.sqrt(data_weight) * np.linalg.norm(directions, axis=1))
+    solution = lsq_linear(np.vstack([system, data]), np.concatenate([target, np.zeros(len(data))]),
+                          bounds=(-bound, bound), method="bvls", tol=1e-14)
+    return solution.x
+
+
+def test_bounded_fairing_reaches_the_bounded_least_squares_optimum():
+    vertices, faces = grid_mesh(9, noise=0.45, seed=5)
+    directions = np.tile([0.0, 0.0, 1.0], (len(vertices), 1))
+    directions[::4] = [0.0, 0.6, 0.8]  # not every vertex moves along the same axis
+    average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
+    faired, t, iterations = bounded_edge_fairing(vertices, directions, average, 0.2,
+                                                 data_weight=0.003, tolerance=1e-7,
+                                                 max_iterations=20000)
+    expected = _fairing_oracle(vertices, directions, average, 0.2, 0.003)
+    assert iterations <= 20000
+    assert np.abs(expected).max() == pytest.approx(0.2)  # some bounds are active
+    np.testing.assert_allclose(t, expected, atol=1e-4)
+    np.testing.assert_array_equal(faired, vertices + t[:, None] * directions)
+
+
+def test_bounded_fairing_holds_the_volume_slab():
+    vertices, faces = grid_mesh(9, noise=0.45, seed=6)
+    directions = np.tile([0.0, 0.0, 1.0], (len(vertices), 1))
+    average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
+    gradient = volume_gradient(vertices, faces, directions)
+    _, free, _ = bounded_edge_fairing(vertices, directions, average, 0.3)
+    limit = 0.25 * abs(gradient @ free)
+    _, held, _ = bounded_edge_fairing(vertices, directions, average, 0.3,
+                                      volume_gradient=gradient, volume_limit=limit)
+    assert abs(gradient @ free) > limit
+    assert abs(gradient @ held) == pytest.approx(limit, rel=1e-6)
+    assert np.abs(held).max() <= 0.3
+
+
+def test_box_slab_projection_satisfies_its_optimality_conditions():
+    rng = np.random.default_rng(7)
+    point, box, gradient = rng.normal(size=200), rng.uniform(0.1, 1.0, 200), rng.normal(size=200)
+    limit = 0.1 * abs(gradient @ np.clip(point, -box, box))
+    projected, multiplier = _box_slab_projection(point, box, gradient, limit)
+    # y = clip(p - lambda g), g . y on the slab's near side, lambda of the matching sign
+    np.testing.assert_allclose(projected, np.clip(point - multiplier * gradient, -box, box),
+                               atol=1e-15)
+    value = gradient @ projected
+    assert abs(value) == pytest.approx(limit, rel=1e-9)
+    assert np.sign(multiplier) == np.sign(value)
+    inside, none = _box_slab_projection(0.01 * point, box, gradient, 1e9)
+    np.testing.assert_array_equal(inside, np.clip(0.01 * point, -box, box))
+    assert none == 0.0

@@ -34,10 +34,10 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals; zero for a vertex without area."""
-    normals = np.zeros_like(np.asarray(vertices, dtype=np.float64))
     per_face = face_normals(vertices, faces)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], per_face)
+    corners = np.asarray(faces).ravel()
+    normals = np.column_stack([np.bincount(corners, weights=np.repeat(per_face[:, axis], 3),
+                                           minlength=len(vertices)) for axis in range(3)])
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
 

@@ -133,14 +133,14 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
 def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: dict,
                        manifest: dict, smoothed_out: Path, conventional_out: Path,
                        interfaces_out: Path) -> None:
-    from .geometry import surface_scene
+    from .contact import surface_index
     from .discs import DiscParams, smooth_disc, write_interface
     from .params import resolve_vertebra_params
     from .vertebra import conventional_vertebra, smooth_vertebra
 
     smoothing_config = config.get("smoothing")
     disc_params = DiscParams.from_config(config["discs"]) if "discs" in config else None
-    disc_scenes = {name: surface_scene(mesh) for name, mesh in raw.items()
+    disc_scenes = {name: surface_index(mesh) for name, mesh in raw.items()
                    if name.startswith("disc-")}
     present = {parse_structure_name(name)[1] for name in raw if name.startswith("vertebra-")}
     smoothed: dict[int, tuple[SurfaceMesh, SurfaceMesh]] = {}

@@ -46,13 +46,14 @@ def laplace_smooth(vertices: np.ndarray, average: sp.csr_matrix, lamb: float, it
     bit-identical. Returns new vertices (n, 3), world mm.
     """
     smoothed = np.array(vertices, dtype=np.float64, copy=True)
-    index = None if movable is None else np.flatnonzero(movable)
+    if movable is None:
+        for _ in range(iterations):
+            smoothed += lamb * (average @ smoothed - smoothed)
+        return smoothed
+    index = np.flatnonzero(movable)
+    rows = average[index]  # only the movable rows: same sums, bit for bit
     for _ in range(iterations):
-        step = average @ smoothed - smoothed
-        if index is None:
-            smoothed += lamb * step
-        else:
-            smoothed[index] += lamb * step[index]
+        smoothed[index] += lamb * (rows @ smoothed - smoothed[index])
     return smoothed
 
 
@@ -65,14 +66,11 @@ def taubin_smooth(vertices: np.ndarray, average: sp.csr_matrix, lamb: float, mu:
     bit-identical. Returns new vertices (n, 3), world mm.
     """
     smoothed = np.array(vertices, dtype=np.float64, copy=True)
-    index = None if movable is None else np.flatnonzero(movable)
+    index = slice(None) if movable is None else np.flatnonzero(movable)
+    rows = average if movable is None else average[index]
     for _ in range(iterations):
         for factor in (lamb, mu):
-            step = average @ smoothed - smoothed
-            if index is None:
-                smoothed += factor * step
-            else:
-                smoothed[index] += factor * step[index]
+            smoothed[index] += factor * (rows @ smoothed - smoothed[index])
     return smoothed
 
 
@@ -117,23 +115,57 @@ def kind_averaging(adjacency: sp.csr_matrix, kind: np.ndarray) -> tuple[sp.csr_m
     return (sp.diags(scale) @ matrix + sp.diags(lonely.astype(np.float64))).tocsr(), rim
 
 
+def fairing_system(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
+                   index: np.ndarray, row_weights: np.ndarray | None = None,
+                   normals: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Normal equations ``H t = b`` of the edge fairing energy over the vertices ``index``.
+
+    The energy is ``sum_i w_i |v_i - (M v)_i|^2`` with ``v_j = r_j + t_j d_j`` for ``j`` in
+    ``index`` (other vertices fixed at ``r``); where ``normals`` has a non-zero row only
+    the normal component ``n_i . (v_i - (M v)_i)`` counts. Returns ``H`` (k, k) sparse
+    symmetric positive semi-definite, in mm^2 per unit of ``t`` squared, and ``b`` (k,).
+    """
+    n = len(vertices)
+    laplacian = (sp.identity(n, format="csr") - average).tocsr()
+    if row_weights is not None:
+        laplacian = sp.diags(np.sqrt(np.asarray(row_weights, dtype=np.float64))) @ laplacian
+    moving = laplacian[:, index].tocsr()
+    residual = -(laplacian @ vertices)  # (n, 3): what the moves have to cancel
+    projected = np.zeros(n, dtype=bool) if normals is None else np.any(normals != 0, axis=1)
+    full = np.flatnonzero(~projected)
+    rows = [moving[full] @ sp.diags(directions[index, axis]) for axis in range(3)]
+    targets = [residual[full, axis] for axis in range(3)]
+    if projected.any():
+        # normal rows: sum_j L_ij (n_i . d_j) t_j
+        patch = moving[projected].tocoo()
+        patch_normals = normals[projected]
+        patch.data *= np.einsum("ij,ij->i", patch_normals[patch.row], directions[index][patch.col])
+        rows.append(patch.tocsr())
+        targets.append(np.einsum("ij,ij->i", patch_normals, residual[projected]))
+    system = sp.vstack(rows, format="csr")
+    return (system.T @ system).tocsr(), system.T @ np.concatenate(targets)
+
+
 def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
                          bound: float, row_weights: np.ndarray | None = None,
                          movable: np.ndarray | None = None, normals: np.ndarray | None = None,
-                         data_weight: float | np.ndarray = 0.003, constraints: np.ndarray | None = None,
-                         constraint_values: np.ndarray | None = None,
-                         start: np.ndarray | None = None, max_iterations: int = 50,
-                         settle_fraction: float = 5e-4) -> np.ndarray:
+                         data_weight: float | np.ndarray = 0.003,
+                         volume_gradient: np.ndarray | None = None, volume_limit: float = np.inf,
+                         start: np.ndarray | None = None, max_iterations: int = 500,
+                         tolerance: float = 1e-3) -> tuple[np.ndarray, np.ndarray, int]:
     """Fairest surface with every vertex kept on its own segment: bounded least squares.
 
     Each vertex moves only along its direction, ``v_i = r_i + t_i d_i`` with
     ``|t_i| <= bound``, minimising ``sum_i w_i |v_i - (M v)_i|^2 + alpha |t_i d_i|^2``
     (``M`` = ``average``, an umbrella operator from :func:`uniform_laplacian` or
-    :func:`kind_averaging`; ``alpha`` = ``data_weight``). For marching-cubes vertices
-    ``d_i`` is one voxel edge (world mm) along the vertex's edge axis: the true surface
-    crosses that edge within half a voxel of the vertex, so ``bound`` 0.5 keeps the
-    solution consistent with the voxels. Solved by a primal-dual active-set method
-    (one sparse LU of the free variables per iteration, typically 3-8 iterations).
+    :func:`kind_averaging`; ``alpha`` = ``data_weight``), optionally with the linearised
+    volume change held, ``|g . t| <= volume_limit``. For marching-cubes vertices ``d_i``
+    is one voxel edge (world mm) along the vertex's edge axis: the true surface crosses
+    that edge within half a voxel of the vertex, so ``bound`` 0.5 keeps the solution
+    consistent with the voxels. Solved by accelerated projected gradient (FISTA with
+    Jacobi scaling, step from Gershgorin's bound, restart when the objective would rise):
+    one sparse product per iteration, no factorisation. Projection onto the box and
+    the volume slab is exact (a monotone 1-D search for the multiplier).
 
     Parameters
     ----------
@@ -146,91 +178,102 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     normals : (n, 3) unit normals; where given (a non-zero row), only the normal
         component of that vertex's Laplacian is penalised, ``n_i . (v_i - (M v)_i)``
         (no tangential pull); zero rows keep the full 3-D residual.
-    data_weight : ``alpha`` > 0, one value or one per vertex (n,); keeps curvature the voxels show (the plain fairest
-        surface flattens whatever the bounds allow) and makes the problem definite.
-    constraints : (n, k) float ``G``; the solution keeps ``G[movable].T @ t = c`` (e.g.
-        ``G`` the linearised volume change of a surface part, see :func:`volume_gradient`).
-    constraint_values : (k,) float ``c`` (default zeros).
-    start : (n,) float, a guess of ``t`` (e.g. an earlier solution of a similar problem):
-        the active set starts from it, which saves iterations.
-    max_iterations : active-set iterations; if the active set still changes after them,
-        the last iterate, clipped to the bound, is returned.
-    settle_fraction : stop once no more than this fraction of the vertices (at least 2)
-        would change between free and bound; those few are clipped to the bound.
+    data_weight : ``alpha`` > 0, one value or one per vertex (n,); keeps curvature the
+        voxels show (the plain fairest surface flattens whatever the bounds allow) and
+        makes the problem definite.
+    volume_gradient : (n,) float ``g``, mm^3 per unit of ``t`` (e.g. of the walls only,
+        see :func:`volume_gradient`); ``None`` for no volume constraint.
+    volume_limit : largest ``|g . t|``, mm^3.
+    start : (n,) float, a guess of ``t`` (e.g. the solution of a similar problem).
+    max_iterations : iterations at most.
+    tolerance : stop when no ``t`` changed by more than this in an iteration (units of t).
 
     Returns
     -------
-    (n, 3) float64 faired vertices, world mm.
+    vertices : (n, 3) float64 faired vertices, world mm.
+    t : (n,) float64 the moves in units of the directions (0 where not movable).
+    iterations : iterations run (``max_iterations`` + 1 if it stopped unconverged).
     """
-    from scipy.sparse.linalg import splu
-
     vertices = np.asarray(vertices, dtype=np.float64)
     n = len(vertices)
-    index = np.arange(n) if movable is None else np.flatnonzero(movable)
+    index = np.flatnonzero(np.ones(n, dtype=bool) if movable is None else movable)
     if len(index) == 0 or bound <= 0:
-        return vertices.copy()
-    laplacian = (sp.identity(n, format="csr") - average).tocsr()
-    weights = np.ones(n) if row_weights is None else np.asarray(row_weights, dtype=np.float64)
-    operator = sp.diags(np.sqrt(weights)) @ laplacian
-    blocks = [operator[:, index] @ sp.diags(directions[index, axis]) for axis in range(3)]
-    targets = [-(operator @ vertices[:, axis]) for axis in range(3)]
-    projected = np.zeros(n, dtype=bool) if normals is None else np.any(normals != 0, axis=1)
-    full = np.flatnonzero(~projected)
-    system_rows = [block[full] for block in blocks]
-    target_rows = [value[full] for value in targets]
-    if projected.any():
-        system_rows.append(sum(sp.diags(normals[projected, axis]) @ blocks[axis][projected]
-                               for axis in range(3)))
-        target_rows.append(sum(normals[projected, axis] * targets[axis][projected]
-                               for axis in range(3)))
-    system = sp.vstack(system_rows).tocsr()
-    target = np.concatenate(target_rows)
+        return vertices.copy(), np.zeros(n), 0
+    hessian, rhs = fairing_system(vertices, directions, average, index, row_weights, normals)
     length2 = np.einsum("ij,ij->i", directions[index], directions[index])
     alpha = np.broadcast_to(np.asarray(data_weight, dtype=np.float64), (n,))[index]
-    hessian = (system.T @ system + sp.diags(alpha * length2 + 1e-12 * (length2 + 1.0))).tocsc()
-    gradient_target = system.T @ target
-    if constraints is None:
-        gradient, values = np.zeros((len(index), 0)), np.zeros(0)
-    else:
-        gradient = np.asarray(constraints, dtype=np.float64).reshape(n, -1)[index]
-        values = (np.zeros(gradient.shape[1]) if constraint_values is None
-                  else np.asarray(constraint_values, dtype=np.float64).ravel())
-        used = np.abs(gradient).sum(axis=0) > 0
-        gradient, values = gradient[:, used], values[used]
-    scale = float(hessian.diagonal().mean())
-    t = np.zeros(len(index)) if start is None else np.clip(np.asarray(start, float)[index],
-                                                           -bound, bound)
-    upper, lower = t >= bound * (1 - 1e-9), t <= -bound * (1 - 1e-9)
-    multiplier = np.zeros(gradient.shape[1])
-    settle = max(2, int(settle_fraction * len(index)))
-    for iteration in range(max_iterations + 1):
-        if iteration:
-            dual = gradient_target - hessian @ t - gradient @ multiplier
-            new_upper, new_lower = t + dual / scale > bound, t + dual / scale < -bound
-            changes = int((new_upper != upper).sum() + (new_lower != lower).sum())
-            if changes == 0 or (changes <= settle and iteration > 1):
-                break
-            upper, lower = new_upper, new_lower
-        fixed = upper | lower
-        free = np.flatnonzero(~fixed)
-        t = np.where(upper, bound, np.where(lower, -bound, 0.0))
-        if len(free):
-            # symmetric positive definite: symmetric ordering, no pivoting (1.3x faster
-            # factorisation than COLAMD with partial pivoting, same solution to 1e-13 mm)
-            solve = splu(hessian[free][:, free].tocsc(), permc_spec="MMD_AT_PLUS_A",
-                         diag_pivot_thresh=0.0, options={"SymmetricMode": True}).solve
-            x = solve(gradient_target[free] - hessian[free] @ t)
-            if gradient.shape[1]:
-                g_free = gradient[free]
-                solved = solve(np.ascontiguousarray(g_free))
-                remaining = values - gradient[fixed].T @ t[fixed]
-                multiplier = np.linalg.lstsq(g_free.T @ solved, g_free.T @ x - remaining,
-                                             rcond=None)[0]
-                x = x - solved @ multiplier
-            t[free] = x
+    hessian = hessian + sp.diags(alpha * length2 + 1e-12 * (length2 + 1.0))
+    # Jacobi scaling y = s t, s = sqrt(diag H): the scaled Hessian has unit diagonal
+    scale = np.sqrt(hessian.diagonal())
+    unscale = sp.diags(1.0 / scale)
+    scaled = (unscale @ hessian @ unscale).tocsr()
+    step = 1.0 / float(abs(scaled).sum(axis=1).max())
+    step_rhs = step * rhs / scale
+    box = bound * scale
+    gradient = None if volume_gradient is None else np.asarray(volume_gradient, float)[index] / scale
+    y = np.zeros(len(index)) if start is None else np.asarray(start, float)[index] * scale
+    y, multiplier = _box_slab_projection(y, box, gradient, volume_limit)
+    z, momentum = y.copy(), 1.0
+    tolerance_scaled = tolerance * scale
+    iterations = max_iterations + 1
+    for iteration in range(1, max_iterations + 1):
+        descent = z + step_rhs
+        descent -= step * (scaled @ z)
+        updated, multiplier = _box_slab_projection(descent, box, gradient, volume_limit,
+                                                   multiplier)
+        change = updated - y
+        if (z - updated) @ change > 0:  # the objective would rise: restart the momentum
+            momentum = 1.0
+        next_momentum = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * momentum ** 2))
+        z = updated + ((momentum - 1.0) / next_momentum) * change
+        y, momentum = updated, next_momentum
+        if np.all(np.abs(change) <= tolerance_scaled):
+            iterations = iteration
+            break
+    t = np.zeros(n)
+    t[index] = np.clip(y / scale, -bound, bound)
     faired = vertices.copy()
-    faired[index] += np.clip(t, -bound, bound)[:, None] * directions[index]
-    return faired
+    faired[index] += t[index, None] * directions[index]
+    return faired, t, iterations
+
+
+def _box_slab_projection(point: np.ndarray, box: np.ndarray, gradient: np.ndarray | None,
+                         limit: float, multiplier: float = 0.0) -> tuple[np.ndarray, float]:
+    """Nearest point to ``point`` (k,) with ``|y| <= box`` and ``|gradient . y| <= limit``.
+
+    ``y = clip(point - lambda gradient, -box, box)`` with the multiplier ``lambda`` found
+    by safeguarded Newton steps on the monotone piecewise-linear ``gradient . y``,
+    starting from ``multiplier`` (the previous iteration's). Returns ``y`` and ``lambda``.
+    """
+    clipped = np.maximum(np.minimum(point, box), -box)
+    if gradient is None:
+        return clipped, 0.0
+    value = float(gradient @ clipped)
+    if abs(value) <= limit:
+        return clipped, 0.0
+    target = np.sign(value) * limit
+    low, high = (0.0, np.inf) if value > target else (-np.inf, 0.0)
+    lam = multiplier if low < multiplier < high else 0.0
+    for _ in range(100):
+        shifted = point - lam * gradient
+        clipped = np.maximum(np.minimum(shifted, box), -box)
+        excess = float(gradient @ clipped) - target
+        if abs(excess) <= 1e-10 * max(abs(target), 1e-9):
+            break
+        if excess > 0:
+            low = lam
+        else:
+            high = lam
+        free = np.abs(shifted) < box
+        slope = float(gradient[free] @ gradient[free])
+        newton = lam + excess / slope if slope > 0 else np.nan
+        if low < newton < high:
+            lam = newton
+        elif np.isfinite(low) and np.isfinite(high):
+            lam = 0.5 * (low + high)
+        else:
+            lam = 2.0 * lam + (1.0 if np.isinf(high) else -1.0) * (1.0 + abs(lam))
+    return clipped, lam
 
 
 def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -240,7 +283,6 @@ def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndar
     """
     corners = vertices[faces]
     doubled_area = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    per_vertex = np.zeros_like(np.asarray(vertices, dtype=np.float64))
-    for corner in range(3):
-        np.add.at(per_vertex, faces[:, corner], doubled_area)
-    return np.einsum("ij,ij->i", per_vertex, directions) / 6.0
+    per_face = np.einsum("fj,fcj->fc", doubled_area, np.asarray(directions)[faces])
+    return np.bincount(np.asarray(faces).ravel(), weights=per_face.ravel(),
+                       minlength=len(vertices)) / 6.0

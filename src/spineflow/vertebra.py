@@ -37,7 +37,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .contact import Scene, contact_mask
+from .contact import SurfaceIndex, contact_mask
 from .geometry import face_normals, signed_volume, vertex_normals
 from .labels import DISC_LABELS
 from .mesh import SurfaceMesh
@@ -47,14 +47,16 @@ from .smoothing import (bounded_edge_fairing, hc_laplace_smooth, kind_averaging,
 
 
 def flipped_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                  min_area_ratio: float = 0.0) -> np.ndarray:
+                  min_area_ratio: float = 0.0, raw_normals: np.ndarray | None = None) -> np.ndarray:
     """Faces turned over (or collapsed) against the raw mesh, bool (m,).
 
     A face counts where ``dot(n_raw, n_smoothed) <= min_area_ratio * |n_raw|^2`` (``n``
     the area vectors): with 0, faces turned by 90 degrees or more and degenerate ones;
     with e.g. 0.01 also faces whose area seen along the raw normal fell below 1 %.
+    ``raw_normals`` (m, 3): the raw area vectors, if already computed.
     """
-    raw_normals = face_normals(raw_vertices, faces)
+    if raw_normals is None:
+        raw_normals = face_normals(raw_vertices, faces)
     return (np.einsum("ij,ij->i", raw_normals, face_normals(vertices, faces))
             <= min_area_ratio * np.einsum("ij,ij->i", raw_normals, raw_normals))
 
@@ -70,10 +72,13 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
     repaired vertices (n, 3) and the number of vertices touched.
     """
     vertices = np.array(vertices, dtype=np.float64, copy=True)
+    raw_normals = face_normals(raw_vertices, faces)
     touched = np.zeros(len(vertices), dtype=bool)
+    checked = np.arange(len(faces))  # only faces at a vertex moved in the last round can flip
     for round_ in range(rounds + 1):
-        flipped = flipped_faces(raw_vertices, vertices, faces, min_area_ratio)
-        if not flipped.any():
+        flipped = checked[flipped_faces(raw_vertices, vertices, faces[checked], min_area_ratio,
+                                        raw_normals[checked])]
+        if not len(flipped):
             break
         corners = np.unique(faces[flipped])
         touched[corners] = True
@@ -82,6 +87,9 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
         else:
             vertices[corners] = raw_vertices[corners] + 0.5 * (vertices[corners] -
                                                                raw_vertices[corners])
+        moved = np.zeros(len(vertices), dtype=bool)
+        moved[corners] = True
+        checked = np.flatnonzero(moved[faces].any(axis=1))
     return vertices, int(touched.sum())
 
 
@@ -94,6 +102,15 @@ def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
     return steps[np.minimum(np.asarray(edge_axis, dtype=np.int64), 3)]
 
 
+# Bounded fairing: the patch normals of the first pass come from a Taubin-smoothed copy;
+# passes before the last only give normals and stop earlier. Stopping tolerances are the
+# largest change of any move in one iteration, in voxels. Measured by benchmarks/fidelity.py
+# against 30 Taubin iterations and 1e-3 voxel: endplate means within 0.001 mm.
+REFERENCE_TAUBIN_ITERATIONS = 10
+EARLIER_TOLERANCE = 1e-2
+FINAL_TOLERANCE = 2e-3
+
+
 def conventional_vertebra(raw: SurfaceMesh, iterations: int = 10) -> SurfaceMesh:
     """The paper's conventional baseline: HC Laplace (pymeshlab) ``iterations`` times.
 
@@ -102,7 +119,7 @@ def conventional_vertebra(raw: SurfaceMesh, iterations: int = 10) -> SurfaceMesh
     return raw.with_vertices(hc_laplace_smooth(raw.vertices, raw.faces, iterations))
 
 
-def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[SurfaceMesh | Scene],
+def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[SurfaceMesh | SurfaceIndex],
                     params: VertebraParams, affine: np.ndarray) -> tuple[SurfaceMesh, dict[str, Any]]:
     """Smooth one raw marching-cubes vertebra.
 
@@ -112,8 +129,8 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         vertex properties ``outside_label`` and ``edge_axis`` (needed by
         ``bounded_fairing``).
     label : vertebra label (must equal ``params.label``).
-    adjacent_discs : raw disc meshes above and below (or their scenes from
-        :func:`spineflow.geometry.surface_scene`); empty for VerSe input or a vertebra
+    adjacent_discs : raw disc meshes above and below (or their indexes from
+        :func:`spineflow.contact.surface_index`); empty for VerSe input or a vertebra
         with no disc in the image: then only the whole-vertebra pass runs.
     params : from :func:`spineflow.params.resolve_vertebra_params`.
     affine : (4, 4) voxel index -> world mm of the label map the mesh came from.
@@ -205,32 +222,28 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     # lattice fixes the tangential spacing); normals from a Taubin-smoothed copy.
     # Each further pass takes the patch normals from the previous pass's result.
     contact = np.isin(kind, sorted(DISC_LABELS)) & ~rim
-    normals = np.zeros_like(raw.vertices)
-    step = None
-    passes = max(1, params.fairing_passes) if contact.any() else 1
-    for _ in range(passes):
-        if contact.any():
-            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53, 30)
-                         if step is None else vertices)
-            normals[contact] = vertex_normals(reference, raw.faces)[contact]
-        vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels,
-                                        weights, movable=on_edge, normals=normals,
-                                        data_weight=params.data_weight, start=step)
-        step = _edge_steps(vertices - raw.vertices, directions)
-    # Fairing the walls can swell or shrink the vertebra (it flattens within the bounds);
-    # a volume change of the walls beyond the tolerance is clamped to it.
+    # Fairing the walls can swell or shrink the vertebra (it flattens within the bounds):
+    # their linearised volume change is held within the tolerance.
     wall_gradient = np.where(contact | rim, 0.0, volume_gradient(raw.vertices, raw.faces,
                                                                  directions))
     raw_volume = abs(signed_volume(raw.vertices, raw.faces))
-    change = float(wall_gradient @ step)
     limit = params.volume_tolerance * raw_volume
-    clamped = abs(change) > limit
-    if clamped:
-        vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels,
-                                        weights, movable=on_edge, normals=normals,
-                                        data_weight=params.data_weight,
-                                        constraints=wall_gradient[:, None],
-                                        constraint_values=[np.sign(change) * limit], start=step)
+    normals = np.zeros_like(raw.vertices)
+    step = None
+    iterations = []
+    passes = max(1, params.fairing_passes) if contact.any() else 1
+    for number in range(passes):
+        if contact.any():
+            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53,
+                                       REFERENCE_TAUBIN_ITERATIONS) if step is None else vertices)
+            normals[contact] = vertex_normals(reference, raw.faces)[contact]
+        vertices, step, used = bounded_edge_fairing(
+            raw.vertices, directions, average, params.bound_voxels, weights, movable=on_edge,
+            normals=normals, data_weight=params.data_weight, volume_gradient=wall_gradient,
+            volume_limit=limit, start=step,
+            tolerance=FINAL_TOLERANCE if number == passes - 1 else EARLIER_TOLERANCE)
+        iterations.append(used)
+    change = float(wall_gradient @ step)
     vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces)
     record["passes"].append({"name": "bounded_fairing", "vertices": "all",
                              "flip_repaired_vertices": repaired,
@@ -239,7 +252,8 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
                              "normal_faired_vertices": int(contact.sum()),
                              "fairing_passes": passes,
                              "bound_voxels": params.bound_voxels,
-                             "wall_volume_change_unclamped": change / raw_volume if raw_volume else 0.0,
-                             "wall_volume_clamped": bool(clamped),
+                             "solver_iterations": iterations,
+                             "wall_volume_change": change / raw_volume if raw_volume else 0.0,
+                             "wall_volume_clamped": bool(abs(change) >= limit * (1 - 1e-6)),
                              "rim_weight": params.rim_weight, "data_weight": params.data_weight})
     return vertices
