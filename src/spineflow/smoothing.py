@@ -208,6 +208,7 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     unscale = sp.diags(1.0 / scale)
     scaled = (unscale @ hessian @ unscale).tocsr()
     step = 1.0 / float(abs(scaled).sum(axis=1).max())
+    stepped = (step * scaled).tocsr()
     step_rhs = step * rhs / scale
     box = bound * scale
     gradient = None if volume_gradient is None else np.asarray(volume_gradient, float)[index] / scale
@@ -217,19 +218,22 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     tolerance_scaled = tolerance * scale
     iterations = max_iterations + 1
     for iteration in range(1, max_iterations + 1):
-        descent = z + step_rhs
-        descent -= step * (scaled @ z)
+        descent = stepped @ z
+        descent -= step_rhs
+        np.subtract(z, descent, out=descent)
         updated, multiplier = _box_slab_projection(descent, box, gradient, volume_limit,
                                                    multiplier)
-        change = updated - y
+        change = np.subtract(updated, y, out=y)  # y is replaced by updated below
         if (z - updated) @ change > 0:  # the objective would rise: restart the momentum
             momentum = 1.0
         next_momentum = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * momentum ** 2))
-        z = updated + ((momentum - 1.0) / next_momentum) * change
-        y, momentum = updated, next_momentum
-        if np.all(np.abs(change) <= tolerance_scaled):
+        np.multiply(change, (momentum - 1.0) / next_momentum, out=z)
+        z += updated
+        if iteration % 4 == 0 and np.all(np.abs(change) <= tolerance_scaled):
             iterations = iteration
+            y = updated
             break
+        y, momentum = updated, next_momentum
     t = np.zeros(n)
     t[index] = np.clip(y / scale, -bound, bound)
     faired = vertices.copy()
@@ -245,7 +249,8 @@ def _box_slab_projection(point: np.ndarray, box: np.ndarray, gradient: np.ndarra
     by safeguarded Newton steps on the monotone piecewise-linear ``gradient . y``,
     starting from ``multiplier`` (the previous iteration's). Returns ``y`` and ``lambda``.
     """
-    clipped = np.maximum(np.minimum(point, box), -box)
+    clipped = np.minimum(point, box)
+    np.maximum(clipped, -box, out=clipped)
     if gradient is None:
         return clipped, 0.0
     value = float(gradient @ clipped)
