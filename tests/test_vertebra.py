@@ -103,6 +103,9 @@ def test_mesh_stays_closed_same_topology_and_vertex_order(sample, label, preset)
         assert area.min() > 1e-6
         volume = signed_volume(smoothed.vertices, smoothed.faces)
         assert abs(volume / signed_volume(raw.vertices, raw.faces) - 1) < 0.02
+        fairing = record["passes"][0]
+        assert fairing["solver_converged"] and len(fairing["solver_iterations"]) == 2
+        assert abs(fairing["wall_volume_change"]) <= 0.01 * (1 + 1e-6)
 
 
 @pytest.mark.parametrize("label", [5, 6, 7])

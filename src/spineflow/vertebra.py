@@ -109,6 +109,7 @@ def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
 REFERENCE_TAUBIN_ITERATIONS = 10
 EARLIER_TOLERANCE = 1e-2
 FINAL_TOLERANCE = 2e-3
+MAX_ITERATIONS = 500
 
 
 def conventional_vertebra(raw: SurfaceMesh, iterations: int = 10) -> SurfaceMesh:
@@ -240,7 +241,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
         vertices, step, used = bounded_edge_fairing(
             raw.vertices, directions, average, params.bound_voxels, weights, movable=on_edge,
             normals=normals, data_weight=params.data_weight, volume_gradient=wall_gradient,
-            volume_limit=limit, start=step,
+            volume_limit=limit, start=step, max_iterations=MAX_ITERATIONS,
             tolerance=FINAL_TOLERANCE if number == passes - 1 else EARLIER_TOLERANCE)
         iterations.append(used)
     change = float(wall_gradient @ step)
@@ -253,6 +254,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
                              "fairing_passes": passes,
                              "bound_voxels": params.bound_voxels,
                              "solver_iterations": iterations,
+                             "solver_converged": max(iterations) <= MAX_ITERATIONS,
                              "wall_volume_change": change / raw_volume if raw_volume else 0.0,
                              "wall_volume_clamped": bool(abs(change) >= limit * (1 - 1e-6)),
                              "rim_weight": params.rim_weight, "data_weight": params.data_weight})
