@@ -24,9 +24,9 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
     solves), so the lattice's uneven tangential spacing does not bend it. The endplate mask (contact selection by distance, as the paper) is
     recorded; the fairing itself needs no selection. A last step pulls the corners
     of any face that turned over back toward raw. Flattening within the bounds can
-    swell or shrink the walls: if the linearised volume change of the wall vertices
-    exceeds ``volume_tolerance`` of the raw volume, the fairing is solved again with
-    that change held at the tolerance.
+    swell or shrink the walls: each solve keeps the linearised volume change of the
+    wall vertices within ``volume_tolerance`` of the raw volume (a constraint of the
+    bounded least-squares problem, see :func:`spineflow.smoothing.bounded_edge_fairing`).
 ``hc_laplace`` (``conventional`` preset)
     10 iterations of HC Laplace on the whole mesh (pymeshlab).
 """
