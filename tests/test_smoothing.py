@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from conftest import tilted_plane_grid
+from conftest import MRI, tilted_plane_grid
 
-from spineflow.labels import LabelMap
+from spineflow.labels import LabelMap, load_label_map
 from scipy.optimize import lsq_linear
 
-from spineflow.smoothing import (_box_slab_projection, bounded_edge_fairing, kind_averaging,
-                                 laplace_smooth, taubin_smooth, uniform_laplacian,
+from spineflow.smoothing import (_box_slab_projection, bounded_edge_fairing, hc_laplace_smooth,
+                                 kind_averaging, laplace_smooth, taubin_smooth, uniform_laplacian,
                                  vertex_adjacency, volume_gradient)
 from spineflow.surface import structure_surfaces
 from spineflow.vertebra import edge_directions
@@ -149,3 +149,18 @@ def test_box_slab_projection_satisfies_its_optimality_conditions():
     inside, none = _box_slab_projection(0.01 * point, box, gradient, 1e9)
     np.testing.assert_array_equal(inside, np.clip(0.01 * point, -box, box))
     assert none == 0.0
+
+
+def test_hc_laplace_equals_pymeshlab_filter():
+    import pymeshlab
+
+    raw = structure_surfaces(load_label_map(MRI))[0]["vertebra-6"]
+    mesh_set = pymeshlab.MeshSet()
+    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=raw.vertices,
+                                     face_matrix=raw.faces.astype(np.int32)))
+    for _ in range(10):
+        mesh_set.apply_coord_hc_laplacian_smoothing()
+    expected = mesh_set.current_mesh().vertex_matrix()
+    smoothed = hc_laplace_smooth(raw.vertices, raw.faces, 10)
+    assert np.abs(smoothed - expected).max() < 1e-9
+    assert np.abs(smoothed - raw.vertices).max() > 0.1

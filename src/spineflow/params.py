@@ -102,7 +102,7 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
                                          "raw volume"),
     },
     "hc_laplace": {
-        "hc_iterations": ("count", "HC Laplace iterations (pymeshlab)"),
+        "hc_iterations": ("count", "HC Laplace iterations (MeshLab's filter)"),
     },
 }
 PARAMETER_NAMES = tuple(sorted({name for table in _METHOD_PARAMETERS.values() for name in table}))

@@ -74,22 +74,29 @@ def taubin_smooth(vertices: np.ndarray, average: sp.csr_matrix, lamb: float, mu:
     return smoothed
 
 
-def hc_laplace_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 10) -> np.ndarray:
-    """HC Laplace (Vollmer et al.) by pymeshlab, ``iterations`` calls of one step each.
+def hc_laplace_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 10,
+                      beta: float = 0.5) -> np.ndarray:
+    """HC Laplace (Vollmer et al.) as MeshLab's ``apply_coord_hc_laplacian_smoothing``.
 
-    The paper's conventional baseline is 10 iterations. Returns new vertices (n, 3), mm.
+    One iteration: ``m = A q`` (mean of the neighbours, each counted once per face that
+    holds the edge, as VCG counts them), ``d = A (m - q)``, then
+    ``q <- m - beta (m - q) + (1 - beta) d``; VCG's beta is 0.5. Equal to pymeshlab's filter
+    called ``iterations`` times to float rounding (tested). The paper's conventional
+    baseline is 10 iterations. Returns new vertices (n, 3), world mm.
     """
-    import pymeshlab
-
-    mesh_set = pymeshlab.MeshSet()
-    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(vertices, dtype=np.float64),
-                                     face_matrix=np.asarray(faces, dtype=np.int32)))
+    faces = np.asarray(faces, dtype=np.int64)
+    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    n = len(vertices)
+    counts = sp.csr_matrix((np.ones(2 * len(start)), (np.concatenate([start, end]),
+                                                       np.concatenate([end, start]))),
+                           shape=(n, n))  # duplicate face edges add up
+    average = (sp.diags(1.0 / np.asarray(counts.sum(axis=1)).ravel()) @ counts).tocsr()
+    smoothed = np.array(vertices, dtype=np.float64, copy=True)
     for _ in range(iterations):
-        mesh_set.apply_coord_hc_laplacian_smoothing()
-    result = mesh_set.current_mesh()
-    if result.vertex_number() != len(vertices):
-        raise RuntimeError("pymeshlab changed the vertex count during HC Laplace smoothing")
-    return np.asarray(result.vertex_matrix(), dtype=np.float64)
+        mean = average @ smoothed
+        difference = average @ (mean - smoothed)
+        smoothed = mean - (mean - smoothed) * beta + difference * (1.0 - beta)
+    return smoothed
 
 
 def kind_averaging(adjacency: sp.csr_matrix, kind: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:

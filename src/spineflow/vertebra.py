@@ -28,7 +28,7 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
     wall vertices within ``volume_tolerance`` of the raw volume (a constraint of the
     bounded least-squares problem, see :func:`spineflow.smoothing.bounded_edge_fairing`).
 ``hc_laplace`` (``conventional`` preset)
-    10 iterations of HC Laplace on the whole mesh (pymeshlab).
+    10 iterations of HC Laplace on the whole mesh (MeshLab's filter, in numpy).
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ MAX_ITERATIONS = 500
 
 
 def conventional_vertebra(raw: SurfaceMesh, iterations: int = 10) -> SurfaceMesh:
-    """The paper's conventional baseline: HC Laplace (pymeshlab) ``iterations`` times.
+    """The paper's conventional baseline: HC Laplace (as MeshLab) ``iterations`` times.
 
     Same faces and vertex order as ``raw``; vertex properties are carried over.
     """
