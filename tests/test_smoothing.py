@@ -9,8 +9,8 @@ from conftest import MRI, tilted_plane_grid
 from spineflow.labels import LabelMap, load_label_map
 from scipy.optimize import lsq_linear
 
-from spineflow.smoothing import (_box_slab_projection, bounded_edge_fairing, hc_laplace_smooth,
-                                 kind_averaging, laplace_smooth, taubin_smooth, uniform_laplacian,
+from spineflow.smoothing import (_box_slab_projection, bounded_edge_fairing, fairing_system,
+                                 hc_laplace_smooth, kind_averaging, laplace_smooth, taubin_smooth, uniform_laplacian,
                                  vertex_adjacency, volume_gradient)
 from spineflow.surface import structure_surfaces
 from spineflow.vertebra import edge_directions
@@ -164,3 +164,20 @@ def test_hc_laplace_equals_pymeshlab_filter():
     smoothed = hc_laplace_smooth(raw.vertices, raw.faces, 10)
     assert np.abs(smoothed - expected).max() < 1e-9
     assert np.abs(smoothed - raw.vertices).max() > 0.1
+
+
+def test_fairing_systems_of_disjoint_rows_add_up_to_the_whole():
+    vertices, faces = grid_mesh(7, noise=0.3, seed=8)
+    directions = np.tile([0.0, 0.0, 1.0], (len(vertices), 1))
+    average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
+    index = np.arange(len(vertices))
+    normals = np.zeros_like(vertices)
+    patch = vertices[:, 0] < 3
+    normals[patch] = [0.0, 0.6, 0.8]
+    weights = np.linspace(0.5, 1.5, len(vertices))
+    whole = fairing_system(vertices, directions, average, index, weights, normals)
+    first = fairing_system(vertices, directions, average, index, weights, normals, rows=patch)
+    second = fairing_system(vertices, directions, average, index, weights, normals, rows=~patch)
+    np.testing.assert_allclose((first[0] + second[0]).toarray(), whole[0].toarray(), atol=1e-12)
+    np.testing.assert_allclose(first[1] + second[1], whole[1], atol=1e-12)
+    assert abs(first[0]).sum() > 0 and abs(second[0]).sum() > 0

@@ -124,13 +124,16 @@ def kind_averaging(adjacency: sp.csr_matrix, kind: np.ndarray) -> tuple[sp.csr_m
 
 def fairing_system(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
                    index: np.ndarray, row_weights: np.ndarray | None = None,
-                   normals: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
+                   normals: np.ndarray | None = None,
+                   rows: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
     """Normal equations ``H t = b`` of the edge fairing energy over the vertices ``index``.
 
     The energy is ``sum_i w_i |v_i - (M v)_i|^2`` with ``v_j = r_j + t_j d_j`` for ``j`` in
     ``index`` (other vertices fixed at ``r``); where ``normals`` has a non-zero row only
-    the normal component ``n_i . (v_i - (M v)_i)`` counts. Returns ``H`` (k, k) sparse
-    symmetric positive semi-definite, in mm^2 per unit of ``t`` squared, and ``b`` (k,).
+    the normal component ``n_i . (v_i - (M v)_i)`` counts. With ``rows`` (bool (n,)) only
+    those vertices' terms are summed: systems of disjoint rows add up to the whole one.
+    Returns ``H`` (k, k) sparse symmetric positive semi-definite, in mm^2 per unit of
+    ``t`` squared, and ``b`` (k,).
     """
     n = len(vertices)
     laplacian = (sp.identity(n, format="csr") - average).tocsr()
@@ -139,7 +142,9 @@ def fairing_system(vertices: np.ndarray, directions: np.ndarray, average: sp.csr
     moving = laplacian[:, index].tocsr()
     residual = -(laplacian @ vertices)  # (n, 3): what the moves have to cancel
     projected = np.zeros(n, dtype=bool) if normals is None else np.any(normals != 0, axis=1)
-    full = np.flatnonzero(~projected)
+    summed = np.ones(n, dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
+    full = np.flatnonzero(~projected & summed)
+    projected &= summed
     rows = [moving[full] @ sp.diags(directions[index, axis]) for axis in range(3)]
     targets = [residual[full, axis] for axis in range(3)]
     if projected.any():
@@ -159,7 +164,9 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
                          data_weight: float | np.ndarray = 0.003,
                          volume_gradient: np.ndarray | None = None, volume_limit: float = np.inf,
                          start: np.ndarray | None = None, max_iterations: int = 500,
-                         tolerance: float = 1e-3) -> tuple[np.ndarray, np.ndarray, int]:
+                         tolerance: float = 1e-3,
+                         system: tuple[sp.csr_matrix, np.ndarray] | None = None,
+                         ) -> tuple[np.ndarray, np.ndarray, int]:
     """Fairest surface with every vertex kept on its own segment: bounded least squares.
 
     Each vertex moves only along its direction, ``v_i = r_i + t_i d_i`` with
@@ -194,6 +201,8 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     start : (n,) float, a guess of ``t`` (e.g. the solution of a similar problem).
     max_iterations : iterations at most.
     tolerance : stop when no ``t`` changed by more than this in an iteration (units of t).
+    system : ``(H, b)`` of :func:`fairing_system` for these arguments and the movable
+        vertices, if already built (e.g. a fixed part and a changing part added up).
 
     Returns
     -------
@@ -206,7 +215,8 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     index = np.flatnonzero(np.ones(n, dtype=bool) if movable is None else movable)
     if len(index) == 0 or bound <= 0:
         return vertices.copy(), np.zeros(n), 0
-    hessian, rhs = fairing_system(vertices, directions, average, index, row_weights, normals)
+    hessian, rhs = (fairing_system(vertices, directions, average, index, row_weights, normals)
+                    if system is None else system)
     length2 = np.einsum("ij,ij->i", directions[index], directions[index])
     alpha = np.broadcast_to(np.asarray(data_weight, dtype=np.float64), (n,))[index]
     hessian = hessian + sp.diags(alpha * length2 + 1e-12 * (length2 + 1.0))

@@ -42,8 +42,9 @@ from .geometry import face_normals, signed_volume, vertex_normals
 from .labels import DISC_LABELS
 from .mesh import SurfaceMesh
 from .params import VertebraParams
-from .smoothing import (bounded_edge_fairing, hc_laplace_smooth, kind_averaging, laplace_smooth,
-                        taubin_smooth, uniform_laplacian, vertex_adjacency, volume_gradient)
+from .smoothing import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
+                        laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency,
+                        volume_gradient)
 
 
 def flipped_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
@@ -233,16 +234,25 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     step = None
     iterations = []
     passes = max(1, params.fairing_passes) if contact.any() else 1
+    # only the patch rows change between passes (with the normals): the rest is built once
+    movable = np.flatnonzero(on_edge)
+    fixed_hessian, fixed_rhs = fairing_system(raw.vertices, directions, average, movable,
+                                              weights, rows=~contact)
     for number in range(passes):
+        hessian, rhs = fixed_hessian, fixed_rhs
         if contact.any():
             reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53,
                                        REFERENCE_TAUBIN_ITERATIONS) if step is None else vertices)
             normals[contact] = vertex_normals(reference, raw.faces)[contact]
+            patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average, movable,
+                                                      weights, normals, rows=contact)
+            hessian, rhs = fixed_hessian + patch_hessian, fixed_rhs + patch_rhs
         vertices, step, used = bounded_edge_fairing(
             raw.vertices, directions, average, params.bound_voxels, weights, movable=on_edge,
             normals=normals, data_weight=params.data_weight, volume_gradient=wall_gradient,
             volume_limit=limit, start=step, max_iterations=MAX_ITERATIONS,
-            tolerance=FINAL_TOLERANCE if number == passes - 1 else EARLIER_TOLERANCE)
+            tolerance=FINAL_TOLERANCE if number == passes - 1 else EARLIER_TOLERANCE,
+            system=(hessian, rhs))
         iterations.append(used)
     change = float(wall_gradient @ step)
     vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces)
