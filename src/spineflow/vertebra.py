@@ -238,12 +238,13 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     movable = np.flatnonzero(on_edge)
     fixed_hessian, fixed_rhs = fairing_system(raw.vertices, directions, average, movable,
                                               weights, rows=~contact)
+    patch_faces = raw.faces[contact[raw.faces].any(axis=1)]  # all faces at a patch vertex
     for number in range(passes):
         hessian, rhs = fixed_hessian, fixed_rhs
         if contact.any():
             reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53,
                                        REFERENCE_TAUBIN_ITERATIONS) if step is None else vertices)
-            normals[contact] = vertex_normals(reference, raw.faces)[contact]
+            normals[contact] = vertex_normals(reference, patch_faces)[contact]
             patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average, movable,
                                                       weights, normals, rows=contact)
             hessian, rhs = fixed_hessian + patch_hessian, fixed_rhs + patch_rhs
