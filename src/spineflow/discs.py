@@ -43,18 +43,26 @@ the vertebra's contact triangles, and vertices it needs from the vertebra are ap
 
 from __future__ import annotations
 
+import itertools
 import os
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .interface import ZERO_AREA_MM2, exact_matches, face_geometry, flipped_faces, surface_distance
+from .geometry import face_areas, face_normals, surface_distance, surface_scene
+from .interface import ZERO_AREA_MM2, exact_matches
 from .labels import disc_neighbours
 from .mesh import SurfaceMesh, atomic_path
 from .params import PAPER_CONTACT_THRESHOLD_MM
 from .smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
+
+if TYPE_CHECKING:
+    from open3d.t.geometry import RaycastingScene as Scene
 
 METHODS = ("paper", "conforming")
 
@@ -224,6 +232,29 @@ class InterfaceRecord:
         return len(self.disc_vertex)
 
 
+@dataclass(eq=False)
+class VertebraIndex:
+    """Search structures of one smoothed vertebra mesh (world mm), each built at its first
+    use, so that the vertebra's two discs share them.
+
+    Attributes
+    ----------
+    mesh : the smoothed vertebra.
+    scene : open3d raycasting scene of ``mesh`` (:func:`spineflow.geometry.surface_scene`).
+    tree : ``scipy.spatial.cKDTree`` of ``mesh.vertices``.
+    """
+
+    mesh: SurfaceMesh
+
+    @cached_property
+    def scene(self) -> "Scene":
+        return surface_scene(self.mesh)
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        return cKDTree(self.mesh.vertices)
+
+
 INTERFACE_COLUMNS = ("disc_label", "vertebra_label", "disc_vertex", "vertebra_vertex",
                      "x", "y", "z")
 
@@ -239,16 +270,17 @@ def write_interface(path: str | os.PathLike, record: InterfaceRecord) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    table = np.column_stack([np.full(len(record), record.disc_label),
-                             np.full(len(record), record.vertebra_label),
-                             record.disc_vertex, record.vertebra_vertex]).astype(np.int64)
+    xyz = np.asarray(record.coordinates, dtype=np.float64).reshape(-1, 3)
+    # %r of a Python float is its shortest repr, which parses back to the same float64
+    row = f"{int(record.disc_label)},{int(record.vertebra_label)},%d,%d,%r,%r,%r\n"
+    values = itertools.chain.from_iterable(zip(
+        np.asarray(record.disc_vertex, dtype=np.int64).tolist(),
+        np.asarray(record.vertebra_vertex, dtype=np.int64).tolist(), *xyz.T.tolist()))
     temporary = atomic_path(path)
     try:
         with open(temporary, "w", encoding="ascii") as handle:
             handle.write(",".join(INTERFACE_COLUMNS) + "\n")
-            for ints, xyz in zip(table, np.asarray(record.coordinates, dtype=np.float64)):
-                handle.write(",".join(str(int(v)) for v in ints) + ","
-                             + ",".join(repr(float(c)) for c in xyz) + "\n")
+            handle.write(row * len(record) % tuple(values))
         os.replace(temporary, path)
     finally:
         if temporary.exists():
@@ -271,14 +303,42 @@ def read_interface(path: str | os.PathLike) -> InterfaceRecord:
     return InterfaceRecord(int(ints[0, 0]), int(ints[0, 1]), ints[:, 2], ints[:, 3], xyz)
 
 
-def _closest_points(points: np.ndarray, mesh: SurfaceMesh) -> np.ndarray:
+def _closest_points(points: np.ndarray, scene: "Scene") -> np.ndarray:
+    """(k, 3) closest surface points in mm to ``points`` (k, 3) on the scene's mesh."""
     import open3d as o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     answer = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
     return answer["points"].numpy().astype(np.float64)
+
+
+def _in_bounds(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """(k,) bool: ``low <= point <= high`` (each (3,)) on every axis, for ``points`` (k, 3)."""
+    inside = np.ones(len(points), dtype=bool)
+    for axis in range(3):  # column by column: numpy reduces (k, 3) along axis 1 slowly
+        inside &= (points[:, axis] >= low[axis]) & (points[:, axis] <= high[axis])
+    return inside
+
+
+def _bounds(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) lowest and (3,) highest coordinate of ``vertices`` (k, 3), column by column."""
+    return (np.array([vertices[:, axis].min() for axis in range(3)]),
+            np.array([vertices[:, axis].max() for axis in range(3)]))
+
+
+def _inside_depth(points: np.ndarray, mesh: SurfaceMesh, scene: "Scene") -> np.ndarray:
+    """(k,) depth in mm of ``points`` (k, 3) inside closed ``mesh`` (its ``scene``); <= 0
+    outside. Open3d's signed distance (3 rays voted), only asked for points in the bounding
+    box, as :func:`spineflow.interface.surface_distance` with ``signed`` does."""
+    import open3d as o3d
+
+    points = np.asarray(points, dtype=np.float32)
+    depth = np.zeros(len(points))
+    low, high = _bounds(mesh.vertices)
+    boxed = np.flatnonzero(_in_bounds(points, low - 1e-3, high + 1e-3))
+    if len(boxed):
+        signed = scene.compute_signed_distance(o3d.core.Tensor(points[boxed]), nsamples=3)
+        depth[boxed] = -signed.numpy().astype(np.float64)
+    return depth
 
 
 def _bounded_taubin(vertices: np.ndarray, raw: np.ndarray, average, params: DiscParams,
@@ -290,18 +350,22 @@ def _bounded_taubin(vertices: np.ndarray, raw: np.ndarray, average, params: Disc
     to_voxel = np.linalg.inv(affine[:3, :3])
     raw_voxel = raw @ to_voxel.T
     bound = params.max_displacement_voxels
-    smoothed = vertices
+    smoothed = np.array(vertices, dtype=np.float64, copy=True)
     index = np.flatnonzero(movable)
+    low, high = raw_voxel[index] - bound, raw_voxel[index] + bound
+    # the operator's movable rows only: the same sums as taubin_smooth's, on fewer rows
+    average_movable = average[index]
+    current = smoothed[index]
     for _ in range(params.iterations):
-        smoothed = taubin_smooth(smoothed, average, params.taubin_lambda, params.taubin_mu, 1,
-                                 movable)
-        voxel = smoothed[index] @ to_voxel.T
-        clamped = np.clip(voxel, raw_voxel[index] - bound, raw_voxel[index] + bound)
-        smoothed[index] = clamped @ affine[:3, :3].T
+        for factor in (params.taubin_lambda, params.taubin_mu):
+            current = current + factor * (average_movable @ smoothed - current)
+            smoothed[index] = current
+        current = np.clip(current @ to_voxel.T, low, high) @ affine[:3, :3].T
+        smoothed[index] = current
     return smoothed
 
 
-def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, info):
+def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, affine, info):
     n = len(raw.vertices)
     outside = raw.vertex_data.get("outside_label", np.zeros(n, dtype=np.int32))
     positions = raw.vertices.copy()
@@ -322,10 +386,12 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
                                  "of an ambiguous marching-cubes case): put on its surface")
         info["unmatched_contact_vertices"][label] = int(len(unmatched[label]))
         positions[contact] = vertebra_smooth.vertices[match]
-        _, area, _ = face_geometry(vertebra_smooth.vertices, vertebra_smooth.faces)
-        inherited = np.isin(vertebra_smooth.faces, match).all(axis=1) & (area <= ZERO_AREA_MM2)
-        if inherited.any():
-            info["notes"].append(f"smoothed vertebra {label} has {int(inherited.sum())} zero-area "
+        matched = np.zeros(len(vertebra_smooth.vertices), dtype=bool)
+        matched[match] = True
+        patch = vertebra_smooth.faces[matched[vertebra_smooth.faces].all(axis=1)]
+        inherited = int((face_areas(vertebra_smooth.vertices, patch) <= ZERO_AREA_MM2).sum())
+        if inherited:
+            info["notes"].append(f"smoothed vertebra {label} has {inherited} zero-area "
                                  "faces on the interface; the disc shares their nodes")
         pinned[contact] = True
         owner[contact] = label
@@ -336,7 +402,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
     on_surface = np.zeros(n, dtype=bool)
     for label, index in unmatched.items():
         if len(index):
-            positions[index] = _closest_points(smoothed[index], vertebrae[label][1])
+            positions[index] = _closest_points(smoothed[index], indexes[label].scene)
             on_surface[index] = pinned[index] = True
     if on_surface.any():
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
@@ -344,7 +410,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
     projected = np.zeros(n, dtype=bool)
     rounds = 0
     while True:
-        offenders = _project_offenders(smoothed, ~pinned, vertebrae, params)
+        offenders = _project_offenders(smoothed, ~pinned, vertebrae, indexes, params)
         if not offenders.any() or rounds == params.repair_rounds:
             break
         rounds += 1
@@ -360,22 +426,24 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, params, affine, in
     return smoothed, interface, owner, partner
 
 
-def _project_offenders(smoothed, free, vertebrae, params) -> np.ndarray:
+def _project_offenders(smoothed, free, vertebrae, indexes, params) -> np.ndarray:
     """Move free vertices deeper than half the tolerance inside a vertebra onto its surface."""
     offenders = np.zeros(len(smoothed), dtype=bool)
     index = np.flatnonzero(free)
-    for _, vertebra in vertebrae.values():
-        depth = -surface_distance(smoothed[index], vertebra, signed=True)
+    for label, (_, vertebra) in vertebrae.items():
+        depth = _inside_depth(smoothed[index], vertebra, indexes[label].scene)
         inside = index[depth > params.penetration_tolerance / 2]
         if len(inside):
-            smoothed[inside] = _closest_points(smoothed[inside], vertebra)
+            smoothed[inside] = _closest_points(smoothed[inside], indexes[label].scene)
             offenders[inside] = True
     return offenders
 
 
-def _bad_faces(vertices: np.ndarray, raw: SurfaceMesh) -> np.ndarray:
-    _, area, _ = face_geometry(vertices, raw.faces)
-    return flipped_faces(vertices, raw.vertices, raw.faces) | (area <= ZERO_AREA_MM2)
+def _bad_faces(vertices: np.ndarray, faces: np.ndarray, raw_normals: np.ndarray) -> np.ndarray:
+    """(m,) bool: faces flipped against ``raw_normals`` (m, 3) or of zero area."""
+    normals = face_normals(vertices, faces)
+    return ((np.einsum("ij,ij->i", normals, raw_normals) < 0)
+            | (0.5 * np.linalg.norm(normals, axis=1) <= ZERO_AREA_MM2))
 
 
 def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
@@ -387,8 +455,9 @@ def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
     number of vertices moved and the number of bad faces left.
     """
     moved = np.zeros(len(smoothed), dtype=bool)
+    raw_normals = face_normals(raw.vertices, raw.faces)
+    bad = _bad_faces(smoothed, raw.faces, raw_normals)
     for step in range(steps):
-        bad = _bad_faces(smoothed, raw)
         corners = np.unique(raw.faces[bad])
         corners = corners[free[corners]]
         if len(corners) == 0:
@@ -398,10 +467,11 @@ def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
             smoothed[corners] = 0.5 * (smoothed[corners] + raw.vertices[corners])
         else:
             smoothed[corners] += 0.5 * (average @ smoothed - smoothed)[corners]
-    return smoothed, int(moved.sum()), int(_bad_faces(smoothed, raw).sum())
+        bad = _bad_faces(smoothed, raw.faces, raw_normals)
+    return smoothed, int(moved.sum()), int(bad.sum())
 
 
-def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, params, info):
+def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, info):
     n = len(raw.vertices)
     average = uniform_laplacian(vertex_adjacency(raw.faces, n))
     smoothed = taubin_smooth(raw.vertices, average, params.taubin_lambda, params.taubin_mu,
@@ -412,11 +482,18 @@ def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, params, info):
     owner = np.zeros(n, dtype=np.int32)
     partner = np.full(n, -1, dtype=np.int64)
     for label, (_, vertebra_smooth) in vertebrae.items():
-        distance = surface_distance(smoothed, vertebra_smooth)
-        chosen = np.flatnonzero((distance <= params.threshold(label)) & (distance < best))
+        threshold = params.threshold(label)
+        # beyond the vertebra's bounding box by more than the threshold is too far; the pad
+        # covers open3d's float32 rounding many times over
+        low, high = _bounds(vertebra_smooth.vertices)
+        pad = threshold + 1e-4 * (1.0 + max(np.abs(low).max(), np.abs(high).max()))
+        near = np.flatnonzero(_in_bounds(smoothed, low - pad, high + pad))
+        distance = np.full(n, np.inf)
+        distance[near] = surface_distance(smoothed[near], indexes[label].scene)
+        chosen = np.flatnonzero((distance <= threshold) & (distance < best))
         if len(chosen) == 0:
             continue
-        _, nearest = cKDTree(vertebra_smooth.vertices).query(smoothed[chosen])
+        _, nearest = indexes[label].tree.query(smoothed[chosen])
         best[chosen] = distance[chosen]
         owner[chosen] = label
         partner[chosen] = nearest
@@ -456,11 +533,21 @@ def _quads(faces: np.ndarray) -> dict[tuple[int, ...], np.ndarray]:
     return quads
 
 
+def _in_sorted(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """(k,) bool: which of ``values`` (k,) occur in the sorted 1-D ``pool``."""
+    if len(pool) == 0:
+        return np.zeros(len(values), dtype=bool)
+    return pool[np.minimum(np.searchsorted(pool, values), len(pool) - 1)] == values
+
+
 def _closed_and_oriented(faces: np.ndarray) -> bool:
-    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    _, counts = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)
-    _, directed_counts = np.unique(directed, axis=0, return_counts=True)
-    return bool(np.all(counts == 2) and np.all(directed_counts == 1))
+    """Every edge in exactly two faces, once in each direction."""
+    size = int(faces.max()) + 1
+    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    directed = np.sort(start * size + end)
+    # each directed edge once, none from a vertex to itself, and its reverse there too
+    return bool(np.all(directed[1:] != directed[:-1]) and np.all(start != end)
+                and _in_sorted(end * size + start, directed).all())
 
 
 def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
@@ -508,18 +595,22 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     size = n + len(extra)
     key_ours = np.sort(ours, axis=1) @ np.array([size * size, size, 1])
     key_theirs = np.sort(theirs, axis=1) @ np.array([size * size, size, 1])
-    ours_only = ours[~np.isin(key_ours, key_theirs)]
-    theirs_only = theirs[~np.isin(key_theirs, key_ours)]
+    ours_only = ours[~_in_sorted(key_ours, np.sort(key_theirs))]
+    theirs_only = theirs[~_in_sorted(key_theirs, np.sort(key_ours))]
     if len(ours_only) == 0 and len(theirs_only) == 0:
         return disc, partner, 0, 0
     candidates = np.concatenate([ours_only, theirs_only])
     side = np.r_[np.zeros(len(ours_only), bool), np.ones(len(theirs_only), bool)]
     edges = np.sort(np.concatenate([candidates[:, [0, 1]], candidates[:, [1, 2]],
                                     candidates[:, [2, 0]]]), axis=1)
-    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+    _, edge_id = np.unique(edges[:, 0] * size + edges[:, 1], return_inverse=True)
+    # faces and edges as nodes of one graph, faces first: components are labelled in order
+    # of their lowest node, so the faces get the labels of the face-adjacency graph
+    nodes = len(candidates) + int(edge_id.max()) + 1
     face_id = np.tile(np.arange(len(candidates)), 3)
-    incidence = coo_matrix((np.ones(len(face_id)), (face_id, edge_id.ravel()))).tocsr()
-    _, component = connected_components(incidence @ incidence.T, directed=False)
+    incidence = coo_matrix((np.ones(len(face_id)), (face_id, len(candidates) + edge_id)),
+                           shape=(nodes, nodes))
+    component = connected_components(incidence, directed=False)[1][:len(candidates)]
     remove, add = [], []
     for c in np.unique(component):
         mine, other = candidates[(component == c) & ~side], candidates[(component == c) & side]
@@ -534,8 +625,9 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
                     add.append(other_quads[quad])
     if not add:
         return disc, partner, 0, 0
-    drop = np.isin(np.sort(disc.faces, axis=1) @ np.array([size * size, size, 1]),
-                   np.sort(np.concatenate(remove), axis=1) @ np.array([size * size, size, 1]))
+    drop = _in_sorted(np.sort(disc.faces, axis=1) @ np.array([size * size, size, 1]),
+                      np.sort(np.sort(np.concatenate(remove), axis=1)
+                              @ np.array([size * size, size, 1])))
     faces = np.concatenate([disc.faces[~drop], np.concatenate(add)])
     used = np.unique(faces[faces >= n])
     renumber = np.full(size, -1, dtype=np.int64)
@@ -562,7 +654,8 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
 
 def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
                 vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
-                params: DiscParams | None = None, affine: np.ndarray | None = None
+                params: DiscParams | None = None, affine: np.ndarray | None = None,
+                indexes: Mapping[int, VertebraIndex] | None = None
                 ) -> tuple[SurfaceMesh, list[InterfaceRecord], dict]:
     """Smooth one disc and make its contact vertices the smoothed vertebrae's own nodes.
 
@@ -578,6 +671,9 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
     params : :class:`DiscParams` (default preset when None).
     affine : (4, 4) voxel -> world mm of the label map; needed for the displacement bound in
         voxels (without it the bound is not applied).
+    indexes : vertebra label -> :class:`VertebraIndex` of its smoothed mesh (the very object
+        in ``vertebrae``), to share one scene and one tree per vertebra between its two
+        discs; built here for the vertebrae it lacks.
 
     Returns
     -------
@@ -623,11 +719,15 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         for label in sorted(set(np.unique(outside).tolist()) - {0} - set(vertebrae)):
             if label < 100:
                 info["notes"].append(f"disc touches vertebra {label} but no mesh of it was given")
+    given = indexes or {}
+    indexes = {label: given[label] if label in given and given[label].mesh is smooth
+               else VertebraIndex(smooth) for label, (_, smooth) in vertebrae.items()}
     if params.method == "paper":
-        vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, params, info)
+        vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, indexes,
+                                                     params, info)
     else:
         vertices, interface, owner, partner = _conforming(raw_disc, disc_label, vertebrae,
-                                                          params, affine, info)
+                                                          indexes, params, affine, info)
     mesh = raw_disc.with_vertices(vertices, interface=interface.astype(np.uint8),
                                   interface_vertebra=owner.astype(np.int32))
     info["conformed_patches"] = info["appended_vertices"] = 0
@@ -652,5 +752,5 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
 
 
 __all__ = ["DiscParams", "PRESETS", "DEFAULT_DISC_CONFIG", "DISC_CONFIG_SCHEMA",
-           "InterfaceRecord", "contact_threshold", "smooth_disc", "write_interface",
+           "InterfaceRecord", "VertebraIndex", "contact_threshold", "smooth_disc", "write_interface",
            "read_interface"]

@@ -118,11 +118,44 @@ def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, in
     return int((counts == 1).sum()), int((counts > 2).sum())
 
 
+def _in_box(rows: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Indices of ``rows`` (k, 3) not outside the bounding box of ``box`` (j, 3) along any
+    axis (a NaN coordinate on either side keeps the row)."""
+    keep = np.ones(len(rows), dtype=bool)
+    for axis in range(3):  # column by column: numpy reduces (k, 3) along axis 0 slowly
+        column, bounds = rows[:, axis], box[:, axis]
+        keep &= ~((column < bounds.min()) | (column > bounds.max()))
+    return np.flatnonzero(keep)
+
+
 def exact_matches(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Int (n,): index of the row of ``targets`` with exactly equal coordinates, or -1."""
-    lookup = {row.tobytes(): i for i, row in enumerate(np.asarray(targets, np.float64) + 0.0)}
-    return np.array([lookup.get(row.tobytes(), -1) for row in np.asarray(points, np.float64) + 0.0],
-                    dtype=np.int64)
+    """Int (n,): index of the row of ``targets`` with exactly equal coordinates, or -1.
+
+    ``points`` (n, 3) and ``targets`` (m, 3) in any float dtype, compared as float64 bit
+    patterns with -0.0 read as 0.0; among equal target rows the last one is returned.
+    """
+    points = np.asarray(points, np.float64) + 0.0
+    targets = np.asarray(targets, np.float64) + 0.0
+    result = np.full(len(points), -1, dtype=np.int64)
+    if len(points) == 0 or len(targets) == 0:
+        return result
+    # only rows inside the other side's bounding box can match
+    candidates = _in_box(targets, points)
+    if len(candidates) == 0:
+        return result
+    asked = _in_box(points, targets[candidates])
+    # one 24-byte key per row; candidates reversed so a stable sort puts the last of equal
+    # rows first, where searchsorted finds it
+    row_key = np.dtype((np.void, 3 * 8))
+    candidates = candidates[::-1]
+    keys = np.ascontiguousarray(targets[candidates]).view(row_key).ravel()
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    wanted = np.ascontiguousarray(points[asked]).view(row_key).ravel()
+    found = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
+    hit = keys[found] == wanted
+    result[asked[hit]] = candidates[order[found[hit]]]
+    return result
 
 
 def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:

@@ -134,7 +134,7 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
                        manifest: dict, smoothed_out: Path, conventional_out: Path,
                        interfaces_out: Path) -> None:
     from .geometry import surface_scene
-    from .discs import DiscParams, smooth_disc, write_interface
+    from .discs import DiscParams, VertebraIndex, smooth_disc, write_interface
     from .params import resolve_vertebra_params
     from .vertebra import conventional_vertebra, smooth_vertebra
 
@@ -158,12 +158,14 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
         write_ply(conventional_out / f"{name}.ply", conventional_vertebra(mesh))
         smoothed[label] = (mesh, result)
         manifest["structures"][name] = record
+    indexes = {label: VertebraIndex(result) for label, (_, result) in smoothed.items()}
     for name, mesh in raw.items():
         kind, label = parse_structure_name(name)
         if kind != "disc":
             continue
         neighbours = {v: smoothed[v] for v in disc_neighbours(label, present) if v in smoothed}
-        result, records, info = smooth_disc(mesh, label, neighbours, disc_params, affine)
+        result, records, info = smooth_disc(mesh, label, neighbours, disc_params, affine,
+                                            indexes)
         write_ply(smoothed_out / f"{name}.ply", result)
         for record in records:
             write_interface(interfaces_out / f"{name}_vertebra-{record.vertebra_label}.csv",
