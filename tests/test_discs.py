@@ -315,3 +315,91 @@ def test_default_disc_on_paper_smoothed_vertebrae():
         assert metrics["shared_fraction"] == 1.0 and metrics["penetrating_vertices"] == 0
         assert metrics["duplicate_collapses"] == 0 and metrics["zero_area_faces"] == 0
         assert_valid_closed(disc, raw)
+
+
+def test_interface_csv_rows_are_the_repr_of_each_value(tmp_path):
+    """write_interface's one-format rows == the former row-by-row ``str`` / ``repr`` text."""
+    rng = np.random.default_rng(5)
+    coordinates = rng.normal(scale=80.0, size=(40, 3))
+    coordinates[:4] = [[0.1, -0.0, 1e16], [1e-5, 5e-324, -123.5], [2.0, 1e22, 0.0001],
+                       [np.nextafter(1.0, 2.0), -1e-300, 7.0]]
+    record = InterfaceRecord(123, 23, np.arange(40) * 7, np.arange(40)[::-1] + 10**9, coordinates)
+    path = tmp_path / "disc-123_vertebra-23.csv"
+    write_interface(path, record)
+    rows = ["disc_label,vertebra_label,disc_vertex,vertebra_vertex,x,y,z"]
+    for d, v, xyz in zip(record.disc_vertex, record.vertebra_vertex, coordinates):
+        rows.append(",".join(str(int(k)) for k in (123, 23, d, v)) + ","
+                    + ",".join(repr(float(c)) for c in xyz))
+    assert path.read_text(encoding="ascii") == "\n".join(rows) + "\n"
+    assert np.array_equal(read_interface(path).coordinates, coordinates)
+    empty = InterfaceRecord(123, 23, np.zeros(0, np.int64), np.zeros(0, np.int64))
+    write_interface(path, empty)
+    assert path.read_text(encoding="ascii") == rows[0] + "\n"
+
+
+def test_closed_and_oriented_agrees_with_edge_counts(tptbox):
+    from spineflow.discs import _closed_and_oriented
+
+    def by_counts(faces):  # the definition: every edge twice, every directed edge once
+        directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+        _, counts = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)
+        _, directed_counts = np.unique(directed, axis=0, return_counts=True)
+        return bool(np.all(counts == 2) and np.all(directed_counts == 1))
+
+    faces = tptbox[1]["disc-105"].faces
+    flipped = faces.copy()
+    flipped[7] = flipped[7, ::-1]
+    degenerate = faces.copy()
+    degenerate[3, 1] = degenerate[3, 0]
+    doubled = np.concatenate([faces, faces[:1, ::-1], faces[:1]])
+    for case, expected in ((faces, True), (faces[1:], False), (flipped, False),
+                           (degenerate, False), (doubled, False)):
+        assert _closed_and_oriented(case) == by_counts(case) == expected
+
+
+def test_bounded_taubin_equals_clamped_single_taubin_steps(tptbox):
+    """Taubin on the movable rows only == one full taubin_smooth step then the voxel clamp."""
+    from spineflow.discs import _bounded_taubin
+
+    label_map, meshes, _ = tptbox
+    raw = meshes["disc-105"]
+    average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
+    movable = np.random.default_rng(6).random(len(raw.vertices)) < 0.6
+    params = PRESETS["default"]
+    start = raw.vertices + 0.3 * ~movable[:, None]
+    to_voxel = np.linalg.inv(label_map.affine[:3, :3])
+    low = (raw.vertices @ to_voxel.T)[movable] - params.max_displacement_voxels
+    high = low + 2 * params.max_displacement_voxels
+    expected = start.copy()
+    for _ in range(params.iterations):
+        expected = taubin_smooth(expected, average, params.taubin_lambda, params.taubin_mu, 1,
+                                 movable)
+        expected[movable] = np.clip(expected[movable] @ to_voxel.T, low, high) \
+            @ label_map.affine[:3, :3].T
+    result = _bounded_taubin(start, raw.vertices, average, params, movable, label_map.affine)
+    assert np.array_equal(result, expected)
+    assert np.array_equal(result[~movable], start[~movable])
+
+
+@pytest.mark.parametrize("preset", ["default", "paper"])
+def test_shared_vertebra_indexes_give_the_same_disc(tptbox, preset):
+    """Two discs sharing one VertebraIndex per vertebra == each disc building its own; an
+    index of another mesh is not used."""
+    from spineflow.discs import VertebraIndex
+
+    label_map, meshes, vertebrae = tptbox
+    indexes = {label: VertebraIndex(smooth) for label, (_, smooth) in vertebrae.items()}
+    stale = {label: VertebraIndex(raw) for label, (raw, _) in vertebrae.items()}
+    for disc_label in (105, 106):
+        nearby = neighbours_of(disc_label, vertebrae)
+        alone = smooth_disc(meshes[f"disc-{disc_label}"], disc_label, nearby, PRESETS[preset],
+                            label_map.affine)
+        for given in (indexes, stale):
+            shared = smooth_disc(meshes[f"disc-{disc_label}"], disc_label, nearby,
+                                 PRESETS[preset], label_map.affine, given)
+            assert np.array_equal(shared[0].vertices, alone[0].vertices)
+            assert np.array_equal(shared[0].faces, alone[0].faces)
+            assert shared[2] == alone[2]
+            for a, b in zip(shared[1], alone[1]):
+                assert np.array_equal(a.vertebra_vertex, b.vertebra_vertex)
+    assert "scene" in vars(indexes[6]) and "scene" not in vars(stale[6])

@@ -103,3 +103,24 @@ def test_distance_zone_without_outside_label(boxes):
     # without the property the zone is every vertex within 0.8 mm: the contact planes
     assert metrics["contact_vertices"] == metrics["near_vertices"] >= \
         int(np.isin(disc.vertex_data["outside_label"], [20, 21]).sum())
+
+
+def test_exact_matches_equals_a_dictionary_of_row_bytes():
+    """exact_matches == looking each row's float64 bytes (-0.0 as 0.0) up in a dict of the
+    targets' rows (the last of equal rows wins), NaN rows and float32 input included."""
+    from spineflow.interface import exact_matches
+
+    def by_dictionary(points, targets):
+        lookup = {row.tobytes(): i for i, row in enumerate(np.asarray(targets, np.float64) + 0.0)}
+        return np.array([lookup.get(row.tobytes(), -1)
+                         for row in np.asarray(points, np.float64) + 0.0], dtype=np.int64)
+
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        targets = rng.integers(0, 3, (rng.integers(0, 40), 3)) * 0.5
+        points = rng.integers(-1, 4, (rng.integers(0, 40), 3)) * 0.5
+        if len(targets) > 3 and len(points) > 3:
+            targets[1], points[0] = [-0.0, 1.0, 0.5], [0.0, 1.0, 0.5]
+            targets[2] = points[1] = [np.nan, 1.0, 1.0]
+        for a, b in ((points, targets), (targets, points), (points.astype(np.float32), targets)):
+            assert np.array_equal(exact_matches(a, b), by_dictionary(a, b))

@@ -319,6 +319,11 @@ def _in_bounds(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndar
     return inside
 
 
+def _all_corners(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: faces (m, 3) whose three corners are all set in the vertex ``mask``."""
+    return mask[faces[:, 0]] & mask[faces[:, 1]] & mask[faces[:, 2]]
+
+
 def _bounds(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(3,) lowest and (3,) highest coordinate of ``vertices`` (k, 3), column by column."""
     return (np.array([vertices[:, axis].min() for axis in range(3)]),
@@ -388,7 +393,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         positions[contact] = vertebra_smooth.vertices[match]
         matched = np.zeros(len(vertebra_smooth.vertices), dtype=bool)
         matched[match] = True
-        patch = vertebra_smooth.faces[matched[vertebra_smooth.faces].all(axis=1)]
+        patch = vertebra_smooth.faces[_all_corners(matched, vertebra_smooth.faces)]
         inherited = int((face_areas(vertebra_smooth.vertices, patch) <= ZERO_AREA_MM2).sum())
         if inherited:
             info["notes"].append(f"smoothed vertebra {label} has {inherited} zero-area "
@@ -588,8 +593,8 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     facing = np.asarray(facing) == disc_label
     extra = np.flatnonzero(facing & (to_disc < 0))
     to_disc[extra] = n + np.arange(len(extra))
-    ours = disc.faces[shared[disc.faces].all(axis=1)]
-    theirs = to_disc[vertebra.faces[facing[vertebra.faces].all(axis=1)]][:, ::-1]
+    ours = disc.faces[_all_corners(shared, disc.faces)]
+    theirs = to_disc[vertebra.faces[_all_corners(facing, vertebra.faces)]][:, ::-1]
     if np.any(theirs < 0):
         theirs = theirs[(theirs >= 0).all(axis=1)]
     size = n + len(extra)
