@@ -619,10 +619,12 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     remove, add = [], []
     for c in np.unique(component):
         mine, other = candidates[(component == c) & ~side], candidates[(component == c) & side]
+        if len(other) == 0:  # nothing to swap in, and mine alone leaves its vertices unused
+            continue
         if _swappable(mine, other):
             remove.append(mine)
             add.append(other)
-        else:  # a region touching the rim: swap the quads inside it that match
+        elif len(mine):  # a region touching the rim: swap the quads inside it that match
             mine_quads, other_quads = _quads(mine), _quads(other)
             for quad in mine_quads.keys() & other_quads.keys():
                 if _swappable(mine_quads[quad], other_quads[quad]):
