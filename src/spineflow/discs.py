@@ -549,10 +549,11 @@ def _closed_and_oriented(faces: np.ndarray) -> bool:
     """Every edge in exactly two faces, once in each direction."""
     size = int(faces.max()) + 1
     start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    directed = np.sort(start * size + end)
-    # each directed edge once, none from a vertex to itself, and its reverse there too
+    # stable: merge sort, faster than quicksort on the sorted runs that face lists have
+    directed = np.sort(start * size + end, kind="stable")
+    # each directed edge once, none from a vertex to itself, and the reversed edges the same set
     return bool(np.all(directed[1:] != directed[:-1]) and np.all(start != end)
-                and _in_sorted(end * size + start, directed).all())
+                and np.array_equal(np.sort(end * size + start, kind="stable"), directed))
 
 
 def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
@@ -600,8 +601,8 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     size = n + len(extra)
     key_ours = np.sort(ours, axis=1) @ np.array([size * size, size, 1])
     key_theirs = np.sort(theirs, axis=1) @ np.array([size * size, size, 1])
-    ours_only = ours[~_in_sorted(key_ours, np.sort(key_theirs))]
-    theirs_only = theirs[~_in_sorted(key_theirs, np.sort(key_ours))]
+    ours_only = ours[~_in_sorted(key_ours, np.sort(key_theirs, kind="stable"))]
+    theirs_only = theirs[~_in_sorted(key_theirs, np.sort(key_ours, kind="stable"))]
     if len(ours_only) == 0 and len(theirs_only) == 0:
         return disc, partner, 0, 0
     candidates = np.concatenate([ours_only, theirs_only])
@@ -634,7 +635,7 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
         return disc, partner, 0, 0
     drop = _in_sorted(np.sort(disc.faces, axis=1) @ np.array([size * size, size, 1]),
                       np.sort(np.sort(np.concatenate(remove), axis=1)
-                              @ np.array([size * size, size, 1])))
+                              @ np.array([size * size, size, 1]), kind="stable"))
     faces = np.concatenate([disc.faces[~drop], np.concatenate(add)])
     used = np.unique(faces[faces >= n])
     renumber = np.full(size, -1, dtype=np.int64)
