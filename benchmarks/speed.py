@@ -221,7 +221,6 @@ def child_spineflow(spec: dict) -> dict:
     """One spineflow chain on ``spec`` (segmentation, scheme, discs, work folder)."""
     wall, cpu = time.perf_counter(), time.process_time()
     import open3d  # noqa: F401  (imported lazily by the smooth and QC stages)
-    import spineflow.contact as contact
     import spineflow.discs as discs
     import spineflow.pipeline as pipeline
     import spineflow.report  # noqa: F401  (imported by the QC and report stages)
@@ -233,8 +232,7 @@ def child_spineflow(spec: dict) -> dict:
     # (looked up in these modules at call time) are timed, never a module's inner calls.
     meter = Meter()
     meter.wrap(pipeline, "load_label_map", "load", within="mesh_subject")
-    for module, attribute, name in ((contact, "surface_index", "vertebra"),
-                                    (vertebra, "smooth_vertebra", "vertebra"),
+    for module, attribute, name in ((vertebra, "smooth_vertebra", "vertebra"),
                                     (vertebra, "conventional_vertebra", "conventional"),
                                     (discs, "smooth_disc", "disc"),
                                     (discs, "write_interface", "disc")):

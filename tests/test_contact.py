@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from spineflow.contact import TOLERANCE_MM, contact_mask, surface_index
+from spineflow.contact import TOLERANCE_MM, contact_mask
+from spineflow.geometry import SurfaceIndex
 from spineflow.geometry import surface_distance
 from spineflow.mesh import SurfaceMesh
 
@@ -30,7 +31,7 @@ def test_contact_mask_threshold_is_inclusive_and_unites_both_discs():
     above = box([0, 0, 10], [10, 10, 12])
     below = box([0, 0, -2], [10, 10, 0])
     vertices = np.array([[5, 5, 9.3], [5, 5, 9.2], [5, 5, 0.7], [5, 5, 0.8], [5, 5, 5.0]])
-    scenes = [surface_index(above), surface_index(below)]
+    scenes = [SurfaceIndex(above), SurfaceIndex(below)]
     selected = contact_mask(vertices, scenes, 0.75)
     assert selected.tolist() == [True, False, True, False, False]
     assert contact_mask(vertices, [above], 0.75).tolist() == [True, False, False, False, False]
@@ -42,7 +43,7 @@ def test_bounding_box_prefilter_selects_exactly_what_all_distances_select():
     # points all around the box, many just beyond its faces, edges and corners
     points = np.random.default_rng(3).uniform([-2, -2, -2], [12, 10, 4], size=(20000, 3))
     expected = surface_distance(points, disc) <= 0.9 + TOLERANCE_MM
-    selected = contact_mask(points, [surface_index(disc)], 0.9)
+    selected = contact_mask(points, [SurfaceIndex(disc)], 0.9)
     assert selected.tolist() == expected.tolist()
     outside_box = np.any((points < [0, 0, 0]) | (points > [10, 8, 2]), axis=1)
     assert (selected & outside_box).sum() > 100  # the grown box matters

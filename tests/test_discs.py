@@ -383,13 +383,13 @@ def test_bounded_taubin_equals_clamped_single_taubin_steps(tptbox):
 
 @pytest.mark.parametrize("preset", ["default", "paper"])
 def test_shared_vertebra_indexes_give_the_same_disc(tptbox, preset):
-    """Two discs sharing one VertebraIndex per vertebra == each disc building its own; an
+    """Two discs sharing one SurfaceIndex per vertebra == each disc building its own; an
     index of another mesh is not used."""
-    from spineflow.discs import VertebraIndex
+    from spineflow.geometry import SurfaceIndex
 
     label_map, meshes, vertebrae = tptbox
-    indexes = {label: VertebraIndex(smooth) for label, (_, smooth) in vertebrae.items()}
-    stale = {label: VertebraIndex(raw) for label, (raw, _) in vertebrae.items()}
+    indexes = {label: SurfaceIndex(smooth) for label, (_, smooth) in vertebrae.items()}
+    stale = {label: SurfaceIndex(raw) for label, (raw, _) in vertebrae.items()}
     for disc_label in (105, 106):
         nearby = neighbours_of(disc_label, vertebrae)
         alone = smooth_disc(meshes[f"disc-{disc_label}"], disc_label, nearby, PRESETS[preset],

@@ -6,7 +6,7 @@ import pytest
 from scipy import ndimage
 
 from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
-from spineflow.contact import surface_index
+from spineflow.geometry import SurfaceIndex
 from spineflow.labels import LabelMap, load_label_map
 from spineflow.params import resolve_vertebra_params
 from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
@@ -21,7 +21,7 @@ ADJACENT = {5: (105,), 6: (105, 106), 7: (106,)}
 def sample():
     label_map = load_label_map(MRI)
     meshes, _ = structure_surfaces(label_map)
-    scenes = {label: surface_index(meshes[f"disc-{label}"]) for label in (105, 106)}
+    scenes = {label: SurfaceIndex(meshes[f"disc-{label}"]) for label in (105, 106)}
     return label_map, meshes, scenes
 
 

@@ -8,33 +8,14 @@ vertex can be that close.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from .geometry import surface_distance, surface_scene
+from .geometry import SurfaceIndex, surface_distance
 from .mesh import SurfaceMesh
 
-if TYPE_CHECKING:
-    from .geometry import Scene
-
 TOLERANCE_MM = 1e-5  # float32 rounding of the distance query at spine coordinates
-
-
-@dataclass(frozen=True)
-class SurfaceIndex:
-    """A disc's raycasting scene and bounding box (world mm), built once and queried by
-    both of its vertebrae."""
-
-    scene: "Scene"
-    lower_mm: np.ndarray  # (3,)
-    upper_mm: np.ndarray  # (3,)
-
-
-def surface_index(mesh: SurfaceMesh) -> SurfaceIndex:
-    """The :class:`SurfaceIndex` of one mesh."""
-    return SurfaceIndex(surface_scene(mesh), mesh.vertices.min(axis=0), mesh.vertices.max(axis=0))
 
 
 def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceIndex],
@@ -44,8 +25,8 @@ def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceInde
     Parameters
     ----------
     vertices : (n, 3) float64, the vertebra's vertices, world mm.
-    discs : the adjacent disc meshes (above and below), or their indexes from
-        :func:`surface_index` (build each once and pass it to both of its vertebrae).
+    discs : the adjacent disc meshes (above and below), or their
+        :class:`spineflow.geometry.SurfaceIndex` (one per disc, shared by its vertebrae).
     threshold_mm : the level's contact threshold (mm), inclusive (up to float32
         rounding, :data:`TOLERANCE_MM`).
 
@@ -58,7 +39,7 @@ def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceInde
     selected = np.zeros(len(vertices), dtype=bool)
     reach = threshold_mm + TOLERANCE_MM
     for disc in discs:
-        index = surface_index(disc) if isinstance(disc, SurfaceMesh) else disc
+        index = SurfaceIndex(disc) if isinstance(disc, SurfaceMesh) else disc
         near = np.flatnonzero(np.all((vertices >= index.lower_mm - reach)
                                      & (vertices <= index.upper_mm + reach), axis=1))
         selected[near[surface_distance(vertices[near], index.scene) <= reach]] = True

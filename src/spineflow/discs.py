@@ -47,14 +47,12 @@ import itertools
 import os
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
-from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from .geometry import face_areas, face_normals, surface_distance, surface_scene
+from .geometry import SurfaceIndex, face_areas, face_normals, surface_distance
 from .interface import ZERO_AREA_MM2, exact_matches
 from .labels import disc_neighbours
 from .mesh import SurfaceMesh, atomic_path
@@ -230,29 +228,6 @@ class InterfaceRecord:
 
     def __len__(self) -> int:
         return len(self.disc_vertex)
-
-
-@dataclass(eq=False)
-class VertebraIndex:
-    """Search structures of one smoothed vertebra mesh (world mm), each built at its first
-    use, so that the vertebra's two discs share them.
-
-    Attributes
-    ----------
-    mesh : the smoothed vertebra.
-    scene : open3d raycasting scene of ``mesh`` (:func:`spineflow.geometry.surface_scene`).
-    tree : ``scipy.spatial.cKDTree`` of ``mesh.vertices``.
-    """
-
-    mesh: SurfaceMesh
-
-    @cached_property
-    def scene(self) -> "Scene":
-        return surface_scene(self.mesh)
-
-    @cached_property
-    def tree(self) -> cKDTree:
-        return cKDTree(self.mesh.vertices)
 
 
 INTERFACE_COLUMNS = ("disc_label", "vertebra_label", "disc_vertex", "vertebra_vertex",
@@ -663,7 +638,7 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
 def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
                 vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
                 params: DiscParams | None = None, affine: np.ndarray | None = None,
-                indexes: Mapping[int, VertebraIndex] | None = None
+                indexes: Mapping[int, SurfaceIndex] | None = None
                 ) -> tuple[SurfaceMesh, list[InterfaceRecord], dict]:
     """Smooth one disc and make its contact vertices the smoothed vertebrae's own nodes.
 
@@ -679,7 +654,7 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
     params : :class:`DiscParams` (default preset when None).
     affine : (4, 4) voxel -> world mm of the label map; needed for the displacement bound in
         voxels (without it the bound is not applied).
-    indexes : vertebra label -> :class:`VertebraIndex` of its smoothed mesh (the very object
+    indexes : vertebra label -> :class:`SurfaceIndex` of its smoothed mesh (the very object
         in ``vertebrae``), to share one scene and one tree per vertebra between its two
         discs; built here for the vertebrae it lacks.
 
@@ -729,7 +704,7 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
                 info["notes"].append(f"disc touches vertebra {label} but no mesh of it was given")
     given = indexes or {}
     indexes = {label: given[label] if label in given and given[label].mesh is smooth
-               else VertebraIndex(smooth) for label, (_, smooth) in vertebrae.items()}
+               else SurfaceIndex(smooth) for label, (_, smooth) in vertebrae.items()}
     if params.method == "paper":
         vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, indexes,
                                                      params, info)
@@ -760,5 +735,5 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
 
 
 __all__ = ["DiscParams", "PRESETS", "DEFAULT_DISC_CONFIG", "DISC_CONFIG_SCHEMA",
-           "InterfaceRecord", "VertebraIndex", "contact_threshold", "smooth_disc", "write_interface",
+           "InterfaceRecord", "contact_threshold", "smooth_disc", "write_interface",
            "read_interface"]

@@ -5,14 +5,17 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .mesh import SurfaceMesh
 
-if TYPE_CHECKING:  # open3d is imported where a scene is built: it is heavy
+if TYPE_CHECKING:  # open3d and scipy.spatial are imported where an index is built
     from open3d.t.geometry import RaycastingScene as Scene
+    from scipy.spatial import cKDTree
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -70,3 +73,38 @@ def surface_distance(points: np.ndarray, surface: "SurfaceMesh | Scene") -> np.n
     scene = surface_scene(surface) if isinstance(surface, SurfaceMesh) else surface
     query = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
     return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+@dataclass(eq=False)
+class SurfaceIndex:
+    """Search structures of one mesh (world mm), each built at its first use, so every
+    query against the mesh shares them (e.g. a disc's two vertebrae, a vertebra's two
+    discs).
+
+    Attributes
+    ----------
+    mesh : the indexed mesh.
+    scene : open3d raycasting scene of ``mesh`` (:func:`surface_scene`).
+    tree : ``scipy.spatial.cKDTree`` of ``mesh.vertices``.
+    lower_mm, upper_mm : (3,) corners of the bounding box.
+    """
+
+    mesh: SurfaceMesh
+
+    @cached_property
+    def scene(self) -> "Scene":
+        return surface_scene(self.mesh)
+
+    @cached_property
+    def tree(self) -> "cKDTree":
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.mesh.vertices)
+
+    @cached_property
+    def lower_mm(self) -> np.ndarray:
+        return self.mesh.vertices.min(axis=0)
+
+    @cached_property
+    def upper_mm(self) -> np.ndarray:
+        return self.mesh.vertices.max(axis=0)

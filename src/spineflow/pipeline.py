@@ -133,14 +133,14 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
 def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: dict,
                        manifest: dict, smoothed_out: Path, conventional_out: Path,
                        interfaces_out: Path) -> None:
-    from .contact import surface_index
-    from .discs import DiscParams, VertebraIndex, smooth_disc, write_interface
+    from .discs import DiscParams, smooth_disc, write_interface
+    from .geometry import SurfaceIndex
     from .params import resolve_vertebra_params
     from .vertebra import conventional_vertebra, smooth_vertebra
 
     smoothing_config = config.get("smoothing")
     disc_params = DiscParams.from_config(config["discs"]) if "discs" in config else None
-    disc_scenes = {name: surface_index(mesh) for name, mesh in raw.items()
+    disc_indexes = {name: SurfaceIndex(mesh) for name, mesh in raw.items()
                    if name.startswith("disc-")}
     present = {parse_structure_name(name)[1] for name in raw if name.startswith("vertebra-")}
     smoothed: dict[int, tuple[SurfaceMesh, SurfaceMesh]] = {}
@@ -150,15 +150,15 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
             continue
         neighbours = [f"disc-{d}" for d in (_disc_above(label, present), 100 + label)
                       if d is not None]
-        adjacent = [disc_scenes[n] for n in neighbours if n in disc_scenes]
+        adjacent = [disc_indexes[n] for n in neighbours if n in disc_indexes]
         params = resolve_vertebra_params(smoothing_config, label)
         result, record = smooth_vertebra(mesh, label, adjacent, params, affine)
-        record["adjacent_disc_names"] = [n for n in neighbours if n in disc_scenes]
+        record["adjacent_disc_names"] = [n for n in neighbours if n in disc_indexes]
         write_ply(smoothed_out / f"{name}.ply", result)
         write_ply(conventional_out / f"{name}.ply", conventional_vertebra(mesh))
         smoothed[label] = (mesh, result)
         manifest["structures"][name] = record
-    indexes = {label: VertebraIndex(result) for label, (_, result) in smoothed.items()}
+    indexes = {label: SurfaceIndex(result) for label, (_, result) in smoothed.items()}
     for name, mesh in raw.items():
         kind, label = parse_structure_name(name)
         if kind != "disc":

@@ -37,8 +37,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .contact import SurfaceIndex, contact_mask
-from .geometry import face_normals, signed_volume, vertex_normals
+from .contact import contact_mask
+from .geometry import SurfaceIndex, face_normals, signed_volume, vertex_normals
 from .labels import DISC_LABELS
 from .mesh import SurfaceMesh
 from .params import VertebraParams
@@ -131,8 +131,8 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         vertex properties ``outside_label`` and ``edge_axis`` (needed by
         ``bounded_fairing``).
     label : vertebra label (must equal ``params.label``).
-    adjacent_discs : raw disc meshes above and below (or their indexes from
-        :func:`spineflow.contact.surface_index`); empty for VerSe input or a vertebra
+    adjacent_discs : raw disc meshes above and below (or their
+        :class:`spineflow.geometry.SurfaceIndex`); empty for VerSe input or a vertebra
         with no disc in the image: then only the whole-vertebra pass runs.
     params : from :func:`spineflow.params.resolve_vertebra_params`.
     affine : (4, 4) voxel index -> world mm of the label map the mesh came from.
@@ -231,7 +231,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     raw_volume = abs(signed_volume(raw.vertices, raw.faces))
     limit = params.volume_tolerance * raw_volume
     normals = np.zeros_like(raw.vertices)
-    step = None
+    vertices, step = raw.vertices, None
     iterations = []
     passes = max(1, params.fairing_passes) if contact.any() else 1
     # only the patch rows change between passes (with the normals): the rest is built once
