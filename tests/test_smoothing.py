@@ -170,14 +170,13 @@ def test_fairing_systems_of_disjoint_rows_add_up_to_the_whole():
     vertices, faces = grid_mesh(7, noise=0.3, seed=8)
     directions = np.tile([0.0, 0.0, 1.0], (len(vertices), 1))
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
-    index = np.arange(len(vertices))
     normals = np.zeros_like(vertices)
     patch = vertices[:, 0] < 3
     normals[patch] = [0.0, 0.6, 0.8]
     weights = np.linspace(0.5, 1.5, len(vertices))
-    whole = fairing_system(vertices, directions, average, index, weights, normals)
-    first = fairing_system(vertices, directions, average, index, weights, normals, rows=patch)
-    second = fairing_system(vertices, directions, average, index, weights, normals, rows=~patch)
+    whole = fairing_system(vertices, directions, average, weights, normals)
+    first = fairing_system(vertices, directions, average, weights, normals, rows=patch)
+    second = fairing_system(vertices, directions, average, weights, normals, rows=~patch)
     np.testing.assert_allclose((first[0] + second[0]).toarray(), whole[0].toarray(), atol=1e-12)
     np.testing.assert_allclose(first[1] + second[1], whole[1], atol=1e-12)
     assert abs(first[0]).sum() > 0 and abs(second[0]).sum() > 0

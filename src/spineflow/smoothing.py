@@ -123,38 +123,40 @@ def kind_averaging(adjacency: sp.csr_matrix, kind: np.ndarray) -> tuple[sp.csr_m
 
 
 def fairing_system(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
-                   index: np.ndarray, row_weights: np.ndarray | None = None,
-                   normals: np.ndarray | None = None,
+                   row_weights: np.ndarray | None = None, normals: np.ndarray | None = None,
                    rows: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
-    """Normal equations ``H t = b`` of the edge fairing energy over the vertices ``index``.
+    """Normal equations ``H t = b`` of the edge fairing energy, ``v_j = r_j + t_j d_j``.
 
-    The energy is ``sum_i w_i |v_i - (M v)_i|^2`` with ``v_j = r_j + t_j d_j`` for ``j`` in
-    ``index`` (other vertices fixed at ``r``); where ``normals`` has a non-zero row only
-    the normal component ``n_i . (v_i - (M v)_i)`` counts. With ``rows`` (bool (n,)) only
-    those vertices' terms are summed: systems of disjoint rows add up to the whole one.
-    Returns ``H`` (k, k) sparse symmetric positive semi-definite, in mm^2 per unit of
-    ``t`` squared, and ``b`` (k,).
+    The energy is ``sum_i w_i |v_i - (M v)_i|^2``; where ``normals`` has a non-zero row
+    only the normal component ``n_i . (v_i - (M v)_i)`` counts. With ``rows`` (bool (n,))
+    only those vertices' terms are summed: systems of disjoint rows add up to the whole
+    one. Returns ``H`` (n, n) sparse symmetric positive semi-definite, in mm^2 per unit
+    of ``t`` squared, and ``b`` (n,).
     """
     n = len(vertices)
     laplacian = (sp.identity(n, format="csr") - average).tocsr()
     if row_weights is not None:
         laplacian = sp.diags(np.sqrt(np.asarray(row_weights, dtype=np.float64))) @ laplacian
-    moving = laplacian[:, index].tocsr()
-    residual = -(laplacian @ vertices)  # (n, 3): what the moves have to cancel
     projected = np.zeros(n, dtype=bool) if normals is None else np.any(normals != 0, axis=1)
     summed = np.ones(n, dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
-    full = np.flatnonzero(~projected & summed)
-    projected &= summed
-    rows = [moving[full] @ sp.diags(directions[index, axis]) for axis in range(3)]
-    targets = [residual[full, axis] for axis in range(3)]
-    if projected.any():
+    blocks, targets = [], []
+    full = laplacian[np.flatnonzero(~projected & summed)]
+    for axis in range(3):
+        block = full.copy()
+        block.data *= directions[block.indices, axis]
+        blocks.append(block)
+        targets.append(-(full @ vertices[:, axis]))
+    patch_index = np.flatnonzero(projected & summed)
+    if len(patch_index):
         # normal rows: sum_j L_ij (n_i . d_j) t_j
-        patch = moving[projected].tocoo()
-        patch_normals = normals[projected]
-        patch.data *= np.einsum("ij,ij->i", patch_normals[patch.row], directions[index][patch.col])
-        rows.append(patch.tocsr())
-        targets.append(np.einsum("ij,ij->i", patch_normals, residual[projected]))
-    system = sp.vstack(rows, format="csr")
+        patch = laplacian[patch_index]
+        patch_normals = normals[patch_index]
+        row_of_entry = np.repeat(np.arange(len(patch_index)), np.diff(patch.indptr))
+        along = patch.copy()
+        along.data *= np.einsum("ij,ij->i", patch_normals[row_of_entry], directions[patch.indices])
+        blocks.append(along)
+        targets.append(-np.einsum("ij,ij->i", patch_normals, patch @ vertices))
+    system = sp.vstack(blocks, format="csr")
     return (system.T @ system).tocsr(), system.T @ np.concatenate(targets)
 
 
@@ -201,8 +203,8 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     start : (n,) float, a guess of ``t`` (e.g. the solution of a similar problem).
     max_iterations : iterations at most.
     tolerance : stop when no ``t`` changed by more than this in an iteration (units of t).
-    system : ``(H, b)`` of :func:`fairing_system` for these arguments and the movable
-        vertices, if already built (e.g. a fixed part and a changing part added up).
+    system : ``(H, b)`` of :func:`fairing_system` for these arguments, if already built
+        (e.g. a fixed part and a changing part added up).
 
     Returns
     -------
@@ -212,13 +214,13 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     n = len(vertices)
-    index = np.flatnonzero(np.ones(n, dtype=bool) if movable is None else movable)
-    if len(index) == 0 or bound <= 0:
+    pinned = np.zeros(n, dtype=bool) if movable is None else ~np.asarray(movable, dtype=bool)
+    if pinned.all() or bound <= 0:
         return vertices.copy(), np.zeros(n), 0
-    hessian, rhs = (fairing_system(vertices, directions, average, index, row_weights, normals)
+    hessian, rhs = (fairing_system(vertices, directions, average, row_weights, normals)
                     if system is None else system)
-    length2 = np.einsum("ij,ij->i", directions[index], directions[index])
-    alpha = np.broadcast_to(np.asarray(data_weight, dtype=np.float64), (n,))[index]
+    length2 = np.einsum("ij,ij->i", directions, directions)
+    alpha = np.broadcast_to(np.asarray(data_weight, dtype=np.float64), (n,))
     hessian = hessian + sp.diags(alpha * length2 + 1e-12 * (length2 + 1.0))
     # Jacobi scaling y = s t, s = sqrt(diag H): the scaled Hessian has unit diagonal
     scale = np.sqrt(hessian.diagonal())
@@ -227,9 +229,9 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     step = 1.0 / float(abs(scaled).sum(axis=1).max())
     stepped = (step * scaled).tocsr()
     step_rhs = step * rhs / scale
-    box = bound * scale
-    gradient = None if volume_gradient is None else np.asarray(volume_gradient, float)[index] / scale
-    y = np.zeros(len(index)) if start is None else np.asarray(start, float)[index] * scale
+    box = np.where(pinned, 0.0, bound * scale)  # a pinned vertex's box is its raw position
+    gradient = None if volume_gradient is None else np.asarray(volume_gradient, float) / scale
+    y = np.zeros(n) if start is None else np.asarray(start, float) * scale
     y, multiplier = _box_slab_projection(y, box, gradient, volume_limit)
     z, momentum = y.copy(), 1.0
     tolerance_scaled = tolerance * scale
@@ -251,10 +253,10 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
             y = updated
             break
         y, momentum = updated, next_momentum
-    t = np.zeros(n)
-    t[index] = np.clip(y / scale, -bound, bound)
+    t = np.where(pinned, 0.0, np.clip(y / scale, -bound, bound))
     faired = vertices.copy()
-    faired[index] += t[index, None] * directions[index]
+    moved = np.flatnonzero(~pinned)
+    faired[moved] += t[moved, None] * directions[moved]
     return faired, t, iterations
 
 

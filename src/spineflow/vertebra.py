@@ -235,9 +235,8 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     iterations = []
     passes = max(1, params.fairing_passes) if contact.any() else 1
     # only the patch rows change between passes (with the normals): the rest is built once
-    movable = np.flatnonzero(on_edge)
-    fixed_hessian, fixed_rhs = fairing_system(raw.vertices, directions, average, movable,
-                                              weights, rows=~contact)
+    fixed_hessian, fixed_rhs = fairing_system(raw.vertices, directions, average, weights,
+                                              rows=~contact)
     patch_faces = raw.faces[contact[raw.faces].any(axis=1)]  # all faces at a patch vertex
     for number in range(passes):
         hessian, rhs = fixed_hessian, fixed_rhs
@@ -245,7 +244,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
             reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53,
                                        REFERENCE_TAUBIN_ITERATIONS) if step is None else vertices)
             normals[contact] = vertex_normals(reference, patch_faces)[contact]
-            patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average, movable,
+            patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average,
                                                       weights, normals, rows=contact)
             hessian, rhs = fixed_hessian + patch_hessian, fixed_rhs + patch_rhs
         vertices, step, used = bounded_edge_fairing(
