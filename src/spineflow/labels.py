@@ -66,15 +66,24 @@ class LabelMap:
     affine: np.ndarray
     scheme: str
     notes: list[str] = field(default_factory=list)
+    _regions: list[tuple[slice, ...] | None] | None = field(default=None, repr=False,
+                                                             compare=False)
 
     @property
     def spacing_mm(self) -> np.ndarray:
         """Voxel edge lengths in mm along i, j, k, shape (3,)."""
         return np.linalg.norm(self.affine[:3, :3], axis=0)
 
+    def regions(self) -> list[tuple[slice, ...] | None]:
+        """:func:`label_regions` of ``labels``, scanned once: ``labels`` must not change after
+        the first call (a reader that already scanned them passes ``_regions``)."""
+        if self._regions is None:
+            self._regions = label_regions(self.labels)
+        return self._regions
+
     def structure_labels(self) -> list[int]:
         """Labels present, vertebrae first, each group sorted."""
-        return ordered_structures(present_labels(self.labels))
+        return ordered_structures(_present(self.regions()))
 
 
 def label_regions(labels: np.ndarray) -> list[tuple[slice, ...] | None]:
@@ -100,7 +109,11 @@ def present_labels(labels: np.ndarray) -> set[int]:
         return set()
     if labels.dtype.kind == "b":
         return {1} if labels.any() else set()
-    return {index + 1 for index, region in enumerate(label_regions(labels)) if region is not None}
+    return _present(label_regions(labels))
+
+
+def _present(regions: list[tuple[slice, ...] | None]) -> set[int]:
+    return {index + 1 for index, region in enumerate(regions) if region is not None}
 
 
 def ordered_structures(present: set[int]) -> list[int]:
@@ -264,38 +277,57 @@ def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
     return label_map
 
 
-def _check_known(data: np.ndarray, known: frozenset[int], scheme: str, subject, path) -> None:
-    present = present_labels(data)
-    unknown = sorted(present - known)
+def _check_known(data: np.ndarray, known: frozenset[int], scheme: str, subject,
+                 path) -> list[tuple[slice, ...] | None]:
+    """Raise unless every label of ``data`` is ``known``; return :func:`label_regions`."""
+    regions = label_regions(data) if data.size else []
+    unknown = sorted(_present(regions) - known)
     if unknown:
         raise SubjectInputError(subject, path, f"labels {unknown[:10]} are outside the {scheme} "
                                                "scheme")
+    return regions
 
 
 def _from_spineps(data, affine, endplates, subject, path) -> LabelMap:
-    _check_known(data, VERTEBRA_LABELS | DISC_LABELS | ENDPLATE_LABELS, "spineps", subject, path)
+    regions = _check_known(data, VERTEBRA_LABELS | DISC_LABELS | ENDPLATE_LABELS, "spineps",
+                           subject, path)
     labels = data  # read_nifti's own array: relabelled in place
     notes: list[str] = []
-    endplate = labels >= 200
-    if endplate.any():
-        count = int(endplate.sum())
+    present = _present(regions)
+    endplate_labels = sorted(present & ENDPLATE_LABELS)
+    if endplate_labels:
+        endplate = labels >= 200
+        count = int(np.count_nonzero(endplate))
         if endplates == "disc":
-            present = sorted(present_labels(labels))
-            has_disc = np.isin(labels - 100, present) & endplate
+            merged = [label for label in endplate_labels if label - 100 in present]
+            has_disc = np.zeros(max(present) + 1, dtype=bool)
+            has_disc[merged] = True
+            has_disc = has_disc[labels]
             labels[has_disc] -= 100
             orphans = endplate & ~has_disc
-            notes.append(f"{int(has_disc.sum())} endplate voxels (200+X) merged into their disc (100+X)")
+            notes.append(f"{int(np.count_nonzero(has_disc))} endplate voxels (200+X) merged into "
+                         "their disc (100+X)")
             if orphans.any():
                 _assign_to_nearest_vertebra(labels, orphans, affine)
-                notes.append(f"{int(orphans.sum())} endplate voxels whose disc is not in the image "
-                             "assigned to the nearest vertebra")
+                notes.append(f"{int(np.count_nonzero(orphans))} endplate voxels whose disc is not "
+                             "in the image assigned to the nearest vertebra")
+                regions = None
+            else:
+                for label in merged:
+                    regions[label - 101] = tuple(
+                        slice(min(a.start, b.start), max(a.stop, b.stop))
+                        for a, b in zip(regions[label - 101], regions[label - 1]))
+                    regions[label - 1] = None
         elif endplates == "ignore":
             labels[endplate] = 0
             notes.append(f"{count} endplate voxels (200+X) dropped")
+            for label in endplate_labels:
+                regions[label - 1] = None
         else:
             _assign_to_nearest_vertebra(labels, endplate, affine)
             notes.append(f"{count} endplate voxels (200+X) assigned to the nearest vertebra")
-    return LabelMap(labels, affine, "spineps", notes)
+            regions = None
+    return LabelMap(labels, affine, "spineps", notes, regions)
 
 
 def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: np.ndarray,
@@ -325,14 +357,16 @@ def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: 
 
 
 def _from_verse(data, affine, subject, path) -> LabelMap:
-    _check_known(data, VERTEBRA_LABELS, "verse", subject, path)
-    return LabelMap(data, affine, "verse", ["VerSe masks have no discs: no endplate selection"])
+    regions = _check_known(data, VERTEBRA_LABELS, "verse", subject, path)
+    return LabelMap(data, affine, "verse", ["VerSe masks have no discs: no endplate selection"],
+                    regions)
 
 
 def _from_totalsegmentator(data, affine, discs, subject, path) -> LabelMap:
-    labels = np.zeros(data.shape, dtype=np.int16)
-    for class_id, vertebra in TOTALSEGMENTATOR_VERTEBRAE.items():
-        labels[data == class_id] = vertebra
+    vertebra_of_class = np.zeros(max(int(data.max(initial=0)), *TOTALSEGMENTATOR_VERTEBRAE) + 1,
+                                 dtype=np.int16)
+    vertebra_of_class[list(TOTALSEGMENTATOR_VERTEBRAE)] = list(TOTALSEGMENTATOR_VERTEBRAE.values())
+    labels = vertebra_of_class[data]
     notes = ["TotalSegmentator v2 class ids mapped to SPINEPS/VerSe vertebra labels; "
              "other classes ignored"]
     if discs is None:

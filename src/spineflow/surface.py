@@ -19,7 +19,7 @@ import numpy as np
 from scipy import ndimage
 from skimage import measure
 
-from .labels import LabelMap, label_regions, ordered_structures, structure_name
+from .labels import LabelMap, ordered_structures, structure_name
 from .mesh import SurfaceMesh
 
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
@@ -48,12 +48,14 @@ def clean_mask(mask: np.ndarray, min_fragment_fraction: float = 0.05,
     part becomes its own closed shell of the same mesh). Enclosed cavities are filled.
     Returns the cleaned boolean mask (same shape) and a record of what changed.
     """
+    mask = np.asarray(mask, dtype=bool)
     components, count = ndimage.label(mask, structure=CONNECTIVITY_26)
     if count == 0:
-        return mask.astype(bool), FragmentRecord(kept_voxels=0)
-    sizes = np.bincount(components.ravel())[1:]
+        return mask.copy(), FragmentRecord(kept_voxels=0)
+    sizes = (np.array([np.count_nonzero(mask)]) if count == 1
+             else np.bincount(components.ravel())[1:])
     keep = sizes >= min_fragment_fraction * sizes.max()
-    kept = np.isin(components, np.flatnonzero(keep) + 1)
+    kept = mask.copy() if keep.all() else np.concatenate(([False], keep))[components]
     record = FragmentRecord(kept_voxels=int(sizes[keep].sum()),
                             dropped_voxels=int(sizes[~keep].sum()),
                             dropped_components=int((~keep).sum()))
@@ -65,11 +67,11 @@ def clean_mask(mask: np.ndarray, min_fragment_fraction: float = 0.05,
         record.notes.append(f"{int(keep.sum())} separate components kept as separate shells")
     if fill_cavities:
         filled = fill_holes(kept)
-        record.filled_cavity_voxels = int(filled.sum() - kept.sum())
+        record.filled_cavity_voxels = int(np.count_nonzero(filled)) - record.kept_voxels
         if record.filled_cavity_voxels:
             record.notes.append(f"filled {record.filled_cavity_voxels} enclosed cavity voxels")
         kept = filled
-        record.kept_voxels = int(kept.sum())
+        record.kept_voxels += record.filled_cavity_voxels
     return kept, record
 
 
@@ -80,14 +82,14 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     labelling pass instead of its dilation to convergence.
     """
     background, count = ndimage.label(~mask)
-    if count == 0:
-        return mask.copy()
-    border = np.concatenate([np.unique(np.take(background, index, axis=axis))
-                             for axis in range(mask.ndim) for index in (0, -1)])
-    outside = np.zeros(count + 1, dtype=bool)
-    outside[border] = True
-    outside[0] = False
-    return ~outside[background]
+    inside = np.ones(count + 1, dtype=bool)  # background label -> filled; 0 is the mask
+    for axis in range(mask.ndim):
+        for index in (0, -1):
+            inside[np.take(background, index, axis=axis)] = False
+    inside[0] = True
+    if inside[1:].any():
+        return inside[background]
+    return mask.copy()
 
 
 def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None = None,
@@ -107,35 +109,70 @@ def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None
     SurfaceMesh with vertex properties ``outside_label`` (int32) and ``edge_axis`` (uint8).
     """
     offset = np.zeros(3, dtype=np.int64) if offset is None else np.asarray(offset, dtype=np.int64)
-    padded = np.pad(mask.astype(np.float32), 1)
-    vertices_index, faces, _, _ = measure.marching_cubes(padded, level=0.5,
-                                                         allow_degenerate=False,
-                                                         method="lewiner")
-    faces = faces[:, ::-1]  # skimage winds faces inward
-    vertices_index = vertices_index.astype(np.float64) - 1.0  # back to mask index space
-    fractional = np.abs(vertices_index - np.round(vertices_index)) > 0.25
-    on_edge = fractional.sum(axis=1) == 1
+    inner = (slice(1, -1),) * 3
+    volume = np.zeros(np.add(mask.shape, 2), dtype=np.float32)
+    volume[inner] = mask
+    around = np.zeros(volume.shape, dtype=np.int32)
+    if outside_labels is not None:
+        around[inner] = np.where(mask, -1, outside_labels)
+    else:
+        around[inner] = -mask.astype(np.int32)
+    return _window_surface(volume, around, affine, offset - 1)
+
+
+def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
+                    origin: np.ndarray) -> SurfaceMesh:
+    """Marching-cubes surface of a 0/1 window whose outer voxel layer is all 0.
+
+    Parameters
+    ----------
+    volume : (I, J, K) float32, 1 inside the structure, 0 outside.
+    around : (I, J, K) int32, -1 inside, the label of each outside voxel elsewhere.
+    affine : (4, 4) voxel index -> world mm of the full image.
+    origin : (3,) int, full-image index of ``volume[0, 0, 0]`` (may be -1).
+
+    Returns
+    -------
+    SurfaceMesh as :func:`mask_surface` describes it.
+    """
+    # On a 0/1 volume at level 0.5 every vertex is the midpoint of a voxel edge or the
+    # centre of a cube, one per edge or cube, so no face is degenerate: skimage's
+    # allow_degenerate=False pass (once over every face) would return the same arrays.
+    vertices, faces, _, _ = measure.marching_cubes(volume, level=0.5, allow_degenerate=True,
+                                                   method="lewiner")
+    vertices = vertices.astype(np.float64)  # window index; midpoints and centres are exact
+    fractional = np.abs(vertices - np.round(vertices)) > 0.25
+    on_edge = np.count_nonzero(fractional, axis=1) == 1
     edge_axis = np.where(on_edge, np.argmax(fractional, axis=1), CUBE_CENTRE).astype(np.uint8)
-    outside_label = np.zeros(len(vertices_index), dtype=np.int32)
-    if outside_labels is not None and len(vertices_index):
-        padded_mask = np.pad(mask, 1)
-        padded_labels = np.pad(outside_labels, 1)
-        # the 8 voxel corners around each vertex (2 distinct ones for an edge vertex)
-        low = np.floor(vertices_index + 1.0).astype(np.int64)
-        corners = np.stack([low + np.array(c) * fractional for c in np.ndindex(2, 2, 2)], axis=1)
-        corner_index = tuple(np.moveaxis(corners, 2, 0))
-        corner_outside = ~padded_mask[corner_index]
-        corner_labels = np.where(corner_outside, padded_labels[corner_index], -1)
-        outside_label = _most_common_per_row(corner_labels)
-    vertices_world = (vertices_index + offset) @ affine[:3, :3].T + affine[:3, 3]
-    if np.linalg.det(affine[:3, :3]) < 0:
-        faces = faces[:, ::-1]  # a mirroring affine turns outward faces inward
+    # the voxel corners around each vertex: 2 for an edge vertex (one inside, one outside),
+    # 8 for a cube centre, as flat indices into ``around``
+    strides = np.array(around.strides) // around.itemsize
+    low = np.floor(vertices).astype(np.int64) @ strides
+    flat = around.ravel()
+    outside_label = np.empty(len(vertices), dtype=np.int32)
+    edge = np.flatnonzero(on_edge)
+    first = flat[low[edge]]
+    second = flat[low[edge] + strides[edge_axis[edge]]]
+    unset = np.iinfo(np.int32).max
+    outside_label[edge] = np.minimum(np.where(first < 0, unset, first),
+                                     np.where(second < 0, unset, second))
+    outside_label[edge[outside_label[edge] == unset]] = 0
+    centre = np.flatnonzero(~on_edge)
+    if len(centre):
+        steps = np.array(list(np.ndindex(2, 2, 2))) * strides  # (8, 3)
+        corners = low[centre, None] + (fractional[centre, None, :] * steps).sum(axis=2)
+        outside_label[centre] = _most_common_per_row(flat[corners])
+    vertices_world = (vertices + origin) @ affine[:3, :3].T + affine[:3, 3]
+    # skimage winds faces inward; a mirroring affine turns outward faces inward again
+    if np.linalg.det(affine[:3, :3]) >= 0:
+        faces = faces[:, ::-1]
     return SurfaceMesh(vertices_world, faces.astype(np.int64),
                        {"outside_label": outside_label, "edge_axis": edge_axis})
 
 
 def _most_common_per_row(values: np.ndarray) -> np.ndarray:
-    """Most frequent value >= 0 in each row of an (n, 8) int array (ties: smallest)."""
+    """Most frequent value >= 0 in each row of an (n, 8) int array (ties: smallest; 0
+    where no value is >= 0)."""
     result = np.zeros(len(values), dtype=np.int32)
     best = np.zeros(len(values), dtype=np.int64)
     for candidate in np.unique(values[values >= 0]):
@@ -156,7 +193,7 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
     structures that were not meshed), names as in :func:`spineflow.labels.structure_name`.
     """
     labels = label_map.labels
-    regions = label_regions(labels)
+    regions = label_map.regions()
     present = {index + 1 for index, region in enumerate(regions) if region is not None}
     meshes: dict[str, SurfaceMesh] = {}
     records: dict[str, FragmentRecord] = {}
@@ -165,7 +202,8 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
         crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
                      for s, n in zip(region, labels.shape))
         crop_labels = labels[crop]
-        mask, record = clean_mask(crop_labels == label, min_fragment_fraction, fill_cavities)
+        is_label = crop_labels == label
+        mask, record = clean_mask(is_label, min_fragment_fraction, fill_cavities)
         record.touches_field_of_view = any(s.start == 0 or s.stop == n
                                            for s, n in zip(region, labels.shape))
         name = structure_name(label)
@@ -174,7 +212,14 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
             record.notes.append(f"not meshed: {record.kept_voxels} voxels < "
                                 f"min_structure_voxels {min_structure_voxels}")
             continue
-        offset = np.array([s.start for s in crop])
-        outside = np.where(crop_labels == label, 0, crop_labels)  # dropped fragments: background
-        meshes[name] = mask_surface(mask, label_map.affine, offset, outside)
+        # the window is the bounding box and one voxel around it, zero outside the image
+        origin = np.array([s.start - 1 for s in region])
+        inner = tuple(slice(c.start - o, c.stop - o) for c, o in zip(crop, origin))
+        shape = [s.stop - s.start + 2 for s in region]
+        volume = np.zeros(shape, dtype=np.float32)
+        volume[inner] = mask
+        around = np.zeros(shape, dtype=np.int32)
+        # outside voxels keep their label; the structure's dropped fragments are background
+        around[inner] = np.where(mask, -1, np.where(is_label, 0, crop_labels))
+        meshes[name] = _window_surface(volume, around, label_map.affine, origin)
     return meshes, records
