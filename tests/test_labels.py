@@ -2,9 +2,10 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from conftest import MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004
-from spineflow.labels import (SubjectInputError, disc_neighbours, load_label_map, structure_name,
-                              vertebra_above, vertebra_below)
+from conftest import CT, MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004
+from spineflow.labels import (TOTALSEGMENTATOR_VERTEBRAE, SubjectInputError, disc_neighbours,
+                              label_regions, load_label_map, structure_name, vertebra_above,
+                              vertebra_below)
 
 
 def test_spineps_endplates_join_their_disc():
@@ -108,3 +109,37 @@ def test_nearest_vertebra_on_a_crop_equals_the_full_volume():
     _assign_to_nearest_vertebra(labels, voxels, affine, margin_voxels=4)
     assert np.array_equal(labels, expected)
     assert labels[34, 4, 4] == 5 and labels[58, 2, 2] == 6
+
+
+@pytest.mark.parametrize("path, scheme, discs, endplates", [
+    (MRI, "spineps", None, "disc"), (MRI, "spineps", None, "vertebra"),
+    (MRI, "spineps", None, "ignore"), (CT, "spineps", None, "disc"),
+    (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS, "disc"), (VERSE004, "verse", None, "disc")])
+def test_regions_kept_from_reading_equal_a_fresh_scan(path, scheme, discs, endplates):
+    label_map = load_label_map(path, scheme, discs, endplates)
+    fresh = label_regions(label_map.labels)
+    kept = label_map.regions()
+    assert kept[:len(fresh)] == fresh
+    assert all(region is None for region in kept[len(fresh):])
+
+
+def test_spineps_endplate_regions_merge_into_their_disc(tmp_path):
+    data = np.zeros((20, 20, 30), np.uint8)
+    data[5:15, 5:15, 2:8] = 20
+    data[5:15, 5:15, 8:10] = 220   # endplate of disc 120
+    data[4:16, 6:14, 10:14] = 120
+    data[5:15, 5:15, 14:20] = 21
+    path = _write(tmp_path, data)
+    label_map = load_label_map(path, "spineps")
+    assert label_map.structure_labels() == [20, 21, 120]
+    assert label_map.regions()[:120] == label_regions(label_map.labels)
+    assert label_map.regions()[119] == (slice(4, 16), slice(5, 15), slice(8, 14))
+
+
+def test_totalsegmentator_classes_map_to_vertebrae():
+    raw = np.asanyarray(nib.load(TOTALSEG).dataobj)
+    labels = load_label_map(TOTALSEG, "totalsegmentator").labels
+    expected = np.zeros(raw.shape, np.int16)
+    for class_id, vertebra in TOTALSEGMENTATOR_VERTEBRAE.items():
+        expected[raw == class_id] = vertebra
+    assert np.array_equal(labels, expected)

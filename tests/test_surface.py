@@ -1,11 +1,13 @@
 import nibabel as nib
 import numpy as np
 import pytest
+from scipy import ndimage
 from scipy.spatial import cKDTree
+from skimage import measure
 
 from conftest import MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004, VERSE014, CT, edge_counts, signed_volume
 from spineflow.labels import LabelMap, load_label_map
-from spineflow.surface import structure_surfaces
+from spineflow.surface import clean_mask, fill_holes, structure_surfaces
 
 CASES = [(MRI, "spineps", None), (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS),
          (VERSE004, "verse", None), (VERSE014, "verse", None), (CT, "spineps", None)]
@@ -78,3 +80,75 @@ def test_fragments_dropped_and_small_structures_skipped():
     assert records["vertebra-20"].dropped_voxels == 1
     assert records["vertebra-20"].kept_voxels == 15 ** 3
     assert "not meshed" in " ".join(records["vertebra-21"].notes)
+
+
+def _slow_surface(mask, affine, offset, outside_labels):
+    """The marching cubes of one padded crop as first written: skimage's degenerate-face
+    pass, and the most common outside label of all 8 corners of every vertex."""
+    padded = np.pad(mask.astype(np.float32), 1)
+    vertices, faces, _, _ = measure.marching_cubes(padded, level=0.5, allow_degenerate=False)
+    vertices = vertices.astype(np.float64) - 1.0
+    faces = faces[:, ::-1]
+    fractional = np.abs(vertices - np.round(vertices)) > 0.25
+    on_edge = fractional.sum(axis=1) == 1
+    edge_axis = np.where(on_edge, np.argmax(fractional, axis=1), 3)
+    low = np.floor(vertices + 1.0).astype(np.int64)
+    corners = np.stack([low + np.array(c) * fractional for c in np.ndindex(2, 2, 2)], axis=1)
+    index = tuple(np.moveaxis(corners, 2, 0))
+    values = np.where(~np.pad(mask, 1)[index], np.pad(outside_labels, 1)[index], -1)
+    counts = np.stack([(values == v).sum(axis=1) for v in range(int(values.max()) + 1)], axis=1)
+    outside_label = np.argmax(counts, axis=1)  # ties: the smallest label
+    world = (vertices + offset) @ affine[:3, :3].T + affine[:3, 3]
+    if np.linalg.det(affine[:3, :3]) < 0:
+        faces = faces[:, ::-1]
+    return world, faces, outside_label, edge_axis
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_structure_surfaces_equal_the_slow_formula(mirrored):
+    """Random touching blobs, some cut by the field of view, some with fragments and
+    cavities: bit-identical vertices, faces and vertex properties to the first version."""
+    rng = np.random.default_rng(3)
+    field = ndimage.gaussian_filter(rng.normal(size=(40, 36, 30)), 2.0)
+    labels = np.zeros(field.shape, np.int16)
+    for label, (low, high) in zip((20, 21, 120, 22), ((0.02, 0.06), (0.06, 0.1), (-0.02, 0.02),
+                                                       (0.1, 0.2))):
+        labels[(field > low) & (field <= high)] = label
+    labels[20, 18, 15] = 0  # a cavity in whatever is there
+    affine = np.array([[0.0, 0.0, 1.2, -10.0], [-0.9, 0.1, 0.0, 5.0], [0.0, -1.1, 0.05, 3.0],
+                       [0.0, 0.0, 0.0, 1.0]])
+    if mirrored:
+        affine[0] *= -1
+    meshes, records = structure_surfaces(LabelMap(labels, affine, "spineps"), min_structure_voxels=1)
+    assert any(record.touches_field_of_view for record in records.values())
+    assert len(meshes) == 4
+    for name, mesh in meshes.items():
+        label = int(name.split("-")[1])
+        region = ndimage.find_objects((labels == label).astype(np.uint8))[0]
+        crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n)) for s, n in zip(region, labels.shape))
+        mask, _ = clean_mask(labels[crop] == label, 0.05, True)
+        world, faces, outside_label, edge_axis = _slow_surface(
+            mask, affine, np.array([s.start for s in crop]),
+            np.where(labels[crop] == label, 0, labels[crop]))
+        assert np.array_equal(mesh.vertices, world), name
+        assert np.array_equal(mesh.faces, faces), name
+        assert np.array_equal(mesh.vertex_data["outside_label"], outside_label), name
+        assert np.array_equal(mesh.vertex_data["edge_axis"], edge_axis), name
+        assert mesh.vertex_data["outside_label"].dtype == np.int32
+        assert mesh.vertex_data["edge_axis"].dtype == np.uint8
+
+
+def test_fill_holes_and_fragments_equal_scipy():
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        mask = ndimage.gaussian_filter(rng.normal(size=(25, 20, 22)), 1.5) > 0.05
+        assert np.array_equal(fill_holes(mask), ndimage.binary_fill_holes(mask))
+        components, count = ndimage.label(mask, structure=np.ones((3, 3, 3)))
+        sizes = np.bincount(components.ravel())[1:]
+        keep = np.flatnonzero(sizes >= 0.05 * sizes.max()) + 1
+        expected = ndimage.binary_fill_holes(np.isin(components, keep))
+        cleaned, record = clean_mask(mask)
+        assert np.array_equal(cleaned, expected)
+        assert record.kept_voxels == expected.sum()
+        assert record.dropped_voxels == mask.sum() - np.isin(components, keep).sum()
+        assert record.dropped_components == count - len(keep)

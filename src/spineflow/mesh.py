@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.lib.recfunctions import structured_to_unstructured
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -76,13 +77,11 @@ def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    columns: list[tuple[str, np.ndarray]] = [
-        (axis, mesh.vertices[:, i].astype(vertex_dtype)) for i, axis in enumerate("xyz")
-    ]
+    columns: list[tuple[str, np.ndarray]] = []
     for name, values in mesh.vertex_data.items():
         values = np.asarray(values)
         if values.dtype == bool:
-            values = values.astype("u1")
+            values = values.view("u1")
         elif values.dtype.kind == "i" and values.dtype.itemsize > 4:
             values = values.astype("i4")
         elif values.dtype.kind == "u" and values.dtype.itemsize > 4:
@@ -90,8 +89,12 @@ def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f
         elif values.dtype.kind == "f" and values.dtype.itemsize > 8:
             values = values.astype("f8")
         columns.append((name, values))
-    vertex_record = np.dtype([(name, "<" + values.dtype.str[1:]) for name, values in columns])
+    vertex_type = np.dtype(vertex_dtype).newbyteorder("<")
+    # x, y, z as one (3,) field: the same bytes as three scalar fields, one assignment
+    vertex_record = np.dtype([("xyz", vertex_type, (3,))]
+                             + [(name, values.dtype.newbyteorder("<")) for name, values in columns])
     vertex_table = np.empty(len(mesh.vertices), dtype=vertex_record)
+    vertex_table["xyz"] = mesh.vertices
     for name, values in columns:
         vertex_table[name] = values
     face_record = np.dtype([("n", "u1"), ("idx", "<i4", (3,))])
@@ -100,6 +103,7 @@ def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f
     face_table["idx"] = mesh.faces
     header = ["ply", "format binary_little_endian 1.0", "comment units: world millimetres",
               f"element vertex {len(vertex_table)}"]
+    header += [f"property {_NUMPY_TO_PLY[vertex_type.str[1:]]} {axis}" for axis in "xyz"]
     header += [f"property {_NUMPY_TO_PLY[vertex_record[name].str[1:]]} {name}" for name, _ in columns]
     header += [f"element face {len(face_table)}", "property list uchar int vertex_indices",
                "end_header"]
@@ -107,8 +111,8 @@ def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f
     try:
         with open(temporary, "wb") as handle:
             handle.write(("\n".join(header) + "\n").encode("ascii"))
-            handle.write(vertex_table.tobytes())
-            handle.write(face_table.tobytes())
+            handle.write(vertex_table.data)
+            handle.write(face_table.data)
         os.replace(temporary, path)
     finally:
         if temporary.exists():
@@ -167,6 +171,6 @@ def read_ply(path: str | os.PathLike) -> SurfaceMesh:
                 raise ValueError(f"{path}: unexpected PLY element {name!r}")
     if vertex_table is None:
         raise ValueError(f"{path}: PLY has no vertex element")
-    vertices = np.stack([vertex_table[a].astype(np.float64) for a in "xyz"], axis=1)
+    vertices = structured_to_unstructured(vertex_table[["x", "y", "z"]], dtype=np.float64, copy=True)
     data = {p: np.array(vertex_table[p]) for p in vertex_table.dtype.names if p not in ("x", "y", "z")}
     return SurfaceMesh(vertices, faces, data)

@@ -46,16 +46,17 @@ def clean_mask(mask: np.ndarray, min_fragment_fraction: float = 0.05,
     voxels of the largest component are noise and dropped; larger ones are all kept
     (a vertebra cut by the field of view can fall apart into body and arch, and each
     part becomes its own closed shell of the same mesh). Enclosed cavities are filled.
-    Returns the cleaned boolean mask (same shape) and a record of what changed.
+    Returns the cleaned boolean mask (same shape; ``mask`` itself when nothing changed)
+    and a record of what changed.
     """
     mask = np.asarray(mask, dtype=bool)
     components, count = ndimage.label(mask, structure=CONNECTIVITY_26)
     if count == 0:
-        return mask.copy(), FragmentRecord(kept_voxels=0)
+        return mask, FragmentRecord(kept_voxels=0)
     sizes = (np.array([np.count_nonzero(mask)]) if count == 1
              else np.bincount(components.ravel())[1:])
     keep = sizes >= min_fragment_fraction * sizes.max()
-    kept = mask.copy() if keep.all() else np.concatenate(([False], keep))[components]
+    kept = mask if keep.all() else np.concatenate(([False], keep))[components]
     record = FragmentRecord(kept_voxels=int(sizes[keep].sum()),
                             dropped_voxels=int(sizes[~keep].sum()),
                             dropped_components=int((~keep).sum()))
@@ -76,7 +77,8 @@ def clean_mask(mask: np.ndarray, min_fragment_fraction: float = 0.05,
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """``mask`` with every background region that does not reach the array border filled.
+    """``mask`` with every background region that does not reach the array border filled
+    (``mask`` itself when there is none).
 
     Same result as ``scipy.ndimage.binary_fill_holes`` (6-connected background), by one
     labelling pass instead of its dilation to convergence.
@@ -87,9 +89,7 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
         for index in (0, -1):
             inside[np.take(background, index, axis=axis)] = False
     inside[0] = True
-    if inside[1:].any():
-        return inside[background]
-    return mask.copy()
+    return inside[background] if inside[1:].any() else mask
 
 
 def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None = None,
@@ -113,23 +113,23 @@ def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None
     volume = np.zeros(np.add(mask.shape, 2), dtype=np.float32)
     volume[inner] = mask
     around = np.zeros(volume.shape, dtype=np.int32)
-    if outside_labels is not None:
-        around[inner] = np.where(mask, -1, outside_labels)
-    else:
-        around[inner] = -mask.astype(np.int32)
+    around[inner] = -np.asarray(mask, dtype=np.int32) if outside_labels is None else \
+        np.where(mask, -1, outside_labels)
     return _window_surface(volume, around, affine, offset - 1)
 
 
 def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
-                    origin: np.ndarray) -> SurfaceMesh:
+                    origin: np.ndarray, own_label: int | None = None) -> SurfaceMesh:
     """Marching-cubes surface of a 0/1 window whose outer voxel layer is all 0.
 
     Parameters
     ----------
     volume : (I, J, K) float32, 1 inside the structure, 0 outside.
-    around : (I, J, K) int32, -1 inside, the label of each outside voxel elsewhere.
+    around : (I, J, K) int, -1 inside, the label of each outside voxel elsewhere.
     affine : (4, 4) voxel index -> world mm of the full image.
     origin : (3,) int, full-image index of ``volume[0, 0, 0]`` (may be -1).
+    own_label : the structure's label, background where ``around`` holds it outside
+        (its dropped fragments).
 
     Returns
     -------
@@ -142,18 +142,26 @@ def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
                                                    method="lewiner")
     vertices = vertices.astype(np.float64)  # window index; midpoints and centres are exact
     fractional = np.abs(vertices - np.round(vertices)) > 0.25
-    on_edge = np.count_nonzero(fractional, axis=1) == 1
-    edge_axis = np.where(on_edge, np.argmax(fractional, axis=1), CUBE_CENTRE).astype(np.uint8)
-    # the voxel corners around each vertex: 2 for an edge vertex (one inside, one outside),
-    # 8 for a cube centre, as flat indices into ``around``
+    on_edge = fractional[:, 0].astype(np.uint8) + fractional[:, 1] + fractional[:, 2] == 1
+    edge_axis = np.where(on_edge, np.where(fractional[:, 0], 0, np.where(fractional[:, 1], 1, 2)),
+                         CUBE_CENTRE).astype(np.uint8)
+    # the voxel corners around each vertex, as flat indices into ``around``: 2 for an edge
+    # vertex (one inside, one outside), 8 for a cube centre
     strides = np.array(around.strides) // around.itemsize
     low = np.floor(vertices).astype(np.int64) @ strides
     flat = around.ravel()
+
+    def corner_labels(index: np.ndarray) -> np.ndarray:
+        values = flat[index].astype(np.int32)
+        if own_label is not None:
+            values[values == own_label] = 0
+        return values
+
     outside_label = np.empty(len(vertices), dtype=np.int32)
     edge = np.flatnonzero(on_edge)
-    first = flat[low[edge]]
-    second = flat[low[edge] + strides[edge_axis[edge]]]
     unset = np.iinfo(np.int32).max
+    first = corner_labels(low[edge])
+    second = corner_labels(low[edge] + strides[edge_axis[edge]])
     outside_label[edge] = np.minimum(np.where(first < 0, unset, first),
                                      np.where(second < 0, unset, second))
     outside_label[edge[outside_label[edge] == unset]] = 0
@@ -161,7 +169,7 @@ def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
     if len(centre):
         steps = np.array(list(np.ndindex(2, 2, 2))) * strides  # (8, 3)
         corners = low[centre, None] + (fractional[centre, None, :] * steps).sum(axis=2)
-        outside_label[centre] = _most_common_per_row(flat[corners])
+        outside_label[centre] = _most_common_per_row(corner_labels(corners))
     vertices_world = (vertices + origin) @ affine[:3, :3].T + affine[:3, 3]
     # skimage winds faces inward; a mirroring affine turns outward faces inward again
     if np.linalg.det(affine[:3, :3]) >= 0:
@@ -202,8 +210,7 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
         crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
                      for s, n in zip(region, labels.shape))
         crop_labels = labels[crop]
-        is_label = crop_labels == label
-        mask, record = clean_mask(is_label, min_fragment_fraction, fill_cavities)
+        mask, record = clean_mask(crop_labels == label, min_fragment_fraction, fill_cavities)
         record.touches_field_of_view = any(s.start == 0 or s.stop == n
                                            for s, n in zip(region, labels.shape))
         name = structure_name(label)
@@ -218,8 +225,7 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
         shape = [s.stop - s.start + 2 for s in region]
         volume = np.zeros(shape, dtype=np.float32)
         volume[inner] = mask
-        around = np.zeros(shape, dtype=np.int32)
-        # outside voxels keep their label; the structure's dropped fragments are background
-        around[inner] = np.where(mask, -1, np.where(is_label, 0, crop_labels))
-        meshes[name] = _window_surface(volume, around, label_map.affine, origin)
+        around = np.zeros(shape, dtype=np.result_type(labels.dtype, np.int16))
+        around[inner] = np.where(mask, around.dtype.type(-1), crop_labels)
+        meshes[name] = _window_surface(volume, around, label_map.affine, origin, label)
     return meshes, records
