@@ -207,10 +207,8 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
     records: dict[str, FragmentRecord] = {}
     for label in ordered_structures(present):
         region = regions[label - 1]
-        crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
-                     for s, n in zip(region, labels.shape))
-        crop_labels = labels[crop]
-        mask, record = clean_mask(crop_labels == label, min_fragment_fraction, fill_cavities)
+        # the bounding box's own fragments and cavities are those of a box one voxel larger
+        mask, record = clean_mask(labels[region] == label, min_fragment_fraction, fill_cavities)
         record.touches_field_of_view = any(s.start == 0 or s.stop == n
                                            for s, n in zip(region, labels.shape))
         name = structure_name(label)
@@ -219,13 +217,15 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
             record.notes.append(f"not meshed: {record.kept_voxels} voxels < "
                                 f"min_structure_voxels {min_structure_voxels}")
             continue
-        # the window is the bounding box and one voxel around it, zero outside the image
+        # the window: the bounding box and one voxel around it, background outside the image
         origin = np.array([s.start - 1 for s in region])
-        inner = tuple(slice(c.start - o, c.stop - o) for c, o in zip(crop, origin))
         shape = [s.stop - s.start + 2 for s in region]
         volume = np.zeros(shape, dtype=np.float32)
-        volume[inner] = mask
+        volume[1:-1, 1:-1, 1:-1] = mask
         around = np.zeros(shape, dtype=np.result_type(labels.dtype, np.int16))
-        around[inner] = np.where(mask, around.dtype.type(-1), crop_labels)
+        crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
+                     for s, n in zip(region, labels.shape))
+        around[tuple(slice(c.start - o, c.stop - o) for c, o in zip(crop, origin))] = labels[crop]
+        np.copyto(around[1:-1, 1:-1, 1:-1], -1, where=mask)
         meshes[name] = _window_surface(volume, around, label_map.affine, origin, label)
     return meshes, records
