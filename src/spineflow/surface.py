@@ -149,7 +149,7 @@ def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
     # vertex (one inside, one outside), 8 for a cube centre
     strides = np.array(around.strides) // around.itemsize
     low = np.floor(vertices).astype(np.int64) @ strides
-    flat = around.ravel()
+    flat = around.ravel(order="K")  # memory order, as ``strides`` index it
 
     def corner_labels(index: np.ndarray) -> np.ndarray:
         values = flat[index].astype(np.int32)
@@ -222,7 +222,8 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
         shape = [s.stop - s.start + 2 for s in region]
         volume = np.zeros(shape, dtype=np.float32)
         volume[1:-1, 1:-1, 1:-1] = mask
-        around = np.zeros(shape, dtype=np.result_type(labels.dtype, np.int16))
+        around = np.zeros(shape, dtype=np.result_type(labels.dtype, np.int16),
+                          order="F" if labels.flags.f_contiguous else "C")  # copies fast
         crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
                      for s, n in zip(region, labels.shape))
         around[tuple(slice(c.start - o, c.stop - o) for c, o in zip(crop, origin))] = labels[crop]
