@@ -113,6 +113,7 @@ def present_labels(labels: np.ndarray) -> set[int]:
 
 
 def _present(regions: list[tuple[slice, ...] | None]) -> set[int]:
+    """The labels of a :func:`label_regions` list that have a region."""
     return {index + 1 for index, region in enumerate(regions) if region is not None}
 
 

@@ -46,8 +46,8 @@ def clean_mask(mask: np.ndarray, min_fragment_fraction: float = 0.05,
     voxels of the largest component are noise and dropped; larger ones are all kept
     (a vertebra cut by the field of view can fall apart into body and arch, and each
     part becomes its own closed shell of the same mesh). Enclosed cavities are filled.
-    Returns the cleaned boolean mask (same shape; ``mask`` itself when nothing changed)
-    and a record of what changed.
+    Returns the cleaned boolean mask (same shape; ``mask`` itself, or a view of it, when
+    nothing changed) and a record of what changed.
     """
     mask = np.asarray(mask, dtype=bool)
     if mask.flags.f_contiguous and not mask.flags.c_contiguous:
@@ -228,7 +228,7 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
         volume = np.zeros(shape, dtype=np.float32)
         volume[1:-1, 1:-1, 1:-1] = mask
         around = np.zeros(shape, dtype=np.result_type(labels.dtype, np.int16),
-                          order="F" if labels.flags.f_contiguous else "C")  # copies fast
+                          order="F" if labels.flags.f_contiguous else "C")  # a plain copy
         crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
                      for s, n in zip(region, labels.shape))
         around[tuple(slice(c.start - o, c.stop - o) for c, o in zip(crop, origin))] = labels[crop]
