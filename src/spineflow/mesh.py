@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numpy.lib.recfunctions import structured_to_unstructured
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -90,11 +89,12 @@ def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f
             values = values.astype("f8")
         columns.append((name, values))
     vertex_type = np.dtype(vertex_dtype).newbyteorder("<")
-    # x, y, z as one (3,) field: the same bytes as three scalar fields, one assignment
-    vertex_record = np.dtype([("xyz", vertex_type, (3,))]
+    # x, y, z as one (3,) field (a name no PLY property can have): the same bytes as three
+    # scalar fields, one assignment
+    vertex_record = np.dtype([("x, y, z", vertex_type, (3,))]
                              + [(name, values.dtype.newbyteorder("<")) for name, values in columns])
     vertex_table = np.empty(len(mesh.vertices), dtype=vertex_record)
-    vertex_table["xyz"] = mesh.vertices
+    vertex_table["x, y, z"] = mesh.vertices
     for name, values in columns:
         vertex_table[name] = values
     face_record = np.dtype([("n", "u1"), ("idx", "<i4", (3,))])
@@ -171,6 +171,6 @@ def read_ply(path: str | os.PathLike) -> SurfaceMesh:
                 raise ValueError(f"{path}: unexpected PLY element {name!r}")
     if vertex_table is None:
         raise ValueError(f"{path}: PLY has no vertex element")
-    vertices = structured_to_unstructured(vertex_table[["x", "y", "z"]], dtype=np.float64, copy=True)
+    vertices = np.stack([vertex_table[a].astype(np.float64) for a in "xyz"], axis=1)
     data = {p: np.array(vertex_table[p]) for p in vertex_table.dtype.names if p not in ("x", "y", "z")}
     return SurfaceMesh(vertices, faces, data)
