@@ -46,3 +46,29 @@ def test_plane_is_flat_and_normals_point_out():
     triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     curvature = mean_curvature(plane, triangles)
     assert np.nanmax(np.abs(curvature)) < 1e-9
+
+
+def test_ring_neighbourhood_and_vertex_normals_match_plain_formulas():
+    from spineflow.curvature import ring_neighbourhood
+
+    vertices, faces = _sphere(10.0, resolution=12)
+    n = len(vertices)
+    one_ring = [set() for _ in range(n)]
+    for face in faces:
+        for a in face:
+            one_ring[a].update(int(b) for b in face if b != a)
+    neighbour, counts = ring_neighbourhood(faces, n, rings=2)
+    start = np.r_[0, np.cumsum(counts)]
+    for v in range(n):
+        two_ring = set().union(*(one_ring[w] for w in one_ring[v]), one_ring[v]) - {v}
+        assert sorted(neighbour[start[v]:start[v + 1]].tolist()) == sorted(two_ring)
+    assert np.array_equal(mean_curvature(vertices, faces),
+                          mean_curvature(vertices, faces, neighbourhood=(neighbour, counts),
+                                         normals=vertex_normals(vertices, faces)))
+    summed = np.zeros((n, 3))
+    per_face = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                        vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    for corner in range(3):
+        np.add.at(summed, faces[:, corner], per_face)
+    assert np.array_equal(vertex_normals(vertices, faces),
+                          summed / np.linalg.norm(summed, axis=1, keepdims=True))

@@ -103,3 +103,28 @@ def test_distance_zone_without_outside_label(boxes):
     # without the property the zone is every vertex within 0.8 mm: the contact planes
     assert metrics["contact_vertices"] == metrics["near_vertices"] >= \
         int(np.isin(disc.vertex_data["outside_label"], [20, 21]).sum())
+
+
+def test_exact_matches_equals_a_byte_lookup():
+    from spineflow.interface import exact_matches
+
+    rng = np.random.default_rng(3)
+    values = np.array([0.0, -0.0, 1.0, 0.5, np.nan, 2.0])
+    for _ in range(200):
+        targets = rng.choice(values, (int(rng.integers(0, 25)), 3))
+        points = rng.choice(values, (int(rng.integers(0, 25)), 3))
+        lookup = {row.tobytes(): i for i, row in enumerate(targets + 0.0)}
+        expected = np.array([lookup.get(row.tobytes(), -1) for row in points + 0.0], dtype=np.int64)
+        assert np.array_equal(exact_matches(points, targets), expected)
+
+
+def test_shared_vertebra_scenes_give_the_same_numbers(boxes):
+    from spineflow.geometry import surface_scene
+
+    disc, vertebrae = boxes
+    vertices = disc.vertices.copy()
+    vertices[_interior_contact(disc, 20)[:3], 2] += 0.3  # into vertebra 20
+    moved = disc.with_vertices(vertices)
+    scenes = {label: surface_scene(mesh) for label, mesh in vertebrae.items()}
+    assert interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc) == \
+        interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc, vertebra_scenes=scenes)

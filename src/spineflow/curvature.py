@@ -27,7 +27,39 @@ def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return first, np.cross(normals, first)
 
 
-def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2) -> np.ndarray:
+def ring_neighbourhood(faces: np.ndarray, n_vertices: int, rings: int = 2
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices within ``rings`` edge rings of every vertex (the vertex itself excluded).
+
+    It depends on the faces only, so meshes sharing faces (raw, smoothed and conventional
+    variants of one structure) can share it.
+
+    Parameters
+    ----------
+    faces : (m, 3) int vertex indices.
+    n_vertices : number of vertices n.
+    rings : neighbourhood size in edge rings.
+
+    Returns
+    -------
+    neighbour : (p,) int, the neighbours of vertex 0, then of vertex 1, ... (CSR order).
+    counts : (n,) int, neighbours per vertex.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    adjacency = vertex_adjacency(faces, n_vertices)
+    reach = adjacency.copy()
+    for _ in range(rings - 1):
+        reach = reach + reach @ adjacency
+    reach = reach.tocsr()
+    rows = np.repeat(np.arange(n_vertices), np.diff(reach.indptr))
+    off_diagonal = reach.indices != rows
+    neighbour = reach.indices[off_diagonal]
+    return neighbour, np.bincount(rows[off_diagonal], minlength=n_vertices)
+
+
+def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2,
+                   neighbourhood: tuple[np.ndarray, np.ndarray] | None = None,
+                   normals: np.ndarray | None = None) -> np.ndarray:
     """Mean curvature (1/mm) at every vertex by quadric fitting over ``rings`` edge rings.
 
     Parameters
@@ -35,6 +67,8 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2) -> n
     vertices : (n, 3) float64, world mm.
     faces : (m, 3) int, outward (counter-clockwise from outside).
     rings : neighbourhood size in edge rings (2, as MeshLab's 'Quadric Fitting').
+    neighbourhood : ``ring_neighbourhood(faces, n, rings)``, when already computed.
+    normals : (n, 3) ``vertex_normals(vertices, faces)``, when already computed.
 
     Returns
     -------
@@ -44,19 +78,13 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2) -> n
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)
-    adjacency = vertex_adjacency(faces, n)
-    reach = adjacency.copy()
-    for _ in range(rings - 1):
-        reach = reach + reach @ adjacency
-    reach = reach.tocsr()
-    rows = np.repeat(np.arange(n), np.diff(reach.indptr))
-    off_diagonal = reach.indices != rows
-    owner, neighbour = rows[off_diagonal], reach.indices[off_diagonal]
-    counts = np.bincount(owner, minlength=n)
+    neighbour, counts = (ring_neighbourhood(faces, n, rings) if neighbourhood is None
+                         else neighbourhood)
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    normals = vertex_normals(vertices, faces)
+    if normals is None:
+        normals = vertex_normals(vertices, faces)
     tangent_u, tangent_v = _tangent_frames(normals)
-    def per_pair(values: np.ndarray) -> np.ndarray:  # values[owner], owner being sorted
+    def per_pair(values: np.ndarray) -> np.ndarray:  # values of each pair's owner vertex
         return np.repeat(values, counts, axis=0)
 
     offset = vertices[neighbour] - per_pair(vertices)
@@ -65,7 +93,7 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2) -> n
     w = np.einsum("ij,ij->i", offset, per_pair(normals))
     basis = (u * u, u * v, v * v, u, v)
     # normal equations per vertex, summed over its neighbours (contiguous in CSR order)
-    starts = np.minimum(first, max(len(owner) - 1, 0))
+    starts = np.minimum(first, max(len(neighbour) - 1, 0))
     lonely = counts == 0
 
     def per_vertex(values: np.ndarray) -> np.ndarray:

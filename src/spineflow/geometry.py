@@ -34,10 +34,11 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals; zero for a vertex without area."""
-    normals = np.zeros_like(np.asarray(vertices, dtype=np.float64))
-    per_face = face_normals(vertices, faces)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], per_face)
+    n = len(vertices)
+    per_face = np.concatenate([face_normals(vertices, faces)] * 3)
+    corners = np.asarray(faces).T.reshape(-1)  # corner 0 of every face, then 1, then 2
+    normals = np.stack([np.bincount(corners, weights=per_face[:, k], minlength=n)
+                        for k in range(3)], axis=1)
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
 

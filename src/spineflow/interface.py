@@ -15,11 +15,15 @@ to the disc vertices within the level's distance threshold of the vertebra surfa
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .geometry import flipped_face_mask, surface_scene
 from .mesh import SurfaceMesh
+
+if TYPE_CHECKING:
+    from open3d.t.geometry import RaycastingScene as Scene
 
 PENETRATION_TOLERANCE_MM = 0.05
 ZERO_AREA_MM2 = 1e-10
@@ -56,28 +60,35 @@ INTERFACE_METRICS: dict[str, str] = {
 }
 
 
-def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False) -> np.ndarray:
+def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False,
+                     scene: "Scene | None" = None) -> np.ndarray:
     """Point-to-surface distance (n,) in mm from ``points`` (n, 3) to ``mesh``.
 
     With ``signed``, points inside the (closed) mesh get negative values (open3d's ray-
-    parity test, 3 rays voted).
+    parity test, 3 rays voted). ``scene`` is ``surface_scene(mesh)``, to reuse for many
+    queries (built here when None).
     """
     import open3d as o3d
 
     if len(points) == 0:
         return np.zeros(0)
     points = np.asarray(points, dtype=np.float32)
-    scene = surface_scene(mesh)
+    scene = surface_scene(mesh) if scene is None else scene
     distance = scene.compute_distance(o3d.core.Tensor(points)).numpy().astype(np.float64)
     if signed:
-        # only points inside the mesh's bounding box can be inside it
-        low, high = mesh.vertices.min(axis=0) - 1e-3, mesh.vertices.max(axis=0) + 1e-3
-        boxed = np.flatnonzero(np.all((points >= low) & (points <= high), axis=1))
+        boxed = np.flatnonzero(in_bounding_box(points, mesh))
         if len(boxed):
             inside = scene.compute_signed_distance(o3d.core.Tensor(points[boxed]),
                                                    nsamples=3).numpy()
             distance[boxed] = inside.astype(np.float64)
     return distance
+
+
+def in_bounding_box(points: np.ndarray, mesh: SurfaceMesh) -> np.ndarray:
+    """(n,) bool: ``points`` (n, 3) within 1e-3 mm of the bounding box of ``mesh``; only
+    these can be inside it."""
+    low, high = mesh.vertices.min(axis=0) - 1e-3, mesh.vertices.max(axis=0) + 1e-3
+    return np.all((points >= low) & (points <= high), axis=1)
 
 
 def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
@@ -108,21 +119,38 @@ def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, in
     (two corners at one point) are dropped, and the rest must still close.
     """
     _, merged = np.unique(vertices, axis=0, return_inverse=True)
-    merged = merged.ravel()[faces]
+    merged = merged.ravel()[faces].astype(np.int64)
     keep = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & \
            (merged[:, 2] != merged[:, 0])
     merged = merged[keep]
     edges = np.sort(np.concatenate([merged[:, [0, 1]], merged[:, [1, 2]], merged[:, [2, 0]]]),
                     axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+    _, counts = np.unique(edges[:, 0] * (int(merged.max(initial=0)) + 1) + edges[:, 1],
+                          return_counts=True)
     return int((counts == 1).sum()), int((counts > 2).sum())
 
 
 def exact_matches(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Int (n,): index of the row of ``targets`` with exactly equal coordinates, or -1."""
-    lookup = {row.tobytes(): i for i, row in enumerate(np.asarray(targets, np.float64) + 0.0)}
-    return np.array([lookup.get(row.tobytes(), -1) for row in np.asarray(points, np.float64) + 0.0],
-                    dtype=np.int64)
+    """Int (n,): index of the row of ``targets`` with exactly equal coordinates, or -1.
+
+    Rows are equal when their float64 bytes are (after ``+ 0.0``, so -0.0 equals 0.0); of
+    equal target rows the last one is returned. Sorting, O((n + t) log(n + t)).
+    """
+    targets = np.ascontiguousarray(np.asarray(targets, np.float64) + 0.0)
+    points = np.ascontiguousarray(np.asarray(points, np.float64) + 0.0)
+    if len(points) == 0 or len(targets) == 0:
+        return np.full(len(points), -1, dtype=np.int64)
+    n_targets = len(targets)
+    bits = np.concatenate([targets, points]).view(np.uint64)
+    order = np.lexsort((np.arange(len(bits)), *bits.T[::-1]))  # by coordinate bits, targets first
+    ordered = bits[order]
+    new_row = np.r_[True, np.any(ordered[1:] != ordered[:-1], axis=1)]
+    group = np.cumsum(new_row) - 1
+    target_index = np.where(order < n_targets, order, -1)
+    last_target = np.maximum.reduceat(target_index, np.flatnonzero(new_row))
+    match = np.empty(len(bits), dtype=np.int64)
+    match[order] = last_target[group]
+    return match[n_targets:]
 
 
 def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
@@ -134,7 +162,8 @@ def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
 def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
                       thresholds: Mapping[int, float] | Callable[[int], float],
                       raw: SurfaceMesh | None = None,
-                      tolerance: float = PENETRATION_TOLERANCE_MM) -> dict[str, float]:
+                      tolerance: float = PENETRATION_TOLERANCE_MM,
+                      vertebra_scenes: Mapping[int, "Scene"] | None = None) -> dict[str, float]:
     """Interface QC numbers of one smoothed disc against its smoothed vertebrae.
 
     Parameters
@@ -148,6 +177,8 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     raw : the raw disc mesh (same vertex order; the smoothed disc may have vertices appended)
         for the flipped-face count.
     tolerance : penetration depth in mm below which a vertex does not count as inside.
+    vertebra_scenes : vertebra label -> ``surface_scene`` of that vertebra, to reuse across
+        discs (built here for the labels not in it).
 
     Returns
     -------
@@ -165,8 +196,11 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     offset = 0
     vertebra_inside = 0
     shared_faces = conforming_faces = 0
+    disc_scene = surface_scene(disc)
     for label, vertebra in vertebrae.items():
-        distance = surface_distance(disc.vertices, vertebra, signed=True)
+        scene = (vertebra_scenes or {}).get(label)
+        distance = surface_distance(disc.vertices, vertebra, signed=True,
+                                    scene=surface_scene(vertebra) if scene is None else scene)
         depth = np.maximum(depth, -distance)
         gap = np.minimum(gap, np.abs(distance))
         near_here = np.abs(distance) <= threshold_of(label)
@@ -177,7 +211,9 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         shared |= match >= 0
         matched_to.append(np.where(match >= 0, match + offset, -1))
         offset += len(vertebra.vertices)
-        vertebra_inside += int((surface_distance(vertebra.vertices, disc, signed=True)
+        # only vertebra vertices in the disc's bounding box can be inside it
+        boxed = vertebra.vertices[in_bounding_box(vertebra.vertices.astype(np.float32), disc)]
+        vertebra_inside += int((surface_distance(boxed, disc, signed=True, scene=disc_scene)
                                 < -tolerance).sum())
         corners = match[disc.faces]
         on_vertebra = corners[(corners >= 0).all(axis=1)]

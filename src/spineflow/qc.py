@@ -15,6 +15,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -25,8 +26,13 @@ from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
 from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
-from .geometry import face_areas, flipped_face_mask, signed_volume, surface_distance
+from .curvature import ring_neighbourhood
+from .geometry import (face_areas, flipped_face_mask, signed_volume, surface_distance,
+                       surface_scene)
 from .mesh import SurfaceMesh, atomic_path, read_ply
+
+if TYPE_CHECKING:
+    from open3d.t.geometry import RaycastingScene as Scene
 
 VARIANTS = ("raw", "smoothed", "conventional")
 ZERO_AREA_MM2 = 1e-10
@@ -137,11 +143,6 @@ _RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "va
 
 # --- topology -------------------------------------------------------------------------------
 
-def _corner(faces: np.ndarray, face: np.ndarray, vertex: np.ndarray) -> np.ndarray:
-    """Corner ids ``3 * face + k`` with ``faces[face, k] == vertex``."""
-    return 3 * face + np.argmax(faces[face] == vertex[:, None], axis=1)
-
-
 def _directed_edges(faces: np.ndarray) -> np.ndarray:
     """(3m, 2) directed edges a->b of every face, in face order (face i gives rows i, m+i, 2m+i)."""
     return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
@@ -183,21 +184,32 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
 
     pair_starts = starts[counts == 2]
     first, second = order[pair_starts], order[pair_starts + 1]
-    inconsistent = int(np.sum(directed[first, 0] == directed[second, 0]))
 
     # Corners (face, vertex) joined across every two-face edge; a vertex whose corners fall
-    # into more than one group is a pinch point (non-manifold vertex).
+    # into more than one group is a pinch point (non-manifold vertex). A vertex repeated in a
+    # face is that face's first corner with it.
     face_of = np.arange(3 * m) % m
     f1, f2 = face_of[first], face_of[second]
-    links = []
-    for end in (0, 1):
-        vertex = directed[first, end]
-        links.append(np.stack([_corner(faces, f1, vertex), _corner(faces, f2, vertex)], axis=1))
-    links = np.concatenate(links)
+    k = np.stack([np.zeros(m, dtype=np.int64),
+                  np.where(faces[:, 1] == faces[:, 0], 0, 1),
+                  np.where(faces[:, 2] == faces[:, 0], 0, np.where(faces[:, 2] == faces[:, 1], 1, 2))],
+                 axis=1)
+    corner = 3 * np.arange(m)[:, None] + k  # (m, 3) corner id of each face's vertex
+    start_corner = corner.T.reshape(-1)  # of each directed edge's start (edge e of face e % m)
+    end_corner = corner[:, [1, 2, 0]].T.reshape(-1)
+    same_start = directed[first, 0] == directed[second, 0]
+    links = np.concatenate([
+        np.stack([start_corner[first],
+                  np.where(same_start, start_corner[second], end_corner[second])], axis=1),
+        np.stack([end_corner[first],
+                  np.where(same_start, end_corner[second], start_corner[second])], axis=1)])
     graph = sparse.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
     _, corner_group = connected_components(graph, directed=False)
-    fans = np.unique(faces.reshape(-1) * (3 * m) + corner_group)  # (vertex, group) pairs
-    fans_per_vertex = np.bincount(fans // (3 * m), minlength=n)
+    inconsistent = int(np.sum(same_start))
+    # links join corners of one vertex, so every group (fan) belongs to one vertex
+    vertex_of_group = np.empty(int(corner_group.max()) + 1, dtype=np.int64)
+    vertex_of_group[corner_group] = faces.reshape(-1)
+    fans_per_vertex = np.bincount(vertex_of_group, minlength=n)
     nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
 
     face_graph = sparse.coo_matrix((np.ones(len(first)), (f1, f2)),
@@ -342,12 +354,8 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
     return int(len(np.unique(np.concatenate([i[crossing], j[crossing]]))))
 
 
-def distance_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(k,) unsigned distance in mm from each point to the triangle surface (open3d raycasting)."""
-    return surface_distance(points, SurfaceMesh(vertices, faces))
-
-
-def mean_curvature(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def mean_curvature(vertices: np.ndarray, faces: np.ndarray,
+                   neighbourhood: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(n,) mean curvature H in 1/mm by quadric fitting over the 2-ring.
 
     Sign: positive where the surface is convex seen from outside (a sphere of radius R
@@ -355,8 +363,10 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     :data:`CURVATURE_FIT_LIMIT`, a radius far below any voxel) come back NaN. Computed by
     :func:`spineflow.curvature.mean_curvature` (pymeshlab's 'Quadric Fitting' filter
     computes the same but aborted the process on raw marching-cubes meshes here).
+    ``neighbourhood`` is the faces' :func:`spineflow.curvature.ring_neighbourhood` (2 rings),
+    when already computed.
     """
-    values = quadric_mean_curvature(vertices, faces, rings=2)
+    values = quadric_mean_curvature(vertices, faces, rings=2, neighbourhood=neighbourhood)
     values[~np.isfinite(values) | (np.abs(values) > CURVATURE_FIT_LIMIT)] = np.nan
     return values
 
@@ -380,37 +390,62 @@ def _percent_change(value: float, reference: float) -> float:
     return 100.0 * (value - reference) / reference if reference else math.nan
 
 
-def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, raw: SurfaceMesh | None = None,
+@dataclass(frozen=True)
+class RawReference:
+    """A raw mesh with what the other variants of its structure are compared against.
+
+    Build it once per structure with :func:`raw_reference`, for every variant to reuse.
+    """
+
+    mesh: SurfaceMesh
+    volume_mm3: float
+    area_mm2: float
+    scene: "Scene"  # open3d raycasting scene of ``mesh``, for the distances to it
+
+
+def raw_reference(raw: SurfaceMesh) -> RawReference:
+    """The :class:`RawReference` of a raw mesh (world mm)."""
+    return RawReference(raw, signed_volume(raw.vertices, raw.faces),
+                        surface_area(raw.vertices, raw.faces), surface_scene(raw))
+
+
+def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
+                 raw: SurfaceMesh | RawReference | None = None,
                  endplate: np.ndarray | None = None,
-                 curvature: np.ndarray | None = None) -> dict[str, float | int | bool]:
+                 curvature: np.ndarray | None = None,
+                 topology: dict[str, int | bool] | None = None) -> dict[str, float | int | bool]:
     """All per-mesh metrics of :data:`METRICS` except the interface ones.
 
     Parameters
     ----------
     vertices, faces : the mesh (world mm).
-    raw : the raw mesh of the same structure; gives the changes, distances and flips
-        (flips only when its faces equal ``faces``). None for the raw variant itself.
+    raw : the raw mesh of the same structure (or its :func:`raw_reference`); gives the
+        changes, distances and flips (flips only when its faces equal ``faces``). None for
+        the raw variant itself.
     endplate : (n,) mask of endplate / interface vertices, or None.
     curvature : (n,) precomputed mean curvature (1/mm), else computed here.
+    topology : precomputed ``topology_counts(faces, n)`` (it depends on the faces only).
     """
     row: dict[str, float | int | bool] = {name: math.nan for name in METRIC_NAMES}
     row["n_vertices"], row["n_faces"] = len(vertices), len(faces)
-    row.update(topology_counts(faces, len(vertices)))
+    row.update(topology_counts(faces, len(vertices)) if topology is None else topology)
     row["volume_mm3"] = signed_volume(vertices, faces)
-    row["area_mm2"] = surface_area(vertices, faces)
+    areas = face_areas(vertices, faces)
+    row["area_mm2"] = float(areas.sum())
     row["self_intersecting_faces"] = self_intersecting_faces(vertices, faces)
-    row["zero_area_faces"] = zero_area_faces(vertices, faces)
+    row["zero_area_faces"] = int(np.sum(areas < ZERO_AREA_MM2))
     row.update(triangle_quality(vertices, faces))
     if curvature is None:
         curvature = mean_curvature(vertices, faces)
     row.update(curvature_summary(curvature, endplate))
     if raw is not None:
-        raw_volume = signed_volume(raw.vertices, raw.faces)
-        row["volume_change_pct"] = _percent_change(row["volume_mm3"], raw_volume)
-        row["area_change_pct"] = _percent_change(row["area_mm2"], surface_area(raw.vertices, raw.faces))
-        if raw.faces.shape == faces.shape and np.array_equal(raw.faces, faces):
-            row["flipped_faces"] = flipped_faces(vertices, raw.vertices, faces)
-        distances = distance_to_surface(vertices, raw.vertices, raw.faces)
+        reference = raw_reference(raw) if isinstance(raw, SurfaceMesh) else raw
+        row["volume_change_pct"] = _percent_change(row["volume_mm3"], reference.volume_mm3)
+        row["area_change_pct"] = _percent_change(row["area_mm2"], reference.area_mm2)
+        raw_faces = reference.mesh.faces
+        if raw_faces.shape == faces.shape and np.array_equal(raw_faces, faces):
+            row["flipped_faces"] = flipped_faces(vertices, reference.mesh.vertices, faces)
+        distances = surface_distance(vertices, reference.scene)
         row["mean_distance_to_raw_mm"] = float(distances.mean())
         row["max_distance_to_raw_mm"] = float(distances.max())
     return row
@@ -449,19 +484,31 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
     kind, label = parse_structure_name(structure)
     mask = contact_mask(structure, meshes)
     raw = meshes.get("raw")
+    reference = raw_reference(raw) if raw is not None and len(meshes) > 1 else None
+    # topology and curvature neighbourhood of each distinct (faces, n): variants that only
+    # move vertices share them
+    by_faces: list[tuple[np.ndarray, int, dict, tuple[np.ndarray, np.ndarray]]] = []
     rows = []
     for variant in VARIANTS:
         mesh = meshes.get(variant)
         if mesh is None:
             continue
-        variant_mask = mask if mask is not None and len(mask) == len(mesh.vertices) else None
-        curvature = mean_curvature(mesh.vertices, mesh.faces)
+        n = len(mesh.vertices)
+        variant_mask = mask if mask is not None and len(mask) == n else None
+        known = next((entry for entry in by_faces if entry[1] == n
+                      and entry[0].shape == mesh.faces.shape
+                      and np.array_equal(entry[0], mesh.faces)), None)
+        if known is None:
+            known = (mesh.faces, n, topology_counts(mesh.faces, n),
+                     ring_neighbourhood(mesh.faces, n, rings=2))
+            by_faces.append(known)
+        curvature = mean_curvature(mesh.vertices, mesh.faces, known[3])
         if curvatures is not None:
             curvatures[variant] = curvature
         row = {"subject": subject, "structure": structure, "kind": kind, "label": label,
                "variant": variant}
-        row.update(mesh_metrics(mesh.vertices, mesh.faces, raw if variant != "raw" else None,
-                                variant_mask, curvature))
+        row.update(mesh_metrics(mesh.vertices, mesh.faces, reference if variant != "raw" else None,
+                                variant_mask, curvature, known[2]))
         if variant == "smoothed" and interface:
             prefixed = {k if k.startswith("interface_") else f"interface_{k}": v
                         for k, v in interface.items()}
@@ -474,13 +521,15 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
 
 
 def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
-                   threshold: Callable[[int], float] | None = None) -> dict[str, float] | None:
+                   threshold: Callable[[int], float] | None = None,
+                   scenes: dict[int, "Scene"] | None = None) -> dict[str, float] | None:
     """Interface numbers of a smoothed disc against its smoothed neighbour vertebrae.
 
     ``meshes`` is structure -> variant -> mesh of the whole subject; ``threshold`` maps a
     vertebra label to its contact distance in mm (default: the paper's Table 2 via
-    :func:`spineflow.discs.contact_threshold`). None when the disc is not smoothed or has no
-    smoothed neighbour vertebra.
+    :func:`spineflow.discs.contact_threshold`); ``scenes`` caches vertebra label -> scene of
+    the smoothed vertebra across the discs of a subject (filled in here). None when the disc
+    is not smoothed or has no smoothed neighbour vertebra.
     """
     kind, label = parse_structure_name(structure)
     disc = meshes.get(structure, {}).get("smoothed")
@@ -493,7 +542,12 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
         return None
     if threshold is None:
         from .discs import contact_threshold as threshold
-    return interface_metrics(disc, vertebrae, threshold, raw=meshes[structure].get("raw"))
+    if scenes is not None:
+        for v, vertebra in vertebrae.items():
+            if v not in scenes:
+                scenes[v] = surface_scene(vertebra)
+    return interface_metrics(disc, vertebrae, threshold, raw=meshes[structure].get("raw"),
+                             vertebra_scenes=scenes)
 
 
 def subject_meshes(subject_dir: str | os.PathLike) -> dict[str, dict[str, SurfaceMesh]]:
@@ -538,10 +592,11 @@ def subject_metrics(subject_dir: str | os.PathLike, subject: str | None = None,
     subject = subject_dir.name if subject is None else subject
     rows: list[dict] = []
     meshes = subject_meshes(subject_dir)
+    scenes: dict[int, Scene] = {}
     for structure in sorted(meshes, key=structure_sort_key):
         numbers = (interface or {}).get(structure)
         if numbers is None and compute_interface:
-            numbers = disc_interface(structure, meshes)
+            numbers = disc_interface(structure, meshes, scenes=scenes)
         rows += structure_metrics(subject, structure, meshes[structure], numbers)
     return metrics_frame(rows)
 

@@ -36,8 +36,10 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell_mm: float
     cluster : (n,) int64, the new vertex of each input vertex (-1 for unreferenced).
     """
     cells = np.floor((vertices - vertices.min(axis=0)) / cell_mm).astype(np.int64)
-    _, cluster, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    cluster = cluster.reshape(-1)
+    # one int64 per cell, ordered as the cells' rows lexicographically
+    size = cells.max(axis=0, initial=0) + 1
+    _, cluster, counts = np.unique((cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2],
+                                   return_inverse=True, return_counts=True)
     sums = np.zeros((len(counts), 3))
     np.add.at(sums, cluster, vertices)
     new_vertices = sums / counts[:, None]
@@ -46,7 +48,9 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell_mm: float
             & (mapped[:, 0] != mapped[:, 2]))
     mapped = mapped[keep]
     canonical = np.sort(mapped, axis=1)
-    _, first = np.unique(canonical, axis=0, return_index=True)
+    k = len(new_vertices)
+    _, first = np.unique((canonical[:, 0] * k + canonical[:, 1]) * k + canonical[:, 2],
+                         return_index=True)
     mapped = mapped[np.sort(first)]
     used = np.unique(mapped)
     renumber = np.full(len(new_vertices), -1, dtype=np.int64)
@@ -166,11 +170,12 @@ def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None
         meshes = qc.subject_meshes(subject_dir)
     curvatures: dict[str, dict[str, np.ndarray]] = {}
     rows: list[dict] = []
+    scenes: dict = {}  # smoothed vertebra label -> raycasting scene, shared by its discs
     for name in sorted(meshes, key=qc.structure_sort_key):
         curvatures[name] = {}
         numbers = (interface or {}).get(name)
         if numbers is None:
-            numbers = qc.disc_interface(name, meshes)
+            numbers = qc.disc_interface(name, meshes, scenes=scenes)
         rows += qc.structure_metrics(subject, name, meshes[name], numbers, curvatures[name])
     frame = qc.flag_rows(qc.metrics_frame(rows), thresholds)
     view = subject_view(subject, meshes, curvatures, structure_flags(frame), faces_per_structure)
