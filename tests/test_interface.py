@@ -128,3 +128,27 @@ def test_shared_vertebra_scenes_give_the_same_numbers(boxes):
     scenes = {label: surface_scene(mesh) for label, mesh in vertebrae.items()}
     assert interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc) == \
         interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc, vertebra_scenes=scenes)
+
+
+def test_signed_distance_queries_each_point_once_with_the_same_values(boxes):
+    import open3d as o3d
+
+    from spineflow.geometry import surface_scene
+    from spineflow.interface import in_bounding_box, surface_distance
+
+    disc, vertebrae = boxes
+    vertebra = vertebrae[20]
+    rng = np.random.default_rng(5)
+    low, high = vertebra.vertices.min(axis=0), vertebra.vertices.max(axis=0)
+    points = rng.uniform(low - 3.0, high + 3.0, (400, 3))
+    scene = surface_scene(vertebra)
+    query = o3d.core.Tensor(points.astype(np.float32))
+    expected = scene.compute_distance(query).numpy().astype(np.float64)
+    boxed = in_bounding_box(points.astype(np.float32), vertebra)
+    signed = scene.compute_signed_distance(query, nsamples=3).numpy().astype(np.float64)
+    expected_signed = np.where(boxed, signed, expected)
+    assert (expected_signed < 0).any() and (~boxed).any()
+    assert np.array_equal(surface_distance(points, vertebra), expected)
+    assert np.array_equal(surface_distance(points, vertebra, signed=True), expected_signed)
+    assert np.array_equal(surface_distance(points, vertebra, signed=True, scene=scene),
+                          expected_signed)

@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     from open3d.t.geometry import RaycastingScene as Scene
 
 PENETRATION_TOLERANCE_MM = 0.05
+BOX_MARGIN_MM = 1e-3  # bounding-box lower bounds are widened by this (open3d is float32)
 ZERO_AREA_MM2 = 1e-10
 
 INTERFACE_METRICS: dict[str, str] = {
@@ -74,13 +75,14 @@ def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False
         return np.zeros(0)
     points = np.asarray(points, dtype=np.float32)
     scene = surface_scene(mesh) if scene is None else scene
-    distance = scene.compute_distance(o3d.core.Tensor(points)).numpy().astype(np.float64)
-    if signed:
-        boxed = np.flatnonzero(in_bounding_box(points, mesh))
-        if len(boxed):
-            inside = scene.compute_signed_distance(o3d.core.Tensor(points[boxed]),
-                                                   nsamples=3).numpy()
-            distance[boxed] = inside.astype(np.float64)
+    # open3d's signed distance is its unsigned one with the sign of the ray-parity vote, so
+    # each point is queried once: signed inside the bounding box, unsigned outside it
+    boxed = in_bounding_box(points, mesh) if signed else np.zeros(len(points), dtype=bool)
+    distance = np.empty(len(points))
+    for which, query in ((~boxed, scene.compute_distance),
+                         (boxed, lambda p: scene.compute_signed_distance(p, nsamples=3))):
+        if which.any():
+            distance[which] = query(o3d.core.Tensor(points[which])).numpy()
     return distance
 
 
@@ -112,14 +114,32 @@ def flipped_faces(vertices: np.ndarray, raw_vertices: np.ndarray, faces: np.ndar
     return flipped_face_mask(raw_vertices, vertices, faces)
 
 
+def coordinate_groups(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices with equal coordinates, as ``np.unique(vertices, axis=0)`` groups them.
+
+    Returns
+    -------
+    group : (n,) int64, the group of each vertex, groups numbered in lexicographic order.
+    counts : (g,) int64, vertices per group.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if len(vertices) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    order = np.lexsort(vertices.T[::-1])
+    ordered = vertices[order]
+    new_group = np.r_[True, np.any(ordered[1:] != ordered[:-1], axis=1)]
+    group = np.empty(len(vertices), dtype=np.int64)
+    group[order] = np.cumsum(new_group) - 1
+    return group, np.diff(np.r_[np.flatnonzero(new_group), len(vertices)])
+
+
 def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
     """(boundary, non-manifold) edge counts after merging vertices with equal coordinates.
 
     This is what a finite-element tool sees after merging nodes: collapsed triangles
     (two corners at one point) are dropped, and the rest must still close.
     """
-    _, merged = np.unique(vertices, axis=0, return_inverse=True)
-    merged = merged.ravel()[faces].astype(np.int64)
+    merged = coordinate_groups(vertices)[0][faces]
     keep = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & \
            (merged[:, 2] != merged[:, 0])
     merged = merged[keep]
@@ -151,6 +171,13 @@ def exact_matches(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
     match = np.empty(len(bits), dtype=np.int64)
     match[order] = last_target[group]
     return match[n_targets:]
+
+
+def _box_distance(points: np.ndarray, mesh: SurfaceMesh) -> np.ndarray:
+    """(k,) distance in mm from ``points`` (k, 3) to the bounding box of ``mesh`` (0 inside):
+    a lower bound of the distance to its surface."""
+    low, high = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+    return np.linalg.norm(np.maximum(np.maximum(low - points, 0.0), points - high), axis=1)
 
 
 def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
@@ -187,26 +214,41 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     threshold_of = thresholds if callable(thresholds) else thresholds.__getitem__
     n = len(disc.vertices)
     outside = disc.vertex_data.get("outside_label")
-    contact = np.zeros(n, dtype=bool)
-    near = np.zeros(n, dtype=bool)
     shared = np.zeros(n, dtype=bool)
-    gap = np.full(n, np.inf)
-    depth = np.zeros(n)
     matched_to: list[np.ndarray] = []
     offset = 0
     vertebra_inside = 0
     shared_faces = conforming_faces = 0
     disc_scene = surface_scene(disc)
+    scenes = {label: (vertebra_scenes or {}).get(label) for label in vertebrae}
+    scenes = {label: surface_scene(vertebrae[label]) if scene is None else scene
+              for label, scene in scenes.items()}
+    # Signed distance of the disc vertices to each vertebra, only where it can matter: the
+    # rest is farther than the threshold from the vertebra's bounding box (never near, never
+    # inside) and, for contact vertices, farther than another vertebra (never their gap).
+    box = {label: _box_distance(disc.vertices, vertebra) for label, vertebra in vertebrae.items()}
+    distance = {label: np.full(n, np.inf) for label in vertebrae}
+    own = {label: np.asarray(outside) == label if outside is not None else np.zeros(n, bool)
+           for label in vertebrae}
+
+    def measure(label: int, which: np.ndarray) -> None:
+        index = np.flatnonzero(which & np.isinf(distance[label]))
+        distance[label][index] = surface_distance(disc.vertices[index], vertebrae[label],
+                                                  signed=True, scene=scenes[label])
+
+    for label in vertebrae:
+        measure(label, (box[label] <= threshold_of(label) + BOX_MARGIN_MM) | own[label])
+    near_of = {label: np.abs(distance[label]) <= threshold_of(label) for label in vertebrae}
+    contact = np.zeros(n, dtype=bool)
+    for label in vertebrae:
+        contact |= own[label] if outside is not None else near_of[label]
+    gap = np.min([np.abs(d) for d in distance.values()], axis=0, initial=np.inf)
+    for label in vertebrae:
+        measure(label, contact & (box[label] <= gap + BOX_MARGIN_MM))
+    near = np.any(list(near_of.values()), axis=0) if vertebrae else np.zeros(n, dtype=bool)
+    gap = np.min([np.abs(d) for d in distance.values()], axis=0, initial=np.inf)
+    depth = np.max([-d for d in distance.values()], axis=0, initial=0.0)
     for label, vertebra in vertebrae.items():
-        scene = (vertebra_scenes or {}).get(label)
-        distance = surface_distance(disc.vertices, vertebra, signed=True,
-                                    scene=surface_scene(vertebra) if scene is None else scene)
-        depth = np.maximum(depth, -distance)
-        gap = np.minimum(gap, np.abs(distance))
-        near_here = np.abs(distance) <= threshold_of(label)
-        near |= near_here
-        contact_here = (np.asarray(outside) == label) if outside is not None else near_here
-        contact |= contact_here
         match = exact_matches(disc.vertices, vertebra.vertices)
         shared |= match >= 0
         matched_to.append(np.where(match >= 0, match + offset, -1))
@@ -218,14 +260,16 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         corners = match[disc.faces]
         on_vertebra = corners[(corners >= 0).all(axis=1)]
         shared_faces += len(on_vertebra)
-        conforming_faces += int(np.isin(_face_keys(on_vertebra, len(vertebra.vertices)),
-                                        _face_keys(vertebra.faces, len(vertebra.vertices))).sum())
+        vertebra_keys = np.sort(_face_keys(vertebra.faces, len(vertebra.vertices)))
+        keys = _face_keys(on_vertebra, len(vertebra.vertices))
+        found = np.minimum(np.searchsorted(vertebra_keys, keys), len(vertebra_keys) - 1)
+        conforming_faces += int(np.sum(vertebra_keys[found] == keys)) if len(vertebra_keys) else 0
     gap[shared] = 0.0
     all_matches = np.concatenate(matched_to) if matched_to else np.zeros(0, dtype=np.int64)
     all_matches = all_matches[all_matches >= 0]
     duplicates = len(all_matches) - len(np.unique(all_matches))
-    _, inverse, counts = np.unique(disc.vertices, axis=0, return_inverse=True, return_counts=True)
-    coincident = int((counts[inverse.ravel()] > 1).sum())
+    group, counts = coordinate_groups(disc.vertices)
+    coincident = int((counts[group] > 1).sum())
     _, area, angle = face_geometry(disc.vertices, disc.faces)
     boundary, nonmanifold = merged_edge_counts(disc.vertices, disc.faces)
     flipped = -1

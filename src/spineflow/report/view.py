@@ -40,8 +40,8 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell_mm: float
     size = cells.max(axis=0, initial=0) + 1
     _, cluster, counts = np.unique((cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2],
                                    return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, cluster, vertices)
+    sums = np.stack([np.bincount(cluster, weights=vertices[:, k], minlength=len(counts))
+                     for k in range(3)], axis=1)
     new_vertices = sums / counts[:, None]
     mapped = cluster[faces]
     keep = ((mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2])
@@ -52,7 +52,7 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell_mm: float
     _, first = np.unique((canonical[:, 0] * k + canonical[:, 1]) * k + canonical[:, 2],
                          return_index=True)
     mapped = mapped[np.sort(first)]
-    used = np.unique(mapped)
+    used = np.flatnonzero(np.bincount(mapped.reshape(-1), minlength=k))
     renumber = np.full(len(new_vertices), -1, dtype=np.int64)
     renumber[used] = np.arange(len(used))
     return new_vertices[used], renumber[mapped], renumber[cluster]
@@ -72,9 +72,11 @@ def _b64(array: np.ndarray, dtype: str) -> str:
 
 
 def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray | None,
-              origin: np.ndarray, scale: float, faces_target: int) -> dict:
-    """One decimated, quantised mesh of the viewer (see the module docstring)."""
-    area = qc.surface_area(mesh.vertices, mesh.faces)
+              origin: np.ndarray, scale: float, faces_target: int,
+              area: float | None = None) -> dict:
+    """One decimated, quantised mesh of the viewer (see the module docstring); ``area`` is
+    the mesh's surface area in mm^2 when already known."""
+    area = qc.surface_area(mesh.vertices, mesh.faces) if area is None else area
     cell = math.sqrt(2.0 * area / max(faces_target, 4)) if area > 0 else 1.0
     vertices, faces, cluster = cluster_decimate(mesh.vertices, mesh.faces, cell)
     n = len(vertices)
@@ -94,7 +96,8 @@ def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray 
 
 def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
                  curvatures: dict[str, dict[str, np.ndarray]], flags: dict[str, str] | None = None,
-                 faces_per_structure: int = 1200) -> dict:
+                 faces_per_structure: int = 1200,
+                 areas: dict[str, dict[str, float]] | None = None) -> dict:
     """Viewer data of one subject.
 
     Parameters
@@ -104,6 +107,8 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
     curvatures : structure -> variant -> (n,) mean curvature in 1/mm (missing: zeros).
     flags : structure -> ok / warn / fail, shown by the viewer's flag colouring.
     faces_per_structure : target triangle count of each decimated mesh.
+    areas : structure -> variant -> surface area in mm^2 (the QC ``area_mm2``), computed
+        here when missing.
 
     Returns
     -------
@@ -125,7 +130,8 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
         for variant, mesh in meshes[name].items():
             variant_mask = mask if mask is not None and len(mask) == len(mesh.vertices) else None
             views[variant] = mesh_view(mesh, curvatures.get(name, {}).get(variant), variant_mask,
-                                       origin, scale, faces_per_structure)
+                                       origin, scale, faces_per_structure,
+                                       (areas or {}).get(name, {}).get(variant))
         structures.append({"name": name, "kind": name.split("-")[0],
                            "flag": (flags or {}).get(name, "ok"), "variants": views})
     return {"subject": subject, "origin": origin.tolist(), "scale": scale,
@@ -178,7 +184,11 @@ def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None
             numbers = qc.disc_interface(name, meshes, scenes=scenes)
         rows += qc.structure_metrics(subject, name, meshes[name], numbers, curvatures[name])
     frame = qc.flag_rows(qc.metrics_frame(rows), thresholds)
-    view = subject_view(subject, meshes, curvatures, structure_flags(frame), faces_per_structure)
+    areas: dict[str, dict[str, float]] = {}
+    for row in rows:
+        areas.setdefault(row["structure"], {})[row["variant"]] = row["area_mm2"]
+    view = subject_view(subject, meshes, curvatures, structure_flags(frame), faces_per_structure,
+                        areas)
     return frame, view
 
 
