@@ -32,10 +32,13 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) / 6.0)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) area-weighted unit vertex normals; zero for a vertex without area."""
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray,
+                   per_face: np.ndarray | None = None) -> np.ndarray:
+    """(n, 3) area-weighted unit vertex normals; zero for a vertex without area.
+
+    ``per_face`` is ``face_normals(vertices, faces)`` when already computed."""
     n = len(vertices)
-    per_face = np.concatenate([face_normals(vertices, faces)] * 3)
+    per_face = np.concatenate([face_normals(vertices, faces) if per_face is None else per_face] * 3)
     corners = np.asarray(faces).T.reshape(-1)  # corner 0 of every face, then 1, then 2
     normals = np.stack([np.bincount(corners, weights=per_face[:, k], minlength=n)
                         for k in range(3)], axis=1)

@@ -27,8 +27,8 @@ from .interface import interface_metrics
 from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
-from .geometry import (face_areas, flipped_face_mask, signed_volume, surface_distance,
-                       surface_scene)
+from .geometry import (face_areas, face_normals, flipped_face_mask, signed_volume,
+                       surface_distance, surface_scene, vertex_normals)
 from .mesh import SurfaceMesh, atomic_path, read_ply
 
 if TYPE_CHECKING:
@@ -233,8 +233,12 @@ def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(face_areas(vertices, faces).sum())
 
 
-def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float]:
+def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
+                     normals: np.ndarray | None = None) -> dict[str, float]:
     """Triangle angles and aspect ratios.
+
+    ``normals`` is ``spineflow.geometry.face_normals(vertices, faces)`` (m, 3) when already
+    computed (it is the cross product at corner 0).
 
     Returns
     -------
@@ -244,13 +248,18 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
     """
     if len(faces) == 0:
         return {"min_angle_deg": math.nan, "min_angle_p5_deg": math.nan, "max_aspect_ratio": math.nan}
-    p = [vertices[faces[:, k]] for k in range(3)]
-    lengths = np.stack([np.linalg.norm(p[(k + 2) % 3] - p[(k + 1) % 3], axis=1) for k in range(3)],
+    corners = vertices[faces]
+    # edges[k] runs from corner k to corner k + 1, so it is the side opposite corner k + 2,
+    # and corner k sits between edges[k] and -edges[k - 1]
+    edges = [corners[:, (k + 1) % 3] - corners[:, k] for k in range(3)]
+    lengths = np.stack([np.linalg.norm(edges[(k + 1) % 3], axis=1) for k in range(3)],
                        axis=1)  # lengths[:, k] is the side opposite corner k
     angles = []
     for k in range(3):
-        u, v = p[(k + 1) % 3] - p[k], p[(k + 2) % 3] - p[k]
-        angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
+        before = edges[(k + 2) % 3]
+        cross = normals if k == 0 and normals is not None else np.cross(edges[k], before)
+        angles.append(np.arctan2(np.linalg.norm(cross, axis=1),
+                                 -np.einsum("ij,ij->i", edges[k], before)))
     min_angle = np.degrees(np.min(np.stack(angles, axis=1), axis=1))
     a, b, c = lengths.T
     s = 0.5 * (a + b + c)
@@ -355,7 +364,8 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
 
 
 def mean_curvature(vertices: np.ndarray, faces: np.ndarray,
-                   neighbourhood: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                   neighbourhood: tuple[np.ndarray, np.ndarray] | None = None,
+                   normals: np.ndarray | None = None) -> np.ndarray:
     """(n,) mean curvature H in 1/mm by quadric fitting over the 2-ring.
 
     Sign: positive where the surface is convex seen from outside (a sphere of radius R
@@ -363,10 +373,12 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray,
     :data:`CURVATURE_FIT_LIMIT`, a radius far below any voxel) come back NaN. Computed by
     :func:`spineflow.curvature.mean_curvature` (pymeshlab's 'Quadric Fitting' filter
     computes the same but aborted the process on raw marching-cubes meshes here).
-    ``neighbourhood`` is the faces' :func:`spineflow.curvature.ring_neighbourhood` (2 rings),
-    when already computed.
+    ``neighbourhood`` is the faces' :func:`spineflow.curvature.ring_neighbourhood` (2 rings)
+    and ``normals`` the (m, 3) :func:`spineflow.geometry.face_normals`, when already computed.
     """
-    values = quadric_mean_curvature(vertices, faces, rings=2, neighbourhood=neighbourhood)
+    values = quadric_mean_curvature(
+        vertices, faces, rings=2, neighbourhood=neighbourhood,
+        normals=None if normals is None else vertex_normals(vertices, faces, normals))
     values[~np.isfinite(values) | (np.abs(values) > CURVATURE_FIT_LIMIT)] = np.nan
     return values
 
@@ -400,20 +412,28 @@ class RawReference:
     mesh: SurfaceMesh
     volume_mm3: float
     area_mm2: float
+    face_normals: np.ndarray  # (m, 3) of ``mesh``, see spineflow.geometry.face_normals
     scene: "Scene"  # open3d raycasting scene of ``mesh``, for the distances to it
 
 
 def raw_reference(raw: SurfaceMesh) -> RawReference:
     """The :class:`RawReference` of a raw mesh (world mm)."""
+    normals = face_normals(raw.vertices, raw.faces)
     return RawReference(raw, signed_volume(raw.vertices, raw.faces),
-                        surface_area(raw.vertices, raw.faces), surface_scene(raw))
+                        float(_areas(normals).sum()), normals, surface_scene(raw))
+
+
+def _areas(normals: np.ndarray) -> np.ndarray:
+    """(m,) triangle areas in mm^2 from their ``face_normals`` (as geometry.face_areas)."""
+    return 0.5 * np.linalg.norm(normals, axis=1)
 
 
 def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
                  raw: SurfaceMesh | RawReference | None = None,
                  endplate: np.ndarray | None = None,
                  curvature: np.ndarray | None = None,
-                 topology: dict[str, int | bool] | None = None) -> dict[str, float | int | bool]:
+                 topology: dict[str, int | bool] | None = None,
+                 normals: np.ndarray | None = None) -> dict[str, float | int | bool]:
     """All per-mesh metrics of :data:`METRICS` except the interface ones.
 
     Parameters
@@ -425,16 +445,18 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
     endplate : (n,) mask of endplate / interface vertices, or None.
     curvature : (n,) precomputed mean curvature (1/mm), else computed here.
     topology : precomputed ``topology_counts(faces, n)`` (it depends on the faces only).
+    normals : precomputed (m, 3) ``spineflow.geometry.face_normals(vertices, faces)``.
     """
     row: dict[str, float | int | bool] = {name: math.nan for name in METRIC_NAMES}
     row["n_vertices"], row["n_faces"] = len(vertices), len(faces)
     row.update(topology_counts(faces, len(vertices)) if topology is None else topology)
     row["volume_mm3"] = signed_volume(vertices, faces)
-    areas = face_areas(vertices, faces)
+    normals = face_normals(vertices, faces) if normals is None else normals
+    areas = _areas(normals)
     row["area_mm2"] = float(areas.sum())
     row["self_intersecting_faces"] = self_intersecting_faces(vertices, faces)
     row["zero_area_faces"] = int(np.sum(areas < ZERO_AREA_MM2))
-    row.update(triangle_quality(vertices, faces))
+    row.update(triangle_quality(vertices, faces, normals))
     if curvature is None:
         curvature = mean_curvature(vertices, faces)
     row.update(curvature_summary(curvature, endplate))
@@ -444,7 +466,9 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
         row["area_change_pct"] = _percent_change(row["area_mm2"], reference.area_mm2)
         raw_faces = reference.mesh.faces
         if raw_faces.shape == faces.shape and np.array_equal(raw_faces, faces):
-            row["flipped_faces"] = flipped_faces(vertices, reference.mesh.vertices, faces)
+            # flipped_faces(vertices, raw vertices, faces), with both normals at hand
+            row["flipped_faces"] = int(np.sum(
+                np.einsum("ij,ij->i", normals, reference.face_normals) < 0))
         distances = surface_distance(vertices, reference.scene)
         row["mean_distance_to_raw_mm"] = float(distances.mean())
         row["max_distance_to_raw_mm"] = float(distances.max())
@@ -502,13 +526,14 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
             known = (mesh.faces, n, topology_counts(mesh.faces, n),
                      ring_neighbourhood(mesh.faces, n, rings=2))
             by_faces.append(known)
-        curvature = mean_curvature(mesh.vertices, mesh.faces, known[3])
+        normals = face_normals(mesh.vertices, mesh.faces)
+        curvature = mean_curvature(mesh.vertices, mesh.faces, known[3], normals)
         if curvatures is not None:
             curvatures[variant] = curvature
         row = {"subject": subject, "structure": structure, "kind": kind, "label": label,
                "variant": variant}
         row.update(mesh_metrics(mesh.vertices, mesh.faces, reference if variant != "raw" else None,
-                                variant_mask, curvature, known[2]))
+                                variant_mask, curvature, known[2], normals))
         if variant == "smoothed" and interface:
             prefixed = {k if k.startswith("interface_") else f"interface_{k}": v
                         for k, v in interface.items()}
