@@ -87,7 +87,7 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2,
     def per_pair(values: np.ndarray) -> np.ndarray:  # values of each pair's owner vertex
         return np.repeat(values, counts, axis=0)
 
-    offset = vertices[neighbour] - per_pair(vertices)
+    offset = np.take(vertices, neighbour, axis=0) - per_pair(vertices)
     u = np.einsum("ij,ij->i", offset, per_pair(tangent_u))
     v = np.einsum("ij,ij->i", offset, per_pair(tangent_v))
     w = np.einsum("ij,ij->i", offset, per_pair(normals))

@@ -508,7 +508,7 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
     kind, label = parse_structure_name(structure)
     mask = contact_mask(structure, meshes)
     raw = meshes.get("raw")
-    reference = raw_reference(raw) if raw is not None and len(meshes) > 1 else None
+    reference = None  # of the raw mesh, from its own row (raw comes first in VARIANTS)
     # topology and curvature neighbourhood of each distinct (faces, n): variants that only
     # move vertices share them
     by_faces: list[tuple[np.ndarray, int, dict, tuple[np.ndarray, np.ndarray]]] = []
@@ -534,6 +534,9 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
                "variant": variant}
         row.update(mesh_metrics(mesh.vertices, mesh.faces, reference if variant != "raw" else None,
                                 variant_mask, curvature, known[2], normals))
+        if variant == "raw" and len(meshes) > 1:
+            reference = RawReference(raw, row["volume_mm3"], row["area_mm2"], normals,
+                                     surface_scene(raw))
         if variant == "smoothed" and interface:
             prefixed = {k if k.startswith("interface_") else f"interface_{k}": v
                         for k, v in interface.items()}
