@@ -68,7 +68,7 @@ def test_ring_neighbourhood_and_vertex_normals_match_plain_formulas():
     summed = np.zeros((n, 3))
     per_face = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
                         vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    for corner in range(3):
-        np.add.at(summed, faces[:, corner], per_face)
-    assert np.array_equal(vertex_normals(vertices, faces),
-                          summed / np.linalg.norm(summed, axis=1, keepdims=True))
+    np.add.at(summed, faces.ravel(), np.repeat(per_face, 3, axis=0))  # face by face
+    expected = summed / np.linalg.norm(summed, axis=1, keepdims=True)
+    assert np.array_equal(vertex_normals(vertices, faces), expected)
+    assert np.array_equal(vertex_normals(vertices, faces, per_face), expected)

@@ -6,7 +6,7 @@ import pytest
 from scipy import ndimage
 
 from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
-from spineflow.geometry import surface_scene
+from spineflow.geometry import SurfaceIndex
 from spineflow.labels import LabelMap, load_label_map
 from spineflow.params import resolve_vertebra_params
 from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
@@ -21,7 +21,7 @@ ADJACENT = {5: (105,), 6: (105, 106), 7: (106,)}
 def sample():
     label_map = load_label_map(MRI)
     meshes, _ = structure_surfaces(label_map)
-    scenes = {label: surface_scene(meshes[f"disc-{label}"]) for label in (105, 106)}
+    scenes = {label: SurfaceIndex(meshes[f"disc-{label}"]) for label in (105, 106)}
     return label_map, meshes, scenes
 
 
@@ -103,6 +103,9 @@ def test_mesh_stays_closed_same_topology_and_vertex_order(sample, label, preset)
         assert area.min() > 1e-6
         volume = signed_volume(smoothed.vertices, smoothed.faces)
         assert abs(volume / signed_volume(raw.vertices, raw.faces) - 1) < 0.02
+        fairing = record["passes"][0]
+        assert fairing["solver_converged"] and len(fairing["solver_iterations"]) == 2
+        assert abs(fairing["wall_volume_change"]) <= 0.01 * (1 + 1e-6)
 
 
 @pytest.mark.parametrize("label", [5, 6, 7])

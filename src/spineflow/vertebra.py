@@ -24,11 +24,11 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
     solves), so the lattice's uneven tangential spacing does not bend it. The endplate mask (contact selection by distance, as the paper) is
     recorded; the fairing itself needs no selection. A last step pulls the corners
     of any face that turned over back toward raw. Flattening within the bounds can
-    swell or shrink the walls: if the linearised volume change of the wall vertices
-    exceeds ``volume_tolerance`` of the raw volume, the fairing is solved again with
-    that change held at the tolerance.
+    swell or shrink the walls: each solve keeps the linearised volume change of the
+    wall vertices within ``volume_tolerance`` of the raw volume (a constraint of the
+    bounded least-squares problem, see :func:`spineflow.smoothing.bounded_edge_fairing`).
 ``hc_laplace`` (``conventional`` preset)
-    10 iterations of HC Laplace on the whole mesh (pymeshlab).
+    10 iterations of HC Laplace on the whole mesh (MeshLab's filter, in numpy).
 """
 
 from __future__ import annotations
@@ -37,24 +37,27 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .contact import Scene, contact_mask
-from .geometry import face_normals, signed_volume, vertex_normals
+from .contact import contact_mask
+from .geometry import SurfaceIndex, face_normals, signed_volume, vertex_normals
 from .labels import DISC_LABELS
 from .mesh import SurfaceMesh
 from .params import VertebraParams
-from .smoothing import (bounded_edge_fairing, hc_laplace_smooth, kind_averaging, laplace_smooth,
-                        taubin_smooth, uniform_laplacian, vertex_adjacency, volume_gradient)
+from .smoothing import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
+                        laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency,
+                        volume_gradient)
 
 
 def flipped_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                  min_area_ratio: float = 0.0) -> np.ndarray:
+                  min_area_ratio: float = 0.0, raw_normals: np.ndarray | None = None) -> np.ndarray:
     """Faces turned over (or collapsed) against the raw mesh, bool (m,).
 
     A face counts where ``dot(n_raw, n_smoothed) <= min_area_ratio * |n_raw|^2`` (``n``
     the area vectors): with 0, faces turned by 90 degrees or more and degenerate ones;
     with e.g. 0.01 also faces whose area seen along the raw normal fell below 1 %.
+    ``raw_normals`` (m, 3): the raw area vectors, if already computed.
     """
-    raw_normals = face_normals(raw_vertices, faces)
+    if raw_normals is None:
+        raw_normals = face_normals(raw_vertices, faces)
     return (np.einsum("ij,ij->i", raw_normals, face_normals(vertices, faces))
             <= min_area_ratio * np.einsum("ij,ij->i", raw_normals, raw_normals))
 
@@ -70,10 +73,13 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
     repaired vertices (n, 3) and the number of vertices touched.
     """
     vertices = np.array(vertices, dtype=np.float64, copy=True)
+    raw_normals = face_normals(raw_vertices, faces)
     touched = np.zeros(len(vertices), dtype=bool)
+    checked = np.arange(len(faces))  # only faces at a vertex moved in the last round can flip
     for round_ in range(rounds + 1):
-        flipped = flipped_faces(raw_vertices, vertices, faces, min_area_ratio)
-        if not flipped.any():
+        flipped = checked[flipped_faces(raw_vertices, vertices, faces[checked], min_area_ratio,
+                                        raw_normals[checked])]
+        if not len(flipped):
             break
         corners = np.unique(faces[flipped])
         touched[corners] = True
@@ -82,6 +88,9 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
         else:
             vertices[corners] = raw_vertices[corners] + 0.5 * (vertices[corners] -
                                                                raw_vertices[corners])
+        moved = np.zeros(len(vertices), dtype=bool)
+        moved[corners] = True
+        checked = np.flatnonzero(moved[faces].any(axis=1))
     return vertices, int(touched.sum())
 
 
@@ -94,15 +103,25 @@ def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
     return steps[np.minimum(np.asarray(edge_axis, dtype=np.int64), 3)]
 
 
+# Bounded fairing: the patch normals of the first pass come from a Taubin-smoothed copy;
+# passes before the last only give normals and stop earlier. Stopping tolerances are the
+# largest change of any move in one iteration, in voxels. Measured by benchmarks/fidelity.py
+# against 30 Taubin iterations and 1e-3 voxel: endplate means within 0.001 mm.
+REFERENCE_TAUBIN_ITERATIONS = 10
+EARLIER_TOLERANCE = 1e-2
+FINAL_TOLERANCE = 2e-3
+MAX_ITERATIONS = 500
+
+
 def conventional_vertebra(raw: SurfaceMesh, iterations: int = 10) -> SurfaceMesh:
-    """The paper's conventional baseline: HC Laplace (pymeshlab) ``iterations`` times.
+    """The paper's conventional baseline: HC Laplace (as MeshLab) ``iterations`` times.
 
     Same faces and vertex order as ``raw``; vertex properties are carried over.
     """
     return raw.with_vertices(hc_laplace_smooth(raw.vertices, raw.faces, iterations))
 
 
-def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[SurfaceMesh | Scene],
+def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[SurfaceMesh | SurfaceIndex],
                     params: VertebraParams, affine: np.ndarray) -> tuple[SurfaceMesh, dict[str, Any]]:
     """Smooth one raw marching-cubes vertebra.
 
@@ -112,8 +131,8 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         vertex properties ``outside_label`` and ``edge_axis`` (needed by
         ``bounded_fairing``).
     label : vertebra label (must equal ``params.label``).
-    adjacent_discs : raw disc meshes above and below (or their scenes from
-        :func:`spineflow.geometry.surface_scene`); empty for VerSe input or a vertebra
+    adjacent_discs : raw disc meshes above and below (or their
+        :class:`spineflow.geometry.SurfaceIndex`); empty for VerSe input or a vertebra
         with no disc in the image: then only the whole-vertebra pass runs.
     params : from :func:`spineflow.params.resolve_vertebra_params`.
     affine : (4, 4) voxel index -> world mm of the label map the mesh came from.
@@ -205,32 +224,37 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     # lattice fixes the tangential spacing); normals from a Taubin-smoothed copy.
     # Each further pass takes the patch normals from the previous pass's result.
     contact = np.isin(kind, sorted(DISC_LABELS)) & ~rim
-    normals = np.zeros_like(raw.vertices)
-    step = None
-    passes = max(1, params.fairing_passes) if contact.any() else 1
-    for _ in range(passes):
-        if contact.any():
-            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53, 30)
-                         if step is None else vertices)
-            normals[contact] = vertex_normals(reference, raw.faces)[contact]
-        vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels,
-                                        weights, movable=on_edge, normals=normals,
-                                        data_weight=params.data_weight, start=step)
-        step = _edge_steps(vertices - raw.vertices, directions)
-    # Fairing the walls can swell or shrink the vertebra (it flattens within the bounds);
-    # a volume change of the walls beyond the tolerance is clamped to it.
+    # Fairing the walls can swell or shrink the vertebra (it flattens within the bounds):
+    # their linearised volume change is held within the tolerance.
     wall_gradient = np.where(contact | rim, 0.0, volume_gradient(raw.vertices, raw.faces,
                                                                  directions))
     raw_volume = abs(signed_volume(raw.vertices, raw.faces))
-    change = float(wall_gradient @ step)
     limit = params.volume_tolerance * raw_volume
-    clamped = abs(change) > limit
-    if clamped:
-        vertices = bounded_edge_fairing(raw.vertices, directions, average, params.bound_voxels,
-                                        weights, movable=on_edge, normals=normals,
-                                        data_weight=params.data_weight,
-                                        constraints=wall_gradient[:, None],
-                                        constraint_values=[np.sign(change) * limit], start=step)
+    normals = np.zeros_like(raw.vertices)
+    vertices, step = raw.vertices, None
+    iterations = []
+    passes = max(1, params.fairing_passes) if contact.any() else 1
+    # only the patch rows change between passes (with the normals): the rest is built once
+    fixed_hessian, fixed_rhs = fairing_system(raw.vertices, directions, average, weights,
+                                              rows=~contact)
+    patch_faces = raw.faces[contact[raw.faces].any(axis=1)]  # all faces at a patch vertex
+    for number in range(passes):
+        hessian, rhs = fixed_hessian, fixed_rhs
+        if contact.any():
+            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53,
+                                       REFERENCE_TAUBIN_ITERATIONS) if step is None else vertices)
+            normals[contact] = vertex_normals(reference, patch_faces)[contact]
+            patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average,
+                                                      weights, normals, rows=contact)
+            hessian, rhs = fixed_hessian + patch_hessian, fixed_rhs + patch_rhs
+        vertices, step, used = bounded_edge_fairing(
+            raw.vertices, directions, average, params.bound_voxels, weights, movable=on_edge,
+            normals=normals, data_weight=params.data_weight, volume_gradient=wall_gradient,
+            volume_limit=limit, start=step, max_iterations=MAX_ITERATIONS,
+            tolerance=FINAL_TOLERANCE if number == passes - 1 else EARLIER_TOLERANCE,
+            system=(hessian, rhs))
+        iterations.append(used)
+    change = float(wall_gradient @ step)
     vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces)
     record["passes"].append({"name": "bounded_fairing", "vertices": "all",
                              "flip_repaired_vertices": repaired,
@@ -239,7 +263,9 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
                              "normal_faired_vertices": int(contact.sum()),
                              "fairing_passes": passes,
                              "bound_voxels": params.bound_voxels,
-                             "wall_volume_change_unclamped": change / raw_volume if raw_volume else 0.0,
-                             "wall_volume_clamped": bool(clamped),
+                             "solver_iterations": iterations,
+                             "solver_converged": max(iterations) <= MAX_ITERATIONS,
+                             "wall_volume_change": change / raw_volume if raw_volume else 0.0,
+                             "wall_volume_clamped": bool(abs(change) >= limit * (1 - 1e-6)),
                              "rim_weight": params.rim_weight, "data_weight": params.data_weight})
     return vertices
