@@ -260,7 +260,7 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
         cross = normals if k == 0 and normals is not None else np.cross(edges[k], before)
         angles.append(np.arctan2(np.linalg.norm(cross, axis=1),
                                  -np.einsum("ij,ij->i", edges[k], before)))
-    min_angle = np.degrees(np.min(np.stack(angles, axis=1), axis=1))
+    min_angle = np.degrees(np.minimum(np.minimum(angles[0], angles[1]), angles[2]))
     a, b, c = lengths.T
     s = 0.5 * (a + b + c)
     area = np.sqrt(np.clip(s * (s - a) * (s - b) * (s - c), 0.0, None))
