@@ -126,16 +126,16 @@ def test_exact_matches_equals_a_dictionary_of_row_bytes():
             assert np.array_equal(exact_matches(a, b), by_dictionary(a, b))
 
 
-def test_shared_vertebra_scenes_give_the_same_numbers(boxes):
-    from spineflow.geometry import surface_scene
+def test_shared_vertebra_indexes_give_the_same_numbers(boxes):
+    from spineflow.geometry import SurfaceIndex
 
     disc, vertebrae = boxes
     vertices = disc.vertices.copy()
     vertices[_interior_contact(disc, 20)[:3], 2] += 0.3  # into vertebra 20
     moved = disc.with_vertices(vertices)
-    scenes = {label: surface_scene(mesh) for label, mesh in vertebrae.items()}
+    indexes = {label: SurfaceIndex(mesh) for label, mesh in vertebrae.items()}
     assert interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc) == \
-        interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc, vertebra_scenes=scenes)
+        interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc, indexes=indexes)
 
 
 def test_signed_distance_queries_each_point_once_with_the_same_values(boxes):

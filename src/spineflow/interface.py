@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .geometry import flipped_face_mask, surface_scene
+from .geometry import SurfaceIndex, flipped_face_mask, surface_scene
 from .mesh import SurfaceMesh
 
 if TYPE_CHECKING:
@@ -190,10 +190,10 @@ def exact_matches(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return result
 
 
-def _box_distance(points: np.ndarray, mesh: SurfaceMesh) -> np.ndarray:
-    """(k,) distance in mm from ``points`` (k, 3) to the bounding box of ``mesh`` (0 inside):
-    a lower bound of the distance to its surface."""
-    low, high = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+def _box_distance(points: np.ndarray, index: SurfaceIndex) -> np.ndarray:
+    """(k,) distance in mm from ``points`` (k, 3) to the bounding box of the indexed mesh
+    (0 inside): a lower bound of the distance to its surface."""
+    low, high = index.lower_mm, index.upper_mm
     return np.linalg.norm(np.maximum(np.maximum(low - points, 0.0), points - high), axis=1)
 
 
@@ -207,7 +207,7 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
                       thresholds: Mapping[int, float] | Callable[[int], float],
                       raw: SurfaceMesh | None = None,
                       tolerance: float = PENETRATION_TOLERANCE_MM,
-                      vertebra_scenes: Mapping[int, "Scene"] | None = None) -> dict[str, float]:
+                      indexes: Mapping[int, SurfaceIndex] | None = None) -> dict[str, float]:
     """Interface QC numbers of one smoothed disc against its smoothed vertebrae.
 
     Parameters
@@ -221,8 +221,8 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     raw : the raw disc mesh (same vertex order; the smoothed disc may have vertices appended)
         for the flipped-face count.
     tolerance : penetration depth in mm below which a vertex does not count as inside.
-    vertebra_scenes : vertebra label -> ``surface_scene`` of that vertebra, to reuse across
-        discs (built here for the labels not in it).
+    indexes : vertebra label -> ``SurfaceIndex`` of that vertebra, to share its scene and
+        bounding box across discs (made here for the labels not in it).
 
     Returns
     -------
@@ -237,13 +237,12 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     vertebra_inside = 0
     shared_faces = conforming_faces = 0
     disc_scene = surface_scene(disc)
-    scenes = {label: (vertebra_scenes or {}).get(label) for label in vertebrae}
-    scenes = {label: surface_scene(vertebrae[label]) if scene is None else scene
-              for label, scene in scenes.items()}
+    indexes = {label: (indexes or {}).get(label) or SurfaceIndex(vertebra)
+               for label, vertebra in vertebrae.items()}
     # Signed distance of the disc vertices to each vertebra, only where it can matter: the
     # rest is farther than the threshold from the vertebra's bounding box (never near, never
     # inside) and, for contact vertices, farther than another vertebra (never their gap).
-    box = {label: _box_distance(disc.vertices, vertebra) for label, vertebra in vertebrae.items()}
+    box = {label: _box_distance(disc.vertices, indexes[label]) for label in vertebrae}
     distance = {label: np.full(n, np.inf) for label in vertebrae}
     own = {label: np.asarray(outside) == label if outside is not None else np.zeros(n, bool)
            for label in vertebrae}
@@ -251,7 +250,7 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     def measure(label: int, which: np.ndarray) -> None:
         index = np.flatnonzero(which & np.isinf(distance[label]))
         distance[label][index] = surface_distance(disc.vertices[index], vertebrae[label],
-                                                  signed=True, scene=scenes[label])
+                                                  signed=True, scene=indexes[label].scene)
 
     for label in vertebrae:
         measure(label, (box[label] <= threshold_of(label) + BOX_MARGIN_MM) | own[label])

@@ -27,7 +27,7 @@ from .interface import interface_metrics
 from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
-from .geometry import (face_areas, face_normals, flipped_face_mask, signed_volume,
+from .geometry import (SurfaceIndex, face_areas, face_normals, flipped_face_mask, signed_volume,
                        surface_distance, surface_scene, vertex_normals)
 from .mesh import SurfaceMesh, atomic_path, read_ply
 
@@ -550,14 +550,14 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
 
 def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
                    threshold: Callable[[int], float] | None = None,
-                   scenes: dict[int, "Scene"] | None = None) -> dict[str, float] | None:
+                   indexes: dict[int, SurfaceIndex] | None = None) -> dict[str, float] | None:
     """Interface numbers of a smoothed disc against its smoothed neighbour vertebrae.
 
     ``meshes`` is structure -> variant -> mesh of the whole subject; ``threshold`` maps a
     vertebra label to its contact distance in mm (default: the paper's Table 2 via
-    :func:`spineflow.discs.contact_threshold`); ``scenes`` caches vertebra label -> scene of
-    the smoothed vertebra across the discs of a subject (filled in here). None when the disc
-    is not smoothed or has no smoothed neighbour vertebra.
+    :func:`spineflow.discs.contact_threshold`); ``indexes`` keeps vertebra label ->
+    ``SurfaceIndex`` of the smoothed vertebra across the discs of a subject (filled in here).
+    None when the disc is not smoothed or has no smoothed neighbour vertebra.
     """
     kind, label = parse_structure_name(structure)
     disc = meshes.get(structure, {}).get("smoothed")
@@ -570,12 +570,12 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
         return None
     if threshold is None:
         from .discs import contact_threshold as threshold
-    if scenes is not None:
+    if indexes is not None:
         for v, vertebra in vertebrae.items():
-            if v not in scenes:
-                scenes[v] = surface_scene(vertebra)
+            if v not in indexes:
+                indexes[v] = SurfaceIndex(vertebra)
     return interface_metrics(disc, vertebrae, threshold, raw=meshes[structure].get("raw"),
-                             vertebra_scenes=scenes)
+                             indexes=indexes)
 
 
 def subject_meshes(subject_dir: str | os.PathLike) -> dict[str, dict[str, SurfaceMesh]]:
@@ -620,11 +620,11 @@ def subject_metrics(subject_dir: str | os.PathLike, subject: str | None = None,
     subject = subject_dir.name if subject is None else subject
     rows: list[dict] = []
     meshes = subject_meshes(subject_dir)
-    scenes: dict[int, Scene] = {}
+    indexes: dict[int, SurfaceIndex] = {}
     for structure in sorted(meshes, key=structure_sort_key):
         numbers = (interface or {}).get(structure)
         if numbers is None and compute_interface:
-            numbers = disc_interface(structure, meshes, scenes=scenes)
+            numbers = disc_interface(structure, meshes, indexes=indexes)
         rows += structure_metrics(subject, structure, meshes[structure], numbers)
     return metrics_frame(rows)
 

@@ -176,12 +176,12 @@ def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None
         meshes = qc.subject_meshes(subject_dir)
     curvatures: dict[str, dict[str, np.ndarray]] = {}
     rows: list[dict] = []
-    scenes: dict = {}  # smoothed vertebra label -> raycasting scene, shared by its discs
+    indexes: dict = {}  # smoothed vertebra label -> SurfaceIndex, shared by its two discs
     for name in sorted(meshes, key=qc.structure_sort_key):
         curvatures[name] = {}
         numbers = (interface or {}).get(name)
         if numbers is None:
-            numbers = qc.disc_interface(name, meshes, scenes=scenes)
+            numbers = qc.disc_interface(name, meshes, indexes=indexes)
         rows += qc.structure_metrics(subject, name, meshes[name], numbers, curvatures[name])
     frame = qc.flag_rows(qc.metrics_frame(rows), thresholds)
     areas: dict[str, dict[str, float]] = {}
