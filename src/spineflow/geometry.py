@@ -35,9 +35,12 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) / 6.0)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) area-weighted unit vertex normals; zero for a vertex without area."""
-    per_face = face_normals(vertices, faces)
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray,
+                   per_face: np.ndarray | None = None) -> np.ndarray:
+    """(n, 3) area-weighted unit vertex normals; zero for a vertex without area.
+
+    ``per_face`` is ``face_normals(vertices, faces)`` when already computed."""
+    per_face = face_normals(vertices, faces) if per_face is None else per_face
     corners = np.asarray(faces).ravel()
     normals = np.column_stack([np.bincount(corners, weights=np.repeat(per_face[:, axis], 3),
                                            minlength=len(vertices)) for axis in range(3)])

@@ -15,13 +15,18 @@ to the disc vertices within the level's distance threshold of the vertebra surfa
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .geometry import flipped_face_mask, surface_scene
+from .geometry import SurfaceIndex, flipped_face_mask, surface_scene
 from .mesh import SurfaceMesh
 
+if TYPE_CHECKING:
+    from open3d.t.geometry import RaycastingScene as Scene
+
 PENETRATION_TOLERANCE_MM = 0.05
+BOX_MARGIN_MM = 1e-3  # bounding-box lower bounds are widened by this (open3d is float32)
 ZERO_AREA_MM2 = 1e-10
 
 INTERFACE_METRICS: dict[str, str] = {
@@ -56,28 +61,36 @@ INTERFACE_METRICS: dict[str, str] = {
 }
 
 
-def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False) -> np.ndarray:
+def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False,
+                     scene: "Scene | None" = None) -> np.ndarray:
     """Point-to-surface distance (n,) in mm from ``points`` (n, 3) to ``mesh``.
 
     With ``signed``, points inside the (closed) mesh get negative values (open3d's ray-
-    parity test, 3 rays voted).
+    parity test, 3 rays voted). ``scene`` is ``surface_scene(mesh)``, to reuse for many
+    queries (built here when None).
     """
     import open3d as o3d
 
     if len(points) == 0:
         return np.zeros(0)
     points = np.asarray(points, dtype=np.float32)
-    scene = surface_scene(mesh)
-    distance = scene.compute_distance(o3d.core.Tensor(points)).numpy().astype(np.float64)
-    if signed:
-        # only points inside the mesh's bounding box can be inside it
-        low, high = mesh.vertices.min(axis=0) - 1e-3, mesh.vertices.max(axis=0) + 1e-3
-        boxed = np.flatnonzero(np.all((points >= low) & (points <= high), axis=1))
-        if len(boxed):
-            inside = scene.compute_signed_distance(o3d.core.Tensor(points[boxed]),
-                                                   nsamples=3).numpy()
-            distance[boxed] = inside.astype(np.float64)
+    scene = surface_scene(mesh) if scene is None else scene
+    # open3d's signed distance is its unsigned one with the sign of the ray-parity vote, so
+    # each point is queried once: signed inside the bounding box, unsigned outside it
+    boxed = in_bounding_box(points, mesh) if signed else np.zeros(len(points), dtype=bool)
+    distance = np.empty(len(points))
+    for which, query in ((~boxed, scene.compute_distance),
+                         (boxed, lambda p: scene.compute_signed_distance(p, nsamples=3))):
+        if which.any():
+            distance[which] = query(o3d.core.Tensor(points[which])).numpy()
     return distance
+
+
+def in_bounding_box(points: np.ndarray, mesh: SurfaceMesh) -> np.ndarray:
+    """(n,) bool: ``points`` (n, 3) within 1e-3 mm of the bounding box of ``mesh``; only
+    these can be inside it."""
+    low, high = mesh.vertices.min(axis=0) - 1e-3, mesh.vertices.max(axis=0) + 1e-3
+    return np.all((points >= low) & (points <= high), axis=1)
 
 
 def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
@@ -101,20 +114,39 @@ def flipped_faces(vertices: np.ndarray, raw_vertices: np.ndarray, faces: np.ndar
     return flipped_face_mask(raw_vertices, vertices, faces)
 
 
+def coordinate_groups(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices with equal coordinates, as ``np.unique(vertices, axis=0)`` groups them.
+
+    Returns
+    -------
+    group : (n,) int64, the group of each vertex, groups numbered in lexicographic order.
+    counts : (g,) int64, vertices per group.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if len(vertices) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    order = np.lexsort(vertices.T[::-1])
+    ordered = vertices[order]
+    new_group = np.r_[True, np.any(ordered[1:] != ordered[:-1], axis=1)]
+    group = np.empty(len(vertices), dtype=np.int64)
+    group[order] = np.cumsum(new_group) - 1
+    return group, np.diff(np.r_[np.flatnonzero(new_group), len(vertices)])
+
+
 def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
     """(boundary, non-manifold) edge counts after merging vertices with equal coordinates.
 
     This is what a finite-element tool sees after merging nodes: collapsed triangles
     (two corners at one point) are dropped, and the rest must still close.
     """
-    _, merged = np.unique(vertices, axis=0, return_inverse=True)
-    merged = merged.ravel()[faces]
+    merged = coordinate_groups(vertices)[0][faces]
     keep = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & \
            (merged[:, 2] != merged[:, 0])
     merged = merged[keep]
     edges = np.sort(np.concatenate([merged[:, [0, 1]], merged[:, [1, 2]], merged[:, [2, 0]]]),
                     axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+    _, counts = np.unique(edges[:, 0] * (int(merged.max(initial=0)) + 1) + edges[:, 1],
+                          return_counts=True)
     return int((counts == 1).sum()), int((counts > 2).sum())
 
 
@@ -158,6 +190,13 @@ def exact_matches(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return result
 
 
+def _box_distance(points: np.ndarray, index: SurfaceIndex) -> np.ndarray:
+    """(k,) distance in mm from ``points`` (k, 3) to the bounding box of the indexed mesh
+    (0 inside): a lower bound of the distance to its surface."""
+    low, high = index.lower_mm, index.upper_mm
+    return np.linalg.norm(np.maximum(np.maximum(low - points, 0.0), points - high), axis=1)
+
+
 def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
     """One int64 per triangle, independent of corner order and orientation."""
     ordered = np.sort(np.asarray(faces, dtype=np.int64), axis=1)
@@ -167,7 +206,8 @@ def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
 def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
                       thresholds: Mapping[int, float] | Callable[[int], float],
                       raw: SurfaceMesh | None = None,
-                      tolerance: float = PENETRATION_TOLERANCE_MM) -> dict[str, float]:
+                      tolerance: float = PENETRATION_TOLERANCE_MM,
+                      indexes: Mapping[int, SurfaceIndex] | None = None) -> dict[str, float]:
     """Interface QC numbers of one smoothed disc against its smoothed vertebrae.
 
     Parameters
@@ -181,6 +221,8 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     raw : the raw disc mesh (same vertex order; the smoothed disc may have vertices appended)
         for the flipped-face count.
     tolerance : penetration depth in mm below which a vertex does not count as inside.
+    indexes : vertebra label -> ``SurfaceIndex`` of that vertebra, to share its scene and
+        bounding box across discs (made here for the labels not in it).
 
     Returns
     -------
@@ -189,40 +231,61 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     threshold_of = thresholds if callable(thresholds) else thresholds.__getitem__
     n = len(disc.vertices)
     outside = disc.vertex_data.get("outside_label")
-    contact = np.zeros(n, dtype=bool)
-    near = np.zeros(n, dtype=bool)
     shared = np.zeros(n, dtype=bool)
-    gap = np.full(n, np.inf)
-    depth = np.zeros(n)
     matched_to: list[np.ndarray] = []
     offset = 0
     vertebra_inside = 0
     shared_faces = conforming_faces = 0
+    disc_scene = surface_scene(disc)
+    indexes = {label: (indexes or {}).get(label) or SurfaceIndex(vertebra)
+               for label, vertebra in vertebrae.items()}
+    # Signed distance of the disc vertices to each vertebra, only where it can matter: the
+    # rest is farther than the threshold from the vertebra's bounding box (never near, never
+    # inside) and, for contact vertices, farther than another vertebra (never their gap).
+    box = {label: _box_distance(disc.vertices, indexes[label]) for label in vertebrae}
+    distance = {label: np.full(n, np.inf) for label in vertebrae}
+    own = {label: np.asarray(outside) == label if outside is not None else np.zeros(n, bool)
+           for label in vertebrae}
+
+    def measure(label: int, which: np.ndarray) -> None:
+        index = np.flatnonzero(which & np.isinf(distance[label]))
+        distance[label][index] = surface_distance(disc.vertices[index], vertebrae[label],
+                                                  signed=True, scene=indexes[label].scene)
+
+    for label in vertebrae:
+        measure(label, (box[label] <= threshold_of(label) + BOX_MARGIN_MM) | own[label])
+    near_of = {label: np.abs(distance[label]) <= threshold_of(label) for label in vertebrae}
+    contact = np.zeros(n, dtype=bool)
+    for label in vertebrae:
+        contact |= own[label] if outside is not None else near_of[label]
+    gap = np.min([np.abs(d) for d in distance.values()], axis=0, initial=np.inf)
+    for label in vertebrae:
+        measure(label, contact & (box[label] <= gap + BOX_MARGIN_MM))
+    near = np.any(list(near_of.values()), axis=0) if vertebrae else np.zeros(n, dtype=bool)
+    gap = np.min([np.abs(d) for d in distance.values()], axis=0, initial=np.inf)
+    depth = np.max([-d for d in distance.values()], axis=0, initial=0.0)
     for label, vertebra in vertebrae.items():
-        distance = surface_distance(disc.vertices, vertebra, signed=True)
-        depth = np.maximum(depth, -distance)
-        gap = np.minimum(gap, np.abs(distance))
-        near_here = np.abs(distance) <= threshold_of(label)
-        near |= near_here
-        contact_here = (np.asarray(outside) == label) if outside is not None else near_here
-        contact |= contact_here
         match = exact_matches(disc.vertices, vertebra.vertices)
         shared |= match >= 0
         matched_to.append(np.where(match >= 0, match + offset, -1))
         offset += len(vertebra.vertices)
-        vertebra_inside += int((surface_distance(vertebra.vertices, disc, signed=True)
+        # only vertebra vertices in the disc's bounding box can be inside it
+        boxed = vertebra.vertices[in_bounding_box(vertebra.vertices.astype(np.float32), disc)]
+        vertebra_inside += int((surface_distance(boxed, disc, signed=True, scene=disc_scene)
                                 < -tolerance).sum())
         corners = match[disc.faces]
         on_vertebra = corners[(corners >= 0).all(axis=1)]
         shared_faces += len(on_vertebra)
-        conforming_faces += int(np.isin(_face_keys(on_vertebra, len(vertebra.vertices)),
-                                        _face_keys(vertebra.faces, len(vertebra.vertices))).sum())
+        vertebra_keys = np.sort(_face_keys(vertebra.faces, len(vertebra.vertices)))
+        keys = _face_keys(on_vertebra, len(vertebra.vertices))
+        found = np.minimum(np.searchsorted(vertebra_keys, keys), len(vertebra_keys) - 1)
+        conforming_faces += int(np.sum(vertebra_keys[found] == keys)) if len(vertebra_keys) else 0
     gap[shared] = 0.0
     all_matches = np.concatenate(matched_to) if matched_to else np.zeros(0, dtype=np.int64)
     all_matches = all_matches[all_matches >= 0]
     duplicates = len(all_matches) - len(np.unique(all_matches))
-    _, inverse, counts = np.unique(disc.vertices, axis=0, return_inverse=True, return_counts=True)
-    coincident = int((counts[inverse.ravel()] > 1).sum())
+    group, counts = coordinate_groups(disc.vertices)
+    coincident = int((counts[group] > 1).sum())
     _, area, angle = face_geometry(disc.vertices, disc.faces)
     boundary, nonmanifold = merged_edge_counts(disc.vertices, disc.faces)
     flipped = -1
