@@ -202,7 +202,8 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     volume_limit : largest ``|g . t|``, mm^3.
     start : (n,) float, a guess of ``t`` (e.g. the solution of a similar problem).
     max_iterations : iterations at most.
-    tolerance : stop when no ``t`` changed by more than this in an iteration (units of t).
+    tolerance : stop when no ``t`` changed by more than this in an iteration (units of t;
+        checked every 4 iterations).
     system : ``(H, b)`` of :func:`fairing_system` for these arguments, if already built
         (e.g. a fixed part and a changing part added up).
 
