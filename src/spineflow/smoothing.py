@@ -12,13 +12,18 @@ import numpy as np
 import scipy.sparse as sp
 
 
+def face_edge_counts(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Symmetric (n, n) CSR: entry (a, b) counts the faces that hold the edge a-b."""
+    faces = np.asarray(faces, dtype=np.int64)
+    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    return sp.csr_matrix((np.ones(2 * len(start)), (np.concatenate([start, end]),
+                                                     np.concatenate([end, start]))),
+                         shape=(n_vertices, n_vertices))  # duplicate face edges add up
+
+
 def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     """Symmetric 0/1 vertex adjacency (n, n) of a triangle mesh, as CSR."""
-    faces = np.asarray(faces, dtype=np.int64)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    rows = np.concatenate([edges[:, 0], edges[:, 1]])
-    cols = np.concatenate([edges[:, 1], edges[:, 0]])
-    adjacency = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
+    adjacency = face_edge_counts(faces, n_vertices)
     adjacency.data[:] = 1.0
     return adjacency
 
@@ -84,12 +89,7 @@ def hc_laplace_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int =
     called ``iterations`` times to float rounding (tested). The paper's conventional
     baseline is 10 iterations. Returns new vertices (n, 3), world mm.
     """
-    faces = np.asarray(faces, dtype=np.int64)
-    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    n = len(vertices)
-    counts = sp.csr_matrix((np.ones(2 * len(start)), (np.concatenate([start, end]),
-                                                       np.concatenate([end, start]))),
-                           shape=(n, n))  # duplicate face edges add up
+    counts = face_edge_counts(faces, len(vertices))
     average = (sp.diags(1.0 / np.asarray(counts.sum(axis=1)).ravel()) @ counts).tocsr()
     smoothed = np.array(vertices, dtype=np.float64, copy=True)
     for _ in range(iterations):

@@ -202,12 +202,6 @@ def _selective_laplace(raw: SurfaceMesh, endplate: np.ndarray, params: VertebraP
     return vertices
 
 
-def _edge_steps(displacement: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Displacements (n, 3) along ``directions`` expressed in units of them, (n,)."""
-    return np.einsum("ij,ij->i", displacement, directions) / np.maximum(
-        np.einsum("ij,ij->i", directions, directions), 1e-300)
-
-
 def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarray,
                      record: dict[str, Any]) -> np.ndarray:
     for needed in ("outside_label", "edge_axis"):
