@@ -2,14 +2,14 @@
 
 For the TPTBox MRI sample and synthetic phantoms (1 x 1 x 3.3 mm PIR and 1.5 mm RAS), each
 vertebra is smoothed with the vertebra preset of the same name, then each disc with the disc
-preset, and the disc is scored with :func:`spineflow.interface.interface_metrics` and, on the
+preset, and the disc is scored with :func:`spineflow.qc.interface.interface_metrics` and, on the
 phantoms, against its true surface (volume change and symmetric mean surface distance, raw
 marching cubes beside it).
 
     .venv/bin/python benchmarks/disc_interface.py [--seeds 0 1] [--levels 20 21 22 23]
         [--demo] [--csv out.csv]
 
-``--demo`` scores the demo cohort's synthetic spines (:data:`spineflow.phantom.DEMO_SUBJECTS`)
+``--demo`` scores the demo cohort's synthetic spines (:data:`spineflow.testing.phantom.DEMO_SUBJECTS`)
 instead of the seeded phantoms.
 """
 
@@ -22,14 +22,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from spineflow import geometry
-from spineflow.discs import PRESETS, contact_threshold, smooth_disc
-from spineflow.interface import interface_metrics, surface_distance
-from spineflow.labels import disc_neighbours, load_label_map, parse_structure_name, vertebra_above
-from spineflow.params import resolve_vertebra_params
-from spineflow.phantom import DEMO_SUBJECTS, make_spine_phantom
-from spineflow.surface import structure_surfaces
-from spineflow.vertebra import smooth_vertebra
+from spineflow.geometry import measures as geometry
+from spineflow.discs.conforming import PRESETS, contact_threshold, smooth_disc
+from spineflow.qc.interface import interface_metrics, surface_distance
+from spineflow.io.labels import disc_neighbours, load_label_map, parse_structure_name, vertebra_above
+from spineflow.smoothing.params import resolve_vertebra_params
+from spineflow.testing.phantom import DEMO_SUBJECTS, make_spine_phantom
+from spineflow.meshing.surfaces import structure_surfaces
+from spineflow.smoothing.vertebra import smooth_vertebra
 
 ROOT = Path(__file__).resolve().parents[1]
 TPTBOX = ROOT / "tests" / "data" / "real" / "tptbox_mri" / "sub-mri_seg-vert_label-6_msk.nii.gz"

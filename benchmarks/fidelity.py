@@ -1,9 +1,9 @@
 """Ground-truth fidelity benchmark: every smoothing method against the true surfaces.
 
-Builds synthetic lumbar phantoms (:mod:`spineflow.phantom`) at about 1 x 1 x 3.3 mm
+Builds synthetic lumbar phantoms (:mod:`spineflow.testing.phantom`) at about 1 x 1 x 3.3 mm
 (PIR) and at 1.5 mm isotropic (RAS), meshes them with
-:func:`spineflow.surface.structure_surfaces`, runs each method of :data:`METHODS`
-and scores every vertebra with :func:`spineflow.fidelity.score_surface` (symmetric
+:func:`spineflow.meshing.surfaces.structure_surfaces`, runs each method of :data:`METHODS`
+and scores every vertebra with :func:`spineflow.testing.fidelity.score_surface` (symmetric
 point-to-surface distance on the endplate region, on sharp rims and ridges and
 overall, plus the volume change against the truth). Writes one CSV row per case,
 method and vertebra and prints a markdown table of the means over the vertebrae.
@@ -27,12 +27,12 @@ from typing import Callable
 
 import numpy as np
 
-from spineflow.fidelity import SurfaceScene, score_surface
-from spineflow.labels import LabelMap, parse_structure_name, structure_name
-from spineflow.mesh import SurfaceMesh
-from spineflow.phantom import make_spine_phantom
-from spineflow.smoothing import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
-from spineflow.surface import structure_surfaces
+from spineflow.testing.fidelity import SurfaceScene, score_surface
+from spineflow.io.labels import LabelMap, parse_structure_name, structure_name
+from spineflow.io.ply import SurfaceMesh
+from spineflow.testing.phantom import make_spine_phantom
+from spineflow.smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
+from spineflow.meshing.surfaces import structure_surfaces
 
 Meshes = dict[str, SurfaceMesh]
 
@@ -50,7 +50,7 @@ def _vertebrae(raw: Meshes) -> list[str]:
 
 
 def raw_method(raw: Meshes, label_map: LabelMap) -> Meshes:
-    """Marching cubes as :func:`spineflow.surface.structure_surfaces` returns it."""
+    """Marching cubes as :func:`spineflow.meshing.surfaces.structure_surfaces` returns it."""
     return {name: raw[name] for name in _vertebrae(raw)}
 
 
@@ -181,9 +181,9 @@ def slicer(raw: Meshes, label_map: LabelMap, smoothing_factor: float = 0.5) -> M
 
 def _preset(preset: str) -> Callable[[Meshes, LabelMap], Meshes]:
     def run(raw: Meshes, label_map: LabelMap) -> Meshes:
-        from spineflow.labels import vertebra_above
-        from spineflow.params import resolve_vertebra_params
-        from spineflow.vertebra import smooth_vertebra
+        from spineflow.io.labels import vertebra_above
+        from spineflow.smoothing.params import resolve_vertebra_params
+        from spineflow.smoothing.vertebra import smooth_vertebra
 
         out = {}
         for name in _vertebrae(raw):
@@ -194,7 +194,7 @@ def _preset(preset: str) -> Callable[[Meshes, LabelMap], Meshes]:
             params = resolve_vertebra_params(None, label, preset)
             out[name], _ = smooth_vertebra(raw[name], label, discs, params, label_map.affine)
         return out
-    run.__doc__ = f"spineflow.vertebra.smooth_vertebra with the {preset!r} preset."
+    run.__doc__ = f"spineflow.smoothing.vertebra.smooth_vertebra with the {preset!r} preset."
     return run
 
 

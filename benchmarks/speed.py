@@ -8,7 +8,7 @@ Run on demand from the repository root (not part of the tests)::
         [--nice -20] [--cpu 1]
 
 Inputs (``--inputs``, default all): synthetic full spines C3-L5 (22 vertebrae, 21 discs)
-from :func:`spineflow.phantom.make_spine_phantom` at 1 mm and 0.5 mm isotropic (PIR,
+from :func:`spineflow.testing.phantom.make_spine_phantom` at 1 mm and 0.5 mm isotropic (PIR,
 seed 0; generated once into ``--cache``, not timed), and the bundled real samples of
 ``tests/data/real`` in their schemes (``mri``, ``ct``, ``totalseg``, ``verse004``,
 ``verse014``).
@@ -43,7 +43,7 @@ time. Per repeat it runs:
     edge smoothing off, non-manifold smoothing on, normalised coordinates), then split per
     label with numpy on the ``BoundaryLabels`` cell data (faces whose second label is the
     structure are flipped, so every mesh is closed and outward) and one binary PLY per
-    label (:func:`spineflow.mesh.write_ply`). Rows ``load``, ``surface_nets``,
+    label (:func:`spineflow.io.ply.write_ply`). Rows ``load``, ``surface_nets``,
     ``windowed_sinc``, ``split_write``, ``total``.
 
 Times: wall (``time.perf_counter``) and CPU (``time.process_time``: user + system of
@@ -221,10 +221,10 @@ def child_spineflow(spec: dict) -> dict:
     """One spineflow chain on ``spec`` (segmentation, scheme, discs, work folder)."""
     wall, cpu = time.perf_counter(), time.process_time()
     import open3d  # noqa: F401  (imported lazily by the smooth and QC stages)
-    import spineflow.discs as discs
+    import spineflow.discs.conforming as discs
     import spineflow.pipeline as pipeline
     import spineflow.report  # noqa: F401  (imported by the QC and report stages)
-    import spineflow.vertebra as vertebra
+    import spineflow.smoothing.vertebra as vertebra
     from spineflow.config import workflow_config
     import_wall, import_cpu = time.perf_counter() - wall, time.process_time() - cpu
 
@@ -316,7 +316,7 @@ def child_reference(spec: dict) -> dict:
     from vtkmodules.vtkCommonDataModel import vtkImageData
     from vtkmodules.vtkFiltersCore import vtkSurfaceNets3D, vtkWindowedSincPolyDataFilter
 
-    from spineflow.mesh import SurfaceMesh, write_ply
+    from spineflow.io.ply import SurfaceMesh, write_ply
     import_wall, import_cpu = time.perf_counter() - wall, time.process_time() - cpu
 
     meter = Meter()
@@ -494,18 +494,18 @@ def prepare_input(name: str, cache: Path) -> dict:
     """Paths for input ``name``: the segmentation, its scheme, and the canonical label map
     (SPINEPS numbering, endplates merged as spineflow does; written into ``cache``) that
     the reference meshes, so both mesh the same structures. Phantoms are generated once
-    per version of ``spineflow/phantom.py``."""
+    per version of ``spineflow/testing/phantom.py``."""
     import nibabel as nib
     import numpy as np
 
-    from spineflow.labels import load_label_map
+    from spineflow.io.labels import load_label_map
 
     entry = INPUTS[name]
     cache.mkdir(parents=True, exist_ok=True)
     if "phantom" in entry:
         import hashlib
 
-        import spineflow.phantom as phantom_module
+        import spineflow.testing.phantom as phantom_module
 
         spacing = entry["phantom"]
         version = hashlib.sha1(Path(phantom_module.__file__).read_bytes()).hexdigest()[:10]

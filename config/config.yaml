@@ -28,8 +28,8 @@ meshing:
   # Fill cavities enclosed inside a structure before meshing.
   fill_cavities: true
 
-# ---- Sections below repeat the package defaults (spineflow.params.DEFAULT_CONFIG,
-# spineflow.discs.DEFAULT_DISC_CONFIG, spineflow.qc.DEFAULT_THRESHOLDS); a test keeps them equal.
+# ---- Sections below repeat the package defaults (spineflow.smoothing.params.DEFAULT_CONFIG,
+# spineflow.discs.conforming.DEFAULT_DISC_CONFIG, spineflow.qc.metrics.DEFAULT_THRESHOLDS); a test keeps them equal.
 # smoothing: vertebra presets. `preset` picks one; `overrides: {LABEL: {param: value}}` changes
 # single labels. A parameter is one value or a level table of rows {labels: [first, last], value}
 # (a label outside every row takes the nearest row). `paper` = the paper's Table 2 (Approach 3c);

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spineflow.mesh import read_ply
+from spineflow.io.ply import read_ply
 
 REPO = Path(__file__).resolve().parents[1]
 PROFILES = REPO / "workflow" / "profiles"

@@ -22,7 +22,7 @@ import pytest
 
 from cohort_helpers import REPO, assert_nothing_partial, manifests, run_snakemake, write_cohort
 from conftest import MRI, edge_counts
-from spineflow.mesh import read_ply
+from spineflow.io.ply import read_ply
 from spineflow.stage import MANIFEST, atomic_folder, run_isolated, write_json
 
 pytestmark = pytest.mark.workflow

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from spineflow.contact import TOLERANCE_MM, contact_mask
-from spineflow.geometry import SurfaceIndex
-from spineflow.geometry import surface_distance
-from spineflow.mesh import SurfaceMesh
+from spineflow.smoothing.contact import TOLERANCE_MM, contact_mask
+from spineflow.geometry.measures import SurfaceIndex
+from spineflow.geometry.measures import surface_distance
+from spineflow.io.ply import SurfaceMesh
 
 
 def box(low, high) -> SurfaceMesh:

@@ -1,7 +1,7 @@
 import numpy as np
 import open3d as o3d
 
-from spineflow.curvature import mean_curvature, vertex_normals
+from spineflow.qc.curvature import mean_curvature, vertex_normals
 
 
 def _sphere(radius, resolution=60):
@@ -49,7 +49,7 @@ def test_plane_is_flat_and_normals_point_out():
 
 
 def test_ring_neighbourhood_and_vertex_normals_match_plain_formulas():
-    from spineflow.curvature import ring_neighbourhood
+    from spineflow.qc.curvature import ring_neighbourhood
 
     vertices, faces = _sphere(10.0, resolution=12)
     n = len(vertices)

@@ -7,17 +7,17 @@ import pytest
 from scipy.spatial import cKDTree
 
 from conftest import signed_volume
-from spineflow.discs import (DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA, PRESETS, DiscParams,
+from spineflow.discs.conforming import (DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA, PRESETS, DiscParams,
                              InterfaceRecord, conform_contact_faces, contact_threshold,
                              read_interface, smooth_disc, write_interface)
-from spineflow.interface import (face_geometry, interface_metrics, flipped_faces, merged_edge_counts,
+from spineflow.qc.interface import (face_geometry, interface_metrics, flipped_faces, merged_edge_counts,
                                  surface_distance)
-from spineflow.labels import disc_neighbours, load_label_map, vertebra_above
-from spineflow.params import resolve_vertebra_params
-from spineflow.phantom import make_spine_phantom
-from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
-from spineflow.surface import structure_surfaces
-from spineflow.vertebra import smooth_vertebra
+from spineflow.io.labels import disc_neighbours, load_label_map, vertebra_above
+from spineflow.smoothing.params import resolve_vertebra_params
+from spineflow.testing.phantom import make_spine_phantom
+from spineflow.smoothing.kernels import taubin_smooth, uniform_laplacian, vertex_adjacency
+from spineflow.meshing.surfaces import structure_surfaces
+from spineflow.smoothing.vertebra import smooth_vertebra
 
 TPTBOX_MRI = Path(__file__).parent / "data" / "real" / "tptbox_mri" / \
     "sub-mri_seg-vert_label-6_msk.nii.gz"
@@ -338,7 +338,7 @@ def test_interface_csv_rows_are_the_repr_of_each_value(tmp_path):
 
 
 def test_closed_and_oriented_agrees_with_edge_counts(tptbox):
-    from spineflow.discs import _closed_and_oriented
+    from spineflow.discs.conforming import _closed_and_oriented
 
     def by_counts(faces):  # the definition: every edge twice, every directed edge once
         directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
@@ -359,7 +359,7 @@ def test_closed_and_oriented_agrees_with_edge_counts(tptbox):
 
 def test_bounded_taubin_equals_clamped_single_taubin_steps(tptbox):
     """Taubin on the movable rows only == one full taubin_smooth step then the voxel clamp."""
-    from spineflow.discs import _bounded_taubin
+    from spineflow.discs.conforming import _bounded_taubin
 
     label_map, meshes, _ = tptbox
     raw = meshes["disc-105"]
@@ -385,7 +385,7 @@ def test_bounded_taubin_equals_clamped_single_taubin_steps(tptbox):
 def test_shared_vertebra_indexes_give_the_same_disc(tptbox, preset):
     """Two discs sharing one SurfaceIndex per vertebra == each disc building its own; an
     index of another mesh is not used."""
-    from spineflow.geometry import SurfaceIndex
+    from spineflow.geometry.measures import SurfaceIndex
 
     label_map, meshes, vertebrae = tptbox
     indexes = {label: SurfaceIndex(smooth) for label, (_, smooth) in vertebrae.items()}

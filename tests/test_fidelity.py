@@ -4,10 +4,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from spineflow.fidelity import (SurfaceScene, compare_surfaces, face_areas, mesh_volume,
+from spineflow.testing.fidelity import (SurfaceScene, compare_surfaces, face_areas, mesh_volume,
                                 region_distances, score_surface, vertex_areas,
                                 weighted_percentile)
-from spineflow.mesh import SurfaceMesh
+from spineflow.io.ply import SurfaceMesh
 
 
 def _sphere(radius: float, resolution: int = 120, centre=(0.0, 0.0, 0.0)) -> SurfaceMesh:

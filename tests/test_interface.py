@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from spineflow.interface import INTERFACE_METRICS, interface_metrics
-from spineflow.labels import LabelMap
-from spineflow.surface import structure_surfaces
+from spineflow.qc.interface import INTERFACE_METRICS, interface_metrics
+from spineflow.io.labels import LabelMap
+from spineflow.meshing.surfaces import structure_surfaces
 
 THRESHOLDS = {20: 0.8, 21: 0.8}
 
@@ -108,7 +108,7 @@ def test_distance_zone_without_outside_label(boxes):
 def test_exact_matches_equals_a_dictionary_of_row_bytes():
     """exact_matches == looking each row's float64 bytes (-0.0 as 0.0) up in a dict of the
     targets' rows (the last of equal rows wins), NaN rows and float32 input included."""
-    from spineflow.interface import exact_matches
+    from spineflow.qc.interface import exact_matches
 
     def by_dictionary(points, targets):
         lookup = {row.tobytes(): i for i, row in enumerate(np.asarray(targets, np.float64) + 0.0)}
@@ -127,7 +127,7 @@ def test_exact_matches_equals_a_dictionary_of_row_bytes():
 
 
 def test_shared_vertebra_indexes_give_the_same_numbers(boxes):
-    from spineflow.geometry import SurfaceIndex
+    from spineflow.geometry.measures import SurfaceIndex
 
     disc, vertebrae = boxes
     vertices = disc.vertices.copy()
@@ -141,8 +141,8 @@ def test_shared_vertebra_indexes_give_the_same_numbers(boxes):
 def test_signed_distance_queries_each_point_once_with_the_same_values(boxes):
     import open3d as o3d
 
-    from spineflow.geometry import surface_scene
-    from spineflow.interface import in_bounding_box, surface_distance
+    from spineflow.geometry.measures import surface_scene
+    from spineflow.qc.interface import in_bounding_box, surface_distance
 
     disc, vertebrae = boxes
     vertebra = vertebrae[20]

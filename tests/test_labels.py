@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from conftest import CT, MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004
-from spineflow.labels import (TOTALSEGMENTATOR_VERTEBRAE, SubjectInputError, disc_neighbours,
+from spineflow.io.labels import (TOTALSEGMENTATOR_VERTEBRAE, SubjectInputError, disc_neighbours,
                               label_regions, load_label_map, structure_name, vertebra_above,
                               vertebra_below)
 
@@ -92,7 +92,7 @@ def test_anatomical_order():
 
 def test_nearest_vertebra_on_a_crop_equals_the_full_volume():
     from scipy import ndimage
-    from spineflow.labels import _assign_to_nearest_vertebra
+    from spineflow.io.labels import _assign_to_nearest_vertebra
 
     labels = np.zeros((80, 24, 24), np.int16)
     labels[5:10], labels[60:66] = 5, 6

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from spineflow.mesh import SurfaceMesh, read_ply, write_ply
+from spineflow.io.ply import SurfaceMesh, read_ply, write_ply
 
 
 def _mesh():

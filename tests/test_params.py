@@ -5,7 +5,7 @@ import copy
 import jsonschema
 import pytest
 
-from spineflow.params import (DEFAULT_CONFIG, SMOOTHING_SCHEMA, VertebraParams,
+from spineflow.smoothing.params import (DEFAULT_CONFIG, SMOOTHING_SCHEMA, VertebraParams,
                               resolve_vertebra_params)
 
 

@@ -4,9 +4,9 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from spineflow.labels import CRANIOCAUDAL_ORDER, load_label_map
-from spineflow.mesh import SurfaceMesh
-from spineflow.phantom import (REGION_ENDPLATE, REGION_RIDGE, banded_field, build_spine,
+from spineflow.io.labels import CRANIOCAUDAL_ORDER, load_label_map
+from spineflow.io.ply import SurfaceMesh
+from spineflow.testing.phantom import (REGION_ENDPLATE, REGION_RIDGE, banded_field, build_spine,
                                load_phantom_truth, make_spine_phantom, orientation_affine,
                                spine_levels, voxelise, write_demo_phantoms)
 

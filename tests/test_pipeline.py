@@ -3,7 +3,7 @@
 import json
 
 from conftest import TOTALSEG, TOTALSEG_DISCS
-from spineflow.discs import read_interface
+from spineflow.discs.conforming import read_interface
 from spineflow.pipeline import mesh_subject, smooth_subject
 
 

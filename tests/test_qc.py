@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 import yaml
 
-from spineflow import qc
-from spineflow.mesh import SurfaceMesh
-from spineflow.report.sample import write_sample_results
+from spineflow.qc import metrics as qc
+from spineflow.io.ply import SurfaceMesh
+from spineflow.testing.report_sample import write_sample_results
 
 
 def icosphere(radius: float, subdivisions: int = 4, centre=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from spineflow import qc
-from spineflow.mesh import SurfaceMesh
-from spineflow.report.sample import sample_meshes
+from spineflow.qc import metrics as qc
+from spineflow.io.ply import SurfaceMesh
+from spineflow.testing.report_sample import sample_meshes
 from spineflow.report.view import cluster_decimate
 
 from test_qc import icosphere
@@ -100,7 +100,7 @@ def test_cluster_decimate_equals_row_wise_unique():
 
 
 def test_triangle_quality_equals_the_per_corner_formula():
-    from spineflow.geometry import face_normals
+    from spineflow.geometry.measures import face_normals
 
     mesh = sample_meshes()["vertebra-20"]["smoothed"]
     v, f = mesh.vertices, mesh.faces

@@ -12,9 +12,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from spineflow import qc
+from spineflow.qc import metrics as qc
 from spineflow.report import build_cohort_report, json_for_script, write_subject_qc
-from spineflow.report.sample import sample_meshes, write_sample_results, write_status
+from spineflow.testing.report_sample import sample_meshes, write_sample_results, write_status
 from spineflow.report.view import cluster_decimate
 
 EVIL = "<script>alert(1)</script>"

@@ -31,7 +31,7 @@ import pandas as pd
 import pytest
 
 from spineflow.report import build_cohort_report
-from spineflow.report.sample import write_sample_results
+from spineflow.testing.report_sample import write_sample_results
 
 pytestmark = pytest.mark.browser
 

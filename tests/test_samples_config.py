@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from spineflow.config import ConfigError, deep_merge, workflow_config
-from spineflow.mesh import SurfaceMesh, read_ply, write_ply
-from spineflow.samples import SampleSheetError, read_sample_sheet
+from spineflow.io.ply import SurfaceMesh, read_ply, write_ply
+from spineflow.io.samples import SampleSheetError, read_sample_sheet
 from spineflow.stage import atomic_folder, read_manifest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -83,7 +83,7 @@ def test_atomic_folder_leaves_nothing_on_failure(tmp_path):
 
 def test_demo_cohort_sheet_is_complete(tmp_path):
     from spineflow.cli import DEMO_REAL, write_demo_cohort
-    from spineflow.labels import load_label_map
+    from spineflow.io.labels import load_label_map
 
     config = write_demo_cohort(tmp_path, synthetic=1)
     samples, rejected = read_sample_sheet(tmp_path / "samples.tsv")

@@ -6,14 +6,14 @@ import scipy.sparse as sp
 
 from conftest import MRI, tilted_plane_grid
 
-from spineflow.labels import LabelMap, load_label_map
+from spineflow.io.labels import LabelMap, load_label_map
 from scipy.optimize import lsq_linear
 
-from spineflow.smoothing import (_box_slab_projection, bounded_edge_fairing, fairing_system,
+from spineflow.smoothing.kernels import (_box_slab_projection, bounded_edge_fairing, fairing_system,
                                  hc_laplace_smooth, kind_averaging, laplace_smooth, taubin_smooth, uniform_laplacian,
                                  vertex_adjacency, volume_gradient)
-from spineflow.surface import structure_surfaces
-from spineflow.vertebra import edge_directions
+from spineflow.meshing.surfaces import structure_surfaces
+from spineflow.smoothing.vertebra import edge_directions
 
 
 def grid_mesh(n: int = 8, noise: float = 0.0, seed: int = 0):

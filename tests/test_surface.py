@@ -6,8 +6,8 @@ from scipy.spatial import cKDTree
 from skimage import measure
 
 from conftest import MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004, VERSE014, CT, edge_counts, signed_volume
-from spineflow.labels import LabelMap, load_label_map
-from spineflow.surface import clean_mask, fill_holes, structure_surfaces
+from spineflow.io.labels import LabelMap, load_label_map
+from spineflow.meshing.surfaces import clean_mask, fill_holes, structure_surfaces
 
 CASES = [(MRI, "spineps", None), (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS),
          (VERSE004, "verse", None), (VERSE014, "verse", None), (CT, "spineps", None)]

@@ -6,12 +6,12 @@ import pytest
 from scipy import ndimage
 
 from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
-from spineflow.geometry import SurfaceIndex
-from spineflow.labels import LabelMap, load_label_map
-from spineflow.params import resolve_vertebra_params
-from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
-from spineflow.surface import structure_surfaces
-from spineflow.vertebra import (conventional_vertebra, face_normals, flipped_faces,
+from spineflow.geometry.measures import SurfaceIndex
+from spineflow.io.labels import LabelMap, load_label_map
+from spineflow.smoothing.params import resolve_vertebra_params
+from spineflow.smoothing.kernels import taubin_smooth, uniform_laplacian, vertex_adjacency
+from spineflow.meshing.surfaces import structure_surfaces
+from spineflow.smoothing.vertebra import (conventional_vertebra, face_normals, flipped_faces,
                                 smooth_vertebra)
 
 ADJACENT = {5: (105,), 6: (105, 106), 7: (106,)}
@@ -190,7 +190,7 @@ def test_default_flattens_the_stairs_of_a_tilted_disc_contact():
 
 
 def test_raw_mesh_read_back_from_ply_smooths_identically(sample, tmp_path):
-    from spineflow.mesh import read_ply, write_ply
+    from spineflow.io.ply import read_ply, write_ply
 
     label_map, meshes, scenes = sample
     write_ply(tmp_path / "vertebra-6.ply", meshes["vertebra-6"])

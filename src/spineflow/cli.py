@@ -8,7 +8,7 @@ from pathlib import Path
 
 import yaml
 
-from .phantom import write_demo_phantoms
+from .testing.phantom import write_demo_phantoms
 
 REPO = Path(__file__).resolve().parents[2]
 REAL_SAMPLES = REPO / "tests" / "data" / "real"
@@ -26,7 +26,7 @@ def write_demo_cohort(folder: Path, synthetic: int = 3) -> Path:
     """Write ``samples.tsv`` and ``config.yaml`` for the demo cohort into ``folder``.
 
     The cohort is the bundled real samples (see tests/data/real/README.md for their
-    provenance and licences) plus synthetic spines from :mod:`spineflow.phantom`, written
+    provenance and licences) plus synthetic spines from :mod:`spineflow.testing.phantom`, written
     to ``folder/synthetic/{subject}/labels.nii.gz``. Returns the config path.
     """
     folder.mkdir(parents=True, exist_ok=True)

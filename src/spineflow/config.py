@@ -32,8 +32,8 @@ def load_yaml(path: str | os.PathLike) -> dict:
 
 def section_schemas() -> dict[str, dict]:
     """JSON schemas of the sections whose shape the package defines."""
-    from .discs import DISC_CONFIG_SCHEMA
-    from .params import SMOOTHING_SCHEMA
+    from .discs.conforming import DISC_CONFIG_SCHEMA
+    from .smoothing.params import SMOOTHING_SCHEMA
 
     return {"smoothing": SMOOTHING_SCHEMA, "discs": DISC_CONFIG_SCHEMA}
 
@@ -43,9 +43,9 @@ def package_defaults() -> dict:
 
     ``config/config.yaml`` repeats them (a test keeps the two equal).
     """
-    from .discs import DEFAULT_DISC_CONFIG
-    from .params import DEFAULT_CONFIG
-    from .qc import DEFAULT_THRESHOLDS
+    from .discs.conforming import DEFAULT_DISC_CONFIG
+    from .smoothing.params import DEFAULT_CONFIG
+    from .qc.metrics import DEFAULT_THRESHOLDS
 
     return {"smoothing": DEFAULT_CONFIG, "discs": DEFAULT_DISC_CONFIG,
             "qc": {"thresholds": DEFAULT_THRESHOLDS}}
@@ -57,9 +57,9 @@ def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
     The schema file describes the top level; the package's own schemas describe the
     smoothing and disc sections, and every vertebra label's parameters must resolve.
     """
-    from .discs import DiscParams
-    from .params import resolve_vertebra_params
-    from .qc import check_thresholds
+    from .discs.conforming import DiscParams
+    from .smoothing.params import resolve_vertebra_params
+    from .qc.metrics import check_thresholds
 
     schema = load_yaml(schema_path)
     schema["properties"].update(section_schemas())

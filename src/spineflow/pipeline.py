@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
+from .io.labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
                      vertebra_above)
-from .mesh import SurfaceMesh, read_ply, write_ply
+from .io.ply import SurfaceMesh, read_ply, write_ply
 from .stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, write_json
-from .surface import structure_surfaces
+from .meshing.surfaces import structure_surfaces
 
 log = logging.getLogger("spineflow")
 
@@ -110,7 +110,7 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
     (vertebrae with vertex property ``endplate``, discs with ``interface`` and
     ``interface_vertebra``), ``conventional_folder/vertebra-{L}.ply`` (HC Laplace x10) and
     ``interfaces_folder/disc-{D}_vertebra-{L}.csv`` (shared nodes, see
-    :func:`spineflow.discs.write_interface`). Each folder gets a manifest; the smoothed
+    :func:`spineflow.discs.conforming.write_interface`). Each folder gets a manifest; the smoothed
     one records per-structure parameters and what happened. Returns that manifest.
     """
     config = config or {}
@@ -133,10 +133,10 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
 def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: dict,
                        manifest: dict, smoothed_out: Path, conventional_out: Path,
                        interfaces_out: Path) -> None:
-    from .discs import DiscParams, smooth_disc, write_interface
-    from .geometry import SurfaceIndex
-    from .params import resolve_vertebra_params
-    from .vertebra import conventional_vertebra, smooth_vertebra
+    from .discs.conforming import DiscParams, smooth_disc, write_interface
+    from .geometry.measures import SurfaceIndex
+    from .smoothing.params import resolve_vertebra_params
+    from .smoothing.vertebra import conventional_vertebra, smooth_vertebra
 
     smoothing_config = config.get("smoothing")
     disc_params = DiscParams.from_config(config["discs"]) if "discs" in config else None

@@ -22,7 +22,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
-from .labels import SubjectInputError
+from .io.labels import SubjectInputError
 
 MANIFEST = "manifest.json"
 log = logging.getLogger("spineflow")

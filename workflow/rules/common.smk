@@ -4,7 +4,7 @@ from pathlib import Path
 
 from spineflow import resources as sizing
 from spineflow.config import ConfigError, workflow_config
-from spineflow.samples import SampleSheetError, read_sample_sheet
+from spineflow.io.samples import SampleSheetError, read_sample_sheet
 
 REPO = Path(workflow.basedir)
 try:

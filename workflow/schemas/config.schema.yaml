@@ -28,10 +28,10 @@ properties:
       fill_cavities: {type: boolean}
     required: [min_fragment_fraction, min_structure_voxels, fill_cavities]
   smoothing:
-    description: vertebra smoothing presets (schema from spineflow.params.SMOOTHING_SCHEMA)
+    description: vertebra smoothing presets (schema from spineflow.smoothing.params.SMOOTHING_SCHEMA)
     type: object
   discs:
-    description: disc smoothing presets (schema from spineflow.discs.DISC_CONFIG_SCHEMA)
+    description: disc smoothing presets (schema from spineflow.discs.conforming.DISC_CONFIG_SCHEMA)
     type: object
   qc:
     type: object

@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .. import qc
-from ..mesh import atomic_path
+from ..qc import metrics as qc
+from ..io.ply import atomic_path
 from .plots import level_box_plot, level_name
 from .view import structure_flags, subject_qc, subject_view
 
@@ -465,7 +465,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
     subjects : expected subject ids (the sample sheet), so subjects that produced nothing are
         listed as missing; default: the folders found.
     statuses : subject -> ``{"status", "stage", "error", "notes"}`` overriding ``status.json``.
-    thresholds : flag rules (default :data:`spineflow.qc.DEFAULT_THRESHOLDS`); flags are
+    thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`); flags are
         recomputed here, so changing thresholds needs no QC rerun.
     max_3d_subjects : subjects with an embedded 3D view (worst first; see the module docstring).
     faces_per_structure : decimation target of views computed here (``qc/view.json`` is used

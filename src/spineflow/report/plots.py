@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from ..labels import CRANIOCAUDAL_ORDER, LEVEL_NAMES, vertebra_below
+from ..io.labels import CRANIOCAUDAL_ORDER, LEVEL_NAMES, vertebra_below
 
 VARIANT_COLOURS = {"raw": "#8c8c8c", "smoothed": "#1f77b4", "conventional": "#d62728"}
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .. import qc
-from ..mesh import SurfaceMesh, atomic_path
+from ..qc import metrics as qc
+from ..io.ply import SurfaceMesh, atomic_path
 
 CURVATURE_LIMIT = 1.0  # 1/mm, |H| clipped here before int8 quantisation
 
@@ -159,9 +159,9 @@ def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None
     ----------
     subject_dir : ``results/{subject}``; None for a subject without meshes (empty outputs).
     subject : subject id (default: folder name).
-    interface : disc name -> interface numbers (:data:`spineflow.qc.INTERFACE_METRICS`);
-        discs not in it get :func:`spineflow.qc.disc_interface` (default contact thresholds).
-    thresholds : flag rules (default :data:`spineflow.qc.DEFAULT_THRESHOLDS`).
+    interface : disc name -> interface numbers (:data:`spineflow.qc.metrics.INTERFACE_METRICS`);
+        discs not in it get :func:`spineflow.qc.metrics.disc_interface` (default contact thresholds).
+    thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`).
     faces_per_structure : viewer decimation target.
 
     Returns

@@ -12,8 +12,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .geometry import SurfaceIndex, surface_distance
-from .mesh import SurfaceMesh
+from ..geometry.measures import SurfaceIndex, surface_distance
+from ..io.ply import SurfaceMesh
 
 TOLERANCE_MM = 1e-5  # float32 rounding of the distance query at spine coordinates
 
@@ -26,7 +26,7 @@ def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceInde
     ----------
     vertices : (n, 3) float64, the vertebra's vertices, world mm.
     discs : the adjacent disc meshes (above and below), or their
-        :class:`spineflow.geometry.SurfaceIndex` (one per disc, shared by its vertebrae).
+        :class:`spineflow.geometry.measures.SurfaceIndex` (one per disc, shared by its vertebrae).
     threshold_mm : the level's contact threshold (mm), inclusive (up to float32
         rounding, :data:`TOLERANCE_MM`).
 

@@ -3,7 +3,7 @@
 It mimics the pipeline's layout: ``{subject}/meshes/{raw,smoothed,conventional}/*.ply``
 with the ``endplate`` / ``interface`` vertex masks, and ``{subject}/status.json``.
 Vertebrae get a stand-in smoothing (uniform Taubin; HC Laplace as conventional), discs the
-pipeline's :func:`spineflow.discs.smooth_disc` against them.
+pipeline's :func:`spineflow.discs.conforming.smooth_disc` against them.
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..discs import smooth_disc
-from ..mesh import SurfaceMesh, write_ply
-from ..smoothing import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
-from ..surface import mask_surface
+from ..discs.conforming import smooth_disc
+from ..io.ply import SurfaceMesh, write_ply
+from ..smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
+from ..meshing.surfaces import mask_surface
 
 SPACING_MM = (1.0, 1.0, 2.0)
 

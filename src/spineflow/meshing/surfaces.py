@@ -19,8 +19,8 @@ import numpy as np
 from scipy import ndimage
 from skimage import measure
 
-from .labels import LabelMap, ordered_structures, structure_name
-from .mesh import SurfaceMesh
+from ..io.labels import LabelMap, ordered_structures, structure_name
+from ..io.ply import SurfaceMesh
 
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 CUBE_CENTRE = 3  # edge_axis of a vertex Lewiner's marching cubes adds inside a cube
@@ -203,7 +203,7 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
     Structures with fewer than ``min_structure_voxels`` voxels after fragment removal
     are not meshed (their record says so); see :func:`clean_mask` for fragments.
     Returns ``{name: mesh}`` and ``{name: FragmentRecord}`` (the records include the
-    structures that were not meshed), names as in :func:`spineflow.labels.structure_name`.
+    structures that were not meshed), names as in :func:`spineflow.io.labels.structure_name`.
     """
     labels = label_map.labels
     regions = label_map.regions()

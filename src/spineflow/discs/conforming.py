@@ -52,12 +52,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .geometry import SurfaceIndex, face_areas, face_normals, surface_distance
-from .interface import ZERO_AREA_MM2, exact_matches
-from .labels import disc_neighbours
-from .mesh import SurfaceMesh, atomic_path
-from .params import PAPER_CONTACT_THRESHOLD_MM
-from .smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
+from ..geometry.measures import SurfaceIndex, face_areas, face_normals, surface_distance
+from ..qc.interface import ZERO_AREA_MM2, exact_matches
+from ..io.labels import disc_neighbours
+from ..io.ply import SurfaceMesh, atomic_path
+from ..smoothing.params import PAPER_CONTACT_THRESHOLD_MM
+from ..smoothing.kernels import taubin_smooth, uniform_laplacian, vertex_adjacency
 
 if TYPE_CHECKING:
     from open3d.t.geometry import RaycastingScene as Scene
@@ -308,7 +308,7 @@ def _bounds(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _inside_depth(points: np.ndarray, mesh: SurfaceMesh, scene: "Scene") -> np.ndarray:
     """(k,) depth in mm of ``points`` (k, 3) inside closed ``mesh`` (its ``scene``); <= 0
     outside. Open3d's signed distance (3 rays voted), only asked for points in the bounding
-    box, as :func:`spineflow.interface.surface_distance` with ``signed`` does."""
+    box, as :func:`spineflow.qc.interface.surface_distance` with ``signed`` does."""
     import open3d as o3d
 
     points = np.asarray(points, dtype=np.float32)

@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .geometry import SurfaceIndex, flipped_face_mask, surface_scene
-from .mesh import SurfaceMesh
+from ..geometry.measures import SurfaceIndex, flipped_face_mask, surface_scene
+from ..io.ply import SurfaceMesh
 
 if TYPE_CHECKING:
     from open3d.t.geometry import RaycastingScene as Scene
@@ -217,7 +217,7 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     vertebrae : vertebra label -> smoothed vertebra mesh (world mm), the disc's neighbours
         (any others given are checked for penetration too).
     thresholds : vertebra label -> contact distance threshold in mm (a mapping or a function),
-        e.g. :func:`spineflow.discs.contact_threshold`.
+        e.g. :func:`spineflow.discs.conforming.contact_threshold`.
     raw : the raw disc mesh (same vertex order; the smoothed disc may have vertices appended)
         for the flipped-face count.
     tolerance : penetration depth in mm below which a vertex does not count as inside.

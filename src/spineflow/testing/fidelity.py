@@ -10,7 +10,7 @@ them. The symmetric distance pools two directions with equal weight:
   true surface.
 
 A truth region (the per-vertex ``region`` of a true surface, see
-:mod:`spineflow.phantom`: 1 endplate, 2 sharp rims and ridges) restricts the first
+:mod:`spineflow.testing.phantom`: 1 endplate, 2 sharp rims and ridges) restricts the first
 direction to the true vertices in the region and the second to the mesh points whose
 nearest true point lies in the region (the region of the true vertex nearest to that
 point on its triangle). ``mean`` is the average of the two directional means, ``p95``
@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from . import geometry
-from .mesh import SurfaceMesh
+from ..geometry import measures as geometry
+from ..io.ply import SurfaceMesh
 
 REGIONS = {"wall": 0, "endplate": 1, "rim": 2}
 

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .mesh import SurfaceMesh
+from ..io.ply import SurfaceMesh
 
 if TYPE_CHECKING:  # open3d and scipy.spatial are imported where an index is built
     from open3d.t.geometry import RaycastingScene as Scene

@@ -28,8 +28,8 @@ from typing import Callable
 
 import numpy as np
 
-from .labels import CRANIOCAUDAL_ORDER, LabelMap, structure_name
-from .mesh import SurfaceMesh, read_ply, write_ply
+from ..io.labels import CRANIOCAUDAL_ORDER, LabelMap, structure_name
+from ..io.ply import SurfaceMesh, read_ply, write_ply
 
 REGION_WALL, REGION_ENDPLATE, REGION_RIDGE = 0, 1, 2
 
@@ -408,7 +408,7 @@ def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float 
     Parameters
     ----------
     levels : vertebra labels (SPINEPS numbering), cranial to caudal, consecutive in
-        :data:`spineflow.labels.CRANIOCAUDAL_ORDER` except that T13 (28) and L6 (25) may be
+        :data:`spineflow.io.labels.CRANIOCAUDAL_ORDER` except that T13 (28) and L6 (25) may be
         skipped (see :func:`spine_levels`). The disc between ``X`` and the next level is
         ``100 + X``.
     seed : random seed for the per-subject variation (sizes, tilts, endplate jitter).
@@ -639,7 +639,7 @@ class SpinePhantom:
         return sorted(self.structures, key=lambda n: (n.startswith("disc"), self.structures[n].label))
 
     def label_map(self) -> LabelMap:
-        """The labels as a :class:`spineflow.labels.LabelMap` (scheme ``'spineps'``)."""
+        """The labels as a :class:`spineflow.io.labels.LabelMap` (scheme ``'spineps'``)."""
         return LabelMap(self.labels, self.affine, "spineps", ["synthetic phantom"])
 
     def neighbours(self, name: str) -> list[str]:
@@ -713,7 +713,7 @@ def make_spine_phantom(levels=(20, 21, 22, 23, 24), spacing_mm=(1.0, 1.0, 3.3),
 
 def load_phantom_truth(folder: str | os.PathLike) -> tuple[LabelMap, dict[str, SurfaceMesh]]:
     """Read what :meth:`SpinePhantom.save` wrote: (label map, {name: true surface})."""
-    from .labels import read_nifti
+    from ..io.labels import read_nifti
 
     folder = Path(folder)
     labels, affine = read_nifti(folder / "labels.nii.gz")

@@ -16,7 +16,7 @@ Presets
     uniform Laplace on the endplate contact vertices only (all others held exactly),
     contact = vertebra vertices within the level's threshold of an adjacent disc.
 ``default``
-    Bounded fairing (see :mod:`spineflow.vertebra`): every vertex moves only along
+    Bounded fairing (see :mod:`spineflow.smoothing.vertebra`): every vertex moves only along
     its marching-cubes edge, at most ``bound_voxels`` of a voxel, each surface part
     (facing a disc, facing background, the rim line) faired only with neighbours of
     its own kind, ``data_weight`` pulling toward the raw position, the walls' volume

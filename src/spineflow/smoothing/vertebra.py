@@ -5,7 +5,7 @@ and vertex order, so smoothed vertex ``i`` is raw vertex ``i``. The disc stage
 relies on this: a disc's raw contact vertex is bit-identical to a raw vertebra
 vertex, and the same index gives that vertex's smoothed position.
 
-Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
+Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.smoothing.params`):
 
 ``selective_laplace`` (``paper`` preset, Approach 3c)
     Uniform Taubin on the whole vertebra and uniform Laplace on the endplate contact
@@ -26,7 +26,7 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
     of any face that turned over back toward raw. Flattening within the bounds can
     swell or shrink the walls: each solve keeps the linearised volume change of the
     wall vertices within ``volume_tolerance`` of the raw volume (a constraint of the
-    bounded least-squares problem, see :func:`spineflow.smoothing.bounded_edge_fairing`).
+    bounded least-squares problem, see :func:`spineflow.smoothing.kernels.bounded_edge_fairing`).
 ``hc_laplace`` (``conventional`` preset)
     10 iterations of HC Laplace on the whole mesh (MeshLab's filter, in numpy).
 """
@@ -38,11 +38,11 @@ from typing import Any, Sequence
 import numpy as np
 
 from .contact import contact_mask
-from .geometry import SurfaceIndex, face_normals, signed_volume, vertex_normals
-from .labels import DISC_LABELS
-from .mesh import SurfaceMesh
+from ..geometry.measures import SurfaceIndex, face_normals, signed_volume, vertex_normals
+from ..io.labels import DISC_LABELS
+from ..io.ply import SurfaceMesh
 from .params import VertebraParams
-from .smoothing import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
+from .kernels import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
                         laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency,
                         volume_gradient)
 
@@ -127,14 +127,14 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
 
     Parameters
     ----------
-    raw : the vertebra from :func:`spineflow.surface.structure_surfaces` (world mm), with
+    raw : the vertebra from :func:`spineflow.meshing.surfaces.structure_surfaces` (world mm), with
         vertex properties ``outside_label`` and ``edge_axis`` (needed by
         ``bounded_fairing``).
     label : vertebra label (must equal ``params.label``).
     adjacent_discs : raw disc meshes above and below (or their
-        :class:`spineflow.geometry.SurfaceIndex`); empty for VerSe input or a vertebra
+        :class:`spineflow.geometry.measures.SurfaceIndex`); empty for VerSe input or a vertebra
         with no disc in the image: then only the whole-vertebra pass runs.
-    params : from :func:`spineflow.params.resolve_vertebra_params`.
+    params : from :func:`spineflow.smoothing.params.resolve_vertebra_params`.
     affine : (4, 4) voxel index -> world mm of the label map the mesh came from.
 
     Returns
@@ -207,7 +207,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     for needed in ("outside_label", "edge_axis"):
         if needed not in raw.vertex_data:
             raise ValueError(f"bounded_fairing needs the raw mesh's vertex property {needed!r} "
-                             "(from spineflow.surface.structure_surfaces)")
+                             "(from spineflow.meshing.surfaces.structure_surfaces)")
     kind = np.asarray(raw.vertex_data["outside_label"], dtype=np.int64)
     adjacency = vertex_adjacency(raw.faces, len(raw.vertices))
     average, rim = kind_averaging(adjacency, kind)

@@ -24,12 +24,12 @@ from scipy.sparse.csgraph import connected_components
 
 from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
-from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
+from ..io.labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
-from .geometry import (SurfaceIndex, face_areas, face_normals, flipped_face_mask, signed_volume,
+from ..geometry.measures import (SurfaceIndex, face_areas, face_normals, flipped_face_mask, signed_volume,
                        surface_distance, surface_scene, vertex_normals)
-from .mesh import SurfaceMesh, atomic_path, read_ply
+from ..io.ply import SurfaceMesh, atomic_path, read_ply
 
 if TYPE_CHECKING:
     from open3d.t.geometry import RaycastingScene as Scene
@@ -105,7 +105,7 @@ def _interface_unit(key: str) -> str:
     return "count"
 
 
-# Disc interface numbers (spineflow.interface.interface_metrics), on the smoothed disc rows.
+# Disc interface numbers (spineflow.qc.interface.interface_metrics), on the smoothed disc rows.
 METRICS += tuple(Metric(f"interface_{key}", _interface_unit(key), meaning, ("smoothed",))
                  for key, meaning in _DISC_INTERFACE_METRICS.items())
 METRIC_NAMES = tuple(metric.name for metric in METRICS)
@@ -237,7 +237,7 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
                      normals: np.ndarray | None = None) -> dict[str, float]:
     """Triangle angles and aspect ratios.
 
-    ``normals`` is ``spineflow.geometry.face_normals(vertices, faces)`` (m, 3) when already
+    ``normals`` is ``spineflow.geometry.measures.face_normals(vertices, faces)`` (m, 3) when already
     computed (it is the cross product at corner 0).
 
     Returns
@@ -371,10 +371,10 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray,
     Sign: positive where the surface is convex seen from outside (a sphere of radius R
     with outward faces gives H = +1/R). Vertices whose fit fails (non-finite, or |H| above
     :data:`CURVATURE_FIT_LIMIT`, a radius far below any voxel) come back NaN. Computed by
-    :func:`spineflow.curvature.mean_curvature` (pymeshlab's 'Quadric Fitting' filter
+    :func:`spineflow.qc.curvature.mean_curvature` (pymeshlab's 'Quadric Fitting' filter
     computes the same but aborted the process on raw marching-cubes meshes here).
-    ``neighbourhood`` is the faces' :func:`spineflow.curvature.ring_neighbourhood` (2 rings)
-    and ``normals`` the (m, 3) :func:`spineflow.geometry.face_normals`, when already computed.
+    ``neighbourhood`` is the faces' :func:`spineflow.qc.curvature.ring_neighbourhood` (2 rings)
+    and ``normals`` the (m, 3) :func:`spineflow.geometry.measures.face_normals`, when already computed.
     """
     values = quadric_mean_curvature(
         vertices, faces, rings=2, neighbourhood=neighbourhood,
@@ -412,7 +412,7 @@ class RawReference:
     mesh: SurfaceMesh
     volume_mm3: float
     area_mm2: float
-    face_normals: np.ndarray  # (m, 3) of ``mesh``, see spineflow.geometry.face_normals
+    face_normals: np.ndarray  # (m, 3) of ``mesh``, see spineflow.geometry.measures.face_normals
     scene: "Scene"  # open3d raycasting scene of ``mesh``, for the distances to it
 
 
@@ -445,7 +445,7 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
     endplate : (n,) mask of endplate / interface vertices, or None.
     curvature : (n,) precomputed mean curvature (1/mm), else computed here.
     topology : precomputed ``topology_counts(faces, n)`` (it depends on the faces only).
-    normals : precomputed (m, 3) ``spineflow.geometry.face_normals(vertices, faces)``.
+    normals : precomputed (m, 3) ``spineflow.geometry.measures.face_normals(vertices, faces)``.
     """
     row: dict[str, float | int | bool] = {name: math.nan for name in METRIC_NAMES}
     row["n_vertices"], row["n_faces"] = len(vertices), len(faces)
@@ -495,7 +495,7 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
     subject : subject id.
     structure : ``vertebra-20`` or ``disc-120``.
     meshes : variant (``raw``, ``smoothed``, ``conventional``) -> mesh; missing variants skipped.
-    interface : interface numbers of a disc (:func:`spineflow.interface.interface_metrics`,
+    interface : interface numbers of a disc (:func:`spineflow.qc.interface.interface_metrics`,
         keys with or without the ``interface_`` prefix), put on the smoothed row.
     curvatures : variant -> precomputed (n,) mean curvature, filled in here when given.
 
@@ -555,7 +555,7 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
 
     ``meshes`` is structure -> variant -> mesh of the whole subject; ``threshold`` maps a
     vertebra label to its contact distance in mm (default: the paper's Table 2 via
-    :func:`spineflow.discs.contact_threshold`); ``indexes`` keeps vertebra label ->
+    :func:`spineflow.discs.conforming.contact_threshold`); ``indexes`` keeps vertebra label ->
     ``SurfaceIndex`` of the smoothed vertebra across the discs of a subject (filled in here).
     None when the disc is not smoothed or has no smoothed neighbour vertebra.
     """
@@ -569,7 +569,7 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     if not vertebrae:
         return None
     if threshold is None:
-        from .discs import contact_threshold as threshold
+        from ..discs.conforming import contact_threshold as threshold
     if indexes is not None:
         for v, vertebra in vertebrae.items():
             if v not in indexes:
@@ -724,7 +724,7 @@ def metrics_markdown() -> str:
 def metrics_doc() -> str:
     """``docs/qc-metrics.md``: the metrics table and the default thresholds as config YAML.
 
-    Regenerate with ``python -c "from spineflow.qc import metrics_doc; print(metrics_doc(), end='')"
+    Regenerate with ``python -c "from spineflow.qc.metrics import metrics_doc; print(metrics_doc(), end='')"
     > docs/qc-metrics.md`` (a test keeps the file in sync).
     """
     import yaml
@@ -735,14 +735,14 @@ def metrics_doc() -> str:
             "One row per structure (`vertebra-L`, `disc-D`) and mesh variant (raw, smoothed, "
             "conventional) in `results/{subject}/qc/metrics.csv` and `reports/cohort_metrics.csv`, "
             "after the identifier columns `subject, structure, kind, label, variant` and followed by "
-            "`flag` (ok / warn / fail) and `flag_reason`. Generated from `spineflow.qc.METRICS`.\n\n"
+            "`flag` (ok / warn / fail) and `flag_reason`. Generated from `spineflow.qc.metrics.METRICS`.\n\n"
             + metrics_markdown() +
             "\n## Flags\n\n"
             "Each rule compares a metric (its absolute value with `abs: true`) with strict bounds "
             "`warn_above`, `fail_above`, `warn_below`, `fail_below`, on the listed `variants` (all "
             "when omitted); NaN (metric not defined for the row) never flags. A row's flag is its "
             "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
-            "and smoothed rows. Defaults (`spineflow.qc.DEFAULT_THRESHOLDS`):\n\n"
+            "and smoothed rows. Defaults (`spineflow.qc.metrics.DEFAULT_THRESHOLDS`):\n\n"
             "```yaml\n" + thresholds + "```\n")
 
 

@@ -1,0 +1,1 @@
+"""Disc smoothing with a conforming (shared-node) interface to the vertebrae."""

@@ -1,0 +1,1 @@
+"""Triangle-mesh kernels in world mm shared by every step (measures, distances)."""

@@ -1,0 +1,1 @@
+"""Reading and writing: NIfTI label maps and label schemes, sample sheets, PLY meshes."""

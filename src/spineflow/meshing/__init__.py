@@ -1,0 +1,1 @@
+"""Label map -> one closed marching-cubes surface per structure, in world mm."""

@@ -1,0 +1,1 @@
+"""Quality metrics per structure and mesh variant, and their flags."""

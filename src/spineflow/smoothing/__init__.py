@@ -1,0 +1,1 @@
+"""Vertebra smoothing: smoothing kernels, bounded fairing, contact selection, presets."""

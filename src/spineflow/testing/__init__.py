@@ -1,0 +1,1 @@
+"""Synthetic spines with ground truth and the fidelity scoring used by tests and benchmarks."""
