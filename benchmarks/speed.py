@@ -265,12 +265,16 @@ def child_spineflow(spec: dict) -> dict:
             subject / "meshes" / "conventional", subject / "interfaces", config)
     status["smooth"] = manifest.get("error") or manifest["status"]
     with meter.scope("qc_subject"):
-        manifest = pipeline.qc_subject("bench", subject, subject / "qc", subject / "status.json",
-                                       config)
+        manifest = pipeline.qc_subject("bench", subject / "meshes" / "raw",
+                                       subject / "meshes" / "smoothed",
+                                       subject / "meshes" / "conventional", subject / "qc",
+                                       subject / "status.json", config)
     status["qc"] = manifest.get("error") or manifest["status"]
     with meter.scope("cohort_report"):
-        pipeline.cohort_report(work / "results", work / "report.html", work / "report.csv",
-                               ["bench"], [], config)
+        pipeline.cohort_report(["bench"], [subject / "status.json"],
+                               [subject / "qc" / "metrics.csv"], [subject / "qc" / "view.json"],
+                               work / "report.html", work / "report.csv", [], config,
+                               work / "results")
     raw = pipeline.read_meshes(subject / "meshes" / "raw")
     meter._checkpoint()
     return {"rows": spineflow_rows(meter), "peak_seen_mb": meter.max_seen,

@@ -216,3 +216,30 @@ def test_native_crash_is_recorded_not_fatal(tmp_path):
     assert not list(tmp_path.rglob("*.tmp"))
     assert run_isolated(_ok, str(raw), subject="s1", stage="mesh", folders=[raw]) == 0
     assert json.loads((raw / MANIFEST).read_text()) == {"status": "ok"}
+
+
+def _abort_qc(*args) -> None:
+    faulthandler.disable()
+    os.abort()
+
+
+def test_native_crash_in_qc_still_leaves_the_files_the_report_reads(tmp_path, monkeypatch):
+    import pandas as pd
+
+    from spineflow import pipeline
+    from spineflow.qc import metrics as qc
+
+    subject = tmp_path / "results" / "s1"
+    monkeypatch.setattr(pipeline, "qc_subject", _abort_qc)  # the forked child inherits it
+    code = pipeline.run_qc_stage("s1", *(subject / "meshes" / v for v in qc.VARIANTS),
+                                 subject / "qc", subject / "status.json")
+    assert code == -signal.SIGABRT
+    error = "subject s1: internal error: the qc stage process killed by signal SIGABRT"
+    assert json.loads((subject / "qc" / MANIFEST).read_text())["error"] == error
+    status = json.loads((subject / "status.json").read_text())
+    assert (status["status"], status["stage"], status["error"]) == ("failed", "qc", error)
+    metrics = pd.read_csv(subject / "qc" / "metrics.csv")
+    assert metrics.empty and list(metrics.columns[:5]) == list(qc.ID_COLUMNS)
+    view = json.loads((subject / "qc" / "view.json").read_text())
+    assert view["subject"] == "s1" and view["structures"] == []
+    assert not list(tmp_path.rglob("*.tmp"))

@@ -13,7 +13,10 @@ import pandas as pd
 import pytest
 
 from spineflow.qc import metrics as qc
-from spineflow.report import build_cohort_report, json_for_script, write_subject_qc
+from spineflow.pipeline import qc_subject
+from spineflow.qc.subject import subject_mesh_folders, write_empty_qc, write_subject_qc
+from spineflow.report import build_cohort_report, find_subject_files, json_for_script
+from spineflow.stage import MANIFEST, write_json
 from spineflow.testing.report_sample import sample_meshes, write_sample_results, write_status
 from spineflow.report.view import cluster_decimate
 
@@ -23,10 +26,10 @@ EVIL = "<script>alert(1)</script>"
 @pytest.fixture(scope="module")
 def cohort(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
-    write_sample_results(root / "results", failed={"bad": EVIL})
+    write_sample_results(root / "results", failed={"bad": EVIL}, qc=True)
     html_path, csv_path = root / "reports" / "cohort_qc.html", root / "reports" / "cohort_metrics.csv"
-    summary = build_cohort_report(root / "results", html_path, csv_path,
-                                  subjects=["sub-01", "sub-02", EVIL, "sub-never"])
+    inputs = find_subject_files(root / "results", ["sub-01", "sub-02", EVIL, "sub-never"])
+    summary = build_cohort_report(inputs, html_path, csv_path, source=str(root / "results"))
     return {"root": root, "html": html_path, "csv": csv_path, "summary": summary,
             "text": html_path.read_text(encoding="utf-8")}
 
@@ -122,36 +125,66 @@ def test_writes_are_atomic_and_complete(cohort):
 def test_precomputed_qc_files_are_used_and_flags_recomputed(tmp_path):
     results = write_sample_results(tmp_path / "results", subjects=("sub-01",), spike_mm=0)
     csv = results / "sub-01" / "qc" / "metrics.csv"
-    frame = write_subject_qc(results / "sub-01", csv, results / "sub-01" / "qc" / "view.json")
+    frame = write_subject_qc(subject_mesh_folders(results / "sub-01"), csv,
+                             results / "sub-01" / "qc" / "view.json", "sub-01")
     assert (frame["flag"] != "fail").all()
     edited = pd.read_csv(csv)
     row = (edited["structure"] == "vertebra-20") & (edited["variant"] == "smoothed")
     edited.loc[row, "volume_change_pct"] = 50.0
     edited.to_csv(csv, index=False)
     out_csv = tmp_path / "cohort.csv"
-    build_cohort_report(results, tmp_path / "cohort.html", out_csv, compute_missing=False)
+    build_cohort_report(find_subject_files(results), tmp_path / "cohort.html", out_csv)
     cohort = pd.read_csv(out_csv)
     assert cohort.loc[row.to_numpy(), "flag"].tolist() == ["fail"]
     assert "volume_change_pct|=50 > 5 (fail)" in cohort.loc[row.to_numpy(), "flag_reason"].iloc[0]
-    summary = build_cohort_report(results, tmp_path / "lenient.html", tmp_path / "lenient.csv",
-                                  thresholds={}, max_3d_subjects=0)
+    summary = build_cohort_report(find_subject_files(results), tmp_path / "lenient.html",
+                                  tmp_path / "lenient.csv", thresholds={}, max_3d_subjects=0)
     assert summary.verdicts == {"ok": 3, "warn": 0, "fail": 0} and summary.subjects_3d == []
     assert 'class="subject-view"' not in (tmp_path / "lenient.html").read_text()
 
 
 def test_a_broken_subject_does_not_block_the_report(tmp_path):
-    results = write_sample_results(tmp_path / "results", subjects=("sub-01",), spike_mm=0)
-    broken = results / "sub-02" / "meshes" / "raw" / "vertebra-20.ply"
+    results = write_sample_results(tmp_path / "results", subjects=("sub-01",), spike_mm=0, qc=True)
+    subject = results / "sub-02"
+    broken = subject / "meshes" / "raw" / "vertebra-20.ply"
     broken.parent.mkdir(parents=True)
     broken.write_bytes(b"not a ply file")
-    write_status(results / "sub-02", {"subject": "sub-02", "status": "ok"})
-    summary = build_cohort_report(results, tmp_path / "r.html", tmp_path / "r.csv",
-                                  max_3d_subjects=1)
+    for stage, variant in (("mesh", "raw"), ("smooth", "smoothed"), ("smooth", "conventional")):
+        write_json(subject / "meshes" / variant / MANIFEST,
+                   {"subject": "sub-02", "stage": stage, "status": "ok"})
+    # the QC stage records the failure and writes empty, well-formed outputs
+    status = qc_subject("sub-02", *(subject / "meshes" / v for v in qc.VARIANTS),
+                        subject / "qc", subject / "status.json")
+    assert status["status"] == "failed" and status["stage"] == "qc"
+    assert pd.read_csv(subject / "qc" / "metrics.csv").empty
+    assert json.loads((subject / "qc" / "view.json").read_text())["structures"] == []
+    summary = build_cohort_report(find_subject_files(results), tmp_path / "r.html",
+                                  tmp_path / "r.csv", max_3d_subjects=1)
     assert summary.subjects_failed == 1 and summary.subjects_ok == 1
     assert summary.subjects_3d == ["sub-01"]
     text = (tmp_path / "r.html").read_text()
     assert re.search(r"sub-02</td><td class=\"fail\">failed</td><td>qc</td><td class=\"error\">"
-                     r"ValueError: [^<]*not a PLY file", text)
+                     r"internal error \(ValueError\): [^<]*not a PLY file", text)
+
+
+def test_a_subject_without_qc_outputs_is_listed_not_recomputed(tmp_path):
+    results = write_sample_results(tmp_path / "results", subjects=("sub-01", "sub-02"),
+                                   spike_mm=0)
+    write_subject_qc(subject_mesh_folders(results / "sub-01"), results / "sub-01" / "qc" / "metrics.csv",
+                     results / "sub-01" / "qc" / "view.json", "sub-01")
+    write_status(results / "sub-03", {"subject": "sub-03", "status": "ok"})
+    summary = build_cohort_report(find_subject_files(results, ["sub-01", "sub-02", "sub-03", "sub-04"]),
+                                  tmp_path / "r.html", tmp_path / "r.csv")
+    # sub-02 has meshes but no QC outputs: the report reads QC outputs only
+    assert not (results / "sub-02" / "qc").exists()
+    assert (summary.subjects, summary.subjects_ok, summary.subjects_failed,
+            summary.subjects_missing) == (4, 1, 2, 1)
+    assert summary.rows == 8 and summary.subjects_3d == ["sub-01"]
+    assert set(pd.read_csv(tmp_path / "r.csv")["subject"]) == {"sub-01"}
+    rows = re.findall(r'<tr class="failed-subject">(.*?)</tr>', (tmp_path / "r.html").read_text())
+    assert [re.findall(r"<td[^>]*>([^<]*)</td>", row)[:3] for row in rows] == [
+        ["sub-02", "failed", "qc"], ["sub-03", "failed", "qc"], ["sub-04", "missing", ""]]
+    assert all("no QC outputs" in row and "metrics.csv is missing" in row for row in rows[:2])
 
 
 def test_cluster_decimation_reaches_the_target_and_stays_on_the_surface():
@@ -167,20 +200,20 @@ def test_cluster_decimation_reaches_the_target_and_stays_on_the_surface():
 
 
 def test_report_on_an_empty_results_folder(tmp_path):
-    summary = build_cohort_report(tmp_path / "nothing", tmp_path / "e.html", tmp_path / "e.csv",
-                                  subjects=["a"])
+    summary = build_cohort_report(find_subject_files(tmp_path / "nothing", ["a"]),
+                                  tmp_path / "e.html", tmp_path / "e.csv")
     assert summary.subjects == 1 and summary.subjects_missing == 1 and summary.rows == 0
     assert list(pd.read_csv(tmp_path / "e.csv").columns[:5]) == list(qc.ID_COLUMNS)
     assert "No meshes to show." in (tmp_path / "e.html").read_text()
 
 
 def test_failed_subject_with_empty_qc_files_takes_no_3d_slot(tmp_path):
-    results = write_sample_results(tmp_path / "results", subjects=("sub-b",), spike_mm=0)
+    results = write_sample_results(tmp_path / "results", subjects=("sub-b",), spike_mm=0, qc=True)
     failed = results / "sub-a"
-    write_subject_qc(failed / "no-meshes", failed / "qc" / "metrics.csv", failed / "qc" / "view.json",
-                     "sub-a")  # what the pipeline writes for a subject whose meshing failed
+    write_empty_qc(failed / "qc" / "metrics.csv", failed / "qc" / "view.json",
+                   "sub-a")  # what the pipeline writes for a subject whose meshing failed
     write_status(failed, {"subject": "sub-a", "status": "failed", "stage": "mesh", "error": "bad"})
     # no flags anywhere, so only the ordering (sub-a first) could give sub-a the one slot
-    summary = build_cohort_report(results, tmp_path / "r.html", tmp_path / "r.csv",
+    summary = build_cohort_report(find_subject_files(results), tmp_path / "r.html", tmp_path / "r.csv",
                                   thresholds={}, max_3d_subjects=1)
     assert summary.subjects_3d == ["sub-b"] and summary.subjects_failed == 1

@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from spineflow.report import build_cohort_report
+from spineflow.report import build_cohort_report, find_subject_files
 from spineflow.testing.report_sample import write_sample_results
 
 pytestmark = pytest.mark.browser
@@ -281,9 +281,10 @@ def browser(tmp_path_factory):
     if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
         raise RuntimeError(f"Chromium not found at {CHROMIUM}: install the Debian chromium package")
     root = tmp_path_factory.mktemp("browser")
-    write_sample_results(root / "results", failed={"bad": EVIL})
+    write_sample_results(root / "results", failed={"bad": EVIL}, qc=True)
     report, csv = root / "reports" / "cohort_qc.html", root / "reports" / "cohort_metrics.csv"
-    build_cohort_report(root / "results", report, csv)
+    build_cohort_report(find_subject_files(root / "results"), report, csv,
+                        source=str(root / "results"))
     proxy = _RefusingProxy()
     tools = DevTools(root / "profile", proxy.server_address[1])
     try:

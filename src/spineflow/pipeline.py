@@ -19,7 +19,8 @@ import numpy as np
 from .io.labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
                      vertebra_above)
 from .io.ply import SurfaceMesh, read_ply, write_ply
-from .stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, write_json
+from .stage import (MANIFEST, atomic_folder, read_manifest, recorded_failure, run_isolated,
+                    write_json)
 from .meshing.surfaces import structure_surfaces
 
 log = logging.getLogger("spineflow")
@@ -173,21 +174,22 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
         manifest["structures"][name] = info
 
 
-def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str | os.PathLike,
+def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str | os.PathLike,
+               conventional_folder: str | os.PathLike, qc_folder: str | os.PathLike,
                status_path: str | os.PathLike, config: dict | None = None) -> dict:
     """QC metrics and viewer data of one subject, then its overall ``status.json``.
 
-    Writes ``qc_folder/metrics.csv`` (one row per structure and variant, flagged with the
-    config's ``qc.thresholds``), ``qc_folder/view.json`` (decimated meshes for the report)
-    and ``status_path``: ``{subject, status, stage, error, notes}`` where ``stage`` is the
-    first stage that failed. Returns the status.
+    Reads the mesh and smoothing stage folders (their manifests and ``{structure}.ply``);
+    writes ``qc_folder/metrics.csv`` (one row per structure and variant, flagged with the
+    config's ``qc.thresholds``), ``qc_folder/view.json`` (decimated meshes for the report),
+    ``qc_folder/manifest.json`` and ``status_path``: ``{subject, status, stage, error, notes}``
+    where ``stage`` is the first stage that failed. A failed subject gets well-formed empty
+    ``metrics.csv`` / ``view.json``. Returns the status.
     """
-    from .report import write_subject_qc
+    from .qc.subject import write_empty_qc, write_subject_qc
 
     config = config or {}
-    subject_folder = Path(subject_folder)
-    meshes = subject_folder / "meshes"
-    stages = {"mesh": read_manifest(meshes / "raw"), "smooth": read_manifest(meshes / "smoothed")}
+    stages = {"mesh": read_manifest(raw_folder), "smooth": read_manifest(smoothed_folder)}
     status: dict = {"subject": subject, "status": "ok", "stage": None, "error": None,
                     "notes": list(stages["mesh"].get("notes", []))}
     for stage, manifest in stages.items():
@@ -199,20 +201,42 @@ def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str |
         status["notes"] += _structure_notes(stages)
     qc_config = config.get("qc", {})
     manifest: dict = {"subject": subject, "stage": "qc", "status": status["status"]}
+    mesh_folders = {"raw": raw_folder, "smoothed": smoothed_folder,
+                    "conventional": conventional_folder}
     with atomic_folder(qc_folder) as folder:
         if status["status"] == "ok":
             with recorded_failure(manifest, subject, "qc"):
-                write_subject_qc(subject_folder, folder / "metrics.csv", folder / "view.json",
+                write_subject_qc(mesh_folders, folder / "metrics.csv", folder / "view.json",
                                  subject, thresholds=qc_config.get("thresholds"),
                                  faces_per_structure=qc_config.get("view_faces_per_structure",
                                                                    1500))
             if manifest["status"] != "ok":
                 status.update(status="failed", stage="qc", error=manifest["error"])
         if not (folder / "metrics.csv").exists():
-            write_subject_qc(None, folder / "metrics.csv", folder / "view.json", subject)
+            write_empty_qc(folder / "metrics.csv", folder / "view.json", subject)
         write_json(folder / MANIFEST, manifest)
     write_json(status_path, status)
     return status
+
+
+def run_qc_stage(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str | os.PathLike,
+                 conventional_folder: str | os.PathLike, qc_folder: str | os.PathLike,
+                 status_path: str | os.PathLike, config: dict | None = None) -> int:
+    """:func:`qc_subject` in a child process (:func:`spineflow.stage.run_isolated`).
+
+    When the child crashes (native abort, out of memory) the subject is recorded as failed
+    and still gets well-formed empty ``metrics.csv`` / ``view.json``, so every output the
+    workflow declares exists and the report goes on. Returns the child's exit code.
+    """
+    from .qc.subject import write_empty_qc
+
+    code = run_isolated(qc_subject, subject, raw_folder, smoothed_folder, conventional_folder,
+                        qc_folder, status_path, config, subject=subject, stage="qc",
+                        folders=[qc_folder], status_files=[status_path])
+    if code != 0:
+        qc_folder = Path(qc_folder)
+        write_empty_qc(qc_folder / "metrics.csv", qc_folder / "view.json", subject)
+    return code
 
 
 def _structure_notes(stages: dict[str, dict]) -> list[str]:
@@ -231,23 +255,32 @@ def _structure_notes(stages: dict[str, dict]) -> list[str]:
     return notes
 
 
-def cohort_report(results_folder: str | os.PathLike, html_path: str | os.PathLike,
-                  csv_path: str | os.PathLike, subjects: list[str],
-                  rejected: list[dict] | None = None, config: dict | None = None):
+def cohort_report(subjects: list[str], status_paths: list[str | os.PathLike],
+                  metrics_paths: list[str | os.PathLike], view_paths: list[str | os.PathLike],
+                  html_path: str | os.PathLike, csv_path: str | os.PathLike,
+                  rejected: list[dict] | None = None, config: dict | None = None,
+                  source: str | os.PathLike = "results"):
     """Build the cohort report over ``subjects``; rejected sheet rows are listed as failed.
 
+    ``status_paths``, ``metrics_paths``, ``view_paths``: each subject's ``status.json``,
+    ``qc/metrics.csv`` and ``qc/view.json`` (same order as ``subjects``), the only files read.
     ``rejected`` rows are ``{subject, row, reason}``; their ids are never used as paths.
-    The report only reads what the QC stage wrote: it computes nothing from meshes, so a
-    subject whose QC crashed is listed as failed instead of crashing the report too.
+    ``source`` (the results folder) is only shown on the page. The report computes nothing
+    from meshes, so a subject whose QC crashed is listed as failed instead of crashing the
+    report too.
     """
-    from .report import build_cohort_report
+    from .report import SubjectQcFiles, build_cohort_report
 
     config = config or {}
+    if not len(subjects) == len(status_paths) == len(metrics_paths) == len(view_paths):
+        raise ValueError("cohort_report: one status, metrics and view file per subject")
+    inputs = [SubjectQcFiles(subject, Path(status), Path(metrics), Path(view))
+              for subject, status, metrics, view
+              in zip(subjects, status_paths, metrics_paths, view_paths)]
     statuses = {row["subject"]: {"status": "failed", "stage": "sample sheet",
                                  "error": f"sample sheet row {row['row']}: {row['reason']}"}
                 for row in rejected or []}
     qc_config = config.get("qc", {})
-    return build_cohort_report(results_folder, html_path, csv_path, subjects=list(subjects),
+    return build_cohort_report(inputs, html_path, csv_path, source=str(Path(source)),
                                statuses=statuses, thresholds=qc_config.get("thresholds"),
-                               max_3d_subjects=qc_config.get("report_3d_subjects", 8),
-                               compute_missing=False)
+                               max_3d_subjects=qc_config.get("report_3d_subjects", 8))

@@ -1,9 +1,7 @@
-from spineflow.pipeline import qc_subject
-from spineflow.stage import run_isolated
+from spineflow.pipeline import run_qc_stage
 from spineflow.workflow_support import logged
 
-subject = snakemake.wildcards.subject
 with logged(snakemake.log[0]):
-    run_isolated(qc_subject, subject, snakemake.params.subject_folder, snakemake.output.qc,
-                 snakemake.output.status, snakemake.params.config, subject=subject, stage="qc",
-                 folders=[snakemake.output.qc], status_files=[snakemake.output.status])
+    run_qc_stage(snakemake.wildcards.subject, snakemake.input.raw, snakemake.input.smoothed,
+                 snakemake.input.conventional, snakemake.params.qc_folder,
+                 snakemake.output.status, snakemake.params.config)

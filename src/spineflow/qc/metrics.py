@@ -12,7 +12,7 @@ from __future__ import annotations
 import html
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -581,9 +581,18 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
 def subject_meshes(subject_dir: str | os.PathLike) -> dict[str, dict[str, SurfaceMesh]]:
     """structure name -> variant -> mesh, for every PLY under ``{subject_dir}/meshes/*/``."""
     subject_dir = Path(subject_dir)
+    return variant_meshes({variant: subject_dir / "meshes" / variant for variant in VARIANTS})
+
+
+def variant_meshes(folders: Mapping[str, str | os.PathLike | None]
+                   ) -> dict[str, dict[str, SurfaceMesh]]:
+    """structure name -> variant -> mesh, for every ``{structure}.ply`` in each variant's folder
+    (``folders``: variant -> folder; a variant missing or None is skipped)."""
     found: dict[str, dict[str, SurfaceMesh]] = {}
     for variant in VARIANTS:
-        for path in sorted((subject_dir / "meshes" / variant).glob("*.ply")):
+        if folders.get(variant) is None:
+            continue
+        for path in sorted(Path(folders[variant]).glob("*.ply")):
             try:
                 parse_structure_name(path.stem)
             except ValueError:
@@ -700,6 +709,16 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
     frame["flag"] = [FLAG_LEVELS[k] for k in level]
     frame["flag_reason"] = ["; ".join(r) for r in reasons]
     return frame
+
+
+def structure_flags(frame: pd.DataFrame, variants: tuple[str, ...] = ("raw", "smoothed")) -> dict[str, str]:
+    """structure -> worst flag over the flagged rows of ``variants`` (the structure's verdict)."""
+    if "flag" not in frame or frame.empty:
+        return {}
+    rows = frame[frame["variant"].isin(variants)]
+    rank = rows["flag"].map({level: i for i, level in enumerate(FLAG_LEVELS)})
+    worst = rank.groupby(rows["structure"]).max()
+    return {name: FLAG_LEVELS[int(level)] for name, level in worst.items()}
 
 
 def _format(value: float) -> str:

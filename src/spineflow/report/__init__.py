@@ -1,7 +1,11 @@
-"""Cohort QC report: a self-contained HTML file with plots, tables and a 3D viewer."""
+"""Cohort QC report: a self-contained HTML file with plots, tables and a 3D viewer.
 
-from .build import ReportSummary, build_cohort_report, json_for_script
-from .view import subject_qc, subject_view, write_subject_qc
+The report reads only what the QC stage wrote per subject (``status.json``,
+``qc/metrics.csv``, ``qc/view.json``); it computes nothing from meshes.
+"""
 
-__all__ = ["ReportSummary", "build_cohort_report", "json_for_script", "subject_qc",
-           "subject_view", "write_subject_qc"]
+from .build import ReportSummary, SubjectQcFiles, build_cohort_report, find_subject_files, json_for_script
+from .view import subject_view
+
+__all__ = ["ReportSummary", "SubjectQcFiles", "build_cohort_report", "find_subject_files",
+           "json_for_script", "subject_view"]

@@ -20,6 +20,7 @@ import html
 import json
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import resources
@@ -28,10 +29,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..qc import metrics as qc
 from ..io.ply import atomic_path
+from ..qc import metrics as qc
 from .plots import level_box_plot, level_name
-from .view import structure_flags, subject_qc, subject_view
 
 KEY_PLOTS = (  # metric, kind, variants, title
     ("endplate_abs_h_mean", "vertebra", ("raw", "smoothed", "conventional"),
@@ -54,13 +54,34 @@ TABLE_METRICS = ("volume_change_pct", "max_distance_to_raw_mm", "self_intersecti
 VERDICT_VARIANTS = ("raw", "smoothed")
 
 
+@dataclass(frozen=True)
+class SubjectQcFiles:
+    """The QC outputs of one subject, all the report reads of it (any may be missing).
+
+    ``status``: ``status.json`` (ok / failed, failing stage, error, notes); ``metrics``:
+    ``qc/metrics.csv``; ``view``: ``qc/view.json``.
+    """
+
+    subject: str
+    status: Path | None = None
+    metrics: Path | None = None
+    view: Path | None = None
+
+    @classmethod
+    def in_folder(cls, folder: str | os.PathLike, subject: str) -> SubjectQcFiles:
+        """The files of a ``results/{subject}`` folder."""
+        folder = Path(folder)
+        return cls(subject, folder / "status.json", folder / "qc" / "metrics.csv",
+                   folder / "qc" / "view.json")
+
+
 @dataclass(eq=False)
 class SubjectRecord:
     """What the report knows of one subject."""
 
     subject: str
-    folder: Path | None
-    status: str  # ok, failed, missing (no status and no results)
+    files: SubjectQcFiles
+    status: str  # ok, failed, missing (no status and no QC outputs)
     stage: str = ""
     error: str = ""
     notes: list[str] = field(default_factory=list)
@@ -106,11 +127,12 @@ def _csp_hash(text: str) -> str:
     return "'sha256-" + base64.b64encode(hashlib.sha256(text.encode("utf-8")).digest()).decode() + "'"
 
 
-def read_status(folder: Path) -> dict:
-    """``status.json`` of a subject folder ({} when missing or unreadable)."""
-    path = folder / "status.json"
+def read_status(path: Path | None) -> dict:
+    """A subject's ``status.json`` ({} when missing or unreadable)."""
+    if path is None:
+        return {}
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
         return data if isinstance(data, dict) else {}
     except (OSError, ValueError):
         return {}
@@ -121,83 +143,90 @@ def _one_line(value: object, limit: int = 500) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "\u2026"
 
 
-def collect_subjects(results_dir: Path, subjects: list[str] | None = None,
-                     statuses: dict[str, dict] | None = None) -> list[SubjectRecord]:
-    """Every subject folder under ``results_dir`` plus any expected subject without one.
+def find_subject_files(results_dir: str | os.PathLike,
+                       subjects: list[str] | None = None) -> list[SubjectQcFiles]:
+    """The QC outputs of every subject folder under ``results_dir`` plus any expected subject
+    without one (for running the report by hand; the workflow passes its inputs instead).
 
-    The subject id is ``status.json``'s ``subject`` when present, else the folder name;
-    ``statuses`` (subject -> status dict) overrides the files.
+    A folder counts when it holds ``status.json``, ``meshes/`` or ``qc/``; its subject id is
+    ``status.json``'s ``subject`` when present, else the folder name. Order: ``subjects``
+    first (in their order), then the others by id.
     """
-    records: dict[str, SubjectRecord] = {}
+    results_dir = Path(results_dir)
+    found: dict[str, SubjectQcFiles] = {}
     folders = sorted(p for p in results_dir.iterdir() if p.is_dir()) if results_dir.is_dir() else []
     for folder in folders:
         if not any((folder / name).exists() for name in ("status.json", "meshes", "qc")):
             continue
-        status = read_status(folder)
-        subject = str(status.get("subject") or folder.name)
-        records[subject] = SubjectRecord(subject, folder, "", notes=[])
-        records[subject].stage = str(status.get("stage") or "")
-        records[subject].error = _one_line(status.get("error"))
-        records[subject].notes = [_one_line(n) for n in status.get("notes") or []]
-        records[subject].status = str(status.get("status") or "")
+        subject = str(read_status(folder / "status.json").get("subject") or folder.name)
+        found[subject] = SubjectQcFiles.in_folder(folder, subject)
     for subject in subjects or []:
-        if subject not in records:
-            folder = results_dir / subject
-            records[subject] = SubjectRecord(subject, folder if folder.is_dir() else None, "")
+        if subject not in found:
+            found[subject] = SubjectQcFiles.in_folder(results_dir / subject, subject)
+    order = {s: i for i, s in enumerate(subjects or [])}
+    return sorted(found.values(), key=lambda f: (order.get(f.subject, len(order)), f.subject))
+
+
+def collect_subjects(inputs: Sequence[SubjectQcFiles],
+                     statuses: dict[str, dict] | None = None) -> list[SubjectRecord]:
+    """One record per subject of ``inputs`` (their ``status.json`` read) plus any subject only
+    in ``statuses`` (subject -> status dict, overriding the files), in ``inputs`` order, then
+    the others by id."""
+    records: dict[str, SubjectRecord] = {}
+    for files in inputs:
+        status = read_status(files.status)
+        records[files.subject] = SubjectRecord(
+            files.subject, files, str(status.get("status") or ""),
+            stage=str(status.get("stage") or ""), error=_one_line(status.get("error")),
+            notes=[_one_line(n) for n in status.get("notes") or []])
     for subject, status in (statuses or {}).items():
-        record = records.setdefault(subject, SubjectRecord(subject, None, ""))
+        record = records.setdefault(subject, SubjectRecord(subject, SubjectQcFiles(subject), ""))
         record.status = str(status.get("status") or record.status)
         record.stage = str(status.get("stage") or record.stage)
         record.error = _one_line(status.get("error") or record.error)
         record.notes = [_one_line(n) for n in status.get("notes") or record.notes]
-    order = {s: i for i, s in enumerate(subjects or [])}
+    order = {files.subject: i for i, files in enumerate(inputs)}
     return sorted(records.values(), key=lambda r: (order.get(r.subject, len(order)), r.subject))
 
 
-def _has_meshes(folder: Path | None) -> bool:
-    return folder is not None and any((folder / "meshes").glob("*/*.ply"))
+def load_metrics(record: SubjectRecord) -> None:
+    """Fill ``record.metrics`` from ``qc/metrics.csv``, unflagged.
 
-
-def load_metrics(record: SubjectRecord, thresholds: dict, compute_missing: bool) -> None:
-    """Fill ``record.metrics`` from ``qc/metrics.csv`` (or compute it from the meshes), unflagged."""
+    Without a readable file the subject is ``missing`` (no status either) or ``failed``
+    (its status says ok, but QC left no outputs).
+    """
     frame = None
-    csv = record.folder / "qc" / "metrics.csv" if record.folder else None
-    if csv is not None and csv.exists():
+    path = record.files.metrics
+    if path is not None and path.exists():
         try:
-            frame = pd.read_csv(csv)
+            frame = pd.read_csv(path)
         except (OSError, ValueError, pd.errors.EmptyDataError):
             frame = None
-    if frame is None and compute_missing and _has_meshes(record.folder):
-        frame, record.view = subject_qc(record.folder, record.subject, thresholds=thresholds)
     if frame is not None:
         frame = frame.drop(columns=[c for c in ("flag", "flag_reason") if c in frame])
         frame["subject"] = record.subject
         record.metrics = frame
     if not record.status:
         record.status = "ok" if record.metrics is not None else "missing"
+    elif record.status == "ok" and record.metrics is None:
+        record.status, record.stage = "failed", "qc"
+        record.error = _one_line(f"no QC outputs: {path} is missing or unreadable")
 
 
-def load_view(record: SubjectRecord, faces_per_structure: int, compute_missing: bool = True) -> None:
-    """Fill ``record.view`` from ``qc/view.json``, else (``compute_missing``) from the meshes."""
-    if record.view is not None or record.folder is None:
+def load_view(record: SubjectRecord) -> None:
+    """Fill ``record.view`` from ``qc/view.json``, its structure flags from ``record.metrics``
+    (flagged with the report's thresholds) when present."""
+    path = record.files.view
+    if record.view is not None or path is None or not path.exists():
         return
-    path = record.folder / "qc" / "view.json"
-    if path.exists():
-        try:
-            record.view = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            record.view = None
-    if record.view is None and compute_missing and _has_meshes(record.folder):
-        meshes = qc.subject_meshes(record.folder)
-        curvatures = {name: {variant: qc.mean_curvature(m.vertices, m.faces)
-                             for variant, m in variants.items()}
-                      for name, variants in meshes.items()}
-        flags = structure_flags(record.metrics) if record.metrics is not None else {}
-        record.view = subject_view(record.subject, meshes, curvatures, flags, faces_per_structure)
+    try:
+        record.view = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        record.view = None
     if record.view is not None:
         record.view["subject"] = record.subject
         if record.metrics is not None:
-            flags = structure_flags(record.metrics)
+            flags = qc.structure_flags(record.metrics)
             for structure in record.view.get("structures", []):
                 structure["flag"] = flags.get(structure["name"], structure.get("flag", "ok"))
 
@@ -448,104 +477,168 @@ class CohortRows:
         return pd.concat(parts, ignore_index=True).head(self.max_flagged)
 
 
-def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.PathLike,
-                        output_csv: str | os.PathLike, *, subjects: list[str] | None = None,
+def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.PathLike,
+                        output_csv: str | os.PathLike, *, source: str = "",
                         statuses: dict[str, dict] | None = None,
                         thresholds: dict[str, dict] | None = None, max_3d_subjects: int = 8,
                         faces_per_structure: int = 1200, max_table_rows: int = 5000,
-                        compute_missing: bool = True, title: str = "spineflow cohort QC",
+                        title: str = "spineflow cohort QC",
                         notes: list[str] | None = None) -> ReportSummary:
     """Write the cohort HTML report and the cohort metrics CSV; never fails on a bad subject.
 
     Parameters
     ----------
-    results_dir : folder of ``{subject}/`` result folders (``status.json``, ``meshes/``,
-        ``qc/metrics.csv``, ``qc/view.json``).
+    inputs : every subject's QC outputs, in cohort order (the workflow's declared inputs, or
+        :func:`find_subject_files` of a results folder). Only these files are read: a subject
+        without ``qc/metrics.csv`` is listed as missing (no status) or failed.
     output_html, output_csv : files written (atomically).
-    subjects : expected subject ids (the sample sheet), so subjects that produced nothing are
-        listed as missing; default: the folders found.
-    statuses : subject -> ``{"status", "stage", "error", "notes"}`` overriding ``status.json``.
+    source : where the results are, shown under the title (e.g. the results folder).
+    statuses : subject -> ``{"status", "stage", "error", "notes"}`` overriding ``status.json``
+        (subjects not in ``inputs`` are added, e.g. rejected sample-sheet rows).
     thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`); flags are
         recomputed here, so changing thresholds needs no QC rerun.
     max_3d_subjects : subjects with an embedded 3D view (worst first; see the module docstring).
-    faces_per_structure : decimation target of views computed here (``qc/view.json`` is used
-        as it is).
+    faces_per_structure : decimation target named in the 3D note when no view records its own.
     max_table_rows : cap of the flagged-rows and subjects tables.
-    compute_missing : compute metrics from the meshes of a subject without ``qc/metrics.csv``.
     title : page title. notes : extra lines shown under the title (e.g. the label scheme).
 
     Returns
     -------
     ReportSummary with the numbers shown in the summary.
     """
-    results_dir = Path(results_dir)
     thresholds = qc.DEFAULT_THRESHOLDS if thresholds is None else thresholds
     qc.check_thresholds(thresholds)
-    records = collect_subjects(results_dir, subjects, statuses)
-    output_csv = Path(output_csv)
-    output_csv.parent.mkdir(parents=True, exist_ok=True)
-    temporary_csv = atomic_path(output_csv)
+    records = collect_subjects(inputs, statuses)
+    cohort = write_cohort_csv(records, Path(output_csv), thresholds, max_table_rows)
+    chosen = choose_3d_subjects(records, max_3d_subjects)
+    shown = view_sections(records, chosen, thresholds)
+    summary = summarise(records, cohort, chosen, shown)
+    page = render_page(title, source, notes, summary, records, cohort, shown, thresholds,
+                       max_3d_subjects, faces_per_structure, max_table_rows)
+    _write_atomic(Path(output_html), page)
+    summary.html_bytes = len(page.encode("utf-8"))
+    return summary
+
+
+def _add_subject_rows(cohort: CohortRows, record: SubjectRecord, thresholds: dict) -> None:
+    """Read one subject's QC rows, flag them and add them to ``cohort``; a subject whose rows
+    cannot be read or flagged is listed as failed at the qc stage."""
     try:
-        with open(temporary_csv, "w", encoding="utf-8", newline="") as handle:
+        load_metrics(record)
+        if record.metrics is not None and not record.metrics.empty:
+            flagged = qc.flag_rows(record.metrics, thresholds)
+            record.verdicts = cohort.add(flagged)
+            record.structures = int(flagged["structure"].nunique())
+        record.metrics = None  # re-read for the few 3D subjects only (memory)
+    except Exception as error:  # one broken subject must not block the report
+        record.metrics = None
+        record.status = "failed"
+        record.stage = record.stage or "qc"
+        record.error = _one_line(f"{type(error).__name__}: {error}")
+
+
+def write_cohort_csv(records: list[SubjectRecord], output_csv: Path, thresholds: dict,
+                     max_table_rows: int) -> CohortRows:
+    """Stream every subject's flagged rows into the cohort CSV (written atomically); returns
+    what the page needs of them (counts, plot columns, the first flagged rows)."""
+    output_csv.parent.mkdir(parents=True, exist_ok=True)
+    temporary = atomic_path(output_csv)
+    try:
+        with open(temporary, "w", encoding="utf-8", newline="") as handle:
             cohort = CohortRows(handle, max_table_rows)
             for record in records:
-                try:
-                    load_metrics(record, thresholds, compute_missing)
-                    if record.metrics is not None and not record.metrics.empty:
-                        flagged = qc.flag_rows(record.metrics, thresholds)
-                        record.verdicts = cohort.add(flagged)
-                        record.structures = int(flagged["structure"].nunique())
-                        # keep rows only where a view was computed with them (no CSV to re-read)
-                        record.metrics = flagged if record.view is not None else None
-                except Exception as error:  # one broken subject must not block the report
-                    record.metrics = None
-                    record.status = "failed"
-                    record.stage = record.stage or "qc"
-                    record.error = _one_line(f"{type(error).__name__}: {error}")
-        os.chmod(temporary_csv, 0o644)
-        os.replace(temporary_csv, output_csv)
+                _add_subject_rows(cohort, record, thresholds)
+        os.chmod(temporary, 0o644)
+        os.replace(temporary, output_csv)
     finally:
-        if temporary_csv.exists():
-            temporary_csv.unlink()
-    candidates = [r for r in records if r.structures > 0 or _has_meshes(r.folder)]
+        if temporary.exists():
+            temporary.unlink()
+    return cohort
+
+
+def choose_3d_subjects(records: list[SubjectRecord], max_3d_subjects: int) -> list[SubjectRecord]:
+    """The subjects with QC rows that get a 3D view: most failing, then warning, structures
+    first (ties in cohort order), at most ``max_3d_subjects``."""
+    candidates = [r for r in records if r.structures > 0]
     chosen = sorted(candidates, key=lambda r: (-r.verdicts["fail"], -r.verdicts["warn"]))
-    chosen = chosen[:max(0, max_3d_subjects)]
-    for record in chosen:
-        if record.metrics is None:
-            try:
-                load_metrics(record, thresholds, compute_missing)
-                if record.metrics is not None:
-                    record.metrics = qc.flag_rows(record.metrics, thresholds)
-            except Exception:
-                record.metrics = None
-    views, anchors, sections = [], {}, []
+    return chosen[:max(0, max_3d_subjects)]
+
+
+@dataclass
+class ViewSections:
+    """The 3D views of the page: their data (embedded JSON), HTML sections and anchors."""
+
+    views: list[dict] = field(default_factory=list)
+    sections: list[str] = field(default_factory=list)
+    anchors: dict[str, str] = field(default_factory=dict)  # subject -> section id
+
+
+def view_sections(records: list[SubjectRecord], chosen: list[SubjectRecord],
+                  thresholds: dict) -> ViewSections:
+    """Load the chosen subjects' ``qc/view.json`` (flags recomputed) and their sections; a
+    subject whose view cannot be read gets a note instead."""
+    shown = ViewSections()
     for record in chosen:
         try:
-            load_view(record, faces_per_structure, compute_missing)
+            load_metrics(record)
+            if record.metrics is not None:
+                record.metrics = qc.flag_rows(record.metrics, thresholds)
+        except Exception:
+            record.metrics = None
+    for record in chosen:
+        try:
+            load_view(record)
         except Exception as error:
             record.notes.append(_one_line(f"3D view failed: {type(error).__name__}: {error}"))
             continue
         if not record.view or not record.view.get("structures"):
             continue
         anchor = f"subject-{records.index(record)}"
-        anchors[record.subject] = anchor
-        sections.append(_view_section(len(views), anchor, record))
-        views.append(record.view)
+        shown.anchors[record.subject] = anchor
+        shown.sections.append(_view_section(len(shown.views), anchor, record))
+        shown.views.append(record.view)
         record.view = None
+    return shown
 
-    summary = ReportSummary(
+
+def summarise(records: list[SubjectRecord], cohort: CohortRows, chosen: list[SubjectRecord],
+              shown: ViewSections) -> ReportSummary:
+    """The numbers of the page's summary."""
+    return ReportSummary(
         subjects=len(records),
         subjects_ok=sum(r.status == "ok" for r in records),
         subjects_failed=sum(r.status == "failed" for r in records),
         subjects_missing=sum(r.status not in ("ok", "failed") for r in records),
         structures=cohort.structures, rows=cohort.rows, verdicts=cohort.verdicts,
         flags_by_variant=cohort.by_variant,
-        subjects_3d=[r.subject for r in chosen if r.subject in anchors])
+        subjects_3d=[r.subject for r in chosen if r.subject in shown.anchors])
 
+
+def _plots_html(cohort: CohortRows) -> str:
     plot_rows = cohort.plot_frame()
-    plots = "".join(level_box_plot(plot_rows, metric, kind, variants, title_,
-                                   next(m.unit for m in qc.METRICS if m.name == metric))
-                    for metric, kind, variants, title_ in KEY_PLOTS) if len(plot_rows) else ""
+    if not len(plot_rows):
+        return ""
+    return "".join(level_box_plot(plot_rows, metric, kind, variants, title,
+                                  next(m.unit for m in qc.METRICS if m.name == metric))
+                   for metric, kind, variants, title in KEY_PLOTS)
+
+
+def _three_d_note(shown: ViewSections, subjects: int, max_3d_subjects: int,
+                  faces_per_structure: int) -> str:
+    targets = sorted({int(v.get("faces_per_structure", faces_per_structure)) for v in shown.views})
+    return (f"3D views for {len(shown.views)} of {subjects} subjects (at most {max_3d_subjects}, "
+            "the subjects with the most failing then warning structures first), meshes "
+            "decimated by vertex clustering to about "
+            f"{' / '.join(map(str, targets or [faces_per_structure]))} triangles; mean "
+            "curvature is computed on the full meshes (quadric fitting) and averaged per cluster.")
+
+
+def render_page(title: str, source: str, notes: list[str] | None, summary: ReportSummary,
+                records: list[SubjectRecord], cohort: CohortRows, shown: ViewSections,
+                thresholds: dict, max_3d_subjects: int, faces_per_structure: int,
+                max_table_rows: int) -> str:
+    """The whole HTML page (stylesheet, script and data embedded)."""
+    plots = _plots_html(cohort)
     script = _asset("viewer.js")
     style = _asset("report.css")
     csp = (f"default-src 'none'; script-src {_csp_hash(script)}; style-src {_csp_hash(style)}; "
@@ -554,13 +647,8 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
     threshold_rows = "".join(f"<tr><td><code>{esc(k)}</code></td><td><code>{esc(json.dumps(v))}</code></td></tr>"
                              for k, v in thresholds.items())
     note_lines = "".join(f"<p class=\"meta\">{esc(n)}</p>" for n in notes or [])
-    targets = sorted({int(v.get("faces_per_structure", faces_per_structure)) for v in views})
-    three_d_note = (f"3D views for {len(views)} of {len(records)} subjects (at most {max_3d_subjects}, "
-                    "the subjects with the most failing then warning structures first), meshes "
-                    "decimated by vertex clustering to about "
-                    f"{' / '.join(map(str, targets or [faces_per_structure]))} triangles; mean "
-                    "curvature is computed on the full meshes (quadric fitting) and averaged per cluster.")
-    page = f"""<!DOCTYPE html>
+    three_d_note = _three_d_note(shown, len(records), max_3d_subjects, faces_per_structure)
+    return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <meta http-equiv="Content-Security-Policy" content="{esc(csp)}">
 <meta name="viewport" content="width=device-width, initial-scale=1">
@@ -568,7 +656,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
 <style>{style}</style></head>
 <body>
 <h1>{esc(title)}</h1>
-<p class="meta">Generated {esc(generated)} from <code>{esc(results_dir)}</code>.</p>{note_lines}
+<p class="meta">Generated {esc(generated)} from <code>{esc(source)}</code>.</p>{note_lines}
 <h2 id="summary">Cohort summary</h2>
 {_summary_html(summary)}
 <h2 id="failed">Failed and missing subjects</h2>
@@ -579,19 +667,16 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
 <h2 id="flagged-structures">Flagged structures</h2>
 {_flagged_html(cohort.flagged_frame(), cohort.flagged_total)}
 <h2 id="subjects-list">Subjects</h2>
-{_subjects_html(records, anchors, max_table_rows)}
+{_subjects_html(records, shown.anchors, max_table_rows)}
 <h2 id="views">3D views</h2>
 <p>{esc(three_d_note)} Left and right panels share the camera: selective smoothing (smoothed)
 beside the conventional HC Laplace baseline, or raw beside smoothed to see the stair-steps go.</p>
-{"".join(sections) or "<p>No meshes to show.</p>"}
+{"".join(shown.sections) or "<p>No meshes to show.</p>"}
 <h2 id="metrics-reference">Metrics reference</h2>
 {qc.metrics_html()}
 <h3>Flag thresholds</h3>
 <table><thead><tr><th>metric</th><th>rule</th></tr></thead><tbody>{threshold_rows}</tbody></table>
-<script type="application/json" id="spineflow-data">{json_for_script({"views": views})}</script>
+<script type="application/json" id="spineflow-data">{json_for_script({"views": shown.views})}</script>
 <script>{script}</script>
 </body></html>
 """
-    _write_atomic(Path(output_html), page)
-    summary.html_bytes = len(page.encode("utf-8"))
-    return summary

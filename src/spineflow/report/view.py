@@ -1,10 +1,12 @@
-"""Decimated, quantised meshes for the report's 3D viewer, and one-pass subject QC.
+"""Decimated, quantised meshes for the report's 3D viewer (the format of ``qc/view.json``).
 
 A subject view is a JSON-ready dict: for every structure and variant a mesh decimated by
 vertex clustering, its vertex positions quantised to uint16 on the subject's bounding box,
 per-vertex mean curvature (computed on the full-resolution mesh, averaged per cluster)
 quantised to int8, and the endplate / interface mask, each as base64 little-endian bytes
 (faces as uint16 when the decimated mesh has at most 65536 vertices, else uint32: ``fi``).
+The QC stage (:func:`spineflow.qc.subject.subject_qc`) computes what is encoded here
+(curvature, masks, flags, areas); this module only encodes it.
 """
 
 from __future__ import annotations
@@ -16,9 +18,8 @@ import os
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-from ..qc import metrics as qc
+from ..geometry.measures import face_areas
 from ..io.ply import SurfaceMesh, atomic_path
 
 CURVATURE_LIMIT = 1.0  # 1/mm, |H| clipped here before int8 quantisation
@@ -76,7 +77,7 @@ def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray 
               area: float | None = None) -> dict:
     """One decimated, quantised mesh of the viewer (see the module docstring); ``area`` is
     the mesh's surface area in mm^2 when already known."""
-    area = qc.surface_area(mesh.vertices, mesh.faces) if area is None else area
+    area = float(face_areas(mesh.vertices, mesh.faces).sum()) if area is None else area
     cell = math.sqrt(2.0 * area / max(faces_target, 4)) if area > 0 else 1.0
     vertices, faces, cluster = cluster_decimate(mesh.vertices, mesh.faces, cell)
     n = len(vertices)
@@ -97,18 +98,22 @@ def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray 
 def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
                  curvatures: dict[str, dict[str, np.ndarray]], flags: dict[str, str] | None = None,
                  faces_per_structure: int = 1200,
-                 areas: dict[str, dict[str, float]] | None = None) -> dict:
+                 areas: dict[str, dict[str, float]] | None = None,
+                 masks: dict[str, np.ndarray | None] | None = None) -> dict:
     """Viewer data of one subject.
 
     Parameters
     ----------
     subject : subject id.
-    meshes : structure -> variant -> full-resolution mesh.
+    meshes : structure -> variant -> full-resolution mesh, structures in display order
+        (craniocaudal from the QC stage).
     curvatures : structure -> variant -> (n,) mean curvature in 1/mm (missing: zeros).
     flags : structure -> ok / warn / fail, shown by the viewer's flag colouring.
     faces_per_structure : target triangle count of each decimated mesh.
     areas : structure -> variant -> surface area in mm^2 (the QC ``area_mm2``), computed
         here when missing.
+    masks : structure -> (n,) bool endplate (vertebra) / interface (disc) mask of the
+        smoothed mesh, applied to every variant with the same vertex count (missing: none).
 
     Returns
     -------
@@ -124,8 +129,8 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
     origin = stacked.min(axis=0)
     scale = max(float((stacked.max(axis=0) - origin).max()) / 65535.0, 1e-6)
     structures = []
-    for name in sorted(meshes, key=qc.structure_sort_key):
-        mask = qc.contact_mask(name, meshes[name])
+    for name in meshes:
+        mask = (masks or {}).get(name)
         views = {}
         for variant, mesh in meshes[name].items():
             variant_mask = mask if mask is not None and len(mask) == len(mesh.vertices) else None
@@ -137,59 +142,6 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
     return {"subject": subject, "origin": origin.tolist(), "scale": scale,
             "h_limit": CURVATURE_LIMIT, "faces_per_structure": faces_per_structure,
             "structures": structures}
-
-
-def structure_flags(frame: pd.DataFrame, variants: tuple[str, ...] = ("raw", "smoothed")) -> dict[str, str]:
-    """structure -> worst flag over the rows of ``variants`` (the structure's verdict)."""
-    if "flag" not in frame or frame.empty:
-        return {}
-    rows = frame[frame["variant"].isin(variants)]
-    rank = rows["flag"].map({level: i for i, level in enumerate(qc.FLAG_LEVELS)})
-    worst = rank.groupby(rows["structure"]).max()
-    return {name: qc.FLAG_LEVELS[int(level)] for name, level in worst.items()}
-
-
-def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None,
-               interface: dict[str, dict[str, float]] | None = None,
-               thresholds: dict[str, dict] | None = None,
-               faces_per_structure: int = 1200) -> tuple[pd.DataFrame, dict]:
-    """Metrics (flagged) and viewer data of one subject, with one curvature pass per mesh.
-
-    Parameters
-    ----------
-    subject_dir : ``results/{subject}``; None for a subject without meshes (empty outputs).
-    subject : subject id (default: folder name).
-    interface : disc name -> interface numbers (:data:`spineflow.qc.metrics.INTERFACE_METRICS`);
-        discs not in it get :func:`spineflow.qc.metrics.disc_interface` (default contact thresholds).
-    thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`).
-    faces_per_structure : viewer decimation target.
-
-    Returns
-    -------
-    (metrics DataFrame with ``flag`` / ``flag_reason``, subject view dict)
-    """
-    if subject_dir is None:  # a failed subject: empty, well-formed outputs
-        meshes = {}
-    else:
-        subject_dir = Path(subject_dir)
-        subject = subject_dir.name if subject is None else subject
-        meshes = qc.subject_meshes(subject_dir)
-    curvatures: dict[str, dict[str, np.ndarray]] = {}
-    rows: list[dict] = []
-    indexes: dict = {}  # smoothed vertebra label -> SurfaceIndex, shared by its two discs
-    for name in sorted(meshes, key=qc.structure_sort_key):
-        curvatures[name] = {}
-        numbers = (interface or {}).get(name)
-        if numbers is None:
-            numbers = qc.disc_interface(name, meshes, indexes=indexes)
-        rows += qc.structure_metrics(subject, name, meshes[name], numbers, curvatures[name])
-    frame = qc.flag_rows(qc.metrics_frame(rows), thresholds)
-    areas: dict[str, dict[str, float]] = {}
-    for row in rows:
-        areas.setdefault(row["structure"], {})[row["variant"]] = row["area_mm2"]
-    view = subject_view(subject, meshes, curvatures, structure_flags(frame), faces_per_structure,
-                        areas)
-    return frame, view
 
 
 def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
@@ -204,15 +156,3 @@ def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
     finally:
         if temporary.exists():
             temporary.unlink()
-
-
-def write_subject_qc(subject_dir: str | os.PathLike | None, metrics_csv: str | os.PathLike,
-                     view_json: str | os.PathLike, subject: str | None = None,
-                     interface: dict[str, dict[str, float]] | None = None,
-                     thresholds: dict[str, dict] | None = None,
-                     faces_per_structure: int = 1200) -> pd.DataFrame:
-    """Run :func:`subject_qc` and write ``qc/metrics.csv`` and ``qc/view.json`` atomically."""
-    frame, view = subject_qc(subject_dir, subject, interface, thresholds, faces_per_structure)
-    qc.write_csv_atomic(frame, metrics_csv)
-    write_json_atomic(view, view_json)
-    return frame

@@ -18,6 +18,7 @@ from ..discs.conforming import smooth_disc
 from ..io.ply import SurfaceMesh, write_ply
 from ..smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
 from ..meshing.surfaces import mask_surface
+from ..qc.subject import subject_mesh_folders, write_subject_qc
 
 SPACING_MM = (1.0, 1.0, 2.0)
 
@@ -65,11 +66,14 @@ def write_status(folder: Path, status: dict) -> None:
 
 
 def write_sample_results(results_dir: str | os.PathLike, subjects: tuple[str, ...] = ("sub-01", "sub-02"),
-                         failed: dict[str, str] | None = None, spike_mm: float = 4.0) -> Path:
+                         failed: dict[str, str] | None = None, spike_mm: float = 4.0,
+                         qc: bool = False) -> Path:
     """Write synthetic subjects (and failed ones: folder name -> subject id) under ``results_dir``.
 
     The last subject's smoothed ``vertebra-21`` gets one vertex pushed ``spike_mm`` outward,
-    so it is flagged (distance to raw). Failed subjects get only a ``status.json``.
+    so it is flagged (distance to raw). Failed subjects get only a ``status.json``. With
+    ``qc`` every synthetic subject also gets its QC outputs (``qc/metrics.csv``,
+    ``qc/view.json``) from the QC stage's entry point, as the report needs.
     """
     results_dir = Path(results_dir)
     for index, subject in enumerate(subjects):
@@ -86,6 +90,9 @@ def write_sample_results(results_dir: str | os.PathLike, subjects: tuple[str, ..
                 write_ply(folder / "meshes" / variant / f"{name}.ply", mesh)
         write_status(folder, {"subject": subject, "status": "ok", "stage": "done", "error": "",
                               "notes": [f"synthetic subject {index + 1}"]})
+        if qc:
+            write_subject_qc(subject_mesh_folders(folder), folder / "qc" / "metrics.csv",
+                             folder / "qc" / "view.json", subject)
     for folder_name, subject in (failed or {}).items():
         write_status(results_dir / folder_name,
                      {"subject": subject, "status": "failed", "stage": "mesh",
