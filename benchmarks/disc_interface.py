@@ -24,7 +24,8 @@ import pandas as pd
 
 from spineflow.geometry import measures as geometry
 from spineflow.discs.conforming import PRESETS, contact_threshold, smooth_disc
-from spineflow.qc.interface import interface_metrics, surface_distance
+from spineflow.geometry.distance import surface_distance
+from spineflow.qc.interface import interface_metrics
 from spineflow.io.labels import disc_neighbours, load_label_map, parse_structure_name, vertebra_above
 from spineflow.smoothing.params import resolve_vertebra_params
 from spineflow.testing.phantom import DEMO_SUBJECTS, make_spine_phantom

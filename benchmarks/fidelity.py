@@ -27,11 +27,12 @@ from typing import Callable
 
 import numpy as np
 
-from spineflow.testing.fidelity import SurfaceScene, score_surface
+from spineflow.testing.fidelity import centred_index, score_surface
 from spineflow.io.labels import LabelMap, parse_structure_name, structure_name
 from spineflow.io.ply import SurfaceMesh
 from spineflow.testing.phantom import make_spine_phantom
-from spineflow.smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
+from spineflow.geometry.topology import vertex_adjacency
+from spineflow.smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian
 from spineflow.meshing.surfaces import structure_surfaces
 
 Meshes = dict[str, SurfaceMesh]
@@ -221,7 +222,7 @@ def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels,
     raw, _ = structure_surfaces(label_map)
     names = _vertebrae(raw)
     truth = {name: phantom.truth_mesh(name) for name in names}
-    scenes = {name: SurfaceScene(mesh) for name, mesh in truth.items()}
+    indexes = {name: centred_index(mesh) for name, mesh in truth.items()}
     print(f"[{case}] phantom, raw meshes and truth: {time.perf_counter() - started:.1f} s",
           file=sys.stderr)
     for method, function in methods.items():
@@ -233,7 +234,7 @@ def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels,
             continue
         seconds = time.perf_counter() - started
         for name in names:
-            scores = score_surface(meshes[name], truth[name], truth_scene=scenes[name])
+            scores = score_surface(meshes[name], truth[name], truth_index=indexes[name])
             rows.append({"case": case_name, "seed": spec["seed"], "method": method, "structure": name,
                          "vertices": len(meshes[name].vertices), "seconds": seconds,
                          **{key: scores.get(key, float("nan")) for key in METRICS}})

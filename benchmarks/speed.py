@@ -58,8 +58,8 @@ scipy, open3d, pymeshlab, VTK: 100-350 MB) as well as the data.
 
 The CSV has one row per input, pipeline and stage; every row also describes the machine
 (CPU model, cores, RAM, Python, numpy/scipy/VTK versions, BLAS, thread variables, load
-average before and after that input) and the git commit measured. ``--compare BASELINE`` prints the ratio of each
-stage's median wall and CPU time to the baseline's and flags stages slower than
+average before and after that input) and the git commit measured. ``--compare BASELINE``
+prints the ratio of each stage's median wall and CPU time to the baseline's and flags stages slower than
 ``--threshold`` (1.5) times the baseline by more than ``--min-seconds`` (0.1 s) on
 ``--clock`` (``cpu``, the default: a single-threaded process's CPU time barely moves
 when other work shares the machine, its wall time does: 4x here at load average 7); the

@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from spineflow.smoothing.contact import TOLERANCE_MM, contact_mask
-from spineflow.geometry.measures import SurfaceIndex
-from spineflow.geometry.measures import surface_distance
+from spineflow.geometry.distance import SurfaceIndex, surface_distance
 from spineflow.io.ply import SurfaceMesh
 
 

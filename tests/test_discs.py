@@ -10,12 +10,14 @@ from conftest import signed_volume
 from spineflow.discs.conforming import (DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA, PRESETS, DiscParams,
                              InterfaceRecord, conform_contact_faces, contact_threshold,
                              read_interface, smooth_disc, write_interface)
-from spineflow.qc.interface import (face_geometry, interface_metrics, flipped_faces, merged_edge_counts,
-                                 surface_distance)
+from spineflow.geometry.distance import surface_distance
+from spineflow.geometry.measures import flipped_face_mask
+from spineflow.geometry.topology import merged_edge_counts, vertex_adjacency
+from spineflow.qc.interface import face_geometry, interface_metrics
 from spineflow.io.labels import disc_neighbours, load_label_map, vertebra_above
 from spineflow.smoothing.params import resolve_vertebra_params
 from spineflow.testing.phantom import make_spine_phantom
-from spineflow.smoothing.kernels import taubin_smooth, uniform_laplacian, vertex_adjacency
+from spineflow.smoothing.kernels import taubin_smooth, uniform_laplacian
 from spineflow.meshing.surfaces import structure_surfaces
 from spineflow.smoothing.vertebra import smooth_vertebra
 
@@ -61,7 +63,7 @@ def assert_valid_closed(mesh, raw):
     assert area.min() > 1e-6, f"near-zero face area {area.min()} mm^2"
     assert angle.min() > 0.01
     old = (faces < len(raw.vertices)).all(axis=1)  # faces on vertices appended to the disc
-    assert not flipped_faces(mesh.vertices, raw.vertices, faces[old]).any()
+    assert not flipped_face_mask(raw.vertices, mesh.vertices, faces[old]).any()
 
 
 @pytest.mark.parametrize("disc_label", [105, 106])
@@ -141,7 +143,8 @@ def test_default_on_phantom_matches_truth_and_shares_nodes(phantom, disc_label):
     assert metrics["shared_fraction"] == 1.0 and metrics["max_gap_mm"] == 0.0
     assert metrics["conforming_face_fraction"] > 0.98
     truth = spine.truth_mesh(name)
-    assert abs(signed_volume(disc.vertices, disc.faces) / signed_volume(truth.vertices, truth.faces) - 1.0) < 0.03
+    volume_ratio = signed_volume(disc.vertices, disc.faces) / signed_volume(truth.vertices, truth.faces)
+    assert abs(volume_ratio - 1.0) < 0.03
     smoothed_distance = mean_distance(disc, truth)
     raw_distance = mean_distance(raw, truth)
     assert smoothed_distance[0] <= raw_distance[0] and smoothed_distance[1] <= raw_distance[1]
@@ -338,7 +341,7 @@ def test_interface_csv_rows_are_the_repr_of_each_value(tmp_path):
 
 
 def test_closed_and_oriented_agrees_with_edge_counts(tptbox):
-    from spineflow.discs.conforming import _closed_and_oriented
+    from spineflow.geometry.topology import closed_and_oriented
 
     def by_counts(faces):  # the definition: every edge twice, every directed edge once
         directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
@@ -354,7 +357,7 @@ def test_closed_and_oriented_agrees_with_edge_counts(tptbox):
     doubled = np.concatenate([faces, faces[:1, ::-1], faces[:1]])
     for case, expected in ((faces, True), (faces[1:], False), (flipped, False),
                            (degenerate, False), (doubled, False)):
-        assert _closed_and_oriented(case) == by_counts(case) == expected
+        assert closed_and_oriented(case) == by_counts(case) == expected
 
 
 def test_bounded_taubin_equals_clamped_single_taubin_steps(tptbox):
@@ -385,7 +388,7 @@ def test_bounded_taubin_equals_clamped_single_taubin_steps(tptbox):
 def test_shared_vertebra_indexes_give_the_same_disc(tptbox, preset):
     """Two discs sharing one SurfaceIndex per vertebra == each disc building its own; an
     index of another mesh is not used."""
-    from spineflow.geometry.measures import SurfaceIndex
+    from spineflow.geometry.distance import SurfaceIndex
 
     label_map, meshes, vertebrae = tptbox
     indexes = {label: SurfaceIndex(smooth) for label, (_, smooth) in vertebrae.items()}

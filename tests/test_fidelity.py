@@ -4,7 +4,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from spineflow.testing.fidelity import (SurfaceScene, compare_surfaces, face_areas, mesh_volume,
+from spineflow.geometry.distance import nearest_surface_vertex, surface_distance
+from spineflow.testing.fidelity import (centred_index, compare_surfaces, face_areas, mesh_volume,
                                 region_distances, score_surface, vertex_areas,
                                 weighted_percentile)
 from spineflow.io.ply import SurfaceMesh
@@ -83,13 +84,13 @@ def test_point_to_surface_not_vertex_to_vertex():
     # a coarse sphere's face centres lie inside the true sphere: the distance is the gap
     # to the surface, far smaller than the distance to the nearest true vertex
     truth = _sphere(10.0, resolution=20)
-    scene = SurfaceScene(truth)
+    scene = centred_index(truth)
     points = truth.vertices[truth.faces].mean(axis=1) * 1.001
-    surface = scene.distance(points)
+    surface = surface_distance(points, scene)
     nearest_vertex = np.min(np.linalg.norm(points[:, None] - truth.vertices[None], axis=2), axis=1)
     assert np.all(surface < nearest_vertex - 0.1)
-    distance, vertex = scene.nearest_vertex(points)
+    distance, vertex = nearest_surface_vertex(points, scene)
     assert np.allclose(distance, surface, atol=1e-4)
     assert np.all(np.isin(vertex, truth.faces))
-    signed = scene.signed_distance(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 20.0]]))
+    signed = surface_distance(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 20.0]]), scene, signed=True)
     assert signed[0] < -9.0 and signed[1] > 9.0

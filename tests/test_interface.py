@@ -108,7 +108,7 @@ def test_distance_zone_without_outside_label(boxes):
 def test_exact_matches_equals_a_dictionary_of_row_bytes():
     """exact_matches == looking each row's float64 bytes (-0.0 as 0.0) up in a dict of the
     targets' rows (the last of equal rows wins), NaN rows and float32 input included."""
-    from spineflow.qc.interface import exact_matches
+    from spineflow.geometry.coincidence import exact_matches
 
     def by_dictionary(points, targets):
         lookup = {row.tobytes(): i for i, row in enumerate(np.asarray(targets, np.float64) + 0.0)}
@@ -127,7 +127,7 @@ def test_exact_matches_equals_a_dictionary_of_row_bytes():
 
 
 def test_shared_vertebra_indexes_give_the_same_numbers(boxes):
-    from spineflow.geometry.measures import SurfaceIndex
+    from spineflow.geometry.distance import SurfaceIndex
 
     disc, vertebrae = boxes
     vertices = disc.vertices.copy()
@@ -141,15 +141,15 @@ def test_shared_vertebra_indexes_give_the_same_numbers(boxes):
 def test_signed_distance_queries_each_point_once_with_the_same_values(boxes):
     import open3d as o3d
 
-    from spineflow.geometry.measures import surface_scene
-    from spineflow.qc.interface import in_bounding_box, surface_distance
+    from spineflow.geometry.distance import SurfaceIndex, in_bounding_box, surface_distance
 
     disc, vertebrae = boxes
     vertebra = vertebrae[20]
     rng = np.random.default_rng(5)
     low, high = vertebra.vertices.min(axis=0), vertebra.vertices.max(axis=0)
     points = rng.uniform(low - 3.0, high + 3.0, (400, 3))
-    scene = surface_scene(vertebra)
+    index = SurfaceIndex(vertebra)
+    scene = index.scene
     query = o3d.core.Tensor(points.astype(np.float32))
     expected = scene.compute_distance(query).numpy().astype(np.float64)
     boxed = in_bounding_box(points.astype(np.float32), vertebra)
@@ -158,5 +158,5 @@ def test_signed_distance_queries_each_point_once_with_the_same_values(boxes):
     assert (expected_signed < 0).any() and (~boxed).any()
     assert np.array_equal(surface_distance(points, vertebra), expected)
     assert np.array_equal(surface_distance(points, vertebra, signed=True), expected_signed)
-    assert np.array_equal(surface_distance(points, vertebra, signed=True, scene=scene),
+    assert np.array_equal(surface_distance(points, index, signed=True),
                           expected_signed)

@@ -48,7 +48,8 @@ def test_verse_float_labels_accepted():
     assert label_map.labels.dtype == np.int16
 
 
-def _write(tmp_path, data, affine=np.diag([1.0, 1.0, 1.0, 1.0]), name="x.nii.gz"):
+def _write(tmp_path, data, affine=None, name="x.nii.gz"):
+    affine = np.eye(4) if affine is None else affine
     path = tmp_path / name
     nib.save(nib.Nifti1Image(data, affine), path)
     return path

@@ -10,6 +10,8 @@ import pandas as pd
 import pytest
 import yaml
 
+from spineflow.geometry.measures import face_areas, flipped_face_mask, zero_area_mask
+from spineflow.geometry.topology import topology_counts
 from spineflow.qc import metrics as qc
 from spineflow.io.ply import SurfaceMesh
 from spineflow.testing.report_sample import write_sample_results
@@ -55,7 +57,7 @@ def box(size=(2.0, 3.0, 4.0)) -> tuple[np.ndarray, np.ndarray]:
 def test_icosphere_is_outward_and_closed():
     v, f = icosphere(10.0)
     assert qc.signed_volume(v, f) > 0
-    counts = qc.topology_counts(f, len(v))
+    counts = topology_counts(f, len(v))
     assert counts == {"boundary_edges": 0, "nonmanifold_edges": 0, "inconsistent_edges": 0,
                       "nonmanifold_vertices": 0, "components": 1, "watertight": True,
                       "manifold": True}
@@ -90,7 +92,7 @@ def test_box_volume_and_area_are_exact():
     assert qc.signed_volume(v, f) == pytest.approx(24.0, abs=1e-12)
     assert qc.surface_area(v, f) == pytest.approx(2 * (6 + 8 + 12), abs=1e-12)
     assert qc.signed_volume(v, f[:, ::-1]) == pytest.approx(-24.0, abs=1e-12)
-    assert qc.topology_counts(f)["watertight"]
+    assert topology_counts(f)["watertight"]
 
 
 def test_scaled_sphere_changes_and_distance_to_raw():
@@ -110,8 +112,8 @@ def test_one_flipped_face_is_detected():
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     moved = raw.copy()
     moved[3] = [2.0, 0.5, 0.0]  # vertex 3 crosses the shared edge 0-2
-    assert qc.flipped_faces(moved, raw, faces) == 1
-    assert qc.flipped_faces(raw, raw, faces) == 0
+    assert flipped_face_mask(raw, moved, faces).sum() == 1
+    assert flipped_face_mask(raw, raw, faces).sum() == 0
 
 
 def test_flipped_faces_in_a_fan_against_the_planar_signed_area():
@@ -138,32 +140,32 @@ def test_inconsistent_orientation_is_counted():
     v, f = icosphere(10.0, 2)
     f = f.copy()
     f[5] = f[5, ::-1]
-    counts = qc.topology_counts(f, len(v))
+    counts = topology_counts(f, len(v))
     assert counts["inconsistent_edges"] == 3
     assert counts["watertight"] and not counts["manifold"]
 
 
 def test_open_mesh_is_not_watertight():
     v, f = icosphere(10.0, 3)
-    counts = qc.topology_counts(f[1:], len(v))
+    counts = topology_counts(f[1:], len(v))
     assert counts["boundary_edges"] == 3 and not counts["watertight"]
     cap = (v[f][:, :, 2] > 8.0).all(axis=1)
-    open_cap = qc.topology_counts(f[~cap], len(v))
+    open_cap = topology_counts(f[~cap], len(v))
     assert open_cap["boundary_edges"] > 3 and not open_cap["watertight"] and open_cap["manifold"]
 
 
 def test_nonmanifold_edges_vertices_and_components():
     tetra = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
     pinched = np.vstack([tetra, np.where(tetra == 3, 3, tetra + 4)])  # share vertex 3 only
-    counts = qc.topology_counts(pinched)
+    counts = topology_counts(pinched)
     assert counts["nonmanifold_vertices"] == 1 and counts["nonmanifold_edges"] == 0
     assert counts["components"] == 2 and counts["watertight"] and not counts["manifold"]
     fin = np.vstack([tetra, [[0, 1, 4]]])  # a third face on edge 0-1
-    counts = qc.topology_counts(fin)
+    counts = topology_counts(fin)
     assert counts["nonmanifold_edges"] == 1 and not counts["watertight"]
     v1, f1 = icosphere(5.0, 2)
     v2, f2 = icosphere(5.0, 2, centre=(30, 0, 0))
-    both = qc.topology_counts(np.vstack([f1, f2 + len(v1)]))
+    both = topology_counts(np.vstack([f1, f2 + len(v1)]))
     assert both["components"] == 2 and both["manifold"]
 
 
@@ -197,7 +199,7 @@ def test_triangle_quality_and_zero_area():
     assert q["min_angle_deg"] == pytest.approx(45.0)
     assert q["max_aspect_ratio"] == pytest.approx((2 ** 0.5 / 2) / (2 - 2 ** 0.5))
     degenerate = np.array([[0, 1, 2], [0, 1, 1]])
-    assert qc.zero_area_faces(right, degenerate) == 1
+    assert zero_area_mask(face_areas(right, degenerate)).sum() == 1
     assert qc.triangle_quality(right, degenerate)["max_aspect_ratio"] == math.inf
 
 

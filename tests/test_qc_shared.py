@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from spineflow.geometry.topology import topology_counts
 from spineflow.qc import metrics as qc
 from spineflow.io.ply import SurfaceMesh
 from spineflow.testing.report_sample import sample_meshes
@@ -40,7 +41,7 @@ def test_topology_counts_match_a_loop_over_random_faces():
     for _ in range(200):
         n = int(rng.integers(3, 10))
         faces = np.array([rng.choice(n, 3, replace=False) for _ in range(rng.integers(1, 16))])
-        counts = qc.topology_counts(faces, n)
+        counts = topology_counts(faces, n)
         assert counts["nonmanifold_vertices"] == int(np.sum(_fans_oracle(faces, n) > 1))
         keys = {}
         for face in faces:
@@ -60,7 +61,7 @@ def test_raw_reference_gives_the_numbers_of_the_raw_mesh():
     plain = qc.mesh_metrics(moved, f, raw=raw)
     shared = qc.mesh_metrics(moved, f, raw=qc.raw_reference(raw),
                              curvature=qc.mean_curvature(moved, f),
-                             topology=qc.topology_counts(f, len(v)))
+                             topology=topology_counts(f, len(v)))
     assert plain.keys() == shared.keys()
     assert all(plain[k] == shared[k] or (np.isnan(plain[k]) and np.isnan(shared[k]))
                for k in plain)

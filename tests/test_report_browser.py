@@ -316,7 +316,8 @@ def test_summary_numbers_match_metrics_csv(browser):
 
 def test_failed_subject_id_is_shown_as_text_and_never_runs(browser):
     tools = browser["tools"]
-    cells = tools.evaluate("Array.from(document.querySelectorAll('#failed-subjects td')).map(t => t.textContent)")
+    cells = tools.evaluate(
+        "Array.from(document.querySelectorAll('#failed-subjects td')).map(t => t.textContent)")
     assert EVIL in cells  # rendered as literal text
     assert tools.evaluate("document.querySelectorAll('td script, td b').length") == 0
     assert tools.evaluate("document.documentElement.getAttribute('data-report-errors')") == "0"
@@ -342,7 +343,8 @@ def test_dragging_rotates_both_panels_together(browser):
     canvases = tools.evaluate(CANVASES)[:2]
     before = [_read_png(tools.screenshot(c["x"], c["y"], c["w"], c["h"])) for c in canvases]
     view = tools.evaluate("[scrollX, scrollY]")
-    x, y = canvases[0]["x"] - view[0] + canvases[0]["w"] / 2, canvases[0]["y"] - view[1] + canvases[0]["h"] / 2
+    x = canvases[0]["x"] - view[0] + canvases[0]["w"] / 2
+    y = canvases[0]["y"] - view[1] + canvases[0]["h"] / 2
     tools.send("Input.dispatchMouseEvent", type="mousePressed", x=x, y=y, button="left", clickCount=1)
     for step in range(1, 6):
         tools.send("Input.dispatchMouseEvent", type="mouseMoved", x=x + 30 * step, y=y + 5 * step,

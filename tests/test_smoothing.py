@@ -9,9 +9,10 @@ from conftest import MRI, tilted_plane_grid
 from spineflow.io.labels import LabelMap, load_label_map
 from scipy.optimize import lsq_linear
 
+from spineflow.geometry.topology import vertex_adjacency
 from spineflow.smoothing.kernels import (_box_slab_projection, bounded_edge_fairing, fairing_system,
-                                 hc_laplace_smooth, kind_averaging, laplace_smooth, taubin_smooth, uniform_laplacian,
-                                 vertex_adjacency, volume_gradient)
+                                         hc_laplace_smooth, kind_averaging, laplace_smooth,
+                                         taubin_smooth, uniform_laplacian, volume_gradient)
 from spineflow.meshing.surfaces import structure_surfaces
 from spineflow.smoothing.vertebra import edge_directions
 

@@ -29,7 +29,8 @@ def test_every_structure_closed_outward_and_in_place(path, scheme, discs):
         # every vertex is half a voxel edge from a voxel of its label, in world mm (or at
         # a cube centre, sqrt(3)/2 voxel, where Lewiner's method resolves an ambiguity)
         label = int(name.split("-")[1])
-        centres = np.argwhere(label_map.labels == label) @ label_map.affine[:3, :3].T + label_map.affine[:3, 3]
+        voxels = np.argwhere(label_map.labels == label)
+        centres = voxels @ label_map.affine[:3, :3].T + label_map.affine[:3, 3]
         distance, _ = cKDTree(centres).query(mesh.vertices)
         on_edge = mesh.vertex_data["edge_axis"] < 3
         assert distance[on_edge].max() <= 0.5 * label_map.spacing_mm.max() + 1e-6, name

@@ -6,13 +6,14 @@ import pytest
 from scipy import ndimage
 
 from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
-from spineflow.geometry.measures import SurfaceIndex
+from spineflow.geometry.distance import SurfaceIndex
+from spineflow.geometry.measures import face_normals, turned_face_mask
+from spineflow.geometry.topology import vertex_adjacency
 from spineflow.io.labels import LabelMap, load_label_map
 from spineflow.smoothing.params import resolve_vertebra_params
-from spineflow.smoothing.kernels import taubin_smooth, uniform_laplacian, vertex_adjacency
+from spineflow.smoothing.kernels import taubin_smooth, uniform_laplacian
 from spineflow.meshing.surfaces import structure_surfaces
-from spineflow.smoothing.vertebra import (conventional_vertebra, face_normals, flipped_faces,
-                                smooth_vertebra)
+from spineflow.smoothing.vertebra import conventional_vertebra, smooth_vertebra
 
 ADJACENT = {5: (105,), 6: (105, 106), 7: (106,)}
 
@@ -94,7 +95,7 @@ def test_mesh_stays_closed_same_topology_and_vertex_order(sample, label, preset)
     for name in ("outside_label", "edge_axis"):
         assert np.array_equal(smoothed.vertex_data[name], raw.vertex_data[name])
     assert smoothed.vertex_data["endplate"].dtype == np.uint8
-    flipped = flipped_faces(raw.vertices, smoothed.vertices, raw.faces)
+    flipped = turned_face_mask(raw.vertices, smoothed.vertices, raw.faces)
     assert record["flipped_faces"] == int(flipped.sum())
     assert record["max_displacement_mm"] > 0.1
     if preset == "default":

@@ -134,7 +134,7 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
                        manifest: dict, smoothed_out: Path, conventional_out: Path,
                        interfaces_out: Path) -> None:
     from .discs.conforming import DiscParams, smooth_disc, write_interface
-    from .geometry.measures import SurfaceIndex
+    from .geometry.distance import SurfaceIndex
     from .smoothing.params import resolve_vertebra_params
     from .smoothing.vertebra import conventional_vertebra, smooth_vertebra
 

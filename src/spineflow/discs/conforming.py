@@ -48,19 +48,18 @@ import os
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..geometry.measures import SurfaceIndex, face_areas, face_normals, surface_distance
-from ..qc.interface import ZERO_AREA_MM2, exact_matches
+from ..geometry.coincidence import exact_matches
+from ..geometry.distance import (SurfaceIndex, closest_points, in_box, inside_depth,
+                                 surface_distance)
+from ..geometry.measures import face_areas, face_normals, flipped_face_mask, zero_area_mask
+from ..geometry.topology import closed_and_oriented, in_sorted, vertex_adjacency
 from ..io.labels import disc_neighbours
 from ..io.ply import SurfaceMesh, atomic_path
 from ..smoothing.params import PAPER_CONTACT_THRESHOLD_MM
-from ..smoothing.kernels import taubin_smooth, uniform_laplacian, vertex_adjacency
-
-if TYPE_CHECKING:
-    from open3d.t.geometry import RaycastingScene as Scene
+from ..smoothing.kernels import taubin_smooth, uniform_laplacian
 
 METHODS = ("paper", "conforming")
 
@@ -278,47 +277,9 @@ def read_interface(path: str | os.PathLike) -> InterfaceRecord:
     return InterfaceRecord(int(ints[0, 0]), int(ints[0, 1]), ints[:, 2], ints[:, 3], xyz)
 
 
-def _closest_points(points: np.ndarray, scene: "Scene") -> np.ndarray:
-    """(k, 3) closest surface points in mm to ``points`` (k, 3) on the scene's mesh."""
-    import open3d as o3d
-
-    answer = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
-    return answer["points"].numpy().astype(np.float64)
-
-
-def _in_bounds(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """(k,) bool: ``low <= point <= high`` (each (3,)) on every axis, for ``points`` (k, 3)."""
-    inside = np.ones(len(points), dtype=bool)
-    for axis in range(3):  # column by column: numpy reduces (k, 3) along axis 1 slowly
-        inside &= (points[:, axis] >= low[axis]) & (points[:, axis] <= high[axis])
-    return inside
-
-
 def _all_corners(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m,) bool: faces (m, 3) whose three corners are all set in the vertex ``mask``."""
     return mask[faces[:, 0]] & mask[faces[:, 1]] & mask[faces[:, 2]]
-
-
-def _bounds(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(3,) lowest and (3,) highest coordinate of ``vertices`` (k, 3), column by column."""
-    return (np.array([vertices[:, axis].min() for axis in range(3)]),
-            np.array([vertices[:, axis].max() for axis in range(3)]))
-
-
-def _inside_depth(points: np.ndarray, mesh: SurfaceMesh, scene: "Scene") -> np.ndarray:
-    """(k,) depth in mm of ``points`` (k, 3) inside closed ``mesh`` (its ``scene``); <= 0
-    outside. Open3d's signed distance (3 rays voted), only asked for points in the bounding
-    box, as :func:`spineflow.qc.interface.surface_distance` with ``signed`` does."""
-    import open3d as o3d
-
-    points = np.asarray(points, dtype=np.float32)
-    depth = np.zeros(len(points))
-    low, high = _bounds(mesh.vertices)
-    boxed = np.flatnonzero(_in_bounds(points, low - 1e-3, high + 1e-3))
-    if len(boxed):
-        signed = scene.compute_signed_distance(o3d.core.Tensor(points[boxed]), nsamples=3)
-        depth[boxed] = -signed.numpy().astype(np.float64)
-    return depth
 
 
 def _bounded_taubin(vertices: np.ndarray, raw: np.ndarray, average, params: DiscParams,
@@ -369,7 +330,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         matched = np.zeros(len(vertebra_smooth.vertices), dtype=bool)
         matched[match] = True
         patch = vertebra_smooth.faces[_all_corners(matched, vertebra_smooth.faces)]
-        inherited = int((face_areas(vertebra_smooth.vertices, patch) <= ZERO_AREA_MM2).sum())
+        inherited = int(zero_area_mask(face_areas(vertebra_smooth.vertices, patch)).sum())
         if inherited:
             info["notes"].append(f"smoothed vertebra {label} has {inherited} zero-area "
                                  "faces on the interface; the disc shares their nodes")
@@ -382,7 +343,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     on_surface = np.zeros(n, dtype=bool)
     for label, index in unmatched.items():
         if len(index):
-            positions[index] = _closest_points(smoothed[index], indexes[label].scene)
+            positions[index] = closest_points(smoothed[index], indexes[label])
             on_surface[index] = pinned[index] = True
     if on_surface.any():
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
@@ -410,20 +371,22 @@ def _project_offenders(smoothed, free, vertebrae, indexes, params) -> np.ndarray
     """Move free vertices deeper than half the tolerance inside a vertebra onto its surface."""
     offenders = np.zeros(len(smoothed), dtype=bool)
     index = np.flatnonzero(free)
-    for label, (_, vertebra) in vertebrae.items():
-        depth = _inside_depth(smoothed[index], vertebra, indexes[label].scene)
+    for label in vertebrae:
+        depth = inside_depth(smoothed[index], indexes[label])
         inside = index[depth > params.penetration_tolerance / 2]
         if len(inside):
-            smoothed[inside] = _closest_points(smoothed[inside], indexes[label].scene)
+            smoothed[inside] = closest_points(smoothed[inside], indexes[label])
             offenders[inside] = True
     return offenders
 
 
-def _bad_faces(vertices: np.ndarray, faces: np.ndarray, raw_normals: np.ndarray) -> np.ndarray:
-    """(m,) bool: faces flipped against ``raw_normals`` (m, 3) or of zero area."""
+def _bad_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+               raw_normals: np.ndarray) -> np.ndarray:
+    """(m,) bool: faces flipped against the raw mesh (its ``raw_normals`` (m, 3)) or of zero
+    area."""
     normals = face_normals(vertices, faces)
-    return ((np.einsum("ij,ij->i", normals, raw_normals) < 0)
-            | (0.5 * np.linalg.norm(normals, axis=1) <= ZERO_AREA_MM2))
+    return (flipped_face_mask(raw_vertices, vertices, faces, raw_normals, normals)
+            | zero_area_mask(0.5 * np.linalg.norm(normals, axis=1)))
 
 
 def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
@@ -436,7 +399,7 @@ def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
     """
     moved = np.zeros(len(smoothed), dtype=bool)
     raw_normals = face_normals(raw.vertices, raw.faces)
-    bad = _bad_faces(smoothed, raw.faces, raw_normals)
+    bad = _bad_faces(raw.vertices, smoothed, raw.faces, raw_normals)
     for step in range(steps):
         corners = np.unique(raw.faces[bad])
         corners = corners[free[corners]]
@@ -447,7 +410,7 @@ def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
             smoothed[corners] = 0.5 * (smoothed[corners] + raw.vertices[corners])
         else:
             smoothed[corners] += 0.5 * (average @ smoothed - smoothed)[corners]
-        bad = _bad_faces(smoothed, raw.faces, raw_normals)
+        bad = _bad_faces(raw.vertices, smoothed, raw.faces, raw_normals)
     return smoothed, int(moved.sum()), int(bad.sum())
 
 
@@ -465,11 +428,11 @@ def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, info):
         threshold = params.threshold(label)
         # beyond the vertebra's bounding box by more than the threshold is too far; the pad
         # covers open3d's float32 rounding many times over
-        low, high = _bounds(vertebra_smooth.vertices)
+        low, high = indexes[label].lower_mm, indexes[label].upper_mm
         pad = threshold + 1e-4 * (1.0 + max(np.abs(low).max(), np.abs(high).max()))
-        near = np.flatnonzero(_in_bounds(smoothed, low - pad, high + pad))
+        near = np.flatnonzero(in_box(smoothed, low - pad, high + pad))
         distance = np.full(n, np.inf)
-        distance[near] = surface_distance(smoothed[near], indexes[label].scene)
+        distance[near] = surface_distance(smoothed[near], indexes[label])
         chosen = np.flatnonzero((distance <= threshold) & (distance < best))
         if len(chosen) == 0:
             continue
@@ -511,24 +474,6 @@ def _quads(faces: np.ndarray) -> dict[tuple[int, ...], np.ndarray]:
             if len(key) == 4:
                 quads[key] = faces[pair]
     return quads
-
-
-def _in_sorted(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
-    """(k,) bool: which of ``values`` (k,) occur in the sorted 1-D ``pool``."""
-    if len(pool) == 0:
-        return np.zeros(len(values), dtype=bool)
-    return pool[np.minimum(np.searchsorted(pool, values), len(pool) - 1)] == values
-
-
-def _closed_and_oriented(faces: np.ndarray) -> bool:
-    """Every edge in exactly two faces, once in each direction."""
-    size = int(faces.max()) + 1
-    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    # stable: merge sort, faster than quicksort on the sorted runs that face lists have
-    directed = np.sort(start * size + end, kind="stable")
-    # each directed edge once, none from a vertex to itself, and the reversed edges the same set
-    return bool(np.all(directed[1:] != directed[:-1]) and np.all(start != end)
-                and np.array_equal(np.sort(end * size + start, kind="stable"), directed))
 
 
 def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
@@ -576,8 +521,8 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     size = n + len(extra)
     key_ours = np.sort(ours, axis=1) @ np.array([size * size, size, 1])
     key_theirs = np.sort(theirs, axis=1) @ np.array([size * size, size, 1])
-    ours_only = ours[~_in_sorted(key_ours, np.sort(key_theirs, kind="stable"))]
-    theirs_only = theirs[~_in_sorted(key_theirs, np.sort(key_ours, kind="stable"))]
+    ours_only = ours[~in_sorted(key_ours, np.sort(key_theirs, kind="stable"))]
+    theirs_only = theirs[~in_sorted(key_theirs, np.sort(key_ours, kind="stable"))]
     if len(ours_only) == 0 and len(theirs_only) == 0:
         return disc, partner, 0, 0
     candidates = np.concatenate([ours_only, theirs_only])
@@ -608,7 +553,7 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
                     add.append(other_quads[quad])
     if not add:
         return disc, partner, 0, 0
-    drop = _in_sorted(np.sort(disc.faces, axis=1) @ np.array([size * size, size, 1]),
+    drop = in_sorted(np.sort(disc.faces, axis=1) @ np.array([size * size, size, 1]),
                       np.sort(np.sort(np.concatenate(remove), axis=1)
                               @ np.array([size * size, size, 1]), kind="stable"))
     faces = np.concatenate([disc.faces[~drop], np.concatenate(add)])
@@ -617,7 +562,7 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     renumber[:n] = np.arange(n)
     renumber[used] = n + np.arange(len(used))
     faces = renumber[faces]
-    if not _closed_and_oriented(faces):
+    if not closed_and_oriented(faces):
         return disc, partner, 0, 0
     appended = extra[used - n]
     vertices = np.concatenate([disc.vertices, vertebra.vertices[appended]])

@@ -1,21 +1,14 @@
-"""Basic triangle-mesh geometry in world millimetres, shared by every module.
+"""Measures of triangle meshes in world millimetres: normals, areas, volume, turned faces.
 
 ``vertices`` (n, 3) float64 in mm, ``faces`` (m, 3) int, counter-clockwise from outside.
+Every comparison of a moved mesh with its reference takes the reference first.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import cached_property
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-from ..io.ply import SurfaceMesh
-
-if TYPE_CHECKING:  # open3d and scipy.spatial are imported where an index is built
-    from open3d.t.geometry import RaycastingScene as Scene
-    from scipy.spatial import cKDTree
+ZERO_AREA_MM2 = 1e-10  # a triangle of at most this area counts as collapsed
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -48,66 +41,37 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray,
     return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
 
 
-def flipped_face_mask(reference_vertices: np.ndarray, vertices: np.ndarray,
-                      faces: np.ndarray) -> np.ndarray:
+def zero_area_mask(areas_mm2: np.ndarray) -> np.ndarray:
+    """(m,) bool: triangles of area (mm^2) at most :data:`ZERO_AREA_MM2`."""
+    return np.asarray(areas_mm2) <= ZERO_AREA_MM2
+
+
+def flipped_face_mask(reference_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                      reference_normals: np.ndarray | None = None,
+                      normals: np.ndarray | None = None) -> np.ndarray:
     """(m,) bool: faces whose normal points against the same face's normal at the reference
-    positions (e.g. smoothed against raw; same ``faces``). Zero-area faces do not count."""
-    return np.einsum("ij,ij->i", face_normals(vertices, faces),
-                     face_normals(reference_vertices, faces)) < 0
+    positions (e.g. smoothed against raw; same ``faces``). Zero-area faces do not count.
+
+    ``reference_normals`` / ``normals``: the (m, 3) :func:`face_normals` of either, when
+    already computed."""
+    if reference_normals is None:
+        reference_normals = face_normals(reference_vertices, faces)
+    if normals is None:
+        normals = face_normals(vertices, faces)
+    return np.einsum("ij,ij->i", normals, reference_normals) < 0
 
 
-def surface_scene(mesh: SurfaceMesh) -> "Scene":
-    """An open3d raycasting scene of one mesh (world mm), to reuse for many queries."""
-    import open3d as o3d
+def turned_face_mask(reference_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                     min_area_ratio: float = 0.0,
+                     reference_normals: np.ndarray | None = None) -> np.ndarray:
+    """(m,) bool: faces turned over or collapsed against the reference positions.
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)))
-    return scene
-
-
-def surface_distance(points: np.ndarray, surface: "SurfaceMesh | Scene") -> np.ndarray:
-    """(k,) unsigned point-to-surface distance in mm from ``points`` (k, 3) to ``surface``
-    (a mesh, or its scene from :func:`surface_scene` to reuse)."""
-    import open3d as o3d
-
-    if len(points) == 0:
-        return np.zeros(0)
-    scene = surface_scene(surface) if isinstance(surface, SurfaceMesh) else surface
-    query = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
-    return scene.compute_distance(query).numpy().astype(np.float64)
-
-
-@dataclass(eq=False)
-class SurfaceIndex:
-    """Search structures of one mesh (world mm), each built at its first use, so every
-    query against the mesh shares them (e.g. a disc's two vertebrae, a vertebra's two
-    discs).
-
-    Attributes
-    ----------
-    mesh : the indexed mesh.
-    scene : open3d raycasting scene of ``mesh`` (:func:`surface_scene`).
-    tree : ``scipy.spatial.cKDTree`` of ``mesh.vertices``.
-    lower_mm, upper_mm : (3,) corners of the bounding box.
+    A face counts where ``dot(n_ref, n) <= min_area_ratio * |n_ref|^2`` (``n`` the area
+    vectors): with 0, faces turned by 90 degrees or more and degenerate ones; with e.g.
+    0.01 also faces whose area seen along the reference normal fell below 1 %.
+    ``reference_normals`` (m, 3): the reference's :func:`face_normals`, if already computed.
     """
-
-    mesh: SurfaceMesh
-
-    @cached_property
-    def scene(self) -> "Scene":
-        return surface_scene(self.mesh)
-
-    @cached_property
-    def tree(self) -> "cKDTree":
-        from scipy.spatial import cKDTree
-
-        return cKDTree(self.mesh.vertices)
-
-    @cached_property
-    def lower_mm(self) -> np.ndarray:
-        return self.mesh.vertices.min(axis=0)
-
-    @cached_property
-    def upper_mm(self) -> np.ndarray:
-        return self.mesh.vertices.max(axis=0)
+    if reference_normals is None:
+        reference_normals = face_normals(reference_vertices, faces)
+    return (np.einsum("ij,ij->i", reference_normals, face_normals(vertices, faces))
+            <= min_area_ratio * np.einsum("ij,ij->i", reference_normals, reference_normals))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry.measures import vertex_normals
-from ..smoothing.kernels import vertex_adjacency
+from ..geometry.topology import vertex_adjacency
 
 
 def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

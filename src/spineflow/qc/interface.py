@@ -15,20 +15,17 @@ to the disc vertices within the level's distance threshold of the vertebra surfa
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..geometry.measures import SurfaceIndex, flipped_face_mask, surface_scene
+from ..geometry.coincidence import coordinate_groups, exact_matches
+from ..geometry.distance import (BOX_MARGIN_MM, SurfaceIndex, box_distance, in_bounding_box,
+                                 surface_distance)
+from ..geometry.measures import flipped_face_mask, zero_area_mask
+from ..geometry.topology import face_keys, merged_edge_counts
 from ..io.ply import SurfaceMesh
 
-if TYPE_CHECKING:
-    from open3d.t.geometry import RaycastingScene as Scene
-
 PENETRATION_TOLERANCE_MM = 0.05
-BOX_MARGIN_MM = 1e-3  # bounding-box lower bounds are widened by this (open3d is float32)
-ZERO_AREA_MM2 = 1e-10
-
 INTERFACE_METRICS: dict[str, str] = {
     "contact_vertices": "disc vertices in the contact zone (raw outside_label is an adjacent "
                         "vertebra), count",
@@ -61,38 +58,6 @@ INTERFACE_METRICS: dict[str, str] = {
 }
 
 
-def surface_distance(points: np.ndarray, mesh: SurfaceMesh, signed: bool = False,
-                     scene: "Scene | None" = None) -> np.ndarray:
-    """Point-to-surface distance (n,) in mm from ``points`` (n, 3) to ``mesh``.
-
-    With ``signed``, points inside the (closed) mesh get negative values (open3d's ray-
-    parity test, 3 rays voted). ``scene`` is ``surface_scene(mesh)``, to reuse for many
-    queries (built here when None).
-    """
-    import open3d as o3d
-
-    if len(points) == 0:
-        return np.zeros(0)
-    points = np.asarray(points, dtype=np.float32)
-    scene = surface_scene(mesh) if scene is None else scene
-    # open3d's signed distance is its unsigned one with the sign of the ray-parity vote, so
-    # each point is queried once: signed inside the bounding box, unsigned outside it
-    boxed = in_bounding_box(points, mesh) if signed else np.zeros(len(points), dtype=bool)
-    distance = np.empty(len(points))
-    for which, query in ((~boxed, scene.compute_distance),
-                         (boxed, lambda p: scene.compute_signed_distance(p, nsamples=3))):
-        if which.any():
-            distance[which] = query(o3d.core.Tensor(points[which])).numpy()
-    return distance
-
-
-def in_bounding_box(points: np.ndarray, mesh: SurfaceMesh) -> np.ndarray:
-    """(n,) bool: ``points`` (n, 3) within 1e-3 mm of the bounding box of ``mesh``; only
-    these can be inside it."""
-    low, high = mesh.vertices.min(axis=0) - 1e-3, mesh.vertices.max(axis=0) + 1e-3
-    return np.all((points >= low) & (points <= high), axis=1)
-
-
 def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                                         np.ndarray]:
     """Per-face (m, 3) non-unit normal, (m,) area in mm^2, (m,) smallest angle in degrees."""
@@ -107,100 +72,6 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
         angles.append(np.where(denominator > 0, np.degrees(np.arccos(np.clip(cosine, -1, 1))),
                                0.0))
     return normal, area, np.min(angles, axis=0)
-
-
-def flipped_faces(vertices: np.ndarray, raw_vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Bool (m,): faces whose normal points against the same face's normal on the raw mesh."""
-    return flipped_face_mask(raw_vertices, vertices, faces)
-
-
-def coordinate_groups(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices with equal coordinates, as ``np.unique(vertices, axis=0)`` groups them.
-
-    Returns
-    -------
-    group : (n,) int64, the group of each vertex, groups numbered in lexicographic order.
-    counts : (g,) int64, vertices per group.
-    """
-    vertices = np.asarray(vertices, dtype=np.float64)
-    if len(vertices) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    order = np.lexsort(vertices.T[::-1])
-    ordered = vertices[order]
-    new_group = np.r_[True, np.any(ordered[1:] != ordered[:-1], axis=1)]
-    group = np.empty(len(vertices), dtype=np.int64)
-    group[order] = np.cumsum(new_group) - 1
-    return group, np.diff(np.r_[np.flatnonzero(new_group), len(vertices)])
-
-
-def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
-    """(boundary, non-manifold) edge counts after merging vertices with equal coordinates.
-
-    This is what a finite-element tool sees after merging nodes: collapsed triangles
-    (two corners at one point) are dropped, and the rest must still close.
-    """
-    merged = coordinate_groups(vertices)[0][faces]
-    keep = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & \
-           (merged[:, 2] != merged[:, 0])
-    merged = merged[keep]
-    edges = np.sort(np.concatenate([merged[:, [0, 1]], merged[:, [1, 2]], merged[:, [2, 0]]]),
-                    axis=1)
-    _, counts = np.unique(edges[:, 0] * (int(merged.max(initial=0)) + 1) + edges[:, 1],
-                          return_counts=True)
-    return int((counts == 1).sum()), int((counts > 2).sum())
-
-
-def _in_box(rows: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """Indices of ``rows`` (k, 3) not outside the bounding box of ``box`` (j, 3) along any
-    axis (a NaN coordinate on either side keeps the row)."""
-    keep = np.ones(len(rows), dtype=bool)
-    for axis in range(3):  # column by column: numpy reduces (k, 3) along axis 0 slowly
-        column, bounds = rows[:, axis], box[:, axis]
-        keep &= ~((column < bounds.min()) | (column > bounds.max()))
-    return np.flatnonzero(keep)
-
-
-def exact_matches(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Int (n,): index of the row of ``targets`` with exactly equal coordinates, or -1.
-
-    ``points`` (n, 3) and ``targets`` (m, 3) in any float dtype, compared as float64 bit
-    patterns with -0.0 read as 0.0; among equal target rows the last one is returned.
-    """
-    points = np.asarray(points, np.float64) + 0.0
-    targets = np.asarray(targets, np.float64) + 0.0
-    result = np.full(len(points), -1, dtype=np.int64)
-    if len(points) == 0 or len(targets) == 0:
-        return result
-    # only rows inside the other side's bounding box can match
-    candidates = _in_box(targets, points)
-    if len(candidates) == 0:
-        return result
-    asked = _in_box(points, targets[candidates])
-    # one 24-byte key per row; candidates reversed so a stable sort puts the last of equal
-    # rows first, where searchsorted finds it
-    row_key = np.dtype((np.void, 3 * 8))
-    candidates = candidates[::-1]
-    keys = np.ascontiguousarray(targets[candidates]).view(row_key).ravel()
-    order = np.argsort(keys, kind="stable")
-    keys = keys[order]
-    wanted = np.ascontiguousarray(points[asked]).view(row_key).ravel()
-    found = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
-    hit = keys[found] == wanted
-    result[asked[hit]] = candidates[order[found[hit]]]
-    return result
-
-
-def _box_distance(points: np.ndarray, index: SurfaceIndex) -> np.ndarray:
-    """(k,) distance in mm from ``points`` (k, 3) to the bounding box of the indexed mesh
-    (0 inside): a lower bound of the distance to its surface."""
-    low, high = index.lower_mm, index.upper_mm
-    return np.linalg.norm(np.maximum(np.maximum(low - points, 0.0), points - high), axis=1)
-
-
-def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
-    """One int64 per triangle, independent of corner order and orientation."""
-    ordered = np.sort(np.asarray(faces, dtype=np.int64), axis=1)
-    return (ordered[:, 0] * n + ordered[:, 1]) * n + ordered[:, 2]
 
 
 def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
@@ -236,21 +107,21 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     offset = 0
     vertebra_inside = 0
     shared_faces = conforming_faces = 0
-    disc_scene = surface_scene(disc)
+    disc_index = SurfaceIndex(disc)
     indexes = {label: (indexes or {}).get(label) or SurfaceIndex(vertebra)
                for label, vertebra in vertebrae.items()}
     # Signed distance of the disc vertices to each vertebra, only where it can matter: the
     # rest is farther than the threshold from the vertebra's bounding box (never near, never
     # inside) and, for contact vertices, farther than another vertebra (never their gap).
-    box = {label: _box_distance(disc.vertices, indexes[label]) for label in vertebrae}
+    box = {label: box_distance(disc.vertices, indexes[label]) for label in vertebrae}
     distance = {label: np.full(n, np.inf) for label in vertebrae}
     own = {label: np.asarray(outside) == label if outside is not None else np.zeros(n, bool)
            for label in vertebrae}
 
     def measure(label: int, which: np.ndarray) -> None:
         index = np.flatnonzero(which & np.isinf(distance[label]))
-        distance[label][index] = surface_distance(disc.vertices[index], vertebrae[label],
-                                                  signed=True, scene=indexes[label].scene)
+        distance[label][index] = surface_distance(disc.vertices[index], indexes[label],
+                                                  signed=True)
 
     for label in vertebrae:
         measure(label, (box[label] <= threshold_of(label) + BOX_MARGIN_MM) | own[label])
@@ -270,14 +141,14 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         matched_to.append(np.where(match >= 0, match + offset, -1))
         offset += len(vertebra.vertices)
         # only vertebra vertices in the disc's bounding box can be inside it
-        boxed = vertebra.vertices[in_bounding_box(vertebra.vertices.astype(np.float32), disc)]
-        vertebra_inside += int((surface_distance(boxed, disc, signed=True, scene=disc_scene)
+        boxed = vertebra.vertices[in_bounding_box(vertebra.vertices.astype(np.float32), disc_index)]
+        vertebra_inside += int((surface_distance(boxed, disc_index, signed=True)
                                 < -tolerance).sum())
         corners = match[disc.faces]
         on_vertebra = corners[(corners >= 0).all(axis=1)]
         shared_faces += len(on_vertebra)
-        vertebra_keys = np.sort(_face_keys(vertebra.faces, len(vertebra.vertices)))
-        keys = _face_keys(on_vertebra, len(vertebra.vertices))
+        vertebra_keys = np.sort(face_keys(vertebra.faces, len(vertebra.vertices)))
+        keys = face_keys(on_vertebra, len(vertebra.vertices))
         found = np.minimum(np.searchsorted(vertebra_keys, keys), len(vertebra_keys) - 1)
         conforming_faces += int(np.sum(vertebra_keys[found] == keys)) if len(vertebra_keys) else 0
     gap[shared] = 0.0
@@ -291,7 +162,7 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     flipped = -1
     if raw is not None:
         old = (disc.faces < len(raw.vertices)).all(axis=1)
-        flipped = int(flipped_faces(disc.vertices, raw.vertices, disc.faces[old]).sum())
+        flipped = int(flipped_face_mask(raw.vertices, disc.vertices, disc.faces[old]).sum())
     n_contact = int(contact.sum())
     n_near = int(near.sum())
     return {
@@ -309,7 +180,7 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         "duplicate_collapses": int(duplicates),
         "coincident_vertices": coincident,
         "min_face_area_mm2": float(area.min()) if len(area) else 0.0,
-        "zero_area_faces": int((area <= ZERO_AREA_MM2).sum()),
+        "zero_area_faces": int(zero_area_mask(area).sum()),
         "min_face_angle_deg": float(angle.min()) if len(angle) else 0.0,
         "flipped_faces": flipped,
         "boundary_edges": boundary,

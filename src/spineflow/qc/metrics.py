@@ -15,27 +15,22 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from scipy import sparse
-from scipy.sparse.csgraph import connected_components
 
 from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
 from ..io.labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
-from ..geometry.measures import (SurfaceIndex, face_areas, face_normals, flipped_face_mask, signed_volume,
-                       surface_distance, surface_scene, vertex_normals)
+from ..geometry.distance import SurfaceIndex, surface_distance
+from ..geometry.measures import (ZERO_AREA_MM2, face_areas, face_normals, flipped_face_mask,
+                                 signed_volume, vertex_normals, zero_area_mask)
+from ..geometry.topology import topology_counts
 from ..io.ply import SurfaceMesh, atomic_path, read_ply
 
-if TYPE_CHECKING:
-    from open3d.t.geometry import RaycastingScene as Scene
-
 VARIANTS = ("raw", "smoothed", "conventional")
-ZERO_AREA_MM2 = 1e-10
 CURVATURE_FIT_LIMIT = 20.0  # 1/mm: |H| beyond a 0.05 mm radius is a failed quadric fit
 
 
@@ -70,7 +65,7 @@ METRICS: tuple[Metric, ...] = (
     Metric("self_intersecting_faces", "count",
            "faces crossing another face of the same mesh (pymeshlab candidates confirmed by an "
            "exact edge-triangle test; coplanar contact not counted)"),
-    Metric("zero_area_faces", "count", f"faces with area below {ZERO_AREA_MM2:g} mm^2"),
+    Metric("zero_area_faces", "count", f"faces with area at most {ZERO_AREA_MM2:g} mm^2"),
     Metric("flipped_faces", "count",
            "faces whose normal points against the same face's normal on the raw mesh "
            "(only when the faces are the raw faces)", _VS_RAW),
@@ -143,89 +138,6 @@ _RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "va
 
 # --- topology -------------------------------------------------------------------------------
 
-def _directed_edges(faces: np.ndarray) -> np.ndarray:
-    """(3m, 2) directed edges a->b of every face, in face order (face i gives rows i, m+i, 2m+i)."""
-    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-
-
-def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[str, int | bool]:
-    """Edge and vertex topology of a triangle mesh, in O(m log m).
-
-    Parameters
-    ----------
-    faces : (m, 3) int vertex indices.
-    n_vertices : number of vertices (default: ``faces.max() + 1``).
-
-    Returns
-    -------
-    dict with ``boundary_edges`` (edges of one face), ``nonmanifold_edges`` (edges of more
-    than two faces), ``inconsistent_edges`` (two-face edges traversed in the same direction
-    by both), ``nonmanifold_vertices`` (vertices whose incident faces form more than one
-    edge-connected fan), ``components`` (edge-connected face components), ``watertight``
-    (no boundary or non-manifold edge) and ``manifold`` (no non-manifold edge or vertex, and
-    consistently oriented).
-    """
-    faces = np.asarray(faces, dtype=np.int64)
-    m = len(faces)
-    if m == 0:
-        return {"boundary_edges": 0, "nonmanifold_edges": 0, "inconsistent_edges": 0,
-                "nonmanifold_vertices": 0, "components": 0, "watertight": False,
-                "manifold": False}
-    n = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
-    directed = _directed_edges(faces)
-    lo, hi = directed.min(axis=1), directed.max(axis=1)
-    key = lo * n + hi
-    order = np.argsort(key)
-    sorted_key = key[order]
-    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
-    counts = np.diff(np.r_[starts, len(sorted_key)])
-    boundary = int(np.sum(counts == 1))
-    nonmanifold = int(np.sum(counts > 2))
-
-    pair_starts = starts[counts == 2]
-    first, second = order[pair_starts], order[pair_starts + 1]
-
-    # Corners (face, vertex) joined across every two-face edge; a vertex whose corners fall
-    # into more than one group is a pinch point (non-manifold vertex). A vertex repeated in a
-    # face is that face's first corner with it.
-    face_of = np.arange(3 * m) % m
-    f1, f2 = face_of[first], face_of[second]
-    k = np.stack([np.zeros(m, dtype=np.int64),
-                  np.where(faces[:, 1] == faces[:, 0], 0, 1),
-                  np.where(faces[:, 2] == faces[:, 0], 0, np.where(faces[:, 2] == faces[:, 1], 1, 2))],
-                 axis=1)
-    corner = 3 * np.arange(m)[:, None] + k  # (m, 3) corner id of each face's vertex
-    start_corner = corner.T.reshape(-1)  # of each directed edge's start (edge e of face e % m)
-    end_corner = corner[:, [1, 2, 0]].T.reshape(-1)
-    same_start = directed[first, 0] == directed[second, 0]
-    links = np.concatenate([
-        np.stack([start_corner[first],
-                  np.where(same_start, start_corner[second], end_corner[second])], axis=1),
-        np.stack([end_corner[first],
-                  np.where(same_start, end_corner[second], start_corner[second])], axis=1)])
-    graph = sparse.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
-    _, corner_group = connected_components(graph, directed=False)
-    inconsistent = int(np.sum(same_start))
-    # links join corners of one vertex, so every group (fan) belongs to one vertex
-    vertex_of_group = np.empty(int(corner_group.max()) + 1, dtype=np.int64)
-    vertex_of_group[corner_group] = faces.reshape(-1)
-    fans_per_vertex = np.bincount(vertex_of_group, minlength=n)
-    nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
-
-    face_graph = sparse.coo_matrix((np.ones(len(first)), (f1, f2)),
-                                   shape=(m, m))
-    components = int(connected_components(face_graph, directed=False)[0])
-    return {
-        "boundary_edges": boundary,
-        "nonmanifold_edges": nonmanifold,
-        "inconsistent_edges": inconsistent,
-        "nonmanifold_vertices": nonmanifold_vertices,
-        "components": components,
-        "watertight": boundary == 0 and nonmanifold == 0,
-        "manifold": nonmanifold == 0 and nonmanifold_vertices == 0 and inconsistent == 0,
-    }
-
-
 # --- geometry -------------------------------------------------------------------------------
 
 def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -270,20 +182,6 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
     return {"min_angle_deg": float(min_angle.min()),
             "min_angle_p5_deg": float(np.percentile(min_angle, 5)),
             "max_aspect_ratio": float(aspect.max())}
-
-
-def zero_area_faces(vertices: np.ndarray, faces: np.ndarray, tolerance_mm2: float = ZERO_AREA_MM2) -> int:
-    """Number of faces with area below ``tolerance_mm2`` (repeated vertices included)."""
-    return int(np.sum(face_areas(vertices, faces) < tolerance_mm2))
-
-
-def flipped_faces(vertices: np.ndarray, reference_vertices: np.ndarray, faces: np.ndarray) -> int:
-    """Faces whose normal points against the same face's normal on the reference positions.
-
-    ``vertices`` and ``reference_vertices`` are (n, 3) positions of the same mesh (same
-    ``faces``), e.g. smoothed and raw. Faces of zero area on either are not counted.
-    """
-    return int(flipped_face_mask(reference_vertices, vertices, faces).sum())
 
 
 def _segments_cross_triangles(s0: np.ndarray, s1: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -413,14 +311,14 @@ class RawReference:
     volume_mm3: float
     area_mm2: float
     face_normals: np.ndarray  # (m, 3) of ``mesh``, see spineflow.geometry.measures.face_normals
-    scene: "Scene"  # open3d raycasting scene of ``mesh``, for the distances to it
+    index: SurfaceIndex  # of ``mesh``, for the distances to it
 
 
 def raw_reference(raw: SurfaceMesh) -> RawReference:
     """The :class:`RawReference` of a raw mesh (world mm)."""
     normals = face_normals(raw.vertices, raw.faces)
     return RawReference(raw, signed_volume(raw.vertices, raw.faces),
-                        float(_areas(normals).sum()), normals, surface_scene(raw))
+                        float(_areas(normals).sum()), normals, SurfaceIndex(raw))
 
 
 def _areas(normals: np.ndarray) -> np.ndarray:
@@ -455,7 +353,7 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
     areas = _areas(normals)
     row["area_mm2"] = float(areas.sum())
     row["self_intersecting_faces"] = self_intersecting_faces(vertices, faces)
-    row["zero_area_faces"] = int(np.sum(areas < ZERO_AREA_MM2))
+    row["zero_area_faces"] = int(zero_area_mask(areas).sum())
     row.update(triangle_quality(vertices, faces, normals))
     if curvature is None:
         curvature = mean_curvature(vertices, faces)
@@ -466,10 +364,9 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
         row["area_change_pct"] = _percent_change(row["area_mm2"], reference.area_mm2)
         raw_faces = reference.mesh.faces
         if raw_faces.shape == faces.shape and np.array_equal(raw_faces, faces):
-            # flipped_faces(vertices, raw vertices, faces), with both normals at hand
-            row["flipped_faces"] = int(np.sum(
-                np.einsum("ij,ij->i", normals, reference.face_normals) < 0))
-        distances = surface_distance(vertices, reference.scene)
+            row["flipped_faces"] = int(flipped_face_mask(
+                reference.mesh.vertices, vertices, faces, reference.face_normals, normals).sum())
+        distances = surface_distance(vertices, reference.index)
         row["mean_distance_to_raw_mm"] = float(distances.mean())
         row["max_distance_to_raw_mm"] = float(distances.max())
     return row
@@ -536,7 +433,7 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
                                 variant_mask, curvature, known[2], normals))
         if variant == "raw" and len(meshes) > 1:
             reference = RawReference(raw, row["volume_mm3"], row["area_mm2"], normals,
-                                     surface_scene(raw))
+                                     SurfaceIndex(raw))
         if variant == "smoothed" and interface:
             prefixed = {k if k.startswith("interface_") else f"interface_{k}": v
                         for k, v in interface.items()}

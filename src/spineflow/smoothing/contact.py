@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..geometry.measures import SurfaceIndex, surface_distance
+from ..geometry.distance import SurfaceIndex, surface_distance
 from ..io.ply import SurfaceMesh
 
 TOLERANCE_MM = 1e-5  # float32 rounding of the distance query at spine coordinates
@@ -26,7 +26,7 @@ def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceInde
     ----------
     vertices : (n, 3) float64, the vertebra's vertices, world mm.
     discs : the adjacent disc meshes (above and below), or their
-        :class:`spineflow.geometry.measures.SurfaceIndex` (one per disc, shared by its vertebrae).
+        :class:`spineflow.geometry.distance.SurfaceIndex` (one per disc, shared by its vertebrae).
     threshold_mm : the level's contact threshold (mm), inclusive (up to float32
         rounding, :data:`TOLERANCE_MM`).
 
@@ -42,5 +42,5 @@ def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceInde
         index = SurfaceIndex(disc) if isinstance(disc, SurfaceMesh) else disc
         near = np.flatnonzero(np.all((vertices >= index.lower_mm - reach)
                                      & (vertices <= index.upper_mm + reach), axis=1))
-        selected[near[surface_distance(vertices[near], index.scene) <= reach]] = True
+        selected[near[surface_distance(vertices[near], index) <= reach]] = True
     return selected

@@ -11,21 +11,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-
-def face_edge_counts(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
-    """Symmetric (n, n) CSR: entry (a, b) counts the faces that hold the edge a-b."""
-    faces = np.asarray(faces, dtype=np.int64)
-    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    return sp.csr_matrix((np.ones(2 * len(start)), (np.concatenate([start, end]),
-                                                     np.concatenate([end, start]))),
-                         shape=(n_vertices, n_vertices))  # duplicate face edges add up
-
-
-def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
-    """Symmetric 0/1 vertex adjacency (n, n) of a triangle mesh, as CSR."""
-    adjacency = face_edge_counts(faces, n_vertices)
-    adjacency.data[:] = 1.0
-    return adjacency
+from ..geometry.topology import face_edge_counts
 
 
 def uniform_laplacian(adjacency: sp.csr_matrix, among: np.ndarray | None = None) -> sp.csr_matrix:

@@ -12,21 +12,21 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.smoothing.
     vertices only (every other vertex bit-identical), in the configured order. The
     contact selection is made on the raw vertebra against the raw disc meshes.
 ``bounded_fairing`` (``default`` preset)
-    One bounded least-squares fairing of the whole vertebra. Each vertex moves only
-    along its marching-cubes edge, by at most ``bound_voxels`` of that voxel edge
-    (the true surface crosses the edge within half a voxel of the vertex). The
-    fairing energy is the umbrella Laplacian with neighbours of the vertex's own
-    kind (``outside_label``: facing a disc, background or another vertebra), and on
-    the rim line, where two kinds meet, only along the rim line itself, so the
-    endplate rim stays sharp while the stair-steps on either side are removed. On
-    the disc-facing patch only the normal component of the Laplacian counts (normals
-    of a Taubin-smoothed copy, then of the previous pass's result, ``fairing_passes``
-    solves), so the lattice's uneven tangential spacing does not bend it. The endplate mask (contact selection by distance, as the paper) is
-    recorded; the fairing itself needs no selection. A last step pulls the corners
-    of any face that turned over back toward raw. Flattening within the bounds can
-    swell or shrink the walls: each solve keeps the linearised volume change of the
-    wall vertices within ``volume_tolerance`` of the raw volume (a constraint of the
-    bounded least-squares problem, see :func:`spineflow.smoothing.kernels.bounded_edge_fairing`).
+    One bounded least-squares fairing of the whole vertebra. Each vertex moves only along
+    its marching-cubes edge, by at most ``bound_voxels`` of that voxel edge (the true
+    surface crosses the edge within half a voxel of the vertex). The fairing energy is the
+    umbrella Laplacian with neighbours of the vertex's own kind (``outside_label``: facing
+    a disc, background or another vertebra), and on the rim line, where two kinds meet,
+    only along the rim line itself, so the endplate rim stays sharp while the stair-steps
+    on either side are removed. On the disc-facing patch only the normal component of the
+    Laplacian counts (normals of a Taubin-smoothed copy, then of the previous pass's
+    result, ``fairing_passes`` solves), so the lattice's uneven tangential spacing does
+    not bend it. The endplate mask (contact selection by distance, as the paper) is
+    recorded; the fairing itself needs no selection. A last step pulls the corners of any
+    face that turned over back toward raw. Flattening within the bounds can swell or
+    shrink the walls: each solve keeps the linearised volume change of the wall vertices
+    within ``volume_tolerance`` of the raw volume (a constraint of the bounded
+    least-squares problem, see :func:`spineflow.smoothing.kernels.bounded_edge_fairing`).
 ``hc_laplace`` (``conventional`` preset)
     10 iterations of HC Laplace on the whole mesh (MeshLab's filter, in numpy).
 """
@@ -38,28 +38,14 @@ from typing import Any, Sequence
 import numpy as np
 
 from .contact import contact_mask
-from ..geometry.measures import SurfaceIndex, face_normals, signed_volume, vertex_normals
+from ..geometry.distance import SurfaceIndex
+from ..geometry.measures import face_normals, signed_volume, turned_face_mask, vertex_normals
+from ..geometry.topology import vertex_adjacency
 from ..io.labels import DISC_LABELS
 from ..io.ply import SurfaceMesh
 from .params import VertebraParams
 from .kernels import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
-                        laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency,
-                        volume_gradient)
-
-
-def flipped_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                  min_area_ratio: float = 0.0, raw_normals: np.ndarray | None = None) -> np.ndarray:
-    """Faces turned over (or collapsed) against the raw mesh, bool (m,).
-
-    A face counts where ``dot(n_raw, n_smoothed) <= min_area_ratio * |n_raw|^2`` (``n``
-    the area vectors): with 0, faces turned by 90 degrees or more and degenerate ones;
-    with e.g. 0.01 also faces whose area seen along the raw normal fell below 1 %.
-    ``raw_normals`` (m, 3): the raw area vectors, if already computed.
-    """
-    if raw_normals is None:
-        raw_normals = face_normals(raw_vertices, faces)
-    return (np.einsum("ij,ij->i", raw_normals, face_normals(vertices, faces))
-            <= min_area_ratio * np.einsum("ij,ij->i", raw_normals, raw_normals))
+                      laplace_smooth, taubin_smooth, uniform_laplacian, volume_gradient)
 
 
 def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
@@ -67,8 +53,9 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
     """Pull the corners of flipped or collapsed faces back toward raw until none is left.
 
     Each round halves the displacement of every vertex of a face caught by
-    :func:`flipped_faces` with ``min_area_ratio``; the raw mesh has none, so this ends
-    with none unless ``rounds`` run out, when those vertices are reset to raw. Moves
+    :func:`spineflow.geometry.measures.turned_face_mask` with ``min_area_ratio``; the raw
+    mesh has none, so this ends with none unless ``rounds`` run out, when those vertices
+    are reset to raw. Moves
     stay on the segment from raw to the given position (bounds are kept). Returns the
     repaired vertices (n, 3) and the number of vertices touched.
     """
@@ -77,8 +64,8 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
     touched = np.zeros(len(vertices), dtype=bool)
     checked = np.arange(len(faces))  # only faces at a vertex moved in the last round can flip
     for round_ in range(rounds + 1):
-        flipped = checked[flipped_faces(raw_vertices, vertices, faces[checked], min_area_ratio,
-                                        raw_normals[checked])]
+        flipped = checked[turned_face_mask(raw_vertices, vertices, faces[checked], min_area_ratio,
+                                            raw_normals[checked])]
         if not len(flipped):
             break
         corners = np.unique(faces[flipped])
@@ -132,7 +119,7 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         ``bounded_fairing``).
     label : vertebra label (must equal ``params.label``).
     adjacent_discs : raw disc meshes above and below (or their
-        :class:`spineflow.geometry.measures.SurfaceIndex`); empty for VerSe input or a vertebra
+        :class:`spineflow.geometry.distance.SurfaceIndex`); empty for VerSe input or a vertebra
         with no disc in the image: then only the whole-vertebra pass runs.
     params : from :func:`spineflow.smoothing.params.resolve_vertebra_params`.
     affine : (4, 4) voxel index -> world mm of the label map the mesh came from.
@@ -174,7 +161,7 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         raise ValueError(f"unknown smoothing method {params.method!r}")
 
     displacement = np.linalg.norm(vertices - raw.vertices, axis=1)
-    record["flipped_faces"] = int(flipped_faces(raw.vertices, vertices, raw.faces).sum())
+    record["flipped_faces"] = int(turned_face_mask(raw.vertices, vertices, raw.faces).sum())
     record["max_displacement_mm"] = float(displacement.max(initial=0.0))
     record["mean_displacement_mm"] = float(displacement.mean()) if len(displacement) else 0.0
     return raw.with_vertices(vertices, endplate=endplate.astype(np.uint8)), record

@@ -22,9 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
-
 from ..geometry import measures as geometry
+from ..geometry.distance import SurfaceIndex, nearest_surface_vertex, surface_distance
 from ..io.ply import SurfaceMesh
 
 REGIONS = {"wall": 0, "endplate": 1, "rim": 2}
@@ -57,41 +56,6 @@ def weighted_percentile(values: np.ndarray, weights: np.ndarray, percent: float)
     cumulative = np.cumsum(weights[order])
     index = np.searchsorted(cumulative, percent / 100.0 * cumulative[-1])
     return float(values[order][min(index, len(values) - 1)])
-
-
-class SurfaceScene:
-    """A triangle mesh prepared for point-to-surface queries (build once, query often)."""
-
-    def __init__(self, mesh: SurfaceMesh):
-        self.mesh = mesh
-        self.origin = mesh.vertices.mean(axis=0) if len(mesh.vertices) else np.zeros(3)
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(
-            o3d.core.Tensor((mesh.vertices - self.origin).astype(np.float32)),
-            o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-
-    def _query(self, points: np.ndarray) -> o3d.core.Tensor:
-        return o3d.core.Tensor((np.asarray(points, dtype=np.float64) - self.origin).astype(np.float32))
-
-    def distance(self, points: np.ndarray) -> np.ndarray:
-        """(n,) unsigned distance (mm) from world points (n, 3) to the surface."""
-        return self._scene.compute_distance(self._query(points)).numpy().astype(np.float64)
-
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """(n,) signed distance (mm), positive outside; the mesh must be closed."""
-        return self._scene.compute_signed_distance(self._query(points)).numpy().astype(np.float64)
-
-    def nearest_vertex(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(distance (n,) mm, index (n,) of the vertex of the nearest triangle closest to
-        the nearest surface point)."""
-        result = self._scene.compute_closest_points(self._query(points))
-        nearest = result["points"].numpy().astype(np.float64) + self.origin
-        triangle = result["primitive_ids"].numpy().astype(np.int64)
-        uv = result["primitive_uvs"].numpy().astype(np.float64)
-        weights = np.column_stack([1.0 - uv.sum(axis=1), uv[:, 0], uv[:, 1]])
-        corner = np.argmax(weights, axis=1)
-        vertex = self.mesh.faces[triangle, corner]
-        return np.linalg.norm(nearest - points, axis=1), vertex
 
 
 @dataclass
@@ -149,25 +113,31 @@ class Comparison:
                          self.sample_distance[keep], self.sample_weights[keep])
 
 
+def centred_index(mesh: SurfaceMesh) -> SurfaceIndex:
+    """A :class:`SurfaceIndex` of ``mesh`` queried about its centroid (more float32 digits)."""
+    origin = mesh.vertices.mean(axis=0) if len(mesh.vertices) else np.zeros(3)
+    return SurfaceIndex(mesh, origin)
+
+
 def compare_surfaces(mesh: SurfaceMesh, truth: SurfaceMesh,
-                     truth_scene: SurfaceScene | None = None) -> Comparison:
+                     truth_index: SurfaceIndex | None = None) -> Comparison:
     """Measure ``mesh`` against ``truth`` (world mm) in both directions, once."""
-    truth_scene = truth_scene or SurfaceScene(truth)
+    truth_index = truth_index or centred_index(truth)
     samples = mesh.vertices[mesh.faces].mean(axis=1)
-    sample_distance, sample_vertex = truth_scene.nearest_vertex(samples)
-    return Comparison(truth, SurfaceScene(mesh).distance(truth.vertices), vertex_areas(truth),
-                      sample_distance, face_areas(mesh), sample_vertex)
+    sample_distance, sample_vertex = nearest_surface_vertex(samples, truth_index)
+    return Comparison(truth, surface_distance(truth.vertices, centred_index(mesh)),
+                      vertex_areas(truth), sample_distance, face_areas(mesh), sample_vertex)
 
 
 def region_distances(mesh: SurfaceMesh, truth: SurfaceMesh, region: int | None = None,
-                     truth_scene: SurfaceScene | None = None) -> Distances:
+                     truth_index: SurfaceIndex | None = None) -> Distances:
     """Symmetric point-to-surface distances between ``mesh`` and ``truth`` (world mm),
     restricted to truth region ``region`` (``truth.vertex_data['region']``) or not (None)."""
-    return compare_surfaces(mesh, truth, truth_scene).distances(region)
+    return compare_surfaces(mesh, truth, truth_index).distances(region)
 
 
 def score_surface(mesh: SurfaceMesh, truth: SurfaceMesh, regions: dict[str, int] | None = None,
-                  truth_scene: SurfaceScene | None = None) -> dict[str, float]:
+                  truth_index: SurfaceIndex | None = None) -> dict[str, float]:
     """Fidelity of ``mesh`` to ``truth``: symmetric mean and 95th-percentile distance (mm)
     overall and per truth region, signed mean (mesh -> truth, + outside) and volume change.
 
@@ -178,8 +148,8 @@ def score_surface(mesh: SurfaceMesh, truth: SurfaceMesh, regions: dict[str, int]
     """
     if regions is None:
         regions = {"endplate": REGIONS["endplate"], "rim": REGIONS["rim"]}
-    truth_scene = truth_scene or SurfaceScene(truth)
-    comparison = compare_surfaces(mesh, truth, truth_scene)
+    truth_index = truth_index or centred_index(truth)
+    comparison = compare_surfaces(mesh, truth, truth_index)
     overall = comparison.distances()
     scores: dict[str, float] = {"overall_mean": overall.mean(), "overall_p95": overall.percentile(95.0)}
     present = (set(np.unique(truth.vertex_data["region"]).tolist())
@@ -190,7 +160,7 @@ def score_surface(mesh: SurfaceMesh, truth: SurfaceMesh, regions: dict[str, int]
             scores[f"{name}_mean"] = distances.mean()
             scores[f"{name}_p95"] = distances.percentile(95.0)
     samples = mesh.vertices[mesh.faces].mean(axis=1)
-    scores["signed_mean"] = float(np.average(truth_scene.signed_distance(samples),
+    scores["signed_mean"] = float(np.average(surface_distance(samples, truth_index, signed=True),
                                              weights=comparison.sample_weights))
     truth_volume = mesh_volume(truth)
     scores["volume_change_pct"] = 100.0 * (mesh_volume(mesh) - truth_volume) / truth_volume

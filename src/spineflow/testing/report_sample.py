@@ -16,7 +16,8 @@ import numpy as np
 
 from ..discs.conforming import smooth_disc
 from ..io.ply import SurfaceMesh, write_ply
-from ..smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
+from ..geometry.topology import vertex_adjacency
+from ..smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian
 from ..meshing.surfaces import mask_surface
 
 SPACING_MM = (1.0, 1.0, 2.0)

@@ -1,0 +1,153 @@
+"""Connectivity of triangle meshes: edges, adjacency, closedness and orientation.
+
+``faces`` are (m, 3) int vertex indices, counter-clockwise from outside; nothing here
+looks at coordinates except :func:`merged_edge_counts`, which merges coincident ones.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from .coincidence import coordinate_groups
+
+
+def face_edge_counts(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Symmetric (n, n) CSR: entry (a, b) counts the faces that hold the edge a-b."""
+    faces = np.asarray(faces, dtype=np.int64)
+    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    return sp.csr_matrix((np.ones(2 * len(start)), (np.concatenate([start, end]),
+                                                     np.concatenate([end, start]))),
+                         shape=(n_vertices, n_vertices))  # duplicate face edges add up
+
+
+def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Symmetric 0/1 vertex adjacency (n, n) of a triangle mesh, as CSR."""
+    adjacency = face_edge_counts(faces, n_vertices)
+    adjacency.data[:] = 1.0
+    return adjacency
+
+
+def directed_edges(faces: np.ndarray) -> np.ndarray:
+    """(3m, 2) directed edges a->b of every face, in face order (face i gives rows i, m+i, 2m+i)."""
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
+def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[str, int | bool]:
+    """Edge and vertex topology of a triangle mesh, in O(m log m).
+
+    Parameters
+    ----------
+    faces : (m, 3) int vertex indices.
+    n_vertices : number of vertices (default: ``faces.max() + 1``).
+
+    Returns
+    -------
+    dict with ``boundary_edges`` (edges of one face), ``nonmanifold_edges`` (edges of more
+    than two faces), ``inconsistent_edges`` (two-face edges traversed in the same direction
+    by both), ``nonmanifold_vertices`` (vertices whose incident faces form more than one
+    edge-connected fan), ``components`` (edge-connected face components), ``watertight``
+    (no boundary or non-manifold edge) and ``manifold`` (no non-manifold edge or vertex, and
+    consistently oriented).
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    m = len(faces)
+    if m == 0:
+        return {"boundary_edges": 0, "nonmanifold_edges": 0, "inconsistent_edges": 0,
+                "nonmanifold_vertices": 0, "components": 0, "watertight": False,
+                "manifold": False}
+    n = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
+    directed = directed_edges(faces)
+    lo, hi = directed.min(axis=1), directed.max(axis=1)
+    key = lo * n + hi
+    order = np.argsort(key)
+    sorted_key = key[order]
+    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+    counts = np.diff(np.r_[starts, len(sorted_key)])
+    boundary = int(np.sum(counts == 1))
+    nonmanifold = int(np.sum(counts > 2))
+
+    pair_starts = starts[counts == 2]
+    first, second = order[pair_starts], order[pair_starts + 1]
+
+    # Corners (face, vertex) joined across every two-face edge; a vertex whose corners fall
+    # into more than one group is a pinch point (non-manifold vertex). A vertex repeated in a
+    # face is that face's first corner with it.
+    face_of = np.arange(3 * m) % m
+    f1, f2 = face_of[first], face_of[second]
+    k = np.stack([np.zeros(m, dtype=np.int64),
+                  np.where(faces[:, 1] == faces[:, 0], 0, 1),
+                  np.where(faces[:, 2] == faces[:, 0], 0, np.where(faces[:, 2] == faces[:, 1], 1, 2))],
+                 axis=1)
+    corner = 3 * np.arange(m)[:, None] + k  # (m, 3) corner id of each face's vertex
+    start_corner = corner.T.reshape(-1)  # of each directed edge's start (edge e of face e % m)
+    end_corner = corner[:, [1, 2, 0]].T.reshape(-1)
+    same_start = directed[first, 0] == directed[second, 0]
+    links = np.concatenate([
+        np.stack([start_corner[first],
+                  np.where(same_start, start_corner[second], end_corner[second])], axis=1),
+        np.stack([end_corner[first],
+                  np.where(same_start, end_corner[second], start_corner[second])], axis=1)])
+    graph = sp.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
+    _, corner_group = connected_components(graph, directed=False)
+    inconsistent = int(np.sum(same_start))
+    # links join corners of one vertex, so every group (fan) belongs to one vertex
+    vertex_of_group = np.empty(int(corner_group.max()) + 1, dtype=np.int64)
+    vertex_of_group[corner_group] = faces.reshape(-1)
+    fans_per_vertex = np.bincount(vertex_of_group, minlength=n)
+    nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
+
+    face_graph = sp.coo_matrix((np.ones(len(first)), (f1, f2)),
+                                   shape=(m, m))
+    components = int(connected_components(face_graph, directed=False)[0])
+    return {
+        "boundary_edges": boundary,
+        "nonmanifold_edges": nonmanifold,
+        "inconsistent_edges": inconsistent,
+        "nonmanifold_vertices": nonmanifold_vertices,
+        "components": components,
+        "watertight": boundary == 0 and nonmanifold == 0,
+        "manifold": nonmanifold == 0 and nonmanifold_vertices == 0 and inconsistent == 0,
+    }
+
+
+def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
+    """(boundary, non-manifold) edge counts after merging vertices with equal coordinates.
+
+    This is what a finite-element tool sees after merging nodes: collapsed triangles
+    (two corners at one point) are dropped, and the rest must still close.
+    """
+    merged = coordinate_groups(vertices)[0][faces]
+    keep = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & \
+           (merged[:, 2] != merged[:, 0])
+    merged = merged[keep]
+    edges = np.sort(np.concatenate([merged[:, [0, 1]], merged[:, [1, 2]], merged[:, [2, 0]]]),
+                    axis=1)
+    _, counts = np.unique(edges[:, 0] * (int(merged.max(initial=0)) + 1) + edges[:, 1],
+                          return_counts=True)
+    return int((counts == 1).sum()), int((counts > 2).sum())
+
+
+def face_keys(faces: np.ndarray, n: int) -> np.ndarray:
+    """One int64 per triangle, independent of corner order and orientation."""
+    ordered = np.sort(np.asarray(faces, dtype=np.int64), axis=1)
+    return (ordered[:, 0] * n + ordered[:, 1]) * n + ordered[:, 2]
+
+
+def in_sorted(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """(k,) bool: which of ``values`` (k,) occur in the sorted 1-D ``pool``."""
+    if len(pool) == 0:
+        return np.zeros(len(values), dtype=bool)
+    return pool[np.minimum(np.searchsorted(pool, values), len(pool) - 1)] == values
+
+
+def closed_and_oriented(faces: np.ndarray) -> bool:
+    """Every edge in exactly two faces, once in each direction."""
+    size = int(faces.max()) + 1
+    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    # stable: merge sort, faster than quicksort on the sorted runs that face lists have
+    directed = np.sort(start * size + end, kind="stable")
+    # each directed edge once, none from a vertex to itself, and the reversed edges the same set
+    return bool(np.all(directed[1:] != directed[:-1]) and np.all(start != end)
+                and np.array_equal(np.sort(end * size + start, kind="stable"), directed))
