@@ -23,7 +23,9 @@ import numpy as np
 import pandas as pd
 
 from spineflow.geometry import measures as geometry
-from spineflow.discs.conforming import PRESETS, contact_threshold, smooth_disc
+from spineflow.config import default_config
+from spineflow.discs.conforming import DiscParams, smooth_disc
+from spineflow.qc.metrics import default_contact_threshold as contact_threshold
 from spineflow.geometry.distance import surface_distance
 from spineflow.qc.interface import interface_metrics
 from spineflow.io.labels import disc_neighbours, load_label_map, parse_structure_name, vertebra_above
@@ -69,7 +71,8 @@ def score(subject: str, label_map, truth=None) -> list[dict]:
             if kind != "disc":
                 continue
             nearby = {x: vertebrae[x] for x in disc_neighbours(label) if x in vertebrae}
-            disc, _, info = smooth_disc(raw, label, nearby, PRESETS[preset], label_map.affine)
+            disc, _, info = smooth_disc(raw, label, nearby, DiscParams.from_config(default_config(), preset),
+                                        label_map.affine)
             metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()},
                                         contact_threshold, raw=raw)
             row = {"subject": subject, "disc": name, "preset": preset,

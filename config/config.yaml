@@ -28,8 +28,22 @@ meshing:
   # Fill cavities enclosed inside a structure before meshing.
   fill_cavities: true
 
-# ---- Sections below repeat the package defaults (spineflow.smoothing.params.DEFAULT_CONFIG,
-# spineflow.discs.conforming.DEFAULT_DISC_CONFIG, spineflow.qc.metrics.DEFAULT_THRESHOLDS); a test keeps them equal.
+# ---- This file is the only home of every default; the package resolves it, never merges
+# defaults of its own (workflow/schemas/config.schema.yaml and the package's section schemas
+# say what each key may hold).
+# contact_threshold_mm: the paper's Table 2 contact distance by vertebra label, in mm: a
+# vertebra vertex within it of the adjacent disc is an endplate contact vertex (every vertebra
+# preset's `endplate` mask), a disc vertex within it of a vertebra is the paper preset's
+# interface, and QC's distance-defined interface zone uses it. A level table: rows
+# {labels: [first, last], value}; a label takes the first row holding it, else the nearest
+# row (so a one-label row placed first overrides that label).
+contact_threshold_mm:
+- labels: [5, 7]
+  value: 0.6
+- labels: [8, 16]
+  value: 0.7
+- labels: [17, 23]
+  value: 0.8
 # smoothing: vertebra presets. `preset` picks one; `overrides: {LABEL: {param: value}}` changes
 # single labels. A parameter is one value or a level table of rows {labels: [first, last], value}
 # (a label outside every row takes the nearest row). `paper` = the paper's Table 2 (Approach 3c);
@@ -45,13 +59,6 @@ smoothing:
     paper:
       method: selective_laplace
       order: taubin_first
-      contact_threshold_mm:
-      - labels: [5, 7]
-        value: 0.6
-      - labels: [8, 16]
-        value: 0.7
-      - labels: [17, 23]
-        value: 0.8
       taubin_lambda:
       - labels: [5, 14]
         value: 0.5
@@ -73,18 +80,25 @@ smoothing:
       endplate_iterations: 80
     default:
       method: bounded_fairing
-      contact_threshold_mm:
-      - labels: [5, 7]
-        value: 0.6
-      - labels: [8, 16]
-        value: 0.7
-      - labels: [17, 23]
-        value: 0.8
       bound_voxels: 0.5
       rim_weight: 1.0
       data_weight: 0.003
       fairing_passes: 2
       volume_tolerance: 0.01
+      # the first pass fairs the disc-facing patch along the normals of a Taubin copy
+      normals_taubin_lambda: 0.5
+      normals_taubin_mu: -0.53
+      normals_taubin_iterations: 10
+      # solver stops: largest move in one iteration, in voxels (earlier passes, last pass);
+      # measured by benchmarks/fidelity.py against 30 Taubin iterations and 1e-3 voxel:
+      # endplate means within 0.001 mm
+      normals_pass_tolerance_voxels: 0.01
+      solver_tolerance_voxels: 0.002
+      solver_max_iterations: 500
+      # faces turned over or collapsed to under this fraction of their raw area (seen along
+      # the raw normal) are pulled back toward raw, halving the move each round
+      flip_repair_area_ratio: 0.01
+      flip_repair_rounds: 30
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
 discs:
@@ -97,11 +111,6 @@ discs:
       iterations: 30
       dilation: 0.05
       post_iterations: 10
-      thresholds:
-      - [5, 7, 0.6]
-      - [8, 16, 0.7]
-      - [17, 23, 0.8]
-      threshold_overrides: {}
       max_displacement_voxels: null
       penetration_tolerance: 0.05
       repair_rounds: 0
@@ -113,11 +122,6 @@ discs:
       iterations: 10
       dilation: 0.0
       post_iterations: 0
-      thresholds:
-      - [5, 7, 0.6]
-      - [8, 16, 0.7]
-      - [17, 23, 0.8]
-      threshold_overrides: {}
       max_displacement_voxels: 0.5
       penetration_tolerance: 0.05
       repair_rounds: 3

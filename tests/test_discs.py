@@ -7,9 +7,11 @@ import pytest
 from scipy.spatial import cKDTree
 
 from conftest import signed_volume
-from spineflow.discs.conforming import (DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA, PRESETS, DiscParams,
-                             InterfaceRecord, conform_contact_faces, contact_threshold,
-                             read_interface, smooth_disc, write_interface)
+from spineflow.config import default_config
+from spineflow.discs.conforming import (DISC_CONFIG_SCHEMA, DiscParams, InterfaceRecord,
+                                        conform_contact_faces, read_interface, smooth_disc,
+                                        write_interface)
+from spineflow.qc.metrics import default_contact_threshold as contact_threshold
 from spineflow.geometry.distance import surface_distance
 from spineflow.geometry.measures import flipped_face_mask
 from spineflow.geometry.topology import merged_edge_counts, vertex_adjacency
@@ -23,6 +25,11 @@ from spineflow.smoothing.vertebra import smooth_vertebra
 
 TPTBOX_MRI = Path(__file__).parent / "data" / "real" / "tptbox_mri" / \
     "sub-mri_seg-vert_label-6_msk.nii.gz"
+
+
+def disc_params(preset: str) -> DiscParams:
+    """The disc preset ``preset`` of the repository config."""
+    return DiscParams.from_config(default_config(), preset)
 
 
 def smoothed_spine(label_map, preset):
@@ -72,7 +79,7 @@ def test_default_shares_every_contact_vertex_exactly(tptbox, disc_label):
     raw = meshes[f"disc-{disc_label}"]
     nearby = neighbours_of(disc_label, vertebrae)
     assert len(nearby) == 2
-    disc, records, info = smooth_disc(raw, disc_label, nearby, PRESETS["default"],
+    disc, records, info = smooth_disc(raw, disc_label, nearby, disc_params("default"),
                                       label_map.affine)
     assert [r.vertebra_label for r in records] == sorted(nearby)
     for record in records:
@@ -97,7 +104,7 @@ def test_default_disc_stays_outside_vertebrae_and_valid(tptbox, disc_label):
     label_map, meshes, vertebrae = tptbox
     raw = meshes[f"disc-{disc_label}"]
     disc, _, _ = smooth_disc(raw, disc_label, neighbours_of(disc_label, vertebrae),
-                             PRESETS["default"], label_map.affine)
+                             disc_params("default"), label_map.affine)
     for _, smoothed_vertebra in vertebrae.values():
         signed = surface_distance(disc.vertices, smoothed_vertebra, signed=True)
         assert signed.min() > -0.05
@@ -127,7 +134,7 @@ def test_default_on_phantom_matches_truth_and_shares_nodes(phantom, disc_label):
     name = f"disc-{disc_label}"
     raw = meshes[name]
     nearby = neighbours_of(disc_label, vertebrae)
-    disc, records, info = smooth_disc(raw, disc_label, nearby, PRESETS["default"],
+    disc, records, info = smooth_disc(raw, disc_label, nearby, disc_params("default"),
                                       label_map.affine)
     for record in records:
         contact = np.flatnonzero(raw.vertex_data["outside_label"] == record.vertebra_label)
@@ -163,7 +170,7 @@ def test_penetration_repair_projects_onto_the_vertebra(tptbox):
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     fat5 = smooth5.with_vertices(smooth5.vertices + 1.5 * normals)
     nearby = {5: (raw5, fat5), 6: nearby[6]}
-    disc, records, info = smooth_disc(raw, 105, nearby, PRESETS["default"], label_map.affine)
+    disc, records, info = smooth_disc(raw, 105, nearby, disc_params("default"), label_map.affine)
     assert info["projected_vertices"] > 0
     assert surface_distance(disc.vertices, fat5, signed=True).min() > -0.05
     record = records[0]
@@ -174,7 +181,7 @@ def test_paper_preset_reproduces_the_papers_steps(tptbox):
     label_map, meshes, vertebrae = tptbox
     raw = meshes["disc-105"]
     nearby = neighbours_of(105, vertebrae)
-    params = DiscParams(**{**PRESETS["paper"].__dict__, "post_iterations": 0})
+    params = DiscParams(**{**disc_params("paper").__dict__, "post_iterations": 0})
     disc, records, info = smooth_disc(raw, 105, nearby, params, label_map.affine)
     average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
     expected = taubin_smooth(raw.vertices, average, 0.5, -0.53, 30)
@@ -193,7 +200,7 @@ def test_paper_preset_reproduces_the_papers_steps(tptbox):
                               smoothed_vertebra.vertices[record.vertebra_vertex])
     assert np.array_equal(interface, snapped) and interface.sum() > 500
     # the post-pass keeps every snapped vertex exactly where it was snapped
-    post, _, _ = smooth_disc(raw, 105, nearby, PRESETS["paper"], label_map.affine)
+    post, _, _ = smooth_disc(raw, 105, nearby, disc_params("paper"), label_map.affine)
     assert np.array_equal(post.vertices[interface], disc.vertices[interface])
     assert not np.allclose(post.vertices[~interface], disc.vertices[~interface])
     assert info["collapsed_vertices"] > 0  # the paper's many-to-one snapping, reproduced
@@ -202,7 +209,7 @@ def test_paper_preset_reproduces_the_papers_steps(tptbox):
 def test_end_of_field_of_view_and_missing_vertebra(tptbox):
     label_map, meshes, vertebrae = tptbox
     raw = meshes["disc-106"]
-    disc, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, PRESETS["default"],
+    disc, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, disc_params("default"),
                                       label_map.affine)
     assert info["missing"] == [7] and info["single_neighbour"]
     assert any("vertebra 7" in note for note in info["notes"])
@@ -211,10 +218,10 @@ def test_end_of_field_of_view_and_missing_vertebra(tptbox):
     assert not disc.vertex_data["interface"][facing7].any()
     assert np.all(disc.vertex_data["interface"][raw.vertex_data["outside_label"] == 6] == 1)
     assert_valid_closed(disc, raw)
-    alone, records, info = smooth_disc(raw, 106, {}, PRESETS["default"], label_map.affine)
+    alone, records, info = smooth_disc(raw, 106, {}, disc_params("default"), label_map.affine)
     assert records == [] and info["missing"] == [6, 7] and not alone.vertex_data["interface"].any()
     assert_valid_closed(alone, raw)
-    paper, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, PRESETS["paper"],
+    paper, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, disc_params("paper"),
                                        label_map.affine)
     assert info["missing"] == [7] and [r.vertebra_label for r in records] == [6]
 
@@ -236,25 +243,33 @@ def test_interface_record_round_trips_exactly(tmp_path):
 def test_config_presets_and_thresholds():
     import jsonschema
 
-    jsonschema.validate(DEFAULT_DISC_CONFIG, DISC_CONFIG_SCHEMA)
-    assert DiscParams.from_config(DEFAULT_DISC_CONFIG) == PRESETS["default"]
-    paper = DiscParams.from_config({**DEFAULT_DISC_CONFIG, "preset": "paper"})
-    assert paper == PRESETS["paper"]
+    config = default_config()
+    jsonschema.validate(config["discs"], DISC_CONFIG_SCHEMA)
+    default = DiscParams.from_config(config)
+    assert (default.method, default.dilation, default.max_displacement_voxels) == \
+        ("conforming", 0.0, 0.5)
+    paper = DiscParams.from_config(config, "paper")
+    assert (paper.iterations, paper.post_iterations, paper.max_displacement_voxels,
+            paper.repair_rounds, paper.conform_faces) == (30, 10, None, 0, False)
     assert (paper.method, paper.dilation, paper.taubin_lambda, paper.taubin_mu) == \
         ("paper", 0.05, 0.5, -0.53)
-    bad = {**DEFAULT_DISC_CONFIG, "overrides": {"dilaton": 0.1}}
+    bad = {**config["discs"], "overrides": {"dilaton": 0.1}}
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, DISC_CONFIG_SCHEMA)
     with pytest.raises(ValueError):
-        DiscParams(method="snap")
+        DiscParams(**{**default.__dict__, "method": "snap"})
     assert [contact_threshold(x) for x in (3, 5, 7, 8, 16, 17, 23, 24, 28)] == \
         [0.6, 0.6, 0.6, 0.7, 0.7, 0.8, 0.8, 0.8, 0.8]
-    partial = DiscParams.from_config({"preset": "paper", "presets": {"paper": {"iterations": 20}}})
-    assert partial == DiscParams(**{**PRESETS["paper"].__dict__, "iterations": 20})
+    assert [paper.threshold(x) for x in (3, 7, 8, 17, 28)] == [0.6, 0.6, 0.7, 0.8, 0.8]
+    # nothing is merged with defaults of the package's own: a preset must be complete
+    partial = {**config, "discs": {"preset": "paper", "presets": {"paper": {"iterations": 20}}}}
+    with pytest.raises(ValueError, match="missing parameter"):
+        DiscParams.from_config(partial)
     with pytest.raises(ValueError, match="unknown preset"):
-        DiscParams.from_config({"preset": "nope", "presets": {}})
-    custom = DiscParams.from_config({**DEFAULT_DISC_CONFIG,
-                                     "overrides": {"threshold_overrides": {6: 0.9}}})
+        DiscParams.from_config({**config, "discs": {"preset": "nope", "presets": {}}})
+    # one table: a one-label row placed first overrides that label
+    custom = DiscParams.from_config({**config, "contact_threshold_mm": [
+        {"labels": [6, 6], "value": 0.9}] + config["contact_threshold_mm"]})
     assert custom.threshold(6) == 0.9 and custom.threshold(7) == 0.6
 
 
@@ -267,7 +282,7 @@ def test_contact_vertex_without_partner_goes_onto_the_vertebra_surface(tptbox):
     vertices[lonely] += 1e-9  # no longer bit-identical to its vertebra vertex
     raw = raw.with_vertices(vertices)
     nearby = neighbours_of(105, vertebrae)
-    disc, records, info = smooth_disc(raw, 105, nearby, PRESETS["default"], label_map.affine)
+    disc, records, info = smooth_disc(raw, 105, nearby, disc_params("default"), label_map.affine)
     assert info["unmatched_contact_vertices"] == {5: 0, 6: 1}
     assert info["surface_pinned_vertices"] == 1
     assert lonely not in records[1].disc_vertex and len(records[1]) == len(contact) - 1
@@ -279,7 +294,7 @@ def test_conform_contact_faces_restores_the_vertebra_triangulation(tptbox):
     label_map, meshes, vertebrae = tptbox
     raw = meshes["disc-106"]
     nearby = neighbours_of(106, vertebrae)
-    disc, records, _ = smooth_disc(raw, 106, nearby, PRESETS["default"], label_map.affine)
+    disc, records, _ = smooth_disc(raw, 106, nearby, disc_params("default"), label_map.affine)
     partner = np.full(len(disc.vertices), -1, dtype=np.int64)
     for record in records:
         partner[record.disc_vertex] = record.vertebra_vertex
@@ -311,7 +326,7 @@ def test_default_disc_on_paper_smoothed_vertebrae():
     for disc_label in (105, 106):
         raw = meshes[f"disc-{disc_label}"]
         nearby = neighbours_of(disc_label, vertebrae)
-        disc, records, _ = smooth_disc(raw, disc_label, nearby, PRESETS["default"],
+        disc, records, _ = smooth_disc(raw, disc_label, nearby, disc_params("default"),
                                        label_map.affine)
         metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()},
                                     contact_threshold, raw=raw)
@@ -368,7 +383,7 @@ def test_bounded_taubin_equals_clamped_single_taubin_steps(tptbox):
     raw = meshes["disc-105"]
     average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
     movable = np.random.default_rng(6).random(len(raw.vertices)) < 0.6
-    params = PRESETS["default"]
+    params = disc_params("default")
     start = raw.vertices + 0.3 * ~movable[:, None]
     to_voxel = np.linalg.inv(label_map.affine[:3, :3])
     low = (raw.vertices @ to_voxel.T)[movable] - params.max_displacement_voxels
@@ -395,11 +410,11 @@ def test_shared_vertebra_indexes_give_the_same_disc(tptbox, preset):
     stale = {label: SurfaceIndex(raw) for label, (raw, _) in vertebrae.items()}
     for disc_label in (105, 106):
         nearby = neighbours_of(disc_label, vertebrae)
-        alone = smooth_disc(meshes[f"disc-{disc_label}"], disc_label, nearby, PRESETS[preset],
+        alone = smooth_disc(meshes[f"disc-{disc_label}"], disc_label, nearby, disc_params(preset),
                             label_map.affine)
         for given in (indexes, stale):
             shared = smooth_disc(meshes[f"disc-{disc_label}"], disc_label, nearby,
-                                 PRESETS[preset], label_map.affine, given)
+                                 disc_params(preset), label_map.affine, given)
             assert np.array_equal(shared[0].vertices, alone[0].vertices)
             assert np.array_equal(shared[0].faces, alone[0].faces)
             assert shared[2] == alone[2]

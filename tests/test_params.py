@@ -5,8 +5,19 @@ import copy
 import jsonschema
 import pytest
 
-from spineflow.smoothing.params import (DEFAULT_CONFIG, SMOOTHING_SCHEMA, VertebraParams,
-                              resolve_vertebra_params)
+from spineflow.config import deep_merge, default_config
+from spineflow.smoothing.params import SMOOTHING_SCHEMA, VertebraParams, resolve_vertebra_params
+
+DEFAULT_CONFIG = default_config()["smoothing"]
+
+
+def as_config(smoothing: dict, contact_threshold_mm: list | None = None) -> dict:
+    """The workflow config with ``smoothing`` (and a contact table) laid over the
+    repository defaults, as :func:`spineflow.config.workflow_config` does."""
+    user = {"smoothing": smoothing}
+    if contact_threshold_mm is not None:
+        user["contact_threshold_mm"] = contact_threshold_mm
+    return deep_merge(default_config(), user)
 
 
 def table2(label: int) -> dict:
@@ -20,7 +31,7 @@ def table2(label: int) -> dict:
 
 @pytest.mark.parametrize("label", range(5, 24))
 def test_paper_preset_is_table_2(label):
-    params = resolve_vertebra_params(DEFAULT_CONFIG, label, preset="paper")
+    params = resolve_vertebra_params(as_config(DEFAULT_CONFIG), label, preset="paper")
     assert params.method == "selective_laplace"
     assert params.order == "taubin_first"
     for key, value in table2(label).items():
@@ -35,19 +46,24 @@ def test_labels_outside_the_table_take_the_nearest_row(label, row):
 
 
 def test_default_config_selects_the_default_preset_and_is_not_mutated():
-    before = copy.deepcopy(DEFAULT_CONFIG)
-    params = resolve_vertebra_params(DEFAULT_CONFIG, 20)
+    config = default_config()
+    before = copy.deepcopy(config)
+    params = resolve_vertebra_params(config, 20)
     assert params.preset == "default" and params.method == "bounded_fairing"
     assert params.bound_voxels == 0.5 and params.contact_threshold_mm == 0.8
-    assert resolve_vertebra_params(DEFAULT_CONFIG, 20, "conventional").hc_iterations == 10
-    assert DEFAULT_CONFIG == before
+    assert resolve_vertebra_params(config, 20, "conventional").hc_iterations == 10
+    assert resolve_vertebra_params(config, 20, "conventional").contact_threshold_mm is None
+    assert config == before
 
 
 def test_overrides_apply_to_their_label_only():
     section = copy.deepcopy(DEFAULT_CONFIG)
     section["preset"] = "paper"
-    section["overrides"] = {20: {"contact_threshold_mm": 1.1, "bound_voxels": 0.3},
+    section["overrides"] = {20: {"bound_voxels": 0.3},
                             "21": {"taubin_iterations": 5, "order": "endplate_first"}}
+    # the contact distance has one table: a one-label row placed first overrides its label
+    section = as_config(section, [{"labels": [20, 20], "value": 1.1}]
+                        + default_config()["contact_threshold_mm"])
     assert resolve_vertebra_params(section, 20).contact_threshold_mm == 1.1
     assert resolve_vertebra_params(section, 20).taubin_iterations == 30
     assert resolve_vertebra_params(section, 21).taubin_iterations == 5
@@ -59,10 +75,9 @@ def test_overrides_apply_to_their_label_only():
 
 
 def test_preset_values_can_be_scalars_or_level_tables():
-    section = {"preset": "paper", "overrides": {},
-               "presets": {"paper": {"taubin_iterations": 12,
-                                     "contact_threshold_mm": [{"labels": [1, 10], "value": 0.4},
-                                                              {"labels": [11, 28], "value": 0.9}]}}}
+    section = as_config({"preset": "paper", "overrides": {},
+                         "presets": {"paper": {"taubin_iterations": 12}}},
+                        [{"labels": [1, 10], "value": 0.4}, {"labels": [11, 28], "value": 0.9}])
     assert resolve_vertebra_params(section, 3).contact_threshold_mm == 0.4
     assert resolve_vertebra_params(section, 11).contact_threshold_mm == 0.9
     assert resolve_vertebra_params(section, 11).taubin_iterations == 12
@@ -72,7 +87,11 @@ def test_preset_values_can_be_scalars_or_level_tables():
 @pytest.mark.parametrize("change, message", [
     ({"preset": "nope"}, "unknown preset"),
     ({"colour": 1}, "unknown key"),
-    ({"presets": {"paper": {"contact_threshold_mm": -0.1}}}, "must be > 0"),
+    ({"contact_threshold_mm": [{"labels": [1, 28], "value": -0.1}]}, "must be > 0"),
+    ({"presets": {"paper": {"contact_threshold_mm": 0.5}}}, "do not apply"),
+    ({"preset": "default", "presets": {"default": {"normals_taubin_mu": -0.4}}}, "mu < -lambda"),
+    ({"preset": "default", "presets": {"default": {"solver_max_iterations": -1}}},
+     "non-negative integer"),
     ({"presets": {"paper": {"taubin_mu": -0.4}}}, "mu < -lambda"),
     ({"presets": {"paper": {"taubin_lambda": 1.5}}}, r"\(0, 1\]"),
     ({"presets": {"paper": {"taubin_iterations": 2.5}}}, "non-negative integer"),
@@ -88,17 +107,19 @@ def test_preset_values_can_be_scalars_or_level_tables():
     ({"overrides": {20: {"lambda": 3}}}, "unknown parameter"),
 ])
 def test_bad_values_raise_clear_errors(change, message):
+    change = dict(change)
+    table = change.pop("contact_threshold_mm", None)
     section = {"preset": "paper", "presets": {}, "overrides": {}}
     section.update(change)
     with pytest.raises(ValueError, match=message):
-        resolve_vertebra_params(section, 20)
+        resolve_vertebra_params(as_config(section, table), 20)
 
 
 def test_schema_accepts_the_defaults_and_rejects_bad_values():
     jsonschema.Draft202012Validator.check_schema(SMOOTHING_SCHEMA)
     jsonschema.validate(DEFAULT_CONFIG, SMOOTHING_SCHEMA)
     bad = copy.deepcopy(DEFAULT_CONFIG)
-    bad["presets"]["paper"]["contact_threshold_mm"] = -1
+    bad["presets"]["paper"]["taubin_iterations"] = -1
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, SMOOTHING_SCHEMA)
     bad = copy.deepcopy(DEFAULT_CONFIG)

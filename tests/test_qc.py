@@ -230,7 +230,7 @@ def test_metrics_table_documents_every_column():
     markdown, page = qc.metrics_markdown(), qc.metrics_html()
     for name in qc.METRIC_NAMES:
         assert f"`{name}`" in markdown and f"<code>{name}</code>" in page
-    assert set(qc.DEFAULT_THRESHOLDS) <= set(qc.METRIC_NAMES)
+    assert set(qc.default_thresholds()) <= set(qc.METRIC_NAMES)
     assert len(set(qc.METRIC_NAMES)) == len(qc.METRIC_NAMES)
 
 
@@ -238,7 +238,7 @@ def test_docs_metrics_page_is_in_sync():
     page = Path(__file__).resolve().parents[1] / "docs" / "qc-metrics.md"
     assert page.read_text() == qc.metrics_doc()
     assert yaml.safe_load(page.read_text().split("```yaml\n")[1].split("```")[0]) == {
-        "qc": {"thresholds": qc.DEFAULT_THRESHOLDS}}
+        "qc": {"thresholds": qc.default_thresholds()}}
 
 
 def test_subject_metrics_on_a_synthetic_subject(tmp_path):

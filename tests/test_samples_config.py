@@ -97,12 +97,29 @@ def test_demo_cohort_sheet_is_complete(tmp_path):
     assert "samples: samples.tsv" in config.read_text()
 
 
-def test_config_yaml_repeats_the_package_defaults():
-    import yaml
-    from spineflow.config import package_defaults
+def test_config_yaml_is_the_only_home_of_defaults(tmp_path):
+    """A user's partial preset is completed from config/config.yaml by the one merge; a key
+    missing from the merged config is an error naming it, not a hidden package default."""
+    config = workflow_config({"samples": "s.tsv",
+                              "smoothing": {"presets": {"paper": {"taubin_iterations": 20}}}}, REPO)
+    assert config["smoothing"]["presets"]["paper"]["taubin_iterations"] == 20
+    assert config["smoothing"]["presets"]["paper"]["endplate_iterations"] == 80
+    from spineflow.config import default_config, validate_config
+    from spineflow.discs.conforming import DiscParams
+    from spineflow.smoothing.params import resolve_vertebra_params
 
-    repository = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
-    defaults = package_defaults()
-    assert repository["smoothing"] == defaults["smoothing"]
-    assert repository["discs"] == defaults["discs"]
-    assert repository["qc"]["thresholds"] == defaults["qc"]["thresholds"]
+    for section, preset, key in (("smoothing", "default", "data_weight"),
+                                 ("smoothing", "conventional", "hc_iterations"),
+                                 ("discs", "default", "iterations")):
+        broken = default_config()
+        del broken[section]["presets"][preset][key]
+        with pytest.raises(ConfigError, match=key):
+            validate_config(broken, REPO / "workflow" / "schemas" / "config.schema.yaml")
+    broken = default_config()
+    del broken["contact_threshold_mm"]
+    with pytest.raises(ConfigError, match="contact_threshold_mm"):
+        validate_config(broken, REPO / "workflow" / "schemas" / "config.schema.yaml")
+    with pytest.raises(ValueError, match="contact_threshold_mm"):
+        resolve_vertebra_params(broken, 20)
+    with pytest.raises(KeyError):
+        DiscParams.from_config(broken)

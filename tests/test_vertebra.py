@@ -6,6 +6,7 @@ import pytest
 from scipy import ndimage
 
 from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
+from spineflow.config import deep_merge, default_config
 from spineflow.geometry.distance import SurfaceIndex
 from spineflow.geometry.measures import face_normals, turned_face_mask
 from spineflow.geometry.topology import vertex_adjacency
@@ -34,7 +35,8 @@ def run(sample, label, preset="paper", section=None, discs=None):
     label_map, meshes, scenes = sample
     key = (label, preset, repr(section), discs is None, id(sample))
     if key not in _RESULTS:
-        params = resolve_vertebra_params(section, label, preset)
+        config = None if section is None else deep_merge(default_config(), {"smoothing": section})
+        params = resolve_vertebra_params(config, label, preset)
         chosen = [scenes[d] for d in ADJACENT[label]] if discs is None else discs
         _RESULTS[key] = smooth_vertebra(meshes[f"vertebra-{label}"], label, chosen, params,
                                         label_map.affine)
@@ -148,7 +150,7 @@ def test_without_adjacent_disc_only_the_whole_vertebra_pass_runs(sample, preset,
 
 def test_conventional_baseline_is_hc_laplace_on_every_vertex(sample):
     raw = sample[1]["vertebra-6"]
-    conventional = conventional_vertebra(raw)
+    conventional = conventional_vertebra(raw, 10)
     assert np.array_equal(conventional.faces, raw.faces)
     moved = np.linalg.norm(conventional.vertices - raw.vertices, axis=1) > 1e-6
     assert moved.mean() > 0.9

@@ -1,8 +1,15 @@
-"""Configuration: repository defaults merged under the user's values, checked by schema."""
+"""Configuration: repository defaults merged under the user's values, checked by schema.
+
+``config/config.yaml`` is the only home of defaults: :func:`workflow_config` lays the
+user's config over it once (the only merge), and the package resolves what it needs from
+that one dict. :func:`default_config` is the same file on its own, for code run outside
+the workflow (benchmarks, tests).
+"""
 
 from __future__ import annotations
 
 import copy
+import functools
 import os
 from pathlib import Path
 
@@ -30,25 +37,29 @@ def load_yaml(path: str | os.PathLike) -> dict:
         return yaml.safe_load(stream) or {}
 
 
+REPOSITORY = Path(__file__).resolve().parents[2]
+DEFAULTS_PATH = REPOSITORY / "config" / "config.yaml"
+SCHEMA_PATH = REPOSITORY / "workflow" / "schemas" / "config.schema.yaml"
+
+
+@functools.cache
+def _defaults() -> dict:
+    return load_yaml(DEFAULTS_PATH)
+
+
+def default_config() -> dict:
+    """A fresh copy of the repository's ``config/config.yaml`` (every default)."""
+    return copy.deepcopy(_defaults())
+
+
 def section_schemas() -> dict[str, dict]:
     """JSON schemas of the sections whose shape the package defines."""
     from .discs.conforming import DISC_CONFIG_SCHEMA
+    from .levels import level_table_schema
     from .smoothing.params import SMOOTHING_SCHEMA
 
-    return {"smoothing": SMOOTHING_SCHEMA, "discs": DISC_CONFIG_SCHEMA}
-
-
-def package_defaults() -> dict:
-    """The package's defaults for ``smoothing``, ``discs`` and ``qc.thresholds``.
-
-    ``config/config.yaml`` repeats them (a test keeps the two equal).
-    """
-    from .discs.conforming import DEFAULT_DISC_CONFIG
-    from .smoothing.params import DEFAULT_CONFIG
-    from .qc.metrics import DEFAULT_THRESHOLDS
-
-    return {"smoothing": DEFAULT_CONFIG, "discs": DEFAULT_DISC_CONFIG,
-            "qc": {"thresholds": DEFAULT_THRESHOLDS}}
+    return {"smoothing": SMOOTHING_SCHEMA, "discs": DISC_CONFIG_SCHEMA,
+            "contact_threshold_mm": level_table_schema({"type": "number", "exclusiveMinimum": 0})}
 
 
 def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
@@ -69,9 +80,10 @@ def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
         where = ".".join(str(p) for p in error.absolute_path) or "(top level)"
         problems.append(f"config {where}: {error.message}")
     if not problems:
-        semantic_checks = [("smoothing", lambda: [resolve_vertebra_params(config["smoothing"], label)
-                                                  for label in range(1, 29)]),
-                           ("discs", lambda: DiscParams.from_config(config["discs"])),
+        semantic_checks = [("smoothing", lambda: [resolve_vertebra_params(config, label, preset)
+                                                  for label in range(1, 29)
+                                                  for preset in (None, "conventional")]),
+                           ("discs", lambda: DiscParams.from_config(config)),
                            ("qc.thresholds", lambda: check_thresholds(config["qc"]["thresholds"]))]
         for where, check in semantic_checks:
             try:

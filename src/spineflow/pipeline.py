@@ -138,8 +138,11 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
     from .smoothing.params import resolve_vertebra_params
     from .smoothing.vertebra import conventional_vertebra, smooth_vertebra
 
-    smoothing_config = config.get("smoothing")
-    disc_params = DiscParams.from_config(config["discs"]) if "discs" in config else None
+    if not config:
+        from .config import default_config
+
+        config = default_config()
+    disc_params = DiscParams.from_config(config)
     disc_indexes = {name: SurfaceIndex(mesh) for name, mesh in raw.items()
                    if name.startswith("disc-")}
     present = {parse_structure_name(name)[1] for name in raw if name.startswith("vertebra-")}
@@ -151,11 +154,12 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
         neighbours = [f"disc-{d}" for d in (_disc_above(label, present), 100 + label)
                       if d is not None]
         adjacent = [disc_indexes[n] for n in neighbours if n in disc_indexes]
-        params = resolve_vertebra_params(smoothing_config, label)
+        params = resolve_vertebra_params(config, label)
         result, record = smooth_vertebra(mesh, label, adjacent, params, affine)
+        conventional = resolve_vertebra_params(config, label, "conventional")
         record["adjacent_disc_names"] = [n for n in neighbours if n in disc_indexes]
         write_ply(smoothed_out / f"{name}.ply", result)
-        write_ply(conventional_out / f"{name}.ply", conventional_vertebra(mesh))
+        write_ply(conventional_out / f"{name}.ply", conventional_vertebra(mesh, conventional.hc_iterations))
         smoothed[label] = (mesh, result)
         manifest["structures"][name] = record
     indexes = {label: SurfaceIndex(result) for label, (_, result) in smoothed.items()}

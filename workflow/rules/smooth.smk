@@ -9,7 +9,7 @@ rule smooth:
     log:
         f"{RESULTS}/{{subject}}/logs/smooth.log",
     params:
-        config=lambda wildcards: {k: config[k] for k in ("smoothing", "discs")},
+        config=lambda wildcards: {k: config[k] for k in ("contact_threshold_mm", "smoothing", "discs")},
     threads: 1
     resources:
         mem_mb=lambda wildcards, input: sizing.smooth_mem_mb(input.raw),

@@ -27,6 +27,9 @@ properties:
       min_structure_voxels: {type: integer, minimum: 1}
       fill_cavities: {type: boolean}
     required: [min_fragment_fraction, min_structure_voxels, fill_cavities]
+  contact_threshold_mm:
+    description: endplate contact distance by vertebra label, mm (level table; schema from spineflow.levels)
+    type: array
   smoothing:
     description: vertebra smoothing presets (schema from spineflow.smoothing.params.SMOOTHING_SCHEMA)
     type: object
@@ -43,4 +46,4 @@ properties:
       view_faces_per_structure: {type: integer, minimum: 100}
       report_3d_subjects: {type: integer, minimum: 0}
     required: [thresholds, view_faces_per_structure, report_3d_subjects]
-required: [samples, results, report, endplates, meshing, smoothing, discs, qc]
+required: [samples, results, report, endplates, meshing, contact_threshold_mm, smoothing, discs, qc]

@@ -46,7 +46,7 @@ from __future__ import annotations
 import itertools
 import os
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -58,19 +58,14 @@ from ..geometry.measures import face_areas, face_normals, flipped_face_mask, zer
 from ..geometry.topology import closed_and_oriented, in_sorted, vertex_adjacency
 from ..io.labels import disc_neighbours
 from ..io.ply import SurfaceMesh, atomic_path
-from ..smoothing.params import PAPER_CONTACT_THRESHOLD_MM
+from ..levels import contact_threshold_mm
 from ..smoothing.kernels import taubin_smooth, uniform_laplacian
 
 METHODS = ("paper", "conforming")
 
-# Table 2 of the paper: (first label, last label, contact distance threshold in mm).
-PAPER_THRESHOLDS = tuple((row["labels"][0], row["labels"][1], row["value"])
-                         for row in PAPER_CONTACT_THRESHOLD_MM)
-
-
 @dataclass(frozen=True)
 class DiscParams:
-    """Parameters of adaptive disc smoothing (lengths in mm).
+    """Parameters of adaptive disc smoothing (lengths in mm), resolved from the config.
 
     Attributes
     ----------
@@ -80,9 +75,6 @@ class DiscParams:
         non-interface vertices for ``conforming``).
     dilation : linear scale-up about the vertex centroid after the main pass (0.05 = 5 %).
     post_iterations : ``paper`` only: Taubin iterations after snapping, snapped vertices pinned.
-    thresholds : rows (first label, last label, mm) of the contact distance threshold by
-        vertebra label; a label outside every row takes the nearest row.
-    threshold_overrides : (label, mm) pairs that replace the table for single labels.
     max_displacement_voxels : ``conforming`` only: bound on each free vertex's displacement
         from its raw position along every voxel axis, in voxels (None: unbounded).
     penetration_tolerance : depth in mm inside a vertebra that counts as penetration.
@@ -91,20 +83,21 @@ class DiscParams:
         vertebra's (about 0.5 % of them, from marching-cubes ambiguities), take the
         vertebra's triangles, appending its cube-centre vertices to the disc, so both
         meshes have the same nodes and the same triangles on the contact patch.
+    contact_threshold_table : the config's ``contact_threshold_mm`` level table, as
+        ((first label, last label, mm), ...) rows; :meth:`threshold` reads it.
     """
 
-    method: str = "conforming"
-    taubin_lambda: float = 0.5
-    taubin_mu: float = -0.53
-    iterations: int = 10
-    dilation: float = 0.0
-    post_iterations: int = 0
-    thresholds: tuple[tuple[int, int, float], ...] = PAPER_THRESHOLDS
-    threshold_overrides: tuple[tuple[int, float], ...] = ()
-    max_displacement_voxels: float | None = 0.5
-    penetration_tolerance: float = 0.05
-    repair_rounds: int = 3
-    conform_faces: bool = True
+    method: str
+    taubin_lambda: float
+    taubin_mu: float
+    iterations: int
+    dilation: float
+    post_iterations: int
+    max_displacement_voxels: float | None
+    penetration_tolerance: float
+    repair_rounds: int
+    conform_faces: bool
+    contact_threshold_table: tuple[tuple[int, int, float], ...]
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -118,49 +111,32 @@ class DiscParams:
 
     def threshold(self, vertebra_label: int) -> float:
         """Contact distance threshold in mm for ``vertebra_label``."""
-        return contact_threshold(vertebra_label, self.thresholds, dict(self.threshold_overrides))
+        rows = [{"labels": [first, last], "value": value}
+                for first, last, value in self.contact_threshold_table]
+        return contact_threshold_mm(rows, vertebra_label)
 
     @classmethod
-    def from_config(cls, section: dict) -> "DiscParams":
-        """``DiscParams`` from a ``discs:`` config section ({preset, presets} as in
-        :data:`DEFAULT_DISC_CONFIG`), optional ``overrides`` applied on top of the preset.
+    def from_config(cls, config: Mapping, preset: str | None = None) -> "DiscParams":
+        """``DiscParams`` of the ``discs:`` section's preset (or ``preset``) with the
+        section's optional ``overrides`` on top, and the config's ``contact_threshold_mm``.
 
-        Keys a preset leaves out take the built-in preset of the same name (``paper`` or
-        ``default``; the ``default`` one for a new name).
+        ``config`` is the workflow config (:func:`spineflow.config.workflow_config`);
+        nothing is merged with defaults here.
         """
-        name = section.get("preset", "default")
+        section = config["discs"]
+        name = section.get("preset") if preset is None else preset
         presets = section.get("presets") or {}
-        if name not in presets and name not in PRESETS:
+        if name not in presets:
             raise ValueError(f"discs: unknown preset {name!r} "
-                             f"(known: {', '.join(sorted(set(presets) | set(PRESETS)))})")
-        preset = _as_config(PRESETS.get(name, PRESETS["default"]))
-        preset.update(presets.get(name) or {})
-        preset.update(section.get("overrides") or {})
-        preset["thresholds"] = tuple(tuple(row) for row in preset.get("thresholds",
-                                                                      PAPER_THRESHOLDS))
-        overrides = preset.get("threshold_overrides", ())
-        if isinstance(overrides, dict):
-            overrides = overrides.items()
-        preset["threshold_overrides"] = tuple((int(k), float(v)) for k, v in overrides)
-        return cls(**preset)
+                             f"(known: {', '.join(sorted(presets))})")
+        values = {**presets[name], **(section.get("overrides") or {})}
+        missing = set(_PRESET_KEYS) - set(values)
+        if missing:
+            raise ValueError(f"discs.presets.{name}: missing parameter(s) {sorted(missing)}")
+        table = tuple((int(row["labels"][0]), int(row["labels"][1]), float(row["value"]))
+                      for row in config["contact_threshold_mm"])
+        return cls(**values, contact_threshold_table=table)
 
-
-PRESETS: dict[str, DiscParams] = {
-    "paper": DiscParams(method="paper", iterations=30, dilation=0.05, post_iterations=10,
-                        max_displacement_voxels=None, repair_rounds=0, conform_faces=False),
-    "default": DiscParams(),
-}
-
-
-def _as_config(params: DiscParams) -> dict:
-    values = asdict(params)
-    values["thresholds"] = [list(row) for row in params.thresholds]
-    values["threshold_overrides"] = {int(k): v for k, v in params.threshold_overrides}
-    return values
-
-
-DEFAULT_DISC_CONFIG: dict = {"preset": "default",
-                             "presets": {name: _as_config(p) for name, p in PRESETS.items()}}
 
 _PRESET_SCHEMA = {
     "type": "object",
@@ -172,17 +148,13 @@ _PRESET_SCHEMA = {
         "iterations": {"type": "integer", "minimum": 0},
         "dilation": {"type": "number", "exclusiveMinimum": -1},
         "post_iterations": {"type": "integer", "minimum": 0},
-        "thresholds": {"type": "array", "minItems": 1, "items": {
-            "type": "array", "minItems": 3, "maxItems": 3,
-            "items": {"type": "number", "minimum": 0}}},
-        "threshold_overrides": {"type": "object", "additionalProperties": {
-            "type": "number", "exclusiveMinimum": 0}},
         "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0},
         "penetration_tolerance": {"type": "number", "minimum": 0},
         "repair_rounds": {"type": "integer", "minimum": 0},
         "conform_faces": {"type": "boolean"},
     },
 }
+_PRESET_KEYS = tuple(_PRESET_SCHEMA["properties"])
 
 DISC_CONFIG_SCHEMA: dict = {
     "type": "object",
@@ -190,20 +162,11 @@ DISC_CONFIG_SCHEMA: dict = {
     "required": ["preset", "presets"],
     "properties": {
         "preset": {"type": "string"},
-        "presets": {"type": "object", "additionalProperties": _PRESET_SCHEMA},
+        "presets": {"type": "object",
+                    "additionalProperties": {**_PRESET_SCHEMA, "required": list(_PRESET_KEYS)}},
         "overrides": _PRESET_SCHEMA,
     },
 }
-
-
-def contact_threshold(vertebra_label: int,
-                      table: tuple[tuple[int, int, float], ...] = PAPER_THRESHOLDS,
-                      overrides: dict[int, float] | None = None) -> float:
-    """Contact distance threshold (mm) of Table 2 for a vertebra label; nearest row outside."""
-    if overrides and vertebra_label in overrides:
-        return float(overrides[vertebra_label])
-    gaps = [max(first - vertebra_label, vertebra_label - last, 0) for first, last, _ in table]
-    return float(table[int(np.argmin(gaps))][2])
 
 
 @dataclass
@@ -596,7 +559,7 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
     vertebrae : vertebra label -> (raw mesh, smoothed mesh) of the vertebrae present next to
         the disc (usually X and the one below); a smoothed vertebra has the faces and vertex
         order of its raw mesh. Missing neighbours are simply absent.
-    params : :class:`DiscParams` (default preset when None).
+    params : :class:`DiscParams` (the repository config's preset when None).
     affine : (4, 4) voxel -> world mm of the label map; needed for the displacement bound in
         voxels (without it the bound is not applied).
     indexes : vertebra label -> :class:`SurfaceIndex` of its smoothed mesh (the very object
@@ -621,7 +584,10 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         (flipped or zero-area faces left; conforming), ``conformed_patches`` and
         ``appended_vertices`` (``conform_faces``), ``notes`` (list of str).
     """
-    params = PRESETS["default"] if params is None else params
+    if params is None:
+        from ..config import default_config
+
+        params = DiscParams.from_config(default_config())
     for label, (vertebra_raw, vertebra_smooth) in vertebrae.items():
         if vertebra_raw.vertices.shape != vertebra_smooth.vertices.shape:
             raise ValueError(f"vertebra {label}: smoothed mesh has {len(vertebra_smooth.vertices)}"
@@ -679,6 +645,5 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
     return mesh, records, info
 
 
-__all__ = ["DiscParams", "PRESETS", "DEFAULT_DISC_CONFIG", "DISC_CONFIG_SCHEMA",
-           "InterfaceRecord", "contact_threshold", "smooth_disc", "write_interface",
+__all__ = ["DiscParams", "DISC_CONFIG_SCHEMA", "InterfaceRecord", "smooth_disc", "write_interface",
            "read_interface"]

@@ -15,6 +15,7 @@ to the disc vertices within the level's distance threshold of the vertebra surfa
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -88,7 +89,7 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     vertebrae : vertebra label -> smoothed vertebra mesh (world mm), the disc's neighbours
         (any others given are checked for penetration too).
     thresholds : vertebra label -> contact distance threshold in mm (a mapping or a function),
-        e.g. :func:`spineflow.discs.conforming.contact_threshold`.
+        e.g. :func:`spineflow.qc.metrics.default_contact_threshold`.
     raw : the raw disc mesh (same vertex order; the smoothed disc may have vertices appended)
         for the flipped-face count.
     tolerance : penetration depth in mm below which a vertex does not count as inside.
@@ -100,42 +101,98 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     dict, keys and meaning in :data:`INTERFACE_METRICS`; counts as int, others float.
     """
     threshold_of = thresholds if callable(thresholds) else thresholds.__getitem__
-    n = len(disc.vertices)
-    outside = disc.vertex_data.get("outside_label")
-    shared = np.zeros(n, dtype=bool)
-    matched_to: list[np.ndarray] = []
-    offset = 0
-    vertebra_inside = 0
-    shared_faces = conforming_faces = 0
-    disc_index = SurfaceIndex(disc)
     indexes = {label: (indexes or {}).get(label) or SurfaceIndex(vertebra)
                for label, vertebra in vertebrae.items()}
-    # Signed distance of the disc vertices to each vertebra, only where it can matter: the
-    # rest is farther than the threshold from the vertebra's bounding box (never near, never
-    # inside) and, for contact vertices, farther than another vertebra (never their gap).
-    box = {label: box_distance(disc.vertices, indexes[label]) for label in vertebrae}
-    distance = {label: np.full(n, np.inf) for label in vertebrae}
+    zone = _zone_distances(disc, list(vertebrae), indexes, threshold_of)
+    sharing = _shared_nodes(disc, vertebrae, tolerance)
+    zone.gap[sharing.shared] = 0.0
+    contact, near, gap, depth, shared = zone.contact, zone.near, zone.gap, zone.depth, sharing.shared
+    n_contact = int(contact.sum())
+    n_near = int(near.sum())
+    return {
+        "contact_vertices": n_contact,
+        "shared_vertices": int((contact & shared).sum()),
+        "shared_fraction": float((contact & shared).sum() / n_contact) if n_contact else 1.0,
+        "max_gap_mm": float(gap[contact].max()) if n_contact else 0.0,
+        "mean_gap_mm": float(gap[contact].mean()) if n_contact else 0.0,
+        "near_vertices": n_near,
+        "near_shared_fraction": float((near & shared).sum() / n_near) if n_near else 1.0,
+        "penetrating_vertices": int((depth > tolerance).sum()),
+        "max_penetration_mm": float(depth.max()) if len(disc.vertices) else 0.0,
+        "vertebra_penetrating_vertices": sharing.vertebra_inside,
+        "conforming_face_fraction": (sharing.conforming_faces / sharing.shared_faces
+                                     if sharing.shared_faces else 1.0),
+        "duplicate_collapses": sharing.duplicates,
+        **_disc_mesh_numbers(disc, raw),
+    }
+
+
+@dataclass
+class _Zone:
+    """Per disc vertex (n,): in the contact zone, near a vertebra (within its threshold),
+    distance to the nearest vertebra surface (mm) and depth inside a vertebra (mm)."""
+
+    contact: np.ndarray
+    near: np.ndarray
+    gap: np.ndarray
+    depth: np.ndarray
+
+
+def _zone_distances(disc: SurfaceMesh, labels: list[int], indexes: Mapping[int, SurfaceIndex],
+                    threshold_of: Callable[[int], float]) -> _Zone:
+    """The contact zone and the signed distances of the disc vertices to each vertebra.
+
+    Distances are asked only where they can matter: the rest is farther than the threshold
+    from the vertebra's bounding box (never near, never inside) and, for contact vertices,
+    farther than another vertebra (never their gap)."""
+    n = len(disc.vertices)
+    outside = disc.vertex_data.get("outside_label")
+    box = {label: box_distance(disc.vertices, indexes[label]) for label in labels}
+    distance = {label: np.full(n, np.inf) for label in labels}
     own = {label: np.asarray(outside) == label if outside is not None else np.zeros(n, bool)
-           for label in vertebrae}
+           for label in labels}
 
     def measure(label: int, which: np.ndarray) -> None:
         index = np.flatnonzero(which & np.isinf(distance[label]))
         distance[label][index] = surface_distance(disc.vertices[index], indexes[label],
                                                   signed=True)
 
-    for label in vertebrae:
+    for label in labels:
         measure(label, (box[label] <= threshold_of(label) + BOX_MARGIN_MM) | own[label])
-    near_of = {label: np.abs(distance[label]) <= threshold_of(label) for label in vertebrae}
+    near_of = {label: np.abs(distance[label]) <= threshold_of(label) for label in labels}
     contact = np.zeros(n, dtype=bool)
-    for label in vertebrae:
+    for label in labels:
         contact |= own[label] if outside is not None else near_of[label]
     gap = np.min([np.abs(d) for d in distance.values()], axis=0, initial=np.inf)
-    for label in vertebrae:
+    for label in labels:
         measure(label, contact & (box[label] <= gap + BOX_MARGIN_MM))
-    near = np.any(list(near_of.values()), axis=0) if vertebrae else np.zeros(n, dtype=bool)
+    near = np.any(list(near_of.values()), axis=0) if labels else np.zeros(n, dtype=bool)
     gap = np.min([np.abs(d) for d in distance.values()], axis=0, initial=np.inf)
     depth = np.max([-d for d in distance.values()], axis=0, initial=0.0)
-    for label, vertebra in vertebrae.items():
+    return _Zone(contact, near, gap, depth)
+
+
+@dataclass
+class _Sharing:
+    """Disc vertices (n,) equal to a vertebra vertex, vertebra vertices inside the disc,
+    disc triangles on shared nodes and how many of them the vertebra has too, and disc
+    vertices collapsed onto one vertebra vertex with another."""
+
+    shared: np.ndarray
+    vertebra_inside: int
+    shared_faces: int
+    conforming_faces: int
+    duplicates: int
+
+
+def _shared_nodes(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
+                  tolerance: float) -> _Sharing:
+    """What the disc shares with each vertebra: nodes, triangles, and who is inside whom."""
+    shared = np.zeros(len(disc.vertices), dtype=bool)
+    matched_to: list[np.ndarray] = []
+    offset = vertebra_inside = shared_faces = conforming_faces = 0
+    disc_index = SurfaceIndex(disc)
+    for vertebra in vertebrae.values():
         match = exact_matches(disc.vertices, vertebra.vertices)
         shared |= match >= 0
         matched_to.append(np.where(match >= 0, match + offset, -1))
@@ -151,34 +208,24 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         keys = face_keys(on_vertebra, len(vertebra.vertices))
         found = np.minimum(np.searchsorted(vertebra_keys, keys), len(vertebra_keys) - 1)
         conforming_faces += int(np.sum(vertebra_keys[found] == keys)) if len(vertebra_keys) else 0
-    gap[shared] = 0.0
     all_matches = np.concatenate(matched_to) if matched_to else np.zeros(0, dtype=np.int64)
     all_matches = all_matches[all_matches >= 0]
-    duplicates = len(all_matches) - len(np.unique(all_matches))
+    duplicates = int(len(all_matches) - len(np.unique(all_matches)))
+    return _Sharing(shared, vertebra_inside, shared_faces, conforming_faces, duplicates)
+
+
+def _disc_mesh_numbers(disc: SurfaceMesh, raw: SurfaceMesh | None) -> dict[str, float]:
+    """The disc's own validity after merging nodes: coincident vertices, triangle areas and
+    angles, open and non-manifold edges, and triangles flipped against the raw disc."""
     group, counts = coordinate_groups(disc.vertices)
-    coincident = int((counts[group] > 1).sum())
     _, area, angle = face_geometry(disc.vertices, disc.faces)
     boundary, nonmanifold = merged_edge_counts(disc.vertices, disc.faces)
     flipped = -1
     if raw is not None:
         old = (disc.faces < len(raw.vertices)).all(axis=1)
         flipped = int(flipped_face_mask(raw.vertices, disc.vertices, disc.faces[old]).sum())
-    n_contact = int(contact.sum())
-    n_near = int(near.sum())
     return {
-        "contact_vertices": n_contact,
-        "shared_vertices": int((contact & shared).sum()),
-        "shared_fraction": float((contact & shared).sum() / n_contact) if n_contact else 1.0,
-        "max_gap_mm": float(gap[contact].max()) if n_contact else 0.0,
-        "mean_gap_mm": float(gap[contact].mean()) if n_contact else 0.0,
-        "near_vertices": n_near,
-        "near_shared_fraction": float((near & shared).sum() / n_near) if n_near else 1.0,
-        "penetrating_vertices": int((depth > tolerance).sum()),
-        "max_penetration_mm": float(depth.max()) if n else 0.0,
-        "vertebra_penetrating_vertices": vertebra_inside,
-        "conforming_face_fraction": conforming_faces / shared_faces if shared_faces else 1.0,
-        "duplicate_collapses": int(duplicates),
-        "coincident_vertices": coincident,
+        "coincident_vertices": int((counts[group] > 1).sum()),
         "min_face_area_mm2": float(area.min()) if len(area) else 0.0,
         "zero_area_faces": int(zero_area_mask(area).sum()),
         "min_face_angle_deg": float(angle.min()) if len(angle) else 0.0,

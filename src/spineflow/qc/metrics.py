@@ -4,7 +4,7 @@ Every function takes plain arrays: ``vertices`` float64 (n, 3) in world mm and
 ``faces`` int64 (m, 3) counter-clockwise from outside. The metrics, their units and
 meanings are listed once in :data:`METRICS` (rendered into the README and the report
 with :func:`metrics_markdown` / :func:`metrics_html`). Flags come from per-metric
-thresholds (:data:`DEFAULT_THRESHOLDS`, overridable from config) via :func:`flag_rows`.
+thresholds (``qc.thresholds`` of the config) via :func:`flag_rows`.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import pandas as pd
 
 from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
+from ..levels import contact_threshold_mm
 from ..io.labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
@@ -107,32 +108,6 @@ METRIC_NAMES = tuple(metric.name for metric in METRICS)
 INTERFACE_METRICS = tuple(name for name in METRIC_NAMES if name.startswith("interface_"))
 ID_COLUMNS = ("subject", "structure", "kind", "label", "variant")
 
-# A rule: compare the value (or |value| with "abs") against warn/fail bounds, on the listed
-# variants (all when omitted). NaN values (metric not defined for that row) never flag.
-DEFAULT_THRESHOLDS: dict[str, dict] = {
-    "boundary_edges": {"fail_above": 0},
-    "nonmanifold_edges": {"fail_above": 0},
-    "nonmanifold_vertices": {"warn_above": 0},
-    "inconsistent_edges": {"fail_above": 0},
-    "components": {"warn_above": 1},
-    "volume_mm3": {"fail_below": 0},
-    "zero_area_faces": {"fail_above": 0, "variants": ["smoothed"]},
-    "flipped_faces": {"fail_above": 0, "variants": ["smoothed"]},
-    "self_intersecting_faces": {"warn_above": 0, "fail_above": 20, "variants": ["smoothed"]},
-    "volume_change_pct": {"abs": True, "warn_above": 2.0, "fail_above": 5.0, "variants": ["smoothed"]},
-    "max_distance_to_raw_mm": {"warn_above": 2.0, "fail_above": 4.0, "variants": ["smoothed"]},
-    "min_angle_deg": {"warn_below": 5.0, "fail_below": 0.5, "variants": ["smoothed"]},
-    "max_aspect_ratio": {"warn_above": 20.0, "variants": ["smoothed"]},
-    "interface_shared_fraction": {"warn_below": 1.0, "fail_below": 0.95},
-    "interface_max_gap_mm": {"warn_above": 0.05, "fail_above": 0.5},
-    "interface_penetrating_vertices": {"fail_above": 0},
-    "interface_duplicate_collapses": {"fail_above": 0},
-    "interface_zero_area_faces": {"fail_above": 0},
-    "interface_flipped_faces": {"fail_above": 0},
-    "interface_boundary_edges": {"fail_above": 0},
-    "interface_nonmanifold_edges": {"fail_above": 0},
-    "interface_min_face_angle_deg": {"warn_below": 5.0, "fail_below": 0.5},
-}
 _RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "variants"}
 
 
@@ -451,9 +426,10 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     """Interface numbers of a smoothed disc against its smoothed neighbour vertebrae.
 
     ``meshes`` is structure -> variant -> mesh of the whole subject; ``threshold`` maps a
-    vertebra label to its contact distance in mm (default: the paper's Table 2 via
-    :func:`spineflow.discs.conforming.contact_threshold`); ``indexes`` keeps vertebra label ->
-    ``SurfaceIndex`` of the smoothed vertebra across the discs of a subject (filled in here).
+    vertebra label to its contact distance in mm (default: the repository config's
+    ``contact_threshold_mm``, :func:`default_contact_threshold`); ``indexes`` keeps vertebra
+    label -> ``SurfaceIndex`` of the smoothed vertebra across the discs of a subject (filled
+    in here).
     None when the disc is not smoothed or has no smoothed neighbour vertebra.
     """
     kind, label = parse_structure_name(structure)
@@ -466,7 +442,7 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     if not vertebrae:
         return None
     if threshold is None:
-        from ..discs.conforming import contact_threshold as threshold
+        threshold = default_contact_threshold
     if indexes is not None:
         for v, vertebra in vertebrae.items():
             if v not in indexes:
@@ -540,6 +516,20 @@ def metrics_frame(rows: list[dict]) -> pd.DataFrame:
 FLAG_LEVELS = ("ok", "warn", "fail")
 
 
+def default_thresholds() -> dict[str, dict]:
+    """The flag rules of the repository config (``qc.thresholds`` in ``config/config.yaml``)."""
+    from ..config import default_config
+
+    return default_config()["qc"]["thresholds"]
+
+
+def default_contact_threshold(vertebra_label: int) -> float:
+    """Contact distance in mm of ``vertebra_label`` from the repository config's table."""
+    from ..config import default_config
+
+    return contact_threshold_mm(default_config()["contact_threshold_mm"], vertebra_label)
+
+
 def check_thresholds(thresholds: dict[str, dict]) -> None:
     """Raise ValueError on an unknown metric or rule key."""
     for metric, rule in thresholds.items():
@@ -558,12 +548,13 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
     frame : QC rows (columns of :func:`subject_metrics`).
     thresholds : metric -> rule with any of ``warn_above``, ``fail_above``, ``warn_below``,
         ``fail_below`` (strict comparisons), ``abs`` (compare |value|) and ``variants`` (the
-        variants the rule applies to, default all). Default :data:`DEFAULT_THRESHOLDS`.
+        variants the rule applies to, default all). Default: ``qc.thresholds`` of the
+        repository config (:func:`default_thresholds`).
 
     ``flag_reason`` lists every broken bound as ``metric=value > bound (level)``, joined by
     ``"; "``; it is empty for ok rows. A metric missing from the frame or NaN never flags.
     """
-    thresholds = DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    thresholds = default_thresholds() if thresholds is None else thresholds
     check_thresholds(thresholds)
     frame = frame.copy(deep=False)  # new columns only; the caller's frame is left as it is
     level = np.zeros(len(frame), dtype=np.int64)
@@ -626,7 +617,7 @@ def metrics_doc() -> str:
     """
     import yaml
 
-    thresholds = yaml.safe_dump({"qc": {"thresholds": DEFAULT_THRESHOLDS}}, sort_keys=False,
+    thresholds = yaml.safe_dump({"qc": {"thresholds": default_thresholds()}}, sort_keys=False,
                                 default_flow_style=None)
     return ("# QC metrics\n\n"
             "One row per structure (`vertebra-L`, `disc-D`) and mesh variant (raw, smoothed, "
@@ -639,7 +630,7 @@ def metrics_doc() -> str:
             "`warn_above`, `fail_above`, `warn_below`, `fail_below`, on the listed `variants` (all "
             "when omitted); NaN (metric not defined for the row) never flags. A row's flag is its "
             "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
-            "and smoothed rows. Defaults (`spineflow.qc.metrics.DEFAULT_THRESHOLDS`):\n\n"
+            "and smoothed rows. Defaults (`qc.thresholds` in `config/config.yaml`):\n\n"
             "```yaml\n" + thresholds + "```\n")
 
 

@@ -465,7 +465,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
     subjects : expected subject ids (the sample sheet), so subjects that produced nothing are
         listed as missing; default: the folders found.
     statuses : subject -> ``{"status", "stage", "error", "notes"}`` overriding ``status.json``.
-    thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`); flags are
+    thresholds : flag rules (default: the repository config's `qc.thresholds`); flags are
         recomputed here, so changing thresholds needs no QC rerun.
     max_3d_subjects : subjects with an embedded 3D view (worst first; see the module docstring).
     faces_per_structure : decimation target of views computed here (``qc/view.json`` is used
@@ -479,7 +479,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
     ReportSummary with the numbers shown in the summary.
     """
     results_dir = Path(results_dir)
-    thresholds = qc.DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    thresholds = qc.default_thresholds() if thresholds is None else thresholds
     qc.check_thresholds(thresholds)
     records = collect_subjects(results_dir, subjects, statuses)
     output_csv = Path(output_csv)

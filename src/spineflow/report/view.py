@@ -161,7 +161,7 @@ def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None
     subject : subject id (default: folder name).
     interface : disc name -> interface numbers (:data:`spineflow.qc.metrics.INTERFACE_METRICS`);
         discs not in it get :func:`spineflow.qc.metrics.disc_interface` (default contact thresholds).
-    thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`).
+    thresholds : flag rules (default: the repository config's `qc.thresholds`).
     faces_per_structure : viewer decimation target.
 
     Returns

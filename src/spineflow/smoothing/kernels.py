@@ -209,6 +209,44 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     length2 = np.einsum("ij,ij->i", directions, directions)
     alpha = np.broadcast_to(np.asarray(data_weight, dtype=np.float64), (n,))
     hessian = hessian + sp.diags(alpha * length2 + 1e-12 * (length2 + 1.0))
+    box = np.where(pinned, 0.0, bound)  # a pinned vertex's box is its raw position
+    t, iterations = box_slab_least_squares(hessian, rhs, box, volume_gradient, volume_limit,
+                                           start, max_iterations, tolerance)
+    t = np.where(pinned, 0.0, np.clip(t, -bound, bound))
+    faired = vertices.copy()
+    moved = np.flatnonzero(~pinned)
+    faired[moved] += t[moved, None] * directions[moved]
+    return faired, t, iterations
+
+
+def box_slab_least_squares(hessian: sp.csr_matrix, rhs: np.ndarray, box: np.ndarray,
+                           gradient: np.ndarray | None = None, limit: float = np.inf,
+                           start: np.ndarray | None = None, max_iterations: int = 500,
+                           tolerance: float = 1e-3) -> tuple[np.ndarray, int]:
+    """Minimise ``t.H t / 2 - b.t`` subject to ``|t_i| <= box_i`` and ``|g . t| <= limit``.
+
+    Accelerated projected gradient (FISTA with Jacobi scaling, step from Gershgorin's
+    bound, restart when the objective would rise): one sparse product per iteration, no
+    factorisation; the projection onto the box and the slab is exact
+    (:func:`_box_slab_projection`).
+
+    Parameters
+    ----------
+    hessian : (n, n) sparse symmetric positive definite ``H``.
+    rhs : (n,) ``b``.
+    box : (n,) non-negative bounds of ``|t_i|`` (0 holds ``t_i`` at 0).
+    gradient, limit : the slab ``|g . t| <= limit`` (None: no slab).
+    start : (n,) a guess of ``t``.
+    max_iterations : iterations at most.
+    tolerance : stop when no ``t_i`` changed by more than this in an iteration (checked
+        every 4 iterations).
+
+    Returns
+    -------
+    t : (n,) the solution (unclipped iterate; within ``box`` up to rounding).
+    iterations : iterations run (``max_iterations`` + 1 if it stopped unconverged).
+    """
+    n = len(rhs)
     # Jacobi scaling y = s t, s = sqrt(diag H): the scaled Hessian has unit diagonal
     scale = np.sqrt(hessian.diagonal())
     unscale = sp.diags(1.0 / scale)
@@ -216,10 +254,10 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
     step = 1.0 / float(abs(scaled).sum(axis=1).max())
     stepped = (step * scaled).tocsr()
     step_rhs = step * rhs / scale
-    box = np.where(pinned, 0.0, bound * scale)  # a pinned vertex's box is its raw position
-    gradient = None if volume_gradient is None else np.asarray(volume_gradient, float) / scale
+    box = box * scale
+    gradient = None if gradient is None else np.asarray(gradient, float) / scale
     y = np.zeros(n) if start is None else np.asarray(start, float) * scale
-    y, multiplier = _box_slab_projection(y, box, gradient, volume_limit)
+    y, multiplier = _box_slab_projection(y, box, gradient, limit)
     z, momentum = y.copy(), 1.0
     tolerance_scaled = tolerance * scale
     iterations = max_iterations + 1
@@ -227,8 +265,7 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
         descent = stepped @ z
         descent -= step_rhs
         np.subtract(z, descent, out=descent)
-        updated, multiplier = _box_slab_projection(descent, box, gradient, volume_limit,
-                                                   multiplier)
+        updated, multiplier = _box_slab_projection(descent, box, gradient, limit, multiplier)
         change = np.subtract(updated, y, out=y)  # y is replaced by updated below
         if (z - updated) @ change > 0:  # the objective would rise: restart the momentum
             momentum = 1.0
@@ -240,11 +277,7 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
             y = updated
             break
         y, momentum = updated, next_momentum
-    t = np.where(pinned, 0.0, np.clip(y / scale, -bound, bound))
-    faired = vertices.copy()
-    moved = np.flatnonzero(~pinned)
-    faired[moved] += t[moved, None] * directions[moved]
-    return faired, t, iterations
+    return y / scale, iterations
 
 
 def _box_slab_projection(point: np.ndarray, box: np.ndarray, gradient: np.ndarray | None,

@@ -1,13 +1,11 @@
 """Per-level vertebra smoothing parameters: presets, per-label overrides, validation.
 
 The ``smoothing:`` section of the workflow config holds the name of the preset to
-use, every preset's parameters and per-label overrides (:data:`DEFAULT_CONFIG`).
-A preset parameter is either one value for every label or a level table, a list of
-rows ``{"labels": [first, last], "value": v}``; a label outside every row takes the
-row nearest to it by label number (the paper's table covers labels 5-23 only).
-Labels are the SPINEPS/VerSe vertebra labels (or instance numbers, which then apply
-by number). :func:`resolve_vertebra_params` turns the section into one
-:class:`VertebraParams` per label.
+use, every preset's parameters and per-label overrides; their values live in
+``config/config.yaml`` only. A preset parameter is either one value for every label or
+a level table (:mod:`spineflow.levels`). The endplate contact distance is the config's
+one ``contact_threshold_mm`` table. :func:`resolve_vertebra_params` turns the config into
+one :class:`VertebraParams` per label.
 
 Presets
 -------
@@ -28,61 +26,21 @@ Presets
 
 from __future__ import annotations
 
-import copy
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
+
+from ..levels import contact_threshold_mm, level_table_schema, level_value
 
 METHODS = ("selective_laplace", "bounded_fairing", "hc_laplace")
 ORDERS = ("taubin_first", "endplate_first")
-
-
-def _rows(*rows: tuple[int, int, float]) -> list[dict[str, Any]]:
-    return [{"labels": [first, last], "value": value} for first, last, value in rows]
-
-
-PAPER_CONTACT_THRESHOLD_MM = _rows((5, 7, 0.6), (8, 16, 0.7), (17, 23, 0.8))
-
-PAPER_PRESET: dict[str, Any] = {
-    "method": "selective_laplace",
-    "order": "taubin_first",
-    "contact_threshold_mm": PAPER_CONTACT_THRESHOLD_MM,
-    "taubin_lambda": _rows((5, 14, 0.5), (15, 23, 0.6)),
-    "taubin_mu": _rows((5, 14, -0.53), (15, 23, -0.63)),
-    "taubin_iterations": 30,
-    "endplate_lambda": _rows((5, 15, 0.2), (16, 21, 0.15), (22, 23, 0.2)),
-    "endplate_iterations": 80,
-}
-
-DEFAULT_PRESET: dict[str, Any] = {
-    "method": "bounded_fairing",
-    "contact_threshold_mm": PAPER_CONTACT_THRESHOLD_MM,
-    "bound_voxels": 0.5,
-    "rim_weight": 1.0,
-    "data_weight": 0.003,
-    "fairing_passes": 2,
-    "volume_tolerance": 0.01,
-}
-
-CONVENTIONAL_PRESET: dict[str, Any] = {
-    "method": "hc_laplace",
-    "hc_iterations": 10,
-}
-
-DEFAULT_CONFIG: dict[str, Any] = {
-    "preset": "default",
-    "presets": {
-        "paper": PAPER_PRESET,
-        "default": DEFAULT_PRESET,
-        "conventional": CONVENTIONAL_PRESET,
-    },
-    "overrides": {},
-}
+# methods that select the endplate contact vertices (the table is config's contact_threshold_mm)
+CONTACT_METHODS = ("selective_laplace", "bounded_fairing")
 
 # Parameters of each method: name -> (kind, description). Kinds are checked by _check.
 _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
     "selective_laplace": {
         "order": ("order", "'taubin_first' (whole vertebra, then endplate) or 'endplate_first'"),
-        "contact_threshold_mm": ("positive", "contact selection distance to the disc, mm"),
         "taubin_lambda": ("unit", "Taubin shrink factor, 0 < lambda <= 1"),
         "taubin_mu": ("negative", "Taubin inflate factor, mu < -lambda"),
         "taubin_iterations": ("count", "Taubin iterations (each a lambda and a mu step)"),
@@ -90,8 +48,6 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
         "endplate_iterations": ("count", "endplate Laplace iterations"),
     },
     "bounded_fairing": {
-        "contact_threshold_mm": ("positive", "contact selection distance to the disc, mm "
-                                             "(the saved endplate mask)"),
         "bound_voxels": ("unit", "largest move along the marching-cubes edge, in voxels"),
         "rim_weight": ("nonnegative", "weight of the rim-line fairing terms"),
         "data_weight": ("nonnegative", "weight of staying near the raw position (keeps the "
@@ -100,6 +56,18 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
                                     "the endplate normals from the previous result"),
         "volume_tolerance": ("fraction", "largest volume change of the walls, fraction of the "
                                          "raw volume"),
+        "normals_taubin_lambda": ("unit", "Taubin shrink factor of the copy whose normals the "
+                                          "first pass uses on the disc-facing patch"),
+        "normals_taubin_mu": ("negative", "Taubin inflate factor of that copy, mu < -lambda"),
+        "normals_taubin_iterations": ("count", "Taubin iterations of that copy"),
+        "normals_pass_tolerance_voxels": ("positive", "solver stop of every pass but the last "
+                                                      "(largest move in one iteration, voxels)"),
+        "solver_tolerance_voxels": ("positive", "solver stop of the last pass (largest move in "
+                                                "one iteration, voxels)"),
+        "solver_max_iterations": ("count", "iteration limit of each fairing solve"),
+        "flip_repair_area_ratio": ("fraction", "a face whose area seen along its raw normal fell "
+                                               "below this fraction is pulled back toward raw"),
+        "flip_repair_rounds": ("count", "halving rounds of that repair before resetting to raw"),
     },
     "hc_laplace": {
         "hc_iterations": ("count", "HC Laplace iterations (MeshLab's filter)"),
@@ -120,7 +88,8 @@ class VertebraParams:
     preset : preset name.
     method : one of :data:`METHODS`.
     order : pass order of ``selective_laplace``, one of :data:`ORDERS`.
-    contact_threshold_mm : endplate contact selection distance to the adjacent disc(s), mm.
+    contact_threshold_mm : endplate contact selection distance to the adjacent disc(s), mm
+        (config ``contact_threshold_mm``; set for the methods of :data:`CONTACT_METHODS`).
     taubin_lambda, taubin_mu, taubin_iterations : uniform Taubin on the whole vertebra.
     endplate_lambda, endplate_iterations : uniform Laplace on the contact vertices only.
     bound_voxels : ``bounded_fairing``: largest move along a vertex's voxel edge, voxels.
@@ -128,6 +97,11 @@ class VertebraParams:
     data_weight : ``bounded_fairing``: weight of the distance to the raw position.
     fairing_passes : ``bounded_fairing``: solves, normals re-estimated between them.
     volume_tolerance : ``bounded_fairing``: largest wall volume change, fraction of raw.
+    normals_taubin_lambda, normals_taubin_mu, normals_taubin_iterations : ``bounded_fairing``:
+        Taubin of the copy whose normals the first pass fairs the disc-facing patch along.
+    normals_pass_tolerance_voxels, solver_tolerance_voxels, solver_max_iterations :
+        ``bounded_fairing``: stop of the passes before the last, of the last, iteration cap.
+    flip_repair_area_ratio, flip_repair_rounds : ``bounded_fairing``: the final flip repair.
     hc_iterations : ``hc_laplace``: iterations.
     """
 
@@ -146,34 +120,19 @@ class VertebraParams:
     data_weight: float | None = None
     fairing_passes: int | None = None
     volume_tolerance: float | None = None
+    normals_taubin_lambda: float | None = None
+    normals_taubin_mu: float | None = None
+    normals_taubin_iterations: int | None = None
+    normals_pass_tolerance_voxels: float | None = None
+    solver_tolerance_voxels: float | None = None
+    solver_max_iterations: int | None = None
+    flip_repair_area_ratio: float | None = None
+    flip_repair_rounds: int | None = None
     hc_iterations: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The set fields as a plain dict (for QC records)."""
         return {name: value for name, value in self.__dict__.items() if value is not None}
-
-
-def _level_value(value: Any, label: int, where: str) -> Any:
-    """One value from a scalar or a level table (nearest row by label number)."""
-    if not isinstance(value, list):
-        return value
-    if not value:
-        raise ValueError(f"{where}: level table is empty")
-    best = None
-    for row in value:
-        if not isinstance(row, Mapping) or set(row) != {"labels", "value"}:
-            raise ValueError(f"{where}: each level row must be {{labels: [first, last], value: v}}, "
-                             f"got {row!r}")
-        labels = row["labels"]
-        if (not isinstance(labels, (list, tuple)) or len(labels) != 2
-                or not all(isinstance(x, int) and not isinstance(x, bool) for x in labels)
-                or labels[0] > labels[1]):
-            raise ValueError(f"{where}: row labels must be [first, last] integers with "
-                             f"first <= last, got {labels!r}")
-        gap = max(labels[0] - label, label - labels[1], 0)
-        if best is None or gap < best[0]:
-            best = (gap, row["value"])
-    return best[1]
 
 
 def _check(kind: str, value: Any, where: str) -> Any:
@@ -227,46 +186,52 @@ def _label_overrides(overrides: Mapping, label: int) -> Mapping:
     return found
 
 
-def resolve_vertebra_params(config_section: Mapping | None, label: int,
+def resolve_vertebra_params(config: Mapping | None, label: int,
                             preset: str | None = None) -> VertebraParams:
-    """Parameters of vertebra ``label`` from the ``smoothing:`` config section.
+    """Parameters of vertebra ``label`` from the workflow config.
 
-    Per-label overrides replace the preset's value of every parameter the preset's
-    method uses; override names another method uses are ignored for this preset.
+    Reads the ``smoothing:`` section (preset, presets, per-label overrides) and, for the
+    methods of :data:`CONTACT_METHODS`, the ``contact_threshold_mm`` level table. Nothing
+    is merged here: the workflow config (``config/config.yaml`` with the user's values
+    laid over it, :func:`spineflow.config.workflow_config`) holds every value. Per-label
+    overrides replace the preset's value of every parameter the preset's method uses;
+    override names another method uses are ignored for this preset.
 
     Parameters
     ----------
-    config_section : the section (as :data:`DEFAULT_CONFIG`); None means the defaults.
-        Missing keys of a known preset fall back to that preset's defaults.
+    config : the workflow config (at least its ``smoothing`` and ``contact_threshold_mm``
+        keys); None means the repository defaults (:func:`spineflow.config.default_config`).
     label : vertebra label (1-28, or an instance number).
-    preset : preset to resolve instead of ``config_section['preset']`` (e.g.
-        ``'conventional'`` for the baseline meshes).
+    preset : preset to resolve instead of ``smoothing.preset`` (e.g. ``'conventional'`` for
+        the baseline meshes).
 
     Raises
     ------
     ValueError
-        Unknown preset, method, order or key; a value of the wrong type or range
-        (e.g. a negative threshold, mu >= -lambda); a malformed level table.
+        Unknown preset, method, order or key; a missing or surplus parameter; a value of the
+        wrong type or range (e.g. a negative threshold, mu >= -lambda); a malformed table.
     """
-    section = {} if config_section is None else config_section
+    if config is None:
+        from ..config import default_config
+
+        config = default_config()
+    section = config.get("smoothing")
     if not isinstance(section, Mapping):
         raise ValueError(f"smoothing section must be a mapping, got {type(section).__name__}")
-    unknown = set(section) - set(DEFAULT_CONFIG)
+    unknown = set(section) - set(SMOOTHING_SCHEMA["properties"])
     if unknown:
         raise ValueError(f"smoothing: unknown key(s) {sorted(unknown)} "
-                         f"(known: {', '.join(DEFAULT_CONFIG)})")
-    name = preset if preset is not None else section.get("preset", DEFAULT_CONFIG["preset"])
+                         f"(known: {', '.join(SMOOTHING_SCHEMA['properties'])})")
+    name = preset if preset is not None else section.get("preset")
     presets = section.get("presets", {})
     if not isinstance(presets, Mapping):
         raise ValueError("smoothing.presets must be a mapping name -> parameters")
-    if name not in presets and name not in DEFAULT_CONFIG["presets"]:
-        known = sorted(set(presets) | set(DEFAULT_CONFIG["presets"]))
-        raise ValueError(f"smoothing: unknown preset {name!r} (known: {', '.join(known)})")
-    values = copy.deepcopy(DEFAULT_CONFIG["presets"].get(name, {}))
-    given = presets.get(name, {})
+    if name not in presets:
+        raise ValueError(f"smoothing: unknown preset {name!r} (known: {', '.join(sorted(presets))})")
+    given = presets[name]
     if not isinstance(given, Mapping):
         raise ValueError(f"smoothing.presets.{name} must be a mapping of parameters")
-    values.update(given)
+    values = dict(given)
     where = f"smoothing.presets.{name}"
     if "method" not in values:
         raise ValueError(f"{where}: no method given (one of {', '.join(METHODS)})")
@@ -284,11 +249,18 @@ def resolve_vertebra_params(config_section: Mapping | None, label: int,
     resolved: dict[str, Any] = {}
     for key, (kind, _) in allowed.items():
         source = "overrides" if key in override else where
-        value = _level_value(values[key], label, f"{source}.{key}")
+        value = level_value(values[key], label, f"{source}.{key}")
         resolved[key] = _check(kind, value, f"{source}.{key} (label {label})")
-    if method == "selective_laplace" and not resolved["taubin_mu"] < -resolved["taubin_lambda"]:
-        raise ValueError(f"{where}: Taubin needs mu < -lambda (label {label}: lambda "
-                         f"{resolved['taubin_lambda']}, mu {resolved['taubin_mu']})")
+    for prefix in ("", "normals_"):
+        lamb, mu = resolved.get(f"{prefix}taubin_lambda"), resolved.get(f"{prefix}taubin_mu")
+        if lamb is not None and not mu < -lamb:
+            raise ValueError(f"{where}: Taubin needs mu < -lambda (label {label}: "
+                             f"{prefix}taubin_lambda {lamb}, {prefix}taubin_mu {mu})")
+    if method in CONTACT_METHODS:
+        if "contact_threshold_mm" not in config:
+            raise ValueError("config has no contact_threshold_mm table")
+        resolved["contact_threshold_mm"] = contact_threshold_mm(config["contact_threshold_mm"],
+                                                                label)
     return VertebraParams(label=int(label), preset=str(name), **resolved, method=method)
 
 
@@ -305,11 +277,7 @@ def _value_schema(kind: str) -> dict[str, Any]:
     }[kind]
     if kind in ("method", "order"):
         return scalar
-    row = {"type": "object", "additionalProperties": False, "required": ["labels", "value"],
-           "properties": {"labels": {"type": "array", "items": {"type": "integer"},
-                                     "minItems": 2, "maxItems": 2},
-                          "value": scalar}}
-    return {"oneOf": [scalar, {"type": "array", "minItems": 1, "items": row}]}
+    return {"oneOf": [scalar, level_table_schema(scalar)]}
 
 
 def _parameters_schema() -> dict[str, Any]:

@@ -90,17 +90,7 @@ def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
     return steps[np.minimum(np.asarray(edge_axis, dtype=np.int64), 3)]
 
 
-# Bounded fairing: the patch normals of the first pass come from a Taubin-smoothed copy;
-# passes before the last only give normals and stop earlier. Stopping tolerances are the
-# largest change of any move in one iteration, in voxels. Measured by benchmarks/fidelity.py
-# against 30 Taubin iterations and 1e-3 voxel: endplate means within 0.001 mm.
-REFERENCE_TAUBIN_ITERATIONS = 10
-EARLIER_TOLERANCE = 1e-2
-FINAL_TOLERANCE = 2e-3
-MAX_ITERATIONS = 500
-
-
-def conventional_vertebra(raw: SurfaceMesh, iterations: int = 10) -> SurfaceMesh:
+def conventional_vertebra(raw: SurfaceMesh, iterations: int) -> SurfaceMesh:
     """The paper's conventional baseline: HC Laplace (as MeshLab) ``iterations`` times.
 
     Same faces and vertex order as ``raw``; vertex properties are carried over.
@@ -222,8 +212,10 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     for number in range(passes):
         hessian, rhs = fixed_hessian, fixed_rhs
         if contact.any():
-            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53,
-                                       REFERENCE_TAUBIN_ITERATIONS) if step is None else vertices)
+            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency),
+                                       params.normals_taubin_lambda, params.normals_taubin_mu,
+                                       params.normals_taubin_iterations)
+                         if step is None else vertices)
             normals[contact] = vertex_normals(reference, patch_faces)[contact]
             patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average,
                                                       weights, normals, rows=contact)
@@ -231,12 +223,14 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
         vertices, step, used = bounded_edge_fairing(
             raw.vertices, directions, average, params.bound_voxels, weights, movable=on_edge,
             normals=normals, data_weight=params.data_weight, volume_gradient=wall_gradient,
-            volume_limit=limit, start=step, max_iterations=MAX_ITERATIONS,
-            tolerance=FINAL_TOLERANCE if number == passes - 1 else EARLIER_TOLERANCE,
+            volume_limit=limit, start=step, max_iterations=params.solver_max_iterations,
+            tolerance=(params.solver_tolerance_voxels if number == passes - 1
+                       else params.normals_pass_tolerance_voxels),
             system=(hessian, rhs))
         iterations.append(used)
     change = float(wall_gradient @ step)
-    vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces)
+    vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces,
+                                      params.flip_repair_area_ratio, params.flip_repair_rounds)
     record["passes"].append({"name": "bounded_fairing", "vertices": "all",
                              "flip_repaired_vertices": repaired,
                              "kinds": sorted(set(np.unique(kind).tolist())),
@@ -245,7 +239,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
                              "fairing_passes": passes,
                              "bound_voxels": params.bound_voxels,
                              "solver_iterations": iterations,
-                             "solver_converged": max(iterations) <= MAX_ITERATIONS,
+                             "solver_converged": max(iterations) <= params.solver_max_iterations,
                              "wall_volume_change": change / raw_volume if raw_volume else 0.0,
                              "wall_volume_clamped": bool(abs(change) >= limit * (1 - 1e-6)),
                              "rim_weight": params.rim_weight, "data_weight": params.data_weight})
