@@ -45,7 +45,7 @@ def subject_qc(mesh_folders: MeshFolders | None, subject: str,
     subject : subject id (the ``subject`` column and the view's id).
     interface : disc name -> interface numbers (:data:`spineflow.qc.metrics.INTERFACE_METRICS`);
         discs not in it get :func:`spineflow.qc.metrics.disc_interface` (default contact thresholds).
-    thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`).
+    thresholds : flag rules (default: the repository config's `qc.thresholds`).
     faces_per_structure : viewer decimation target (triangles per structure and variant).
 
     Returns

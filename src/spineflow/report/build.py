@@ -495,7 +495,7 @@ def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.
     source : where the results are, shown under the title (e.g. the results folder).
     statuses : subject -> ``{"status", "stage", "error", "notes"}`` overriding ``status.json``
         (subjects not in ``inputs`` are added, e.g. rejected sample-sheet rows).
-    thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`); flags are
+    thresholds : flag rules (default: the repository config's `qc.thresholds`); flags are
         recomputed here, so changing thresholds needs no QC rerun.
     max_3d_subjects : subjects with an embedded 3D view (worst first; see the module docstring).
     faces_per_structure : decimation target named in the 3D note when no view records its own.
@@ -506,7 +506,7 @@ def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.
     -------
     ReportSummary with the numbers shown in the summary.
     """
-    thresholds = qc.DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    thresholds = qc.default_thresholds() if thresholds is None else thresholds
     qc.check_thresholds(thresholds)
     records = collect_subjects(inputs, statuses)
     cohort = write_cohort_csv(records, Path(output_csv), thresholds, max_table_rows)
