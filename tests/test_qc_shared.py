@@ -8,7 +8,7 @@ from spineflow.geometry.topology import topology_counts
 from spineflow.qc import metrics as qc
 from spineflow.io.ply import SurfaceMesh
 from spineflow.testing.report_sample import sample_meshes
-from spineflow.report.view import cluster_decimate
+from spineflow.qc.view import cluster_decimate
 
 from test_qc import icosphere
 

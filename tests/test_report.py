@@ -18,7 +18,7 @@ from spineflow.qc.subject import subject_mesh_folders, write_empty_qc, write_sub
 from spineflow.report import build_cohort_report, find_subject_files, json_for_script
 from spineflow.stage import MANIFEST, write_json
 from spineflow.testing.report_sample import sample_meshes, write_sample_results, write_status
-from spineflow.report.view import cluster_decimate
+from spineflow.qc.view import cluster_decimate
 
 EVIL = "<script>alert(1)</script>"
 

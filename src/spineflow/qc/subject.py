@@ -4,7 +4,7 @@ Reads the subject's mesh variants (one folder of ``{structure}.ply`` per variant
 outputs ``meshes/raw``, ``meshes/smoothed``, ``meshes/conventional``), computes every QC row
 (:mod:`spineflow.qc.metrics`, one mean-curvature pass per mesh, shared by the metrics and the
 viewer), flags the rows and encodes the decimated viewer meshes
-(:func:`spineflow.report.view.subject_view`, the format the report's viewer reads). The files
+(:func:`spineflow.qc.view.subject_view`, the format the report's viewer reads). The files
 written, ``qc/metrics.csv`` and ``qc/view.json``, are all the report reads of a subject.
 """
 
@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from ..io.ply import SurfaceMesh
-from ..report.view import subject_view, write_json_atomic
+from .view import subject_view, write_json_atomic
 from . import metrics as qc
 
 MeshFolders = Mapping[str, "str | os.PathLike | None"]

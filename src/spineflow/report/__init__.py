@@ -5,7 +5,6 @@ The report reads only what the QC stage wrote per subject (``status.json``,
 """
 
 from .build import ReportSummary, SubjectQcFiles, build_cohort_report, find_subject_files, json_for_script
-from .view import subject_view
 
 __all__ = ["ReportSummary", "SubjectQcFiles", "build_cohort_report", "find_subject_files",
-           "json_for_script", "subject_view"]
+           "json_for_script"]
