@@ -1,7 +1,8 @@
 # spineflow defaults. A user's config needs only `samples:`; every other key defaults
 # from this file and is validated by workflow/schemas/config.schema.yaml.
 
-# Sample sheet (TSV): columns subject, segmentation, optional scheme, optional discs.
+# Sample sheet (TSV): columns subject, segmentation, optional scheme, optional discs,
+# and for scheme binary first_level (required) and optional label.
 # Relative paths inside the sheet resolve against the sheet's folder; the sheet path
 # itself resolves against the working directory (--directory).
 samples: config/samples.tsv
@@ -18,6 +19,12 @@ report:
 # the nearest vertebra ("vertebra"), or are dropped ("ignore"). Endplates whose disc is
 # not in the image join the nearest vertebra under "disc".
 endplates: disc
+
+# Plausibility checks before meshing (README, "Plausibility checks"): vertebra centroids in
+# cranio-caudal order along world S, neighbour spacing, each disc between its vertebrae,
+# volumes for the level, one label made of several stacked bodies. "fail" (default): any
+# finding fails the subject with a one-line reason; "warn": it becomes a note in status.json.
+plausibility: fail
 
 meshing:
   # 26-connected fragments smaller than this fraction of a structure's largest

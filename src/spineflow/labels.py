@@ -18,7 +18,8 @@ import nibabel as nib
 import numpy as np
 from scipy import ndimage
 
-SCHEMES = ("spineps", "verse", "totalsegmentator")
+SCHEMES = ("spineps", "verse", "totalsegmentator", "totalsegmentator_vertebrae_mr",
+           "totalsegmentator_total_mr", "totalspineseg", "totalspineseg_legacy", "binary")
 ENDPLATE_POLICIES = ("disc", "vertebra", "ignore")
 
 VERTEBRA_LABELS = frozenset(range(1, 29))
@@ -38,6 +39,41 @@ TOTALSEGMENTATOR_VERTEBRAE = {25: 26, 26: 26, 27: 24, 28: 23, 29: 22, 30: 21, 31
                               **{32 + i: 19 - i for i in range(12)},   # T12..T1 -> 19..8
                               **{44 + i: 7 - i for i in range(7)}}     # C7..C1 -> 7..1
 TOTALSEGMENTATOR_DISC_CLASS = 2  # "vertebrae_body" task: 1 = body, 2 = disc
+
+# TotalSegmentator "vertebrae_mr" task (totalsegmentator/map_to_binary.py): 1 sacrum,
+# 2 L5 .. 6 L1, 7 T12 .. 18 T1, 19 C7 .. 25 C1. No discs: the "total_mr" task's merged
+# disc class (20 "intervertebral_discs") may be given as the discs file.
+TOTALSEGMENTATOR_VERTEBRAE_MR = {1: 26, **{2 + i: 24 - i for i in range(24)}}
+TOTALSEGMENTATOR_TOTAL_MR_DISC_CLASS = 20
+
+# TotalSpineSeg (neuropoly/totalspineseg README, "List of Classes"): vertebrae 11-17 C1-C7,
+# 21-32 T1-T12, 41-45 L1-L5, 50 sacrum; discs 63-67 C2-C3..C6-C7, 71 C7-T1, 72-82
+# T1-T2..T11-T12, 91 T12-L1, 92-95 L1-L2..L4-L5, 100 L5-S; 1 spinal cord, 2 canal.
+TOTALSPINESEG = {**{11 + i: 1 + i for i in range(7)}, **{21 + i: 8 + i for i in range(12)},
+                 **{41 + i: 20 + i for i in range(5)}, 50: 26,
+                 **{63 + i: 102 + i for i in range(5)}, 71: 107,
+                 **{72 + i: 108 + i for i in range(11)}, 91: 119,
+                 **{92 + i: 120 + i for i in range(4)}, 100: 124}
+TOTALSPINESEG_IGNORED = frozenset({1, 2})
+# The earlier TotalSpineSeg release (TotalSegmentator v1 vertebra numbering): vertebrae
+# 18 L5 .. 41 C1, 92 sacrum, 200 cord, 201 canal, discs 202 L5-S .. 224 C2-C3.
+TOTALSPINESEG_LEGACY = {**{18 + i: 24 - i for i in range(24)}, 92: 26,
+                        **{202 + i: 124 - i for i in range(23)}}
+TOTALSPINESEG_LEGACY_IGNORED = frozenset({200, 201})
+
+LEVEL_LABELS = {name.upper(): label for label, name in LEVEL_NAMES.items()}
+
+
+def parse_level(text: str | int) -> int:
+    """A vertebra level name (``'T11'``, ``'l5'``, ``'S1'``) or label number (``'18'``) ->
+    SPINEPS/VerSe label. Raises ValueError for anything else."""
+    value = str(text).strip().upper()
+    if value.isdigit() and int(value) in VERTEBRA_LABELS:
+        return int(value)
+    if value in LEVEL_LABELS:
+        return LEVEL_LABELS[value]
+    raise ValueError(f"{str(text)!r} is not a vertebra level (C1-C7, T1-T13, L1-L6, S1, Co "
+                     "or a label 1-28)")
 
 
 class SubjectInputError(ValueError):
@@ -240,31 +276,60 @@ def _stored_spacing(path: Path, image) -> np.ndarray:
 
 def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
                    discs_path: str | os.PathLike | None = None, endplates: str = "disc",
-                   subject: str | None = None) -> LabelMap:
+                   subject: str | None = None, first_level: int | str | None = None,
+                   foreground_label: int | None = None) -> LabelMap:
     """Read one subject's segmentation in any supported scheme into a canonical :class:`LabelMap`.
 
     Parameters
     ----------
     path : the instance label map (SPINEPS ``seg-vert``, VerSe mask, or TotalSegmentator
         ``total`` task file).
-    scheme : ``'spineps'`` (default), ``'verse'`` or ``'totalsegmentator'``.
-    discs_path : TotalSegmentator ``vertebrae_body`` file (optional, only for that scheme).
+    scheme : one of :data:`SCHEMES` (README, "Label schemes", has their label tables).
+    discs_path : TotalSegmentator ``vertebrae_body`` file for ``'totalsegmentator'``, or the
+        ``total_mr`` file for ``'totalsegmentator_vertebrae_mr'`` (optional).
     endplates : SPINEPS endplate voxels (200 + X) join the disc (``'disc'``, default), the
         nearest vertebra (``'vertebra'``), or are dropped (``'ignore'``).
     subject : subject id, for error messages.
+    first_level : scheme ``'binary'``: the level of the most cranial component
+        (``'T11'`` or a label); required there, refused elsewhere.
+    foreground_label : scheme ``'binary'``: the label that is foreground (default: the
+        image's only positive label).
     """
     if scheme not in SCHEMES:
         raise SubjectInputError(subject, path, f"unknown scheme {scheme!r} (known: {', '.join(SCHEMES)})")
     if endplates not in ENDPLATE_POLICIES:
         raise ValueError(f"endplates must be one of {ENDPLATE_POLICIES}, got {endplates!r}")
+    if scheme == "totalsegmentator_total_mr":
+        raise SubjectInputError(subject, path, TOTAL_MR_MERGED)
+    if scheme != "binary" and (first_level is not None or foreground_label is not None):
+        raise SubjectInputError(subject, path, "first_level and label are only used with scheme "
+                                               "'binary'")
+    if scheme == "binary" and first_level is None:
+        raise SubjectInputError(subject, path, "scheme 'binary' needs the level of its most "
+                                               "cranial component (sample sheet column "
+                                               "first_level, e.g. T11)")
+    disc_schemes = ("totalsegmentator", "totalsegmentator_vertebrae_mr")
+    if discs_path is not None and scheme not in disc_schemes:
+        raise SubjectInputError(subject, discs_path, "a discs file is only used with schemes "
+                                                     "'totalsegmentator' and "
+                                                     "'totalsegmentator_vertebrae_mr'")
     data, affine = read_nifti(path, subject)
-    if discs_path is not None and scheme != "totalsegmentator":
-        raise SubjectInputError(subject, discs_path, "a discs file is only used with scheme "
-                                                     "'totalsegmentator'")
     if scheme == "spineps":
         label_map = _from_spineps(data, affine, endplates, subject, path)
     elif scheme == "verse":
         label_map = _from_verse(data, affine, subject, path)
+    elif scheme == "totalspineseg":
+        label_map = _from_table(data, affine, TOTALSPINESEG, TOTALSPINESEG_IGNORED, scheme,
+                                subject, path)
+    elif scheme == "totalspineseg_legacy":
+        label_map = _from_table(data, affine, TOTALSPINESEG_LEGACY, TOTALSPINESEG_LEGACY_IGNORED,
+                                scheme, subject, path)
+    elif scheme == "binary":
+        try:
+            first = parse_level(first_level)
+        except ValueError as error:
+            raise SubjectInputError(subject, path, f"first_level: {error}") from None
+        label_map = _from_binary(data, affine, first, foreground_label, subject, path)
     else:
         discs = None
         if discs_path is not None:
@@ -272,7 +337,15 @@ def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
             if discs.shape != data.shape or not np.allclose(discs_affine, affine, atol=1e-3):
                 raise SubjectInputError(subject, discs_path, "discs file is not on the same grid "
                                                              f"as {Path(path).name}")
-        label_map = _from_totalsegmentator(data, affine, discs, subject, path)
+        if scheme == "totalsegmentator":
+            label_map = _from_totalsegmentator(data, affine, discs, subject, path)
+        else:
+            _check_known(data, frozenset(TOTALSEGMENTATOR_VERTEBRAE_MR), scheme, subject, path)
+            label_map = _from_totalsegmentator(
+                data, affine, discs, subject, path, TOTALSEGMENTATOR_VERTEBRAE_MR,
+                TOTALSEGMENTATOR_TOTAL_MR_DISC_CLASS, scheme,
+                "TotalSegmentator vertebrae_mr class ids mapped to SPINEPS/VerSe vertebra labels",
+                "total_mr")
     if not label_map.structure_labels():
         raise SubjectInputError(subject, path, "no vertebra or disc label in the image (empty mask)")
     return label_map
@@ -363,17 +436,81 @@ def _from_verse(data, affine, subject, path) -> LabelMap:
                     regions)
 
 
-def _from_totalsegmentator(data, affine, discs, subject, path) -> LabelMap:
-    vertebra_of_class = np.zeros(max(int(data.max(initial=0)), *TOTALSEGMENTATOR_VERTEBRAE) + 1,
-                                 dtype=np.int16)
-    vertebra_of_class[list(TOTALSEGMENTATOR_VERTEBRAE)] = list(TOTALSEGMENTATOR_VERTEBRAE.values())
-    labels = vertebra_of_class[data]
-    notes = ["TotalSegmentator v2 class ids mapped to SPINEPS/VerSe vertebra labels; "
-             "other classes ignored"]
+TOTAL_MR_MERGED = (
+    "TotalSegmentator total_mr labels all vertebrae as one class (19 'vertebrae') and all discs "
+    "as one (20 'intervertebral_discs'), so the levels cannot be told apart: segment with the "
+    "vertebrae_mr task (scheme totalsegmentator_vertebrae_mr, total_mr file as discs) or "
+    "TotalSpineSeg (scheme totalspineseg), or mesh class 19 with scheme binary, label 19 and a "
+    "first_level")
+
+
+def _lookup(table: dict[int, int], data: np.ndarray) -> np.ndarray:
+    """``data`` relabelled through ``table`` (labels not in it -> 0), int16."""
+    lut = np.zeros(max(int(data.max(initial=0)), *table) + 1, dtype=np.int16)
+    lut[list(table)] = list(table.values())
+    return lut[data]
+
+
+def _from_table(data, affine, table: dict[int, int], ignored: frozenset[int], scheme: str,
+                subject, path) -> LabelMap:
+    """A scheme that is a fixed class table (TotalSpineSeg): unknown labels are an error."""
+    _check_known(data, frozenset(table) | ignored, scheme, subject, path)
+    notes = [f"{scheme} class ids mapped to SPINEPS/VerSe labels; classes "
+             f"{sorted(ignored)} (spinal cord, canal) ignored"]
+    return LabelMap(_lookup(table, data), affine, scheme, notes)
+
+
+def _from_binary(data, affine, first_level: int, foreground_label: int | None, subject, path,
+                 min_fraction: float = 0.05) -> LabelMap:
+    """One foreground label -> one vertebra per 26-connected component, named cranial to
+    caudal along world S (RAS+ +z) from ``first_level`` (T13 and L6 are never assigned).
+    Components under ``min_fraction`` of the largest are noise and dropped."""
+    present = sorted(present_labels(data))
+    if foreground_label is None:
+        if len(present) != 1:
+            raise SubjectInputError(subject, path, f"scheme 'binary' needs one foreground label, "
+                                                   f"the image has {present[:10]}: name it with "
+                                                   "the sample sheet's label column")
+        foreground_label = present[0]
+    elif foreground_label not in present:
+        raise SubjectInputError(subject, path, f"label {foreground_label} is not in the image "
+                                               f"(labels {present[:10]})")
+    components, count = ndimage.label(data == foreground_label, structure=np.ones((3, 3, 3)))
+    sizes = np.bincount(components.ravel())[1:]
+    keep = [i + 1 for i in range(count) if sizes[i] >= min_fraction * sizes.max()]
+    centres = np.asarray(ndimage.center_of_mass(components > 0, components, keep)).reshape(-1, 3)
+    height = (affine[:3, :3] @ centres.T)[2]  # world S of each centroid (+z of RAS+)
+    names, level = {}, first_level
+    for index in np.argsort(-height):
+        if level is None:
+            raise SubjectInputError(subject, path, f"{len(keep)} components named from "
+                                                   f"{LEVEL_NAMES[first_level]} run past the "
+                                                   "coccyx")
+        names[keep[index]] = level
+        level = vertebra_below(level)
+    labels = _lookup(names, components)
+    notes = [f"binary mask (label {foreground_label}): {len(keep)} 26-connected components "
+             f"ordered along world S, named {LEVEL_NAMES[first_level]}-"
+             f"{LEVEL_NAMES[names[keep[int(np.argmin(height))]]]} from first_level"]
+    if len(keep) < count:
+        notes.append(f"{count - len(keep)} components under {min_fraction:.0%} of the largest "
+                     "dropped as noise")
+    return LabelMap(labels, affine, "binary", notes)
+
+
+def _from_totalsegmentator(data, affine, discs, subject, path,
+                           table: dict[int, int] = TOTALSEGMENTATOR_VERTEBRAE,
+                           disc_class: int = TOTALSEGMENTATOR_DISC_CLASS,
+                           scheme: str = "totalsegmentator",
+                           note: str = ("TotalSegmentator v2 class ids mapped to SPINEPS/VerSe "
+                                        "vertebra labels; other classes ignored"),
+                           discs_task: str = "vertebrae_body") -> LabelMap:
+    labels = _lookup(table, data)
+    notes = [note]
     if discs is None:
-        notes.append("no vertebrae_body file: no discs")
-        return LabelMap(labels, affine, "totalsegmentator", notes)
-    disc_mask = discs == TOTALSEGMENTATOR_DISC_CLASS
+        notes.append(f"no {discs_task} file: no discs")
+        return LabelMap(labels, affine, scheme, notes)
+    disc_mask = discs == disc_class
     components, count = ndimage.label(disc_mask, structure=np.ones((3, 3, 3)))
     superior = np.array([0.0, 0.0, 1.0])  # NIfTI world space is RAS+: superior is +z
     for index, region in enumerate(ndimage.find_objects(components), start=1):
@@ -404,9 +541,9 @@ def _from_totalsegmentator(data, affine, discs, subject, path) -> LabelMap:
                 continue
         target = component & (labels[grown] == 0)
         labels[grown][target] = 100 + above
-    notes.append(f"{count} disc components from the vertebrae_body file, each named after the "
+    notes.append(f"{count} disc components from the {discs_task} file, each named after the "
                  "vertebra above it")
-    return LabelMap(labels, affine, "totalsegmentator", notes)
+    return LabelMap(labels, affine, scheme, notes)
 
 
 def _centroid_world(mask: np.ndarray, region: tuple[slice, ...], affine: np.ndarray) -> np.ndarray:

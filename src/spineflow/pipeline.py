@@ -19,6 +19,7 @@ import numpy as np
 from .labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
                      vertebra_above)
 from .mesh import SurfaceMesh, read_ply, write_ply
+from .plausibility import check_plausibility, plausibility_problem
 from .stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, write_json
 from .surface import structure_surfaces
 
@@ -27,8 +28,14 @@ log = logging.getLogger("spineflow")
 
 def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: str | os.PathLike,
                  scheme: str = "spineps", discs: str | os.PathLike | None = None,
-                 config: dict | None = None) -> dict:
+                 config: dict | None = None, first_level: int | str | None = None,
+                 label: int | None = None) -> dict:
     """Read one subject's label map and write one raw surface per structure.
+
+    Before meshing, :func:`spineflow.plausibility.check_plausibility` looks for labels that
+    contradict a labelled spine; with config ``plausibility: fail`` (default) any finding
+    fails the subject with a one-line reason, with ``warn`` it becomes a note.
+    ``first_level`` and ``label`` are the sample sheet's columns for scheme ``binary``.
 
     Writes ``output_folder/{vertebra-L,disc-D}.ply`` (binary PLY, float64 world mm,
     vertex properties ``outside_label`` and ``edge_axis``) and ``manifest.json`` with the
@@ -44,7 +51,13 @@ def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: s
     with atomic_folder(output_folder) as folder:
         with recorded_failure(manifest, subject, "mesh"):
             label_map = load_label_map(segmentation, scheme, discs,
-                                       config.get("endplates", "disc"), subject)
+                                       config.get("endplates", "disc"), subject,
+                                       first_level=first_level, foreground_label=label)
+            problems = check_plausibility(label_map)
+            manifest["plausibility"] = problems
+            if problems and config.get("plausibility", "fail") == "fail":
+                raise SubjectInputError(subject, segmentation, plausibility_problem(problems))
+            label_map.notes += [f"plausibility warning: {problem}" for problem in problems]
             meshes, records = structure_surfaces(
                 label_map,
                 min_fragment_fraction=meshing.get("min_fragment_fraction", 0.05),

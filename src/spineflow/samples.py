@@ -14,20 +14,24 @@ from pathlib import Path
 
 import pandas as pd
 
-from .labels import SCHEMES
+from .labels import SCHEMES, parse_level
 
 SUBJECT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
-COLUMNS = ("subject", "segmentation", "scheme", "discs")
+COLUMNS = ("subject", "segmentation", "scheme", "discs", "first_level", "label")
 
 
 @dataclass(frozen=True)
 class Sample:
-    """One usable row: ``segmentation`` and ``discs`` are absolute paths."""
+    """One usable row: ``segmentation`` and ``discs`` are absolute paths; ``first_level``
+    (vertebra label of the most cranial component) and ``label`` (foreground label) are
+    set only for scheme ``binary``."""
 
     subject: str
     segmentation: str
     scheme: str = "spineps"
     discs: str | None = None
+    first_level: int | None = None
+    label: int | None = None
 
 
 @dataclass(frozen=True)
@@ -59,7 +63,8 @@ def read_sample_sheet(path: str | os.PathLike) -> tuple[list[Sample], list[Rejec
     """Read a TSV sample sheet; return usable samples and rejected rows.
 
     Columns: ``subject``, ``segmentation``, optional ``scheme`` (default ``spineps``),
-    optional ``discs``. Rows sharing a subject id are all rejected (which one is meant
+    optional ``discs``, and for scheme ``binary`` ``first_level`` (required: ``T11`` or a
+    label) and optional ``label``. Rows sharing a subject id are all rejected (which one is meant
     cannot be known). Raises :class:`SampleSheetError` for an unusable sheet.
     """
     path = Path(path)
@@ -92,10 +97,33 @@ def read_sample_sheet(path: str | os.PathLike) -> tuple[list[Sample], list[Rejec
         segmentation = row["segmentation"].strip()
         if reason is None and not segmentation:
             reason = "no segmentation path"
+        first_level, label = None, None
+        if reason is None:
+            first_level, label, reason = _binary_columns(row, scheme)
         if reason is not None:
             rejected.append(RejectedRow(row_number, subject, reason))
             continue
         discs = (row.get("discs") or "").strip() or None
         samples.append(Sample(subject, str(base / segmentation), scheme,
-                              None if discs is None else str(base / discs)))
+                              None if discs is None else str(base / discs), first_level, label))
     return samples, rejected
+
+
+def _binary_columns(row: dict, scheme: str) -> tuple[int | None, int | None, str | None]:
+    """(first_level, label, reason) of a row: the two columns count only for ``binary``."""
+    first_text = (row.get("first_level") or "").strip()
+    label_text = (row.get("label") or "").strip()
+    if scheme != "binary":
+        if first_text or label_text:
+            return None, None, f"first_level and label are only used with scheme 'binary', not {scheme!r}"
+        return None, None, None
+    if not first_text:
+        return None, None, ("scheme 'binary' needs a first_level (the level of the most cranial "
+                            "component, e.g. T11)")
+    try:
+        first_level = parse_level(first_text)
+    except ValueError as error:
+        return None, None, f"first_level: {error}"
+    if label_text and not (label_text.isdigit() and 0 < int(label_text) <= 32767):
+        return None, None, f"label {label_text!r} is not a positive integer label"
+    return first_level, int(label_text) if label_text else None, None

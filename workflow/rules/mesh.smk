@@ -10,7 +10,9 @@ rule mesh:
         segmentation=subject_param("segmentation"),
         scheme=subject_param("scheme"),
         discs=subject_param("discs"),
-        config=lambda wildcards: {k: config[k] for k in ("endplates", "meshing")},
+        first_level=subject_param("first_level"),
+        label=subject_param("label"),
+        config=lambda wildcards: {k: config[k] for k in ("endplates", "meshing", "plausibility")},
     threads: 1
     resources:
         mem_mb=lambda wildcards, input: sizing.mesh_mem_mb(input, SAMPLES[wildcards.subject].scheme),

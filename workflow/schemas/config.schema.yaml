@@ -19,6 +19,9 @@ properties:
     required: [html, csv]
   endplates:
     enum: [disc, vertebra, ignore]
+  plausibility:
+    enum: [fail, warn]
+    description: an implausible label map fails the subject (fail) or only gets a note (warn)
   meshing:
     type: object
     additionalProperties: false
@@ -43,4 +46,4 @@ properties:
       view_faces_per_structure: {type: integer, minimum: 100}
       report_3d_subjects: {type: integer, minimum: 0}
     required: [thresholds, view_faces_per_structure, report_3d_subjects]
-required: [samples, results, report, endplates, meshing, smoothing, discs, qc]
+required: [samples, results, report, endplates, plausibility, meshing, smoothing, discs, qc]

@@ -6,4 +6,5 @@ subject = snakemake.wildcards.subject
 with logged(snakemake.log[0]):
     run_isolated(mesh_subject, subject, snakemake.params.segmentation, snakemake.output[0],
                  snakemake.params.scheme, snakemake.params.discs, snakemake.params.config,
+                 snakemake.params.first_level, snakemake.params.label,
                  subject=subject, stage="mesh", folders=[snakemake.output[0]])
