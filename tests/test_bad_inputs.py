@@ -23,6 +23,7 @@ import pytest
 from cohort_helpers import REPO, assert_nothing_partial, manifests, run_snakemake, write_cohort
 from conftest import MRI, edge_counts
 from spineflow.mesh import read_ply
+from spineflow.phantom import make_spine_phantom
 from spineflow.stage import MANIFEST, atomic_folder, run_isolated, write_json
 
 pytestmark = pytest.mark.workflow
@@ -42,8 +43,12 @@ FAILING = {
     "zero-spacing": ("zero-spacing.nii.gz", "spacing"),
     "nan-spacing": ("nan-spacing.nii.gz", "spacing"),
     "missing": ("missing.nii.gz", "does not exist"),
+    # readable but implausible: fails before meshing, saying what contradicts what
+    "swapped-levels": ("swapped-levels.nii.gz", "order: vertebra-7 (c7) centroid"),
+    "binary-as-verse": ("binary-as-verse.nii.gz", "volume: vertebra-1 (c1) is"),
 }
-SUCCEEDING = ("good", "cut-by-fov", "noisy")
+SUCCEEDING = ("good", "cut-by-fov", "noisy", "binary-levels")
+SCHEMES = {"binary-as-verse": ("verse", ""), "binary-levels": ("binary", "L1")}
 # unsafe sheet ids -> reason words of the rejection
 REJECTED = {
     "dup": "appears 2 times",
@@ -102,6 +107,14 @@ def make_inputs(folder: Path) -> dict[str, Path]:
         assert noisy[corner] == 0
         noisy[corner] = 6
     files["noisy"] = save(folder / "noisy.nii.gz", noisy, affine)
+    swapped = data.copy()
+    swapped[data == 5], swapped[data == 7] = 7, 5
+    files["swapped-levels"] = save(folder / "swapped-levels.nii.gz", swapped, affine)
+    vertebrae = ((data > 0) & (data < 100)).astype(np.uint8)
+    files["binary-as-verse"] = save(folder / "binary-as-verse.nii.gz", vertebrae, affine)
+    phantom = make_spine_phantom((20, 21, 22), (2.0, 2.0, 2.0), "LPS", seed=5)
+    bodies = ((phantom.labels > 0) & (phantom.labels < 100)).astype(np.uint8)
+    files["binary-levels"] = save(folder / "binary-levels.nii.gz", bodies, phantom.affine)
     for subject in REJECTED:
         files[subject] = MRI
     return files
@@ -118,10 +131,10 @@ def outside_scripts(text: str) -> str:
 def test_bad_inputs_one_cohort(tmp_path):
     files = make_inputs(tmp_path / "inputs")
     work = tmp_path / "work"
-    rows = [(s, files[s], "spineps") for s in [*SUCCEEDING, *FAILING]]
-    rows += [("dup", MRI, "spineps"), ("dup", MRI, "spineps")]
-    rows += [(s, MRI, "spineps") for s in REJECTED if s != "dup"]
-    write_cohort(work, rows)
+    rows = [(s, files[s], *SCHEMES.get(s, ("spineps", ""))) for s in [*SUCCEEDING, *FAILING]]
+    rows += [("dup", MRI, "spineps", ""), ("dup", MRI, "spineps", "")]
+    rows += [(s, MRI, "spineps", "") for s in REJECTED if s != "dup"]
+    write_cohort(work, rows, header=("subject", "segmentation", "scheme", "first_level"))
     before = tree(tmp_path)
 
     result = run_snakemake(work, "--cores", "2", limit_s=500)
@@ -168,6 +181,10 @@ def test_bad_inputs_one_cohort(tmp_path):
     assert len(noisy_mesh.vertices) == len(good_mesh.vertices)
     assert np.allclose(noisy_mesh.vertices.min(0), good_mesh.vertices.min(0), atol=1e-9)
     assert np.allclose(noisy_mesh.vertices.max(0), good_mesh.vertices.max(0), atol=1e-9)
+
+    # a binary mask of three vertebrae named from first_level L1
+    assert sorted(p.name for p in (results / "binary-levels" / "meshes" / "raw").glob("*.ply")) \
+        == ["vertebra-20.ply", "vertebra-21.ply", "vertebra-22.ply"]
 
     # rejected sheet rows are warned about with their row and reason
     for subject, reason in REJECTED.items():

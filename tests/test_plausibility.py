@@ -63,7 +63,10 @@ def test_order_swapped_levels(lumbar):
     problems = checked(swapped, affine)
     order = [p for p in problems if p.startswith("order:")]
     assert len(order) == 1
-    assert "vertebra-23 (L4) centroid lies" in order[0] and "above vertebra-22 (L3)" in order[0]
+    assert order[0].startswith("order: vertebra-23 (L4) centroid (S ")
+    assert "is not below vertebra-22 (L3) centroid (S " in order[0]
+    s_l4, s_l3 = (float(x.split(" mm)")[0]) for x in order[0].split("(S ")[1:])
+    assert s_l4 >= s_l3
 
 
 def test_spacing_too_far_for_one_level(lumbar):

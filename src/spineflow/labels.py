@@ -462,9 +462,15 @@ def _from_table(data, affine, table: dict[int, int], ignored: frozenset[int], sc
 
 def _from_binary(data, affine, first_level: int, foreground_label: int | None, subject, path,
                  min_fraction: float = 0.05) -> LabelMap:
-    """One foreground label -> one vertebra per 26-connected component, named cranial to
+    """One foreground label -> vertebrae from its 26-connected components, named cranial to
     caudal along world S (RAS+ +z) from ``first_level`` (T13 and L6 are never assigned).
-    Components under ``min_fraction`` of the largest are noise and dropped."""
+
+    Components under ``min_fraction`` of the largest are noise and dropped. A component
+    beside the previous level rather than below it (offset more than 60 degrees from world
+    S, or under 8 mm: body and arch of a vertebra cut by the field of view) joins that
+    level. Vertebrae that touch (whole-vertebra masks joined at the facets) are one
+    component and so one level: binary suits masks whose vertebrae do not touch, such as
+    vertebral-body masks."""
     present = sorted(present_labels(data))
     if foreground_label is None:
         if len(present) != 1:
@@ -479,23 +485,48 @@ def _from_binary(data, affine, first_level: int, foreground_label: int | None, s
     sizes = np.bincount(components.ravel())[1:]
     keep = [i + 1 for i in range(count) if sizes[i] >= min_fraction * sizes.max()]
     centres = np.asarray(ndimage.center_of_mass(components > 0, components, keep)).reshape(-1, 3)
-    height = (affine[:3, :3] @ centres.T)[2]  # world S of each centroid (+z of RAS+)
+    world = centres @ affine[:3, :3].T + affine[:3, 3]
+    groups: list[list[int]] = []
+    for index in np.argsort(-world[:, 2]):  # cranial first: world S is +z of RAS+
+        if groups and not _stacked(world[index], groups[-1], world, sizes[np.array(keep) - 1]):
+            groups[-1].append(int(index))
+        else:
+            groups.append([int(index)])
     names, level = {}, first_level
-    for index in np.argsort(-height):
+    for group in groups:
         if level is None:
-            raise SubjectInputError(subject, path, f"{len(keep)} components named from "
+            raise SubjectInputError(subject, path, f"{len(groups)} levels named from "
                                                    f"{LEVEL_NAMES[first_level]} run past the "
                                                    "coccyx")
-        names[keep[index]] = level
-        level = vertebra_below(level)
+        names.update({keep[index]: level for index in group})
+        last, level = level, vertebra_below(level)
     labels = _lookup(names, components)
-    notes = [f"binary mask (label {foreground_label}): {len(keep)} 26-connected components "
-             f"ordered along world S, named {LEVEL_NAMES[first_level]}-"
-             f"{LEVEL_NAMES[names[keep[int(np.argmin(height))]]]} from first_level"]
+    notes = [f"binary mask (label {foreground_label}): {len(keep)} 26-connected components, "
+             f"{len(groups)} levels along world S, named {LEVEL_NAMES[first_level]}-"
+             f"{LEVEL_NAMES[last]} from first_level"]
+    if len(groups) < len(keep):
+        notes.append(f"{len(keep) - len(groups)} components side by side with a larger one "
+                     "(not stacked along world S) joined its level")
     if len(keep) < count:
         notes.append(f"{count - len(keep)} components under {min_fraction:.0%} of the largest "
                      "dropped as noise")
     return LabelMap(labels, affine, "binary", notes)
+
+
+BINARY_STACK_ANGLE_DEG = 60.0  # offsets closer to world S than this start a new level
+BINARY_STACK_MIN_MM = 8.0
+
+
+def _stacked(centre: np.ndarray, group: list[int], world: np.ndarray, sizes: np.ndarray) -> bool:
+    """Does a component at ``centre`` (world mm) lie cranio-caudally beyond ``group``
+    (indices into ``world``, (n, 3) mm) rather than beside it (a vertebra cut by the field
+    of view into body and arch)? Measured from the group's volume-weighted centroid."""
+    weights = sizes[group].astype(np.float64)
+    offset = centre - (world[group] * weights[:, None]).sum(axis=0) / weights.sum()
+    distance = float(np.linalg.norm(offset))
+    if distance < BINARY_STACK_MIN_MM:
+        return False
+    return abs(float(offset[2])) >= distance * np.cos(np.radians(BINARY_STACK_ANGLE_DEG))
 
 
 def _from_totalsegmentator(data, affine, discs, subject, path,

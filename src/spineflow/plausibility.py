@@ -47,8 +47,9 @@ SUPERIOR = np.array([0.0, 0.0, 1.0])  # NIfTI world space is RAS+: superior is +
 class PlausibilityLimits:
     """Thresholds of :func:`check_plausibility` (mm, ml = cm^3, degrees).
 
-    ``vertebra_volume_ml`` maps a level region (``cervical`` 1-7, ``thoracic`` 8-19 and
-    T13 28, ``lumbar`` 20-25, ``sacrum`` 26, ``coccyx`` 27) to (min, max) volume.
+    ``vertebra_volume_ml`` maps a level region (``atlas`` C1, ``axis`` C2, ``cervical``
+    3-7, ``thoracic`` 8-19 and T13 28, ``lumbar`` 20-25, ``sacrum`` 26, ``coccyx`` 27) to
+    (min, max) volume.
     """
 
     step_min_mm: float = 5.0
@@ -56,7 +57,7 @@ class PlausibilityLimits:
     disc_t_min: float = 0.05
     disc_offset_max_mm: float = 60.0
     vertebra_volume_ml: dict = field(default_factory=lambda: {
-        "cervical": (0.5, 120.0), "thoracic": (1.0, 160.0), "lumbar": (2.0, 220.0),
+        "atlas": (0.3, 40.0), "axis": (0.5, 60.0), "cervical": (0.5, 120.0), "thoracic": (1.0, 160.0), "lumbar": (2.0, 220.0),
         "sacrum": (2.0, 600.0), "coccyx": (0.1, 60.0)})
     disc_volume_ml: tuple[float, float] = (0.1, 60.0)
     similar_fraction: float = 0.3
@@ -100,6 +101,8 @@ def level_name(label: int) -> str:
 
 
 def _region_of(label: int) -> str:
+    if label <= 2:
+        return "atlas" if label == 1 else "axis"
     if label <= 7:
         return "cervical"
     if label <= 19 or label == 28:
@@ -168,8 +171,9 @@ def check_plausibility(label_map: LabelMap, limits: PlausibilityLimits = DEFAULT
         a, b = stats[upper].centroid_mm, stats[lower].centroid_mm
         drop = float((a - b) @ SUPERIOR)
         if drop <= 0.0:
-            problems.append(f"order: {level_name(lower)} centroid lies {-drop:.1f} mm above "
-                            f"{level_name(upper)} along world S, but it is the lower level")
+            problems.append(f"order: {level_name(lower)} centroid (S {b[2]:.1f} mm) is not below "
+                            f"{level_name(upper)} centroid (S {a[2]:.1f} mm), but it is the lower "
+                            "level")
         steps = _steps(upper, lower, present)
         distance = float(np.linalg.norm(a - b))
         low, high = steps * limits.step_min_mm, steps * limits.step_max_mm
