@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spineflow.labels import LabelMap, load_label_map
-from spineflow.phantom import make_spine_phantom, spine_levels
-from spineflow.plausibility import check_plausibility, plausibility_problem, structure_stats
+from spineflow.io.labels import LabelMap, load_label_map
+from spineflow.testing.phantom import make_spine_phantom, spine_levels
+from spineflow.io.plausibility import check_plausibility, plausibility_problem, structure_stats
 
 REAL = Path(__file__).parent / "data" / "real"
 REAL_SAMPLES = {

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from spineflow.labels import (LEVEL_NAMES, TOTALSEGMENTATOR_VERTEBRAE_MR, TOTALSPINESEG,
+from spineflow.io.labels import (LEVEL_NAMES, TOTALSEGMENTATOR_VERTEBRAE_MR, TOTALSPINESEG,
                               TOTALSPINESEG_LEGACY, SubjectInputError, load_label_map,
                               parse_level)
-from spineflow.phantom import make_spine_phantom, spine_levels
+from spineflow.testing.phantom import make_spine_phantom, spine_levels
 from spineflow.pipeline import mesh_subject
-from spineflow.samples import read_sample_sheet
+from spineflow.io.samples import read_sample_sheet
 
 
 def save(path: Path, labels: np.ndarray, affine: np.ndarray) -> Path:
