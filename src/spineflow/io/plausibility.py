@@ -57,8 +57,9 @@ class PlausibilityLimits:
     disc_t_min: float = 0.05
     disc_offset_max_mm: float = 60.0
     vertebra_volume_ml: dict = field(default_factory=lambda: {
-        "atlas": (0.3, 40.0), "axis": (0.5, 60.0), "cervical": (0.5, 120.0), "thoracic": (1.0, 160.0), "lumbar": (2.0, 220.0),
-        "sacrum": (2.0, 600.0), "coccyx": (0.1, 60.0)})
+        "atlas": (0.3, 40.0), "axis": (0.5, 60.0), "cervical": (0.5, 120.0),
+        "thoracic": (1.0, 160.0), "lumbar": (2.0, 220.0), "sacrum": (2.0, 600.0),
+        "coccyx": (0.1, 60.0)})
     disc_volume_ml: tuple[float, float] = (0.1, 60.0)
     similar_fraction: float = 0.3
     stack_angle_deg: float = 45.0
