@@ -1,12 +1,14 @@
 """Peak memory (max RSS) and wall time of each per-subject stage, to size its resources.
 
-    .venv/bin/python benchmarks/stage_memory.py [--big] [--out stage_memory.csv]
+    .venv/bin/python benchmarks/stage_memory.py [--big] [--sparse] [--out stage_memory.csv]
 
 Runs the mesh, smooth and qc stages (``spineflow.pipeline``) on each bundled real sample,
 and with ``--big`` on label maps made by nearest-neighbour upsampling of the real ones
-(uint8 and float64 storage), each stage in a fresh process under ``/usr/bin/time -v``.
-Prints voxels, bytes per stored voxel, raw mesh size, max RSS and wall time per stage;
-``spineflow.resources`` is fitted to these numbers.
+(uint8 and float64 storage), and with ``--sparse`` on huge mostly empty volumes holding a
+real sample in one corner (1024 x 1024 x 600 and smaller), each stage in a fresh process
+under ``/usr/bin/time -v``. Prints voxels, bytes per stored voxel, the structures' largest
+bounding box, raw mesh size, max RSS and wall time per stage and the memory the workflow
+requests (``spineflow.resources``, which is fitted to these numbers).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import nibabel as nib
 import numpy as np
 
 from spineflow.config import workflow_config
+from spineflow.resources import mesh_mem_mb, structure_boxes
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO / "tests" / "data" / "real"
@@ -57,6 +60,17 @@ def upsampled(source: Path, factor: int, dtype: str, folder: Path) -> Path:
     return out
 
 
+def sparse(source: Path, shape: tuple[int, int, int], folder: Path) -> Path:
+    """``source`` (uint8) in the corner of a zero volume of ``shape``, same spacing."""
+    image = nib.load(str(source))
+    data = np.asarray(image.dataobj).astype(np.uint8)
+    volume = np.zeros(shape, dtype=np.uint8)
+    volume[:data.shape[0], :data.shape[1], :data.shape[2]] = data
+    out = folder / f"{source.name.split('.')[0]}_in_{'x'.join(map(str, shape))}.nii.gz"
+    nib.save(nib.Nifti1Image(volume, image.affine), str(out))
+    return out
+
+
 def timed(code: str, *args: str) -> tuple[int | str, float | str]:
     """(max RSS in MB, wall seconds) of ``python -c code args`` in a fresh process."""
     result = subprocess.run(["/usr/bin/time", "-v", sys.executable, "-c", code, *args],
@@ -74,8 +88,12 @@ def timed(code: str, *args: str) -> tuple[int | str, float | str]:
 def measure(path: Path, scheme: str, folder: Path, stages: list[str], config: str) -> dict:
     subject = folder / f"out-{path.name.split('.')[0]}"
     header = nib.load(str(path)).header
+    boxes = structure_boxes(path, scheme)
     row = {"input": path.name, "voxels": int(np.prod(header.get_data_shape()[:3])),
-           "stored_bytes": header.get_data_dtype().itemsize}
+           "stored_bytes": header.get_data_dtype().itemsize,
+           "largest_box_voxels": max(boxes[1].values()) if boxes else "?",
+           "box_voxels": sum(boxes[1].values()) if boxes else "?",
+           "mesh_request_mb": mesh_mem_mb([path], scheme)}
     for stage in stages:
         check = "assert m['status'] == 'ok', m"
         row[f"{stage}_rss_mb"], row[f"{stage}_wall_s"] = timed(
@@ -89,6 +107,10 @@ def measure(path: Path, scheme: str, folder: Path, stages: list[str], config: st
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--big", action="store_true", help="also upsampled large label maps")
+    parser.add_argument("--sparse", action="store_true",
+                        help="also huge sparse volumes (a sample in one corner; needs ~5 GB)")
+    parser.add_argument("--only-extra", action="store_true",
+                        help="skip the bundled samples (with --big / --sparse)")
     parser.add_argument("--out", type=Path, help="CSV to write")
     parser.add_argument("--stages", default="mesh,smooth,qc", help="comma-separated stages")
     args = parser.parse_args()
@@ -96,12 +118,16 @@ def main() -> None:
     config = json.dumps(workflow_config({"samples": "none.tsv"}, REPO))
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        inputs = [(path, scheme) for path, scheme in SAMPLES.values()]
+        inputs = [] if args.only_extra else [(p, scheme) for p, scheme in SAMPLES.values()]
         if args.big:
             verse004 = SAMPLES["verse004"][0]
             inputs += [(upsampled(SAMPLES["mri"][0], 4, "uint8", folder), "spineps"),
                        (upsampled(verse004, 2, "uint8", folder), "verse"),
                        (upsampled(verse004, 2, "float64", folder), "verse")]
+        if args.sparse:
+            inputs += [(sparse(SAMPLES["mri"][0], (512, 512, 300), folder), "spineps"),
+                       (sparse(SAMPLES["verse014"][0], (768, 768, 400), folder), "verse"),
+                       (sparse(SAMPLES["mri"][0], (1024, 1024, 600), folder), "spineps")]
         for path, scheme in inputs:
             rows.append(measure(path, scheme, folder, args.stages.split(","), config))
             print(rows[-1], flush=True)

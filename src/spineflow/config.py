@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 import os
 from pathlib import Path
 
@@ -51,6 +52,24 @@ def package_defaults() -> dict:
             "qc": {"thresholds": DEFAULT_THRESHOLDS}}
 
 
+def non_finite_numbers(value, where: str = "") -> list[str]:
+    """Key paths (``a.b.0.c``) of every NaN or infinite number in a nested config value.
+
+    JSON schema's ``type: number`` and its bounds let YAML's ``.nan`` through (every
+    comparison with NaN is false), so every number is checked here."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return [where or "(top level)"]
+    if isinstance(value, dict):
+        return [p for k, v in value.items() for p in non_finite_numbers(v, _join(where, k))]
+    if isinstance(value, (list, tuple)):
+        return [p for i, v in enumerate(value) for p in non_finite_numbers(v, _join(where, i))]
+    return []
+
+
+def _join(where: str, key) -> str:
+    return f"{where}.{key}" if where else str(key)
+
+
 def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
     """Raise :class:`ConfigError` naming every offending key path and its problem.
 
@@ -61,14 +80,25 @@ def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
     from .params import resolve_vertebra_params
     from .qc import check_thresholds
 
+    from .qc import THRESHOLDS_SCHEMA
+
     schema = load_yaml(schema_path)
     schema["properties"].update(section_schemas())
+    schema["properties"]["qc"]["properties"]["thresholds"] = THRESHOLDS_SCHEMA
     validator = jsonschema.Draft202012Validator(schema)
-    problems = []
-    for error in sorted(validator.iter_errors(config), key=lambda e: list(e.absolute_path)):
+    problems = [f"config {where}: must be a finite number, got {_value_at(config, where)}"
+                for where in non_finite_numbers(config)]
+    non_finite = set(non_finite_numbers(config))
+    for error in sorted(validator.iter_errors(config), key=lambda e: [str(p) for p in
+                                                                      e.absolute_path]):
         where = ".".join(str(p) for p in error.absolute_path) or "(top level)"
+        if where in non_finite:
+            continue  # already reported (not finite, or another problem of the same key)
+        non_finite.add(where)
+        if error.context:  # oneOf / anyOf: the alternative that came closest says more
+            error = min(error.context, key=lambda e: (e.validator == "type", -len(e.path)))
         problems.append(f"config {where}: {error.message}")
-    if not problems:
+    if not problems:  # the schema's own messages name the key; these need a valid shape
         semantic_checks = [("smoothing", lambda: [resolve_vertebra_params(config["smoothing"], label)
                                                   for label in range(1, 29)]),
                            ("discs", lambda: DiscParams.from_config(config["discs"])),
@@ -78,8 +108,17 @@ def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
                 check()
             except (ValueError, TypeError, KeyError) as error:
                 problems.append(f"config {where}: {error}")
+    if len(problems) == 1:
+        raise ConfigError(f"invalid configuration: {problems[0]}")
     if problems:
         raise ConfigError("invalid configuration:\n  " + "\n  ".join(problems))
+
+
+def _value_at(config, where: str):
+    value = config
+    for key in where.split("."):
+        value = value[int(key)] if isinstance(value, (list, tuple)) else value[key]
+    return value
 
 
 def workflow_config(user_config: dict, repository: str | os.PathLike) -> dict:

@@ -55,7 +55,8 @@ import numpy as np
 from .geometry import SurfaceIndex, face_areas, face_normals, surface_distance
 from .interface import ZERO_AREA_MM2, exact_matches
 from .labels import disc_neighbours
-from .mesh import SurfaceMesh, atomic_path
+from .atomic import atomic_file
+from .mesh import SurfaceMesh
 from .params import PAPER_CONTACT_THRESHOLD_MM
 from .smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
 
@@ -168,19 +169,22 @@ _PRESET_SCHEMA = {
     "additionalProperties": False,
     "properties": {
         "method": {"enum": list(METHODS)},
-        "taubin_lambda": {"type": "number", "exclusiveMinimum": 0},
-        "taubin_mu": {"type": "number", "exclusiveMaximum": 0},
-        "iterations": {"type": "integer", "minimum": 0},
-        "dilation": {"type": "number", "exclusiveMinimum": -1},
-        "post_iterations": {"type": "integer", "minimum": 0},
+        "taubin_lambda": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+        "taubin_mu": {"type": "number", "minimum": -2, "exclusiveMaximum": 0},
+        "iterations": {"type": "integer", "minimum": 0, "maximum": 10000},
+        "dilation": {"type": "number", "minimum": 0, "maximum": 1},
+        "post_iterations": {"type": "integer", "minimum": 0, "maximum": 10000},
         "thresholds": {"type": "array", "minItems": 1, "items": {
             "type": "array", "minItems": 3, "maxItems": 3,
-            "items": {"type": "number", "minimum": 0}}},
-        "threshold_overrides": {"type": "object", "additionalProperties": {
-            "type": "number", "exclusiveMinimum": 0}},
-        "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0},
-        "penetration_tolerance": {"type": "number", "minimum": 0},
-        "repair_rounds": {"type": "integer", "minimum": 0},
+            "prefixItems": [{"type": "integer", "minimum": 1}, {"type": "integer", "minimum": 1},
+                            {"type": "number", "exclusiveMinimum": 0, "maximum": 50}]}},
+        "threshold_overrides": {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"},
+                                "additionalProperties": {
+                                    "type": "number", "exclusiveMinimum": 0, "maximum": 50}},
+        "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0,
+                                    "maximum": 10},
+        "penetration_tolerance": {"type": "number", "minimum": 0, "maximum": 10},
+        "repair_rounds": {"type": "integer", "minimum": 0, "maximum": 100},
         "conform_faces": {"type": "boolean"},
     },
 }
@@ -251,15 +255,9 @@ def write_interface(path: str | os.PathLike, record: InterfaceRecord) -> None:
     values = itertools.chain.from_iterable(zip(
         np.asarray(record.disc_vertex, dtype=np.int64).tolist(),
         np.asarray(record.vertebra_vertex, dtype=np.int64).tolist(), *xyz.T.tolist()))
-    temporary = atomic_path(path)
-    try:
-        with open(temporary, "w", encoding="ascii") as handle:
-            handle.write(",".join(INTERFACE_COLUMNS) + "\n")
-            handle.write(row * len(record) % tuple(values))
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
+    with atomic_file(path) as temporary, open(temporary, "w", encoding="ascii") as handle:
+        handle.write(",".join(INTERFACE_COLUMNS) + "\n")
+        handle.write(row * len(record) % tuple(values))
 
 
 def read_interface(path: str | os.PathLike) -> InterfaceRecord:

@@ -9,7 +9,9 @@ The affine maps voxel indices (i, j, k) to world coordinates in millimetres.
 
 from __future__ import annotations
 
+import errno
 import os
+import stat
 from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +40,17 @@ TOTALSEGMENTATOR_VERTEBRAE = {25: 26, 26: 26, 27: 24, 28: 23, 29: 22, 30: 21, 31
                               **{32 + i: 19 - i for i in range(12)},   # T12..T1 -> 19..8
                               **{44 + i: 7 - i for i in range(7)}}     # C7..C1 -> 7..1
 TOTALSEGMENTATOR_DISC_CLASS = 2  # "vertebrae_body" task: 1 = body, 2 = disc
+
+# Header sanity: voxel edge lengths (mm) from the affine must lie in this range and agree
+# with the header's pixdim within this relative tolerance.
+VOXEL_SIZE_RANGE_MM = (0.01, 50.0)
+VOXEL_SIZE_TOLERANCE = 0.01
+# OSError numbers that mean the machine, not the file, failed: re-raised, never blamed on
+# the input (see spineflow.stage's failure classes).
+ENVIRONMENT_ERRNOS = frozenset({errno.EIO, errno.ENOSPC, errno.EDQUOT, errno.ENOMEM,
+                                errno.ESTALE, errno.ETIMEDOUT, errno.EAGAIN, errno.EINTR,
+                                errno.ENFILE, errno.EMFILE, errno.ENOLCK, errno.ECONNRESET,
+                                errno.EREMOTEIO, errno.ENOTCONN, errno.EHOSTDOWN})
 
 
 class SubjectInputError(ValueError):
@@ -184,11 +197,11 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
         a singular or non-finite affine, or zero/NaN spacing.
     """
     path = Path(path)
-    if not path.is_file():
-        raise SubjectInputError(subject, path, "file does not exist")
+    _check_regular_file(path, subject)
     try:
         image = nib.load(str(path))
     except Exception as error:  # nibabel raises many types for non-NIfTI input
+        _reraise_environmental(error)
         raise SubjectInputError(subject, path, f"not a readable NIfTI image ({error})") from None
     if not isinstance(image, (nib.Nifti1Image, nib.Nifti2Image)):
         raise SubjectInputError(subject, path, f"not a NIfTI image ({type(image).__name__})")
@@ -205,9 +218,11 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
     affine = np.asarray(image.affine, dtype=np.float64)
     if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
         raise SubjectInputError(subject, path, "affine is singular or not finite")
+    check_voxel_sizes(affine, zooms, _qform_zooms(image), subject, path)
     try:
         data = np.asanyarray(image.dataobj).reshape(shape)
     except Exception as error:  # truncated gzip streams surface here
+        _reraise_environmental(error)
         raise SubjectInputError(subject, path, f"image data cannot be read ({error})") from None
     if data.dtype.kind == "f":
         if not np.all(np.isfinite(data)):
@@ -225,6 +240,86 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
         raise SubjectInputError(subject, path, f"labels outside 0..32767 "
                                                f"(min {data.min()}, max {data.max()})")
     return data.astype(np.int16), affine
+
+
+def _check_regular_file(path: Path, subject: str | None) -> None:
+    """Raise a precise :class:`SubjectInputError` unless ``path`` is (a link to) a regular file."""
+    try:
+        link = path.lstat()
+    except FileNotFoundError:
+        raise SubjectInputError(subject, path, "file does not exist") from None
+    except NotADirectoryError:
+        raise SubjectInputError(subject, path, "file does not exist (a parent of it is a "
+                                               "file, not a folder)") from None
+    except PermissionError:
+        raise SubjectInputError(subject, path, "cannot be read: permission denied on its "
+                                               "folder") from None
+    try:
+        target = path.stat()
+    except FileNotFoundError:
+        raise SubjectInputError(subject, path, f"dangling symbolic link (to "
+                                               f"{os.readlink(path)}, which does not exist)") from None
+    except OSError as error:
+        if error.errno == errno.ELOOP:
+            raise SubjectInputError(subject, path, "symbolic link loop (the link resolves to "
+                                                   "itself)") from None
+        _reraise_environmental(error)
+        raise SubjectInputError(subject, path, f"cannot be read ({error.strerror})") from None
+    kind = target.st_mode
+    if stat.S_ISREG(kind):
+        if not os.access(path, os.R_OK):
+            raise SubjectInputError(subject, path, "cannot be read: permission denied")
+        return
+    via = " (through a symbolic link)" if stat.S_ISLNK(link.st_mode) else ""
+    what = ("a directory" if stat.S_ISDIR(kind) else "a named pipe (FIFO)" if stat.S_ISFIFO(kind)
+            else "a socket" if stat.S_ISSOCK(kind) else "a device" if
+            stat.S_ISCHR(kind) or stat.S_ISBLK(kind) else "not a regular file")
+    raise SubjectInputError(subject, path, f"is {what}{via}, not a NIfTI file")
+
+
+def _reraise_environmental(error: BaseException) -> None:
+    """Re-raise ``error`` if it (or its cause) is an OSError of the machine, not the file."""
+    link: BaseException | None = error
+    while link is not None:
+        if isinstance(link, OSError) and link.errno in ENVIRONMENT_ERRNOS:
+            raise error
+        if isinstance(link, MemoryError):
+            raise error
+        link = link.__cause__ or link.__context__
+
+
+def _qform_zooms(image) -> np.ndarray | None:
+    """Voxel sizes (mm, (3,)) of the qform when it is set alongside an sform, else None."""
+    header = image.header
+    try:
+        if int(header["sform_code"]) > 0 and int(header["qform_code"]) > 0:
+            return np.linalg.norm(header.get_qform()[:3, :3], axis=0)
+    except Exception:  # a header nibabel cannot decode a qform from is judged by pixdim alone
+        return None
+    return None
+
+
+def check_voxel_sizes(affine: np.ndarray, pixdim: np.ndarray, qform: np.ndarray | None,
+                      subject: str | None, path) -> None:
+    """Raise :class:`SubjectInputError` if the voxel sizes (mm) the (4, 4) ``affine`` implies
+    are outside :data:`VOXEL_SIZE_RANGE_MM` or differ from the header's ``pixdim`` (3,) (or
+    the qform's, when both forms are set) by more than :data:`VOXEL_SIZE_TOLERANCE`
+    (relative)."""
+    sizes = np.linalg.norm(affine[:3, :3], axis=0)
+    low, high = VOXEL_SIZE_RANGE_MM
+    shown = [float(f"{v:.6g}") for v in sizes]
+    if np.any(sizes < low) or np.any(sizes > high):
+        raise SubjectInputError(subject, path, f"voxel size from the affine {shown} mm is outside "
+                                               f"{low:g}-{high:g} mm (corrupt sform/qform?)")
+    for name, other in (("pixdim", pixdim), ("qform", qform)):
+        if other is None:
+            continue
+        other = np.asarray(other, dtype=float)
+        if np.any(np.abs(sizes - other) > VOXEL_SIZE_TOLERANCE * np.maximum(sizes, other)):
+            raise SubjectInputError(
+                subject, path, f"voxel size from the affine {shown} mm disagrees with the "
+                               f"header's {name} {[float(f'{v:.6g}') for v in other]} mm "
+                               f"(more than {VOXEL_SIZE_TOLERANCE:.0%})")
 
 
 def _stored_spacing(path: Path, image) -> np.ndarray:

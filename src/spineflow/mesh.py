@@ -8,11 +8,12 @@ Per-vertex data (masks, labels) travel beside them as 1-D arrays of length n.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import atomic_file
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -60,14 +61,6 @@ class SurfaceMesh:
         return SurfaceMesh(vertices, self.faces, data)
 
 
-def atomic_path(path: Path) -> Path:
-    """A temporary sibling of ``path`` to write to before ``os.replace``."""
-    path = Path(path)
-    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
-    return Path(name)
-
-
 def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f8") -> None:
     """Write ``mesh`` as binary little-endian PLY, atomically (temporary name, then rename).
 
@@ -107,16 +100,10 @@ def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f
     header += [f"property {_NUMPY_TO_PLY[vertex_record[name].str[1:]]} {name}" for name, _ in columns]
     header += [f"element face {len(face_table)}", "property list uchar int vertex_indices",
                "end_header"]
-    temporary = atomic_path(path)
-    try:
-        with open(temporary, "wb") as handle:
-            handle.write(("\n".join(header) + "\n").encode("ascii"))
-            handle.write(vertex_table.data)
-            handle.write(face_table.data)
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
+    with atomic_file(path) as temporary, open(temporary, "wb") as handle:
+        handle.write(("\n".join(header) + "\n").encode("ascii"))
+        handle.write(vertex_table.data)
+        handle.write(face_table.data)
 
 
 def read_ply(path: str | os.PathLike) -> SurfaceMesh:

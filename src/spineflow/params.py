@@ -29,10 +29,12 @@ Presets
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 METHODS = ("selective_laplace", "bounded_fairing", "hc_laplace")
+MAX_ITERATIONS = 10000  # upper bound of every iteration / pass count
 ORDERS = ("taubin_first", "endplate_first")
 
 
@@ -96,7 +98,7 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
         "rim_weight": ("nonnegative", "weight of the rim-line fairing terms"),
         "data_weight": ("nonnegative", "weight of staying near the raw position (keeps the "
                                        "curvature the voxels show)"),
-        "fairing_passes": ("count", "fairing solves (at least 1); each further one takes "
+        "fairing_passes": ("positive_count", "fairing solves (at least 1); each further one takes "
                                     "the endplate normals from the previous result"),
         "volume_tolerance": ("fraction", "largest volume change of the walls, fraction of the "
                                          "raw volume"),
@@ -186,12 +188,16 @@ def _check(kind: str, value: Any, where: str) -> Any:
         if value not in ORDERS:
             raise ValueError(f"{where}: order must be one of {', '.join(ORDERS)}, got {value!r}")
         return value
-    if kind == "count":
-        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-            raise ValueError(f"{where}: must be a non-negative integer, got {value!r}")
+    if kind in ("count", "positive_count"):
+        low = 1 if kind == "positive_count" else 0
+        if (not isinstance(value, int) or isinstance(value, bool)
+                or not low <= value <= MAX_ITERATIONS):
+            what = "positive" if low else "non-negative"
+            raise ValueError(f"{where}: must be a {what} integer (at most {MAX_ITERATIONS}), "
+                             f"got {value!r}")
         return int(value)
-    if not is_number or value != value:
-        raise ValueError(f"{where}: must be a number, got {value!r}")
+    if not is_number or not math.isfinite(value):
+        raise ValueError(f"{where}: must be a finite number, got {value!r}")
     value = float(value)
     if kind == "positive" and not value > 0:
         raise ValueError(f"{where}: must be > 0, got {value}")
@@ -296,7 +302,8 @@ def _value_schema(kind: str) -> dict[str, Any]:
     scalar: dict[str, Any] = {
         "method": {"enum": list(METHODS)},
         "order": {"enum": list(ORDERS)},
-        "count": {"type": "integer", "minimum": 0},
+        "count": {"type": "integer", "minimum": 0, "maximum": MAX_ITERATIONS},
+        "positive_count": {"type": "integer", "minimum": 1, "maximum": MAX_ITERATIONS},
         "positive": {"type": "number", "exclusiveMinimum": 0},
         "nonnegative": {"type": "number", "minimum": 0},
         "unit": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},

@@ -28,6 +28,7 @@ from typing import Callable
 
 import numpy as np
 
+from .atomic import atomic_file
 from .labels import CRANIOCAUDAL_ORDER, LabelMap, structure_name
 from .mesh import SurfaceMesh, read_ply, write_ply
 
@@ -684,9 +685,8 @@ class SpinePhantom:
         folder.mkdir(parents=True, exist_ok=True)
         image = nib.Nifti1Image(self.labels.astype(np.int16), self.affine)
         image.header.set_xyzt_units("mm")
-        temporary = folder / ".labels.tmp.nii.gz"
-        nib.save(image, str(temporary))
-        os.replace(temporary, folder / "labels.nii.gz")
+        with atomic_file(folder / "labels.nii.gz", suffix=".nii.gz") as temporary:
+            nib.save(image, str(temporary))
         if truth:
             for name in self.names:
                 write_ply(folder / "truth" / f"{name}.ply", self.truth_mesh(name))

@@ -93,6 +93,7 @@ def _upstream_failed(manifest: dict, upstream: dict, stage: str) -> bool:
         return False
     manifest["status"] = "skipped"
     manifest["error"] = upstream.get("error", f"an earlier stage before {stage} failed")
+    manifest["failure_class"] = upstream.get("failure_class", "internal")
     return True
 
 
@@ -179,8 +180,10 @@ def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str |
 
     Writes ``qc_folder/metrics.csv`` (one row per structure and variant, flagged with the
     config's ``qc.thresholds``), ``qc_folder/view.json`` (decimated meshes for the report)
-    and ``status_path``: ``{subject, status, stage, error, notes}`` where ``stage`` is the
-    first stage that failed. Returns the status.
+    and ``status_path``: ``{subject, status, stage, error, failure_class, notes}`` where
+    ``stage`` is the first stage that failed and ``failure_class`` is ``input`` or
+    ``internal`` for a recorded failure (None when ok; see :mod:`spineflow.stage`).
+    Returns the status.
     """
     from .report import write_subject_qc
 
@@ -189,11 +192,12 @@ def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str |
     meshes = subject_folder / "meshes"
     stages = {"mesh": read_manifest(meshes / "raw"), "smooth": read_manifest(meshes / "smoothed")}
     status: dict = {"subject": subject, "status": "ok", "stage": None, "error": None,
-                    "notes": list(stages["mesh"].get("notes", []))}
+                    "failure_class": None, "notes": list(stages["mesh"].get("notes", []))}
     for stage, manifest in stages.items():
         if manifest.get("status") != "ok":
             status.update(status="failed", stage=manifest.get("stage", stage),
-                          error=manifest.get("error"))
+                          error=manifest.get("error"),
+                          failure_class=manifest.get("failure_class", "internal"))
             break
     if status["status"] == "ok":
         status["notes"] += _structure_notes(stages)
@@ -207,7 +211,8 @@ def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str |
                                  faces_per_structure=qc_config.get("view_faces_per_structure",
                                                                    1500))
             if manifest["status"] != "ok":
-                status.update(status="failed", stage="qc", error=manifest["error"])
+                status.update(status="failed", stage="qc", error=manifest["error"],
+                              failure_class=manifest.get("failure_class"))
         if not (folder / "metrics.csv").exists():
             write_subject_qc(None, folder / "metrics.csv", folder / "view.json", subject)
         write_json(folder / MANIFEST, manifest)
@@ -236,16 +241,29 @@ def cohort_report(results_folder: str | os.PathLike, html_path: str | os.PathLik
                   rejected: list[dict] | None = None, config: dict | None = None):
     """Build the cohort report over ``subjects``; rejected sheet rows are listed as failed.
 
-    ``rejected`` rows are ``{subject, row, reason}``; their ids are never used as paths.
+    ``rejected`` rows are ``{subject, row, reason, stage}`` (``stage``: ``sample sheet``,
+    the default, or ``output folder``); their ids are never used as paths, and rows sharing
+    an id are listed one by one.
     The report only reads what the QC stage wrote: it computes nothing from meshes, so a
     subject whose QC crashed is listed as failed instead of crashing the report too.
     """
     from .report import build_cohort_report
 
     config = config or {}
-    statuses = {row["subject"]: {"status": "failed", "stage": "sample sheet",
-                                 "error": f"sample sheet row {row['row']}: {row['reason']}"}
-                for row in rejected or []}
+    rejected = list(rejected or [])
+    counts: dict[str, int] = {}
+    for row in rejected:
+        counts[row["subject"]] = counts.get(row["subject"], 0) + 1
+    statuses = {}
+    for row in rejected:
+        stage = row.get("stage", "sample sheet")
+        # rows sharing an id are each listed: keyed by id and row, never merged
+        key = row["subject"] if counts[row["subject"]] == 1 else \
+            f"{row['subject']} (sample sheet row {row['row']})"
+        error = (f"sample sheet row {row['row']}: {row['reason']}" if stage == "sample sheet"
+                 else f"subject {row['subject']}: {row['reason']}")
+        statuses[key] = {"status": "failed", "stage": stage, "error": error,
+                         "failure_class": "input"}
     qc_config = config.get("qc", {})
     return build_cohort_report(results_folder, html_path, csv_path, subjects=list(subjects),
                                statuses=statuses, thresholds=qc_config.get("thresholds"),

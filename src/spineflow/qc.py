@@ -29,7 +29,8 @@ from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
 from .geometry import (SurfaceIndex, face_areas, face_normals, flipped_face_mask, signed_volume,
                        surface_distance, surface_scene, vertex_normals)
-from .mesh import SurfaceMesh, atomic_path, read_ply
+from .atomic import atomic_file
+from .mesh import SurfaceMesh, read_ply
 
 if TYPE_CHECKING:
     from open3d.t.geometry import RaycastingScene as Scene
@@ -112,8 +113,17 @@ METRIC_NAMES = tuple(metric.name for metric in METRICS)
 INTERFACE_METRICS = tuple(name for name in METRIC_NAMES if name.startswith("interface_"))
 ID_COLUMNS = ("subject", "structure", "kind", "label", "variant")
 
+# Metrics that are legitimately NaN on some rows of their variants (not defined there): a disc
+# without smoothed neighbours has no interface numbers, a mesh without endplate vertices no
+# endplate curvature, a re-triangulated mesh no flipped-face count.
+NAN_MEANS_UNDEFINED = frozenset({"flipped_faces", "endplate_abs_h_mean", "endplate_h_std",
+                                 "rest_abs_h_mean", "rest_h_std", *INTERFACE_METRICS})
+_METRIC_VARIANTS = {metric.name: metric.variants for metric in METRICS}
+
 # A rule: compare the value (or |value| with "abs") against warn/fail bounds, on the listed
-# variants (all when omitted). NaN values (metric not defined for that row) never flag.
+# variants (all when omitted). A non-finite value fails the rule (+-inf always; NaN where the
+# metric is always defined for the row's variant); NaN of a metric in NAN_MEANS_UNDEFINED, or
+# on a variant the metric does not have, is "not defined" and never flags.
 DEFAULT_THRESHOLDS: dict[str, dict] = {
     "boundary_edges": {"fail_above": 0},
     "nonmanifold_edges": {"fail_above": 0},
@@ -643,14 +653,49 @@ def metrics_frame(rows: list[dict]) -> pd.DataFrame:
 FLAG_LEVELS = ("ok", "warn", "fail")
 
 
+_BOUND = {"type": "number"}
+THRESHOLDS_SCHEMA: dict = {
+    "type": "object",
+    "additionalProperties": {
+        "type": "object", "additionalProperties": False,
+        "properties": {**{key: _BOUND for key in ("warn_above", "fail_above", "warn_below",
+                                                  "fail_below")},
+                       "abs": {"type": "boolean"},
+                       "variants": {"type": "array", "minItems": 1, "uniqueItems": True,
+                                    "items": {"enum": list(VARIANTS)}}}},
+}
+
+
 def check_thresholds(thresholds: dict[str, dict]) -> None:
-    """Raise ValueError on an unknown metric or rule key."""
+    """Raise ValueError on an unknown metric or rule key, a bound that is not a finite
+    number, a non-boolean ``abs`` or an unknown variant (the message names the metric)."""
+    if not isinstance(thresholds, dict):
+        raise ValueError(f"QC thresholds must be a mapping metric -> rule, got "
+                         f"{type(thresholds).__name__}")
     for metric, rule in thresholds.items():
         if metric not in METRIC_NAMES:
             raise ValueError(f"QC threshold for unknown metric {metric!r}")
+        if not isinstance(rule, dict):
+            raise ValueError(f"QC threshold {metric!r}: must be a mapping, got {rule!r}")
         unknown = set(rule) - _RULE_KEYS
         if unknown:
             raise ValueError(f"QC threshold {metric!r}: unknown keys {sorted(unknown)}")
+        for key in _RULE_KEYS - {"abs", "variants"}:
+            bound = rule.get(key)
+            if bound is None:
+                continue
+            if (isinstance(bound, bool) or not isinstance(bound, (int, float))
+                    or not math.isfinite(bound)):
+                raise ValueError(f"QC threshold {metric}.{key}: must be a finite number, "
+                                 f"got {bound!r}")
+        if "abs" in rule and not isinstance(rule["abs"], bool):
+            raise ValueError(f"QC threshold {metric}.abs: must be true or false, got "
+                             f"{rule['abs']!r}")
+        variants = rule.get("variants", VARIANTS)
+        if (not isinstance(variants, (list, tuple)) or not variants
+                or any(v not in VARIANTS for v in variants)):
+            raise ValueError(f"QC threshold {metric}.variants: must be a list of "
+                             f"{', '.join(VARIANTS)}, got {variants!r}")
 
 
 def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) -> pd.DataFrame:
@@ -664,7 +709,10 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
         variants the rule applies to, default all). Default :data:`DEFAULT_THRESHOLDS`.
 
     ``flag_reason`` lists every broken bound as ``metric=value > bound (level)``, joined by
-    ``"; "``; it is empty for ok rows. A metric missing from the frame or NaN never flags.
+    ``"; "``; it is empty for ok rows. A non-finite value of a metric with a rule fails
+    (``metric=inf not finite (fail)``): +-inf always, NaN unless the metric is one of
+    :data:`NAN_MEANS_UNDEFINED` or not defined for the row's variant. A metric missing from
+    the frame never flags.
     """
     thresholds = DEFAULT_THRESHOLDS if thresholds is None else thresholds
     check_thresholds(thresholds)
@@ -684,7 +732,14 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
         variants = tuple(rule.get("variants", VARIANTS))
         if variants not in of_variants:
             of_variants[variants] = np.isin(variant, list(variants))
-        applies = of_variants[variants] & np.isfinite(values)
+        finite = np.isfinite(values)
+        defined = np.isin(variant, list(_METRIC_VARIANTS.get(metric, VARIANTS)))
+        broken_value = of_variants[variants] & ~finite & (
+            np.isinf(values) | (defined & (metric not in NAN_MEANS_UNDEFINED)))
+        for i in np.flatnonzero(broken_value):
+            reasons[i].append(f"{metric}={values[i]:g} not finite (fail)")
+            level[i] = 2
+        applies = of_variants[variants] & finite
         for bound_level, side in ((2, "fail"), (1, "warn")):
             for direction, symbol in (("above", ">"), ("below", "<")):
                 bound = rule.get(f"{side}_{direction}")
@@ -740,7 +795,10 @@ def metrics_doc() -> str:
             "\n## Flags\n\n"
             "Each rule compares a metric (its absolute value with `abs: true`) with strict bounds "
             "`warn_above`, `fail_above`, `warn_below`, `fail_below`, on the listed `variants` (all "
-            "when omitted); NaN (metric not defined for the row) never flags. A row's flag is its "
+            "when omitted). A non-finite value fails its rule (`metric=inf not finite`): +-inf "
+            "always, NaN unless the metric is not defined for that row (the interface columns on "
+            "discs without smoothed neighbours, the endplate/rest curvature columns, "
+            "`flipped_faces`, or a variant the metric does not have). A row's flag is its "
             "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
             "and smoothed rows. Defaults (`spineflow.qc.DEFAULT_THRESHOLDS`):\n\n"
             "```yaml\n" + thresholds + "```\n")
@@ -758,13 +816,5 @@ def metrics_html() -> str:
 
 def write_csv_atomic(frame: pd.DataFrame, path: str | os.PathLike) -> None:
     """Write ``frame`` as CSV (no index) through a temporary sibling and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = atomic_path(path)
-    try:
+    with atomic_file(path) as temporary:
         frame.to_csv(temporary, index=False)
-        os.chmod(temporary, 0o644)  # mkstemp makes 0600
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()

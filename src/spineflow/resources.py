@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import gzip
 import math
+import zlib
 import os
 import struct
 from pathlib import Path
@@ -81,6 +82,105 @@ def nifti_size(path: str | os.PathLike) -> tuple[int, int] | None:
         voxels = math.prod(max(int(d), 1) for d in dims[1:4])
         return voxels, _NIFTI_DTYPE_BYTES.get(datatype, 8)
     except (OSError, EOFError, struct.error, ValueError):
+        return None
+
+
+_NIFTI_NUMPY = {2: "u1", 4: "i2", 8: "i4", 16: "f4", 64: "f8", 256: "i1", 512: "u2",
+                768: "u4", 1024: "i8", 1280: "u8"}
+
+
+def _structure_table(scheme: str, discs_file: bool):
+    """Raw label -> structure number (0: not a structure) as the mesh stage will see them."""
+    import numpy as np
+
+    from .labels import TOTALSEGMENTATOR_DISC_CLASS, TOTALSEGMENTATOR_VERTEBRAE
+
+    table = np.zeros(32768, dtype=np.int16)
+    if scheme == "totalsegmentator":
+        if discs_file:
+            table[TOTALSEGMENTATOR_DISC_CLASS] = 1   # all discs as one box: an upper bound
+        else:
+            for raw, label in TOTALSEGMENTATOR_VERTEBRAE.items():
+                table[raw] = label
+        return table
+    table[1:29] = np.arange(1, 29)
+    if scheme != "verse":
+        table[101:129] = np.arange(101, 129)
+        table[201:229] = np.arange(101, 129)   # endplates join their disc
+    return table
+
+
+def structure_boxes(path: str | os.PathLike, scheme: str = "spineps", discs_file: bool = False,
+                    slab_voxels: int = 2**24) -> tuple[int, dict[int, int]] | None:
+    """(voxels of the volume, {structure: voxels of its bounding box}) of a NIfTI label map.
+
+    Streams the image data slab by slab (at most ``slab_voxels`` voxels in memory, a few
+    milliseconds per million voxels), so a huge sparse volume is sized by what it holds.
+    Structures are the ones the mesh stage meshes for ``scheme`` (SPINEPS endplates count
+    with their disc); for a TotalSegmentator ``vertebrae_body`` file (``discs_file``) all
+    discs count as one box. None when the file cannot be read this way (scaled data,
+    unknown type, truncated): the caller then assumes one box as large as the volume.
+    """
+    import numpy as np
+    from scipy import ndimage
+
+    try:
+        opener = gzip.open if str(path).endswith(".gz") else open
+        with opener(path, "rb") as stream:
+            header = stream.read(348)
+            for endian in "<>":
+                size = struct.unpack(endian + "i", header[:4])[0]
+                if size in (348, 540):
+                    break
+            else:
+                return None
+            if size == 348:
+                dims = struct.unpack(endian + "8h", header[40:56])
+                datatype = struct.unpack(endian + "h", header[70:72])[0]
+                offset = int(struct.unpack(endian + "f", header[108:112])[0])
+                slope, inter = struct.unpack(endian + "2f", header[112:120])
+                read = 348
+            else:
+                header += stream.read(540 - 348)
+                datatype = struct.unpack(endian + "h", header[12:14])[0]
+                dims = struct.unpack(endian + "8q", header[16:80])
+                offset = struct.unpack(endian + "q", header[168:176])[0]
+                slope, inter = struct.unpack(endian + "2d", header[176:192])
+                read = 540
+            if datatype not in _NIFTI_NUMPY or (slope not in (0.0, 1.0)) or inter != 0.0:
+                return None
+            dtype = np.dtype(_NIFTI_NUMPY[datatype]).newbyteorder(endian)
+            shape = tuple(max(int(d), 1) for d in dims[1:4])
+            voxels = shape[0] * shape[1] * shape[2]
+            stream.read(max(offset, read) - read)
+            table = _structure_table(scheme, discs_file)
+            plane = shape[0] * shape[1]
+            per_slab = max(1, slab_voxels // plane)
+            lows: dict[int, np.ndarray] = {}
+            highs: dict[int, np.ndarray] = {}
+            for k0 in range(0, shape[2], per_slab):
+                nk = min(per_slab, shape[2] - k0)
+                data = stream.read(plane * nk * dtype.itemsize)
+                if len(data) < plane * nk * dtype.itemsize:
+                    return None
+                values = np.frombuffer(data, dtype=dtype)
+                if not values.any():
+                    continue
+                if dtype.kind == "f":
+                    values = np.nan_to_num(np.rint(values))
+                values = table[np.clip(values, 0, len(table) - 1).astype(np.intp)]
+                # the slab in memory order: k slowest, i fastest (NIfTI is Fortran-ordered)
+                slab = values.reshape(nk, shape[1], shape[0])
+                for index, region in enumerate(ndimage.find_objects(slab)):
+                    if region is None:
+                        continue
+                    low = np.array([region[2].start, region[1].start, region[0].start + k0])
+                    high = np.array([region[2].stop, region[1].stop, region[0].stop + k0])
+                    label = index + 1
+                    lows[label] = np.minimum(lows.get(label, low), low)
+                    highs[label] = np.maximum(highs.get(label, high), high)
+        return voxels, {label: int(np.prod(highs[label] - lows[label])) for label in lows}
+    except (OSError, EOFError, struct.error, ValueError, zlib.error):
         return None
 
 

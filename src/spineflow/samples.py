@@ -28,15 +28,20 @@ class Sample:
     segmentation: str
     scheme: str = "spineps"
     discs: str | None = None
+    row: int = 0  # line number in the sheet (the header is line 1)
 
 
 @dataclass(frozen=True)
 class RejectedRow:
-    """A sheet row that cannot be run, with its (unsafe, so escape it) subject text."""
+    """A sheet row that cannot be run, with its (unsafe, so escape it) subject text.
+
+    ``stage`` is ``sample sheet`` for a bad row, ``output folder`` for a subject whose
+    results folder cannot be written (:mod:`spineflow.outputs`)."""
 
     row: int
     subject: str
     reason: str
+    stage: str = "sample sheet"
 
 
 class SampleSheetError(ValueError):
@@ -97,5 +102,5 @@ def read_sample_sheet(path: str | os.PathLike) -> tuple[list[Sample], list[Rejec
             continue
         discs = (row.get("discs") or "").strip() or None
         samples.append(Sample(subject, str(base / segmentation), scheme,
-                              None if discs is None else str(base / discs)))
+                              None if discs is None else str(base / discs), row_number))
     return samples, rejected

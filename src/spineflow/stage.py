@@ -1,11 +1,31 @@
-"""Per-subject stage bookkeeping: atomic output folders and status records.
+"""Per-subject stage bookkeeping: atomic output folders, status records, failure classes.
 
 Every per-subject stage writes its outputs into a hidden temporary folder beside the
-final one and renames it into place only when complete, so an interrupted run never
-leaves a half-written output. Each output folder holds a ``manifest.json`` whose
-``status`` is ``ok``, ``failed`` (this stage could not process the subject; ``error``
-is a one-line reason naming subject, file and problem) or ``skipped`` (an earlier
-stage failed).
+final one and renames it into place only when complete (:mod:`spineflow.atomic`), so an
+interrupted run never leaves a half-written output. Each output folder holds a
+``manifest.json`` whose ``status`` is ``ok``, ``failed`` (this stage could not process the
+subject; ``error`` is a one-line reason naming subject, file and problem) or ``skipped``
+(an earlier stage failed).
+
+Failure classes (``failure_class`` in the manifest and in ``status.json``):
+
+``input``
+    :class:`~spineflow.labels.SubjectInputError`: the subject's files cannot be used. The
+    same input fails the same way every time, so it is recorded, the job succeeds and the
+    cohort and its report go on.
+``internal``
+    Any other exception (a bug in spineflow or a library, also a native crash of the stage
+    process: SIGSEGV, SIGABRT, SIGFPE, SIGILL). It would fail again on a retry, so it is
+    recorded like an input problem (the report lists it) and the job succeeds; after a fix,
+    delete the subject's results folder (or ``--forcerun``) to redo it.
+``environment``
+    The machine, not the subject: ``OSError`` (disk full, I/O error, quota, a file where a
+    folder belongs, permissions), ``MemoryError``, ``ImportError`` (a broken installation),
+    an interrupt (Ctrl-C, SIGTERM from the scheduler, also when a library turns it into
+    another exception), or the stage process killed by a signal (the OOM killer's SIGKILL,
+    SIGTERM, SIGXCPU, SIGBUS). Nothing is recorded and nothing final-named is written: the
+    job fails with a one-line reason, so Snakemake's ``--retries`` or a plain rerun does the
+    subject again.
 """
 
 from __future__ import annotations
@@ -14,33 +34,46 @@ import json
 import logging
 import multiprocessing
 import os
-import shutil
+import re
 import signal
-import tempfile
+import sys
 import traceback
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
+from . import atomic
+from .atomic import atomic_folder, remove_stale_temporaries  # noqa: F401 (re-exported)
 from .labels import SubjectInputError
 
 MANIFEST = "manifest.json"
+FAILURE_CLASSES = ("input", "internal", "environment")
+EXIT_ENVIRONMENT = 75   # EX_TEMPFAIL: the stage process failed for an environmental reason
+EXIT_INTERNAL = 70      # EX_SOFTWARE: an exception escaped the stage's own recording
+# a stage process killed by one of these was killed from outside (not a crash of its own)
+ENVIRONMENT_SIGNALS = frozenset({signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP,
+                                 signal.SIGQUIT, signal.SIGXCPU, signal.SIGXFSZ, signal.SIGBUS,
+                                 signal.SIGPIPE, signal.SIGALRM, signal.SIGUSR1, signal.SIGUSR2})
+INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 log = logging.getLogger("spineflow")
+
+# signals this process received while a stage ran (set by the handlers run_isolated installs)
+_received: list[int] = []
+
+
+class StageInterrupted(BaseException):
+    """SIGTERM or SIGHUP arrived while a stage ran (Ctrl-C raises KeyboardInterrupt)."""
+
+
+class EnvironmentFailure(RuntimeError):
+    """A stage failed for an environmental reason; the message is one line naming subject,
+    stage, file and problem. The job must fail so that a retry or a rerun redoes it."""
 
 
 def write_json(path: str | os.PathLike, data: Any) -> None:
     """Write ``data`` as JSON atomically (temporary name, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w") as stream:
-            json.dump(data, stream, indent=1, sort_keys=True, default=_json_default)
-            stream.write("\n")
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
+    atomic.write_text(path, json.dumps(data, indent=1, sort_keys=True, default=_json_default)
+                      + "\n")
 
 
 def _json_default(value: Any) -> Any:
@@ -60,43 +93,66 @@ def read_manifest(folder: str | os.PathLike) -> dict:
         return json.load(stream)
 
 
-def remove_stale_temporaries(folder: Path) -> None:
-    """Delete temporaries that an interrupted earlier attempt left beside ``folder``."""
-    for stale in folder.parent.glob(f".{folder.name}.*.tmp"):
-        shutil.rmtree(stale, ignore_errors=True)
+def _chain(error: BaseException) -> Iterator[BaseException]:
+    seen: set[int] = set()
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        yield error
+        error = error.__cause__ or (None if error.__suppress_context__ else error.__context__)
 
 
-@contextmanager
-def atomic_folder(final: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary folder that replaces ``final`` when the block succeeds.
-
-    On an exception the temporary folder is removed and ``final`` is left untouched.
-    """
-    final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(final)
-    temporary = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
-    try:
-        yield temporary
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(temporary, final)
-    finally:
-        if temporary.exists():
-            shutil.rmtree(temporary, ignore_errors=True)
+def failure_class(error: BaseException) -> str:
+    """``input``, ``internal`` or ``environment`` (see the module docstring)."""
+    if _received:
+        return "environment"
+    for link in _chain(error):
+        if isinstance(link, SubjectInputError):
+            return "input"
+        if not isinstance(link, Exception):   # KeyboardInterrupt, SystemExit, StageInterrupted
+            return "environment"
+        if isinstance(link, (OSError, MemoryError, ImportError, EnvironmentFailure)):
+            return "environment"
+    return "internal"
 
 
-def one_line(error: BaseException) -> str:
-    """A one-line reason for ``error``: its message, or its type for an internal error."""
+_TEMPORARY = re.compile(r"/\.([^/]+?)\.[A-Za-z0-9_]{8}\.tmp(?=/|$|'|\s)")
+
+
+def _final_names(text: str) -> str:
+    """``.../.raw.ab12cd34.tmp/x.ply`` -> ``.../raw/x.ply``: name the output, not its temporary."""
+    return _TEMPORARY.sub(r"/\1", text)
+
+
+def one_line(error: BaseException, subject: str | None = None, stage: str | None = None,
+             writing: Sequence[str | os.PathLike] = ()) -> str:
+    """A one-line reason for ``error``: an input error's own message (it names subject, file
+    and problem); otherwise subject, stage, the file involved and the problem. ``writing``
+    names the outputs being written, for an ``OSError`` that carries no file name (a failed
+    ``write()``)."""
     if isinstance(error, SubjectInputError):
         return str(error)
-    text = " ".join(str(error).split()) or type(error).__name__
-    return f"internal error ({type(error).__name__}): {text}"
+    kind = failure_class(error)
+    text = _final_names(" ".join(str(error).split())) or type(error).__name__
+    if isinstance(error, OSError):
+        if error.filename:
+            name = _final_names(str(error.filename))
+            if name not in text:
+                text = f"{name}: {text}"
+        elif writing:
+            text = f"{text} (while writing {', '.join(str(w) for w in writing)})"
+    if isinstance(error, MemoryError):
+        text = f"out of memory{': ' + text if text != 'MemoryError' else ''}"
+    where = f"subject {subject or '?'}: " + (f"{stage} stage: " if stage else "")
+    label = "internal error" if kind == "internal" else "environment"
+    if isinstance(error, EnvironmentFailure):
+        return text
+    return f"{where}{label} ({type(error).__name__}): {text}"
 
 
 @contextmanager
 def recorded_failure(manifest: dict, subject: str, stage: str) -> Iterator[None]:
-    """Turn an exception inside the block into ``manifest['status'] = 'failed'``.
+    """Turn an input or internal exception inside the block into ``manifest['status'] =
+    'failed'`` (with ``error`` and ``failure_class``); re-raise an environmental one.
 
     The traceback goes to the log; the stage still writes its (empty) outputs so the
     rest of the cohort and the report go on.
@@ -104,10 +160,46 @@ def recorded_failure(manifest: dict, subject: str, stage: str) -> Iterator[None]
     try:
         yield
     except Exception as error:  # one bad subject must never stop the cohort
+        kind = failure_class(error)
+        if kind == "environment":
+            raise
         manifest["status"] = "failed"
-        manifest["error"] = one_line(error)
+        manifest["error"] = one_line(error, subject, stage)
+        manifest["failure_class"] = kind
         log.error("subject %s: stage %s failed: %s\n%s", subject, stage, manifest["error"],
                   traceback.format_exc())
+
+
+def _on_interrupt(signum: int, frame: Any) -> None:
+    if _received:
+        return   # already unwinding from the first one
+    _received.append(signum)
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise StageInterrupted(signal.Signals(signum).name)
+
+
+def _stage_child(stage_function: Callable[..., Any], args: tuple, kwargs: dict, subject: str,
+                 stage: str, writing: Sequence[str], connection: Any) -> None:
+    """Body of the stage process: run the stage, report an escaping failure, exit."""
+    _received.clear()
+    for signum in INTERRUPT_SIGNALS:
+        signal.signal(signum, _on_interrupt)
+    try:
+        stage_function(*args, **kwargs)
+    except BaseException as error:  # noqa: B036 (the process ends here either way)
+        kind = failure_class(error)
+        if _received:
+            message = (f"subject {subject}: {stage} stage: interrupted by "
+                       f"{signal.Signals(_received[0]).name}")
+        else:
+            message = one_line(error, subject, stage, writing)
+        log.error("%s\n%s", message, traceback.format_exc())
+        try:
+            connection.send((kind, message))
+        except BaseException:
+            pass
+        sys.exit(EXIT_ENVIRONMENT if kind == "environment" else EXIT_INTERNAL)
 
 
 def run_isolated(stage_function: Callable[..., Any], *args: Any, subject: str, stage: str,
@@ -115,31 +207,84 @@ def run_isolated(stage_function: Callable[..., Any], *args: Any, subject: str, s
                  status_files: Sequence[str | os.PathLike] = (), **kwargs: Any) -> int:
     """Run ``stage_function(*args, **kwargs)`` in a forked child process.
 
-    A crash that no ``except`` can catch (a native abort or segfault in a mesh library, the
-    kernel's OOM killer) then kills only the child: the parent records the subject as
-    ``failed`` in a manifest in each of ``folders`` (written atomically, replacing whatever
-    the child left) and in each JSON ``status_files``, and returns normally, so the job
-    succeeds and the cohort and its report go on. Returns the child's exit code (0: the
-    stage ran; its own outputs stand).
+    Environmental failures (see the module docstring: an ``OSError``, ``MemoryError`` or
+    interrupt in the child, the child killed by SIGKILL/SIGTERM/...) raise
+    :class:`EnvironmentFailure` here, with nothing recorded, so the job fails and is redone.
+    SIGINT/SIGTERM/SIGHUP arriving here are passed on to the child (as SIGTERM) and end the
+    same way. A crash of the child's own (SIGSEGV, SIGABRT, ...: a native bug in a mesh
+    library) or an exception escaping the stage is an internal error: the subject is
+    recorded as ``failed`` in a manifest in each of ``folders`` (written atomically,
+    replacing whatever the child left) and in each JSON ``status_files``, and this returns
+    normally, so the job succeeds and the cohort and its report go on. Returns the child's
+    exit code (0: the stage ran; its own outputs stand).
     """
-    child = multiprocessing.get_context("fork").Process(
-        target=stage_function, args=args, kwargs=kwargs, name=f"{stage}-{subject}")
-    child.start()
-    child.join()
-    if child.exitcode == 0:
+    context = multiprocessing.get_context("fork")
+    receiver, sender = context.Pipe(duplex=False)
+    child = context.Process(target=_stage_child,
+                            args=(stage_function, args, kwargs, subject, stage,
+                                  [str(f) for f in [*folders, *status_files]], sender),
+                            name=f"{stage}-{subject}")
+    received: list[int] = []
+
+    def forward(signum: int, frame: Any) -> None:
+        received.append(signum)
+        if child.pid is not None and child.exitcode is None:
+            try:
+                os.kill(child.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    previous = {}
+    if threading_main():
+        previous = {signum: signal.signal(signum, forward) for signum in INTERRUPT_SIGNALS}
+    try:
+        child.start()
+        sender.close()
+        child.join()
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    try:
+        report = receiver.recv() if receiver.poll() else None
+    except (EOFError, OSError):  # the child ended without a word (ok, or killed)
+        report = None
+    receiver.close()
+    code = child.exitcode
+    if received:
+        raise EnvironmentFailure(f"subject {subject}: {stage} stage interrupted by "
+                                 f"{signal.Signals(received[0]).name}: nothing recorded, "
+                                 "rerun to redo it")
+    if code == 0:
         return 0
-    if child.exitcode is not None and child.exitcode < 0:
-        how = f"killed by signal {signal.Signals(-child.exitcode).name}"
-        if -child.exitcode == signal.SIGKILL:
-            how += " (out of memory?)"
+    if code == EXIT_ENVIRONMENT:
+        message = report[1] if report else f"subject {subject}: {stage} stage failed"
+        raise EnvironmentFailure(message)
+    if code is not None and code < 0 and -code in ENVIRONMENT_SIGNALS:
+        how = f"killed by signal {signal.Signals(-code).name}"
+        if -code == signal.SIGKILL:
+            how += " (out of memory, or a time limit?)"
+        raise EnvironmentFailure(f"subject {subject}: the {stage} stage process was {how}: "
+                                 "nothing recorded, rerun to redo it")
+    if code is not None and code < 0:
+        how = f"killed by signal {signal.Signals(-code).name}"
+    elif report:
+        how = f"failed: {report[1]}"
     else:
-        how = f"exited with code {child.exitcode}"
+        how = f"exited with code {code}"
     error = f"subject {subject}: internal error: the {stage} stage process {how}"
     log.error("%s", error)
-    record = {"subject": subject, "stage": stage, "status": "failed", "error": error}
+    record = {"subject": subject, "stage": stage, "status": "failed", "error": error,
+              "failure_class": "internal"}
     for final in folders:
         with atomic_folder(final) as folder:
             write_json(folder / MANIFEST, record)
     for path in status_files:
         write_json(path, {**record, "notes": []})
-    return child.exitcode if child.exitcode is not None else 1
+    return code if code is not None else 1
+
+
+def threading_main() -> bool:
+    """True in the main thread (only there can signal handlers be installed)."""
+    import threading
+
+    return threading.current_thread() is threading.main_thread()

@@ -4,7 +4,8 @@ from pathlib import Path
 
 from spineflow import resources as sizing
 from spineflow.config import ConfigError, workflow_config
-from spineflow.samples import SampleSheetError, read_sample_sheet
+from spineflow.outputs import output_root_problem, subject_output_problem
+from spineflow.samples import RejectedRow, SampleSheetError, read_sample_sheet
 
 REPO = Path(workflow.basedir)
 try:
@@ -20,10 +21,25 @@ try:
     _samples, REJECTED = read_sample_sheet(config["samples"])
 except SampleSheetError as error:
     raise WorkflowError(str(error))
-SAMPLES = {sample.subject: sample for sample in _samples}
-SUBJECTS = sorted(SAMPLES)
+for _folder, _what in ((RESULTS, "results folder"),
+                       (str(Path(config["report"]["html"]).parent), "report folder"),
+                       (str(Path(config["report"]["csv"]).parent), "report folder")):
+    _problem = output_root_problem(_folder, _what)
+    if _problem:
+        raise WorkflowError(_problem)
 for _row in REJECTED:
     logger.warning(f"sample sheet row {_row.row} rejected: {_row.reason}")
+SAMPLES = {}
+for _sample in _samples:
+    # a file where the subject's folder belongs, or an unwritable output folder, fails that
+    # subject only (listed in the report), before any job could trip over it
+    _problem = subject_output_problem(RESULTS, _sample.subject)
+    if _problem:
+        logger.warning(f"subject {_sample.subject} not run: {_problem}")
+        REJECTED.append(RejectedRow(_sample.row, _sample.subject, _problem, "output folder"))
+    else:
+        SAMPLES[_sample.subject] = _sample
+SUBJECTS = sorted(SAMPLES)
 
 
 wildcard_constraints:

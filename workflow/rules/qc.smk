@@ -33,7 +33,8 @@ rule report:
     params:
         results=lambda wildcards: RESULTS,
         subjects=SUBJECTS,
-        rejected=[{"subject": r.subject, "row": r.row, "reason": r.reason} for r in REJECTED],
+        rejected=[{"subject": r.subject, "row": r.row, "reason": r.reason, "stage": r.stage}
+                  for r in REJECTED],
         config=lambda wildcards: {"qc": config["qc"]},
     threads: 1
     resources:

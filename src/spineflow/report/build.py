@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from .. import qc
-from ..mesh import atomic_path
+from .. import atomic
 from .plots import level_box_plot, level_name
 from .view import structure_flags, subject_qc, subject_view
 
@@ -351,15 +351,8 @@ def _view_section(index: int, anchor: str, record: SubjectRecord) -> str:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = atomic_path(path)
-    try:
+    with atomic.atomic_file(path) as temporary:
         temporary.write_text(text, encoding="utf-8")
-        os.chmod(temporary, 0o644)  # a report is for sharing (mkstemp makes 0600)
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
 
 
 CSV_COLUMNS = list(qc.ID_COLUMNS) + list(qc.METRIC_NAMES) + ["flag", "flag_reason"]
@@ -483,9 +476,7 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
     qc.check_thresholds(thresholds)
     records = collect_subjects(results_dir, subjects, statuses)
     output_csv = Path(output_csv)
-    output_csv.parent.mkdir(parents=True, exist_ok=True)
-    temporary_csv = atomic_path(output_csv)
-    try:
+    with atomic.atomic_file(output_csv) as temporary_csv:
         with open(temporary_csv, "w", encoding="utf-8", newline="") as handle:
             cohort = CohortRows(handle, max_table_rows)
             for record in records:
@@ -502,11 +493,6 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
                     record.status = "failed"
                     record.stage = record.stage or "qc"
                     record.error = _one_line(f"{type(error).__name__}: {error}")
-        os.chmod(temporary_csv, 0o644)
-        os.replace(temporary_csv, output_csv)
-    finally:
-        if temporary_csv.exists():
-            temporary_csv.unlink()
     candidates = [r for r in records if r.structures > 0 or _has_meshes(r.folder)]
     chosen = sorted(candidates, key=lambda r: (-r.verdicts["fail"], -r.verdicts["warn"]))
     chosen = chosen[:max(0, max_3d_subjects)]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import atomic
 from ..discs import smooth_disc
 from ..mesh import SurfaceMesh, write_ply
 from ..smoothing import hc_laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency
@@ -58,10 +59,7 @@ def sample_meshes(radius: float = 9.0, tilt: float = 0.0) -> dict[str, dict[str,
 
 def write_status(folder: Path, status: dict) -> None:
     """Write ``status.json`` (atomically)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    temporary = folder / ".status.json.tmp"
-    temporary.write_text(json.dumps(status))
-    os.replace(temporary, folder / "status.json")
+    atomic.write_text(folder / "status.json", json.dumps(status))
 
 
 def write_sample_results(results_dir: str | os.PathLike, subjects: tuple[str, ...] = ("sub-01", "sub-02"),

@@ -19,7 +19,8 @@ import numpy as np
 import pandas as pd
 
 from .. import qc
-from ..mesh import SurfaceMesh, atomic_path
+from .. import atomic
+from ..mesh import SurfaceMesh
 
 CURVATURE_LIMIT = 1.0  # 1/mm, |H| clipped here before int8 quantisation
 
@@ -194,16 +195,7 @@ def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None
 
 def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
     """Write ``data`` as compact JSON through a temporary sibling and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = atomic_path(path)
-    try:
-        temporary.write_text(json.dumps(data, separators=(",", ":"), allow_nan=False))
-        os.chmod(temporary, 0o644)  # mkstemp makes 0600
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
+    atomic.write_text(path, json.dumps(data, separators=(",", ":"), allow_nan=False))
 
 
 def write_subject_qc(subject_dir: str | os.PathLike | None, metrics_csv: str | os.PathLike,

@@ -12,7 +12,8 @@ rerun-incomplete: true
 printshellcmds: true
 # Shared file systems (NFS, Lustre) can show a job's output late on the login node.
 latency-wait: 60
-# A job killed by a node failure or preemption is tried once more.
+# A job that failed for an environmental reason (node failure, preemption, out of memory,
+# disk full, I/O error) is tried once more; input problems are recorded, never retried.
 retries: 1
 max-jobs-per-second: 10
 max-status-checks-per-second: 1

@@ -9,6 +9,10 @@ keep-going: true
 # After an interruption (kill, power loss) jobs whose outputs Snakemake had not finished
 # are re-run instead of stopping with "incomplete files".
 rerun-incomplete: true
+# A job that failed for an environmental reason (disk full, I/O error, out of memory,
+# killed) exits non-zero with nothing recorded; it is tried once more, and a later plain
+# rerun redoes it too. Input problems are recorded instead (the job succeeds): no retry.
+retries: 1
 printshellcmds: true
 latency-wait: 5
 # The rules size mem_mb/runtime from the input (spineflow.resources); give Snakemake the
