@@ -91,8 +91,8 @@ def measure(path: Path, scheme: str, folder: Path, stages: list[str], config: st
     boxes = structure_boxes(path, scheme)
     row = {"input": path.name, "voxels": int(np.prod(header.get_data_shape()[:3])),
            "stored_bytes": header.get_data_dtype().itemsize,
-           "largest_box_voxels": max(boxes[1].values()) if boxes else "?",
-           "box_voxels": sum(boxes[1].values()) if boxes else "?",
+           "largest_box_voxels": max(int(np.prod(high - low)) for low, high
+                                     in boxes[1].values()) if boxes else "?",
            "mesh_request_mb": mesh_mem_mb([path], scheme)}
     for stage in stages:
         check = "assert m['status'] == 'ok', m"

@@ -6,30 +6,50 @@ so a workstation never runs more jobs than fit in ``--resources mem_mb=...`` and
 and never raises: unreadable or missing input falls back to the smallest request, and the
 stage itself reports the bad input.
 
-Fitted to peak RSS measured with ``/usr/bin/time -v``, one fresh process per stage importing
-what the workflow's scripts import (``.venv/bin/python benchmarks/stage_memory.py --big``;
-2-core machine shared with other work, 2026-12-12, after commit f86a612):
+Mesh stage (re-measured 2026-12-16 after commit 9a08ed3, 2-core machine shared with other
+work; ``.venv/bin/python benchmarks/stage_memory.py --big --sparse --stages mesh``; peak RSS
+of one fresh process per input):
 
-=====================================  ==========  =====  =====  ======  ======  =====
-input                                  voxels      bytes  mesh   raw     smooth  qc
-                                                   /vox   MB     PLY MB  MB      MB
-=====================================  ==========  =====  =====  ======  ======  =====
-TPTBox MRI (spineps, 1.5 mm)           236,912     1      81     1.2     324     359
-TPTBox CT (spineps, 1.5 mm)            250,463     1      77     1.2     319     361
-VerSe 014 (verse, 1 x 1 x 2 mm)        1,383,840   1      88     3.8     339     397
-VerSe 004 (verse, float64 storage)     3,319,498   8      125    5.2     336     393
-TotalSegmentator example (3 mm)        1,380,064   1      73     0.8     311     345
-TPTBox MRI upsampled x4 (0.375 mm)     15,162,368  1      879    19.2    566     761
-VerSe 004 upsampled x2, uint8          26,555,984  1      194    20.9    867     587
-VerSe 004 upsampled x2, float64        26,555,984  8      498    20.9    867     589
-=====================================  ==========  =====  =====  ======  ======  =====
+=================================================  ===========  =====  =========  ====
+input                                              voxels       bytes  largest    mesh
+                                                                /vox   box (vox)  MB
+=================================================  ===========  =====  =========  ====
+TPTBox MRI (spineps, 1.5 mm)                       236,912      1      95,472     65
+TPTBox CT (spineps, 1.5 mm)                        250,463      1      146,853    66
+VerSe 014 (verse, 1 x 1 x 2 mm)                    1,383,840    1      177,480    74
+VerSe 004 (verse, float64 storage)                 3,319,498    8      190,512    118
+TotalSegmentator example (3 mm)                    1,380,064    1      15,300     67
+TPTBox MRI upsampled x4 (0.375 mm)                 15,162,368   1      6,110,208  189
+VerSe 004 upsampled x2, uint8                      26,555,984   1      1,524,096  168
+VerSe 004 upsampled x2, float64                    26,555,984   8      1,524,096  491
+TPTBox MRI in a corner of 512 x 512 x 300          78,643,200   1      95,472     518
+VerSe 014 in a corner of 768 x 768 x 400           235,929,600  1      177,480    743
+TPTBox MRI in a corner of 1024 x 1024 x 600        629,145,600  1      95,472     3668
+=================================================  ===========  =====  =========  ====
 
-Longest wall times there: mesh 8 s, smooth 187 s, qc 28 s. The fit: mesh = 80 MB +
-(2 x stored bytes + 4) B per voxel for VerSe and TotalSegmentator input, + 56 B per voxel for
-SPINEPS input (its endplates without a disc in the image go through a full-volume distance
-transform in ``labels._assign_to_nearest_vertebra``: 690 MB of the 879 MB above); smooth =
-330 MB + 26 MB per MB of raw PLY; qc = 360 MB + 8 MB per MB of the three mesh folders it reads
-(raw + smoothed + conventional is ~2.8 x raw). Requests add 25 % and round up to 256 MB.
+The mesh stage reads the whole label map into memory (nibabel) and converts it to int16, so
+each voxel of the volume costs its stored bytes (twice that for float storage, rounded in a
+copy) + 2 B, and SPINEPS input 3 B more (the endplate masks); everything else works on one
+structure's padded bounding box at a time (about 16 B per voxel of the largest box) and, for
+SPINEPS endplates that go to the nearest vertebra, on their bounding box grown by 8 voxels
+(a distance transform with indices, about 40 B per voxel). The model:
+
+    mesh MB = 72 + voxels x (stored [x 2 if float] + 2 + 3 if spineps) B
+                 + 16 B x largest structure box + 40 B x endplate crop (spineps)
+
+with the boxes from :func:`structure_boxes` (the label data streamed slab by slab, no
+volume in memory; about 10 ms per million voxels). So a huge mostly empty volume is charged
+its real whole-volume arrays and not a per-voxel cost of structures it does not hold: the
+1024 x 1024 x 600 volume above requests 4704 MB for its 3668 MB peak (the earlier
+whole-volume model asked 43776 MB), and every input above is requested between 1.2 and
+2 x its peak.
+
+Smooth and qc (fitted to the 2026-12-12 measurements, ``--big``, after commit f86a612:
+smooth 311-867 MB, qc 345-761 MB): smooth = 330 MB + 26 MB per MB of raw PLY; qc = 360 MB +
+8 MB per MB of the three mesh folders it reads (raw + smoothed + conventional is ~2.8 x raw).
+Longest wall times there: mesh 8 s, smooth 187 s, qc 28 s.
+
+Requests add 25 % and round up to 32 MB (at least 96 MB).
 """
 
 from __future__ import annotations
@@ -40,13 +60,21 @@ import zlib
 import os
 import struct
 from pathlib import Path
-from typing import Iterable
+from typing import TYPE_CHECKING, Iterable
 
-MIN_MEM_MB = 512
+if TYPE_CHECKING:
+    import numpy as np
+
+MIN_MEM_MB = 96
+ROUND_MB = 32
 SAFETY = 1.25
-MESH_BASE_MB = 80.0
-# mesh stage bytes per voxel on top of twice the stored bytes (see the table above)
-MESH_EXTRA_BYTES_PER_VOXEL = {"spineps": 56.0, "verse": 4.0, "totalsegmentator": 4.0}
+MESH_BASE_MB = 72.0
+# whole-volume bytes per voxel on top of the stored bytes (x 2 for float storage)
+MESH_VOLUME_BYTES = {"spineps": 5.0, "verse": 2.0, "totalsegmentator": 4.0}
+MESH_DISCS_FILE_BYTES = 7.0     # a TotalSegmentator vertebrae_body file: int16 + mask + labels
+MESH_BOX_BYTES = 16.0           # per voxel of the largest structure's padded bounding box
+MESH_ENDPLATE_CROP_BYTES = 40.0  # per voxel of the endplate distance-transform crop
+ENDPLATE_MARGIN_VOXELS = 8      # as spineflow.labels._assign_to_nearest_vertebra
 SMOOTH_BASE_MB, SMOOTH_MB_PER_INPUT_MB = 330.0, 26.0
 QC_BASE_MB, QC_MB_PER_INPUT_MB = 360.0, 8.0
 
@@ -106,13 +134,16 @@ def _structure_table(scheme: str, discs_file: bool):
     table[1:29] = np.arange(1, 29)
     if scheme != "verse":
         table[101:129] = np.arange(101, 129)
-        table[201:229] = np.arange(101, 129)   # endplates join their disc
+        table[201:229] = np.arange(201, 229)   # endplates: merged into boxes by the model
     return table
 
 
 def structure_boxes(path: str | os.PathLike, scheme: str = "spineps", discs_file: bool = False,
-                    slab_voxels: int = 2**24) -> tuple[int, dict[int, int]] | None:
-    """(voxels of the volume, {structure: voxels of its bounding box}) of a NIfTI label map.
+                    slab_voxels: int = 2**24
+                    ) -> tuple[tuple[int, int, int], dict[int, tuple[np.ndarray, np.ndarray]]] | None:
+    """(volume shape (3,), {label: (low (3,), high (3,)) voxel bounding box, high exclusive})
+    of a NIfTI label map, for the labels the mesh stage uses (SPINEPS endplates 201-228
+    separately).
 
     Streams the image data slab by slab (at most ``slab_voxels`` voxels in memory, a few
     milliseconds per million voxels), so a huge sparse volume is sized by what it holds.
@@ -151,7 +182,6 @@ def structure_boxes(path: str | os.PathLike, scheme: str = "spineps", discs_file
                 return None
             dtype = np.dtype(_NIFTI_NUMPY[datatype]).newbyteorder(endian)
             shape = tuple(max(int(d), 1) for d in dims[1:4])
-            voxels = shape[0] * shape[1] * shape[2]
             stream.read(max(offset, read) - read)
             table = _structure_table(scheme, discs_file)
             plane = shape[0] * shape[1]
@@ -166,9 +196,11 @@ def structure_boxes(path: str | os.PathLike, scheme: str = "spineps", discs_file
                 values = np.frombuffer(data, dtype=dtype)
                 if not values.any():
                     continue
-                if dtype.kind == "f":
-                    values = np.nan_to_num(np.rint(values))
-                values = table[np.clip(values, 0, len(table) - 1).astype(np.intp)]
+                if dtype.kind == "f":   # integral labels (the stage rejects others)
+                    values = np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
+                if dtype.itemsize > 1 or dtype.kind != "u":
+                    values = np.clip(values, 0, len(table) - 1).astype(np.int32)
+                values = table[values]
                 # the slab in memory order: k slowest, i fastest (NIfTI is Fortran-ordered)
                 slab = values.reshape(nk, shape[1], shape[0])
                 for index, region in enumerate(ndimage.find_objects(slab)):
@@ -179,26 +211,95 @@ def structure_boxes(path: str | os.PathLike, scheme: str = "spineps", discs_file
                     label = index + 1
                     lows[label] = np.minimum(lows.get(label, low), low)
                     highs[label] = np.maximum(highs.get(label, high), high)
-        return voxels, {label: int(np.prod(highs[label] - lows[label])) for label in lows}
+        return shape, {label: (lows[label], highs[label]) for label in lows}
     except (OSError, EOFError, struct.error, ValueError, zlib.error):
         return None
 
 
 def _request(mb: float) -> int:
-    """A memory request: the estimate plus the safety margin, rounded up to 256 MB."""
-    return max(MIN_MEM_MB, int(math.ceil(mb * SAFETY / 256.0)) * 256)
+    """A memory request: the estimate plus the safety margin, rounded up to 32 MB."""
+    return max(MIN_MEM_MB, int(math.ceil(mb * SAFETY / ROUND_MB)) * ROUND_MB)
 
 
-def mesh_mem_mb(paths, scheme: str = "spineps") -> int:
-    """Memory request (MB) of the mesh stage for the label map(s) ``paths``."""
-    extra = MESH_EXTRA_BYTES_PER_VOXEL.get(scheme, max(MESH_EXTRA_BYTES_PER_VOXEL.values()))
+def _box_voxels(low, high, margin: int, shape=None) -> int:
+    """Voxels of the box ``low``..``high`` grown by ``margin`` (clipped to ``shape`` if given)."""
+    size = 1
+    for axis, (lo, hi) in enumerate(zip(low, high)):
+        lo, hi = int(lo) - margin, int(hi) + margin
+        if shape is not None:
+            lo, hi = max(lo, 0), min(hi, shape[axis])
+        size *= hi - lo
+    return size
+
+
+def mesh_memory_mb(paths, scheme: str = "spineps", endplates: str = "disc") -> float:
+    """Estimated peak memory (MB) of the mesh stage for the label map(s) ``paths`` (the
+    segmentation, then an optional TotalSegmentator discs file); see the module docstring."""
+    import numpy as np
+
     total = MESH_BASE_MB
-    for path in _paths(paths):
+    for index, path in enumerate(_paths(paths)):
         size = nifti_size(path)
-        if size is not None:
-            voxels, stored = size
-            total += voxels * (2 * stored + extra) / 2**20
-    return _request(total)
+        if size is None:
+            continue
+        voxels, stored = size
+        is_float = _nifti_is_float(path)
+        per_voxel = (2 * stored if is_float else stored) + (
+            MESH_DISCS_FILE_BYTES if index else
+            MESH_VOLUME_BYTES.get(scheme, max(MESH_VOLUME_BYTES.values())))
+        total += voxels * per_voxel / 2**20
+        scan = structure_boxes(path, scheme, discs_file=index > 0)
+        if scan is None:   # unreadable this way: one box as large as the volume
+            side = round(voxels ** (1 / 3))
+            shape, boxes = (side, side, side), {1: (np.zeros(3), np.full(3, side))}
+            if scheme == "spineps":
+                boxes[201] = boxes[1]
+        else:
+            shape, boxes = scan
+        merged: dict[int, tuple] = {}
+        for label, (low, high) in boxes.items():
+            key = label - 100 if label > 200 and (endplates == "disc" and label - 100 in boxes) \
+                else label
+            if key in merged:
+                low, high = np.minimum(merged[key][0], low), np.maximum(merged[key][1], high)
+            merged[key] = (low, high)
+        # the marching-cubes window: the box and one voxel around it
+        largest = max((_box_voxels(low, high, 1) for key, (low, high) in merged.items()
+                       if key < 200), default=0)
+        total += largest * MESH_BOX_BYTES / 2**20
+        moved = [boxes[label] for label in boxes if label > 200 and
+                 (endplates == "vertebra" or (endplates == "disc" and label - 100 not in boxes))]
+        if moved:
+            low = np.min([b[0] for b in moved], axis=0)
+            high = np.max([b[1] for b in moved], axis=0)
+            crop = _box_voxels(low, high, ENDPLATE_MARGIN_VOXELS, shape)
+            total += crop * MESH_ENDPLATE_CROP_BYTES / 2**20
+    return total
+
+
+def mesh_mem_mb(paths, scheme: str = "spineps", endplates: str = "disc") -> int:
+    """Memory request (MB) of the mesh stage for the label map(s) ``paths``: the estimate
+    of :func:`mesh_memory_mb` + 25 %, rounded up to 32 MB."""
+    return _request(mesh_memory_mb(paths, scheme, endplates))
+
+
+def _nifti_is_float(path: str | os.PathLike) -> bool:
+    """True if the NIfTI stores floating-point voxels (datatype 16, 32, 64, 1536, 1792, 2048)."""
+    try:
+        opener = gzip.open if str(path).endswith(".gz") else open
+        with opener(path, "rb") as stream:
+            header = stream.read(540)
+        for endian in "<>":
+            size = struct.unpack(endian + "i", header[:4])[0]
+            if size == 348:
+                return struct.unpack(endian + "h", header[70:72])[0] in (16, 32, 64, 1536, 1792,
+                                                                         2048)
+            if size == 540:
+                return struct.unpack(endian + "h", header[12:14])[0] in (16, 32, 64, 1536, 1792,
+                                                                         2048)
+    except (OSError, EOFError, struct.error):
+        pass
+    return False
 
 
 def mesh_runtime_min(paths) -> int:

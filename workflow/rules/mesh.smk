@@ -13,7 +13,8 @@ rule mesh:
         config=lambda wildcards: {k: config[k] for k in ("endplates", "meshing")},
     threads: 1
     resources:
-        mem_mb=lambda wildcards, input: sizing.mesh_mem_mb(input, SAMPLES[wildcards.subject].scheme),
+        mem_mb=lambda wildcards, input: sizing.mesh_mem_mb(input, SAMPLES[wildcards.subject].scheme,
+                                                           config["endplates"]),
         runtime=lambda wildcards, input: sizing.mesh_runtime_min(input),
     script:
         "../scripts/mesh.py"
