@@ -93,7 +93,7 @@ def test_output_tree_problems_fail_only_that_subject(tmp_path):
     write_cohort(work, [("good", MRI, "spineps"), ("frozen", CT, "spineps"),
                         ("blocked", MRI, "spineps")])
     with read_only(smoothed):
-        second = run_snakemake(work, "--cores", "2", "--forcerun", "smooth", limit_s=400)
+        second = run_snakemake(work, "--cores", "2", limit_s=400)
         log = second.stdout + second.stderr
         assert second.returncode == 0, log[-3000:]
         assert "subject blocked not run: " in log and "is a file, not a folder" in log

@@ -2,47 +2,49 @@
 
 The workflow calls these from each rule's ``resources:`` (``mem_mb=lambda wc, input: ...``),
 so a workstation never runs more jobs than fit in ``--resources mem_mb=...`` and SLURM gets
-``--mem``/``--time`` per job. Every function is cheap (a NIfTI header read, a folder listing)
-and never raises: unreadable or missing input falls back to the smallest request, and the
-stage itself reports the bad input.
+``--mem``/``--time`` per job. Every function is cheap (a NIfTI header read and a streamed scan
+of the label data for the bounding boxes, a folder listing) and never raises: unreadable or
+missing input falls back to the smallest request, and the stage itself reports the bad input.
 
 Mesh stage (re-measured 2026-12-16 after commit 9a08ed3, 2-core machine shared with other
-work; ``.venv/bin/python benchmarks/stage_memory.py --big --sparse --stages mesh``; peak RSS
-of one fresh process per input):
+work, load average ~15 (RSS, not time, is what counts here);
+``.venv/bin/python benchmarks/stage_memory.py --big --sparse --stages mesh``; peak RSS of one
+fresh process per input, and the request of this module):
 
-=================================================  ===========  =====  =========  ====
-input                                              voxels       bytes  largest    mesh
-                                                                /vox   box (vox)  MB
-=================================================  ===========  =====  =========  ====
-TPTBox MRI (spineps, 1.5 mm)                       236,912      1      95,472     65
-TPTBox CT (spineps, 1.5 mm)                        250,463      1      146,853    66
-VerSe 014 (verse, 1 x 1 x 2 mm)                    1,383,840    1      177,480    74
-VerSe 004 (verse, float64 storage)                 3,319,498    8      190,512    118
-TotalSegmentator example (3 mm)                    1,380,064    1      15,300     67
-TPTBox MRI upsampled x4 (0.375 mm)                 15,162,368   1      6,110,208  189
-VerSe 004 upsampled x2, uint8                      26,555,984   1      1,524,096  168
-VerSe 004 upsampled x2, float64                    26,555,984   8      1,524,096  491
-TPTBox MRI in a corner of 512 x 512 x 300          78,643,200   1      95,472     518
-VerSe 014 in a corner of 768 x 768 x 400           235,929,600  1      177,480    743
-TPTBox MRI in a corner of 1024 x 1024 x 600        629,145,600  1      95,472     3668
-=================================================  ===========  =====  =========  ====
+=================================================  ===========  =====  =========  ====  =======
+input                                              voxels       bytes  largest    peak  request
+                                                                /vox   box (vox)  MB    MB
+=================================================  ===========  =====  =========  ====  =======
+TPTBox MRI (spineps, 1.5 mm)                       236,912      1      95,472     65    96
+TPTBox CT (spineps, 1.5 mm)                        250,463      1      146,853    66    96
+VerSe 014 (verse, 1 x 1 x 2 mm)                    1,383,840    1      177,480    74    128
+VerSe 004 (verse, float64 storage)                 3,319,498    8      190,512    118   192
+TotalSegmentator example (3 mm)                    1,380,064    1      15,300     67    128
+TPTBox MRI upsampled x4 (0.375 mm)                 15,162,368   1      6,110,208  189   352
+VerSe 004 upsampled x2, uint8                      26,555,984   1      1,524,096  168   224
+VerSe 004 upsampled x2, float64                    26,555,984   8      1,524,096  491   704
+TPTBox MRI in a corner of 512 x 512 x 300          78,643,200   1      95,472     518   672
+VerSe 014 in a corner of 768 x 768 x 400           235,929,600  1      177,480    743   960
+TPTBox MRI in a corner of 1024 x 1024 x 600        629,145,600  1      95,472     3669  4608
+=================================================  ===========  =====  =========  ====  =======
 
 The mesh stage reads the whole label map into memory (nibabel) and converts it to int16, so
 each voxel of the volume costs its stored bytes (twice that for float storage, rounded in a
-copy) + 2 B, and SPINEPS input 3 B more (the endplate masks); everything else works on one
+copy) + 2 B, SPINEPS input 3 B more (the endplate masks), TotalSegmentator input 2 B more
+(the class-to-label lookup) and its discs file 7 B; everything else works on one
 structure's padded bounding box at a time (about 16 B per voxel of the largest box) and, for
 SPINEPS endplates that go to the nearest vertebra, on their bounding box grown by 8 voxels
 (a distance transform with indices, about 40 B per voxel). The model:
 
-    mesh MB = 72 + voxels x (stored [x 2 if float] + 2 + 3 if spineps) B
+    mesh MB = 72 + voxels x (stored [x 2 if float] + 2 [+ 3 spineps, + 2 totalsegmentator]) B
                  + 16 B x largest structure box + 40 B x endplate crop (spineps)
 
 with the boxes from :func:`structure_boxes` (the label data streamed slab by slab, no
 volume in memory; about 10 ms per million voxels). So a huge mostly empty volume is charged
 its real whole-volume arrays and not a per-voxel cost of structures it does not hold: the
-1024 x 1024 x 600 volume above requests 4704 MB for its 3668 MB peak (the earlier
-whole-volume model asked 43776 MB), and every input above is requested between 1.2 and
-2 x its peak.
+1024 x 1024 x 600 volume above requests 4608 MB for its 3669 MB peak (the earlier
+whole-volume model asked 43776 MB), and every input above is requested between 1.26 and
+1.91 x its peak.
 
 Smooth and qc (fitted to the 2026-12-12 measurements, ``--big``, after commit f86a612:
 smooth 311-867 MB, qc 345-761 MB): smooth = 330 MB + 26 MB per MB of raw PLY; qc = 360 MB +
