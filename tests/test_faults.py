@@ -15,7 +15,6 @@ import struct
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import nibabel as nib
@@ -24,9 +23,10 @@ import pandas as pd
 import pytest
 
 from conftest import MRI
-from spineflow import atomic, qc
+from spineflow.io import atomic
+from spineflow.qc import metrics as qc
 from spineflow.config import ConfigError, workflow_config
-from spineflow.labels import SubjectInputError, read_nifti
+from spineflow.io.labels import SubjectInputError, read_nifti
 from spineflow.pipeline import cohort_report, mesh_subject, qc_subject, smooth_subject
 from spineflow.stage import (MANIFEST, EnvironmentFailure, atomic_folder, failure_class,
                              run_isolated, write_json)
@@ -254,7 +254,7 @@ def test_outputs_follow_the_umask(tmp_path, mask, file_mode, folder_mode):
 
 
 def test_one_atomic_write_helper():
-    """No module but spineflow.atomic creates temporaries or renames into place."""
+    """No module but spineflow.io.atomic creates temporaries or renames into place."""
     offenders = []
     for path in (REPO / "src" / "spineflow").rglob("*.py"):
         if path.name == "atomic.py":
@@ -387,7 +387,7 @@ def test_odd_segmentation_paths_get_precise_messages(tmp_path):
 
 
 def test_duplicate_subject_rows_are_each_listed(tmp_path):
-    from spineflow.samples import read_sample_sheet
+    from spineflow.io.samples import read_sample_sheet
 
     sheet = tmp_path / "samples.tsv"
     sheet.write_text(f"subject\tsegmentation\ndup\t{MRI}\nok\t{MRI}\ndup\t{MRI}\n")

@@ -76,7 +76,7 @@ MESH_VOLUME_BYTES = {"spineps": 5.0, "verse": 2.0, "totalsegmentator": 4.0}
 MESH_DISCS_FILE_BYTES = 7.0     # a TotalSegmentator vertebrae_body file: int16 + mask + labels
 MESH_BOX_BYTES = 16.0           # per voxel of the largest structure's padded bounding box
 MESH_ENDPLATE_CROP_BYTES = 40.0  # per voxel of the endplate distance-transform crop
-ENDPLATE_MARGIN_VOXELS = 8      # as spineflow.labels._assign_to_nearest_vertebra
+ENDPLATE_MARGIN_VOXELS = 8      # as spineflow.io.labels._assign_to_nearest_vertebra
 SMOOTH_BASE_MB, SMOOTH_MB_PER_INPUT_MB = 330.0, 26.0
 QC_BASE_MB, QC_MB_PER_INPUT_MB = 360.0, 8.0
 
@@ -123,7 +123,7 @@ def _structure_table(scheme: str, discs_file: bool):
     """Raw label -> structure number (0: not a structure) as the mesh stage will see them."""
     import numpy as np
 
-    from .labels import TOTALSEGMENTATOR_DISC_CLASS, TOTALSEGMENTATOR_VERTEBRAE
+    from .io.labels import TOTALSEGMENTATOR_DISC_CLASS, TOTALSEGMENTATOR_VERTEBRAE
 
     table = np.zeros(32768, dtype=np.int16)
     if scheme == "totalsegmentator":

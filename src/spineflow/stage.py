@@ -1,7 +1,7 @@
 """Per-subject stage bookkeeping: atomic output folders, status records, failure classes.
 
 Every per-subject stage writes its outputs into a hidden temporary folder beside the
-final one and renames it into place only when complete (:mod:`spineflow.atomic`), so an
+final one and renames it into place only when complete (:mod:`spineflow.io.atomic`), so an
 interrupted run never leaves a half-written output. Each output folder holds a
 ``manifest.json`` whose ``status`` is ``ok``, ``failed`` (this stage could not process the
 subject; ``error`` is a one-line reason naming subject, file and problem) or ``skipped``
@@ -10,7 +10,7 @@ subject; ``error`` is a one-line reason naming subject, file and problem) or ``s
 Failure classes (``failure_class`` in the manifest and in ``status.json``):
 
 ``input``
-    :class:`~spineflow.labels.SubjectInputError`: the subject's files cannot be used. The
+    :class:`~spineflow.io.labels.SubjectInputError`: the subject's files cannot be used. The
     same input fails the same way every time, so it is recorded, the job succeeds and the
     cohort and its report go on.
 ``internal``
@@ -42,9 +42,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
-from . import atomic
-from .atomic import atomic_folder, remove_stale_temporaries  # noqa: F401 (re-exported)
-from .labels import SubjectInputError
+from .io import atomic
+from .io.atomic import atomic_folder, remove_stale_temporaries  # noqa: F401 (re-exported)
+from .io.labels import SubjectInputError
 
 MANIFEST = "manifest.json"
 FAILURE_CLASSES = ("input", "internal", "environment")
@@ -187,7 +187,7 @@ def _stage_child(stage_function: Callable[..., Any], args: tuple, kwargs: dict, 
         signal.signal(signum, _on_interrupt)
     try:
         stage_function(*args, **kwargs)
-    except BaseException as error:  # noqa: B036 (the process ends here either way)
+    except BaseException as error:  # the process ends here either way
         kind = failure_class(error)
         if _received:
             message = (f"subject {subject}: {stage} stage: interrupted by "

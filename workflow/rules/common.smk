@@ -4,8 +4,8 @@ from pathlib import Path
 
 from spineflow import resources as sizing
 from spineflow.config import ConfigError, workflow_config
-from spineflow.outputs import output_root_problem, subject_output_problem
-from spineflow.samples import RejectedRow, SampleSheetError, read_sample_sheet
+from spineflow.io.outputs import output_root_problem, subject_output_problem
+from spineflow.io.samples import RejectedRow, SampleSheetError, read_sample_sheet
 
 REPO = Path(workflow.basedir)
 try:

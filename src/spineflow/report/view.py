@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .. import qc
-from .. import atomic
-from ..mesh import SurfaceMesh
+from ..io import atomic
+from ..io.ply import SurfaceMesh
+from ..qc import metrics as qc
 
 CURVATURE_LIMIT = 1.0  # 1/mm, |H| clipped here before int8 quantisation
 
@@ -160,9 +160,9 @@ def subject_qc(subject_dir: str | os.PathLike | None, subject: str | None = None
     ----------
     subject_dir : ``results/{subject}``; None for a subject without meshes (empty outputs).
     subject : subject id (default: folder name).
-    interface : disc name -> interface numbers (:data:`spineflow.qc.INTERFACE_METRICS`);
-        discs not in it get :func:`spineflow.qc.disc_interface` (default contact thresholds).
-    thresholds : flag rules (default :data:`spineflow.qc.DEFAULT_THRESHOLDS`).
+    interface : disc name -> interface numbers (:data:`spineflow.qc.metrics.INTERFACE_METRICS`);
+        discs not in it get :func:`spineflow.qc.metrics.disc_interface` (default contact thresholds).
+    thresholds : flag rules (default :data:`spineflow.qc.metrics.DEFAULT_THRESHOLDS`).
     faces_per_structure : viewer decimation target.
 
     Returns

@@ -36,7 +36,7 @@ class RejectedRow:
     """A sheet row that cannot be run, with its (unsafe, so escape it) subject text.
 
     ``stage`` is ``sample sheet`` for a bad row, ``output folder`` for a subject whose
-    results folder cannot be written (:mod:`spineflow.outputs`)."""
+    results folder cannot be written (:mod:`spineflow.io.outputs`)."""
 
     row: int
     subject: str
