@@ -4,7 +4,7 @@ Every function takes plain arrays: ``vertices`` float64 (n, 3) in world mm and
 ``faces`` int64 (m, 3) counter-clockwise from outside. The metrics, their units and
 meanings are listed once in :data:`METRICS` (rendered into the README and the report
 with :func:`metrics_markdown` / :func:`metrics_html`). Flags come from per-metric
-thresholds (:data:`DEFAULT_THRESHOLDS`, overridable from config) via :func:`flag_rows`.
+thresholds (``qc.thresholds`` of the config) via :func:`flag_rows`.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import pandas as pd
 
 from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
+from ..levels import contact_threshold_mm
 from ..io.labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
@@ -110,39 +111,11 @@ ID_COLUMNS = ("subject", "structure", "kind", "label", "variant")
 
 # Metrics that are legitimately NaN on some rows of their variants (not defined there): a disc
 # without smoothed neighbours has no interface numbers, a mesh without endplate vertices no
-# endplate curvature, a re-triangulated mesh no flipped-face count.
+# endplate curvature, a re-triangulated mesh no flipped-face count. Every other non-finite
+# value of a metric with a rule fails that rule (see flag_rows).
 NAN_MEANS_UNDEFINED = frozenset({"flipped_faces", "endplate_abs_h_mean", "endplate_h_std",
                                  "rest_abs_h_mean", "rest_h_std", *INTERFACE_METRICS})
 _METRIC_VARIANTS = {metric.name: metric.variants for metric in METRICS}
-
-# A rule: compare the value (or |value| with "abs") against warn/fail bounds, on the listed
-# variants (all when omitted). A non-finite value fails the rule (+-inf always; NaN where the
-# metric is always defined for the row's variant); NaN of a metric in NAN_MEANS_UNDEFINED, or
-# on a variant the metric does not have, is "not defined" and never flags.
-DEFAULT_THRESHOLDS: dict[str, dict] = {
-    "boundary_edges": {"fail_above": 0},
-    "nonmanifold_edges": {"fail_above": 0},
-    "nonmanifold_vertices": {"warn_above": 0},
-    "inconsistent_edges": {"fail_above": 0},
-    "components": {"warn_above": 1},
-    "volume_mm3": {"fail_below": 0},
-    "zero_area_faces": {"fail_above": 0, "variants": ["smoothed"]},
-    "flipped_faces": {"fail_above": 0, "variants": ["smoothed"]},
-    "self_intersecting_faces": {"warn_above": 0, "fail_above": 20, "variants": ["smoothed"]},
-    "volume_change_pct": {"abs": True, "warn_above": 2.0, "fail_above": 5.0, "variants": ["smoothed"]},
-    "max_distance_to_raw_mm": {"warn_above": 2.0, "fail_above": 4.0, "variants": ["smoothed"]},
-    "min_angle_deg": {"warn_below": 5.0, "fail_below": 0.5, "variants": ["smoothed"]},
-    "max_aspect_ratio": {"warn_above": 20.0, "variants": ["smoothed"]},
-    "interface_shared_fraction": {"warn_below": 1.0, "fail_below": 0.95},
-    "interface_max_gap_mm": {"warn_above": 0.05, "fail_above": 0.5},
-    "interface_penetrating_vertices": {"fail_above": 0},
-    "interface_duplicate_collapses": {"fail_above": 0},
-    "interface_zero_area_faces": {"fail_above": 0},
-    "interface_flipped_faces": {"fail_above": 0},
-    "interface_boundary_edges": {"fail_above": 0},
-    "interface_nonmanifold_edges": {"fail_above": 0},
-    "interface_min_face_angle_deg": {"warn_below": 5.0, "fail_below": 0.5},
-}
 _RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "variants"}
 
 
@@ -461,9 +434,10 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     """Interface numbers of a smoothed disc against its smoothed neighbour vertebrae.
 
     ``meshes`` is structure -> variant -> mesh of the whole subject; ``threshold`` maps a
-    vertebra label to its contact distance in mm (default: the paper's Table 2 via
-    :func:`spineflow.discs.conforming.contact_threshold`); ``indexes`` keeps vertebra label ->
-    ``SurfaceIndex`` of the smoothed vertebra across the discs of a subject (filled in here).
+    vertebra label to its contact distance in mm (default: the repository config's
+    ``contact_threshold_mm``, :func:`default_contact_threshold`); ``indexes`` keeps vertebra
+    label -> ``SurfaceIndex`` of the smoothed vertebra across the discs of a subject (filled
+    in here).
     None when the disc is not smoothed or has no smoothed neighbour vertebra.
     """
     kind, label = parse_structure_name(structure)
@@ -476,7 +450,7 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     if not vertebrae:
         return None
     if threshold is None:
-        from ..discs.conforming import contact_threshold as threshold
+        threshold = default_contact_threshold
     if indexes is not None:
         for v, vertebra in vertebrae.items():
             if v not in indexes:
@@ -563,6 +537,20 @@ THRESHOLDS_SCHEMA: dict = {
 }
 
 
+def default_thresholds() -> dict[str, dict]:
+    """The flag rules of the repository config (``qc.thresholds`` in ``config/config.yaml``)."""
+    from ..config import default_config
+
+    return default_config()["qc"]["thresholds"]
+
+
+def default_contact_threshold(vertebra_label: int) -> float:
+    """Contact distance in mm of ``vertebra_label`` from the repository config's table."""
+    from ..config import default_config
+
+    return contact_threshold_mm(default_config()["contact_threshold_mm"], vertebra_label)
+
+
 def check_thresholds(thresholds: dict[str, dict]) -> None:
     """Raise ValueError on an unknown metric or rule key, a bound that is not a finite
     number, a non-boolean ``abs`` or an unknown variant (the message names the metric)."""
@@ -603,7 +591,8 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
     frame : QC rows (columns of :func:`subject_metrics`).
     thresholds : metric -> rule with any of ``warn_above``, ``fail_above``, ``warn_below``,
         ``fail_below`` (strict comparisons), ``abs`` (compare |value|) and ``variants`` (the
-        variants the rule applies to, default all). Default :data:`DEFAULT_THRESHOLDS`.
+        variants the rule applies to, default all). Default: ``qc.thresholds`` of the
+        repository config (:func:`default_thresholds`).
 
     ``flag_reason`` lists every broken bound as ``metric=value > bound (level)``, joined by
     ``"; "``; it is empty for ok rows. A non-finite value of a metric with a rule fails
@@ -611,7 +600,7 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
     :data:`NAN_MEANS_UNDEFINED` or not defined for the row's variant. A metric missing from
     the frame never flags.
     """
-    thresholds = DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    thresholds = default_thresholds() if thresholds is None else thresholds
     check_thresholds(thresholds)
     frame = frame.copy(deep=False)  # new columns only; the caller's frame is left as it is
     level = np.zeros(len(frame), dtype=np.int64)
@@ -681,7 +670,7 @@ def metrics_doc() -> str:
     """
     import yaml
 
-    thresholds = yaml.safe_dump({"qc": {"thresholds": DEFAULT_THRESHOLDS}}, sort_keys=False,
+    thresholds = yaml.safe_dump({"qc": {"thresholds": default_thresholds()}}, sort_keys=False,
                                 default_flow_style=None)
     return ("# QC metrics\n\n"
             "One row per structure (`vertebra-L`, `disc-D`) and mesh variant (raw, smoothed, "
@@ -697,7 +686,7 @@ def metrics_doc() -> str:
             "discs without smoothed neighbours, the endplate/rest curvature columns, "
             "`flipped_faces`, or a variant the metric does not have). A row's flag is its "
             "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
-            "and smoothed rows. Defaults (`spineflow.qc.metrics.DEFAULT_THRESHOLDS`):\n\n"
+            "and smoothed rows. Defaults (`qc.thresholds` in `config/config.yaml`):\n\n"
             "```yaml\n" + thresholds + "```\n")
 
 
