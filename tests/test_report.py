@@ -164,7 +164,7 @@ def test_a_broken_subject_does_not_block_the_report(tmp_path):
     assert summary.subjects_3d == ["sub-01"]
     text = (tmp_path / "r.html").read_text()
     assert re.search(r"sub-02</td><td class=\"fail\">failed</td><td>qc</td><td class=\"error\">"
-                     r"internal error \(ValueError\): [^<]*not a PLY file", text)
+                     r"subject sub-02: qc stage: internal error \(ValueError\): [^<]*not a PLY file", text)
 
 
 def test_a_subject_without_qc_outputs_is_listed_not_recomputed(tmp_path):

@@ -107,6 +107,7 @@ def _upstream_failed(manifest: dict, upstream: dict, stage: str) -> bool:
         return False
     manifest["status"] = "skipped"
     manifest["error"] = upstream.get("error", f"an earlier stage before {stage} failed")
+    manifest["failure_class"] = upstream.get("failure_class", "internal")
     return True
 
 
@@ -199,20 +200,23 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
     Reads the mesh and smoothing stage folders (their manifests and ``{structure}.ply``);
     writes ``qc_folder/metrics.csv`` (one row per structure and variant, flagged with the
     config's ``qc.thresholds``), ``qc_folder/view.json`` (decimated meshes for the report),
-    ``qc_folder/manifest.json`` and ``status_path``: ``{subject, status, stage, error, notes}``
-    where ``stage`` is the first stage that failed. A failed subject gets well-formed empty
-    ``metrics.csv`` / ``view.json``. Returns the status.
+    ``qc_folder/manifest.json`` and ``status_path``: ``{subject, status, stage, error,
+    failure_class, notes}`` where ``stage`` is the first stage that failed and
+    ``failure_class`` is ``input`` or ``internal`` for a recorded failure (None when ok; see
+    :mod:`spineflow.stage`). A failed subject gets well-formed empty ``metrics.csv`` /
+    ``view.json``. Returns the status.
     """
     from .qc.subject import write_empty_qc, write_subject_qc
 
     config = config or {}
     stages = {"mesh": read_manifest(raw_folder), "smooth": read_manifest(smoothed_folder)}
     status: dict = {"subject": subject, "status": "ok", "stage": None, "error": None,
-                    "notes": list(stages["mesh"].get("notes", []))}
+                    "failure_class": None, "notes": list(stages["mesh"].get("notes", []))}
     for stage, manifest in stages.items():
         if manifest.get("status") != "ok":
             status.update(status="failed", stage=manifest.get("stage", stage),
-                          error=manifest.get("error"))
+                          error=manifest.get("error"),
+                          failure_class=manifest.get("failure_class", "internal"))
             break
     if status["status"] == "ok":
         status["notes"] += _structure_notes(stages)
@@ -228,7 +232,8 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
                                  faces_per_structure=qc_config.get("view_faces_per_structure",
                                                                    1500))
             if manifest["status"] != "ok":
-                status.update(status="failed", stage="qc", error=manifest["error"])
+                status.update(status="failed", stage="qc", error=manifest["error"],
+                              failure_class=manifest.get("failure_class"))
         if not (folder / "metrics.csv").exists():
             write_empty_qc(folder / "metrics.csv", folder / "view.json", subject)
         write_json(folder / MANIFEST, manifest)
@@ -281,10 +286,11 @@ def cohort_report(subjects: list[str], status_paths: list[str | os.PathLike],
 
     ``status_paths``, ``metrics_paths``, ``view_paths``: each subject's ``status.json``,
     ``qc/metrics.csv`` and ``qc/view.json`` (same order as ``subjects``), the only files read.
-    ``rejected`` rows are ``{subject, row, reason}``; their ids are never used as paths.
-    ``source`` (the results folder) is only shown on the page. The report computes nothing
-    from meshes, so a subject whose QC crashed is listed as failed instead of crashing the
-    report too.
+    ``rejected`` rows are ``{subject, row, reason, stage}`` (``stage``: ``sample sheet``,
+    the default, or ``output folder``); their ids are never used as paths, and rows sharing
+    an id are listed one by one. ``source`` (the results folder) is only shown on the page.
+    The report computes nothing from meshes, so a subject whose QC crashed is listed as
+    failed instead of crashing the report too.
     """
     from .report import SubjectQcFiles, build_cohort_report
 
@@ -294,9 +300,20 @@ def cohort_report(subjects: list[str], status_paths: list[str | os.PathLike],
     inputs = [SubjectQcFiles(subject, Path(status), Path(metrics), Path(view))
               for subject, status, metrics, view
               in zip(subjects, status_paths, metrics_paths, view_paths)]
-    statuses = {row["subject"]: {"status": "failed", "stage": "sample sheet",
-                                 "error": f"sample sheet row {row['row']}: {row['reason']}"}
-                for row in rejected or []}
+    rejected = list(rejected or [])
+    counts: dict[str, int] = {}
+    for row in rejected:
+        counts[row["subject"]] = counts.get(row["subject"], 0) + 1
+    statuses = {}
+    for row in rejected:
+        stage = row.get("stage", "sample sheet")
+        # rows sharing an id are each listed: keyed by id and row, never merged
+        key = row["subject"] if counts[row["subject"]] == 1 else \
+            f"{row['subject']} (sample sheet row {row['row']})"
+        error = (f"sample sheet row {row['row']}: {row['reason']}" if stage == "sample sheet"
+                 else f"subject {row['subject']}: {row['reason']}")
+        statuses[key] = {"status": "failed", "stage": stage, "error": error,
+                         "failure_class": "input"}
     qc_config = config.get("qc", {})
     return build_cohort_report(inputs, html_path, csv_path, source=str(Path(source)),
                                statuses=statuses, thresholds=qc_config.get("thresholds"),

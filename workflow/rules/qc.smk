@@ -41,7 +41,8 @@ rule report:
     params:
         source=lambda wildcards: RESULTS,  # shown on the page only, never globbed
         subjects=SUBJECTS,
-        rejected=[{"subject": r.subject, "row": r.row, "reason": r.reason} for r in REJECTED],
+        rejected=[{"subject": r.subject, "row": r.row, "reason": r.reason, "stage": r.stage}
+                  for r in REJECTED],
         config=lambda wildcards: {"qc": config["qc"]},
     threads: 1
     resources:

@@ -1,7 +1,8 @@
 from spineflow.pipeline import run_qc_stage
-from spineflow.workflow_support import logged
+from spineflow.workflow_support import failing_job, logged
 
-with logged(snakemake.log[0]):
-    run_qc_stage(snakemake.wildcards.subject, snakemake.input.raw, snakemake.input.smoothed,
+subject = snakemake.wildcards.subject
+with logged(snakemake.log[0]), failing_job("qc", subject):
+    run_qc_stage(subject, snakemake.input.raw, snakemake.input.smoothed,
                  snakemake.input.conventional, snakemake.params.qc_folder,
                  snakemake.output.status, snakemake.params.config)

@@ -56,8 +56,9 @@ from ..geometry.distance import (SurfaceIndex, closest_points, in_box, inside_de
                                  surface_distance)
 from ..geometry.measures import face_areas, face_normals, flipped_face_mask, zero_area_mask
 from ..geometry.topology import closed_and_oriented, in_sorted, vertex_adjacency
+from ..io.atomic import atomic_file
 from ..io.labels import disc_neighbours
-from ..io.ply import SurfaceMesh, atomic_path
+from ..io.ply import SurfaceMesh
 from ..levels import contact_threshold_mm
 from ..smoothing.kernels import taubin_smooth, uniform_laplacian
 
@@ -143,14 +144,15 @@ _PRESET_SCHEMA = {
     "additionalProperties": False,
     "properties": {
         "method": {"enum": list(METHODS)},
-        "taubin_lambda": {"type": "number", "exclusiveMinimum": 0},
-        "taubin_mu": {"type": "number", "exclusiveMaximum": 0},
-        "iterations": {"type": "integer", "minimum": 0},
-        "dilation": {"type": "number", "exclusiveMinimum": -1},
-        "post_iterations": {"type": "integer", "minimum": 0},
-        "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0},
-        "penetration_tolerance": {"type": "number", "minimum": 0},
-        "repair_rounds": {"type": "integer", "minimum": 0},
+        "taubin_lambda": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+        "taubin_mu": {"type": "number", "minimum": -2, "exclusiveMaximum": 0},
+        "iterations": {"type": "integer", "minimum": 0, "maximum": 10000},
+        "dilation": {"type": "number", "minimum": 0, "maximum": 1},
+        "post_iterations": {"type": "integer", "minimum": 0, "maximum": 10000},
+        "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0,
+                                    "maximum": 10},
+        "penetration_tolerance": {"type": "number", "minimum": 0, "maximum": 10},
+        "repair_rounds": {"type": "integer", "minimum": 0, "maximum": 100},
         "conform_faces": {"type": "boolean"},
     },
 }
@@ -213,15 +215,9 @@ def write_interface(path: str | os.PathLike, record: InterfaceRecord) -> None:
     values = itertools.chain.from_iterable(zip(
         np.asarray(record.disc_vertex, dtype=np.int64).tolist(),
         np.asarray(record.vertebra_vertex, dtype=np.int64).tolist(), *xyz.T.tolist()))
-    temporary = atomic_path(path)
-    try:
-        with open(temporary, "w", encoding="ascii") as handle:
-            handle.write(",".join(INTERFACE_COLUMNS) + "\n")
-            handle.write(row * len(record) % tuple(values))
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
+    with atomic_file(path) as temporary, open(temporary, "w", encoding="ascii") as handle:
+        handle.write(",".join(INTERFACE_COLUMNS) + "\n")
+        handle.write(row * len(record) % tuple(values))
 
 
 def read_interface(path: str | os.PathLike) -> InterfaceRecord:

@@ -15,12 +15,12 @@ import base64
 import json
 import math
 import os
-from pathlib import Path
 
 import numpy as np
 
 from ..geometry.measures import face_areas
-from ..io.ply import SurfaceMesh, atomic_path
+from ..io import atomic
+from ..io.ply import SurfaceMesh
 
 CURVATURE_LIMIT = 1.0  # 1/mm, |H| clipped here before int8 quantisation
 
@@ -146,13 +146,4 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
 
 def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
     """Write ``data`` as compact JSON through a temporary sibling and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = atomic_path(path)
-    try:
-        temporary.write_text(json.dumps(data, separators=(",", ":"), allow_nan=False))
-        os.chmod(temporary, 0o644)  # mkstemp makes 0600
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
+    atomic.write_text(path, json.dumps(data, separators=(",", ":"), allow_nan=False))

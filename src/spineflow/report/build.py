@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..io.ply import atomic_path
+from ..io import atomic
 from ..qc import metrics as qc
 from .plots import level_box_plot, level_name
 
@@ -379,18 +379,6 @@ def _view_section(index: int, anchor: str, record: SubjectRecord) -> str:
 </section>"""
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = atomic_path(path)
-    try:
-        temporary.write_text(text, encoding="utf-8")
-        os.chmod(temporary, 0o644)  # a report is for sharing (mkstemp makes 0600)
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
-
-
 CSV_COLUMNS = list(qc.ID_COLUMNS) + list(qc.METRIC_NAMES) + ["flag", "flag_reason"]
 _PLOT_COLUMNS = sorted({metric for metric, *_ in KEY_PLOTS})
 _FLAGGED_COLUMNS = ["subject", "structure", "kind", "label", "variant", "flag", "flag_reason",
@@ -515,7 +503,7 @@ def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.
     summary = summarise(records, cohort, chosen, shown)
     page = render_page(title, source, notes, summary, records, cohort, shown, thresholds,
                        max_3d_subjects, faces_per_structure, max_table_rows)
-    _write_atomic(Path(output_html), page)
+    atomic.write_text(output_html, page)
     summary.html_bytes = len(page.encode("utf-8"))
     return summary
 
@@ -541,18 +529,11 @@ def write_cohort_csv(records: list[SubjectRecord], output_csv: Path, thresholds:
                      max_table_rows: int) -> CohortRows:
     """Stream every subject's flagged rows into the cohort CSV (written atomically); returns
     what the page needs of them (counts, plot columns, the first flagged rows)."""
-    output_csv.parent.mkdir(parents=True, exist_ok=True)
-    temporary = atomic_path(output_csv)
-    try:
-        with open(temporary, "w", encoding="utf-8", newline="") as handle:
+    with atomic.atomic_file(output_csv) as temporary_csv:
+        with open(temporary_csv, "w", encoding="utf-8", newline="") as handle:
             cohort = CohortRows(handle, max_table_rows)
             for record in records:
                 _add_subject_rows(cohort, record, thresholds)
-        os.chmod(temporary, 0o644)
-        os.replace(temporary, output_csv)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
     return cohort
 
 

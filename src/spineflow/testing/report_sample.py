@@ -15,11 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from ..discs.conforming import smooth_disc
-from ..io.ply import SurfaceMesh, write_ply
 from ..geometry.topology import vertex_adjacency
-from ..smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian
+from ..io import atomic
+from ..io.ply import SurfaceMesh, write_ply
 from ..meshing.surfaces import mask_surface
 from ..qc.subject import subject_mesh_folders, write_subject_qc
+from ..smoothing.kernels import hc_laplace_smooth, taubin_smooth, uniform_laplacian
 
 SPACING_MM = (1.0, 1.0, 2.0)
 
@@ -60,10 +61,7 @@ def sample_meshes(radius: float = 9.0, tilt: float = 0.0) -> dict[str, dict[str,
 
 def write_status(folder: Path, status: dict) -> None:
     """Write ``status.json`` (atomically)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    temporary = folder / ".status.json.tmp"
-    temporary.write_text(json.dumps(status))
-    os.replace(temporary, folder / "status.json")
+    atomic.write_text(folder / "status.json", json.dumps(status))
 
 
 def write_sample_results(results_dir: str | os.PathLike, subjects: tuple[str, ...] = ("sub-01", "sub-02"),
