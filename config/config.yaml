@@ -85,6 +85,12 @@ smoothing:
       data_weight: 0.003
       fairing_passes: 2
       volume_tolerance: 0.01
+      # triangle-quality step after fairing (spineflow.relaxation): tangential relaxation on
+      # the faired surface, rims/ridges sharper than the feature angle and patch borders
+      # slide only along themselves; 0 iterations: off
+      relax_iterations: 6
+      relax_step: 0.8
+      relax_feature_angle_deg: 40.0
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
 discs:
@@ -106,6 +112,9 @@ discs:
       penetration_tolerance: 0.05
       repair_rounds: 0
       conform_faces: false
+      relax_iterations: 0
+      relax_step: 0.8
+      relax_feature_angle_deg: 40.0
     default:
       method: conforming
       taubin_lambda: 0.5
@@ -122,6 +131,10 @@ discs:
       penetration_tolerance: 0.05
       repair_rounds: 3
       conform_faces: true
+      # the same quality step on the disc's own vertices (shared nodes held); 0: off
+      relax_iterations: 6
+      relax_step: 0.8
+      relax_feature_angle_deg: 40.0
 qc:
   thresholds:
     boundary_edges: {fail_above: 0}

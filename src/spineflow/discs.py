@@ -57,6 +57,7 @@ from .interface import ZERO_AREA_MM2, exact_matches
 from .labels import disc_neighbours
 from .mesh import SurfaceMesh, atomic_path
 from .params import PAPER_CONTACT_THRESHOLD_MM
+from .relaxation import RelaxParams, relax_surface
 from .smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
 
 if TYPE_CHECKING:
@@ -106,6 +107,9 @@ class DiscParams:
     penetration_tolerance: float = 0.05
     repair_rounds: int = 3
     conform_faces: bool = True
+    relax_iterations: int = 6
+    relax_step: float = 0.8
+    relax_feature_angle_deg: float = 40.0
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -116,6 +120,7 @@ class DiscParams:
             raise ValueError("iterations and rounds must be >= 0")
         if self.dilation <= -1:
             raise ValueError("dilation must be > -1")
+        RelaxParams(self.relax_iterations, self.relax_step, self.relax_feature_angle_deg)
 
     def threshold(self, vertebra_label: int) -> float:
         """Contact distance threshold in mm for ``vertebra_label``."""
@@ -148,7 +153,8 @@ class DiscParams:
 
 PRESETS: dict[str, DiscParams] = {
     "paper": DiscParams(method="paper", iterations=30, dilation=0.05, post_iterations=10,
-                        max_displacement_voxels=None, repair_rounds=0, conform_faces=False),
+                        max_displacement_voxels=None, repair_rounds=0, conform_faces=False,
+                        relax_iterations=0),
     "default": DiscParams(),
 }
 
@@ -182,6 +188,10 @@ _PRESET_SCHEMA = {
         "penetration_tolerance": {"type": "number", "minimum": 0},
         "repair_rounds": {"type": "integer", "minimum": 0},
         "conform_faces": {"type": "boolean"},
+        "relax_iterations": {"type": "integer", "minimum": 0},
+        "relax_step": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+        "relax_feature_angle_deg": {"type": "number", "exclusiveMinimum": 0,
+                                    "exclusiveMaximum": 180},
     },
 }
 
@@ -403,7 +413,25 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     info["projected_vertices"] = int(projected.sum())
     smoothed, info["unfolded_vertices"], info["bad_faces"] = _unfold(smoothed, raw, average,
                                                                      ~pinned)
-    return smoothed, interface, owner, partner
+    return smoothed, interface, owner, partner, pinned
+
+
+def _relax_disc(mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: DiscParams,
+                info: dict) -> SurfaceMesh:
+    """The quality step on the disc's free vertices; ``held`` (n,) (the shared nodes, the
+    vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared."""
+    n = len(raw.vertices)
+    fixed = np.ones(len(mesh.vertices), dtype=bool)
+    fixed[:n] = held[:n]
+    reference_raw = np.concatenate([raw.vertices, mesh.vertices[n:]])
+    relaxed, relax_info = relax_surface(
+        mesh.vertices, mesh.faces, mesh.vertex_data.get("outside_label"),
+        RelaxParams(params.relax_iterations, params.relax_step, params.relax_feature_angle_deg),
+        fixed=fixed, raw_vertices=reference_raw)
+    info.update(relax_info)
+    info["bad_faces"] = int(_bad_faces(relaxed, mesh.faces,
+                                       face_normals(reference_raw, mesh.faces)).sum())
+    return mesh.with_vertices(relaxed)
 
 
 def _project_offenders(smoothed, free, vertebrae, indexes, params) -> np.ndarray:
@@ -709,8 +737,8 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, indexes,
                                                      params, info)
     else:
-        vertices, interface, owner, partner = _conforming(raw_disc, disc_label, vertebrae,
-                                                          indexes, params, affine, info)
+        vertices, interface, owner, partner, held = _conforming(
+            raw_disc, disc_label, vertebrae, indexes, params, affine, info)
     mesh = raw_disc.with_vertices(vertices, interface=interface.astype(np.uint8),
                                   interface_vertebra=owner.astype(np.int32))
     info["conformed_patches"] = info["appended_vertices"] = 0
@@ -723,6 +751,9 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         vertices = mesh.vertices
         interface = mesh.vertex_data["interface"] == 1
         owner = mesh.vertex_data["interface_vertebra"]
+    if params.method == "conforming" and params.relax_iterations:
+        mesh = _relax_disc(mesh, raw_disc, interface | held, params, info)
+        vertices = mesh.vertices
     records = []
     for label in sorted(vertebrae):
         index = np.flatnonzero(interface & (owner == label))

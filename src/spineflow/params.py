@@ -61,6 +61,9 @@ DEFAULT_PRESET: dict[str, Any] = {
     "data_weight": 0.003,
     "fairing_passes": 2,
     "volume_tolerance": 0.01,
+    "relax_iterations": 6,
+    "relax_step": 0.8,
+    "relax_feature_angle_deg": 40.0,
 }
 
 CONVENTIONAL_PRESET: dict[str, Any] = {
@@ -100,6 +103,12 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
                                     "the endplate normals from the previous result"),
         "volume_tolerance": ("fraction", "largest volume change of the walls, fraction of the "
                                          "raw volume"),
+        "relax_iterations": ("count", "tangential relaxation steps on the faired surface "
+                                      "(the triangle-quality step; 0: off)"),
+        "relax_step": ("unit", "fraction of the step to the area-weighted centroid per "
+                               "relaxation iteration"),
+        "relax_feature_angle_deg": ("angle", "surface sides meeting at more than this angle "
+                                             "(degrees) make a ridge the relaxation keeps"),
     },
     "hc_laplace": {
         "hc_iterations": ("count", "HC Laplace iterations (MeshLab's filter)"),
@@ -128,6 +137,8 @@ class VertebraParams:
     data_weight : ``bounded_fairing``: weight of the distance to the raw position.
     fairing_passes : ``bounded_fairing``: solves, normals re-estimated between them.
     volume_tolerance : ``bounded_fairing``: largest wall volume change, fraction of raw.
+    relax_iterations, relax_step, relax_feature_angle_deg : ``bounded_fairing``: the
+        tangential relaxation after fairing (:mod:`spineflow.relaxation`).
     hc_iterations : ``hc_laplace``: iterations.
     """
 
@@ -146,6 +157,9 @@ class VertebraParams:
     data_weight: float | None = None
     fairing_passes: int | None = None
     volume_tolerance: float | None = None
+    relax_iterations: int | None = None
+    relax_step: float | None = None
+    relax_feature_angle_deg: float | None = None
     hc_iterations: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -201,6 +215,8 @@ def _check(kind: str, value: Any, where: str) -> Any:
         raise ValueError(f"{where}: must be in [0, 1), got {value}")
     if kind == "unit" and not 0 < value <= 1:
         raise ValueError(f"{where}: must be in (0, 1], got {value}")
+    if kind == "angle" and not 0 < value < 180:
+        raise ValueError(f"{where}: must be in (0, 180) degrees, got {value}")
     if kind == "negative" and not value < 0:
         raise ValueError(f"{where}: must be < 0, got {value}")
     return value
@@ -302,6 +318,7 @@ def _value_schema(kind: str) -> dict[str, Any]:
         "unit": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
         "fraction": {"type": "number", "minimum": 0, "exclusiveMaximum": 1},
         "negative": {"type": "number", "exclusiveMaximum": 0},
+        "angle": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
     }[kind]
     if kind in ("method", "order"):
         return scalar

@@ -42,6 +42,8 @@ from .geometry import SurfaceIndex, face_normals, signed_volume, vertex_normals
 from .labels import DISC_LABELS
 from .mesh import SurfaceMesh
 from .params import VertebraParams
+from .interface import exact_matches
+from .relaxation import RelaxParams, relax_surface
 from .smoothing import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
                         laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency,
                         volume_gradient)
@@ -166,6 +168,7 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         vertices = _selective_laplace(raw, endplate, params, record)
     elif params.method == "bounded_fairing":
         vertices = _bounded_fairing(raw, params, affine, record)
+        vertices = _relax(raw, vertices, params, discs, record)
     elif params.method == "hc_laplace":
         vertices = hc_laplace_smooth(raw.vertices, raw.faces, params.hc_iterations)
         record["passes"].append({"name": "hc_laplace", "vertices": "all",
@@ -178,6 +181,75 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
     record["max_displacement_mm"] = float(displacement.max(initial=0.0))
     record["mean_displacement_mm"] = float(displacement.mean()) if len(displacement) else 0.0
     return raw.with_vertices(vertices, endplate=endplate.astype(np.uint8)), record
+
+
+def _relax(raw: SurfaceMesh, vertices: np.ndarray, params: VertebraParams,
+           discs: Sequence[SurfaceMesh | SurfaceIndex], record: dict[str, Any]) -> np.ndarray:
+    """The quality step (:func:`spineflow.relaxation.relax_surface`) on the faired surface.
+
+    The regions are the raw mesh's ``outside_label`` parts, so each disc-facing patch is
+    relaxed within itself and its border row slides only along itself. Held: the corners
+    of raw disc triangles on the patch that the vertebra does not have (marching-cubes
+    ambiguities resolved differently on the two sides), so those disc triangles keep the
+    shape bounded fairing gave them. Off when ``relax_iterations`` is 0 or unset.
+    """
+    if not params.relax_iterations:
+        return vertices
+    relax = RelaxParams(params.relax_iterations, params.relax_step,
+                        params.relax_feature_angle_deg)
+    kind = raw.vertex_data.get("outside_label")
+    fixed, guard = _disc_triangles(raw, discs)
+    relaxed, info = relax_surface(vertices, raw.faces, kind, relax, fixed=fixed,
+                                  raw_vertices=raw.vertices, guard_triangles=guard)
+    record["passes"].append({"name": "relaxation", **info, "step": params.relax_step,
+                             "feature_angle_deg": params.relax_feature_angle_deg,
+                             "held_foreign_corners": int(fixed.sum())})
+    return relaxed
+
+
+def _disc_triangles(raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex]
+                    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+    """What the relaxation must respect of the adjacent raw discs' triangles.
+
+    Returns ``held`` (n,) bool: corners of raw disc triangles whose three corners are all
+    bit-identical to vertebra vertices but which the vertebra lacks (marching-cubes
+    ambiguities resolved differently on the two sides); and the guard triangles of
+    :func:`spineflow.relaxation.relax_surface`: the disc triangles with one or two
+    shared corners, their other corners at the raw disc positions, with raw normals (so
+    a sliding patch border cannot fold the disc's wall next to it), or None.
+    """
+    n = len(raw.vertices)
+    held = np.zeros(n, dtype=bool)
+    if not len(raw.faces):
+        return held, None
+    key = np.array([n * n, n, 1], dtype=np.int64)
+    own = np.sort(np.sort(raw.faces, axis=1).astype(np.int64) @ key)
+    guard_faces, guard_points, guard_normals = [], [], []
+    offset = n
+    for disc in discs:
+        mesh = disc.mesh if isinstance(disc, SurfaceIndex) else disc
+        match = exact_matches(mesh.vertices, raw.vertices)
+        triangles = match[mesh.faces]
+        shared = (triangles >= 0).sum(axis=1)
+        inside = triangles[shared == 3]
+        if len(inside):
+            keys = np.sort(inside, axis=1).astype(np.int64) @ key
+            where = np.minimum(np.searchsorted(own, keys), len(own) - 1)
+            held[inside[own[where] != keys].ravel()] = True
+        border = np.flatnonzero((shared == 1) | (shared == 2))
+        if len(border):
+            corners = mesh.faces[border]
+            used = np.unique(corners[match[corners] < 0])
+            renumber = np.full(len(mesh.vertices), -1, dtype=np.int64)
+            renumber[used] = offset + np.arange(len(used))
+            guard_faces.append(np.where(match[corners] >= 0, match[corners], renumber[corners]))
+            guard_points.append(mesh.vertices[used])
+            guard_normals.append(face_normals(mesh.vertices, corners))
+            offset += len(used)
+    if not guard_faces:
+        return held, None
+    return held, (np.concatenate(guard_faces), np.concatenate(guard_points),
+                  np.concatenate(guard_normals))
 
 
 def _selective_laplace(raw: SurfaceMesh, endplate: np.ndarray, params: VertebraParams,

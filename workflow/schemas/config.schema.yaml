@@ -28,10 +28,15 @@ properties:
       fill_cavities: {type: boolean}
     required: [min_fragment_fraction, min_structure_voxels, fill_cavities]
   smoothing:
-    description: vertebra smoothing presets (schema from spineflow.params.SMOOTHING_SCHEMA)
+    description: >-
+      vertebra smoothing presets (schema from spineflow.params.SMOOTHING_SCHEMA; the
+      bounded_fairing method's quality step: relax_iterations integer >= 0, relax_step in
+      (0, 1], relax_feature_angle_deg in (0, 180))
     type: object
   discs:
-    description: disc smoothing presets (schema from spineflow.discs.DISC_CONFIG_SCHEMA)
+    description: >-
+      disc smoothing presets (schema from spineflow.discs.DISC_CONFIG_SCHEMA; the same
+      relax_iterations, relax_step, relax_feature_angle_deg for the conforming method)
     type: object
   qc:
     type: object

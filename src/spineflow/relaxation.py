@@ -1,0 +1,385 @@
+"""Feature-aware tangential relaxation: better triangles on a smoothed surface, same shape.
+
+Bounded fairing moves every vertex along its marching-cubes edge, which can bring the
+corners of one triangle together (smallest angles below 1 degree). This step moves the
+vertices *along* the faired surface instead, so the shape stays and the triangles even out:
+
+1. Each movable vertex steps towards the area-weighted centroid of its triangles
+   (``c_i = sum_f A_f g_f / sum_f A_f``, ``g_f`` the face centroid), damped by ``step``.
+2. The step is restricted to the directions the surface allows there, from the
+   area-weighted normal tensor of the *reference* (faired) surface at the vertex,
+   ``T_i = sum_f A_f n_f n_f^T / sum_f A_f`` with eigenvalues ``l1 >= l2 >= l3``:
+   a flat vertex (``l2 / l1`` below ``tan^2(feature_angle / 2)``) moves in its tangent
+   plane, a ridge vertex (``l2`` above, ``l3`` below) only along the ridge, a corner
+   (``l3`` above too) not at all. A sharp rim whose two sides meet at more than
+   ``feature_angle`` therefore keeps vertices on its crest.
+3. Region borders are lines: where vertices of two kinds meet (``kind``, e.g. the label
+   of the voxel outside each marching-cubes vertex), the row of the larger kind is a
+   border line (a disc-facing patch over a vertebra-contact patch over background
+   ``0``). A border vertex moves only along its line (towards the middle of its two line
+   neighbours) and is put back on the reference border polyline (its two reference
+   segments), so the patch border is kept as a curve; a border vertex with other than
+   two line neighbours (a junction, a one-vertex-wide patch) is held.
+4. Every other moved vertex is put back onto the reference surface (its closest point).
+5. A vertex is reverted to its previous position while any of its faces would turn
+   over against the reference surface's normal there, or against the raw face normal
+   (no triangle flips; a face already bad before the step is not held against it).
+
+Vertices with ``fixed`` set are bit-identical on output (the disc's shared contact
+vertices, which are the vertebra's already relaxed nodes). Vertex order and faces never
+change: relaxed vertex ``i`` is input vertex ``i``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .geometry import face_normals
+
+# A face counts as turned over when its unit normal makes an angle of more than about
+# 84 degrees with the reference normal there (cosine below this value).
+TURNED_COSINE = 0.1
+
+
+@dataclass(frozen=True)
+class RelaxParams:
+    """Parameters of :func:`relax_surface`.
+
+    Attributes
+    ----------
+    iterations : relaxation steps (0: off).
+    step : fraction of the step to the area-weighted centroid taken each iteration, (0, 1].
+    feature_angle_deg : two surface sides meeting at more than this angle (degrees)
+        make a ridge (vertices move only along it); three, a corner (held).
+    """
+
+    iterations: int = 6
+    step: float = 0.8
+    feature_angle_deg: float = 40.0
+    guard_angle_deg: float = 15.0
+    rescue_iterations: int = 3
+    rescue_angle_deg: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0:
+            raise ValueError(f"relaxation iterations must be >= 0, got {self.iterations}")
+        if not 0 < self.step <= 1:
+            raise ValueError(f"relaxation step must be in (0, 1], got {self.step}")
+        if not 0 < self.feature_angle_deg < 180:
+            raise ValueError(f"feature angle must be in (0, 180) degrees, "
+                             f"got {self.feature_angle_deg}")
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(vectors, axis=-1, keepdims=True)
+    return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
+
+
+def _per_vertex(faces: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum of per-face ``values`` (m,) or (m, k) over each vertex's faces, (n,) or (n, k)."""
+    corners = faces.ravel()
+    if values.ndim == 1:
+        return np.bincount(corners, weights=np.repeat(values, 3), minlength=n)
+    return np.column_stack([np.bincount(corners, weights=np.repeat(values[:, k], 3),
+                                        minlength=n) for k in range(values.shape[1])])
+
+
+def motion_projectors(vertices: np.ndarray, faces: np.ndarray,
+                      feature_angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vertex projector onto the directions it may slide in, from the normal tensor.
+
+    Returns ``projectors`` (n, 3, 3) (tangent plane, ridge direction or zero, see the
+    module docstring) and ``feature`` (n,) int8: 0 flat, 1 ridge, 2 corner.
+    """
+    n = len(vertices)
+    area_vectors = face_normals(vertices, faces)
+    doubled = np.linalg.norm(area_vectors, axis=1)
+    unit = _unit(area_vectors)
+    outer = (unit[:, :, None] * unit[:, None, :]).reshape(-1, 9) * doubled[:, None]
+    tensor = _per_vertex(faces, outer, n).reshape(n, 3, 3)
+    weight = _per_vertex(faces, doubled, n)
+    tensor /= np.maximum(weight, 1e-300)[:, None, None]
+    values, vectors = np.linalg.eigh(tensor)  # ascending: values[:, 2] is the largest
+    ratio = np.tan(np.radians(feature_angle_deg) / 2.0) ** 2
+    top = np.maximum(values[:, 2], 1e-300)
+    ridge = values[:, 1] > ratio * top
+    corner = values[:, 0] > ratio * top
+    feature = np.where(corner, 2, np.where(ridge, 1, 0)).astype(np.int8)
+    smallest = vectors[:, :, 0]
+    middle = vectors[:, :, 1]
+    projectors = (smallest[:, :, None] * smallest[:, None, :])
+    flat = feature == 0
+    projectors[flat] += middle[flat][:, :, None] * middle[flat][:, None, :]
+    projectors[corner] = 0.0
+    projectors[weight <= 0] = 0.0
+    return projectors, feature
+
+
+def border_lines(faces: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Border line vertices and their two line neighbours.
+
+    A line edge joins two vertices of one kind ``k`` and lies on a face whose third vertex
+    has a smaller kind (so the larger kind's row is the line). Returns ``line`` (n,) bool
+    (vertices on a line edge) and ``neighbours`` (n, 2) int: the two line neighbours of a
+    line vertex with exactly two, -1 otherwise (such line vertices are held).
+    """
+    n = len(kind)
+    kind = np.asarray(kind)
+    edges = []
+    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        i, j, other = faces[:, a], faces[:, b], faces[:, c]
+        keep = (kind[i] == kind[j]) & (kind[other] < kind[i])
+        edges.append(np.column_stack([i[keep], j[keep]]))
+    pairs = np.sort(np.concatenate(edges), axis=1)
+    pairs = np.unique(pairs, axis=0) if len(pairs) else pairs.reshape(0, 2)
+    line = np.zeros(n, dtype=bool)
+    neighbours = np.full((n, 2), -1, dtype=np.int64)
+    if not len(pairs):
+        return line, neighbours
+    line[pairs.ravel()] = True
+    ends = np.concatenate([pairs, pairs[:, ::-1]])
+    order = np.argsort(ends[:, 0], kind="stable")
+    ends = ends[order]
+    count = np.bincount(ends[:, 0], minlength=n)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    two = np.flatnonzero(count == 2)
+    neighbours[two, 0] = ends[start[two], 1]
+    neighbours[two, 1] = ends[start[two] + 1, 1]
+    return line, neighbours
+
+
+def _closest_on_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(k, 3) closest points of ``points`` (k, 3) on the segments ``a``-``b`` (k, 3)."""
+    ab = b - a
+    length2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.einsum("ij,ij->i", points - a, ab) / np.maximum(length2, 1e-300)
+    return a + np.clip(t, 0.0, 1.0)[:, None] * ab
+
+
+def smallest_angles(vertices: np.ndarray, faces: np.ndarray,
+                    normals: np.ndarray | None = None) -> np.ndarray:
+    """(m,) smallest corner angle of each face, degrees (0 for a degenerate face).
+
+    The smallest angle is opposite the shortest side ``a``: ``sin A = |n| / (b c)``
+    (``n`` the area vector, :func:`spineflow.geometry.face_normals`, if already computed).
+    """
+    corners = vertices[faces]
+    normals = face_normals(vertices, faces) if normals is None else normals
+    squared = np.stack([np.einsum("ij,ij->i", d, d) for d in
+                        (corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 1],
+                         corners[:, 0] - corners[:, 2])], axis=1)
+    others = np.prod(squared, axis=1) / np.maximum(squared.min(axis=1), 1e-300)
+    sine = np.linalg.norm(normals, axis=1) / np.sqrt(np.maximum(others, 1e-300))
+    return np.degrees(np.arcsin(np.clip(sine, 0.0, 1.0)))
+
+
+def _face_state(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray,
+                raw_normals: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area vectors (m, 3), turned over (m,) bool (against the reference normals, or the
+    raw ones) and smallest angles (m,) degrees of ``faces``."""
+    normals = face_normals(vertices, faces)
+    length = np.linalg.norm(normals, axis=1)
+    turned = np.einsum("ij,ij->i", normals, reference_normals) <= TURNED_COSINE * length
+    if raw_normals is not None:
+        turned |= np.einsum("ij,ij->i", normals, raw_normals) <= 0
+    return normals, turned, smallest_angles(vertices, faces, normals)
+
+
+def _turned(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray,
+            raw_normals: np.ndarray | None) -> np.ndarray:
+    """(m,) bool: faces turned over against the reference normals (or the raw ones)."""
+    return _face_state(vertices, faces, reference_normals, raw_normals)[1]
+
+
+def _guard_turned(vertices: np.ndarray, guard: tuple[np.ndarray, np.ndarray, np.ndarray]
+                  ) -> np.ndarray:
+    """(k,) bool: guard triangles turned over against their raw normals (see
+    :func:`relax_surface`)."""
+    guard_faces, guard_points, guard_normals = guard
+    combined = np.concatenate([vertices, guard_points])
+    return np.einsum("ij,ij->i", face_normals(combined, guard_faces), guard_normals) <= 0
+
+
+def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
+             params: RelaxParams, free_index: np.ndarray, line_index: np.ndarray,
+             line_neighbours: np.ndarray, prev_reference: np.ndarray,
+             next_reference: np.ndarray, projectors: np.ndarray, moving: np.ndarray,
+             scene, reference_normals: np.ndarray, raw_normals: np.ndarray | None,
+             state: dict, guard: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+             ) -> np.ndarray:
+    """One relaxation step of the ``free_index`` and ``line_index`` vertices; returns the
+    new vertices (n, 3). ``projectors`` (n, 3, 3): the directions each free vertex may take;
+    ``moving`` (n,) bool: the vertices this step may move. ``guard``: see
+    :func:`relax_surface` (``guard_triangles``)."""
+    import open3d as o3d
+
+    n = len(current)
+    normals, bad_before, angles_before = _face_state(current, faces, reference_normals,
+                                                     raw_normals)
+    if guard is not None:
+        guard_faces = guard[0]
+        guard_before = _guard_turned(current, guard)
+    area = np.linalg.norm(normals, axis=1)
+    centroid = current[faces].mean(axis=1)
+    weight = _per_vertex(faces, area, n)
+    target = _per_vertex(faces, centroid * area[:, None], n)
+    target = np.divide(target, weight[:, None], out=current.copy(), where=weight[:, None] > 0)
+    proposal = current.copy()
+    if len(free_index):
+        move = params.step * (target[free_index] - current[free_index])
+        move = np.einsum("ijk,ik->ij", projectors[free_index], move)
+        answer = scene.compute_closest_points(o3d.core.Tensor(
+            (current[free_index] + move).astype(np.float32)))
+        proposal[free_index] = answer["points"].numpy().astype(np.float64)
+    if len(line_index):
+        before = current[line_neighbours[line_index, 0]]
+        after = current[line_neighbours[line_index, 1]]
+        tangent = _unit(after - before)
+        middle = 0.5 * (before + after) - current[line_index]
+        move = params.step * np.einsum("ij,ij->i", middle, tangent)[:, None] * tangent
+        moved = current[line_index] + move
+        here = reference[line_index]
+        first = _closest_on_segments(moved, prev_reference, here)
+        second = _closest_on_segments(moved, here, next_reference)
+        closer = (np.einsum("ij,ij->i", first - moved, first - moved)
+                  <= np.einsum("ij,ij->i", second - moved, second - moved))
+        proposal[line_index] = np.where(closer[:, None], first, second)
+    # undo moves that turn a face over, or make a poor face worse, until none does
+    changed = moving.copy()
+    for _ in range(100):
+        check = np.flatnonzero(changed[faces].any(axis=1))
+        if not len(check):
+            break
+        _, turned, angles = _face_state(proposal, faces[check], reference_normals[check],
+                                        None if raw_normals is None else raw_normals[check])
+        worse = angles < np.minimum(angles_before[check], params.guard_angle_deg)
+        turned &= ~bad_before[check]
+        bad = check[turned | worse]
+        corners = faces[bad].ravel()
+        if guard is not None:
+            guard_bad = _guard_turned(proposal, guard) & ~guard_before
+            corners = np.concatenate([corners, guard_faces[guard_bad].ravel()])
+            corners = corners[corners < n]
+        if not len(corners):
+            break
+        corners = np.unique(corners)
+        corners = corners[np.any(proposal[corners] != current[corners], axis=1)]
+        if not len(corners):
+            break
+        state["reverted"] += len(corners)
+        proposal[corners] = current[corners]
+        changed = np.zeros(n, dtype=bool)
+        changed[corners] = True
+    return proposal
+
+
+def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | None = None,
+                  params: RelaxParams | None = None, fixed: np.ndarray | None = None,
+                  raw_vertices: np.ndarray | None = None,
+                  guard_triangles: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, dict[str, Any]]:
+    """Tangential relaxation of a closed surface on itself (see the module docstring).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64 the smoothed (reference) surface, world mm.
+    faces : (m, 3) int triangles, outward.
+    kind : (n,) int region of each vertex (e.g. ``outside_label``); None: one region.
+    params : :class:`RelaxParams` (defaults when None).
+    fixed : (n,) bool vertices kept bit-identical.
+    raw_vertices : (n, 3) the raw positions; when given, no face may turn over against
+        its raw normal either.
+    guard_triangles : ``(corners (k, 3) int, points (p, 3), raw normals (k, 3))``:
+        triangles of another mesh that no move may turn over against their raw normal;
+        corner ``i < n`` is vertex ``i`` of this surface, ``n + j`` is the fixed point
+        ``j`` (e.g. a disc's triangles at the shared patch border, its own corners at
+        their raw positions).
+
+    Returns
+    -------
+    vertices : (n, 3) float64 relaxed vertices, world mm, on the reference surface.
+    info : ``relax_iterations``, ``relax_line_vertices``, ``relax_ridge_vertices``,
+        ``relax_held_vertices`` (corners, junctions and ``fixed``),
+        ``relax_reverted_moves`` (vertex moves undone against a flip, summed over the
+        iterations), ``relax_mean_move_mm``, ``relax_max_move_mm``.
+    """
+    params = RelaxParams() if params is None else params
+    reference = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(reference)
+    kind = np.zeros(n, dtype=np.int64) if kind is None else np.asarray(kind, dtype=np.int64)
+    fixed = np.zeros(n, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
+    info: dict[str, Any] = {"relax_iterations": params.iterations}
+    if params.iterations == 0 or n == 0 or len(faces) == 0:
+        info.update(relax_line_vertices=0, relax_ridge_vertices=0, relax_held_vertices=0,
+                    relax_reverted_moves=0, relax_mean_move_mm=0.0, relax_max_move_mm=0.0)
+        return reference.copy(), info
+    projectors, feature = motion_projectors(reference, faces, params.feature_angle_deg)
+    line, line_neighbours = border_lines(faces, kind)
+    on_line = line & (line_neighbours[:, 0] >= 0)
+    held = fixed | (line & ~on_line) | (feature == 2)
+    sliding = on_line & ~held
+    free = ~held & ~line
+    free_index = np.flatnonzero(free)
+    line_index = np.flatnonzero(sliding)
+    moving = free | sliding
+    # reference surface normal at each face: the mean of its corners' vertex normals
+    reference_vertex_normals = _unit(_per_vertex(faces, face_normals(reference, faces), n))
+    reference_normals = _unit(reference_vertex_normals[faces].sum(axis=1))
+    raw_normals = None if raw_vertices is None else face_normals(
+        np.asarray(raw_vertices, dtype=np.float64), faces)
+    prev_reference = reference[line_neighbours[line_index, 0]]
+    next_reference = reference[line_neighbours[line_index, 1]]
+    scene = None
+    if len(free_index):
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
+                            o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+    state = {"reverted": 0}
+    tangent_planes = np.eye(3)[None] - reference_vertex_normals[:, :, None] * \
+        reference_vertex_normals[:, None, :]
+    current = reference.copy()
+    for _ in range(params.iterations):
+        current = _iterate(current, reference, faces, params, free_index, line_index,
+                           line_neighbours, prev_reference, next_reference, projectors,
+                           moving, scene, reference_normals, raw_normals, state,
+                           guard_triangles)
+    rescued = np.zeros(n, dtype=bool)
+    for _ in range(params.rescue_iterations):
+        # faces still poor or turned over: their corners (other than ``fixed``) may leave
+        # lines and ridges, in the tangent plane
+        _, turned, angles = _face_state(current, faces, reference_normals, raw_normals)
+        poor = (angles < params.rescue_angle_deg) | turned
+        corners = np.zeros(n, dtype=bool)
+        corners[faces[poor].ravel()] = True
+        corners &= ~fixed
+        if not corners.any():
+            break
+        rescued |= corners
+        if scene is None:
+            import open3d as o3d
+
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(
+                o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
+                o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+        current = _iterate(current, reference, faces, params, np.flatnonzero(corners),
+                           np.zeros(0, dtype=np.int64), line_neighbours, prev_reference[:0],
+                           next_reference[:0], tangent_planes, corners, scene,
+                           reference_normals, raw_normals, state, guard_triangles)
+    moving = moving | rescued
+    reverted = state["reverted"]
+    current[~moving] = reference[~moving]
+    distance = np.linalg.norm(current - reference, axis=1)
+    info.update(relax_line_vertices=int(line.sum()), relax_ridge_vertices=int((feature == 1).sum()),
+                relax_held_vertices=int(held.sum()), relax_reverted_moves=int(reverted),
+                relax_mean_move_mm=float(distance.mean()), relax_max_move_mm=float(distance.max()))
+    return current, info
+
+
+__all__ = ["RelaxParams", "relax_surface", "motion_projectors", "border_lines"]
