@@ -43,6 +43,17 @@ CASES = {
 
 METRICS = ("endplate_mean", "endplate_p95", "rim_mean", "rim_p95", "overall_mean", "overall_p95",
            "volume_change_pct", "signed_mean")
+QUALITY = ("min_angle_deg", "angle_p1_deg", "below_10_deg_pct")
+
+
+def triangle_angles(mesh: SurfaceMesh) -> dict[str, float]:
+    """Smallest triangle angle (deg), 1st percentile of the per-triangle smallest angle
+    (deg) and the share of triangles whose smallest angle is below 10 deg (%)."""
+    from spineflow.relaxation import smallest_angles
+
+    angles = smallest_angles(mesh.vertices, mesh.faces)
+    return {"min_angle_deg": float(angles.min()), "angle_p1_deg": float(np.percentile(angles, 1)),
+            "below_10_deg_pct": float(100.0 * np.mean(angles < 10.0))}
 
 
 def _vertebrae(raw: Meshes) -> list[str]:
@@ -179,7 +190,7 @@ def slicer(raw: Meshes, label_map: LabelMap, smoothing_factor: float = 0.5) -> M
 
 # ------------------------------------------------------------------ spineflow presets
 
-def _preset(preset: str) -> Callable[[Meshes, LabelMap], Meshes]:
+def _preset(preset: str, overrides: dict | None = None) -> Callable[[Meshes, LabelMap], Meshes]:
     def run(raw: Meshes, label_map: LabelMap) -> Meshes:
         from spineflow.labels import vertebra_above
         from spineflow.params import resolve_vertebra_params
@@ -191,10 +202,13 @@ def _preset(preset: str) -> Callable[[Meshes, LabelMap], Meshes]:
             above = vertebra_above(label)
             discs = [raw[structure_name(100 + x)] for x in (above, label)
                      if x is not None and structure_name(100 + x) in raw]
-            params = resolve_vertebra_params(None, label, preset)
+            section = None if overrides is None else {
+                "preset": preset, "presets": {preset: overrides}, "overrides": {}}
+            params = resolve_vertebra_params(section, label, preset)
             out[name], _ = smooth_vertebra(raw[name], label, discs, params, label_map.affine)
         return out
-    run.__doc__ = f"spineflow.vertebra.smooth_vertebra with the {preset!r} preset."
+    run.__doc__ = (f"spineflow.vertebra.smooth_vertebra with the {preset!r} preset"
+                   + (f" and {overrides}." if overrides else "."))
     return run
 
 
@@ -205,6 +219,7 @@ METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
     "surfacenets": surfacenets,
     "slicer": slicer,
     "paper": _preset("paper"),
+    "default_no_relax": _preset("default", {"relax_iterations": 0}),
     "default": _preset("default"),
 }
 
@@ -236,14 +251,17 @@ def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels,
             scores = score_surface(meshes[name], truth[name], truth_scene=scenes[name])
             rows.append({"case": case_name, "seed": spec["seed"], "method": method, "structure": name,
                          "vertices": len(meshes[name].vertices), "seconds": seconds,
-                         **{key: scores.get(key, float("nan")) for key in METRICS}})
+                         **{key: scores.get(key, float("nan")) for key in METRICS},
+                         **triangle_angles(meshes[name])})
         print(f"[{case}] {method}: {seconds:.2f} s", file=sys.stderr)
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """Means over the vertebrae (of every seed) of each case and method, one row each."""
+    """Means over the vertebrae (of every seed) of each case and method, one row each; for
+    triangle quality the worst vertebra's smallest angle and 1st percentile, and the mean
+    share of triangles below 10 degrees."""
     header = ["case", "method", "endplate mean", "endplate p95", "rim mean", "rim p95",
-              "overall mean", "overall p95", "volume %"]
+              "overall mean", "overall p95", "volume %", "min angle", "p1 angle", "% < 10 deg"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     keys = ("endplate_mean", "endplate_p95", "rim_mean", "rim_p95", "overall_mean", "overall_p95",
             "volume_change_pct")
@@ -255,6 +273,9 @@ def markdown_table(rows: list[dict]) -> str:
         group = [r for r in rows if r["case"] == case and r["method"] == method]
         means = [np.nanmean([r[key] for r in group]) for key in keys]
         cells = [f"{m:.3f}" for m in means[:-1]] + [f"{means[-1]:+.2f}"]
+        cells += [f"{min(r['min_angle_deg'] for r in group):.1f}",
+                  f"{min(r['angle_p1_deg'] for r in group):.1f}",
+                  f"{np.mean([r['below_10_deg_pct'] for r in group]):.2f}"]
         lines.append(f"| {case} | {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -168,30 +168,31 @@ def smallest_angles(vertices: np.ndarray, faces: np.ndarray,
     """
     corners = vertices[faces]
     normals = face_normals(vertices, faces) if normals is None else normals
-    squared = np.stack([np.einsum("ij,ij->i", d, d) for d in
-                        (corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 1],
-                         corners[:, 0] - corners[:, 2])], axis=1)
-    others = np.prod(squared, axis=1) / np.maximum(squared.min(axis=1), 1e-300)
+    a, b, c = (np.einsum("ij,ij->i", d, d) for d in
+               (corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 1],
+                corners[:, 0] - corners[:, 2]))
+    others = a * b * c / np.maximum(np.minimum(np.minimum(a, b), c), 1e-300)
     sine = np.linalg.norm(normals, axis=1) / np.sqrt(np.maximum(others, 1e-300))
     return np.degrees(np.arcsin(np.clip(sine, 0.0, 1.0)))
 
 
 def _face_state(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray,
                 raw_normals: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area vectors (m, 3), turned over (m,) bool (against the reference normals, or the
-    raw ones) and smallest angles (m,) degrees of ``faces``."""
+    """Area vectors (m, 3), turned over (m,) uint8 (bit 1: against the reference normals,
+    bit 2: against the raw ones) and smallest angles (m,) degrees of ``faces``."""
     normals = face_normals(vertices, faces)
     length = np.linalg.norm(normals, axis=1)
-    turned = np.einsum("ij,ij->i", normals, reference_normals) <= TURNED_COSINE * length
+    turned = (np.einsum("ij,ij->i", normals, reference_normals)
+              <= TURNED_COSINE * length).astype(np.uint8)
     if raw_normals is not None:
-        turned |= np.einsum("ij,ij->i", normals, raw_normals) <= 0
+        turned |= (np.einsum("ij,ij->i", normals, raw_normals) <= 0).astype(np.uint8) << 1
     return normals, turned, smallest_angles(vertices, faces, normals)
 
 
 def _turned(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray,
             raw_normals: np.ndarray | None) -> np.ndarray:
     """(m,) bool: faces turned over against the reference normals (or the raw ones)."""
-    return _face_state(vertices, faces, reference_normals, raw_normals)[1]
+    return _face_state(vertices, faces, reference_normals, raw_normals)[1] > 0
 
 
 def _guard_turned(vertices: np.ndarray, guard: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -201,6 +202,25 @@ def _guard_turned(vertices: np.ndarray, guard: tuple[np.ndarray, np.ndarray, np.
     guard_faces, guard_points, guard_normals = guard
     combined = np.concatenate([vertices, guard_points])
     return np.einsum("ij,ij->i", face_normals(combined, guard_faces), guard_normals) <= 0
+
+
+def _incidence(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Faces grouped by vertex for :func:`_vertex_minimum`: (face of each corner sorted by
+    vertex, start of each vertex's run, vertices with a face)."""
+    corners = faces.ravel()
+    order = np.argsort(corners, kind="stable")
+    count = np.bincount(corners, minlength=n)
+    has_faces = count > 0
+    starts = np.concatenate([[0], np.cumsum(count)[:-1]])[has_faces]
+    return order // 3, starts, has_faces
+
+
+def _vertex_minimum(values: np.ndarray, face_of: np.ndarray, starts: np.ndarray,
+                    has_faces: np.ndarray) -> np.ndarray:
+    """(n,) smallest per-face ``values`` (m,) over each vertex's faces (inf without)."""
+    result = np.full(len(has_faces), np.inf)
+    result[has_faces] = np.minimum.reduceat(values[face_of], starts)
+    return result
 
 
 def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
@@ -247,18 +267,23 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
         closer = (np.einsum("ij,ij->i", first - moved, first - moved)
                   <= np.einsum("ij,ij->i", second - moved, second - moved))
         proposal[line_index] = np.where(closer[:, None], first, second)
-    # undo moves that turn a face over, or make a poor face worse, until none does
+    # undo moves that turn a face over, or lower a vertex's smallest angle below the guard
+    # (where it was above, else below what it was), until none does
+    order, starts, has_faces = state["incidence"]
+    floor = np.minimum(_vertex_minimum(angles_before, order, starts, has_faces),
+                       params.guard_angle_deg)
+    angles_now = angles_before.copy()
     changed = moving.copy()
     for _ in range(100):
-        check = np.flatnonzero(changed[faces].any(axis=1))
+        check = np.flatnonzero(changed[faces[:, 0]] | changed[faces[:, 1]] | changed[faces[:, 2]])
         if not len(check):
             break
-        _, turned, angles = _face_state(proposal, faces[check], reference_normals[check],
-                                        None if raw_normals is None else raw_normals[check])
-        worse = angles < np.minimum(angles_before[check], params.guard_angle_deg)
-        turned &= ~bad_before[check]
-        bad = check[turned | worse]
-        corners = faces[bad].ravel()
+        _, turned, angles_now[check] = _face_state(
+            proposal, faces[check], reference_normals[check],
+            None if raw_normals is None else raw_normals[check])
+        turned = (turned & ~bad_before[check]) > 0  # newly turned, by either measure
+        worse = np.flatnonzero(_vertex_minimum(angles_now, order, starts, has_faces) < floor)
+        corners = np.concatenate([faces[check[turned]].ravel(), worse])
         if guard is not None:
             guard_bad = _guard_turned(proposal, guard) & ~guard_before
             corners = np.concatenate([corners, guard_faces[guard_bad].ravel()])
@@ -266,7 +291,8 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
         if not len(corners):
             break
         corners = np.unique(corners)
-        corners = corners[np.any(proposal[corners] != current[corners], axis=1)]
+        differs = proposal[corners] != current[corners]
+        corners = corners[differs[:, 0] | differs[:, 1] | differs[:, 2]]
         if not len(corners):
             break
         state["reverted"] += len(corners)
@@ -279,8 +305,8 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
 def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | None = None,
                   params: RelaxParams | None = None, fixed: np.ndarray | None = None,
                   raw_vertices: np.ndarray | None = None,
-                  guard_triangles: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-                  ) -> tuple[np.ndarray, dict[str, Any]]:
+                  guard_triangles: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                  extra_faces: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """Tangential relaxation of a closed surface on itself (see the module docstring).
 
     Parameters
@@ -297,6 +323,10 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
         corner ``i < n`` is vertex ``i`` of this surface, ``n + j`` is the fixed point
         ``j`` (e.g. a disc's triangles at the shared patch border, its own corners at
         their raw positions).
+    extra_faces : (k, 3) int triangles over this surface's vertices that another mesh has
+        instead of some of ``faces`` (oriented as ``faces``): they are relaxed as if they
+        were faces too (centroid, no turning over, smallest angles), e.g. a disc's own
+        triangulation of part of the shared patch.
 
     Returns
     -------
@@ -340,7 +370,17 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
                             o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
-    state = {"reverted": 0}
+    if extra_faces is not None and len(extra_faces):
+        extra_faces = np.asarray(extra_faces, dtype=np.int64)
+        reference_normals = np.concatenate([reference_normals, _unit(
+            reference_vertex_normals[extra_faces].sum(axis=1))])
+        if raw_normals is not None:
+            raw_normals = np.concatenate([raw_normals, face_normals(
+                np.asarray(raw_vertices, dtype=np.float64), extra_faces)])
+        own_faces, faces = faces, np.concatenate([faces, extra_faces])
+    else:
+        own_faces = faces
+    state = {"reverted": 0, "incidence": _incidence(faces, n)}
     tangent_planes = np.eye(3)[None] - reference_vertex_normals[:, :, None] * \
         reference_vertex_normals[:, None, :]
     current = reference.copy()
@@ -354,7 +394,7 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
         # faces still poor or turned over: their corners (other than ``fixed``) may leave
         # lines and ridges, in the tangent plane
         _, turned, angles = _face_state(current, faces, reference_normals, raw_normals)
-        poor = (angles < params.rescue_angle_deg) | turned
+        poor = (angles < params.rescue_angle_deg) | (turned > 0)
         corners = np.zeros(n, dtype=bool)
         corners[faces[poor].ravel()] = True
         corners &= ~fixed
@@ -367,7 +407,7 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(
                 o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
-                o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+                o3d.core.Tensor(np.ascontiguousarray(own_faces, dtype=np.uint32)))
         current = _iterate(current, reference, faces, params, np.flatnonzero(corners),
                            np.zeros(0, dtype=np.int64), line_neighbours, prev_reference[:0],
                            next_reference[:0], tangent_planes, corners, scene,

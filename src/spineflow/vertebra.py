@@ -188,22 +188,23 @@ def _relax(raw: SurfaceMesh, vertices: np.ndarray, params: VertebraParams,
     """The quality step (:func:`spineflow.relaxation.relax_surface`) on the faired surface.
 
     The regions are the raw mesh's ``outside_label`` parts, so each disc-facing patch is
-    relaxed within itself and its border row slides only along itself. Held: the corners
-    of raw disc triangles on the patch that the vertebra does not have (marching-cubes
-    ambiguities resolved differently on the two sides), so those disc triangles keep the
-    shape bounded fairing gave them. Off when ``relax_iterations`` is 0 or unset.
+    relaxed within itself and its border row slides only along itself. The raw disc
+    triangles on the patch that the vertebra does not have (marching-cubes ambiguities
+    resolved differently on the two sides) are relaxed with the vertebra's own, and the
+    disc triangles next to the patch border may not turn over, so the disc, which takes
+    these nodes, stays valid. Off when ``relax_iterations`` is 0 or unset.
     """
     if not params.relax_iterations:
         return vertices
     relax = RelaxParams(params.relax_iterations, params.relax_step,
                         params.relax_feature_angle_deg)
     kind = raw.vertex_data.get("outside_label")
-    fixed, guard = _disc_triangles(raw, discs)
-    relaxed, info = relax_surface(vertices, raw.faces, kind, relax, fixed=fixed,
-                                  raw_vertices=raw.vertices, guard_triangles=guard)
+    foreign, guard = _disc_triangles(raw, discs)
+    relaxed, info = relax_surface(vertices, raw.faces, kind, relax, raw_vertices=raw.vertices,
+                                  guard_triangles=guard, extra_faces=foreign)
     record["passes"].append({"name": "relaxation", **info, "step": params.relax_step,
                              "feature_angle_deg": params.relax_feature_angle_deg,
-                             "held_foreign_corners": int(fixed.sum())})
+                             "disc_only_patch_triangles": int(len(foreign))})
     return relaxed
 
 
@@ -211,17 +212,18 @@ def _disc_triangles(raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex
                     ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """What the relaxation must respect of the adjacent raw discs' triangles.
 
-    Returns ``held`` (n,) bool: corners of raw disc triangles whose three corners are all
+    Returns ``foreign`` (k, 3) int: raw disc triangles whose three corners are all
     bit-identical to vertebra vertices but which the vertebra lacks (marching-cubes
-    ambiguities resolved differently on the two sides); and the guard triangles of
+    ambiguities resolved differently on the two sides), in vertebra vertex numbers and
+    orientation; and the guard triangles of
     :func:`spineflow.relaxation.relax_surface`: the disc triangles with one or two
     shared corners, their other corners at the raw disc positions, with raw normals (so
     a sliding patch border cannot fold the disc's wall next to it), or None.
     """
     n = len(raw.vertices)
-    held = np.zeros(n, dtype=bool)
+    held = []
     if not len(raw.faces):
-        return held, None
+        return np.zeros((0, 3), dtype=np.int64), None
     key = np.array([n * n, n, 1], dtype=np.int64)
     own = np.sort(np.sort(raw.faces, axis=1).astype(np.int64) @ key)
     guard_faces, guard_points, guard_normals = [], [], []
@@ -235,7 +237,7 @@ def _disc_triangles(raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex
         if len(inside):
             keys = np.sort(inside, axis=1).astype(np.int64) @ key
             where = np.minimum(np.searchsorted(own, keys), len(own) - 1)
-            held[inside[own[where] != keys].ravel()] = True
+            held.append(inside[own[where] != keys][:, ::-1])
         border = np.flatnonzero((shared == 1) | (shared == 2))
         if len(border):
             corners = mesh.faces[border]
@@ -246,6 +248,7 @@ def _disc_triangles(raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex
             guard_points.append(mesh.vertices[used])
             guard_normals.append(face_normals(mesh.vertices, corners))
             offset += len(used)
+    held = np.concatenate(held) if held else np.zeros((0, 3), dtype=np.int64)
     if not guard_faces:
         return held, None
     return held, (np.concatenate(guard_faces), np.concatenate(guard_points),
