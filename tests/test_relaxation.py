@@ -1,0 +1,275 @@
+"""The quality step: tangential relaxation keeps the surface, rims and the shared interface."""
+
+import numpy as np
+import pytest
+
+from conftest import CT, MRI, TOTALSEG, TOTALSEG_DISCS, signed_volume
+from spineflow.discs import PRESETS, DiscParams, smooth_disc
+from spineflow.geometry import SurfaceIndex, surface_distance
+from spineflow.labels import disc_neighbours, load_label_map, vertebra_above
+from spineflow.params import resolve_vertebra_params
+from spineflow.phantom import make_spine_phantom
+from spineflow.relaxation import RelaxParams, border_lines, relax_surface, smallest_angles
+from spineflow.surface import mask_surface, structure_surfaces
+from spineflow.vertebra import smooth_vertebra
+
+NO_RELAX = {"preset": "default", "presets": {"default": {"relax_iterations": 0}}, "overrides": {}}
+
+
+def smoothed_structures(label_map, section=None, disc_params=None):
+    """{name: (raw, smoothed)} of every vertebra and disc, default presets; and the disc
+    interface records {disc name: records}."""
+    raw, _ = structure_surfaces(label_map)
+    present = {int(n.split("-")[1]) for n in raw if n.startswith("vertebra-")}
+    vertebrae, out = {}, {}
+    for name, mesh in raw.items():
+        if not name.startswith("vertebra-"):
+            continue
+        label = int(name.split("-")[1])
+        above = vertebra_above(label, present)
+        discs = [raw[f"disc-{d}"] for d in (100 + label, None if above is None else 100 + above)
+                 if d is not None and f"disc-{d}" in raw]
+        params = resolve_vertebra_params(section, label)
+        vertebrae[label] = (mesh, smooth_vertebra(mesh, label, discs, params, label_map.affine)[0])
+        out[name] = vertebrae[label]
+    records = {}
+    for name, mesh in raw.items():
+        if not name.startswith("disc-"):
+            continue
+        label = int(name.split("-")[1])
+        nearby = {v: vertebrae[v] for v in disc_neighbours(label, present) if v in vertebrae}
+        disc, records[name], _ = smooth_disc(mesh, label, nearby, disc_params, label_map.affine)
+        out[name] = (mesh, disc)
+    return out, records
+
+
+def quality(mesh):
+    angles = smallest_angles(mesh.vertices, mesh.faces)
+    return float(angles.min()), float(np.percentile(angles, 1))
+
+
+@pytest.fixture(scope="module")
+def mri():
+    return smoothed_structures(load_label_map(MRI))
+
+
+@pytest.fixture(scope="module")
+def phantom_iso():
+    # a phantom nobody tuned on: seed 5, 1.25 mm voxels, LPS
+    label_map = make_spine_phantom(levels=(21, 22, 23), spacing_mm=(1.25, 1.25, 1.25),
+                                   orientation="LPS", seed=5).label_map()
+    return label_map, smoothed_structures(label_map)
+
+
+def test_smallest_angles_equal_the_corner_angles():
+    rng = np.random.default_rng(0)
+    vertices = rng.random((40, 3))
+    faces = np.array([f for f in rng.integers(0, 40, (200, 3)) if len(set(f)) == 3])
+    corners = vertices[faces]
+    expected = []
+    for k in range(3):
+        a = corners[:, (k + 1) % 3] - corners[:, k]
+        b = corners[:, (k + 2) % 3] - corners[:, k]
+        expected.append(np.degrees(np.arccos(np.clip(
+            np.einsum("ij,ij->i", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1),
+            -1, 1))))
+    np.testing.assert_allclose(smallest_angles(vertices, faces), np.min(expected, axis=0),
+                               atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["vertebra-5", "vertebra-6", "vertebra-7", "disc-105",
+                                  "disc-106"])
+def test_angle_targets_on_the_mri_sample(mri, name):
+    structures, _ = mri
+    smallest, p1 = quality(structures[name][1])
+    assert smallest >= 5.0, f"{name}: smallest angle {smallest:.2f} deg"
+    assert p1 >= 20.0, f"{name}: 1st percentile {p1:.2f} deg"
+
+
+@pytest.mark.parametrize("path, scheme, discs", [(CT, "spineps", None),
+                                                 (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS)])
+def test_angle_targets_on_the_ct_samples(path, scheme, discs):
+    structures, _ = smoothed_structures(load_label_map(path, scheme, discs))
+    for name, (_, mesh) in structures.items():
+        smallest, p1 = quality(mesh)
+        assert smallest >= 5.0, f"{name}: smallest angle {smallest:.2f} deg"
+        if name.startswith("vertebra-"):
+            assert p1 >= 20.0, f"{name}: 1st percentile {p1:.2f} deg"
+        else:  # TotalSegmentator's 3 mm discs: disc-119 reaches 18.4 deg
+            assert p1 >= 15.0, f"{name}: 1st percentile {p1:.2f} deg"
+
+
+def test_angle_targets_on_an_unseen_phantom(phantom_iso):
+    _, (structures, _) = phantom_iso
+    assert len(structures) == 5
+    for name, (_, mesh) in structures.items():
+        smallest, p1 = quality(mesh)
+        assert smallest >= 5.0, f"{name}: smallest angle {smallest:.2f} deg"
+        assert p1 >= 20.0, f"{name}: 1st percentile {p1:.2f} deg"
+
+
+def test_anisotropic_phantom_improves_on_raw_marching_cubes():
+    # 1 x 1 x 3.3 mm: the voxel faces themselves make 12 % of the raw triangles < 20 deg;
+    # with fixed connectivity the 1st percentile stays near 15 deg (see the README)
+    label_map = make_spine_phantom(levels=(20, 21), seed=4).label_map()
+    structures, _ = smoothed_structures(label_map)
+    for name, (raw, mesh) in structures.items():
+        smallest, p1 = quality(mesh)
+        raw_smallest, raw_p1 = quality(raw)
+        assert p1 > raw_p1 + 2.0, f"{name}: 1st percentile {p1:.2f}, raw {raw_p1:.2f} deg"
+        assert smallest >= 2.0, f"{name}: smallest angle {smallest:.2f} deg"
+
+
+@pytest.fixture(scope="module")
+def mri_faired():
+    return smoothed_structures(load_label_map(MRI), NO_RELAX, DiscParams(relax_iterations=0))[0]
+
+
+def crest_distance(faired, relaxed_vertices):
+    """Mean distance (mm) of the faired surface's ridge vertices (sides meeting at more
+    than 60 degrees) to the relaxed surface: a cut rim leaves its crest behind."""
+    from spineflow.relaxation import motion_projectors
+
+    _, feature = motion_projectors(faired.vertices, faired.faces, 60.0)
+    ridge = feature == 1
+    assert ridge.sum() > 50
+    return float(surface_distance(faired.vertices[ridge],
+                                  faired.with_vertices(relaxed_vertices)).mean())
+
+
+def test_relaxation_stays_on_the_faired_surface_and_keeps_the_rims(mri, mri_faired):
+    relaxed, _ = mri
+    for name in ("vertebra-5", "vertebra-6", "vertebra-7", "disc-105"):
+        before, after = mri_faired[name][1], relaxed[name][1]
+        np.testing.assert_array_equal(before.faces, after.faces)
+        moved = np.linalg.norm(after.vertices - before.vertices, axis=1)
+        assert moved.mean() > 0.05, f"{name}: the relaxation did not run"
+        if name.startswith("vertebra-"):
+            # every relaxed vertex is on the faired surface (open3d works in float32)
+            assert surface_distance(after.vertices, before).max() < 1e-4
+            assert crest_distance(before, after.vertices) < 0.12
+        volume_change = signed_volume(after.vertices, after.faces) / \
+            signed_volume(before.vertices, before.faces) - 1
+        assert abs(volume_change) < 0.01, f"{name}: volume changed by {volume_change:.4f}"
+
+
+def test_naive_relaxation_would_cut_the_rims(mri_faired):
+    """The crest check above can fail: without feature lines the rims are cut."""
+    raw, before = mri_faired["vertebra-6"]
+    naive, _ = relax_surface(before.vertices, before.faces, None,
+                             RelaxParams(feature_angle_deg=179.0))
+    kept, _ = relax_surface(before.vertices, before.faces, raw.vertex_data["outside_label"])
+    assert crest_distance(before, naive) > 3 * crest_distance(before, kept)
+    assert crest_distance(before, naive) > 0.2
+
+
+def test_disc_takes_the_relaxed_patch_bit_identically(mri, mri_faired):
+    structures, records = mri
+    faired = mri_faired
+    for disc_name, pairs in records.items():
+        disc = structures[disc_name][1]
+        for record in pairs:
+            vertebra = structures[f"vertebra-{record.vertebra_label}"][1]
+            assert len(record) > 500
+            np.testing.assert_array_equal(disc.vertices[record.disc_vertex],
+                                          vertebra.vertices[record.vertebra_vertex])
+            # the shared nodes are the relaxed ones, not the faired ones
+            faired_vertebra = faired[f"vertebra-{record.vertebra_label}"][1]
+            moved = np.linalg.norm(vertebra.vertices[record.vertebra_vertex]
+                                   - faired_vertebra.vertices[record.vertebra_vertex], axis=1)
+            assert moved.max() > 0.1
+            # every disc vertex facing this vertebra is shared (100 %)
+            raw_disc = structures[disc_name][0]
+            facing = np.flatnonzero(raw_disc.vertex_data["outside_label"] == record.vertebra_label)
+            assert np.isin(facing, record.disc_vertex).all()
+
+
+def test_disc_relaxation_keeps_shared_nodes_and_stays_valid(mri):
+    structures, records = mri
+    from spineflow.interface import flipped_faces, merged_edge_counts
+
+    for disc_name in ("disc-105", "disc-106"):
+        raw, disc = structures[disc_name]
+        n = len(raw.vertices)
+        assert merged_edge_counts(disc.vertices, disc.faces) == (0, 0)
+        old = (disc.faces < n).all(axis=1)
+        assert not flipped_faces(disc.vertices, raw.vertices, disc.faces[old]).any()
+        for record in records[disc_name]:
+            vertebra = structures[f"vertebra-{record.vertebra_label}"][1]
+            index = SurfaceIndex(vertebra)
+            free = np.setdiff1d(np.arange(n), record.disc_vertex)
+            # no free disc vertex inside the vertebra (signed distance, 0.05 mm tolerance)
+            import open3d as o3d
+
+            signed = index.scene.compute_signed_distance(
+                o3d.core.Tensor(disc.vertices[free].astype(np.float32)), nsamples=3).numpy()
+            assert signed.min() > -0.05
+
+
+def test_border_lines_slide_along_the_faired_border():
+    # a flat square patch (kind 7) inside background (kind 0), bumpy lattice
+    mask = np.zeros((14, 14, 6), dtype=bool)
+    mask[2:12, 2:12, 2:4] = True
+    outside = np.zeros(mask.shape, dtype=np.int32)
+    outside[4:10, 4:10, 4] = 7  # above the top, in the middle
+    mesh = mask_surface(mask, np.diag([1.0, 1.0, 1.0, 1.0]), outside_labels=outside)
+    kind = mesh.vertex_data["outside_label"]
+    line, neighbours = border_lines(mesh.faces, kind)
+    assert line.any() and set(np.unique(kind[line]).tolist()) == {7}
+    rng = np.random.default_rng(3)
+    jitter = mesh.vertices.copy()
+    top_z = mesh.vertices[:, 2].max()
+    x, y = mesh.vertices[:, 0], mesh.vertices[:, 1]
+    # the top face away from the box's edges: move points within it
+    flat = np.isclose(mesh.vertices[:, 2], top_z) & (x > 2) & (x < 11) & (y > 2) & (y < 11)
+    assert (line & flat).sum() == line.sum()
+    jitter[flat, :2] += rng.uniform(-0.3, 0.3, (int(flat.sum()), 2))
+    relaxed, info = relax_surface(jitter, mesh.faces, kind, RelaxParams(rescue_iterations=0))
+    assert info["relax_line_vertices"] == int(line.sum())
+    on_line = line & (neighbours[:, 0] >= 0)
+    # a sliding border vertex ends on one of its two faired border segments
+    for i in np.flatnonzero(on_line)[:40]:
+        p = relaxed[i]
+        distances = []
+        for j in neighbours[i]:
+            a, b = jitter[i], jitter[j]
+            t = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1)
+            distances.append(np.linalg.norm(a + t * (b - a) - p))
+        assert min(distances) < 1e-9
+    # the top stays flat and its triangles get better
+    assert np.abs(relaxed[flat, 2] - top_z).max() < 1e-4
+    top = np.all(flat[mesh.faces], axis=1)
+    assert top.sum() > 50
+    assert smallest_angles(relaxed, mesh.faces[top]).min() > \
+        smallest_angles(jitter, mesh.faces[top]).min()
+
+
+def test_fixed_vertices_stay_bit_identical_and_nothing_turns_over(mri):
+    structures, _ = mri
+    raw, vertebra = structures["vertebra-5"]
+    fixed = np.zeros(len(raw.vertices), dtype=bool)
+    fixed[::7] = True
+    relaxed, info = relax_surface(vertebra.vertices, raw.faces, raw.vertex_data["outside_label"],
+                                  fixed=fixed, raw_vertices=raw.vertices)
+    np.testing.assert_array_equal(relaxed[fixed], vertebra.vertices[fixed])
+    from spineflow.geometry import face_normals
+
+    before = np.einsum("ij,ij->i", face_normals(vertebra.vertices, raw.faces),
+                       face_normals(raw.vertices, raw.faces)) <= 0
+    after = np.einsum("ij,ij->i", face_normals(relaxed, raw.faces),
+                      face_normals(raw.vertices, raw.faces)) <= 0
+    assert not (after & ~before).any()
+
+
+def test_paper_presets_have_no_quality_step():
+    assert PRESETS["paper"].relax_iterations == 0
+    params = resolve_vertebra_params(None, 20, "paper")
+    assert params.relax_iterations is None
+    with pytest.raises(ValueError, match="relax_iterations"):
+        resolve_vertebra_params({"preset": "paper", "presets": {"paper": {
+            "relax_iterations": 3}}, "overrides": {}}, 20)
+    with pytest.raises(ValueError, match="180"):
+        resolve_vertebra_params({"preset": "default", "presets": {"default": {
+            "relax_feature_angle_deg": 200.0}}, "overrides": {}}, 20)
+    with pytest.raises(ValueError, match="relaxation step"):
+        DiscParams(relax_step=0.0)
