@@ -162,9 +162,13 @@ qc:
       warn_above: 2.0
       fail_above: 4.0
       variants: [smoothed]
+    # triangle quality for finite elements (docs/qc-metrics.md, "Triangle quality")
     min_angle_deg:
       warn_below: 5.0
-      fail_below: 0.5
+      fail_below: 1.0
+      variants: [smoothed]
+    min_angle_p1_deg:
+      warn_below: 10.0
       variants: [smoothed]
     max_aspect_ratio:
       warn_above: 20.0
@@ -177,6 +181,6 @@ qc:
     interface_flipped_faces: {fail_above: 0}
     interface_boundary_edges: {fail_above: 0}
     interface_nonmanifold_edges: {fail_above: 0}
-    interface_min_face_angle_deg: {warn_below: 5.0, fail_below: 0.5}
+    interface_min_face_angle_deg: {warn_below: 5.0, fail_below: 1.0}
   view_faces_per_structure: 1500
   report_3d_subjects: 8

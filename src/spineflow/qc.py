@@ -92,7 +92,9 @@ METRICS: tuple[Metric, ...] = (
            "left out of the curvature columns"),
     Metric("rest_h_std", "1/mm", "standard deviation of signed H on the other vertices"),
     Metric("min_angle_deg", "deg", "smallest triangle angle of the mesh"),
+    Metric("min_angle_p1_deg", "deg", "1st percentile of the per-triangle smallest angle"),
     Metric("min_angle_p5_deg", "deg", "5th percentile of the per-triangle smallest angle"),
+    Metric("below_10_deg_pct", "%", "share of triangles whose smallest angle is below 10 deg"),
     Metric("max_aspect_ratio", "1",
            "largest triangle aspect ratio, circumradius / (2 inradius): 1 for equilateral"),
 )
@@ -126,7 +128,9 @@ DEFAULT_THRESHOLDS: dict[str, dict] = {
     "self_intersecting_faces": {"warn_above": 0, "fail_above": 20, "variants": ["smoothed"]},
     "volume_change_pct": {"abs": True, "warn_above": 2.0, "fail_above": 5.0, "variants": ["smoothed"]},
     "max_distance_to_raw_mm": {"warn_above": 2.0, "fail_above": 4.0, "variants": ["smoothed"]},
-    "min_angle_deg": {"warn_below": 5.0, "fail_below": 0.5, "variants": ["smoothed"]},
+    # triangle quality for finite elements: see docs/qc-metrics.md, "Triangle quality"
+    "min_angle_deg": {"warn_below": 5.0, "fail_below": 1.0, "variants": ["smoothed"]},
+    "min_angle_p1_deg": {"warn_below": 10.0, "variants": ["smoothed"]},
     "max_aspect_ratio": {"warn_above": 20.0, "variants": ["smoothed"]},
     "interface_shared_fraction": {"warn_below": 1.0, "fail_below": 0.95},
     "interface_max_gap_mm": {"warn_above": 0.05, "fail_above": 0.5},
@@ -136,7 +140,7 @@ DEFAULT_THRESHOLDS: dict[str, dict] = {
     "interface_flipped_faces": {"fail_above": 0},
     "interface_boundary_edges": {"fail_above": 0},
     "interface_nonmanifold_edges": {"fail_above": 0},
-    "interface_min_face_angle_deg": {"warn_below": 5.0, "fail_below": 0.5},
+    "interface_min_face_angle_deg": {"warn_below": 5.0, "fail_below": 1.0},
 }
 _RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "variants"}
 
@@ -242,12 +246,15 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
 
     Returns
     -------
-    dict with ``min_angle_deg`` (smallest angle of any face, degrees), ``min_angle_p5_deg``
-    (5th percentile of each face's smallest angle) and ``max_aspect_ratio`` (largest
+    dict with ``min_angle_deg`` (smallest angle of any face, degrees), ``min_angle_p1_deg``
+    and ``min_angle_p5_deg`` (1st and 5th percentile of each face's smallest angle),
+    ``below_10_deg_pct`` (share of faces whose smallest angle is below 10 degrees, %) and ``max_aspect_ratio`` (largest
     circumradius / (2 inradius), 1 for an equilateral triangle, inf for a degenerate one).
     """
     if len(faces) == 0:
-        return {"min_angle_deg": math.nan, "min_angle_p5_deg": math.nan, "max_aspect_ratio": math.nan}
+        return {"min_angle_deg": math.nan, "min_angle_p1_deg": math.nan,
+                "min_angle_p5_deg": math.nan, "below_10_deg_pct": math.nan,
+                "max_aspect_ratio": math.nan}
     corners = vertices[faces]
     # edges[k] runs from corner k to corner k + 1, so it is the side opposite corner k + 2,
     # and corner k sits between edges[k] and -edges[k - 1]
@@ -268,7 +275,9 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
         aspect = (a * b * c) * s / (8.0 * area * area)  # R / (2 r) with R = abc/4A, r = A/s
     aspect = np.where(area > 0, aspect, np.inf)
     return {"min_angle_deg": float(min_angle.min()),
+            "min_angle_p1_deg": float(np.percentile(min_angle, 1)),
             "min_angle_p5_deg": float(np.percentile(min_angle, 5)),
+            "below_10_deg_pct": float(100.0 * np.mean(min_angle < 10.0)),
             "max_aspect_ratio": float(aspect.max())}
 
 
@@ -712,6 +721,37 @@ def _reason_metric(reason: str) -> str:
 
 # --- documentation and files ----------------------------------------------------------------
 
+TRIANGLE_QUALITY_DOC = """
+## Triangle quality
+
+The smoothed surfaces are meant to seed finite-element meshes: a tetrahedral mesher that keeps
+the surface (TetGen with `-Y`) must build its tets on these very triangles, so a sliver on the
+surface becomes a flat tet next to it. Measured here (`shared/METHOD.md`, TetGen 1.6,
+`pq1.5/10Y`, TPTBox MRI vertebra): a surface with a 1.1 deg smallest triangle angle gave tets
+with dihedral angles down to 0.22 deg (4.2 % of tets below 10 deg); the raw marching-cubes surface
+(30 deg) 1.5 deg (0.55 %); the relaxed surface (19.5 deg) 1.8 deg (0.65-1.0 %). So the flags
+mark what harms an FE model:
+
+- `min_angle_deg` below 5 deg warns: the target of the `default` presets' quality step
+  (`relax_iterations`); below 1 deg fails: the triangle is all but degenerate (its stiffness
+  contribution is ill-conditioned, about 1/sin of the angle, and the tets the mesher must attach
+  to it are near-flat).
+- `min_angle_p1_deg` below 10 deg warns: more than 1 % of the triangles are poor (< 10 deg),
+  a structure-wide problem rather than one bad spot (the `default` presets give at least 13 deg
+  even on 1 x 1 x 3.3 mm voxels, whose raw marching cubes has 11.8 deg; 20-30 deg on isotropic
+  voxels).
+- `max_aspect_ratio` above 20 warns (circumradius / 2 inradius; a triangle with a
+  smallest angle of 5 deg between two equal sides has 6.0, an isosceles cap with a largest angle
+  of 160 deg 16.7, one of 163 deg about 20): caps whose largest angle approaches 180 deg spoil the gradient
+  accuracy of linear elements even when no angle is small.
+- `interface_min_face_angle_deg` uses the same 5 / 1 deg bounds on the disc-vertebra interface
+  triangles.
+
+Raw and conventional rows are not flagged for triangle quality (they are references, not FE
+input).
+"""
+
+
 def metrics_markdown() -> str:
     """The :data:`METRICS` table as Markdown (for the README)."""
     lines = ["| metric | unit | meaning | variants |", "|---|---|---|---|"]
@@ -743,7 +783,7 @@ def metrics_doc() -> str:
             "when omitted); NaN (metric not defined for the row) never flags. A row's flag is its "
             "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
             "and smoothed rows. Defaults (`spineflow.qc.DEFAULT_THRESHOLDS`):\n\n"
-            "```yaml\n" + thresholds + "```\n")
+            "```yaml\n" + thresholds + "```\n" + TRIANGLE_QUALITY_DOC)
 
 
 def metrics_html() -> str:
