@@ -90,7 +90,7 @@ smoothing:
       # slide only along themselves; 0 iterations: off
       relax_iterations: 6
       relax_step: 0.8
-      relax_feature_angle_deg: 40.0
+      relax_feature_angle_deg: 35.0
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
 discs:
@@ -114,7 +114,7 @@ discs:
       conform_faces: false
       relax_iterations: 0
       relax_step: 0.8
-      relax_feature_angle_deg: 40.0
+      relax_feature_angle_deg: 35.0
     default:
       method: conforming
       taubin_lambda: 0.5
@@ -134,7 +134,7 @@ discs:
       # the same quality step on the disc's own vertices (shared nodes held); 0: off
       relax_iterations: 6
       relax_step: 0.8
-      relax_feature_angle_deg: 40.0
+      relax_feature_angle_deg: 35.0
 qc:
   thresholds:
     boundary_edges: {fail_above: 0}

@@ -25,7 +25,10 @@ Two methods, chosen by :class:`DiscParams` ``method``:
     Then the free corners of any flipped or zero-area face are moved back toward their raw
     position (then, if that is not enough, toward their neighbours' mean) until the face
     is valid. Finally (``conform_faces``) the disc takes the vertebra's own triangles where
-    the two triangulations of the shared patch differ (:func:`conform_contact_faces`).
+    the two triangulations of the shared patch differ (:func:`conform_contact_faces`), and
+    (``relax_iterations``) the disc's own vertices are relaxed tangentially for better
+    triangles (:mod:`spineflow.relaxation`), the shared nodes held: they already are the
+    vertebra's relaxed nodes.
 
 Measured (``benchmarks/disc_interface.py``, phantoms at 1 x 1 x 3.3 mm and 1.5 mm, seeds
 0-2, 24 discs, and the TPTBox MRI sample): the default shares every contact vertex except
@@ -109,7 +112,7 @@ class DiscParams:
     conform_faces: bool = True
     relax_iterations: int = 6
     relax_step: float = 0.8
-    relax_feature_angle_deg: float = 40.0
+    relax_feature_angle_deg: float = 35.0
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

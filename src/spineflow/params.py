@@ -20,7 +20,9 @@ Presets
     its marching-cubes edge, at most ``bound_voxels`` of a voxel, each surface part
     (facing a disc, facing background, the rim line) faired only with neighbours of
     its own kind, ``data_weight`` pulling toward the raw position, the walls' volume
-    change held within ``volume_tolerance``. Closest to the ground truth on the
+    change held within ``volume_tolerance``; then ``relax_iterations`` steps of
+    feature-aware tangential relaxation for FE-grade triangles (:mod:`spineflow.relaxation`).
+    Closest to the ground truth on the
     synthetic phantoms' endplates of all methods measured (benchmarks/fidelity.py).
 ``conventional``
     The paper's comparison: 10 iterations of HC Laplace on the whole vertebra.
@@ -63,7 +65,7 @@ DEFAULT_PRESET: dict[str, Any] = {
     "volume_tolerance": 0.01,
     "relax_iterations": 6,
     "relax_step": 0.8,
-    "relax_feature_angle_deg": 40.0,
+    "relax_feature_angle_deg": 35.0,
 }
 
 CONVENTIONAL_PRESET: dict[str, Any] = {

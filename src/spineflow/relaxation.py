@@ -23,7 +23,13 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
 4. Every other moved vertex is put back onto the reference surface (its closest point).
 5. A vertex is reverted to its previous position while any of its faces would turn
    over against the reference surface's normal there, or against the raw face normal
-   (no triangle flips; a face already bad before the step is not held against it).
+   (no triangle flips; a face already bad before the step is not held against it), or
+   while the smallest angle of its faces would fall below ``guard_angle_deg`` where it
+   was above, or below what it was (the worst triangles never get worse).
+6. Rescue: ``rescue_iterations`` more steps move only the corners of faces still below
+   ``rescue_angle_deg`` (or turned over), in their tangent plane even on a ridge, a
+   corner or a border line (``fixed`` vertices excepted): two ridge vertices that came
+   too close cannot be separated along the ridge alone.
 
 Vertices with ``fixed`` set are bit-identical on output (the disc's shared contact
 vertices, which are the vertebra's already relaxed nodes). Vertex order and faces never
@@ -54,11 +60,14 @@ class RelaxParams:
     step : fraction of the step to the area-weighted centroid taken each iteration, (0, 1].
     feature_angle_deg : two surface sides meeting at more than this angle (degrees)
         make a ridge (vertices move only along it); three, a corner (held).
+    guard_angle_deg : no move may lower a vertex's smallest face angle below this (or
+        below what it was, if already lower), degrees.
+    rescue_iterations, rescue_angle_deg : the rescue steps (item 6 of the module docstring).
     """
 
     iterations: int = 6
     step: float = 0.8
-    feature_angle_deg: float = 40.0
+    feature_angle_deg: float = 35.0
     guard_angle_deg: float = 15.0
     rescue_iterations: int = 3
     rescue_angle_deg: float = 10.0

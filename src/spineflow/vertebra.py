@@ -27,6 +27,11 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
     swell or shrink the walls: each solve keeps the linearised volume change of the
     wall vertices within ``volume_tolerance`` of the raw volume (a constraint of the
     bounded least-squares problem, see :func:`spineflow.smoothing.bounded_edge_fairing`).
+    Then the quality step (``relax_iterations``, :mod:`spineflow.relaxation`): tangential
+    relaxation on the faired surface, so the triangles even out without changing the
+    shape; rims and ridges sharper than ``relax_feature_angle_deg`` and the disc-facing
+    patch borders slide only along themselves, the patch within itself. Vertex order and
+    faces are kept, and the disc stage takes the relaxed patch as it is.
 ``hc_laplace`` (``conventional`` preset)
     10 iterations of HC Laplace on the whole mesh (MeshLab's filter, in numpy).
 """
