@@ -4,19 +4,30 @@ import numpy as np
 import pytest
 
 from conftest import CT, MRI, TOTALSEG, TOTALSEG_DISCS, signed_volume
-from spineflow.discs import PRESETS, DiscParams, smooth_disc
-from spineflow.geometry import SurfaceIndex, surface_distance
-from spineflow.labels import disc_neighbours, load_label_map, vertebra_above
-from spineflow.params import resolve_vertebra_params
-from spineflow.phantom import make_spine_phantom
-from spineflow.relaxation import RelaxParams, border_lines, relax_surface, smallest_angles
-from spineflow.surface import mask_surface, structure_surfaces
-from spineflow.vertebra import smooth_vertebra
+from spineflow.config import default_config
+from spineflow.discs.conforming import DiscParams, smooth_disc
+from spineflow.geometry.distance import SurfaceIndex, surface_distance
+from spineflow.io.labels import disc_neighbours, load_label_map, vertebra_above
+from spineflow.meshing.surfaces import mask_surface, structure_surfaces
+from spineflow.smoothing.params import resolve_vertebra_params
+from spineflow.smoothing.relaxation import (RelaxParams, border_lines, relax_surface,
+                                            smallest_angles)
+from spineflow.smoothing.vertebra import smooth_vertebra
+from spineflow.testing.phantom import make_spine_phantom
 
-NO_RELAX = {"preset": "default", "presets": {"default": {"relax_iterations": 0}}, "overrides": {}}
+
+def config_with(vertebra: dict | None = None, disc: dict | None = None) -> dict:
+    """The repository config with the default presets' values replaced."""
+    config = default_config()
+    config["smoothing"]["presets"]["default"].update(vertebra or {})
+    config["discs"]["presets"]["default"].update(disc or {})
+    return config
 
 
-def smoothed_structures(label_map, section=None, disc_params=None):
+NO_RELAX = config_with({"relax_iterations": 0}, {"relax_iterations": 0})
+
+
+def smoothed_structures(label_map, config=None):
     """{name: (raw, smoothed)} of every vertebra and disc, default presets; and the disc
     interface records {disc name: records}."""
     raw, _ = structure_surfaces(label_map)
@@ -29,10 +40,11 @@ def smoothed_structures(label_map, section=None, disc_params=None):
         above = vertebra_above(label, present)
         discs = [raw[f"disc-{d}"] for d in (100 + label, None if above is None else 100 + above)
                  if d is not None and f"disc-{d}" in raw]
-        params = resolve_vertebra_params(section, label)
+        params = resolve_vertebra_params(config, label)
         vertebrae[label] = (mesh, smooth_vertebra(mesh, label, discs, params, label_map.affine)[0])
         out[name] = vertebrae[label]
     records = {}
+    disc_params = DiscParams.from_config(config or default_config())
     for name, mesh in raw.items():
         if not name.startswith("disc-"):
             continue
@@ -122,13 +134,13 @@ def test_anisotropic_phantom_improves_on_raw_marching_cubes():
 
 @pytest.fixture(scope="module")
 def mri_faired():
-    return smoothed_structures(load_label_map(MRI), NO_RELAX, DiscParams(relax_iterations=0))[0]
+    return smoothed_structures(load_label_map(MRI), NO_RELAX)[0]
 
 
 def crest_distance(faired, relaxed_vertices):
     """Mean distance (mm) of the faired surface's ridge vertices (sides meeting at more
     than 60 degrees) to the relaxed surface: a cut rim leaves its crest behind."""
-    from spineflow.relaxation import motion_projectors
+    from spineflow.smoothing.relaxation import motion_projectors
 
     _, feature = motion_projectors(faired.vertices, faired.faces, 60.0)
     ridge = feature == 1
@@ -186,14 +198,15 @@ def test_disc_takes_the_relaxed_patch_bit_identically(mri, mri_faired):
 
 def test_disc_relaxation_keeps_shared_nodes_and_stays_valid(mri):
     structures, records = mri
-    from spineflow.interface import flipped_faces, merged_edge_counts
+    from spineflow.geometry.measures import flipped_face_mask
+    from spineflow.geometry.topology import merged_edge_counts
 
     for disc_name in ("disc-105", "disc-106"):
         raw, disc = structures[disc_name]
         n = len(raw.vertices)
         assert merged_edge_counts(disc.vertices, disc.faces) == (0, 0)
         old = (disc.faces < n).all(axis=1)
-        assert not flipped_faces(disc.vertices, raw.vertices, disc.faces[old]).any()
+        assert not flipped_face_mask(raw.vertices, disc.vertices, disc.faces[old]).any()
         for record in records[disc_name]:
             vertebra = structures[f"vertebra-{record.vertebra_label}"][1]
             index = SurfaceIndex(vertebra)
@@ -252,7 +265,7 @@ def test_fixed_vertices_stay_bit_identical_and_nothing_turns_over(mri):
     relaxed, info = relax_surface(vertebra.vertices, raw.faces, raw.vertex_data["outside_label"],
                                   fixed=fixed, raw_vertices=raw.vertices)
     np.testing.assert_array_equal(relaxed[fixed], vertebra.vertices[fixed])
-    from spineflow.geometry import face_normals
+    from spineflow.geometry.measures import face_normals
 
     before = np.einsum("ij,ij->i", face_normals(vertebra.vertices, raw.faces),
                        face_normals(raw.vertices, raw.faces)) <= 0
@@ -262,14 +275,14 @@ def test_fixed_vertices_stay_bit_identical_and_nothing_turns_over(mri):
 
 
 def test_paper_presets_have_no_quality_step():
-    assert PRESETS["paper"].relax_iterations == 0
+    assert DiscParams.from_config(default_config(), "paper").relax_iterations == 0
     params = resolve_vertebra_params(None, 20, "paper")
     assert params.relax_iterations is None
+    config = default_config()
+    config["smoothing"]["presets"]["paper"]["relax_iterations"] = 3
     with pytest.raises(ValueError, match="relax_iterations"):
-        resolve_vertebra_params({"preset": "paper", "presets": {"paper": {
-            "relax_iterations": 3}}, "overrides": {}}, 20)
+        resolve_vertebra_params(config, 20, "paper")
     with pytest.raises(ValueError, match="180"):
-        resolve_vertebra_params({"preset": "default", "presets": {"default": {
-            "relax_feature_angle_deg": 200.0}}, "overrides": {}}, 20)
+        resolve_vertebra_params(config_with({"relax_feature_angle_deg": 200.0}), 20)
     with pytest.raises(ValueError, match="relaxation step"):
-        DiscParams(relax_step=0.0)
+        DiscParams.from_config(config_with(disc={"relax_step": 0.0}))

@@ -27,16 +27,19 @@ properties:
       min_structure_voxels: {type: integer, minimum: 1}
       fill_cavities: {type: boolean}
     required: [min_fragment_fraction, min_structure_voxels, fill_cavities]
+  contact_threshold_mm:
+    description: endplate contact distance by vertebra label, mm (level table; schema from spineflow.levels)
+    type: array
   smoothing:
     description: >-
-      vertebra smoothing presets (schema from spineflow.params.SMOOTHING_SCHEMA; the
-      bounded_fairing method's quality step: relax_iterations integer >= 0, relax_step in
+      vertebra smoothing presets (schema from spineflow.smoothing.params.SMOOTHING_SCHEMA;
+      the bounded_fairing method's quality step: relax_iterations integer >= 0, relax_step in
       (0, 1], relax_feature_angle_deg in (0, 180))
     type: object
   discs:
     description: >-
-      disc smoothing presets (schema from spineflow.discs.DISC_CONFIG_SCHEMA; the same
-      relax_iterations, relax_step, relax_feature_angle_deg for the conforming method)
+      disc smoothing presets (schema from spineflow.discs.conforming.DISC_CONFIG_SCHEMA; the
+      same relax_iterations, relax_step, relax_feature_angle_deg for the conforming method)
     type: object
   qc:
     type: object
@@ -48,4 +51,4 @@ properties:
       view_faces_per_structure: {type: integer, minimum: 100}
       report_3d_subjects: {type: integer, minimum: 0}
     required: [thresholds, view_faces_per_structure, report_3d_subjects]
-required: [samples, results, report, endplates, meshing, smoothing, discs, qc]
+required: [samples, results, report, endplates, meshing, contact_threshold_mm, smoothing, discs, qc]

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import face_normals
+from ..geometry.measures import face_normals
 
 # A face counts as turned over when its unit normal makes an angle of more than about
 # 84 degrees with the reference normal there (cosine below this value).

@@ -5,31 +5,31 @@ and vertex order, so smoothed vertex ``i`` is raw vertex ``i``. The disc stage
 relies on this: a disc's raw contact vertex is bit-identical to a raw vertebra
 vertex, and the same index gives that vertex's smoothed position.
 
-Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.params`):
+Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.smoothing.params`):
 
 ``selective_laplace`` (``paper`` preset, Approach 3c)
     Uniform Taubin on the whole vertebra and uniform Laplace on the endplate contact
     vertices only (every other vertex bit-identical), in the configured order. The
     contact selection is made on the raw vertebra against the raw disc meshes.
 ``bounded_fairing`` (``default`` preset)
-    One bounded least-squares fairing of the whole vertebra. Each vertex moves only
-    along its marching-cubes edge, by at most ``bound_voxels`` of that voxel edge
-    (the true surface crosses the edge within half a voxel of the vertex). The
-    fairing energy is the umbrella Laplacian with neighbours of the vertex's own
-    kind (``outside_label``: facing a disc, background or another vertebra), and on
-    the rim line, where two kinds meet, only along the rim line itself, so the
-    endplate rim stays sharp while the stair-steps on either side are removed. On
-    the disc-facing patch only the normal component of the Laplacian counts (normals
-    of a Taubin-smoothed copy, then of the previous pass's result, ``fairing_passes``
-    solves), so the lattice's uneven tangential spacing does not bend it. The endplate mask (contact selection by distance, as the paper) is
-    recorded; the fairing itself needs no selection. A last step pulls the corners
-    of any face that turned over back toward raw. Flattening within the bounds can
-    swell or shrink the walls: each solve keeps the linearised volume change of the
-    wall vertices within ``volume_tolerance`` of the raw volume (a constraint of the
-    bounded least-squares problem, see :func:`spineflow.smoothing.bounded_edge_fairing`).
-    Then the quality step (``relax_iterations``, :mod:`spineflow.relaxation`): tangential
-    relaxation on the faired surface, so the triangles even out without changing the
-    shape; rims and ridges sharper than ``relax_feature_angle_deg`` and the disc-facing
+    One bounded least-squares fairing of the whole vertebra. Each vertex moves only along
+    its marching-cubes edge, by at most ``bound_voxels`` of that voxel edge (the true
+    surface crosses the edge within half a voxel of the vertex). The fairing energy is the
+    umbrella Laplacian with neighbours of the vertex's own kind (``outside_label``: facing
+    a disc, background or another vertebra), and on the rim line, where two kinds meet,
+    only along the rim line itself, so the endplate rim stays sharp while the stair-steps
+    on either side are removed. On the disc-facing patch only the normal component of the
+    Laplacian counts (normals of a Taubin-smoothed copy, then of the previous pass's
+    result, ``fairing_passes`` solves), so the lattice's uneven tangential spacing does
+    not bend it. The endplate mask (contact selection by distance, as the paper) is
+    recorded; the fairing itself needs no selection. A last step pulls the corners of any
+    face that turned over back toward raw. Flattening within the bounds can swell or
+    shrink the walls: each solve keeps the linearised volume change of the wall vertices
+    within ``volume_tolerance`` of the raw volume (a constraint of the bounded
+    least-squares problem, see :func:`spineflow.smoothing.kernels.bounded_edge_fairing`).
+    Then the quality step (``relax_iterations``, :mod:`spineflow.smoothing.relaxation`):
+    tangential relaxation on the faired surface, so the triangles even out without changing
+    the shape; rims and ridges sharper than ``relax_feature_angle_deg`` and the disc-facing
     patch borders slide only along themselves, the patch within itself. Vertex order and
     faces are kept, and the disc stage takes the relaxed patch as it is.
 ``hc_laplace`` (``conventional`` preset)
@@ -43,30 +43,16 @@ from typing import Any, Sequence
 import numpy as np
 
 from .contact import contact_mask
-from .geometry import SurfaceIndex, face_normals, signed_volume, vertex_normals
-from .labels import DISC_LABELS
-from .mesh import SurfaceMesh
+from ..geometry.distance import SurfaceIndex
+from ..geometry.measures import face_normals, signed_volume, turned_face_mask, vertex_normals
+from ..geometry.topology import vertex_adjacency
+from ..io.labels import DISC_LABELS
+from ..io.ply import SurfaceMesh
 from .params import VertebraParams
-from .interface import exact_matches
 from .relaxation import RelaxParams, relax_surface
-from .smoothing import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
-                        laplace_smooth, taubin_smooth, uniform_laplacian, vertex_adjacency,
-                        volume_gradient)
-
-
-def flipped_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                  min_area_ratio: float = 0.0, raw_normals: np.ndarray | None = None) -> np.ndarray:
-    """Faces turned over (or collapsed) against the raw mesh, bool (m,).
-
-    A face counts where ``dot(n_raw, n_smoothed) <= min_area_ratio * |n_raw|^2`` (``n``
-    the area vectors): with 0, faces turned by 90 degrees or more and degenerate ones;
-    with e.g. 0.01 also faces whose area seen along the raw normal fell below 1 %.
-    ``raw_normals`` (m, 3): the raw area vectors, if already computed.
-    """
-    if raw_normals is None:
-        raw_normals = face_normals(raw_vertices, faces)
-    return (np.einsum("ij,ij->i", raw_normals, face_normals(vertices, faces))
-            <= min_area_ratio * np.einsum("ij,ij->i", raw_normals, raw_normals))
+from ..geometry.coincidence import exact_matches
+from .kernels import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
+                      laplace_smooth, taubin_smooth, uniform_laplacian, volume_gradient)
 
 
 def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
@@ -74,8 +60,9 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
     """Pull the corners of flipped or collapsed faces back toward raw until none is left.
 
     Each round halves the displacement of every vertex of a face caught by
-    :func:`flipped_faces` with ``min_area_ratio``; the raw mesh has none, so this ends
-    with none unless ``rounds`` run out, when those vertices are reset to raw. Moves
+    :func:`spineflow.geometry.measures.turned_face_mask` with ``min_area_ratio``; the raw
+    mesh has none, so this ends with none unless ``rounds`` run out, when those vertices
+    are reset to raw. Moves
     stay on the segment from raw to the given position (bounds are kept). Returns the
     repaired vertices (n, 3) and the number of vertices touched.
     """
@@ -84,8 +71,8 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
     touched = np.zeros(len(vertices), dtype=bool)
     checked = np.arange(len(faces))  # only faces at a vertex moved in the last round can flip
     for round_ in range(rounds + 1):
-        flipped = checked[flipped_faces(raw_vertices, vertices, faces[checked], min_area_ratio,
-                                        raw_normals[checked])]
+        flipped = checked[turned_face_mask(raw_vertices, vertices, faces[checked], min_area_ratio,
+                                            raw_normals[checked])]
         if not len(flipped):
             break
         corners = np.unique(faces[flipped])
@@ -110,17 +97,7 @@ def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
     return steps[np.minimum(np.asarray(edge_axis, dtype=np.int64), 3)]
 
 
-# Bounded fairing: the patch normals of the first pass come from a Taubin-smoothed copy;
-# passes before the last only give normals and stop earlier. Stopping tolerances are the
-# largest change of any move in one iteration, in voxels. Measured by benchmarks/fidelity.py
-# against 30 Taubin iterations and 1e-3 voxel: endplate means within 0.001 mm.
-REFERENCE_TAUBIN_ITERATIONS = 10
-EARLIER_TOLERANCE = 1e-2
-FINAL_TOLERANCE = 2e-3
-MAX_ITERATIONS = 500
-
-
-def conventional_vertebra(raw: SurfaceMesh, iterations: int = 10) -> SurfaceMesh:
+def conventional_vertebra(raw: SurfaceMesh, iterations: int) -> SurfaceMesh:
     """The paper's conventional baseline: HC Laplace (as MeshLab) ``iterations`` times.
 
     Same faces and vertex order as ``raw``; vertex properties are carried over.
@@ -134,14 +111,14 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
 
     Parameters
     ----------
-    raw : the vertebra from :func:`spineflow.surface.structure_surfaces` (world mm), with
+    raw : the vertebra from :func:`spineflow.meshing.surfaces.structure_surfaces` (world mm), with
         vertex properties ``outside_label`` and ``edge_axis`` (needed by
         ``bounded_fairing``).
     label : vertebra label (must equal ``params.label``).
     adjacent_discs : raw disc meshes above and below (or their
-        :class:`spineflow.geometry.SurfaceIndex`); empty for VerSe input or a vertebra
+        :class:`spineflow.geometry.distance.SurfaceIndex`); empty for VerSe input or a vertebra
         with no disc in the image: then only the whole-vertebra pass runs.
-    params : from :func:`spineflow.params.resolve_vertebra_params`.
+    params : from :func:`spineflow.smoothing.params.resolve_vertebra_params`.
     affine : (4, 4) voxel index -> world mm of the label map the mesh came from.
 
     Returns
@@ -182,7 +159,7 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         raise ValueError(f"unknown smoothing method {params.method!r}")
 
     displacement = np.linalg.norm(vertices - raw.vertices, axis=1)
-    record["flipped_faces"] = int(flipped_faces(raw.vertices, vertices, raw.faces).sum())
+    record["flipped_faces"] = int(turned_face_mask(raw.vertices, vertices, raw.faces).sum())
     record["max_displacement_mm"] = float(displacement.max(initial=0.0))
     record["mean_displacement_mm"] = float(displacement.mean()) if len(displacement) else 0.0
     return raw.with_vertices(vertices, endplate=endplate.astype(np.uint8)), record
@@ -190,7 +167,7 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
 
 def _relax(raw: SurfaceMesh, vertices: np.ndarray, params: VertebraParams,
            discs: Sequence[SurfaceMesh | SurfaceIndex], record: dict[str, Any]) -> np.ndarray:
-    """The quality step (:func:`spineflow.relaxation.relax_surface`) on the faired surface.
+    """The quality step (:func:`spineflow.smoothing.relaxation.relax_surface`) on the faired surface.
 
     The regions are the raw mesh's ``outside_label`` parts, so each disc-facing patch is
     relaxed within itself and its border row slides only along itself. The raw disc
@@ -221,7 +198,7 @@ def _disc_triangles(raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex
     bit-identical to vertebra vertices but which the vertebra lacks (marching-cubes
     ambiguities resolved differently on the two sides), in vertebra vertex numbers and
     orientation; and the guard triangles of
-    :func:`spineflow.relaxation.relax_surface`: the disc triangles with one or two
+    :func:`spineflow.smoothing.relaxation.relax_surface`: the disc triangles with one or two
     shared corners, their other corners at the raw disc positions, with raw normals (so
     a sliding patch border cannot fold the disc's wall next to it), or None.
     """
@@ -287,7 +264,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     for needed in ("outside_label", "edge_axis"):
         if needed not in raw.vertex_data:
             raise ValueError(f"bounded_fairing needs the raw mesh's vertex property {needed!r} "
-                             "(from spineflow.surface.structure_surfaces)")
+                             "(from spineflow.meshing.surfaces.structure_surfaces)")
     kind = np.asarray(raw.vertex_data["outside_label"], dtype=np.int64)
     adjacency = vertex_adjacency(raw.faces, len(raw.vertices))
     average, rim = kind_averaging(adjacency, kind)
@@ -315,8 +292,10 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     for number in range(passes):
         hessian, rhs = fixed_hessian, fixed_rhs
         if contact.any():
-            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency), 0.5, -0.53,
-                                       REFERENCE_TAUBIN_ITERATIONS) if step is None else vertices)
+            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency),
+                                       params.normals_taubin_lambda, params.normals_taubin_mu,
+                                       params.normals_taubin_iterations)
+                         if step is None else vertices)
             normals[contact] = vertex_normals(reference, patch_faces)[contact]
             patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average,
                                                       weights, normals, rows=contact)
@@ -324,12 +303,14 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
         vertices, step, used = bounded_edge_fairing(
             raw.vertices, directions, average, params.bound_voxels, weights, movable=on_edge,
             normals=normals, data_weight=params.data_weight, volume_gradient=wall_gradient,
-            volume_limit=limit, start=step, max_iterations=MAX_ITERATIONS,
-            tolerance=FINAL_TOLERANCE if number == passes - 1 else EARLIER_TOLERANCE,
+            volume_limit=limit, start=step, max_iterations=params.solver_max_iterations,
+            tolerance=(params.solver_tolerance_voxels if number == passes - 1
+                       else params.normals_pass_tolerance_voxels),
             system=(hessian, rhs))
         iterations.append(used)
     change = float(wall_gradient @ step)
-    vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces)
+    vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces,
+                                      params.flip_repair_area_ratio, params.flip_repair_rounds)
     record["passes"].append({"name": "bounded_fairing", "vertices": "all",
                              "flip_repaired_vertices": repaired,
                              "kinds": sorted(set(np.unique(kind).tolist())),
@@ -338,7 +319,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
                              "fairing_passes": passes,
                              "bound_voxels": params.bound_voxels,
                              "solver_iterations": iterations,
-                             "solver_converged": max(iterations) <= MAX_ITERATIONS,
+                             "solver_converged": max(iterations) <= params.solver_max_iterations,
                              "wall_volume_change": change / raw_volume if raw_volume else 0.0,
                              "wall_volume_clamped": bool(abs(change) >= limit * (1 - 1e-6)),
                              "rim_weight": params.rim_weight, "data_weight": params.data_weight})
