@@ -1,1 +1,2 @@
-"""Vertebra smoothing: smoothing kernels, bounded fairing, contact selection, presets."""
+"""Vertebra smoothing: smoothing kernels, bounded fairing, tangential relaxation (the
+quality step), contact selection, presets."""
