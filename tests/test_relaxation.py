@@ -286,3 +286,17 @@ def test_paper_presets_have_no_quality_step():
         resolve_vertebra_params(config_with({"relax_feature_angle_deg": 200.0}), 20)
     with pytest.raises(ValueError, match="relaxation step"):
         DiscParams.from_config(config_with(disc={"relax_step": 0.0}))
+
+
+def test_no_face_crosses_another_after_relaxation():
+    # the 1.5 mm demo phantom: freed rim corners once folded four faces of vertebra-20
+    # over the endplate rim (found by the cohort QC); rescue moves that cross are undone
+    from spineflow.qc.metrics import self_intersecting_faces
+    from spineflow.testing.phantom import DEMO_SUBJECTS
+
+    spec = dict(DEMO_SUBJECTS[1])
+    spec.pop("subject")
+    spec["levels"] = (19, 20, 21)
+    structures, _ = smoothed_structures(make_spine_phantom(**spec).label_map())
+    for name, (_, mesh) in structures.items():
+        assert self_intersecting_faces(mesh.vertices, mesh.faces) == 0, name

@@ -20,7 +20,9 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
    neighbours) and is put back on the reference border polyline (its two reference
    segments), so the patch border is kept as a curve; a border vertex with other than
    two line neighbours (a junction, a one-vertex-wide patch) is held.
-4. Every other moved vertex is put back onto the reference surface (its closest point).
+4. Every other moved vertex is put back onto the reference surface (its closest point;
+   a vertex whose closest point lies on a face turned away from it, another sheet of the
+   surface such as the far side of a thin process, stays where it was).
 5. A vertex is reverted to its previous position while any of its faces would turn
    over against the reference surface's normal there, or against the raw face normal
    (no triangle flips; a face already bad before the step is not held against it), or
@@ -29,7 +31,8 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
 6. Rescue: ``rescue_iterations`` more steps move only the corners of faces still below
    ``rescue_angle_deg`` (or turned over), in their tangent plane even on a ridge, a
    corner or a border line (``fixed`` vertices excepted): two ridge vertices that came
-   too close cannot be separated along the ridge alone.
+   too close cannot be separated along the ridge alone. A freed vertex can fold its faces
+   over a crease: rescue moves whose faces cross another face of the surface are undone.
 
 Vertices with ``fixed`` set are bit-identical on output (the disc's shared contact
 vertices, which are the vertebra's already relaxed nodes). Vertex order and faces never
@@ -262,7 +265,13 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
         move = np.einsum("ijk,ik->ij", projectors[free_index], move)
         answer = scene.compute_closest_points(o3d.core.Tensor(
             (current[free_index] + move).astype(np.float32)))
-        proposal[free_index] = answer["points"].numpy().astype(np.float64)
+        landed = answer["points"].numpy().astype(np.float64)
+        # a closest point on another sheet of the surface (the far side of a thin process,
+        # a neighbouring wall) faces away from the vertex: such a vertex stays put
+        on_face = answer["primitive_ids"].numpy().astype(np.int64)
+        own_sheet = np.einsum("ij,ij->i", state["face_normals"][on_face],
+                              state["vertex_normals"][free_index]) > 0
+        proposal[free_index] = np.where(own_sheet[:, None], landed, current[free_index])
     if len(line_index):
         before = current[line_neighbours[line_index, 0]]
         after = current[line_neighbours[line_index, 1]]
@@ -309,6 +318,40 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
         changed = np.zeros(n, dtype=bool)
         changed[corners] = True
     return proposal
+
+
+def _undo_crossings(current: np.ndarray, before: np.ndarray, faces: np.ndarray,
+                    moved: np.ndarray, rounds: int = 5) -> np.ndarray:
+    """Reset ``moved`` vertices (n,) bool of faces that cross another face of the surface
+    to their ``before`` positions, until no face at a moved vertex crosses another."""
+    from scipy.spatial import cKDTree
+
+    from ..qc.metrics import _faces_intersect
+
+    current = current.copy()
+    corners = current[faces]
+    centre = corners.mean(axis=1)
+    reach = 2.0 * float(np.linalg.norm(corners - centre[:, None], axis=2).max())
+    for _ in range(rounds):
+        near_moved = np.flatnonzero(moved[faces].any(axis=1))
+        if not len(near_moved):
+            break
+        centre = current[faces].mean(axis=1)
+        tree = cKDTree(centre)
+        pairs = [(i, j) for i, close in zip(near_moved, tree.query_ball_point(
+            centre[near_moved], reach)) for j in close if j != i]
+        if not pairs:
+            break
+        first, second = np.array(pairs).T
+        crossing = _faces_intersect(current, faces, first, second)
+        if not crossing.any():
+            break
+        reset = np.unique(faces[np.concatenate([first[crossing], second[crossing]])])
+        reset = reset[moved[reset]]
+        if not len(reset):
+            break
+        current[reset] = before[reset]
+    return current
 
 
 def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | None = None,
@@ -389,7 +432,9 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
         own_faces, faces = faces, np.concatenate([faces, extra_faces])
     else:
         own_faces = faces
-    state = {"reverted": 0, "incidence": _incidence(faces, n)}
+    state = {"reverted": 0, "incidence": _incidence(faces, n),
+             "face_normals": _unit(face_normals(reference, own_faces)),
+             "vertex_normals": reference_vertex_normals}
     tangent_planes = np.eye(3)[None] - reference_vertex_normals[:, :, None] * \
         reference_vertex_normals[:, None, :]
     current = reference.copy()
@@ -399,6 +444,7 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
                            moving, scene, reference_normals, raw_normals, state,
                            guard_triangles)
     rescued = np.zeros(n, dtype=bool)
+    before_rescue = current.copy()
     for _ in range(params.rescue_iterations):
         # faces still poor or turned over: their corners (other than ``fixed``) may leave
         # lines and ridges, in the tangent plane
@@ -421,6 +467,8 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
                            np.zeros(0, dtype=np.int64), line_neighbours, prev_reference[:0],
                            next_reference[:0], tangent_planes, corners, scene,
                            reference_normals, raw_normals, state, guard_triangles)
+    if rescued.any():
+        current = _undo_crossings(current, before_rescue, faces[:len(own_faces)], rescued)
     moving = moving | rescued
     reverted = state["reverted"]
     current[~moving] = reference[~moving]
