@@ -326,7 +326,7 @@ def _undo_crossings(current: np.ndarray, before: np.ndarray, faces: np.ndarray,
     to their ``before`` positions, until no face at a moved vertex crosses another."""
     from scipy.spatial import cKDTree
 
-    from ..qc.metrics import _faces_intersect
+    from ..geometry.intersection import faces_intersect
 
     current = current.copy()
     corners = current[faces]
@@ -343,7 +343,7 @@ def _undo_crossings(current: np.ndarray, before: np.ndarray, faces: np.ndarray,
         if not pairs:
             break
         first, second = np.array(pairs).T
-        crossing = _faces_intersect(current, faces, first, second)
+        crossing = faces_intersect(current, faces, first, second)
         if not crossing.any():
             break
         reset = np.unique(faces[np.concatenate([first[crossing], second[crossing]])])
