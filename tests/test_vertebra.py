@@ -113,9 +113,12 @@ def test_mesh_stays_closed_same_topology_and_vertex_order(sample, label, preset)
 
 @pytest.mark.parametrize("label", [5, 6, 7])
 def test_default_moves_each_vertex_along_its_voxel_edge_by_at_most_half_a_voxel(sample, label):
+    # the bounded fairing itself; the quality step after it slides vertices along the
+    # faired surface (tests/test_relaxation.py)
     label_map, meshes, _ = sample
     raw = meshes[f"vertebra-{label}"]
-    smoothed, _ = run(sample, label, "default")
+    faired_only = {"presets": {"default": {"relax_iterations": 0}}}
+    smoothed, _ = run(sample, label, "default", section=faired_only)
     step = (smoothed.vertices - raw.vertices) @ np.linalg.inv(label_map.affine[:3, :3]).T
     axis = raw.vertex_data["edge_axis"].astype(int)
     on_edge = axis < 3
@@ -137,7 +140,8 @@ def test_pass_orders_differ(sample):
     assert np.abs(first.vertices - second.vertices).max() > 0.05
 
 
-@pytest.mark.parametrize("preset, passes", [("paper", ["taubin"]), ("default", ["bounded_fairing"])])
+@pytest.mark.parametrize("preset, passes", [("paper", ["taubin"]),
+                                            ("default", ["bounded_fairing", "relaxation"])])
 def test_without_adjacent_disc_only_the_whole_vertebra_pass_runs(sample, preset, passes):
     smoothed, record = run(sample, 5, preset, discs=[])
     assert record["has_adjacent_disc"] is False
@@ -180,9 +184,13 @@ def test_default_flattens_the_stairs_of_a_tilted_disc_contact():
     patch = (raw.vertex_data["outside_label"] == 105) & np.all(
         (raw.vertices[:, :2] > 6) & (raw.vertices[:, :2] < 24), axis=1)
     errors = {}
+    # the fairing's vertices (the quality step then slides them within the faired surface,
+    # whose facets are not exactly the plane: tests/test_relaxation.py, benchmarks/fidelity.py)
+    faired_only = deep_merge(default_config(), {"smoothing": {"presets": {
+        "default": {"relax_iterations": 0}}}})
     for preset in ("default", "paper"):
         smoothed, record = smooth_vertebra(raw, 5, [meshes["disc-105"]],
-                                           resolve_vertebra_params(None, 5, preset), affine)
+                                           resolve_vertebra_params(faired_only, 5, preset), affine)
         assert record["contact_vertices"] >= patch.sum() > 200
         errors[preset] = np.abs(smoothed.vertices[patch] @ normal - 24.3).mean()
     raw_error = np.abs(raw.vertices[patch] @ normal - 24.3).mean()
