@@ -106,6 +106,12 @@ smoothing:
       # the raw normal) are pulled back toward raw, halving the move each round
       flip_repair_area_ratio: 0.01
       flip_repair_rounds: 30
+      # triangle-quality step after fairing (spineflow.smoothing.relaxation): tangential
+      # relaxation on the faired surface, rims/ridges sharper than the feature angle and patch
+      # borders slide only along themselves; 0 iterations: off
+      relax_iterations: 6
+      relax_step: 0.8
+      relax_feature_angle_deg: 35.0
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
 discs:
@@ -122,6 +128,9 @@ discs:
       penetration_tolerance: 0.05
       repair_rounds: 0
       conform_faces: false
+      relax_iterations: 0
+      relax_step: 0.8
+      relax_feature_angle_deg: 35.0
     default:
       method: conforming
       taubin_lambda: 0.5
@@ -133,6 +142,10 @@ discs:
       penetration_tolerance: 0.05
       repair_rounds: 3
       conform_faces: true
+      # the same quality step on the disc's own vertices (shared nodes held); 0: off
+      relax_iterations: 6
+      relax_step: 0.8
+      relax_feature_angle_deg: 35.0
 qc:
   thresholds:
     boundary_edges: {fail_above: 0}
@@ -160,9 +173,13 @@ qc:
       warn_above: 2.0
       fail_above: 4.0
       variants: [smoothed]
+    # triangle quality for finite elements (docs/qc-metrics.md, "Triangle quality")
     min_angle_deg:
       warn_below: 5.0
-      fail_below: 0.5
+      fail_below: 1.0
+      variants: [smoothed]
+    min_angle_p1_deg:
+      warn_below: 10.0
       variants: [smoothed]
     max_aspect_ratio:
       warn_above: 20.0
@@ -175,6 +192,6 @@ qc:
     interface_flipped_faces: {fail_above: 0}
     interface_boundary_edges: {fail_above: 0}
     interface_nonmanifold_edges: {fail_above: 0}
-    interface_min_face_angle_deg: {warn_below: 5.0, fail_below: 0.5}
+    interface_min_face_angle_deg: {warn_below: 5.0, fail_below: 1.0}
   view_faces_per_structure: 1500
   report_3d_subjects: 8

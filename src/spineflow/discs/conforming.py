@@ -25,7 +25,10 @@ Two methods, chosen by :class:`DiscParams` ``method``:
     Then the free corners of any flipped or zero-area face are moved back toward their raw
     position (then, if that is not enough, toward their neighbours' mean) until the face
     is valid. Finally (``conform_faces``) the disc takes the vertebra's own triangles where
-    the two triangulations of the shared patch differ (:func:`conform_contact_faces`).
+    the two triangulations of the shared patch differ (:func:`conform_contact_faces`), and
+    (``relax_iterations``) the disc's own vertices are relaxed tangentially for better
+    triangles (:mod:`spineflow.smoothing.relaxation`), the shared nodes held: they already
+    are the vertebra's relaxed nodes.
 
 Measured (``benchmarks/disc_interface.py``, phantoms at 1 x 1 x 3.3 mm and 1.5 mm, seeds
 0-2, 24 discs, and the TPTBox MRI sample): the default shares every contact vertex except
@@ -61,6 +64,7 @@ from ..io.labels import disc_neighbours
 from ..io.ply import SurfaceMesh
 from ..levels import contact_threshold_mm
 from ..smoothing.kernels import taubin_smooth, uniform_laplacian
+from ..smoothing.relaxation import RelaxParams, relax_surface
 
 METHODS = ("paper", "conforming")
 
@@ -84,6 +88,10 @@ class DiscParams:
         vertebra's (about 0.5 % of them, from marching-cubes ambiguities), take the
         vertebra's triangles, appending its cube-centre vertices to the disc, so both
         meshes have the same nodes and the same triangles on the contact patch.
+    relax_iterations, relax_step, relax_feature_angle_deg : ``conforming`` only: the
+        triangle-quality step (:func:`spineflow.smoothing.relaxation.relax_surface`) on the
+        disc's own vertices, last; the shared nodes (already relaxed on the vertebra) and
+        the vertices put on a vertebra surface are held. ``relax_iterations`` 0: off.
     contact_threshold_table : the config's ``contact_threshold_mm`` level table, as
         ((first label, last label, mm), ...) rows; :meth:`threshold` reads it.
     """
@@ -98,6 +106,9 @@ class DiscParams:
     penetration_tolerance: float
     repair_rounds: int
     conform_faces: bool
+    relax_iterations: int
+    relax_step: float
+    relax_feature_angle_deg: float
     contact_threshold_table: tuple[tuple[int, int, float], ...]
 
     def __post_init__(self) -> None:
@@ -109,6 +120,7 @@ class DiscParams:
             raise ValueError("iterations and rounds must be >= 0")
         if self.dilation <= -1:
             raise ValueError("dilation must be > -1")
+        RelaxParams(self.relax_iterations, self.relax_step, self.relax_feature_angle_deg)
 
     def threshold(self, vertebra_label: int) -> float:
         """Contact distance threshold in mm for ``vertebra_label``."""
@@ -154,6 +166,10 @@ _PRESET_SCHEMA = {
         "penetration_tolerance": {"type": "number", "minimum": 0, "maximum": 10},
         "repair_rounds": {"type": "integer", "minimum": 0, "maximum": 100},
         "conform_faces": {"type": "boolean"},
+        "relax_iterations": {"type": "integer", "minimum": 0},
+        "relax_step": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+        "relax_feature_angle_deg": {"type": "number", "exclusiveMinimum": 0,
+                                    "exclusiveMaximum": 180},
     },
 }
 _PRESET_KEYS = tuple(_PRESET_SCHEMA["properties"])
@@ -323,7 +339,25 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     info["projected_vertices"] = int(projected.sum())
     smoothed, info["unfolded_vertices"], info["bad_faces"] = _unfold(smoothed, raw, average,
                                                                      ~pinned)
-    return smoothed, interface, owner, partner
+    return smoothed, interface, owner, partner, pinned
+
+
+def _relax_disc(mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: DiscParams,
+                info: dict) -> SurfaceMesh:
+    """The quality step on the disc's free vertices; ``held`` (n,) (the shared nodes, the
+    vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared."""
+    n = len(raw.vertices)
+    fixed = np.ones(len(mesh.vertices), dtype=bool)
+    fixed[:n] = held[:n]
+    reference_raw = np.concatenate([raw.vertices, mesh.vertices[n:]])
+    relaxed, relax_info = relax_surface(
+        mesh.vertices, mesh.faces, mesh.vertex_data.get("outside_label"),
+        RelaxParams(params.relax_iterations, params.relax_step, params.relax_feature_angle_deg),
+        fixed=fixed, raw_vertices=reference_raw)
+    info.update(relax_info)
+    info["bad_faces"] = int(_bad_faces(reference_raw, relaxed, mesh.faces,
+                                       face_normals(reference_raw, mesh.faces)).sum())
+    return mesh.with_vertices(relaxed)
 
 
 def _project_offenders(smoothed, free, vertebrae, indexes, params) -> np.ndarray:
@@ -616,8 +650,8 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, indexes,
                                                      params, info)
     else:
-        vertices, interface, owner, partner = _conforming(raw_disc, disc_label, vertebrae,
-                                                          indexes, params, affine, info)
+        vertices, interface, owner, partner, held = _conforming(
+            raw_disc, disc_label, vertebrae, indexes, params, affine, info)
     mesh = raw_disc.with_vertices(vertices, interface=interface.astype(np.uint8),
                                   interface_vertebra=owner.astype(np.int32))
     info["conformed_patches"] = info["appended_vertices"] = 0
@@ -630,6 +664,9 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         vertices = mesh.vertices
         interface = mesh.vertex_data["interface"] == 1
         owner = mesh.vertex_data["interface_vertebra"]
+    if params.method == "conforming" and params.relax_iterations:
+        mesh = _relax_disc(mesh, raw_disc, interface[:len(held)] | held, params, info)
+        vertices = mesh.vertices
     records = []
     for label in sorted(vertebrae):
         index = np.flatnonzero(interface & (owner == label))

@@ -28,6 +28,7 @@ from .curvature import ring_neighbourhood
 from ..geometry.distance import SurfaceIndex, surface_distance
 from ..geometry.measures import (ZERO_AREA_MM2, face_areas, face_normals, flipped_face_mask,
                                  signed_volume, vertex_normals, zero_area_mask)
+from ..geometry.intersection import faces_intersect as _faces_intersect
 from ..geometry.topology import topology_counts
 from ..io.atomic import atomic_file
 from ..io.ply import SurfaceMesh, read_ply
@@ -89,7 +90,9 @@ METRICS: tuple[Metric, ...] = (
            "left out of the curvature columns"),
     Metric("rest_h_std", "1/mm", "standard deviation of signed H on the other vertices"),
     Metric("min_angle_deg", "deg", "smallest triangle angle of the mesh"),
+    Metric("min_angle_p1_deg", "deg", "1st percentile of the per-triangle smallest angle"),
     Metric("min_angle_p5_deg", "deg", "5th percentile of the per-triangle smallest angle"),
+    Metric("below_10_deg_pct", "%", "share of triangles whose smallest angle is below 10 deg"),
     Metric("max_aspect_ratio", "1",
            "largest triangle aspect ratio, circumradius / (2 inradius): 1 for equilateral"),
 )
@@ -137,12 +140,16 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
 
     Returns
     -------
-    dict with ``min_angle_deg`` (smallest angle of any face, degrees), ``min_angle_p5_deg``
-    (5th percentile of each face's smallest angle) and ``max_aspect_ratio`` (largest
-    circumradius / (2 inradius), 1 for an equilateral triangle, inf for a degenerate one).
+    dict with ``min_angle_deg`` (smallest angle of any face, degrees), ``min_angle_p1_deg``
+    and ``min_angle_p5_deg`` (1st and 5th percentile of each face's smallest angle),
+    ``below_10_deg_pct`` (share of faces whose smallest angle is below 10 degrees, %) and
+    ``max_aspect_ratio`` (largest circumradius / (2 inradius), 1 for an equilateral
+    triangle, inf for a degenerate one).
     """
     if len(faces) == 0:
-        return {"min_angle_deg": math.nan, "min_angle_p5_deg": math.nan, "max_aspect_ratio": math.nan}
+        return {"min_angle_deg": math.nan, "min_angle_p1_deg": math.nan,
+                "min_angle_p5_deg": math.nan, "below_10_deg_pct": math.nan,
+                "max_aspect_ratio": math.nan}
     corners = vertices[faces]
     # edges[k] runs from corner k to corner k + 1, so it is the side opposite corner k + 2,
     # and corner k sits between edges[k] and -edges[k - 1]
@@ -163,53 +170,10 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
         aspect = (a * b * c) * s / (8.0 * area * area)  # R / (2 r) with R = abc/4A, r = A/s
     aspect = np.where(area > 0, aspect, np.inf)
     return {"min_angle_deg": float(min_angle.min()),
+            "min_angle_p1_deg": float(np.percentile(min_angle, 1)),
             "min_angle_p5_deg": float(np.percentile(min_angle, 5)),
+            "below_10_deg_pct": float(100.0 * np.mean(min_angle < 10.0)),
             "max_aspect_ratio": float(aspect.max())}
-
-
-def _segments_cross_triangles(s0: np.ndarray, s1: np.ndarray, a: np.ndarray, b: np.ndarray,
-                              c: np.ndarray, eps: float = 1e-9) -> np.ndarray:
-    """(k,) bool: segment s0-s1 crosses triangle abc at a point strictly inside both.
-
-    Segments parallel to the triangle's plane never cross (coplanar contact is not counted).
-    """
-    normal = np.cross(b - a, c - a)
-    d0 = np.einsum("ij,ij->i", normal, s0 - a)
-    d1 = np.einsum("ij,ij->i", normal, s1 - a)
-    scale = np.linalg.norm(normal, axis=1) * np.linalg.norm(s1 - s0, axis=1)
-    crossing = (d0 * d1 < 0) & (np.abs(d0 - d1) > eps * scale)
-    t = np.where(crossing, d0 / np.where(d0 - d1 == 0, 1.0, d0 - d1), 0.0)
-    point = s0 + t[:, None] * (s1 - s0)
-    area2 = np.einsum("ij,ij->i", normal, normal)
-    area2 = np.where(area2 > 0, area2, np.inf)
-    u = np.einsum("ij,ij->i", np.cross(b - point, c - point), normal) / area2
-    v = np.einsum("ij,ij->i", np.cross(c - point, a - point), normal) / area2
-    w = 1.0 - u - v
-    return crossing & (u > eps) & (v > eps) & (w > eps) & (t > eps) & (t < 1 - eps)
-
-
-def _faces_intersect(vertices: np.ndarray, faces: np.ndarray, first: np.ndarray,
-                     second: np.ndarray) -> np.ndarray:
-    """(k,) bool: faces ``first[i]`` and ``second[i]`` cross (an edge through the other face).
-
-    Edges at a vertex the two faces share are skipped, so faces meeting at a vertex or an edge
-    only count when they fold through each other.
-    """
-    result = np.zeros(len(first), dtype=bool)
-    for one, other in ((first, second), (second, first)):
-        for k in range(3):
-            start, end = faces[one, k], faces[one, (k + 1) % 3]
-            shared = (start[:, None] == faces[other]).any(axis=1) | \
-                     (end[:, None] == faces[other]).any(axis=1)
-            test = ~shared & ~result
-            if not test.any():
-                continue
-            index = np.flatnonzero(test)
-            tri = faces[other[index]]
-            result[index] |= _segments_cross_triangles(
-                vertices[start[index]], vertices[end[index]],
-                vertices[tri[:, 0]], vertices[tri[:, 1]], vertices[tri[:, 2]])
-    return result
 
 
 def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
@@ -218,7 +182,8 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
     pymeshlab's per-face self-intersection selection proposes the candidates; it also selects
     coplanar faces that merely touch at a shared vertex (common on raw marching-cubes walls), so
     each candidate pair is confirmed by an exact edge-through-triangle test
-    (:func:`_faces_intersect`). Returns the number of faces with at least one confirmed crossing.
+    (:func:`spineflow.geometry.intersection.faces_intersect`). Returns the number of faces
+    with at least one confirmed crossing.
     """
     import pymeshlab
     from scipy.spatial import cKDTree
@@ -672,6 +637,37 @@ def _reason_metric(reason: str) -> str:
 
 # --- documentation and files ----------------------------------------------------------------
 
+TRIANGLE_QUALITY_DOC = """
+## Triangle quality
+
+The smoothed surfaces are meant to seed finite-element meshes: a tetrahedral mesher that keeps
+the surface (TetGen with `-Y`) must build its tets on these very triangles, so a sliver on the
+surface becomes a flat tet next to it. Measured here (`shared/METHOD.md`, TetGen 1.6,
+`pq1.5/10Y`, TPTBox MRI vertebra): a surface with a 1.1 deg smallest triangle angle gave tets
+with dihedral angles down to 0.22 deg (4.2 % of tets below 10 deg); the raw marching-cubes surface
+(30 deg) 1.5 deg (0.55 %); the relaxed surface (19.5 deg) 1.8 deg (0.65-1.0 %). So the flags
+mark what harms an FE model:
+
+- `min_angle_deg` below 5 deg warns: the target of the `default` presets' quality step
+  (`relax_iterations`); below 1 deg fails: the triangle is all but degenerate (its stiffness
+  contribution is ill-conditioned, about 1/sin of the angle, and the tets the mesher must attach
+  to it are near-flat).
+- `min_angle_p1_deg` below 10 deg warns: more than 1 % of the triangles are poor (< 10 deg),
+  a structure-wide problem rather than one bad spot (the `default` presets give at least 13 deg
+  even on 1 x 1 x 3.3 mm voxels, whose raw marching cubes has 11.8 deg; 20-30 deg on isotropic
+  voxels).
+- `max_aspect_ratio` above 20 warns (circumradius / 2 inradius; a triangle with a
+  smallest angle of 5 deg between two equal sides has 6.0, an isosceles cap with a largest angle
+  of 160 deg 16.7, one of 163 deg about 20): caps whose largest angle approaches 180 deg spoil the gradient
+  accuracy of linear elements even when no angle is small.
+- `interface_min_face_angle_deg` uses the same 5 / 1 deg bounds on the disc-vertebra interface
+  triangles.
+
+Raw and conventional rows are not flagged for triangle quality (they are references, not FE
+input).
+"""
+
+
 def metrics_markdown() -> str:
     """The :data:`METRICS` table as Markdown (for the README)."""
     lines = ["| metric | unit | meaning | variants |", "|---|---|---|---|"]
@@ -706,7 +702,7 @@ def metrics_doc() -> str:
             "`flipped_faces`, or a variant the metric does not have). A row's flag is its "
             "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
             "and smoothed rows. Defaults (`qc.thresholds` in `config/config.yaml`):\n\n"
-            "```yaml\n" + thresholds + "```\n")
+            "```yaml\n" + thresholds + "```\n" + TRIANGLE_QUALITY_DOC)
 
 
 def metrics_html() -> str:

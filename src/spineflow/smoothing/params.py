@@ -18,7 +18,9 @@ Presets
     its marching-cubes edge, at most ``bound_voxels`` of a voxel, each surface part
     (facing a disc, facing background, the rim line) faired only with neighbours of
     its own kind, ``data_weight`` pulling toward the raw position, the walls' volume
-    change held within ``volume_tolerance``. Closest to the ground truth on the
+    change held within ``volume_tolerance``; then ``relax_iterations`` steps of
+    feature-aware tangential relaxation for FE-grade triangles
+    (:mod:`spineflow.smoothing.relaxation`). Closest to the ground truth on the
     synthetic phantoms' endplates of all methods measured (benchmarks/fidelity.py).
 ``conventional``
     The paper's comparison: 10 iterations of HC Laplace on the whole vertebra.
@@ -70,6 +72,12 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
         "flip_repair_area_ratio": ("fraction", "a face whose area seen along its raw normal fell "
                                                "below this fraction is pulled back toward raw"),
         "flip_repair_rounds": ("count", "halving rounds of that repair before resetting to raw"),
+        "relax_iterations": ("count", "tangential relaxation steps on the faired surface "
+                                      "(the triangle-quality step; 0: off)"),
+        "relax_step": ("unit", "fraction of the step to the area-weighted centroid per "
+                               "relaxation iteration"),
+        "relax_feature_angle_deg": ("angle", "surface sides meeting at more than this angle "
+                                             "(degrees) make a ridge the relaxation keeps"),
     },
     "hc_laplace": {
         "hc_iterations": ("count", "HC Laplace iterations (MeshLab's filter)"),
@@ -104,6 +112,8 @@ class VertebraParams:
     normals_pass_tolerance_voxels, solver_tolerance_voxels, solver_max_iterations :
         ``bounded_fairing``: stop of the passes before the last, of the last, iteration cap.
     flip_repair_area_ratio, flip_repair_rounds : ``bounded_fairing``: the final flip repair.
+    relax_iterations, relax_step, relax_feature_angle_deg : ``bounded_fairing``: the
+        tangential relaxation after fairing (:mod:`spineflow.smoothing.relaxation`).
     hc_iterations : ``hc_laplace``: iterations.
     """
 
@@ -130,6 +140,9 @@ class VertebraParams:
     solver_max_iterations: int | None = None
     flip_repair_area_ratio: float | None = None
     flip_repair_rounds: int | None = None
+    relax_iterations: int | None = None
+    relax_step: float | None = None
+    relax_feature_angle_deg: float | None = None
     hc_iterations: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -166,6 +179,8 @@ def _check(kind: str, value: Any, where: str) -> Any:
         raise ValueError(f"{where}: must be in [0, 1), got {value}")
     if kind == "unit" and not 0 < value <= 1:
         raise ValueError(f"{where}: must be in (0, 1], got {value}")
+    if kind == "angle" and not 0 < value < 180:
+        raise ValueError(f"{where}: must be in (0, 180) degrees, got {value}")
     if kind == "negative" and not value < 0:
         raise ValueError(f"{where}: must be < 0, got {value}")
     return value
@@ -281,6 +296,7 @@ def _value_schema(kind: str) -> dict[str, Any]:
         "unit": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
         "fraction": {"type": "number", "minimum": 0, "exclusiveMaximum": 1},
         "negative": {"type": "number", "exclusiveMaximum": 0},
+        "angle": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
     }[kind]
     if kind in ("method", "order"):
         return scalar

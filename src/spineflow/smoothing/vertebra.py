@@ -27,6 +27,11 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.smoothing.
     shrink the walls: each solve keeps the linearised volume change of the wall vertices
     within ``volume_tolerance`` of the raw volume (a constraint of the bounded
     least-squares problem, see :func:`spineflow.smoothing.kernels.bounded_edge_fairing`).
+    Then the quality step (``relax_iterations``, :mod:`spineflow.smoothing.relaxation`):
+    tangential relaxation on the faired surface, so the triangles even out without changing
+    the shape; rims and ridges sharper than ``relax_feature_angle_deg`` and the disc-facing
+    patch borders slide only along themselves, the patch within itself. Vertex order and
+    faces are kept, and the disc stage takes the relaxed patch as it is.
 ``hc_laplace`` (``conventional`` preset)
     10 iterations of HC Laplace on the whole mesh (MeshLab's filter, in numpy).
 """
@@ -44,6 +49,8 @@ from ..geometry.topology import vertex_adjacency
 from ..io.labels import DISC_LABELS
 from ..io.ply import SurfaceMesh
 from .params import VertebraParams
+from .relaxation import RelaxParams, relax_surface
+from ..geometry.coincidence import exact_matches
 from .kernels import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
                       laplace_smooth, taubin_smooth, uniform_laplacian, volume_gradient)
 
@@ -143,6 +150,7 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         vertices = _selective_laplace(raw, endplate, params, record)
     elif params.method == "bounded_fairing":
         vertices = _bounded_fairing(raw, params, affine, record)
+        vertices = _relax(raw, vertices, params, discs, record)
     elif params.method == "hc_laplace":
         vertices = hc_laplace_smooth(raw.vertices, raw.faces, params.hc_iterations)
         record["passes"].append({"name": "hc_laplace", "vertices": "all",
@@ -155,6 +163,78 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
     record["max_displacement_mm"] = float(displacement.max(initial=0.0))
     record["mean_displacement_mm"] = float(displacement.mean()) if len(displacement) else 0.0
     return raw.with_vertices(vertices, endplate=endplate.astype(np.uint8)), record
+
+
+def _relax(raw: SurfaceMesh, vertices: np.ndarray, params: VertebraParams,
+           discs: Sequence[SurfaceMesh | SurfaceIndex], record: dict[str, Any]) -> np.ndarray:
+    """The quality step (:func:`spineflow.smoothing.relaxation.relax_surface`) on the faired surface.
+
+    The regions are the raw mesh's ``outside_label`` parts, so each disc-facing patch is
+    relaxed within itself and its border row slides only along itself. The raw disc
+    triangles on the patch that the vertebra does not have (marching-cubes ambiguities
+    resolved differently on the two sides) are relaxed with the vertebra's own, and the
+    disc triangles next to the patch border may not turn over, so the disc, which takes
+    these nodes, stays valid. Off when ``relax_iterations`` is 0 or unset.
+    """
+    if not params.relax_iterations:
+        return vertices
+    relax = RelaxParams(params.relax_iterations, params.relax_step,
+                        params.relax_feature_angle_deg)
+    kind = raw.vertex_data.get("outside_label")
+    foreign, guard = _disc_triangles(raw, discs)
+    relaxed, info = relax_surface(vertices, raw.faces, kind, relax, raw_vertices=raw.vertices,
+                                  guard_triangles=guard, extra_faces=foreign)
+    record["passes"].append({"name": "relaxation", **info, "step": params.relax_step,
+                             "feature_angle_deg": params.relax_feature_angle_deg,
+                             "disc_only_patch_triangles": int(len(foreign))})
+    return relaxed
+
+
+def _disc_triangles(raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex]
+                    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+    """What the relaxation must respect of the adjacent raw discs' triangles.
+
+    Returns ``foreign`` (k, 3) int: raw disc triangles whose three corners are all
+    bit-identical to vertebra vertices but which the vertebra lacks (marching-cubes
+    ambiguities resolved differently on the two sides), in vertebra vertex numbers and
+    orientation; and the guard triangles of
+    :func:`spineflow.smoothing.relaxation.relax_surface`: the disc triangles with one or two
+    shared corners, their other corners at the raw disc positions, with raw normals (so
+    a sliding patch border cannot fold the disc's wall next to it), or None.
+    """
+    n = len(raw.vertices)
+    held = []
+    if not len(raw.faces):
+        return np.zeros((0, 3), dtype=np.int64), None
+    key = np.array([n * n, n, 1], dtype=np.int64)
+    own = np.sort(np.sort(raw.faces, axis=1).astype(np.int64) @ key)
+    guard_faces, guard_points, guard_normals = [], [], []
+    offset = n
+    for disc in discs:
+        mesh = disc.mesh if isinstance(disc, SurfaceIndex) else disc
+        match = exact_matches(mesh.vertices, raw.vertices)
+        triangles = match[mesh.faces]
+        shared = (triangles >= 0).sum(axis=1)
+        inside = triangles[shared == 3]
+        if len(inside):
+            keys = np.sort(inside, axis=1).astype(np.int64) @ key
+            where = np.minimum(np.searchsorted(own, keys), len(own) - 1)
+            held.append(inside[own[where] != keys][:, ::-1])
+        border = np.flatnonzero((shared == 1) | (shared == 2))
+        if len(border):
+            corners = mesh.faces[border]
+            used = np.unique(corners[match[corners] < 0])
+            renumber = np.full(len(mesh.vertices), -1, dtype=np.int64)
+            renumber[used] = offset + np.arange(len(used))
+            guard_faces.append(np.where(match[corners] >= 0, match[corners], renumber[corners]))
+            guard_points.append(mesh.vertices[used])
+            guard_normals.append(face_normals(mesh.vertices, corners))
+            offset += len(used)
+    held = np.concatenate(held) if held else np.zeros((0, 3), dtype=np.int64)
+    if not guard_faces:
+        return held, None
+    return held, (np.concatenate(guard_faces), np.concatenate(guard_points),
+                  np.concatenate(guard_normals))
 
 
 def _selective_laplace(raw: SurfaceMesh, endplate: np.ndarray, params: VertebraParams,
