@@ -8,6 +8,7 @@ min_version("9.0")
 include: "workflow/rules/common.smk"
 include: "workflow/rules/mesh.smk"
 include: "workflow/rules/smooth.smk"
+include: "workflow/rules/fe.smk"
 include: "workflow/rules/qc.smk"
 
 

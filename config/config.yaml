@@ -167,3 +167,19 @@ qc:
     interface_min_face_angle_deg: {warn_below: 5.0, fail_below: 0.5}
   view_faces_per_structure: 1500
   report_3d_subjects: 8
+
+# Finite-element model per subject (results/{subject}/fe/): one conforming tetrahedral mesh of
+# all vertebrae and discs (TetGen through the `tetgen` package, AGPL-3.0), mesh.inp, model.inp
+# (CalculiX/Abaqus), mesh.vtu. `enabled: false` turns the stage off.
+fe:
+  enabled: true
+  element: C3D4            # or C3D10 (quadratic, midside nodes shared along interfaces)
+  tetgen_switches: pq1.5/10YQ   # must keep the surface (Y)
+  check_tolerance_mm: 0.001     # a boundary triangle this close to another structure is contact
+  min_shared_fraction: 0.999    # the pre-solver check fails a contact below this shared area
+  load_n: 500.0            # axial compression of model.inp (N)
+  materials:               # linear elastic, MPa
+    bone: {youngs_modulus_mpa: 12000.0, poisson_ratio: 0.3,
+           source: "cortical bone, Shirazi-Adl et al. 1986, Spine 11(9):914-927"}
+    disc: {youngs_modulus_mpa: 4.2, poisson_ratio: 0.45,
+           source: "annulus ground substance, Shirazi-Adl et al. 1986, Spine 11(9):914-927"}

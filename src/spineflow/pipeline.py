@@ -206,6 +206,8 @@ def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str |
                                  subject, thresholds=qc_config.get("thresholds"),
                                  faces_per_structure=qc_config.get("view_faces_per_structure",
                                                                    1500))
+            if manifest["status"] == "ok":
+                status["notes"] += _add_fe_columns(subject_folder / "fe", folder / "metrics.csv")
             if manifest["status"] != "ok":
                 status.update(status="failed", stage="qc", error=manifest["error"])
         if not (folder / "metrics.csv").exists():
@@ -213,6 +215,30 @@ def qc_subject(subject: str, subject_folder: str | os.PathLike, qc_folder: str |
         write_json(folder / MANIFEST, manifest)
     write_json(status_path, status)
     return status
+
+
+def _add_fe_columns(fe_folder: Path, metrics_csv: Path) -> list[str]:
+    """Join the FE stage's per-structure quality (``fe/quality.csv``) onto the ``smoothed``
+    rows of ``metrics_csv`` (columns ``fe_*``); returns notes on the FE stage's outcome.
+    Nothing happens when the FE stage is off (no ``fe`` folder)."""
+    if not fe_folder.is_dir():
+        return []
+    import pandas as pd
+
+    from .fe.stage import read_quality_csv
+    from .qc import write_csv_atomic
+
+    fe_manifest = read_manifest(fe_folder)
+    if fe_manifest.get("status") != "ok":
+        return [f"FE model not built: {fe_manifest.get('error')}"]
+    rows = [row for row in read_quality_csv(fe_folder / "quality.csv") if row["structure"] != "all"]
+    if not rows:
+        return []
+    metrics = pd.read_csv(metrics_csv)
+    fe = pd.DataFrame(rows).drop(columns=["subject"]).assign(variant="smoothed")
+    merged = metrics.merge(fe, on=["structure", "variant"], how="left")
+    write_csv_atomic(merged, metrics_csv)
+    return []
 
 
 def _structure_notes(stages: dict[str, dict]) -> list[str]:

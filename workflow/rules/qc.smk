@@ -4,6 +4,7 @@ rule qc:
         raw=f"{RESULTS}/{{subject}}/meshes/raw",
         smoothed=f"{RESULTS}/{{subject}}/meshes/smoothed",
         conventional=f"{RESULTS}/{{subject}}/meshes/conventional",
+        fe=lambda wildcards: [f"{RESULTS}/{wildcards.subject}/fe"] if config["fe"]["enabled"] else [],
     output:
         qc=directory(f"{RESULTS}/{{subject}}/qc"),
         status=f"{RESULTS}/{{subject}}/status.json",

@@ -27,6 +27,32 @@ properties:
       min_structure_voxels: {type: integer, minimum: 1}
       fill_cavities: {type: boolean}
     required: [min_fragment_fraction, min_structure_voxels, fill_cavities]
+  fe:
+    type: object
+    additionalProperties: false
+    properties:
+      enabled: {type: boolean}
+      element: {enum: [C3D4, C3D10]}
+      tetgen_switches: {type: string, pattern: "Y"}
+      check_tolerance_mm: {type: number, exclusiveMinimum: 0}
+      min_shared_fraction: {type: number, minimum: 0, maximum: 1}
+      load_n: {type: number, exclusiveMinimum: 0}
+      materials:
+        type: object
+        additionalProperties: false
+        properties:
+          bone: {type: object, additionalProperties: false,
+             properties: {youngs_modulus_mpa: {type: number, exclusiveMinimum: 0},
+                          poisson_ratio: {type: number, minimum: 0, exclusiveMaximum: 0.5},
+                          source: {type: string}},
+             required: [youngs_modulus_mpa, poisson_ratio]}
+          disc: {type: object, additionalProperties: false,
+             properties: {youngs_modulus_mpa: {type: number, exclusiveMinimum: 0},
+                          poisson_ratio: {type: number, minimum: 0, exclusiveMaximum: 0.5},
+                          source: {type: string}},
+             required: [youngs_modulus_mpa, poisson_ratio]}
+        required: [bone, disc]
+    required: [enabled]
   smoothing:
     description: vertebra smoothing presets (schema from spineflow.params.SMOOTHING_SCHEMA)
     type: object

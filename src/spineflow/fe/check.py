@@ -1,0 +1,140 @@
+"""Pre-solver conformity check of a tetrahedral model.
+
+What a solver does not tell: CalculiX solves a model whose disc shares no nodes with its
+vertebrae, finishes normally and reports a reaction of 0. This check runs before any
+solver and fails on
+
+- a disc boundary triangle that lies on a vertebra's boundary (within ``tol_mm``) but is
+  not one of that vertebra's own triangles (an unshared, unbonded contact);
+- two distinct nodes at one place (within ``tol_mm``) where one of them belongs to a disc;
+- a bonded disc-vertebra pair with no shared triangle at all.
+
+It also measures, per pair, the contact area made of shared triangles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .tetra import TetMesh
+
+_TET_FACES = ((1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1))
+
+
+class InterfaceError(ValueError):
+    """A model whose disc-vertebra interfaces are not conforming (message lists why)."""
+
+
+def boundary_faces(mesh: TetMesh, label: int) -> tuple[np.ndarray, np.ndarray]:
+    """Boundary triangles of one structure's tets: (faces (m, 3) outward corner node ids,
+    element index (m,) and local face number 0..3 stacked as (m, 2))."""
+    index = np.flatnonzero(mesh.labels == label)
+    tets = mesh.elements[index, :4]
+    faces = np.concatenate([tets[:, list(f)] for f in _TET_FACES])
+    owner = np.concatenate([np.stack([index, np.full(len(index), k)], 1)
+                            for k in range(4)])
+    key = np.sort(faces, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    once = counts[inverse.ravel()] == 1
+    return faces[once], owner[once]
+
+
+def _keys(faces: np.ndarray) -> np.ndarray:
+    s = np.sort(faces, axis=1).astype(np.int64)
+    return (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
+
+
+def _area(nodes: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    t = nodes[faces]
+    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+
+
+def _distance_to_surface(points: np.ndarray, nodes: np.ndarray, faces: np.ndarray
+                         ) -> np.ndarray:
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(nodes.astype(np.float32)),
+                        o3d.core.Tensor(faces.astype(np.uint32)))
+    query = o3d.core.Tensor(points.astype(np.float32))
+    return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def interface_report(mesh: TetMesh, tol_mm: float = 1e-3) -> dict:
+    """Per disc-vertebra pair: shared triangles and their area, unshared contact triangles
+    (boundary triangles of one within ``tol_mm`` of the other's boundary but not shared)
+    and the shared fraction of the contact area; plus the coincident distinct node pairs
+    touching a disc. Pairs are every disc with every vertebra whose bounding boxes meet.
+
+    Returns ``{"pairs": {"DISC_VERT": {...}}, "coincident_disc_nodes": int}``.
+    """
+    if len(mesh.nodes) >= 1 << 21:
+        raise ValueError("interface check supports up to 2**21 nodes")
+    corner = mesh.elements[:, :4]
+    boundary = {label: boundary_faces(mesh, label)[0] for label in mesh.names}
+    discs = [label for label in mesh.names if label >= 100]
+    vertebrae = [label for label in mesh.names if label < 100]
+    report: dict = {"pairs": {}}
+    for d in discs:
+        fd = boundary[d]
+        box_d = mesh.nodes[fd.ravel()].min(0) - tol_mm, mesh.nodes[fd.ravel()].max(0) + tol_mm
+        for v in vertebrae:
+            fv = boundary[v]
+            lo, hi = mesh.nodes[fv.ravel()].min(0), mesh.nodes[fv.ravel()].max(0)
+            if np.any(lo > box_d[1]) or np.any(hi < box_d[0]):
+                continue
+            kd, kv = _keys(fd), _keys(fv)
+            shared_d, shared_v = np.isin(kd, kv), np.isin(kv, kd)
+            cand_d, cand_v = fd[~shared_d], fv[~shared_v]
+            near_d = _distance_to_surface(mesh.nodes[cand_d].mean(1), mesh.nodes, fv) <= tol_mm \
+                if len(cand_d) else np.zeros(0, bool)
+            near_v = _distance_to_surface(mesh.nodes[cand_v].mean(1), mesh.nodes, fd) <= tol_mm \
+                if len(cand_v) else np.zeros(0, bool)
+            shared_area = float(_area(mesh.nodes, fd[shared_d]).sum())
+            unshared_area = 0.5 * float(_area(mesh.nodes, cand_d[near_d]).sum()
+                                        + _area(mesh.nodes, cand_v[near_v]).sum())
+            if not shared_d.any() and not near_d.any() and not near_v.any():
+                if (d, v) not in mesh.pairs:
+                    continue
+            total = shared_area + unshared_area
+            report["pairs"][f"{d}_{v}"] = {
+                "disc": d, "vertebra": v, "bonded": (d, v) in mesh.pairs,
+                "shared_faces": int(shared_d.sum()), "shared_area_mm2": shared_area,
+                "unshared_contact_faces": int(near_d.sum() + near_v.sum()),
+                "unshared_contact_area_mm2": unshared_area,
+                "shared_fraction": shared_area / total if total > 0 else 0.0,
+                "interface_nodes": int(len(np.unique(fd[shared_d]))),
+            }
+    disc_nodes = np.unique(corner[mesh.labels >= 100])
+    used = np.unique(corner)
+    tree = cKDTree(mesh.nodes[used])
+    close = tree.query_pairs(tol_mm, output_type="ndarray")
+    is_disc = np.isin(used, disc_nodes)
+    report["coincident_disc_nodes"] = int((is_disc[close[:, 0]] | is_disc[close[:, 1]]).sum()) \
+        if len(close) else 0
+    return report
+
+
+def check_conforming(mesh: TetMesh, tol_mm: float = 1e-3, subject: str = "",
+                     min_shared_fraction: float = 0.999) -> dict:
+    """Run :func:`interface_report` and raise :class:`InterfaceError` when a contact's
+    shared fraction of area is below ``min_shared_fraction``, distinct nodes coincide on a
+    disc, or a bonded pair has no shared triangle. Returns the report otherwise (its
+    ``unshared_contact_faces`` may then list a few rim triangles, see the README)."""
+    report = interface_report(mesh, tol_mm)
+    problems = []
+    for key, pair in report["pairs"].items():
+        name = f"disc {pair['disc']} / vertebra {pair['vertebra']}"
+        if pair["shared_fraction"] < min_shared_fraction:
+            problems.append(f"{name}: {pair['unshared_contact_faces']} contact triangles "
+                            f"not shared ({pair['unshared_contact_area_mm2']:.1f} mm2)")
+        if pair["bonded"] and pair["shared_faces"] == 0:
+            problems.append(f"{name}: no shared triangle")
+    if report["coincident_disc_nodes"]:
+        problems.append(f"{report['coincident_disc_nodes']} pairs of distinct nodes at one "
+                        "place on a disc")
+    if problems:
+        prefix = f"subject {subject}: " if subject else ""
+        raise InterfaceError(prefix + "unshared interface: " + "; ".join(problems))
+    return report

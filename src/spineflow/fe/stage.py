@@ -1,0 +1,184 @@
+"""The per-subject FE stage: smoothed surfaces -> ``results/{subject}/fe/``.
+
+Writes ``mesh.inp``, ``model.inp``, ``mesh.vtu``, ``quality.csv`` (one FE QC row per
+structure), ``interfaces.json`` (the conformity check's per-pair numbers) and
+``manifest.json``, all into one folder renamed into place when complete. A subject whose
+model fails the conformity check gets ``status: failed`` with the check's one-line reason
+and no model files.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, write_json
+
+log = logging.getLogger("spineflow")
+
+DEFAULT_FE_CONFIG = {
+    "enabled": True,
+    "element": "C3D4",
+    "tetgen_switches": "pq1.5/10YQ",
+    "check_tolerance_mm": 0.001,
+    "min_shared_fraction": 0.999,
+    "load_n": 500.0,
+    "materials": {
+        "bone": {"youngs_modulus_mpa": 12000.0, "poisson_ratio": 0.3,
+                 "source": "cortical bone, Shirazi-Adl et al. 1986, Spine 11(9):914-927"},
+        "disc": {"youngs_modulus_mpa": 4.2, "poisson_ratio": 0.45,
+                 "source": "annulus ground substance, Shirazi-Adl et al. 1986, "
+                           "Spine 11(9):914-927"},
+    },
+}
+
+QUALITY_COLUMNS = ("subject", "structure", "fe_element_type", "fe_tets", "fe_nodes",
+                   "fe_min_dihedral_deg", "fe_pct_below_10deg", "fe_pct_below_5deg",
+                   "fe_inverted", "fe_volume_mm3", "fe_shared_fraction")
+
+
+def build_model(surfaces: dict, config: dict | None = None, subject: str = ""):
+    """Surfaces ``{name: SurfaceMesh}`` -> (checked :class:`TetMesh`, assembly, check report).
+
+    Raises :class:`~spineflow.fe.assembly.AssemblyError` or
+    :class:`~spineflow.fe.check.InterfaceError` (names the structure or pair).
+    """
+    from .assembly import assemble
+    from .check import check_conforming
+    from .tetra import tetrahedralise
+
+    settings = {**DEFAULT_FE_CONFIG, **(config or {})}
+    assembly = assemble(surfaces)
+    mesh = tetrahedralise(assembly, settings["tetgen_switches"],
+                          order=2 if settings["element"] == "C3D10" else 1)
+    report = check_conforming(mesh, settings["check_tolerance_mm"], subject,
+                              settings["min_shared_fraction"])
+    return mesh, assembly, report
+
+
+def write_quality_csv(path: Path, rows: list[dict]) -> None:
+    from ..mesh import atomic_path
+
+    temporary = atomic_path(path)
+    try:
+        with open(temporary, "w", newline="") as stream:
+            writer = csv.DictWriter(stream, fieldnames=QUALITY_COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+
+
+def read_quality_csv(path: str | os.PathLike) -> list[dict]:
+    """Rows of a ``quality.csv`` (numbers parsed), [] when the file is missing."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    with open(path, newline="") as stream:
+        rows = list(csv.DictReader(stream))
+    for row in rows:
+        for key, value in row.items():
+            if key not in ("subject", "structure", "fe_element_type") and value not in ("", None):
+                row[key] = float(value)
+    return rows
+
+
+def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str | os.PathLike,
+               config: dict | None = None) -> dict:
+    """Build, check and write one subject's FE model (see the module docstring)."""
+    from ..pipeline import read_meshes
+    from ..labels import SubjectInputError
+    from .assembly import AssemblyError
+    from .check import InterfaceError
+    from .quality import quality_rows
+    from .writers import load_case, write_mesh_inp, write_model_inp, write_vtu
+
+    settings = {**DEFAULT_FE_CONFIG, **(config or {})}
+    upstream = read_manifest(smoothed_folder)
+    manifest: dict = {"subject": subject, "stage": "fe", "status": "ok",
+                      "element": settings["element"],
+                      "tetgen_switches": settings["tetgen_switches"]}
+    with atomic_folder(fe_folder) as folder:
+        if upstream.get("status") != "ok":
+            manifest["status"] = "skipped"
+            manifest["error"] = upstream.get("error", "an earlier stage failed")
+        else:
+            with recorded_failure(manifest, subject, "fe"):
+                started = time.perf_counter()
+                surfaces = read_meshes(smoothed_folder)
+                try:
+                    mesh, assembly, report = build_model(surfaces, settings, subject)
+                except (AssemblyError, InterfaceError) as error:
+                    message = str(error).removeprefix(f"subject {subject}: ")
+                    raise SubjectInputError(subject, smoothed_folder, message) from None
+                rows = quality_rows(mesh, subject)
+                shared = {}
+                for pair in report["pairs"].values():
+                    for label in (pair["disc"], pair["vertebra"]):
+                        shared.setdefault(label, []).append(pair["shared_fraction"])
+                for row in rows:
+                    label = next((k for k, v in mesh.names.items() if v == row["structure"]), None)
+                    fractions = shared.get(label) if label is not None else \
+                        [p["shared_fraction"] for p in report["pairs"].values()]
+                    row["fe_shared_fraction"] = min(fractions) if fractions else ""
+                write_mesh_inp(folder / "mesh.inp", mesh, subject)
+                try:
+                    case = load_case(mesh, settings["load_n"])
+                except ValueError as error:
+                    manifest["model"] = f"no model.inp: {error}"
+                else:
+                    write_model_inp(folder / "model.inp", mesh, case, settings["materials"],
+                                    subject)
+                    manifest["model"] = {"fixed": mesh.names[case.fixed],
+                                         "loaded": mesh.names[case.loaded],
+                                         "axis": case.axis, "load_n": case.force_n,
+                                         "held": case.held}
+                write_vtu(folder / "mesh.vtu", mesh)
+                write_quality_csv(folder / "quality.csv", rows)
+                write_json(folder / "interfaces.json", report)
+                manifest.update(
+                    nodes=len(mesh.nodes), elements=len(mesh.elements),
+                    assembly=assembly.records,
+                    vertebra_contacts=[{"vertebrae": list(k), "coincident_nodes": n,
+                                        "note": "distinct nodes, not bonded"}
+                                       for k, n in assembly.vertebra_contacts.items()],
+                    seconds=round(time.perf_counter() - started, 3))
+                log.info("subject %s: FE mesh %d nodes, %d elements", subject,
+                         len(mesh.nodes), len(mesh.elements))
+        write_json(folder / MANIFEST, manifest)
+    return manifest
+
+
+def axial_stiffness_estimate(mesh, case, disc_modulus_mpa: float) -> dict:
+    """Closed-form axial stiffness (N/mm) of the stack as discs in series, k = 1 / sum(h/EA).
+
+    Per disc: ``h`` the distance between the centroids of its two shared interfaces (mm),
+    ``A = V / h`` with ``V`` its tet volume (mm^3). Bone compliance is neglected. This is
+    the uniaxial-stress value; a disc bonded to stiff endplates cannot bulge freely, so
+    the true stiffness lies between it and the confined (uniaxial-strain) value
+    ``(1 - nu) / ((1 + nu)(1 - 2 nu))`` times larger.
+    """
+    from .tetra import signed_volumes
+    from .writers import interface_faces
+
+    compliance, discs = 0.0, {}
+    for label in sorted(x for x in mesh.names if x >= 100):
+        vertebrae = [v for d, v in mesh.pairs if d == label]
+        if len(vertebrae) != 2:
+            continue
+        centres = [mesh.nodes[np.unique(interface_faces(mesh, label, v)[0])].mean(0)
+                   for v in vertebrae]
+        height = float(np.linalg.norm(centres[0] - centres[1]))
+        volume = float(signed_volumes(mesh.nodes, mesh.elements[mesh.labels == label]).sum())
+        area = volume / height
+        discs[label] = {"height_mm": height, "area_mm2": area,
+                        "stiffness_n_per_mm": disc_modulus_mpa * area / height}
+        compliance += height / (disc_modulus_mpa * area)
+    return {"discs": discs, "stiffness_n_per_mm": 1.0 / compliance if compliance else None}

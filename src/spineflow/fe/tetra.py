@@ -1,0 +1,134 @@
+"""Tetrahedralise each structure with TetGen, keeping its surface, into one subject mesh.
+
+Each structure of an :class:`~spineflow.fe.assembly.Assembly` is meshed alone by TetGen
+(``tetgen`` package, TetGen 1.6, AGPL-3.0) with ``Y``: its surface triangles and vertices
+are kept exactly (the first ``n`` output nodes are the input vertices), so the structures
+fit together on their shared contact triangles, and the per-structure meshes are joined
+by their global node ids into one conforming mesh. Element regions are the structure
+labels. Meshing structures one at a time avoids what makes TetGen reject a whole spine as
+one piecewise-linear complex (touching vertebrae whose smoothed surfaces overlap, rim
+triangles exposed on one side only), and vertebrae stay unbonded.
+
+Nodes are float64 (N, 3) world mm; C3D4 elements int64 (E, 4) with
+``((n2 - n1) x (n3 - n1)) . (n4 - n1) > 0``; C3D10 (E, 10) in Abaqus node order
+(corners 1-4, then midside nodes of edges 1-2, 2-3, 3-1, 1-4, 2-4, 3-4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .assembly import Assembly, AssemblyError
+
+DEFAULT_SWITCHES = "pq1.5/10YQ"
+
+
+@dataclass
+class TetMesh:
+    """One subject's tetrahedral mesh.
+
+    Attributes
+    ----------
+    nodes : (N, 3) float64 world mm.
+    elements : (E, 4) int64 (C3D4) or (E, 10) int64 (C3D10), 0-based node ids.
+    labels : (E,) int64 structure label of each element (vertebra L, disc D).
+    names : label -> structure name.
+    surfaces : structure name -> (m, 3) int64 boundary triangles of that structure in
+        global node ids (outward), as given to TetGen.
+    pairs : (disc, vertebra) labels of the bonded pairs.
+    """
+
+    nodes: np.ndarray
+    elements: np.ndarray
+    labels: np.ndarray
+    names: dict[int, str]
+    surfaces: dict[str, np.ndarray]
+    pairs: list[tuple[int, int]] = field(default_factory=list)
+
+    @property
+    def element_type(self) -> str:
+        return "C3D4" if self.elements.shape[1] == 4 else "C3D10"
+
+
+def signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(E,) signed volume (mm^3) of corner tets (E, >=4): positive for C3D4 order."""
+    a, b, c, d = (nodes[tets[:, i]] for i in range(4))
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
+
+
+def tetrahedralise_structure(vertices: np.ndarray, faces: np.ndarray, name: str,
+                             switches: str = DEFAULT_SWITCHES) -> tuple[np.ndarray, np.ndarray]:
+    """TetGen one closed surface, keeping it (the switches must contain ``Y``).
+
+    Returns (nodes (k, 3) float64 whose first len(vertices) rows are ``vertices`` exactly,
+    tets (t, 4) int64 in C3D4 orientation). Raises :class:`AssemblyError` naming ``name``
+    when TetGen fails or moves an input vertex.
+    """
+    import tetgen
+
+    if "Y" not in switches:
+        raise ValueError(f"TetGen switches {switches!r} must contain Y (keep the surface)")
+    try:
+        generator = tetgen.TetGen(np.ascontiguousarray(vertices, dtype=np.float64),
+                                  np.ascontiguousarray(faces, dtype=np.int32))
+        result = generator.tetrahedralize(switches=switches)
+    except Exception as error:  # TetGen reports through RuntimeError and friends
+        raise AssemblyError(f"{name}: TetGen failed: {str(error).splitlines()[0]}") from None
+    nodes, tets = np.asarray(result[0], dtype=np.float64), np.asarray(result[1], dtype=np.int64)
+    if len(tets) == 0:
+        raise AssemblyError(f"{name}: TetGen produced no tetrahedra")
+    if len(nodes) < len(vertices) or not np.array_equal(nodes[:len(vertices)], vertices):
+        raise AssemblyError(f"{name}: TetGen moved or dropped surface vertices")
+    tets = tets[:, :4]
+    flip = signed_volumes(nodes, tets) < 0
+    tets[flip] = tets[flip][:, [0, 2, 1, 3]]
+    return nodes, tets
+
+
+def tetrahedralise(assembly: Assembly, switches: str = DEFAULT_SWITCHES,
+                   order: int = 1) -> TetMesh:
+    """Mesh every structure of ``assembly`` and join them on the shared nodes.
+
+    ``order`` 1 gives C3D4, 2 gives C3D10 (midside nodes shared along common edges).
+    Surface nodes keep their global ids 0..N_surface-1; interior nodes follow.
+    """
+    if order not in (1, 2):
+        raise ValueError(f"element order must be 1 (C3D4) or 2 (C3D10), got {order}")
+    node_blocks = [assembly.points]
+    count = len(assembly.points)
+    elements, labels, names, surfaces = [], [], {}, {}
+    for name, surface in assembly.structures.items():
+        local_nodes, tets = tetrahedralise_structure(surface.vertices, surface.faces, name,
+                                                     switches)
+        mapping = np.concatenate([surface.nodes,
+                                  count + np.arange(len(local_nodes) - len(surface.nodes))])
+        node_blocks.append(local_nodes[len(surface.nodes):])
+        count += len(local_nodes) - len(surface.nodes)
+        elements.append(mapping[tets])
+        labels.append(np.full(len(tets), surface.label, dtype=np.int64))
+        names[surface.label] = name
+        surfaces[name] = surface.nodes[surface.faces]
+    nodes = np.concatenate(node_blocks)
+    elements = np.concatenate(elements)
+    mesh = TetMesh(nodes, elements, np.concatenate(labels), names, surfaces,
+                   list(assembly.pairs))
+    return quadratic(mesh) if order == 2 else mesh
+
+
+# C3D10 midside nodes: edges (1-2, 2-3, 3-1, 1-4, 2-4, 3-4) in 0-based corner indices
+C3D10_EDGES = ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))
+
+
+def quadratic(mesh: TetMesh) -> TetMesh:
+    """The C3D10 version of a C3D4 mesh: one midside node per edge, shared by all tets
+    (and so by both structures of a bonded contact), at the edge midpoint."""
+    tets = mesh.elements[:, :4]
+    edges = np.concatenate([tets[:, list(e)] for e in C3D10_EDGES])
+    edges = np.sort(edges, axis=1)
+    unique, inverse = np.unique(edges, axis=0, return_inverse=True)
+    mid = len(mesh.nodes) + inverse.reshape(len(C3D10_EDGES), len(tets)).T
+    nodes = np.concatenate([mesh.nodes, mesh.nodes[unique].mean(axis=1)])
+    return TetMesh(nodes, np.concatenate([tets, mid], axis=1), mesh.labels, mesh.names,
+                   mesh.surfaces, mesh.pairs)

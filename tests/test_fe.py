@@ -1,0 +1,203 @@
+"""FE stage: conforming tetrahedral models checked by a real solver (CalculiX ccx).
+
+The models are solved for the TPTBox MRI sample and a small phantom; the tests assert that
+ccx finishes, that the reaction equals the applied load (equilibrium: a model whose disc is
+not bonded would give 0), and that the axial stiffness lies between the closed-form
+series-of-discs bounds. A deliberately unshared interface is caught by the project's own
+check before any solver runs.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from spineflow.fe.check import InterfaceError, check_conforming, interface_report
+from spineflow.fe.quality import min_dihedral_deg, quality_rows
+from spineflow.fe.solver import ccx_executable, run_ccx
+from spineflow.fe.stage import axial_stiffness_estimate, build_model, fe_subject
+from spineflow.fe.tetra import quadratic, signed_volumes
+from spineflow.fe.writers import load_case, write_model_inp
+from spineflow.phantom import make_spine_phantom
+from spineflow.pipeline import mesh_subject, read_meshes, smooth_subject
+
+# Test models: surface nodes only (no interior Steiner points), so the direct solver is quick.
+SMALL = {"tetgen_switches": "pYQ", "load_n": 500.0}
+DISC = {"youngs_modulus_mpa": 4.2, "poisson_ratio": 0.45, "source": "test"}
+MATERIALS = {"bone": {"youngs_modulus_mpa": 12000.0, "poisson_ratio": 0.3, "source": "test"},
+             "disc": DISC}
+
+
+def _smoothed(tmp_path, subject, segmentation):
+    folder = tmp_path / subject
+    mesh_subject(subject, segmentation, folder / "raw")
+    manifest = smooth_subject(subject, folder / "raw", folder / "smoothed", folder / "conv",
+                              folder / "ifaces")
+    assert manifest["status"] == "ok", manifest
+    return folder
+
+
+@pytest.fixture(scope="module")
+def mri_fe(tmp_path_factory, real_samples):
+    folder = _smoothed(tmp_path_factory.mktemp("fe_mri"), "mri", real_samples["mri"])
+    manifest = fe_subject("mri", folder / "smoothed", folder / "fe",
+                          {**SMALL, "materials": MATERIALS})
+    return folder, manifest
+
+
+@pytest.fixture(scope="module")
+def phantom_surfaces(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fe_phantom")
+    phantom = make_spine_phantom(levels=(20, 21, 22), spacing_mm=(2.0, 2.0, 2.0),
+                                 orientation="RAS", seed=4)
+    phantom.save(tmp / "src", truth=False)
+    folder = _smoothed(tmp, "phantom", tmp / "src" / "labels.nii.gz")
+    return read_meshes(folder / "smoothed")
+
+
+def _stiffness_bounds(mesh, case):
+    nu = DISC["poisson_ratio"]
+    estimate = axial_stiffness_estimate(mesh, case, DISC["youngs_modulus_mpa"])
+    confined = (1 - nu) / ((1 + nu) * (1 - 2 * nu))
+    return estimate["stiffness_n_per_mm"], confined
+
+
+def _solve_and_check(deck, mesh, case):
+    result = run_ccx(deck, timeout_s=300)
+    assert result.finished, result.log[-2000:]
+    applied = -case.axis * case.force_n
+    # equilibrium: the support carries exactly the applied load (1e-3 relative)
+    np.testing.assert_allclose(-result.reaction, applied, atol=1e-3 * case.force_n)
+    assert len(result.displacements) == len(case.loaded_nodes)
+    # the loaded vertebra moves as a rigid body (bone is 3000 times stiffer than disc):
+    # fit u(p) = t + w x (p - c) to its nodes, read the shortening at the centroid of the
+    # disc below it (the load's resultant passes through the vertebra's node centroid, so
+    # it also tilts the stack; the tilt does not shorten the disc at its own centroid)
+    points = mesh.nodes[case.loaded_nodes]
+    centre = points.mean(0)
+    r = points - centre
+    rows = np.zeros((3 * len(r), 6))
+    for k in range(3):
+        rows[k::3, k] = 1.0
+    rows[0::3, 4], rows[0::3, 5] = r[:, 2], -r[:, 1]
+    rows[1::3, 3], rows[1::3, 5] = -r[:, 2], r[:, 0]
+    rows[2::3, 3], rows[2::3, 4] = r[:, 1], -r[:, 0]
+    t_w = np.linalg.lstsq(rows, result.displacements.ravel(), rcond=None)[0]
+    top_disc = next(d for d, v in sorted(mesh.pairs) if v == case.loaded)
+    from spineflow.fe.writers import interface_faces
+
+    contact = mesh.nodes[np.unique(interface_faces(mesh, top_disc, case.loaded)[0])].mean(0)
+    at_disc = t_w[:3] + np.cross(t_w[3:], contact - centre)
+    shortening = float(-(at_disc @ case.axis))
+    stiffness = case.force_n / shortening
+    estimate, confined = _stiffness_bounds(mesh, case)
+    # between the free-bulging (uniaxial stress) value E A / h per disc and the fully
+    # confined (uniaxial strain) one, (1-nu)/((1+nu)(1-2nu)) = 3.79 times larger
+    ratio = stiffness / estimate
+    print(f"stiffness {stiffness:.1f} N/mm, series-of-discs E A / h {estimate:.1f} N/mm, ratio {ratio:.2f}")
+    assert 1.0 <= ratio <= confined, (stiffness, estimate, ratio)
+    return ratio
+
+
+needs_ccx = pytest.mark.skipif(ccx_executable() is None,
+                               reason="CalculiX missing: bash scripts/setup.sh installs it")
+
+
+def test_mri_model_is_conforming_and_written(mri_fe):
+    folder, manifest = mri_fe
+    assert manifest["status"] == "ok", manifest
+    fe = folder / "fe"
+    text = (fe / "mesh.inp").read_text()
+    for name in ("VERTEBRA_5", "VERTEBRA_6", "VERTEBRA_7", "DISC_105", "DISC_106"):
+        assert f"ELSET={name}\n" in text
+    for disc, vertebra in ((105, 5), (105, 6), (106, 6), (106, 7)):
+        assert f"*NSET, NSET=IFACE_{disc}_{vertebra}\n" in text
+        assert f"*SURFACE, NAME=ENDPLATE_{vertebra}_{disc}, TYPE=ELEMENT\n" in text
+    keywords = set(re.findall(r"^\*([A-Z]+)", text, flags=re.M))
+    assert keywords == {"NODE", "ELEMENT", "NSET", "SURFACE"}  # nothing else in mesh.inp
+    import json
+
+    report = json.loads((fe / "interfaces.json").read_text())
+    assert report["coincident_disc_nodes"] == 0
+    assert len(report["pairs"]) == 4
+    assert min(p["shared_fraction"] for p in report["pairs"].values()) >= 0.999
+    import meshio
+
+    vtu = meshio.read(fe / "mesh.vtu")
+    labels = vtu.cell_data["label"][0]
+    assert set(np.unique(labels).tolist()) == {5, 6, 7, 105, 106}
+    assert (signed_volumes(vtu.points, vtu.cells[0].data) > 0).all()  # 0 inverted tets
+    # vertebrae 5 and 6 touch in the segmentation: recorded, never bonded
+    assert manifest["vertebra_contacts"]
+
+
+@needs_ccx
+def test_mri_model_solves_in_equilibrium(mri_fe):
+    folder, _ = mri_fe
+    from spineflow.fe.assembly import assemble
+    from spineflow.fe.tetra import tetrahedralise
+
+    mesh = tetrahedralise(assemble(read_meshes(folder / "smoothed")), SMALL["tetgen_switches"])
+    case = load_case(mesh, SMALL["load_n"])
+    assert (folder / "fe" / "model.inp").is_file()
+    _solve_and_check(folder / "fe" / "model.inp", mesh, case)
+
+
+@needs_ccx
+def test_phantom_model_solves_and_unshared_interface_is_caught(phantom_surfaces, tmp_path):
+    mesh, _, report = build_model(phantom_surfaces, SMALL)
+    assert all(p["shared_fraction"] == 1.0 for p in report["pairs"].values())
+    assert min(r["fe_inverted"] for r in quality_rows(mesh)) == 0
+    case = load_case(mesh, 500.0)
+    write_model_inp(tmp_path / "model.inp", mesh, case, MATERIALS)
+    from spineflow.fe.writers import write_mesh_inp
+
+    write_mesh_inp(tmp_path / "mesh.inp", mesh)
+    _solve_and_check(tmp_path / "model.inp", mesh, case)
+
+    # the same model with disc 121's nodes duplicated: an unshared interface
+    broken = _unshare(mesh, 121)
+    with pytest.raises(InterfaceError, match=r"disc 121 / vertebra 2[12]"):
+        check_conforming(broken)
+    assert interface_report(broken)["coincident_disc_nodes"] > 0
+
+
+def _unshare(mesh, disc):
+    """A copy of ``mesh`` whose disc ``disc`` uses its own copies of all its nodes."""
+    from spineflow.fe.tetra import TetMesh
+
+    elements = mesh.elements.copy()
+    mine = mesh.labels == disc
+    used = np.unique(elements[mine])
+    copies = len(mesh.nodes) + np.arange(len(used))
+    elements[mine] = copies[np.searchsorted(used, elements[mine])]
+    nodes = np.concatenate([mesh.nodes, mesh.nodes[used]])
+    return TetMesh(nodes, elements, mesh.labels, mesh.names, mesh.surfaces, mesh.pairs)
+
+
+def test_quadratic_elements_share_midside_nodes(phantom_surfaces):
+    mesh, _, _ = build_model(phantom_surfaces, SMALL)
+    quad = quadratic(mesh)
+    assert quad.element_type == "C3D10" and quad.elements.shape[1] == 10
+    corners = quad.nodes[quad.elements[:, :4]]
+    np.testing.assert_array_equal(quad.nodes[quad.elements[:, 4]],
+                                  (corners[:, 0] + corners[:, 1]) / 2)
+    # one midside node per edge: the interface edges carry one node for disc and vertebra
+    edges = np.unique(np.sort(np.concatenate([mesh.elements[:, [a, b]] for a, b in
+                                              ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))]),
+                              axis=1), axis=0)
+    assert len(quad.nodes) == len(mesh.nodes) + len(edges)
+    assert check_conforming(quad)["coincident_disc_nodes"] == 0
+
+
+def test_dihedral_angles_of_known_tets():
+    regular = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
+    np.testing.assert_allclose(min_dihedral_deg(regular, np.array([[0, 1, 2, 3]])),
+                               np.degrees(np.arccos(1 / 3)))
+    corner = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    np.testing.assert_allclose(min_dihedral_deg(corner, np.array([[0, 1, 2, 3]])), 
+                               np.degrees(np.arccos(1 / np.sqrt(3))))
+    flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.3, 0.3, 1e-3]], float)
+    assert min_dihedral_deg(flat, np.array([[0, 1, 2, 3]]))[0] < 1.0

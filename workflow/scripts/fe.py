@@ -1,0 +1,9 @@
+from spineflow.fe.stage import fe_subject
+from spineflow.stage import run_isolated
+from spineflow.workflow_support import logged
+
+subject = snakemake.wildcards.subject
+with logged(snakemake.log[0]):
+    run_isolated(fe_subject, subject, snakemake.input.smoothed, snakemake.output.fe,
+                 snakemake.params.config, subject=subject, stage="fe",
+                 folders=[snakemake.output.fe])
