@@ -51,11 +51,29 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
     assert missing["status"] == "failed" and "does not exist" in missing["error"]
     assert "rejected" in result.stderr and "'..'" in result.stderr
     assert not (tmp_path / "escape").exists() and not (work / "escape").exists()
+    # the FE stage ran by default: a model for the MRI, its QC in metrics.csv and the report
+    fe = work / "results" / "mri" / "fe"
+    assert json.loads((fe / "manifest.json").read_text())["status"] == "ok"
+    assert all((fe / name).stat().st_size > 0 for name in ("mesh.inp", "model.inp", "mesh.vtu"))
+    import pandas as pd
+    metrics = pd.read_csv(work / "results" / "mri" / "qc" / "metrics.csv")
+    smoothed = metrics[metrics["variant"] == "smoothed"]
+    assert (smoothed["fe_tets"] > 0).all() and (smoothed["fe_inverted"] == 0).all()
+    # VerSe has no discs: a mesh, but no stack to compress
+    verse_fe = json.loads((work / "results" / "verse" / "fe" / "manifest.json").read_text())
+    assert verse_fe["status"] == "ok" and verse_fe["model"].startswith("no model.inp")
     # nothing half written anywhere
     assert not list(work.rglob("*.tmp"))
     # the cohort report lists the failures; Snakemake's own report embeds it
     html = (work / "reports" / "cohort_qc.html").read_text()
     assert "broken" in html and "does not exist" in html
+    assert 'id="fe-models"' in html
+    # fe: {enabled: false} takes the stage out of the DAG
+    (work / "config.yaml").write_text("samples: sheet.tsv\nfe: {enabled: false}\n")
+    dry = snakemake(work, "--dry-run", "--forceall")
+    assert dry.returncode == 0 and "rule fe:" not in dry.stdout + dry.stderr
+    assert "rule smooth:" in dry.stdout + dry.stderr
+    (work / "config.yaml").write_text("samples: sheet.tsv\n")
     report = snakemake(work, "--report", "snakemake-report.zip")
     assert report.returncode == 0, report.stderr[-2000:]
     import zipfile

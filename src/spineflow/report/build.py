@@ -293,6 +293,44 @@ def _subjects_html(records: list[SubjectRecord], anchors: dict[str, str], max_ro
             f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>')
 
 
+def _fe_html(records: list[SubjectRecord], max_rows: int) -> str:
+    """Per-subject FE summary from ``fe/quality.csv`` (whole-mesh row) and
+    ``fe/interfaces.json`` (smallest shared fraction of a disc-vertebra contact)."""
+    from ..fe.stage import read_quality_csv
+
+    body = []
+    for record in records[:max_rows]:
+        folder = record.folder / "fe" if record.folder is not None else None
+        if folder is None or not folder.is_dir():
+            continue
+        try:
+            manifest = json.loads((folder / "manifest.json").read_text())
+        except (OSError, ValueError):
+            manifest = {}
+        rows = [r for r in read_quality_csv(folder / "quality.csv") if r["structure"] == "all"]
+        if manifest.get("status") != "ok" or not rows:
+            body.append(f"<tr><td>{esc(record.subject)}</td><td class=\"fail\">"
+                        f"{esc(manifest.get('status', 'missing'))}</td>"
+                        f"<td colspan=\"6\">{esc(_one_line(manifest.get('error', '')))}</td></tr>")
+            continue
+        row = rows[0]
+        shared = row.get("fe_shared_fraction")
+        cells = [f"{int(row['fe_tets'])}", f"{row['fe_min_dihedral_deg']:.2f}",
+                 f"{row['fe_pct_below_10deg']:.2f}", f"{row['fe_pct_below_5deg']:.2f}",
+                 f"{int(row['fe_inverted'])}",
+                 f"{100 * shared:.3f}" if isinstance(shared, float) else "-"]
+        body.append(f"<tr><td>{esc(record.subject)}</td><td class=\"ok\">ok "
+                    f"({esc(manifest.get('element', ''))})</td>"
+                    + "".join(f'<td class="num">{c}</td>' for c in cells) + "</tr>")
+    if not body:
+        return "<p>No FE models (the FE stage is off or produced nothing).</p>"
+    return ('<div class="scroll"><table class="sortable" id="fe-models"><thead><tr>'
+            "<th>subject</th><th>FE model</th><th>tets</th><th>min dihedral (deg)</th>"
+            "<th>% tets &lt; 10 deg</th><th>% tets &lt; 5 deg</th><th>inverted</th>"
+            "<th>contact area shared (%, worst pair)</th>"
+            f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>')
+
+
 def _view_section(index: int, anchor: str, record: SubjectRecord) -> str:
     view = record.view or {}
     structures = view.get("structures", [])
@@ -580,6 +618,10 @@ def build_cohort_report(results_dir: str | os.PathLike, output_html: str | os.Pa
 {_flagged_html(cohort.flagged_frame(), cohort.flagged_total)}
 <h2 id="subjects-list">Subjects</h2>
 {_subjects_html(records, anchors, max_table_rows)}
+<h2 id="fe-models-summary">FE models</h2>
+<p>One conforming tetrahedral model per subject (<code>fe/mesh.inp</code>, <code>model.inp</code>,
+<code>mesh.vtu</code>); per-structure numbers are the <code>fe_*</code> columns of metrics.csv.</p>
+{_fe_html(records, max_table_rows)}
 <h2 id="views">3D views</h2>
 <p>{esc(three_d_note)} Left and right panels share the camera: selective smoothing (smoothed)
 beside the conventional HC Laplace baseline, or raw beside smoothed to see the stair-steps go.</p>
