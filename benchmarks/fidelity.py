@@ -198,6 +198,32 @@ def _preset(preset: str) -> Callable[[Meshes, LabelMap], Meshes]:
     return run
 
 
+def fe_boundaries(raw: Meshes, label_map: LabelMap) -> Meshes:
+    """The FE model's vertebra surfaces: ``default`` vertebra and disc smoothing, then
+    :func:`spineflow.fe.stage.build_model` (TetGen per structure, surface slivers peeled);
+    each vertebra scored on the boundary triangles of its own tetrahedra."""
+    import tempfile
+
+    from spineflow.fe.check import boundary_faces
+    from spineflow.fe.stage import build_model
+    from spineflow.pipeline import _smooth_structures, read_meshes
+
+    with tempfile.TemporaryDirectory() as folder:
+        out = [Path(folder) / name for name in ("smoothed", "conventional", "interfaces")]
+        for path in out:
+            path.mkdir()
+        _smooth_structures(raw, label_map.affine, {}, {"structures": {}}, *out)
+        mesh, _, _ = build_model(read_meshes(out[0]))
+    result = {}
+    for label, name in mesh.names.items():
+        if name not in raw or label >= 100:
+            continue
+        faces, _ = boundary_faces(mesh, label)
+        used, local = np.unique(faces, return_inverse=True)
+        result[name] = SurfaceMesh(mesh.nodes[used], local.reshape(-1, 3))
+    return result
+
+
 METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
     "raw": raw_method,
     "hc_laplace10": hc_laplace10,
@@ -206,6 +232,7 @@ METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
     "slicer": slicer,
     "paper": _preset("paper"),
     "default": _preset("default"),
+    "fe": fe_boundaries,
 }
 
 

@@ -175,6 +175,7 @@ fe:
   enabled: true
   element: C3D4            # or C3D10 (quadratic, midside nodes shared along interfaces)
   tetgen_switches: pq1.5/10YQ   # must keep the surface (Y)
+  peel_slivers_below_deg: 10.0  # remove flat tets on free surfaces below this angle (0: off)
   check_tolerance_mm: 0.001     # a boundary triangle this close to another structure is contact
   min_shared_fraction: 0.999    # the pre-solver check fails a contact below this shared area
   load_n: 500.0            # axial compression of model.inp (N)

@@ -34,6 +34,7 @@ properties:
       enabled: {type: boolean}
       element: {enum: [C3D4, C3D10]}
       tetgen_switches: {type: string, pattern: "Y"}
+      peel_slivers_below_deg: {type: number, minimum: 0, maximum: 60}
       check_tolerance_mm: {type: number, exclusiveMinimum: 0}
       min_shared_fraction: {type: number, minimum: 0, maximum: 1}
       load_n: {type: number, exclusiveMinimum: 0}

@@ -4,8 +4,10 @@ What a solver does not tell: CalculiX solves a model whose disc shares no nodes 
 vertebrae, finishes normally and reports a reaction of 0. This check runs before any
 solver and fails on
 
-- a disc boundary triangle that lies on a vertebra's boundary (within ``tol_mm``) but is
-  not one of that vertebra's own triangles (an unshared, unbonded contact);
+- disc-vertebra contacts whose area is not made of shared triangles: a boundary triangle
+  of one lying on the other's boundary (centroid and corners within ``tol_mm``) but not
+  one of its triangles is unshared contact; a contact with less than
+  ``min_shared_fraction`` of its area shared fails;
 - two distinct nodes at one place (within ``tol_mm``) where one of them belongs to a disc;
 - a bonded disc-vertebra pair with no shared triangle at all.
 
@@ -34,8 +36,7 @@ def boundary_faces(mesh: TetMesh, label: int) -> tuple[np.ndarray, np.ndarray]:
     faces = np.concatenate([tets[:, list(f)] for f in _TET_FACES])
     owner = np.concatenate([np.stack([index, np.full(len(index), k)], 1)
                             for k in range(4)])
-    key = np.sort(faces, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(_keys(faces), return_inverse=True, return_counts=True)
     once = counts[inverse.ravel()] == 1
     return faces[once], owner[once]
 
@@ -59,6 +60,20 @@ def _distance_to_surface(points: np.ndarray, nodes: np.ndarray, faces: np.ndarra
                         o3d.core.Tensor(faces.astype(np.uint32)))
     query = o3d.core.Tensor(points.astype(np.float32))
     return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def _on_surface(nodes: np.ndarray, faces: np.ndarray, other: np.ndarray, tol_mm: float
+                ) -> np.ndarray:
+    """(m,) bool: triangles ``faces`` lying on the surface ``other`` (centroid and all three
+    corners within ``tol_mm``). A triangle that only crosses or grazes it is not contact."""
+    if len(faces) == 0:
+        return np.zeros(0, dtype=bool)
+    centroid = _distance_to_surface(nodes[faces].mean(1), nodes, other) <= tol_mm
+    index = np.flatnonzero(centroid)
+    if len(index):
+        corners = _distance_to_surface(nodes[faces[index]].reshape(-1, 3), nodes, other)
+        centroid[index] = (corners.reshape(-1, 3) <= tol_mm).all(axis=1)
+    return centroid
 
 
 def interface_report(mesh: TetMesh, tol_mm: float = 1e-3) -> dict:
@@ -87,10 +102,8 @@ def interface_report(mesh: TetMesh, tol_mm: float = 1e-3) -> dict:
             kd, kv = _keys(fd), _keys(fv)
             shared_d, shared_v = np.isin(kd, kv), np.isin(kv, kd)
             cand_d, cand_v = fd[~shared_d], fv[~shared_v]
-            near_d = _distance_to_surface(mesh.nodes[cand_d].mean(1), mesh.nodes, fv) <= tol_mm \
-                if len(cand_d) else np.zeros(0, bool)
-            near_v = _distance_to_surface(mesh.nodes[cand_v].mean(1), mesh.nodes, fd) <= tol_mm \
-                if len(cand_v) else np.zeros(0, bool)
+            near_d, near_v = _on_surface(mesh.nodes, cand_d, fv, tol_mm), \
+                _on_surface(mesh.nodes, cand_v, fd, tol_mm)
             shared_area = float(_area(mesh.nodes, fd[shared_d]).sum())
             unshared_area = 0.5 * float(_area(mesh.nodes, cand_d[near_d]).sum()
                                         + _area(mesh.nodes, cand_v[near_v]).sum())

@@ -25,6 +25,7 @@ DEFAULT_FE_CONFIG = {
     "enabled": True,
     "element": "C3D4",
     "tetgen_switches": "pq1.5/10YQ",
+    "peel_slivers_below_deg": 10.0,
     "check_tolerance_mm": 0.001,
     "min_shared_fraction": 0.999,
     "load_n": 500.0,
@@ -55,7 +56,8 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = ""):
     settings = {**DEFAULT_FE_CONFIG, **(config or {})}
     assembly = assemble(surfaces)
     mesh = tetrahedralise(assembly, settings["tetgen_switches"],
-                          order=2 if settings["element"] == "C3D10" else 1)
+                          order=2 if settings["element"] == "C3D10" else 1,
+                          peel_below_deg=settings["peel_slivers_below_deg"] or None)
     report = check_conforming(mesh, settings["check_tolerance_mm"], subject,
                               settings["min_shared_fraction"])
     return mesh, assembly, report

@@ -87,13 +87,122 @@ def tetrahedralise_structure(vertices: np.ndarray, faces: np.ndarray, name: str,
     return nodes, tets
 
 
+_TET_FACES = ((1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1))
+
+
+def _min_dihedral(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    from .quality import min_dihedral_deg
+
+    return min_dihedral_deg(nodes, tets)
+
+
+def peel_surface_slivers(nodes: np.ndarray, tets: np.ndarray, keep: np.ndarray,
+                         min_angle_deg: float = 10.0, rounds: int = 10) -> tuple[np.ndarray, int]:
+    """Remove flat tets lying on a structure's free surface.
+
+    A sliver with two boundary faces sits on a surface edge that is slightly reflex (two
+    nearly coplanar triangles); removing it is the same as flipping that surface edge: the
+    surface then runs over the sliver's two inner faces, its vertices unchanged, the
+    enclosed volume smaller by the sliver's (near zero) volume. A tet is removed only when
+    its smallest dihedral angle is below ``min_angle_deg``, none of its boundary faces is in
+    ``keep`` (shared contact triangles, sorted keys of :func:`_face_key`), its two inner
+    faces are not already boundary faces, their common edge is not a boundary edge (the
+    surface stays manifold) and every node stays in use.
+
+    Parameters
+    ----------
+    nodes : (k, 3) float64 world mm; tets (t, 4) C3D4-oriented local node ids.
+    keep : sorted int64 keys of boundary faces that must stay.
+
+    Returns (tets without the removed slivers, number removed).
+    """
+    removed_total = 0
+    for _ in range(rounds):
+        faces = np.concatenate([tets[:, list(f)] for f in _TET_FACES])
+        keys = _face_key(faces)
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
+        unique, first, counts = np.unique(sorted_keys, return_index=True, return_counts=True)
+        on_boundary = np.zeros(len(keys), dtype=bool)
+        on_boundary[order[first[counts == 1]]] = True
+        boundary = on_boundary.reshape(4, -1).T  # (t, 4): face k of tet i on the boundary
+        two = np.flatnonzero(boundary.sum(1) == 2)
+        if len(two) == 0:
+            break
+        angles = _min_dihedral(nodes, tets[two])
+        two = two[angles < min_angle_deg]
+        if len(two) == 0:
+            break
+        boundary_keys = np.sort(keys[on_boundary])
+        edges_b = faces[on_boundary]
+        edge_keys = np.unique(np.concatenate([_edge_key(edges_b[:, [0, 1]]),
+                                              _edge_key(edges_b[:, [1, 2]]),
+                                              _edge_key(edges_b[:, [2, 0]])]))
+        # per candidate: its two outer (boundary) and two inner face slots, vectorised
+        slots = np.argsort(~boundary[two], axis=1, kind="stable")  # outer first, then inner
+        face_nodes = np.array(_TET_FACES)
+        cand = tets[two]
+        def slot_keys(column):
+            local = face_nodes[slots[:, column]]
+            return _face_key(np.take_along_axis(cand, local, axis=1))
+        outer = np.column_stack([slot_keys(0), slot_keys(1)])
+        inner = np.column_stack([slot_keys(2), slot_keys(3)])
+        # the inner faces' common edge joins the corners opposite the two outer faces
+        edge = np.column_stack([np.take_along_axis(cand, slots[:, [0]], axis=1),
+                                np.take_along_axis(cand, slots[:, [1]], axis=1)])
+        ok = ~np.isin(outer, keep).any(axis=1) & ~np.isin(inner, boundary_keys).any(axis=1) \
+            & ~np.isin(_edge_key(edge), edge_keys)
+        use_count = np.bincount(tets.ravel(), minlength=len(nodes))
+        remove = np.zeros(len(tets), dtype=bool)
+        touched = np.zeros(len(nodes), dtype=bool)
+        for i in two[ok].tolist():
+            corners = tets[i]
+            if np.any(use_count[corners] <= 1) or touched[corners].any():
+                continue
+            remove[i] = True
+            touched[corners] = True  # one sliver per neighbourhood per round
+            use_count[corners] -= 1
+        if not remove.any():
+            break
+        removed_total += int(remove.sum())
+        tets = tets[~remove]
+    return tets, removed_total
+
+
+def _face_key(faces: np.ndarray) -> np.ndarray:
+    s = np.sort(np.asarray(faces, dtype=np.int64).reshape(-1, 3), axis=1)
+    return (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
+
+
+def _edge_key(edges: np.ndarray) -> np.ndarray:
+    s = np.sort(np.asarray(edges, dtype=np.int64).reshape(-1, 2), axis=1)
+    return (s[:, 0] << 32) | s[:, 1]
+
+
+def _contact_keys(assembly: Assembly) -> dict[str, np.ndarray]:
+    """Per structure: sorted local face keys of its triangles shared with another structure."""
+    global_keys = {name: _face_key(s.nodes[s.faces]) for name, s in assembly.structures.items()}
+    counts: dict[int, int] = {}
+    for keys in global_keys.values():
+        for k in np.unique(keys).tolist():
+            counts[k] = counts.get(k, 0) + 1
+    result = {}
+    for name, surface in assembly.structures.items():
+        shared = np.array([counts[k] > 1 for k in global_keys[name].tolist()], dtype=bool)
+        result[name] = np.sort(_face_key(surface.faces[shared]))
+    return result
+
+
 def tetrahedralise(assembly: Assembly, switches: str = DEFAULT_SWITCHES,
-                   order: int = 1) -> TetMesh:
+                   order: int = 1, peel_below_deg: float | None = 10.0) -> TetMesh:
     """Mesh every structure of ``assembly`` and join them on the shared nodes.
 
     ``order`` 1 gives C3D4, 2 gives C3D10 (midside nodes shared along common edges).
-    Surface nodes keep their global ids 0..N_surface-1; interior nodes follow.
+    ``peel_below_deg``: remove surface slivers below this dihedral angle from the free
+    surfaces (:func:`peel_surface_slivers`; None keeps TetGen's tets). Surface nodes keep
+    their global ids 0..N_surface-1; interior nodes follow.
     """
+    contact = _contact_keys(assembly) if peel_below_deg else {}
     if order not in (1, 2):
         raise ValueError(f"element order must be 1 (C3D4) or 2 (C3D10), got {order}")
     node_blocks = [assembly.points]
@@ -102,6 +211,8 @@ def tetrahedralise(assembly: Assembly, switches: str = DEFAULT_SWITCHES,
     for name, surface in assembly.structures.items():
         local_nodes, tets = tetrahedralise_structure(surface.vertices, surface.faces, name,
                                                      switches)
+        if peel_below_deg:
+            tets, _ = peel_surface_slivers(local_nodes, tets, contact[name], peel_below_deg)
         mapping = np.concatenate([surface.nodes,
                                   count + np.arange(len(local_nodes) - len(surface.nodes))])
         node_blocks.append(local_nodes[len(surface.nodes):])
