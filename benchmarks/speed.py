@@ -109,7 +109,7 @@ PHANTOM_LEVELS = (3, 24)  # C3-L5
 PHANTOM_SEED = 0
 
 SPINEFLOW_STAGES = ("load", "mesh", "vertebra", "conventional", "disc", "smooth_io", "qc",
-                    "report", "total", "mesh_smooth_snap")
+                    "report", "total", "mesh_smooth_snap", "fe")
 REFERENCE_STAGES = ("load", "surface_nets", "windowed_sinc", "split_write", "total")
 SINC_ITERATIONS = 20
 SINC_PASS_BAND = 10.0 ** (-4.0 * 0.5)  # 3D Slicer's smoothing factor 0.5
@@ -206,6 +206,8 @@ def spineflow_rows(meter: Meter) -> dict[str, dict[str, float]]:
                          c["smooth_subject"] - sum(c[n] for n in inner), p["smooth_subject"]),
         "qc": row(w["qc_subject"], c["qc_subject"], p["qc_subject"]),
         "report": row(w["cohort_report"], c["cohort_report"], p["cohort_report"]),
+        # the FE stage (spineflow.fe.stage.fe_subject), timed apart: not in "total"
+        "fe": row(w.get("fe_subject", 0.0), c.get("fe_subject", 0.0), p.get("fe_subject", 0.0)),
     }
     stages = ("mesh_subject", "smooth_subject", "qc_subject", "cohort_report")
     rows["total"] = row(sum(w[s] for s in stages), sum(c[s] for s in stages),
@@ -264,6 +266,13 @@ def child_spineflow(spec: dict) -> dict:
             "bench", subject / "meshes" / "raw", subject / "meshes" / "smoothed",
             subject / "meshes" / "conventional", subject / "interfaces", config)
     status["smooth"] = manifest.get("error") or manifest["status"]
+    if config["fe"]["enabled"]:
+        from spineflow.fe.stage import fe_subject
+
+        with meter.scope("fe_subject"):
+            manifest = fe_subject("bench", subject / "meshes" / "smoothed", subject / "fe",
+                                  config["fe"])
+        status["fe"] = manifest.get("error") or manifest["status"]
     with meter.scope("qc_subject"):
         manifest = pipeline.qc_subject("bench", subject, subject / "qc", subject / "status.json",
                                        config)

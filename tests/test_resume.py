@@ -58,7 +58,9 @@ def hidden_temporaries(workdir: Path) -> list[Path]:
 
 def test_sigkill_mid_cohort_then_documented_resume(tmp_path):
     work = tmp_path / "work"
-    write_cohort(work, [(subject, MRI, "spineps") for subject in SUBJECTS])
+    # cohort machinery only: the FE stage (tests/test_fe.py, test_workflow.py) is off here
+    write_cohort(work, [(subject, MRI, "spineps") for subject in SUBJECTS],
+                 config="samples: samples.tsv\nfe: {enabled: false}\n")
     log_path = tmp_path / "killed.log"
     with open(log_path, "w") as log_file:
         run = subprocess.Popen(snakemake_command(work, "--cores", "1")[4:], stdout=log_file,

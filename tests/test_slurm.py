@@ -105,6 +105,9 @@ def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
         folder.mkdir()
         shutil.copy(demo / "samples.tsv", folder / "samples.tsv")
         shutil.copy(demo / "config.yaml", folder / "config.yaml")
+        # executor comparison only: the FE stage (tests/test_fe.py) is off to stay in budget
+        with open(folder / "config.yaml", "a") as config:
+            config.write("fe: {enabled: false}\n")
 
     result = run_snakemake(local, "--cores", "2")
     assert result.returncode == 0, result.stderr[-3000:]

@@ -2,6 +2,7 @@ rule fe:
     """Smoothed surfaces -> one conforming tetrahedral model: mesh.inp, model.inp, mesh.vtu."""
     input:
         smoothed=f"{RESULTS}/{{subject}}/meshes/smoothed",
+        raw=f"{RESULTS}/{{subject}}/meshes/raw",
     output:
         fe=directory(f"{RESULTS}/{{subject}}/fe"),
     log:

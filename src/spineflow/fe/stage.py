@@ -43,21 +43,59 @@ QUALITY_COLUMNS = ("subject", "structure", "fe_element_type", "fe_tets", "fe_nod
                    "fe_inverted", "fe_volume_mm3", "fe_shared_fraction")
 
 
-def build_model(surfaces: dict, config: dict | None = None, subject: str = ""):
+def raw_vertebra_fallback(surfaces: dict, raw: dict, name: str) -> dict:
+    """``surfaces`` with vertebra ``name`` back at its raw (marching-cubes) positions and
+    every disc vertex that was at one of its smoothed vertices moved with it, so the
+    shared nodes stay bit-identical. Smoothing keeps the vertebra's vertex order."""
+    smoothed, original = surfaces[name], raw[name]
+    if smoothed.vertices.shape != original.vertices.shape:
+        raise ValueError(f"{name}: raw and smoothed meshes differ in vertex count")
+    moved = {tuple(p): q for p, q in zip(smoothed.vertices.tolist(), original.vertices.tolist())}
+    result = dict(surfaces)
+    result[name] = smoothed.with_vertices(original.vertices)
+    for other, mesh in surfaces.items():
+        if not other.startswith("disc-"):
+            continue
+        vertices = mesh.vertices.copy()
+        hits = [i for i, p in enumerate(vertices.tolist()) if tuple(p) in moved]
+        if hits:
+            vertices[hits] = [moved[tuple(vertices[i])] for i in hits]
+            result[other] = mesh.with_vertices(vertices)
+    return result
+
+
+def build_model(surfaces: dict, config: dict | None = None, subject: str = "",
+                raw: dict | None = None):
     """Surfaces ``{name: SurfaceMesh}`` -> (checked :class:`TetMesh`, assembly, check report).
+
+    When TetGen rejects a smoothed vertebra (it checks self-intersection more strictly than
+    the QC) and ``raw`` (the raw meshes) is given, that vertebra is meshed from its raw
+    surface (:func:`raw_vertebra_fallback`), recorded in ``assembly.records["raw_fallback"]``.
 
     Raises :class:`~spineflow.fe.assembly.AssemblyError` or
     :class:`~spineflow.fe.check.InterfaceError` (names the structure or pair).
     """
     from .assembly import assemble
     from .check import check_conforming
-    from .tetra import tetrahedralise
+    from .tetra import TetGenRejected, tetrahedralise
 
     settings = {**DEFAULT_FE_CONFIG, **(config or {})}
-    assembly = assemble(surfaces)
-    mesh = tetrahedralise(assembly, settings["tetgen_switches"],
-                          order=2 if settings["element"] == "C3D10" else 1,
-                          peel_below_deg=settings["peel_slivers_below_deg"] or None)
+    surfaces = dict(surfaces)
+    fallbacks: list[str] = []
+    while True:
+        assembly = assemble(surfaces)
+        try:
+            mesh = tetrahedralise(assembly, settings["tetgen_switches"],
+                                  order=2 if settings["element"] == "C3D10" else 1,
+                                  peel_below_deg=settings["peel_slivers_below_deg"] or None)
+            break
+        except TetGenRejected as error:
+            if raw is None or error.name in fallbacks or error.name not in raw \
+                    or not error.name.startswith("vertebra-"):
+                raise
+            surfaces = raw_vertebra_fallback(surfaces, raw, error.name)
+            fallbacks.append(error.name)
+    assembly.records["raw_fallback"] = fallbacks
     report = check_conforming(mesh, settings["check_tolerance_mm"], subject,
                               settings["min_shared_fraction"])
     return mesh, assembly, report
@@ -115,8 +153,10 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
             with recorded_failure(manifest, subject, "fe"):
                 started = time.perf_counter()
                 surfaces = read_meshes(smoothed_folder)
+                raw_folder = Path(smoothed_folder).parent / "raw"
+                raw = read_meshes(raw_folder) if raw_folder.is_dir() else None
                 try:
-                    mesh, assembly, report = build_model(surfaces, settings, subject)
+                    mesh, assembly, report = build_model(surfaces, settings, subject, raw)
                 except (AssemblyError, InterfaceError) as error:
                     message = str(error).removeprefix(f"subject {subject}: ")
                     raise SubjectInputError(subject, smoothed_folder, message) from None
@@ -148,6 +188,7 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
                 manifest.update(
                     nodes=len(mesh.nodes), elements=len(mesh.elements),
                     assembly=assembly.records,
+                    raw_fallback=assembly.records.get("raw_fallback", []),
                     vertebra_contacts=[{"vertebrae": list(k), "coincident_nodes": n,
                                         "note": "distinct nodes, not bonded"}
                                        for k, n in assembly.vertebra_contacts.items()],

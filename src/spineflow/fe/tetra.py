@@ -22,6 +22,14 @@ import numpy as np
 
 from .assembly import Assembly, AssemblyError
 
+
+class TetGenRejected(AssemblyError):
+    """TetGen refused one structure's surface; ``name`` says which."""
+
+    def __init__(self, name: str, message: str):
+        self.name = name
+        super().__init__(message)
+
 DEFAULT_SWITCHES = "pq1.5/10YQ"
 
 
@@ -75,7 +83,7 @@ def tetrahedralise_structure(vertices: np.ndarray, faces: np.ndarray, name: str,
                                   np.ascontiguousarray(faces, dtype=np.int32))
         result = generator.tetrahedralize(switches=switches)
     except Exception as error:  # TetGen reports through RuntimeError and friends
-        raise AssemblyError(f"{name}: TetGen failed: {str(error).splitlines()[0]}") from None
+        raise TetGenRejected(name, f"{name}: TetGen failed: {str(error).splitlines()[0]}") from None
     nodes, tets = np.asarray(result[0], dtype=np.float64), np.asarray(result[1], dtype=np.int64)
     if len(tets) == 0:
         raise AssemblyError(f"{name}: TetGen produced no tetrahedra")
