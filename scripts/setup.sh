@@ -6,8 +6,9 @@ set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
 
-# open3d needs libusb-1.0-0, pymeshlab libgl1 (and OpenMP); chromium runs the report test.
-apt_packages=(libusb-1.0-0 libgl1 libgomp1 libegl1 chromium fonts-dejavu-core)
+# open3d needs libusb-1.0-0, pymeshlab libgl1 (and OpenMP); chromium runs the report test;
+# calculix-ccx (CalculiX 2.20) solves the FE models in the tests.
+apt_packages=(libusb-1.0-0 libgl1 libgomp1 libegl1 chromium fonts-dejavu-core calculix-ccx)
 missing=()
 for package in "${apt_packages[@]}"; do
   dpkg -s "$package" >/dev/null 2>&1 || missing+=("$package")
@@ -26,5 +27,5 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[test,bench,cluster]"
-.venv/bin/python -c "import open3d, pymeshlab, nibabel, skimage, snakemake, spineflow" \
+.venv/bin/python -c "import open3d, pymeshlab, nibabel, skimage, snakemake, tetgen, meshio, spineflow" \
   && echo "spineflow is set up in $repo/.venv"

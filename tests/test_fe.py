@@ -16,7 +16,7 @@ import pytest
 
 from spineflow.fe.check import InterfaceError, check_conforming, interface_report
 from spineflow.fe.quality import min_dihedral_deg, quality_rows
-from spineflow.fe.solver import ccx_executable, run_ccx
+from spineflow.fe.solver import run_ccx
 from spineflow.fe.stage import axial_stiffness_estimate, build_model, fe_subject
 from spineflow.fe.tetra import quadratic, signed_volumes
 from spineflow.fe.writers import load_case, write_model_inp
@@ -65,7 +65,7 @@ def _stiffness_bounds(mesh, case):
 
 
 def _solve_and_check(deck, mesh, case):
-    result = run_ccx(deck, timeout_s=300)
+    result = run_ccx(deck, timeout_s=300)  # no ccx: FileNotFoundError (setup installs it)
     assert result.finished, result.log[-2000:]
     applied = -case.axis * case.force_n
     # equilibrium: the support carries exactly the applied load (1e-3 relative)
@@ -101,10 +101,6 @@ def _solve_and_check(deck, mesh, case):
     return ratio
 
 
-needs_ccx = pytest.mark.skipif(ccx_executable() is None,
-                               reason="CalculiX missing: bash scripts/setup.sh installs it")
-
-
 def test_mri_model_is_conforming_and_written(mri_fe):
     folder, manifest = mri_fe
     assert manifest["status"] == "ok", manifest
@@ -133,7 +129,6 @@ def test_mri_model_is_conforming_and_written(mri_fe):
     assert manifest["vertebra_contacts"]
 
 
-@needs_ccx
 def test_mri_model_solves_in_equilibrium(mri_fe):
     folder, _ = mri_fe
     from spineflow.fe.assembly import assemble
@@ -145,7 +140,6 @@ def test_mri_model_solves_in_equilibrium(mri_fe):
     _solve_and_check(folder / "fe" / "model.inp", mesh, case)
 
 
-@needs_ccx
 def test_phantom_model_solves_and_unshared_interface_is_caught(phantom_surfaces, tmp_path):
     mesh, _, report = build_model(phantom_surfaces, SMALL)
     assert all(p["shared_fraction"] == 1.0 for p in report["pairs"].values())
@@ -197,7 +191,7 @@ def test_dihedral_angles_of_known_tets():
     np.testing.assert_allclose(min_dihedral_deg(regular, np.array([[0, 1, 2, 3]])),
                                np.degrees(np.arccos(1 / 3)))
     corner = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
-    np.testing.assert_allclose(min_dihedral_deg(corner, np.array([[0, 1, 2, 3]])), 
+    np.testing.assert_allclose(min_dihedral_deg(corner, np.array([[0, 1, 2, 3]])),
                                np.degrees(np.arccos(1 / np.sqrt(3))))
     flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.3, 0.3, 1e-3]], float)
     assert min_dihedral_deg(flat, np.array([[0, 1, 2, 3]]))[0] < 1.0
