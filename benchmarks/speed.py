@@ -8,7 +8,7 @@ Run on demand from the repository root (not part of the tests)::
         [--nice -20] [--cpu 1]
 
 Inputs (``--inputs``, default all): synthetic full spines C3-L5 (22 vertebrae, 21 discs)
-from :func:`spineflow.phantom.make_spine_phantom` at 1 mm and 0.5 mm isotropic (PIR,
+from :func:`spineflow.testing.phantom.make_spine_phantom` at 1 mm and 0.5 mm isotropic (PIR,
 seed 0; generated once into ``--cache``, not timed), and the bundled real samples of
 ``tests/data/real`` in their schemes (``mri``, ``ct``, ``totalseg``, ``verse004``,
 ``verse014``).
@@ -43,7 +43,7 @@ time. Per repeat it runs:
     edge smoothing off, non-manifold smoothing on, normalised coordinates), then split per
     label with numpy on the ``BoundaryLabels`` cell data (faces whose second label is the
     structure are flipped, so every mesh is closed and outward) and one binary PLY per
-    label (:func:`spineflow.mesh.write_ply`). Rows ``load``, ``surface_nets``,
+    label (:func:`spineflow.io.ply.write_ply`). Rows ``load``, ``surface_nets``,
     ``windowed_sinc``, ``split_write``, ``total``.
 
 Times: wall (``time.perf_counter``) and CPU (``time.process_time``: user + system of
@@ -58,8 +58,8 @@ scipy, open3d, pymeshlab, VTK: 100-350 MB) as well as the data.
 
 The CSV has one row per input, pipeline and stage; every row also describes the machine
 (CPU model, cores, RAM, Python, numpy/scipy/VTK versions, BLAS, thread variables, load
-average before and after that input) and the git commit measured. ``--compare BASELINE`` prints the ratio of each
-stage's median wall and CPU time to the baseline's and flags stages slower than
+average before and after that input) and the git commit measured. ``--compare BASELINE``
+prints the ratio of each stage's median wall and CPU time to the baseline's and flags stages slower than
 ``--threshold`` (1.5) times the baseline by more than ``--min-seconds`` (0.1 s) on
 ``--clock`` (``cpu``, the default: a single-threaded process's CPU time barely moves
 when other work shares the machine, its wall time does: 4x here at load average 7); the
@@ -223,10 +223,10 @@ def child_spineflow(spec: dict) -> dict:
     """One spineflow chain on ``spec`` (segmentation, scheme, discs, work folder)."""
     wall, cpu = time.perf_counter(), time.process_time()
     import open3d  # noqa: F401  (imported lazily by the smooth and QC stages)
-    import spineflow.discs as discs
+    import spineflow.discs.conforming as discs
     import spineflow.pipeline as pipeline
     import spineflow.report  # noqa: F401  (imported by the QC and report stages)
-    import spineflow.vertebra as vertebra
+    import spineflow.smoothing.vertebra as vertebra
     from spineflow.config import workflow_config
     import_wall, import_cpu = time.perf_counter() - wall, time.process_time() - cpu
 
@@ -325,7 +325,7 @@ def child_reference(spec: dict) -> dict:
     from vtkmodules.vtkCommonDataModel import vtkImageData
     from vtkmodules.vtkFiltersCore import vtkSurfaceNets3D, vtkWindowedSincPolyDataFilter
 
-    from spineflow.mesh import SurfaceMesh, write_ply
+    from spineflow.io.ply import SurfaceMesh, write_ply
     import_wall, import_cpu = time.perf_counter() - wall, time.process_time() - cpu
 
     meter = Meter()
@@ -503,18 +503,18 @@ def prepare_input(name: str, cache: Path) -> dict:
     """Paths for input ``name``: the segmentation, its scheme, and the canonical label map
     (SPINEPS numbering, endplates merged as spineflow does; written into ``cache``) that
     the reference meshes, so both mesh the same structures. Phantoms are generated once
-    per version of ``spineflow/phantom.py``."""
+    per version of ``spineflow/testing/phantom.py``."""
     import nibabel as nib
     import numpy as np
 
-    from spineflow.labels import load_label_map
+    from spineflow.io.labels import load_label_map
 
     entry = INPUTS[name]
     cache.mkdir(parents=True, exist_ok=True)
     if "phantom" in entry:
         import hashlib
 
-        import spineflow.phantom as phantom_module
+        import spineflow.testing.phantom as phantom_module
 
         spacing = entry["phantom"]
         version = hashlib.sha1(Path(phantom_module.__file__).read_bytes()).hexdigest()[:10]

@@ -20,7 +20,7 @@ from spineflow.fe.solver import run_ccx
 from spineflow.fe.stage import axial_stiffness_estimate, build_model, fe_subject
 from spineflow.fe.tetra import quadratic, signed_volumes
 from spineflow.fe.writers import load_case, write_model_inp
-from spineflow.phantom import make_spine_phantom
+from spineflow.testing.phantom import make_spine_phantom
 from spineflow.pipeline import mesh_subject, read_meshes, smooth_subject
 
 # Test models: surface nodes only (no interior Steiner points), so the direct solver is quick.

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from conftest import CT, MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004
-from spineflow.labels import (TOTALSEGMENTATOR_VERTEBRAE, SubjectInputError, disc_neighbours,
+from spineflow.io.labels import (TOTALSEGMENTATOR_VERTEBRAE, SubjectInputError, disc_neighbours,
                               label_regions, load_label_map, structure_name, vertebra_above,
                               vertebra_below)
 
@@ -48,7 +48,8 @@ def test_verse_float_labels_accepted():
     assert label_map.labels.dtype == np.int16
 
 
-def _write(tmp_path, data, affine=np.diag([1.0, 1.0, 1.0, 1.0]), name="x.nii.gz"):
+def _write(tmp_path, data, affine=None, name="x.nii.gz"):
+    affine = np.eye(4) if affine is None else affine
     path = tmp_path / name
     nib.save(nib.Nifti1Image(data, affine), path)
     return path
@@ -92,7 +93,7 @@ def test_anatomical_order():
 
 def test_nearest_vertebra_on_a_crop_equals_the_full_volume():
     from scipy import ndimage
-    from spineflow.labels import _assign_to_nearest_vertebra
+    from spineflow.io.labels import _assign_to_nearest_vertebra
 
     labels = np.zeros((80, 24, 24), np.int16)
     labels[5:10], labels[60:66] = 5, 6

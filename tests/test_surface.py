@@ -6,8 +6,8 @@ from scipy.spatial import cKDTree
 from skimage import measure
 
 from conftest import MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004, VERSE014, CT, edge_counts, signed_volume
-from spineflow.labels import LabelMap, load_label_map
-from spineflow.surface import clean_mask, fill_holes, structure_surfaces
+from spineflow.io.labels import LabelMap, load_label_map
+from spineflow.meshing.surfaces import clean_mask, fill_holes, structure_surfaces
 
 CASES = [(MRI, "spineps", None), (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS),
          (VERSE004, "verse", None), (VERSE014, "verse", None), (CT, "spineps", None)]
@@ -29,7 +29,8 @@ def test_every_structure_closed_outward_and_in_place(path, scheme, discs):
         # every vertex is half a voxel edge from a voxel of its label, in world mm (or at
         # a cube centre, sqrt(3)/2 voxel, where Lewiner's method resolves an ambiguity)
         label = int(name.split("-")[1])
-        centres = np.argwhere(label_map.labels == label) @ label_map.affine[:3, :3].T + label_map.affine[:3, 3]
+        voxels = np.argwhere(label_map.labels == label)
+        centres = voxels @ label_map.affine[:3, :3].T + label_map.affine[:3, 3]
         distance, _ = cKDTree(centres).query(mesh.vertices)
         on_edge = mesh.vertex_data["edge_axis"] < 3
         assert distance[on_edge].max() <= 0.5 * label_map.spacing_mm.max() + 1e-6, name

@@ -6,13 +6,15 @@ import pytest
 from scipy import ndimage
 
 from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
-from spineflow.geometry import SurfaceIndex
-from spineflow.labels import LabelMap, load_label_map
-from spineflow.params import resolve_vertebra_params
-from spineflow.smoothing import taubin_smooth, uniform_laplacian, vertex_adjacency
-from spineflow.surface import structure_surfaces
-from spineflow.vertebra import (conventional_vertebra, face_normals, flipped_faces,
-                                smooth_vertebra)
+from spineflow.config import deep_merge, default_config
+from spineflow.geometry.distance import SurfaceIndex
+from spineflow.geometry.measures import face_normals, turned_face_mask
+from spineflow.geometry.topology import vertex_adjacency
+from spineflow.io.labels import LabelMap, load_label_map
+from spineflow.smoothing.params import resolve_vertebra_params
+from spineflow.smoothing.kernels import taubin_smooth, uniform_laplacian
+from spineflow.meshing.surfaces import structure_surfaces
+from spineflow.smoothing.vertebra import conventional_vertebra, smooth_vertebra
 
 ADJACENT = {5: (105,), 6: (105, 106), 7: (106,)}
 
@@ -33,7 +35,8 @@ def run(sample, label, preset="paper", section=None, discs=None):
     label_map, meshes, scenes = sample
     key = (label, preset, repr(section), discs is None, id(sample))
     if key not in _RESULTS:
-        params = resolve_vertebra_params(section, label, preset)
+        config = None if section is None else deep_merge(default_config(), {"smoothing": section})
+        params = resolve_vertebra_params(config, label, preset)
         chosen = [scenes[d] for d in ADJACENT[label]] if discs is None else discs
         _RESULTS[key] = smooth_vertebra(meshes[f"vertebra-{label}"], label, chosen, params,
                                         label_map.affine)
@@ -94,7 +97,7 @@ def test_mesh_stays_closed_same_topology_and_vertex_order(sample, label, preset)
     for name in ("outside_label", "edge_axis"):
         assert np.array_equal(smoothed.vertex_data[name], raw.vertex_data[name])
     assert smoothed.vertex_data["endplate"].dtype == np.uint8
-    flipped = flipped_faces(raw.vertices, smoothed.vertices, raw.faces)
+    flipped = turned_face_mask(raw.vertices, smoothed.vertices, raw.faces)
     assert record["flipped_faces"] == int(flipped.sum())
     assert record["max_displacement_mm"] > 0.1
     if preset == "default":
@@ -147,7 +150,7 @@ def test_without_adjacent_disc_only_the_whole_vertebra_pass_runs(sample, preset,
 
 def test_conventional_baseline_is_hc_laplace_on_every_vertex(sample):
     raw = sample[1]["vertebra-6"]
-    conventional = conventional_vertebra(raw)
+    conventional = conventional_vertebra(raw, 10)
     assert np.array_equal(conventional.faces, raw.faces)
     moved = np.linalg.norm(conventional.vertices - raw.vertices, axis=1) > 1e-6
     assert moved.mean() > 0.9
@@ -190,7 +193,7 @@ def test_default_flattens_the_stairs_of_a_tilted_disc_contact():
 
 
 def test_raw_mesh_read_back_from_ply_smooths_identically(sample, tmp_path):
-    from spineflow.mesh import read_ply, write_ply
+    from spineflow.io.ply import read_ply, write_ply
 
     label_map, meshes, scenes = sample
     write_ply(tmp_path / "vertebra-6.ply", meshes["vertebra-6"])

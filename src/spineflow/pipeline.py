@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
+from .io.labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
                      vertebra_above)
-from .mesh import SurfaceMesh, read_ply, write_ply
+from .io.ply import SurfaceMesh, read_ply, write_ply
 from .stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, write_json
-from .surface import structure_surfaces
+from .meshing.surfaces import structure_surfaces
 
 log = logging.getLogger("spineflow")
 
@@ -110,7 +110,7 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
     (vertebrae with vertex property ``endplate``, discs with ``interface`` and
     ``interface_vertebra``), ``conventional_folder/vertebra-{L}.ply`` (HC Laplace x10) and
     ``interfaces_folder/disc-{D}_vertebra-{L}.csv`` (shared nodes, see
-    :func:`spineflow.discs.write_interface`). Each folder gets a manifest; the smoothed
+    :func:`spineflow.discs.conforming.write_interface`). Each folder gets a manifest; the smoothed
     one records per-structure parameters and what happened. Returns that manifest.
     """
     config = config or {}
@@ -133,13 +133,16 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
 def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: dict,
                        manifest: dict, smoothed_out: Path, conventional_out: Path,
                        interfaces_out: Path) -> None:
-    from .discs import DiscParams, smooth_disc, write_interface
-    from .geometry import SurfaceIndex
-    from .params import resolve_vertebra_params
-    from .vertebra import conventional_vertebra, smooth_vertebra
+    from .discs.conforming import DiscParams, smooth_disc, write_interface
+    from .geometry.distance import SurfaceIndex
+    from .smoothing.params import resolve_vertebra_params
+    from .smoothing.vertebra import conventional_vertebra, smooth_vertebra
 
-    smoothing_config = config.get("smoothing")
-    disc_params = DiscParams.from_config(config["discs"]) if "discs" in config else None
+    if not config:
+        from .config import default_config
+
+        config = default_config()
+    disc_params = DiscParams.from_config(config)
     disc_indexes = {name: SurfaceIndex(mesh) for name, mesh in raw.items()
                    if name.startswith("disc-")}
     present = {parse_structure_name(name)[1] for name in raw if name.startswith("vertebra-")}
@@ -151,11 +154,12 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
         neighbours = [f"disc-{d}" for d in (_disc_above(label, present), 100 + label)
                       if d is not None]
         adjacent = [disc_indexes[n] for n in neighbours if n in disc_indexes]
-        params = resolve_vertebra_params(smoothing_config, label)
+        params = resolve_vertebra_params(config, label)
         result, record = smooth_vertebra(mesh, label, adjacent, params, affine)
+        conventional = resolve_vertebra_params(config, label, "conventional")
         record["adjacent_disc_names"] = [n for n in neighbours if n in disc_indexes]
         write_ply(smoothed_out / f"{name}.ply", result)
-        write_ply(conventional_out / f"{name}.ply", conventional_vertebra(mesh))
+        write_ply(conventional_out / f"{name}.ply", conventional_vertebra(mesh, conventional.hc_iterations))
         smoothed[label] = (mesh, result)
         manifest["structures"][name] = record
     indexes = {label: SurfaceIndex(result) for label, (_, result) in smoothed.items()}
@@ -226,7 +230,7 @@ def _add_fe_columns(fe_folder: Path, metrics_csv: Path) -> list[str]:
     import pandas as pd
 
     from .fe.stage import read_quality_csv
-    from .qc import write_csv_atomic
+    from .qc.metrics import write_csv_atomic
 
     fe_manifest = read_manifest(fe_folder)
     if fe_manifest.get("status") != "ok":

@@ -54,11 +54,14 @@ properties:
              required: [youngs_modulus_mpa, poisson_ratio]}
         required: [bone, disc]
     required: [enabled]
+  contact_threshold_mm:
+    description: endplate contact distance by vertebra label, mm (level table; schema from spineflow.levels)
+    type: array
   smoothing:
-    description: vertebra smoothing presets (schema from spineflow.params.SMOOTHING_SCHEMA)
+    description: vertebra smoothing presets (schema from spineflow.smoothing.params.SMOOTHING_SCHEMA)
     type: object
   discs:
-    description: disc smoothing presets (schema from spineflow.discs.DISC_CONFIG_SCHEMA)
+    description: disc smoothing presets (schema from spineflow.discs.conforming.DISC_CONFIG_SCHEMA)
     type: object
   qc:
     type: object
@@ -70,4 +73,4 @@ properties:
       view_faces_per_structure: {type: integer, minimum: 100}
       report_3d_subjects: {type: integer, minimum: 0}
     required: [thresholds, view_faces_per_structure, report_3d_subjects]
-required: [samples, results, report, endplates, meshing, smoothing, discs, qc]
+required: [samples, results, report, endplates, meshing, contact_threshold_mm, smoothing, discs, qc]

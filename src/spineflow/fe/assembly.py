@@ -19,8 +19,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ..labels import parse_structure_name
-from ..mesh import SurfaceMesh
+from ..io.labels import parse_structure_name
+from ..io.ply import SurfaceMesh
 
 # A mismatch patch larger than this (faces on either side) is not a local ambiguity.
 MAX_PATCH_FACES = 64

@@ -21,26 +21,17 @@ from ..stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, wr
 
 log = logging.getLogger("spineflow")
 
-DEFAULT_FE_CONFIG = {
-    "enabled": True,
-    "element": "C3D4",
-    "tetgen_switches": "pq1.5/10YQ",
-    "peel_slivers_below_deg": 10.0,
-    "check_tolerance_mm": 0.001,
-    "min_shared_fraction": 0.999,
-    "load_n": 500.0,
-    "materials": {
-        "bone": {"youngs_modulus_mpa": 12000.0, "poisson_ratio": 0.3,
-                 "source": "cortical bone, Shirazi-Adl et al. 1986, Spine 11(9):914-927"},
-        "disc": {"youngs_modulus_mpa": 4.2, "poisson_ratio": 0.45,
-                 "source": "annulus ground substance, Shirazi-Adl et al. 1986, "
-                           "Spine 11(9):914-927"},
-    },
-}
-
 QUALITY_COLUMNS = ("subject", "structure", "fe_element_type", "fe_tets", "fe_nodes",
                    "fe_min_dihedral_deg", "fe_pct_below_10deg", "fe_pct_below_5deg",
                    "fe_inverted", "fe_volume_mm3", "fe_shared_fraction")
+
+
+def fe_settings(config: dict | None) -> dict:
+    """``config`` (the ``fe`` section, possibly partial) over the ``fe`` defaults of
+    ``config/config.yaml``, the only home of defaults."""
+    from ..config import deep_merge, default_config
+
+    return deep_merge(default_config()["fe"], config or {})
 
 
 def raw_vertebra_fallback(surfaces: dict, raw: dict, name: str) -> dict:
@@ -79,7 +70,7 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "",
     from .check import check_conforming
     from .tetra import TetGenRejected, tetrahedralise
 
-    settings = {**DEFAULT_FE_CONFIG, **(config or {})}
+    settings = fe_settings(config)
     surfaces = dict(surfaces)
     fallbacks: list[str] = []
     while True:
@@ -102,7 +93,7 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "",
 
 
 def write_quality_csv(path: Path, rows: list[dict]) -> None:
-    from ..mesh import atomic_path
+    from ..io.ply import atomic_path
 
     temporary = atomic_path(path)
     try:
@@ -134,13 +125,13 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
                config: dict | None = None) -> dict:
     """Build, check and write one subject's FE model (see the module docstring)."""
     from ..pipeline import read_meshes
-    from ..labels import SubjectInputError
+    from ..io.labels import SubjectInputError
     from .assembly import AssemblyError
     from .check import InterfaceError
     from .quality import quality_rows
     from .writers import load_case, write_mesh_inp, write_model_inp, write_vtu
 
-    settings = {**DEFAULT_FE_CONFIG, **(config or {})}
+    settings = fe_settings(config)
     upstream = read_manifest(smoothed_folder)
     manifest: dict = {"subject": subject, "stage": "fe", "status": "ok",
                       "element": settings["element"],

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh import atomic_path
+from ..io.ply import atomic_path
 from .check import boundary_faces, _keys
 from .tetra import TetMesh
 
@@ -119,7 +119,7 @@ class LoadCase:
 
 
 def _order_key(label: int) -> float:
-    from ..labels import CRANIOCAUDAL_ORDER
+    from ..io.labels import CRANIOCAUDAL_ORDER
 
     vertebra = label - 100 if label >= 100 else label
     return CRANIOCAUDAL_ORDER.index(vertebra) + (0.5 if label >= 100 else 0.0)

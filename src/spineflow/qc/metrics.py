@@ -4,7 +4,7 @@ Every function takes plain arrays: ``vertices`` float64 (n, 3) in world mm and
 ``faces`` int64 (m, 3) counter-clockwise from outside. The metrics, their units and
 meanings are listed once in :data:`METRICS` (rendered into the README and the report
 with :func:`metrics_markdown` / :func:`metrics_html`). Flags come from per-metric
-thresholds (:data:`DEFAULT_THRESHOLDS`, overridable from config) via :func:`flag_rows`.
+thresholds (``qc.thresholds`` of the config) via :func:`flag_rows`.
 """
 
 from __future__ import annotations
@@ -15,27 +15,23 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from scipy import sparse
-from scipy.sparse.csgraph import connected_components
 
 from .interface import INTERFACE_METRICS as _DISC_INTERFACE_METRICS
 from .interface import interface_metrics
-from .labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
+from ..levels import contact_threshold_mm
+from ..io.labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
-from .geometry import (SurfaceIndex, face_areas, face_normals, flipped_face_mask, signed_volume,
-                       surface_distance, surface_scene, vertex_normals)
-from .mesh import SurfaceMesh, atomic_path, read_ply
-
-if TYPE_CHECKING:
-    from open3d.t.geometry import RaycastingScene as Scene
+from ..geometry.distance import SurfaceIndex, surface_distance
+from ..geometry.measures import (ZERO_AREA_MM2, face_areas, face_normals, flipped_face_mask,
+                                 signed_volume, vertex_normals, zero_area_mask)
+from ..geometry.topology import topology_counts
+from ..io.ply import SurfaceMesh, atomic_path, read_ply
 
 VARIANTS = ("raw", "smoothed", "conventional")
-ZERO_AREA_MM2 = 1e-10
 CURVATURE_FIT_LIMIT = 20.0  # 1/mm: |H| beyond a 0.05 mm radius is a failed quadric fit
 
 
@@ -70,7 +66,7 @@ METRICS: tuple[Metric, ...] = (
     Metric("self_intersecting_faces", "count",
            "faces crossing another face of the same mesh (pymeshlab candidates confirmed by an "
            "exact edge-triangle test; coplanar contact not counted)"),
-    Metric("zero_area_faces", "count", f"faces with area below {ZERO_AREA_MM2:g} mm^2"),
+    Metric("zero_area_faces", "count", f"faces with area at most {ZERO_AREA_MM2:g} mm^2"),
     Metric("flipped_faces", "count",
            "faces whose normal points against the same face's normal on the raw mesh "
            "(only when the faces are the raw faces)", _VS_RAW),
@@ -105,126 +101,17 @@ def _interface_unit(key: str) -> str:
     return "count"
 
 
-# Disc interface numbers (spineflow.interface.interface_metrics), on the smoothed disc rows.
+# Disc interface numbers (spineflow.qc.interface.interface_metrics), on the smoothed disc rows.
 METRICS += tuple(Metric(f"interface_{key}", _interface_unit(key), meaning, ("smoothed",))
                  for key, meaning in _DISC_INTERFACE_METRICS.items())
 METRIC_NAMES = tuple(metric.name for metric in METRICS)
 INTERFACE_METRICS = tuple(name for name in METRIC_NAMES if name.startswith("interface_"))
 ID_COLUMNS = ("subject", "structure", "kind", "label", "variant")
 
-# A rule: compare the value (or |value| with "abs") against warn/fail bounds, on the listed
-# variants (all when omitted). NaN values (metric not defined for that row) never flag.
-DEFAULT_THRESHOLDS: dict[str, dict] = {
-    "boundary_edges": {"fail_above": 0},
-    "nonmanifold_edges": {"fail_above": 0},
-    "nonmanifold_vertices": {"warn_above": 0},
-    "inconsistent_edges": {"fail_above": 0},
-    "components": {"warn_above": 1},
-    "volume_mm3": {"fail_below": 0},
-    "zero_area_faces": {"fail_above": 0, "variants": ["smoothed"]},
-    "flipped_faces": {"fail_above": 0, "variants": ["smoothed"]},
-    "self_intersecting_faces": {"warn_above": 0, "fail_above": 20, "variants": ["smoothed"]},
-    "volume_change_pct": {"abs": True, "warn_above": 2.0, "fail_above": 5.0, "variants": ["smoothed"]},
-    "max_distance_to_raw_mm": {"warn_above": 2.0, "fail_above": 4.0, "variants": ["smoothed"]},
-    "min_angle_deg": {"warn_below": 5.0, "fail_below": 0.5, "variants": ["smoothed"]},
-    "max_aspect_ratio": {"warn_above": 20.0, "variants": ["smoothed"]},
-    "interface_shared_fraction": {"warn_below": 1.0, "fail_below": 0.95},
-    "interface_max_gap_mm": {"warn_above": 0.05, "fail_above": 0.5},
-    "interface_penetrating_vertices": {"fail_above": 0},
-    "interface_duplicate_collapses": {"fail_above": 0},
-    "interface_zero_area_faces": {"fail_above": 0},
-    "interface_flipped_faces": {"fail_above": 0},
-    "interface_boundary_edges": {"fail_above": 0},
-    "interface_nonmanifold_edges": {"fail_above": 0},
-    "interface_min_face_angle_deg": {"warn_below": 5.0, "fail_below": 0.5},
-}
 _RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "variants"}
 
 
 # --- topology -------------------------------------------------------------------------------
-
-def _directed_edges(faces: np.ndarray) -> np.ndarray:
-    """(3m, 2) directed edges a->b of every face, in face order (face i gives rows i, m+i, 2m+i)."""
-    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-
-
-def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[str, int | bool]:
-    """Edge and vertex topology of a triangle mesh, in O(m log m).
-
-    Parameters
-    ----------
-    faces : (m, 3) int vertex indices.
-    n_vertices : number of vertices (default: ``faces.max() + 1``).
-
-    Returns
-    -------
-    dict with ``boundary_edges`` (edges of one face), ``nonmanifold_edges`` (edges of more
-    than two faces), ``inconsistent_edges`` (two-face edges traversed in the same direction
-    by both), ``nonmanifold_vertices`` (vertices whose incident faces form more than one
-    edge-connected fan), ``components`` (edge-connected face components), ``watertight``
-    (no boundary or non-manifold edge) and ``manifold`` (no non-manifold edge or vertex, and
-    consistently oriented).
-    """
-    faces = np.asarray(faces, dtype=np.int64)
-    m = len(faces)
-    if m == 0:
-        return {"boundary_edges": 0, "nonmanifold_edges": 0, "inconsistent_edges": 0,
-                "nonmanifold_vertices": 0, "components": 0, "watertight": False,
-                "manifold": False}
-    n = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
-    directed = _directed_edges(faces)
-    lo, hi = directed.min(axis=1), directed.max(axis=1)
-    key = lo * n + hi
-    order = np.argsort(key)
-    sorted_key = key[order]
-    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
-    counts = np.diff(np.r_[starts, len(sorted_key)])
-    boundary = int(np.sum(counts == 1))
-    nonmanifold = int(np.sum(counts > 2))
-
-    pair_starts = starts[counts == 2]
-    first, second = order[pair_starts], order[pair_starts + 1]
-
-    # Corners (face, vertex) joined across every two-face edge; a vertex whose corners fall
-    # into more than one group is a pinch point (non-manifold vertex). A vertex repeated in a
-    # face is that face's first corner with it.
-    face_of = np.arange(3 * m) % m
-    f1, f2 = face_of[first], face_of[second]
-    k = np.stack([np.zeros(m, dtype=np.int64),
-                  np.where(faces[:, 1] == faces[:, 0], 0, 1),
-                  np.where(faces[:, 2] == faces[:, 0], 0, np.where(faces[:, 2] == faces[:, 1], 1, 2))],
-                 axis=1)
-    corner = 3 * np.arange(m)[:, None] + k  # (m, 3) corner id of each face's vertex
-    start_corner = corner.T.reshape(-1)  # of each directed edge's start (edge e of face e % m)
-    end_corner = corner[:, [1, 2, 0]].T.reshape(-1)
-    same_start = directed[first, 0] == directed[second, 0]
-    links = np.concatenate([
-        np.stack([start_corner[first],
-                  np.where(same_start, start_corner[second], end_corner[second])], axis=1),
-        np.stack([end_corner[first],
-                  np.where(same_start, end_corner[second], start_corner[second])], axis=1)])
-    graph = sparse.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
-    _, corner_group = connected_components(graph, directed=False)
-    inconsistent = int(np.sum(same_start))
-    # links join corners of one vertex, so every group (fan) belongs to one vertex
-    vertex_of_group = np.empty(int(corner_group.max()) + 1, dtype=np.int64)
-    vertex_of_group[corner_group] = faces.reshape(-1)
-    fans_per_vertex = np.bincount(vertex_of_group, minlength=n)
-    nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
-
-    face_graph = sparse.coo_matrix((np.ones(len(first)), (f1, f2)),
-                                   shape=(m, m))
-    components = int(connected_components(face_graph, directed=False)[0])
-    return {
-        "boundary_edges": boundary,
-        "nonmanifold_edges": nonmanifold,
-        "inconsistent_edges": inconsistent,
-        "nonmanifold_vertices": nonmanifold_vertices,
-        "components": components,
-        "watertight": boundary == 0 and nonmanifold == 0,
-        "manifold": nonmanifold == 0 and nonmanifold_vertices == 0 and inconsistent == 0,
-    }
-
 
 # --- geometry -------------------------------------------------------------------------------
 
@@ -237,7 +124,7 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
                      normals: np.ndarray | None = None) -> dict[str, float]:
     """Triangle angles and aspect ratios.
 
-    ``normals`` is ``spineflow.geometry.face_normals(vertices, faces)`` (m, 3) when already
+    ``normals`` is ``spineflow.geometry.measures.face_normals(vertices, faces)`` (m, 3) when already
     computed (it is the cross product at corner 0).
 
     Returns
@@ -270,20 +157,6 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
     return {"min_angle_deg": float(min_angle.min()),
             "min_angle_p5_deg": float(np.percentile(min_angle, 5)),
             "max_aspect_ratio": float(aspect.max())}
-
-
-def zero_area_faces(vertices: np.ndarray, faces: np.ndarray, tolerance_mm2: float = ZERO_AREA_MM2) -> int:
-    """Number of faces with area below ``tolerance_mm2`` (repeated vertices included)."""
-    return int(np.sum(face_areas(vertices, faces) < tolerance_mm2))
-
-
-def flipped_faces(vertices: np.ndarray, reference_vertices: np.ndarray, faces: np.ndarray) -> int:
-    """Faces whose normal points against the same face's normal on the reference positions.
-
-    ``vertices`` and ``reference_vertices`` are (n, 3) positions of the same mesh (same
-    ``faces``), e.g. smoothed and raw. Faces of zero area on either are not counted.
-    """
-    return int(flipped_face_mask(reference_vertices, vertices, faces).sum())
 
 
 def _segments_cross_triangles(s0: np.ndarray, s1: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -371,10 +244,10 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray,
     Sign: positive where the surface is convex seen from outside (a sphere of radius R
     with outward faces gives H = +1/R). Vertices whose fit fails (non-finite, or |H| above
     :data:`CURVATURE_FIT_LIMIT`, a radius far below any voxel) come back NaN. Computed by
-    :func:`spineflow.curvature.mean_curvature` (pymeshlab's 'Quadric Fitting' filter
+    :func:`spineflow.qc.curvature.mean_curvature` (pymeshlab's 'Quadric Fitting' filter
     computes the same but aborted the process on raw marching-cubes meshes here).
-    ``neighbourhood`` is the faces' :func:`spineflow.curvature.ring_neighbourhood` (2 rings)
-    and ``normals`` the (m, 3) :func:`spineflow.geometry.face_normals`, when already computed.
+    ``neighbourhood`` is the faces' :func:`spineflow.qc.curvature.ring_neighbourhood` (2 rings)
+    and ``normals`` the (m, 3) :func:`spineflow.geometry.measures.face_normals`, when already computed.
     """
     values = quadric_mean_curvature(
         vertices, faces, rings=2, neighbourhood=neighbourhood,
@@ -412,15 +285,15 @@ class RawReference:
     mesh: SurfaceMesh
     volume_mm3: float
     area_mm2: float
-    face_normals: np.ndarray  # (m, 3) of ``mesh``, see spineflow.geometry.face_normals
-    scene: "Scene"  # open3d raycasting scene of ``mesh``, for the distances to it
+    face_normals: np.ndarray  # (m, 3) of ``mesh``, see spineflow.geometry.measures.face_normals
+    index: SurfaceIndex  # of ``mesh``, for the distances to it
 
 
 def raw_reference(raw: SurfaceMesh) -> RawReference:
     """The :class:`RawReference` of a raw mesh (world mm)."""
     normals = face_normals(raw.vertices, raw.faces)
     return RawReference(raw, signed_volume(raw.vertices, raw.faces),
-                        float(_areas(normals).sum()), normals, surface_scene(raw))
+                        float(_areas(normals).sum()), normals, SurfaceIndex(raw))
 
 
 def _areas(normals: np.ndarray) -> np.ndarray:
@@ -445,7 +318,7 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
     endplate : (n,) mask of endplate / interface vertices, or None.
     curvature : (n,) precomputed mean curvature (1/mm), else computed here.
     topology : precomputed ``topology_counts(faces, n)`` (it depends on the faces only).
-    normals : precomputed (m, 3) ``spineflow.geometry.face_normals(vertices, faces)``.
+    normals : precomputed (m, 3) ``spineflow.geometry.measures.face_normals(vertices, faces)``.
     """
     row: dict[str, float | int | bool] = {name: math.nan for name in METRIC_NAMES}
     row["n_vertices"], row["n_faces"] = len(vertices), len(faces)
@@ -455,7 +328,7 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
     areas = _areas(normals)
     row["area_mm2"] = float(areas.sum())
     row["self_intersecting_faces"] = self_intersecting_faces(vertices, faces)
-    row["zero_area_faces"] = int(np.sum(areas < ZERO_AREA_MM2))
+    row["zero_area_faces"] = int(zero_area_mask(areas).sum())
     row.update(triangle_quality(vertices, faces, normals))
     if curvature is None:
         curvature = mean_curvature(vertices, faces)
@@ -466,10 +339,9 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
         row["area_change_pct"] = _percent_change(row["area_mm2"], reference.area_mm2)
         raw_faces = reference.mesh.faces
         if raw_faces.shape == faces.shape and np.array_equal(raw_faces, faces):
-            # flipped_faces(vertices, raw vertices, faces), with both normals at hand
-            row["flipped_faces"] = int(np.sum(
-                np.einsum("ij,ij->i", normals, reference.face_normals) < 0))
-        distances = surface_distance(vertices, reference.scene)
+            row["flipped_faces"] = int(flipped_face_mask(
+                reference.mesh.vertices, vertices, faces, reference.face_normals, normals).sum())
+        distances = surface_distance(vertices, reference.index)
         row["mean_distance_to_raw_mm"] = float(distances.mean())
         row["max_distance_to_raw_mm"] = float(distances.max())
     return row
@@ -495,7 +367,7 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
     subject : subject id.
     structure : ``vertebra-20`` or ``disc-120``.
     meshes : variant (``raw``, ``smoothed``, ``conventional``) -> mesh; missing variants skipped.
-    interface : interface numbers of a disc (:func:`spineflow.interface.interface_metrics`,
+    interface : interface numbers of a disc (:func:`spineflow.qc.interface.interface_metrics`,
         keys with or without the ``interface_`` prefix), put on the smoothed row.
     curvatures : variant -> precomputed (n,) mean curvature, filled in here when given.
 
@@ -536,7 +408,7 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
                                 variant_mask, curvature, known[2], normals))
         if variant == "raw" and len(meshes) > 1:
             reference = RawReference(raw, row["volume_mm3"], row["area_mm2"], normals,
-                                     surface_scene(raw))
+                                     SurfaceIndex(raw))
         if variant == "smoothed" and interface:
             prefixed = {k if k.startswith("interface_") else f"interface_{k}": v
                         for k, v in interface.items()}
@@ -554,9 +426,10 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     """Interface numbers of a smoothed disc against its smoothed neighbour vertebrae.
 
     ``meshes`` is structure -> variant -> mesh of the whole subject; ``threshold`` maps a
-    vertebra label to its contact distance in mm (default: the paper's Table 2 via
-    :func:`spineflow.discs.contact_threshold`); ``indexes`` keeps vertebra label ->
-    ``SurfaceIndex`` of the smoothed vertebra across the discs of a subject (filled in here).
+    vertebra label to its contact distance in mm (default: the repository config's
+    ``contact_threshold_mm``, :func:`default_contact_threshold`); ``indexes`` keeps vertebra
+    label -> ``SurfaceIndex`` of the smoothed vertebra across the discs of a subject (filled
+    in here).
     None when the disc is not smoothed or has no smoothed neighbour vertebra.
     """
     kind, label = parse_structure_name(structure)
@@ -569,7 +442,7 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     if not vertebrae:
         return None
     if threshold is None:
-        from .discs import contact_threshold as threshold
+        threshold = default_contact_threshold
     if indexes is not None:
         for v, vertebra in vertebrae.items():
             if v not in indexes:
@@ -643,6 +516,20 @@ def metrics_frame(rows: list[dict]) -> pd.DataFrame:
 FLAG_LEVELS = ("ok", "warn", "fail")
 
 
+def default_thresholds() -> dict[str, dict]:
+    """The flag rules of the repository config (``qc.thresholds`` in ``config/config.yaml``)."""
+    from ..config import default_config
+
+    return default_config()["qc"]["thresholds"]
+
+
+def default_contact_threshold(vertebra_label: int) -> float:
+    """Contact distance in mm of ``vertebra_label`` from the repository config's table."""
+    from ..config import default_config
+
+    return contact_threshold_mm(default_config()["contact_threshold_mm"], vertebra_label)
+
+
 def check_thresholds(thresholds: dict[str, dict]) -> None:
     """Raise ValueError on an unknown metric or rule key."""
     for metric, rule in thresholds.items():
@@ -661,12 +548,13 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
     frame : QC rows (columns of :func:`subject_metrics`).
     thresholds : metric -> rule with any of ``warn_above``, ``fail_above``, ``warn_below``,
         ``fail_below`` (strict comparisons), ``abs`` (compare |value|) and ``variants`` (the
-        variants the rule applies to, default all). Default :data:`DEFAULT_THRESHOLDS`.
+        variants the rule applies to, default all). Default: ``qc.thresholds`` of the
+        repository config (:func:`default_thresholds`).
 
     ``flag_reason`` lists every broken bound as ``metric=value > bound (level)``, joined by
     ``"; "``; it is empty for ok rows. A metric missing from the frame or NaN never flags.
     """
-    thresholds = DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    thresholds = default_thresholds() if thresholds is None else thresholds
     check_thresholds(thresholds)
     frame = frame.copy(deep=False)  # new columns only; the caller's frame is left as it is
     level = np.zeros(len(frame), dtype=np.int64)
@@ -724,25 +612,25 @@ def metrics_markdown() -> str:
 def metrics_doc() -> str:
     """``docs/qc-metrics.md``: the metrics table and the default thresholds as config YAML.
 
-    Regenerate with ``python -c "from spineflow.qc import metrics_doc; print(metrics_doc(), end='')"
+    Regenerate with ``python -c "from spineflow.qc.metrics import metrics_doc; print(metrics_doc(), end='')"
     > docs/qc-metrics.md`` (a test keeps the file in sync).
     """
     import yaml
 
-    thresholds = yaml.safe_dump({"qc": {"thresholds": DEFAULT_THRESHOLDS}}, sort_keys=False,
+    thresholds = yaml.safe_dump({"qc": {"thresholds": default_thresholds()}}, sort_keys=False,
                                 default_flow_style=None)
     return ("# QC metrics\n\n"
             "One row per structure (`vertebra-L`, `disc-D`) and mesh variant (raw, smoothed, "
             "conventional) in `results/{subject}/qc/metrics.csv` and `reports/cohort_metrics.csv`, "
             "after the identifier columns `subject, structure, kind, label, variant` and followed by "
-            "`flag` (ok / warn / fail) and `flag_reason`. Generated from `spineflow.qc.METRICS`.\n\n"
+            "`flag` (ok / warn / fail) and `flag_reason`. Generated from `spineflow.qc.metrics.METRICS`.\n\n"
             + metrics_markdown() +
             "\n## Flags\n\n"
             "Each rule compares a metric (its absolute value with `abs: true`) with strict bounds "
             "`warn_above`, `fail_above`, `warn_below`, `fail_below`, on the listed `variants` (all "
             "when omitted); NaN (metric not defined for the row) never flags. A row's flag is its "
             "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
-            "and smoothed rows. Defaults (`spineflow.qc.DEFAULT_THRESHOLDS`):\n\n"
+            "and smoothed rows. Defaults (`qc.thresholds` in `config/config.yaml`):\n\n"
             "```yaml\n" + thresholds + "```\n")
 
 
