@@ -171,6 +171,28 @@ def _unshare(mesh, disc):
     return TetMesh(nodes, elements, mesh.labels, mesh.names, mesh.surfaces, mesh.pairs)
 
 
+def test_c3d10_model_solves_and_numbers_fit_calculix(tmp_path):
+    phantom = make_spine_phantom(levels=(20, 21), spacing_mm=(3.0, 3.0, 3.0),
+                                 orientation="LPS", seed=5)
+    phantom.save(tmp_path / "src", truth=False)
+    folder = _smoothed(tmp_path, "coarse", tmp_path / "src" / "labels.nii.gz")
+    manifest = fe_subject("coarse", folder / "smoothed", folder / "fe",
+                          {**SMALL, "element": "C3D10", "materials": MATERIALS})
+    assert manifest["status"] == "ok", manifest
+    fe = folder / "fe"
+    for name in ("mesh.inp", "model.inp"):
+        for line in (fe / name).read_text().splitlines():
+            if not line.startswith("*"):  # ccx reads at most 20 characters per number
+                assert max(len(field.strip()) for field in line.split(",")) <= 20, line
+    assert "TYPE=C3D10" in (fe / "mesh.inp").read_text()
+    result = run_ccx(fe / "model.inp", timeout_s=300)
+    assert result.finished, result.log[-2000:]
+    axis = np.asarray(manifest["model"]["axis"])
+    np.testing.assert_allclose(-result.reaction, -axis * SMALL["load_n"],
+                               atol=1e-3 * SMALL["load_n"])
+    assert manifest["model"]["held"] == []
+
+
 def test_quadratic_elements_share_midside_nodes(phantom_surfaces):
     mesh, _, _ = build_model(phantom_surfaces, SMALL)
     quad = quadratic(mesh)

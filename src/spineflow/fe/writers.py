@@ -22,6 +22,9 @@ from ..io.ply import atomic_path
 from .check import boundary_faces, _keys
 from .tetra import TetMesh
 
+# CalculiX reads at most 20 characters per number: 13 significant digits (1e-13 relative)
+# fit any float64 with its exponent.
+
 # tet face k (opposite corner k, see check._TET_FACES) -> Abaqus face label S1..S4
 _ABAQUS_FACE = np.array([3, 4, 2, 1])
 
@@ -70,7 +73,7 @@ def mesh_inp_text(mesh: TetMesh, subject: str = "") -> str:
               f"{len(mesh.elements)} {mesh.element_type} elements, world mm\n")
     out.write("*NODE\n")
     ids = np.arange(1, len(mesh.nodes) + 1)
-    out.write("".join(f"{i}, {x!r}, {y!r}, {z!r}\n"
+    out.write("".join(f"{i}, {x:.13g}, {y:.13g}, {z:.13g}\n"
                       for i, (x, y, z) in zip(ids.tolist(), mesh.nodes.tolist())))
     order = element_order(mesh)
     number = np.empty(len(order), dtype=np.int64)
@@ -195,7 +198,7 @@ def model_inp_text(mesh: TetMesh, case: LoadCase, materials: dict, subject: str 
     out.write("*NSET, NSET=LOADED\n" + _rows(loaded + 1))
     out.write("*BOUNDARY\nFIXED, 1, 3, 0.\n*STEP\n*STATIC\n*CLOAD\n")
     per_node = -case.axis * case.force_n / len(loaded)
-    out.write("".join(f"{n}, {d + 1}, {float(per_node[d])!r}\n"
+    out.write("".join(f"{n}, {d + 1}, {float(per_node[d]):.13g}\n"
                       for n in (loaded + 1).tolist() for d in range(3)))
     out.write("*NODE PRINT, NSET=FIXED, TOTALS=ONLY\nRF\n"
               "*NODE PRINT, NSET=LOADED\nU\n*END STEP\n")
