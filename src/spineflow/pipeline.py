@@ -194,7 +194,8 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
 
 def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str | os.PathLike,
                conventional_folder: str | os.PathLike, qc_folder: str | os.PathLike,
-               status_path: str | os.PathLike, config: dict | None = None) -> dict:
+               status_path: str | os.PathLike, config: dict | None = None,
+               fe_folder: str | os.PathLike | None = None) -> dict:
     """QC metrics and viewer data of one subject, then its overall ``status.json``.
 
     Reads the mesh and smoothing stage folders (their manifests and ``{structure}.ply``);
@@ -204,7 +205,8 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
     failure_class, notes}`` where ``stage`` is the first stage that failed and
     ``failure_class`` is ``input`` or ``internal`` for a recorded failure (None when ok; see
     :mod:`spineflow.stage`). A failed subject gets well-formed empty ``metrics.csv`` /
-    ``view.json``. Returns the status.
+    ``view.json``. With ``fe_folder`` (the FE stage's output), its per-structure FE QC is
+    joined onto the smoothed rows (``fe_*`` columns). Returns the status.
     """
     from .qc.subject import write_empty_qc, write_subject_qc
 
@@ -231,6 +233,9 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
                                  subject, thresholds=qc_config.get("thresholds"),
                                  faces_per_structure=qc_config.get("view_faces_per_structure",
                                                                    1500))
+            if manifest["status"] == "ok":
+                if fe_folder is not None:
+                    status["notes"] += _add_fe_columns(Path(fe_folder), folder / "metrics.csv")
             if manifest["status"] != "ok":
                 status.update(status="failed", stage="qc", error=manifest["error"],
                               failure_class=manifest.get("failure_class"))
@@ -241,9 +246,34 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
     return status
 
 
+def _add_fe_columns(fe_folder: Path, metrics_csv: Path) -> list[str]:
+    """Join the FE stage's per-structure quality (``fe/quality.csv``) onto the ``smoothed``
+    rows of ``metrics_csv`` (columns ``fe_*``); returns notes on the FE stage's outcome.
+    Nothing happens when the FE stage is off (no ``fe`` folder)."""
+    if not fe_folder.is_dir():
+        return []
+    import pandas as pd
+
+    from .fe.stage import read_quality_csv
+    from .qc.metrics import write_csv_atomic
+
+    fe_manifest = read_manifest(fe_folder)
+    if fe_manifest.get("status") != "ok":
+        return [f"FE model not built: {fe_manifest.get('error')}"]
+    rows = [row for row in read_quality_csv(fe_folder / "quality.csv") if row["structure"] != "all"]
+    if not rows:
+        return []
+    metrics = pd.read_csv(metrics_csv, float_precision="round_trip")  # values unchanged
+    fe = pd.DataFrame(rows).drop(columns=["subject"]).assign(variant="smoothed")
+    merged = metrics.merge(fe, on=["structure", "variant"], how="left")
+    write_csv_atomic(merged, metrics_csv)
+    return []
+
+
 def run_qc_stage(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str | os.PathLike,
                  conventional_folder: str | os.PathLike, qc_folder: str | os.PathLike,
-                 status_path: str | os.PathLike, config: dict | None = None) -> int:
+                 status_path: str | os.PathLike, config: dict | None = None,
+                 fe_folder: str | os.PathLike | None = None) -> int:
     """:func:`qc_subject` in a child process (:func:`spineflow.stage.run_isolated`).
 
     When the child crashes (native abort, out of memory) the subject is recorded as failed
@@ -253,7 +283,7 @@ def run_qc_stage(subject: str, raw_folder: str | os.PathLike, smoothed_folder: s
     from .qc.subject import write_empty_qc
 
     code = run_isolated(qc_subject, subject, raw_folder, smoothed_folder, conventional_folder,
-                        qc_folder, status_path, config, subject=subject, stage="qc",
+                        qc_folder, status_path, config, fe_folder, subject=subject, stage="qc",
                         folders=[qc_folder], status_files=[status_path])
     if code != 0:
         qc_folder = Path(qc_folder)

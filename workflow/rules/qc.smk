@@ -7,6 +7,7 @@ rule qc:
         raw=f"{RESULTS}/{{subject}}/meshes/raw",
         smoothed=f"{RESULTS}/{{subject}}/meshes/smoothed",
         conventional=f"{RESULTS}/{{subject}}/meshes/conventional",
+        fe=lambda wildcards: [f"{RESULTS}/{wildcards.subject}/fe"] if config["fe"]["enabled"] else [],
     output:
         metrics=f"{RESULTS}/{{subject}}/qc/metrics.csv",
         view=f"{RESULTS}/{{subject}}/qc/view.json",

@@ -89,6 +89,7 @@ class SubjectRecord:
     view: dict | None = None
     verdicts: dict[str, int] = field(default_factory=lambda: {"ok": 0, "warn": 0, "fail": 0})
     structures: int = 0
+    fe: dict | None = None  # FE model summary from the fe_* columns (None: no FE model)
 
 
 @dataclass
@@ -322,6 +323,49 @@ def _subjects_html(records: list[SubjectRecord], anchors: dict[str, str], max_ro
             f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>')
 
 
+def fe_summary(metrics: pd.DataFrame) -> dict | None:
+    """One subject's FE model from the ``fe_*`` columns of its metrics (smoothed rows):
+    tets, smallest dihedral angle, tet-weighted % below 10 / 5 deg, inverted tets, worst
+    contact shared fraction, element type. None when the subject has no FE columns."""
+    if "fe_tets" not in metrics.columns:
+        return None
+    rows = metrics[(metrics["variant"] == "smoothed") & metrics["fe_tets"].notna()]
+    if rows.empty:
+        return None
+    tets = rows["fe_tets"].astype(float)
+    total = float(tets.sum())
+    shared = pd.to_numeric(rows.get("fe_shared_fraction"), errors="coerce")
+    return {"tets": int(total), "min_dihedral_deg": float(rows["fe_min_dihedral_deg"].min()),
+            "pct_below_10deg": float((rows["fe_pct_below_10deg"] * tets).sum() / total),
+            "pct_below_5deg": float((rows["fe_pct_below_5deg"] * tets).sum() / total),
+            "inverted": int(rows["fe_inverted"].sum()),
+            "shared_fraction": float(shared.min()) if shared is not None and shared.notna().any()
+            else None,
+            "element": str(rows["fe_element_type"].iloc[0])}
+
+
+def _fe_html(records: list[SubjectRecord], max_rows: int) -> str:
+    """Per-subject FE summary (:func:`fe_summary`); subjects without a model are left out
+    (an FE stage failure is in the subject's notes)."""
+    body = []
+    for record in records[:max_rows]:
+        fe = record.fe
+        if not fe:
+            continue
+        cells = [f"{fe['tets']}", f"{fe['min_dihedral_deg']:.2f}", f"{fe['pct_below_10deg']:.2f}",
+                 f"{fe['pct_below_5deg']:.2f}", f"{fe['inverted']}",
+                 "-" if fe["shared_fraction"] is None else f"{100 * fe['shared_fraction']:.3f}"]
+        body.append(f"<tr><td>{esc(record.subject)}</td><td>{esc(fe['element'])}</td>"
+                    + "".join(f'<td class="num" data-v="{c}">{c}</td>' for c in cells) + "</tr>")
+    if not body:
+        return "<p>No FE models (the FE stage is off or built none).</p>"
+    return ('<div class="scroll"><table class="sortable" id="fe-models"><thead><tr>'
+            "<th>subject</th><th>elements</th><th>tets</th><th>min dihedral (deg)</th>"
+            "<th>% tets &lt; 10 deg</th><th>% tets &lt; 5 deg</th><th>inverted</th>"
+            "<th>contact area shared (%, worst pair)</th>"
+            f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>')
+
+
 def _view_section(index: int, anchor: str, record: SubjectRecord) -> str:
     view = record.view or {}
     structures = view.get("structures", [])
@@ -517,6 +561,7 @@ def _add_subject_rows(cohort: CohortRows, record: SubjectRecord, thresholds: dic
             flagged = qc.flag_rows(record.metrics, thresholds)
             record.verdicts = cohort.add(flagged)
             record.structures = int(flagged["structure"].nunique())
+            record.fe = fe_summary(record.metrics)
         record.metrics = None  # re-read for the few 3D subjects only (memory)
     except Exception as error:  # one broken subject must not block the report
         record.metrics = None
@@ -649,6 +694,10 @@ def render_page(title: str, source: str, notes: list[str] | None, summary: Repor
 {_flagged_html(cohort.flagged_frame(), cohort.flagged_total)}
 <h2 id="subjects-list">Subjects</h2>
 {_subjects_html(records, shown.anchors, max_table_rows)}
+<h2 id="fe-models-summary">FE models</h2>
+<p>One conforming tetrahedral model per subject (<code>fe/mesh.inp</code>, <code>model.inp</code>,
+<code>mesh.vtu</code>); per-structure numbers are the <code>fe_*</code> columns of metrics.csv.</p>
+{_fe_html(records, max_table_rows)}
 <h2 id="views">3D views</h2>
 <p>{esc(three_d_note)} Left and right panels share the camera: selective smoothing (smoothed)
 beside the conventional HC Laplace baseline, or raw beside smoothed to see the stair-steps go.</p>
