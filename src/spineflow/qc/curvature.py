@@ -8,7 +8,9 @@ convex (a sphere of radius R gives +1/R), negative where concave.
 
 pymeshlab's 'Quadric Fitting' filter computes the same quantity but crashed
 (``double free or corruption``) on raw marching-cubes meshes of the TPTBox CT sample
-here, so spineflow fits the quadrics itself.
+here, so spineflow fits the quadrics itself. The per-vertex normal equations are summed by a
+compiled loop (:func:`spineflow.qc._kernels.quadric_normal_equations`, numba) in the order the
+earlier vectorised numpy code summed them, so the curvatures are the same to the bit.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 
 from ..geometry.measures import vertex_normals
 from ..geometry.topology import vertex_adjacency
+from ._kernels import quadric_normal_equations
 
 
 def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,37 +83,12 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2,
     n = len(vertices)
     neighbour, counts = (ring_neighbourhood(faces, n, rings) if neighbourhood is None
                          else neighbourhood)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     if normals is None:
         normals = vertex_normals(vertices, faces)
     tangent_u, tangent_v = _tangent_frames(normals)
-    def per_pair(values: np.ndarray) -> np.ndarray:  # values of each pair's owner vertex
-        return np.repeat(values, counts, axis=0)
-
-    offset = np.take(vertices, neighbour, axis=0) - per_pair(vertices)
-    u = np.einsum("ij,ij->i", offset, per_pair(tangent_u))
-    v = np.einsum("ij,ij->i", offset, per_pair(tangent_v))
-    w = np.einsum("ij,ij->i", offset, per_pair(normals))
-    basis = (u * u, u * v, v * v, u, v)
-    # normal equations per vertex, summed over its neighbours (contiguous in CSR order)
-    starts = np.minimum(first, max(len(neighbour) - 1, 0))
-    lonely = counts == 0
-
-    def per_vertex(values: np.ndarray) -> np.ndarray:
-        if len(values) == 0:
-            return np.zeros(n)
-        total = np.add.reduceat(values, starts)
-        total[lonely] = 0.0
-        return total
-
-    normal_matrix = np.zeros((n, 5, 5))
-    right = np.zeros((n, 5))
-    for row in range(5):
-        right[:, row] = per_vertex(basis[row] * w)
-        for col in range(row, 5):
-            total = per_vertex(basis[row] * basis[col])
-            normal_matrix[:, row, col] = total
-            normal_matrix[:, col, row] = total
+    # sums over each vertex's neighbours in CSR order, as numpy's reduceat added them
+    normal_matrix, right = quadric_normal_equations(vertices, neighbour, counts, tangent_u,
+                                                    tangent_v, normals)
     scale = np.trace(normal_matrix, axis1=1, axis2=2)
     usable = (counts >= 5) & (scale > 0) & (np.linalg.norm(normals, axis=1) > 0)
     ridge = 1e-12 * np.maximum(scale, 1e-300)

@@ -25,6 +25,7 @@ from ..levels import contact_threshold_mm
 from ..io.labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
+from ._kernels import crossing_candidate_pairs
 from ..geometry.distance import SurfaceIndex, surface_distance
 from ..geometry.measures import (ZERO_AREA_MM2, face_areas, face_normals, flipped_face_mask,
                                  signed_volume, vertex_normals, zero_area_mask)
@@ -211,27 +212,29 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
     coplanar faces that merely touch at a shared vertex (common on raw marching-cubes walls), so
     each candidate pair is confirmed by an exact edge-through-triangle test
     (:func:`_faces_intersect`). Returns the number of faces with at least one confirmed crossing.
-    """
-    import pymeshlab
-    from scipy.spatial import cKDTree
 
-    if len(faces) == 0:
+    A compiled grid search (:func:`spineflow.qc._kernels.crossing_candidate_pairs`) first lists
+    every pair of faces with overlapping bounding boxes that a loosened form of the exact test
+    keeps; only when there is one is pymeshlab asked, and the exact test then runs on those
+    pairs whose two faces pymeshlab selected. The count is the one pymeshlab's candidates and
+    the exact test give over all pairs; a mesh without crossings (nearly every mesh) never
+    reaches pymeshlab.
+    """
+    if len(faces) < 2:
         return 0
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    pairs = crossing_candidate_pairs(vertices, faces)
+    if len(pairs) == 0:
+        return 0
+    import pymeshlab
+
     meshset = pymeshlab.MeshSet()
     meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
     meshset.compute_selection_by_self_intersections_per_face()
-    candidates = np.flatnonzero(meshset.current_mesh().face_selection_array())
-    if len(candidates) < 2:
-        return 0
-    corners = vertices[faces[candidates]]
-    low, high = corners.min(axis=1), corners.max(axis=1)
-    centre, radius = 0.5 * (low + high), 0.5 * np.linalg.norm(high - low, axis=1)
-    pairs = cKDTree(centre).query_pairs(2.0 * float(radius.max()) + 1e-9, output_type="ndarray")
-    if len(pairs) == 0:
-        return 0
+    selected = np.asarray(meshset.current_mesh().face_selection_array(), dtype=bool)
+    pairs = pairs[selected[pairs[:, 0]] & selected[pairs[:, 1]]]
     i, j = pairs[:, 0], pairs[:, 1]
-    overlap = np.all((low[i] <= high[j]) & (low[j] <= high[i]), axis=1)
-    i, j = candidates[i[overlap]], candidates[j[overlap]]
     crossing = _faces_intersect(vertices, faces, i, j)
     return int(len(np.unique(np.concatenate([i[crossing], j[crossing]]))))
 

@@ -1,0 +1,160 @@
+"""The compiled QC kernels give today's numbers: curvature to the bit, self-intersection counts
+exactly, on the real samples, on phantoms and on meshes made to cross themselves."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import qc_reference as reference
+from spineflow.geometry.measures import face_normals, vertex_normals
+from spineflow.io.labels import load_label_map
+from spineflow.meshing.surfaces import structure_surfaces
+from spineflow.qc import _kernels
+from spineflow.qc import metrics as qc
+from spineflow.qc.curvature import mean_curvature, ring_neighbourhood
+from spineflow.smoothing.kernels import hc_laplace_smooth
+from spineflow.testing.phantom import make_spine_phantom
+from test_qc import icosphere
+
+
+def _jittered(mesh, amplitude: float, seed: int) -> np.ndarray:
+    """The vertices moved by uniform noise of ``amplitude`` x the mean edge length per axis:
+    folds the surface through itself in places."""
+    rng = np.random.default_rng(seed)
+    corners = mesh.vertices[mesh.faces]
+    edge = float(np.linalg.norm(corners[:, 1] - corners[:, 0], axis=1).mean())
+    return mesh.vertices + rng.uniform(-amplitude * edge, amplitude * edge, mesh.vertices.shape)
+
+
+@pytest.fixture(scope="module")
+def sample_meshes(real_samples):
+    """Raw surfaces of every real sample and of a two-level phantom, a few per input."""
+    inputs = [(real_samples["mri"], "spineps", None), (real_samples["ct"], "spineps", None),
+              (real_samples["totalseg"], "totalsegmentator", real_samples["totalseg_discs"]),
+              (real_samples["verse004"], "verse", None), (real_samples["verse014"], "verse", None)]
+    meshes = {}
+    for path, scheme, discs in inputs:
+        surfaces, _ = structure_surfaces(load_label_map(path, scheme, discs))
+        for name in sorted(surfaces)[:3]:
+            meshes[f"{Path(path).name}:{name}"] = surfaces[name]
+    phantom = make_spine_phantom(levels=(20, 21), spacing_mm=(1.0, 1.2, 1.5), orientation="LPS",
+                                 seed=4)
+    surfaces, _ = structure_surfaces(phantom.label_map())
+    for name in sorted(surfaces):
+        meshes[f"phantom:{name}"] = surfaces[name]
+    return meshes
+
+
+def _variants(mesh):
+    """Vertex sets sharing the mesh's faces: raw, Taubin-smoothed, and jittered (crossing)."""
+    return {"raw": mesh.vertices,
+            "smooth": hc_laplace_smooth(mesh.vertices, mesh.faces, 10),
+            "jitter": _jittered(mesh, 0.45, 0)}
+
+
+def test_curvature_is_bit_identical_to_the_numpy_reference(sample_meshes):
+    compared = 0
+    for name, mesh in sample_meshes.items():
+        neighbourhood = ring_neighbourhood(mesh.faces, len(mesh.vertices))
+        for variant, vertices in _variants(mesh).items():
+            normals = vertex_normals(vertices, mesh.faces, face_normals(vertices, mesh.faces))
+            new = mean_curvature(vertices, mesh.faces, neighbourhood=neighbourhood,
+                                 normals=normals)
+            old = reference.mean_curvature(vertices, mesh.faces, neighbourhood=neighbourhood,
+                                           normals=normals)
+            assert np.array_equal(new, old, equal_nan=True), f"{name} {variant}"
+            compared += np.isfinite(new).sum()
+    assert compared > 100_000
+
+
+def test_curvature_fallback_with_numpy_einsum_is_bit_identical(sample_meshes, monkeypatch):
+    monkeypatch.setattr(_kernels, "_EINSUM_ORDER", False)
+    for name, mesh in list(sample_meshes.items())[:4]:
+        vertices = hc_laplace_smooth(mesh.vertices, mesh.faces, 10)
+        assert np.array_equal(mean_curvature(vertices, mesh.faces),
+                              reference.mean_curvature(vertices, mesh.faces), equal_nan=True), name
+
+
+def test_curvature_ignores_trailing_unreferenced_vertices():
+    # numpy's reduceat dropped the last neighbour of the last referenced vertex when
+    # unreferenced vertices followed it; the compiled sums do not
+    vertices, faces = icosphere(10.0, 3)
+    alone = mean_curvature(vertices, faces)
+    padded = mean_curvature(np.vstack([vertices, [[50.0, 0, 0], [60.0, 0, 0]]]), faces)
+    assert np.array_equal(padded[:len(vertices)], alone)
+    assert np.isnan(padded[len(vertices):]).all()
+
+
+def test_self_intersection_counts_equal_the_reference(sample_meshes):
+    crossing_meshes = 0
+    for name, mesh in sample_meshes.items():
+        for variant, vertices in _variants(mesh).items():
+            new = qc.self_intersecting_faces(vertices, mesh.faces)
+            old = reference.self_intersecting_faces(vertices, mesh.faces)
+            assert new == old, f"{name} {variant}: {new} != {old}"
+            crossing_meshes += new > 0
+    assert crossing_meshes >= len(sample_meshes)  # every jittered mesh crosses itself
+
+
+def test_candidate_pairs_hold_every_exactly_crossing_pair(sample_meshes):
+    """The loose compiled test keeps every pair of overlapping boxes that the exact test
+    confirms (checked against all overlapping pairs, found by brute force with a KD-tree)."""
+    from scipy.spatial import cKDTree
+
+    for name, mesh in list(sample_meshes.items())[::3]:
+        vertices = _jittered(mesh, 0.6, 1)
+        corners = vertices[mesh.faces]
+        low, high = corners.min(axis=1), corners.max(axis=1)
+        centre, radius = 0.5 * (low + high), 0.5 * np.linalg.norm(high - low, axis=1)
+        pairs = cKDTree(centre).query_pairs(2.0 * radius.max() + 1e-9, output_type="ndarray")
+        i, j = pairs[:, 0], pairs[:, 1]
+        keep = np.all((low[i] <= high[j]) & (low[j] <= high[i]), axis=1)
+        i, j = i[keep], j[keep]
+        exact = reference._faces_intersect(vertices, mesh.faces, i, j)
+        confirmed = {(min(a, b), max(a, b)) for a, b in zip(i[exact], j[exact])}
+        found = {tuple(p) for p in _kernels.crossing_candidate_pairs(vertices, mesh.faces)}
+        assert len(confirmed) > 10, name
+        assert confirmed <= found, f"{name}: {len(confirmed - found)} pairs missed"
+        assert len(found) < 3 * len(confirmed) + 10  # and it is a tight filter
+
+
+def test_self_intersection_edge_cases_match_the_reference():
+    v1, f1 = icosphere(10.0, 3)
+    v2, f2 = icosphere(10.0, 3, centre=(10.3, 0.17, 0.11))
+    spheres = (np.vstack([v1, v2]), np.vstack([f1, f2 + len(v1)]))
+    folded = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0], [1, 0.2, -1], [0.2, 1, 1]], float)
+    huge = np.vstack([v1, [[-100.0, -100, 0], [100, -100, 0], [0, 100, 0]]])
+    cases = {"spheres": spheres, "fold": (folded, np.array([[0, 1, 2], [0, 3, 4]])),
+             "one huge face through a sphere": (huge, np.vstack([f1, [[len(v1), len(v1) + 1,
+                                                                      len(v1) + 2]]])),
+             "duplicate face": (v1, np.vstack([f1, f1[:1]])),
+             "nan vertex": (np.vstack([v1, [[np.nan, 0, 0]]]), np.vstack([f1, [[0, 1, len(v1)]]])),
+             "empty": (v1, np.zeros((0, 3), dtype=np.int64))}
+    for name, (vertices, faces) in cases.items():
+        assert qc.self_intersecting_faces(vertices, faces) == \
+            reference.self_intersecting_faces(vertices, faces), name
+    assert qc.self_intersecting_faces(*cases["one huge face through a sphere"]) > 20
+
+
+def test_numba_cache_goes_to_a_writable_folder(tmp_path, monkeypatch):
+    """With the package folder read-only, the cache moves to $XDG_CACHE_HOME/spineflow/numba;
+    an explicit NUMBA_CACHE_DIR is kept and filled by the compiled kernels."""
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    package = Path(_kernels.__file__).resolve().parent
+    monkeypatch.setattr(_kernels, "_writable", lambda folder: not str(folder).startswith(str(package)))
+    _kernels._ensure_cache_dir()
+    assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / "xdg" / "spineflow" / "numba")
+
+    cache = tmp_path / "explicit"
+    code = ("import numpy as np\nfrom spineflow.qc import metrics\n"
+            "print(metrics.self_intersecting_faces(np.eye(4), np.array([[0, 1, 2], [1, 2, 3]])))")
+    environment = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    subprocess.run([sys.executable, "-c", code], check=True, env=environment, timeout=600)
+    assert list(cache.rglob("*.nbi")), "no numba index file in NUMBA_CACHE_DIR"
