@@ -220,7 +220,9 @@ def spineflow_rows(meter: Meter) -> dict[str, dict[str, float]]:
 def child_spineflow(spec: dict) -> dict:
     """One spineflow chain on ``spec`` (segmentation, scheme, discs, work folder)."""
     wall, cpu = time.perf_counter(), time.process_time()
-    import open3d  # noqa: F401  (imported lazily by the smooth and QC stages)
+    from spineflow.geometry._open3d import open3d  # as the smooth and QC stages import it
+    open3d()
+    import spineflow.qc._kernels  # noqa: F401  (numba and its cached kernels, by the QC stage)
     import spineflow.discs.conforming as discs
     import spineflow.pipeline as pipeline
     import spineflow.report  # noqa: F401  (imported by the QC and report stages)

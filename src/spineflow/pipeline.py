@@ -20,7 +20,6 @@ from .io.labels import (SubjectInputError, disc_neighbours, load_label_map, pars
                      vertebra_above)
 from .io.ply import SurfaceMesh, read_ply, write_ply
 from .stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, write_json
-from .meshing.surfaces import structure_surfaces
 
 log = logging.getLogger("spineflow")
 
@@ -36,6 +35,8 @@ def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: s
     fragment records. Bad input gives ``status: failed`` with a one-line reason.
     Returns the manifest.
     """
+    from .meshing.surfaces import structure_surfaces  # scikit-image: the mesh stage only
+
     config = config or {}
     meshing = config.get("meshing", {})
     manifest: dict = {"subject": subject, "stage": "mesh", "status": "ok",

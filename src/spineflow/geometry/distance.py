@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..io.ply import SurfaceMesh
+from ._open3d import open3d
 
 if TYPE_CHECKING:  # open3d and scipy.spatial are imported where an index is built
     from open3d.t.geometry import RaycastingScene as Scene
@@ -45,7 +46,7 @@ class SurfaceIndex:
 
     @cached_property
     def scene(self) -> "Scene":
-        import open3d as o3d
+        o3d = open3d()
 
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(self.query_points(self.mesh.vertices)),
@@ -119,7 +120,7 @@ def surface_distance(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex,
     :data:`BOX_MARGIN_MM`), unsigned outside it. Pass a :class:`SurfaceIndex` to reuse
     its scene across calls.
     """
-    import open3d as o3d
+    o3d = open3d()
 
     if len(points) == 0:
         return np.zeros(0)
@@ -139,7 +140,7 @@ def surface_distance(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex,
 def inside_depth(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex) -> np.ndarray:
     """(k,) depth in mm of ``points`` (k, 3) inside the closed mesh; <= 0 outside (0 for
     points outside its bounding box, where no signed distance is asked)."""
-    import open3d as o3d
+    o3d = open3d()
 
     index = as_index(surface)
     query = index.query_points(points)
@@ -153,7 +154,7 @@ def inside_depth(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex) -> np.
 
 def closest_points(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex) -> np.ndarray:
     """(k, 3) closest surface points in world mm to ``points`` (k, 3)."""
-    import open3d as o3d
+    o3d = open3d()
 
     index = as_index(surface)
     answer = index.scene.compute_closest_points(o3d.core.Tensor(index.query_points(points)))
@@ -164,7 +165,7 @@ def nearest_surface_vertex(points: np.ndarray, surface: SurfaceMesh | SurfaceInd
                            ) -> tuple[np.ndarray, np.ndarray]:
     """Distance (k,) in mm from ``points`` (k, 3) to the surface, and index (k,) of the
     corner of the nearest triangle closest to the nearest surface point."""
-    import open3d as o3d
+    o3d = open3d()
 
     index = as_index(surface)
     answer = index.scene.compute_closest_points(o3d.core.Tensor(index.query_points(points)))

@@ -14,9 +14,7 @@ from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import nibabel as nib
 import numpy as np
-from scipy import ndimage
 
 SCHEMES = ("spineps", "verse", "totalsegmentator")
 ENDPLATE_POLICIES = ("disc", "vertebra", "ignore")
@@ -93,6 +91,8 @@ def label_regions(labels: np.ndarray) -> list[tuple[slice, ...] | None]:
     NIfTI volumes arrive Fortran-ordered; find_objects walks them in C order, ten times
     slower on a 0.5 mm spine, so such a volume is scanned through its transpose.
     """
+    from scipy import ndimage  # imported by the stages that read or label volumes
+
     if labels.flags.f_contiguous and not labels.flags.c_contiguous:
         return [None if region is None else region[::-1]
                 for region in ndimage.find_objects(labels.T)]
@@ -183,6 +183,8 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
         Missing or unreadable file, not 3-D, non-integral or non-finite values,
         a singular or non-finite affine, or zero/NaN spacing.
     """
+    import nibabel as nib  # imported by the stages that read or label volumes
+
     path = Path(path)
     if not path.is_file():
         raise SubjectInputError(subject, path, "file does not exist")
@@ -230,6 +232,8 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
 def _stored_spacing(path: Path, image) -> np.ndarray:
     """Voxel spacing (mm, shape (3,)) as stored in the header: nibabel's loader silently
     replaces a zero ``pixdim`` by 1, which would hide a corrupt header."""
+    import nibabel as nib  # imported by the stages that read or label volumes
+
     try:
         with nib.openers.ImageOpener(str(path)) as stream:
             raw = type(image.header).from_fileobj(stream, check=False)
@@ -339,6 +343,8 @@ def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: 
     vertebra voxel outside it is at least that margin away, so the crop's answer is exact
     wherever it is nearer than the margin, and the full volume is used otherwise.
     """
+    from scipy import ndimage  # imported by the stages that read or label volumes
+
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     region = ndimage.find_objects(voxels.astype(np.uint8))[0]
     crop = tuple(slice(max(s.start - margin_voxels, 0), min(s.stop + margin_voxels, n))
@@ -364,6 +370,8 @@ def _from_verse(data, affine, subject, path) -> LabelMap:
 
 
 def _from_totalsegmentator(data, affine, discs, subject, path) -> LabelMap:
+    from scipy import ndimage  # imported by the stages that read or label volumes
+
     vertebra_of_class = np.zeros(max(int(data.max(initial=0)), *TOTALSEGMENTATOR_VERTEBRAE) + 1,
                                  dtype=np.int16)
     vertebra_of_class[list(TOTALSEGMENTATOR_VERTEBRAE)] = list(TOTALSEGMENTATOR_VERTEBRAE.values())

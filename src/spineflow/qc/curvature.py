@@ -19,7 +19,6 @@ import numpy as np
 
 from ..geometry.measures import vertex_normals
 from ..geometry.topology import vertex_adjacency
-from ._kernels import quadric_normal_equations
 
 
 def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -78,6 +77,8 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2,
     (n,) float64: +1/R on a sphere of radius R; NaN where a vertex has fewer than five
     neighbours or the fit is degenerate (unreferenced vertices included).
     """
+    from ._kernels import quadric_normal_equations  # numba, imported by the stages that fit
+
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)

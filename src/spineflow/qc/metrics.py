@@ -25,7 +25,6 @@ from ..levels import contact_threshold_mm
 from ..io.labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
-from ._kernels import crossing_candidate_pairs
 from ..geometry.distance import SurfaceIndex, surface_distance
 from ..geometry.measures import (ZERO_AREA_MM2, face_areas, face_normals, flipped_face_mask,
                                  signed_volume, vertex_normals, zero_area_mask)
@@ -220,6 +219,8 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
     the exact test give over all pairs; a mesh without crossings (nearly every mesh) never
     reaches pymeshlab.
     """
+    from ._kernels import crossing_candidate_pairs  # numba: only the QC stage compiles it
+
     if len(faces) < 2:
         return 0
     vertices = np.asarray(vertices, dtype=np.float64)
