@@ -433,6 +433,41 @@ def _candidate_pairs(vertices, faces, normals, low, high, shape, first_cell, ent
 CELL_FACTOR = 1.0  # grid cell edge / mean largest extent of a face's box
 
 
+@numba.njit(cache=True, nogil=True)
+def _crossing_pairs(vertices, faces, cell_factor):
+    """All of :func:`crossing_candidate_pairs` in one compiled call (one cache entry to load)."""
+    m = len(faces)
+    low, high, finite = _face_boxes(vertices, faces)
+    extent = 0.0
+    origin = np.empty(3)
+    top = np.empty(3)
+    for axis in range(3):
+        origin[axis] = np.inf
+        top[axis] = -np.inf
+    for f in range(m):
+        largest = 0.0
+        for axis in range(3):
+            largest = max(largest, high[f, axis] - low[f, axis])
+            origin[axis] = min(origin[axis], low[f, axis])
+            top[axis] = max(top[axis], high[f, axis])
+        extent += largest
+    cell = max(cell_factor * extent / m, 1e-12)
+    shape = np.empty(3, dtype=np.int64)
+    while True:  # O(m) cells and O(m) cell entries, so memory stays linear in the faces
+        cells = 1.0
+        for axis in range(3):
+            shape[axis] = int(np.floor((top[axis] - origin[axis]) / cell)) + 1
+            cells *= shape[axis]
+        if cells <= 8.0 * m + 64:
+            first_cell, last_cell, entries = _cell_range(low, high, origin, cell, shape)
+            if entries <= 32 * m:
+                break
+        cell *= 2.0
+    entry_face, entry_start = _cell_lists(first_cell, last_cell, shape)
+    return _candidate_pairs(vertices, faces, _face_normals(vertices, faces), low, high, shape,
+                            first_cell, entry_face, entry_start)
+
+
 def crossing_candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(k, 2) int64 face pairs (i < j) whose bounding boxes overlap and where an edge of one
     may cross the other (loose test); a superset of the pairs the exact test confirms.
@@ -446,20 +481,9 @@ def crossing_candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndar
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     if len(faces) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    low, high, finite = _face_boxes(vertices, faces)
+    corners = vertices[faces]
+    finite = np.isfinite(corners).all(axis=(1, 2))
     if not finite.all():  # a face with a NaN or infinite corner crosses nothing in the exact test
         keep = np.flatnonzero(finite)
         return keep[crossing_candidate_pairs(vertices, faces[keep])]
-    cell = max(CELL_FACTOR * float(np.mean(np.max(high - low, axis=1))), 1e-12)
-    origin = low.min(axis=0)
-    span = high.max(axis=0) - origin
-    while True:  # O(m) cells and O(m) cell entries, so memory stays linear in the faces
-        shape = (np.floor(span / cell) + 1).astype(np.int64)
-        if np.prod(shape.astype(np.float64)) <= 8 * len(faces) + 64:
-            first_cell, last_cell, entries = _cell_range(low, high, origin, cell, shape)
-            if entries <= 32 * len(faces):
-                break
-        cell *= 2.0
-    entry_face, entry_start = _cell_lists(first_cell, last_cell, shape)
-    return _candidate_pairs(vertices, faces, _face_normals(vertices, faces), low, high, shape,
-                            first_cell, entry_face, entry_start)
+    return _crossing_pairs(vertices, faces, CELL_FACTOR)

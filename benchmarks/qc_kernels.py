@@ -1,0 +1,93 @@
+"""QC kernels against their numpy predecessors: CPU time and equality (on demand).
+
+Run from the repository root on any results folder of the workflow::
+
+    .venv/bin/python benchmarks/qc_kernels.py RESULTS_FOLDER [--repeats 3]
+
+For every ``RESULTS_FOLDER/*/meshes/*/*.ply`` it computes the self-intersecting face count
+(``spineflow.qc.metrics.self_intersecting_faces``) and the quadric mean curvature
+(``spineflow.qc.curvature.mean_curvature``, with the 2-ring and vertex normals given, as the QC
+stage calls it) with the compiled kernels and with the numpy code they replaced
+(``tests/qc_reference.py``), checks that the counts are equal and the curvatures bit-identical,
+and prints the CPU seconds (``time.process_time``, minimum over ``--repeats``) of each, summed
+over the meshes. The first call of the compiled kernels (loading numba's cache, or compiling
+when it is empty) is timed apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("results", type=Path)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    sys.path.insert(0, str(REPO / "tests"))
+    import qc_reference as reference
+
+    from spineflow.geometry.measures import face_normals, vertex_normals
+    from spineflow.io.ply import read_ply
+    from spineflow.qc import metrics
+    from spineflow.qc.curvature import mean_curvature, ring_neighbourhood
+
+    start = time.process_time()
+    tiny = np.random.default_rng(0).random((7, 3))
+    metrics.self_intersecting_faces(tiny, np.array([[0, 1, 2], [3, 4, 5], [0, 3, 6]]))
+    mean_curvature(tiny, np.array([[0, 1, 2], [3, 4, 5], [0, 3, 6]]))
+    first_call = time.process_time() - start
+
+    paths = sorted(args.results.glob("*/meshes/*/*.ply"))
+    if not paths:
+        parser.error(f"no meshes under {args.results}/*/meshes/*/")
+    totals = dict.fromkeys(("self_new", "self_old", "curv_new", "curv_old"), 0.0)
+    faces_total, crossing_meshes = 0, 0
+
+    def best(function):
+        times, value = [], None
+        for _ in range(args.repeats):
+            begin = time.process_time()
+            value = function()
+            times.append(time.process_time() - begin)
+        return min(times), value
+
+    for path in paths:
+        mesh = read_ply(path)
+        v, f = mesh.vertices, mesh.faces
+        faces_total += len(f)
+        neighbourhood = ring_neighbourhood(f, len(v))
+        normals = vertex_normals(v, f, face_normals(v, f))
+        seconds, new = best(lambda: metrics.self_intersecting_faces(v, f))
+        totals["self_new"] += seconds
+        seconds, old = best(lambda: reference.self_intersecting_faces(v, f))
+        totals["self_old"] += seconds
+        if new != old:
+            raise SystemExit(f"{path}: self-intersecting faces {new} != {old} (numpy reference)")
+        crossing_meshes += new > 0
+        seconds, h_new = best(lambda: mean_curvature(v, f, 2, neighbourhood, normals))
+        totals["curv_new"] += seconds
+        seconds, h_old = best(lambda: reference.mean_curvature(v, f, 2, neighbourhood, normals))
+        totals["curv_old"] += seconds
+        if not np.array_equal(h_new, h_old, equal_nan=True):
+            raise SystemExit(f"{path}: mean curvature differs from the numpy reference")
+    print(f"{len(paths)} meshes, {faces_total} faces, {crossing_meshes} with crossings; "
+          "counts equal and curvatures bit-identical to the numpy reference")
+    print(f"first compiled call (cache load or compile): {first_call:.3f} CPU s")
+    print("| kernel | numpy reference CPU s | compiled CPU s | ratio |")
+    print("|---|---|---|---|")
+    for name, key in (("self_intersecting_faces", "self"), ("mean_curvature", "curv")):
+        old, new = totals[f"{key}_old"], totals[f"{key}_new"]
+        print(f"| {name} | {old:.3f} | {new:.3f} | {new / old:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
