@@ -153,8 +153,8 @@ def test_numba_cache_goes_to_a_writable_folder(tmp_path, monkeypatch):
     assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / "xdg" / "spineflow" / "numba")
 
     cache = tmp_path / "explicit"
-    code = ("import numpy as np\nfrom spineflow.qc import metrics\n"
-            "print(metrics.self_intersecting_faces(np.eye(4), np.array([[0, 1, 2], [1, 2, 3]])))")
+    code = ("import numpy as np\nfrom spineflow.qc.curvature import mean_curvature\n"
+            "print(mean_curvature(np.eye(4)[:, :3], np.array([[0, 1, 2], [1, 2, 3], [0, 3, 1]])))")
     environment = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
     subprocess.run([sys.executable, "-c", code], check=True, env=environment, timeout=600)
     assert list(cache.rglob("*.nbi")), "no numba index file in NUMBA_CACHE_DIR"
