@@ -11,6 +11,10 @@ Both kernels reproduce numbers that numpy code computed before them, bit for bit
   (a uniform grid, each pair reported once) and keeps those an edge of one may cross the other
   (the test of ``spineflow.qc.metrics._segments_cross_triangles`` with every threshold loosened,
   so it never drops a pair the exact test would keep); the exact numpy test then decides.
+  The loosening (1e-7 on barycentric coordinates and the segment parameter, against the exact
+  test's 1e-9) covers the rounding differences of the two evaluation orders for any triangle
+  short of extreme slivers (aspect ratio beyond about 1e8, where the exact test's own rounding
+  is of that size).
 
 Compiled functions are cached on disk (``cache=True``). numba writes its cache beside this file
 (``__pycache__``) when that is writable, else under ``NUMBA_CACHE_DIR``; when neither is set
@@ -246,7 +250,7 @@ def _may_cross(vertices, s, e, a, b, c):
     return u > -_LOOSE and v > -_LOOSE and 1.0 - u - v > -_LOOSE
 
 
-_SIDE_MARGIN = 1e-6  # relative: a face this far off the other's plane cannot cross it
+_SIDE_MARGIN = 1e-4  # relative: a face this far off the other's plane cannot cross it
 
 
 @numba.njit(cache=True, nogil=True)
