@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import inspect
 import json
 import os
 import statistics
@@ -84,14 +85,23 @@ def prepare(folder: Path) -> dict[str, list]:
     labels = phantom.save(folder / "input", truth=False) / "labels.nii.gz"
     subject = folder / "results" / "s"
     meshes = subject / "meshes"
+    qc, status = subject / "qc", subject / "status.json"
     arguments = {
         "mesh_subject": ["s", str(labels), str(meshes / "raw"), "spineps", None, config],
         "smooth_subject": ["s", str(meshes / "raw"), str(meshes / "smoothed"),
                            str(meshes / "conventional"), str(subject / "interfaces"), config],
-        "qc_subject": ["s", str(subject), str(subject / "qc"), str(subject / "status.json"), config],
-        "cohort_report": [str(folder / "results"), str(folder / "report.html"),
-                          str(folder / "cohort.csv"), ["s"], [], config],
     }
+    if "raw_folder" in inspect.signature(qc_subject).parameters:  # the stages read their inputs
+        arguments["qc_subject"] = ["s", str(meshes / "raw"), str(meshes / "smoothed"),
+                                   str(meshes / "conventional"), str(qc), str(status), config]
+        arguments["cohort_report"] = [["s"], [str(status)], [str(qc / "metrics.csv")],
+                                      [str(qc / "view.json")], str(folder / "report.html"),
+                                      str(folder / "cohort.csv"), [], config,
+                                      str(folder / "results")]
+    else:  # before commit 17f7dbe: the QC stage and the report found them in the results folder
+        arguments["qc_subject"] = ["s", str(subject), str(qc), str(status), config]
+        arguments["cohort_report"] = [str(folder / "results"), str(folder / "report.html"),
+                                      str(folder / "cohort.csv"), ["s"], [], config]
     for function in (mesh_subject, smooth_subject, qc_subject, cohort_report):
         function(*arguments[function.__name__])
     return arguments
