@@ -27,5 +27,12 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[test,bench,cluster]"
+# compile (and cache) the numba QC kernels once here, not in a cohort's first QC jobs
+.venv/bin/python -c "
+import numpy as np
+from spineflow.qc.metrics import mean_curvature, self_intersecting_faces
+v = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+mean_curvature(v, f); self_intersecting_faces(v, f)"
 .venv/bin/python -c "import open3d, pymeshlab, nibabel, skimage, snakemake, tetgen, meshio, spineflow" \
   && echo "spineflow is set up in $repo/.venv"

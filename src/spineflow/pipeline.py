@@ -22,7 +22,6 @@ from .io.plausibility import check_plausibility, plausibility_problem
 from .io.ply import SurfaceMesh, read_ply, write_ply
 from .stage import (MANIFEST, atomic_folder, read_manifest, recorded_failure, run_isolated,
                     write_json)
-from .meshing.surfaces import structure_surfaces
 
 log = logging.getLogger("spineflow")
 
@@ -44,6 +43,8 @@ def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: s
     fragment records. Bad input gives ``status: failed`` with a one-line reason.
     Returns the manifest.
     """
+    from .meshing.surfaces import structure_surfaces  # scikit-image: the mesh stage only
+
     config = config or {}
     meshing = config.get("meshing", {})
     manifest: dict = {"subject": subject, "stage": "mesh", "status": "ok",

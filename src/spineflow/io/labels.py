@@ -16,9 +16,7 @@ from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import nibabel as nib
 import numpy as np
-from scipy import ndimage
 
 SCHEMES = ("spineps", "verse", "totalsegmentator", "totalsegmentator_vertebrae_mr",
            "totalsegmentator_total_mr", "totalspineseg", "totalspineseg_legacy", "binary")
@@ -142,6 +140,8 @@ def label_regions(labels: np.ndarray) -> list[tuple[slice, ...] | None]:
     NIfTI volumes arrive Fortran-ordered; find_objects walks them in C order, ten times
     slower on a 0.5 mm spine, so such a volume is scanned through its transpose.
     """
+    from scipy import ndimage  # imported by the stages that read or label volumes
+
     if labels.flags.f_contiguous and not labels.flags.c_contiguous:
         return [None if region is None else region[::-1]
                 for region in ndimage.find_objects(labels.T)]
@@ -232,6 +232,8 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
         Missing or unreadable file, not 3-D, non-integral or non-finite values,
         a singular or non-finite affine, or zero/NaN spacing.
     """
+    import nibabel as nib  # imported by the stages that read or label volumes
+
     path = Path(path)
     _check_regular_file(path, subject)
     try:
@@ -361,6 +363,8 @@ def check_voxel_sizes(affine: np.ndarray, pixdim: np.ndarray, qform: np.ndarray 
 def _stored_spacing(path: Path, image) -> np.ndarray:
     """Voxel spacing (mm, shape (3,)) as stored in the header: nibabel's loader silently
     replaces a zero ``pixdim`` by 1, which would hide a corrupt header."""
+    import nibabel as nib  # imported by the stages that read or label volumes
+
     try:
         with nib.openers.ImageOpener(str(path)) as stream:
             raw = type(image.header).from_fileobj(stream, check=False)
@@ -507,6 +511,8 @@ def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: 
     vertebra voxel outside it is at least that margin away, so the crop's answer is exact
     wherever it is nearer than the margin, and the full volume is used otherwise.
     """
+    from scipy import ndimage  # imported by the stages that read or label volumes
+
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     region = ndimage.find_objects(voxels.astype(np.uint8))[0]
     crop = tuple(slice(max(s.start - margin_voxels, 0), min(s.stop + margin_voxels, n))
@@ -566,6 +572,8 @@ def _from_binary(data, affine, first_level: int, foreground_label: int | None, s
     level. Vertebrae that touch (whole-vertebra masks joined at the facets) are one
     component and so one level: binary suits masks whose vertebrae do not touch, such as
     vertebral-body masks."""
+    from scipy import ndimage  # imported by the stages that read or label volumes
+
     present = sorted(present_labels(data))
     if foreground_label is None:
         if len(present) != 1:
@@ -631,6 +639,8 @@ def _from_totalsegmentator(data, affine, discs, subject, path,
                            note: str = ("TotalSegmentator v2 class ids mapped to SPINEPS/VerSe "
                                         "vertebra labels; other classes ignored"),
                            discs_task: str = "vertebrae_body") -> LabelMap:
+    from scipy import ndimage  # imported by the stages that read or label volumes
+
     labels = _lookup(table, data)
     notes = [note]
     if discs is None:

@@ -34,7 +34,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import ndimage
 
 from .labels import (CRANIOCAUDAL_ORDER, DISC_LABELS, LEVEL_NAMES, VERTEBRA_LABELS, LabelMap,
                      disc_neighbours, vertebra_below)
@@ -122,6 +121,8 @@ def structure_stats(label_map: LabelMap, limits: PlausibilityLimits = DEFAULT_LI
     affine = label_map.affine
     voxel_ml = abs(float(np.linalg.det(affine[:3, :3]))) / 1000.0
     shape = label_map.labels.shape
+    from scipy import ndimage  # imported by the stage that meshes, not by every job
+
     regions = label_map.regions()
     stats: dict[int, StructureStats] = {}
     for label in label_map.structure_labels():
