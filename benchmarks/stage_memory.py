@@ -41,7 +41,8 @@ STAGES = {
     "mesh": "m = P.mesh_subject('bench', a[1], f'{a[2]}/meshes/raw', a[3], None, c)",
     "smooth": "m = P.smooth_subject('bench', f'{a[2]}/meshes/raw', f'{a[2]}/meshes/smoothed', "
               "f'{a[2]}/meshes/conventional', f'{a[2]}/interfaces', c)",
-    "qc": "m = P.qc_subject('bench', a[2], f'{a[2]}/qc', f'{a[2]}/status.json', c)",
+    "qc": "m = P.qc_subject('bench', *(f'{a[2]}/meshes/{v}' for v in "
+          "('raw', 'smoothed', 'conventional')), f'{a[2]}/qc', f'{a[2]}/status.json', c)",
 }
 # as the workflow's scripts do: import the pipeline module, config arrives ready-made
 PRELUDE = "import json, sys; import spineflow.pipeline as P; a = sys.argv; c = json.loads(a[4]); "

@@ -264,3 +264,19 @@ def test_subject_metrics_on_a_synthetic_subject(tmp_path):
     assert (given["subject"] == "renamed").all()
     disc = given[(given["structure"] == "disc-120") & (given["variant"] == "smoothed")].iloc[0]
     assert disc["interface_shared_fraction"] == 0.5 and math.isnan(disc["interface_max_gap_mm"])
+
+
+def test_interface_zone_follows_the_configured_contact_table(tmp_path):
+    """QC's distance-defined interface zone (near_*) uses the contact table it is given
+    (the workflow config's contact_threshold_mm), not a table of its own."""
+    from spineflow.qc.subject import subject_mesh_folders, subject_qc
+
+    results = write_sample_results(tmp_path, subjects=("sub-01",), spike_mm=0)
+    folders = subject_mesh_folders(results / "sub-01")
+    near = {}
+    for name, threshold in (("default", None), ("tiny", lambda label: 1e-9),
+                            ("wide", lambda label: 5.0)):
+        frame, _ = subject_qc(folders, "sub-01", contact_threshold=threshold)
+        discs = frame[(frame["kind"] == "disc") & (frame["variant"] == "smoothed")]
+        near[name] = int(discs["interface_near_vertices"].sum())
+    assert near["tiny"] <= near["default"] < near["wide"]

@@ -10,6 +10,7 @@ the mesh job of a cohort does not pay for them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import os
 from pathlib import Path
@@ -18,6 +19,7 @@ import numpy as np
 
 from .io.labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
                      vertebra_above)
+from .levels import contact_threshold_mm
 from .io.plausibility import check_plausibility, plausibility_problem
 from .io.ply import SurfaceMesh, read_ply, write_ply
 from .stage import (MANIFEST, atomic_folder, read_manifest, recorded_failure, run_isolated,
@@ -211,7 +213,10 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
     """
     from .qc.subject import write_empty_qc, write_subject_qc
 
-    config = config or {}
+    if not config:
+        from .config import default_config
+
+        config = default_config()
     stages = {"mesh": read_manifest(raw_folder), "smooth": read_manifest(smoothed_folder)}
     status: dict = {"subject": subject, "status": "ok", "stage": None, "error": None,
                     "failure_class": None, "notes": list(stages["mesh"].get("notes", []))}
@@ -223,7 +228,7 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
             break
     if status["status"] == "ok":
         status["notes"] += _structure_notes(stages)
-    qc_config = config.get("qc", {})
+    qc_config = config["qc"]
     manifest: dict = {"subject": subject, "stage": "qc", "status": status["status"]}
     mesh_folders = {"raw": raw_folder, "smoothed": smoothed_folder,
                     "conventional": conventional_folder}
@@ -231,9 +236,10 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
         if status["status"] == "ok":
             with recorded_failure(manifest, subject, "qc"):
                 write_subject_qc(mesh_folders, folder / "metrics.csv", folder / "view.json",
-                                 subject, thresholds=qc_config.get("thresholds"),
-                                 faces_per_structure=qc_config.get("view_faces_per_structure",
-                                                                   1500))
+                                 subject, thresholds=qc_config["thresholds"],
+                                 faces_per_structure=qc_config["view_faces_per_structure"],
+                                 contact_threshold=functools.partial(
+                                     contact_threshold_mm, config["contact_threshold_mm"]))
             if manifest["status"] == "ok":
                 if fe_folder is not None:
                     status["notes"] += _add_fe_columns(Path(fe_folder), folder / "metrics.csv")

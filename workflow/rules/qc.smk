@@ -17,7 +17,7 @@ rule qc:
         f"{RESULTS}/{{subject}}/logs/qc.log",
     params:
         qc_folder=lambda wildcards, output: str(Path(output.metrics).parent),
-        config=lambda wildcards: {"qc": config["qc"]},
+        config=lambda wildcards: {k: config[k] for k in ("contact_threshold_mm", "qc")},
     threads: 1
     resources:
         mem_mb=lambda wildcards, input: sizing.qc_mem_mb([input.raw, input.smoothed, input.conventional]),

@@ -11,7 +11,7 @@ written, ``qc/metrics.csv`` and ``qc/view.json``, are all the report reads of a 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +34,9 @@ def subject_mesh_folders(subject_dir: str | os.PathLike) -> dict[str, Path]:
 def subject_qc(mesh_folders: MeshFolders | None, subject: str,
                interface: dict[str, dict[str, float]] | None = None,
                thresholds: dict[str, dict] | None = None,
-               faces_per_structure: int = 1200) -> tuple[pd.DataFrame, dict]:
+               faces_per_structure: int = 1200,
+               contact_threshold: Callable[[int], float] | None = None
+               ) -> tuple[pd.DataFrame, dict]:
     """Metrics (flagged) and viewer data of one subject, with one curvature pass per mesh.
 
     Parameters
@@ -47,6 +49,9 @@ def subject_qc(mesh_folders: MeshFolders | None, subject: str,
         discs not in it get :func:`spineflow.qc.metrics.disc_interface` (default contact thresholds).
     thresholds : flag rules (default: the repository config's `qc.thresholds`).
     faces_per_structure : viewer decimation target (triangles per structure and variant).
+    contact_threshold : vertebra label -> contact distance in mm of the interface numbers'
+        distance-defined zone (the workflow config's ``contact_threshold_mm``; default the
+        repository config's table).
 
     Returns
     -------
@@ -61,7 +66,7 @@ def subject_qc(mesh_folders: MeshFolders | None, subject: str,
         curvatures[name] = {}
         numbers = (interface or {}).get(name)
         if numbers is None:
-            numbers = qc.disc_interface(name, meshes, indexes=indexes)
+            numbers = qc.disc_interface(name, meshes, contact_threshold, indexes=indexes)
         rows += qc.structure_metrics(subject, name, meshes[name], numbers, curvatures[name])
     frame = qc.flag_rows(qc.metrics_frame(rows), thresholds)
     areas: dict[str, dict[str, float]] = {}
@@ -78,12 +83,14 @@ def write_subject_qc(mesh_folders: MeshFolders | None, metrics_csv: str | os.Pat
                      view_json: str | os.PathLike, subject: str,
                      interface: dict[str, dict[str, float]] | None = None,
                      thresholds: dict[str, dict] | None = None,
-                     faces_per_structure: int = 1200) -> pd.DataFrame:
+                     faces_per_structure: int = 1200,
+                     contact_threshold: Callable[[int], float] | None = None) -> pd.DataFrame:
     """Run :func:`subject_qc` and write ``qc/metrics.csv`` and ``qc/view.json`` atomically.
 
     Returns the flagged metrics (one row per structure and variant).
     """
-    frame, view = subject_qc(mesh_folders, subject, interface, thresholds, faces_per_structure)
+    frame, view = subject_qc(mesh_folders, subject, interface, thresholds, faces_per_structure,
+                             contact_threshold)
     qc.write_csv_atomic(frame, metrics_csv)
     write_json_atomic(view, view_json)
     return frame
