@@ -59,6 +59,10 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
     metrics = pd.read_csv(work / "results" / "mri" / "qc" / "metrics.csv")
     smoothed = metrics[metrics["variant"] == "smoothed"]
     assert (smoothed["fe_tets"] > 0).all() and (smoothed["fe_inverted"] == 0).all()
+    cohort = pd.read_csv(work / "reports" / "cohort_metrics.csv")
+    cohort_smoothed = cohort[(cohort["subject"] == "mri") & (cohort["variant"] == "smoothed")]
+    assert cohort_smoothed.set_index("structure")["fe_tets"].to_dict() == \
+        smoothed.set_index("structure")["fe_tets"].to_dict()
     # VerSe has no discs: a mesh, but no stack to compress
     verse_fe = json.loads((work / "results" / "verse" / "fe" / "manifest.json").read_text())
     assert verse_fe["status"] == "ok" and verse_fe["model"].startswith("no model.inp")

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..fe.stage import QUALITY_COLUMNS
 from ..io import atomic
 from ..qc import metrics as qc
 from .plots import level_box_plot, level_name
@@ -423,7 +424,9 @@ def _view_section(index: int, anchor: str, record: SubjectRecord) -> str:
 </section>"""
 
 
-CSV_COLUMNS = list(qc.ID_COLUMNS) + list(qc.METRIC_NAMES) + ["flag", "flag_reason"]
+# the FE stage's per-structure numbers (fe_*), joined onto the smoothed rows by the QC stage
+FE_COLUMNS = [name for name in QUALITY_COLUMNS if name.startswith("fe_")]
+CSV_COLUMNS = list(qc.ID_COLUMNS) + list(qc.METRIC_NAMES) + FE_COLUMNS + ["flag", "flag_reason"]
 _PLOT_COLUMNS = sorted({metric for metric, *_ in KEY_PLOTS})
 _FLAGGED_COLUMNS = ["subject", "structure", "kind", "label", "variant", "flag", "flag_reason",
                     *TABLE_METRICS]
