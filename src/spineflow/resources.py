@@ -90,9 +90,9 @@ def _paths(paths: str | os.PathLike | Iterable) -> list[Path]:
     return [Path(p) for p in paths if p is not None]
 
 
-def nifti_size(path: str | os.PathLike) -> tuple[int, int] | None:
-    """(voxels in the first three dimensions, bytes per stored voxel) from a NIfTI-1/2
-    header (``.nii`` or ``.nii.gz``), or None if the file is not a readable NIfTI."""
+def _nifti_header(path: str | os.PathLike) -> tuple[tuple[int, ...], int] | None:
+    """(dim[0..7], datatype code) from a NIfTI-1/2 header (``.nii`` or ``.nii.gz``), or None
+    if the file is not a readable NIfTI."""
     try:
         opener = gzip.open if str(path).endswith(".gz") else open
         with opener(path, "rb") as stream:
@@ -100,19 +100,25 @@ def nifti_size(path: str | os.PathLike) -> tuple[int, int] | None:
         for endian in "<>":
             size = struct.unpack(endian + "i", header[:4])[0]
             if size == 348:
-                dims = struct.unpack(endian + "8h", header[40:56])
-                datatype = struct.unpack(endian + "h", header[70:72])[0]
-                break
+                return (struct.unpack(endian + "8h", header[40:56]),
+                        struct.unpack(endian + "h", header[70:72])[0])
             if size == 540:
-                datatype = struct.unpack(endian + "h", header[12:14])[0]
-                dims = struct.unpack(endian + "8q", header[16:80])
-                break
-        else:
-            return None
-        voxels = math.prod(max(int(d), 1) for d in dims[1:4])
-        return voxels, _NIFTI_DTYPE_BYTES.get(datatype, 8)
+                return (struct.unpack(endian + "8q", header[16:80]),
+                        struct.unpack(endian + "h", header[12:14])[0])
     except (OSError, EOFError, struct.error, ValueError):
+        pass
+    return None
+
+
+def nifti_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(voxels in the first three dimensions, bytes per stored voxel) from a NIfTI-1/2
+    header (``.nii`` or ``.nii.gz``), or None if the file is not a readable NIfTI."""
+    header = _nifti_header(path)
+    if header is None:
         return None
+    dims, datatype = header
+    voxels = math.prod(max(int(d), 1) for d in dims[1:4])
+    return voxels, _NIFTI_DTYPE_BYTES.get(datatype, 8)
 
 
 _NIFTI_NUMPY = {2: "u1", 4: "i2", 8: "i4", 16: "f4", 64: "f8", 256: "i1", 512: "u2",
@@ -287,21 +293,8 @@ def mesh_mem_mb(paths, scheme: str = "spineps", endplates: str = "disc") -> int:
 
 def _nifti_is_float(path: str | os.PathLike) -> bool:
     """True if the NIfTI stores floating-point voxels (datatype 16, 32, 64, 1536, 1792, 2048)."""
-    try:
-        opener = gzip.open if str(path).endswith(".gz") else open
-        with opener(path, "rb") as stream:
-            header = stream.read(540)
-        for endian in "<>":
-            size = struct.unpack(endian + "i", header[:4])[0]
-            if size == 348:
-                return struct.unpack(endian + "h", header[70:72])[0] in (16, 32, 64, 1536, 1792,
-                                                                         2048)
-            if size == 540:
-                return struct.unpack(endian + "h", header[12:14])[0] in (16, 32, 64, 1536, 1792,
-                                                                         2048)
-    except (OSError, EOFError, struct.error):
-        pass
-    return False
+    header = _nifti_header(path)
+    return header is not None and header[1] in (16, 32, 64, 1536, 1792, 2048)
 
 
 def mesh_runtime_min(paths) -> int:
