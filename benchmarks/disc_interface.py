@@ -77,7 +77,7 @@ def score(subject: str, label_map, truth=None) -> list[dict]:
                                         contact_threshold, raw=raw)
             row = {"subject": subject, "disc": name, "preset": preset,
                    **{k: metrics[k] for k in COLUMNS},
-                   "projected": info["projected_vertices"]}
+                   "projected": info.projected_vertices}
             if truth is not None:
                 true = truth(name)
                 row["volume_vs_truth_pct"] = 100 * (signed_volume(disc) / signed_volume(true) - 1)

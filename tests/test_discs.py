@@ -96,7 +96,7 @@ def test_default_shares_every_contact_vertex_exactly(tptbox, disc_label):
     interface = disc.vertex_data["interface"] == 1
     assert interface.sum() == sum(len(r) for r in records)
     assert not np.array_equal(disc.vertices[~interface], raw.vertices[~interface])
-    assert info["collapsed_vertices"] == 0 and info["missing"] == []
+    assert info.collapsed_vertices == 0 and info.missing == []
 
 
 @pytest.mark.parametrize("disc_label", [105, 106])
@@ -171,7 +171,7 @@ def test_penetration_repair_projects_onto_the_vertebra(tptbox):
     fat5 = smooth5.with_vertices(smooth5.vertices + 1.5 * normals)
     nearby = {5: (raw5, fat5), 6: nearby[6]}
     disc, records, info = smooth_disc(raw, 105, nearby, disc_params("default"), label_map.affine)
-    assert info["projected_vertices"] > 0
+    assert info.projected_vertices > 0
     assert surface_distance(disc.vertices, fat5, signed=True).min() > -0.05
     record = records[0]
     assert np.array_equal(disc.vertices[record.disc_vertex], fat5.vertices[record.vertebra_vertex])
@@ -203,7 +203,7 @@ def test_paper_preset_reproduces_the_papers_steps(tptbox):
     post, _, _ = smooth_disc(raw, 105, nearby, disc_params("paper"), label_map.affine)
     assert np.array_equal(post.vertices[interface], disc.vertices[interface])
     assert not np.allclose(post.vertices[~interface], disc.vertices[~interface])
-    assert info["collapsed_vertices"] > 0  # the paper's many-to-one snapping, reproduced
+    assert info.collapsed_vertices > 0  # the paper's many-to-one snapping, reproduced
 
 
 def test_end_of_field_of_view_and_missing_vertebra(tptbox):
@@ -211,19 +211,19 @@ def test_end_of_field_of_view_and_missing_vertebra(tptbox):
     raw = meshes["disc-106"]
     disc, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, disc_params("default"),
                                       label_map.affine)
-    assert info["missing"] == [7] and info["single_neighbour"]
-    assert any("vertebra 7" in note for note in info["notes"])
+    assert info.missing == [7] and info.single_neighbour
+    assert any("vertebra 7" in note for note in info.notes)
     assert [r.vertebra_label for r in records] == [6]
     facing7 = raw.vertex_data["outside_label"] == 7
     assert not disc.vertex_data["interface"][facing7].any()
     assert np.all(disc.vertex_data["interface"][raw.vertex_data["outside_label"] == 6] == 1)
     assert_valid_closed(disc, raw)
     alone, records, info = smooth_disc(raw, 106, {}, disc_params("default"), label_map.affine)
-    assert records == [] and info["missing"] == [6, 7] and not alone.vertex_data["interface"].any()
+    assert records == [] and info.missing == [6, 7] and not alone.vertex_data["interface"].any()
     assert_valid_closed(alone, raw)
     paper, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, disc_params("paper"),
                                        label_map.affine)
-    assert info["missing"] == [7] and [r.vertebra_label for r in records] == [6]
+    assert info.missing == [7] and [r.vertebra_label for r in records] == [6]
 
 
 def test_interface_record_round_trips_exactly(tmp_path):
@@ -283,8 +283,8 @@ def test_contact_vertex_without_partner_goes_onto_the_vertebra_surface(tptbox):
     raw = raw.with_vertices(vertices)
     nearby = neighbours_of(105, vertebrae)
     disc, records, info = smooth_disc(raw, 105, nearby, disc_params("default"), label_map.affine)
-    assert info["unmatched_contact_vertices"] == {5: 0, 6: 1}
-    assert info["surface_pinned_vertices"] == 1
+    assert info.unmatched_contact_vertices == {5: 0, 6: 1}
+    assert info.surface_pinned_vertices == 1
     assert lonely not in records[1].disc_vertex and len(records[1]) == len(contact) - 1
     gap = surface_distance(disc.vertices[[lonely]], nearby[6][1])
     assert gap[0] < 1e-4

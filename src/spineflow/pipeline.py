@@ -192,7 +192,7 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
         for record in records:
             write_interface(interfaces_out / f"{name}_vertebra-{record.vertebra_label}.csv",
                             record)
-        manifest["structures"][name] = info
+        manifest["structures"][name] = info.as_dict()
 
 
 def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str | os.PathLike,

@@ -297,17 +297,17 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         unmatched[label] = np.flatnonzero((outside == label) & (partner < 0))
         unmatched[label] = unmatched[label][~np.isin(unmatched[label], contact)]
         if len(unmatched[label]):
-            info["notes"].append(f"{len(unmatched[label])} disc vertices facing vertebra {label} "
+            info.notes.append(f"{len(unmatched[label])} disc vertices facing vertebra {label} "
                                  "have no bit-identical raw vertebra vertex (cube-centre vertices "
                                  "of an ambiguous marching-cubes case): put on its surface")
-        info["unmatched_contact_vertices"][label] = int(len(unmatched[label]))
+        info.unmatched_contact_vertices[label] = int(len(unmatched[label]))
         positions[contact] = vertebra_smooth.vertices[match]
         matched = np.zeros(len(vertebra_smooth.vertices), dtype=bool)
         matched[match] = True
         patch = vertebra_smooth.faces[_all_corners(matched, vertebra_smooth.faces)]
         inherited = int(zero_area_mask(face_areas(vertebra_smooth.vertices, patch)).sum())
         if inherited:
-            info["notes"].append(f"smoothed vertebra {label} has {inherited} zero-area "
+            info.notes.append(f"smoothed vertebra {label} has {inherited} zero-area "
                                  "faces on the interface; the disc shares their nodes")
         pinned[contact] = True
         owner[contact] = label
@@ -322,7 +322,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
             on_surface[index] = pinned[index] = True
     if on_surface.any():
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
-    info["surface_pinned_vertices"] = int(on_surface.sum())
+    info.surface_pinned_vertices = int(on_surface.sum())
     projected = np.zeros(n, dtype=bool)
     rounds = 0
     while True:
@@ -335,15 +335,15 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         positions[offenders] = smoothed[offenders]
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
     projected |= offenders
-    info["repair_rounds"] = rounds
-    info["projected_vertices"] = int(projected.sum())
-    smoothed, info["unfolded_vertices"], info["bad_faces"] = _unfold(smoothed, raw, average,
+    info.repair_rounds = rounds
+    info.projected_vertices = int(projected.sum())
+    smoothed, info.unfolded_vertices, info.bad_faces = _unfold(smoothed, raw, average,
                                                                      ~pinned)
     return smoothed, interface, owner, partner, pinned
 
 
 def _relax_disc(mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: DiscParams,
-                info: dict) -> SurfaceMesh:
+                info: "DiscRecord") -> SurfaceMesh:
     """The quality step on the disc's free vertices; ``held`` (n,) (the shared nodes, the
     vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared."""
     n = len(raw.vertices)
@@ -354,8 +354,8 @@ def _relax_disc(mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: D
         mesh.vertices, mesh.faces, mesh.vertex_data.get("outside_label"),
         RelaxParams(params.relax_iterations, params.relax_step, params.relax_feature_angle_deg),
         fixed=fixed, raw_vertices=reference_raw)
-    info.update(relax_info)
-    info["bad_faces"] = int(_bad_faces(reference_raw, relaxed, mesh.faces,
+    info.relaxation.update(relax_info)
+    info.bad_faces = int(_bad_faces(reference_raw, relaxed, mesh.faces,
                                        face_normals(reference_raw, mesh.faces)).sum())
     return mesh.with_vertices(relaxed)
 
@@ -577,7 +577,7 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
                 vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
                 params: DiscParams | None = None, affine: np.ndarray | None = None,
                 indexes: Mapping[int, SurfaceIndex] | None = None
-                ) -> tuple[SurfaceMesh, list[InterfaceRecord], dict]:
+                ) -> tuple[SurfaceMesh, list[InterfaceRecord], "DiscRecord"]:
     """Smooth one disc and make its contact vertices the smoothed vertebrae's own nodes.
 
     Parameters
@@ -604,15 +604,8 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         where the vertex equals a vertebra vertex) and ``interface_vertebra`` (int32
         vertebra label, 0 elsewhere).
     records : one :class:`InterfaceRecord` per vertebra in ``vertebrae``.
-    info : what happened: ``disc``, ``method``, ``neighbours`` (expected above/below),
-        ``present`` and ``missing`` neighbour labels, ``single_neighbour`` (bool),
-        ``interface_vertices`` (label -> count), ``unmatched_contact_vertices`` (conforming:
-        contact vertices without a bit-identical vertebra vertex, label -> count; they are
-        put on the vertebra surface and pinned, ``surface_pinned_vertices`` in all),
-        ``collapsed_vertices`` (paper: disc vertices sharing a vertebra vertex with another),
-        ``projected_vertices``, ``repair_rounds``, ``unfolded_vertices`` and ``bad_faces``
-        (flipped or zero-area faces left; conforming), ``conformed_patches`` and
-        ``appended_vertices`` (``conform_faces``), ``notes`` (list of str).
+    info : :class:`DiscRecord`, what happened (its :meth:`DiscRecord.as_dict` is the
+        manifest record).
     """
     if params is None:
         from ..config import default_config
@@ -623,26 +616,7 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
             raise ValueError(f"vertebra {label}: smoothed mesh has {len(vertebra_smooth.vertices)}"
                              f" vertices, raw {len(vertebra_raw.vertices)}; smoothing must keep "
                              "the vertex order")
-    above, below = disc_neighbours(disc_label, set(vertebrae))
-    expected = [label for label in (above, below) if label is not None]
-    info: dict = {"disc": disc_label, "method": params.method, "neighbours": expected,
-                  "present": sorted(vertebrae), "missing": [x for x in expected
-                                                            if x not in vertebrae],
-                  "interface_vertices": {}, "unmatched_contact_vertices": {},
-                  "collapsed_vertices": 0, "projected_vertices": 0, "repair_rounds": 0,
-                  "unfolded_vertices": 0, "bad_faces": 0, "surface_pinned_vertices": 0,
-                  "notes": []}
-    info["single_neighbour"] = len([x for x in expected if x in vertebrae]) == 1
-    for label in info["missing"]:
-        info["notes"].append(f"vertebra {label} next to disc {disc_label} is missing: that side "
-                             "is smoothed as free wall, no interface record")
-    if not vertebrae:
-        info["notes"].append("no adjacent vertebra: disc smoothed without interface")
-    outside = raw_disc.vertex_data.get("outside_label")
-    if outside is not None:
-        for label in sorted(set(np.unique(outside).tolist()) - {0} - set(vertebrae)):
-            if label < 100:
-                info["notes"].append(f"disc touches vertebra {label} but no mesh of it was given")
+    info = _neighbour_record(raw_disc, disc_label, vertebrae, params.method)
     given = indexes or {}
     indexes = {label: given[label] if label in given and given[label].mesh is smooth
                else SurfaceIndex(smooth) for label, (_, smooth) in vertebrae.items()}
@@ -654,28 +628,107 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
             raw_disc, disc_label, vertebrae, indexes, params, affine, info)
     mesh = raw_disc.with_vertices(vertices, interface=interface.astype(np.uint8),
                                   interface_vertebra=owner.astype(np.int32))
-    info["conformed_patches"] = info["appended_vertices"] = 0
     if params.method == "conforming" and params.conform_faces:
         for label in sorted(vertebrae):
             mesh, partner, patches, appended = conform_contact_faces(
                 mesh, disc_label, label, vertebrae[label][1], partner)
-            info["conformed_patches"] += patches
-            info["appended_vertices"] += appended
+            info.conformed_patches += patches
+            info.appended_vertices += appended
         vertices = mesh.vertices
         interface = mesh.vertex_data["interface"] == 1
         owner = mesh.vertex_data["interface_vertebra"]
     if params.method == "conforming" and params.relax_iterations:
         mesh = _relax_disc(mesh, raw_disc, interface[:len(held)] | held, params, info)
         vertices = mesh.vertices
+    records = _interface_records(disc_label, sorted(vertebrae), vertices, interface, owner,
+                                 partner, info)
+    return mesh, records, info
+
+
+@dataclass
+class DiscRecord:
+    """What :func:`smooth_disc` did to one disc (the smooth stage's manifest record).
+
+    Attributes
+    ----------
+    disc : disc label; method : ``'paper'`` or ``'conforming'``.
+    neighbours : the vertebra labels expected above and below; present : those given;
+        missing : expected but not given; single_neighbour : exactly one of them present.
+    interface_vertices : vertebra label -> shared disc vertices.
+    unmatched_contact_vertices : (conforming) vertebra label -> contact vertices without a
+        bit-identical vertebra vertex (put on the vertebra surface and pinned,
+        ``surface_pinned_vertices`` in all).
+    collapsed_vertices : disc vertices sharing one vertebra vertex with another (paper).
+    projected_vertices, repair_rounds : penetration repair (conforming).
+    unfolded_vertices, bad_faces : flipped or zero-area faces undone / left (conforming).
+    conformed_patches, appended_vertices : ``conform_faces`` patches swapped in, vertebra
+        vertices appended.
+    relaxation : the quality step's numbers (``relax_*``), empty without it.
+    notes : what a reader of the manifest should know, one line each.
+    """
+
+    disc: int
+    method: str
+    neighbours: list[int]
+    present: list[int]
+    missing: list[int]
+    single_neighbour: bool
+    interface_vertices: dict[int, int] = field(default_factory=dict)
+    unmatched_contact_vertices: dict[int, int] = field(default_factory=dict)
+    collapsed_vertices: int = 0
+    projected_vertices: int = 0
+    repair_rounds: int = 0
+    unfolded_vertices: int = 0
+    bad_faces: int = 0
+    surface_pinned_vertices: int = 0
+    conformed_patches: int = 0
+    appended_vertices: int = 0
+    relaxation: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        """The manifest record: every field, the quality step's numbers at the top level."""
+        record = {name: getattr(self, name) for name in self.__dataclass_fields__
+                  if name != "relaxation"}
+        return {**record, **self.relaxation}
+
+
+def _neighbour_record(raw_disc: SurfaceMesh, disc_label: int,
+                      vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
+                      method: str) -> DiscRecord:
+    """The disc's expected and given neighbours, with notes on what is missing."""
+    above, below = disc_neighbours(disc_label, set(vertebrae))
+    expected = [label for label in (above, below) if label is not None]
+    missing = [x for x in expected if x not in vertebrae]
+    info = DiscRecord(disc_label, method, expected, sorted(vertebrae), missing,
+                      len([x for x in expected if x in vertebrae]) == 1)
+    for label in missing:
+        info.notes.append(f"vertebra {label} next to disc {disc_label} is missing: that side "
+                          "is smoothed as free wall, no interface record")
+    if not vertebrae:
+        info.notes.append("no adjacent vertebra: disc smoothed without interface")
+    outside = raw_disc.vertex_data.get("outside_label")
+    if outside is not None:
+        for label in sorted(set(np.unique(outside).tolist()) - {0} - set(vertebrae)):
+            if label < 100:
+                info.notes.append(f"disc touches vertebra {label} but no mesh of it was given")
+    return info
+
+
+def _interface_records(disc_label: int, labels: list[int], vertices: np.ndarray,
+                       interface: np.ndarray, owner: np.ndarray, partner: np.ndarray,
+                       info: DiscRecord) -> list[InterfaceRecord]:
+    """One :class:`InterfaceRecord` per vertebra (its shared disc vertices, their vertebra
+    vertices and coordinates); counts the shared and collapsed vertices into ``info``."""
     records = []
-    for label in sorted(vertebrae):
+    for label in labels:
         index = np.flatnonzero(interface & (owner == label))
         records.append(InterfaceRecord(disc_label, label, index, partner[index].copy(),
                                        vertices[index].copy()))
-        info["interface_vertices"][label] = int(len(index))
+        info.interface_vertices[label] = int(len(index))
         used = partner[index]
-        info["collapsed_vertices"] += int(len(used) - len(np.unique(used)))
-    return mesh, records, info
+        info.collapsed_vertices += int(len(used) - len(np.unique(used)))
+    return records
 
 
 __all__ = ["DiscParams", "DISC_CONFIG_SCHEMA", "InterfaceRecord", "smooth_disc", "write_interface",
