@@ -46,3 +46,12 @@ def test_open3d_comes_without_its_visualisation_package():
     later = _loaded(code + "\nimport open3d.visualization\n"
                     "assert hasattr(open3d.visualization, 'draw_plotly')")
     assert "open3d.visualization" in later
+
+
+def test_report_imports_no_qc_computation_module():
+    # the report reads QC outputs: it needs the metrics table's definitions, not the QC code
+    code = ("import sys\nimport spineflow.report\n"
+            "print(sorted(m for m in sys.modules if m.startswith('spineflow.qc')))")
+    result = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                            text=True, timeout=300)
+    assert result.stdout.strip().splitlines()[-1] == "['spineflow.qc', 'spineflow.qc.table']"

@@ -89,9 +89,7 @@ def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
     """
     from .discs.conforming import DiscParams
     from .smoothing.params import resolve_vertebra_params
-    from .qc.metrics import check_thresholds
-
-    from .qc.metrics import THRESHOLDS_SCHEMA
+    from .qc.table import THRESHOLDS_SCHEMA, check_thresholds
 
     schema = load_yaml(schema_path)
     schema["properties"].update(section_schemas())

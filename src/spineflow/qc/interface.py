@@ -1,7 +1,7 @@
 """QC numbers for the interface of a smoothed disc with its smoothed adjacent vertebrae.
 
 :func:`interface_metrics` returns one flat dict of numbers per disc (keys in
-:data:`INTERFACE_METRICS`), so the QC stage can put them in its metrics table. All
+:data:`spineflow.qc.table.DISC_INTERFACE_METRICS`), so the QC stage can put them in its metrics table. All
 distances are in mm, areas in mm^2, angles in degrees.
 
 The contact zone is defined by the segmentation, not by the smoothing method: the disc
@@ -25,38 +25,9 @@ from ..geometry.distance import (BOX_MARGIN_MM, SurfaceIndex, box_distance, in_b
 from ..geometry.measures import flipped_face_mask, zero_area_mask
 from ..geometry.topology import face_keys, merged_edge_counts
 from ..io.ply import SurfaceMesh
+from .table import DISC_INTERFACE_METRICS as INTERFACE_METRICS  # noqa: F401 (the keys' home)
 
 PENETRATION_TOLERANCE_MM = 0.05
-INTERFACE_METRICS: dict[str, str] = {
-    "contact_vertices": "disc vertices in the contact zone (raw outside_label is an adjacent "
-                        "vertebra), count",
-    "shared_vertices": "contact-zone disc vertices whose coordinates equal a vertex of that "
-                       "vertebra exactly, count",
-    "shared_fraction": "shared_vertices / contact_vertices (1.0 when there is no contact zone)",
-    "max_gap_mm": "largest distance from a contact-zone disc vertex to the vertebra surface, mm",
-    "mean_gap_mm": "mean distance from contact-zone disc vertices to the vertebra surface, mm",
-    "near_vertices": "disc vertices within the level threshold of an adjacent vertebra surface, "
-                     "count (the paper's interface definition)",
-    "near_shared_fraction": "fraction of near_vertices that equal a vertebra vertex exactly",
-    "penetrating_vertices": "disc vertices inside any given vertebra by more than 0.05 mm "
-                            "(open3d signed distance), count",
-    "max_penetration_mm": "deepest disc vertex inside a vertebra, mm (0 if none inside)",
-    "vertebra_penetrating_vertices": "vertices of the given vertebrae inside the disc by more "
-                                     "than 0.05 mm, count (the mirror check)",
-    "conforming_face_fraction": "fraction of disc triangles with all corners shared with one "
-                                "vertebra that are also triangles of that vertebra (1.0 if none)",
-    "duplicate_collapses": "disc vertices sharing one vertebra vertex with another disc vertex "
-                           "(all but one per vertebra vertex), count",
-    "coincident_vertices": "disc vertices whose coordinates equal another disc vertex's, count",
-    "min_face_area_mm2": "smallest disc triangle area, mm^2",
-    "zero_area_faces": "disc triangles with area <= 1e-10 mm^2, count",
-    "min_face_angle_deg": "smallest triangle angle on the disc, degrees",
-    "flipped_faces": "disc triangles whose normal turned by more than 90 degrees against the "
-                     "same corners on the raw mesh (needs ``raw``; triangles using vertices "
-                     "appended to the disc are skipped), count; -1 without a raw mesh",
-    "boundary_edges": "edges with one face after merging coincident vertices, count",
-    "nonmanifold_edges": "edges with more than two faces after merging coincident vertices, count",
-}
 
 
 def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
@@ -98,7 +69,7 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
 
     Returns
     -------
-    dict, keys and meaning in :data:`INTERFACE_METRICS`; counts as int, others float.
+    dict, keys and meaning in :data:`spineflow.qc.table.DISC_INTERFACE_METRICS`; counts as int, others float.
     """
     threshold_of = thresholds if callable(thresholds) else thresholds.__getitem__
     indexes = {label: (indexes or {}).get(label) or SurfaceIndex(vertebra)

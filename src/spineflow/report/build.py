@@ -31,7 +31,7 @@ import pandas as pd
 
 from ..fe.stage import QUALITY_COLUMNS
 from ..io import atomic
-from ..qc import metrics as qc
+from ..qc import table as qc
 from .plots import level_box_plot, level_name
 
 KEY_PLOTS = (  # metric, kind, variants, title
