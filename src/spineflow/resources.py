@@ -61,6 +61,7 @@ import math
 import zlib
 import os
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterable
 
@@ -77,8 +78,6 @@ MESH_DISCS_FILE_BYTES = 7.0     # a TotalSegmentator vertebrae_body file: int16 
 MESH_BOX_BYTES = 16.0           # per voxel of the largest structure's padded bounding box
 MESH_ENDPLATE_CROP_BYTES = 40.0  # per voxel of the endplate distance-transform crop
 ENDPLATE_MARGIN_VOXELS = 8      # as spineflow.io.labels._assign_to_nearest_vertebra
-SMOOTH_BASE_MB, SMOOTH_MB_PER_INPUT_MB = 330.0, 26.0
-QC_BASE_MB, QC_MB_PER_INPUT_MB = 360.0, 8.0
 
 _NIFTI_DTYPE_BYTES = {2: 1, 4: 2, 8: 4, 16: 4, 64: 8, 256: 1, 512: 2, 768: 4, 1024: 8,
                       1280: 8, 32: 8, 128: 3, 1536: 16, 1792: 16, 2048: 32, 2304: 4}
@@ -317,21 +316,52 @@ def folder_mb(paths) -> float:
     return total / 2**20
 
 
+@dataclass(frozen=True)
+class FolderSizeModel:
+    """Requests of a stage that grow linearly with the size of the mesh files it reads.
+
+    Attributes
+    ----------
+    base_mb, mb_per_input_mb : memory estimate ``base_mb + mb_per_input_mb x input MB``
+        (before the safety margin of :func:`_request`).
+    base_min, min_per_input_mb : wall time ``base_min + ceil(min_per_input_mb x input MB)``,
+        minutes.
+    """
+
+    base_mb: float
+    mb_per_input_mb: float
+    base_min: int
+    min_per_input_mb: float
+
+    def mem_mb(self, paths) -> int:
+        """Memory request (MB) for the input folder(s) or file(s) ``paths``."""
+        return _request(self.base_mb + self.mb_per_input_mb * folder_mb(paths))
+
+    def runtime_min(self, paths) -> int:
+        """Wall-time request (minutes) for the input folder(s) or file(s) ``paths``."""
+        return int(self.base_min + math.ceil(self.min_per_input_mb * folder_mb(paths)))
+
+
+# fitted to the measurements of the module docstring (smooth and qc)
+SMOOTH_MODEL = FolderSizeModel(base_mb=330.0, mb_per_input_mb=26.0, base_min=10, min_per_input_mb=1.0)
+QC_MODEL = FolderSizeModel(base_mb=360.0, mb_per_input_mb=8.0, base_min=10, min_per_input_mb=0.5)
+
+
 def smooth_mem_mb(paths) -> int:
     """Memory request (MB) of the smooth stage for the raw mesh folder(s) ``paths``."""
-    return _request(SMOOTH_BASE_MB + SMOOTH_MB_PER_INPUT_MB * folder_mb(paths))
+    return SMOOTH_MODEL.mem_mb(paths)
 
 
 def smooth_runtime_min(paths) -> int:
     """Wall-time request (minutes) of the smooth stage: 10 min + 1 min per MB of raw PLY."""
-    return int(10 + math.ceil(folder_mb(paths)))
+    return SMOOTH_MODEL.runtime_min(paths)
 
 
 def qc_mem_mb(paths) -> int:
     """Memory request (MB) of the qc stage for the mesh folders (raw, smoothed, conventional)."""
-    return _request(QC_BASE_MB + QC_MB_PER_INPUT_MB * folder_mb(paths))
+    return QC_MODEL.mem_mb(paths)
 
 
 def qc_runtime_min(paths) -> int:
     """Wall-time request (minutes) of the qc stage: 10 min + 0.5 min per MB of meshes."""
-    return int(10 + math.ceil(0.5 * folder_mb(paths)))
+    return QC_MODEL.runtime_min(paths)
