@@ -14,6 +14,7 @@ from spineflow.io.labels import (LEVEL_NAMES, TOTALSEGMENTATOR_VERTEBRAE_MR, TOT
                               parse_level)
 from spineflow.testing.phantom import make_spine_phantom, spine_levels
 from spineflow.pipeline import mesh_subject
+from spineflow.config import default_config
 from spineflow.io.samples import read_sample_sheet
 
 
@@ -220,7 +221,7 @@ def test_issue_total_mr_map_given_the_ct_scheme_fails(tmp_path):
     assert on_disk["status"] == "failed" and len(on_disk["plausibility"]) >= 2
     # warn: the same subject meshes, with every finding as a note
     warned = mesh_subject("mr-total", path, tmp_path / "warned", scheme="totalsegmentator",
-                          config={"plausibility": "warn"})
+                          config={**default_config(), "plausibility": "warn"})
     assert warned["status"] == "ok"
     assert [n for n in warned["notes"] if n.startswith("plausibility warning: ")] == [
         f"plausibility warning: {p}" for p in on_disk["plausibility"]]

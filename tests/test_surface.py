@@ -1,3 +1,5 @@
+import dataclasses
+
 import nibabel as nib
 import numpy as np
 import pytest
@@ -6,8 +8,9 @@ from scipy.spatial import cKDTree
 from skimage import measure
 
 from conftest import MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004, VERSE014, CT, edge_counts, signed_volume
+from spineflow.config import default_config
 from spineflow.io.labels import LabelMap, load_label_map
-from spineflow.meshing.surfaces import clean_mask, fill_holes, structure_surfaces
+from spineflow.meshing.surfaces import MeshingParams, clean_mask, fill_holes, structure_surfaces
 
 CASES = [(MRI, "spineps", None), (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS),
          (VERSE004, "verse", None), (VERSE014, "verse", None), (CT, "spineps", None)]
@@ -120,7 +123,8 @@ def test_structure_surfaces_equal_the_slow_formula(mirrored):
                        [0.0, 0.0, 0.0, 1.0]])
     if mirrored:
         affine[0] *= -1
-    meshes, records = structure_surfaces(LabelMap(labels, affine, "spineps"), min_structure_voxels=1)
+    meshes, records = structure_surfaces(LabelMap(labels, affine, "spineps"), dataclasses.replace(
+        MeshingParams.from_config(default_config()), min_structure_voxels=1))
     assert any(record.touches_field_of_view for record in records.values())
     assert len(meshes) == 4
     for name, mesh in meshes.items():
@@ -148,7 +152,7 @@ def test_fill_holes_and_fragments_equal_scipy():
         sizes = np.bincount(components.ravel())[1:]
         keep = np.flatnonzero(sizes >= 0.05 * sizes.max()) + 1
         expected = ndimage.binary_fill_holes(np.isin(components, keep))
-        cleaned, record = clean_mask(mask)
+        cleaned, record = clean_mask(mask, 0.05, True)
         assert np.array_equal(cleaned, expected)
         assert record.kept_voxels == expected.sum()
         assert record.dropped_voxels == mask.sum() - np.isin(components, keep).sum()

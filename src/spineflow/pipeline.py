@@ -38,6 +38,9 @@ def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: s
     contradict a labelled spine; with config ``plausibility: fail`` (default) any finding
     fails the subject with a one-line reason, with ``warn`` it becomes a note.
     ``first_level`` and ``label`` are the sample sheet's columns for scheme ``binary``.
+    ``config`` is the workflow config (:func:`spineflow.config.workflow_config`; its
+    ``endplates``, ``plausibility`` and ``meshing`` keys), None the repository's
+    ``config/config.yaml``.
 
     Writes ``output_folder/{vertebra-L,disc-D}.ply`` (binary PLY, float64 world mm,
     vertex properties ``outside_label`` and ``edge_axis``) and ``manifest.json`` with the
@@ -45,28 +48,26 @@ def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: s
     fragment records. Bad input gives ``status: failed`` with a one-line reason.
     Returns the manifest.
     """
-    from .meshing.surfaces import structure_surfaces  # scikit-image: the mesh stage only
+    from .meshing.surfaces import MeshingParams, structure_surfaces  # scikit-image: mesh only
 
-    config = config or {}
-    meshing = config.get("meshing", {})
+    if config is None:
+        from .config import default_config
+
+        config = default_config()
     manifest: dict = {"subject": subject, "stage": "mesh", "status": "ok",
                       "segmentation": str(segmentation), "scheme": scheme,
                       "discs_file": None if discs is None else str(discs), "structures": {}}
     with atomic_folder(output_folder) as folder:
         with recorded_failure(manifest, subject, "mesh"):
             label_map = load_label_map(segmentation, scheme, discs,
-                                       config.get("endplates", "disc"), subject,
+                                       config["endplates"], subject,
                                        first_level=first_level, foreground_label=label)
             problems = check_plausibility(label_map)
             manifest["plausibility"] = problems
-            if problems and config.get("plausibility", "fail") == "fail":
+            if problems and config["plausibility"] == "fail":
                 raise SubjectInputError(subject, segmentation, plausibility_problem(problems))
             label_map.notes += [f"plausibility warning: {problem}" for problem in problems]
-            meshes, records = structure_surfaces(
-                label_map,
-                min_fragment_fraction=meshing.get("min_fragment_fraction", 0.05),
-                min_structure_voxels=meshing.get("min_structure_voxels", 100),
-                fill_cavities=meshing.get("fill_cavities", True))
+            meshes, records = structure_surfaces(label_map, MeshingParams.from_config(config))
             if not meshes:
                 reasons = "; ".join(f"{name}: {' '.join(r.notes)}" for name, r in records.items())
                 raise SubjectInputError(subject, segmentation,
@@ -326,12 +327,17 @@ def cohort_report(subjects: list[str], status_paths: list[str | os.PathLike],
     ``rejected`` rows are ``{subject, row, reason, stage}`` (``stage``: ``sample sheet``,
     the default, or ``output folder``); their ids are never used as paths, and rows sharing
     an id are listed one by one. ``source`` (the results folder) is only shown on the page.
+    ``config``: the workflow config (its ``qc.thresholds`` and ``qc.report_3d_subjects``),
+    None the repository's ``config/config.yaml``.
     The report computes nothing from meshes, so a subject whose QC crashed is listed as
     failed instead of crashing the report too.
     """
     from .report import SubjectQcFiles, build_cohort_report
 
-    config = config or {}
+    if config is None:
+        from .config import default_config
+
+        config = default_config()
     if not len(subjects) == len(status_paths) == len(metrics_paths) == len(view_paths):
         raise ValueError("cohort_report: one status, metrics and view file per subject")
     inputs = [SubjectQcFiles(subject, Path(status), Path(metrics), Path(view))
@@ -351,7 +357,7 @@ def cohort_report(subjects: list[str], status_paths: list[str | os.PathLike],
                  else f"subject {row['subject']}: {row['reason']}")
         statuses[key] = {"status": "failed", "stage": stage, "error": error,
                          "failure_class": "input"}
-    qc_config = config.get("qc", {})
+    qc_config = config["qc"]
     return build_cohort_report(inputs, html_path, csv_path, source=str(Path(source)),
-                               statuses=statuses, thresholds=qc_config.get("thresholds"),
-                               max_3d_subjects=qc_config.get("report_3d_subjects", 8))
+                               statuses=statuses, thresholds=qc_config["thresholds"],
+                               max_3d_subjects=qc_config["report_3d_subjects"])

@@ -13,6 +13,7 @@ that touch get bit-identical vertices on their shared voxel faces.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +25,33 @@ from ..io.ply import SurfaceMesh
 
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 CUBE_CENTRE = 3  # edge_axis of a vertex Lewiner's marching cubes adds inside a cube
+
+
+@dataclass(frozen=True)
+class MeshingParams:
+    """The ``meshing:`` section of the workflow config (its values live in config.yaml only).
+
+    Attributes
+    ----------
+    min_fragment_fraction : 26-connected fragments smaller than this fraction of a
+        structure's largest component are dropped (see :func:`clean_mask`).
+    min_structure_voxels : structures with fewer voxels than this (after fragment removal)
+        are not meshed.
+    fill_cavities : fill cavities enclosed inside a structure before meshing.
+    """
+
+    min_fragment_fraction: float
+    min_structure_voxels: int
+    fill_cavities: bool
+
+    @classmethod
+    def from_config(cls, config: Mapping) -> "MeshingParams":
+        """The ``meshing`` section of the workflow config
+        (:func:`spineflow.config.workflow_config`); nothing is merged with defaults here."""
+        section = config["meshing"]
+        return cls(min_fragment_fraction=section["min_fragment_fraction"],
+                   min_structure_voxels=section["min_structure_voxels"],
+                   fill_cavities=section["fill_cavities"])
 
 
 @dataclass
@@ -38,8 +66,8 @@ class FragmentRecord:
     notes: list[str] = field(default_factory=list)
 
 
-def clean_mask(mask: np.ndarray, min_fragment_fraction: float = 0.05,
-               fill_cavities: bool = True) -> tuple[np.ndarray, FragmentRecord]:
+def clean_mask(mask: np.ndarray, min_fragment_fraction: float,
+               fill_cavities: bool) -> tuple[np.ndarray, FragmentRecord]:
     """Drop small fragments of ``mask`` and fill its enclosed cavities.
 
     Policy: 26-connected components with fewer than ``min_fragment_fraction`` times the
@@ -195,16 +223,20 @@ def _most_common_per_row(values: np.ndarray) -> np.ndarray:
     return result
 
 
-def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
-                       min_structure_voxels: int = 100, fill_cavities: bool = True
+def structure_surfaces(label_map: LabelMap, params: MeshingParams | None = None
                        ) -> tuple[dict[str, SurfaceMesh], dict[str, FragmentRecord]]:
     """One raw marching-cubes surface per vertebra and disc of ``label_map``, in world mm.
 
-    Structures with fewer than ``min_structure_voxels`` voxels after fragment removal
+    ``params``: :class:`MeshingParams` (the repository config's ``meshing`` section when
+    None). Structures with fewer than ``min_structure_voxels`` voxels after fragment removal
     are not meshed (their record says so); see :func:`clean_mask` for fragments.
     Returns ``{name: mesh}`` and ``{name: FragmentRecord}`` (the records include the
     structures that were not meshed), names as in :func:`spineflow.io.labels.structure_name`.
     """
+    if params is None:
+        from ..config import default_config
+
+        params = MeshingParams.from_config(default_config())
     labels = label_map.labels
     regions = label_map.regions()
     present = {index + 1 for index, region in enumerate(regions) if region is not None}
@@ -213,14 +245,15 @@ def structure_surfaces(label_map: LabelMap, min_fragment_fraction: float = 0.05,
     for label in ordered_structures(present):
         region = regions[label - 1]
         # the bounding box's own fragments and cavities are those of a box one voxel larger
-        mask, record = clean_mask(labels[region] == label, min_fragment_fraction, fill_cavities)
+        mask, record = clean_mask(labels[region] == label, params.min_fragment_fraction,
+                                  params.fill_cavities)
         record.touches_field_of_view = any(s.start == 0 or s.stop == n
                                            for s, n in zip(region, labels.shape))
         name = structure_name(label)
         records[name] = record
-        if record.kept_voxels < min_structure_voxels:
+        if record.kept_voxels < params.min_structure_voxels:
             record.notes.append(f"not meshed: {record.kept_voxels} voxels < "
-                                f"min_structure_voxels {min_structure_voxels}")
+                                f"min_structure_voxels {params.min_structure_voxels}")
             continue
         # the window: the bounding box and one voxel around it, background outside the image
         origin = np.array([s.start - 1 for s in region])

@@ -515,7 +515,7 @@ class CohortRows:
 def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.PathLike,
                         output_csv: str | os.PathLike, *, source: str = "",
                         statuses: dict[str, dict] | None = None,
-                        thresholds: dict[str, dict] | None = None, max_3d_subjects: int = 8,
+                        thresholds: dict[str, dict] | None = None, max_3d_subjects: int | None = None,
                         faces_per_structure: int = 1200, max_table_rows: int = 5000,
                         title: str = "spineflow cohort QC",
                         notes: list[str] | None = None) -> ReportSummary:
@@ -532,7 +532,8 @@ def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.
         (subjects not in ``inputs`` are added, e.g. rejected sample-sheet rows).
     thresholds : flag rules (default: the repository config's `qc.thresholds`); flags are
         recomputed here, so changing thresholds needs no QC rerun.
-    max_3d_subjects : subjects with an embedded 3D view (worst first; see the module docstring).
+    max_3d_subjects : subjects with an embedded 3D view (worst first; see the module docstring;
+        default: the repository config's `qc.report_3d_subjects`).
     faces_per_structure : decimation target named in the 3D note when no view records its own.
     max_table_rows : cap of the flagged-rows and subjects tables.
     title : page title. notes : extra lines shown under the title (e.g. the label scheme).
@@ -543,6 +544,10 @@ def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.
     """
     thresholds = qc.default_thresholds() if thresholds is None else thresholds
     qc.check_thresholds(thresholds)
+    if max_3d_subjects is None:
+        from ..config import default_config
+
+        max_3d_subjects = default_config()["qc"]["report_3d_subjects"]
     records = collect_subjects(inputs, statuses)
     cohort = write_cohort_csv(records, Path(output_csv), thresholds, max_table_rows)
     chosen = choose_3d_subjects(records, max_3d_subjects)
