@@ -108,10 +108,15 @@ smoothing:
       flip_repair_rounds: 30
       # triangle-quality step after fairing (spineflow.smoothing.relaxation): tangential
       # relaxation on the faired surface, rims/ridges sharper than the feature angle and patch
-      # borders slide only along themselves; 0 iterations: off
+      # borders slide only along themselves; 0 iterations: off. No move may lower a vertex's
+      # smallest face angle below the guard angle (or below what it was); then the rescue steps
+      # free the corners of faces still below the rescue angle (or turned over)
       relax_iterations: 6
       relax_step: 0.8
       relax_feature_angle_deg: 35.0
+      relax_guard_angle_deg: 15.0
+      relax_rescue_iterations: 3
+      relax_rescue_angle_deg: 10.0
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
 discs:
@@ -131,6 +136,9 @@ discs:
       relax_iterations: 0
       relax_step: 0.8
       relax_feature_angle_deg: 35.0
+      relax_guard_angle_deg: 15.0
+      relax_rescue_iterations: 3
+      relax_rescue_angle_deg: 10.0
     default:
       method: conforming
       taubin_lambda: 0.5
@@ -146,6 +154,9 @@ discs:
       relax_iterations: 6
       relax_step: 0.8
       relax_feature_angle_deg: 35.0
+      relax_guard_angle_deg: 15.0
+      relax_rescue_iterations: 3
+      relax_rescue_angle_deg: 10.0
 qc:
   thresholds:
     boundary_edges: {fail_above: 0}

@@ -1,5 +1,7 @@
 """The quality step: tangential relaxation keeps the surface, rims and the shared interface."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -25,6 +27,8 @@ def config_with(vertebra: dict | None = None, disc: dict | None = None) -> dict:
 
 
 NO_RELAX = config_with({"relax_iterations": 0}, {"relax_iterations": 0})
+# the default vertebra preset's relaxation (config/config.yaml)
+DEFAULT_RELAX = RelaxParams.from_preset(resolve_vertebra_params(default_config(), 20))
 
 
 def smoothed_structures(label_map, config=None):
@@ -169,8 +173,9 @@ def test_naive_relaxation_would_cut_the_rims(mri_faired):
     """The crest check above can fail: without feature lines the rims are cut."""
     raw, before = mri_faired["vertebra-6"]
     naive, _ = relax_surface(before.vertices, before.faces, None,
-                             RelaxParams(feature_angle_deg=179.0))
-    kept, _ = relax_surface(before.vertices, before.faces, raw.vertex_data["outside_label"])
+                             dataclasses.replace(DEFAULT_RELAX, feature_angle_deg=179.0))
+    kept, _ = relax_surface(before.vertices, before.faces, raw.vertex_data["outside_label"],
+                            DEFAULT_RELAX)
     assert crest_distance(before, naive) > 3 * crest_distance(before, kept)
     assert crest_distance(before, naive) > 0.2
 
@@ -237,7 +242,8 @@ def test_border_lines_slide_along_the_faired_border():
     flat = np.isclose(mesh.vertices[:, 2], top_z) & (x > 2) & (x < 11) & (y > 2) & (y < 11)
     assert (line & flat).sum() == line.sum()
     jitter[flat, :2] += rng.uniform(-0.3, 0.3, (int(flat.sum()), 2))
-    relaxed, info = relax_surface(jitter, mesh.faces, kind, RelaxParams(rescue_iterations=0))
+    relaxed, info = relax_surface(jitter, mesh.faces, kind,
+                                  dataclasses.replace(DEFAULT_RELAX, rescue_iterations=0))
     assert info["relax_line_vertices"] == int(line.sum())
     on_line = line & (neighbours[:, 0] >= 0)
     # a sliding border vertex ends on one of its two faired border segments
@@ -263,7 +269,7 @@ def test_fixed_vertices_stay_bit_identical_and_nothing_turns_over(mri):
     fixed = np.zeros(len(raw.vertices), dtype=bool)
     fixed[::7] = True
     relaxed, info = relax_surface(vertebra.vertices, raw.faces, raw.vertex_data["outside_label"],
-                                  fixed=fixed, raw_vertices=raw.vertices)
+                                  DEFAULT_RELAX, fixed=fixed, raw_vertices=raw.vertices)
     np.testing.assert_array_equal(relaxed[fixed], vertebra.vertices[fixed])
     from spineflow.geometry.measures import face_normals
 
@@ -286,6 +292,30 @@ def test_paper_presets_have_no_quality_step():
         resolve_vertebra_params(config_with({"relax_feature_angle_deg": 200.0}), 20)
     with pytest.raises(ValueError, match="relaxation step"):
         DiscParams.from_config(config_with(disc={"relax_step": 0.0}))
+
+
+def test_guard_and_rescue_come_from_the_config():
+    # config.yaml is their only home: no dataclass defaults, every preset key reaches the step
+    with pytest.raises(TypeError):
+        RelaxParams()  # type: ignore[call-arg]
+    changed = {"relax_guard_angle_deg": 12.5, "relax_rescue_iterations": 1,
+               "relax_rescue_angle_deg": 7.5}
+    config = config_with(changed, changed)
+    for preset in (resolve_vertebra_params(config, 20), DiscParams.from_config(config)):
+        relax = RelaxParams.from_preset(preset)
+        assert (relax.guard_angle_deg, relax.rescue_iterations, relax.rescue_angle_deg) == \
+            (12.5, 1, 7.5)
+    assert DEFAULT_RELAX == RelaxParams(6, 0.8, 35.0, 15.0, 3, 10.0)
+    with pytest.raises(ValueError, match="relax_guard_angle_deg"):
+        resolve_vertebra_params(config_with({"relax_guard_angle_deg": 0.0}), 20)
+    with pytest.raises(ValueError, match="relax_rescue_iterations"):
+        resolve_vertebra_params(config_with({"relax_rescue_iterations": -1}), 20)
+    with pytest.raises(ValueError, match="rescue angle"):
+        DiscParams.from_config(config_with(disc={"relax_rescue_angle_deg": 180.0}))
+    missing = default_config()
+    del missing["discs"]["presets"]["default"]["relax_guard_angle_deg"]
+    with pytest.raises(ValueError, match="relax_guard_angle_deg"):
+        DiscParams.from_config(missing)
 
 
 def test_no_face_crosses_another_after_relaxation():

@@ -63,13 +63,14 @@ properties:
   smoothing:
     description: >-
       vertebra smoothing presets (schema from spineflow.smoothing.params.SMOOTHING_SCHEMA;
-      the bounded_fairing method's quality step: relax_iterations integer >= 0, relax_step in
-      (0, 1], relax_feature_angle_deg in (0, 180))
+      the bounded_fairing method's quality step: relax_iterations and relax_rescue_iterations
+      integers >= 0, relax_step in (0, 1], relax_feature_angle_deg, relax_guard_angle_deg and
+      relax_rescue_angle_deg in (0, 180))
     type: object
   discs:
     description: >-
       disc smoothing presets (schema from spineflow.discs.conforming.DISC_CONFIG_SCHEMA; the
-      same relax_iterations, relax_step, relax_feature_angle_deg for the conforming method)
+      same relax_* keys for the conforming method)
     type: object
   qc:
     type: object

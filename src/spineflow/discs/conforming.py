@@ -88,9 +88,11 @@ class DiscParams:
         vertebra's (about 0.5 % of them, from marching-cubes ambiguities), take the
         vertebra's triangles, appending its cube-centre vertices to the disc, so both
         meshes have the same nodes and the same triangles on the contact patch.
-    relax_iterations, relax_step, relax_feature_angle_deg : ``conforming`` only: the
-        triangle-quality step (:func:`spineflow.smoothing.relaxation.relax_surface`) on the
-        disc's own vertices, last; the shared nodes (already relaxed on the vertebra) and
+    relax_iterations, relax_step, relax_feature_angle_deg, relax_guard_angle_deg,
+    relax_rescue_iterations, relax_rescue_angle_deg : ``conforming`` only: the
+        triangle-quality step (:func:`spineflow.smoothing.relaxation.relax_surface`, its
+        :class:`~spineflow.smoothing.relaxation.RelaxParams`) on the disc's own vertices, last;
+        the shared nodes (already relaxed on the vertebra) and
         the vertices put on a vertebra surface are held. ``relax_iterations`` 0: off.
     contact_threshold_table : the config's ``contact_threshold_mm`` level table, as
         ((first label, last label, mm), ...) rows; :meth:`threshold` reads it.
@@ -109,6 +111,9 @@ class DiscParams:
     relax_iterations: int
     relax_step: float
     relax_feature_angle_deg: float
+    relax_guard_angle_deg: float
+    relax_rescue_iterations: int
+    relax_rescue_angle_deg: float
     contact_threshold_table: tuple[tuple[int, int, float], ...]
 
     def __post_init__(self) -> None:
@@ -120,7 +125,7 @@ class DiscParams:
             raise ValueError("iterations and rounds must be >= 0")
         if self.dilation <= -1:
             raise ValueError("dilation must be > -1")
-        RelaxParams(self.relax_iterations, self.relax_step, self.relax_feature_angle_deg)
+        RelaxParams.from_preset(self)
 
     def threshold(self, vertebra_label: int) -> float:
         """Contact distance threshold in mm for ``vertebra_label``."""
@@ -170,6 +175,11 @@ _PRESET_SCHEMA = {
         "relax_step": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
         "relax_feature_angle_deg": {"type": "number", "exclusiveMinimum": 0,
                                     "exclusiveMaximum": 180},
+        "relax_guard_angle_deg": {"type": "number", "exclusiveMinimum": 0,
+                                  "exclusiveMaximum": 180},
+        "relax_rescue_iterations": {"type": "integer", "minimum": 0},
+        "relax_rescue_angle_deg": {"type": "number", "exclusiveMinimum": 0,
+                                   "exclusiveMaximum": 180},
     },
 }
 _PRESET_KEYS = tuple(_PRESET_SCHEMA["properties"])
@@ -352,7 +362,7 @@ def _relax_disc(mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: D
     reference_raw = np.concatenate([raw.vertices, mesh.vertices[n:]])
     relaxed, relax_info = relax_surface(
         mesh.vertices, mesh.faces, mesh.vertex_data.get("outside_label"),
-        RelaxParams(params.relax_iterations, params.relax_step, params.relax_feature_angle_deg),
+        RelaxParams.from_preset(params),
         fixed=fixed, raw_vertices=reference_raw)
     info.relaxation.update(relax_info)
     info.bad_faces = int(_bad_faces(reference_raw, relaxed, mesh.faces,

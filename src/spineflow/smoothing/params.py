@@ -78,6 +78,13 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
                                "relaxation iteration"),
         "relax_feature_angle_deg": ("angle", "surface sides meeting at more than this angle "
                                              "(degrees) make a ridge the relaxation keeps"),
+        "relax_guard_angle_deg": ("angle", "no relaxation move may lower a vertex's smallest "
+                                           "face angle below this (or below what it was), "
+                                           "degrees"),
+        "relax_rescue_iterations": ("count", "rescue steps after the relaxation: the corners of "
+                                             "faces still poor move in their tangent plane"),
+        "relax_rescue_angle_deg": ("angle", "faces with a smaller angle (degrees) than this, or "
+                                            "turned over, are rescued"),
     },
     "hc_laplace": {
         "hc_iterations": ("count", "HC Laplace iterations (MeshLab's filter)"),
@@ -112,8 +119,9 @@ class VertebraParams:
     normals_pass_tolerance_voxels, solver_tolerance_voxels, solver_max_iterations :
         ``bounded_fairing``: stop of the passes before the last, of the last, iteration cap.
     flip_repair_area_ratio, flip_repair_rounds : ``bounded_fairing``: the final flip repair.
-    relax_iterations, relax_step, relax_feature_angle_deg : ``bounded_fairing``: the
-        tangential relaxation after fairing (:mod:`spineflow.smoothing.relaxation`).
+    relax_iterations, relax_step, relax_feature_angle_deg, relax_guard_angle_deg,
+    relax_rescue_iterations, relax_rescue_angle_deg : ``bounded_fairing``: the tangential
+        relaxation after fairing (:class:`spineflow.smoothing.relaxation.RelaxParams`).
     hc_iterations : ``hc_laplace``: iterations.
     """
 
@@ -143,6 +151,9 @@ class VertebraParams:
     relax_iterations: int | None = None
     relax_step: float | None = None
     relax_feature_angle_deg: float | None = None
+    relax_guard_angle_deg: float | None = None
+    relax_rescue_iterations: int | None = None
+    relax_rescue_angle_deg: float | None = None
     hc_iterations: int | None = None
 
     def as_dict(self) -> dict[str, Any]:

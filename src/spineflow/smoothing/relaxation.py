@@ -55,34 +55,56 @@ TURNED_COSINE = 0.1
 
 @dataclass(frozen=True)
 class RelaxParams:
-    """Parameters of :func:`relax_surface`.
+    """Parameters of :func:`relax_surface`; their values are the ``relax_*`` keys of a preset
+    in ``config/config.yaml`` (:meth:`from_preset`), which is their only home.
 
     Attributes
     ----------
-    iterations : relaxation steps (0: off).
-    step : fraction of the step to the area-weighted centroid taken each iteration, (0, 1].
+    iterations : relaxation steps (0: off); config ``relax_iterations``.
+    step : fraction of the step to the area-weighted centroid taken each iteration, (0, 1];
+        ``relax_step``.
     feature_angle_deg : two surface sides meeting at more than this angle (degrees)
-        make a ridge (vertices move only along it); three, a corner (held).
+        make a ridge (vertices move only along it); three, a corner (held);
+        ``relax_feature_angle_deg``.
     guard_angle_deg : no move may lower a vertex's smallest face angle below this (or
-        below what it was, if already lower), degrees.
-    rescue_iterations, rescue_angle_deg : the rescue steps (item 6 of the module docstring).
+        below what it was, if already lower), degrees; ``relax_guard_angle_deg``.
+    rescue_iterations, rescue_angle_deg : the rescue steps (item 6 of the module docstring):
+        how many, and the smallest face angle (degrees) below which a face's corners are
+        rescued; ``relax_rescue_iterations``, ``relax_rescue_angle_deg``.
     """
 
-    iterations: int = 6
-    step: float = 0.8
-    feature_angle_deg: float = 35.0
-    guard_angle_deg: float = 15.0
-    rescue_iterations: int = 3
-    rescue_angle_deg: float = 10.0
+    iterations: int
+    step: float
+    feature_angle_deg: float
+    guard_angle_deg: float
+    rescue_iterations: int
+    rescue_angle_deg: float
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
             raise ValueError(f"relaxation iterations must be >= 0, got {self.iterations}")
+        if self.rescue_iterations < 0:
+            raise ValueError(f"relaxation rescue iterations must be >= 0, "
+                             f"got {self.rescue_iterations}")
         if not 0 < self.step <= 1:
             raise ValueError(f"relaxation step must be in (0, 1], got {self.step}")
-        if not 0 < self.feature_angle_deg < 180:
-            raise ValueError(f"feature angle must be in (0, 180) degrees, "
-                             f"got {self.feature_angle_deg}")
+        for name in ("feature_angle_deg", "guard_angle_deg", "rescue_angle_deg"):
+            if not 0 < getattr(self, name) < 180:
+                raise ValueError(f"relaxation {name.replace('_deg', '').replace('_', ' ')} "
+                                 f"must be in (0, 180) degrees, got {getattr(self, name)}")
+
+    @classmethod
+    def from_preset(cls, preset: Any) -> "RelaxParams":
+        """The relaxation of a resolved preset: any object with the ``relax_iterations``,
+        ``relax_step``, ``relax_feature_angle_deg``, ``relax_guard_angle_deg``,
+        ``relax_rescue_iterations`` and ``relax_rescue_angle_deg`` attributes
+        (:class:`spineflow.smoothing.params.VertebraParams`,
+        :class:`spineflow.discs.conforming.DiscParams`)."""
+        return cls(iterations=preset.relax_iterations, step=preset.relax_step,
+                   feature_angle_deg=preset.relax_feature_angle_deg,
+                   guard_angle_deg=preset.relax_guard_angle_deg,
+                   rescue_iterations=preset.relax_rescue_iterations,
+                   rescue_angle_deg=preset.relax_rescue_angle_deg)
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:
@@ -354,8 +376,8 @@ def _undo_crossings(current: np.ndarray, before: np.ndarray, faces: np.ndarray,
     return current
 
 
-def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | None = None,
-                  params: RelaxParams | None = None, fixed: np.ndarray | None = None,
+def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | None,
+                  params: RelaxParams, fixed: np.ndarray | None = None,
                   raw_vertices: np.ndarray | None = None,
                   guard_triangles: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                   extra_faces: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -366,7 +388,7 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
     vertices : (n, 3) float64 the smoothed (reference) surface, world mm.
     faces : (m, 3) int triangles, outward.
     kind : (n,) int region of each vertex (e.g. ``outside_label``); None: one region.
-    params : :class:`RelaxParams` (defaults when None).
+    params : :class:`RelaxParams` (e.g. :meth:`RelaxParams.from_preset` of a resolved preset).
     fixed : (n,) bool vertices kept bit-identical.
     raw_vertices : (n, 3) the raw positions; when given, no face may turn over against
         its raw normal either.
@@ -388,7 +410,6 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
         ``relax_reverted_moves`` (vertex moves undone against a flip, summed over the
         iterations), ``relax_mean_move_mm``, ``relax_max_move_mm``.
     """
-    params = RelaxParams() if params is None else params
     reference = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     n = len(reference)

@@ -178,8 +178,7 @@ def _relax(raw: SurfaceMesh, vertices: np.ndarray, params: VertebraParams,
     """
     if not params.relax_iterations:
         return vertices
-    relax = RelaxParams(params.relax_iterations, params.relax_step,
-                        params.relax_feature_angle_deg)
+    relax = RelaxParams.from_preset(params)
     kind = raw.vertex_data.get("outside_label")
     foreign, guard = _disc_triangles(raw, discs)
     relaxed, info = relax_surface(vertices, raw.faces, kind, relax, raw_vertices=raw.vertices,
