@@ -10,11 +10,17 @@ from spineflow.io.labels import LabelMap, load_label_map
 from scipy.optimize import lsq_linear
 
 from spineflow.geometry.topology import vertex_adjacency
-from spineflow.smoothing.kernels import (_box_slab_projection, bounded_edge_fairing, fairing_system,
+from spineflow.smoothing.kernels import (FairingProblem, SolverStop, _box_slab_projection,
+                                         bounded_edge_fairing, fairing_system,
                                          hc_laplace_smooth, kind_averaging, laplace_smooth,
                                          taubin_smooth, uniform_laplacian, volume_gradient)
 from spineflow.meshing.surfaces import structure_surfaces
 from spineflow.smoothing.vertebra import edge_directions
+
+# the fairing settings these tests use (the default preset's data weight; a solver stop of
+# 500 iterations and 1e-3 of a voxel)
+DATA_WEIGHT = 0.003
+STOP = SolverStop(max_iterations=500, tolerance=1e-3)
 
 
 def grid_mesh(n: int = 8, noise: float = 0.0, seed: int = 0):
@@ -61,7 +67,8 @@ def test_bounded_fairing_moves_along_directions_within_the_bound_and_pins():
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
     movable = np.ones(len(vertices), dtype=bool)
     movable[:10] = False
-    faired, _, _ = bounded_edge_fairing(vertices, directions, average, 0.1, movable=movable)
+    faired, _, _ = bounded_edge_fairing(FairingProblem(vertices, directions, average, 0.1,
+                                                       DATA_WEIGHT, movable=movable), STOP)
     assert np.array_equal(faired[~movable], vertices[~movable])
     assert np.array_equal(faired[:, :2], vertices[:, :2])
     assert np.abs(faired[:, 2] - vertices[:, 2]).max() <= 0.2 + 1e-12
@@ -82,11 +89,13 @@ def test_bounded_fairing_recovers_a_tilted_plane_from_its_voxels():
     kind = (np.abs(raw.vertices @ normal - 24.3) < 2.0).astype(int)
     average, rim = kind_averaging(vertex_adjacency(raw.faces, len(raw.vertices)), kind)
     movable = raw.vertex_data["edge_axis"] < 3
-    full, _, _ = bounded_edge_fairing(raw.vertices, directions, average, 0.5, movable=movable)
+    full, _, _ = bounded_edge_fairing(FairingProblem(raw.vertices, directions, average, 0.5,
+                                                     DATA_WEIGHT, movable=movable), STOP)
     normals = np.zeros_like(raw.vertices)
     normals[top & ~rim] = normal  # penalise only the normal part of the Laplacian on the plane
-    projected, _, _ = bounded_edge_fairing(raw.vertices, directions, average, 0.5, movable=movable,
-                                           normals=normals)
+    projected, _, _ = bounded_edge_fairing(FairingProblem(raw.vertices, directions, average, 0.5,
+                                                          DATA_WEIGHT, movable=movable,
+                                                          normals=normals), STOP)
     raw_error = np.abs(raw.vertices[top] @ normal - 24.3).mean()
     full_error = np.abs(full[top] @ normal - 24.3).mean()
     projected_error = np.abs(projected[top] @ normal - 24.3).mean()
@@ -112,9 +121,9 @@ def test_bounded_fairing_reaches_the_bounded_least_squares_optimum():
     directions = np.tile([0.0, 0.0, 1.0], (len(vertices), 1))
     directions[::4] = [0.0, 0.6, 0.8]  # not every vertex moves along the same axis
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
-    faired, t, iterations = bounded_edge_fairing(vertices, directions, average, 0.2,
-                                                 data_weight=0.003, tolerance=1e-7,
-                                                 max_iterations=20000)
+    faired, t, iterations = bounded_edge_fairing(
+        FairingProblem(vertices, directions, average, 0.2, data_weight=0.003),
+        SolverStop(max_iterations=20000, tolerance=1e-7))
     expected = _fairing_oracle(vertices, directions, average, 0.2, 0.003)
     assert iterations <= 20000
     assert np.abs(expected).max() == pytest.approx(0.2)  # some bounds are active
@@ -127,10 +136,12 @@ def test_bounded_fairing_holds_the_volume_slab():
     directions = np.tile([0.0, 0.0, 1.0], (len(vertices), 1))
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
     gradient = volume_gradient(vertices, faces, directions)
-    _, free, _ = bounded_edge_fairing(vertices, directions, average, 0.3)
+    _, free, _ = bounded_edge_fairing(FairingProblem(vertices, directions, average, 0.3,
+                                                     DATA_WEIGHT), STOP)
     limit = 0.25 * abs(gradient @ free)
-    _, held, _ = bounded_edge_fairing(vertices, directions, average, 0.3,
-                                      volume_gradient=gradient, volume_limit=limit)
+    _, held, _ = bounded_edge_fairing(FairingProblem(vertices, directions, average, 0.3,
+                                                     DATA_WEIGHT, volume_gradient=gradient,
+                                                     volume_limit=limit), STOP)
     assert abs(gradient @ free) > limit
     assert abs(gradient @ held) == pytest.approx(limit, rel=1e-6)
     assert np.abs(held).max() <= 0.3

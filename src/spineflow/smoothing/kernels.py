@@ -8,6 +8,8 @@ Pinned vertices (``movable`` false) are left bit-identical.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -146,72 +148,108 @@ def fairing_system(vertices: np.ndarray, directions: np.ndarray, average: sp.csr
     return (system.T @ system).tocsr(), system.T @ np.concatenate(targets)
 
 
-def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
-                         bound: float, row_weights: np.ndarray | None = None,
-                         movable: np.ndarray | None = None, normals: np.ndarray | None = None,
-                         data_weight: float | np.ndarray = 0.003,
-                         volume_gradient: np.ndarray | None = None, volume_limit: float = np.inf,
-                         start: np.ndarray | None = None, max_iterations: int = 500,
-                         tolerance: float = 1e-3,
+@dataclass(frozen=True, eq=False)
+class FairingProblem:
+    """One bounded edge-fairing problem (:func:`bounded_edge_fairing`), lengths in mm.
+
+    Each vertex moves only along its direction, ``v_i = r_i + t_i d_i`` with
+    ``|t_i| <= bound``, minimising ``sum_i w_i |v_i - (M v)_i|^2 + alpha |t_i d_i|^2``,
+    optionally with the linearised volume change held, ``|g . t| <= volume_limit``.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64 raw positions r, world mm.
+    directions : (n, 3) float64 d, world mm per unit of t (for marching-cubes vertices one
+        voxel edge along the vertex's edge axis).
+    average : (n, n) sparse row-normalised averaging operator ``M`` (:func:`uniform_laplacian`
+        or :func:`kind_averaging`).
+    bound : largest |t|.
+    data_weight : ``alpha`` > 0, one value or one per vertex (n,); keeps curvature the
+        voxels show (the plain fairest surface flattens whatever the bounds allow) and
+        makes the problem definite.
+    row_weights : (n,) float, w_i (None: 1).
+    movable : (n,) bool; vertices with False stay bit-identical (t = 0) (None: all move).
+    normals : (n, 3) unit normals; where given (a non-zero row), only the normal
+        component of that vertex's Laplacian is penalised, ``n_i . (v_i - (M v)_i)``
+        (no tangential pull); zero rows keep the full 3-D residual.
+    volume_gradient : (n,) float ``g``, mm^3 per unit of ``t`` (e.g. of the walls only,
+        see :func:`volume_gradient`); None for no volume constraint.
+    volume_limit : largest ``|g . t|``, mm^3 (inf: no constraint).
+    """
+
+    vertices: np.ndarray
+    directions: np.ndarray
+    average: sp.csr_matrix
+    bound: float
+    data_weight: float | np.ndarray
+    row_weights: np.ndarray | None = None
+    movable: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    volume_gradient: np.ndarray | None = None
+    volume_limit: float = np.inf
+
+
+@dataclass(frozen=True)
+class SolverStop:
+    """When the projected-gradient solver of :func:`box_slab_least_squares` stops.
+
+    Attributes
+    ----------
+    max_iterations : iterations at most.
+    tolerance : stop when no ``t`` changed by more than this in an iteration (units of t;
+        checked every 4 iterations).
+    """
+
+    max_iterations: int
+    tolerance: float
+
+
+def bounded_edge_fairing(problem: FairingProblem, stop: SolverStop,
+                         start: np.ndarray | None = None,
                          system: tuple[sp.csr_matrix, np.ndarray] | None = None,
                          ) -> tuple[np.ndarray, np.ndarray, int]:
     """Fairest surface with every vertex kept on its own segment: bounded least squares.
 
-    Each vertex moves only along its direction, ``v_i = r_i + t_i d_i`` with
-    ``|t_i| <= bound``, minimising ``sum_i w_i |v_i - (M v)_i|^2 + alpha |t_i d_i|^2``
-    (``M`` = ``average``, an umbrella operator from :func:`uniform_laplacian` or
-    :func:`kind_averaging`; ``alpha`` = ``data_weight``), optionally with the linearised
-    volume change held, ``|g . t| <= volume_limit``. For marching-cubes vertices ``d_i``
-    is one voxel edge (world mm) along the vertex's edge axis: the true surface crosses
-    that edge within half a voxel of the vertex, so ``bound`` 0.5 keeps the solution
-    consistent with the voxels. Solved by accelerated projected gradient (FISTA with
-    Jacobi scaling, step from Gershgorin's bound, restart when the objective would rise):
-    one sparse product per iteration, no factorisation. Projection onto the box and
-    the volume slab is exact (a monotone 1-D search for the multiplier).
+    Solves ``problem`` (:class:`FairingProblem`: ``v_i = r_i + t_i d_i``, ``|t_i| <= bound``,
+    minimising ``sum_i w_i |v_i - (M v)_i|^2 + alpha |t_i d_i|^2``, optionally
+    ``|g . t| <= volume_limit``). For marching-cubes vertices ``d_i`` is one voxel edge
+    (world mm) along the vertex's edge axis: the true surface crosses that edge within half a
+    voxel of the vertex, so ``bound`` 0.5 keeps the solution consistent with the voxels.
+    Solved by accelerated projected gradient (FISTA with Jacobi scaling, step from
+    Gershgorin's bound, restart when the objective would rise): one sparse product per
+    iteration, no factorisation. Projection onto the box and the volume slab is exact (a
+    monotone 1-D search for the multiplier).
 
     Parameters
     ----------
-    vertices : (n, 3) float64 raw positions r, world mm.
-    directions : (n, 3) float64 d, world mm per unit of t.
-    average : (n, n) sparse row-normalised averaging operator.
-    bound : largest |t|.
-    row_weights : (n,) float, w_i (default 1).
-    movable : (n,) bool; vertices with False stay bit-identical (t = 0).
-    normals : (n, 3) unit normals; where given (a non-zero row), only the normal
-        component of that vertex's Laplacian is penalised, ``n_i . (v_i - (M v)_i)``
-        (no tangential pull); zero rows keep the full 3-D residual.
-    data_weight : ``alpha`` > 0, one value or one per vertex (n,); keeps curvature the
-        voxels show (the plain fairest surface flattens whatever the bounds allow) and
-        makes the problem definite.
-    volume_gradient : (n,) float ``g``, mm^3 per unit of ``t`` (e.g. of the walls only,
-        see :func:`volume_gradient`); ``None`` for no volume constraint.
-    volume_limit : largest ``|g . t|``, mm^3.
+    problem : the fairing problem.
+    stop : the solver's iteration limit and tolerance (:class:`SolverStop`).
     start : (n,) float, a guess of ``t`` (e.g. the solution of a similar problem).
-    max_iterations : iterations at most.
-    tolerance : stop when no ``t`` changed by more than this in an iteration (units of t;
-        checked every 4 iterations).
-    system : ``(H, b)`` of :func:`fairing_system` for these arguments, if already built
+    system : ``(H, b)`` of :func:`fairing_system` for this problem, if already built
         (e.g. a fixed part and a changing part added up).
 
     Returns
     -------
     vertices : (n, 3) float64 faired vertices, world mm.
     t : (n,) float64 the moves in units of the directions (0 where not movable).
-    iterations : iterations run (``max_iterations`` + 1 if it stopped unconverged).
+    iterations : iterations run (``stop.max_iterations`` + 1 if it stopped unconverged).
     """
-    vertices = np.asarray(vertices, dtype=np.float64)
+    vertices = np.asarray(problem.vertices, dtype=np.float64)
+    directions, bound = problem.directions, problem.bound
     n = len(vertices)
-    pinned = np.zeros(n, dtype=bool) if movable is None else ~np.asarray(movable, dtype=bool)
+    pinned = (np.zeros(n, dtype=bool) if problem.movable is None
+              else ~np.asarray(problem.movable, dtype=bool))
     if pinned.all() or bound <= 0:
         return vertices.copy(), np.zeros(n), 0
-    hessian, rhs = (fairing_system(vertices, directions, average, row_weights, normals)
+    hessian, rhs = (fairing_system(vertices, directions, problem.average, problem.row_weights,
+                                   problem.normals)
                     if system is None else system)
     length2 = np.einsum("ij,ij->i", directions, directions)
-    alpha = np.broadcast_to(np.asarray(data_weight, dtype=np.float64), (n,))
+    alpha = np.broadcast_to(np.asarray(problem.data_weight, dtype=np.float64), (n,))
     hessian = hessian + sp.diags(alpha * length2 + 1e-12 * (length2 + 1.0))
     box = np.where(pinned, 0.0, bound)  # a pinned vertex's box is its raw position
-    t, iterations = box_slab_least_squares(hessian, rhs, box, volume_gradient, volume_limit,
-                                           start, max_iterations, tolerance)
+    t, iterations = box_slab_least_squares(hessian, rhs, box, stop, problem.volume_gradient,
+                                           problem.volume_limit, start)
     t = np.where(pinned, 0.0, np.clip(t, -bound, bound))
     faired = vertices.copy()
     moved = np.flatnonzero(~pinned)
@@ -220,9 +258,9 @@ def bounded_edge_fairing(vertices: np.ndarray, directions: np.ndarray, average: 
 
 
 def box_slab_least_squares(hessian: sp.csr_matrix, rhs: np.ndarray, box: np.ndarray,
-                           gradient: np.ndarray | None = None, limit: float = np.inf,
-                           start: np.ndarray | None = None, max_iterations: int = 500,
-                           tolerance: float = 1e-3) -> tuple[np.ndarray, int]:
+                           stop: SolverStop, gradient: np.ndarray | None = None,
+                           limit: float = np.inf, start: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, int]:
     """Minimise ``t.H t / 2 - b.t`` subject to ``|t_i| <= box_i`` and ``|g . t| <= limit``.
 
     Accelerated projected gradient (FISTA with Jacobi scaling, step from Gershgorin's
@@ -235,17 +273,17 @@ def box_slab_least_squares(hessian: sp.csr_matrix, rhs: np.ndarray, box: np.ndar
     hessian : (n, n) sparse symmetric positive definite ``H``.
     rhs : (n,) ``b``.
     box : (n,) non-negative bounds of ``|t_i|`` (0 holds ``t_i`` at 0).
+    stop : :class:`SolverStop`: iterations at most, and the tolerance (stop when no ``t_i``
+        changed by more than it in an iteration; checked every 4 iterations).
     gradient, limit : the slab ``|g . t| <= limit`` (None: no slab).
     start : (n,) a guess of ``t``.
-    max_iterations : iterations at most.
-    tolerance : stop when no ``t_i`` changed by more than this in an iteration (checked
-        every 4 iterations).
 
     Returns
     -------
     t : (n,) the solution (unclipped iterate; within ``box`` up to rounding).
-    iterations : iterations run (``max_iterations`` + 1 if it stopped unconverged).
+    iterations : iterations run (``stop.max_iterations`` + 1 if it stopped unconverged).
     """
+    max_iterations, tolerance = stop.max_iterations, stop.tolerance
     n = len(rhs)
     # Jacobi scaling y = s t, s = sqrt(diag H): the scaled Hessian has unit diagonal
     scale = np.sqrt(hessian.diagonal())

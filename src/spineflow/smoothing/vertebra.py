@@ -51,18 +51,19 @@ from ..io.ply import SurfaceMesh
 from .params import VertebraParams
 from .relaxation import RelaxParams, relax_surface
 from ..geometry.coincidence import exact_matches
-from .kernels import (bounded_edge_fairing, fairing_system, hc_laplace_smooth, kind_averaging,
-                      laplace_smooth, taubin_smooth, uniform_laplacian, volume_gradient)
+from .kernels import (FairingProblem, SolverStop, bounded_edge_fairing, fairing_system,
+                      hc_laplace_smooth, kind_averaging, laplace_smooth, taubin_smooth,
+                      uniform_laplacian, volume_gradient)
 
 
 def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                 min_area_ratio: float = 0.01, rounds: int = 30) -> tuple[np.ndarray, int]:
+                 min_area_ratio: float, rounds: int) -> tuple[np.ndarray, int]:
     """Pull the corners of flipped or collapsed faces back toward raw until none is left.
 
     Each round halves the displacement of every vertex of a face caught by
     :func:`spineflow.geometry.measures.turned_face_mask` with ``min_area_ratio``; the raw
     mesh has none, so this ends with none unless ``rounds`` run out, when those vertices
-    are reset to raw. Moves
+    are reset to raw (config ``flip_repair_area_ratio``, ``flip_repair_rounds``). Moves
     stay on the segment from raw to the given position (bounds are kept). Returns the
     repaired vertices (n, 3) and the number of vertices touched.
     """
@@ -299,13 +300,15 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
             patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average,
                                                       weights, normals, rows=contact)
             hessian, rhs = fixed_hessian + patch_hessian, fixed_rhs + patch_rhs
-        vertices, step, used = bounded_edge_fairing(
-            raw.vertices, directions, average, params.bound_voxels, weights, movable=on_edge,
-            normals=normals, data_weight=params.data_weight, volume_gradient=wall_gradient,
-            volume_limit=limit, start=step, max_iterations=params.solver_max_iterations,
-            tolerance=(params.solver_tolerance_voxels if number == passes - 1
-                       else params.normals_pass_tolerance_voxels),
-            system=(hessian, rhs))
+        problem = FairingProblem(raw.vertices, directions, average, params.bound_voxels,
+                                 data_weight=params.data_weight, row_weights=weights,
+                                 movable=on_edge, normals=normals,
+                                 volume_gradient=wall_gradient, volume_limit=limit)
+        stop = SolverStop(max_iterations=params.solver_max_iterations,
+                          tolerance=(params.solver_tolerance_voxels if number == passes - 1
+                                     else params.normals_pass_tolerance_voxels))
+        vertices, step, used = bounded_edge_fairing(problem, stop, start=step,
+                                                    system=(hessian, rhs))
         iterations.append(used)
     change = float(wall_gradient @ step)
     vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces,
