@@ -479,39 +479,38 @@ def _quads(faces: np.ndarray) -> dict[tuple[int, ...], np.ndarray]:
     return quads
 
 
-def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
-                          vertebra: SurfaceMesh, partner: np.ndarray
-                          ) -> tuple[SurfaceMesh, np.ndarray, int, int]:
-    """Give the disc the vertebra's own triangles on their shared contact patch.
+@dataclass
+class _ContactPatch:
+    """The two triangulations of a disc's contact patch with one vertebra, in one numbering:
+    disc vertex ``i < n`` is ``i``; the vertebra's disc-facing vertices without a disc
+    partner are ``n + k`` (``extra[k]`` their vertebra index), ``size`` = n + len(extra).
 
-    Disc triangles whose corners are all shared with ``vertebra`` and vertebra triangles
-    whose corners all face the disc (``outside_label == disc_label``) differ in a few places
-    (marching-cubes ambiguities resolved differently, cube-centre vertices on one side only).
-    Each connected region of differing triangles is replaced by the vertebra's triangles
-    (reversed, so they face out of the disc) when both have the same oriented boundary and
-    no disc vertex is left unused; vertebra vertices it needs are appended to the disc
-    (shared, ``interface`` 1, ``edge_axis`` 3). The result is kept only if the whole disc is
-    still closed, manifold and consistently oriented; otherwise the disc is returned as is.
+    ``ours`` (a, 3): disc triangles whose corners are all shared with the vertebra;
+    ``theirs`` (b, 3): vertebra triangles whose corners all face the disc, reversed (so they
+    face out of the disc), in this numbering."""
 
-    Parameters
-    ----------
-    disc : smoothed disc with vertex properties ``interface`` and ``interface_vertebra``.
-    vertebra : the smoothed vertebra (vertex property ``outside_label``).
-    partner : (n,) vertebra vertex index of each disc vertex (-1 where none).
+    ours: np.ndarray
+    theirs: np.ndarray
+    extra: np.ndarray
+    size: int
 
-    Returns
-    -------
-    (disc, partner, regions replaced, vertices appended); vertices ``0..n-1`` are unchanged.
-    """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
 
+def _triangle_keys(faces: np.ndarray, size: int) -> np.ndarray:
+    """(m,) one integer per triangle (m, 3) of vertex numbers below ``size``, whatever its
+    corner order."""
+    return np.sort(faces, axis=1) @ np.array([size * size, size, 1])
+
+
+def _contact_patch(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
+                   vertebra: SurfaceMesh, partner: np.ndarray) -> _ContactPatch | None:
+    """Both triangulations of the shared patch (:class:`_ContactPatch`); None when the
+    vertebra has no ``outside_label`` or the disc shares no vertex with it."""
     n = len(disc.vertices)
     shared = (disc.vertex_data["interface"] == 1) & \
         (disc.vertex_data["interface_vertebra"] == vertebra_label)
     facing = vertebra.vertex_data.get("outside_label")
     if facing is None or not shared.any():
-        return disc, partner, 0, 0
+        return None
     to_disc = np.full(len(vertebra.vertices), -1, dtype=np.int64)
     to_disc[partner[shared]] = np.flatnonzero(shared)
     facing = np.asarray(facing) == disc_label
@@ -521,15 +520,25 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     theirs = to_disc[vertebra.faces[_all_corners(facing, vertebra.faces)]][:, ::-1]
     if np.any(theirs < 0):
         theirs = theirs[(theirs >= 0).all(axis=1)]
-    size = n + len(extra)
-    key_ours = np.sort(ours, axis=1) @ np.array([size * size, size, 1])
-    key_theirs = np.sort(theirs, axis=1) @ np.array([size * size, size, 1])
-    ours_only = ours[~in_sorted(key_ours, np.sort(key_theirs, kind="stable"))]
-    theirs_only = theirs[~in_sorted(key_theirs, np.sort(key_ours, kind="stable"))]
-    if len(ours_only) == 0 and len(theirs_only) == 0:
-        return disc, partner, 0, 0
-    candidates = np.concatenate([ours_only, theirs_only])
-    side = np.r_[np.zeros(len(ours_only), bool), np.ones(len(theirs_only), bool)]
+    return _ContactPatch(ours, theirs, extra, n + len(extra))
+
+
+def _differing_triangles(patch: _ContactPatch) -> tuple[np.ndarray, np.ndarray]:
+    """The triangles of ``patch.ours`` the vertebra lacks and of ``patch.theirs`` the disc
+    lacks, (a', 3) and (b', 3)."""
+    key_ours = _triangle_keys(patch.ours, patch.size)
+    key_theirs = _triangle_keys(patch.theirs, patch.size)
+    ours_only = patch.ours[~in_sorted(key_ours, np.sort(key_theirs, kind="stable"))]
+    theirs_only = patch.theirs[~in_sorted(key_theirs, np.sort(key_ours, kind="stable"))]
+    return ours_only, theirs_only
+
+
+def _edge_connected_regions(candidates: np.ndarray, size: int) -> np.ndarray:
+    """(m,) region label of each triangle of ``candidates`` (m, 3): triangles sharing an edge,
+    directly or through others, have one label (labels in order of the lowest triangle)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     edges = np.sort(np.concatenate([candidates[:, [0, 1]], candidates[:, [1, 2]],
                                     candidates[:, [2, 0]]]), axis=1)
     _, edge_id = np.unique(edges[:, 0] * size + edges[:, 1], return_inverse=True)
@@ -539,7 +548,17 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     face_id = np.tile(np.arange(len(candidates)), 3)
     incidence = coo_matrix((np.ones(len(face_id)), (face_id, len(candidates) + edge_id)),
                            shape=(nodes, nodes))
-    component = connected_components(incidence, directed=False)[1][:len(candidates)]
+    return connected_components(incidence, directed=False)[1][:len(candidates)]
+
+
+def _region_swaps(candidates: np.ndarray, side: np.ndarray, component: np.ndarray
+                  ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Which disc triangles to remove and which vertebra triangles to add, region by region.
+
+    ``side`` (m,) bool: True for the vertebra's triangles among ``candidates``. A region is
+    swapped whole when :func:`_swappable`; a region touching the rim (not swappable whole)
+    swaps the quads inside it that match. Returns the lists ``remove`` and ``add`` of (k, 3)
+    arrays, pairwise."""
     remove, add = [], []
     for c in np.unique(component):
         mine, other = candidates[(component == c) & ~side], candidates[(component == c) & side]
@@ -554,20 +573,30 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
                 if _swappable(mine_quads[quad], other_quads[quad]):
                     remove.append(mine_quads[quad])
                     add.append(other_quads[quad])
-    if not add:
-        return disc, partner, 0, 0
-    drop = in_sorted(np.sort(disc.faces, axis=1) @ np.array([size * size, size, 1]),
-                      np.sort(np.sort(np.concatenate(remove), axis=1)
-                              @ np.array([size * size, size, 1]), kind="stable"))
-    faces = np.concatenate([disc.faces[~drop], np.concatenate(add)])
+    return remove, add
+
+
+def _swapped_faces(faces: np.ndarray, remove: list[np.ndarray], add: list[np.ndarray], n: int,
+                   size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``faces`` (m, 3) of the disc's ``n`` vertices without ``remove`` and with ``add``,
+    the patch numbers ``>= n`` they use renumbered ``n, n + 1, ...`` in increasing order.
+    Returns the faces and ``used`` (k,): the patch numbers taken, in that order."""
+    drop = in_sorted(_triangle_keys(faces, size),
+                     np.sort(_triangle_keys(np.concatenate(remove), size), kind="stable"))
+    faces = np.concatenate([faces[~drop], np.concatenate(add)])
     used = np.unique(faces[faces >= n])
     renumber = np.full(size, -1, dtype=np.int64)
     renumber[:n] = np.arange(n)
     renumber[used] = n + np.arange(len(used))
-    faces = renumber[faces]
-    if not closed_and_oriented(faces):
-        return disc, partner, 0, 0
-    appended = extra[used - n]
+    return renumber[faces], used
+
+
+def _with_appended_vertices(disc: SurfaceMesh, vertebra: SurfaceMesh, faces: np.ndarray,
+                            appended: np.ndarray, vertebra_label: int) -> SurfaceMesh:
+    """The disc with ``faces`` and the vertebra's vertices ``appended`` (k,) after its own:
+    shared (``interface`` 1, ``interface_vertebra`` the vertebra), ``outside_label`` the
+    vertebra, ``edge_axis`` 3, other properties 0."""
+    n = len(disc.vertices)
     vertices = np.concatenate([disc.vertices, vertebra.vertices[appended]])
     data = {}
     for name, values in disc.vertex_data.items():
@@ -579,8 +608,57 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
         data["outside_label"][n:] = vertebra_label
     if "edge_axis" in data:
         data["edge_axis"][n:] = 3
-    partner = np.concatenate([partner, appended])
-    return SurfaceMesh(vertices, faces, data), partner, len(add), len(appended)
+    return SurfaceMesh(vertices, faces, data)
+
+
+def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
+                          vertebra: SurfaceMesh, partner: np.ndarray
+                          ) -> tuple[SurfaceMesh, np.ndarray, int, int]:
+    """Give the disc the vertebra's own triangles on their shared contact patch.
+
+    Disc triangles whose corners are all shared with ``vertebra`` and vertebra triangles
+    whose corners all face the disc (``outside_label == disc_label``) differ in a few places
+    (marching-cubes ambiguities resolved differently, cube-centre vertices on one side only).
+    Each connected region of differing triangles is replaced by the vertebra's triangles
+    (reversed, so they face out of the disc) when both have the same oriented boundary and
+    no disc vertex is left unused; vertebra vertices it needs are appended to the disc
+    (shared, ``interface`` 1, ``edge_axis`` 3). The result is kept only if the whole disc is
+    still closed, manifold and consistently oriented; otherwise the disc is returned as is.
+
+    Steps: both triangulations in one numbering (:func:`_contact_patch`), the triangles
+    only one side has (:func:`_differing_triangles`), their edge-connected regions
+    (:func:`_edge_connected_regions`), the swaps per region (:func:`_region_swaps`), the
+    swapped faces (:func:`_swapped_faces`), the check, the appended vertices
+    (:func:`_with_appended_vertices`).
+
+    Parameters
+    ----------
+    disc : smoothed disc with vertex properties ``interface`` and ``interface_vertebra``.
+    vertebra : the smoothed vertebra (vertex property ``outside_label``).
+    partner : (n,) vertebra vertex index of each disc vertex (-1 where none).
+
+    Returns
+    -------
+    (disc, partner, regions replaced, vertices appended); vertices ``0..n-1`` are unchanged.
+    """
+    n = len(disc.vertices)
+    patch = _contact_patch(disc, disc_label, vertebra_label, vertebra, partner)
+    if patch is None:
+        return disc, partner, 0, 0
+    ours_only, theirs_only = _differing_triangles(patch)
+    if len(ours_only) == 0 and len(theirs_only) == 0:
+        return disc, partner, 0, 0
+    candidates = np.concatenate([ours_only, theirs_only])
+    side = np.r_[np.zeros(len(ours_only), bool), np.ones(len(theirs_only), bool)]
+    remove, add = _region_swaps(candidates, side, _edge_connected_regions(candidates, patch.size))
+    if not add:
+        return disc, partner, 0, 0
+    faces, used = _swapped_faces(disc.faces, remove, add, n, patch.size)
+    if not closed_and_oriented(faces):
+        return disc, partner, 0, 0
+    appended = patch.extra[used - n]
+    mesh = _with_appended_vertices(disc, vertebra, faces, appended, vertebra_label)
+    return mesh, np.concatenate([partner, appended]), len(add), len(appended)
 
 
 def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
