@@ -132,6 +132,7 @@ discs:
       max_displacement_voxels: null
       penetration_tolerance: 0.05
       repair_rounds: 0
+      unfold_steps: 20
       conform_faces: false
       relax_iterations: 0
       relax_step: 0.8
@@ -149,6 +150,9 @@ discs:
       max_displacement_voxels: 0.5
       penetration_tolerance: 0.05
       repair_rounds: 3
+      # then flipped or zero-area faces are unfolded: half of these steps halve their free
+      # corners' move from raw, the rest take Laplace steps (conforming only)
+      unfold_steps: 20
       conform_faces: true
       # the same quality step on the disc's own vertices (shared nodes held); 0: off
       relax_iterations: 6

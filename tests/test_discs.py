@@ -421,3 +421,35 @@ def test_shared_vertebra_indexes_give_the_same_disc(tptbox, preset):
             for a, b in zip(shared[1], alone[1]):
                 assert np.array_equal(a.vertebra_vertex, b.vertebra_vertex)
     assert "scene" in vars(indexes[6]) and "scene" not in vars(stale[6])
+
+
+def test_unfold_steps_come_from_the_config_and_undo_a_fold():
+    from spineflow.discs.conforming import _unfold
+    from spineflow.io.ply import SurfaceMesh
+    from spineflow.smoothing.kernels import uniform_laplacian
+
+    config = default_config()
+    assert DiscParams.from_config(config).unfold_steps == 20
+    config["discs"]["presets"]["default"]["unfold_steps"] = 4
+    assert DiscParams.from_config(config).unfold_steps == 4
+    config["discs"]["presets"]["default"]["unfold_steps"] = -1
+    with pytest.raises(ValueError, match="rounds must be >= 0"):
+        DiscParams.from_config(config)
+    # a 5 x 5 grid (1 mm) whose middle vertex is pushed 1.6 mm across its neighbours
+    x, y = np.meshgrid(np.arange(5.0), np.arange(5.0), indexing="ij")
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(25)], axis=1)
+    index = np.arange(25).reshape(5, 5)
+    a, b, c, d = index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    raw = SurfaceMesh(vertices, faces)
+    folded = vertices.copy()
+    folded[12, 0] += 1.6
+    free = np.zeros(25, dtype=bool)
+    free[12] = True
+    average = uniform_laplacian(vertex_adjacency(faces, 25))
+    kept, moved, bad = _unfold(folded.copy(), raw, average, free, 0)
+    assert (moved, bad) == (0, 2) and np.array_equal(kept, folded)   # two faces turned over
+    fixed, moved, bad = _unfold(folded.copy(), raw, average, free, 20)
+    assert (moved, bad) == (1, 0)
+    assert 0 < fixed[12, 0] - 2.0 < 1.0   # pulled back toward raw, no further than needed

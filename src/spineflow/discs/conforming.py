@@ -84,6 +84,9 @@ class DiscParams:
         from its raw position along every voxel axis, in voxels (None: unbounded).
     penetration_tolerance : depth in mm inside a vertebra that counts as penetration.
     repair_rounds : ``conforming`` only: project-and-resmooth rounds against penetration.
+    unfold_steps : ``conforming`` only: steps of undoing flipped or zero-area faces (the
+        first half move their free corners halfway back to raw, the rest take local
+        Laplace steps; :func:`_unfold`).
     conform_faces : ``conforming`` only: where the disc's contact triangles differ from the
         vertebra's (about 0.5 % of them, from marching-cubes ambiguities), take the
         vertebra's triangles, appending its cube-centre vertices to the disc, so both
@@ -107,6 +110,7 @@ class DiscParams:
     max_displacement_voxels: float | None
     penetration_tolerance: float
     repair_rounds: int
+    unfold_steps: int
     conform_faces: bool
     relax_iterations: int
     relax_step: float
@@ -121,7 +125,8 @@ class DiscParams:
             raise ValueError(f"disc method must be one of {METHODS}, got {self.method!r}")
         if not self.taubin_lambda > 0 or not self.taubin_mu < -self.taubin_lambda:
             raise ValueError("Taubin needs lambda > 0 and mu < -lambda")
-        if min(self.iterations, self.post_iterations, self.repair_rounds) < 0:
+        if min(self.iterations, self.post_iterations, self.repair_rounds,
+               self.unfold_steps) < 0:
             raise ValueError("iterations and rounds must be >= 0")
         if self.dilation <= -1:
             raise ValueError("dilation must be > -1")
@@ -170,6 +175,7 @@ _PRESET_SCHEMA = {
                                     "maximum": 10},
         "penetration_tolerance": {"type": "number", "minimum": 0, "maximum": 10},
         "repair_rounds": {"type": "integer", "minimum": 0, "maximum": 100},
+        "unfold_steps": {"type": "integer", "minimum": 0, "maximum": 10000},
         "conform_faces": {"type": "boolean"},
         "relax_iterations": {"type": "integer", "minimum": 0},
         "relax_step": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
@@ -348,7 +354,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     info.repair_rounds = rounds
     info.projected_vertices = int(projected.sum())
     smoothed, info.unfolded_vertices, info.bad_faces = _unfold(smoothed, raw, average,
-                                                                     ~pinned)
+                                                               ~pinned, params.unfold_steps)
     return smoothed, interface, owner, partner, pinned
 
 
@@ -392,7 +398,7 @@ def _bad_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray
             | zero_area_mask(0.5 * np.linalg.norm(normals, axis=1)))
 
 
-def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int = 20):
+def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int):
     """Undo flipped or zero-area faces by moving their free corners back toward raw.
 
     Each step halves the free corners' displacement from raw; after ``steps // 2`` steps
