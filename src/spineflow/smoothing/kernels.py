@@ -67,7 +67,7 @@ def taubin_smooth(vertices: np.ndarray, average: sp.csr_matrix, lamb: float, mu:
     return smoothed
 
 
-def hc_laplace_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int = 10,
+def hc_laplace_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,
                       beta: float = 0.5) -> np.ndarray:
     """HC Laplace (Vollmer et al.) as MeshLab's ``apply_coord_hc_laplacian_smoothing``.
 
@@ -75,7 +75,8 @@ def hc_laplace_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int =
     holds the edge, as VCG counts them), ``d = A (m - q)``, then
     ``q <- m - beta (m - q) + (1 - beta) d``; VCG's beta is 0.5. Equal to pymeshlab's filter
     called ``iterations`` times to float rounding (tested). The paper's conventional
-    baseline is 10 iterations. Returns new vertices (n, 3), world mm.
+    baseline is 10 iterations (config ``smoothing.presets.conventional.hc_iterations``).
+    Returns new vertices (n, 3), world mm.
     """
     counts = face_edge_counts(faces, len(vertices))
     average = (sp.diags(1.0 / np.asarray(counts.sum(axis=1)).ravel()) @ counts).tocsr()
