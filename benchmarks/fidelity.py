@@ -214,30 +214,36 @@ def _preset(preset: str, overrides: dict | None = None) -> Callable[[Meshes, Lab
     return run
 
 
-def fe_boundaries(raw: Meshes, label_map: LabelMap) -> Meshes:
-    """The FE model's vertebra surfaces: ``default`` vertebra and disc smoothing, then
-    :func:`spineflow.fe.stage.build_model` (TetGen per structure, surface slivers peeled);
-    each vertebra scored on the boundary triangles of its own tetrahedra."""
-    import tempfile
+def _fe(overrides: dict | None = None) -> Callable[[Meshes, LabelMap], Meshes]:
+    def run(raw: Meshes, label_map: LabelMap) -> Meshes:
+        import tempfile
 
-    from spineflow.fe.check import boundary_faces
-    from spineflow.fe.stage import build_model
-    from spineflow.pipeline import _smooth_structures, read_meshes
+        from spineflow.fe.check import boundary_faces
+        from spineflow.fe.stage import build_model
+        from spineflow.pipeline import _smooth_structures, read_meshes
 
-    with tempfile.TemporaryDirectory() as folder:
-        out = [Path(folder) / name for name in ("smoothed", "conventional", "interfaces")]
-        for path in out:
-            path.mkdir()
-        _smooth_structures(raw, label_map.affine, {}, {"structures": {}}, *out)
-        mesh, _, _ = build_model(read_meshes(out[0]))
-    result = {}
-    for label, name in mesh.names.items():
-        if name not in raw or label >= 100:
-            continue
-        faces, _ = boundary_faces(mesh, label)
-        used, local = np.unique(faces, return_inverse=True)
-        result[name] = SurfaceMesh(mesh.nodes[used], local.reshape(-1, 3))
-    return result
+        with tempfile.TemporaryDirectory() as folder:
+            out = [Path(folder) / name for name in ("smoothed", "conventional", "interfaces")]
+            for path in out:
+                path.mkdir()
+            _smooth_structures(raw, label_map.affine, {}, {"structures": {}}, *out)
+            mesh, _, _ = build_model(read_meshes(out[0]), {**FE_OVERRIDES, **(overrides or {})})
+        result = {}
+        for label, name in mesh.names.items():
+            if name not in raw or label >= 100:
+                continue
+            faces, _ = boundary_faces(mesh, label)
+            used, local = np.unique(faces, return_inverse=True)
+            result[name] = SurfaceMesh(mesh.nodes[used], local.reshape(-1, 3))
+        return result
+    run.__doc__ = ("The FE model's vertebra surfaces: ``default`` vertebra and disc smoothing, then "
+                   "spineflow.fe.stage.build_model (remeshing to fe.element_size_mm, TetGen per "
+                   f"structure) with fe overrides {overrides or {}}; each vertebra scored on the "
+                   "boundary triangles of its own tetrahedra.")
+    return run
+
+
+FE_OVERRIDES: dict = {}  # --fe-element-size / --fe-hausdorff set these for every fe method
 
 
 METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
@@ -249,7 +255,8 @@ METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
     "paper": _preset("paper"),
     "default_no_relax": _preset("default", {"relax_iterations": 0}),
     "default": _preset("default"),
-    "fe": fe_boundaries,
+    "fe": _fe(),
+    "fe_smoothed_triangles": _fe({"element_size_mm": None}),
 }
 
 
@@ -321,7 +328,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="give every endplate rim a sharp osteophyte this long (0: none)")
     parser.add_argument("--seeds", type=int, default=1,
                         help="phantoms per case (seeds: the case's seed, +10, +20, ...)")
+    parser.add_argument("--fe-element-size", type=float, default=None,
+                        help="fe.element_size_mm of the fe method (default: config.yaml's)")
+    parser.add_argument("--fe-hausdorff", type=float, default=None,
+                        help="fe.remesh.hausdorff_fraction of the fe method (default: config.yaml's)")
     args = parser.parse_args(argv)
+    if args.fe_element_size is not None:
+        FE_OVERRIDES["element_size_mm"] = args.fe_element_size
+    if args.fe_hausdorff is not None:
+        FE_OVERRIDES["remesh"] = {"hausdorff_fraction": args.fe_hausdorff}
     methods = {name: METHODS[name] for name in args.methods.split(",")}
     levels = tuple(int(x) for x in args.levels.split(","))
     rows: list[dict] = []

@@ -224,7 +224,7 @@ def child_spineflow(spec: dict) -> dict:
     wall, cpu = time.perf_counter(), time.process_time()
     from spineflow.geometry._open3d import open3d  # as the smooth and QC stages import it
     open3d()
-    import spineflow.qc._kernels  # noqa: F401  (numba and its cached kernels, by the QC stage)
+    import spineflow.geometry._kernels  # noqa: F401  (numba and its cached kernels, by the QC stage)
     import spineflow.discs.conforming as discs
     import spineflow.pipeline as pipeline
     import spineflow.report  # noqa: F401  (imported by the QC and report stages)

@@ -218,6 +218,21 @@ fe:
   enabled: true
   element: C3D4            # or C3D10 (quadratic, midside nodes shared along interfaces)
   tetgen_switches: pq1.5/10YQ   # must keep the surface (Y)
+  # element_size_mm: target edge length (mm) of the FE model's surfaces; the FE stage remeshes
+  # all surfaces of a subject together to it (contact patches once, rims kept), the smoothed
+  # meshes stay as they are. A number or a level table (rows {labels: [first, last], value}
+  # by vertebra label; a disc takes the level of the vertebra above it); null keeps the
+  # smoothed triangles (voxel-sized elements).
+  element_size_mm: 2.25
+  remesh:                  # MMGS surface remeshing to element_size_mm
+    hausdorff_fraction: 0.2  # largest distance to the smoothed surface MMGS aims at, x size
+    gradation: 1.3         # largest size ratio of adjacent edges
+    min_size_mm: 0.3       # shortest edge (thin walls, curvature, repairs)
+    thin_wall_factor: 1.0  # a vertex's size is at most this times its wall thickness or gap
+    ridge_angle_deg: 45.0  # edges sharper than this stay ridges
+    repair_rounds: 4       # rounds keeping the smoothed triangles around crossings
+    repair_radius_mm: 3.0  # kept within this distance (x the round) of a crossing
+  models: [stack, segments]  # stack: all structures in fe/; segments: fe/segment-<upper>-<lower>/
   peel_slivers_below_deg: 10.0  # remove flat tets on free surfaces below this angle (0: off)
   check_tolerance_mm: 0.001     # a boundary triangle this close to another structure is contact
   min_shared_fraction: 0.999    # the pre-solver check fails a contact below this shared area

@@ -131,10 +131,7 @@ def test_mri_model_is_conforming_and_written(mri_fe):
 
 def test_mri_model_solves_in_equilibrium(mri_fe):
     folder, _ = mri_fe
-    from spineflow.fe.assembly import assemble
-    from spineflow.fe.tetra import tetrahedralise
-
-    mesh = tetrahedralise(assemble(read_meshes(folder / "smoothed")), SMALL["tetgen_switches"])
+    mesh, _, _ = build_model(read_meshes(folder / "smoothed"), SMALL)  # the stage's model
     case = load_case(mesh, SMALL["load_n"])
     assert (folder / "fe" / "model.inp").is_file()
     _solve_and_check(folder / "fe" / "model.inp", mesh, case)

@@ -15,7 +15,7 @@ import qc_reference as reference
 from spineflow.geometry.measures import face_normals, vertex_normals
 from spineflow.io.labels import load_label_map
 from spineflow.meshing.surfaces import structure_surfaces
-from spineflow.qc import _kernels
+from spineflow.geometry import _kernels
 from spineflow.qc import metrics as qc
 from spineflow.qc.curvature import mean_curvature, ring_neighbourhood
 from spineflow.smoothing.kernels import hc_laplace_smooth

@@ -65,7 +65,7 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
         smoothed.set_index("structure")["fe_tets"].to_dict()
     # VerSe has no discs: a mesh, but no stack to compress
     verse_fe = json.loads((work / "results" / "verse" / "fe" / "manifest.json").read_text())
-    assert verse_fe["status"] == "ok" and verse_fe["model"].startswith("no model.inp")
+    assert verse_fe["status"] == "ok" and verse_fe["model"]["load_case"].startswith("no model.inp")
     # nothing half written anywhere
     assert not list(work.rglob("*.tmp"))
     # the cohort report lists the failures; Snakemake's own report embeds it

@@ -37,6 +37,37 @@ properties:
       enabled: {type: boolean}
       element: {enum: [C3D4, C3D10]}
       tetgen_switches: {type: string, pattern: "Y"}
+      element_size_mm:
+        anyOf:
+          - {type: "null"}
+          - {type: number, exclusiveMinimum: 0}
+          - type: array
+            minItems: 1
+            items:
+              type: object
+              additionalProperties: false
+              required: [labels, value]
+              properties:
+                labels: {type: array, items: {type: integer}, minItems: 2, maxItems: 2}
+                value: {type: number, exclusiveMinimum: 0}
+      remesh:
+        type: object
+        additionalProperties: false
+        properties:
+          hausdorff_fraction: {type: number, exclusiveMinimum: 0, maximum: 1}
+          gradation: {type: number, minimum: 1}
+          min_size_mm: {type: number, exclusiveMinimum: 0}
+          thin_wall_factor: {type: number, exclusiveMinimum: 0}
+          ridge_angle_deg: {type: number, exclusiveMinimum: 0, maximum: 180}
+          repair_rounds: {type: integer, minimum: 0}
+          repair_radius_mm: {type: number, exclusiveMinimum: 0}
+        required: [hausdorff_fraction, gradation, min_size_mm, thin_wall_factor, ridge_angle_deg,
+                   repair_rounds, repair_radius_mm]
+      models:
+        type: array
+        minItems: 1
+        uniqueItems: true
+        items: {enum: [stack, segments]}
       peel_slivers_below_deg: {type: number, minimum: 0, maximum: 60}
       check_tolerance_mm: {type: number, exclusiveMinimum: 0}
       min_shared_fraction: {type: number, minimum: 0, maximum: 1}

@@ -26,11 +26,21 @@ def min_dihedral_deg(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return smallest
 
 
+def tet_edge_lengths_mm(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(E, 6) lengths (mm) of the six corner edges of each tet (corners (E, >=4))."""
+    corners = nodes[tets[:, :4]]
+    pairs = ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))
+    return np.stack([np.linalg.norm(corners[:, a] - corners[:, b], axis=1) for a, b in pairs],
+                    axis=1)
+
+
 def quality_rows(mesh: TetMesh, subject: str = "") -> list[dict]:
-    """One FE QC row per structure: ``tets``, ``fe_min_dihedral_deg``, ``fe_pct_below_10deg``,
-    ``fe_pct_below_5deg``, ``fe_inverted`` (signed volume <= 0 in the written order),
-    plus a ``structure == 'all'`` row for the whole mesh."""
+    """One FE QC row per structure: ``tets``, ``fe_edge_mean_mm`` / ``fe_edge_max_mm`` (mean
+    and longest corner-to-corner edge of its tets, mm), ``fe_min_dihedral_deg``,
+    ``fe_pct_below_10deg``, ``fe_pct_below_5deg``, ``fe_inverted`` (signed volume <= 0 in
+    the written order), plus a ``structure == 'all'`` row for the whole mesh."""
     angles = min_dihedral_deg(mesh.nodes, mesh.elements)
+    lengths = tet_edge_lengths_mm(mesh.nodes, mesh.elements)
     volumes = signed_volumes(mesh.nodes, mesh.elements)
     rows = []
     groups = [(mesh.names[label], mesh.labels == label) for label in sorted(mesh.names)]
@@ -46,5 +56,7 @@ def quality_rows(mesh: TetMesh, subject: str = "") -> list[dict]:
             "fe_pct_below_5deg": 100.0 * float((angles[mask] < 5.0).mean()) if count else 0.0,
             "fe_inverted": int((volumes[mask] <= 0).sum()),
             "fe_volume_mm3": float(volumes[mask].sum()),
+            "fe_edge_mean_mm": float(lengths[mask].mean()) if count else float("nan"),
+            "fe_edge_max_mm": float(lengths[mask].max()) if count else float("nan"),
         })
     return rows

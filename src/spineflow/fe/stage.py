@@ -22,8 +22,9 @@ from ..stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, wr
 log = logging.getLogger("spineflow")
 
 QUALITY_COLUMNS = ("subject", "structure", "fe_element_type", "fe_tets", "fe_nodes",
+                   "fe_edge_mean_mm", "fe_edge_max_mm",
                    "fe_min_dihedral_deg", "fe_pct_below_10deg", "fe_pct_below_5deg",
-                   "fe_inverted", "fe_volume_mm3", "fe_shared_fraction")
+                   "fe_inverted", "fe_volume_mm3", "fe_shared_fraction", "fe_files_mb")
 
 
 def fe_settings(config: dict | None) -> dict:
@@ -59,6 +60,10 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "",
                 raw: dict | None = None):
     """Surfaces ``{name: SurfaceMesh}`` -> (checked :class:`TetMesh`, assembly, check report).
 
+    With ``element_size_mm`` set, the assembled surfaces are first remeshed to that size
+    (:func:`spineflow.fe.remesh.remesh_assembly`; its record in
+    ``assembly.records["remesh"]``); null keeps the smoothed triangles.
+
     When TetGen rejects a smoothed vertebra (it checks self-intersection more strictly than
     the QC) and ``raw`` (the raw meshes) is given, that vertebra is meshed from its raw
     surface (:func:`raw_vertebra_fallback`), recorded in ``assembly.records["raw_fallback"]``.
@@ -68,13 +73,18 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "",
     """
     from .assembly import assemble
     from .check import check_conforming
+    from .remesh import RemeshSettings, remesh_assembly
     from .tetra import TetGenRejected, tetrahedralise
 
     settings = fe_settings(config)
+    remesh = RemeshSettings.from_config(settings) if settings["element_size_mm"] else None
     surfaces = dict(surfaces)
     fallbacks: list[str] = []
     while True:
         assembly = assemble(surfaces)
+        if remesh is not None:
+            assembly, record = remesh_assembly(assembly, remesh)
+            assembly.records["remesh"] = record
         try:
             mesh = tetrahedralise(assembly, settings["tetgen_switches"],
                                   order=2 if settings["element"] == "C3D10" else 1,
@@ -116,6 +126,32 @@ def read_quality_csv(path: str | os.PathLike) -> list[dict]:
     return rows
 
 
+def write_model(folder: Path, mesh, settings: dict, subject: str, vtu: bool = False) -> dict:
+    """``mesh.inp`` and ``model.inp`` (and ``mesh.vtu``) of one model into ``folder``
+    (created); returns its record: load case, tets, nodes, file sizes (MB)."""
+    from .writers import load_case, write_mesh_inp, write_model_inp, write_vtu
+
+    folder.mkdir(parents=True, exist_ok=True)
+    write_mesh_inp(folder / "mesh.inp", mesh, subject)
+    record: dict = {"tets": int(len(mesh.elements)), "nodes": int(len(mesh.nodes)),
+                    "structures": [mesh.names[label] for label in sorted(mesh.names)]}
+    try:
+        case = load_case(mesh, settings["load_n"])
+    except ValueError as error:
+        record["load_case"] = f"no model.inp: {error}"
+    else:
+        write_model_inp(folder / "model.inp", mesh, case, settings["materials"], subject)
+        record.update(fixed=mesh.names[case.fixed], loaded=mesh.names[case.loaded],
+                      axis=case.axis, load_n=case.force_n, held=case.held)
+    if vtu:
+        write_vtu(folder / "mesh.vtu", mesh)
+    sizes = {path.name: path.stat().st_size for path in sorted(folder.iterdir())
+             if path.suffix in (".inp", ".vtu")}
+    record["files_mb"] = round(sum(sizes.values()) / 1e6, 3)
+    record["file_bytes"] = sizes
+    return record
+
+
 def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str | os.PathLike,
                config: dict | None = None) -> dict:
     """Build, check and write one subject's FE model (see the module docstring)."""
@@ -124,7 +160,6 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
     from .assembly import AssemblyError
     from .check import InterfaceError
     from .quality import quality_rows
-    from .writers import load_case, write_mesh_inp, write_model_inp, write_vtu
 
     settings = fe_settings(config)
     upstream = read_manifest(smoothed_folder)
@@ -156,19 +191,20 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
                     fractions = shared.get(label) if label is not None else \
                         [p["shared_fraction"] for p in report["pairs"].values()]
                     row["fe_shared_fraction"] = min(fractions) if fractions else ""
-                write_mesh_inp(folder / "mesh.inp", mesh, subject)
-                try:
-                    case = load_case(mesh, settings["load_n"])
-                except ValueError as error:
-                    manifest["model"] = f"no model.inp: {error}"
-                else:
-                    write_model_inp(folder / "model.inp", mesh, case, settings["materials"],
-                                    subject)
-                    manifest["model"] = {"fixed": mesh.names[case.fixed],
-                                         "loaded": mesh.names[case.loaded],
-                                         "axis": case.axis, "load_n": case.force_n,
-                                         "held": case.held}
-                write_vtu(folder / "mesh.vtu", mesh)
+                models = {}
+                if "stack" in settings["models"]:
+                    models["stack"] = write_model(folder, mesh, settings, subject, vtu=True)
+                if "segments" in settings["models"]:
+                    from .segments import segment_meshes
+
+                    for name, segment in segment_meshes(mesh).items():
+                        models[name] = write_model(folder / name, segment, settings,
+                                                   f"{subject} {name}")
+                files_mb = round(sum(m["files_mb"] for m in models.values()), 3)
+                for row in rows:
+                    row["fe_files_mb"] = files_mb
+                manifest["model"] = models.pop("stack", "not written (fe.models)")
+                manifest["segments"] = models
                 write_quality_csv(folder / "quality.csv", rows)
                 write_json(folder / "interfaces.json", report)
                 manifest.update(

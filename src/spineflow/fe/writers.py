@@ -114,7 +114,7 @@ class LoadCase:
     held: list[str]
 
 
-def _order_key(label: int) -> float:
+def craniocaudal_key(label: int) -> float:
     from ..io.labels import CRANIOCAUDAL_ORDER
 
     vertebra = label - 100 if label >= 100 else label
@@ -141,7 +141,7 @@ def load_case(mesh: TetMesh, force_n: float) -> LoadCase:
     piece = element_components(mesh)
     main = np.bincount(piece).argmax()
     in_main = piece == main
-    vertebrae = sorted({int(x) for x in mesh.labels[in_main] if x < 100}, key=_order_key)
+    vertebrae = sorted({int(x) for x in mesh.labels[in_main] if x < 100}, key=craniocaudal_key)
     if len(vertebrae) < 2:
         raise ValueError("no two vertebrae bonded through a disc: no stack to compress")
     loaded, fixed = vertebrae[0], vertebrae[-1]

@@ -9,7 +9,7 @@ convex (a sphere of radius R gives +1/R), negative where concave.
 pymeshlab's 'Quadric Fitting' filter computes the same quantity but crashed
 (``double free or corruption``) on raw marching-cubes meshes of the TPTBox CT sample
 here, so spineflow fits the quadrics itself. The per-vertex normal equations are summed by a
-compiled loop (:func:`spineflow.qc._kernels.quadric_normal_equations`, numba) in the order the
+compiled loop (:func:`spineflow.geometry._kernels.quadric_normal_equations`, numba) in the order the
 earlier vectorised numpy code summed them, so the curvatures are the same to the bit.
 """
 
@@ -77,7 +77,7 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2,
     (n,) float64: +1/R on a sphere of radius R; NaN where a vertex has fewer than five
     neighbours or the fit is degenerate (unreferenced vertices included).
     """
-    from ._kernels import quadric_normal_equations  # numba, imported by the stages that fit
+    from ..geometry._kernels import quadric_normal_equations  # numba, imported by the stages that fit
 
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)

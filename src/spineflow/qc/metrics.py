@@ -100,14 +100,14 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
     (:func:`spineflow.geometry.intersection.faces_intersect`). Returns the number of faces
     with at least one confirmed crossing.
 
-    A compiled grid search (:func:`spineflow.qc._kernels.crossing_candidate_pairs`) first lists
+    A compiled grid search (:func:`spineflow.geometry._kernels.crossing_candidate_pairs`) first lists
     every pair of faces with overlapping bounding boxes that a loosened form of the exact test
     keeps; only when there is one is pymeshlab asked, and the exact test then runs on those
     pairs whose two faces pymeshlab selected. The count is the one pymeshlab's candidates and
     the exact test give over all pairs; a mesh without crossings (nearly every mesh) never
     reaches pymeshlab.
     """
-    from ._kernels import crossing_candidate_pairs  # numba: only the QC stage compiles it
+    from ..geometry._kernels import crossing_candidate_pairs  # numba: compiled on first use
 
     if len(faces) < 2:
         return 0

@@ -326,8 +326,9 @@ def _subjects_html(records: list[SubjectRecord], anchors: dict[str, str], max_ro
 
 def fe_summary(metrics: pd.DataFrame) -> dict | None:
     """One subject's FE model from the ``fe_*`` columns of its metrics (smoothed rows):
-    tets, smallest dihedral angle, tet-weighted % below 10 / 5 deg, inverted tets, worst
-    contact shared fraction, element type. None when the subject has no FE columns."""
+    tets, tet-weighted mean and longest edge (mm), smallest dihedral angle, tet-weighted %
+    below 10 / 5 deg, inverted tets, worst contact shared fraction, size of all model files
+    (stack and segments, MB), element type. None when the subject has no FE columns."""
     if "fe_tets" not in metrics.columns:
         return None
     rows = metrics[(metrics["variant"] == "smoothed") & metrics["fe_tets"].notna()]
@@ -340,9 +341,27 @@ def fe_summary(metrics: pd.DataFrame) -> dict | None:
             "pct_below_10deg": float((rows["fe_pct_below_10deg"] * tets).sum() / total),
             "pct_below_5deg": float((rows["fe_pct_below_5deg"] * tets).sum() / total),
             "inverted": int(rows["fe_inverted"].sum()),
+            "edge_mean_mm": _weighted(rows, "fe_edge_mean_mm", tets),
+            "edge_max_mm": _largest(rows, "fe_edge_max_mm"),
+            "files_mb": _largest(rows, "fe_files_mb"),
             "shared_fraction": float(shared.min()) if shared is not None and shared.notna().any()
             else None,
             "element": str(rows["fe_element_type"].iloc[0])}
+
+
+def _weighted(rows: pd.DataFrame, column: str, weights: pd.Series) -> float | None:
+    """Mean of ``column`` weighted by ``weights`` (None when the column is missing)."""
+    if column not in rows.columns:
+        return None
+    values = pd.to_numeric(rows[column], errors="coerce")
+    return float((values * weights).sum() / weights.sum()) if values.notna().all() else None
+
+
+def _largest(rows: pd.DataFrame, column: str) -> float | None:
+    if column not in rows.columns:
+        return None
+    values = pd.to_numeric(rows[column], errors="coerce")
+    return float(values.max()) if values.notna().any() else None
 
 
 def _fe_html(records: list[SubjectRecord], max_rows: int) -> str:
@@ -353,17 +372,22 @@ def _fe_html(records: list[SubjectRecord], max_rows: int) -> str:
         fe = record.fe
         if not fe:
             continue
-        cells = [f"{fe['tets']}", f"{fe['min_dihedral_deg']:.2f}", f"{fe['pct_below_10deg']:.2f}",
+        def number(key: str, digits: int) -> str:
+            return "-" if fe.get(key) is None else f"{fe[key]:.{digits}f}"
+        cells = [f"{fe['tets']}", number("edge_mean_mm", 2), number("edge_max_mm", 2),
+                 f"{fe['min_dihedral_deg']:.2f}", f"{fe['pct_below_10deg']:.2f}",
                  f"{fe['pct_below_5deg']:.2f}", f"{fe['inverted']}",
-                 "-" if fe["shared_fraction"] is None else f"{100 * fe['shared_fraction']:.3f}"]
+                 "-" if fe["shared_fraction"] is None else f"{100 * fe['shared_fraction']:.3f}",
+                 number("files_mb", 1)]
         body.append(f"<tr><td>{esc(record.subject)}</td><td>{esc(fe['element'])}</td>"
                     + "".join(f'<td class="num" data-v="{c}">{c}</td>' for c in cells) + "</tr>")
     if not body:
         return "<p>No FE models (the FE stage is off or built none).</p>"
     return ('<div class="scroll"><table class="sortable" id="fe-models"><thead><tr>'
-            "<th>subject</th><th>elements</th><th>tets</th><th>min dihedral (deg)</th>"
+            "<th>subject</th><th>elements</th><th>tets</th><th>edge mean (mm)</th>"
+            "<th>edge max (mm)</th><th>min dihedral (deg)</th>"
             "<th>% tets &lt; 10 deg</th><th>% tets &lt; 5 deg</th><th>inverted</th>"
-            "<th>contact area shared (%, worst pair)</th>"
+            "<th>contact area shared (%, worst pair)</th><th>model files (MB)</th>"
             f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>')
 
 
@@ -704,7 +728,9 @@ def render_page(title: str, source: str, notes: list[str] | None, summary: Repor
 {_subjects_html(records, shown.anchors, max_table_rows)}
 <h2 id="fe-models-summary">FE models</h2>
 <p>One conforming tetrahedral model per subject (<code>fe/mesh.inp</code>, <code>model.inp</code>,
-<code>mesh.vtu</code>); per-structure numbers are the <code>fe_*</code> columns of metrics.csv.</p>
+<code>mesh.vtu</code>) and one per motion segment (<code>fe/segment-&lt;upper&gt;-&lt;lower&gt;/</code>),
+surfaces remeshed to <code>fe.element_size_mm</code>; edge lengths are those of the tets (corner to
+corner); per-structure numbers are the <code>fe_*</code> columns of metrics.csv.</p>
 {_fe_html(records, max_table_rows)}
 <h2 id="views">3D views</h2>
 <p>{esc(three_d_note)} Left and right panels share the camera: selective smoothing (smoothed)

@@ -1,0 +1,351 @@
+"""Remesh a subject's assembled surfaces to an FE element size, conforming across contacts.
+
+The smoothed surfaces' triangles are as small as the voxels; a solver wants 1-2 mm
+elements. :func:`remesh_assembly` remeshes all structures of an
+:class:`~spineflow.fe.assembly.Assembly` together as one surface complex: every triangle
+is stored once, a disc-vertebra contact triangle belonging to both structures, so each
+contact patch is remeshed once and both structures keep using it, and the lines where
+patches meet (the endplate rims) stay polylines of the new mesh. The remesher is MMGS
+(MMG 5.8, LGPL-3.0, through ``mmgpy``), isotropic, with a per-vertex target size, a
+Hausdorff bound to the input surface, ridge detection and the rims kept as reference
+edges. Vertebrae that touch keep distinct nodes as in the assembly.
+
+The target size at a vertex is its structure's element size, reduced where the structure
+is thinner than that (ray-cast inward wall thickness) or where a bonded neighbour is that
+close (outward gap, at the rims), so that the two sides of a thin wall or gap do not
+cross. Where the new surface still crosses itself (or an adjacent structure), the input
+triangles around the crossings are kept as they are and the complex is remeshed again,
+up to ``repair_rounds`` times; then the structures still crossing keep all their input
+triangles. Crossings already in the input are kept as they are and not counted.
+
+All coordinates are world mm; vertices float64 (n, 3), triangles int64 (m, 3).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..io.labels import structure_name
+from ..levels import level_value
+from .assembly import Assembly, AssemblyError, StructureSurface, closed_and_oriented
+
+
+@dataclass(frozen=True)
+class RemeshSettings:
+    """How the FE stage remeshes surfaces (config ``fe``; sizes in mm).
+
+    Attributes
+    ----------
+    element_size_mm : scalar or level table (by vertebra label; a disc takes the level of
+        the vertebra above it): the target edge length.
+    hausdorff_fraction : largest distance of the new surface from the input surface MMGS
+        aims at, as a fraction of the patch's element size (a contact patch takes the
+        smaller of its two structures' sizes).
+    gradation : largest ratio of the sizes of adjacent edges.
+    min_size_mm : no edge is made shorter than this (thin walls, curvature, repairs).
+    thin_wall_factor : a vertex's size is at most this times the local wall thickness.
+    ridge_angle_deg : dihedral angle above which an edge is a ridge MMGS keeps.
+    repair_rounds : remeshing rounds that keep the input triangles around crossings.
+    repair_radius_mm : input triangles kept within this distance of a crossing (times
+        the round number).
+    """
+
+    element_size_mm: float | list
+    hausdorff_fraction: float
+    gradation: float
+    min_size_mm: float
+    thin_wall_factor: float
+    ridge_angle_deg: float
+    repair_rounds: int
+    repair_radius_mm: float
+
+    @classmethod
+    def from_config(cls, fe: Mapping) -> "RemeshSettings":
+        """From the ``fe`` config section (``element_size_mm`` and ``remesh``)."""
+        remesh = fe["remesh"]
+        return cls(element_size_mm=fe["element_size_mm"],
+                   hausdorff_fraction=float(remesh["hausdorff_fraction"]),
+                   gradation=float(remesh["gradation"]),
+                   min_size_mm=float(remesh["min_size_mm"]),
+                   thin_wall_factor=float(remesh["thin_wall_factor"]),
+                   ridge_angle_deg=float(remesh["ridge_angle_deg"]),
+                   repair_rounds=int(remesh["repair_rounds"]),
+                   repair_radius_mm=float(remesh["repair_radius_mm"]))
+
+    def size_mm(self, label: int) -> float:
+        """Element size (mm) of structure ``label`` (vertebra L or disc 100 + L)."""
+        level = label - 100 if label >= 100 else label
+        value = level_value(self.element_size_mm, level, "fe.element_size_mm")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise ValueError(f"fe.element_size_mm: must be > 0 (a number), got {value!r} "
+                             f"(label {label})")
+        return float(value)
+
+
+@dataclass
+class SurfaceComplex:
+    """All structure surfaces of a subject, each triangle once.
+
+    Attributes
+    ----------
+    points : (N, 3) float64 world mm.
+    triangles : (m, 3) int64 node ids, oriented outward of ``patches[ref - 1][0]``.
+    refs : (m,) int64 patch number (1-based) of each triangle.
+    patches : the structure labels of each patch: ``(L,)`` a structure's own surface,
+        ``(V, D)`` the contact of vertebra V and disc D (outward of the vertebra).
+    """
+
+    points: np.ndarray
+    triangles: np.ndarray
+    refs: np.ndarray
+    patches: list[tuple[int, ...]]
+
+    def structure_faces(self, label: int) -> np.ndarray:
+        """(k, 3) the closed surface of structure ``label``, outward, in node ids."""
+        parts = []
+        for ref, patch in enumerate(self.patches, start=1):
+            if label in patch:
+                faces = self.triangles[self.refs == ref]
+                parts.append(faces if patch[0] == label else faces[:, ::-1])
+        return np.concatenate(parts) if parts else np.zeros((0, 3), dtype=np.int64)
+
+
+def surface_complex(assembly: Assembly) -> SurfaceComplex:
+    """The assembly's surfaces as one complex (a shared contact triangle stored once)."""
+    size = len(assembly.points)
+    faces, owners = [], []
+    for surface in assembly.structures.values():  # vertebrae first
+        faces.append(surface.nodes[surface.faces])
+        owners.append(np.full(len(surface.faces), surface.label, dtype=np.int64))
+    faces, owners = np.concatenate(faces), np.concatenate(owners)
+    ordered = np.sort(faces, axis=1)
+    keys = (ordered[:, 0] * size + ordered[:, 1]) * size + ordered[:, 2]
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    holders: dict[int, list[int]] = {}
+    for index, owner in zip(inverse.tolist(), owners.tolist()):
+        holders.setdefault(index, []).append(owner)
+    patch_of: dict[tuple[int, ...], int] = {}
+    refs = np.empty(len(first), dtype=np.int64)
+    for index in range(len(first)):
+        patch = tuple(holders[index])
+        if len(patch) > 2:
+            raise AssemblyError(f"{', '.join(structure_name(x) for x in patch)}: one triangle "
+                                "is shared by more than two structures")
+        refs[index] = patch_of.setdefault(patch, len(patch_of) + 1)
+    return SurfaceComplex(assembly.points, faces[first], refs, list(patch_of))
+
+
+def ray_distance_mm(origins: np.ndarray, directions: np.ndarray, vertices: np.ndarray,
+                    faces: np.ndarray) -> np.ndarray:
+    """(k,) distance (mm) along each unit ray (origins, directions (k, 3)) to the first
+    triangle of the surface (``inf`` where the ray hits nothing)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
+                        o3d.core.Tensor(faces.astype(np.uint32)))
+    rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
+    return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+
+
+def wall_thickness_mm(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n,) distance (mm) from each vertex, inward along its normal, to the far side of the
+    closed outward surface (``inf`` where the ray leaves without a hit)."""
+    from ..geometry.measures import vertex_normals
+
+    normals = vertex_normals(vertices, faces)
+    return ray_distance_mm(vertices - 1e-3 * normals, -normals, vertices, faces)
+
+
+def gap_mm(surface: StructureSurface, neighbours: list[StructureSurface]) -> np.ndarray:
+    """(n,) distance (mm) from each vertex of ``surface``, outward along its normal, to
+    the nearest of ``neighbours`` (``inf``: no hit, or the vertex is one of theirs)."""
+    from ..geometry.measures import vertex_normals
+
+    gap = np.full(len(surface.vertices), np.inf)
+    normals = vertex_normals(surface.vertices, surface.faces)
+    for other in neighbours:
+        free = ~np.isin(surface.nodes, other.nodes)
+        hit = ray_distance_mm(surface.vertices[free] + 1e-3 * normals[free], normals[free],
+                              other.vertices, other.faces)
+        gap[free] = np.minimum(gap[free], hit)
+    return gap
+
+
+def target_sizes_mm(assembly: Assembly, settings: RemeshSettings) -> np.ndarray:
+    """(N,) target edge length (mm) at each assembly node: the smallest over the
+    structures holding it of min(element size, thin_wall_factor x wall thickness,
+    thin_wall_factor x gap to a bonded neighbour), at least ``min_size_mm``."""
+    neighbours: dict[int, list[StructureSurface]] = {}
+    by_label = {s.label: s for s in assembly.structures.values()}
+    for disc, vertebra in assembly.pairs:
+        neighbours.setdefault(disc, []).append(by_label[vertebra])
+        neighbours.setdefault(vertebra, []).append(by_label[disc])
+    sizes = np.full(len(assembly.points), np.inf)
+    for surface in assembly.structures.values():
+        element = settings.size_mm(surface.label)
+        room = np.minimum(wall_thickness_mm(surface.vertices, surface.faces),
+                          gap_mm(surface, neighbours.get(surface.label, [])))
+        local = np.clip(settings.thin_wall_factor * np.nan_to_num(room, posinf=element),
+                        settings.min_size_mm, element)
+        sizes[surface.nodes] = np.minimum(sizes[surface.nodes], local)
+    return np.where(np.isfinite(sizes), sizes, settings.min_size_mm)
+
+
+# MMGS's mean edge length as a share of the target size it is given with a size field,
+# measured on the phantom surfaces (L3-L5 at 1 x 1 x 2 mm, target 2 mm: mean 1.34 mm);
+# the target handed to MMGS is the element size divided by it, so the mean edge is the size
+MMGS_MEAN_EDGE_RATIO = 0.67
+
+
+def remesh_complex(complex_: SurfaceComplex, sizes_mm: np.ndarray, settings: RemeshSettings,
+                   required: np.ndarray | None = None) -> SurfaceComplex:
+    """One MMGS run over the whole complex with target sizes ``sizes_mm`` (N,) per node
+    (mean edge lengths, see :data:`MMGS_MEAN_EDGE_RATIO`); triangles where ``required``
+    (m,) bool is set are kept as they are."""
+    from mmgpy._mmgpy import MmgMeshS
+
+    mesh = MmgMeshS()
+    mesh.set_mesh_size(vertices=len(complex_.points), triangles=len(complex_.triangles))
+    mesh.set_vertices(np.ascontiguousarray(complex_.points, dtype=np.float64))
+    mesh.set_triangles(np.ascontiguousarray(complex_.triangles, dtype=np.int32),
+                       np.ascontiguousarray(complex_.refs, dtype=np.int32))
+    if required is not None and required.any():
+        mesh.set_required_triangles(np.flatnonzero(required).astype(np.int32))
+    targets = np.ascontiguousarray(sizes_mm, dtype=np.float64) / MMGS_MEAN_EDGE_RATIO
+    mesh["metric"] = targets.reshape(-1, 1)
+    patch_sizes = [min(settings.size_mm(label) for label in patch) for patch in complex_.patches]
+    mesh.set_local_parameters([
+        {"type": "triangle", "ref": ref, "hmin": settings.min_size_mm,
+         "hmax": size / MMGS_MEAN_EDGE_RATIO, "hausd": settings.hausdorff_fraction * size}
+        for ref, size in enumerate(patch_sizes, start=1)])
+    largest = float(np.max(targets))
+    info = mesh.remesh(hmin=settings.min_size_mm, hmax=largest,
+                       hausd=settings.hausdorff_fraction * min(patch_sizes),
+                       hgrad=settings.gradation, ar=settings.ridge_angle_deg, verbose=-1)
+    if info.get("return_code", 0) != 0:
+        raise AssemblyError(f"MMGS remeshing failed (return code {info['return_code']})")
+    triangles, refs = mesh.get_triangles_with_refs()
+    return SurfaceComplex(np.asarray(mesh.get_vertices(), dtype=np.float64),
+                          np.asarray(triangles, dtype=np.int64), np.asarray(refs, dtype=np.int64),
+                          complex_.patches)
+
+
+def crossing_centres_mm(complex_: SurfaceComplex) -> dict[int, np.ndarray]:
+    """Per structure label: (k, 3) centroids (mm) of its triangles that cross another of its
+    triangles or one of an adjacent structure's (a disc with each of its vertebrae)."""
+    from ..geometry.intersection import faces_intersect
+    from ..geometry._kernels import crossing_candidate_pairs
+
+    groups: dict[int, set[int]] = {}
+    for patch in complex_.patches:
+        for label in patch:
+            groups.setdefault(label, set()).update(patch)
+    found = {}
+    for label, members in groups.items():
+        wanted = [ref for ref, patch in enumerate(complex_.patches, start=1)
+                  if set(patch) <= members]
+        own_refs = [ref for ref, patch in enumerate(complex_.patches, start=1) if label in patch]
+        in_group = np.isin(complex_.refs, wanted)
+        faces = complex_.triangles[in_group]
+        own = np.isin(complex_.refs[in_group], own_refs)
+        pairs = crossing_candidate_pairs(complex_.points, faces)
+        if len(pairs):
+            pairs = pairs[own[pairs[:, 0]] | own[pairs[:, 1]]]
+        if len(pairs) == 0:
+            continue
+        crossing = faces_intersect(complex_.points, faces, pairs[:, 0], pairs[:, 1])
+        if crossing.any():
+            bad = np.unique(pairs[crossing].ravel())
+            found[label] = complex_.points[faces[bad]].mean(axis=1)
+    return found
+
+
+def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
+    """The structures of a remeshed complex as an :class:`Assembly` (names, pairs and
+    vertebra contacts of ``source``). Raises :class:`AssemblyError` when a structure's
+    surface is not closed and oriented."""
+    structures: dict[str, StructureSurface] = {}
+    for name, old in source.structures.items():
+        faces = complex_.structure_faces(old.label)
+        nodes, local = np.unique(faces, return_inverse=True)
+        local = local.reshape(-1, 3)
+        if not closed_and_oriented(local):
+            raise AssemblyError(f"{name}: remeshed surface is not closed, manifold and oriented")
+        structures[name] = StructureSurface(name, old.label, nodes, complex_.points[nodes],
+                                            local)
+    return Assembly(complex_.points, structures, list(source.pairs), dict(source.records),
+                    dict(source.vertebra_contacts))
+
+
+def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assembly, dict]:
+    """``assembly`` remeshed to the element sizes of ``settings`` (see the module docstring).
+
+    Where the remeshed surface crosses itself or an adjacent structure, the input
+    triangles within ``repair_radius_mm`` of the crossings are kept as they are (MMG
+    required triangles) and the complex is remeshed again, up to ``repair_rounds`` times.
+    Crossings already in the input (``input_crossings`` of the record) are kept as they
+    are from the start and not counted. When crossings remain after those rounds, the
+    structures involved keep all their smoothed triangles (``kept_structures``).
+
+    Returns (remeshed assembly, record: ``rounds`` run, ``kept_input_triangles``,
+    ``refined`` (structures repaired per round), ``kept_structures``,
+    ``triangles_before`` / ``_after``). Raises :class:`AssemblyError` naming the
+    structures that cross with all their smoothed triangles kept (not expected: the
+    smoothed surfaces' own crossings are not counted).
+    """
+    from scipy.spatial import cKDTree
+
+    complex_ = surface_complex(assembly)
+    sizes = target_sizes_mm(assembly, settings)
+    tree = cKDTree(complex_.points[complex_.triangles].mean(axis=1))
+    required = np.zeros(len(complex_.triangles), dtype=bool)
+
+    def keep_around(centres: np.ndarray, radius: float) -> None:
+        near = tree.query_ball_point(centres, radius)
+        required[np.concatenate([np.asarray(x, dtype=np.int64) for x in near])] = True
+
+    # crossings already in the smoothed surfaces (a disc's free surface through its
+    # vertebra's near a rim) are kept as they are and not counted as the remesher's
+    before = crossing_centres_mm(complex_)
+    known = cKDTree(np.concatenate(list(before.values()))) if before else None
+    if before:
+        keep_around(np.concatenate(list(before.values())), settings.repair_radius_mm)
+    record: dict = {"triangles_before": int(len(complex_.triangles)),
+                    "input_crossings": {structure_name(k): len(v) for k, v in before.items()},
+                    "refined": []}
+    record["kept_structures"] = []
+    round_ = 0
+    while True:
+        remeshed = remesh_complex(complex_, sizes, settings, required)
+        crossings = {}
+        for label, centres in crossing_centres_mm(remeshed).items():
+            if known is not None:
+                centres = centres[known.query(centres)[0] > 1e-9]
+            if len(centres):
+                crossings[label] = centres
+        if not crossings:
+            break
+        names = sorted(structure_name(label) for label in crossings)
+        record["refined"].append(names)
+        round_ += 1
+        if round_ <= settings.repair_rounds:
+            keep_around(np.concatenate(list(crossings.values())),
+                        settings.repair_radius_mm * round_)
+            continue
+        # still crossing: these structures keep all their smoothed triangles
+        whole = [ref for ref, patch in enumerate(complex_.patches, start=1)
+                 if set(patch) & set(crossings)]
+        if required[np.isin(complex_.refs, whole)].all():
+            raise AssemblyError(f"{', '.join(names)}: remeshed surface crosses itself or an "
+                                "adjacent structure with every smoothed triangle kept")
+        required[np.isin(complex_.refs, whole)] = True
+        record["kept_structures"] += names
+    record["rounds"] = round_ + 1
+    record["kept_input_triangles"] = int(required.sum())
+    record["triangles_after"] = int(len(remeshed.triangles))
+    return complex_assembly(remeshed, assembly), record
