@@ -34,7 +34,7 @@ def subject_mesh_folders(subject_dir: str | os.PathLike) -> dict[str, Path]:
 def subject_qc(mesh_folders: MeshFolders | None, subject: str,
                interface: dict[str, dict[str, float]] | None = None,
                thresholds: dict[str, dict] | None = None,
-               faces_per_structure: int = 1200,
+               faces_per_structure: int | None = None,
                contact_threshold: Callable[[int], float] | None = None
                ) -> tuple[pd.DataFrame, dict]:
     """Metrics (flagged) and viewer data of one subject, with one curvature pass per mesh.
@@ -48,7 +48,8 @@ def subject_qc(mesh_folders: MeshFolders | None, subject: str,
     interface : disc name -> interface numbers (:data:`spineflow.qc.metrics.INTERFACE_METRICS`);
         discs not in it get :func:`spineflow.qc.metrics.disc_interface` (default contact thresholds).
     thresholds : flag rules (default: the repository config's `qc.thresholds`).
-    faces_per_structure : viewer decimation target (triangles per structure and variant).
+    faces_per_structure : viewer decimation target (triangles per structure and variant;
+        default the repository config's ``qc.view_faces_per_structure``).
     contact_threshold : vertebra label -> contact distance in mm of the interface numbers'
         distance-defined zone (the workflow config's ``contact_threshold_mm``; default the
         repository config's table).
@@ -83,7 +84,7 @@ def write_subject_qc(mesh_folders: MeshFolders | None, metrics_csv: str | os.Pat
                      view_json: str | os.PathLike, subject: str,
                      interface: dict[str, dict[str, float]] | None = None,
                      thresholds: dict[str, dict] | None = None,
-                     faces_per_structure: int = 1200,
+                     faces_per_structure: int | None = None,
                      contact_threshold: Callable[[int], float] | None = None) -> pd.DataFrame:
     """Run :func:`subject_qc` and write ``qc/metrics.csv`` and ``qc/view.json`` atomically.
 

@@ -97,7 +97,7 @@ def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray 
 
 def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
                  curvatures: dict[str, dict[str, np.ndarray]], flags: dict[str, str] | None = None,
-                 faces_per_structure: int = 1200,
+                 faces_per_structure: int | None = None,
                  areas: dict[str, dict[str, float]] | None = None,
                  masks: dict[str, np.ndarray | None] | None = None) -> dict:
     """Viewer data of one subject.
@@ -109,7 +109,8 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
         (craniocaudal from the QC stage).
     curvatures : structure -> variant -> (n,) mean curvature in 1/mm (missing: zeros).
     flags : structure -> ok / warn / fail, shown by the viewer's flag colouring.
-    faces_per_structure : target triangle count of each decimated mesh.
+    faces_per_structure : target triangle count of each decimated mesh (default the
+        repository config's ``qc.view_faces_per_structure``).
     areas : structure -> variant -> surface area in mm^2 (the QC ``area_mm2``), computed
         here when missing.
     masks : structure -> (n,) bool endplate (vertebra) / interface (disc) mask of the
@@ -121,6 +122,10 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
     "faces_per_structure", "structures": [{"name", "kind", "flag", "variants": {variant:
     mesh_view}}]}``.
     """
+    if faces_per_structure is None:
+        from ..config import default_config
+
+        faces_per_structure = int(default_config()["qc"]["view_faces_per_structure"])
     points = [m.vertices for variants in meshes.values() for m in variants.values() if len(m.vertices)]
     if not points:
         return {"subject": subject, "origin": [0.0, 0.0, 0.0], "scale": 1.0,

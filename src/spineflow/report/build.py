@@ -540,7 +540,7 @@ def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.
                         output_csv: str | os.PathLike, *, source: str = "",
                         statuses: dict[str, dict] | None = None,
                         thresholds: dict[str, dict] | None = None, max_3d_subjects: int | None = None,
-                        faces_per_structure: int = 1200, max_table_rows: int = 5000,
+                        faces_per_structure: int | None = None, max_table_rows: int = 5000,
                         title: str = "spineflow cohort QC",
                         notes: list[str] | None = None) -> ReportSummary:
     """Write the cohort HTML report and the cohort metrics CSV; never fails on a bad subject.
@@ -572,6 +572,10 @@ def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.
         from ..config import default_config
 
         max_3d_subjects = default_config()["qc"]["report_3d_subjects"]
+    if faces_per_structure is None:
+        from ..config import default_config
+
+        faces_per_structure = int(default_config()["qc"]["view_faces_per_structure"])
     records = collect_subjects(inputs, statuses)
     cohort = write_cohort_csv(records, Path(output_csv), thresholds, max_table_rows)
     chosen = choose_3d_subjects(records, max_3d_subjects)
