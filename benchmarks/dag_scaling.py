@@ -45,46 +45,70 @@ def dry_run(subjects: int, folder: Path, profile_to: Path | None = None) -> dict
     python = [sys.executable]
     if profile_to is not None:
         python += ["-m", "cProfile", "-o", str(folder / "dag.prof")]
-    command = ["/usr/bin/time", "-v", *python, "-m", "snakemake", "-s", str(REPO / "Snakefile"),
-               "--directory", str(work), "--configfile", str(work / "config.yaml"),
-               "--dry-run", "--quiet", "rules", "--cores", "1"]
+    command = [
+        "/usr/bin/time",
+        "-v",
+        *python,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "--directory",
+        str(work),
+        "--configfile",
+        str(work / "config.yaml"),
+        "--dry-run",
+        "--quiet",
+        "rules",
+        "--cores",
+        "1",
+    ]
     start = time.monotonic()
     result = subprocess.run(command, capture_output=True, text=True)
     wall = time.monotonic() - start
     if result.returncode != 0:
         raise SystemExit(result.stderr[-3000:])
     rss_kb = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", result.stderr)[1])
-    cpu = sum(float(re.search(rf"{kind} time \(seconds\): ([\d.]+)", result.stderr)[1])
-              for kind in ("User", "System"))
+    cpu = sum(
+        float(re.search(rf"{kind} time \(seconds\): ([\d.]+)", result.stderr)[1])
+        for kind in ("User", "System")
+    )
     counts = job_table(result.stdout + result.stderr)
-    per_subject = {rule: n / subjects for rule, n in counts.items()
-                   if rule != "total" and n >= subjects}
+    per_subject = {rule: n / subjects for rule, n in counts.items() if rule != "total" and n >= subjects}
     if profile_to is not None:
         import pstats
+
         with open(profile_to, "w") as stream:
-            pstats.Stats(str(folder / "dag.prof"), stream=stream).sort_stats(
-                "cumulative").print_stats(40)
-    return {"subjects": subjects, "jobs": counts.get("total"), "jobs_per_subject":
-            round(sum(per_subject.values()), 3), "per_rule": counts, "wall_s": round(wall, 1),
-            "cpu_s": round(cpu, 1), "max_rss_mb": round(rss_kb / 1024)}
+            pstats.Stats(str(folder / "dag.prof"), stream=stream).sort_stats("cumulative").print_stats(40)
+    return {
+        "subjects": subjects,
+        "jobs": counts.get("total"),
+        "jobs_per_subject": round(sum(per_subject.values()), 3),
+        "per_rule": counts,
+        "wall_s": round(wall, 1),
+        "cpu_s": round(cpu, 1),
+        "max_rss_mb": round(rss_kb / 1024),
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--subjects", type=int, nargs="+", default=[1000, 10000])
-    parser.add_argument("--profile", action="store_true",
-                        help="cProfile the largest run into dag_profile.txt")
+    parser.add_argument(
+        "--profile", action="store_true", help="cProfile the largest run into dag_profile.txt"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         for subjects in args.subjects:
-            profile = Path("dag_profile.txt") if args.profile and subjects == max(
-                args.subjects) else None
+            profile = Path("dag_profile.txt") if args.profile and subjects == max(args.subjects) else None
             row = dry_run(subjects, Path(tmp), profile)
-            print(f"{row['subjects']:>6} subjects: {row['jobs']} jobs "
-                  f"({row['jobs_per_subject']} per subject; {row['per_rule']}), "
-                  f"snakemake -n {row['wall_s']} s wall, {row['cpu_s']} s CPU, "
-                  f"max RSS {row['max_rss_mb']} MB",
-                  flush=True)
+            print(
+                f"{row['subjects']:>6} subjects: {row['jobs']} jobs "
+                f"({row['jobs_per_subject']} per subject; {row['per_rule']}), "
+                f"snakemake -n {row['wall_s']} s wall, {row['cpu_s']} s CPU, "
+                f"max RSS {row['max_rss_mb']} MB",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -36,10 +36,20 @@ from spineflow.smoothing.vertebra import smooth_vertebra
 
 ROOT = Path(__file__).resolve().parents[1]
 TPTBOX = ROOT / "tests" / "data" / "real" / "tptbox_mri" / "sub-mri_seg-vert_label-6_msk.nii.gz"
-COLUMNS = ["shared_fraction", "near_shared_fraction", "max_gap_mm", "penetrating_vertices",
-           "max_penetration_mm", "vertebra_penetrating_vertices", "duplicate_collapses",
-           "zero_area_faces", "min_face_area_mm2", "min_face_angle_deg", "flipped_faces",
-           "conforming_face_fraction"]
+COLUMNS = [
+    "shared_fraction",
+    "near_shared_fraction",
+    "max_gap_mm",
+    "penetrating_vertices",
+    "max_penetration_mm",
+    "vertebra_penetrating_vertices",
+    "duplicate_collapses",
+    "zero_area_faces",
+    "min_face_area_mm2",
+    "min_face_angle_deg",
+    "flipped_faces",
+    "conforming_face_fraction",
+]
 
 
 def signed_volume(mesh) -> float:
@@ -48,8 +58,9 @@ def signed_volume(mesh) -> float:
 
 def mean_distance(mesh, truth) -> float:
     """Symmetric mean surface distance, mm."""
-    return 0.5 * (surface_distance(mesh.vertices, truth).mean()
-                  + surface_distance(truth.vertices, mesh).mean())
+    return 0.5 * (
+        surface_distance(mesh.vertices, truth).mean() + surface_distance(truth.vertices, mesh).mean()
+    )
 
 
 def score(subject: str, label_map, truth=None) -> list[dict]:
@@ -62,8 +73,11 @@ def score(subject: str, label_map, truth=None) -> list[dict]:
             if kind != "vertebra":
                 continue
             above = vertebra_above(label)
-            discs = [meshes[f"disc-{d}"] for d in (100 + label, None if above is None else 100 + above)
-                     if d is not None and f"disc-{d}" in meshes]
+            discs = [
+                meshes[f"disc-{d}"]
+                for d in (100 + label, None if above is None else 100 + above)
+                if d is not None and f"disc-{d}" in meshes
+            ]
             params = resolve_vertebra_params(None, label, preset=preset)
             vertebrae[label] = (raw, smooth_vertebra(raw, label, discs, params, label_map.affine)[0])
         for name, raw in meshes.items():
@@ -71,13 +85,19 @@ def score(subject: str, label_map, truth=None) -> list[dict]:
             if kind != "disc":
                 continue
             nearby = {x: vertebrae[x] for x in disc_neighbours(label) if x in vertebrae}
-            disc, _, info = smooth_disc(raw, label, nearby, DiscParams.from_config(default_config(), preset),
-                                        label_map.affine)
-            metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()},
-                                        contact_threshold, raw=raw)
-            row = {"subject": subject, "disc": name, "preset": preset,
-                   **{k: metrics[k] for k in COLUMNS},
-                   "projected": info.projected_vertices}
+            disc, _, info = smooth_disc(
+                raw, label, nearby, DiscParams.from_config(default_config(), preset), label_map.affine
+            )
+            metrics = interface_metrics(
+                disc, {x: v[1] for x, v in nearby.items()}, contact_threshold, raw=raw
+            )
+            row = {
+                "subject": subject,
+                "disc": name,
+                "preset": preset,
+                **{k: metrics[k] for k in COLUMNS},
+                "projected": info.projected_vertices,
+            }
             if truth is not None:
                 true = truth(name)
                 row["volume_vs_truth_pct"] = 100 * (signed_volume(disc) / signed_volume(true) - 1)
@@ -102,16 +122,17 @@ def main(argv=None) -> int:
             subject = spec.pop("subject")
             spine = make_spine_phantom(**spec)
             rows += score(subject, spine.label_map(), spine.truth_mesh)
-    for seed in ([] if args.demo else args.seeds):
+    for seed in [] if args.demo else args.seeds:
         for spacing, orientation in (((1.0, 1.0, 3.3), "PIR"), (1.5, "RAS")):
-            spine = make_spine_phantom(levels=tuple(args.levels), spacing_mm=spacing,
-                                       orientation=orientation, seed=seed)
+            spine = make_spine_phantom(
+                levels=tuple(args.levels), spacing_mm=spacing, orientation=orientation, seed=seed
+            )
             tag = "x".join(str(s) for s in np.broadcast_to(spacing, (3,)))
-            rows += score(f"phantom-s{seed}-{tag}-{orientation}", spine.label_map(),
-                          spine.truth_mesh)
+            rows += score(f"phantom-s{seed}-{tag}-{orientation}", spine.label_map(), spine.truth_mesh)
     table = pd.DataFrame(rows)
-    with pd.option_context("display.width", 250, "display.max_columns", 40,
-                           "display.float_format", "{:.4g}".format):
+    with pd.option_context(
+        "display.width", 250, "display.max_columns", 40, "display.float_format", "{:.4g}".format
+    ):
         print(table.to_string(index=False))
     if args.csv:
         table.to_csv(args.csv, index=False)

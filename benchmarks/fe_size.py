@@ -32,11 +32,15 @@ def smoothed_phantom(cache: Path, spacing_mm: float, levels: tuple[str, str], se
 
         phantom = make_spine_phantom(
             levels=spine_levels(LEVEL_LABELS[levels[0]], LEVEL_LABELS[levels[1]]),
-            spacing_mm=(spacing_mm,) * 3, orientation="PIR", seed=seed)
+            spacing_mm=(spacing_mm,) * 3,
+            orientation="PIR",
+            seed=seed,
+        )
         phantom.save(folder / "src", truth=False)
         mesh_subject("phantom", folder / "src" / "labels.nii.gz", folder / "raw")
-        manifest = smooth_subject("phantom", folder / "raw", folder / "smoothed",
-                                  folder / "conventional", folder / "interfaces")
+        manifest = smooth_subject(
+            "phantom", folder / "raw", folder / "smoothed", folder / "conventional", folder / "interfaces"
+        )
         if manifest["status"] != "ok":
             raise SystemExit(f"smoothing failed: {manifest.get('error')}")
     return folder / "smoothed"
@@ -63,11 +67,15 @@ def main(argv: list[str] | None = None) -> int:
     first, last = args.levels.split("-")
     smoothed = smoothed_phantom(args.cache, args.spacing, (first, last), args.seed)
     surfaces = read_meshes(smoothed)
-    print(f"phantom {args.levels} {args.spacing} mm seed {args.seed}: "
-          f"{sum(len(m.vertices) for m in surfaces.values()):,} smoothed surface vertices",
-          file=sys.stderr)
-    print("| size (mm) | tets | nodes | surface triangles | rounds | kept structures | "
-          "min dihedral | % < 5 deg | % < 10 deg | build (s) |")
+    print(
+        f"phantom {args.levels} {args.spacing} mm seed {args.seed}: "
+        f"{sum(len(m.vertices) for m in surfaces.values()):,} smoothed surface vertices",
+        file=sys.stderr,
+    )
+    print(
+        "| size (mm) | tets | nodes | surface triangles | rounds | kept structures | "
+        "min dihedral | % < 5 deg | % < 10 deg | build (s) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     solves = []
     for size in (float(x) for x in args.sizes.split(",")):
@@ -76,11 +84,14 @@ def main(argv: list[str] | None = None) -> int:
         seconds = time.perf_counter() - started
         record = assembly.records["remesh"]
         angles = min_dihedral_deg(mesh.nodes, mesh.elements)
-        print(f"| {size:g} | {len(mesh.elements):,} | {len(mesh.nodes):,} | "
-              f"{record['triangles_after']:,} | {record['rounds']} | "
-              f"{', '.join(record['kept_structures']) or '-'} | {angles.min():.2f} | "
-              f"{100 * (angles < 5).mean():.3f} | {100 * (angles < 10).mean():.3f} | "
-              f"{seconds:.1f} |", flush=True)
+        print(
+            f"| {size:g} | {len(mesh.elements):,} | {len(mesh.nodes):,} | "
+            f"{record['triangles_after']:,} | {record['rounds']} | "
+            f"{', '.join(record['kept_structures']) or '-'} | {angles.min():.2f} | "
+            f"{100 * (angles < 5).mean():.3f} | {100 * (angles < 10).mean():.3f} | "
+            f"{seconds:.1f} |",
+            flush=True,
+        )
         if not args.solve:
             continue
         segments = segment_meshes(mesh)
@@ -89,16 +100,17 @@ def main(argv: list[str] | None = None) -> int:
             for name in (f"segment-{s}" for s in args.solve.split(",")):
                 record = write_model(Path(folder) / name, segments[name], settings, name)
                 started = time.perf_counter()
-                result = run_ccx(Path(folder) / name / "model.inp", timeout_s=3600,
-                                 threads=args.threads)
+                result = run_ccx(Path(folder) / name / "model.inp", timeout_s=3600, threads=args.threads)
                 solve_s = time.perf_counter() - started
-                equilibrium = float(np.linalg.norm(result.reaction + (-np.asarray(record["axis"])
-                                                                      * record["load_n"])))
-                solves.append(f"| {size:g} | {name} | {record['tets']:,} | {record['nodes']:,} | "
-                              f"{result.finished} | {solve_s:.1f} | {equilibrium:.2e} |")
+                equilibrium = float(
+                    np.linalg.norm(result.reaction + (-np.asarray(record["axis"]) * record["load_n"]))
+                )
+                solves.append(
+                    f"| {size:g} | {name} | {record['tets']:,} | {record['nodes']:,} | "
+                    f"{result.finished} | {solve_s:.1f} | {equilibrium:.2e} |"
+                )
     if solves:
-        print("\n| size (mm) | segment | tets | nodes | ccx finished | solve (s) | "
-              "|reaction + load| (N) |")
+        print("\n| size (mm) | segment | tets | nodes | ccx finished | solve (s) | |reaction + load| (N) |")
         print("|---|---|---|---|---|---|---|")
         print("\n".join(solves))
     return 0

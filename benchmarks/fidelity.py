@@ -42,8 +42,16 @@ CASES = {
     "1.5mm iso RAS": {"spacing_mm": (1.5, 1.5, 1.5), "orientation": "RAS", "seed": 2},
 }
 
-METRICS = ("endplate_mean", "endplate_p95", "rim_mean", "rim_p95", "overall_mean", "overall_p95",
-           "volume_change_pct", "signed_mean")
+METRICS = (
+    "endplate_mean",
+    "endplate_p95",
+    "rim_mean",
+    "rim_p95",
+    "overall_mean",
+    "overall_p95",
+    "volume_change_pct",
+    "signed_mean",
+)
 QUALITY = ("min_angle_deg", "angle_p1_deg", "below_10_deg_pct")
 
 
@@ -53,8 +61,11 @@ def triangle_angles(mesh: SurfaceMesh) -> dict[str, float]:
     from spineflow.smoothing.relaxation import smallest_angles
 
     angles = smallest_angles(mesh.vertices, mesh.faces)
-    return {"min_angle_deg": float(angles.min()), "angle_p1_deg": float(np.percentile(angles, 1)),
-            "below_10_deg_pct": float(100.0 * np.mean(angles < 10.0))}
+    return {
+        "min_angle_deg": float(angles.min()),
+        "angle_p1_deg": float(np.percentile(angles, 1)),
+        "below_10_deg_pct": float(100.0 * np.mean(angles < 10.0)),
+    }
 
 
 def _vertebrae(raw: Meshes) -> list[str]:
@@ -68,8 +79,10 @@ def raw_method(raw: Meshes, label_map: LabelMap) -> Meshes:
 
 def hc_laplace10(raw: Meshes, label_map: LabelMap) -> Meshes:
     """The paper's conventional baseline: HC Laplace x10 (pymeshlab)."""
-    return {name: raw[name].with_vertices(hc_laplace_smooth(raw[name].vertices, raw[name].faces, 10))
-            for name in _vertebrae(raw)}
+    return {
+        name: raw[name].with_vertices(hc_laplace_smooth(raw[name].vertices, raw[name].faces, 10))
+        for name in _vertebrae(raw)
+    }
 
 
 def taubin(raw: Meshes, label_map: LabelMap) -> Meshes:
@@ -83,6 +96,7 @@ def taubin(raw: Meshes, label_map: LabelMap) -> Meshes:
 
 
 # ------------------------------------------------------------------- VTK references
+
 
 def _vtk_image(array: np.ndarray, origin=(0.0, 0.0, 0.0)):
     import vtk
@@ -191,6 +205,7 @@ def slicer(raw: Meshes, label_map: LabelMap, smoothing_factor: float = 0.5) -> M
 
 # ------------------------------------------------------------------ spineflow presets
 
+
 def _preset(preset: str, overrides: dict | None = None) -> Callable[[Meshes, LabelMap], Meshes]:
     def run(raw: Meshes, label_map: LabelMap) -> Meshes:
         from spineflow.config import default_config
@@ -204,13 +219,18 @@ def _preset(preset: str, overrides: dict | None = None) -> Callable[[Meshes, Lab
         for name in _vertebrae(raw):
             label = parse_structure_name(name)[1]
             above = vertebra_above(label)
-            discs = [raw[structure_name(100 + x)] for x in (above, label)
-                     if x is not None and structure_name(100 + x) in raw]
+            discs = [
+                raw[structure_name(100 + x)]
+                for x in (above, label)
+                if x is not None and structure_name(100 + x) in raw
+            ]
             params = resolve_vertebra_params(config, label, preset)
             out[name], _ = smooth_vertebra(raw[name], label, discs, params, label_map.affine)
         return out
-    run.__doc__ = (f"spineflow.smoothing.vertebra.smooth_vertebra with the {preset!r} preset"
-                   + (f" and {overrides}." if overrides else "."))
+
+    run.__doc__ = f"spineflow.smoothing.vertebra.smooth_vertebra with the {preset!r} preset" + (
+        f" and {overrides}." if overrides else "."
+    )
     return run
 
 
@@ -236,10 +256,13 @@ def _fe(overrides: dict | None = None) -> Callable[[Meshes, LabelMap], Meshes]:
             used, local = np.unique(faces, return_inverse=True)
             result[name] = SurfaceMesh(mesh.nodes[used], local.reshape(-1, 3))
         return result
-    run.__doc__ = ("The FE model's vertebra surfaces: ``default`` vertebra and disc smoothing, then "
-                   "spineflow.fe.stage.build_model (remeshing to fe.element_size_mm, TetGen per "
-                   f"structure) with fe overrides {overrides or {}}; each vertebra scored on the "
-                   "boundary triangles of its own tetrahedra.")
+
+    run.__doc__ = (
+        "The FE model's vertebra surfaces: ``default`` vertebra and disc smoothing, then "
+        "spineflow.fe.stage.build_model (remeshing to fe.element_size_mm, TetGen per "
+        f"structure) with fe overrides {overrides or {}}; each vertebra scored on the "
+        "boundary triangles of its own tetrahedra."
+    )
     return run
 
 
@@ -262,8 +285,10 @@ METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
 
 # --------------------------------------------------------------------------- running
 
-def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels,
-             osteophyte_mm: float = 0.0) -> None:
+
+def run_case(
+    case: str, spec: dict, methods: dict, rows: list[dict], levels, osteophyte_mm: float = 0.0
+) -> None:
     started = time.perf_counter()
     phantom = make_spine_phantom(levels=levels, osteophyte_mm=osteophyte_mm, **spec)
     case_name = case
@@ -273,8 +298,7 @@ def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels,
     names = _vertebrae(raw)
     truth = {name: phantom.truth_mesh(name) for name in names}
     indexes = {name: centred_index(mesh) for name, mesh in truth.items()}
-    print(f"[{case}] phantom, raw meshes and truth: {time.perf_counter() - started:.1f} s",
-          file=sys.stderr)
+    print(f"[{case}] phantom, raw meshes and truth: {time.perf_counter() - started:.1f} s", file=sys.stderr)
     for method, function in methods.items():
         started = time.perf_counter()
         try:
@@ -285,10 +309,18 @@ def run_case(case: str, spec: dict, methods: dict, rows: list[dict], levels,
         seconds = time.perf_counter() - started
         for name in names:
             scores = score_surface(meshes[name], truth[name], truth_index=indexes[name])
-            rows.append({"case": case_name, "seed": spec["seed"], "method": method, "structure": name,
-                         "vertices": len(meshes[name].vertices), "seconds": seconds,
-                         **{key: scores.get(key, float("nan")) for key in METRICS},
-                         **triangle_angles(meshes[name])})
+            rows.append(
+                {
+                    "case": case_name,
+                    "seed": spec["seed"],
+                    "method": method,
+                    "structure": name,
+                    "vertices": len(meshes[name].vertices),
+                    "seconds": seconds,
+                    **{key: scores.get(key, float("nan")) for key in METRICS},
+                    **triangle_angles(meshes[name]),
+                }
+            )
         print(f"[{case}] {method}: {seconds:.2f} s", file=sys.stderr)
 
 
@@ -296,11 +328,30 @@ def markdown_table(rows: list[dict]) -> str:
     """Means over the vertebrae (of every seed) of each case and method, one row each; for
     triangle quality the worst vertebra's smallest angle and 1st percentile, and the mean
     share of triangles below 10 degrees."""
-    header = ["case", "method", "endplate mean", "endplate p95", "rim mean", "rim p95",
-              "overall mean", "overall p95", "volume %", "min angle", "p1 angle", "% < 10 deg"]
+    header = [
+        "case",
+        "method",
+        "endplate mean",
+        "endplate p95",
+        "rim mean",
+        "rim p95",
+        "overall mean",
+        "overall p95",
+        "volume %",
+        "min angle",
+        "p1 angle",
+        "% < 10 deg",
+    ]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    keys = ("endplate_mean", "endplate_p95", "rim_mean", "rim_p95", "overall_mean", "overall_p95",
-            "volume_change_pct")
+    keys = (
+        "endplate_mean",
+        "endplate_p95",
+        "rim_mean",
+        "rim_p95",
+        "overall_mean",
+        "overall_p95",
+        "volume_change_pct",
+    )
     seen = []
     for row in rows:
         if (row["case"], row["method"]) not in seen:
@@ -309,9 +360,11 @@ def markdown_table(rows: list[dict]) -> str:
         group = [r for r in rows if r["case"] == case and r["method"] == method]
         means = [np.nanmean([r[key] for r in group]) for key in keys]
         cells = [f"{m:.3f}" for m in means[:-1]] + [f"{means[-1]:+.2f}"]
-        cells += [f"{min(r['min_angle_deg'] for r in group):.1f}",
-                  f"{min(r['angle_p1_deg'] for r in group):.1f}",
-                  f"{np.mean([r['below_10_deg_pct'] for r in group]):.2f}"]
+        cells += [
+            f"{min(r['min_angle_deg'] for r in group):.1f}",
+            f"{min(r['angle_p1_deg'] for r in group):.1f}",
+            f"{np.mean([r['below_10_deg_pct'] for r in group]):.2f}",
+        ]
         lines.append(f"| {case} | {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -319,19 +372,34 @@ def markdown_table(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/fidelity.csv"))
-    parser.add_argument("--methods", default=",".join(METHODS),
-                        help="comma-separated subset of: " + ", ".join(METHODS))
-    parser.add_argument("--cases", default=",".join(CASES),
-                        help="comma-separated subset of: " + ", ".join(CASES))
+    parser.add_argument(
+        "--methods", default=",".join(METHODS), help="comma-separated subset of: " + ", ".join(METHODS)
+    )
+    parser.add_argument(
+        "--cases", default=",".join(CASES), help="comma-separated subset of: " + ", ".join(CASES)
+    )
     parser.add_argument("--levels", default="20,21,22,23,24", help="vertebra labels of the phantom")
-    parser.add_argument("--osteophyte-mm", type=float, default=0.0,
-                        help="give every endplate rim a sharp osteophyte this long (0: none)")
-    parser.add_argument("--seeds", type=int, default=1,
-                        help="phantoms per case (seeds: the case's seed, +10, +20, ...)")
-    parser.add_argument("--fe-element-size", type=float, default=None,
-                        help="fe.element_size_mm of the fe method (default: config.yaml's)")
-    parser.add_argument("--fe-hausdorff", type=float, default=None,
-                        help="fe.remesh.hausdorff_fraction of the fe method (default: config.yaml's)")
+    parser.add_argument(
+        "--osteophyte-mm",
+        type=float,
+        default=0.0,
+        help="give every endplate rim a sharp osteophyte this long (0: none)",
+    )
+    parser.add_argument(
+        "--seeds", type=int, default=1, help="phantoms per case (seeds: the case's seed, +10, +20, ...)"
+    )
+    parser.add_argument(
+        "--fe-element-size",
+        type=float,
+        default=None,
+        help="fe.element_size_mm of the fe method (default: config.yaml's)",
+    )
+    parser.add_argument(
+        "--fe-hausdorff",
+        type=float,
+        default=None,
+        help="fe.remesh.hausdorff_fraction of the fe method (default: config.yaml's)",
+    )
     args = parser.parse_args(argv)
     if args.fe_element_size is not None:
         FE_OVERRIDES["element_size_mm"] = args.fe_element_size

@@ -14,10 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from spineflow.io.labels import (CRANIOCAUDAL_ORDER, DISC_LABELS, VERTEBRA_LABELS, disc_neighbours,
-                                 load_label_map)
-from spineflow.io.plausibility import (SUPERIOR, _region_of, _steps, check_plausibility,
-                                       structure_stats)
+from spineflow.io.labels import (
+    CRANIOCAUDAL_ORDER,
+    DISC_LABELS,
+    VERTEBRA_LABELS,
+    disc_neighbours,
+    load_label_map,
+)
+from spineflow.io.plausibility import SUPERIOR, _region_of, _steps, check_plausibility, structure_stats
 from spineflow.testing.phantom import make_spine_phantom, spine_levels
 
 REAL = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
@@ -26,20 +30,27 @@ REAL = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
 def real_cases():
     yield "tptbox_mri", load_label_map(REAL / "tptbox_mri" / "sub-mri_seg-vert_label-6_msk.nii.gz")
     yield "tptbox_ct", load_label_map(REAL / "tptbox_ct" / "sub-ct_seg-vert_label-22_msk.nii.gz")
-    yield "totalseg_ct", load_label_map(
-        REAL / "totalseg_ct" / "example_ct_totalseg.nii.gz", "totalsegmentator",
-        REAL / "totalseg_ct" / "example_ct_totalseg_vertebrae_body.nii.gz")
+    yield (
+        "totalseg_ct",
+        load_label_map(
+            REAL / "totalseg_ct" / "example_ct_totalseg.nii.gz",
+            "totalsegmentator",
+            REAL / "totalseg_ct" / "example_ct_totalseg_vertebrae_body.nii.gz",
+        ),
+    )
     yield "verse004", load_label_map(REAL / "verse" / "sub-verse004_seg-vert_msk.nii.gz", "verse")
     yield "verse014", load_label_map(REAL / "verse" / "sub-verse014_seg-vert_msk.nii.gz", "verse")
 
 
-PHANTOMS = [((20, 21, 22, 23, 24), (1.0, 1.0, 3.3), "PIR", (0, 1, 2)),
-            ((20, 21, 22, 23, 24), (1.5, 1.5, 1.5), "RAS", (0, 1, 2)),
-            (tuple(range(16, 25)), (1.2, 1.2, 2.0), "LPS", (0, 1, 2)),
-            (spine_levels(3, 24), (1.0, 1.0, 1.0), "PIR", (0,)),
-            (spine_levels(3, 24), (2.0, 2.0, 2.0), "ASL", (0, 1, 2)),
-            (spine_levels(1, 26), (1.5, 1.5, 1.5), "RAS", (0, 1, 2)),
-            ((19, 28, 20, 21, 22, 23, 24, 25, 26), (1.0, 1.0, 2.0), "IPL", (0, 1, 2))]
+PHANTOMS = [
+    ((20, 21, 22, 23, 24), (1.0, 1.0, 3.3), "PIR", (0, 1, 2)),
+    ((20, 21, 22, 23, 24), (1.5, 1.5, 1.5), "RAS", (0, 1, 2)),
+    (tuple(range(16, 25)), (1.2, 1.2, 2.0), "LPS", (0, 1, 2)),
+    (spine_levels(3, 24), (1.0, 1.0, 1.0), "PIR", (0,)),
+    (spine_levels(3, 24), (2.0, 2.0, 2.0), "ASL", (0, 1, 2)),
+    (spine_levels(1, 26), (1.5, 1.5, 1.5), "RAS", (0, 1, 2)),
+    ((19, 28, 20, 21, 22, 23, 24, 25, 26), (1.0, 1.0, 2.0), "IPL", (0, 1, 2)),
+]
 
 
 def phantom_cases():
@@ -64,10 +75,14 @@ def measure(cases) -> dict[str, tuple[float, float]]:
             offset = stats[upper].centroid_mm - stats[lower].centroid_mm
             distance = float(np.linalg.norm(offset))
             update("order: S drop to the next vertebra (mm)", float(offset @ SUPERIOR))
-            update("spacing: centroid distance per level step (mm)",
-                   distance / _steps(upper, lower, set(vertebrae)))
-            update("binary: neighbour offset angle from S (deg)",
-                   float(np.degrees(np.arccos(offset @ SUPERIOR / distance))))
+            update(
+                "spacing: centroid distance per level step (mm)",
+                distance / _steps(upper, lower, set(vertebrae)),
+            )
+            update(
+                "binary: neighbour offset angle from S (deg)",
+                float(np.degrees(np.arccos(offset @ SUPERIOR / distance))),
+            )
         for disc in (x for x in stats if x in DISC_LABELS):
             above, below = disc_neighbours(disc, set(vertebrae))
             update("volume: disc (ml)", stats[disc].volume_ml)
@@ -75,8 +90,10 @@ def measure(cases) -> dict[str, tuple[float, float]]:
                 a, b = stats[above].centroid_mm, stats[below].centroid_mm
                 t = float((stats[disc].centroid_mm - a) @ (b - a) / ((b - a) @ (b - a)))
                 update("disc: t along the vertebra segment", t)
-                update("disc: offset from the segment (mm)",
-                       float(np.linalg.norm(stats[disc].centroid_mm - a - t * (b - a))))
+                update(
+                    "disc: offset from the segment (mm)",
+                    float(np.linalg.norm(stats[disc].centroid_mm - a - t * (b - a))),
+                )
         for label in vertebrae:
             record = stats[label]
             update(f"volume: {_region_of(label)} (ml)", record.volume_ml)
@@ -84,8 +101,10 @@ def measure(cases) -> dict[str, tuple[float, float]]:
                 (size0, centre0), (size1, centre1) = record.components[:2]
                 offset = centre1 - centre0
                 angle = float(np.degrees(np.arccos(abs(offset @ SUPERIOR) / np.linalg.norm(offset))))
-                print(f"  vertebra-{label}: 2nd component {size1 / size0:.2f} x the largest, "
-                      f"{np.linalg.norm(offset):.1f} mm away, {angle:.1f} deg from S")
+                print(
+                    f"  vertebra-{label}: 2nd component {size1 / size0:.2f} x the largest, "
+                    f"{np.linalg.norm(offset):.1f} mm away, {angle:.1f} deg from S"
+                )
     return ranges
 
 

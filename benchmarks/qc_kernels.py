@@ -78,8 +78,10 @@ def main(argv: list[str] | None = None) -> int:
         totals["curv_old"] += seconds
         if not np.array_equal(h_new, h_old, equal_nan=True):
             raise SystemExit(f"{path}: mean curvature differs from the numpy reference")
-    print(f"{len(paths)} meshes, {faces_total} faces, {crossing_meshes} with crossings; "
-          "counts equal and curvatures bit-identical to the numpy reference")
+    print(
+        f"{len(paths)} meshes, {faces_total} faces, {crossing_meshes} with crossings; "
+        "counts equal and curvatures bit-identical to the numpy reference"
+    )
     print(f"first compiled call (cache load or compile): {first_call:.3f} CPU s")
     print("| kernel | numpy reference CPU s | compiled CPU s | ratio |")
     print("|---|---|---|---|")

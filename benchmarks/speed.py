@@ -95,36 +95,82 @@ DEFAULT_OUT = REPO / "benchmarks" / "results" / "speed.csv"
 INPUTS: dict[str, dict[str, Any]] = {
     "phantom-1mm": {"phantom": 1.0},
     "phantom-0.5mm": {"phantom": 0.5},
-    "mri": {"path": REAL / "tptbox_mri" / "sub-mri_seg-vert_label-6_msk.nii.gz",
-            "scheme": "spineps"},
-    "ct": {"path": REAL / "tptbox_ct" / "sub-ct_seg-vert_label-22_msk.nii.gz",
-           "scheme": "spineps"},
-    "totalseg": {"path": REAL / "totalseg_ct" / "example_ct_totalseg.nii.gz",
-                 "scheme": "totalsegmentator",
-                 "discs": REAL / "totalseg_ct" / "example_ct_totalseg_vertebrae_body.nii.gz"},
+    "mri": {"path": REAL / "tptbox_mri" / "sub-mri_seg-vert_label-6_msk.nii.gz", "scheme": "spineps"},
+    "ct": {"path": REAL / "tptbox_ct" / "sub-ct_seg-vert_label-22_msk.nii.gz", "scheme": "spineps"},
+    "totalseg": {
+        "path": REAL / "totalseg_ct" / "example_ct_totalseg.nii.gz",
+        "scheme": "totalsegmentator",
+        "discs": REAL / "totalseg_ct" / "example_ct_totalseg_vertebrae_body.nii.gz",
+    },
     "verse004": {"path": REAL / "verse" / "sub-verse004_seg-vert_msk.nii.gz", "scheme": "verse"},
     "verse014": {"path": REAL / "verse" / "sub-verse014_seg-vert_msk.nii.gz", "scheme": "verse"},
 }
 PHANTOM_LEVELS = (3, 24)  # C3-L5
 PHANTOM_SEED = 0
 
-SPINEFLOW_STAGES = ("load", "mesh", "vertebra", "conventional", "disc", "smooth_io", "qc",
-                    "report", "total", "mesh_smooth_snap", "fe")
+SPINEFLOW_STAGES = (
+    "load",
+    "mesh",
+    "vertebra",
+    "conventional",
+    "disc",
+    "smooth_io",
+    "qc",
+    "report",
+    "total",
+    "mesh_smooth_snap",
+    "fe",
+)
 REFERENCE_STAGES = ("load", "surface_nets", "windowed_sinc", "split_write", "total")
 SINC_ITERATIONS = 20
 SINC_PASS_BAND = 10.0 ** (-4.0 * 0.5)  # 3D Slicer's smoothing factor 0.5
 
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                    "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "VTK_SMP_MAX_THREADS")
+THREAD_VARIABLES = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "VTK_SMP_MAX_THREADS",
+)
 
-COLUMNS = ("input", "preset", "pipeline", "stage", "wall_s", "cpu_s", "peak_rss_mb", "repeats",
-           "wall_s_runs", "status", "ratio_to_reference", "cpu_ratio_to_reference", "voxels", "spacing_mm",
-           "structures", "vertices", "cpu_model", "cores", "ram_gb", "python", "numpy",
-           "scipy", "vtk", "blas", "threads", "pinned_cpu", "nice", "loadavg_before",
-           "loadavg_after", "date_utc", "commit")
+COLUMNS = (
+    "input",
+    "preset",
+    "pipeline",
+    "stage",
+    "wall_s",
+    "cpu_s",
+    "peak_rss_mb",
+    "repeats",
+    "wall_s_runs",
+    "status",
+    "ratio_to_reference",
+    "cpu_ratio_to_reference",
+    "voxels",
+    "spacing_mm",
+    "structures",
+    "vertices",
+    "cpu_model",
+    "cores",
+    "ram_gb",
+    "python",
+    "numpy",
+    "scipy",
+    "vtk",
+    "blas",
+    "threads",
+    "pinned_cpu",
+    "nice",
+    "loadavg_before",
+    "loadavg_after",
+    "date_utc",
+    "commit",
+)
 
 
 # ------------------------------------------------------------------ in the child process
+
 
 def _vm_hwm_mb() -> float:
     """Peak resident set size of this process since the last reset (MB), Linux VmHWM."""
@@ -136,6 +182,7 @@ def _vm_hwm_mb() -> float:
     except OSError:
         pass
     import resource
+
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -188,34 +235,40 @@ class Meter:
                 return function(*args, **kwargs)
             with self.scope(name):
                 return function(*args, **kwargs)
+
         setattr(module, attribute, timed)
 
 
 def spineflow_rows(meter: Meter) -> dict[str, dict[str, float]]:
     """Stage rows {stage: {wall_s, cpu_s, peak_rss_mb}} from a spineflow chain's scopes."""
+
     def row(wall, cpu, peak):
         return {"wall_s": wall, "cpu_s": cpu, "peak_rss_mb": peak}
+
     w, c, p = meter.wall, meter.cpu, meter.peak
     inner = ("vertebra", "conventional", "disc")
     rows = {
         "load": row(w["load"], c["load"], p["load"]),
-        "mesh": row(w["mesh_subject"] - w["load"], c["mesh_subject"] - c["load"],
-                    p["mesh_subject"]),
+        "mesh": row(w["mesh_subject"] - w["load"], c["mesh_subject"] - c["load"], p["mesh_subject"]),
         **{name: row(w[name], c[name], p[name]) for name in inner},
-        "smooth_io": row(w["smooth_subject"] - sum(w[n] for n in inner),
-                         c["smooth_subject"] - sum(c[n] for n in inner), p["smooth_subject"]),
+        "smooth_io": row(
+            w["smooth_subject"] - sum(w[n] for n in inner),
+            c["smooth_subject"] - sum(c[n] for n in inner),
+            p["smooth_subject"],
+        ),
         "qc": row(w["qc_subject"], c["qc_subject"], p["qc_subject"]),
         "report": row(w["cohort_report"], c["cohort_report"], p["cohort_report"]),
         # the FE stage (spineflow.fe.stage.fe_subject), timed apart: not in "total"
         "fe": row(w.get("fe_subject", 0.0), c.get("fe_subject", 0.0), p.get("fe_subject", 0.0)),
     }
     stages = ("mesh_subject", "smooth_subject", "qc_subject", "cohort_report")
-    rows["total"] = row(sum(w[s] for s in stages), sum(c[s] for s in stages),
-                        max(p[s] for s in stages))
+    rows["total"] = row(sum(w[s] for s in stages), sum(c[s] for s in stages), max(p[s] for s in stages))
     part = ("load", "mesh", "vertebra", "disc", "smooth_io")
-    rows["mesh_smooth_snap"] = row(sum(rows[s]["wall_s"] for s in part),
-                                   sum(rows[s]["cpu_s"] for s in part),
-                                   max(p["mesh_subject"], p["smooth_subject"]))
+    rows["mesh_smooth_snap"] = row(
+        sum(rows[s]["wall_s"] for s in part),
+        sum(rows[s]["cpu_s"] for s in part),
+        max(p["mesh_subject"], p["smooth_subject"]),
+    )
     return rows
 
 
@@ -223,6 +276,7 @@ def child_spineflow(spec: dict) -> dict:
     """One spineflow chain on ``spec`` (segmentation, scheme, discs, work folder)."""
     wall, cpu = time.perf_counter(), time.process_time()
     from spineflow.geometry._open3d import open3d  # as the smooth and QC stages import it
+
     open3d()
     import spineflow.geometry._kernels  # noqa: F401  (numba and its cached kernels, by the QC stage)
     import spineflow.discs.conforming as discs
@@ -230,25 +284,32 @@ def child_spineflow(spec: dict) -> dict:
     import spineflow.report  # noqa: F401  (imported by the QC and report stages)
     import spineflow.smoothing.vertebra as vertebra
     from spineflow.config import workflow_config
+
     import_wall, import_cpu = time.perf_counter() - wall, time.process_time() - cpu
 
     # Every module is imported before wrapping, so only the stage functions' own calls
     # (looked up in these modules at call time) are timed, never a module's inner calls.
     meter = Meter()
     meter.wrap(pipeline, "load_label_map", "load", within="mesh_subject")
-    for module, attribute, name in ((vertebra, "smooth_vertebra", "vertebra"),
-                                    (vertebra, "conventional_vertebra", "conventional"),
-                                    (discs, "smooth_disc", "disc"),
-                                    (discs, "write_interface", "disc")):
+    for module, attribute, name in (
+        (vertebra, "smooth_vertebra", "vertebra"),
+        (vertebra, "conventional_vertebra", "conventional"),
+        (discs, "smooth_disc", "disc"),
+        (discs, "write_interface", "disc"),
+    ):
         meter.wrap(module, attribute, name, within="smooth_subject")
     write_ply = pipeline.write_ply
 
     def attributed_write(path, mesh, *args, **kwargs):
-        if ("conventional" in Path(path).parent.name and meter._open
-                and meter._open[-1][0] == "smooth_subject"):
+        if (
+            "conventional" in Path(path).parent.name
+            and meter._open
+            and meter._open[-1][0] == "smooth_subject"
+        ):
             with meter.scope("conventional"):
                 return write_ply(path, mesh, *args, **kwargs)
         return write_ply(path, mesh, *args, **kwargs)
+
     pipeline.write_ply = attributed_write
 
     config = workflow_config({"samples": "unused.tsv"}, REPO)
@@ -260,42 +321,68 @@ def child_spineflow(spec: dict) -> dict:
     subject = work / "results" / "bench"
     status: dict[str, str] = {}
     with meter.scope("mesh_subject"):
-        manifest = pipeline.mesh_subject("bench", spec["segmentation"], subject / "meshes" / "raw",
-                                         spec["scheme"], spec.get("discs"), config)
+        manifest = pipeline.mesh_subject(
+            "bench",
+            spec["segmentation"],
+            subject / "meshes" / "raw",
+            spec["scheme"],
+            spec.get("discs"),
+            config,
+        )
     status["mesh"] = manifest.get("error") or manifest["status"]
     with meter.scope("smooth_subject"):
         manifest = pipeline.smooth_subject(
-            "bench", subject / "meshes" / "raw", subject / "meshes" / "smoothed",
-            subject / "meshes" / "conventional", subject / "interfaces", config)
+            "bench",
+            subject / "meshes" / "raw",
+            subject / "meshes" / "smoothed",
+            subject / "meshes" / "conventional",
+            subject / "interfaces",
+            config,
+        )
     status["smooth"] = manifest.get("error") or manifest["status"]
     if config["fe"]["enabled"]:
         from spineflow.fe.stage import fe_subject
 
         with meter.scope("fe_subject"):
-            manifest = fe_subject("bench", subject / "meshes" / "smoothed", subject / "fe",
-                                  config["fe"])
+            manifest = fe_subject("bench", subject / "meshes" / "smoothed", subject / "fe", config["fe"])
         status["fe"] = manifest.get("error") or manifest["status"]
     with meter.scope("qc_subject"):
-        manifest = pipeline.qc_subject("bench", subject / "meshes" / "raw",
-                                       subject / "meshes" / "smoothed",
-                                       subject / "meshes" / "conventional", subject / "qc",
-                                       subject / "status.json", config)
+        manifest = pipeline.qc_subject(
+            "bench",
+            subject / "meshes" / "raw",
+            subject / "meshes" / "smoothed",
+            subject / "meshes" / "conventional",
+            subject / "qc",
+            subject / "status.json",
+            config,
+        )
     status["qc"] = manifest.get("error") or manifest["status"]
     with meter.scope("cohort_report"):
-        pipeline.cohort_report(["bench"], [subject / "status.json"],
-                               [subject / "qc" / "metrics.csv"], [subject / "qc" / "view.json"],
-                               work / "report.html", work / "report.csv", [], config,
-                               work / "results")
+        pipeline.cohort_report(
+            ["bench"],
+            [subject / "status.json"],
+            [subject / "qc" / "metrics.csv"],
+            [subject / "qc" / "view.json"],
+            work / "report.html",
+            work / "report.csv",
+            [],
+            config,
+            work / "results",
+        )
     raw = pipeline.read_meshes(subject / "meshes" / "raw")
     meter._checkpoint()
-    return {"rows": spineflow_rows(meter), "peak_seen_mb": meter.max_seen,
-            "import_wall_s": import_wall,
-            "import_cpu_s": import_cpu, "status": status, "structures": len(raw),
-            "vertices": int(sum(len(m.vertices) for m in raw.values()))}
+    return {
+        "rows": spineflow_rows(meter),
+        "peak_seen_mb": meter.max_seen,
+        "import_wall_s": import_wall,
+        "import_cpu_s": import_cpu,
+        "status": status,
+        "structures": len(raw),
+        "vertices": int(sum(len(m.vertices) for m in raw.values())),
+    }
 
 
-def split_by_label(points, faces, boundary_labels, labels, flip: bool
-                   ) -> dict[int, tuple[Any, Any]]:
+def split_by_label(points, faces, boundary_labels, labels, flip: bool) -> dict[int, tuple[Any, Any]]:
     """Closed outward surface of each label from a multi-label SurfaceNets mesh.
 
     ``faces`` (m, 3) index ``points``; ``boundary_labels`` (m, 2) are the labels on the
@@ -332,6 +419,7 @@ def child_reference(spec: dict) -> dict:
     from vtkmodules.vtkFiltersCore import vtkSurfaceNets3D, vtkWindowedSincPolyDataFilter
 
     from spineflow.io.ply import SurfaceMesh, write_ply
+
     import_wall, import_cpu = time.perf_counter() - wall, time.process_time() - cpu
 
     meter = Meter()
@@ -373,17 +461,23 @@ def child_reference(spec: dict) -> dict:
             points = points @ affine[:3, :3].T + affine[:3, 3]
             faces = vtk_to_numpy(smoothed.GetPolys().GetConnectivityArray()).reshape(-1, 3)
             sides = vtk_to_numpy(nets.GetOutput().GetCellData().GetArray("BoundaryLabels"))
-            meshes = split_by_label(points, faces, sides, labels,
-                                    flip=np.linalg.det(affine[:3, :3]) < 0)
+            meshes = split_by_label(points, faces, sides, labels, flip=np.linalg.det(affine[:3, :3]) < 0)
             for label, (vertices, label_faces) in meshes.items():
                 write_ply(out / f"label-{label}.ply", SurfaceMesh(vertices, label_faces))
-    rows = {name: {"wall_s": meter.wall[name], "cpu_s": meter.cpu[name],
-                   "peak_rss_mb": meter.peak[name]} for name in REFERENCE_STAGES}
+    rows = {
+        name: {"wall_s": meter.wall[name], "cpu_s": meter.cpu[name], "peak_rss_mb": meter.peak[name]}
+        for name in REFERENCE_STAGES
+    }
     meter._checkpoint()
-    return {"rows": rows, "peak_seen_mb": meter.max_seen,
-            "import_wall_s": import_wall, "import_cpu_s": import_cpu,
-            "status": {"reference": "ok"}, "structures": len(meshes),
-            "vertices": int(sum(len(v) for v, _ in meshes.values()))}
+    return {
+        "rows": rows,
+        "peak_seen_mb": meter.max_seen,
+        "import_wall_s": import_wall,
+        "import_cpu_s": import_cpu,
+        "status": {"reference": "ok"},
+        "structures": len(meshes),
+        "vertices": int(sum(len(v) for v, _ in meshes.values())),
+    }
 
 
 def child_profile(spec: dict) -> dict:
@@ -413,17 +507,18 @@ def child_main(kind: str, spec_json: str) -> None:
         # process's own nice value only counts inside its session: set the group's too.
         with contextlib.suppress(OSError):
             Path("/proc/self/autogroup").write_text(os.environ["SPEED_AUTOGROUP_NICE"])
-    result = {"spineflow": child_spineflow, "reference": child_reference,
-              "profile": child_profile}[kind](spec)
+    result = {"spineflow": child_spineflow, "reference": child_reference, "profile": child_profile}[kind](
+        spec
+    )
     usage = resource.getrusage(resource.RUSAGE_SELF)
     # Not ru_maxrss: Linux carries it over from the parent across fork + exec, and the
     # VmHWM resets hide the peaks before them; the meter saw every VmHWM of this program.
-    result["process"] = {"max_rss_mb": result["peak_seen_mb"],
-                         "cpu_s": usage.ru_utime + usage.ru_stime}
+    result["process"] = {"max_rss_mb": result["peak_seen_mb"], "cpu_s": usage.ru_utime + usage.ru_stime}
     Path(spec["result"]).write_text(json.dumps(result))
 
 
 # ------------------------------------------------------------------- in the parent process
+
 
 def machine() -> dict[str, str]:
     """Description of this machine and software, for every CSV row."""
@@ -445,6 +540,7 @@ def machine() -> dict[str, str]:
                     ram_gb = f"{int(line.split()[1]) / 2**20:.1f}"
     try:
         import vtk
+
         vtk_version = vtk.vtkVersion.GetVTKVersion()
     except ImportError:
         vtk_version = "not installed"
@@ -453,19 +549,34 @@ def machine() -> dict[str, str]:
         blas_name = f"{blas.get('name')} {blas.get('version', '')}".strip()
     except Exception:  # numpy builds differ in what they record
         blas_name = "unknown"
-    return {"cpu_model": cpu_model, "cores": str(os.cpu_count()), "ram_gb": ram_gb,
-            "python": platform.python_version(), "numpy": np.__version__,
-            "scipy": scipy.__version__, "vtk": vtk_version, "blas": blas_name}
+    return {
+        "cpu_model": cpu_model,
+        "cores": str(os.cpu_count()),
+        "ram_gb": ram_gb,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "vtk": vtk_version,
+        "blas": blas_name,
+    }
 
 
 def code_version() -> str:
     """Git commit of the repository, with a note when ``src/`` has uncommitted changes."""
     commit = ""
     with contextlib.suppress(OSError, subprocess.SubprocessError):
-        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
-                                capture_output=True, text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "src"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        commit = subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(REPO), "status", "--porcelain", "--", "src"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
         commit += "+uncommitted src changes" if dirty else ""
     return commit
 
@@ -476,8 +587,9 @@ def child_environment() -> dict[str, str]:
     for name in THREAD_VARIABLES:
         env[name] = "1"
     env["VTK_SMP_BACKEND_IN_USE"] = "Sequential"
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO / "src")] + [p for p in
-                                        env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(REPO / "src")] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    )
     return env
 
 
@@ -497,8 +609,7 @@ def run_child(kind: str, spec: dict, cpu: int | None, nice: int = 0) -> dict:
         command = ["nice", "-n", str(nice)] + command
         env["SPEED_AUTOGROUP_NICE"] = str(nice)
     # a new session is a new scheduler autogroup, whose nice value the child then sets
-    completed = subprocess.run(command, env=env, capture_output=True, text=True,
-                               start_new_session=bool(nice))
+    completed = subprocess.run(command, env=env, capture_output=True, text=True, start_new_session=bool(nice))
     if completed.returncode != 0:
         tail = " | ".join(completed.stderr.strip().splitlines()[-3:])
         raise RuntimeError(f"{kind} child failed ({completed.returncode}): {tail}")
@@ -527,8 +638,11 @@ def prepare_input(name: str, cache: Path) -> dict:
         folder = cache / f"phantom-C3-L5-{spacing}mm-seed{PHANTOM_SEED}-{version}"
         if not (folder / "labels.nii.gz").is_file():
             phantom = phantom_module.make_spine_phantom(
-                levels=phantom_module.spine_levels(*PHANTOM_LEVELS), spacing_mm=(spacing,) * 3,
-                orientation="PIR", seed=PHANTOM_SEED)
+                levels=phantom_module.spine_levels(*PHANTOM_LEVELS),
+                spacing_mm=(spacing,) * 3,
+                orientation="PIR",
+                seed=PHANTOM_SEED,
+            )
             phantom.save(folder, truth=False)
         spec = {"segmentation": str(folder / "labels.nii.gz"), "scheme": "spineps"}
     else:
@@ -540,8 +654,7 @@ def prepare_input(name: str, cache: Path) -> dict:
         spec["canonical"] = spec["segmentation"]
     else:
         canonical = cache / f"canonical-{name}.nii.gz"
-        nib.save(nib.Nifti1Image(label_map.labels.astype(np.int16), label_map.affine),
-                 str(canonical))
+        nib.save(nib.Nifti1Image(label_map.labels.astype(np.int16), label_map.affine), str(canonical))
         spec["canonical"] = str(canonical)
     spec["voxels"] = int(label_map.labels.size)
     spec["spacing_mm"] = "x".join(f"{s:g}" for s in np.round(label_map.spacing_mm, 3))
@@ -557,18 +670,29 @@ def summarise(runs: list[dict], stages: Iterable[str]) -> dict[str, dict[str, An
             "wall_s": statistics.median(walls),
             "cpu_s": statistics.median(run["rows"][stage]["cpu_s"] for run in runs),
             "peak_rss_mb": max(run["rows"][stage]["peak_rss_mb"] for run in runs),
-            "wall_s_runs": ";".join(f"{w:.3f}" for w in walls), "repeats": len(runs)}
+            "wall_s_runs": ";".join(f"{w:.3f}" for w in walls),
+            "repeats": len(runs),
+        }
     summary["process"] = {
         "wall_s": statistics.median(run["import_wall_s"] for run in runs),
         "cpu_s": statistics.median(run["process"]["cpu_s"] for run in runs),
         "peak_rss_mb": max(run["process"]["max_rss_mb"] for run in runs),
         "wall_s_runs": ";".join(f"{run['import_wall_s']:.3f}" for run in runs),
-        "repeats": len(runs)}
+        "repeats": len(runs),
+    }
     return summary
 
 
-def measure_input(name: str, repeats: int, cache: Path, cpu: int | None, profile_dir: Path | None,
-                  describe: dict[str, str], preset: str = "default", nice: int = 0) -> list[dict]:
+def measure_input(
+    name: str,
+    repeats: int,
+    cache: Path,
+    cpu: int | None,
+    profile_dir: Path | None,
+    describe: dict[str, str],
+    preset: str = "default",
+    nice: int = 0,
+) -> list[dict]:
     """CSV rows of both pipelines on one input, the two alternating ``repeats`` times;
     spineflow with smoothing and disc preset ``preset``."""
     spec = {**prepare_input(name, cache), "preset": preset}
@@ -579,16 +703,26 @@ def measure_input(name: str, repeats: int, cache: Path, cpu: int | None, profile
             for kind in runs:
                 work = Path(tmp) / f"{kind}-{repeat}"
                 work.mkdir()
-                runs[kind].append(run_child(kind, {**spec, "work": str(work),
-                                                   "result": str(work / "result.json")}, cpu,
-                                               nice))
+                runs[kind].append(
+                    run_child(
+                        kind, {**spec, "work": str(work), "result": str(work / "result.json")}, cpu, nice
+                    )
+                )
         if profile_dir is not None:
             work = Path(tmp) / "profile"
             work.mkdir()
             profile_dir.mkdir(parents=True, exist_ok=True)
-            run_child("profile", {**spec, "work": str(work), "result": str(work / "result.json"),
-                                  "profile": str(profile_dir / f"profile-{name}-{preset}.txt")},
-                      cpu, nice)
+            run_child(
+                "profile",
+                {
+                    **spec,
+                    "work": str(work),
+                    "result": str(work / "result.json"),
+                    "profile": str(profile_dir / f"profile-{name}-{preset}.txt"),
+                },
+                cpu,
+                nice,
+            )
     after = load_average()
     if code_version() != version:
         version += " (code changed during the measurement)"
@@ -605,20 +739,34 @@ def measure_input(name: str, repeats: int, cache: Path, cpu: int | None, profile
             if kind == "spineflow" and stage == "mesh_smooth_snap" and reference:
                 ratio = f"{values['wall_s'] / reference['wall_s']:.3f}"
                 cpu_ratio = f"{values['cpu_s'] / reference['cpu_s']:.3f}"
-            rows.append({"input": name, "preset": preset, "pipeline": kind, "stage": stage,
-                         "wall_s": f"{values['wall_s']:.4f}", "cpu_s": f"{values['cpu_s']:.4f}",
-                         "peak_rss_mb": f"{values['peak_rss_mb']:.1f}",
-                         "repeats": values["repeats"], "wall_s_runs": values["wall_s_runs"],
-                         "status": status or "ok", "ratio_to_reference": ratio,
-                         "cpu_ratio_to_reference": cpu_ratio,
-                         "voxels": spec["voxels"], "spacing_mm": spec["spacing_mm"],
-                         "structures": runs[kind][-1]["structures"],
-                         "vertices": runs[kind][-1]["vertices"], **describe,
-                         "threads": threads, "pinned_cpu": "" if cpu is None else cpu,
-                         "nice": nice,
-                         "loadavg_before": before, "loadavg_after": after,
-                         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                         "commit": version})
+            rows.append(
+                {
+                    "input": name,
+                    "preset": preset,
+                    "pipeline": kind,
+                    "stage": stage,
+                    "wall_s": f"{values['wall_s']:.4f}",
+                    "cpu_s": f"{values['cpu_s']:.4f}",
+                    "peak_rss_mb": f"{values['peak_rss_mb']:.1f}",
+                    "repeats": values["repeats"],
+                    "wall_s_runs": values["wall_s_runs"],
+                    "status": status or "ok",
+                    "ratio_to_reference": ratio,
+                    "cpu_ratio_to_reference": cpu_ratio,
+                    "voxels": spec["voxels"],
+                    "spacing_mm": spec["spacing_mm"],
+                    "structures": runs[kind][-1]["structures"],
+                    "vertices": runs[kind][-1]["vertices"],
+                    **describe,
+                    "threads": threads,
+                    "pinned_cpu": "" if cpu is None else cpu,
+                    "nice": nice,
+                    "loadavg_before": before,
+                    "loadavg_after": after,
+                    "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    "commit": version,
+                }
+            )
     return rows
 
 
@@ -635,8 +783,13 @@ def read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(stream))
 
 
-def compare(current: list[dict], baseline: list[dict], threshold: float = 1.5,
-            min_seconds: float = 0.1, clock: str = "cpu") -> list[dict]:
+def compare(
+    current: list[dict],
+    baseline: list[dict],
+    threshold: float = 1.5,
+    min_seconds: float = 0.1,
+    clock: str = "cpu",
+) -> list[dict]:
     """Per (input, preset, pipeline, stage) in both: wall and CPU ratio current / baseline.
 
     A stage is flagged ``slower`` when its ratio on ``clock`` (``'cpu'`` or ``'wall'``)
@@ -658,27 +811,36 @@ def compare(current: list[dict], baseline: list[dict], threshold: float = 1.5,
         if old is None:
             continue
         entry = dict(zip(("input", "preset", "pipeline", "stage"), key(row)))
-        entry.update(baseline_s=float(old["wall_s"]), current_s=float(row["wall_s"]),
-                     baseline_cpu_s=float(old["cpu_s"]), current_cpu_s=float(row["cpu_s"]),
-                     ratio=ratio(float(row["wall_s"]), float(old["wall_s"])),
-                     cpu_ratio=ratio(float(row["cpu_s"]), float(old["cpu_s"])))
+        entry.update(
+            baseline_s=float(old["wall_s"]),
+            current_s=float(row["wall_s"]),
+            baseline_cpu_s=float(old["cpu_s"]),
+            current_cpu_s=float(row["cpu_s"]),
+            ratio=ratio(float(row["wall_s"]), float(old["wall_s"])),
+            cpu_ratio=ratio(float(row["cpu_s"]), float(old["cpu_s"])),
+        )
         grown = float(row[column]) - float(old[column])
-        entry["slower"] = (entry["cpu_ratio" if clock == "cpu" else "ratio"] > threshold
-                           and grown > min_seconds)
+        entry["slower"] = (
+            entry["cpu_ratio" if clock == "cpu" else "ratio"] > threshold and grown > min_seconds
+        )
         result.append(entry)
     return result
 
 
 def print_comparison(comparison: list[dict], threshold: float, clock: str) -> None:
     print(f"\nagainst the baseline (SLOWER: {clock} time > {threshold:g} x baseline)")
-    print(f"{'input':<14} {'preset':<8} {'pipeline':<10} {'stage':<17} {'wall then':>9} "
-          f"{'now':>8} {'ratio':>6} {'cpu then':>9} {'now':>8} {'ratio':>6}")
+    print(
+        f"{'input':<14} {'preset':<8} {'pipeline':<10} {'stage':<17} {'wall then':>9} "
+        f"{'now':>8} {'ratio':>6} {'cpu then':>9} {'now':>8} {'ratio':>6}"
+    )
     for c in comparison:
         flag = "  SLOWER" if c["slower"] else ""
-        print(f"{c['input']:<14} {c['preset']:<8} {c['pipeline']:<10} {c['stage']:<17} "
-              f"{c['baseline_s']:>9.3f} {c['current_s']:>8.3f} {c['ratio']:>6.2f} "
-              f"{c['baseline_cpu_s']:>9.3f} {c['current_cpu_s']:>8.3f} {c['cpu_ratio']:>6.2f}"
-              f"{flag}")
+        print(
+            f"{c['input']:<14} {c['preset']:<8} {c['pipeline']:<10} {c['stage']:<17} "
+            f"{c['baseline_s']:>9.3f} {c['current_s']:>8.3f} {c['ratio']:>6.2f} "
+            f"{c['baseline_cpu_s']:>9.3f} {c['current_cpu_s']:>8.3f} {c['cpu_ratio']:>6.2f}"
+            f"{flag}"
+        )
 
 
 def print_summary(rows: list[dict]) -> None:
@@ -688,27 +850,32 @@ def print_summary(rows: list[dict]) -> None:
         name = row["input"] if row["preset"] == "default" else f"{row['input']} ({row['preset']})"
         by_input[name][(row["pipeline"], row["stage"])] = row
     for name, table in by_input.items():
-        print(f"\n{name}: {next(iter(table.values()))['voxels']} voxels, "
-              f"{next(iter(table.values()))['spacing_mm']} mm")
+        print(
+            f"\n{name}: {next(iter(table.values()))['voxels']} voxels, "
+            f"{next(iter(table.values()))['spacing_mm']} mm"
+        )
         for (pipeline, stage), row in table.items():
-            extra = (f"  ratio {row['ratio_to_reference']} (cpu {row['cpu_ratio_to_reference']})"
-                     if row["ratio_to_reference"] else "")
+            extra = (
+                f"  ratio {row['ratio_to_reference']} (cpu {row['cpu_ratio_to_reference']})"
+                if row["ratio_to_reference"]
+                else ""
+            )
             status = "" if row["status"] == "ok" else f"  [{row['status']}]"
-            print(f"  {pipeline:<10} {stage:<17} wall {float(row['wall_s']):8.3f} s  cpu "
-                  f"{float(row['cpu_s']):8.3f} s  peak {float(row['peak_rss_mb']):7.1f} MB"
-                  f"{extra}{status}")
+            print(
+                f"  {pipeline:<10} {stage:<17} wall {float(row['wall_s']):8.3f} s  cpu "
+                f"{float(row['cpu_s']):8.3f} s  peak {float(row['peak_rss_mb']):7.1f} MB"
+                f"{extra}{status}"
+            )
     checks = []
     one = by_input.get("phantom-1mm", {})
     if ("spineflow", "mesh_smooth_snap") in one:
         row = one[("spineflow", "mesh_smooth_snap")]
         for clock in ("ratio_to_reference", "cpu_ratio_to_reference"):
             ratio = float(row[clock])
-            checks.append((f"1 mm: mesh + vertebra + disc / reference <= 2.0 ({clock})", ratio,
-                           ratio <= 2.0))
+            checks.append((f"1 mm: mesh + vertebra + disc / reference <= 2.0 ({clock})", ratio, ratio <= 2.0))
         for clock in ("wall_s", "cpu_s"):
             total = float(one[("spineflow", "total")][clock])
-            checks.append((f"1 mm: whole chain incl. QC < 20 s on one core ({clock})", total,
-                           total < 20.0))
+            checks.append((f"1 mm: whole chain incl. QC < 20 s on one core ({clock})", total, total < 20.0))
     half = by_input.get("phantom-0.5mm", {})
     if ("spineflow", "process") in half:
         peak = float(half[("spineflow", "process")]["peak_rss_mb"])
@@ -723,54 +890,95 @@ def markdown_tables(rows: list[dict]) -> str:
     """Markdown table of a results CSV: one row per input and preset, median wall seconds
     per spineflow stage, the whole chain's CPU seconds, the reference's wall time, the
     ratio (wall; CPU) and the child process's peak RSS."""
-    stages = ("load", "mesh", "vertebra", "conventional", "disc", "smooth_io", "qc", "report",
-              "total", "mesh_smooth_snap")
+    stages = (
+        "load",
+        "mesh",
+        "vertebra",
+        "conventional",
+        "disc",
+        "smooth_io",
+        "qc",
+        "report",
+        "total",
+        "mesh_smooth_snap",
+    )
     table = {(r["input"], r["preset"], r["pipeline"], r["stage"]): r for r in rows}
     keys = list(dict.fromkeys((r["input"], r["preset"]) for r in rows))
-    lines = ["| input | preset | " + " | ".join(stages) + " | total CPU | reference | ratio "
-             "(wall; CPU) | peak RSS MB |", "|---" * (len(stages) + 6) + "|"]
+    lines = [
+        "| input | preset | " + " | ".join(stages) + " | total CPU | reference | ratio "
+        "(wall; CPU) | peak RSS MB |",
+        "|---" * (len(stages) + 6) + "|",
+    ]
     for name, preset in keys:
+
         def get(pipeline, stage, column="wall_s"):
             row = table.get((name, preset, pipeline, stage))
             digits = 0 if column == "peak_rss_mb" else 2
             return "" if row is None else f"{float(row[column]):.{digits}f}"
+
         snap = table.get((name, preset, "spineflow", "mesh_smooth_snap"), {})
-        lines.append(f"| {name} | {preset} | " + " | ".join(get("spineflow", s) for s in stages)
-                     + f" | {get('spineflow', 'total', 'cpu_s')} | {get('reference', 'total')} | "
-                     f"{snap.get('ratio_to_reference', '')}; "
-                     f"{snap.get('cpu_ratio_to_reference', '')} | "
-                     f"{get('spineflow', 'process', 'peak_rss_mb')} |")
+        lines.append(
+            f"| {name} | {preset} | "
+            + " | ".join(get("spineflow", s) for s in stages)
+            + f" | {get('spineflow', 'total', 'cpu_s')} | {get('reference', 'total')} | "
+            f"{snap.get('ratio_to_reference', '')}; "
+            f"{snap.get('cpu_ratio_to_reference', '')} | "
+            f"{get('spineflow', 'process', 'peak_rss_mb')} |"
+        )
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--inputs", default=",".join(INPUTS),
-                        help=f"comma-separated, from {', '.join(INPUTS)}")
+    parser.add_argument(
+        "--inputs", default=",".join(INPUTS), help=f"comma-separated, from {', '.join(INPUTS)}"
+    )
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--presets", default="default",
-                        help="comma-separated smoothing/disc presets to time spineflow with "
-                             "(default, paper)")
+    parser.add_argument(
+        "--presets",
+        default="default",
+        help="comma-separated smoothing/disc presets to time spineflow with (default, paper)",
+    )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--compare", type=Path, metavar="BASELINE_CSV")
     parser.add_argument("--threshold", type=float, default=1.5)
     parser.add_argument("--min-seconds", type=float, default=0.1)
-    parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
-                        help="time the regression flag uses (cpu: robust to other load)")
-    parser.add_argument("--write-baseline", action="store_true",
-                        help=f"also write the results to {BASELINE.relative_to(REPO)}")
-    parser.add_argument("--cpu", type=int, default=os.cpu_count() - 1 if os.cpu_count() else None,
-                        help="core to pin the children to (taskset -c); -1: no pinning")
-    parser.add_argument("--cache", type=Path,
-                        default=Path(tempfile.gettempdir()) / "spineflow-speed-cache",
-                        help="folder for the generated phantoms and canonical label maps")
-    parser.add_argument("--nice", type=int, default=0,
-                        help="run the children under nice -n NICE (negative needs root): on a "
-                             "shared machine, -20 gives them the pinned core nearly alone")
-    parser.add_argument("--profile", action="store_true",
-                        help="also profile one spineflow chain per input (cProfile)")
-    parser.add_argument("--table", type=Path, metavar="CSV",
-                        help="print the markdown tables of a results CSV and exit")
+    parser.add_argument(
+        "--clock",
+        choices=("cpu", "wall"),
+        default="cpu",
+        help="time the regression flag uses (cpu: robust to other load)",
+    )
+    parser.add_argument(
+        "--write-baseline",
+        action="store_true",
+        help=f"also write the results to {BASELINE.relative_to(REPO)}",
+    )
+    parser.add_argument(
+        "--cpu",
+        type=int,
+        default=os.cpu_count() - 1 if os.cpu_count() else None,
+        help="core to pin the children to (taskset -c); -1: no pinning",
+    )
+    parser.add_argument(
+        "--cache",
+        type=Path,
+        default=Path(tempfile.gettempdir()) / "spineflow-speed-cache",
+        help="folder for the generated phantoms and canonical label maps",
+    )
+    parser.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="run the children under nice -n NICE (negative needs root): on a "
+        "shared machine, -20 gives them the pinned core nearly alone",
+    )
+    parser.add_argument(
+        "--profile", action="store_true", help="also profile one spineflow chain per input (cProfile)"
+    )
+    parser.add_argument(
+        "--table", type=Path, metavar="CSV", help="print the markdown tables of a results CSV and exit"
+    )
     parser.add_argument("--child", nargs=2, metavar=("KIND", "SPEC"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -785,19 +993,32 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown inputs {unknown}; known: {', '.join(INPUTS)}")
     cpu = None if args.cpu is None or args.cpu < 0 else args.cpu
     describe = machine()
-    print(f"machine: {describe['cpu_model']}, {describe['cores']} cores, {describe['ram_gb']} GB; "
-          f"python {describe['python']}, numpy {describe['numpy']}, vtk {describe['vtk']}; "
-          f"pinned to cpu {cpu}; load average {load_average()}", flush=True)
+    print(
+        f"machine: {describe['cpu_model']}, {describe['cores']} cores, {describe['ram_gb']} GB; "
+        f"python {describe['python']}, numpy {describe['numpy']}, vtk {describe['vtk']}; "
+        f"pinned to cpu {cpu}; load average {load_average()}",
+        flush=True,
+    )
     rows: list[dict] = []
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]
     for name in names:
         for preset in presets:
             started = time.perf_counter()
-            rows += measure_input(name, args.repeats, args.cache, cpu,
-                                  args.out.parent if args.profile else None, describe, preset,
-                                  args.nice)
-            print(f"{name} ({preset}): measured in {time.perf_counter() - started:.0f} s, "
-                  f"load average {load_average()}", flush=True)
+            rows += measure_input(
+                name,
+                args.repeats,
+                args.cache,
+                cpu,
+                args.out.parent if args.profile else None,
+                describe,
+                preset,
+                args.nice,
+            )
+            print(
+                f"{name} ({preset}): measured in {time.perf_counter() - started:.0f} s, "
+                f"load average {load_average()}",
+                flush=True,
+            )
             write_csv(args.out, rows)
     print_summary(rows)
     print(f"\nwrote {args.out}")
@@ -805,8 +1026,7 @@ def main(argv: list[str] | None = None) -> int:
         write_csv(BASELINE, rows)
         print(f"wrote {BASELINE}")
     if args.compare:
-        comparison = compare(rows, read_csv(args.compare), args.threshold, args.min_seconds,
-                             args.clock)
+        comparison = compare(rows, read_csv(args.compare), args.threshold, args.min_seconds, args.clock)
         print_comparison(comparison, args.threshold, args.clock)
         if any(c["slower"] for c in comparison):
             print("\nregression: at least one stage is slower than the baseline allows")

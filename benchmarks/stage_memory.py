@@ -40,9 +40,9 @@ SAMPLES = {
 STAGES = {
     "mesh": "m = P.mesh_subject('bench', a[1], f'{a[2]}/meshes/raw', a[3], None, c)",
     "smooth": "m = P.smooth_subject('bench', f'{a[2]}/meshes/raw', f'{a[2]}/meshes/smoothed', "
-              "f'{a[2]}/meshes/conventional', f'{a[2]}/interfaces', c)",
+    "f'{a[2]}/meshes/conventional', f'{a[2]}/interfaces', c)",
     "qc": "m = P.qc_subject('bench', *(f'{a[2]}/meshes/{v}' for v in "
-          "('raw', 'smoothed', 'conventional')), f'{a[2]}/qc', f'{a[2]}/status.json', c)",
+    "('raw', 'smoothed', 'conventional')), f'{a[2]}/qc', f'{a[2]}/status.json', c)",
 }
 # as the workflow's scripts do: import the pipeline module, config arrives ready-made
 PRELUDE = "import json, sys; import spineflow.pipeline as P; a = sys.argv; c = json.loads(a[4]); "
@@ -66,7 +66,7 @@ def sparse(source: Path, shape: tuple[int, int, int], folder: Path) -> Path:
     image = nib.load(str(source))
     data = np.asarray(image.dataobj).astype(np.uint8)
     volume = np.zeros(shape, dtype=np.uint8)
-    volume[:data.shape[0], :data.shape[1], :data.shape[2]] = data
+    volume[: data.shape[0], : data.shape[1], : data.shape[2]] = data
     out = folder / f"{source.name.split('.')[0]}_in_{'x'.join(map(str, shape))}.nii.gz"
     nib.save(nib.Nifti1Image(volume, image.affine), str(out))
     return out
@@ -74,15 +74,16 @@ def sparse(source: Path, shape: tuple[int, int, int], folder: Path) -> Path:
 
 def timed(code: str, *args: str) -> tuple[int | str, float | str]:
     """(max RSS in MB, wall seconds) of ``python -c code args`` in a fresh process."""
-    result = subprocess.run(["/usr/bin/time", "-v", sys.executable, "-c", code, *args],
-                            capture_output=True, text=True)
+    result = subprocess.run(
+        ["/usr/bin/time", "-v", sys.executable, "-c", code, *args], capture_output=True, text=True
+    )
     if result.returncode != 0:
         lines = [l for l in result.stderr.splitlines() if l and not l.startswith("\t")]
         print(f"  failed: {' | '.join(lines[-3:])}", file=sys.stderr)
         return "failed", "failed"
     rss_kb = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", result.stderr)[1])
     wall = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (\S+)", result.stderr)[1]
-    seconds = sum(float(p) * 60 ** i for i, p in enumerate(reversed(wall.split(":"))))
+    seconds = sum(float(p) * 60**i for i, p in enumerate(reversed(wall.split(":"))))
     return round(rss_kb / 1024), round(seconds, 1)
 
 
@@ -90,28 +91,36 @@ def measure(path: Path, scheme: str, folder: Path, stages: list[str], config: st
     subject = folder / f"out-{path.name.split('.')[0]}"
     header = nib.load(str(path)).header
     boxes = structure_boxes(path, scheme)
-    row = {"input": path.name, "voxels": int(np.prod(header.get_data_shape()[:3])),
-           "stored_bytes": header.get_data_dtype().itemsize,
-           "largest_box_voxels": max(int(np.prod(high - low)) for low, high
-                                     in boxes[1].values()) if boxes else "?",
-           "mesh_request_mb": mesh_mem_mb([path], scheme)}
+    row = {
+        "input": path.name,
+        "voxels": int(np.prod(header.get_data_shape()[:3])),
+        "stored_bytes": header.get_data_dtype().itemsize,
+        "largest_box_voxels": max(int(np.prod(high - low)) for low, high in boxes[1].values())
+        if boxes
+        else "?",
+        "mesh_request_mb": mesh_mem_mb([path], scheme),
+    }
     for stage in stages:
         check = "assert m['status'] == 'ok', m"
         row[f"{stage}_rss_mb"], row[f"{stage}_wall_s"] = timed(
-            PRELUDE + STAGES[stage] + "; " + check, str(path), str(subject), scheme, config)
+            PRELUDE + STAGES[stage] + "; " + check, str(path), str(subject), scheme, config
+        )
         if stage == "mesh":
-            row["raw_mb"] = round(sum(p.stat().st_size for p in
-                                      (subject / "meshes" / "raw").glob("*.ply")) / 2**20, 2)
+            row["raw_mb"] = round(
+                sum(p.stat().st_size for p in (subject / "meshes" / "raw").glob("*.ply")) / 2**20, 2
+            )
     return row
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--big", action="store_true", help="also upsampled large label maps")
-    parser.add_argument("--sparse", action="store_true",
-                        help="also huge sparse volumes (a sample in one corner; needs ~5 GB)")
-    parser.add_argument("--only-extra", action="store_true",
-                        help="skip the bundled samples (with --big / --sparse)")
+    parser.add_argument(
+        "--sparse", action="store_true", help="also huge sparse volumes (a sample in one corner; needs ~5 GB)"
+    )
+    parser.add_argument(
+        "--only-extra", action="store_true", help="skip the bundled samples (with --big / --sparse)"
+    )
     parser.add_argument("--out", type=Path, help="CSV to write")
     parser.add_argument("--stages", default="mesh,smooth,qc", help="comma-separated stages")
     args = parser.parse_args()
@@ -122,13 +131,17 @@ def main() -> None:
         inputs = [] if args.only_extra else [(p, scheme) for p, scheme in SAMPLES.values()]
         if args.big:
             verse004 = SAMPLES["verse004"][0]
-            inputs += [(upsampled(SAMPLES["mri"][0], 4, "uint8", folder), "spineps"),
-                       (upsampled(verse004, 2, "uint8", folder), "verse"),
-                       (upsampled(verse004, 2, "float64", folder), "verse")]
+            inputs += [
+                (upsampled(SAMPLES["mri"][0], 4, "uint8", folder), "spineps"),
+                (upsampled(verse004, 2, "uint8", folder), "verse"),
+                (upsampled(verse004, 2, "float64", folder), "verse"),
+            ]
         if args.sparse:
-            inputs += [(sparse(SAMPLES["mri"][0], (512, 512, 300), folder), "spineps"),
-                       (sparse(SAMPLES["verse014"][0], (768, 768, 400), folder), "verse"),
-                       (sparse(SAMPLES["mri"][0], (1024, 1024, 600), folder), "spineps")]
+            inputs += [
+                (sparse(SAMPLES["mri"][0], (512, 512, 300), folder), "spineps"),
+                (sparse(SAMPLES["verse014"][0], (768, 768, 400), folder), "verse"),
+                (sparse(SAMPLES["mri"][0], (1024, 1024, 600), folder), "spineps"),
+            ]
         for path, scheme in inputs:
             rows.append(measure(path, scheme, folder, args.stages.split(","), config))
             print(rows[-1], flush=True)

@@ -35,8 +35,19 @@ import sys
 import tempfile
 from pathlib import Path
 
-HEAVY = ("open3d", "open3d.visualization", "dash", "plotly", "pymeshlab", "numba", "pandas",
-         "skimage", "nibabel", "scipy.ndimage", "scipy.sparse")
+HEAVY = (
+    "open3d",
+    "open3d.visualization",
+    "dash",
+    "plotly",
+    "pymeshlab",
+    "numba",
+    "pandas",
+    "skimage",
+    "nibabel",
+    "scipy.ndimage",
+    "scipy.sparse",
+)
 
 CHILD = r"""
 import json, resource, sys
@@ -88,20 +99,46 @@ def prepare(folder: Path) -> dict[str, list]:
     qc, status = subject / "qc", subject / "status.json"
     arguments = {
         "mesh_subject": ["s", str(labels), str(meshes / "raw"), "spineps", None, config],
-        "smooth_subject": ["s", str(meshes / "raw"), str(meshes / "smoothed"),
-                           str(meshes / "conventional"), str(subject / "interfaces"), config],
+        "smooth_subject": [
+            "s",
+            str(meshes / "raw"),
+            str(meshes / "smoothed"),
+            str(meshes / "conventional"),
+            str(subject / "interfaces"),
+            config,
+        ],
     }
     if "raw_folder" in inspect.signature(qc_subject).parameters:  # the stages read their inputs
-        arguments["qc_subject"] = ["s", str(meshes / "raw"), str(meshes / "smoothed"),
-                                   str(meshes / "conventional"), str(qc), str(status), config]
-        arguments["cohort_report"] = [["s"], [str(status)], [str(qc / "metrics.csv")],
-                                      [str(qc / "view.json")], str(folder / "report.html"),
-                                      str(folder / "cohort.csv"), [], config,
-                                      str(folder / "results")]
+        arguments["qc_subject"] = [
+            "s",
+            str(meshes / "raw"),
+            str(meshes / "smoothed"),
+            str(meshes / "conventional"),
+            str(qc),
+            str(status),
+            config,
+        ]
+        arguments["cohort_report"] = [
+            ["s"],
+            [str(status)],
+            [str(qc / "metrics.csv")],
+            [str(qc / "view.json")],
+            str(folder / "report.html"),
+            str(folder / "cohort.csv"),
+            [],
+            config,
+            str(folder / "results"),
+        ]
     else:  # before commit 17f7dbe: the QC stage and the report found them in the results folder
         arguments["qc_subject"] = ["s", str(subject), str(qc), str(status), config]
-        arguments["cohort_report"] = [str(folder / "results"), str(folder / "report.html"),
-                                      str(folder / "cohort.csv"), ["s"], [], config]
+        arguments["cohort_report"] = [
+            str(folder / "results"),
+            str(folder / "report.html"),
+            str(folder / "cohort.csv"),
+            ["s"],
+            [],
+            config,
+        ]
     for function in (mesh_subject, smooth_subject, qc_subject, cohort_report):
         function(*arguments[function.__name__])
     return arguments
@@ -109,8 +146,13 @@ def prepare(folder: Path) -> dict[str, list]:
 
 def run_stage(function: str, arguments: list, environment: dict) -> dict:
     code = CHILD.format(function=function)
-    result = subprocess.run([sys.executable, "-c", code, json.dumps(arguments), json.dumps(HEAVY)],
-                            check=True, capture_output=True, text=True, env=environment)
+    result = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(arguments), json.dumps(HEAVY)],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=environment,
+    )
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
@@ -126,26 +168,42 @@ def main(argv: list[str] | None = None) -> int:
         arguments = prepare(Path(work))
         for function, stage_arguments in arguments.items():
             runs = [run_stage(function, stage_arguments, environment) for _ in range(args.repeats)]
-            median = {key: statistics.median(run[key] for run in runs)
-                      for key in ("imports", "first", "second")}
-            rows.append({"job": function, "imports_cpu_s": round(median["imports"], 3),
-                         "first_cpu_s": round(median["first"], 3),
-                         "second_cpu_s": round(median["second"], 3),
-                         "startup_cpu_s": round(median["imports"] + median["first"]
-                                                - median["second"], 3),
-                         "heavy_modules": " ".join(runs[-1]["heavy"])})
+            median = {
+                key: statistics.median(run[key] for run in runs) for key in ("imports", "first", "second")
+            }
+            rows.append(
+                {
+                    "job": function,
+                    "imports_cpu_s": round(median["imports"], 3),
+                    "first_cpu_s": round(median["first"], 3),
+                    "second_cpu_s": round(median["second"], 3),
+                    "startup_cpu_s": round(median["imports"] + median["first"] - median["second"], 3),
+                    "heavy_modules": " ".join(runs[-1]["heavy"]),
+                }
+            )
         if args.compile:
             with tempfile.TemporaryDirectory(prefix="spineflow-numba-") as cache:
                 for label in ("numba kernels, empty cache (compile)", "numba kernels, cached"):
                     seconds = []
                     for _ in range(1 if "compile" in label else args.repeats):
                         out = subprocess.run(
-                            [sys.executable, "-c", COMPILE], check=True, capture_output=True,
-                            text=True, env={**environment, "NUMBA_CACHE_DIR": cache})
+                            [sys.executable, "-c", COMPILE],
+                            check=True,
+                            capture_output=True,
+                            text=True,
+                            env={**environment, "NUMBA_CACHE_DIR": cache},
+                        )
                         seconds.append(float(out.stdout.strip().splitlines()[-1]))
-                    rows.append({"job": label, "imports_cpu_s": round(statistics.median(seconds), 3),
-                                 "first_cpu_s": "", "second_cpu_s": "", "startup_cpu_s": "",
-                                 "heavy_modules": ""})
+                    rows.append(
+                        {
+                            "job": label,
+                            "imports_cpu_s": round(statistics.median(seconds), 3),
+                            "first_cpu_s": "",
+                            "second_cpu_s": "",
+                            "startup_cpu_s": "",
+                            "heavy_modules": "",
+                        }
+                    )
     columns = list(rows[0])
     print("| " + " | ".join(columns) + " |")
     print("|" + "---|" * len(columns))

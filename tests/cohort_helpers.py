@@ -23,8 +23,12 @@ STATUSES = {"ok", "failed", "skipped"}
 VOLATILE = re.compile(r"time|elapsed|duration|seconds|date|host|pid|started|finished", re.I)
 
 
-def write_cohort(folder: Path, rows: list[tuple[str, ...]], config: str = "samples: samples.tsv\n",
-                 header: tuple[str, ...] = ("subject", "segmentation", "scheme")) -> None:
+def write_cohort(
+    folder: Path,
+    rows: list[tuple[str, ...]],
+    config: str = "samples: samples.tsv\n",
+    header: tuple[str, ...] = ("subject", "segmentation", "scheme"),
+) -> None:
     """A working directory with ``samples.tsv`` (tab-separated ``rows``) and ``config.yaml``."""
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["\t".join(header)] + ["\t".join(str(v) for v in row) for row in rows]
@@ -32,20 +36,40 @@ def write_cohort(folder: Path, rows: list[tuple[str, ...]], config: str = "sampl
     (folder / "config.yaml").write_text(config)
 
 
-def snakemake_command(workdir: Path, *extra: str, profile: str = "workstation",
-                      limit_s: int = 300) -> list[str]:
+def snakemake_command(
+    workdir: Path, *extra: str, profile: str = "workstation", limit_s: int = 300
+) -> list[str]:
     """The documented run command for ``workdir`` under ``timeout -k`` (killed after limit_s)."""
-    return ["timeout", "-k", "10", str(limit_s), sys.executable, "-m", "snakemake",
-            "-s", str(REPO / "Snakefile"), "--directory", str(workdir),
-            "--configfile", str(workdir / "config.yaml"), "--profile", str(PROFILES / profile),
-            *extra]
+    return [
+        "timeout",
+        "-k",
+        "10",
+        str(limit_s),
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "--directory",
+        str(workdir),
+        "--configfile",
+        str(workdir / "config.yaml"),
+        "--profile",
+        str(PROFILES / profile),
+        *extra,
+    ]
 
 
-def run_snakemake(workdir: Path, *extra: str, profile: str = "workstation",
-                  limit_s: int = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(snakemake_command(workdir, *extra, profile=profile, limit_s=limit_s),
-                          capture_output=True, text=True, timeout=limit_s + 30,
-                          start_new_session=True)
+def run_snakemake(
+    workdir: Path, *extra: str, profile: str = "workstation", limit_s: int = 300
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        snakemake_command(workdir, *extra, profile=profile, limit_s=limit_s),
+        capture_output=True,
+        text=True,
+        timeout=limit_s + 30,
+        start_new_session=True,
+    )
 
 
 def output_files(root: Path) -> dict[str, Path]:
@@ -78,8 +102,7 @@ def same_content(a: Path, b: Path) -> bool:
         return True
     if a.suffix == ".ply":
         mesh_a, mesh_b = read_ply(a), read_ply(b)
-        return (np.array_equal(mesh_a.vertices, mesh_b.vertices)
-                and np.array_equal(mesh_a.faces, mesh_b.faces))
+        return np.array_equal(mesh_a.vertices, mesh_b.vertices) and np.array_equal(mesh_a.faces, mesh_b.faces)
     if a.suffix == ".json":
         return _stable_json(json.loads(a.read_text())) == _stable_json(json.loads(b.read_text()))
     if a.suffix == ".csv":
@@ -94,7 +117,8 @@ def assert_same_outputs(first: Path, second: Path) -> int:
     files_a, files_b = output_files(first), output_files(second)
     assert sorted(files_a) == sorted(files_b), (
         f"only in {first}: {sorted(set(files_a) - set(files_b))[:10]}; "
-        f"only in {second}: {sorted(set(files_b) - set(files_a))[:10]}")
+        f"only in {second}: {sorted(set(files_b) - set(files_a))[:10]}"
+    )
     different = [name for name in files_a if not same_content(files_a[name], files_b[name])]
     assert not different, f"outputs differ between {first} and {second}: {different[:10]}"
     return len(files_a)
@@ -114,8 +138,11 @@ def manifests(root: Path) -> dict[str, dict]:
 
 def assert_nothing_partial(root: Path) -> None:
     """No temporary or half-written file or folder anywhere under ``root``; manifests valid."""
-    leftovers = [p for p in root.rglob("*")
-                 if p.name.endswith(".tmp") or ".tmp." in p.name or p.name.endswith(".partial")]
+    leftovers = [
+        p
+        for p in root.rglob("*")
+        if p.name.endswith(".tmp") or ".tmp." in p.name or p.name.endswith(".partial")
+    ]
     assert not leftovers, f"partial files left: {leftovers[:10]}"
     for name, manifest in manifests(root).items():
         assert manifest.get("status") in STATUSES, f"{name}: status {manifest.get('status')!r}"

@@ -28,8 +28,9 @@ def edge_counts(faces: np.ndarray) -> tuple[int, int, int]:
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Enclosed volume (mm^3), positive for outward faces."""
     triangles = vertices[faces]
-    return float(np.einsum("ij,ij->i", triangles[:, 0],
-                           np.cross(triangles[:, 1], triangles[:, 2])).sum() / 6.0)
+    return float(
+        np.einsum("ij,ij->i", triangles[:, 0], np.cross(triangles[:, 1], triangles[:, 2])).sum() / 6.0
+    )
 
 
 def tilted_plane_grid():
@@ -48,5 +49,11 @@ def tilted_plane_grid():
 
 @pytest.fixture(scope="session")
 def real_samples():
-    return {"mri": MRI, "ct": CT, "totalseg": TOTALSEG, "totalseg_discs": TOTALSEG_DISCS,
-            "verse004": VERSE004, "verse014": VERSE014}
+    return {
+        "mri": MRI,
+        "ct": CT,
+        "totalseg": TOTALSEG,
+        "totalseg_discs": TOTALSEG_DISCS,
+        "verse004": VERSE004,
+        "verse014": VERSE014,
+    }

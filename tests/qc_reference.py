@@ -12,19 +12,23 @@ from spineflow.geometry.measures import vertex_normals
 from spineflow.qc.curvature import _tangent_frames, ring_neighbourhood
 
 
-def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2,
-                   neighbourhood: tuple[np.ndarray, np.ndarray] | None = None,
-                   normals: np.ndarray | None = None) -> np.ndarray:
+def mean_curvature(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    rings: int = 2,
+    neighbourhood: tuple[np.ndarray, np.ndarray] | None = None,
+    normals: np.ndarray | None = None,
+) -> np.ndarray:
     """spineflow.qc.curvature.mean_curvature before numba (vectorised numpy)."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)
-    neighbour, counts = (ring_neighbourhood(faces, n, rings) if neighbourhood is None
-                         else neighbourhood)
+    neighbour, counts = ring_neighbourhood(faces, n, rings) if neighbourhood is None else neighbourhood
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     if normals is None:
         normals = vertex_normals(vertices, faces)
     tangent_u, tangent_v = _tangent_frames(normals)
+
     def per_pair(values: np.ndarray) -> np.ndarray:  # values of each pair's owner vertex
         return np.repeat(values, counts, axis=0)
 
@@ -86,16 +90,19 @@ def _faces_intersect(vertices, faces, first, second) -> np.ndarray:
     for one, other in ((first, second), (second, first)):
         for k in range(3):
             start, end = faces[one, k], faces[one, (k + 1) % 3]
-            shared = (start[:, None] == faces[other]).any(axis=1) | \
-                     (end[:, None] == faces[other]).any(axis=1)
+            shared = (start[:, None] == faces[other]).any(axis=1) | (end[:, None] == faces[other]).any(axis=1)
             test = ~shared & ~result
             if not test.any():
                 continue
             index = np.flatnonzero(test)
             tri = faces[other[index]]
             result[index] |= _segments_cross_triangles(
-                vertices[start[index]], vertices[end[index]],
-                vertices[tri[:, 0]], vertices[tri[:, 1]], vertices[tri[:, 2]])
+                vertices[start[index]],
+                vertices[end[index]],
+                vertices[tri[:, 0]],
+                vertices[tri[:, 1]],
+                vertices[tri[:, 2]],
+            )
     return result
 
 

@@ -72,7 +72,7 @@ def with_pixdim(path: Path, data: np.ndarray, affine: np.ndarray, axis: int, val
     plain = path.with_suffix("")  # x.nii
     save(plain, data, affine)
     raw = bytearray(plain.read_bytes())
-    struct.pack_into("<f", raw, 76 + 4 * (axis + 1), value)   # NIfTI-1 pixdim[1..3]
+    struct.pack_into("<f", raw, 76 + 4 * (axis + 1), value)  # NIfTI-1 pixdim[1..3]
     path.write_bytes(gzip.compress(bytes(raw)))
     plain.unlink()
     return path
@@ -103,7 +103,7 @@ def make_inputs(folder: Path) -> dict[str, Path]:
     cut = data[:40].copy()
     files["cut-by-fov"] = save(folder / "cut-by-fov.nii.gz", cut, affine)
     noisy = data.copy()
-    for corner in [(0, 51, 0), (67, 51, 66), (67, 0, 0)]:   # isolated single voxels
+    for corner in [(0, 51, 0), (67, 51, 66), (67, 0, 0)]:  # isolated single voxels
         assert noisy[corner] == 0
         noisy[corner] = 6
     files["noisy"] = save(folder / "noisy.nii.gz", noisy, affine)
@@ -145,7 +145,8 @@ def test_bad_inputs_one_cohort(tmp_path):
     written = tree(tmp_path) - before
     allowed = ("work/results", "work/reports", "work/logs", "work/.snakemake")
     assert all(p.startswith(allowed) for p in written), sorted(
-        p for p in written if not p.startswith(allowed))[:10]
+        p for p in written if not p.startswith(allowed)
+    )[:10]
     results = work / "results"
     assert sorted(p.name for p in results.iterdir()) == sorted([*SUCCEEDING, *FAILING])
     assert_nothing_partial(work)
@@ -159,12 +160,13 @@ def test_bad_inputs_one_cohort(tmp_path):
         assert problem in error.lower(), (subject, error)
         assert not list((results / subject / "meshes" / "raw").glob("*.ply"))
         status = results / subject / "status.json"
-        if status.exists():   # the qc stage's per-subject summary carries the same reason
+        if status.exists():  # the qc stage's per-subject summary carries the same reason
             assert json.loads(status.read_text())["status"] == "failed"
     for subject in SUCCEEDING:
         assert found[f"results/{subject}/meshes/raw/manifest.json"]["status"] == "ok", subject
-        assert {m["status"] for k, m in found.items() if k.startswith(f"results/{subject}/")} \
-            == {"ok"}, subject
+        assert {m["status"] for k, m in found.items() if k.startswith(f"results/{subject}/")} == {"ok"}, (
+            subject
+        )
 
     # a vertebra cut by the field of view: closed, outward mesh, recorded as touching it
     cut = found["results/cut-by-fov/meshes/raw/manifest.json"]["structures"]["vertebra-6"]
@@ -183,8 +185,11 @@ def test_bad_inputs_one_cohort(tmp_path):
     assert np.allclose(noisy_mesh.vertices.max(0), good_mesh.vertices.max(0), atol=1e-9)
 
     # a binary mask of three vertebrae named from first_level L1
-    assert sorted(p.name for p in (results / "binary-levels" / "meshes" / "raw").glob("*.ply")) \
-        == ["vertebra-20.ply", "vertebra-21.ply", "vertebra-22.ply"]
+    assert sorted(p.name for p in (results / "binary-levels" / "meshes" / "raw").glob("*.ply")) == [
+        "vertebra-20.ply",
+        "vertebra-21.ply",
+        "vertebra-22.ply",
+    ]
 
     # rejected sheet rows are warned about with their row and reason
     for subject, reason in REJECTED.items():
@@ -199,9 +204,12 @@ def test_bad_inputs_one_cohort(tmp_path):
         for subject, (name, problem) in FAILING.items():
             assert subject in text and name in text, subject
         for subject in REJECTED:
-            escaped = (html.escape(subject), html.escape(subject, quote=False),
-                       json.dumps(subject)[1:-1].replace("<", "\\u003c").replace(">", "\\u003e"),
-                       json.dumps(subject)[1:-1].replace("/", "\\/"))
+            escaped = (
+                html.escape(subject),
+                html.escape(subject, quote=False),
+                json.dumps(subject)[1:-1].replace("<", "\\u003c").replace(">", "\\u003e"),
+                json.dumps(subject)[1:-1].replace("/", "\\/"),
+            )
             assert any(e in text for e in escaped), f"{subject!r} not listed (escaped) in report"
         assert "<img src=x onerror" not in visible
         assert "</script><b>bold</b>" not in text
@@ -209,8 +217,8 @@ def test_bad_inputs_one_cohort(tmp_path):
 
 def _abort(folder: str) -> None:
     Path(folder).parent.mkdir(parents=True, exist_ok=True)
-    (Path(folder).parent / ".raw.half.tmp").mkdir()   # as a stage killed mid-write leaves it
-    faulthandler.disable()   # pytest's traceback dump of the abort is noise here
+    (Path(folder).parent / ".raw.half.tmp").mkdir()  # as a stage killed mid-write leaves it
+    faulthandler.disable()  # pytest's traceback dump of the abort is noise here
     os.abort()
 
 
@@ -222,13 +230,13 @@ def _ok(folder: str) -> None:
 def test_native_crash_is_recorded_not_fatal(tmp_path):
     raw = tmp_path / "results" / "s1" / "meshes" / "raw"
     status = tmp_path / "results" / "s1" / "status.json"
-    code = run_isolated(_abort, str(raw), subject="s1", stage="mesh", folders=[raw],
-                        status_files=[status])
+    code = run_isolated(_abort, str(raw), subject="s1", stage="mesh", folders=[raw], status_files=[status])
     assert code == -signal.SIGABRT
     manifest = json.loads((raw / MANIFEST).read_text())
     assert manifest["status"] == "failed"
-    assert manifest["error"] == ("subject s1: internal error: the mesh stage process killed by "
-                                 "signal SIGABRT")
+    assert manifest["error"] == (
+        "subject s1: internal error: the mesh stage process killed by signal SIGABRT"
+    )
     assert json.loads(status.read_text())["error"] == manifest["error"]
     assert not list(tmp_path.rglob("*.tmp"))
     assert run_isolated(_ok, str(raw), subject="s1", stage="mesh", folders=[raw]) == 0
@@ -248,8 +256,9 @@ def test_native_crash_in_qc_still_leaves_the_files_the_report_reads(tmp_path, mo
 
     subject = tmp_path / "results" / "s1"
     monkeypatch.setattr(pipeline, "qc_subject", _abort_qc)  # the forked child inherits it
-    code = pipeline.run_qc_stage("s1", *(subject / "meshes" / v for v in qc.VARIANTS),
-                                 subject / "qc", subject / "status.json")
+    code = pipeline.run_qc_stage(
+        "s1", *(subject / "meshes" / v for v in qc.VARIANTS), subject / "qc", subject / "status.json"
+    )
     assert code == -signal.SIGABRT
     error = "subject s1: internal error: the qc stage process killed by signal SIGABRT"
     assert json.loads((subject / "qc" / MANIFEST).read_text())["error"] == error

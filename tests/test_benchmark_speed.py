@@ -35,9 +35,19 @@ def _meter(speed, wall: dict[str, float]):
 
 
 def test_stage_rows_split_each_pipeline_stage_without_double_counting(speed):
-    meter = _meter(speed, {"load": 0.5, "mesh_subject": 2.0, "vertebra": 3.0, "conventional": 1.0,
-                           "disc": 0.75, "smooth_subject": 5.25, "qc_subject": 4.0,
-                           "cohort_report": 0.5})
+    meter = _meter(
+        speed,
+        {
+            "load": 0.5,
+            "mesh_subject": 2.0,
+            "vertebra": 3.0,
+            "conventional": 1.0,
+            "disc": 0.75,
+            "smooth_subject": 5.25,
+            "qc_subject": 4.0,
+            "cohort_report": 0.5,
+        },
+    )
     rows = speed.spineflow_rows(meter)
     assert rows["mesh"]["wall_s"] == pytest.approx(1.5)
     assert rows["smooth_io"]["wall_s"] == pytest.approx(0.5)
@@ -63,9 +73,14 @@ def test_meter_accumulates_repeated_scopes_and_outer_peak_covers_inner(speed):
 
 
 def test_summary_takes_medians_of_time_and_maximum_of_memory(speed):
-    runs = [{"rows": {"total": {"wall_s": w, "cpu_s": c, "peak_rss_mb": m}},
-             "import_wall_s": 1.0, "process": {"cpu_s": 5.0, "max_rss_mb": m + 50}}
-            for w, c, m in ((3.0, 2.0, 400.0), (1.0, 1.0, 500.0), (2.0, 9.0, 300.0))]
+    runs = [
+        {
+            "rows": {"total": {"wall_s": w, "cpu_s": c, "peak_rss_mb": m}},
+            "import_wall_s": 1.0,
+            "process": {"cpu_s": 5.0, "max_rss_mb": m + 50},
+        }
+        for w, c, m in ((3.0, 2.0, 400.0), (1.0, 1.0, 500.0), (2.0, 9.0, 300.0))
+    ]
     summary = speed.summarise(runs, ["total"])
     assert summary["total"]["wall_s"] == 2.0
     assert summary["total"]["cpu_s"] == 2.0
@@ -75,34 +90,51 @@ def test_summary_takes_medians_of_time_and_maximum_of_memory(speed):
 
 
 def _row(stage: str, wall: float, cpu: float | None = None, pipeline: str = "spineflow") -> dict:
-    return {"input": "phantom-1mm", "pipeline": pipeline, "stage": stage, "wall_s": f"{wall}",
-            "cpu_s": f"{wall if cpu is None else cpu}"}
+    return {
+        "input": "phantom-1mm",
+        "pipeline": pipeline,
+        "stage": stage,
+        "wall_s": f"{wall}",
+        "cpu_s": f"{wall if cpu is None else cpu}",
+    }
 
 
 def test_compare_flags_only_stages_slower_than_the_threshold_by_more_than_the_minimum(speed):
-    baseline = [_row("mesh", 1.0), _row("qc", 10.0), _row("report", 0.02), _row("load", 0.5),
-                _row("total", 2.0, pipeline="reference")]
-    current = [_row("mesh", 1.6, 0.8), _row("qc", 14.0), _row("report", 0.05),
-               _row("load", 0.4), _row("total", 2.0, pipeline="reference"), _row("new", 3.0)]
-    by_wall = {c["stage"]: c for c in speed.compare(current, baseline, threshold=1.5,
-                                                     min_seconds=0.1, clock="wall")}
+    baseline = [
+        _row("mesh", 1.0),
+        _row("qc", 10.0),
+        _row("report", 0.02),
+        _row("load", 0.5),
+        _row("total", 2.0, pipeline="reference"),
+    ]
+    current = [
+        _row("mesh", 1.6, 0.8),
+        _row("qc", 14.0),
+        _row("report", 0.05),
+        _row("load", 0.4),
+        _row("total", 2.0, pipeline="reference"),
+        _row("new", 3.0),
+    ]
+    by_wall = {
+        c["stage"]: c for c in speed.compare(current, baseline, threshold=1.5, min_seconds=0.1, clock="wall")
+    }
     assert set(by_wall) == {"mesh", "qc", "report", "load", "total"}  # "new": no baseline
     assert by_wall["mesh"]["ratio"] == pytest.approx(1.6)
     assert by_wall["mesh"]["cpu_ratio"] == pytest.approx(0.8)
     assert by_wall["mesh"]["slower"]
-    assert not by_wall["qc"]["slower"]            # 1.4x: within the threshold
-    assert not by_wall["report"]["slower"]        # 2.5x but only 0.03 s: noise
+    assert not by_wall["qc"]["slower"]  # 1.4x: within the threshold
+    assert not by_wall["report"]["slower"]  # 2.5x but only 0.03 s: noise
     assert by_wall["load"]["ratio"] == pytest.approx(0.8) and not by_wall["load"]["slower"]
     assert by_wall["total"]["ratio"] == pytest.approx(1.0)
-    by_cpu = {c["stage"]: c for c in speed.compare(current, baseline, threshold=1.5,
-                                                    min_seconds=0.1, clock="cpu")}
-    assert not by_cpu["mesh"]["slower"]           # CPU time fell: wall grew from other load
+    by_cpu = {
+        c["stage"]: c for c in speed.compare(current, baseline, threshold=1.5, min_seconds=0.1, clock="cpu")
+    }
+    assert not by_cpu["mesh"]["slower"]  # CPU time fell: wall grew from other load
     assert [s for s, c in by_cpu.items() if c["slower"]] == []
 
 
 def test_compare_keeps_presets_apart(speed):
-    baseline = [{**_row("vertebra", 1.0), "preset": "default"},
-                {**_row("vertebra", 0.1), "preset": "paper"}]
+    baseline = [{**_row("vertebra", 1.0), "preset": "default"}, {**_row("vertebra", 0.1), "preset": "paper"}]
     current = [{**_row("vertebra", 1.0), "preset": "paper"}]
     (only,) = speed.compare(current, baseline)
     assert only["preset"] == "paper" and only["cpu_ratio"] == pytest.approx(10.0)
@@ -110,9 +142,19 @@ def test_compare_keeps_presets_apart(speed):
 
 
 def test_csv_round_trip_keeps_columns_and_values(speed, tmp_path):
-    rows = [{**{column: "" for column in speed.COLUMNS}, "input": "mri", "pipeline": "spineflow",
-             "stage": "qc", "wall_s": "1.2345", "cpu_s": "1.0000", "peak_rss_mb": "321.0",
-             "cpu_model": "Some CPU, 2 GHz", "threads": "OMP_NUM_THREADS=1"}]
+    rows = [
+        {
+            **{column: "" for column in speed.COLUMNS},
+            "input": "mri",
+            "pipeline": "spineflow",
+            "stage": "qc",
+            "wall_s": "1.2345",
+            "cpu_s": "1.0000",
+            "peak_rss_mb": "321.0",
+            "cpu_model": "Some CPU, 2 GHz",
+            "threads": "OMP_NUM_THREADS=1",
+        }
+    ]
     path = tmp_path / "speed.csv"
     speed.write_csv(path, rows)
     assert path.read_text().splitlines()[0] == ",".join(speed.COLUMNS)
@@ -139,8 +181,8 @@ def test_reference_split_gives_each_label_a_closed_outward_surface(speed, mirror
     from vtkmodules.vtkFiltersCore import vtkSurfaceNets3D
 
     labels = np.zeros((12, 10, 16), dtype=np.int16)
-    labels[3:9, 2:8, 2:7] = 20      # a vertebra
-    labels[3:9, 2:8, 7:10] = 120    # the disc below it, sharing one face
+    labels[3:9, 2:8, 2:7] = 20  # a vertebra
+    labels[3:9, 2:8, 7:10] = 120  # the disc below it, sharing one face
     affine = np.diag([1.5, 1.0, 2.0, 1.0])
     if mirrored:
         affine[0, 0] = -1.5

@@ -24,13 +24,13 @@ def test_inward_faces_flip_the_sign():
 
 def test_cylinder_mean_curvature_is_half_over_radius():
     radius, height = 8.0, 40.0
-    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=height, resolution=120,
-                                                     split=40)
+    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=height, resolution=120, split=40)
     vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     curvature = mean_curvature(vertices, faces)
     # the lateral wall away from the caps' rims
     wall = (np.abs(vertices[:, 2]) < height / 2 - 4) & (
-        np.abs(np.linalg.norm(vertices[:, :2], axis=1) - radius) < 1e-6)
+        np.abs(np.linalg.norm(vertices[:, :2], axis=1) - radius) < 1e-6
+    )
     assert wall.sum() > 1000
     assert np.allclose(curvature[wall], 0.5 / radius, rtol=0.03)
 
@@ -61,13 +61,17 @@ def test_ring_neighbourhood_and_vertex_normals_match_plain_formulas():
     start = np.r_[0, np.cumsum(counts)]
     for v in range(n):
         two_ring = set().union(*(one_ring[w] for w in one_ring[v]), one_ring[v]) - {v}
-        assert sorted(neighbour[start[v]:start[v + 1]].tolist()) == sorted(two_ring)
-    assert np.array_equal(mean_curvature(vertices, faces),
-                          mean_curvature(vertices, faces, neighbourhood=(neighbour, counts),
-                                         normals=vertex_normals(vertices, faces)))
+        assert sorted(neighbour[start[v] : start[v + 1]].tolist()) == sorted(two_ring)
+    assert np.array_equal(
+        mean_curvature(vertices, faces),
+        mean_curvature(
+            vertices, faces, neighbourhood=(neighbour, counts), normals=vertex_normals(vertices, faces)
+        ),
+    )
     summed = np.zeros((n, 3))
-    per_face = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                        vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    per_face = np.cross(
+        vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]
+    )
     np.add.at(summed, faces.ravel(), np.repeat(per_face, 3, axis=0))  # face by face
     expected = summed / np.linalg.norm(summed, axis=1, keepdims=True)
     assert np.array_equal(vertex_normals(vertices, faces), expected)

@@ -8,9 +8,15 @@ from scipy.spatial import cKDTree
 
 from conftest import signed_volume
 from spineflow.config import default_config
-from spineflow.discs.conforming import (DISC_CONFIG_SCHEMA, DiscParams, InterfaceRecord,
-                                        conform_contact_faces, read_interface, smooth_disc,
-                                        write_interface)
+from spineflow.discs.conforming import (
+    DISC_CONFIG_SCHEMA,
+    DiscParams,
+    InterfaceRecord,
+    conform_contact_faces,
+    read_interface,
+    smooth_disc,
+    write_interface,
+)
 from spineflow.qc.metrics import default_contact_threshold as contact_threshold
 from spineflow.geometry.distance import surface_distance
 from spineflow.geometry.measures import flipped_face_mask
@@ -23,8 +29,7 @@ from spineflow.smoothing.kernels import taubin_smooth, uniform_laplacian
 from spineflow.meshing.surfaces import structure_surfaces
 from spineflow.smoothing.vertebra import smooth_vertebra
 
-TPTBOX_MRI = Path(__file__).parent / "data" / "real" / "tptbox_mri" / \
-    "sub-mri_seg-vert_label-6_msk.nii.gz"
+TPTBOX_MRI = Path(__file__).parent / "data" / "real" / "tptbox_mri" / "sub-mri_seg-vert_label-6_msk.nii.gz"
 
 
 def disc_params(preset: str) -> DiscParams:
@@ -41,8 +46,11 @@ def smoothed_spine(label_map, preset):
             continue
         label = int(name.split("-")[1])
         above = vertebra_above(label)
-        discs = [meshes[f"disc-{d}"] for d in (100 + label, None if above is None else 100 + above)
-                 if d is not None and f"disc-{d}" in meshes]
+        discs = [
+            meshes[f"disc-{d}"]
+            for d in (100 + label, None if above is None else 100 + above)
+            if d is not None and f"disc-{d}" in meshes
+        ]
         params = resolve_vertebra_params(None, label, preset=preset)
         vertebrae[label] = (raw, smooth_vertebra(raw, label, discs, params, label_map.affine)[0])
     return meshes, vertebrae
@@ -79,8 +87,7 @@ def test_default_shares_every_contact_vertex_exactly(tptbox, disc_label):
     raw = meshes[f"disc-{disc_label}"]
     nearby = neighbours_of(disc_label, vertebrae)
     assert len(nearby) == 2
-    disc, records, info = smooth_disc(raw, disc_label, nearby, disc_params("default"),
-                                      label_map.affine)
+    disc, records, info = smooth_disc(raw, disc_label, nearby, disc_params("default"), label_map.affine)
     assert [r.vertebra_label for r in records] == sorted(nearby)
     for record in records:
         smoothed_vertebra = nearby[record.vertebra_label][1]
@@ -88,8 +95,9 @@ def test_default_shares_every_contact_vertex_exactly(tptbox, disc_label):
         assert len(contact) > 500
         own = record.disc_vertex[record.disc_vertex < len(raw.vertices)]
         assert np.array_equal(np.sort(own), contact)
-        assert np.array_equal(disc.vertices[record.disc_vertex],
-                              smoothed_vertebra.vertices[record.vertebra_vertex])
+        assert np.array_equal(
+            disc.vertices[record.disc_vertex], smoothed_vertebra.vertices[record.vertebra_vertex]
+        )
         assert np.array_equal(record.coordinates, disc.vertices[record.disc_vertex])
         assert len(np.unique(record.vertebra_vertex)) == len(record)
         assert np.all(disc.vertex_data["interface_vertebra"][contact] == record.vertebra_label)
@@ -103,20 +111,21 @@ def test_default_shares_every_contact_vertex_exactly(tptbox, disc_label):
 def test_default_disc_stays_outside_vertebrae_and_valid(tptbox, disc_label):
     label_map, meshes, vertebrae = tptbox
     raw = meshes[f"disc-{disc_label}"]
-    disc, _, _ = smooth_disc(raw, disc_label, neighbours_of(disc_label, vertebrae),
-                             disc_params("default"), label_map.affine)
+    disc, _, _ = smooth_disc(
+        raw, disc_label, neighbours_of(disc_label, vertebrae), disc_params("default"), label_map.affine
+    )
     for _, smoothed_vertebra in vertebrae.values():
         signed = surface_distance(disc.vertices, smoothed_vertebra, signed=True)
         assert signed.min() > -0.05
     assert_valid_closed(disc, raw)
 
 
-@pytest.fixture(scope="module", params=[((1.0, 1.0, 3.3), "PIR"), (1.5, "RAS")],
-                ids=["1x1x3.3mm-PIR", "1.5mm-RAS"])
+@pytest.fixture(
+    scope="module", params=[((1.0, 1.0, 3.3), "PIR"), (1.5, "RAS")], ids=["1x1x3.3mm-PIR", "1.5mm-RAS"]
+)
 def phantom(request):
     spacing, orientation = request.param
-    spine = make_spine_phantom(levels=(20, 21, 22), spacing_mm=spacing, orientation=orientation,
-                               seed=3)
+    spine = make_spine_phantom(levels=(20, 21, 22), spacing_mm=spacing, orientation=orientation, seed=3)
     label_map = spine.label_map()
     meshes, vertebrae = smoothed_spine(label_map, "default")
     return spine, label_map, meshes, vertebrae
@@ -134,19 +143,19 @@ def test_default_on_phantom_matches_truth_and_shares_nodes(phantom, disc_label):
     name = f"disc-{disc_label}"
     raw = meshes[name]
     nearby = neighbours_of(disc_label, vertebrae)
-    disc, records, info = smooth_disc(raw, disc_label, nearby, disc_params("default"),
-                                      label_map.affine)
+    disc, records, info = smooth_disc(raw, disc_label, nearby, disc_params("default"), label_map.affine)
     for record in records:
         contact = np.flatnonzero(raw.vertex_data["outside_label"] == record.vertebra_label)
         own = record.disc_vertex[record.disc_vertex < len(raw.vertices)]
         assert np.array_equal(np.sort(own), contact) and len(contact) > 300
-        assert np.array_equal(disc.vertices[record.disc_vertex],
-                              nearby[record.vertebra_label][1].vertices[record.vertebra_vertex])
+        assert np.array_equal(
+            disc.vertices[record.disc_vertex],
+            nearby[record.vertebra_label][1].vertices[record.vertebra_vertex],
+        )
     for _, smoothed_vertebra in vertebrae.values():
         assert surface_distance(disc.vertices, smoothed_vertebra, signed=True).min() > -0.05
     assert_valid_closed(disc, raw)
-    metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()}, contact_threshold,
-                                raw=raw)
+    metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()}, contact_threshold, raw=raw)
     assert metrics["shared_fraction"] == 1.0 and metrics["max_gap_mm"] == 0.0
     assert metrics["conforming_face_fraction"] > 0.98
     truth = spine.truth_mesh(name)
@@ -196,8 +205,9 @@ def test_paper_preset_reproduces_the_papers_steps(tptbox):
         record = next(r for r in records if r.vertebra_label == label)
         _, nearest = cKDTree(smoothed_vertebra.vertices).query(expected[record.disc_vertex])
         assert np.array_equal(record.vertebra_vertex, nearest)
-        assert np.array_equal(disc.vertices[record.disc_vertex],
-                              smoothed_vertebra.vertices[record.vertebra_vertex])
+        assert np.array_equal(
+            disc.vertices[record.disc_vertex], smoothed_vertebra.vertices[record.vertebra_vertex]
+        )
     assert np.array_equal(interface, snapped) and interface.sum() > 500
     # the post-pass keeps every snapped vertex exactly where it was snapped
     post, _, _ = smooth_disc(raw, 105, nearby, disc_params("paper"), label_map.affine)
@@ -209,8 +219,7 @@ def test_paper_preset_reproduces_the_papers_steps(tptbox):
 def test_end_of_field_of_view_and_missing_vertebra(tptbox):
     label_map, meshes, vertebrae = tptbox
     raw = meshes["disc-106"]
-    disc, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, disc_params("default"),
-                                      label_map.affine)
+    disc, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, disc_params("default"), label_map.affine)
     assert info.missing == [7] and info.single_neighbour
     assert any("vertebra 7" in note for note in info.notes)
     assert [r.vertebra_label for r in records] == [6]
@@ -221,8 +230,7 @@ def test_end_of_field_of_view_and_missing_vertebra(tptbox):
     alone, records, info = smooth_disc(raw, 106, {}, disc_params("default"), label_map.affine)
     assert records == [] and info.missing == [6, 7] and not alone.vertex_data["interface"].any()
     assert_valid_closed(alone, raw)
-    paper, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, disc_params("paper"),
-                                       label_map.affine)
+    paper, records, info = smooth_disc(raw, 106, {6: vertebrae[6]}, disc_params("paper"), label_map.affine)
     assert info.missing == [7] and [r.vertebra_label for r in records] == [6]
 
 
@@ -246,20 +254,32 @@ def test_config_presets_and_thresholds():
     config = default_config()
     jsonschema.validate(config["discs"], DISC_CONFIG_SCHEMA)
     default = DiscParams.from_config(config)
-    assert (default.method, default.dilation, default.max_displacement_voxels) == \
-        ("conforming", 0.0, 0.5)
+    assert (default.method, default.dilation, default.max_displacement_voxels) == ("conforming", 0.0, 0.5)
     paper = DiscParams.from_config(config, "paper")
-    assert (paper.iterations, paper.post_iterations, paper.max_displacement_voxels,
-            paper.repair_rounds, paper.conform_faces) == (30, 10, None, 0, False)
-    assert (paper.method, paper.dilation, paper.taubin_lambda, paper.taubin_mu) == \
-        ("paper", 0.05, 0.5, -0.53)
+    assert (
+        paper.iterations,
+        paper.post_iterations,
+        paper.max_displacement_voxels,
+        paper.repair_rounds,
+        paper.conform_faces,
+    ) == (30, 10, None, 0, False)
+    assert (paper.method, paper.dilation, paper.taubin_lambda, paper.taubin_mu) == ("paper", 0.05, 0.5, -0.53)
     bad = {**config["discs"], "overrides": {"dilaton": 0.1}}
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, DISC_CONFIG_SCHEMA)
     with pytest.raises(ValueError):
         DiscParams(**{**default.__dict__, "method": "snap"})
-    assert [contact_threshold(x) for x in (3, 5, 7, 8, 16, 17, 23, 24, 28)] == \
-        [0.6, 0.6, 0.6, 0.7, 0.7, 0.8, 0.8, 0.8, 0.8]
+    assert [contact_threshold(x) for x in (3, 5, 7, 8, 16, 17, 23, 24, 28)] == [
+        0.6,
+        0.6,
+        0.6,
+        0.7,
+        0.7,
+        0.8,
+        0.8,
+        0.8,
+        0.8,
+    ]
     assert [paper.threshold(x) for x in (3, 7, 8, 17, 28)] == [0.6, 0.6, 0.7, 0.8, 0.8]
     # nothing is merged with defaults of the package's own: a preset must be complete
     partial = {**config, "discs": {"preset": "paper", "presets": {"paper": {"iterations": 20}}}}
@@ -268,8 +288,12 @@ def test_config_presets_and_thresholds():
     with pytest.raises(ValueError, match="unknown preset"):
         DiscParams.from_config({**config, "discs": {"preset": "nope", "presets": {}}})
     # one table: a one-label row placed first overrides that label
-    custom = DiscParams.from_config({**config, "contact_threshold_mm": [
-        {"labels": [6, 6], "value": 0.9}] + config["contact_threshold_mm"]})
+    custom = DiscParams.from_config(
+        {
+            **config,
+            "contact_threshold_mm": [{"labels": [6, 6], "value": 0.9}] + config["contact_threshold_mm"],
+        }
+    )
     assert custom.threshold(6) == 0.9 and custom.threshold(7) == 0.6
 
 
@@ -299,14 +323,21 @@ def test_conform_contact_faces_restores_the_vertebra_triangulation(tptbox):
     for record in records:
         partner[record.disc_vertex] = record.vertebra_vertex
     interface = disc.vertex_data["interface"] == 1
-    patch = np.flatnonzero(interface[disc.faces].all(axis=1)
-                           & (disc.vertex_data["interface_vertebra"][disc.faces] == 7).all(axis=1))
+    patch = np.flatnonzero(
+        interface[disc.faces].all(axis=1)
+        & (disc.vertex_data["interface_vertebra"][disc.faces] == 7).all(axis=1)
+    )
     # flip the diagonal of one interior quad of the contact patch
     faces = disc.faces.copy()
     first = patch[len(patch) // 2]
     a, b, c = faces[first]
-    second = next(f for f in patch if f != first and {int(b), int(a)} <= set(faces[f].tolist())
-                  and list(faces[f]).index(a) == (list(faces[f]).index(b) + 1) % 3)
+    second = next(
+        f
+        for f in patch
+        if f != first
+        and {int(b), int(a)} <= set(faces[f].tolist())
+        and list(faces[f]).index(a) == (list(faces[f]).index(b) + 1) % 3
+    )
     d = next(v for v in faces[second] if v not in (a, b))
     faces[first], faces[second] = [a, d, c], [d, b, c]
     flipped = type(disc)(disc.vertices, faces, disc.vertex_data)
@@ -316,8 +347,9 @@ def test_conform_contact_faces_restores_the_vertebra_triangulation(tptbox):
     assert patches >= 1 and appended == 0
     assert after["conforming_face_fraction"] > before["conforming_face_fraction"]
     key = np.array([len(disc.vertices) ** 2, len(disc.vertices), 1])
-    assert set((np.sort(fixed.faces, axis=1) @ key).tolist()) == \
-        set((np.sort(disc.faces, axis=1) @ key).tolist())
+    assert set((np.sort(fixed.faces, axis=1) @ key).tolist()) == set(
+        (np.sort(disc.faces, axis=1) @ key).tolist()
+    )
 
 
 def test_default_disc_on_paper_smoothed_vertebrae():
@@ -326,10 +358,8 @@ def test_default_disc_on_paper_smoothed_vertebrae():
     for disc_label in (105, 106):
         raw = meshes[f"disc-{disc_label}"]
         nearby = neighbours_of(disc_label, vertebrae)
-        disc, records, _ = smooth_disc(raw, disc_label, nearby, disc_params("default"),
-                                       label_map.affine)
-        metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()},
-                                    contact_threshold, raw=raw)
+        disc, records, _ = smooth_disc(raw, disc_label, nearby, disc_params("default"), label_map.affine)
+        metrics = interface_metrics(disc, {x: v[1] for x, v in nearby.items()}, contact_threshold, raw=raw)
         assert metrics["shared_fraction"] == 1.0 and metrics["penetrating_vertices"] == 0
         assert metrics["duplicate_collapses"] == 0 and metrics["zero_area_faces"] == 0
         assert_valid_closed(disc, raw)
@@ -339,15 +369,20 @@ def test_interface_csv_rows_are_the_repr_of_each_value(tmp_path):
     """write_interface's one-format rows == the former row-by-row ``str`` / ``repr`` text."""
     rng = np.random.default_rng(5)
     coordinates = rng.normal(scale=80.0, size=(40, 3))
-    coordinates[:4] = [[0.1, -0.0, 1e16], [1e-5, 5e-324, -123.5], [2.0, 1e22, 0.0001],
-                       [np.nextafter(1.0, 2.0), -1e-300, 7.0]]
+    coordinates[:4] = [
+        [0.1, -0.0, 1e16],
+        [1e-5, 5e-324, -123.5],
+        [2.0, 1e22, 0.0001],
+        [np.nextafter(1.0, 2.0), -1e-300, 7.0],
+    ]
     record = InterfaceRecord(123, 23, np.arange(40) * 7, np.arange(40)[::-1] + 10**9, coordinates)
     path = tmp_path / "disc-123_vertebra-23.csv"
     write_interface(path, record)
     rows = ["disc_label,vertebra_label,disc_vertex,vertebra_vertex,x,y,z"]
     for d, v, xyz in zip(record.disc_vertex, record.vertebra_vertex, coordinates):
-        rows.append(",".join(str(int(k)) for k in (123, 23, d, v)) + ","
-                    + ",".join(repr(float(c)) for c in xyz))
+        rows.append(
+            ",".join(str(int(k)) for k in (123, 23, d, v)) + "," + ",".join(repr(float(c)) for c in xyz)
+        )
     assert path.read_text(encoding="ascii") == "\n".join(rows) + "\n"
     assert np.array_equal(read_interface(path).coordinates, coordinates)
     empty = InterfaceRecord(123, 23, np.zeros(0, np.int64), np.zeros(0, np.int64))
@@ -370,8 +405,13 @@ def test_closed_and_oriented_agrees_with_edge_counts(tptbox):
     degenerate = faces.copy()
     degenerate[3, 1] = degenerate[3, 0]
     doubled = np.concatenate([faces, faces[:1, ::-1], faces[:1]])
-    for case, expected in ((faces, True), (faces[1:], False), (flipped, False),
-                           (degenerate, False), (doubled, False)):
+    for case, expected in (
+        (faces, True),
+        (faces[1:], False),
+        (flipped, False),
+        (degenerate, False),
+        (doubled, False),
+    ):
         assert closed_and_oriented(case) == by_counts(case) == expected
 
 
@@ -390,10 +430,8 @@ def test_bounded_taubin_equals_clamped_single_taubin_steps(tptbox):
     high = low + 2 * params.max_displacement_voxels
     expected = start.copy()
     for _ in range(params.iterations):
-        expected = taubin_smooth(expected, average, params.taubin_lambda, params.taubin_mu, 1,
-                                 movable)
-        expected[movable] = np.clip(expected[movable] @ to_voxel.T, low, high) \
-            @ label_map.affine[:3, :3].T
+        expected = taubin_smooth(expected, average, params.taubin_lambda, params.taubin_mu, 1, movable)
+        expected[movable] = np.clip(expected[movable] @ to_voxel.T, low, high) @ label_map.affine[:3, :3].T
     result = _bounded_taubin(start, raw.vertices, average, params, movable, label_map.affine)
     assert np.array_equal(result, expected)
     assert np.array_equal(result[~movable], start[~movable])
@@ -410,11 +448,13 @@ def test_shared_vertebra_indexes_give_the_same_disc(tptbox, preset):
     stale = {label: SurfaceIndex(raw) for label, (raw, _) in vertebrae.items()}
     for disc_label in (105, 106):
         nearby = neighbours_of(disc_label, vertebrae)
-        alone = smooth_disc(meshes[f"disc-{disc_label}"], disc_label, nearby, disc_params(preset),
-                            label_map.affine)
+        alone = smooth_disc(
+            meshes[f"disc-{disc_label}"], disc_label, nearby, disc_params(preset), label_map.affine
+        )
         for given in (indexes, stale):
-            shared = smooth_disc(meshes[f"disc-{disc_label}"], disc_label, nearby,
-                                 disc_params(preset), label_map.affine, given)
+            shared = smooth_disc(
+                meshes[f"disc-{disc_label}"], disc_label, nearby, disc_params(preset), label_map.affine, given
+            )
             assert np.array_equal(shared[0].vertices, alone[0].vertices)
             assert np.array_equal(shared[0].faces, alone[0].faces)
             assert shared[2] == alone[2]
@@ -440,8 +480,7 @@ def test_unfold_steps_come_from_the_config_and_undo_a_fold():
     vertices = np.stack([x.ravel(), y.ravel(), np.zeros(25)], axis=1)
     index = np.arange(25).reshape(5, 5)
     a, b, c, d = index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]
-    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
-                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
     raw = SurfaceMesh(vertices, faces)
     folded = vertices.copy()
     folded[12, 0] += 1.6
@@ -449,7 +488,7 @@ def test_unfold_steps_come_from_the_config_and_undo_a_fold():
     free[12] = True
     average = uniform_laplacian(vertex_adjacency(faces, 25))
     kept, moved, bad = _unfold(folded.copy(), raw, average, free, 0)
-    assert (moved, bad) == (0, 2) and np.array_equal(kept, folded)   # two faces turned over
+    assert (moved, bad) == (0, 2) and np.array_equal(kept, folded)  # two faces turned over
     fixed, moved, bad = _unfold(folded.copy(), raw, average, free, 20)
     assert (moved, bad) == (1, 0)
-    assert 0 < fixed[12, 0] - 2.0 < 1.0   # pulled back toward raw, no further than needed
+    assert 0 < fixed[12, 0] - 2.0 < 1.0  # pulled back toward raw, no further than needed

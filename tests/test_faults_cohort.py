@@ -46,8 +46,7 @@ def read_only(path: Path):
 
 
 def statuses(work: Path) -> dict[str, dict]:
-    return {p.parent.name: json.loads(p.read_text())
-            for p in (work / "results").glob("*/status.json")}
+    return {p.parent.name: json.loads(p.read_text()) for p in (work / "results").glob("*/status.json")}
 
 
 def test_full_disk_fails_the_jobs_and_a_plain_rerun_completes(tmp_path):
@@ -59,7 +58,7 @@ def test_full_disk_fails_the_jobs_and_a_plain_rerun_completes(tmp_path):
         assert full.returncode != 0, log[-3000:]
         lines = [l for l in log.splitlines() if "No space left on device" in l and "spineflow:" in l]
         assert lines, log[-3000:]
-        for line in lines:   # subject, stage, output and problem on one line
+        for line in lines:  # subject, stage, output and problem on one line
             assert "subject " in line and " stage" in line and "results/" in line, line
         # nothing recorded as a subject failure, nothing half written or final-named failed
         assert all(s["status"] == "ok" for s in statuses(work).values()), statuses(work)
@@ -90,8 +89,7 @@ def test_output_tree_problems_fail_only_that_subject(tmp_path):
     before = {p.name: p.read_bytes() for p in smoothed.iterdir()}
     assert len(before) > 2
     (work / "results" / "blocked").write_text("a stray file where a subject folder belongs\n")
-    write_cohort(work, [("good", MRI, "spineps"), ("frozen", CT, "spineps"),
-                        ("blocked", MRI, "spineps")])
+    write_cohort(work, [("good", MRI, "spineps"), ("frozen", CT, "spineps"), ("blocked", MRI, "spineps")])
     with read_only(smoothed):
         second = run_snakemake(work, "--cores", "2", limit_s=400)
         log = second.stdout + second.stderr
@@ -110,11 +108,17 @@ def test_output_tree_problems_fail_only_that_subject(tmp_path):
 
 def test_bad_config_is_refused_before_any_job(tmp_path):
     work = tmp_path / "work"
-    write_cohort(work, [("mri", MRI, "spineps")],
-                 config="samples: samples.tsv\nmeshing: {min_fragment_fraction: .nan}\n")
+    write_cohort(
+        work,
+        [("mri", MRI, "spineps")],
+        config="samples: samples.tsv\nmeshing: {min_fragment_fraction: .nan}\n",
+    )
     result = run_snakemake(work, "--cores", "1", limit_s=120)
     assert result.returncode != 0
-    lines = [l for l in (result.stdout + result.stderr).splitlines()
-             if "config meshing.min_fragment_fraction: must be a finite number, got nan" in l]
+    lines = [
+        l
+        for l in (result.stdout + result.stderr).splitlines()
+        if "config meshing.min_fragment_fraction: must be a finite number, got nan" in l
+    ]
     assert lines, (result.stdout + result.stderr)[-2000:]
     assert not (work / "results").exists() and not (work / "reports").exists()

@@ -26,15 +26,15 @@ from spineflow.pipeline import mesh_subject, read_meshes, smooth_subject
 # Test models: surface nodes only (no interior Steiner points), so the direct solver is quick.
 SMALL = {"tetgen_switches": "pYQ", "load_n": 500.0}
 DISC = {"youngs_modulus_mpa": 4.2, "poisson_ratio": 0.45, "source": "test"}
-MATERIALS = {"bone": {"youngs_modulus_mpa": 12000.0, "poisson_ratio": 0.3, "source": "test"},
-             "disc": DISC}
+MATERIALS = {"bone": {"youngs_modulus_mpa": 12000.0, "poisson_ratio": 0.3, "source": "test"}, "disc": DISC}
 
 
 def _smoothed(tmp_path, subject, segmentation):
     folder = tmp_path / subject
     mesh_subject(subject, segmentation, folder / "raw")
-    manifest = smooth_subject(subject, folder / "raw", folder / "smoothed", folder / "conv",
-                              folder / "ifaces")
+    manifest = smooth_subject(
+        subject, folder / "raw", folder / "smoothed", folder / "conv", folder / "ifaces"
+    )
     assert manifest["status"] == "ok", manifest
     return folder
 
@@ -42,16 +42,14 @@ def _smoothed(tmp_path, subject, segmentation):
 @pytest.fixture(scope="module")
 def mri_fe(tmp_path_factory, real_samples):
     folder = _smoothed(tmp_path_factory.mktemp("fe_mri"), "mri", real_samples["mri"])
-    manifest = fe_subject("mri", folder / "smoothed", folder / "fe",
-                          {**SMALL, "materials": MATERIALS})
+    manifest = fe_subject("mri", folder / "smoothed", folder / "fe", {**SMALL, "materials": MATERIALS})
     return folder, manifest
 
 
 @pytest.fixture(scope="module")
 def phantom_surfaces(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fe_phantom")
-    phantom = make_spine_phantom(levels=(20, 21, 22), spacing_mm=(2.0, 2.0, 2.0),
-                                 orientation="RAS", seed=4)
+    phantom = make_spine_phantom(levels=(20, 21, 22), spacing_mm=(2.0, 2.0, 2.0), orientation="RAS", seed=4)
     phantom.save(tmp / "src", truth=False)
     folder = _smoothed(tmp, "phantom", tmp / "src" / "labels.nii.gz")
     return read_meshes(folder / "smoothed")
@@ -169,12 +167,12 @@ def _unshare(mesh, disc):
 
 
 def test_c3d10_model_solves_and_numbers_fit_calculix(tmp_path):
-    phantom = make_spine_phantom(levels=(20, 21), spacing_mm=(3.0, 3.0, 3.0),
-                                 orientation="LPS", seed=5)
+    phantom = make_spine_phantom(levels=(20, 21), spacing_mm=(3.0, 3.0, 3.0), orientation="LPS", seed=5)
     phantom.save(tmp_path / "src", truth=False)
     folder = _smoothed(tmp_path, "coarse", tmp_path / "src" / "labels.nii.gz")
-    manifest = fe_subject("coarse", folder / "smoothed", folder / "fe",
-                          {**SMALL, "element": "C3D10", "materials": MATERIALS})
+    manifest = fe_subject(
+        "coarse", folder / "smoothed", folder / "fe", {**SMALL, "element": "C3D10", "materials": MATERIALS}
+    )
     assert manifest["status"] == "ok", manifest
     fe = folder / "fe"
     for name in ("mesh.inp", "model.inp"):
@@ -185,8 +183,7 @@ def test_c3d10_model_solves_and_numbers_fit_calculix(tmp_path):
     result = run_ccx(fe / "model.inp", timeout_s=300)
     assert result.finished, result.log[-2000:]
     axis = np.asarray(manifest["model"]["axis"])
-    np.testing.assert_allclose(-result.reaction, -axis * SMALL["load_n"],
-                               atol=1e-3 * SMALL["load_n"])
+    np.testing.assert_allclose(-result.reaction, -axis * SMALL["load_n"], atol=1e-3 * SMALL["load_n"])
     assert manifest["model"]["held"] == []
 
 
@@ -195,22 +192,29 @@ def test_quadratic_elements_share_midside_nodes(phantom_surfaces):
     quad = quadratic(mesh)
     assert quad.element_type == "C3D10" and quad.elements.shape[1] == 10
     corners = quad.nodes[quad.elements[:, :4]]
-    np.testing.assert_array_equal(quad.nodes[quad.elements[:, 4]],
-                                  (corners[:, 0] + corners[:, 1]) / 2)
+    np.testing.assert_array_equal(quad.nodes[quad.elements[:, 4]], (corners[:, 0] + corners[:, 1]) / 2)
     # one midside node per edge: the interface edges carry one node for disc and vertebra
-    edges = np.unique(np.sort(np.concatenate([mesh.elements[:, [a, b]] for a, b in
-                                              ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))]),
-                              axis=1), axis=0)
+    edges = np.unique(
+        np.sort(
+            np.concatenate(
+                [mesh.elements[:, [a, b]] for a, b in ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))]
+            ),
+            axis=1,
+        ),
+        axis=0,
+    )
     assert len(quad.nodes) == len(mesh.nodes) + len(edges)
     assert check_conforming(quad)["coincident_disc_nodes"] == 0
 
 
 def test_dihedral_angles_of_known_tets():
     regular = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
-    np.testing.assert_allclose(min_dihedral_deg(regular, np.array([[0, 1, 2, 3]])),
-                               np.degrees(np.arccos(1 / 3)))
+    np.testing.assert_allclose(
+        min_dihedral_deg(regular, np.array([[0, 1, 2, 3]])), np.degrees(np.arccos(1 / 3))
+    )
     corner = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
-    np.testing.assert_allclose(min_dihedral_deg(corner, np.array([[0, 1, 2, 3]])),
-                               np.degrees(np.arccos(1 / np.sqrt(3))))
+    np.testing.assert_allclose(
+        min_dihedral_deg(corner, np.array([[0, 1, 2, 3]])), np.degrees(np.arccos(1 / np.sqrt(3)))
+    )
     flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.3, 0.3, 1e-3]], float)
     assert min_dihedral_deg(flat, np.array([[0, 1, 2, 3]]))[0] < 1.0

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from spineflow.fe.assembly import assemble, closed_and_oriented
-from spineflow.fe.remesh import (RemeshSettings, crossing_centres_mm, surface_complex,
-                                 wall_thickness_mm)
+from spineflow.fe.remesh import RemeshSettings, crossing_centres_mm, surface_complex, wall_thickness_mm
 from spineflow.fe.segments import segment_meshes, segment_name
 from spineflow.fe.stage import build_model, fe_settings, fe_subject
 from spineflow.geometry.distance import SurfaceIndex, surface_distance
@@ -25,8 +24,7 @@ def _edge_lengths(vertices, faces):
 def lumbar(tmp_path_factory):
     """Smoothed L3-L5 of a 1 x 1 x 2 mm phantom."""
     tmp = tmp_path_factory.mktemp("remesh")
-    phantom = make_spine_phantom(levels=(22, 23, 24), spacing_mm=(1.0, 1.0, 2.0),
-                                 orientation="LAS", seed=7)
+    phantom = make_spine_phantom(levels=(22, 23, 24), spacing_mm=(1.0, 1.0, 2.0), orientation="LAS", seed=7)
     phantom.save(tmp / "src", truth=False)
     mesh_subject("p", tmp / "src" / "labels.nii.gz", tmp / "raw")
     manifest = smooth_subject("p", tmp / "raw", tmp / "smoothed", tmp / "conv", tmp / "ifaces")
@@ -39,8 +37,11 @@ def test_surface_complex_stores_each_contact_once_and_rebuilds_every_surface(lum
     assembly = assemble(surfaces)
     complex_ = surface_complex(assembly)
     total = sum(len(s.faces) for s in assembly.structures.values())
-    contact = sum(int((complex_.refs == ref).sum())
-                  for ref, patch in enumerate(complex_.patches, start=1) if len(patch) == 2)
+    contact = sum(
+        int((complex_.refs == ref).sum())
+        for ref, patch in enumerate(complex_.patches, start=1)
+        if len(patch) == 2
+    )
     assert contact > 0 and len(complex_.triangles) == total - contact
     for surface in assembly.structures.values():
         rebuilt = complex_.structure_faces(surface.label)
@@ -49,8 +50,8 @@ def test_surface_complex_stores_each_contact_once_and_rebuilds_every_surface(lum
         def rotated(faces):  # each triangle from its smallest node, orientation kept
             start = np.argmin(faces, axis=1)
             return np.stack([faces[np.arange(len(faces)), (start + k) % 3] for k in range(3)], 1)
-        assert sorted(map(tuple, rotated(rebuilt).tolist())) == \
-            sorted(map(tuple, rotated(original).tolist()))
+
+        assert sorted(map(tuple, rotated(rebuilt).tolist())) == sorted(map(tuple, rotated(original).tolist()))
 
 
 def test_remeshed_model_conforms_keeps_the_surface_and_has_the_element_size(lumbar):
@@ -80,18 +81,17 @@ def test_remeshed_model_conforms_keeps_the_surface_and_has_the_element_size(lumb
         key = lambda f: set(map(tuple, np.sort(f, axis=1).tolist()))  # noqa: E731
         shared = key(mesh.surfaces[mesh.names[disc]]) & key(mesh.surfaces[mesh.names[vertebra]])
         assert len(shared) > 20, (disc, vertebra)
-    assert assembly.records["remesh"]["triangles_after"] < \
-        assembly.records["remesh"]["triangles_before"]
+    assert assembly.records["remesh"]["triangles_after"] < assembly.records["remesh"]["triangles_before"]
 
 
 def test_level_table_sizes_each_structure(lumbar):
     _, surfaces = lumbar
     table = [{"labels": [24, 24], "value": 1.2}, {"labels": [1, 28], "value": 2.5}]
     mesh, _, _ = build_model(surfaces, {"element_size_mm": table})
-    means = {name: _edge_lengths(mesh.nodes, mesh.surfaces[name]).mean()
-             for name in mesh.surfaces}
-    assert means["vertebra-24"] < 1.3 < 1.5 < min(means["vertebra-22"], means["vertebra-23"],
-                                                   means["disc-122"])
+    means = {name: _edge_lengths(mesh.nodes, mesh.surfaces[name]).mean() for name in mesh.surfaces}
+    assert (
+        means["vertebra-24"] < 1.3 < 1.5 < min(means["vertebra-22"], means["vertebra-23"], means["disc-122"])
+    )
     settings = RemeshSettings.from_config(fe_settings({"element_size_mm": table}))
     # a disc takes the level of the vertebra above it
     assert (settings.size_mm(123), settings.size_mm(124), settings.size_mm(24)) == (2.5, 1.2, 1.2)
@@ -100,8 +100,22 @@ def test_level_table_sizes_each_structure(lumbar):
 def test_wall_thickness_of_a_slab():
     # a closed 10 x 10 x 0.8 mm box: from either large face the far side is 0.8 mm away
     corners = np.array([[x, y, z] for x in (0, 10) for y in (0, 10) for z in (0, 0.8)], float)
-    faces = np.array([[0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3], [0, 1, 3], [0, 3, 2],
-                      [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6]])
+    faces = np.array(
+        [
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+        ]
+    )
     assert closed_and_oriented(faces)
     thickness = wall_thickness_mm(corners, faces)
     assert np.all(np.isfinite(thickness))
@@ -116,9 +130,10 @@ def test_crossing_surfaces_are_found_per_structure():
 
     def assembly_of(shift):
         points = np.concatenate([tet, tet + shift])
-        structures = {"vertebra-20": StructureSurface("vertebra-20", 20, np.arange(4), tet, faces),
-                      "disc-120": StructureSurface("disc-120", 120, np.arange(4, 8), tet + shift,
-                                                   faces)}
+        structures = {
+            "vertebra-20": StructureSurface("vertebra-20", 20, np.arange(4), tet, faces),
+            "disc-120": StructureSurface("disc-120", 120, np.arange(4, 8), tet + shift, faces),
+        }
         return Assembly(points, structures)
 
     # the two tetrahedra share no triangle: each is its own patch, not adjacent
@@ -129,11 +144,11 @@ def test_crossing_surfaces_are_found_per_structure():
     # not adjacent (no shared patch): crossings between them are not the remesher's concern
     assert crossing_centres_mm(overlapping) == {}
     # a flat triangle and a vertical one through its interior, both of one structure
-    points = np.array([[0, 0, 0], [4, 0, 0], [0, 4, 0],
-                       [1, 1, -1], [1.5, 1.5, 1], [1, 1, 1]], float)
+    points = np.array([[0, 0, 0], [4, 0, 0], [0, 4, 0], [1, 1, -1], [1.5, 1.5, 1], [1, 1, 1]], float)
     crossing = np.array([[0, 1, 2], [3, 4, 5]])
-    one = surface_complex(Assembly(points, {"vertebra-20": StructureSurface(
-        "vertebra-20", 20, np.arange(6), points, crossing)}))
+    one = surface_complex(
+        Assembly(points, {"vertebra-20": StructureSurface("vertebra-20", 20, np.arange(6), points, crossing)})
+    )
     found = crossing_centres_mm(one)
     assert list(found) == [20] and len(found[20]) == 2
 
@@ -142,18 +157,20 @@ def test_segments_are_cut_from_the_stack_node_for_node(lumbar):
     _, surfaces = lumbar
     mesh, _, _ = build_model(surfaces, {"element_size_mm": 2.5})
     segments = segment_meshes(mesh)
-    assert list(segments) == [segment_name(22, 23), segment_name(23, 24)] == \
-        ["segment-L3-L4", "segment-L4-L5"]
+    assert (
+        list(segments) == [segment_name(22, 23), segment_name(23, 24)] == ["segment-L3-L4", "segment-L4-L5"]
+    )
     for name, segment in segments.items():
         upper, disc, lower = {"segment-L3-L4": (22, 122, 23), "segment-L4-L5": (23, 123, 24)}[name]
         assert set(segment.names) == {upper, disc, lower}
         assert sorted(segment.pairs) == sorted([(disc, upper), (disc, lower)])
         for label in (upper, disc, lower):
-            mine, theirs = segment.elements[segment.labels == label], \
-                mesh.elements[mesh.labels == label]
+            mine, theirs = segment.elements[segment.labels == label], mesh.elements[mesh.labels == label]
             np.testing.assert_array_equal(segment.nodes[mine], mesh.nodes[theirs])
-            np.testing.assert_array_equal(segment.nodes[segment.surfaces[mesh.names[label]]],
-                                          mesh.nodes[mesh.surfaces[mesh.names[label]]])
+            np.testing.assert_array_equal(
+                segment.nodes[segment.surfaces[mesh.names[label]]],
+                mesh.nodes[mesh.surfaces[mesh.names[label]]],
+            )
         assert len(np.unique(segment.elements)) == len(segment.nodes)
 
 
@@ -169,18 +186,19 @@ def test_a_lumbar_segment_of_the_demo_data_solves_with_the_direct_solver(tmp_pat
     phantom = make_spine_phantom(**{k: v for k, v in spec.items() if k != "subject"})
     phantom.save(tmp_path / "src", truth=False)
     mesh_subject("demo", tmp_path / "src" / "labels.nii.gz", tmp_path / "raw")
-    assert smooth_subject("demo", tmp_path / "raw", tmp_path / "smoothed", tmp_path / "conv",
-                          tmp_path / "ifaces")["status"] == "ok"
-    manifest = fe_subject("demo", tmp_path / "smoothed", tmp_path / "fe",
-                          {"materials": MATERIALS})
+    assert (
+        smooth_subject(
+            "demo", tmp_path / "raw", tmp_path / "smoothed", tmp_path / "conv", tmp_path / "ifaces"
+        )["status"]
+        == "ok"
+    )
+    manifest = fe_subject("demo", tmp_path / "smoothed", tmp_path / "fe", {"materials": MATERIALS})
     assert manifest["status"] == "ok", manifest
-    assert set(manifest["segments"]) == {"segment-L1-L2", "segment-L2-L3", "segment-L3-L4",
-                                         "segment-L4-L5"}
+    assert set(manifest["segments"]) == {"segment-L1-L2", "segment-L2-L3", "segment-L3-L4", "segment-L4-L5"}
     deck = tmp_path / "fe" / "segment-L4-L5" / "model.inp"
     assert "*STATIC\n" in deck.read_text()  # no SOLVER= : CalculiX's default direct solver
     segment = segment_meshes(build_model(read_meshes(tmp_path / "smoothed"))[0])["segment-L4-L5"]
     assert len(segment.elements) == manifest["segments"]["segment-L4-L5"]["tets"]
     case = load_case(segment, 500.0)
-    assert (segment.names[case.loaded], segment.names[case.fixed]) == ("vertebra-23",
-                                                                        "vertebra-24")
+    assert (segment.names[case.loaded], segment.names[case.fixed]) == ("vertebra-23", "vertebra-24")
     _solve_and_check(deck, segment, case)

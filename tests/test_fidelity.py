@@ -5,16 +5,22 @@ import open3d as o3d
 import pytest
 
 from spineflow.geometry.distance import nearest_surface_vertex, surface_distance
-from spineflow.testing.fidelity import (centred_index, compare_surfaces, face_areas, mesh_volume,
-                                region_distances, score_surface, vertex_areas,
-                                weighted_percentile)
+from spineflow.testing.fidelity import (
+    centred_index,
+    compare_surfaces,
+    face_areas,
+    mesh_volume,
+    region_distances,
+    score_surface,
+    vertex_areas,
+    weighted_percentile,
+)
 from spineflow.io.ply import SurfaceMesh
 
 
 def _sphere(radius: float, resolution: int = 120, centre=(0.0, 0.0, 0.0)) -> SurfaceMesh:
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius=radius, resolution=resolution)
-    return SurfaceMesh(np.asarray(sphere.vertices) + np.asarray(centre),
-                       np.asarray(sphere.triangles))
+    return SurfaceMesh(np.asarray(sphere.vertices) + np.asarray(centre), np.asarray(sphere.triangles))
 
 
 def _with_regions(mesh: SurfaceMesh) -> SurfaceMesh:
@@ -46,11 +52,10 @@ def test_concentric_spheres_are_0_1_mm_apart():
     truth = _with_regions(_sphere(10.0))
     mesh = _sphere(10.1)
     scores = score_surface(mesh, truth)
-    for key in ("overall_mean", "overall_p95", "endplate_mean", "endplate_p95", "rim_mean",
-                "rim_p95"):
+    for key in ("overall_mean", "overall_p95", "endplate_mean", "endplate_p95", "rim_mean", "rim_p95"):
         assert scores[key] == pytest.approx(0.1, abs=0.005), key
     assert scores["signed_mean"] == pytest.approx(0.1, abs=0.005)
-    assert scores["volume_change_pct"] == pytest.approx(100 * (1.01 ** 3 - 1), abs=0.1)
+    assert scores["volume_change_pct"] == pytest.approx(100 * (1.01**3 - 1), abs=0.1)
     inner = score_surface(_sphere(9.8), truth)
     assert inner["overall_mean"] == pytest.approx(0.2, abs=0.005)
     assert inner["signed_mean"] == pytest.approx(-0.2, abs=0.005)

@@ -35,8 +35,9 @@ def test_raw_boxes_share_every_contact_vertex(boxes):
     disc, vertebrae = boxes
     metrics = interface_metrics(disc, vertebrae, THRESHOLDS, raw=disc)
     assert set(metrics) == set(INTERFACE_METRICS)
-    assert metrics["contact_vertices"] == int(np.isin(disc.vertex_data["outside_label"],
-                                                      [20, 21]).sum()) > 100
+    assert (
+        metrics["contact_vertices"] == int(np.isin(disc.vertex_data["outside_label"], [20, 21]).sum()) > 100
+    )
     assert metrics["shared_fraction"] == 1.0
     assert metrics["max_gap_mm"] == 0.0
     assert metrics["penetrating_vertices"] == 0 == metrics["vertebra_penetrating_vertices"]
@@ -76,8 +77,9 @@ def test_two_disc_vertices_on_one_vertebra_vertex(boxes):
     vertices = disc.vertices.copy()
     interior = _interior_contact(disc, 20)
     first = interior[0]
-    neighbour = next(v for face in disc.faces if first in face for v in face
-                     if v != first and v in set(interior.tolist()))
+    neighbour = next(
+        v for face in disc.faces if first in face for v in face if v != first and v in set(interior.tolist())
+    )
     vertices[neighbour] = vertices[first]
     metrics = interface_metrics(disc.with_vertices(vertices), vertebrae, THRESHOLDS, raw=disc)
     assert metrics["duplicate_collapses"] == 1
@@ -92,8 +94,7 @@ def test_flipped_face_is_counted(boxes):
     vertices[moved, 0] += 2.5  # drags the vertex over its neighbours: some faces fold over
     metrics = interface_metrics(disc.with_vertices(vertices), vertebrae, THRESHOLDS, raw=disc)
     assert metrics["flipped_faces"] > 0
-    assert interface_metrics(disc.with_vertices(vertices), vertebrae, THRESHOLDS)[
-        "flipped_faces"] == -1
+    assert interface_metrics(disc.with_vertices(vertices), vertebrae, THRESHOLDS)["flipped_faces"] == -1
 
 
 def test_distance_zone_without_outside_label(boxes):
@@ -101,8 +102,11 @@ def test_distance_zone_without_outside_label(boxes):
     bare = type(disc)(disc.vertices, disc.faces)
     metrics = interface_metrics(bare, vertebrae, THRESHOLDS)
     # without the property the zone is every vertex within 0.8 mm: the contact planes
-    assert metrics["contact_vertices"] == metrics["near_vertices"] >= \
-        int(np.isin(disc.vertex_data["outside_label"], [20, 21]).sum())
+    assert (
+        metrics["contact_vertices"]
+        == metrics["near_vertices"]
+        >= int(np.isin(disc.vertex_data["outside_label"], [20, 21]).sum())
+    )
 
 
 def test_exact_matches_equals_a_dictionary_of_row_bytes():
@@ -112,8 +116,9 @@ def test_exact_matches_equals_a_dictionary_of_row_bytes():
 
     def by_dictionary(points, targets):
         lookup = {row.tobytes(): i for i, row in enumerate(np.asarray(targets, np.float64) + 0.0)}
-        return np.array([lookup.get(row.tobytes(), -1)
-                         for row in np.asarray(points, np.float64) + 0.0], dtype=np.int64)
+        return np.array(
+            [lookup.get(row.tobytes(), -1) for row in np.asarray(points, np.float64) + 0.0], dtype=np.int64
+        )
 
     rng = np.random.default_rng(7)
     for _ in range(50):
@@ -134,8 +139,9 @@ def test_shared_vertebra_indexes_give_the_same_numbers(boxes):
     vertices[_interior_contact(disc, 20)[:3], 2] += 0.3  # into vertebra 20
     moved = disc.with_vertices(vertices)
     indexes = {label: SurfaceIndex(mesh) for label, mesh in vertebrae.items()}
-    assert interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc) == \
-        interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc, indexes=indexes)
+    assert interface_metrics(moved, vertebrae, THRESHOLDS, raw=disc) == interface_metrics(
+        moved, vertebrae, THRESHOLDS, raw=disc, indexes=indexes
+    )
 
 
 def test_signed_distance_queries_each_point_once_with_the_same_values(boxes):
@@ -158,5 +164,4 @@ def test_signed_distance_queries_each_point_once_with_the_same_values(boxes):
     assert (expected_signed < 0).any() and (~boxed).any()
     assert np.array_equal(surface_distance(points, vertebra), expected)
     assert np.array_equal(surface_distance(points, vertebra, signed=True), expected_signed)
-    assert np.array_equal(surface_distance(points, index, signed=True),
-                          expected_signed)
+    assert np.array_equal(surface_distance(points, index, signed=True), expected_signed)

@@ -3,9 +3,16 @@ import numpy as np
 import pytest
 
 from conftest import CT, MRI, TOTALSEG, TOTALSEG_DISCS, VERSE004
-from spineflow.io.labels import (TOTALSEGMENTATOR_VERTEBRAE, SubjectInputError, disc_neighbours,
-                              label_regions, load_label_map, structure_name, vertebra_above,
-                              vertebra_below)
+from spineflow.io.labels import (
+    TOTALSEGMENTATOR_VERTEBRAE,
+    SubjectInputError,
+    disc_neighbours,
+    label_regions,
+    load_label_map,
+    structure_name,
+    vertebra_above,
+    vertebra_below,
+)
 
 
 def test_spineps_endplates_join_their_disc():
@@ -37,6 +44,7 @@ def test_totalsegmentator_levels_and_discs():
     assert discs == [119, 120, 121, 122, 123, 124]  # T12/L1 .. L5/S1
     # each disc touches the vertebra it is named after
     from scipy import ndimage
+
     for disc in discs:
         grown = ndimage.binary_dilation(label_map.labels == disc)
         assert np.any(label_map.labels[grown] == disc - 100)
@@ -98,36 +106,42 @@ def test_nearest_vertebra_on_a_crop_equals_the_full_volume():
     labels = np.zeros((80, 24, 24), np.int16)
     labels[5:10], labels[60:66] = 5, 6
     voxels = np.zeros(labels.shape, bool)
-    voxels[11:13] = True          # next to vertebra 5
-    voxels[34, 4, 4] = True       # far from both: the crop answer is not trusted
+    voxels[11:13] = True  # next to vertebra 5
+    voxels[34, 4, 4] = True  # far from both: the crop answer is not trusted
     voxels[58, 2, 2] = True
     affine = np.diag([1.0, 0.8, 2.5, 1.0])
     expected = labels.copy()
     vertebra = (labels > 0) & ~voxels
-    _, nearest = ndimage.distance_transform_edt(~vertebra, sampling=[1.0, 0.8, 2.5],
-                                                return_indices=True)
+    _, nearest = ndimage.distance_transform_edt(~vertebra, sampling=[1.0, 0.8, 2.5], return_indices=True)
     expected[voxels] = labels[tuple(i[voxels] for i in nearest)]
     _assign_to_nearest_vertebra(labels, voxels, affine, margin_voxels=4)
     assert np.array_equal(labels, expected)
     assert labels[34, 4, 4] == 5 and labels[58, 2, 2] == 6
 
 
-@pytest.mark.parametrize("path, scheme, discs, endplates", [
-    (MRI, "spineps", None, "disc"), (MRI, "spineps", None, "vertebra"),
-    (MRI, "spineps", None, "ignore"), (CT, "spineps", None, "disc"),
-    (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS, "disc"), (VERSE004, "verse", None, "disc")])
+@pytest.mark.parametrize(
+    "path, scheme, discs, endplates",
+    [
+        (MRI, "spineps", None, "disc"),
+        (MRI, "spineps", None, "vertebra"),
+        (MRI, "spineps", None, "ignore"),
+        (CT, "spineps", None, "disc"),
+        (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS, "disc"),
+        (VERSE004, "verse", None, "disc"),
+    ],
+)
 def test_regions_kept_from_reading_equal_a_fresh_scan(path, scheme, discs, endplates):
     label_map = load_label_map(path, scheme, discs, endplates)
     fresh = label_regions(label_map.labels)
     kept = label_map.regions()
-    assert kept[:len(fresh)] == fresh
-    assert all(region is None for region in kept[len(fresh):])
+    assert kept[: len(fresh)] == fresh
+    assert all(region is None for region in kept[len(fresh) :])
 
 
 def test_spineps_endplate_regions_merge_into_their_disc(tmp_path):
     data = np.zeros((20, 20, 30), np.uint8)
     data[5:15, 5:15, 2:8] = 20
-    data[5:15, 5:15, 8:10] = 220   # endplate of disc 120
+    data[5:15, 5:15, 8:10] = 220  # endplate of disc 120
     data[4:16, 6:14, 10:14] = 120
     data[5:15, 5:15, 14:20] = 21
     path = _write(tmp_path, data)

@@ -25,8 +25,14 @@ def table2(label: int) -> dict:
     threshold = 0.6 if label <= 7 else 0.7 if label <= 16 else 0.8
     taubin = (0.5, -0.53) if label <= 14 else (0.6, -0.63)
     endplate = 0.15 if 16 <= label <= 21 else 0.2
-    return {"contact_threshold_mm": threshold, "taubin_lambda": taubin[0], "taubin_mu": taubin[1],
-            "taubin_iterations": 30, "endplate_lambda": endplate, "endplate_iterations": 80}
+    return {
+        "contact_threshold_mm": threshold,
+        "taubin_lambda": taubin[0],
+        "taubin_mu": taubin[1],
+        "taubin_iterations": 30,
+        "endplate_lambda": endplate,
+        "endplate_iterations": 80,
+    }
 
 
 @pytest.mark.parametrize("label", range(5, 24))
@@ -59,11 +65,14 @@ def test_default_config_selects_the_default_preset_and_is_not_mutated():
 def test_overrides_apply_to_their_label_only():
     section = copy.deepcopy(DEFAULT_CONFIG)
     section["preset"] = "paper"
-    section["overrides"] = {20: {"bound_voxels": 0.3},
-                            "21": {"taubin_iterations": 5, "order": "endplate_first"}}
+    section["overrides"] = {
+        20: {"bound_voxels": 0.3},
+        "21": {"taubin_iterations": 5, "order": "endplate_first"},
+    }
     # the contact distance has one table: a one-label row placed first overrides its label
-    section = as_config(section, [{"labels": [20, 20], "value": 1.1}]
-                        + default_config()["contact_threshold_mm"])
+    section = as_config(
+        section, [{"labels": [20, 20], "value": 1.1}] + default_config()["contact_threshold_mm"]
+    )
     assert resolve_vertebra_params(section, 20).contact_threshold_mm == 1.1
     assert resolve_vertebra_params(section, 20).taubin_iterations == 30
     assert resolve_vertebra_params(section, 21).taubin_iterations == 5
@@ -75,37 +84,43 @@ def test_overrides_apply_to_their_label_only():
 
 
 def test_preset_values_can_be_scalars_or_level_tables():
-    section = as_config({"preset": "paper", "overrides": {},
-                         "presets": {"paper": {"taubin_iterations": 12}}},
-                        [{"labels": [1, 10], "value": 0.4}, {"labels": [11, 28], "value": 0.9}])
+    section = as_config(
+        {"preset": "paper", "overrides": {}, "presets": {"paper": {"taubin_iterations": 12}}},
+        [{"labels": [1, 10], "value": 0.4}, {"labels": [11, 28], "value": 0.9}],
+    )
     assert resolve_vertebra_params(section, 3).contact_threshold_mm == 0.4
     assert resolve_vertebra_params(section, 11).contact_threshold_mm == 0.9
     assert resolve_vertebra_params(section, 11).taubin_iterations == 12
     assert resolve_vertebra_params(section, 11).endplate_iterations == 80  # preset default kept
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"preset": "nope"}, "unknown preset"),
-    ({"colour": 1}, "unknown key"),
-    ({"contact_threshold_mm": [{"labels": [1, 28], "value": -0.1}]}, "must be > 0"),
-    ({"presets": {"paper": {"contact_threshold_mm": 0.5}}}, "do not apply"),
-    ({"preset": "default", "presets": {"default": {"normals_taubin_mu": -0.4}}}, "mu < -lambda"),
-    ({"preset": "default", "presets": {"default": {"solver_max_iterations": -1}}},
-     "non-negative integer"),
-    ({"presets": {"paper": {"taubin_mu": -0.4}}}, "mu < -lambda"),
-    ({"presets": {"paper": {"taubin_lambda": 1.5}}}, r"\(0, 1\]"),
-    ({"presets": {"paper": {"taubin_iterations": 2.5}}}, "non-negative integer"),
-    ({"presets": {"paper": {"endplate_iterations": True}}}, "non-negative integer"),
-    ({"presets": {"paper": {"order": "sideways"}}}, "order must be one of"),
-    ({"presets": {"paper": {"method": "magic"}}}, "unknown method"),
-    ({"preset": "default", "presets": {"default": {"volume_tolerance": 1.0}}}, r"\[0, 1\)"),
-    ({"preset": "default", "presets": {"default": {"bound_voxels": 0}}}, r"\(0, 1\]"),
-    ({"presets": {"paper": {"hc_iterations": 3}}}, "do not apply"),
-    ({"presets": {"paper": {"taubin_mu": [{"labels": [9, 5], "value": -0.6}]}}}, "first <= last"),
-    ({"presets": {"paper": {"taubin_mu": [{"labels": [5, 9]}]}}}, "level row"),
-    ({"overrides": {"L1": {"taubin_iterations": 3}}}, "not a vertebra label"),
-    ({"overrides": {20: {"lambda": 3}}}, "unknown parameter"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"preset": "nope"}, "unknown preset"),
+        ({"colour": 1}, "unknown key"),
+        ({"contact_threshold_mm": [{"labels": [1, 28], "value": -0.1}]}, "must be > 0"),
+        ({"presets": {"paper": {"contact_threshold_mm": 0.5}}}, "do not apply"),
+        ({"preset": "default", "presets": {"default": {"normals_taubin_mu": -0.4}}}, "mu < -lambda"),
+        (
+            {"preset": "default", "presets": {"default": {"solver_max_iterations": -1}}},
+            "non-negative integer",
+        ),
+        ({"presets": {"paper": {"taubin_mu": -0.4}}}, "mu < -lambda"),
+        ({"presets": {"paper": {"taubin_lambda": 1.5}}}, r"\(0, 1\]"),
+        ({"presets": {"paper": {"taubin_iterations": 2.5}}}, "non-negative integer"),
+        ({"presets": {"paper": {"endplate_iterations": True}}}, "non-negative integer"),
+        ({"presets": {"paper": {"order": "sideways"}}}, "order must be one of"),
+        ({"presets": {"paper": {"method": "magic"}}}, "unknown method"),
+        ({"preset": "default", "presets": {"default": {"volume_tolerance": 1.0}}}, r"\[0, 1\)"),
+        ({"preset": "default", "presets": {"default": {"bound_voxels": 0}}}, r"\(0, 1\]"),
+        ({"presets": {"paper": {"hc_iterations": 3}}}, "do not apply"),
+        ({"presets": {"paper": {"taubin_mu": [{"labels": [9, 5], "value": -0.6}]}}}, "first <= last"),
+        ({"presets": {"paper": {"taubin_mu": [{"labels": [5, 9]}]}}}, "level row"),
+        ({"overrides": {"L1": {"taubin_iterations": 3}}}, "not a vertebra label"),
+        ({"overrides": {20: {"lambda": 3}}}, "unknown parameter"),
+    ],
+)
 def test_bad_values_raise_clear_errors(change, message):
     change = dict(change)
     table = change.pop("contact_threshold_mm", None)

@@ -6,9 +6,18 @@ import pytest
 
 from spineflow.io.labels import CRANIOCAUDAL_ORDER, load_label_map
 from spineflow.io.ply import SurfaceMesh
-from spineflow.testing.phantom import (REGION_ENDPLATE, REGION_RIDGE, banded_field, build_spine,
-                               load_phantom_truth, make_spine_phantom, orientation_affine,
-                               spine_levels, voxelise, write_demo_phantoms)
+from spineflow.testing.phantom import (
+    REGION_ENDPLATE,
+    REGION_RIDGE,
+    banded_field,
+    build_spine,
+    load_phantom_truth,
+    make_spine_phantom,
+    orientation_affine,
+    spine_levels,
+    voxelise,
+    write_demo_phantoms,
+)
 
 
 def _volume(mesh: SurfaceMesh) -> float:
@@ -18,8 +27,9 @@ def _volume(mesh: SurfaceMesh) -> float:
 
 def _distance(mesh: SurfaceMesh, points: np.ndarray) -> np.ndarray:
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
     return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
 
 
@@ -68,8 +78,10 @@ def test_disc_and_vertebra_truth_coincide_at_the_contact(phantom):
     # the disc's own contact region lies on the vertebra surface too
     disc = phantom.truth_mesh("disc-120")
     contact = disc.vertices[disc.vertex_data["region"] == REGION_ENDPLATE]
-    assert np.minimum(_distance(vertebra, contact), _distance(phantom.truth_mesh("vertebra-20"),
-                                                              contact)).max() < 0.05
+    assert (
+        np.minimum(_distance(vertebra, contact), _distance(phantom.truth_mesh("vertebra-20"), contact)).max()
+        < 0.05
+    )
 
 
 def test_top_vertebra_touches_only_the_disc_below(phantom):
@@ -88,8 +100,9 @@ def test_ridge_region_lies_on_the_rims_and_processes(phantom):
     # the endplate rim: vertices within 1 mm of both an endplate surface and the body wall
     upper, lower = structure.endplates
     body_values = structure.parts[0].values(mesh.vertices)
-    rim = (np.abs(body_values[:, 2]) < 0.5) & ((np.abs(upper.height(mesh.vertices)) < 0.5)
-                                               | (np.abs(lower.height(mesh.vertices)) < 0.5))
+    rim = (np.abs(body_values[:, 2]) < 0.5) & (
+        (np.abs(upper.height(mesh.vertices)) < 0.5) | (np.abs(lower.height(mesh.vertices)) < 0.5)
+    )
     assert rim.sum() > 1000
     assert np.all(region[rim] == REGION_RIDGE)
 
@@ -153,8 +166,9 @@ def test_full_spine_voxelises_without_overlap():
 
 
 def test_save_and_load_round_trip(tmp_path):
-    phantom = make_spine_phantom(levels=(23, 24), spacing_mm=1.5, orientation="RAS", seed=3,
-                                 truth_step_mm=0.5)  # coarse truth: this test is about I/O
+    phantom = make_spine_phantom(
+        levels=(23, 24), spacing_mm=1.5, orientation="RAS", seed=3, truth_step_mm=0.5
+    )  # coarse truth: this test is about I/O
     phantom.save(tmp_path / "subject")
     label_map, truth = load_phantom_truth(tmp_path / "subject")
     assert np.array_equal(label_map.labels, phantom.labels)
@@ -185,14 +199,14 @@ def test_demo_phantoms_are_readable_label_maps(tmp_path):
     assert [subject for subject, _ in written] == ["synthetic-lumbar-pir", "synthetic-lumbar-ras"]
     first = load_label_map(written[0][1])
     second = load_label_map(written[1][1])
-    assert first.structure_labels() == second.structure_labels() == [20, 21, 22, 23, 24, 120, 121,
-                                                                     122, 123]
+    assert first.structure_labels() == second.structure_labels() == [20, 21, 22, 23, 24, 120, 121, 122, 123]
     assert np.allclose(first.spacing_mm, [1.0, 1.0, 3.3]) and np.allclose(second.spacing_mm, 1.5)
 
 
 def test_osteophytes_are_sharp_closed_and_keep_the_contact_exact():
-    phantom = make_spine_phantom(levels=(21, 22), spacing_mm=1.0, orientation="RAS", seed=4,
-                                 osteophyte_mm=3.0)
+    phantom = make_spine_phantom(
+        levels=(21, 22), spacing_mm=1.0, orientation="RAS", seed=4, osteophyte_mm=3.0
+    )
     plain = make_spine_phantom(levels=(21, 22), spacing_mm=1.0, orientation="RAS", seed=4)
     bounds = [s.bounds() for s in plain.structures.values()]
     lower = np.min([b[0] for b in bounds], axis=0) - 6.0

@@ -14,8 +14,11 @@ REAL = Path(__file__).parent / "data" / "real"
 REAL_SAMPLES = {
     "tptbox_mri": (REAL / "tptbox_mri" / "sub-mri_seg-vert_label-6_msk.nii.gz", "spineps", None),
     "tptbox_ct": (REAL / "tptbox_ct" / "sub-ct_seg-vert_label-22_msk.nii.gz", "spineps", None),
-    "totalseg_ct": (REAL / "totalseg_ct" / "example_ct_totalseg.nii.gz", "totalsegmentator",
-                    REAL / "totalseg_ct" / "example_ct_totalseg_vertebrae_body.nii.gz"),
+    "totalseg_ct": (
+        REAL / "totalseg_ct" / "example_ct_totalseg.nii.gz",
+        "totalsegmentator",
+        REAL / "totalseg_ct" / "example_ct_totalseg_vertebrae_body.nii.gz",
+    ),
     "verse004": (REAL / "verse" / "sub-verse004_seg-vert_msk.nii.gz", "verse", None),
     "verse014": (REAL / "verse" / "sub-verse014_seg-vert_msk.nii.gz", "verse", None),
 }
@@ -42,15 +45,18 @@ def test_bundled_real_samples_are_plausible(name):
     assert check_plausibility(load_label_map(path, scheme, discs)) == []
 
 
-@pytest.mark.parametrize("levels, spacing, orientation, seed", [
-    ((20, 21, 22, 23, 24), (1.0, 1.0, 3.3), "PIR", 0),
-    ((20, 21, 22, 23, 24), (1.0, 1.0, 3.3), "PIR", 7),
-    (tuple(range(16, 25)), (1.2, 1.2, 2.0), "LPS", 3),
-    (spine_levels(3, 24), (2.0, 2.0, 2.0), "ASL", 1),
-    (spine_levels(3, 24), (1.0, 1.0, 1.0), "PIR", 2),
-    (spine_levels(1, 26), (1.5, 1.5, 1.5), "IPL", 5),
-    ((19, 28, 20, 21, 22, 23, 24, 25, 26), (1.0, 1.0, 2.0), "RSA", 6),
-])
+@pytest.mark.parametrize(
+    "levels, spacing, orientation, seed",
+    [
+        ((20, 21, 22, 23, 24), (1.0, 1.0, 3.3), "PIR", 0),
+        ((20, 21, 22, 23, 24), (1.0, 1.0, 3.3), "PIR", 7),
+        (tuple(range(16, 25)), (1.2, 1.2, 2.0), "LPS", 3),
+        (spine_levels(3, 24), (2.0, 2.0, 2.0), "ASL", 1),
+        (spine_levels(3, 24), (1.0, 1.0, 1.0), "PIR", 2),
+        (spine_levels(1, 26), (1.5, 1.5, 1.5), "IPL", 5),
+        ((19, 28, 20, 21, 22, 23, 24, 25, 26), (1.0, 1.0, 2.0), "RSA", 6),
+    ],
+)
 def test_phantoms_are_plausible(levels, spacing, orientation, seed):
     phantom = make_spine_phantom(levels, spacing, orientation, seed=seed)
     assert check_plausibility(phantom.label_map()) == []
@@ -88,8 +94,9 @@ def test_disc_not_between_its_vertebrae(lumbar):
     moved[labels == 121] = 123  # the L2-L3 disc named L4-L5
     problems = checked(moved, affine)
     assert kinds(problems) == {"disc"}
-    assert problems[0].startswith("disc: disc-123 (L4-L5) centroid is not between vertebra-23 (L4) "
-                                  "and vertebra-24 (L5)")
+    assert problems[0].startswith(
+        "disc: disc-123 (L4-L5) centroid is not between vertebra-23 (L4) and vertebra-24 (L5)"
+    )
     t = float(problems[0].split("(at ")[1].split(" of")[0])
     assert t < 0.0
 
@@ -100,8 +107,7 @@ def test_disc_on_the_wrong_side_of_its_only_vertebra(lumbar):
     moved[np.isin(labels, (24, 123))] = 0
     moved[labels == 121] = 123
     problems = checked(moved, affine)
-    assert problems == ["disc: disc-123 (L4-L5) centroid is not below vertebra-23 (L4) along "
-                        "world S"]
+    assert problems == ["disc: disc-123 (L4-L5) centroid is not below vertebra-23 (L4) along world S"]
 
 
 def test_volume_too_large_for_the_level(lumbar):
@@ -139,8 +145,9 @@ def test_several_stacked_bodies_in_one_label(lumbar):
     binary = np.where((labels > 0) & (labels < 100), 20, 0).astype(np.int16)
     problems = checked(binary, affine)
     assert kinds(problems) == {"components"}
-    assert problems[0].startswith("components: vertebra-20 (L1) has 5 large separate parts of "
-                                  "similar size stacked along world S")
+    assert problems[0].startswith(
+        "components: vertebra-20 (L1) has 5 large separate parts of similar size stacked along world S"
+    )
 
 
 def test_body_and_arch_side_by_side_are_not_stacked(lumbar):
@@ -150,7 +157,7 @@ def test_body_and_arch_side_by_side_are_not_stacked(lumbar):
     split = labels.copy()
     # cut L3 at its centroid along A-P (RAS: voxel axis 1 is anterior) into two parts
     j = int(round(centre[1]))
-    split[:, j - 1:j + 2, :][split[:, j - 1:j + 2, :] == 22] = 0
+    split[:, j - 1 : j + 2, :][split[:, j - 1 : j + 2, :] == 22] = 0
     record = structure_stats(LabelMap(split, affine, "spineps"))[22]
     assert len(record.components) == 2
     assert record.components[1][0] >= 0.3 * record.components[0][0]

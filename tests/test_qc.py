@@ -19,12 +19,43 @@ from spineflow.testing.report_sample import write_sample_results
 
 def icosphere(radius: float, subdivisions: int = 4, centre=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """Outward icosphere (vertices on the sphere of ``radius`` mm)."""
-    t = (1 + 5 ** 0.5) / 2
-    vertices = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t),
-                (0, -1, -t), (0, 1, -t), (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
-    faces = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
-             (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
-             (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    t = (1 + 5**0.5) / 2
+    vertices = [
+        (-1, t, 0),
+        (1, t, 0),
+        (-1, -t, 0),
+        (1, -t, 0),
+        (0, -1, t),
+        (0, 1, t),
+        (0, -1, -t),
+        (0, 1, -t),
+        (t, 0, -1),
+        (t, 0, 1),
+        (-t, 0, -1),
+        (-t, 0, 1),
+    ]
+    faces = [
+        (0, 11, 5),
+        (0, 5, 1),
+        (0, 1, 7),
+        (0, 7, 10),
+        (0, 10, 11),
+        (1, 5, 9),
+        (5, 11, 4),
+        (11, 10, 2),
+        (10, 7, 6),
+        (7, 1, 8),
+        (3, 9, 4),
+        (3, 4, 2),
+        (3, 2, 6),
+        (3, 6, 8),
+        (3, 8, 9),
+        (4, 9, 5),
+        (2, 4, 11),
+        (6, 2, 10),
+        (8, 6, 7),
+        (9, 8, 1),
+    ]
     vertices = [np.array(v, float) / np.linalg.norm(v) for v in vertices]
     for _ in range(subdivisions):
         cache: dict[tuple[int, int], int] = {}
@@ -49,8 +80,22 @@ def icosphere(radius: float, subdivisions: int = 4, centre=(0.0, 0.0, 0.0)) -> t
 def box(size=(2.0, 3.0, 4.0)) -> tuple[np.ndarray, np.ndarray]:
     """Outward 12-triangle box from the origin to ``size`` (mm)."""
     corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
-    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    faces = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return corners * np.asarray(size), faces
 
 
@@ -58,9 +103,15 @@ def test_icosphere_is_outward_and_closed():
     v, f = icosphere(10.0)
     assert qc.signed_volume(v, f) > 0
     counts = topology_counts(f, len(v))
-    assert counts == {"boundary_edges": 0, "nonmanifold_edges": 0, "inconsistent_edges": 0,
-                      "nonmanifold_vertices": 0, "components": 1, "watertight": True,
-                      "manifold": True}
+    assert counts == {
+        "boundary_edges": 0,
+        "nonmanifold_edges": 0,
+        "inconsistent_edges": 0,
+        "nonmanifold_vertices": 0,
+        "components": 1,
+        "watertight": True,
+        "manifold": True,
+    }
 
 
 @pytest.mark.parametrize("radius", [5.0, 10.0, 25.0])
@@ -99,8 +150,8 @@ def test_scaled_sphere_changes_and_distance_to_raw():
     v, f = icosphere(10.0, 3)
     raw = SurfaceMesh(v, f)
     row = qc.mesh_metrics(v * 1.05, f, raw=raw)
-    assert row["volume_change_pct"] == pytest.approx(100 * (1.05 ** 3 - 1), abs=1e-9)
-    assert row["area_change_pct"] == pytest.approx(100 * (1.05 ** 2 - 1), abs=1e-9)
+    assert row["volume_change_pct"] == pytest.approx(100 * (1.05**3 - 1), abs=1e-9)
+    assert row["area_change_pct"] == pytest.approx(100 * (1.05**2 - 1), abs=1e-9)
     # vertices at 10.5 mm, the raw facets between 9.9 and 10 mm from the centre
     assert 0.5 - 1e-4 <= row["mean_distance_to_raw_mm"] <= 0.5 + 1e-4
     assert row["max_distance_to_raw_mm"] == pytest.approx(0.5, abs=1e-4)
@@ -191,31 +242,37 @@ def test_coplanar_faces_touching_at_a_vertex_do_not_count_but_a_fold_does():
 
 
 def test_triangle_quality_and_zero_area():
-    equilateral = np.array([[0, 0, 0], [1, 0, 0], [0.5, 3 ** 0.5 / 2, 0]])
+    equilateral = np.array([[0, 0, 0], [1, 0, 0], [0.5, 3**0.5 / 2, 0]])
     q = qc.triangle_quality(equilateral, np.array([[0, 1, 2]]))
     assert q["min_angle_deg"] == pytest.approx(60.0) and q["max_aspect_ratio"] == pytest.approx(1.0)
     right = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
     q = qc.triangle_quality(right, np.array([[0, 1, 2]]))
     assert q["min_angle_deg"] == pytest.approx(45.0)
-    assert q["max_aspect_ratio"] == pytest.approx((2 ** 0.5 / 2) / (2 - 2 ** 0.5))
+    assert q["max_aspect_ratio"] == pytest.approx((2**0.5 / 2) / (2 - 2**0.5))
     degenerate = np.array([[0, 1, 2], [0, 1, 1]])
     assert zero_area_mask(face_areas(right, degenerate)).sum() == 1
     assert qc.triangle_quality(right, degenerate)["max_aspect_ratio"] == math.inf
 
 
 def test_flag_rules():
-    frame = pd.DataFrame([
-        {"variant": "smoothed", "volume_change_pct": -6.0, "boundary_edges": 0, "min_angle_deg": 30.0},
-        {"variant": "smoothed", "volume_change_pct": 3.0, "boundary_edges": 0, "min_angle_deg": 2.0},
-        {"variant": "conventional", "volume_change_pct": -20.0, "boundary_edges": 0, "min_angle_deg": 30.0},
-        {"variant": "raw", "volume_change_pct": float("nan"), "boundary_edges": 4, "min_angle_deg": 30.0},
-        {"variant": "smoothed", "volume_change_pct": 0.5, "boundary_edges": 0, "min_angle_deg": 30.0},
-    ])
+    frame = pd.DataFrame(
+        [
+            {"variant": "smoothed", "volume_change_pct": -6.0, "boundary_edges": 0, "min_angle_deg": 30.0},
+            {"variant": "smoothed", "volume_change_pct": 3.0, "boundary_edges": 0, "min_angle_deg": 2.0},
+            {
+                "variant": "conventional",
+                "volume_change_pct": -20.0,
+                "boundary_edges": 0,
+                "min_angle_deg": 30.0,
+            },
+            {"variant": "raw", "volume_change_pct": float("nan"), "boundary_edges": 4, "min_angle_deg": 30.0},
+            {"variant": "smoothed", "volume_change_pct": 0.5, "boundary_edges": 0, "min_angle_deg": 30.0},
+        ]
+    )
     flagged = qc.flag_rows(frame)
     assert flagged["flag"].tolist() == ["fail", "warn", "ok", "fail", "ok"]
     assert flagged.loc[0, "flag_reason"] == "|volume_change_pct|=6 > 5 (fail)"
-    assert flagged.loc[1, "flag_reason"] == ("|volume_change_pct|=3 > 2 (warn); "
-                                             "min_angle_deg=2 < 5 (warn)")
+    assert flagged.loc[1, "flag_reason"] == ("|volume_change_pct|=3 > 2 (warn); min_angle_deg=2 < 5 (warn)")
     assert flagged.loc[3, "flag_reason"] == "boundary_edges=4 > 0 (fail)"
     assert flagged.loc[4, "flag_reason"] == ""
     custom = qc.flag_rows(frame, {"volume_change_pct": {"warn_below": -10}})
@@ -238,7 +295,8 @@ def test_docs_metrics_page_is_in_sync():
     page = Path(__file__).resolve().parents[1] / "docs" / "qc-metrics.md"
     assert page.read_text() == qc.metrics_doc()
     assert yaml.safe_load(page.read_text().split("```yaml\n")[1].split("```")[0]) == {
-        "qc": {"thresholds": qc.default_thresholds()}}
+        "qc": {"thresholds": qc.default_thresholds()}
+    }
 
 
 def test_subject_metrics_on_a_synthetic_subject(tmp_path):
@@ -247,9 +305,15 @@ def test_subject_metrics_on_a_synthetic_subject(tmp_path):
     assert list(frame.columns[:5]) == list(qc.ID_COLUMNS)
     assert list(frame.columns[5:]) == list(qc.METRIC_NAMES)
     assert frame[["structure", "variant"]].values.tolist() == [
-        ["vertebra-20", "raw"], ["vertebra-20", "smoothed"], ["vertebra-20", "conventional"],
-        ["disc-120", "raw"], ["disc-120", "smoothed"],
-        ["vertebra-21", "raw"], ["vertebra-21", "smoothed"], ["vertebra-21", "conventional"]]
+        ["vertebra-20", "raw"],
+        ["vertebra-20", "smoothed"],
+        ["vertebra-20", "conventional"],
+        ["disc-120", "raw"],
+        ["disc-120", "smoothed"],
+        ["vertebra-21", "raw"],
+        ["vertebra-21", "smoothed"],
+        ["vertebra-21", "conventional"],
+    ]
     assert frame["watertight"].all() and frame["manifold"].all()
     # the smoothed vertebra's endplate mask is applied to its raw and conventional meshes too
     endplate = frame[frame["structure"] == "vertebra-20"]["endplate_vertices"]
@@ -258,9 +322,12 @@ def test_subject_metrics_on_a_synthetic_subject(tmp_path):
     assert disc["interface_shared_fraction"] == 1.0 and disc["interface_max_gap_mm"] == 0.0
     raw = frame[frame["variant"] == "raw"]
     assert raw["volume_change_pct"].isna().all() and raw["flipped_faces"].isna().all()
-    given = qc.subject_metrics(tmp_path / "sub-01", "renamed",
-                               interface={"disc-120": {"shared_fraction": 0.5}},
-                               compute_interface=False)
+    given = qc.subject_metrics(
+        tmp_path / "sub-01",
+        "renamed",
+        interface={"disc-120": {"shared_fraction": 0.5}},
+        compute_interface=False,
+    )
     assert (given["subject"] == "renamed").all()
     disc = given[(given["structure"] == "disc-120") & (given["variant"] == "smoothed")].iloc[0]
     assert disc["interface_shared_fraction"] == 0.5 and math.isnan(disc["interface_max_gap_mm"])
@@ -274,8 +341,7 @@ def test_interface_zone_follows_the_configured_contact_table(tmp_path):
     results = write_sample_results(tmp_path, subjects=("sub-01",), spike_mm=0)
     folders = subject_mesh_folders(results / "sub-01")
     near = {}
-    for name, threshold in (("default", None), ("tiny", lambda label: 1e-9),
-                            ("wide", lambda label: 5.0)):
+    for name, threshold in (("default", None), ("tiny", lambda label: 1e-9), ("wide", lambda label: 5.0)):
         frame, _ = subject_qc(folders, "sub-01", contact_threshold=threshold)
         discs = frame[(frame["kind"] == "disc") & (frame["variant"] == "smoothed")]
         near[name] = int(discs["interface_near_vertices"].sum())

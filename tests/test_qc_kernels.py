@@ -35,16 +35,19 @@ def _jittered(mesh, amplitude: float, seed: int) -> np.ndarray:
 @pytest.fixture(scope="module")
 def sample_meshes(real_samples):
     """Raw surfaces of every real sample and of a two-level phantom, a few per input."""
-    inputs = [(real_samples["mri"], "spineps", None), (real_samples["ct"], "spineps", None),
-              (real_samples["totalseg"], "totalsegmentator", real_samples["totalseg_discs"]),
-              (real_samples["verse004"], "verse", None), (real_samples["verse014"], "verse", None)]
+    inputs = [
+        (real_samples["mri"], "spineps", None),
+        (real_samples["ct"], "spineps", None),
+        (real_samples["totalseg"], "totalsegmentator", real_samples["totalseg_discs"]),
+        (real_samples["verse004"], "verse", None),
+        (real_samples["verse014"], "verse", None),
+    ]
     meshes = {}
     for path, scheme, discs in inputs:
         surfaces, _ = structure_surfaces(load_label_map(path, scheme, discs))
         for name in sorted(surfaces)[:3]:
             meshes[f"{Path(path).name}:{name}"] = surfaces[name]
-    phantom = make_spine_phantom(levels=(20, 21), spacing_mm=(1.0, 1.2, 1.5), orientation="LPS",
-                                 seed=4)
+    phantom = make_spine_phantom(levels=(20, 21), spacing_mm=(1.0, 1.2, 1.5), orientation="LPS", seed=4)
     surfaces, _ = structure_surfaces(phantom.label_map())
     for name in sorted(surfaces):
         meshes[f"phantom:{name}"] = surfaces[name]
@@ -53,9 +56,11 @@ def sample_meshes(real_samples):
 
 def _variants(mesh):
     """Vertex sets sharing the mesh's faces: raw, Taubin-smoothed, and jittered (crossing)."""
-    return {"raw": mesh.vertices,
-            "smooth": hc_laplace_smooth(mesh.vertices, mesh.faces, 10),
-            "jitter": _jittered(mesh, 0.45, 0)}
+    return {
+        "raw": mesh.vertices,
+        "smooth": hc_laplace_smooth(mesh.vertices, mesh.faces, 10),
+        "jitter": _jittered(mesh, 0.45, 0),
+    }
 
 
 def test_curvature_is_bit_identical_to_the_numpy_reference(sample_meshes):
@@ -64,10 +69,8 @@ def test_curvature_is_bit_identical_to_the_numpy_reference(sample_meshes):
         neighbourhood = ring_neighbourhood(mesh.faces, len(mesh.vertices))
         for variant, vertices in _variants(mesh).items():
             normals = vertex_normals(vertices, mesh.faces, face_normals(vertices, mesh.faces))
-            new = mean_curvature(vertices, mesh.faces, neighbourhood=neighbourhood,
-                                 normals=normals)
-            old = reference.mean_curvature(vertices, mesh.faces, neighbourhood=neighbourhood,
-                                           normals=normals)
+            new = mean_curvature(vertices, mesh.faces, neighbourhood=neighbourhood, normals=normals)
+            old = reference.mean_curvature(vertices, mesh.faces, neighbourhood=neighbourhood, normals=normals)
             assert np.array_equal(new, old, equal_nan=True), f"{name} {variant}"
             compared += np.isfinite(new).sum()
     assert compared > 100_000
@@ -77,8 +80,11 @@ def test_curvature_fallback_with_numpy_einsum_is_bit_identical(sample_meshes, mo
     monkeypatch.setattr(_kernels, "_EINSUM_ORDER", False)
     for name, mesh in list(sample_meshes.items())[:4]:
         vertices = hc_laplace_smooth(mesh.vertices, mesh.faces, 10)
-        assert np.array_equal(mean_curvature(vertices, mesh.faces),
-                              reference.mean_curvature(vertices, mesh.faces), equal_nan=True), name
+        assert np.array_equal(
+            mean_curvature(vertices, mesh.faces),
+            reference.mean_curvature(vertices, mesh.faces),
+            equal_nan=True,
+        ), name
 
 
 def test_curvature_ignores_trailing_unreferenced_vertices():
@@ -87,8 +93,8 @@ def test_curvature_ignores_trailing_unreferenced_vertices():
     vertices, faces = icosphere(10.0, 3)
     alone = mean_curvature(vertices, faces)
     padded = mean_curvature(np.vstack([vertices, [[50.0, 0, 0], [60.0, 0, 0]]]), faces)
-    assert np.array_equal(padded[:len(vertices)], alone)
-    assert np.isnan(padded[len(vertices):]).all()
+    assert np.array_equal(padded[: len(vertices)], alone)
+    assert np.isnan(padded[len(vertices) :]).all()
 
 
 def test_self_intersection_counts_equal_the_reference(sample_meshes):
@@ -130,15 +136,18 @@ def test_self_intersection_edge_cases_match_the_reference():
     spheres = (np.vstack([v1, v2]), np.vstack([f1, f2 + len(v1)]))
     folded = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0], [1, 0.2, -1], [0.2, 1, 1]], float)
     huge = np.vstack([v1, [[-100.0, -100, 0], [100, -100, 0], [0, 100, 0]]])
-    cases = {"spheres": spheres, "fold": (folded, np.array([[0, 1, 2], [0, 3, 4]])),
-             "one huge face through a sphere": (huge, np.vstack([f1, [[len(v1), len(v1) + 1,
-                                                                      len(v1) + 2]]])),
-             "duplicate face": (v1, np.vstack([f1, f1[:1]])),
-             "nan vertex": (np.vstack([v1, [[np.nan, 0, 0]]]), np.vstack([f1, [[0, 1, len(v1)]]])),
-             "empty": (v1, np.zeros((0, 3), dtype=np.int64))}
+    cases = {
+        "spheres": spheres,
+        "fold": (folded, np.array([[0, 1, 2], [0, 3, 4]])),
+        "one huge face through a sphere": (huge, np.vstack([f1, [[len(v1), len(v1) + 1, len(v1) + 2]]])),
+        "duplicate face": (v1, np.vstack([f1, f1[:1]])),
+        "nan vertex": (np.vstack([v1, [[np.nan, 0, 0]]]), np.vstack([f1, [[0, 1, len(v1)]]])),
+        "empty": (v1, np.zeros((0, 3), dtype=np.int64)),
+    }
     for name, (vertices, faces) in cases.items():
-        assert qc.self_intersecting_faces(vertices, faces) == \
-            reference.self_intersecting_faces(vertices, faces), name
+        assert qc.self_intersecting_faces(vertices, faces) == reference.self_intersecting_faces(
+            vertices, faces
+        ), name
     assert qc.self_intersecting_faces(*cases["one huge face through a sphere"]) > 20
 
 
@@ -153,8 +162,10 @@ def test_numba_cache_goes_to_a_writable_folder(tmp_path, monkeypatch):
     assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / "xdg" / "spineflow" / "numba")
 
     cache = tmp_path / "explicit"
-    code = ("import numpy as np\nfrom spineflow.qc.curvature import mean_curvature\n"
-            "print(mean_curvature(np.eye(4)[:, :3], np.array([[0, 1, 2], [1, 2, 3], [0, 3, 1]])))")
+    code = (
+        "import numpy as np\nfrom spineflow.qc.curvature import mean_curvature\n"
+        "print(mean_curvature(np.eye(4)[:, :3], np.array([[0, 1, 2], [1, 2, 3], [0, 3, 1]])))"
+    )
     environment = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
     subprocess.run([sys.executable, "-c", code], check=True, env=environment, timeout=600)
     assert list(cache.rglob("*.nbi")), "no numba index file in NUMBA_CACHE_DIR"

@@ -29,6 +29,7 @@ def _fans_oracle(faces: np.ndarray, n: int) -> np.ndarray:
             while parent[f] != f:
                 f = parent[f]
             return f
+
         for (a, b), owners in edge_faces.items():
             if v in (a, b) and len(owners) == 2:
                 parent[root(owners[0])] = root(owners[1])
@@ -50,8 +51,7 @@ def test_topology_counts_match_a_loop_over_random_faces():
                 keys.setdefault((min(a, b), max(a, b)), []).append(a)
         assert counts["boundary_edges"] == sum(len(s) == 1 for s in keys.values())
         assert counts["nonmanifold_edges"] == sum(len(s) > 2 for s in keys.values())
-        assert counts["inconsistent_edges"] == sum(len(s) == 2 and s[0] == s[1]
-                                                   for s in keys.values())
+        assert counts["inconsistent_edges"] == sum(len(s) == 2 and s[0] == s[1] for s in keys.values())
 
 
 def test_raw_reference_gives_the_numbers_of_the_raw_mesh():
@@ -59,12 +59,15 @@ def test_raw_reference_gives_the_numbers_of_the_raw_mesh():
     raw = SurfaceMesh(v, f)
     moved = v * 1.02 + 0.01 * np.sin(v)
     plain = qc.mesh_metrics(moved, f, raw=raw)
-    shared = qc.mesh_metrics(moved, f, raw=qc.raw_reference(raw),
-                             curvature=qc.mean_curvature(moved, f),
-                             topology=topology_counts(f, len(v)))
+    shared = qc.mesh_metrics(
+        moved,
+        f,
+        raw=qc.raw_reference(raw),
+        curvature=qc.mean_curvature(moved, f),
+        topology=topology_counts(f, len(v)),
+    )
     assert plain.keys() == shared.keys()
-    assert all(plain[k] == shared[k] or (np.isnan(plain[k]) and np.isnan(shared[k]))
-               for k in plain)
+    assert all(plain[k] == shared[k] or (np.isnan(plain[k]) and np.isnan(shared[k])) for k in plain)
 
 
 def test_structure_rows_equal_one_mesh_metrics_call_per_variant():
@@ -73,10 +76,12 @@ def test_structure_rows_equal_one_mesh_metrics_call_per_variant():
     mask = qc.contact_mask("vertebra-20", meshes)
     for row in rows:
         mesh = meshes[row["variant"]]
-        alone = qc.mesh_metrics(mesh.vertices, mesh.faces,
-                                meshes["raw"] if row["variant"] != "raw" else None,
-                                mask if mask is not None and len(mask) == len(mesh.vertices)
-                                else None)
+        alone = qc.mesh_metrics(
+            mesh.vertices,
+            mesh.faces,
+            meshes["raw"] if row["variant"] != "raw" else None,
+            mask if mask is not None and len(mask) == len(mesh.vertices) else None,
+        )
         for key, value in alone.items():
             assert row[key] == value or (np.isnan(row[key]) and np.isnan(value)), key
 
@@ -88,8 +93,9 @@ def test_cluster_decimate_equals_row_wise_unique():
         cells = np.floor((mesh.vertices - mesh.vertices.min(axis=0)) / cell).astype(np.int64)
         _, expected_cluster = np.unique(cells, axis=0, return_inverse=True)
         mapped = expected_cluster.reshape(-1)[mesh.faces]
-        mapped = mapped[(mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2])
-                        & (mapped[:, 0] != mapped[:, 2])]
+        mapped = mapped[
+            (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 0] != mapped[:, 2])
+        ]
         _, first = np.unique(np.sort(mapped, axis=1), axis=0, return_index=True)
         mapped = mapped[np.sort(first)]
         used = np.unique(mapped)
@@ -109,8 +115,7 @@ def test_triangle_quality_equals_the_per_corner_formula():
     angles = []
     for k in range(3):
         a, b = p[(k + 1) % 3] - p[k], p[(k + 2) % 3] - p[k]
-        angles.append(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1),
-                                 np.einsum("ij,ij->i", a, b)))
+        angles.append(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b)))
     smallest = np.degrees(np.min(angles, axis=0))
     for normals in (None, face_normals(v, f)):
         quality = qc.triangle_quality(v, f, normals)

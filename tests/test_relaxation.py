@@ -12,8 +12,7 @@ from spineflow.geometry.distance import SurfaceIndex, surface_distance
 from spineflow.io.labels import disc_neighbours, load_label_map, vertebra_above
 from spineflow.meshing.surfaces import mask_surface, structure_surfaces
 from spineflow.smoothing.params import resolve_vertebra_params
-from spineflow.smoothing.relaxation import (RelaxParams, border_lines, relax_surface,
-                                            smallest_angles)
+from spineflow.smoothing.relaxation import RelaxParams, border_lines, relax_surface, smallest_angles
 from spineflow.smoothing.vertebra import smooth_vertebra
 from spineflow.testing.phantom import make_spine_phantom
 
@@ -42,8 +41,11 @@ def smoothed_structures(label_map, config=None):
             continue
         label = int(name.split("-")[1])
         above = vertebra_above(label, present)
-        discs = [raw[f"disc-{d}"] for d in (100 + label, None if above is None else 100 + above)
-                 if d is not None and f"disc-{d}" in raw]
+        discs = [
+            raw[f"disc-{d}"]
+            for d in (100 + label, None if above is None else 100 + above)
+            if d is not None and f"disc-{d}" in raw
+        ]
         params = resolve_vertebra_params(config, label)
         vertebrae[label] = (mesh, smooth_vertebra(mesh, label, discs, params, label_map.affine)[0])
         out[name] = vertebrae[label]
@@ -72,8 +74,9 @@ def mri():
 @pytest.fixture(scope="module")
 def phantom_iso():
     # a phantom nobody tuned on: seed 5, 1.25 mm voxels, LPS
-    label_map = make_spine_phantom(levels=(21, 22, 23), spacing_mm=(1.25, 1.25, 1.25),
-                                   orientation="LPS", seed=5).label_map()
+    label_map = make_spine_phantom(
+        levels=(21, 22, 23), spacing_mm=(1.25, 1.25, 1.25), orientation="LPS", seed=5
+    ).label_map()
     return label_map, smoothed_structures(label_map)
 
 
@@ -86,15 +89,21 @@ def test_smallest_angles_equal_the_corner_angles():
     for k in range(3):
         a = corners[:, (k + 1) % 3] - corners[:, k]
         b = corners[:, (k + 2) % 3] - corners[:, k]
-        expected.append(np.degrees(np.arccos(np.clip(
-            np.einsum("ij,ij->i", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1),
-            -1, 1))))
-    np.testing.assert_allclose(smallest_angles(vertices, faces), np.min(expected, axis=0),
-                               atol=1e-6)
+        expected.append(
+            np.degrees(
+                np.arccos(
+                    np.clip(
+                        np.einsum("ij,ij->i", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1),
+                        -1,
+                        1,
+                    )
+                )
+            )
+        )
+    np.testing.assert_allclose(smallest_angles(vertices, faces), np.min(expected, axis=0), atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["vertebra-5", "vertebra-6", "vertebra-7", "disc-105",
-                                  "disc-106"])
+@pytest.mark.parametrize("name", ["vertebra-5", "vertebra-6", "vertebra-7", "disc-105", "disc-106"])
 def test_angle_targets_on_the_mri_sample(mri, name):
     structures, _ = mri
     smallest, p1 = quality(structures[name][1])
@@ -102,8 +111,9 @@ def test_angle_targets_on_the_mri_sample(mri, name):
     assert p1 >= 20.0, f"{name}: 1st percentile {p1:.2f} deg"
 
 
-@pytest.mark.parametrize("path, scheme, discs", [(CT, "spineps", None),
-                                                 (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS)])
+@pytest.mark.parametrize(
+    "path, scheme, discs", [(CT, "spineps", None), (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS)]
+)
 def test_angle_targets_on_the_ct_samples(path, scheme, discs):
     structures, _ = smoothed_structures(load_label_map(path, scheme, discs))
     for name, (_, mesh) in structures.items():
@@ -149,8 +159,7 @@ def crest_distance(faired, relaxed_vertices):
     _, feature = motion_projectors(faired.vertices, faired.faces, 60.0)
     ridge = feature == 1
     assert ridge.sum() > 50
-    return float(surface_distance(faired.vertices[ridge],
-                                  faired.with_vertices(relaxed_vertices)).mean())
+    return float(surface_distance(faired.vertices[ridge], faired.with_vertices(relaxed_vertices)).mean())
 
 
 def test_relaxation_stays_on_the_faired_surface_and_keeps_the_rims(mri, mri_faired):
@@ -164,18 +173,19 @@ def test_relaxation_stays_on_the_faired_surface_and_keeps_the_rims(mri, mri_fair
             # every relaxed vertex is on the faired surface (open3d works in float32)
             assert surface_distance(after.vertices, before).max() < 1e-4
             assert crest_distance(before, after.vertices) < 0.12
-        volume_change = signed_volume(after.vertices, after.faces) / \
-            signed_volume(before.vertices, before.faces) - 1
+        volume_change = (
+            signed_volume(after.vertices, after.faces) / signed_volume(before.vertices, before.faces) - 1
+        )
         assert abs(volume_change) < 0.01, f"{name}: volume changed by {volume_change:.4f}"
 
 
 def test_naive_relaxation_would_cut_the_rims(mri_faired):
     """The crest check above can fail: without feature lines the rims are cut."""
     raw, before = mri_faired["vertebra-6"]
-    naive, _ = relax_surface(before.vertices, before.faces, None,
-                             dataclasses.replace(DEFAULT_RELAX, feature_angle_deg=179.0))
-    kept, _ = relax_surface(before.vertices, before.faces, raw.vertex_data["outside_label"],
-                            DEFAULT_RELAX)
+    naive, _ = relax_surface(
+        before.vertices, before.faces, None, dataclasses.replace(DEFAULT_RELAX, feature_angle_deg=179.0)
+    )
+    kept, _ = relax_surface(before.vertices, before.faces, raw.vertex_data["outside_label"], DEFAULT_RELAX)
     assert crest_distance(before, naive) > 3 * crest_distance(before, kept)
     assert crest_distance(before, naive) > 0.2
 
@@ -188,12 +198,15 @@ def test_disc_takes_the_relaxed_patch_bit_identically(mri, mri_faired):
         for record in pairs:
             vertebra = structures[f"vertebra-{record.vertebra_label}"][1]
             assert len(record) > 500
-            np.testing.assert_array_equal(disc.vertices[record.disc_vertex],
-                                          vertebra.vertices[record.vertebra_vertex])
+            np.testing.assert_array_equal(
+                disc.vertices[record.disc_vertex], vertebra.vertices[record.vertebra_vertex]
+            )
             # the shared nodes are the relaxed ones, not the faired ones
             faired_vertebra = faired[f"vertebra-{record.vertebra_label}"][1]
-            moved = np.linalg.norm(vertebra.vertices[record.vertebra_vertex]
-                                   - faired_vertebra.vertices[record.vertebra_vertex], axis=1)
+            moved = np.linalg.norm(
+                vertebra.vertices[record.vertebra_vertex] - faired_vertebra.vertices[record.vertebra_vertex],
+                axis=1,
+            )
             assert moved.max() > 0.1
             # every disc vertex facing this vertebra is shared (100 %)
             raw_disc = structures[disc_name][0]
@@ -220,7 +233,8 @@ def test_disc_relaxation_keeps_shared_nodes_and_stays_valid(mri):
             import open3d as o3d
 
             signed = index.scene.compute_signed_distance(
-                o3d.core.Tensor(disc.vertices[free].astype(np.float32)), nsamples=3).numpy()
+                o3d.core.Tensor(disc.vertices[free].astype(np.float32)), nsamples=3
+            ).numpy()
             assert signed.min() > -0.05
 
 
@@ -242,8 +256,9 @@ def test_border_lines_slide_along_the_faired_border():
     flat = np.isclose(mesh.vertices[:, 2], top_z) & (x > 2) & (x < 11) & (y > 2) & (y < 11)
     assert (line & flat).sum() == line.sum()
     jitter[flat, :2] += rng.uniform(-0.3, 0.3, (int(flat.sum()), 2))
-    relaxed, info = relax_surface(jitter, mesh.faces, kind,
-                                  dataclasses.replace(DEFAULT_RELAX, rescue_iterations=0))
+    relaxed, info = relax_surface(
+        jitter, mesh.faces, kind, dataclasses.replace(DEFAULT_RELAX, rescue_iterations=0)
+    )
     assert info["relax_line_vertices"] == int(line.sum())
     on_line = line & (neighbours[:, 0] >= 0)
     # a sliding border vertex ends on one of its two faired border segments
@@ -259,8 +274,7 @@ def test_border_lines_slide_along_the_faired_border():
     assert np.abs(relaxed[flat, 2] - top_z).max() < 1e-4
     top = np.all(flat[mesh.faces], axis=1)
     assert top.sum() > 50
-    assert smallest_angles(relaxed, mesh.faces[top]).min() > \
-        smallest_angles(jitter, mesh.faces[top]).min()
+    assert smallest_angles(relaxed, mesh.faces[top]).min() > smallest_angles(jitter, mesh.faces[top]).min()
 
 
 def test_fixed_vertices_stay_bit_identical_and_nothing_turns_over(mri):
@@ -268,15 +282,26 @@ def test_fixed_vertices_stay_bit_identical_and_nothing_turns_over(mri):
     raw, vertebra = structures["vertebra-5"]
     fixed = np.zeros(len(raw.vertices), dtype=bool)
     fixed[::7] = True
-    relaxed, info = relax_surface(vertebra.vertices, raw.faces, raw.vertex_data["outside_label"],
-                                  DEFAULT_RELAX, fixed=fixed, raw_vertices=raw.vertices)
+    relaxed, info = relax_surface(
+        vertebra.vertices,
+        raw.faces,
+        raw.vertex_data["outside_label"],
+        DEFAULT_RELAX,
+        fixed=fixed,
+        raw_vertices=raw.vertices,
+    )
     np.testing.assert_array_equal(relaxed[fixed], vertebra.vertices[fixed])
     from spineflow.geometry.measures import face_normals
 
-    before = np.einsum("ij,ij->i", face_normals(vertebra.vertices, raw.faces),
-                       face_normals(raw.vertices, raw.faces)) <= 0
-    after = np.einsum("ij,ij->i", face_normals(relaxed, raw.faces),
-                      face_normals(raw.vertices, raw.faces)) <= 0
+    before = (
+        np.einsum(
+            "ij,ij->i", face_normals(vertebra.vertices, raw.faces), face_normals(raw.vertices, raw.faces)
+        )
+        <= 0
+    )
+    after = (
+        np.einsum("ij,ij->i", face_normals(relaxed, raw.faces), face_normals(raw.vertices, raw.faces)) <= 0
+    )
     assert not (after & ~before).any()
 
 
@@ -298,13 +323,11 @@ def test_guard_and_rescue_come_from_the_config():
     # config.yaml is their only home: no dataclass defaults, every preset key reaches the step
     with pytest.raises(TypeError):
         RelaxParams()  # type: ignore[call-arg]
-    changed = {"relax_guard_angle_deg": 12.5, "relax_rescue_iterations": 1,
-               "relax_rescue_angle_deg": 7.5}
+    changed = {"relax_guard_angle_deg": 12.5, "relax_rescue_iterations": 1, "relax_rescue_angle_deg": 7.5}
     config = config_with(changed, changed)
     for preset in (resolve_vertebra_params(config, 20), DiscParams.from_config(config)):
         relax = RelaxParams.from_preset(preset)
-        assert (relax.guard_angle_deg, relax.rescue_iterations, relax.rescue_angle_deg) == \
-            (12.5, 1, 7.5)
+        assert (relax.guard_angle_deg, relax.rescue_iterations, relax.rescue_angle_deg) == (12.5, 1, 7.5)
     assert DEFAULT_RELAX == RelaxParams(6, 0.8, 35.0, 15.0, 3, 10.0)
     with pytest.raises(ValueError, match="relax_guard_angle_deg"):
         resolve_vertebra_params(config_with({"relax_guard_angle_deg": 0.0}), 20)

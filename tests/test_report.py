@@ -30,8 +30,13 @@ def cohort(tmp_path_factory):
     html_path, csv_path = root / "reports" / "cohort_qc.html", root / "reports" / "cohort_metrics.csv"
     inputs = find_subject_files(root / "results", ["sub-01", "sub-02", EVIL, "sub-never"])
     summary = build_cohort_report(inputs, html_path, csv_path, source=str(root / "results"))
-    return {"root": root, "html": html_path, "csv": csv_path, "summary": summary,
-            "text": html_path.read_text(encoding="utf-8")}
+    return {
+        "root": root,
+        "html": html_path,
+        "csv": csv_path,
+        "summary": summary,
+        "text": html_path.read_text(encoding="utf-8"),
+    }
 
 
 def _data_block(text: str) -> str:
@@ -44,15 +49,22 @@ def test_summary_matches_the_csv(cohort):
     frame, summary = pd.read_csv(cohort["csv"]), cohort["summary"]
     assert summary.rows == len(frame) == 16  # 2 subjects x (2 vertebrae x 3 + disc x 2)
     assert summary.structures == 6
-    assert (summary.subjects, summary.subjects_ok, summary.subjects_failed,
-            summary.subjects_missing) == (4, 2, 1, 1)
+    assert (summary.subjects, summary.subjects_ok, summary.subjects_failed, summary.subjects_missing) == (
+        4,
+        2,
+        1,
+        1,
+    )
     for variant, counts in summary.flags_by_variant.items():
         for flag, count in counts.items():
             assert count == int(((frame["variant"] == variant) & (frame["flag"] == flag)).sum())
             assert f'id="flags-{variant}-{flag}">{count}<' in cohort["text"]
     assert f'id="summary-rows">{len(frame)}<' in cohort["text"]
-    spiked = frame[(frame["subject"] == "sub-02") & (frame["structure"] == "vertebra-21")
-                   & (frame["variant"] == "smoothed")].iloc[0]
+    spiked = frame[
+        (frame["subject"] == "sub-02")
+        & (frame["structure"] == "vertebra-21")
+        & (frame["variant"] == "smoothed")
+    ].iloc[0]
     assert spiked["flag"] == "fail" and "max_distance_to_raw_mm=" in spiked["flag_reason"]
     assert summary.verdicts["fail"] >= 1
 
@@ -125,8 +137,9 @@ def test_writes_are_atomic_and_complete(cohort):
 def test_precomputed_qc_files_are_used_and_flags_recomputed(tmp_path):
     results = write_sample_results(tmp_path / "results", subjects=("sub-01",), spike_mm=0)
     csv = results / "sub-01" / "qc" / "metrics.csv"
-    frame = write_subject_qc(subject_mesh_folders(results / "sub-01"), csv,
-                             results / "sub-01" / "qc" / "view.json", "sub-01")
+    frame = write_subject_qc(
+        subject_mesh_folders(results / "sub-01"), csv, results / "sub-01" / "qc" / "view.json", "sub-01"
+    )
     assert (frame["flag"] != "fail").all()
     edited = pd.read_csv(csv)
     row = (edited["structure"] == "vertebra-20") & (edited["variant"] == "smoothed")
@@ -137,8 +150,13 @@ def test_precomputed_qc_files_are_used_and_flags_recomputed(tmp_path):
     cohort = pd.read_csv(out_csv)
     assert cohort.loc[row.to_numpy(), "flag"].tolist() == ["fail"]
     assert "volume_change_pct|=50 > 5 (fail)" in cohort.loc[row.to_numpy(), "flag_reason"].iloc[0]
-    summary = build_cohort_report(find_subject_files(results), tmp_path / "lenient.html",
-                                  tmp_path / "lenient.csv", thresholds={}, max_3d_subjects=0)
+    summary = build_cohort_report(
+        find_subject_files(results),
+        tmp_path / "lenient.html",
+        tmp_path / "lenient.csv",
+        thresholds={},
+        max_3d_subjects=0,
+    )
     assert summary.verdicts == {"ok": 3, "warn": 0, "fail": 0} and summary.subjects_3d == []
     assert 'class="subject-view"' not in (tmp_path / "lenient.html").read_text()
 
@@ -150,40 +168,59 @@ def test_a_broken_subject_does_not_block_the_report(tmp_path):
     broken.parent.mkdir(parents=True)
     broken.write_bytes(b"not a ply file")
     for stage, variant in (("mesh", "raw"), ("smooth", "smoothed"), ("smooth", "conventional")):
-        write_json(subject / "meshes" / variant / MANIFEST,
-                   {"subject": "sub-02", "stage": stage, "status": "ok"})
+        write_json(
+            subject / "meshes" / variant / MANIFEST, {"subject": "sub-02", "stage": stage, "status": "ok"}
+        )
     # the QC stage records the failure and writes empty, well-formed outputs
-    status = qc_subject("sub-02", *(subject / "meshes" / v for v in qc.VARIANTS),
-                        subject / "qc", subject / "status.json")
+    status = qc_subject(
+        "sub-02", *(subject / "meshes" / v for v in qc.VARIANTS), subject / "qc", subject / "status.json"
+    )
     assert status["status"] == "failed" and status["stage"] == "qc"
     assert pd.read_csv(subject / "qc" / "metrics.csv").empty
     assert json.loads((subject / "qc" / "view.json").read_text())["structures"] == []
-    summary = build_cohort_report(find_subject_files(results), tmp_path / "r.html",
-                                  tmp_path / "r.csv", max_3d_subjects=1)
+    summary = build_cohort_report(
+        find_subject_files(results), tmp_path / "r.html", tmp_path / "r.csv", max_3d_subjects=1
+    )
     assert summary.subjects_failed == 1 and summary.subjects_ok == 1
     assert summary.subjects_3d == ["sub-01"]
     text = (tmp_path / "r.html").read_text()
-    assert re.search(r"sub-02</td><td class=\"fail\">failed</td><td>qc</td><td class=\"error\">"
-                     r"subject sub-02: qc stage: internal error \(ValueError\): [^<]*not a PLY file", text)
+    assert re.search(
+        r"sub-02</td><td class=\"fail\">failed</td><td>qc</td><td class=\"error\">"
+        r"subject sub-02: qc stage: internal error \(ValueError\): [^<]*not a PLY file",
+        text,
+    )
 
 
 def test_a_subject_without_qc_outputs_is_listed_not_recomputed(tmp_path):
-    results = write_sample_results(tmp_path / "results", subjects=("sub-01", "sub-02"),
-                                   spike_mm=0)
-    write_subject_qc(subject_mesh_folders(results / "sub-01"), results / "sub-01" / "qc" / "metrics.csv",
-                     results / "sub-01" / "qc" / "view.json", "sub-01")
+    results = write_sample_results(tmp_path / "results", subjects=("sub-01", "sub-02"), spike_mm=0)
+    write_subject_qc(
+        subject_mesh_folders(results / "sub-01"),
+        results / "sub-01" / "qc" / "metrics.csv",
+        results / "sub-01" / "qc" / "view.json",
+        "sub-01",
+    )
     write_status(results / "sub-03", {"subject": "sub-03", "status": "ok"})
-    summary = build_cohort_report(find_subject_files(results, ["sub-01", "sub-02", "sub-03", "sub-04"]),
-                                  tmp_path / "r.html", tmp_path / "r.csv")
+    summary = build_cohort_report(
+        find_subject_files(results, ["sub-01", "sub-02", "sub-03", "sub-04"]),
+        tmp_path / "r.html",
+        tmp_path / "r.csv",
+    )
     # sub-02 has meshes but no QC outputs: the report reads QC outputs only
     assert not (results / "sub-02" / "qc").exists()
-    assert (summary.subjects, summary.subjects_ok, summary.subjects_failed,
-            summary.subjects_missing) == (4, 1, 2, 1)
+    assert (summary.subjects, summary.subjects_ok, summary.subjects_failed, summary.subjects_missing) == (
+        4,
+        1,
+        2,
+        1,
+    )
     assert summary.rows == 8 and summary.subjects_3d == ["sub-01"]
     assert set(pd.read_csv(tmp_path / "r.csv")["subject"]) == {"sub-01"}
     rows = re.findall(r'<tr class="failed-subject">(.*?)</tr>', (tmp_path / "r.html").read_text())
     assert [re.findall(r"<td[^>]*>([^<]*)</td>", row)[:3] for row in rows] == [
-        ["sub-02", "failed", "qc"], ["sub-03", "failed", "qc"], ["sub-04", "missing", ""]]
+        ["sub-02", "failed", "qc"],
+        ["sub-03", "failed", "qc"],
+        ["sub-04", "missing", ""],
+    ]
     assert all("no QC outputs" in row and "metrics.csv is missing" in row for row in rows[:2])
 
 
@@ -194,14 +231,16 @@ def test_cluster_decimation_reaches_the_target_and_stays_on_the_surface():
     vertices, faces, cluster = cluster_decimate(mesh.vertices, mesh.faces, cell)
     assert 150 <= len(faces) <= 600
     assert cluster.min() >= 0 and cluster.max() == len(vertices) - 1
-    assert np.all(np.linalg.norm(vertices[cluster] - mesh.vertices, axis=1) <= cell * 3 ** 0.5)
+    assert np.all(np.linalg.norm(vertices[cluster] - mesh.vertices, axis=1) <= cell * 3**0.5)
     assert qc.signed_volume(vertices, faces) == pytest.approx(
-        qc.signed_volume(mesh.vertices, mesh.faces), rel=0.25)
+        qc.signed_volume(mesh.vertices, mesh.faces), rel=0.25
+    )
 
 
 def test_report_on_an_empty_results_folder(tmp_path):
-    summary = build_cohort_report(find_subject_files(tmp_path / "nothing", ["a"]),
-                                  tmp_path / "e.html", tmp_path / "e.csv")
+    summary = build_cohort_report(
+        find_subject_files(tmp_path / "nothing", ["a"]), tmp_path / "e.html", tmp_path / "e.csv"
+    )
     assert summary.subjects == 1 and summary.subjects_missing == 1 and summary.rows == 0
     assert list(pd.read_csv(tmp_path / "e.csv").columns[:5]) == list(qc.ID_COLUMNS)
     assert "No meshes to show." in (tmp_path / "e.html").read_text()
@@ -210,10 +249,12 @@ def test_report_on_an_empty_results_folder(tmp_path):
 def test_failed_subject_with_empty_qc_files_takes_no_3d_slot(tmp_path):
     results = write_sample_results(tmp_path / "results", subjects=("sub-b",), spike_mm=0, qc=True)
     failed = results / "sub-a"
-    write_empty_qc(failed / "qc" / "metrics.csv", failed / "qc" / "view.json",
-                   "sub-a")  # what the pipeline writes for a subject whose meshing failed
+    write_empty_qc(
+        failed / "qc" / "metrics.csv", failed / "qc" / "view.json", "sub-a"
+    )  # what the pipeline writes for a subject whose meshing failed
     write_status(failed, {"subject": "sub-a", "status": "failed", "stage": "mesh", "error": "bad"})
     # no flags anywhere, so only the ordering (sub-a first) could give sub-a the one slot
-    summary = build_cohort_report(find_subject_files(results), tmp_path / "r.html", tmp_path / "r.csv",
-                                  thresholds={}, max_3d_subjects=1)
+    summary = build_cohort_report(
+        find_subject_files(results), tmp_path / "r.html", tmp_path / "r.csv", thresholds={}, max_3d_subjects=1
+    )
     assert summary.subjects_3d == ["sub-b"] and summary.subjects_failed == 1

@@ -74,14 +74,33 @@ class DevTools:
     def __init__(self, profile: Path, proxy_port: int, window: tuple[int, int] = WINDOW) -> None:
         profile.mkdir(parents=True, exist_ok=True)
         self.process = subprocess.Popen(
-            [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-             "--no-first-run", "--disable-background-networking", "--disable-component-update",
-             "--disable-sync", "--disable-extensions", "--disable-default-apps", "--no-pings",
-             "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--hide-scrollbars",
-             f"--user-data-dir={profile}", f"--window-size={window[0]},{window[1]}",
-             "--force-device-scale-factor=1", f"--proxy-server=http://127.0.0.1:{proxy_port}",
-             "--proxy-bypass-list=<-loopback>", "--remote-debugging-port=0", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                CHROMIUM,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--disable-extensions",
+                "--disable-default-apps",
+                "--no-pings",
+                "--enable-unsafe-swiftshader",
+                "--use-angle=swiftshader",
+                "--hide-scrollbars",
+                f"--user-data-dir={profile}",
+                f"--window-size={window[0]},{window[1]}",
+                "--force-device-scale-factor=1",
+                f"--proxy-server=http://127.0.0.1:{proxy_port}",
+                "--proxy-bypass-list=<-loopback>",
+                "--remote-debugging-port=0",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         self.events: list[dict] = []
         self._next_id = 0
         try:
@@ -113,9 +132,13 @@ class DevTools:
         host, port, path = match.group(1), int(match.group(2)), match.group(3)
         self.sock = socket.create_connection((host, port), timeout=60)
         key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
-                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                           "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        self.sock.sendall(
+            (
+                f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
         response = b""
         while b"\r\n\r\n" not in response:
             response += self.sock.recv(4096)
@@ -190,13 +213,20 @@ class DevTools:
 
     def screenshot(self, x: float, y: float, width: float, height: float) -> bytes:
         """PNG of a page region in CSS px (document coordinates)."""
-        result = self.send("Page.captureScreenshot", format="png", captureBeyondViewport=True,
-                           clip={"x": x, "y": y, "width": width, "height": height, "scale": 1})
+        result = self.send(
+            "Page.captureScreenshot",
+            format="png",
+            captureBeyondViewport=True,
+            clip={"x": x, "y": y, "width": width, "height": height, "scale": 1},
+        )
         return base64.b64decode(result["data"])
 
     def requests(self) -> list[str]:
-        return [e["params"]["request"]["url"] for e in self.events
-                if e.get("method") == "Network.requestWillBeSent"]
+        return [
+            e["params"]["request"]["url"]
+            for e in self.events
+            if e.get("method") == "Network.requestWillBeSent"
+        ]
 
     def exceptions(self) -> list[dict]:
         return [e["params"] for e in self.events if e.get("method") == "Runtime.exceptionThrown"]
@@ -218,8 +248,8 @@ def _read_png(data: bytes) -> np.ndarray:
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     position, chunks, header = 8, [], None
     while position < len(data):
-        length, kind = struct.unpack(">I4s", data[position:position + 8])
-        body = data[position + 8:position + 8 + length]
+        length, kind = struct.unpack(">I4s", data[position : position + 8])
+        body = data[position + 8 : position + 8 + length]
         if kind == b"IHDR":
             header = struct.unpack(">IIBBBBB", body)
         elif kind == b"IDAT":
@@ -283,8 +313,7 @@ def browser(tmp_path_factory):
     root = tmp_path_factory.mktemp("browser")
     write_sample_results(root / "results", failed={"bad": EVIL}, qc=True)
     report, csv = root / "reports" / "cohort_qc.html", root / "reports" / "cohort_metrics.csv"
-    build_cohort_report(find_subject_files(root / "results"), report, csv,
-                        source=str(root / "results"))
+    build_cohort_report(find_subject_files(root / "results"), report, csv, source=str(root / "results"))
     proxy = _RefusingProxy()
     tools = DevTools(root / "profile", proxy.server_address[1])
     try:
@@ -308,8 +337,13 @@ def test_summary_numbers_match_metrics_csv(browser):
     for (variant, flag), count in frame.groupby(["variant", "flag"]).size().items():
         assert shown[f"flags-{variant}-{flag}"] == count
     rank = {"ok": 0, "warn": 1, "fail": 2}
-    verdict = (frame[frame["variant"].isin(["raw", "smoothed"])].assign(r=lambda f: f["flag"].map(rank))
-               .groupby(["subject", "structure"])["r"].max().value_counts())
+    verdict = (
+        frame[frame["variant"].isin(["raw", "smoothed"])]
+        .assign(r=lambda f: f["flag"].map(rank))
+        .groupby(["subject", "structure"])["r"]
+        .max()
+        .value_counts()
+    )
     for flag, r in rank.items():
         assert shown[f"summary-verdict-{flag}"] == int(verdict.get(r, 0))
     assert shown["summary-verdict-fail"] >= 1  # the spiked vertebra
@@ -318,7 +352,8 @@ def test_summary_numbers_match_metrics_csv(browser):
 def test_failed_subject_id_is_shown_as_text_and_never_runs(browser):
     tools = browser["tools"]
     cells = tools.evaluate(
-        "Array.from(document.querySelectorAll('#failed-subjects td')).map(t => t.textContent)")
+        "Array.from(document.querySelectorAll('#failed-subjects td')).map(t => t.textContent)"
+    )
     assert EVIL in cells  # rendered as literal text
     assert tools.evaluate("document.querySelectorAll('td script, td b').length") == 0
     assert tools.evaluate("document.documentElement.getAttribute('data-report-errors')") == "0"
@@ -348,10 +383,17 @@ def test_dragging_rotates_both_panels_together(browser):
     y = canvases[0]["y"] - view[1] + canvases[0]["h"] / 2
     tools.send("Input.dispatchMouseEvent", type="mousePressed", x=x, y=y, button="left", clickCount=1)
     for step in range(1, 6):
-        tools.send("Input.dispatchMouseEvent", type="mouseMoved", x=x + 30 * step, y=y + 5 * step,
-                   button="left", buttons=1)
-    tools.send("Input.dispatchMouseEvent", type="mouseReleased", x=x + 150, y=y + 25, button="left",
-               clickCount=1)
+        tools.send(
+            "Input.dispatchMouseEvent",
+            type="mouseMoved",
+            x=x + 30 * step,
+            y=y + 5 * step,
+            button="left",
+            buttons=1,
+        )
+    tools.send(
+        "Input.dispatchMouseEvent", type="mouseReleased", x=x + 150, y=y + 25, button="left", clickCount=1
+    )
     after = [_read_png(tools.screenshot(c["x"], c["y"], c["w"], c["h"])) for c in canvases]
     for old, new in zip(before, after):
         assert old.shape == new.shape
@@ -407,8 +449,10 @@ def test_save_screenshot_for_docs(browser):
         report = browser["report"]
     tools = browser["tools"]
     tools.open(report.resolve().as_uri(), READY)
-    bottom = tools.evaluate("(() => { const s = document.querySelector('section.subject-view');"
-                            " const r = s.getBoundingClientRect(); return r.bottom + scrollY + 12; })()")
+    bottom = tools.evaluate(
+        "(() => { const s = document.querySelector('section.subject-view');"
+        " const r = s.getBoundingClientRect(); return r.bottom + scrollY + 12; })()"
+    )
     png = tools.screenshot(0, 0, WINDOW[0], bottom)
     assert _read_png(png).shape[:2] == (round(bottom), WINDOW[0])
     target = REPO / "docs" / "report-screenshot.png"

@@ -41,9 +41,9 @@ def test_requests_grow_with_input_and_survive_bad_input(tmp_path):
     folder.mkdir()
     (folder / "vertebra-20.ply").write_bytes(b"\0" * 40 * 2**20)
     assert resources.folder_mb([folder]) == 40.0
-    assert resources.smooth_mem_mb([folder]) == 1728     # (330 + 26 * 40) * 1.25 = 1712.5
-    assert resources.smooth_mem_mb([tmp_path / "not-yet"]) == 416   # the 330 MB base + 25 %
-    assert resources.qc_mem_mb([folder]) == 864          # (360 + 8 * 40) * 1.25 = 850
+    assert resources.smooth_mem_mb([folder]) == 1728  # (330 + 26 * 40) * 1.25 = 1712.5
+    assert resources.smooth_mem_mb([tmp_path / "not-yet"]) == 416  # the 330 MB base + 25 %
+    assert resources.qc_mem_mb([folder]) == 864  # (360 + 8 * 40) * 1.25 = 850
     assert resources.smooth_runtime_min([folder]) == 50 and resources.qc_runtime_min([folder]) == 30
 
 
@@ -53,8 +53,11 @@ def test_structure_boxes_stream_equals_find_objects(tmp_path):
     for path, scheme in ((VERSE004, "verse"), (MRI, "spineps")):
         shape, boxes = resources.structure_boxes(path, scheme, slab_voxels=5000)  # many slabs
         data = np.rint(np.asarray(nib.load(str(path)).dataobj)).astype(np.int64)
-        expected = {index + 1: ([s.start for s in region], [s.stop for s in region])
-                    for index, region in enumerate(ndimage.find_objects(data)) if region}
+        expected = {
+            index + 1: ([s.start for s in region], [s.stop for s in region])
+            for index, region in enumerate(ndimage.find_objects(data))
+            if region
+        }
         assert shape == data.shape
         assert {k: (v[0].tolist(), v[1].tolist()) for k, v in boxes.items()} == expected
 
@@ -72,8 +75,8 @@ assert m["status"] == "ok", m
 def test_mesh_request_follows_boxes_within_2x_of_the_peak(tmp_path):
     image = nib.load(str(MRI))
     data = np.asarray(image.dataobj).astype(np.uint8)
-    volume = np.zeros((400, 400, 300), np.uint8)   # 48 M voxels, the sample in one corner
-    volume[:data.shape[0], :data.shape[1], :data.shape[2]] = data
+    volume = np.zeros((400, 400, 300), np.uint8)  # 48 M voxels, the sample in one corner
+    volume[: data.shape[0], : data.shape[1], : data.shape[2]] = data
     sparse = tmp_path / "sparse.nii.gz"
     nib.save(nib.Nifti1Image(volume, image.affine), str(sparse))
     del volume
@@ -81,12 +84,24 @@ def test_mesh_request_follows_boxes_within_2x_of_the_peak(tmp_path):
     # endplate crop, clipped by the small volume's border, by a few voxels)
     assert resources.structure_boxes(sparse)[1].keys() == resources.structure_boxes(MRI)[1].keys()
     extra_mb = (400 * 400 * 300 - data.size) * 6 / 2**20
-    assert abs(resources.mesh_memory_mb([sparse]) - resources.mesh_memory_mb([MRI]) - extra_mb) \
-        < 1.0
+    assert abs(resources.mesh_memory_mb([sparse]) - resources.mesh_memory_mb([MRI]) - extra_mb) < 1.0
     for path in (MRI, sparse):
-        result = subprocess.run(["/usr/bin/time", "-f", "peak %M", sys.executable, "-c", PEAK,
-                                 str(path), str(tmp_path / "out" / path.name / "raw"), "spineps"],
-                                capture_output=True, text=True, check=True)
-        peak = int(result.stderr.split("peak ")[-1].split()[0]) / 1024   # kB -> MB
+        result = subprocess.run(
+            [
+                "/usr/bin/time",
+                "-f",
+                "peak %M",
+                sys.executable,
+                "-c",
+                PEAK,
+                str(path),
+                str(tmp_path / "out" / path.name / "raw"),
+                "spineps",
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        peak = int(result.stderr.split("peak ")[-1].split()[0]) / 1024  # kB -> MB
         request = resources.mesh_mem_mb([path], "spineps")
         assert peak <= request <= 2 * peak, (path.name, peak, request)

@@ -12,8 +12,14 @@ import subprocess
 import time
 from pathlib import Path
 
-from cohort_helpers import assert_nothing_partial, manifests, own_process_tree_gone, \
-    run_snakemake, snakemake_command, write_cohort
+from cohort_helpers import (
+    assert_nothing_partial,
+    manifests,
+    own_process_tree_gone,
+    run_snakemake,
+    snakemake_command,
+    write_cohort,
+)
 from conftest import MRI
 
 import pytest
@@ -45,7 +51,7 @@ def file_identities(workdir: Path, outputs: list[str]) -> dict[str, tuple[int, i
     found = {}
     for output in outputs:
         path = workdir / output
-        for file in ([path] if path.is_file() else sorted(path.rglob("*"))):
+        for file in [path] if path.is_file() else sorted(path.rglob("*")):
             if file.is_file():
                 stat = file.stat()
                 found[str(file.relative_to(workdir))] = (stat.st_ino, stat.st_mtime_ns)
@@ -59,12 +65,19 @@ def hidden_temporaries(workdir: Path) -> list[Path]:
 def test_sigkill_mid_cohort_then_documented_resume(tmp_path):
     work = tmp_path / "work"
     # cohort machinery only: the FE stage (tests/test_fe.py, test_workflow.py) is off here
-    write_cohort(work, [(subject, MRI, "spineps") for subject in SUBJECTS],
-                 config="samples: samples.tsv\nfe: {enabled: false}\n")
+    write_cohort(
+        work,
+        [(subject, MRI, "spineps") for subject in SUBJECTS],
+        config="samples: samples.tsv\nfe: {enabled: false}\n",
+    )
     log_path = tmp_path / "killed.log"
     with open(log_path, "w") as log_file:
-        run = subprocess.Popen(snakemake_command(work, "--cores", "1")[4:], stdout=log_file,
-                               stderr=subprocess.STDOUT, start_new_session=True)
+        run = subprocess.Popen(
+            snakemake_command(work, "--cores", "1")[4:],
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
     # kill the whole process group once a subject has finished and another job is writing
     deadline, killed_mid_job = time.monotonic() + 240, False
     try:
@@ -78,8 +91,7 @@ def test_sigkill_mid_cohort_then_documented_resume(tmp_path):
         if run.poll() is None and not killed_mid_job:
             os.killpg(run.pid, signal.SIGKILL)
         run.wait(timeout=30)
-    assert killed_mid_job, "the run ended before it could be killed mid-job:\n" + \
-        log_path.read_text()[-2000:]
+    assert killed_mid_job, "the run ended before it could be killed mid-job:\n" + log_path.read_text()[-2000:]
     for _ in range(100):  # the group is gone (its job's script process included)
         if own_process_tree_gone(run.pid):
             break
@@ -105,8 +117,7 @@ def test_sigkill_mid_cohort_then_documented_resume(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-3000:]
 
     assert file_identities(work, sorted({o for j in done for o in started[j]})) == kept
-    rerun_outputs = {o for outputs in jobs_in_log(resumed.stdout + resumed.stderr).values()
-                     for o in outputs}
+    rerun_outputs = {o for outputs in jobs_in_log(resumed.stdout + resumed.stderr).values() for o in outputs}
     for jobid in done:
         assert not set(started[jobid]) & rerun_outputs, f"finished job {jobid} was re-run"
     assert_nothing_partial(work)

@@ -15,16 +15,18 @@ REPO = Path(__file__).resolve().parents[1]
 def test_sample_sheet_rows_checked_one_by_one(tmp_path):
     sheet = tmp_path / "sheets" / "cohort.tsv"
     sheet.parent.mkdir()
-    sheet.write_text("subject\tsegmentation\tscheme\tdiscs\n"
-                     "a\tdata/a.nii.gz\t\t\n"
-                     "b\t/abs/b.nii.gz\ttotalsegmentator\tdata/b_body.nii.gz\n"
-                     "dup\tx.nii.gz\t\t\n"
-                     "dup\ty.nii.gz\t\t\n"
-                     "../up\tx.nii.gz\t\t\n"
-                     "with space\tx.nii.gz\t\t\n"
-                     "<b>html</b>\tx.nii.gz\t\t\n"
-                     "a/b\tx.nii.gz\t\t\n"
-                     "c\tx.nii.gz\tnifty\t\n")
+    sheet.write_text(
+        "subject\tsegmentation\tscheme\tdiscs\n"
+        "a\tdata/a.nii.gz\t\t\n"
+        "b\t/abs/b.nii.gz\ttotalsegmentator\tdata/b_body.nii.gz\n"
+        "dup\tx.nii.gz\t\t\n"
+        "dup\ty.nii.gz\t\t\n"
+        "../up\tx.nii.gz\t\t\n"
+        "with space\tx.nii.gz\t\t\n"
+        "<b>html</b>\tx.nii.gz\t\t\n"
+        "a/b\tx.nii.gz\t\t\n"
+        "c\tx.nii.gz\tnifty\t\n"
+    )
     samples, rejected = read_sample_sheet(sheet)
     assert [s.subject for s in samples] == ["a", "b"]
     assert samples[0].segmentation == str(sheet.parent.resolve() / "data/a.nii.gz")
@@ -49,8 +51,11 @@ def test_sample_sheet_errors(tmp_path):
 def test_config_defaults_and_validation():
     config = workflow_config({"samples": "s.tsv", "meshing": {"min_structure_voxels": 10}}, REPO)
     assert config["samples"] == "s.tsv"
-    assert config["meshing"] == {"min_fragment_fraction": 0.05, "min_structure_voxels": 10,
-                                 "fill_cavities": True}
+    assert config["meshing"] == {
+        "min_fragment_fraction": 0.05,
+        "min_structure_voxels": 10,
+        "fill_cavities": True,
+    }
     with pytest.raises(ConfigError, match="meshing.min_fragment_fraction"):
         workflow_config({"samples": "s.tsv", "meshing": {"min_fragment_fraction": 2}}, REPO)
     assert deep_merge({"a": {"b": 1, "c": 2}}, {"a": {"c": 3}}) == {"a": {"b": 1, "c": 3}}
@@ -58,8 +63,11 @@ def test_config_defaults_and_validation():
 
 def test_ply_round_trip_keeps_bits_and_properties(tmp_path):
     rng = np.random.default_rng(0)
-    mesh = SurfaceMesh(rng.normal(size=(10, 3)) * 100, rng.integers(0, 10, (7, 3)),
-                       {"endplate": rng.random(10) > 0.5, "outside_label": rng.integers(0, 200, 10)})
+    mesh = SurfaceMesh(
+        rng.normal(size=(10, 3)) * 100,
+        rng.integers(0, 10, (7, 3)),
+        {"endplate": rng.random(10) > 0.5, "outside_label": rng.integers(0, 200, 10)},
+    )
     write_ply(tmp_path / "m.ply", mesh)
     back = read_ply(tmp_path / "m.ply")
     assert np.array_equal(back.vertices, mesh.vertices) and np.array_equal(back.faces, mesh.faces)
@@ -100,17 +108,20 @@ def test_demo_cohort_sheet_is_complete(tmp_path):
 def test_config_yaml_is_the_only_home_of_defaults(tmp_path):
     """A user's partial preset is completed from config/config.yaml by the one merge; a key
     missing from the merged config is an error naming it, not a hidden package default."""
-    config = workflow_config({"samples": "s.tsv",
-                              "smoothing": {"presets": {"paper": {"taubin_iterations": 20}}}}, REPO)
+    config = workflow_config(
+        {"samples": "s.tsv", "smoothing": {"presets": {"paper": {"taubin_iterations": 20}}}}, REPO
+    )
     assert config["smoothing"]["presets"]["paper"]["taubin_iterations"] == 20
     assert config["smoothing"]["presets"]["paper"]["endplate_iterations"] == 80
     from spineflow.config import default_config, validate_config
     from spineflow.discs.conforming import DiscParams
     from spineflow.smoothing.params import resolve_vertebra_params
 
-    for section, preset, key in (("smoothing", "default", "data_weight"),
-                                 ("smoothing", "conventional", "hc_iterations"),
-                                 ("discs", "default", "iterations")):
+    for section, preset, key in (
+        ("smoothing", "default", "data_weight"),
+        ("smoothing", "conventional", "hc_iterations"),
+        ("discs", "default", "iterations"),
+    ):
         broken = default_config()
         del broken[section]["presets"][preset][key]
         with pytest.raises(ConfigError, match=key):

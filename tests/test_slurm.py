@@ -39,9 +39,12 @@ class Cluster:
 
     def __init__(self, state: Path):
         self.state = state
-        self.up = subprocess.Popen(["timeout", "-k", "10", "300", "bash", str(SCRIPTS / "up.sh"),
-                                    str(state)], stdout=subprocess.PIPE,
-                                   stderr=subprocess.STDOUT, text=True)
+        self.up = subprocess.Popen(
+            ["timeout", "-k", "10", "300", "bash", str(SCRIPTS / "up.sh"), str(state)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.output: str | None = None
 
     def wait_ready(self) -> None:
@@ -52,8 +55,11 @@ class Cluster:
 
     def pids(self) -> list[int]:
         listing = self.state / "pids"
-        return [int(line.split()[1]) for line in listing.read_text().split("\n")
-                if line.strip()] if listing.is_file() else []
+        return (
+            [int(line.split()[1]) for line in listing.read_text().split("\n") if line.strip()]
+            if listing.is_file()
+            else []
+        )
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +67,10 @@ def slurm_cluster(tmp_path_factory):
     """A one-node cluster coming up in the background while the test runs its local
     reference; every daemon it started is stopped after, by pid."""
     if os.geteuid() != 0:
-        pytest.fail("the SLURM test needs root (it installs and starts slurmctld/slurmd/munged); "
-                    "deselect it with -m 'not slurm'")
+        pytest.fail(
+            "the SLURM test needs root (it installs and starts slurmctld/slurmd/munged); "
+            "deselect it with -m 'not slurm'"
+        )
     LOCK.parent.mkdir(parents=True, exist_ok=True)
     lock = open(LOCK, "w")
     deadline = time.monotonic() + 600
@@ -85,8 +93,12 @@ def slurm_cluster(tmp_path_factory):
             except subprocess.TimeoutExpired:
                 cluster.up.kill()
         pids = cluster.pids()
-        subprocess.run(["timeout", "-k", "5", "60", "bash", str(SCRIPTS / "down.sh"), str(state)],
-                       capture_output=True, text=True, timeout=80)
+        subprocess.run(
+            ["timeout", "-k", "5", "60", "bash", str(SCRIPTS / "down.sh"), str(state)],
+            capture_output=True,
+            text=True,
+            timeout=80,
+        )
         lock.close()
         left = [pid for pid in pids if _alive(pid)]
         assert not left, f"daemons still running after down.sh: {left}"
@@ -97,10 +109,9 @@ def slurm_cluster(tmp_path_factory):
 def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
     """The whole demo cohort (5 real samples, 3 synthetic spines) on SLURM and locally."""
     demo = tmp_path / "demo"
-    write_demo_cohort(demo)          # one copy of the inputs: manifests name the same paths
-    subjects = [line.split("\t")[0] for line in
-                (demo / "samples.tsv").read_text().splitlines()[1:]]
-    local, cluster = tmp_path / "local", tmp_path / "slurm"   # same length: same report paths
+    write_demo_cohort(demo)  # one copy of the inputs: manifests name the same paths
+    subjects = [line.split("\t")[0] for line in (demo / "samples.tsv").read_text().splitlines()[1:]]
+    local, cluster = tmp_path / "local", tmp_path / "slurm"  # same length: same report paths
     for folder in (local, cluster):
         folder.mkdir()
         shutil.copy(demo / "samples.tsv", folder / "samples.tsv")
@@ -113,21 +124,33 @@ def test_cohort_on_slurm_equals_local_run(slurm_cluster, tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     slurm_cluster.wait_ready()
     print(slurm_cluster.output)
-    result = run_snakemake(cluster, "--jobs", "3", "--slurm-init-seconds-before-status-checks",
-                           "1", "--slurm-status-command", "squeue", profile="slurm", limit_s=400)
+    result = run_snakemake(
+        cluster,
+        "--jobs",
+        "3",
+        "--slurm-init-seconds-before-status-checks",
+        "1",
+        "--slurm-status-command",
+        "squeue",
+        profile="slurm",
+        limit_s=400,
+    )
     log = result.stdout + result.stderr
     assert result.returncode == 0, log[-4000:]
 
     job_ids = re.findall(r"submitted with SLURM jobid (\d+)", log)
-    assert len(job_ids) >= 3 * len(subjects), log[-3000:]   # mesh, smooth, qc per subject
-    states = subprocess.run(["squeue", "--states=all", "--noheader", "--format=%i %T",
-                             "--jobs", ",".join(job_ids)], capture_output=True, text=True,
-                            timeout=30).stdout.split("\n")
+    assert len(job_ids) >= 3 * len(subjects), log[-3000:]  # mesh, smooth, qc per subject
+    states = subprocess.run(
+        ["squeue", "--states=all", "--noheader", "--format=%i %T", "--jobs", ",".join(job_ids)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    ).stdout.split("\n")
     completed = {line.split()[0] for line in states if line.strip().endswith("COMPLETED")}
     assert completed == set(job_ids), states
 
     count = assert_same_outputs(local, cluster)
-    assert count >= 5 * len(subjects)   # every subject's meshes and manifests at least
+    assert count >= 5 * len(subjects)  # every subject's meshes and manifests at least
     for subject in subjects:
         assert list((cluster / "results" / subject / "meshes" / "raw").glob("vertebra-*.ply"))
     assert_nothing_partial(cluster)

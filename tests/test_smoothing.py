@@ -10,10 +10,19 @@ from spineflow.io.labels import LabelMap, load_label_map
 from scipy.optimize import lsq_linear
 
 from spineflow.geometry.topology import vertex_adjacency
-from spineflow.smoothing.kernels import (FairingProblem, SolverStop, _box_slab_projection,
-                                         bounded_edge_fairing, fairing_system,
-                                         hc_laplace_smooth, kind_averaging, laplace_smooth,
-                                         taubin_smooth, uniform_laplacian, volume_gradient)
+from spineflow.smoothing.kernels import (
+    FairingProblem,
+    SolverStop,
+    _box_slab_projection,
+    bounded_edge_fairing,
+    fairing_system,
+    hc_laplace_smooth,
+    kind_averaging,
+    laplace_smooth,
+    taubin_smooth,
+    uniform_laplacian,
+    volume_gradient,
+)
 from spineflow.meshing.surfaces import structure_surfaces
 from spineflow.smoothing.vertebra import edge_directions
 
@@ -30,8 +39,7 @@ def grid_mesh(n: int = 8, noise: float = 0.0, seed: int = 0):
     vertices[:, 2] += np.random.default_rng(seed).uniform(-noise, noise, n * n)
     index = np.arange(n * n).reshape(n, n)
     a, b, c, d = index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]
-    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
-                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
     return vertices, faces
 
 
@@ -40,8 +48,10 @@ def test_masked_passes_leave_unselected_vertices_bit_identical():
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
     movable = np.zeros(len(vertices), dtype=bool)
     movable[::3] = True
-    for smoothed in (laplace_smooth(vertices, average, 0.2, 80, movable),
-                     taubin_smooth(vertices, average, 0.5, -0.53, 30, movable)):
+    for smoothed in (
+        laplace_smooth(vertices, average, 0.2, 80, movable),
+        taubin_smooth(vertices, average, 0.5, -0.53, 30, movable),
+    ):
         assert np.array_equal(smoothed[~movable], vertices[~movable])
         assert np.abs(smoothed[movable] - vertices[movable]).max() > 1e-3
 
@@ -67,8 +77,9 @@ def test_bounded_fairing_moves_along_directions_within_the_bound_and_pins():
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
     movable = np.ones(len(vertices), dtype=bool)
     movable[:10] = False
-    faired, _, _ = bounded_edge_fairing(FairingProblem(vertices, directions, average, 0.1,
-                                                       DATA_WEIGHT, movable=movable), STOP)
+    faired, _, _ = bounded_edge_fairing(
+        FairingProblem(vertices, directions, average, 0.1, DATA_WEIGHT, movable=movable), STOP
+    )
     assert np.array_equal(faired[~movable], vertices[~movable])
     assert np.array_equal(faired[:, :2], vertices[:, :2])
     assert np.abs(faired[:, 2] - vertices[:, 2]).max() <= 0.2 + 1e-12
@@ -82,20 +93,23 @@ def test_bounded_fairing_recovers_a_tilted_plane_from_its_voxels():
     labels[(height < 24.3) & np.all((index >= 3) & (index <= np.array(shape) - 4), axis=-1)] = 5
     affine = np.diag([*spacing, 1.0])
     raw = structure_surfaces(LabelMap(labels, affine, "spineps"))[0]["vertebra-5"]
-    top = (np.abs(raw.vertices @ normal - 24.3) < 2.0) & np.all((raw.vertices[:, :2] > 6)
-                                                  & (raw.vertices[:, :2] < 24), axis=1)
+    top = (np.abs(raw.vertices @ normal - 24.3) < 2.0) & np.all(
+        (raw.vertices[:, :2] > 6) & (raw.vertices[:, :2] < 24), axis=1
+    )
     directions = edge_directions(raw.vertex_data["edge_axis"], affine)
     # the top face is its own kind (as a disc-facing patch), the walls another
     kind = (np.abs(raw.vertices @ normal - 24.3) < 2.0).astype(int)
     average, rim = kind_averaging(vertex_adjacency(raw.faces, len(raw.vertices)), kind)
     movable = raw.vertex_data["edge_axis"] < 3
-    full, _, _ = bounded_edge_fairing(FairingProblem(raw.vertices, directions, average, 0.5,
-                                                     DATA_WEIGHT, movable=movable), STOP)
+    full, _, _ = bounded_edge_fairing(
+        FairingProblem(raw.vertices, directions, average, 0.5, DATA_WEIGHT, movable=movable), STOP
+    )
     normals = np.zeros_like(raw.vertices)
     normals[top & ~rim] = normal  # penalise only the normal part of the Laplacian on the plane
-    projected, _, _ = bounded_edge_fairing(FairingProblem(raw.vertices, directions, average, 0.5,
-                                                          DATA_WEIGHT, movable=movable,
-                                                          normals=normals), STOP)
+    projected, _, _ = bounded_edge_fairing(
+        FairingProblem(raw.vertices, directions, average, 0.5, DATA_WEIGHT, movable=movable, normals=normals),
+        STOP,
+    )
     raw_error = np.abs(raw.vertices[top] @ normal - 24.3).mean()
     full_error = np.abs(full[top] @ normal - 24.3).mean()
     projected_error = np.abs(projected[top] @ normal - 24.3).mean()
@@ -111,8 +125,13 @@ def _fairing_oracle(vertices, directions, average, bound, data_weight):
     system = np.concatenate([laplacian * directions[:, axis] for axis in range(3)])
     target = np.concatenate([-(laplacian @ vertices[:, axis]) for axis in range(3)])
     data = np.diag(np.sqrt(data_weight) * np.linalg.norm(directions, axis=1))
-    solution = lsq_linear(np.vstack([system, data]), np.concatenate([target, np.zeros(len(data))]),
-                          bounds=(-bound, bound), method="bvls", tol=1e-14)
+    solution = lsq_linear(
+        np.vstack([system, data]),
+        np.concatenate([target, np.zeros(len(data))]),
+        bounds=(-bound, bound),
+        method="bvls",
+        tol=1e-14,
+    )
     return solution.x
 
 
@@ -123,7 +142,8 @@ def test_bounded_fairing_reaches_the_bounded_least_squares_optimum():
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
     faired, t, iterations = bounded_edge_fairing(
         FairingProblem(vertices, directions, average, 0.2, data_weight=0.003),
-        SolverStop(max_iterations=20000, tolerance=1e-7))
+        SolverStop(max_iterations=20000, tolerance=1e-7),
+    )
     expected = _fairing_oracle(vertices, directions, average, 0.2, 0.003)
     assert iterations <= 20000
     assert np.abs(expected).max() == pytest.approx(0.2)  # some bounds are active
@@ -136,12 +156,14 @@ def test_bounded_fairing_holds_the_volume_slab():
     directions = np.tile([0.0, 0.0, 1.0], (len(vertices), 1))
     average = uniform_laplacian(vertex_adjacency(faces, len(vertices)))
     gradient = volume_gradient(vertices, faces, directions)
-    _, free, _ = bounded_edge_fairing(FairingProblem(vertices, directions, average, 0.3,
-                                                     DATA_WEIGHT), STOP)
+    _, free, _ = bounded_edge_fairing(FairingProblem(vertices, directions, average, 0.3, DATA_WEIGHT), STOP)
     limit = 0.25 * abs(gradient @ free)
-    _, held, _ = bounded_edge_fairing(FairingProblem(vertices, directions, average, 0.3,
-                                                     DATA_WEIGHT, volume_gradient=gradient,
-                                                     volume_limit=limit), STOP)
+    _, held, _ = bounded_edge_fairing(
+        FairingProblem(
+            vertices, directions, average, 0.3, DATA_WEIGHT, volume_gradient=gradient, volume_limit=limit
+        ),
+        STOP,
+    )
     assert abs(gradient @ free) > limit
     assert abs(gradient @ held) == pytest.approx(limit, rel=1e-6)
     assert np.abs(held).max() <= 0.3
@@ -153,8 +175,7 @@ def test_box_slab_projection_satisfies_its_optimality_conditions():
     limit = 0.1 * abs(gradient @ np.clip(point, -box, box))
     projected, multiplier = _box_slab_projection(point, box, gradient, limit)
     # y = clip(p - lambda g), g . y on the slab's near side, lambda of the matching sign
-    np.testing.assert_allclose(projected, np.clip(point - multiplier * gradient, -box, box),
-                               atol=1e-15)
+    np.testing.assert_allclose(projected, np.clip(point - multiplier * gradient, -box, box), atol=1e-15)
     value = gradient @ projected
     assert abs(value) == pytest.approx(limit, rel=1e-9)
     assert np.sign(multiplier) == np.sign(value)
@@ -168,8 +189,7 @@ def test_hc_laplace_equals_pymeshlab_filter():
 
     raw = structure_surfaces(load_label_map(MRI))[0]["vertebra-6"]
     mesh_set = pymeshlab.MeshSet()
-    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=raw.vertices,
-                                     face_matrix=raw.faces.astype(np.int32)))
+    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=raw.vertices, face_matrix=raw.faces.astype(np.int32)))
     for _ in range(10):
         mesh_set.apply_coord_hc_laplacian_smoothing()
     expected = mesh_set.current_mesh().vertex_matrix()

@@ -12,8 +12,13 @@ from spineflow.config import default_config
 from spineflow.io.labels import LabelMap, load_label_map
 from spineflow.meshing.surfaces import MeshingParams, clean_mask, fill_holes, structure_surfaces
 
-CASES = [(MRI, "spineps", None), (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS),
-         (VERSE004, "verse", None), (VERSE014, "verse", None), (CT, "spineps", None)]
+CASES = [
+    (MRI, "spineps", None),
+    (TOTALSEG, "totalsegmentator", TOTALSEG_DISCS),
+    (VERSE004, "verse", None),
+    (VERSE014, "verse", None),
+    (CT, "spineps", None),
+]
 
 
 @pytest.mark.parametrize("path, scheme, discs", CASES, ids=lambda c: getattr(c, "name", c))
@@ -65,8 +70,11 @@ def test_same_world_geometry_in_two_orientations():
     assert nib.aff2axcodes(ras_affine) == ("R", "A", "S")
     first, _ = structure_surfaces(LabelMap(load_label_map(MRI).labels, image.affine, "spineps"))
     relabelled = load_label_map(MRI).labels
-    second, _ = structure_surfaces(LabelMap(nib.orientations.apply_orientation(relabelled, transform)
-                                            .astype(np.int16), ras_affine, "spineps"))
+    second, _ = structure_surfaces(
+        LabelMap(
+            nib.orientations.apply_orientation(relabelled, transform).astype(np.int16), ras_affine, "spineps"
+        )
+    )
     for name in first:
         a, b = first[name].vertices, second[name].vertices
         hausdorff = max(cKDTree(b).query(a)[0].max(), cKDTree(a).query(b)[0].max())
@@ -77,12 +85,12 @@ def test_same_world_geometry_in_two_orientations():
 def test_fragments_dropped_and_small_structures_skipped():
     labels = np.zeros((30, 30, 30), np.int16)
     labels[5:20, 5:20, 5:20] = 20
-    labels[25, 25, 25] = 20          # single-voxel noise
-    labels[2:4, 25:27, 2:4] = 21     # an 8-voxel "vertebra": too small to mesh
+    labels[25, 25, 25] = 20  # single-voxel noise
+    labels[2:4, 25:27, 2:4] = 21  # an 8-voxel "vertebra": too small to mesh
     meshes, records = structure_surfaces(LabelMap(labels, np.eye(4), "spineps"))
     assert list(meshes) == ["vertebra-20"]
     assert records["vertebra-20"].dropped_voxels == 1
-    assert records["vertebra-20"].kept_voxels == 15 ** 3
+    assert records["vertebra-20"].kept_voxels == 15**3
     assert "not meshed" in " ".join(records["vertebra-21"].notes)
 
 
@@ -115,16 +123,18 @@ def test_structure_surfaces_equal_the_slow_formula(mirrored):
     rng = np.random.default_rng(3)
     field = ndimage.gaussian_filter(rng.normal(size=(40, 36, 30)), 2.0)
     labels = np.zeros(field.shape, np.int16)
-    for label, (low, high) in zip((20, 21, 120, 22), ((0.02, 0.06), (0.06, 0.1), (-0.02, 0.02),
-                                                       (0.1, 0.2))):
+    for label, (low, high) in zip((20, 21, 120, 22), ((0.02, 0.06), (0.06, 0.1), (-0.02, 0.02), (0.1, 0.2))):
         labels[(field > low) & (field <= high)] = label
     labels[20, 18, 15] = 0  # a cavity in whatever is there
-    affine = np.array([[0.0, 0.0, 1.2, -10.0], [-0.9, 0.1, 0.0, 5.0], [0.0, -1.1, 0.05, 3.0],
-                       [0.0, 0.0, 0.0, 1.0]])
+    affine = np.array(
+        [[0.0, 0.0, 1.2, -10.0], [-0.9, 0.1, 0.0, 5.0], [0.0, -1.1, 0.05, 3.0], [0.0, 0.0, 0.0, 1.0]]
+    )
     if mirrored:
         affine[0] *= -1
-    meshes, records = structure_surfaces(LabelMap(labels, affine, "spineps"), dataclasses.replace(
-        MeshingParams.from_config(default_config()), min_structure_voxels=1))
+    meshes, records = structure_surfaces(
+        LabelMap(labels, affine, "spineps"),
+        dataclasses.replace(MeshingParams.from_config(default_config()), min_structure_voxels=1),
+    )
     assert any(record.touches_field_of_view for record in records.values())
     assert len(meshes) == 4
     for name, mesh in meshes.items():
@@ -133,8 +143,8 @@ def test_structure_surfaces_equal_the_slow_formula(mirrored):
         crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n)) for s, n in zip(region, labels.shape))
         mask, _ = clean_mask(labels[crop] == label, 0.05, True)
         world, faces, outside_label, edge_axis = _slow_surface(
-            mask, affine, np.array([s.start for s in crop]),
-            np.where(labels[crop] == label, 0, labels[crop]))
+            mask, affine, np.array([s.start for s in crop]), np.where(labels[crop] == label, 0, labels[crop])
+        )
         assert np.array_equal(mesh.vertices, world), name
         assert np.array_equal(mesh.faces, faces), name
         assert np.array_equal(mesh.vertex_data["outside_label"], outside_label), name

@@ -38,8 +38,7 @@ def run(sample, label, preset="paper", section=None, discs=None):
         config = None if section is None else deep_merge(default_config(), {"smoothing": section})
         params = resolve_vertebra_params(config, label, preset)
         chosen = [scenes[d] for d in ADJACENT[label]] if discs is None else discs
-        _RESULTS[key] = smooth_vertebra(meshes[f"vertebra-{label}"], label, chosen, params,
-                                        label_map.affine)
+        _RESULTS[key] = smooth_vertebra(meshes[f"vertebra-{label}"], label, chosen, params, label_map.affine)
     return _RESULTS[key]
 
 
@@ -50,14 +49,18 @@ def test_endplate_pass_leaves_unselected_vertices_bit_identical(sample, label):
     smoothed, record = run(sample, label)
     selected = smoothed.vertex_data["endplate"] == 1
     average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
-    taubin = taubin_smooth(raw.vertices, average, params.taubin_lambda, params.taubin_mu,
-                           params.taubin_iterations)
+    taubin = taubin_smooth(
+        raw.vertices, average, params.taubin_lambda, params.taubin_mu, params.taubin_iterations
+    )
     assert np.array_equal(smoothed.vertices[~selected], taubin[~selected])
     assert np.abs(smoothed.vertices[selected] - taubin[selected]).max() > 0.05
     assert [p["name"] for p in record["passes"]] == ["taubin", "endplate_laplace"]
     # endplate first, without the whole-vertebra pass: unselected vertices stay raw
-    section = {"preset": "paper", "overrides": {},
-               "presets": {"paper": {"order": "endplate_first", "taubin_iterations": 0}}}
+    section = {
+        "preset": "paper",
+        "overrides": {},
+        "presets": {"paper": {"order": "endplate_first", "taubin_iterations": 0}},
+    }
     smoothed, _ = run(sample, label, section=section)
     assert np.array_equal(smoothed.vertices[~selected], raw.vertices[~selected])
 
@@ -140,8 +143,9 @@ def test_pass_orders_differ(sample):
     assert np.abs(first.vertices - second.vertices).max() > 0.05
 
 
-@pytest.mark.parametrize("preset, passes", [("paper", ["taubin"]),
-                                            ("default", ["bounded_fairing", "relaxation"])])
+@pytest.mark.parametrize(
+    "preset, passes", [("paper", ["taubin"]), ("default", ["bounded_fairing", "relaxation"])]
+)
 def test_without_adjacent_disc_only_the_whole_vertebra_pass_runs(sample, preset, passes):
     smoothed, record = run(sample, 5, preset, discs=[])
     assert record["has_adjacent_disc"] is False
@@ -167,8 +171,7 @@ def test_conventional_baseline_is_hc_laplace_on_every_vertex(sample):
 def test_label_must_match_params(sample):
     label_map, meshes, scenes = sample
     with pytest.raises(ValueError, match="resolved for label 6"):
-        smooth_vertebra(meshes["vertebra-5"], 5, [], resolve_vertebra_params(None, 6),
-                        label_map.affine)
+        smooth_vertebra(meshes["vertebra-5"], 5, [], resolve_vertebra_params(None, 6), label_map.affine)
 
 
 def test_default_flattens_the_stairs_of_a_tilted_disc_contact():
@@ -182,15 +185,18 @@ def test_default_flattens_the_stairs_of_a_tilted_disc_contact():
     meshes, _ = structure_surfaces(LabelMap(labels, affine, "spineps"))
     raw = meshes["vertebra-5"]
     patch = (raw.vertex_data["outside_label"] == 105) & np.all(
-        (raw.vertices[:, :2] > 6) & (raw.vertices[:, :2] < 24), axis=1)
+        (raw.vertices[:, :2] > 6) & (raw.vertices[:, :2] < 24), axis=1
+    )
     errors = {}
     # the fairing's vertices (the quality step then slides them within the faired surface,
     # whose facets are not exactly the plane: tests/test_relaxation.py, benchmarks/fidelity.py)
-    faired_only = deep_merge(default_config(), {"smoothing": {"presets": {
-        "default": {"relax_iterations": 0}}}})
+    faired_only = deep_merge(
+        default_config(), {"smoothing": {"presets": {"default": {"relax_iterations": 0}}}}
+    )
     for preset in ("default", "paper"):
-        smoothed, record = smooth_vertebra(raw, 5, [meshes["disc-105"]],
-                                           resolve_vertebra_params(faired_only, 5, preset), affine)
+        smoothed, record = smooth_vertebra(
+            raw, 5, [meshes["disc-105"]], resolve_vertebra_params(faired_only, 5, preset), affine
+        )
         assert record["contact_vertices"] >= patch.sum() > 200
         errors[preset] = np.abs(smoothed.vertices[patch] @ normal - 24.3).mean()
     raw_error = np.abs(raw.vertices[patch] @ normal - 24.3).mean()

@@ -19,9 +19,21 @@ pytestmark = pytest.mark.workflow
 
 def snakemake(workdir: Path, *extra: str) -> subprocess.CompletedProcess:
     """The README's plain command (no profile) for ``workdir``."""
-    command = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "--directory",
-               str(workdir), "--configfile", str(workdir / "config.yaml"), "--cores", "2",
-               "--keep-going", *extra]
+    command = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "--directory",
+        str(workdir),
+        "--configfile",
+        str(workdir / "config.yaml"),
+        "--cores",
+        "2",
+        "--keep-going",
+        *extra,
+    ]
     return subprocess.run(command, capture_output=True, text=True, timeout=600)
 
 
@@ -31,18 +43,28 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
     shutil.copy(MRI, inputs / "mri.nii.gz")
     (inputs / "broken.nii.gz").write_bytes(b"\x1f\x8b\x08 truncated")
     work = tmp_path / "work"
-    write_cohort(work, [("mri", "../inputs/mri.nii.gz", "spineps"),
-                        ("verse", VERSE014, "verse"),
-                        ("broken", "../inputs/broken.nii.gz", "spineps"),
-                        ("missing", "../inputs/nothing.nii.gz", "spineps"),
-                        ("../escape", "../inputs/mri.nii.gz", "spineps")])
+    write_cohort(
+        work,
+        [
+            ("mri", "../inputs/mri.nii.gz", "spineps"),
+            ("verse", VERSE014, "verse"),
+            ("broken", "../inputs/broken.nii.gz", "spineps"),
+            ("missing", "../inputs/nothing.nii.gz", "spineps"),
+            ("../escape", "../inputs/mri.nii.gz", "spineps"),
+        ],
+    )
     (work / "samples.tsv").rename(work / "sheet.tsv")
     (work / "config.yaml").write_text("samples: sheet.tsv\n")
     result = snakemake(work)
     assert result.returncode == 0, result.stderr[-3000:]
     raw = work / "results" / "mri" / "meshes" / "raw"
     assert sorted(p.name for p in raw.glob("*.ply")) == [
-        "disc-105.ply", "disc-106.ply", "vertebra-5.ply", "vertebra-6.ply", "vertebra-7.ply"]
+        "disc-105.ply",
+        "disc-106.ply",
+        "vertebra-5.ply",
+        "vertebra-6.ply",
+        "vertebra-7.ply",
+    ]
     assert len(list((work / "results" / "verse" / "meshes" / "raw").glob("vertebra-*.ply"))) == 5
     broken = json.loads((work / "results" / "broken" / "meshes" / "raw" / "manifest.json").read_text())
     assert broken["status"] == "failed"
@@ -56,13 +78,16 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
     assert json.loads((fe / "manifest.json").read_text())["status"] == "ok"
     assert all((fe / name).stat().st_size > 0 for name in ("mesh.inp", "model.inp", "mesh.vtu"))
     import pandas as pd
+
     metrics = pd.read_csv(work / "results" / "mri" / "qc" / "metrics.csv")
     smoothed = metrics[metrics["variant"] == "smoothed"]
     assert (smoothed["fe_tets"] > 0).all() and (smoothed["fe_inverted"] == 0).all()
     cohort = pd.read_csv(work / "reports" / "cohort_metrics.csv")
     cohort_smoothed = cohort[(cohort["subject"] == "mri") & (cohort["variant"] == "smoothed")]
-    assert cohort_smoothed.set_index("structure")["fe_tets"].to_dict() == \
-        smoothed.set_index("structure")["fe_tets"].to_dict()
+    assert (
+        cohort_smoothed.set_index("structure")["fe_tets"].to_dict()
+        == smoothed.set_index("structure")["fe_tets"].to_dict()
+    )
     # VerSe has no discs: a mesh, but no stack to compress
     verse_fe = json.loads((work / "results" / "verse" / "fe" / "manifest.json").read_text())
     assert verse_fe["status"] == "ok" and verse_fe["model"]["load_case"].startswith("no model.inp")
@@ -81,15 +106,19 @@ def test_cohort_with_bad_subject_runs_from_any_directory(tmp_path):
     report = snakemake(work, "--report", "snakemake-report.zip")
     assert report.returncode == 0, report.stderr[-2000:]
     import zipfile
+
     with zipfile.ZipFile(work / "snakemake-report.zip") as archive:
         assert any(name.endswith("cohort_qc.html") for name in archive.namelist())
 
 
-@pytest.mark.parametrize("line, message", [
-    ("smoothnig: 3", "'smoothnig' was unexpected"),
-    ("endplates: discs", "config endplates: 'discs' is not one of"),
-    ("smoothing: {preset: papr}", "unknown preset 'papr'"),
-])
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        ("smoothnig: 3", "'smoothnig' was unexpected"),
+        ("endplates: discs", "config endplates: 'discs' is not one of"),
+        ("smoothing: {preset: papr}", "unknown preset 'papr'"),
+    ],
+)
 def test_bad_config_is_a_clear_error(tmp_path, line, message):
     work = tmp_path / "work"
     write_cohort(work, [("mri", MRI, "spineps")], f"samples: samples.tsv\n{line}\n")

@@ -15,8 +15,12 @@ REAL_SAMPLES = REPO / "tests" / "data" / "real"
 DEMO_REAL = [
     ("tptbox-mri", "tptbox_mri/sub-mri_seg-vert_label-6_msk.nii.gz", "spineps", ""),
     ("tptbox-ct", "tptbox_ct/sub-ct_seg-vert_label-22_msk.nii.gz", "spineps", ""),
-    ("totalseg-ct", "totalseg_ct/example_ct_totalseg.nii.gz", "totalsegmentator",
-     "totalseg_ct/example_ct_totalseg_vertebrae_body.nii.gz"),
+    (
+        "totalseg-ct",
+        "totalseg_ct/example_ct_totalseg.nii.gz",
+        "totalsegmentator",
+        "totalseg_ct/example_ct_totalseg_vertebrae_body.nii.gz",
+    ),
     ("verse004", "verse/sub-verse004_seg-vert_msk.nii.gz", "verse", ""),
     ("verse014", "verse/sub-verse014_seg-vert_msk.nii.gz", "verse", ""),
 ]
@@ -32,9 +36,17 @@ def write_demo_cohort(folder: Path, synthetic: int = 3) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     rows = ["subject\tsegmentation\tscheme\tdiscs"]
     for subject, segmentation, scheme, discs in DEMO_REAL:
-        rows.append("\t".join([subject, str(REAL_SAMPLES / segmentation), scheme,
-                               str(REAL_SAMPLES / discs) if discs else ""]))
-    for subject, labels in (write_demo_phantoms(folder / "synthetic", n=synthetic) if synthetic else []):
+        rows.append(
+            "\t".join(
+                [
+                    subject,
+                    str(REAL_SAMPLES / segmentation),
+                    scheme,
+                    str(REAL_SAMPLES / discs) if discs else "",
+                ]
+            )
+        )
+    for subject, labels in write_demo_phantoms(folder / "synthetic", n=synthetic) if synthetic else []:
         rows.append("\t".join([subject, str(labels.resolve()), "spineps", ""]))
     (folder / "samples.tsv").write_text("\n".join(rows) + "\n")
     config = folder / "config.yaml"

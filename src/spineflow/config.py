@@ -59,8 +59,11 @@ def section_schemas() -> dict[str, dict]:
     from .levels import level_table_schema
     from .smoothing.params import SMOOTHING_SCHEMA
 
-    return {"smoothing": SMOOTHING_SCHEMA, "discs": DISC_CONFIG_SCHEMA,
-            "contact_threshold_mm": level_table_schema({"type": "number", "exclusiveMinimum": 0})}
+    return {
+        "smoothing": SMOOTHING_SCHEMA,
+        "discs": DISC_CONFIG_SCHEMA,
+        "contact_threshold_mm": level_table_schema({"type": "number", "exclusiveMinimum": 0}),
+    }
 
 
 def non_finite_numbers(value, where: str = "") -> list[str]:
@@ -95,11 +98,12 @@ def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
     schema["properties"].update(section_schemas())
     schema["properties"]["qc"]["properties"]["thresholds"] = THRESHOLDS_SCHEMA
     validator = jsonschema.Draft202012Validator(schema)
-    problems = [f"config {where}: must be a finite number, got {_value_at(config, where)}"
-                for where in non_finite_numbers(config)]
+    problems = [
+        f"config {where}: must be a finite number, got {_value_at(config, where)}"
+        for where in non_finite_numbers(config)
+    ]
     non_finite = set(non_finite_numbers(config))
-    for error in sorted(validator.iter_errors(config), key=lambda e: [str(p) for p in
-                                                                      e.absolute_path]):
+    for error in sorted(validator.iter_errors(config), key=lambda e: [str(p) for p in e.absolute_path]):
         where = ".".join(str(p) for p in error.absolute_path) or "(top level)"
         if where in non_finite:
             continue  # already reported (not finite, or another problem of the same key)
@@ -108,11 +112,18 @@ def validate_config(config: dict, schema_path: str | os.PathLike) -> None:
             error = min(error.context, key=lambda e: (e.validator == "type", -len(e.path)))
         problems.append(f"config {where}: {error.message}")
     if not problems:  # the schema's own messages name the key; these need a valid shape
-        semantic_checks = [("smoothing", lambda: [resolve_vertebra_params(config, label, preset)
-                                                  for label in range(1, 29)
-                                                  for preset in (None, "conventional")]),
-                           ("discs", lambda: DiscParams.from_config(config)),
-                           ("qc.thresholds", lambda: check_thresholds(config["qc"]["thresholds"]))]
+        semantic_checks = [
+            (
+                "smoothing",
+                lambda: [
+                    resolve_vertebra_params(config, label, preset)
+                    for label in range(1, 29)
+                    for preset in (None, "conventional")
+                ],
+            ),
+            ("discs", lambda: DiscParams.from_config(config)),
+            ("qc.thresholds", lambda: check_thresholds(config["qc"]["thresholds"])),
+        ]
         for where, check in semantic_checks:
             try:
                 check()

@@ -32,14 +32,19 @@ def level_value(value: Any, label: int, where: str) -> Any:
     best = None
     for row in value:
         if not isinstance(row, Mapping) or set(row) != {"labels", "value"}:
-            raise ValueError(f"{where}: each level row must be {{labels: [first, last], value: v}}, "
-                             f"got {row!r}")
+            raise ValueError(
+                f"{where}: each level row must be {{labels: [first, last], value: v}}, got {row!r}"
+            )
         labels = row["labels"]
-        if (not isinstance(labels, (list, tuple)) or len(labels) != 2
-                or not all(isinstance(x, int) and not isinstance(x, bool) for x in labels)
-                or labels[0] > labels[1]):
-            raise ValueError(f"{where}: row labels must be [first, last] integers with "
-                             f"first <= last, got {labels!r}")
+        if (
+            not isinstance(labels, (list, tuple))
+            or len(labels) != 2
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in labels)
+            or labels[0] > labels[1]
+        ):
+            raise ValueError(
+                f"{where}: row labels must be [first, last] integers with first <= last, got {labels!r}"
+            )
         gap = max(labels[0] - label, label - labels[1], 0)
         if best is None or gap < best[0]:
             best = (gap, row["value"])
@@ -51,19 +56,21 @@ def contact_threshold_mm(table: Sequence[Mapping[str, Any]], vertebra_label: int
     ``contact_threshold_mm`` level table."""
     value = level_value(list(table), int(vertebra_label), "contact_threshold_mm")
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-        raise ValueError(f"contact_threshold_mm: must be > 0 (a number), got {value!r} "
-                         f"(label {vertebra_label})")
+        raise ValueError(
+            f"contact_threshold_mm: must be > 0 (a number), got {value!r} (label {vertebra_label})"
+        )
     return float(value)
 
 
 LEVEL_ROW_SCHEMA: dict[str, Any] = {
-    "type": "object", "additionalProperties": False, "required": ["labels", "value"],
-    "properties": {"labels": {"type": "array", "items": {"type": "integer"},
-                              "minItems": 2, "maxItems": 2}}}
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["labels", "value"],
+    "properties": {"labels": {"type": "array", "items": {"type": "integer"}, "minItems": 2, "maxItems": 2}},
+}
 
 
 def level_table_schema(value_schema: dict[str, Any]) -> dict[str, Any]:
     """JSON schema of a level table whose values follow ``value_schema``."""
-    row = {**LEVEL_ROW_SCHEMA,
-           "properties": {**LEVEL_ROW_SCHEMA["properties"], "value": value_schema}}
+    row = {**LEVEL_ROW_SCHEMA, "properties": {**LEVEL_ROW_SCHEMA["properties"], "value": value_schema}}
     return {"type": "array", "minItems": 1, "items": row}

@@ -17,21 +17,31 @@ from pathlib import Path
 
 import numpy as np
 
-from .io.labels import (SubjectInputError, disc_neighbours, load_label_map, parse_structure_name,
-                     vertebra_above)
+from .io.labels import (
+    SubjectInputError,
+    disc_neighbours,
+    load_label_map,
+    parse_structure_name,
+    vertebra_above,
+)
 from .levels import contact_threshold_mm
 from .io.plausibility import check_plausibility, plausibility_problem
 from .io.ply import SurfaceMesh, read_ply, write_ply
-from .stage import (MANIFEST, atomic_folder, read_manifest, recorded_failure, run_isolated,
-                    write_json)
+from .stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, run_isolated, write_json
 
 log = logging.getLogger("spineflow")
 
 
-def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: str | os.PathLike,
-                 scheme: str = "spineps", discs: str | os.PathLike | None = None,
-                 config: dict | None = None, first_level: int | str | None = None,
-                 label: int | None = None) -> dict:
+def mesh_subject(
+    subject: str,
+    segmentation: str | os.PathLike,
+    output_folder: str | os.PathLike,
+    scheme: str = "spineps",
+    discs: str | os.PathLike | None = None,
+    config: dict | None = None,
+    first_level: int | str | None = None,
+    label: int | None = None,
+) -> dict:
     """Read one subject's label map and write one raw surface per structure.
 
     Before meshing, :func:`spineflow.io.plausibility.check_plausibility` looks for labels that
@@ -54,14 +64,26 @@ def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: s
         from .config import default_config
 
         config = default_config()
-    manifest: dict = {"subject": subject, "stage": "mesh", "status": "ok",
-                      "segmentation": str(segmentation), "scheme": scheme,
-                      "discs_file": None if discs is None else str(discs), "structures": {}}
+    manifest: dict = {
+        "subject": subject,
+        "stage": "mesh",
+        "status": "ok",
+        "segmentation": str(segmentation),
+        "scheme": scheme,
+        "discs_file": None if discs is None else str(discs),
+        "structures": {},
+    }
     with atomic_folder(output_folder) as folder:
         with recorded_failure(manifest, subject, "mesh"):
-            label_map = load_label_map(segmentation, scheme, discs,
-                                       config["endplates"], subject,
-                                       first_level=first_level, foreground_label=label)
+            label_map = load_label_map(
+                segmentation,
+                scheme,
+                discs,
+                config["endplates"],
+                subject,
+                first_level=first_level,
+                foreground_label=label,
+            )
             problems = check_plausibility(label_map)
             manifest["plausibility"] = problems
             if problems and config["plausibility"] == "fail":
@@ -70,17 +92,26 @@ def mesh_subject(subject: str, segmentation: str | os.PathLike, output_folder: s
             meshes, records = structure_surfaces(label_map, MeshingParams.from_config(config))
             if not meshes:
                 reasons = "; ".join(f"{name}: {' '.join(r.notes)}" for name, r in records.items())
-                raise SubjectInputError(subject, segmentation,
-                                        f"no structure large enough to mesh ({reasons})")
-            manifest.update(affine=label_map.affine, spacing_mm=label_map.spacing_mm,
-                            shape=list(label_map.labels.shape), notes=label_map.notes)
+                raise SubjectInputError(
+                    subject, segmentation, f"no structure large enough to mesh ({reasons})"
+                )
+            manifest.update(
+                affine=label_map.affine,
+                spacing_mm=label_map.spacing_mm,
+                shape=list(label_map.labels.shape),
+                notes=label_map.notes,
+            )
             for name, mesh in meshes.items():
                 write_ply(folder / f"{name}.ply", mesh)
             manifest["structures"] = {
-                name: {**dataclasses.asdict(record), "meshed": name in meshes,
-                       "vertices": len(meshes[name].vertices) if name in meshes else 0,
-                       "faces": len(meshes[name].faces) if name in meshes else 0}
-                for name, record in records.items()}
+                name: {
+                    **dataclasses.asdict(record),
+                    "meshed": name in meshes,
+                    "vertices": len(meshes[name].vertices) if name in meshes else 0,
+                    "faces": len(meshes[name].faces) if name in meshes else 0,
+                }
+                for name, record in records.items()
+            }
             log.info("subject %s: %d structures meshed", subject, len(meshes))
         write_json(folder / MANIFEST, manifest)
     return manifest
@@ -95,9 +126,11 @@ def mesh_paths(folder: str | os.PathLike) -> dict[str, Path]:
     """``{structure name: PLY path}`` of a stage output folder, vertebrae then discs."""
     folder = Path(folder)
     paths = {path.stem: path for path in folder.glob("*.ply")}
+
     def order(name: str) -> tuple[int, int]:
         kind, _, number = name.partition("-")
         return (0 if kind == "vertebra" else 1, int(number))
+
     return {name: paths[name] for name in sorted(paths, key=order)}
 
 
@@ -120,9 +153,14 @@ def _disc_above(vertebra: int, present: set[int]) -> int | None:
     return None if above is None else 100 + above
 
 
-def smooth_subject(subject: str, raw_folder: str | os.PathLike,
-                   smoothed_folder: str | os.PathLike, conventional_folder: str | os.PathLike,
-                   interfaces_folder: str | os.PathLike, config: dict | None = None) -> dict:
+def smooth_subject(
+    subject: str,
+    raw_folder: str | os.PathLike,
+    smoothed_folder: str | os.PathLike,
+    conventional_folder: str | os.PathLike,
+    interfaces_folder: str | os.PathLike,
+    config: dict | None = None,
+) -> dict:
     """Selective vertebra smoothing, conventional baseline, then disc smoothing and snapping.
 
     Reads the raw meshes of :func:`mesh_subject`; writes ``smoothed_folder/{name}.ply``
@@ -135,23 +173,41 @@ def smooth_subject(subject: str, raw_folder: str | os.PathLike,
     config = config or {}
     raw_manifest = read_manifest(raw_folder)
     manifest: dict = {"subject": subject, "stage": "smooth", "status": "ok", "structures": {}}
-    with atomic_folder(smoothed_folder) as smoothed_out, \
-            atomic_folder(conventional_folder) as conventional_out, \
-            atomic_folder(interfaces_folder) as interfaces_out:
+    with (
+        atomic_folder(smoothed_folder) as smoothed_out,
+        atomic_folder(conventional_folder) as conventional_out,
+        atomic_folder(interfaces_folder) as interfaces_out,
+    ):
         if not _upstream_failed(manifest, raw_manifest, "smooth"):
             with recorded_failure(manifest, subject, "smooth"):
-                _smooth_structures(read_meshes(raw_folder), affine_from_manifest(raw_manifest),
-                                   config, manifest, smoothed_out, conventional_out,
-                                   interfaces_out)
+                _smooth_structures(
+                    read_meshes(raw_folder),
+                    affine_from_manifest(raw_manifest),
+                    config,
+                    manifest,
+                    smoothed_out,
+                    conventional_out,
+                    interfaces_out,
+                )
         for folder in (smoothed_out, conventional_out, interfaces_out):
-            write_json(folder / MANIFEST, manifest if folder is smoothed_out else
-                       {"subject": subject, "stage": "smooth", "status": manifest["status"]})
+            write_json(
+                folder / MANIFEST,
+                manifest
+                if folder is smoothed_out
+                else {"subject": subject, "stage": "smooth", "status": manifest["status"]},
+            )
     return manifest
 
 
-def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: dict,
-                       manifest: dict, smoothed_out: Path, conventional_out: Path,
-                       interfaces_out: Path) -> None:
+def _smooth_structures(
+    raw: dict[str, SurfaceMesh],
+    affine: np.ndarray,
+    config: dict,
+    manifest: dict,
+    smoothed_out: Path,
+    conventional_out: Path,
+    interfaces_out: Path,
+) -> None:
     from .discs.conforming import DiscParams, smooth_disc, write_interface
     from .geometry.distance import SurfaceIndex
     from .smoothing.params import resolve_vertebra_params
@@ -162,16 +218,14 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
 
         config = default_config()
     disc_params = DiscParams.from_config(config)
-    disc_indexes = {name: SurfaceIndex(mesh) for name, mesh in raw.items()
-                   if name.startswith("disc-")}
+    disc_indexes = {name: SurfaceIndex(mesh) for name, mesh in raw.items() if name.startswith("disc-")}
     present = {parse_structure_name(name)[1] for name in raw if name.startswith("vertebra-")}
     smoothed: dict[int, tuple[SurfaceMesh, SurfaceMesh]] = {}
     for name, mesh in raw.items():
         kind, label = parse_structure_name(name)
         if kind != "vertebra":
             continue
-        neighbours = [f"disc-{d}" for d in (_disc_above(label, present), 100 + label)
-                      if d is not None]
+        neighbours = [f"disc-{d}" for d in (_disc_above(label, present), 100 + label) if d is not None]
         adjacent = [disc_indexes[n] for n in neighbours if n in disc_indexes]
         params = resolve_vertebra_params(config, label)
         result, record = smooth_vertebra(mesh, label, adjacent, params, affine)
@@ -187,19 +241,23 @@ def _smooth_structures(raw: dict[str, SurfaceMesh], affine: np.ndarray, config: 
         if kind != "disc":
             continue
         neighbours = {v: smoothed[v] for v in disc_neighbours(label, present) if v in smoothed}
-        result, records, info = smooth_disc(mesh, label, neighbours, disc_params, affine,
-                                            indexes)
+        result, records, info = smooth_disc(mesh, label, neighbours, disc_params, affine, indexes)
         write_ply(smoothed_out / f"{name}.ply", result)
         for record in records:
-            write_interface(interfaces_out / f"{name}_vertebra-{record.vertebra_label}.csv",
-                            record)
+            write_interface(interfaces_out / f"{name}_vertebra-{record.vertebra_label}.csv", record)
         manifest["structures"][name] = info.as_dict()
 
 
-def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str | os.PathLike,
-               conventional_folder: str | os.PathLike, qc_folder: str | os.PathLike,
-               status_path: str | os.PathLike, config: dict | None = None,
-               fe_folder: str | os.PathLike | None = None) -> dict:
+def qc_subject(
+    subject: str,
+    raw_folder: str | os.PathLike,
+    smoothed_folder: str | os.PathLike,
+    conventional_folder: str | os.PathLike,
+    qc_folder: str | os.PathLike,
+    status_path: str | os.PathLike,
+    config: dict | None = None,
+    fe_folder: str | os.PathLike | None = None,
+) -> dict:
     """QC metrics and viewer data of one subject, then its overall ``status.json``.
 
     Reads the mesh and smoothing stage folders (their manifests and ``{structure}.ply``);
@@ -219,34 +277,50 @@ def qc_subject(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str
 
         config = default_config()
     stages = {"mesh": read_manifest(raw_folder), "smooth": read_manifest(smoothed_folder)}
-    status: dict = {"subject": subject, "status": "ok", "stage": None, "error": None,
-                    "failure_class": None, "notes": list(stages["mesh"].get("notes", []))}
+    status: dict = {
+        "subject": subject,
+        "status": "ok",
+        "stage": None,
+        "error": None,
+        "failure_class": None,
+        "notes": list(stages["mesh"].get("notes", [])),
+    }
     for stage, manifest in stages.items():
         if manifest.get("status") != "ok":
-            status.update(status="failed", stage=manifest.get("stage", stage),
-                          error=manifest.get("error"),
-                          failure_class=manifest.get("failure_class", "internal"))
+            status.update(
+                status="failed",
+                stage=manifest.get("stage", stage),
+                error=manifest.get("error"),
+                failure_class=manifest.get("failure_class", "internal"),
+            )
             break
     if status["status"] == "ok":
         status["notes"] += _structure_notes(stages)
     qc_config = config["qc"]
     manifest: dict = {"subject": subject, "stage": "qc", "status": status["status"]}
-    mesh_folders = {"raw": raw_folder, "smoothed": smoothed_folder,
-                    "conventional": conventional_folder}
+    mesh_folders = {"raw": raw_folder, "smoothed": smoothed_folder, "conventional": conventional_folder}
     with atomic_folder(qc_folder) as folder:
         if status["status"] == "ok":
             with recorded_failure(manifest, subject, "qc"):
-                write_subject_qc(mesh_folders, folder / "metrics.csv", folder / "view.json",
-                                 subject, thresholds=qc_config["thresholds"],
-                                 faces_per_structure=qc_config["view_faces_per_structure"],
-                                 contact_threshold=functools.partial(
-                                     contact_threshold_mm, config["contact_threshold_mm"]))
+                write_subject_qc(
+                    mesh_folders,
+                    folder / "metrics.csv",
+                    folder / "view.json",
+                    subject,
+                    thresholds=qc_config["thresholds"],
+                    faces_per_structure=qc_config["view_faces_per_structure"],
+                    contact_threshold=functools.partial(contact_threshold_mm, config["contact_threshold_mm"]),
+                )
             if manifest["status"] == "ok":
                 if fe_folder is not None:
                     status["notes"] += _add_fe_columns(Path(fe_folder), folder / "metrics.csv")
             if manifest["status"] != "ok":
-                status.update(status="failed", stage="qc", error=manifest["error"],
-                              failure_class=manifest.get("failure_class"))
+                status.update(
+                    status="failed",
+                    stage="qc",
+                    error=manifest["error"],
+                    failure_class=manifest.get("failure_class"),
+                )
         if not (folder / "metrics.csv").exists():
             write_empty_qc(folder / "metrics.csv", folder / "view.json", subject)
         write_json(folder / MANIFEST, manifest)
@@ -278,10 +352,16 @@ def _add_fe_columns(fe_folder: Path, metrics_csv: Path) -> list[str]:
     return []
 
 
-def run_qc_stage(subject: str, raw_folder: str | os.PathLike, smoothed_folder: str | os.PathLike,
-                 conventional_folder: str | os.PathLike, qc_folder: str | os.PathLike,
-                 status_path: str | os.PathLike, config: dict | None = None,
-                 fe_folder: str | os.PathLike | None = None) -> int:
+def run_qc_stage(
+    subject: str,
+    raw_folder: str | os.PathLike,
+    smoothed_folder: str | os.PathLike,
+    conventional_folder: str | os.PathLike,
+    qc_folder: str | os.PathLike,
+    status_path: str | os.PathLike,
+    config: dict | None = None,
+    fe_folder: str | os.PathLike | None = None,
+) -> int:
     """:func:`qc_subject` in a child process (:func:`spineflow.stage.run_isolated`).
 
     When the child crashes (native abort, out of memory) the subject is recorded as failed
@@ -290,9 +370,21 @@ def run_qc_stage(subject: str, raw_folder: str | os.PathLike, smoothed_folder: s
     """
     from .qc.subject import write_empty_qc
 
-    code = run_isolated(qc_subject, subject, raw_folder, smoothed_folder, conventional_folder,
-                        qc_folder, status_path, config, fe_folder, subject=subject, stage="qc",
-                        folders=[qc_folder], status_files=[status_path])
+    code = run_isolated(
+        qc_subject,
+        subject,
+        raw_folder,
+        smoothed_folder,
+        conventional_folder,
+        qc_folder,
+        status_path,
+        config,
+        fe_folder,
+        subject=subject,
+        stage="qc",
+        folders=[qc_folder],
+        status_files=[status_path],
+    )
     if code != 0:
         qc_folder = Path(qc_folder)
         write_empty_qc(qc_folder / "metrics.csv", qc_folder / "view.json", subject)
@@ -315,11 +407,17 @@ def _structure_notes(stages: dict[str, dict]) -> list[str]:
     return notes
 
 
-def cohort_report(subjects: list[str], status_paths: list[str | os.PathLike],
-                  metrics_paths: list[str | os.PathLike], view_paths: list[str | os.PathLike],
-                  html_path: str | os.PathLike, csv_path: str | os.PathLike,
-                  rejected: list[dict] | None = None, config: dict | None = None,
-                  source: str | os.PathLike = "results"):
+def cohort_report(
+    subjects: list[str],
+    status_paths: list[str | os.PathLike],
+    metrics_paths: list[str | os.PathLike],
+    view_paths: list[str | os.PathLike],
+    html_path: str | os.PathLike,
+    csv_path: str | os.PathLike,
+    rejected: list[dict] | None = None,
+    config: dict | None = None,
+    source: str | os.PathLike = "results",
+):
     """Build the cohort report over ``subjects``; rejected sheet rows are listed as failed.
 
     ``status_paths``, ``metrics_paths``, ``view_paths``: each subject's ``status.json``,
@@ -340,9 +438,10 @@ def cohort_report(subjects: list[str], status_paths: list[str | os.PathLike],
         config = default_config()
     if not len(subjects) == len(status_paths) == len(metrics_paths) == len(view_paths):
         raise ValueError("cohort_report: one status, metrics and view file per subject")
-    inputs = [SubjectQcFiles(subject, Path(status), Path(metrics), Path(view))
-              for subject, status, metrics, view
-              in zip(subjects, status_paths, metrics_paths, view_paths)]
+    inputs = [
+        SubjectQcFiles(subject, Path(status), Path(metrics), Path(view))
+        for subject, status, metrics, view in zip(subjects, status_paths, metrics_paths, view_paths)
+    ]
     rejected = list(rejected or [])
     counts: dict[str, int] = {}
     for row in rejected:
@@ -351,13 +450,24 @@ def cohort_report(subjects: list[str], status_paths: list[str | os.PathLike],
     for row in rejected:
         stage = row.get("stage", "sample sheet")
         # rows sharing an id are each listed: keyed by id and row, never merged
-        key = row["subject"] if counts[row["subject"]] == 1 else \
-            f"{row['subject']} (sample sheet row {row['row']})"
-        error = (f"sample sheet row {row['row']}: {row['reason']}" if stage == "sample sheet"
-                 else f"subject {row['subject']}: {row['reason']}")
-        statuses[key] = {"status": "failed", "stage": stage, "error": error,
-                         "failure_class": "input"}
+        key = (
+            row["subject"]
+            if counts[row["subject"]] == 1
+            else f"{row['subject']} (sample sheet row {row['row']})"
+        )
+        error = (
+            f"sample sheet row {row['row']}: {row['reason']}"
+            if stage == "sample sheet"
+            else f"subject {row['subject']}: {row['reason']}"
+        )
+        statuses[key] = {"status": "failed", "stage": stage, "error": error, "failure_class": "input"}
     qc_config = config["qc"]
-    return build_cohort_report(inputs, html_path, csv_path, source=str(Path(source)),
-                               statuses=statuses, thresholds=qc_config["thresholds"],
-                               max_3d_subjects=qc_config["report_3d_subjects"])
+    return build_cohort_report(
+        inputs,
+        html_path,
+        csv_path,
+        source=str(Path(source)),
+        statuses=statuses,
+        thresholds=qc_config["thresholds"],
+        max_3d_subjects=qc_config["report_3d_subjects"],
+    )

@@ -74,13 +74,29 @@ SAFETY = 1.25
 MESH_BASE_MB = 72.0
 # whole-volume bytes per voxel on top of the stored bytes (x 2 for float storage)
 MESH_VOLUME_BYTES = {"spineps": 5.0, "verse": 2.0, "totalsegmentator": 4.0}
-MESH_DISCS_FILE_BYTES = 7.0     # a TotalSegmentator vertebrae_body file: int16 + mask + labels
-MESH_BOX_BYTES = 16.0           # per voxel of the largest structure's padded bounding box
+MESH_DISCS_FILE_BYTES = 7.0  # a TotalSegmentator vertebrae_body file: int16 + mask + labels
+MESH_BOX_BYTES = 16.0  # per voxel of the largest structure's padded bounding box
 MESH_ENDPLATE_CROP_BYTES = 40.0  # per voxel of the endplate distance-transform crop
-ENDPLATE_MARGIN_VOXELS = 8      # as spineflow.io.labels._assign_to_nearest_vertebra
+ENDPLATE_MARGIN_VOXELS = 8  # as spineflow.io.labels._assign_to_nearest_vertebra
 
-_NIFTI_DTYPE_BYTES = {2: 1, 4: 2, 8: 4, 16: 4, 64: 8, 256: 1, 512: 2, 768: 4, 1024: 8,
-                      1280: 8, 32: 8, 128: 3, 1536: 16, 1792: 16, 2048: 32, 2304: 4}
+_NIFTI_DTYPE_BYTES = {
+    2: 1,
+    4: 2,
+    8: 4,
+    16: 4,
+    64: 8,
+    256: 1,
+    512: 2,
+    768: 4,
+    1024: 8,
+    1280: 8,
+    32: 8,
+    128: 3,
+    1536: 16,
+    1792: 16,
+    2048: 32,
+    2304: 4,
+}
 
 
 def _paths(paths: str | os.PathLike | Iterable) -> list[Path]:
@@ -99,11 +115,15 @@ def _nifti_header(path: str | os.PathLike) -> tuple[tuple[int, ...], int] | None
         for endian in "<>":
             size = struct.unpack(endian + "i", header[:4])[0]
             if size == 348:
-                return (struct.unpack(endian + "8h", header[40:56]),
-                        struct.unpack(endian + "h", header[70:72])[0])
+                return (
+                    struct.unpack(endian + "8h", header[40:56]),
+                    struct.unpack(endian + "h", header[70:72])[0],
+                )
             if size == 540:
-                return (struct.unpack(endian + "8q", header[16:80]),
-                        struct.unpack(endian + "h", header[12:14])[0])
+                return (
+                    struct.unpack(endian + "8q", header[16:80]),
+                    struct.unpack(endian + "h", header[12:14])[0],
+                )
     except (OSError, EOFError, struct.error, ValueError):
         pass
     return None
@@ -120,8 +140,18 @@ def nifti_size(path: str | os.PathLike) -> tuple[int, int] | None:
     return voxels, _NIFTI_DTYPE_BYTES.get(datatype, 8)
 
 
-_NIFTI_NUMPY = {2: "u1", 4: "i2", 8: "i4", 16: "f4", 64: "f8", 256: "i1", 512: "u2",
-                768: "u4", 1024: "i8", 1280: "u8"}
+_NIFTI_NUMPY = {
+    2: "u1",
+    4: "i2",
+    8: "i4",
+    16: "f4",
+    64: "f8",
+    256: "i1",
+    512: "u2",
+    768: "u4",
+    1024: "i8",
+    1280: "u8",
+}
 
 
 def _structure_table(scheme: str, discs_file: bool):
@@ -133,7 +163,7 @@ def _structure_table(scheme: str, discs_file: bool):
     table = np.zeros(32768, dtype=np.int16)
     if scheme == "totalsegmentator":
         if discs_file:
-            table[TOTALSEGMENTATOR_DISC_CLASS] = 1   # all discs as one box: an upper bound
+            table[TOTALSEGMENTATOR_DISC_CLASS] = 1  # all discs as one box: an upper bound
         else:
             for raw, label in TOTALSEGMENTATOR_VERTEBRAE.items():
                 table[raw] = label
@@ -141,13 +171,13 @@ def _structure_table(scheme: str, discs_file: bool):
     table[1:29] = np.arange(1, 29)
     if scheme != "verse":
         table[101:129] = np.arange(101, 129)
-        table[201:229] = np.arange(201, 229)   # endplates: merged into boxes by the model
+        table[201:229] = np.arange(201, 229)  # endplates: merged into boxes by the model
     return table
 
 
-def structure_boxes(path: str | os.PathLike, scheme: str = "spineps", discs_file: bool = False,
-                    slab_voxels: int = 2**24
-                    ) -> tuple[tuple[int, int, int], dict[int, tuple[np.ndarray, np.ndarray]]] | None:
+def structure_boxes(
+    path: str | os.PathLike, scheme: str = "spineps", discs_file: bool = False, slab_voxels: int = 2**24
+) -> tuple[tuple[int, int, int], dict[int, tuple[np.ndarray, np.ndarray]]] | None:
     """(volume shape (3,), {label: (low (3,), high (3,)) voxel bounding box, high exclusive})
     of a NIfTI label map, for the labels the mesh stage uses (SPINEPS endplates 201-228
     separately).
@@ -203,7 +233,7 @@ def structure_boxes(path: str | os.PathLike, scheme: str = "spineps", discs_file
                 values = np.frombuffer(data, dtype=dtype)
                 if not values.any():
                     continue
-                if dtype.kind == "f":   # integral labels (the stage rejects others)
+                if dtype.kind == "f":  # integral labels (the stage rejects others)
                     values = np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
                 if dtype.itemsize > 1 or dtype.kind != "u":
                     values = np.clip(values, 0, len(table) - 1).astype(np.int32)
@@ -252,11 +282,11 @@ def mesh_memory_mb(paths, scheme: str = "spineps", endplates: str = "disc") -> f
         voxels, stored = size
         is_float = _nifti_is_float(path)
         per_voxel = (2 * stored if is_float else stored) + (
-            MESH_DISCS_FILE_BYTES if index else
-            MESH_VOLUME_BYTES.get(scheme, max(MESH_VOLUME_BYTES.values())))
+            MESH_DISCS_FILE_BYTES if index else MESH_VOLUME_BYTES.get(scheme, max(MESH_VOLUME_BYTES.values()))
+        )
         total += voxels * per_voxel / 2**20
         scan = structure_boxes(path, scheme, discs_file=index > 0)
-        if scan is None:   # unreadable this way: one box as large as the volume
+        if scan is None:  # unreadable this way: one box as large as the volume
             side = round(voxels ** (1 / 3))
             shape, boxes = (side, side, side), {1: (np.zeros(3), np.full(3, side))}
             if scheme == "spineps":
@@ -265,17 +295,20 @@ def mesh_memory_mb(paths, scheme: str = "spineps", endplates: str = "disc") -> f
             shape, boxes = scan
         merged: dict[int, tuple] = {}
         for label, (low, high) in boxes.items():
-            key = label - 100 if label > 200 and (endplates == "disc" and label - 100 in boxes) \
-                else label
+            key = label - 100 if label > 200 and (endplates == "disc" and label - 100 in boxes) else label
             if key in merged:
                 low, high = np.minimum(merged[key][0], low), np.maximum(merged[key][1], high)
             merged[key] = (low, high)
         # the marching-cubes window: the box and one voxel around it
-        largest = max((_box_voxels(low, high, 1) for key, (low, high) in merged.items()
-                       if key < 200), default=0)
+        largest = max(
+            (_box_voxels(low, high, 1) for key, (low, high) in merged.items() if key < 200), default=0
+        )
         total += largest * MESH_BOX_BYTES / 2**20
-        moved = [boxes[label] for label in boxes if label > 200 and
-                 (endplates == "vertebra" or (endplates == "disc" and label - 100 not in boxes))]
+        moved = [
+            boxes[label]
+            for label in boxes
+            if label > 200 and (endplates == "vertebra" or (endplates == "disc" and label - 100 not in boxes))
+        ]
         if moved:
             low = np.min([b[0] for b in moved], axis=0)
             high = np.max([b[1] for b in moved], axis=0)

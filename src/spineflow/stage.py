@@ -48,12 +48,25 @@ from .io.labels import SubjectInputError
 
 MANIFEST = "manifest.json"
 FAILURE_CLASSES = ("input", "internal", "environment")
-EXIT_ENVIRONMENT = 75   # EX_TEMPFAIL: the stage process failed for an environmental reason
-EXIT_INTERNAL = 70      # EX_SOFTWARE: an exception escaped the stage's own recording
+EXIT_ENVIRONMENT = 75  # EX_TEMPFAIL: the stage process failed for an environmental reason
+EXIT_INTERNAL = 70  # EX_SOFTWARE: an exception escaped the stage's own recording
 # a stage process killed by one of these was killed from outside (not a crash of its own)
-ENVIRONMENT_SIGNALS = frozenset({signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP,
-                                 signal.SIGQUIT, signal.SIGXCPU, signal.SIGXFSZ, signal.SIGBUS,
-                                 signal.SIGPIPE, signal.SIGALRM, signal.SIGUSR1, signal.SIGUSR2})
+ENVIRONMENT_SIGNALS = frozenset(
+    {
+        signal.SIGKILL,
+        signal.SIGTERM,
+        signal.SIGINT,
+        signal.SIGHUP,
+        signal.SIGQUIT,
+        signal.SIGXCPU,
+        signal.SIGXFSZ,
+        signal.SIGBUS,
+        signal.SIGPIPE,
+        signal.SIGALRM,
+        signal.SIGUSR1,
+        signal.SIGUSR2,
+    }
+)
 INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 log = logging.getLogger("spineflow")
 
@@ -72,8 +85,7 @@ class EnvironmentFailure(RuntimeError):
 
 def write_json(path: str | os.PathLike, data: Any) -> None:
     """Write ``data`` as JSON atomically (temporary name, then rename)."""
-    atomic.write_text(path, json.dumps(data, indent=1, sort_keys=True, default=_json_default)
-                      + "\n")
+    atomic.write_text(path, json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n")
 
 
 def _json_default(value: Any) -> Any:
@@ -108,7 +120,7 @@ def failure_class(error: BaseException) -> str:
     for link in _chain(error):
         if isinstance(link, SubjectInputError):
             return "input"
-        if not isinstance(link, Exception):   # KeyboardInterrupt, SystemExit, StageInterrupted
+        if not isinstance(link, Exception):  # KeyboardInterrupt, SystemExit, StageInterrupted
             return "environment"
         if isinstance(link, (OSError, MemoryError, ImportError, EnvironmentFailure)):
             return "environment"
@@ -123,8 +135,12 @@ def _final_names(text: str) -> str:
     return _TEMPORARY.sub(r"/\1", text)
 
 
-def one_line(error: BaseException, subject: str | None = None, stage: str | None = None,
-             writing: Sequence[str | os.PathLike] = ()) -> str:
+def one_line(
+    error: BaseException,
+    subject: str | None = None,
+    stage: str | None = None,
+    writing: Sequence[str | os.PathLike] = (),
+) -> str:
     """A one-line reason for ``error``: an input error's own message (it names subject, file
     and problem); otherwise subject, stage, the file involved and the problem. ``writing``
     names the outputs being written, for an ``OSError`` that carries no file name (a failed
@@ -166,21 +182,29 @@ def recorded_failure(manifest: dict, subject: str, stage: str) -> Iterator[None]
         manifest["status"] = "failed"
         manifest["error"] = one_line(error, subject, stage)
         manifest["failure_class"] = kind
-        log.error("subject %s: stage %s failed: %s\n%s", subject, stage, manifest["error"],
-                  traceback.format_exc())
+        log.error(
+            "subject %s: stage %s failed: %s\n%s", subject, stage, manifest["error"], traceback.format_exc()
+        )
 
 
 def _on_interrupt(signum: int, frame: Any) -> None:
     if _received:
-        return   # already unwinding from the first one
+        return  # already unwinding from the first one
     _received.append(signum)
     if signum == signal.SIGINT:
         raise KeyboardInterrupt
     raise StageInterrupted(signal.Signals(signum).name)
 
 
-def _stage_child(stage_function: Callable[..., Any], args: tuple, kwargs: dict, subject: str,
-                 stage: str, writing: Sequence[str], connection: Any) -> None:
+def _stage_child(
+    stage_function: Callable[..., Any],
+    args: tuple,
+    kwargs: dict,
+    subject: str,
+    stage: str,
+    writing: Sequence[str],
+    connection: Any,
+) -> None:
     """Body of the stage process: run the stage, report an escaping failure, exit."""
     _received.clear()
     for signum in INTERRUPT_SIGNALS:
@@ -190,8 +214,7 @@ def _stage_child(stage_function: Callable[..., Any], args: tuple, kwargs: dict, 
     except BaseException as error:  # the process ends here either way
         kind = failure_class(error)
         if _received:
-            message = (f"subject {subject}: {stage} stage: interrupted by "
-                       f"{signal.Signals(_received[0]).name}")
+            message = f"subject {subject}: {stage} stage: interrupted by {signal.Signals(_received[0]).name}"
         else:
             message = one_line(error, subject, stage, writing)
         log.error("%s\n%s", message, traceback.format_exc())
@@ -202,9 +225,15 @@ def _stage_child(stage_function: Callable[..., Any], args: tuple, kwargs: dict, 
         sys.exit(EXIT_ENVIRONMENT if kind == "environment" else EXIT_INTERNAL)
 
 
-def run_isolated(stage_function: Callable[..., Any], *args: Any, subject: str, stage: str,
-                 folders: Sequence[str | os.PathLike] = (),
-                 status_files: Sequence[str | os.PathLike] = (), **kwargs: Any) -> int:
+def run_isolated(
+    stage_function: Callable[..., Any],
+    *args: Any,
+    subject: str,
+    stage: str,
+    folders: Sequence[str | os.PathLike] = (),
+    status_files: Sequence[str | os.PathLike] = (),
+    **kwargs: Any,
+) -> int:
     """Run ``stage_function(*args, **kwargs)`` in a forked child process.
 
     Environmental failures (see the module docstring: an ``OSError``, ``MemoryError`` or
@@ -220,10 +249,19 @@ def run_isolated(stage_function: Callable[..., Any], *args: Any, subject: str, s
     """
     context = multiprocessing.get_context("fork")
     receiver, sender = context.Pipe(duplex=False)
-    child = context.Process(target=_stage_child,
-                            args=(stage_function, args, kwargs, subject, stage,
-                                  [str(f) for f in [*folders, *status_files]], sender),
-                            name=f"{stage}-{subject}")
+    child = context.Process(
+        target=_stage_child,
+        args=(
+            stage_function,
+            args,
+            kwargs,
+            subject,
+            stage,
+            [str(f) for f in [*folders, *status_files]],
+            sender,
+        ),
+        name=f"{stage}-{subject}",
+    )
     received: list[int] = []
 
     def forward(signum: int, frame: Any) -> None:
@@ -251,9 +289,11 @@ def run_isolated(stage_function: Callable[..., Any], *args: Any, subject: str, s
     receiver.close()
     code = child.exitcode
     if received:
-        raise EnvironmentFailure(f"subject {subject}: {stage} stage interrupted by "
-                                 f"{signal.Signals(received[0]).name}: nothing recorded, "
-                                 "rerun to redo it")
+        raise EnvironmentFailure(
+            f"subject {subject}: {stage} stage interrupted by "
+            f"{signal.Signals(received[0]).name}: nothing recorded, "
+            "rerun to redo it"
+        )
     if code == 0:
         return 0
     if code == EXIT_ENVIRONMENT:
@@ -263,8 +303,9 @@ def run_isolated(stage_function: Callable[..., Any], *args: Any, subject: str, s
         how = f"killed by signal {signal.Signals(-code).name}"
         if -code == signal.SIGKILL:
             how += " (out of memory, or a time limit?)"
-        raise EnvironmentFailure(f"subject {subject}: the {stage} stage process was {how}: "
-                                 "nothing recorded, rerun to redo it")
+        raise EnvironmentFailure(
+            f"subject {subject}: the {stage} stage process was {how}: nothing recorded, rerun to redo it"
+        )
     if code is not None and code < 0:
         how = f"killed by signal {signal.Signals(-code).name}"
     elif report:
@@ -273,8 +314,13 @@ def run_isolated(stage_function: Callable[..., Any], *args: Any, subject: str, s
         how = f"exited with code {code}"
     error = f"subject {subject}: internal error: the {stage} stage process {how}"
     log.error("%s", error)
-    record = {"subject": subject, "stage": stage, "status": "failed", "error": error,
-              "failure_class": "internal"}
+    record = {
+        "subject": subject,
+        "stage": stage,
+        "status": "failed",
+        "error": error,
+        "failure_class": "internal",
+    }
     for final in folders:
         with atomic_folder(final) as folder:
             write_json(folder / MANIFEST, record)

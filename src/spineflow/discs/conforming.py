@@ -55,8 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry.coincidence import exact_matches
-from ..geometry.distance import (SurfaceIndex, closest_points, in_box, inside_depth,
-                                 surface_distance)
+from ..geometry.distance import SurfaceIndex, closest_points, in_box, inside_depth, surface_distance
 from ..geometry.measures import face_areas, face_normals, flipped_face_mask, zero_area_mask
 from ..geometry.topology import closed_and_oriented, in_sorted, vertex_adjacency
 from ..io.atomic import atomic_file
@@ -67,6 +66,7 @@ from ..smoothing.kernels import taubin_smooth, uniform_laplacian
 from ..smoothing.relaxation import RelaxParams, relax_surface
 
 METHODS = ("paper", "conforming")
+
 
 @dataclass(frozen=True)
 class DiscParams:
@@ -125,8 +125,7 @@ class DiscParams:
             raise ValueError(f"disc method must be one of {METHODS}, got {self.method!r}")
         if not self.taubin_lambda > 0 or not self.taubin_mu < -self.taubin_lambda:
             raise ValueError("Taubin needs lambda > 0 and mu < -lambda")
-        if min(self.iterations, self.post_iterations, self.repair_rounds,
-               self.unfold_steps) < 0:
+        if min(self.iterations, self.post_iterations, self.repair_rounds, self.unfold_steps) < 0:
             raise ValueError("iterations and rounds must be >= 0")
         if self.dilation <= -1:
             raise ValueError("dilation must be > -1")
@@ -134,8 +133,9 @@ class DiscParams:
 
     def threshold(self, vertebra_label: int) -> float:
         """Contact distance threshold in mm for ``vertebra_label``."""
-        rows = [{"labels": [first, last], "value": value}
-                for first, last, value in self.contact_threshold_table]
+        rows = [
+            {"labels": [first, last], "value": value} for first, last, value in self.contact_threshold_table
+        ]
         return contact_threshold_mm(rows, vertebra_label)
 
     @classmethod
@@ -150,14 +150,15 @@ class DiscParams:
         name = section.get("preset") if preset is None else preset
         presets = section.get("presets") or {}
         if name not in presets:
-            raise ValueError(f"discs: unknown preset {name!r} "
-                             f"(known: {', '.join(sorted(presets))})")
+            raise ValueError(f"discs: unknown preset {name!r} (known: {', '.join(sorted(presets))})")
         values = {**presets[name], **(section.get("overrides") or {})}
         missing = set(_PRESET_KEYS) - set(values)
         if missing:
             raise ValueError(f"discs.presets.{name}: missing parameter(s) {sorted(missing)}")
-        table = tuple((int(row["labels"][0]), int(row["labels"][1]), float(row["value"]))
-                      for row in config["contact_threshold_mm"])
+        table = tuple(
+            (int(row["labels"][0]), int(row["labels"][1]), float(row["value"]))
+            for row in config["contact_threshold_mm"]
+        )
         return cls(**values, contact_threshold_table=table)
 
 
@@ -171,21 +172,17 @@ _PRESET_SCHEMA = {
         "iterations": {"type": "integer", "minimum": 0, "maximum": 10000},
         "dilation": {"type": "number", "minimum": 0, "maximum": 1},
         "post_iterations": {"type": "integer", "minimum": 0, "maximum": 10000},
-        "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0,
-                                    "maximum": 10},
+        "max_displacement_voxels": {"type": ["number", "null"], "exclusiveMinimum": 0, "maximum": 10},
         "penetration_tolerance": {"type": "number", "minimum": 0, "maximum": 10},
         "repair_rounds": {"type": "integer", "minimum": 0, "maximum": 100},
         "unfold_steps": {"type": "integer", "minimum": 0, "maximum": 10000},
         "conform_faces": {"type": "boolean"},
         "relax_iterations": {"type": "integer", "minimum": 0},
         "relax_step": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
-        "relax_feature_angle_deg": {"type": "number", "exclusiveMinimum": 0,
-                                    "exclusiveMaximum": 180},
-        "relax_guard_angle_deg": {"type": "number", "exclusiveMinimum": 0,
-                                  "exclusiveMaximum": 180},
+        "relax_feature_angle_deg": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
+        "relax_guard_angle_deg": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
         "relax_rescue_iterations": {"type": "integer", "minimum": 0},
-        "relax_rescue_angle_deg": {"type": "number", "exclusiveMinimum": 0,
-                                   "exclusiveMaximum": 180},
+        "relax_rescue_angle_deg": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
     },
 }
 _PRESET_KEYS = tuple(_PRESET_SCHEMA["properties"])
@@ -196,8 +193,10 @@ DISC_CONFIG_SCHEMA: dict = {
     "required": ["preset", "presets"],
     "properties": {
         "preset": {"type": "string"},
-        "presets": {"type": "object",
-                    "additionalProperties": {**_PRESET_SCHEMA, "required": list(_PRESET_KEYS)}},
+        "presets": {
+            "type": "object",
+            "additionalProperties": {**_PRESET_SCHEMA, "required": list(_PRESET_KEYS)},
+        },
         "overrides": _PRESET_SCHEMA,
     },
 }
@@ -226,8 +225,7 @@ class InterfaceRecord:
         return len(self.disc_vertex)
 
 
-INTERFACE_COLUMNS = ("disc_label", "vertebra_label", "disc_vertex", "vertebra_vertex",
-                     "x", "y", "z")
+INTERFACE_COLUMNS = ("disc_label", "vertebra_label", "disc_vertex", "vertebra_vertex", "x", "y", "z")
 
 
 def write_interface(path: str | os.PathLike, record: InterfaceRecord) -> None:
@@ -244,9 +242,13 @@ def write_interface(path: str | os.PathLike, record: InterfaceRecord) -> None:
     xyz = np.asarray(record.coordinates, dtype=np.float64).reshape(-1, 3)
     # %r of a Python float is its shortest repr, which parses back to the same float64
     row = f"{int(record.disc_label)},{int(record.vertebra_label)},%d,%d,%r,%r,%r\n"
-    values = itertools.chain.from_iterable(zip(
-        np.asarray(record.disc_vertex, dtype=np.int64).tolist(),
-        np.asarray(record.vertebra_vertex, dtype=np.int64).tolist(), *xyz.T.tolist()))
+    values = itertools.chain.from_iterable(
+        zip(
+            np.asarray(record.disc_vertex, dtype=np.int64).tolist(),
+            np.asarray(record.vertebra_vertex, dtype=np.int64).tolist(),
+            *xyz.T.tolist(),
+        )
+    )
     with atomic_file(path) as temporary, open(temporary, "w", encoding="ascii") as handle:
         handle.write(",".join(INTERFACE_COLUMNS) + "\n")
         handle.write(row * len(record) % tuple(values))
@@ -273,12 +275,19 @@ def _all_corners(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return mask[faces[:, 0]] & mask[faces[:, 1]] & mask[faces[:, 2]]
 
 
-def _bounded_taubin(vertices: np.ndarray, raw: np.ndarray, average, params: DiscParams,
-                    movable: np.ndarray, affine: np.ndarray | None) -> np.ndarray:
+def _bounded_taubin(
+    vertices: np.ndarray,
+    raw: np.ndarray,
+    average,
+    params: DiscParams,
+    movable: np.ndarray,
+    affine: np.ndarray | None,
+) -> np.ndarray:
     """Taubin on ``movable`` vertices, each iteration clamped to the raw voxel box."""
     if params.max_displacement_voxels is None or affine is None:
-        return taubin_smooth(vertices, average, params.taubin_lambda, params.taubin_mu,
-                             params.iterations, movable)
+        return taubin_smooth(
+            vertices, average, params.taubin_lambda, params.taubin_mu, params.iterations, movable
+        )
     to_voxel = np.linalg.inv(affine[:3, :3])
     raw_voxel = raw @ to_voxel.T
     bound = params.max_displacement_voxels
@@ -313,9 +322,11 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         unmatched[label] = np.flatnonzero((outside == label) & (partner < 0))
         unmatched[label] = unmatched[label][~np.isin(unmatched[label], contact)]
         if len(unmatched[label]):
-            info.notes.append(f"{len(unmatched[label])} disc vertices facing vertebra {label} "
-                                 "have no bit-identical raw vertebra vertex (cube-centre vertices "
-                                 "of an ambiguous marching-cubes case): put on its surface")
+            info.notes.append(
+                f"{len(unmatched[label])} disc vertices facing vertebra {label} "
+                "have no bit-identical raw vertebra vertex (cube-centre vertices "
+                "of an ambiguous marching-cubes case): put on its surface"
+            )
         info.unmatched_contact_vertices[label] = int(len(unmatched[label]))
         positions[contact] = vertebra_smooth.vertices[match]
         matched = np.zeros(len(vertebra_smooth.vertices), dtype=bool)
@@ -323,8 +334,10 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         patch = vertebra_smooth.faces[_all_corners(matched, vertebra_smooth.faces)]
         inherited = int(zero_area_mask(face_areas(vertebra_smooth.vertices, patch)).sum())
         if inherited:
-            info.notes.append(f"smoothed vertebra {label} has {inherited} zero-area "
-                                 "faces on the interface; the disc shares their nodes")
+            info.notes.append(
+                f"smoothed vertebra {label} has {inherited} zero-area "
+                "faces on the interface; the disc shares their nodes"
+            )
         pinned[contact] = True
         owner[contact] = label
         partner[contact] = match
@@ -353,13 +366,15 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     projected |= offenders
     info.repair_rounds = rounds
     info.projected_vertices = int(projected.sum())
-    smoothed, info.unfolded_vertices, info.bad_faces = _unfold(smoothed, raw, average,
-                                                               ~pinned, params.unfold_steps)
+    smoothed, info.unfolded_vertices, info.bad_faces = _unfold(
+        smoothed, raw, average, ~pinned, params.unfold_steps
+    )
     return smoothed, interface, owner, partner, pinned
 
 
-def _relax_disc(mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: DiscParams,
-                info: "DiscRecord") -> SurfaceMesh:
+def _relax_disc(
+    mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: DiscParams, info: "DiscRecord"
+) -> SurfaceMesh:
     """The quality step on the disc's free vertices; ``held`` (n,) (the shared nodes, the
     vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared."""
     n = len(raw.vertices)
@@ -367,12 +382,17 @@ def _relax_disc(mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: D
     fixed[:n] = held[:n]
     reference_raw = np.concatenate([raw.vertices, mesh.vertices[n:]])
     relaxed, relax_info = relax_surface(
-        mesh.vertices, mesh.faces, mesh.vertex_data.get("outside_label"),
+        mesh.vertices,
+        mesh.faces,
+        mesh.vertex_data.get("outside_label"),
         RelaxParams.from_preset(params),
-        fixed=fixed, raw_vertices=reference_raw)
+        fixed=fixed,
+        raw_vertices=reference_raw,
+    )
     info.relaxation.update(relax_info)
-    info.bad_faces = int(_bad_faces(reference_raw, relaxed, mesh.faces,
-                                       face_normals(reference_raw, mesh.faces)).sum())
+    info.bad_faces = int(
+        _bad_faces(reference_raw, relaxed, mesh.faces, face_normals(reference_raw, mesh.faces)).sum()
+    )
     return mesh.with_vertices(relaxed)
 
 
@@ -389,13 +409,15 @@ def _project_offenders(smoothed, free, vertebrae, indexes, params) -> np.ndarray
     return offenders
 
 
-def _bad_faces(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-               raw_normals: np.ndarray) -> np.ndarray:
+def _bad_faces(
+    raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray, raw_normals: np.ndarray
+) -> np.ndarray:
     """(m,) bool: faces flipped against the raw mesh (its ``raw_normals`` (m, 3)) or of zero
     area."""
     normals = face_normals(vertices, faces)
-    return (flipped_face_mask(raw_vertices, vertices, faces, raw_normals, normals)
-            | zero_area_mask(0.5 * np.linalg.norm(normals, axis=1)))
+    return flipped_face_mask(raw_vertices, vertices, faces, raw_normals, normals) | zero_area_mask(
+        0.5 * np.linalg.norm(normals, axis=1)
+    )
 
 
 def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int):
@@ -426,8 +448,7 @@ def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int):
 def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, info):
     n = len(raw.vertices)
     average = uniform_laplacian(vertex_adjacency(raw.faces, n))
-    smoothed = taubin_smooth(raw.vertices, average, params.taubin_lambda, params.taubin_mu,
-                             params.iterations)
+    smoothed = taubin_smooth(raw.vertices, average, params.taubin_lambda, params.taubin_mu, params.iterations)
     centroid = smoothed.mean(axis=0)
     smoothed = centroid + (1.0 + params.dilation) * (smoothed - centroid)
     best = np.full(n, np.inf)
@@ -453,21 +474,22 @@ def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, info):
     for label, (_, vertebra_smooth) in vertebrae.items():
         here = owner == label
         smoothed[here] = vertebra_smooth.vertices[partner[here]]
-    smoothed = taubin_smooth(smoothed, average, params.taubin_lambda, params.taubin_mu,
-                             params.post_iterations, ~interface)
+    smoothed = taubin_smooth(
+        smoothed, average, params.taubin_lambda, params.taubin_mu, params.post_iterations, ~interface
+    )
     return smoothed, interface, owner, partner
 
 
 def _oriented_boundary(faces: np.ndarray) -> set[tuple[int, int]]:
-    directed = {(int(a), int(b)) for f in faces for a, b in ((f[0], f[1]), (f[1], f[2]),
-                                                           (f[2], f[0]))}
+    directed = {(int(a), int(b)) for f in faces for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
     return {edge for edge in directed if (edge[1], edge[0]) not in directed}
 
 
 def _swappable(mine: np.ndarray, other: np.ndarray) -> bool:
     """Same oriented boundary, and no vertex of ``mine`` left out of ``other``."""
-    return (_oriented_boundary(mine) == _oriented_boundary(other)
-            and set(np.unique(mine).tolist()) <= set(np.unique(other).tolist()))
+    return _oriented_boundary(mine) == _oriented_boundary(other) and set(np.unique(mine).tolist()) <= set(
+        np.unique(other).tolist()
+    )
 
 
 def _quads(faces: np.ndarray) -> dict[tuple[int, ...], np.ndarray]:
@@ -507,13 +529,13 @@ def _triangle_keys(faces: np.ndarray, size: int) -> np.ndarray:
     return np.sort(faces, axis=1) @ np.array([size * size, size, 1])
 
 
-def _contact_patch(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
-                   vertebra: SurfaceMesh, partner: np.ndarray) -> _ContactPatch | None:
+def _contact_patch(
+    disc: SurfaceMesh, disc_label: int, vertebra_label: int, vertebra: SurfaceMesh, partner: np.ndarray
+) -> _ContactPatch | None:
     """Both triangulations of the shared patch (:class:`_ContactPatch`); None when the
     vertebra has no ``outside_label`` or the disc shares no vertex with it."""
     n = len(disc.vertices)
-    shared = (disc.vertex_data["interface"] == 1) & \
-        (disc.vertex_data["interface_vertebra"] == vertebra_label)
+    shared = (disc.vertex_data["interface"] == 1) & (disc.vertex_data["interface_vertebra"] == vertebra_label)
     facing = vertebra.vertex_data.get("outside_label")
     if facing is None or not shared.any():
         return None
@@ -545,20 +567,23 @@ def _edge_connected_regions(candidates: np.ndarray, size: int) -> np.ndarray:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    edges = np.sort(np.concatenate([candidates[:, [0, 1]], candidates[:, [1, 2]],
-                                    candidates[:, [2, 0]]]), axis=1)
+    edges = np.sort(
+        np.concatenate([candidates[:, [0, 1]], candidates[:, [1, 2]], candidates[:, [2, 0]]]), axis=1
+    )
     _, edge_id = np.unique(edges[:, 0] * size + edges[:, 1], return_inverse=True)
     # faces and edges as nodes of one graph, faces first: components are labelled in order
     # of their lowest node, so the faces get the labels of the face-adjacency graph
     nodes = len(candidates) + int(edge_id.max()) + 1
     face_id = np.tile(np.arange(len(candidates)), 3)
-    incidence = coo_matrix((np.ones(len(face_id)), (face_id, len(candidates) + edge_id)),
-                           shape=(nodes, nodes))
-    return connected_components(incidence, directed=False)[1][:len(candidates)]
+    incidence = coo_matrix(
+        (np.ones(len(face_id)), (face_id, len(candidates) + edge_id)), shape=(nodes, nodes)
+    )
+    return connected_components(incidence, directed=False)[1][: len(candidates)]
 
 
-def _region_swaps(candidates: np.ndarray, side: np.ndarray, component: np.ndarray
-                  ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _region_swaps(
+    candidates: np.ndarray, side: np.ndarray, component: np.ndarray
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Which disc triangles to remove and which vertebra triangles to add, region by region.
 
     ``side`` (m,) bool: True for the vertebra's triangles among ``candidates``. A region is
@@ -582,13 +607,15 @@ def _region_swaps(candidates: np.ndarray, side: np.ndarray, component: np.ndarra
     return remove, add
 
 
-def _swapped_faces(faces: np.ndarray, remove: list[np.ndarray], add: list[np.ndarray], n: int,
-                   size: int) -> tuple[np.ndarray, np.ndarray]:
+def _swapped_faces(
+    faces: np.ndarray, remove: list[np.ndarray], add: list[np.ndarray], n: int, size: int
+) -> tuple[np.ndarray, np.ndarray]:
     """``faces`` (m, 3) of the disc's ``n`` vertices without ``remove`` and with ``add``,
     the patch numbers ``>= n`` they use renumbered ``n, n + 1, ...`` in increasing order.
     Returns the faces and ``used`` (k,): the patch numbers taken, in that order."""
-    drop = in_sorted(_triangle_keys(faces, size),
-                     np.sort(_triangle_keys(np.concatenate(remove), size), kind="stable"))
+    drop = in_sorted(
+        _triangle_keys(faces, size), np.sort(_triangle_keys(np.concatenate(remove), size), kind="stable")
+    )
     faces = np.concatenate([faces[~drop], np.concatenate(add)])
     used = np.unique(faces[faces >= n])
     renumber = np.full(size, -1, dtype=np.int64)
@@ -597,8 +624,9 @@ def _swapped_faces(faces: np.ndarray, remove: list[np.ndarray], add: list[np.nda
     return renumber[faces], used
 
 
-def _with_appended_vertices(disc: SurfaceMesh, vertebra: SurfaceMesh, faces: np.ndarray,
-                            appended: np.ndarray, vertebra_label: int) -> SurfaceMesh:
+def _with_appended_vertices(
+    disc: SurfaceMesh, vertebra: SurfaceMesh, faces: np.ndarray, appended: np.ndarray, vertebra_label: int
+) -> SurfaceMesh:
     """The disc with ``faces`` and the vertebra's vertices ``appended`` (k,) after its own:
     shared (``interface`` 1, ``interface_vertebra`` the vertebra), ``outside_label`` the
     vertebra, ``edge_axis`` 3, other properties 0."""
@@ -617,9 +645,9 @@ def _with_appended_vertices(disc: SurfaceMesh, vertebra: SurfaceMesh, faces: np.
     return SurfaceMesh(vertices, faces, data)
 
 
-def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: int,
-                          vertebra: SurfaceMesh, partner: np.ndarray
-                          ) -> tuple[SurfaceMesh, np.ndarray, int, int]:
+def conform_contact_faces(
+    disc: SurfaceMesh, disc_label: int, vertebra_label: int, vertebra: SurfaceMesh, partner: np.ndarray
+) -> tuple[SurfaceMesh, np.ndarray, int, int]:
     """Give the disc the vertebra's own triangles on their shared contact patch.
 
     Disc triangles whose corners are all shared with ``vertebra`` and vertebra triangles
@@ -667,11 +695,14 @@ def conform_contact_faces(disc: SurfaceMesh, disc_label: int, vertebra_label: in
     return mesh, np.concatenate([partner, appended]), len(add), len(appended)
 
 
-def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
-                vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
-                params: DiscParams | None = None, affine: np.ndarray | None = None,
-                indexes: Mapping[int, SurfaceIndex] | None = None
-                ) -> tuple[SurfaceMesh, list[InterfaceRecord], "DiscRecord"]:
+def smooth_disc(
+    raw_disc: SurfaceMesh,
+    disc_label: int,
+    vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
+    params: DiscParams | None = None,
+    affine: np.ndarray | None = None,
+    indexes: Mapping[int, SurfaceIndex] | None = None,
+) -> tuple[SurfaceMesh, list[InterfaceRecord], "DiscRecord"]:
     """Smooth one disc and make its contact vertices the smoothed vertebrae's own nodes.
 
     Parameters
@@ -707,35 +738,40 @@ def smooth_disc(raw_disc: SurfaceMesh, disc_label: int,
         params = DiscParams.from_config(default_config())
     for label, (vertebra_raw, vertebra_smooth) in vertebrae.items():
         if vertebra_raw.vertices.shape != vertebra_smooth.vertices.shape:
-            raise ValueError(f"vertebra {label}: smoothed mesh has {len(vertebra_smooth.vertices)}"
-                             f" vertices, raw {len(vertebra_raw.vertices)}; smoothing must keep "
-                             "the vertex order")
+            raise ValueError(
+                f"vertebra {label}: smoothed mesh has {len(vertebra_smooth.vertices)}"
+                f" vertices, raw {len(vertebra_raw.vertices)}; smoothing must keep "
+                "the vertex order"
+            )
     info = _neighbour_record(raw_disc, disc_label, vertebrae, params.method)
     given = indexes or {}
-    indexes = {label: given[label] if label in given and given[label].mesh is smooth
-               else SurfaceIndex(smooth) for label, (_, smooth) in vertebrae.items()}
+    indexes = {
+        label: given[label] if label in given and given[label].mesh is smooth else SurfaceIndex(smooth)
+        for label, (_, smooth) in vertebrae.items()
+    }
     if params.method == "paper":
-        vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, indexes,
-                                                     params, info)
+        vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, indexes, params, info)
     else:
         vertices, interface, owner, partner, held = _conforming(
-            raw_disc, disc_label, vertebrae, indexes, params, affine, info)
-    mesh = raw_disc.with_vertices(vertices, interface=interface.astype(np.uint8),
-                                  interface_vertebra=owner.astype(np.int32))
+            raw_disc, disc_label, vertebrae, indexes, params, affine, info
+        )
+    mesh = raw_disc.with_vertices(
+        vertices, interface=interface.astype(np.uint8), interface_vertebra=owner.astype(np.int32)
+    )
     if params.method == "conforming" and params.conform_faces:
         for label in sorted(vertebrae):
             mesh, partner, patches, appended = conform_contact_faces(
-                mesh, disc_label, label, vertebrae[label][1], partner)
+                mesh, disc_label, label, vertebrae[label][1], partner
+            )
             info.conformed_patches += patches
             info.appended_vertices += appended
         vertices = mesh.vertices
         interface = mesh.vertex_data["interface"] == 1
         owner = mesh.vertex_data["interface_vertebra"]
     if params.method == "conforming" and params.relax_iterations:
-        mesh = _relax_disc(mesh, raw_disc, interface[:len(held)] | held, params, info)
+        mesh = _relax_disc(mesh, raw_disc, interface[: len(held)] | held, params, info)
         vertices = mesh.vertices
-    records = _interface_records(disc_label, sorted(vertebrae), vertices, interface, owner,
-                                 partner, info)
+    records = _interface_records(disc_label, sorted(vertebrae), vertices, interface, owner, partner, info)
     return mesh, records, info
 
 
@@ -782,23 +818,30 @@ class DiscRecord:
 
     def as_dict(self) -> dict:
         """The manifest record: every field, the quality step's numbers at the top level."""
-        record = {name: getattr(self, name) for name in self.__dataclass_fields__
-                  if name != "relaxation"}
+        record = {name: getattr(self, name) for name in self.__dataclass_fields__ if name != "relaxation"}
         return {**record, **self.relaxation}
 
 
-def _neighbour_record(raw_disc: SurfaceMesh, disc_label: int,
-                      vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]],
-                      method: str) -> DiscRecord:
+def _neighbour_record(
+    raw_disc: SurfaceMesh, disc_label: int, vertebrae: dict[int, tuple[SurfaceMesh, SurfaceMesh]], method: str
+) -> DiscRecord:
     """The disc's expected and given neighbours, with notes on what is missing."""
     above, below = disc_neighbours(disc_label, set(vertebrae))
     expected = [label for label in (above, below) if label is not None]
     missing = [x for x in expected if x not in vertebrae]
-    info = DiscRecord(disc_label, method, expected, sorted(vertebrae), missing,
-                      len([x for x in expected if x in vertebrae]) == 1)
+    info = DiscRecord(
+        disc_label,
+        method,
+        expected,
+        sorted(vertebrae),
+        missing,
+        len([x for x in expected if x in vertebrae]) == 1,
+    )
     for label in missing:
-        info.notes.append(f"vertebra {label} next to disc {disc_label} is missing: that side "
-                          "is smoothed as free wall, no interface record")
+        info.notes.append(
+            f"vertebra {label} next to disc {disc_label} is missing: that side "
+            "is smoothed as free wall, no interface record"
+        )
     if not vertebrae:
         info.notes.append("no adjacent vertebra: disc smoothed without interface")
     outside = raw_disc.vertex_data.get("outside_label")
@@ -809,21 +852,34 @@ def _neighbour_record(raw_disc: SurfaceMesh, disc_label: int,
     return info
 
 
-def _interface_records(disc_label: int, labels: list[int], vertices: np.ndarray,
-                       interface: np.ndarray, owner: np.ndarray, partner: np.ndarray,
-                       info: DiscRecord) -> list[InterfaceRecord]:
+def _interface_records(
+    disc_label: int,
+    labels: list[int],
+    vertices: np.ndarray,
+    interface: np.ndarray,
+    owner: np.ndarray,
+    partner: np.ndarray,
+    info: DiscRecord,
+) -> list[InterfaceRecord]:
     """One :class:`InterfaceRecord` per vertebra (its shared disc vertices, their vertebra
     vertices and coordinates); counts the shared and collapsed vertices into ``info``."""
     records = []
     for label in labels:
         index = np.flatnonzero(interface & (owner == label))
-        records.append(InterfaceRecord(disc_label, label, index, partner[index].copy(),
-                                       vertices[index].copy()))
+        records.append(
+            InterfaceRecord(disc_label, label, index, partner[index].copy(), vertices[index].copy())
+        )
         info.interface_vertices[label] = int(len(index))
         used = partner[index]
         info.collapsed_vertices += int(len(used) - len(np.unique(used)))
     return records
 
 
-__all__ = ["DiscParams", "DISC_CONFIG_SCHEMA", "InterfaceRecord", "smooth_disc", "write_interface",
-           "read_interface"]
+__all__ = [
+    "DiscParams",
+    "DISC_CONFIG_SCHEMA",
+    "InterfaceRecord",
+    "smooth_disc",
+    "write_interface",
+    "read_interface",
+]

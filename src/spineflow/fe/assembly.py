@@ -93,9 +93,8 @@ def _components(faces: np.ndarray, size: int, blocked: np.ndarray) -> np.ndarray
     face_id = np.repeat(np.arange(len(faces)), 3)[open_edge]
     edge_id = edge_id[open_edge]
     n_nodes = len(faces) + (int(edge_id.max()) + 1 if len(edge_id) else 0)
-    graph = coo_matrix((np.ones(len(face_id)), (face_id, len(faces) + edge_id)),
-                       shape=(n_nodes, n_nodes))
-    return connected_components(graph, directed=False)[1][:len(faces)]
+    graph = coo_matrix((np.ones(len(face_id)), (face_id, len(faces) + edge_id)), shape=(n_nodes, n_nodes))
+    return connected_components(graph, directed=False)[1][: len(faces)]
 
 
 def _boundary_edges(faces: np.ndarray, size: int) -> np.ndarray:
@@ -111,8 +110,11 @@ def closed_and_oriented(faces: np.ndarray) -> bool:
     size = int(faces.max()) + 1
     start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
     directed = np.sort(start * size + end)
-    return bool(np.all(directed[1:] != directed[:-1]) and np.all(start != end)
-                and np.array_equal(np.sort(end * size + start), directed))
+    return bool(
+        np.all(directed[1:] != directed[:-1])
+        and np.all(start != end)
+        and np.array_equal(np.sort(end * size + start), directed)
+    )
 
 
 def _flip_to_match(faces: np.ndarray, targets: np.ndarray, size: int) -> tuple[np.ndarray, int]:
@@ -152,8 +154,9 @@ def _flip_to_match(faces: np.ndarray, targets: np.ndarray, size: int) -> tuple[n
     return faces, flips
 
 
-def conform_pair(disc_vertices: np.ndarray, disc_faces: np.ndarray, disc_nodes: np.ndarray,
-                 vertebra: StructureSurface) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+def conform_pair(
+    disc_vertices: np.ndarray, disc_faces: np.ndarray, disc_nodes: np.ndarray, vertebra: StructureSurface
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Make a disc's contact with one vertebra use exactly the vertebra's triangles.
 
     Parameters
@@ -197,8 +200,9 @@ def conform_pair(disc_vertices: np.ndarray, disc_faces: np.ndarray, disc_nodes: 
     if len(lonely_d):
         to_vertebra = np.full(size, -1, dtype=np.int64)
         to_vertebra[v_index] = np.arange(len(v_index))
-        vertebra.faces, flips = _flip_to_match(vertebra.faces, to_vertebra[lonely_d][:, ::-1],
-                                               len(vertebra.vertices))
+        vertebra.faces, flips = _flip_to_match(
+            vertebra.faces, to_vertebra[lonely_d][:, ::-1], len(vertebra.vertices)
+        )
         record["vertebra_rim_flips"] = flips
         theirs = v_index[vertebra.faces][:, ::-1]
         key_v = _face_keys(theirs, size)
@@ -272,8 +276,9 @@ def assemble(surfaces: dict[str, SurfaceMesh]) -> Assembly:
     count = 0
     structures: dict[str, StructureSurface] = {}
     assembly = Assembly(np.zeros((0, 3)), structures)
-    names = sorted(surfaces, key=lambda s: (parse_structure_name(s)[0] != "vertebra",
-                                            parse_structure_name(s)[1]))
+    names = sorted(
+        surfaces, key=lambda s: (parse_structure_name(s)[0] != "vertebra", parse_structure_name(s)[1])
+    )
     lookup: dict[int, dict[tuple[float, float, float], int]] = {}
     for name in names:
         kind, label = parse_structure_name(name)
@@ -294,7 +299,7 @@ def assemble(surfaces: dict[str, SurfaceMesh]) -> Assembly:
     # vertebra-vertebra contacts: coincident vertices stay distinct nodes
     labels = sorted(lookup)
     for i, a in enumerate(labels):
-        for b in labels[i + 1:]:
+        for b in labels[i + 1 :]:
             common = len(lookup[a].keys() & lookup[b].keys())
             if common:
                 assembly.vertebra_contacts[(a, b)] = common
@@ -318,10 +323,10 @@ def assemble(surfaces: dict[str, SurfaceMesh]) -> Assembly:
                 continue
             nodes[take] = hits[take]
             vertices, faces, nodes, pair = conform_pair(
-                vertices, faces, nodes, structures[f"vertebra-{vlabel}"])
+                vertices, faces, nodes, structures[f"vertebra-{vlabel}"]
+            )
             keys = [tuple(p) for p in vertices.tolist()]
-            pair["shared_nodes"] = int(np.isin(nodes, structures[f"vertebra-{vlabel}"].nodes
-                                               ).sum())
+            pair["shared_nodes"] = int(np.isin(nodes, structures[f"vertebra-{vlabel}"].nodes).sum())
             record["vertebrae"][vlabel] = pair
             assembly.pairs.append((label, vlabel))
         free = nodes < 0

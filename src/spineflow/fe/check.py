@@ -34,8 +34,7 @@ def boundary_faces(mesh: TetMesh, label: int) -> tuple[np.ndarray, np.ndarray]:
     index = np.flatnonzero(mesh.labels == label)
     tets = mesh.elements[index, :4]
     faces = np.concatenate([tets[:, list(f)] for f in _TET_FACES])
-    owner = np.concatenate([np.stack([index, np.full(len(index), k)], 1)
-                            for k in range(4)])
+    owner = np.concatenate([np.stack([index, np.full(len(index), k)], 1) for k in range(4)])
     _, inverse, counts = np.unique(_keys(faces), return_inverse=True, return_counts=True)
     once = counts[inverse.ravel()] == 1
     return faces[once], owner[once]
@@ -51,19 +50,16 @@ def _area(nodes: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
 
 
-def _distance_to_surface(points: np.ndarray, nodes: np.ndarray, faces: np.ndarray
-                         ) -> np.ndarray:
+def _distance_to_surface(points: np.ndarray, nodes: np.ndarray, faces: np.ndarray) -> np.ndarray:
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(nodes.astype(np.float32)),
-                        o3d.core.Tensor(faces.astype(np.uint32)))
+    scene.add_triangles(o3d.core.Tensor(nodes.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
     query = o3d.core.Tensor(points.astype(np.float32))
     return scene.compute_distance(query).numpy().astype(np.float64)
 
 
-def _on_surface(nodes: np.ndarray, faces: np.ndarray, other: np.ndarray, tol_mm: float
-                ) -> np.ndarray:
+def _on_surface(nodes: np.ndarray, faces: np.ndarray, other: np.ndarray, tol_mm: float) -> np.ndarray:
     """(m,) bool: triangles ``faces`` lying on the surface ``other`` (centroid and all three
     corners within ``tol_mm``). A triangle that only crosses or grazes it is not contact."""
     if len(faces) == 0:
@@ -102,18 +98,24 @@ def interface_report(mesh: TetMesh, tol_mm: float = 1e-3) -> dict:
             kd, kv = _keys(fd), _keys(fv)
             shared_d, shared_v = np.isin(kd, kv), np.isin(kv, kd)
             cand_d, cand_v = fd[~shared_d], fv[~shared_v]
-            near_d, near_v = _on_surface(mesh.nodes, cand_d, fv, tol_mm), \
-                _on_surface(mesh.nodes, cand_v, fd, tol_mm)
+            near_d, near_v = (
+                _on_surface(mesh.nodes, cand_d, fv, tol_mm),
+                _on_surface(mesh.nodes, cand_v, fd, tol_mm),
+            )
             shared_area = float(_area(mesh.nodes, fd[shared_d]).sum())
-            unshared_area = 0.5 * float(_area(mesh.nodes, cand_d[near_d]).sum()
-                                        + _area(mesh.nodes, cand_v[near_v]).sum())
+            unshared_area = 0.5 * float(
+                _area(mesh.nodes, cand_d[near_d]).sum() + _area(mesh.nodes, cand_v[near_v]).sum()
+            )
             if not shared_d.any() and not near_d.any() and not near_v.any():
                 if (d, v) not in mesh.pairs:
                     continue
             total = shared_area + unshared_area
             report["pairs"][f"{d}_{v}"] = {
-                "disc": d, "vertebra": v, "bonded": (d, v) in mesh.pairs,
-                "shared_faces": int(shared_d.sum()), "shared_area_mm2": shared_area,
+                "disc": d,
+                "vertebra": v,
+                "bonded": (d, v) in mesh.pairs,
+                "shared_faces": int(shared_d.sum()),
+                "shared_area_mm2": shared_area,
                 "unshared_contact_faces": int(near_d.sum() + near_v.sum()),
                 "unshared_contact_area_mm2": unshared_area,
                 "shared_fraction": shared_area / total if total > 0 else 0.0,
@@ -124,13 +126,15 @@ def interface_report(mesh: TetMesh, tol_mm: float = 1e-3) -> dict:
     tree = cKDTree(mesh.nodes[used])
     close = tree.query_pairs(tol_mm, output_type="ndarray")
     is_disc = np.isin(used, disc_nodes)
-    report["coincident_disc_nodes"] = int((is_disc[close[:, 0]] | is_disc[close[:, 1]]).sum()) \
-        if len(close) else 0
+    report["coincident_disc_nodes"] = (
+        int((is_disc[close[:, 0]] | is_disc[close[:, 1]]).sum()) if len(close) else 0
+    )
     return report
 
 
-def check_conforming(mesh: TetMesh, tol_mm: float = 1e-3, subject: str = "",
-                     min_shared_fraction: float = 0.999) -> dict:
+def check_conforming(
+    mesh: TetMesh, tol_mm: float = 1e-3, subject: str = "", min_shared_fraction: float = 0.999
+) -> dict:
     """Run :func:`interface_report` and raise :class:`InterfaceError` when a contact's
     shared fraction of area is below ``min_shared_fraction``, distinct nodes coincide on a
     disc, or a bonded pair has no shared triangle. Returns the report otherwise (its
@@ -140,13 +144,14 @@ def check_conforming(mesh: TetMesh, tol_mm: float = 1e-3, subject: str = "",
     for key, pair in report["pairs"].items():
         name = f"disc {pair['disc']} / vertebra {pair['vertebra']}"
         if pair["shared_fraction"] < min_shared_fraction:
-            problems.append(f"{name}: {pair['unshared_contact_faces']} contact triangles "
-                            f"not shared ({pair['unshared_contact_area_mm2']:.1f} mm2)")
+            problems.append(
+                f"{name}: {pair['unshared_contact_faces']} contact triangles "
+                f"not shared ({pair['unshared_contact_area_mm2']:.1f} mm2)"
+            )
         if pair["bonded"] and pair["shared_faces"] == 0:
             problems.append(f"{name}: no shared triangle")
     if report["coincident_disc_nodes"]:
-        problems.append(f"{report['coincident_disc_nodes']} pairs of distinct nodes at one "
-                        "place on a disc")
+        problems.append(f"{report['coincident_disc_nodes']} pairs of distinct nodes at one place on a disc")
     if problems:
         prefix = f"subject {subject}: " if subject else ""
         raise InterfaceError(prefix + "unshared interface: " + "; ".join(problems))

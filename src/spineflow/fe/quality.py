@@ -30,8 +30,7 @@ def tet_edge_lengths_mm(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(E, 6) lengths (mm) of the six corner edges of each tet (corners (E, >=4))."""
     corners = nodes[tets[:, :4]]
     pairs = ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))
-    return np.stack([np.linalg.norm(corners[:, a] - corners[:, b], axis=1) for a, b in pairs],
-                    axis=1)
+    return np.stack([np.linalg.norm(corners[:, a] - corners[:, b], axis=1) for a, b in pairs], axis=1)
 
 
 def quality_rows(mesh: TetMesh, subject: str = "") -> list[dict]:
@@ -47,16 +46,20 @@ def quality_rows(mesh: TetMesh, subject: str = "") -> list[dict]:
     groups.append(("all", np.ones(len(mesh.labels), dtype=bool)))
     for name, mask in groups:
         count = int(mask.sum())
-        rows.append({
-            "subject": subject, "structure": name, "fe_element_type": mesh.element_type,
-            "fe_tets": count,
-            "fe_nodes": int(len(np.unique(mesh.elements[mask]))),
-            "fe_min_dihedral_deg": float(angles[mask].min()) if count else float("nan"),
-            "fe_pct_below_10deg": 100.0 * float((angles[mask] < 10.0).mean()) if count else 0.0,
-            "fe_pct_below_5deg": 100.0 * float((angles[mask] < 5.0).mean()) if count else 0.0,
-            "fe_inverted": int((volumes[mask] <= 0).sum()),
-            "fe_volume_mm3": float(volumes[mask].sum()),
-            "fe_edge_mean_mm": float(lengths[mask].mean()) if count else float("nan"),
-            "fe_edge_max_mm": float(lengths[mask].max()) if count else float("nan"),
-        })
+        rows.append(
+            {
+                "subject": subject,
+                "structure": name,
+                "fe_element_type": mesh.element_type,
+                "fe_tets": count,
+                "fe_nodes": int(len(np.unique(mesh.elements[mask]))),
+                "fe_min_dihedral_deg": float(angles[mask].min()) if count else float("nan"),
+                "fe_pct_below_10deg": 100.0 * float((angles[mask] < 10.0).mean()) if count else 0.0,
+                "fe_pct_below_5deg": 100.0 * float((angles[mask] < 5.0).mean()) if count else 0.0,
+                "fe_inverted": int((volumes[mask] <= 0).sum()),
+                "fe_volume_mm3": float(volumes[mask].sum()),
+                "fe_edge_mean_mm": float(lengths[mask].mean()) if count else float("nan"),
+                "fe_edge_max_mm": float(lengths[mask].max()) if count else float("nan"),
+            }
+        )
     return rows

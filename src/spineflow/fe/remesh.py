@@ -66,22 +66,23 @@ class RemeshSettings:
     def from_config(cls, fe: Mapping) -> "RemeshSettings":
         """From the ``fe`` config section (``element_size_mm`` and ``remesh``)."""
         remesh = fe["remesh"]
-        return cls(element_size_mm=fe["element_size_mm"],
-                   hausdorff_fraction=float(remesh["hausdorff_fraction"]),
-                   gradation=float(remesh["gradation"]),
-                   min_size_mm=float(remesh["min_size_mm"]),
-                   thin_wall_factor=float(remesh["thin_wall_factor"]),
-                   ridge_angle_deg=float(remesh["ridge_angle_deg"]),
-                   repair_rounds=int(remesh["repair_rounds"]),
-                   repair_radius_mm=float(remesh["repair_radius_mm"]))
+        return cls(
+            element_size_mm=fe["element_size_mm"],
+            hausdorff_fraction=float(remesh["hausdorff_fraction"]),
+            gradation=float(remesh["gradation"]),
+            min_size_mm=float(remesh["min_size_mm"]),
+            thin_wall_factor=float(remesh["thin_wall_factor"]),
+            ridge_angle_deg=float(remesh["ridge_angle_deg"]),
+            repair_rounds=int(remesh["repair_rounds"]),
+            repair_radius_mm=float(remesh["repair_radius_mm"]),
+        )
 
     def size_mm(self, label: int) -> float:
         """Element size (mm) of structure ``label`` (vertebra L or disc 100 + L)."""
         level = label - 100 if label >= 100 else label
         value = level_value(self.element_size_mm, level, "fe.element_size_mm")
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-            raise ValueError(f"fe.element_size_mm: must be > 0 (a number), got {value!r} "
-                             f"(label {label})")
+            raise ValueError(f"fe.element_size_mm: must be > 0 (a number), got {value!r} (label {label})")
         return float(value)
 
 
@@ -133,21 +134,25 @@ def surface_complex(assembly: Assembly) -> SurfaceComplex:
     for index in range(len(first)):
         patch = tuple(holders[index])
         if len(patch) > 2:
-            raise AssemblyError(f"{', '.join(structure_name(x) for x in patch)}: one triangle "
-                                "is shared by more than two structures")
+            raise AssemblyError(
+                f"{', '.join(structure_name(x) for x in patch)}: one triangle "
+                "is shared by more than two structures"
+            )
         refs[index] = patch_of.setdefault(patch, len(patch_of) + 1)
     return SurfaceComplex(assembly.points, faces[first], refs, list(patch_of))
 
 
-def ray_distance_mm(origins: np.ndarray, directions: np.ndarray, vertices: np.ndarray,
-                    faces: np.ndarray) -> np.ndarray:
+def ray_distance_mm(
+    origins: np.ndarray, directions: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+) -> np.ndarray:
     """(k,) distance (mm) along each unit ray (origins, directions (k, 3)) to the first
     triangle of the surface (``inf`` where the ray hits nothing)."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                        o3d.core.Tensor(faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+    )
     rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
     return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
 
@@ -170,8 +175,9 @@ def gap_mm(surface: StructureSurface, neighbours: list[StructureSurface]) -> np.
     normals = vertex_normals(surface.vertices, surface.faces)
     for other in neighbours:
         free = ~np.isin(surface.nodes, other.nodes)
-        hit = ray_distance_mm(surface.vertices[free] + 1e-3 * normals[free], normals[free],
-                              other.vertices, other.faces)
+        hit = ray_distance_mm(
+            surface.vertices[free] + 1e-3 * normals[free], normals[free], other.vertices, other.faces
+        )
         gap[free] = np.minimum(gap[free], hit)
     return gap
 
@@ -188,10 +194,13 @@ def target_sizes_mm(assembly: Assembly, settings: RemeshSettings) -> np.ndarray:
     sizes = np.full(len(assembly.points), np.inf)
     for surface in assembly.structures.values():
         element = settings.size_mm(surface.label)
-        room = np.minimum(wall_thickness_mm(surface.vertices, surface.faces),
-                          gap_mm(surface, neighbours.get(surface.label, [])))
-        local = np.clip(settings.thin_wall_factor * np.nan_to_num(room, posinf=element),
-                        settings.min_size_mm, element)
+        room = np.minimum(
+            wall_thickness_mm(surface.vertices, surface.faces),
+            gap_mm(surface, neighbours.get(surface.label, [])),
+        )
+        local = np.clip(
+            settings.thin_wall_factor * np.nan_to_num(room, posinf=element), settings.min_size_mm, element
+        )
         sizes[surface.nodes] = np.minimum(sizes[surface.nodes], local)
     return np.where(np.isfinite(sizes), sizes, settings.min_size_mm)
 
@@ -202,8 +211,12 @@ def target_sizes_mm(assembly: Assembly, settings: RemeshSettings) -> np.ndarray:
 MMGS_MEAN_EDGE_RATIO = 0.67
 
 
-def remesh_complex(complex_: SurfaceComplex, sizes_mm: np.ndarray, settings: RemeshSettings,
-                   required: np.ndarray | None = None) -> SurfaceComplex:
+def remesh_complex(
+    complex_: SurfaceComplex,
+    sizes_mm: np.ndarray,
+    settings: RemeshSettings,
+    required: np.ndarray | None = None,
+) -> SurfaceComplex:
     """One MMGS run over the whole complex with target sizes ``sizes_mm`` (N,) per node
     (mean edge lengths, see :data:`MMGS_MEAN_EDGE_RATIO`); triangles where ``required``
     (m,) bool is set are kept as they are."""
@@ -212,27 +225,45 @@ def remesh_complex(complex_: SurfaceComplex, sizes_mm: np.ndarray, settings: Rem
     mesh = MmgMeshS()
     mesh.set_mesh_size(vertices=len(complex_.points), triangles=len(complex_.triangles))
     mesh.set_vertices(np.ascontiguousarray(complex_.points, dtype=np.float64))
-    mesh.set_triangles(np.ascontiguousarray(complex_.triangles, dtype=np.int32),
-                       np.ascontiguousarray(complex_.refs, dtype=np.int32))
+    mesh.set_triangles(
+        np.ascontiguousarray(complex_.triangles, dtype=np.int32),
+        np.ascontiguousarray(complex_.refs, dtype=np.int32),
+    )
     if required is not None and required.any():
         mesh.set_required_triangles(np.flatnonzero(required).astype(np.int32))
     targets = np.ascontiguousarray(sizes_mm, dtype=np.float64) / MMGS_MEAN_EDGE_RATIO
     mesh["metric"] = targets.reshape(-1, 1)
     patch_sizes = [min(settings.size_mm(label) for label in patch) for patch in complex_.patches]
-    mesh.set_local_parameters([
-        {"type": "triangle", "ref": ref, "hmin": settings.min_size_mm,
-         "hmax": size / MMGS_MEAN_EDGE_RATIO, "hausd": settings.hausdorff_fraction * size}
-        for ref, size in enumerate(patch_sizes, start=1)])
+    mesh.set_local_parameters(
+        [
+            {
+                "type": "triangle",
+                "ref": ref,
+                "hmin": settings.min_size_mm,
+                "hmax": size / MMGS_MEAN_EDGE_RATIO,
+                "hausd": settings.hausdorff_fraction * size,
+            }
+            for ref, size in enumerate(patch_sizes, start=1)
+        ]
+    )
     largest = float(np.max(targets))
-    info = mesh.remesh(hmin=settings.min_size_mm, hmax=largest,
-                       hausd=settings.hausdorff_fraction * min(patch_sizes),
-                       hgrad=settings.gradation, ar=settings.ridge_angle_deg, verbose=-1)
+    info = mesh.remesh(
+        hmin=settings.min_size_mm,
+        hmax=largest,
+        hausd=settings.hausdorff_fraction * min(patch_sizes),
+        hgrad=settings.gradation,
+        ar=settings.ridge_angle_deg,
+        verbose=-1,
+    )
     if info.get("return_code", 0) != 0:
         raise AssemblyError(f"MMGS remeshing failed (return code {info['return_code']})")
     triangles, refs = mesh.get_triangles_with_refs()
-    return SurfaceComplex(np.asarray(mesh.get_vertices(), dtype=np.float64),
-                          np.asarray(triangles, dtype=np.int64), np.asarray(refs, dtype=np.int64),
-                          complex_.patches)
+    return SurfaceComplex(
+        np.asarray(mesh.get_vertices(), dtype=np.float64),
+        np.asarray(triangles, dtype=np.int64),
+        np.asarray(refs, dtype=np.int64),
+        complex_.patches,
+    )
 
 
 def crossing_centres_mm(complex_: SurfaceComplex) -> dict[int, np.ndarray]:
@@ -247,8 +278,7 @@ def crossing_centres_mm(complex_: SurfaceComplex) -> dict[int, np.ndarray]:
             groups.setdefault(label, set()).update(patch)
     found = {}
     for label, members in groups.items():
-        wanted = [ref for ref, patch in enumerate(complex_.patches, start=1)
-                  if set(patch) <= members]
+        wanted = [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) <= members]
         own_refs = [ref for ref, patch in enumerate(complex_.patches, start=1) if label in patch]
         in_group = np.isin(complex_.refs, wanted)
         faces = complex_.triangles[in_group]
@@ -276,10 +306,10 @@ def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
         local = local.reshape(-1, 3)
         if not closed_and_oriented(local):
             raise AssemblyError(f"{name}: remeshed surface is not closed, manifold and oriented")
-        structures[name] = StructureSurface(name, old.label, nodes, complex_.points[nodes],
-                                            local)
-    return Assembly(complex_.points, structures, list(source.pairs), dict(source.records),
-                    dict(source.vertebra_contacts))
+        structures[name] = StructureSurface(name, old.label, nodes, complex_.points[nodes], local)
+    return Assembly(
+        complex_.points, structures, list(source.pairs), dict(source.records), dict(source.vertebra_contacts)
+    )
 
 
 def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assembly, dict]:
@@ -315,9 +345,11 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     known = cKDTree(np.concatenate(list(before.values()))) if before else None
     if before:
         keep_around(np.concatenate(list(before.values())), settings.repair_radius_mm)
-    record: dict = {"triangles_before": int(len(complex_.triangles)),
-                    "input_crossings": {structure_name(k): len(v) for k, v in before.items()},
-                    "refined": []}
+    record: dict = {
+        "triangles_before": int(len(complex_.triangles)),
+        "input_crossings": {structure_name(k): len(v) for k, v in before.items()},
+        "refined": [],
+    }
     record["kept_structures"] = []
     round_ = 0
     while True:
@@ -334,15 +366,15 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         record["refined"].append(names)
         round_ += 1
         if round_ <= settings.repair_rounds:
-            keep_around(np.concatenate(list(crossings.values())),
-                        settings.repair_radius_mm * round_)
+            keep_around(np.concatenate(list(crossings.values())), settings.repair_radius_mm * round_)
             continue
         # still crossing: these structures keep all their smoothed triangles
-        whole = [ref for ref, patch in enumerate(complex_.patches, start=1)
-                 if set(patch) & set(crossings)]
+        whole = [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & set(crossings)]
         if required[np.isin(complex_.refs, whole)].all():
-            raise AssemblyError(f"{', '.join(names)}: remeshed surface crosses itself or an "
-                                "adjacent structure with every smoothed triangle kept")
+            raise AssemblyError(
+                f"{', '.join(names)}: remeshed surface crosses itself or an "
+                "adjacent structure with every smoothed triangle kept"
+            )
         required[np.isin(complex_.refs, whole)] = True
         record["kept_structures"] += names
     record["rounds"] = round_ + 1

@@ -30,8 +30,7 @@ def submesh(mesh: TetMesh, labels: list[int]) -> TetMesh:
     names = {label: mesh.names[label] for label in labels}
     surfaces = {name: renumber[mesh.surfaces[name]] for name in names.values()}
     pairs = [(d, v) for d, v in mesh.pairs if d in labels and v in labels]
-    return TetMesh(mesh.nodes[used], renumber[mesh.elements[keep]], mesh.labels[keep], names,
-                   surfaces, pairs)
+    return TetMesh(mesh.nodes[used], renumber[mesh.elements[keep]], mesh.labels[keep], names, surfaces, pairs)
 
 
 def segment_meshes(mesh: TetMesh) -> dict[str, TetMesh]:

@@ -74,8 +74,14 @@ def run_ccx(deck: str | os.PathLike, timeout_s: float = 600, threads: int = 1) -
         raise FileNotFoundError("CalculiX ccx is not installed (apt-get install calculix-ccx)")
     deck = Path(deck)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), CCX_NPROC_EQUATION_SOLVER=str(threads))
-    process = subprocess.run([executable, "-i", deck.stem], cwd=deck.parent, env=env,
-                             capture_output=True, text=True, timeout=timeout_s)
+    process = subprocess.run(
+        [executable, "-i", deck.stem],
+        cwd=deck.parent,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
     log = process.stdout + process.stderr
     finished = process.returncode == 0 and "Job finished" in log and "*ERROR" not in log
     dat = deck.with_suffix(".dat")

@@ -21,10 +21,22 @@ from ..stage import MANIFEST, atomic_folder, read_manifest, recorded_failure, wr
 
 log = logging.getLogger("spineflow")
 
-QUALITY_COLUMNS = ("subject", "structure", "fe_element_type", "fe_tets", "fe_nodes",
-                   "fe_edge_mean_mm", "fe_edge_max_mm",
-                   "fe_min_dihedral_deg", "fe_pct_below_10deg", "fe_pct_below_5deg",
-                   "fe_inverted", "fe_volume_mm3", "fe_shared_fraction", "fe_files_mb")
+QUALITY_COLUMNS = (
+    "subject",
+    "structure",
+    "fe_element_type",
+    "fe_tets",
+    "fe_nodes",
+    "fe_edge_mean_mm",
+    "fe_edge_max_mm",
+    "fe_min_dihedral_deg",
+    "fe_pct_below_10deg",
+    "fe_pct_below_5deg",
+    "fe_inverted",
+    "fe_volume_mm3",
+    "fe_shared_fraction",
+    "fe_files_mb",
+)
 
 
 def fe_settings(config: dict | None) -> dict:
@@ -56,8 +68,7 @@ def raw_vertebra_fallback(surfaces: dict, raw: dict, name: str) -> dict:
     return result
 
 
-def build_model(surfaces: dict, config: dict | None = None, subject: str = "",
-                raw: dict | None = None):
+def build_model(surfaces: dict, config: dict | None = None, subject: str = "", raw: dict | None = None):
     """Surfaces ``{name: SurfaceMesh}`` -> (checked :class:`TetMesh`, assembly, check report).
 
     With ``element_size_mm`` set, the assembled surfaces are first remeshed to that size
@@ -86,19 +97,25 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "",
             assembly, record = remesh_assembly(assembly, remesh)
             assembly.records["remesh"] = record
         try:
-            mesh = tetrahedralise(assembly, settings["tetgen_switches"],
-                                  order=2 if settings["element"] == "C3D10" else 1,
-                                  peel_below_deg=settings["peel_slivers_below_deg"] or None)
+            mesh = tetrahedralise(
+                assembly,
+                settings["tetgen_switches"],
+                order=2 if settings["element"] == "C3D10" else 1,
+                peel_below_deg=settings["peel_slivers_below_deg"] or None,
+            )
             break
         except TetGenRejected as error:
-            if raw is None or error.name in fallbacks or error.name not in raw \
-                    or not error.name.startswith("vertebra-"):
+            if (
+                raw is None
+                or error.name in fallbacks
+                or error.name not in raw
+                or not error.name.startswith("vertebra-")
+            ):
                 raise
             surfaces = raw_vertebra_fallback(surfaces, raw, error.name)
             fallbacks.append(error.name)
     assembly.records["raw_fallback"] = fallbacks
-    report = check_conforming(mesh, settings["check_tolerance_mm"], subject,
-                              settings["min_shared_fraction"])
+    report = check_conforming(mesh, settings["check_tolerance_mm"], subject, settings["min_shared_fraction"])
     return mesh, assembly, report
 
 
@@ -133,27 +150,37 @@ def write_model(folder: Path, mesh, settings: dict, subject: str, vtu: bool = Fa
 
     folder.mkdir(parents=True, exist_ok=True)
     write_mesh_inp(folder / "mesh.inp", mesh, subject)
-    record: dict = {"tets": int(len(mesh.elements)), "nodes": int(len(mesh.nodes)),
-                    "structures": [mesh.names[label] for label in sorted(mesh.names)]}
+    record: dict = {
+        "tets": int(len(mesh.elements)),
+        "nodes": int(len(mesh.nodes)),
+        "structures": [mesh.names[label] for label in sorted(mesh.names)],
+    }
     try:
         case = load_case(mesh, settings["load_n"])
     except ValueError as error:
         record["load_case"] = f"no model.inp: {error}"
     else:
         write_model_inp(folder / "model.inp", mesh, case, settings["materials"], subject)
-        record.update(fixed=mesh.names[case.fixed], loaded=mesh.names[case.loaded],
-                      axis=case.axis, load_n=case.force_n, held=case.held)
+        record.update(
+            fixed=mesh.names[case.fixed],
+            loaded=mesh.names[case.loaded],
+            axis=case.axis,
+            load_n=case.force_n,
+            held=case.held,
+        )
     if vtu:
         write_vtu(folder / "mesh.vtu", mesh)
-    sizes = {path.name: path.stat().st_size for path in sorted(folder.iterdir())
-             if path.suffix in (".inp", ".vtu")}
+    sizes = {
+        path.name: path.stat().st_size for path in sorted(folder.iterdir()) if path.suffix in (".inp", ".vtu")
+    }
     record["files_mb"] = round(sum(sizes.values()) / 1e6, 3)
     record["file_bytes"] = sizes
     return record
 
 
-def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str | os.PathLike,
-               config: dict | None = None) -> dict:
+def fe_subject(
+    subject: str, smoothed_folder: str | os.PathLike, fe_folder: str | os.PathLike, config: dict | None = None
+) -> dict:
     """Build, check and write one subject's FE model (see the module docstring)."""
     from ..pipeline import read_meshes
     from ..io.labels import SubjectInputError
@@ -163,9 +190,13 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
 
     settings = fe_settings(config)
     upstream = read_manifest(smoothed_folder)
-    manifest: dict = {"subject": subject, "stage": "fe", "status": "ok",
-                      "element": settings["element"],
-                      "tetgen_switches": settings["tetgen_switches"]}
+    manifest: dict = {
+        "subject": subject,
+        "stage": "fe",
+        "status": "ok",
+        "element": settings["element"],
+        "tetgen_switches": settings["tetgen_switches"],
+    }
     with atomic_folder(fe_folder) as folder:
         if upstream.get("status") != "ok":
             manifest["status"] = "skipped"
@@ -188,8 +219,11 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
                         shared.setdefault(label, []).append(pair["shared_fraction"])
                 for row in rows:
                     label = next((k for k, v in mesh.names.items() if v == row["structure"]), None)
-                    fractions = shared.get(label) if label is not None else \
-                        [p["shared_fraction"] for p in report["pairs"].values()]
+                    fractions = (
+                        shared.get(label)
+                        if label is not None
+                        else [p["shared_fraction"] for p in report["pairs"].values()]
+                    )
                     row["fe_shared_fraction"] = min(fractions) if fractions else ""
                 models = {}
                 if "stack" in settings["models"]:
@@ -198,8 +232,7 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
                     from .segments import segment_meshes
 
                     for name, segment in segment_meshes(mesh).items():
-                        models[name] = write_model(folder / name, segment, settings,
-                                                   f"{subject} {name}")
+                        models[name] = write_model(folder / name, segment, settings, f"{subject} {name}")
                 files_mb = round(sum(m["files_mb"] for m in models.values()), 3)
                 for row in rows:
                     row["fe_files_mb"] = files_mb
@@ -208,15 +241,19 @@ def fe_subject(subject: str, smoothed_folder: str | os.PathLike, fe_folder: str 
                 write_quality_csv(folder / "quality.csv", rows)
                 write_json(folder / "interfaces.json", report)
                 manifest.update(
-                    nodes=len(mesh.nodes), elements=len(mesh.elements),
+                    nodes=len(mesh.nodes),
+                    elements=len(mesh.elements),
                     assembly=assembly.records,
                     raw_fallback=assembly.records.get("raw_fallback", []),
-                    vertebra_contacts=[{"vertebrae": list(k), "coincident_nodes": n,
-                                        "note": "distinct nodes, not bonded"}
-                                       for k, n in assembly.vertebra_contacts.items()],
-                    seconds=round(time.perf_counter() - started, 3))
-                log.info("subject %s: FE mesh %d nodes, %d elements", subject,
-                         len(mesh.nodes), len(mesh.elements))
+                    vertebra_contacts=[
+                        {"vertebrae": list(k), "coincident_nodes": n, "note": "distinct nodes, not bonded"}
+                        for k, n in assembly.vertebra_contacts.items()
+                    ],
+                    seconds=round(time.perf_counter() - started, 3),
+                )
+                log.info(
+                    "subject %s: FE mesh %d nodes, %d elements", subject, len(mesh.nodes), len(mesh.elements)
+                )
         write_json(folder / MANIFEST, manifest)
     return manifest
 
@@ -238,12 +275,14 @@ def axial_stiffness_estimate(mesh, case, disc_modulus_mpa: float) -> dict:
         vertebrae = [v for d, v in mesh.pairs if d == label]
         if len(vertebrae) != 2:
             continue
-        centres = [mesh.nodes[np.unique(interface_faces(mesh, label, v)[0])].mean(0)
-                   for v in vertebrae]
+        centres = [mesh.nodes[np.unique(interface_faces(mesh, label, v)[0])].mean(0) for v in vertebrae]
         height = float(np.linalg.norm(centres[0] - centres[1]))
         volume = float(signed_volumes(mesh.nodes, mesh.elements[mesh.labels == label]).sum())
         area = volume / height
-        discs[label] = {"height_mm": height, "area_mm2": area,
-                        "stiffness_n_per_mm": disc_modulus_mpa * area / height}
+        discs[label] = {
+            "height_mm": height,
+            "area_mm2": area,
+            "stiffness_n_per_mm": disc_modulus_mpa * area / height,
+        }
         compliance += height / (disc_modulus_mpa * area)
     return {"discs": discs, "stiffness_n_per_mm": 1.0 / compliance if compliance else None}

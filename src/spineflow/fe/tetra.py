@@ -30,6 +30,7 @@ class TetGenRejected(AssemblyError):
         self.name = name
         super().__init__(message)
 
+
 DEFAULT_SWITCHES = "pq1.5/10YQ"
 
 
@@ -66,8 +67,9 @@ def signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
 
 
-def tetrahedralise_structure(vertices: np.ndarray, faces: np.ndarray, name: str,
-                             switches: str = DEFAULT_SWITCHES) -> tuple[np.ndarray, np.ndarray]:
+def tetrahedralise_structure(
+    vertices: np.ndarray, faces: np.ndarray, name: str, switches: str = DEFAULT_SWITCHES
+) -> tuple[np.ndarray, np.ndarray]:
     """TetGen one closed surface, keeping it (the switches must contain ``Y``).
 
     Returns (nodes (k, 3) float64 whose first len(vertices) rows are ``vertices`` exactly,
@@ -79,15 +81,16 @@ def tetrahedralise_structure(vertices: np.ndarray, faces: np.ndarray, name: str,
     if "Y" not in switches:
         raise ValueError(f"TetGen switches {switches!r} must contain Y (keep the surface)")
     try:
-        generator = tetgen.TetGen(np.ascontiguousarray(vertices, dtype=np.float64),
-                                  np.ascontiguousarray(faces, dtype=np.int32))
+        generator = tetgen.TetGen(
+            np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int32)
+        )
         result = generator.tetrahedralize(switches=switches)
     except Exception as error:  # TetGen reports through RuntimeError and friends
         raise TetGenRejected(name, f"{name}: TetGen failed: {str(error).splitlines()[0]}") from None
     nodes, tets = np.asarray(result[0], dtype=np.float64), np.asarray(result[1], dtype=np.int64)
     if len(tets) == 0:
         raise AssemblyError(f"{name}: TetGen produced no tetrahedra")
-    if len(nodes) < len(vertices) or not np.array_equal(nodes[:len(vertices)], vertices):
+    if len(nodes) < len(vertices) or not np.array_equal(nodes[: len(vertices)], vertices):
         raise AssemblyError(f"{name}: TetGen moved or dropped surface vertices")
     tets = tets[:, :4]
     flip = signed_volumes(nodes, tets) < 0
@@ -104,8 +107,9 @@ def _min_dihedral(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return min_dihedral_deg(nodes, tets)
 
 
-def peel_surface_slivers(nodes: np.ndarray, tets: np.ndarray, keep: np.ndarray,
-                         min_angle_deg: float = 10.0, rounds: int = 10) -> tuple[np.ndarray, int]:
+def peel_surface_slivers(
+    nodes: np.ndarray, tets: np.ndarray, keep: np.ndarray, min_angle_deg: float = 10.0, rounds: int = 10
+) -> tuple[np.ndarray, int]:
     """Remove flat tets lying on a structure's free surface.
 
     A sliver with two boundary faces sits on a surface edge that is slightly reflex (two
@@ -143,23 +147,31 @@ def peel_surface_slivers(nodes: np.ndarray, tets: np.ndarray, keep: np.ndarray,
             break
         boundary_keys = np.sort(keys[on_boundary])
         edges_b = faces[on_boundary]
-        edge_keys = np.unique(np.concatenate([_edge_key(edges_b[:, [0, 1]]),
-                                              _edge_key(edges_b[:, [1, 2]]),
-                                              _edge_key(edges_b[:, [2, 0]])]))
+        edge_keys = np.unique(
+            np.concatenate(
+                [_edge_key(edges_b[:, [0, 1]]), _edge_key(edges_b[:, [1, 2]]), _edge_key(edges_b[:, [2, 0]])]
+            )
+        )
         # per candidate: its two outer (boundary) and two inner face slots, vectorised
         slots = np.argsort(~boundary[two], axis=1, kind="stable")  # outer first, then inner
         face_nodes = np.array(_TET_FACES)
         cand = tets[two]
+
         def slot_keys(column):
             local = face_nodes[slots[:, column]]
             return _face_key(np.take_along_axis(cand, local, axis=1))
+
         outer = np.column_stack([slot_keys(0), slot_keys(1)])
         inner = np.column_stack([slot_keys(2), slot_keys(3)])
         # the inner faces' common edge joins the corners opposite the two outer faces
-        edge = np.column_stack([np.take_along_axis(cand, slots[:, [0]], axis=1),
-                                np.take_along_axis(cand, slots[:, [1]], axis=1)])
-        ok = ~np.isin(outer, keep).any(axis=1) & ~np.isin(inner, boundary_keys).any(axis=1) \
+        edge = np.column_stack(
+            [np.take_along_axis(cand, slots[:, [0]], axis=1), np.take_along_axis(cand, slots[:, [1]], axis=1)]
+        )
+        ok = (
+            ~np.isin(outer, keep).any(axis=1)
+            & ~np.isin(inner, boundary_keys).any(axis=1)
             & ~np.isin(_edge_key(edge), edge_keys)
+        )
         use_count = np.bincount(tets.ravel(), minlength=len(nodes))
         remove = np.zeros(len(tets), dtype=bool)
         touched = np.zeros(len(nodes), dtype=bool)
@@ -201,8 +213,9 @@ def _contact_keys(assembly: Assembly) -> dict[str, np.ndarray]:
     return result
 
 
-def tetrahedralise(assembly: Assembly, switches: str = DEFAULT_SWITCHES,
-                   order: int = 1, peel_below_deg: float | None = 10.0) -> TetMesh:
+def tetrahedralise(
+    assembly: Assembly, switches: str = DEFAULT_SWITCHES, order: int = 1, peel_below_deg: float | None = 10.0
+) -> TetMesh:
     """Mesh every structure of ``assembly`` and join them on the shared nodes.
 
     ``order`` 1 gives C3D4, 2 gives C3D10 (midside nodes shared along common edges).
@@ -217,13 +230,11 @@ def tetrahedralise(assembly: Assembly, switches: str = DEFAULT_SWITCHES,
     count = len(assembly.points)
     elements, labels, names, surfaces = [], [], {}, {}
     for name, surface in assembly.structures.items():
-        local_nodes, tets = tetrahedralise_structure(surface.vertices, surface.faces, name,
-                                                     switches)
+        local_nodes, tets = tetrahedralise_structure(surface.vertices, surface.faces, name, switches)
         if peel_below_deg:
             tets, _ = peel_surface_slivers(local_nodes, tets, contact[name], peel_below_deg)
-        mapping = np.concatenate([surface.nodes,
-                                  count + np.arange(len(local_nodes) - len(surface.nodes))])
-        node_blocks.append(local_nodes[len(surface.nodes):])
+        mapping = np.concatenate([surface.nodes, count + np.arange(len(local_nodes) - len(surface.nodes))])
+        node_blocks.append(local_nodes[len(surface.nodes) :])
         count += len(local_nodes) - len(surface.nodes)
         elements.append(mapping[tets])
         labels.append(np.full(len(tets), surface.label, dtype=np.int64))
@@ -231,8 +242,7 @@ def tetrahedralise(assembly: Assembly, switches: str = DEFAULT_SWITCHES,
         surfaces[name] = surface.nodes[surface.faces]
     nodes = np.concatenate(node_blocks)
     elements = np.concatenate(elements)
-    mesh = TetMesh(nodes, elements, np.concatenate(labels), names, surfaces,
-                   list(assembly.pairs))
+    mesh = TetMesh(nodes, elements, np.concatenate(labels), names, surfaces, list(assembly.pairs))
     return quadratic(mesh) if order == 2 else mesh
 
 
@@ -249,5 +259,6 @@ def quadratic(mesh: TetMesh) -> TetMesh:
     unique, inverse = np.unique(edges, axis=0, return_inverse=True)
     mid = len(mesh.nodes) + inverse.reshape(len(C3D10_EDGES), len(tets)).T
     nodes = np.concatenate([mesh.nodes, mesh.nodes[unique].mean(axis=1)])
-    return TetMesh(nodes, np.concatenate([tets, mid], axis=1), mesh.labels, mesh.names,
-                   mesh.surfaces, mesh.pairs)
+    return TetMesh(
+        nodes, np.concatenate([tets, mid], axis=1), mesh.labels, mesh.names, mesh.surfaces, mesh.pairs
+    )

@@ -40,8 +40,9 @@ def _write_text(path: Path, text: str) -> None:
 
 def _rows(values: np.ndarray, per_line: int = 16) -> str:
     values = np.asarray(values).ravel()
-    lines = [", ".join(str(int(v)) for v in values[i:i + per_line])
-             for i in range(0, len(values), per_line)]
+    lines = [
+        ", ".join(str(int(v)) for v in values[i : i + per_line]) for i in range(0, len(values), per_line)
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -62,12 +63,17 @@ def element_order(mesh: TetMesh) -> np.ndarray:
 def mesh_inp_text(mesh: TetMesh, subject: str = "") -> str:
     """The text of ``mesh.inp`` (1-based node and element ids)."""
     out = io.StringIO()
-    out.write(f"** spineflow FE mesh, subject {subject}: {len(mesh.nodes)} nodes, "
-              f"{len(mesh.elements)} {mesh.element_type} elements, world mm\n")
+    out.write(
+        f"** spineflow FE mesh, subject {subject}: {len(mesh.nodes)} nodes, "
+        f"{len(mesh.elements)} {mesh.element_type} elements, world mm\n"
+    )
     out.write("*NODE\n")
     ids = np.arange(1, len(mesh.nodes) + 1)
-    out.write("".join(f"{i}, {x:.13g}, {y:.13g}, {z:.13g}\n"
-                      for i, (x, y, z) in zip(ids.tolist(), mesh.nodes.tolist())))
+    out.write(
+        "".join(
+            f"{i}, {x:.13g}, {y:.13g}, {z:.13g}\n" for i, (x, y, z) in zip(ids.tolist(), mesh.nodes.tolist())
+        )
+    )
     order = element_order(mesh)
     number = np.empty(len(order), dtype=np.int64)
     number[order] = np.arange(1, len(order) + 1)
@@ -81,8 +87,12 @@ def mesh_inp_text(mesh: TetMesh, subject: str = "") -> str:
         out.write(f"*NSET, NSET=IFACE_{disc}_{vertebra}\n")
         out.write(_rows(np.unique(faces) + 1))
         out.write(f"*SURFACE, NAME=ENDPLATE_{vertebra}_{disc}, TYPE=ELEMENT\n")
-        out.write("".join(f"{e}, S{s}\n" for e, s in zip(number[owner[:, 0]].tolist(),
-                                                          _ABAQUS_FACE[owner[:, 1]].tolist())))
+        out.write(
+            "".join(
+                f"{e}, S{s}\n"
+                for e, s in zip(number[owner[:, 0]].tolist(), _ABAQUS_FACE[owner[:, 1]].tolist())
+            )
+        )
     return out.getvalue()
 
 
@@ -145,8 +155,9 @@ def load_case(mesh: TetMesh, force_n: float) -> LoadCase:
     if len(vertebrae) < 2:
         raise ValueError("no two vertebrae bonded through a disc: no stack to compress")
     loaded, fixed = vertebrae[0], vertebrae[-1]
-    nodes = {label: np.unique(mesh.elements[in_main & (mesh.labels == label), :4])
-             for label in (loaded, fixed)}
+    nodes = {
+        label: np.unique(mesh.elements[in_main & (mesh.labels == label), :4]) for label in (loaded, fixed)
+    }
     axis = mesh.nodes[nodes[loaded]].mean(0) - mesh.nodes[nodes[fixed]].mean(0)
     axis /= np.linalg.norm(axis)
     loaded_nodes = np.unique(mesh.elements[in_main & (mesh.labels == loaded)])
@@ -159,8 +170,9 @@ def load_case(mesh: TetMesh, force_n: float) -> LoadCase:
     return LoadCase(axis, fixed, loaded, float(force_n), fixed_nodes, loaded_nodes, held)
 
 
-def model_inp_text(mesh: TetMesh, case: LoadCase, materials: dict, subject: str = "",
-                   mesh_file: str = "mesh.inp") -> str:
+def model_inp_text(
+    mesh: TetMesh, case: LoadCase, materials: dict, subject: str = "", mesh_file: str = "mesh.inp"
+) -> str:
     """A ready-to-run CalculiX/Abaqus deck including ``mesh_file``.
 
     ``materials``: ``{"bone": {"youngs_modulus_mpa", "poisson_ratio", "source"},
@@ -168,38 +180,46 @@ def model_inp_text(mesh: TetMesh, case: LoadCase, materials: dict, subject: str 
     FIXED and displacements of set LOADED, in the .dat file.
     """
     out = io.StringIO()
-    out.write(f"** spineflow FE model, subject {subject}: linear static axial compression\n"
-              f"** units: mm, N, MPa. Stack axis (fixed -> loaded): "
-              f"{case.axis[0]:.6f} {case.axis[1]:.6f} {case.axis[2]:.6f}\n"
-              f"** fixed: {set_name(case.fixed)} (all nodes); loaded: {set_name(case.loaded)} "
-              f"(total force {case.force_n:g} N along -axis, equal per node)\n")
+    out.write(
+        f"** spineflow FE model, subject {subject}: linear static axial compression\n"
+        f"** units: mm, N, MPa. Stack axis (fixed -> loaded): "
+        f"{case.axis[0]:.6f} {case.axis[1]:.6f} {case.axis[2]:.6f}\n"
+        f"** fixed: {set_name(case.fixed)} (all nodes); loaded: {set_name(case.loaded)} "
+        f"(total force {case.force_n:g} N along -axis, equal per node)\n"
+    )
     if case.held:
-        out.write("** pieces not connected to the load path, all nodes fixed: "
-                  + ", ".join(case.held) + "\n")
+        out.write("** pieces not connected to the load path, all nodes fixed: " + ", ".join(case.held) + "\n")
     out.write(f"*INCLUDE, INPUT={mesh_file}\n")
     for key, name in (("bone", "BONE"), ("disc", "DISC")):
         material = materials[key]
         out.write(f"** {name}: {material.get('source', '')}\n")
-        out.write(f"*MATERIAL, NAME={name}\n*ELASTIC\n"
-                  f"{float(material['youngs_modulus_mpa'])!r}, "
-                  f"{float(material['poisson_ratio'])!r}\n")
+        out.write(
+            f"*MATERIAL, NAME={name}\n*ELASTIC\n"
+            f"{float(material['youngs_modulus_mpa'])!r}, "
+            f"{float(material['poisson_ratio'])!r}\n"
+        )
     for label in sorted(mesh.names):
-        out.write(f"*SOLID SECTION, ELSET={set_name(label)}, "
-                  f"MATERIAL={'DISC' if label >= 100 else 'BONE'}\n")
+        out.write(f"*SOLID SECTION, ELSET={set_name(label)}, MATERIAL={'DISC' if label >= 100 else 'BONE'}\n")
     fixed, loaded = case.fixed_nodes, case.loaded_nodes
     out.write("*NSET, NSET=FIXED\n" + _rows(fixed + 1))
     out.write("*NSET, NSET=LOADED\n" + _rows(loaded + 1))
     out.write("*BOUNDARY\nFIXED, 1, 3, 0.\n*STEP\n*STATIC\n*CLOAD\n")
     per_node = -case.axis * case.force_n / len(loaded)
-    out.write("".join(f"{n}, {d + 1}, {float(per_node[d]):.13g}\n"
-                      for n in (loaded + 1).tolist() for d in range(3)))
-    out.write("*NODE PRINT, NSET=FIXED, TOTALS=ONLY\nRF\n"
-              "*NODE PRINT, NSET=LOADED\nU\n*END STEP\n")
+    out.write(
+        "".join(f"{n}, {d + 1}, {float(per_node[d]):.13g}\n" for n in (loaded + 1).tolist() for d in range(3))
+    )
+    out.write("*NODE PRINT, NSET=FIXED, TOTALS=ONLY\nRF\n*NODE PRINT, NSET=LOADED\nU\n*END STEP\n")
     return out.getvalue()
 
 
-def write_model_inp(path: str | os.PathLike, mesh: TetMesh, case: LoadCase, materials: dict,
-                    subject: str = "", mesh_file: str = "mesh.inp") -> None:
+def write_model_inp(
+    path: str | os.PathLike,
+    mesh: TetMesh,
+    case: LoadCase,
+    materials: dict,
+    subject: str = "",
+    mesh_file: str = "mesh.inp",
+) -> None:
     _write_text(Path(path), model_inp_text(mesh, case, materials, subject, mesh_file))
 
 
@@ -209,7 +229,8 @@ def write_vtu(path: str | os.PathLike, mesh: TetMesh) -> None:
 
     # VTK's quadratic tet has Abaqus' C3D10 node order (edges 01, 12, 20, 03, 13, 23)
     kind = "tetra" if mesh.elements.shape[1] == 4 else "tetra10"
-    data = meshio.Mesh(mesh.nodes, [(kind, mesh.elements)],
-                       cell_data={"label": [mesh.labels.astype(np.int32)]})
+    data = meshio.Mesh(
+        mesh.nodes, [(kind, mesh.elements)], cell_data={"label": [mesh.labels.astype(np.int32)]}
+    )
     with atomic.atomic_file(path, suffix=".vtu") as temporary:  # meshio picks its writer by suffix
         meshio.write(str(temporary), data, file_format="vtu")

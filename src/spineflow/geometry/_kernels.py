@@ -46,8 +46,10 @@ def _ensure_cache_dir() -> None:
     if _writable(here / "__pycache__") or (not (here / "__pycache__").exists() and _writable(here)):
         return
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    for folder in (base / "spineflow" / "numba",
-                   Path(tempfile.gettempdir()) / f"spineflow-numba-{os.getuid()}"):
+    for folder in (
+        base / "spineflow" / "numba",
+        Path(tempfile.gettempdir()) / f"spineflow-numba-{os.getuid()}",
+    ):
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError:
@@ -181,9 +183,14 @@ def einsum_order_matches() -> bool:
     return _EINSUM_ORDER
 
 
-def quadric_normal_equations(vertices: np.ndarray, neighbour: np.ndarray, counts: np.ndarray,
-                             tangent_u: np.ndarray, tangent_v: np.ndarray, normals: np.ndarray
-                             ) -> tuple[np.ndarray, np.ndarray]:
+def quadric_normal_equations(
+    vertices: np.ndarray,
+    neighbour: np.ndarray,
+    counts: np.ndarray,
+    tangent_u: np.ndarray,
+    tangent_v: np.ndarray,
+    normals: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Normal equations of the height-function quadric fit of every vertex.
 
     Parameters
@@ -270,8 +277,11 @@ def _off_plane(vertices, faces, normals, f, g, size):
         corner = faces[g, q]
         if corner == a or corner == b or corner == c:
             continue
-        d = (nx * (vertices[corner, 0] - vertices[a, 0]) + ny * (vertices[corner, 1] - vertices[a, 1])
-             + nz * (vertices[corner, 2] - vertices[a, 2]))
+        d = (
+            nx * (vertices[corner, 0] - vertices[a, 0])
+            + ny * (vertices[corner, 1] - vertices[a, 1])
+            + nz * (vertices[corner, 2] - vertices[a, 2])
+        )
         if d > margin:
             above += 1
         elif d < -margin:
@@ -301,8 +311,7 @@ def _edges_may_cross(vertices, faces, one, other):
 def _pair_may_cross(vertices, faces, normals, f, g, size):
     """Loose test of ``spineflow.qc.metrics._faces_intersect`` for faces f, g whose boxes
     overlap and that share at most one vertex; ``size`` is their joint extent in mm."""
-    if _off_plane(vertices, faces, normals, f, g, size) or \
-            _off_plane(vertices, faces, normals, g, f, size):
+    if _off_plane(vertices, faces, normals, f, g, size) or _off_plane(vertices, faces, normals, g, f, size):
         return False
     return _edges_may_cross(vertices, faces, f, g) or _edges_may_cross(vertices, faces, g, f)
 
@@ -383,8 +392,7 @@ def _cell_lists(first, last, shape):
 
 
 @numba.njit(cache=True, nogil=True)
-def _candidate_pairs(vertices, faces, normals, low, high, shape, first_cell, entry_face,
-                     entry_start):
+def _candidate_pairs(vertices, faces, normals, low, high, shape, first_cell, entry_face, entry_start):
     found = np.empty((16, 2), dtype=np.int64)
     count = 0
     n_cells = len(entry_start) - 1
@@ -414,15 +422,16 @@ def _candidate_pairs(vertices, faces, normals, low, high, shape, first_cell, ent
                     continue  # every edge of both touches a shared vertex: never a crossing
                 # report the pair only in the cell holding the low corner of the boxes' overlap
                 # (floor is monotonic: that corner's cell is the larger of the first cells)
-                home = (max(first_cell[f, 0], first_cell[g, 0]) == ix
-                        and max(first_cell[f, 1], first_cell[g, 1]) == iy
-                        and max(first_cell[f, 2], first_cell[g, 2]) == iz)
+                home = (
+                    max(first_cell[f, 0], first_cell[g, 0]) == ix
+                    and max(first_cell[f, 1], first_cell[g, 1]) == iy
+                    and max(first_cell[f, 2], first_cell[g, 2]) == iz
+                )
                 if not home:
                     continue
                 size = 0.0
                 for axis in range(3):
-                    size = max(size, max(high[f, axis], high[g, axis])
-                               - min(low[f, axis], low[g, axis]))
+                    size = max(size, max(high[f, axis], high[g, axis]) - min(low[f, axis], low[g, axis]))
                 if _pair_may_cross(vertices, faces, normals, f, g, size):
                     if count == len(found):
                         grown = np.empty((2 * len(found), 2), dtype=np.int64)
@@ -468,8 +477,9 @@ def _crossing_pairs(vertices, faces, cell_factor):
                 break
         cell *= 2.0
     entry_face, entry_start = _cell_lists(first_cell, last_cell, shape)
-    return _candidate_pairs(vertices, faces, _face_normals(vertices, faces), low, high, shape,
-                            first_cell, entry_face, entry_start)
+    return _candidate_pairs(
+        vertices, faces, _face_normals(vertices, faces), low, high, shape, first_cell, entry_face, entry_start
+    )
 
 
 def crossing_candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

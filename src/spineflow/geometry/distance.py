@@ -49,8 +49,10 @@ class SurfaceIndex:
         o3d = open3d()
 
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(self.query_points(self.mesh.vertices)),
-                            o3d.core.Tensor(np.ascontiguousarray(self.mesh.faces, dtype=np.uint32)))
+        scene.add_triangles(
+            o3d.core.Tensor(self.query_points(self.mesh.vertices)),
+            o3d.core.Tensor(np.ascontiguousarray(self.mesh.faces, dtype=np.uint32)),
+        )
         return scene
 
     @cached_property
@@ -69,14 +71,16 @@ class SurfaceIndex:
 
     def query_points(self, points: np.ndarray) -> np.ndarray:
         """(k, 3) float32 ``points`` (world mm) in the scene's frame."""
-        return np.ascontiguousarray(np.asarray(points, dtype=np.float64) - self.origin_mm,
-                                    dtype=np.float32)
+        return np.ascontiguousarray(np.asarray(points, dtype=np.float64) - self.origin_mm, dtype=np.float32)
 
     def in_query_box(self, query: np.ndarray) -> np.ndarray:
         """(k,) bool: scene-frame ``query`` points (from :meth:`query_points`) within
         :data:`BOX_MARGIN_MM` of the bounding box; only these can be inside the mesh."""
-        return in_box(query, self.lower_mm - self.origin_mm - BOX_MARGIN_MM,
-                      self.upper_mm - self.origin_mm + BOX_MARGIN_MM)
+        return in_box(
+            query,
+            self.lower_mm - self.origin_mm - BOX_MARGIN_MM,
+            self.upper_mm - self.origin_mm + BOX_MARGIN_MM,
+        )
 
 
 def as_index(surface: SurfaceMesh | SurfaceIndex) -> SurfaceIndex:
@@ -94,8 +98,9 @@ def in_box(points: np.ndarray, lower_mm: np.ndarray, upper_mm: np.ndarray) -> np
     return inside
 
 
-def in_bounding_box(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex,
-                    margin_mm: float = BOX_MARGIN_MM) -> np.ndarray:
+def in_bounding_box(
+    points: np.ndarray, surface: SurfaceMesh | SurfaceIndex, margin_mm: float = BOX_MARGIN_MM
+) -> np.ndarray:
     """(k,) bool: ``points`` (k, 3) within ``margin_mm`` of the bounding box of ``surface``;
     only these can be inside it."""
     index = as_index(surface)
@@ -110,8 +115,9 @@ def box_distance(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex) -> np.
     return np.linalg.norm(np.maximum(np.maximum(low - points, 0.0), points - high), axis=1)
 
 
-def surface_distance(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex,
-                     signed: bool = False) -> np.ndarray:
+def surface_distance(
+    points: np.ndarray, surface: SurfaceMesh | SurfaceIndex, signed: bool = False
+) -> np.ndarray:
     """(k,) point-to-surface distance in mm from ``points`` (k, 3) to ``surface``.
 
     With ``signed``, points inside the (closed) mesh get negative values (open3d's ray-
@@ -130,8 +136,10 @@ def surface_distance(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex,
         return index.scene.compute_distance(o3d.core.Tensor(query)).numpy().astype(np.float64)
     boxed = index.in_query_box(query)
     distance = np.empty(len(query))
-    for which, ask in ((~boxed, index.scene.compute_distance),
-                       (boxed, lambda p: index.scene.compute_signed_distance(p, nsamples=3))):
+    for which, ask in (
+        (~boxed, index.scene.compute_distance),
+        (boxed, lambda p: index.scene.compute_signed_distance(p, nsamples=3)),
+    ):
         if which.any():
             distance[which] = ask(o3d.core.Tensor(query[which])).numpy()
     return distance
@@ -161,8 +169,9 @@ def closest_points(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex) -> n
     return answer["points"].numpy().astype(np.float64) + index.origin_mm
 
 
-def nearest_surface_vertex(points: np.ndarray, surface: SurfaceMesh | SurfaceIndex
-                           ) -> tuple[np.ndarray, np.ndarray]:
+def nearest_surface_vertex(
+    points: np.ndarray, surface: SurfaceMesh | SurfaceIndex
+) -> tuple[np.ndarray, np.ndarray]:
     """Distance (k,) in mm from ``points`` (k, 3) to the surface, and index (k,) of the
     corner of the nearest triangle closest to the nearest surface point."""
     o3d = open3d()

@@ -7,8 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def segments_cross_triangles(s0: np.ndarray, s1: np.ndarray, a: np.ndarray, b: np.ndarray,
-                              c: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+def segments_cross_triangles(
+    s0: np.ndarray, s1: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray, eps: float = 1e-9
+) -> np.ndarray:
     """(k,) bool: segment s0-s1 crosses triangle abc at a point strictly inside both.
 
     Segments parallel to the triangle's plane never cross (coplanar contact is not counted).
@@ -28,8 +29,9 @@ def segments_cross_triangles(s0: np.ndarray, s1: np.ndarray, a: np.ndarray, b: n
     return crossing & (u > eps) & (v > eps) & (w > eps) & (t > eps) & (t < 1 - eps)
 
 
-def faces_intersect(vertices: np.ndarray, faces: np.ndarray, first: np.ndarray,
-                     second: np.ndarray) -> np.ndarray:
+def faces_intersect(
+    vertices: np.ndarray, faces: np.ndarray, first: np.ndarray, second: np.ndarray
+) -> np.ndarray:
     """(k,) bool: faces ``first[i]`` and ``second[i]`` cross (an edge through the other face).
 
     Edges at a vertex the two faces share are skipped, so faces meeting at a vertex or an edge
@@ -39,14 +41,17 @@ def faces_intersect(vertices: np.ndarray, faces: np.ndarray, first: np.ndarray,
     for one, other in ((first, second), (second, first)):
         for k in range(3):
             start, end = faces[one, k], faces[one, (k + 1) % 3]
-            shared = (start[:, None] == faces[other]).any(axis=1) | \
-                     (end[:, None] == faces[other]).any(axis=1)
+            shared = (start[:, None] == faces[other]).any(axis=1) | (end[:, None] == faces[other]).any(axis=1)
             test = ~shared & ~result
             if not test.any():
                 continue
             index = np.flatnonzero(test)
             tri = faces[other[index]]
             result[index] |= segments_cross_triangles(
-                vertices[start[index]], vertices[end[index]],
-                vertices[tri[:, 0]], vertices[tri[:, 1]], vertices[tri[:, 2]])
+                vertices[start[index]],
+                vertices[end[index]],
+                vertices[tri[:, 0]],
+                vertices[tri[:, 1]],
+                vertices[tri[:, 2]],
+            )
     return result

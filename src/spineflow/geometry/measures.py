@@ -28,15 +28,18 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) / 6.0)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray,
-                   per_face: np.ndarray | None = None) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, per_face: np.ndarray | None = None) -> np.ndarray:
     """(n, 3) area-weighted unit vertex normals; zero for a vertex without area.
 
     ``per_face`` is ``face_normals(vertices, faces)`` when already computed."""
     per_face = face_normals(vertices, faces) if per_face is None else per_face
     corners = np.asarray(faces).ravel()
-    normals = np.column_stack([np.bincount(corners, weights=np.repeat(per_face[:, axis], 3),
-                                           minlength=len(vertices)) for axis in range(3)])
+    normals = np.column_stack(
+        [
+            np.bincount(corners, weights=np.repeat(per_face[:, axis], 3), minlength=len(vertices))
+            for axis in range(3)
+        ]
+    )
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
 
@@ -46,9 +49,13 @@ def zero_area_mask(areas_mm2: np.ndarray) -> np.ndarray:
     return np.asarray(areas_mm2) <= ZERO_AREA_MM2
 
 
-def flipped_face_mask(reference_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                      reference_normals: np.ndarray | None = None,
-                      normals: np.ndarray | None = None) -> np.ndarray:
+def flipped_face_mask(
+    reference_vertices: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    reference_normals: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+) -> np.ndarray:
     """(m,) bool: faces whose normal points against the same face's normal at the reference
     positions (e.g. smoothed against raw; same ``faces``). Zero-area faces do not count.
 
@@ -61,9 +68,13 @@ def flipped_face_mask(reference_vertices: np.ndarray, vertices: np.ndarray, face
     return np.einsum("ij,ij->i", normals, reference_normals) < 0
 
 
-def turned_face_mask(reference_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                     min_area_ratio: float = 0.0,
-                     reference_normals: np.ndarray | None = None) -> np.ndarray:
+def turned_face_mask(
+    reference_vertices: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    min_area_ratio: float = 0.0,
+    reference_normals: np.ndarray | None = None,
+) -> np.ndarray:
     """(m,) bool: faces turned over or collapsed against the reference positions.
 
     A face counts where ``dot(n_ref, n) <= min_area_ratio * |n_ref|^2`` (``n`` the area
@@ -73,5 +84,6 @@ def turned_face_mask(reference_vertices: np.ndarray, vertices: np.ndarray, faces
     """
     if reference_normals is None:
         reference_normals = face_normals(reference_vertices, faces)
-    return (np.einsum("ij,ij->i", reference_normals, face_normals(vertices, faces))
-            <= min_area_ratio * np.einsum("ij,ij->i", reference_normals, reference_normals))
+    return np.einsum(
+        "ij,ij->i", reference_normals, face_normals(vertices, faces)
+    ) <= min_area_ratio * np.einsum("ij,ij->i", reference_normals, reference_normals)

@@ -17,9 +17,10 @@ def face_edge_counts(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     """Symmetric (n, n) CSR: entry (a, b) counts the faces that hold the edge a-b."""
     faces = np.asarray(faces, dtype=np.int64)
     start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    return sp.csr_matrix((np.ones(2 * len(start)), (np.concatenate([start, end]),
-                                                     np.concatenate([end, start]))),
-                         shape=(n_vertices, n_vertices))  # duplicate face edges add up
+    return sp.csr_matrix(
+        (np.ones(2 * len(start)), (np.concatenate([start, end]), np.concatenate([end, start]))),
+        shape=(n_vertices, n_vertices),
+    )  # duplicate face edges add up
 
 
 def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
@@ -54,9 +55,15 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
     faces = np.asarray(faces, dtype=np.int64)
     m = len(faces)
     if m == 0:
-        return {"boundary_edges": 0, "nonmanifold_edges": 0, "inconsistent_edges": 0,
-                "nonmanifold_vertices": 0, "components": 0, "watertight": False,
-                "manifold": False}
+        return {
+            "boundary_edges": 0,
+            "nonmanifold_edges": 0,
+            "inconsistent_edges": 0,
+            "nonmanifold_vertices": 0,
+            "components": 0,
+            "watertight": False,
+            "manifold": False,
+        }
     n = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
     directed = directed_edges(faces)
     lo, hi = directed.min(axis=1), directed.max(axis=1)
@@ -76,19 +83,28 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
     # face is that face's first corner with it.
     face_of = np.arange(3 * m) % m
     f1, f2 = face_of[first], face_of[second]
-    k = np.stack([np.zeros(m, dtype=np.int64),
-                  np.where(faces[:, 1] == faces[:, 0], 0, 1),
-                  np.where(faces[:, 2] == faces[:, 0], 0, np.where(faces[:, 2] == faces[:, 1], 1, 2))],
-                 axis=1)
+    k = np.stack(
+        [
+            np.zeros(m, dtype=np.int64),
+            np.where(faces[:, 1] == faces[:, 0], 0, 1),
+            np.where(faces[:, 2] == faces[:, 0], 0, np.where(faces[:, 2] == faces[:, 1], 1, 2)),
+        ],
+        axis=1,
+    )
     corner = 3 * np.arange(m)[:, None] + k  # (m, 3) corner id of each face's vertex
     start_corner = corner.T.reshape(-1)  # of each directed edge's start (edge e of face e % m)
     end_corner = corner[:, [1, 2, 0]].T.reshape(-1)
     same_start = directed[first, 0] == directed[second, 0]
-    links = np.concatenate([
-        np.stack([start_corner[first],
-                  np.where(same_start, start_corner[second], end_corner[second])], axis=1),
-        np.stack([end_corner[first],
-                  np.where(same_start, end_corner[second], start_corner[second])], axis=1)])
+    links = np.concatenate(
+        [
+            np.stack(
+                [start_corner[first], np.where(same_start, start_corner[second], end_corner[second])], axis=1
+            ),
+            np.stack(
+                [end_corner[first], np.where(same_start, end_corner[second], start_corner[second])], axis=1
+            ),
+        ]
+    )
     graph = sp.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
     _, corner_group = connected_components(graph, directed=False)
     inconsistent = int(np.sum(same_start))
@@ -98,8 +114,7 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
     fans_per_vertex = np.bincount(vertex_of_group, minlength=n)
     nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
 
-    face_graph = sp.coo_matrix((np.ones(len(first)), (f1, f2)),
-                                   shape=(m, m))
+    face_graph = sp.coo_matrix((np.ones(len(first)), (f1, f2)), shape=(m, m))
     components = int(connected_components(face_graph, directed=False)[0])
     return {
         "boundary_edges": boundary,
@@ -119,13 +134,10 @@ def merged_edge_counts(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, in
     (two corners at one point) are dropped, and the rest must still close.
     """
     merged = coordinate_groups(vertices)[0][faces]
-    keep = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & \
-           (merged[:, 2] != merged[:, 0])
+    keep = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & (merged[:, 2] != merged[:, 0])
     merged = merged[keep]
-    edges = np.sort(np.concatenate([merged[:, [0, 1]], merged[:, [1, 2]], merged[:, [2, 0]]]),
-                    axis=1)
-    _, counts = np.unique(edges[:, 0] * (int(merged.max(initial=0)) + 1) + edges[:, 1],
-                          return_counts=True)
+    edges = np.sort(np.concatenate([merged[:, [0, 1]], merged[:, [1, 2]], merged[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges[:, 0] * (int(merged.max(initial=0)) + 1) + edges[:, 1], return_counts=True)
     return int((counts == 1).sum()), int((counts > 2).sum())
 
 
@@ -149,5 +161,8 @@ def closed_and_oriented(faces: np.ndarray) -> bool:
     # stable: merge sort, faster than quicksort on the sorted runs that face lists have
     directed = np.sort(start * size + end, kind="stable")
     # each directed edge once, none from a vertex to itself, and the reversed edges the same set
-    return bool(np.all(directed[1:] != directed[:-1]) and np.all(start != end)
-                and np.array_equal(np.sort(end * size + start, kind="stable"), directed))
+    return bool(
+        np.all(directed[1:] != directed[:-1])
+        and np.all(start != end)
+        and np.array_equal(np.sort(end * size + start, kind="stable"), directed)
+    )

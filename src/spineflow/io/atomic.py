@@ -54,8 +54,9 @@ def temporary_sibling(path: str | os.PathLike, suffix: str = "") -> Path:
     (``.nii.gz`` makes nibabel compress). The caller renames or removes it.
     """
     path = Path(path)
-    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX + suffix,
-                                    dir=path.parent)
+    handle, name = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX + suffix, dir=path.parent
+    )
     try:
         os.fchmod(handle, file_mode())
     finally:
@@ -117,15 +118,15 @@ def atomic_folder(final: str | os.PathLike) -> Iterator[Path]:
     if (final.exists() or final.is_symlink()) and not final.is_dir():
         raise NotADirectoryError(f"{final} is a file, not a folder: move it away")
     remove_stale_temporaries(final)
-    temporary = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=TEMPORARY_SUFFIX,
-                                      dir=final.parent))
+    temporary = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=TEMPORARY_SUFFIX, dir=final.parent))
     old: Path | None = None
     try:
         os.chmod(temporary, folder_mode())
         yield temporary
         if final.exists() or final.is_symlink():
-            old = Path(tempfile.mkdtemp(prefix=f".{final.name}.old.", suffix=TEMPORARY_SUFFIX,
-                                        dir=final.parent))
+            old = Path(
+                tempfile.mkdtemp(prefix=f".{final.name}.old.", suffix=TEMPORARY_SUFFIX, dir=final.parent)
+            )
             os.replace(final, old / final.name)
         try:
             os.replace(temporary, final)

@@ -18,8 +18,16 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMES = ("spineps", "verse", "totalsegmentator", "totalsegmentator_vertebrae_mr",
-           "totalsegmentator_total_mr", "totalspineseg", "totalspineseg_legacy", "binary")
+SCHEMES = (
+    "spineps",
+    "verse",
+    "totalsegmentator",
+    "totalsegmentator_vertebrae_mr",
+    "totalsegmentator_total_mr",
+    "totalspineseg",
+    "totalspineseg_legacy",
+    "binary",
+)
 ENDPLATE_POLICIES = ("disc", "vertebra", "ignore")
 
 VERTEBRA_LABELS = frozenset(range(1, 29))
@@ -31,13 +39,27 @@ ENDPLATE_LABELS = frozenset(200 + x for x in VERTEBRA_LABELS)
 CRANIOCAUDAL_ORDER = tuple(list(range(1, 20)) + [28] + list(range(20, 28)))
 TRANSITIONAL_LABELS = frozenset({25, 28})  # L6 and T13: most spines have neither
 
-LEVEL_NAMES = {**{i: f"C{i}" for i in range(1, 8)}, **{i + 7: f"T{i}" for i in range(1, 13)},
-               **{i + 19: f"L{i}" for i in range(1, 7)}, 26: "S1", 27: "Co", 28: "T13"}
+LEVEL_NAMES = {
+    **{i: f"C{i}" for i in range(1, 8)},
+    **{i + 7: f"T{i}" for i in range(1, 13)},
+    **{i + 19: f"L{i}" for i in range(1, 7)},
+    26: "S1",
+    27: "Co",
+    28: "T13",
+}
 
 # TotalSegmentator v2 "total" task class ids -> SPINEPS/VerSe vertebra labels.
-TOTALSEGMENTATOR_VERTEBRAE = {25: 26, 26: 26, 27: 24, 28: 23, 29: 22, 30: 21, 31: 20,
-                              **{32 + i: 19 - i for i in range(12)},   # T12..T1 -> 19..8
-                              **{44 + i: 7 - i for i in range(7)}}     # C7..C1 -> 7..1
+TOTALSEGMENTATOR_VERTEBRAE = {
+    25: 26,
+    26: 26,
+    27: 24,
+    28: 23,
+    29: 22,
+    30: 21,
+    31: 20,
+    **{32 + i: 19 - i for i in range(12)},  # T12..T1 -> 19..8
+    **{44 + i: 7 - i for i in range(7)},
+}  # C7..C1 -> 7..1
 TOTALSEGMENTATOR_DISC_CLASS = 2  # "vertebrae_body" task: 1 = body, 2 = disc
 
 # TotalSegmentator "vertebrae_mr" task (totalsegmentator/map_to_binary.py): 1 sacrum,
@@ -49,16 +71,26 @@ TOTALSEGMENTATOR_TOTAL_MR_DISC_CLASS = 20
 # TotalSpineSeg (neuropoly/totalspineseg README, "List of Classes"): vertebrae 11-17 C1-C7,
 # 21-32 T1-T12, 41-45 L1-L5, 50 sacrum; discs 63-67 C2-C3..C6-C7, 71 C7-T1, 72-82
 # T1-T2..T11-T12, 91 T12-L1, 92-95 L1-L2..L4-L5, 100 L5-S; 1 spinal cord, 2 canal.
-TOTALSPINESEG = {**{11 + i: 1 + i for i in range(7)}, **{21 + i: 8 + i for i in range(12)},
-                 **{41 + i: 20 + i for i in range(5)}, 50: 26,
-                 **{63 + i: 102 + i for i in range(5)}, 71: 107,
-                 **{72 + i: 108 + i for i in range(11)}, 91: 119,
-                 **{92 + i: 120 + i for i in range(4)}, 100: 124}
+TOTALSPINESEG = {
+    **{11 + i: 1 + i for i in range(7)},
+    **{21 + i: 8 + i for i in range(12)},
+    **{41 + i: 20 + i for i in range(5)},
+    50: 26,
+    **{63 + i: 102 + i for i in range(5)},
+    71: 107,
+    **{72 + i: 108 + i for i in range(11)},
+    91: 119,
+    **{92 + i: 120 + i for i in range(4)},
+    100: 124,
+}
 TOTALSPINESEG_IGNORED = frozenset({1, 2})
 # The earlier TotalSpineSeg release (TotalSegmentator v1 vertebra numbering): vertebrae
 # 18 L5 .. 41 C1, 92 sacrum, 200 cord, 201 canal, discs 202 L5-S .. 224 C2-C3.
-TOTALSPINESEG_LEGACY = {**{18 + i: 24 - i for i in range(24)}, 92: 26,
-                        **{202 + i: 124 - i for i in range(23)}}
+TOTALSPINESEG_LEGACY = {
+    **{18 + i: 24 - i for i in range(24)},
+    92: 26,
+    **{202 + i: 124 - i for i in range(23)},
+}
 TOTALSPINESEG_LEGACY_IGNORED = frozenset({200, 201})
 
 LEVEL_LABELS = {name.upper(): label for label, name in LEVEL_NAMES.items()}
@@ -72,8 +104,8 @@ def parse_level(text: str | int) -> int:
         return int(value)
     if value in LEVEL_LABELS:
         return LEVEL_LABELS[value]
-    raise ValueError(f"{str(text)!r} is not a vertebra level (C1-C7, T1-T13, L1-L6, S1, Co "
-                     "or a label 1-28)")
+    raise ValueError(f"{str(text)!r} is not a vertebra level (C1-C7, T1-T13, L1-L6, S1, Co or a label 1-28)")
+
 
 # Header sanity: voxel edge lengths (mm) from the affine must lie in this range and agree
 # with the header's pixdim within this relative tolerance.
@@ -81,10 +113,25 @@ VOXEL_SIZE_RANGE_MM = (0.01, 50.0)
 VOXEL_SIZE_TOLERANCE = 0.01
 # OSError numbers that mean the machine, not the file, failed: re-raised, never blamed on
 # the input (see spineflow.stage's failure classes).
-ENVIRONMENT_ERRNOS = frozenset({errno.EIO, errno.ENOSPC, errno.EDQUOT, errno.ENOMEM,
-                                errno.ESTALE, errno.ETIMEDOUT, errno.EAGAIN, errno.EINTR,
-                                errno.ENFILE, errno.EMFILE, errno.ENOLCK, errno.ECONNRESET,
-                                errno.EREMOTEIO, errno.ENOTCONN, errno.EHOSTDOWN})
+ENVIRONMENT_ERRNOS = frozenset(
+    {
+        errno.EIO,
+        errno.ENOSPC,
+        errno.EDQUOT,
+        errno.ENOMEM,
+        errno.ESTALE,
+        errno.ETIMEDOUT,
+        errno.EAGAIN,
+        errno.EINTR,
+        errno.ENFILE,
+        errno.EMFILE,
+        errno.ENOLCK,
+        errno.ECONNRESET,
+        errno.EREMOTEIO,
+        errno.ENOTCONN,
+        errno.EHOSTDOWN,
+    }
+)
 
 
 class SubjectInputError(ValueError):
@@ -113,8 +160,7 @@ class LabelMap:
     affine: np.ndarray
     scheme: str
     notes: list[str] = field(default_factory=list)
-    _regions: list[tuple[slice, ...] | None] | None = field(default=None, repr=False,
-                                                             compare=False)
+    _regions: list[tuple[slice, ...] | None] | None = field(default=None, repr=False, compare=False)
 
     @property
     def spacing_mm(self) -> np.ndarray:
@@ -143,8 +189,7 @@ def label_regions(labels: np.ndarray) -> list[tuple[slice, ...] | None]:
     from scipy import ndimage  # imported by the stages that read or label volumes
 
     if labels.flags.f_contiguous and not labels.flags.c_contiguous:
-        return [None if region is None else region[::-1]
-                for region in ndimage.find_objects(labels.T)]
+        return [None if region is None else region[::-1] for region in ndimage.find_objects(labels.T)]
     return ndimage.find_objects(labels)
 
 
@@ -215,8 +260,7 @@ def vertebra_below(label: int, present: Collection[int] | None = None) -> int | 
     return _step(label, +1, present)
 
 
-def disc_neighbours(disc_label: int, present: Collection[int] | None = None
-                    ) -> tuple[int, int | None]:
+def disc_neighbours(disc_label: int, present: Collection[int] | None = None) -> tuple[int, int | None]:
     """(vertebra above, vertebra below) of disc ``100 + X``: X and the next caudal vertebra
     (T13 and L6 only if in ``present``, the subject's vertebra labels)."""
     above = disc_label - 100
@@ -247,12 +291,12 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
     if len(shape) > 3 and all(s == 1 for s in shape[3:]):
         shape = shape[:3]
     if len(shape) != 3:
-        raise SubjectInputError(subject, path, f"image is {len(image.shape)}-D {image.shape}, "
-                                               "expected a 3-D label map")
+        raise SubjectInputError(
+            subject, path, f"image is {len(image.shape)}-D {image.shape}, expected a 3-D label map"
+        )
     zooms = _stored_spacing(path, image)
     if not np.all(np.isfinite(zooms)) or np.any(zooms <= 0):
-        raise SubjectInputError(subject, path, f"voxel spacing {zooms.tolist()} is not positive "
-                                               "and finite")
+        raise SubjectInputError(subject, path, f"voxel spacing {zooms.tolist()} is not positive and finite")
     affine = np.asarray(image.affine, dtype=np.float64)
     if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
         raise SubjectInputError(subject, path, "affine is singular or not finite")
@@ -269,14 +313,16 @@ def read_nifti(path: str | os.PathLike, subject: str | None = None) -> tuple[np.
         bad = rounded != data
         if bad.any():
             examples = np.unique(data[bad])[:5].tolist()
-            raise SubjectInputError(subject, path, f"labels are not integral ({int(bad.sum())} "
-                                                   f"voxels, e.g. {examples})")
+            raise SubjectInputError(
+                subject, path, f"labels are not integral ({int(bad.sum())} voxels, e.g. {examples})"
+            )
         data = rounded
     elif data.dtype.kind not in "iub":
         raise SubjectInputError(subject, path, f"unsupported voxel type {data.dtype}")
     if data.size and (data.min() < 0 or data.max() > 32767):
-        raise SubjectInputError(subject, path, f"labels outside 0..32767 "
-                                               f"(min {data.min()}, max {data.max()})")
+        raise SubjectInputError(
+            subject, path, f"labels outside 0..32767 (min {data.min()}, max {data.max()})"
+        )
     return data.astype(np.int16), affine
 
 
@@ -287,20 +333,22 @@ def _check_regular_file(path: Path, subject: str | None) -> None:
     except FileNotFoundError:
         raise SubjectInputError(subject, path, "file does not exist") from None
     except NotADirectoryError:
-        raise SubjectInputError(subject, path, "file does not exist (a parent of it is a "
-                                               "file, not a folder)") from None
+        raise SubjectInputError(
+            subject, path, "file does not exist (a parent of it is a file, not a folder)"
+        ) from None
     except PermissionError:
-        raise SubjectInputError(subject, path, "cannot be read: permission denied on its "
-                                               "folder") from None
+        raise SubjectInputError(subject, path, "cannot be read: permission denied on its folder") from None
     try:
         target = path.stat()
     except FileNotFoundError:
-        raise SubjectInputError(subject, path, f"dangling symbolic link (to "
-                                               f"{os.readlink(path)}, which does not exist)") from None
+        raise SubjectInputError(
+            subject, path, f"dangling symbolic link (to {os.readlink(path)}, which does not exist)"
+        ) from None
     except OSError as error:
         if error.errno == errno.ELOOP:
-            raise SubjectInputError(subject, path, "symbolic link loop (the link resolves to "
-                                                   "itself)") from None
+            raise SubjectInputError(
+                subject, path, "symbolic link loop (the link resolves to itself)"
+            ) from None
         _reraise_environmental(error)
         raise SubjectInputError(subject, path, f"cannot be read ({error.strerror})") from None
     kind = target.st_mode
@@ -309,9 +357,17 @@ def _check_regular_file(path: Path, subject: str | None) -> None:
             raise SubjectInputError(subject, path, "cannot be read: permission denied")
         return
     via = " (through a symbolic link)" if stat.S_ISLNK(link.st_mode) else ""
-    what = ("a directory" if stat.S_ISDIR(kind) else "a named pipe (FIFO)" if stat.S_ISFIFO(kind)
-            else "a socket" if stat.S_ISSOCK(kind) else "a device" if
-            stat.S_ISCHR(kind) or stat.S_ISBLK(kind) else "not a regular file")
+    what = (
+        "a directory"
+        if stat.S_ISDIR(kind)
+        else "a named pipe (FIFO)"
+        if stat.S_ISFIFO(kind)
+        else "a socket"
+        if stat.S_ISSOCK(kind)
+        else "a device"
+        if stat.S_ISCHR(kind) or stat.S_ISBLK(kind)
+        else "not a regular file"
+    )
     raise SubjectInputError(subject, path, f"is {what}{via}, not a NIfTI file")
 
 
@@ -337,8 +393,9 @@ def _qform_zooms(image) -> np.ndarray | None:
     return None
 
 
-def check_voxel_sizes(affine: np.ndarray, pixdim: np.ndarray, qform: np.ndarray | None,
-                      subject: str | None, path) -> None:
+def check_voxel_sizes(
+    affine: np.ndarray, pixdim: np.ndarray, qform: np.ndarray | None, subject: str | None, path
+) -> None:
     """Raise :class:`SubjectInputError` if the voxel sizes (mm) the (4, 4) ``affine`` implies
     are outside :data:`VOXEL_SIZE_RANGE_MM` or differ from the header's ``pixdim`` (3,) (or
     the qform's, when both forms are set) by more than :data:`VOXEL_SIZE_TOLERANCE`
@@ -347,17 +404,23 @@ def check_voxel_sizes(affine: np.ndarray, pixdim: np.ndarray, qform: np.ndarray 
     low, high = VOXEL_SIZE_RANGE_MM
     shown = [float(f"{v:.6g}") for v in sizes]
     if np.any(sizes < low) or np.any(sizes > high):
-        raise SubjectInputError(subject, path, f"voxel size from the affine {shown} mm is outside "
-                                               f"{low:g}-{high:g} mm (corrupt sform/qform?)")
+        raise SubjectInputError(
+            subject,
+            path,
+            f"voxel size from the affine {shown} mm is outside {low:g}-{high:g} mm (corrupt sform/qform?)",
+        )
     for name, other in (("pixdim", pixdim), ("qform", qform)):
         if other is None:
             continue
         other = np.asarray(other, dtype=float)
         if np.any(np.abs(sizes - other) > VOXEL_SIZE_TOLERANCE * np.maximum(sizes, other)):
             raise SubjectInputError(
-                subject, path, f"voxel size from the affine {shown} mm disagrees with the "
-                               f"header's {name} {[float(f'{v:.6g}') for v in other]} mm "
-                               f"(more than {VOXEL_SIZE_TOLERANCE:.0%})")
+                subject,
+                path,
+                f"voxel size from the affine {shown} mm disagrees with the "
+                f"header's {name} {[float(f'{v:.6g}') for v in other]} mm "
+                f"(more than {VOXEL_SIZE_TOLERANCE:.0%})",
+            )
 
 
 def _stored_spacing(path: Path, image) -> np.ndarray:
@@ -373,10 +436,15 @@ def _stored_spacing(path: Path, image) -> np.ndarray:
         return np.asarray(image.header.get_zooms()[:3], dtype=float)
 
 
-def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
-                   discs_path: str | os.PathLike | None = None, endplates: str = "disc",
-                   subject: str | None = None, first_level: int | str | None = None,
-                   foreground_label: int | None = None) -> LabelMap:
+def load_label_map(
+    path: str | os.PathLike,
+    scheme: str = "spineps",
+    discs_path: str | os.PathLike | None = None,
+    endplates: str = "disc",
+    subject: str | None = None,
+    first_level: int | str | None = None,
+    foreground_label: int | None = None,
+) -> LabelMap:
     """Read one subject's segmentation in any supported scheme into a canonical :class:`LabelMap`.
 
     Parameters
@@ -401,28 +469,33 @@ def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
     if scheme == "totalsegmentator_total_mr":
         raise SubjectInputError(subject, path, TOTAL_MR_MERGED)
     if scheme != "binary" and (first_level is not None or foreground_label is not None):
-        raise SubjectInputError(subject, path, "first_level and label are only used with scheme "
-                                               "'binary'")
+        raise SubjectInputError(subject, path, "first_level and label are only used with scheme 'binary'")
     if scheme == "binary" and first_level is None:
-        raise SubjectInputError(subject, path, "scheme 'binary' needs the level of its most "
-                                               "cranial component (sample sheet column "
-                                               "first_level, e.g. T11)")
+        raise SubjectInputError(
+            subject,
+            path,
+            "scheme 'binary' needs the level of its most "
+            "cranial component (sample sheet column "
+            "first_level, e.g. T11)",
+        )
     disc_schemes = ("totalsegmentator", "totalsegmentator_vertebrae_mr")
     if discs_path is not None and scheme not in disc_schemes:
-        raise SubjectInputError(subject, discs_path, "a discs file is only used with schemes "
-                                                     "'totalsegmentator' and "
-                                                     "'totalsegmentator_vertebrae_mr'")
+        raise SubjectInputError(
+            subject,
+            discs_path,
+            "a discs file is only used with schemes 'totalsegmentator' and 'totalsegmentator_vertebrae_mr'",
+        )
     data, affine = read_nifti(path, subject)
     if scheme == "spineps":
         label_map = _from_spineps(data, affine, endplates, subject, path)
     elif scheme == "verse":
         label_map = _from_verse(data, affine, subject, path)
     elif scheme == "totalspineseg":
-        label_map = _from_table(data, affine, TOTALSPINESEG, TOTALSPINESEG_IGNORED, scheme,
-                                subject, path)
+        label_map = _from_table(data, affine, TOTALSPINESEG, TOTALSPINESEG_IGNORED, scheme, subject, path)
     elif scheme == "totalspineseg_legacy":
-        label_map = _from_table(data, affine, TOTALSPINESEG_LEGACY, TOTALSPINESEG_LEGACY_IGNORED,
-                                scheme, subject, path)
+        label_map = _from_table(
+            data, affine, TOTALSPINESEG_LEGACY, TOTALSPINESEG_LEGACY_IGNORED, scheme, subject, path
+        )
     elif scheme == "binary":
         try:
             first = parse_level(first_level)
@@ -434,36 +507,43 @@ def load_label_map(path: str | os.PathLike, scheme: str = "spineps",
         if discs_path is not None:
             discs, discs_affine = read_nifti(discs_path, subject)
             if discs.shape != data.shape or not np.allclose(discs_affine, affine, atol=1e-3):
-                raise SubjectInputError(subject, discs_path, "discs file is not on the same grid "
-                                                             f"as {Path(path).name}")
+                raise SubjectInputError(
+                    subject, discs_path, f"discs file is not on the same grid as {Path(path).name}"
+                )
         if scheme == "totalsegmentator":
             label_map = _from_totalsegmentator(data, affine, discs, subject, path)
         else:
             _check_known(data, frozenset(TOTALSEGMENTATOR_VERTEBRAE_MR), scheme, subject, path)
             label_map = _from_totalsegmentator(
-                data, affine, discs, subject, path, TOTALSEGMENTATOR_VERTEBRAE_MR,
-                TOTALSEGMENTATOR_TOTAL_MR_DISC_CLASS, scheme,
+                data,
+                affine,
+                discs,
+                subject,
+                path,
+                TOTALSEGMENTATOR_VERTEBRAE_MR,
+                TOTALSEGMENTATOR_TOTAL_MR_DISC_CLASS,
+                scheme,
                 "TotalSegmentator vertebrae_mr class ids mapped to SPINEPS/VerSe vertebra labels",
-                "total_mr")
+                "total_mr",
+            )
     if not label_map.structure_labels():
         raise SubjectInputError(subject, path, "no vertebra or disc label in the image (empty mask)")
     return label_map
 
 
-def _check_known(data: np.ndarray, known: frozenset[int], scheme: str, subject,
-                 path) -> list[tuple[slice, ...] | None]:
+def _check_known(
+    data: np.ndarray, known: frozenset[int], scheme: str, subject, path
+) -> list[tuple[slice, ...] | None]:
     """Raise unless every label of ``data`` is ``known``; return :func:`label_regions`."""
     regions = label_regions(data) if data.size else []
     unknown = sorted(_present(regions) - known)
     if unknown:
-        raise SubjectInputError(subject, path, f"labels {unknown[:10]} are outside the {scheme} "
-                                               "scheme")
+        raise SubjectInputError(subject, path, f"labels {unknown[:10]} are outside the {scheme} scheme")
     return regions
 
 
 def _from_spineps(data, affine, endplates, subject, path) -> LabelMap:
-    regions = _check_known(data, VERTEBRA_LABELS | DISC_LABELS | ENDPLATE_LABELS, "spineps",
-                           subject, path)
+    regions = _check_known(data, VERTEBRA_LABELS | DISC_LABELS | ENDPLATE_LABELS, "spineps", subject, path)
     labels = data  # read_nifti's own array: relabelled in place
     notes: list[str] = []
     present = _present(regions)
@@ -478,18 +558,22 @@ def _from_spineps(data, affine, endplates, subject, path) -> LabelMap:
             has_disc = has_disc[labels]
             labels[has_disc] -= 100
             orphans = endplate & ~has_disc
-            notes.append(f"{int(np.count_nonzero(has_disc))} endplate voxels (200+X) merged into "
-                         "their disc (100+X)")
+            notes.append(
+                f"{int(np.count_nonzero(has_disc))} endplate voxels (200+X) merged into their disc (100+X)"
+            )
             if orphans.any():
                 _assign_to_nearest_vertebra(labels, orphans, affine)
-                notes.append(f"{int(np.count_nonzero(orphans))} endplate voxels whose disc is not "
-                             "in the image assigned to the nearest vertebra")
+                notes.append(
+                    f"{int(np.count_nonzero(orphans))} endplate voxels whose disc is not "
+                    "in the image assigned to the nearest vertebra"
+                )
                 regions = None
             else:
                 for label in merged:
                     regions[label - 101] = tuple(
                         slice(min(a.start, b.start), max(a.stop, b.stop))
-                        for a, b in zip(regions[label - 101], regions[label - 1]))
+                        for a, b in zip(regions[label - 101], regions[label - 1])
+                    )
                     regions[label - 1] = None
         elif endplates == "ignore":
             labels[endplate] = 0
@@ -503,8 +587,9 @@ def _from_spineps(data, affine, endplates, subject, path) -> LabelMap:
     return LabelMap(labels, affine, "spineps", notes, regions)
 
 
-def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: np.ndarray,
-                                margin_voxels: int = 8) -> None:
+def _assign_to_nearest_vertebra(
+    labels: np.ndarray, voxels: np.ndarray, affine: np.ndarray, margin_voxels: int = 8
+) -> None:
     """Relabel ``voxels`` (bool mask) in place with the label of the nearest vertebra voxel (mm).
 
     The distance transform runs on the voxels' bounding box grown by ``margin_voxels``; a
@@ -515,15 +600,16 @@ def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: 
 
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
     region = ndimage.find_objects(voxels.astype(np.uint8))[0]
-    crop = tuple(slice(max(s.start - margin_voxels, 0), min(s.stop + margin_voxels, n))
-                 for s, n in zip(region, labels.shape))
+    crop = tuple(
+        slice(max(s.start - margin_voxels, 0), min(s.stop + margin_voxels, n))
+        for s, n in zip(region, labels.shape)
+    )
     for window in (crop, tuple(slice(0, n) for n in labels.shape)):
         window_labels, window_voxels = labels[window], voxels[window]
         vertebra = (window_labels > 0) & (window_labels < 100) & ~window_voxels
         if not vertebra.any():
             continue
-        distance, nearest = ndimage.distance_transform_edt(~vertebra, sampling=spacing,
-                                                           return_indices=True)
+        distance, nearest = ndimage.distance_transform_edt(~vertebra, sampling=spacing, return_indices=True)
         if window is crop and distance[window_voxels].max() > margin_voxels * spacing.min():
             continue
         window_labels[window_voxels] = window_labels[tuple(i[window_voxels] for i in nearest)]
@@ -533,8 +619,7 @@ def _assign_to_nearest_vertebra(labels: np.ndarray, voxels: np.ndarray, affine: 
 
 def _from_verse(data, affine, subject, path) -> LabelMap:
     regions = _check_known(data, VERTEBRA_LABELS, "verse", subject, path)
-    return LabelMap(data, affine, "verse", ["VerSe masks have no discs: no endplate selection"],
-                    regions)
+    return LabelMap(data, affine, "verse", ["VerSe masks have no discs: no endplate selection"], regions)
 
 
 TOTAL_MR_MERGED = (
@@ -542,7 +627,8 @@ TOTAL_MR_MERGED = (
     "as one (20 'intervertebral_discs'), so the levels cannot be told apart: segment with the "
     "vertebrae_mr task (scheme totalsegmentator_vertebrae_mr, total_mr file as discs) or "
     "TotalSpineSeg (scheme totalspineseg), or mesh class 19 with scheme binary, label 19 and a "
-    "first_level")
+    "first_level"
+)
 
 
 def _lookup(table: dict[int, int], data: np.ndarray) -> np.ndarray:
@@ -552,17 +638,21 @@ def _lookup(table: dict[int, int], data: np.ndarray) -> np.ndarray:
     return lut[data]
 
 
-def _from_table(data, affine, table: dict[int, int], ignored: frozenset[int], scheme: str,
-                subject, path) -> LabelMap:
+def _from_table(
+    data, affine, table: dict[int, int], ignored: frozenset[int], scheme: str, subject, path
+) -> LabelMap:
     """A scheme that is a fixed class table (TotalSpineSeg): unknown labels are an error."""
     _check_known(data, frozenset(table) | ignored, scheme, subject, path)
-    notes = [f"{scheme} class ids mapped to SPINEPS/VerSe labels; classes "
-             f"{sorted(ignored)} (spinal cord, canal) ignored"]
+    notes = [
+        f"{scheme} class ids mapped to SPINEPS/VerSe labels; classes "
+        f"{sorted(ignored)} (spinal cord, canal) ignored"
+    ]
     return LabelMap(_lookup(table, data), affine, scheme, notes)
 
 
-def _from_binary(data, affine, first_level: int, foreground_label: int | None, subject, path,
-                 min_fraction: float = 0.05) -> LabelMap:
+def _from_binary(
+    data, affine, first_level: int, foreground_label: int | None, subject, path, min_fraction: float = 0.05
+) -> LabelMap:
     """One foreground label -> vertebrae from its 26-connected components, named cranial to
     caudal along world S (RAS+ +z) from ``first_level`` (T13 and L6 are never assigned).
 
@@ -577,13 +667,18 @@ def _from_binary(data, affine, first_level: int, foreground_label: int | None, s
     present = sorted(present_labels(data))
     if foreground_label is None:
         if len(present) != 1:
-            raise SubjectInputError(subject, path, f"scheme 'binary' needs one foreground label, "
-                                                   f"the image has {present[:10]}: name it with "
-                                                   "the sample sheet's label column")
+            raise SubjectInputError(
+                subject,
+                path,
+                f"scheme 'binary' needs one foreground label, "
+                f"the image has {present[:10]}: name it with "
+                "the sample sheet's label column",
+            )
         foreground_label = present[0]
     elif foreground_label not in present:
-        raise SubjectInputError(subject, path, f"label {foreground_label} is not in the image "
-                                               f"(labels {present[:10]})")
+        raise SubjectInputError(
+            subject, path, f"label {foreground_label} is not in the image (labels {present[:10]})"
+        )
     components, count = ndimage.label(data == foreground_label, structure=np.ones((3, 3, 3)))
     sizes = np.bincount(components.ravel())[1:]
     keep = [i + 1 for i in range(count) if sizes[i] >= min_fraction * sizes.max()]
@@ -598,21 +693,28 @@ def _from_binary(data, affine, first_level: int, foreground_label: int | None, s
     names, level = {}, first_level
     for group in groups:
         if level is None:
-            raise SubjectInputError(subject, path, f"{len(groups)} levels named from "
-                                                   f"{LEVEL_NAMES[first_level]} run past the "
-                                                   "coccyx")
+            raise SubjectInputError(
+                subject,
+                path,
+                f"{len(groups)} levels named from {LEVEL_NAMES[first_level]} run past the coccyx",
+            )
         names.update({keep[index]: level for index in group})
         last, level = level, vertebra_below(level)
     labels = _lookup(names, components)
-    notes = [f"binary mask (label {foreground_label}): {len(keep)} 26-connected components, "
-             f"{len(groups)} levels along world S, named {LEVEL_NAMES[first_level]}-"
-             f"{LEVEL_NAMES[last]} from first_level"]
+    notes = [
+        f"binary mask (label {foreground_label}): {len(keep)} 26-connected components, "
+        f"{len(groups)} levels along world S, named {LEVEL_NAMES[first_level]}-"
+        f"{LEVEL_NAMES[last]} from first_level"
+    ]
     if len(groups) < len(keep):
-        notes.append(f"{len(keep) - len(groups)} components side by side with a larger one "
-                     "(not stacked along world S) joined its level")
+        notes.append(
+            f"{len(keep) - len(groups)} components side by side with a larger one "
+            "(not stacked along world S) joined its level"
+        )
     if len(keep) < count:
-        notes.append(f"{count - len(keep)} components under {min_fraction:.0%} of the largest "
-                     "dropped as noise")
+        notes.append(
+            f"{count - len(keep)} components under {min_fraction:.0%} of the largest dropped as noise"
+        )
     return LabelMap(labels, affine, "binary", notes)
 
 
@@ -632,13 +734,20 @@ def _stacked(centre: np.ndarray, group: list[int], world: np.ndarray, sizes: np.
     return abs(float(offset[2])) >= distance * np.cos(np.radians(BINARY_STACK_ANGLE_DEG))
 
 
-def _from_totalsegmentator(data, affine, discs, subject, path,
-                           table: dict[int, int] = TOTALSEGMENTATOR_VERTEBRAE,
-                           disc_class: int = TOTALSEGMENTATOR_DISC_CLASS,
-                           scheme: str = "totalsegmentator",
-                           note: str = ("TotalSegmentator v2 class ids mapped to SPINEPS/VerSe "
-                                        "vertebra labels; other classes ignored"),
-                           discs_task: str = "vertebrae_body") -> LabelMap:
+def _from_totalsegmentator(
+    data,
+    affine,
+    discs,
+    subject,
+    path,
+    table: dict[int, int] = TOTALSEGMENTATOR_VERTEBRAE,
+    disc_class: int = TOTALSEGMENTATOR_DISC_CLASS,
+    scheme: str = "totalsegmentator",
+    note: str = (
+        "TotalSegmentator v2 class ids mapped to SPINEPS/VerSe vertebra labels; other classes ignored"
+    ),
+    discs_task: str = "vertebrae_body",
+) -> LabelMap:
     from scipy import ndimage  # imported by the stages that read or label volumes
 
     labels = _lookup(table, data)
@@ -659,8 +768,9 @@ def _from_totalsegmentator(data, affine, discs, subject, path,
         keep = touching > 0
         touching, contact = touching[keep], contact[keep]
         if len(touching) == 0:
-            notes.append(f"disc component {index} ({int(component.sum())} voxels) touches no "
-                         "vertebra: dropped")
+            notes.append(
+                f"disc component {index} ({int(component.sum())} voxels) touches no vertebra: dropped"
+            )
             continue
         order = np.argsort(-contact)[:2]
         pair = sorted(touching[order].tolist(), key=CRANIOCAUDAL_ORDER.index)
@@ -677,8 +787,9 @@ def _from_totalsegmentator(data, affine, discs, subject, path,
                 continue
         target = component & (labels[grown] == 0)
         labels[grown][target] = 100 + above
-    notes.append(f"{count} disc components from the {discs_task} file, each named after the "
-                 "vertebra above it")
+    notes.append(
+        f"{count} disc components from the {discs_task} file, each named after the vertebra above it"
+    )
     return LabelMap(labels, affine, scheme, notes)
 
 

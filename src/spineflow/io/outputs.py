@@ -13,8 +13,15 @@ import os
 from pathlib import Path
 
 # folders and files of results/{subject} (see README "Outputs")
-SUBJECT_FOLDERS = ("meshes", "meshes/raw", "meshes/smoothed", "meshes/conventional",
-                   "interfaces", "qc", "logs")
+SUBJECT_FOLDERS = (
+    "meshes",
+    "meshes/raw",
+    "meshes/smoothed",
+    "meshes/conventional",
+    "interfaces",
+    "qc",
+    "logs",
+)
 SUBJECT_FILES = ("status.json",)
 
 

@@ -35,8 +35,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .labels import (CRANIOCAUDAL_ORDER, DISC_LABELS, LEVEL_NAMES, VERTEBRA_LABELS, LabelMap,
-                     disc_neighbours, vertebra_below)
+from .labels import (
+    CRANIOCAUDAL_ORDER,
+    DISC_LABELS,
+    LEVEL_NAMES,
+    VERTEBRA_LABELS,
+    LabelMap,
+    disc_neighbours,
+    vertebra_below,
+)
 
 PLAUSIBILITY_POLICIES = ("fail", "warn")
 SUPERIOR = np.array([0.0, 0.0, 1.0])  # NIfTI world space is RAS+: superior is +z
@@ -55,10 +62,17 @@ class PlausibilityLimits:
     step_max_mm: float = 70.0
     disc_t_min: float = 0.05
     disc_offset_max_mm: float = 60.0
-    vertebra_volume_ml: dict = field(default_factory=lambda: {
-        "atlas": (0.3, 40.0), "axis": (0.5, 60.0), "cervical": (0.5, 120.0),
-        "thoracic": (1.0, 160.0), "lumbar": (2.0, 220.0), "sacrum": (2.0, 600.0),
-        "coccyx": (0.1, 60.0)})
+    vertebra_volume_ml: dict = field(
+        default_factory=lambda: {
+            "atlas": (0.3, 40.0),
+            "axis": (0.5, 60.0),
+            "cervical": (0.5, 120.0),
+            "thoracic": (1.0, 160.0),
+            "lumbar": (2.0, 220.0),
+            "sacrum": (2.0, 600.0),
+            "coccyx": (0.1, 60.0),
+        }
+    )
     disc_volume_ml: tuple[float, float] = (0.1, 60.0)
     similar_fraction: float = 0.3
     stack_angle_deg: float = 45.0
@@ -112,8 +126,9 @@ def _region_of(label: int) -> str:
     return "sacrum" if label == 26 else "coccyx"
 
 
-def structure_stats(label_map: LabelMap, limits: PlausibilityLimits = DEFAULT_LIMITS
-                    ) -> dict[int, StructureStats]:
+def structure_stats(
+    label_map: LabelMap, limits: PlausibilityLimits = DEFAULT_LIMITS
+) -> dict[int, StructureStats]:
     """Volume, world centroid and components of every vertebra and disc label.
 
     Works on each label's bounding-box crop (one scan of the volume in total).
@@ -137,14 +152,13 @@ def structure_stats(label_map: LabelMap, limits: PlausibilityLimits = DEFAULT_LI
             parts, count = ndimage.label(mask, structure=np.ones((3, 3, 3)))
             if count > 1:
                 sizes = np.bincount(parts.ravel())[1:]
-                keep = [i + 1 for i in np.argsort(-sizes)
-                        if sizes[i] >= limits.min_component_voxels][:8]
+                keep = [i + 1 for i in np.argsort(-sizes) if sizes[i] >= limits.min_component_voxels][:8]
                 centres = ndimage.center_of_mass(mask, parts, keep)
-                components = [(int(sizes[i - 1]),
-                               affine[:3, :3] @ (np.asarray(c) + offset) + affine[:3, 3])
-                              for i, c in zip(keep, centres)]
-        stats[label] = StructureStats(label, len(index), len(index) * voxel_ml, centroid,
-                                      touches, components)
+                components = [
+                    (int(sizes[i - 1]), affine[:3, :3] @ (np.asarray(c) + offset) + affine[:3, 3])
+                    for i, c in zip(keep, centres)
+                ]
+        stats[label] = StructureStats(label, len(index), len(index) * voxel_ml, centroid, touches, components)
     return stats
 
 
@@ -157,8 +171,11 @@ def _steps(upper: int, lower: int, present) -> int:
     return steps if label == lower else CRANIOCAUDAL_ORDER.index(lower) - CRANIOCAUDAL_ORDER.index(upper)
 
 
-def check_plausibility(label_map: LabelMap, limits: PlausibilityLimits = DEFAULT_LIMITS,
-                       stats: dict[int, StructureStats] | None = None) -> list[str]:
+def check_plausibility(
+    label_map: LabelMap,
+    limits: PlausibilityLimits = DEFAULT_LIMITS,
+    stats: dict[int, StructureStats] | None = None,
+) -> list[str]:
     """Every contradiction found in ``label_map``, one line each (empty: plausible).
 
     Each line starts with the check's name (``order``, ``spacing``, ``disc``, ``volume``,
@@ -166,23 +183,26 @@ def check_plausibility(label_map: LabelMap, limits: PlausibilityLimits = DEFAULT
     """
     stats = structure_stats(label_map, limits) if stats is None else stats
     problems: list[str] = []
-    vertebrae = sorted((label for label in stats if label in VERTEBRA_LABELS),
-                       key=CRANIOCAUDAL_ORDER.index)
+    vertebrae = sorted((label for label in stats if label in VERTEBRA_LABELS), key=CRANIOCAUDAL_ORDER.index)
     present = set(vertebrae)
     for upper, lower in zip(vertebrae, vertebrae[1:]):
         a, b = stats[upper].centroid_mm, stats[lower].centroid_mm
         drop = float((a - b) @ SUPERIOR)
         if drop <= 0.0:
-            problems.append(f"order: {level_name(lower)} centroid (S {b[2]:.1f} mm) is not below "
-                            f"{level_name(upper)} centroid (S {a[2]:.1f} mm), but it is the lower "
-                            "level")
+            problems.append(
+                f"order: {level_name(lower)} centroid (S {b[2]:.1f} mm) is not below "
+                f"{level_name(upper)} centroid (S {a[2]:.1f} mm), but it is the lower "
+                "level"
+            )
         steps = _steps(upper, lower, present)
         distance = float(np.linalg.norm(a - b))
         low, high = steps * limits.step_min_mm, steps * limits.step_max_mm
         if not low <= distance <= high:
-            problems.append(f"spacing: {level_name(upper)} and {level_name(lower)} centroids are "
-                            f"{distance:.1f} mm apart, implausible for {steps} level step(s) "
-                            f"({low:.0f}-{high:.0f} mm)")
+            problems.append(
+                f"spacing: {level_name(upper)} and {level_name(lower)} centroids are "
+                f"{distance:.1f} mm apart, implausible for {steps} level step(s) "
+                f"({low:.0f}-{high:.0f} mm)"
+            )
     for label in sorted(label for label in stats if label in DISC_LABELS):
         problems += _disc_problems(label, stats, present, limits)
     for label, record in stats.items():
@@ -191,8 +211,10 @@ def check_plausibility(label_map: LabelMap, limits: PlausibilityLimits = DEFAULT
         else:
             low, high = limits.disc_volume_ml
         if record.volume_ml > high or (record.volume_ml < low and not record.touches_field_of_view):
-            problems.append(f"volume: {level_name(label)} is {record.volume_ml:.1f} ml, outside "
-                            f"{low:g}-{high:g} ml for its level")
+            problems.append(
+                f"volume: {level_name(label)} is {record.volume_ml:.1f} ml, outside "
+                f"{low:g}-{high:g} ml for its level"
+            )
         problems += _component_problems(record, limits)
     return problems
 
@@ -209,20 +231,22 @@ def _disc_problems(label: int, stats, present, limits: PlausibilityLimits) -> li
         t = float((centre - a) @ axis) / length2
         offset = float(np.linalg.norm(centre - a - t * axis))
         if not limits.disc_t_min <= t <= 1.0 - limits.disc_t_min:
-            return [f"disc: {level_name(label)} centroid is not between {level_name(above)} and "
-                    f"{level_name(below)} (at {t:.2f} of the way from the upper to the lower "
-                    "centroid)"]
+            return [
+                f"disc: {level_name(label)} centroid is not between {level_name(above)} and "
+                f"{level_name(below)} (at {t:.2f} of the way from the upper to the lower "
+                "centroid)"
+            ]
         if offset > limits.disc_offset_max_mm:
-            return [f"disc: {level_name(label)} centroid is {offset:.1f} mm off the line from "
-                    f"{level_name(above)} to {level_name(below)} (> "
-                    f"{limits.disc_offset_max_mm:g} mm)"]
+            return [
+                f"disc: {level_name(label)} centroid is {offset:.1f} mm off the line from "
+                f"{level_name(above)} to {level_name(below)} (> "
+                f"{limits.disc_offset_max_mm:g} mm)"
+            ]
         return []
     if above in stats and float((stats[above].centroid_mm - centre) @ SUPERIOR) <= 0.0:
-        return [f"disc: {level_name(label)} centroid is not below {level_name(above)} along "
-                "world S"]
+        return [f"disc: {level_name(label)} centroid is not below {level_name(above)} along world S"]
     if below in stats and float((centre - stats[below].centroid_mm) @ SUPERIOR) <= 0.0:
-        return [f"disc: {level_name(label)} centroid is not above {level_name(below)} along "
-                "world S"]
+        return [f"disc: {level_name(label)} centroid is not above {level_name(below)} along world S"]
     return []
 
 
@@ -243,10 +267,12 @@ def _component_problems(record: StructureStats, limits: PlausibilityLimits) -> l
             stacked.append((size, distance))
     if not stacked:
         return []
-    return [f"components: {level_name(record.label)} has {len(stacked) + 1} large separate "
-            f"parts of similar size stacked along world S (voxels {largest}, "
-            f"{', '.join(str(s) for s, _ in stacked)}; up to {max(d for _, d in stacked):.1f} mm "
-            "apart): several vertebrae in one label (a binary mask, or merged levels)?"]
+    return [
+        f"components: {level_name(record.label)} has {len(stacked) + 1} large separate "
+        f"parts of similar size stacked along world S (voxels {largest}, "
+        f"{', '.join(str(s) for s, _ in stacked)}; up to {max(d for _, d in stacked):.1f} mm "
+        "apart): several vertebrae in one label (a binary mask, or merged levels)?"
+    ]
 
 
 def plausibility_problem(problems: list[str], limit: int = 3) -> str:

@@ -16,13 +16,33 @@ import numpy as np
 from .atomic import atomic_file
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
-_NUMPY_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
-                 "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
+_NUMPY_TO_PLY = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
 
 
 @dataclass
@@ -51,8 +71,10 @@ class SurfaceMesh:
             raise ValueError("faces index vertices out of range")
         for name, values in self.vertex_data.items():
             if len(values) != len(self.vertices):
-                raise ValueError(f"vertex property {name!r} has {len(values)} values, "
-                                 f"mesh has {len(self.vertices)} vertices")
+                raise ValueError(
+                    f"vertex property {name!r} has {len(values)} values, "
+                    f"mesh has {len(self.vertices)} vertices"
+                )
 
     def with_vertices(self, vertices: np.ndarray, **vertex_data: np.ndarray) -> "SurfaceMesh":
         """Same faces, new vertex positions (world mm), extra/updated vertex properties."""
@@ -84,8 +106,10 @@ def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f
     vertex_type = np.dtype(vertex_dtype).newbyteorder("<")
     # x, y, z as one (3,) field (a name no PLY property can have): the same bytes as three
     # scalar fields, one assignment
-    vertex_record = np.dtype([("x, y, z", vertex_type, (3,))]
-                             + [(name, values.dtype.newbyteorder("<")) for name, values in columns])
+    vertex_record = np.dtype(
+        [("x, y, z", vertex_type, (3,))]
+        + [(name, values.dtype.newbyteorder("<")) for name, values in columns]
+    )
     vertex_table = np.empty(len(mesh.vertices), dtype=vertex_record)
     vertex_table["x, y, z"] = mesh.vertices
     for name, values in columns:
@@ -94,12 +118,15 @@ def write_ply(path: str | os.PathLike, mesh: SurfaceMesh, vertex_dtype: str = "f
     face_table = np.empty(len(mesh.faces), dtype=face_record)
     face_table["n"] = 3
     face_table["idx"] = mesh.faces
-    header = ["ply", "format binary_little_endian 1.0", "comment units: world millimetres",
-              f"element vertex {len(vertex_table)}"]
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment units: world millimetres",
+        f"element vertex {len(vertex_table)}",
+    ]
     header += [f"property {_NUMPY_TO_PLY[vertex_type.str[1:]]} {axis}" for axis in "xyz"]
     header += [f"property {_NUMPY_TO_PLY[vertex_record[name].str[1:]]} {name}" for name, _ in columns]
-    header += [f"element face {len(face_table)}", "property list uchar int vertex_indices",
-               "end_header"]
+    header += [f"element face {len(face_table)}", "property list uchar int vertex_indices", "end_header"]
     with atomic_file(path) as temporary, open(temporary, "wb") as handle:
         handle.write(("\n".join(header) + "\n").encode("ascii"))
         handle.write(vertex_table.data)
@@ -143,14 +170,13 @@ def read_ply(path: str | os.PathLike) -> SurfaceMesh:
         for name, count, properties in elements:
             if name == "vertex":
                 record = np.dtype([(p, "<" + _PLY_TYPES[t]) for p, t in properties])
-                vertex_table = np.frombuffer(handle.read(record.itemsize * count), dtype=record,
-                                             count=count)
+                vertex_table = np.frombuffer(handle.read(record.itemsize * count), dtype=record, count=count)
             elif name == "face":
                 _, count_type, index_type = properties[0][1].split(":")
-                record = np.dtype([("n", "<" + _PLY_TYPES[count_type]),
-                                   ("idx", "<" + _PLY_TYPES[index_type], (3,))])
-                face_table = np.frombuffer(handle.read(record.itemsize * count), dtype=record,
-                                           count=count)
+                record = np.dtype(
+                    [("n", "<" + _PLY_TYPES[count_type]), ("idx", "<" + _PLY_TYPES[index_type], (3,))]
+                )
+                face_table = np.frombuffer(handle.read(record.itemsize * count), dtype=record, count=count)
                 if count and np.any(face_table["n"] != 3):
                     raise ValueError(f"{path}: only triangle faces are supported")
                 faces = face_table["idx"].astype(np.int64)

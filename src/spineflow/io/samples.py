@@ -59,8 +59,10 @@ def subject_id_problem(subject: str) -> str | None:
     if ".." in subject:
         return "subject id contains '..'"
     if not SUBJECT_ID.match(subject):
-        return ("subject id may use only letters, digits, '.', '_' and '-', must not start with "
-                "'.' or '-' and must be at most 128 characters (no spaces, slashes or markup)")
+        return (
+            "subject id may use only letters, digits, '.', '_' and '-', must not start with "
+            "'.' or '-' and must be at most 128 characters (no spaces, slashes or markup)"
+        )
     return None
 
 
@@ -85,8 +87,9 @@ def read_sample_sheet(path: str | os.PathLike) -> tuple[list[Sample], list[Rejec
         raise SampleSheetError(f"sample sheet {path} lacks column(s) {', '.join(missing)}")
     unknown = [c for c in table.columns if c not in COLUMNS]
     if unknown:
-        raise SampleSheetError(f"sample sheet {path} has unknown column(s) {', '.join(unknown)} "
-                               f"(known: {', '.join(COLUMNS)})")
+        raise SampleSheetError(
+            f"sample sheet {path} has unknown column(s) {', '.join(unknown)} (known: {', '.join(COLUMNS)})"
+        )
     base = path.parent.resolve()
     counts = table["subject"].str.strip().value_counts()
     samples: list[Sample] = []
@@ -109,9 +112,17 @@ def read_sample_sheet(path: str | os.PathLike) -> tuple[list[Sample], list[Rejec
             rejected.append(RejectedRow(row_number, subject, reason))
             continue
         discs = (row.get("discs") or "").strip() or None
-        samples.append(Sample(subject, str(base / segmentation), scheme,
-                              None if discs is None else str(base / discs), first_level, label,
-                              row_number))
+        samples.append(
+            Sample(
+                subject,
+                str(base / segmentation),
+                scheme,
+                None if discs is None else str(base / discs),
+                first_level,
+                label,
+                row_number,
+            )
+        )
     return samples, rejected
 
 
@@ -124,8 +135,11 @@ def _binary_columns(row: dict, scheme: str) -> tuple[int | None, int | None, str
             return None, None, f"first_level and label are only used with scheme 'binary', not {scheme!r}"
         return None, None, None
     if not first_text:
-        return None, None, ("scheme 'binary' needs a first_level (the level of the most cranial "
-                            "component, e.g. T11)")
+        return (
+            None,
+            None,
+            ("scheme 'binary' needs a first_level (the level of the most cranial component, e.g. T11)"),
+        )
     try:
         first_level = parse_level(first_text)
     except ValueError as error:

@@ -49,9 +49,11 @@ class MeshingParams:
         """The ``meshing`` section of the workflow config
         (:func:`spineflow.config.workflow_config`); nothing is merged with defaults here."""
         section = config["meshing"]
-        return cls(min_fragment_fraction=section["min_fragment_fraction"],
-                   min_structure_voxels=section["min_structure_voxels"],
-                   fill_cavities=section["fill_cavities"])
+        return cls(
+            min_fragment_fraction=section["min_fragment_fraction"],
+            min_structure_voxels=section["min_structure_voxels"],
+            fill_cavities=section["fill_cavities"],
+        )
 
 
 @dataclass
@@ -66,8 +68,9 @@ class FragmentRecord:
     notes: list[str] = field(default_factory=list)
 
 
-def clean_mask(mask: np.ndarray, min_fragment_fraction: float,
-               fill_cavities: bool) -> tuple[np.ndarray, FragmentRecord]:
+def clean_mask(
+    mask: np.ndarray, min_fragment_fraction: float, fill_cavities: bool
+) -> tuple[np.ndarray, FragmentRecord]:
     """Drop small fragments of ``mask`` and fill its enclosed cavities.
 
     Policy: 26-connected components with fewer than ``min_fragment_fraction`` times the
@@ -86,17 +89,20 @@ def clean_mask(mask: np.ndarray, min_fragment_fraction: float,
     components, count = ndimage.label(mask, structure=CONNECTIVITY_26)
     if count == 0:
         return mask, FragmentRecord(kept_voxels=0)
-    sizes = (np.array([np.count_nonzero(mask)]) if count == 1
-             else np.bincount(components.ravel())[1:])
+    sizes = np.array([np.count_nonzero(mask)]) if count == 1 else np.bincount(components.ravel())[1:]
     keep = sizes >= min_fragment_fraction * sizes.max()
     kept = mask if keep.all() else np.concatenate(([False], keep))[components]
-    record = FragmentRecord(kept_voxels=int(sizes[keep].sum()),
-                            dropped_voxels=int(sizes[~keep].sum()),
-                            dropped_components=int((~keep).sum()))
+    record = FragmentRecord(
+        kept_voxels=int(sizes[keep].sum()),
+        dropped_voxels=int(sizes[~keep].sum()),
+        dropped_components=int((~keep).sum()),
+    )
     if record.dropped_components:
-        record.notes.append(f"dropped {record.dropped_components} fragment(s) of "
-                            f"{record.dropped_voxels} voxels in all (each < "
-                            f"{min_fragment_fraction:.0%} of the largest component)")
+        record.notes.append(
+            f"dropped {record.dropped_components} fragment(s) of "
+            f"{record.dropped_voxels} voxels in all (each < "
+            f"{min_fragment_fraction:.0%} of the largest component)"
+        )
     if keep.sum() > 1:
         record.notes.append(f"{int(keep.sum())} separate components kept as separate shells")
     if fill_cavities:
@@ -125,8 +131,12 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return inside[background] if inside[1:].any() else mask
 
 
-def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None = None,
-                 outside_labels: np.ndarray | None = None) -> SurfaceMesh:
+def mask_surface(
+    mask: np.ndarray,
+    affine: np.ndarray,
+    offset: np.ndarray | None = None,
+    outside_labels: np.ndarray | None = None,
+) -> SurfaceMesh:
     """Closed outward marching-cubes surface of a boolean mask, in world mm.
 
     Parameters
@@ -146,13 +156,19 @@ def mask_surface(mask: np.ndarray, affine: np.ndarray, offset: np.ndarray | None
     volume = np.zeros(np.add(mask.shape, 2), dtype=np.float32)
     volume[inner] = mask
     around = np.zeros(volume.shape, dtype=np.int32)
-    around[inner] = -np.asarray(mask, dtype=np.int32) if outside_labels is None else \
-        np.where(mask, -1, outside_labels)
+    around[inner] = (
+        -np.asarray(mask, dtype=np.int32) if outside_labels is None else np.where(mask, -1, outside_labels)
+    )
     return _window_surface(volume, around, affine, offset - 1)
 
 
-def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
-                    origin: np.ndarray, own_label: int | None = None) -> SurfaceMesh:
+def _window_surface(
+    volume: np.ndarray,
+    around: np.ndarray,
+    affine: np.ndarray,
+    origin: np.ndarray,
+    own_label: int | None = None,
+) -> SurfaceMesh:
     """Marching-cubes surface of a 0/1 window whose outer voxel layer is all 0.
 
     Parameters
@@ -171,13 +187,13 @@ def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
     # On a 0/1 volume at level 0.5 every vertex is the midpoint of a voxel edge or the
     # centre of a cube, one per edge or cube, so no face is degenerate: skimage's
     # allow_degenerate=False pass (once over every face) would return the same arrays.
-    vertices, faces, _, _ = measure.marching_cubes(volume, level=0.5, allow_degenerate=True,
-                                                   method="lewiner")
+    vertices, faces, _, _ = measure.marching_cubes(volume, level=0.5, allow_degenerate=True, method="lewiner")
     vertices = vertices.astype(np.float64)  # window index; midpoints and centres are exact
     fractional = np.abs(vertices - np.round(vertices)) > 0.25
     on_edge = fractional[:, 0].astype(np.uint8) + fractional[:, 1] + fractional[:, 2] == 1
-    edge_axis = np.where(on_edge, np.where(fractional[:, 0], 0, np.where(fractional[:, 1], 1, 2)),
-                         CUBE_CENTRE).astype(np.uint8)
+    edge_axis = np.where(
+        on_edge, np.where(fractional[:, 0], 0, np.where(fractional[:, 1], 1, 2)), CUBE_CENTRE
+    ).astype(np.uint8)
     # the voxel corners around each vertex, as flat indices into ``around``: 2 for an edge
     # vertex (one inside, one outside), 8 for a cube centre
     strides = np.array(around.strides) // around.itemsize
@@ -195,8 +211,7 @@ def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
     unset = np.iinfo(np.int32).max
     first = corner_labels(low[edge])
     second = corner_labels(low[edge] + strides[edge_axis[edge]])
-    outside_label[edge] = np.minimum(np.where(first < 0, unset, first),
-                                     np.where(second < 0, unset, second))
+    outside_label[edge] = np.minimum(np.where(first < 0, unset, first), np.where(second < 0, unset, second))
     outside_label[edge[outside_label[edge] == unset]] = 0
     centre = np.flatnonzero(~on_edge)
     if len(centre):
@@ -207,8 +222,9 @@ def _window_surface(volume: np.ndarray, around: np.ndarray, affine: np.ndarray,
     # skimage winds faces inward; a mirroring affine turns outward faces inward again
     if np.linalg.det(affine[:3, :3]) >= 0:
         faces = faces[:, ::-1]
-    return SurfaceMesh(vertices_world, faces.astype(np.int64),
-                       {"outside_label": outside_label, "edge_axis": edge_axis})
+    return SurfaceMesh(
+        vertices_world, faces.astype(np.int64), {"outside_label": outside_label, "edge_axis": edge_axis}
+    )
 
 
 def _most_common_per_row(values: np.ndarray) -> np.ndarray:
@@ -223,8 +239,9 @@ def _most_common_per_row(values: np.ndarray) -> np.ndarray:
     return result
 
 
-def structure_surfaces(label_map: LabelMap, params: MeshingParams | None = None
-                       ) -> tuple[dict[str, SurfaceMesh], dict[str, FragmentRecord]]:
+def structure_surfaces(
+    label_map: LabelMap, params: MeshingParams | None = None
+) -> tuple[dict[str, SurfaceMesh], dict[str, FragmentRecord]]:
     """One raw marching-cubes surface per vertebra and disc of ``label_map``, in world mm.
 
     ``params``: :class:`MeshingParams` (the repository config's ``meshing`` section when
@@ -245,25 +262,27 @@ def structure_surfaces(label_map: LabelMap, params: MeshingParams | None = None
     for label in ordered_structures(present):
         region = regions[label - 1]
         # the bounding box's own fragments and cavities are those of a box one voxel larger
-        mask, record = clean_mask(labels[region] == label, params.min_fragment_fraction,
-                                  params.fill_cavities)
-        record.touches_field_of_view = any(s.start == 0 or s.stop == n
-                                           for s, n in zip(region, labels.shape))
+        mask, record = clean_mask(labels[region] == label, params.min_fragment_fraction, params.fill_cavities)
+        record.touches_field_of_view = any(s.start == 0 or s.stop == n for s, n in zip(region, labels.shape))
         name = structure_name(label)
         records[name] = record
         if record.kept_voxels < params.min_structure_voxels:
-            record.notes.append(f"not meshed: {record.kept_voxels} voxels < "
-                                f"min_structure_voxels {params.min_structure_voxels}")
+            record.notes.append(
+                f"not meshed: {record.kept_voxels} voxels < "
+                f"min_structure_voxels {params.min_structure_voxels}"
+            )
             continue
         # the window: the bounding box and one voxel around it, background outside the image
         origin = np.array([s.start - 1 for s in region])
         shape = [s.stop - s.start + 2 for s in region]
         volume = np.zeros(shape, dtype=np.float32)
         volume[1:-1, 1:-1, 1:-1] = mask
-        around = np.zeros(shape, dtype=np.result_type(labels.dtype, np.int16),
-                          order="F" if labels.flags.f_contiguous else "C")  # a plain copy
-        crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n))
-                     for s, n in zip(region, labels.shape))
+        around = np.zeros(
+            shape,
+            dtype=np.result_type(labels.dtype, np.int16),
+            order="F" if labels.flags.f_contiguous else "C",
+        )  # a plain copy
+        crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n)) for s, n in zip(region, labels.shape))
         around[tuple(slice(c.start - o, c.stop - o) for c, o in zip(crop, origin))] = labels[crop]
         np.copyto(around[1:-1, 1:-1, 1:-1], -1, where=mask)
         meshes[name] = _window_surface(volume, around, label_map.affine, origin, label)

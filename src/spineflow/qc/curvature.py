@@ -29,8 +29,7 @@ def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return first, np.cross(normals, first)
 
 
-def ring_neighbourhood(faces: np.ndarray, n_vertices: int, rings: int = 2
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def ring_neighbourhood(faces: np.ndarray, n_vertices: int, rings: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """The vertices within ``rings`` edge rings of every vertex (the vertex itself excluded).
 
     It depends on the faces only, so meshes sharing faces (raw, smoothed and conventional
@@ -59,9 +58,13 @@ def ring_neighbourhood(faces: np.ndarray, n_vertices: int, rings: int = 2
     return neighbour, np.bincount(rows[off_diagonal], minlength=n_vertices)
 
 
-def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2,
-                   neighbourhood: tuple[np.ndarray, np.ndarray] | None = None,
-                   normals: np.ndarray | None = None) -> np.ndarray:
+def mean_curvature(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    rings: int = 2,
+    neighbourhood: tuple[np.ndarray, np.ndarray] | None = None,
+    normals: np.ndarray | None = None,
+) -> np.ndarray:
     """Mean curvature (1/mm) at every vertex by quadric fitting over ``rings`` edge rings.
 
     Parameters
@@ -82,14 +85,14 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray, rings: int = 2,
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)
-    neighbour, counts = (ring_neighbourhood(faces, n, rings) if neighbourhood is None
-                         else neighbourhood)
+    neighbour, counts = ring_neighbourhood(faces, n, rings) if neighbourhood is None else neighbourhood
     if normals is None:
         normals = vertex_normals(vertices, faces)
     tangent_u, tangent_v = _tangent_frames(normals)
     # sums over each vertex's neighbours in CSR order, as numpy's reduceat added them
-    normal_matrix, right = quadric_normal_equations(vertices, neighbour, counts, tangent_u,
-                                                    tangent_v, normals)
+    normal_matrix, right = quadric_normal_equations(
+        vertices, neighbour, counts, tangent_u, tangent_v, normals
+    )
     scale = np.trace(normal_matrix, axis1=1, axis2=2)
     usable = (counts >= 5) & (scale > 0) & (np.linalg.norm(normals, axis=1) > 0)
     ridge = 1e-12 * np.maximum(scale, 1e-300)

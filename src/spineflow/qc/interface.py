@@ -20,8 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.coincidence import coordinate_groups, exact_matches
-from ..geometry.distance import (BOX_MARGIN_MM, SurfaceIndex, box_distance, in_bounding_box,
-                                 surface_distance)
+from ..geometry.distance import BOX_MARGIN_MM, SurfaceIndex, box_distance, in_bounding_box, surface_distance
 from ..geometry.measures import flipped_face_mask, zero_area_mask
 from ..geometry.topology import face_keys, merged_edge_counts
 from ..io.ply import SurfaceMesh
@@ -30,8 +29,7 @@ from .table import DISC_INTERFACE_METRICS as INTERFACE_METRICS  # noqa: F401 (th
 PENETRATION_TOLERANCE_MM = 0.05
 
 
-def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
-                                                                        np.ndarray]:
+def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-face (m, 3) non-unit normal, (m,) area in mm^2, (m,) smallest angle in degrees."""
     a, b, c = (vertices[faces[:, k]] for k in range(3))
     normal = np.cross(b - a, c - a)
@@ -41,16 +39,18 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
         u, v = q - p, r - p
         denominator = np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)
         cosine = np.einsum("ij,ij->i", u, v) / np.where(denominator > 0, denominator, 1.0)
-        angles.append(np.where(denominator > 0, np.degrees(np.arccos(np.clip(cosine, -1, 1))),
-                               0.0))
+        angles.append(np.where(denominator > 0, np.degrees(np.arccos(np.clip(cosine, -1, 1))), 0.0))
     return normal, area, np.min(angles, axis=0)
 
 
-def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
-                      thresholds: Mapping[int, float] | Callable[[int], float],
-                      raw: SurfaceMesh | None = None,
-                      tolerance: float = PENETRATION_TOLERANCE_MM,
-                      indexes: Mapping[int, SurfaceIndex] | None = None) -> dict[str, float]:
+def interface_metrics(
+    disc: SurfaceMesh,
+    vertebrae: Mapping[int, SurfaceMesh],
+    thresholds: Mapping[int, float] | Callable[[int], float],
+    raw: SurfaceMesh | None = None,
+    tolerance: float = PENETRATION_TOLERANCE_MM,
+    indexes: Mapping[int, SurfaceIndex] | None = None,
+) -> dict[str, float]:
     """Interface QC numbers of one smoothed disc against its smoothed vertebrae.
 
     Parameters
@@ -72,8 +72,9 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
     dict, keys and meaning in :data:`spineflow.qc.table.DISC_INTERFACE_METRICS`; counts as int, others float.
     """
     threshold_of = thresholds if callable(thresholds) else thresholds.__getitem__
-    indexes = {label: (indexes or {}).get(label) or SurfaceIndex(vertebra)
-               for label, vertebra in vertebrae.items()}
+    indexes = {
+        label: (indexes or {}).get(label) or SurfaceIndex(vertebra) for label, vertebra in vertebrae.items()
+    }
     zone = _zone_distances(disc, list(vertebrae), indexes, threshold_of)
     sharing = _shared_nodes(disc, vertebrae, tolerance)
     zone.gap[sharing.shared] = 0.0
@@ -91,8 +92,9 @@ def interface_metrics(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         "penetrating_vertices": int((depth > tolerance).sum()),
         "max_penetration_mm": float(depth.max()) if len(disc.vertices) else 0.0,
         "vertebra_penetrating_vertices": sharing.vertebra_inside,
-        "conforming_face_fraction": (sharing.conforming_faces / sharing.shared_faces
-                                     if sharing.shared_faces else 1.0),
+        "conforming_face_fraction": (
+            sharing.conforming_faces / sharing.shared_faces if sharing.shared_faces else 1.0
+        ),
         "duplicate_collapses": sharing.duplicates,
         **_disc_mesh_numbers(disc, raw),
     }
@@ -109,8 +111,12 @@ class _Zone:
     depth: np.ndarray
 
 
-def _zone_distances(disc: SurfaceMesh, labels: list[int], indexes: Mapping[int, SurfaceIndex],
-                    threshold_of: Callable[[int], float]) -> _Zone:
+def _zone_distances(
+    disc: SurfaceMesh,
+    labels: list[int],
+    indexes: Mapping[int, SurfaceIndex],
+    threshold_of: Callable[[int], float],
+) -> _Zone:
     """The contact zone and the signed distances of the disc vertices to each vertebra.
 
     Distances are asked only where they can matter: the rest is farther than the threshold
@@ -120,13 +126,13 @@ def _zone_distances(disc: SurfaceMesh, labels: list[int], indexes: Mapping[int, 
     outside = disc.vertex_data.get("outside_label")
     box = {label: box_distance(disc.vertices, indexes[label]) for label in labels}
     distance = {label: np.full(n, np.inf) for label in labels}
-    own = {label: np.asarray(outside) == label if outside is not None else np.zeros(n, bool)
-           for label in labels}
+    own = {
+        label: np.asarray(outside) == label if outside is not None else np.zeros(n, bool) for label in labels
+    }
 
     def measure(label: int, which: np.ndarray) -> None:
         index = np.flatnonzero(which & np.isinf(distance[label]))
-        distance[label][index] = surface_distance(disc.vertices[index], indexes[label],
-                                                  signed=True)
+        distance[label][index] = surface_distance(disc.vertices[index], indexes[label], signed=True)
 
     for label in labels:
         measure(label, (box[label] <= threshold_of(label) + BOX_MARGIN_MM) | own[label])
@@ -156,8 +162,7 @@ class _Sharing:
     duplicates: int
 
 
-def _shared_nodes(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
-                  tolerance: float) -> _Sharing:
+def _shared_nodes(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh], tolerance: float) -> _Sharing:
     """What the disc shares with each vertebra: nodes, triangles, and who is inside whom."""
     shared = np.zeros(len(disc.vertices), dtype=bool)
     matched_to: list[np.ndarray] = []
@@ -170,8 +175,7 @@ def _shared_nodes(disc: SurfaceMesh, vertebrae: Mapping[int, SurfaceMesh],
         offset += len(vertebra.vertices)
         # only vertebra vertices in the disc's bounding box can be inside it
         boxed = vertebra.vertices[in_bounding_box(vertebra.vertices.astype(np.float32), disc_index)]
-        vertebra_inside += int((surface_distance(boxed, disc_index, signed=True)
-                                < -tolerance).sum())
+        vertebra_inside += int((surface_distance(boxed, disc_index, signed=True) < -tolerance).sum())
         corners = match[disc.faces]
         on_vertebra = corners[(corners >= 0).all(axis=1)]
         shared_faces += len(on_vertebra)

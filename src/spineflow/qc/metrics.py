@@ -20,18 +20,40 @@ import numpy as np
 import pandas as pd
 
 from .interface import interface_metrics
-from .table import (CURVATURE_FIT_LIMIT, FLAG_LEVELS, ID_COLUMNS, INTERFACE_METRICS,  # noqa: F401
-                    METRIC_NAMES, METRICS, NAN_MEANS_UNDEFINED, THRESHOLDS_SCHEMA,
-                    TRIANGLE_QUALITY_DOC, VARIANTS, Metric, check_thresholds,
-                    default_thresholds, flag_rows, metrics_doc, metrics_frame, metrics_html,
-                    metrics_markdown, structure_flags)
+from .table import (  # noqa: F401  (re-exported: qc.metrics keeps its public names)
+    CURVATURE_FIT_LIMIT,
+    FLAG_LEVELS,
+    ID_COLUMNS,
+    INTERFACE_METRICS,
+    METRIC_NAMES,
+    METRICS,
+    NAN_MEANS_UNDEFINED,
+    THRESHOLDS_SCHEMA,
+    TRIANGLE_QUALITY_DOC,
+    VARIANTS,
+    Metric,
+    check_thresholds,
+    default_thresholds,
+    flag_rows,
+    metrics_doc,
+    metrics_frame,
+    metrics_html,
+    metrics_markdown,
+    structure_flags,
+)
 from ..levels import contact_threshold_mm
 from ..io.labels import CRANIOCAUDAL_ORDER, disc_neighbours, parse_structure_name
 from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
 from ..geometry.distance import SurfaceIndex, surface_distance
-from ..geometry.measures import (face_areas, face_normals, flipped_face_mask,
-                                 signed_volume, vertex_normals, zero_area_mask)
+from ..geometry.measures import (
+    face_areas,
+    face_normals,
+    flipped_face_mask,
+    signed_volume,
+    vertex_normals,
+    zero_area_mask,
+)
 from ..geometry.intersection import faces_intersect as _faces_intersect
 from ..geometry.topology import topology_counts
 from ..io.atomic import atomic_file
@@ -41,13 +63,15 @@ from ..io.ply import SurfaceMesh, read_ply
 
 # --- geometry -------------------------------------------------------------------------------
 
+
 def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Total area in mm^2."""
     return float(face_areas(vertices, faces).sum())
 
 
-def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
-                     normals: np.ndarray | None = None) -> dict[str, float]:
+def triangle_quality(
+    vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None
+) -> dict[str, float]:
     """Triangle angles and aspect ratios.
 
     ``normals`` is ``spineflow.geometry.measures.face_normals(vertices, faces)`` (m, 3) when already
@@ -62,21 +86,25 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
     triangle, inf for a degenerate one).
     """
     if len(faces) == 0:
-        return {"min_angle_deg": math.nan, "min_angle_p1_deg": math.nan,
-                "min_angle_p5_deg": math.nan, "below_10_deg_pct": math.nan,
-                "max_aspect_ratio": math.nan}
+        return {
+            "min_angle_deg": math.nan,
+            "min_angle_p1_deg": math.nan,
+            "min_angle_p5_deg": math.nan,
+            "below_10_deg_pct": math.nan,
+            "max_aspect_ratio": math.nan,
+        }
     corners = vertices[faces]
     # edges[k] runs from corner k to corner k + 1, so it is the side opposite corner k + 2,
     # and corner k sits between edges[k] and -edges[k - 1]
     edges = [corners[:, (k + 1) % 3] - corners[:, k] for k in range(3)]
-    lengths = np.stack([np.linalg.norm(edges[(k + 1) % 3], axis=1) for k in range(3)],
-                       axis=1)  # lengths[:, k] is the side opposite corner k
+    lengths = np.stack(
+        [np.linalg.norm(edges[(k + 1) % 3], axis=1) for k in range(3)], axis=1
+    )  # lengths[:, k] is the side opposite corner k
     angles = []
     for k in range(3):
         before = edges[(k + 2) % 3]
         cross = normals if k == 0 and normals is not None else np.cross(edges[k], before)
-        angles.append(np.arctan2(np.linalg.norm(cross, axis=1),
-                                 -np.einsum("ij,ij->i", edges[k], before)))
+        angles.append(np.arctan2(np.linalg.norm(cross, axis=1), -np.einsum("ij,ij->i", edges[k], before)))
     min_angle = np.degrees(np.minimum(np.minimum(angles[0], angles[1]), angles[2]))
     a, b, c = lengths.T
     s = 0.5 * (a + b + c)
@@ -84,11 +112,13 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray,
     with np.errstate(divide="ignore", invalid="ignore"):
         aspect = (a * b * c) * s / (8.0 * area * area)  # R / (2 r) with R = abc/4A, r = A/s
     aspect = np.where(area > 0, aspect, np.inf)
-    return {"min_angle_deg": float(min_angle.min()),
-            "min_angle_p1_deg": float(np.percentile(min_angle, 1)),
-            "min_angle_p5_deg": float(np.percentile(min_angle, 5)),
-            "below_10_deg_pct": float(100.0 * np.mean(min_angle < 10.0)),
-            "max_aspect_ratio": float(aspect.max())}
+    return {
+        "min_angle_deg": float(min_angle.min()),
+        "min_angle_p1_deg": float(np.percentile(min_angle, 1)),
+        "min_angle_p5_deg": float(np.percentile(min_angle, 5)),
+        "below_10_deg_pct": float(100.0 * np.mean(min_angle < 10.0)),
+        "max_aspect_ratio": float(aspect.max()),
+    }
 
 
 def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
@@ -128,9 +158,12 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
     return int(len(np.unique(np.concatenate([i[crossing], j[crossing]]))))
 
 
-def mean_curvature(vertices: np.ndarray, faces: np.ndarray,
-                   neighbourhood: tuple[np.ndarray, np.ndarray] | None = None,
-                   normals: np.ndarray | None = None) -> np.ndarray:
+def mean_curvature(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    neighbourhood: tuple[np.ndarray, np.ndarray] | None = None,
+    normals: np.ndarray | None = None,
+) -> np.ndarray:
     """(n,) mean curvature H in 1/mm by quadric fitting over the 2-ring.
 
     Sign: positive where the surface is convex seen from outside (a sphere of radius R
@@ -142,8 +175,12 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray,
     and ``normals`` the (m, 3) :func:`spineflow.geometry.measures.face_normals`, when already computed.
     """
     values = quadric_mean_curvature(
-        vertices, faces, rings=2, neighbourhood=neighbourhood,
-        normals=None if normals is None else vertex_normals(vertices, faces, normals))
+        vertices,
+        faces,
+        rings=2,
+        neighbourhood=neighbourhood,
+        normals=None if normals is None else vertex_normals(vertices, faces, normals),
+    )
     values[~np.isfinite(values) | (np.abs(values) > CURVATURE_FIT_LIMIT)] = np.nan
     return values
 
@@ -151,8 +188,10 @@ def mean_curvature(vertices: np.ndarray, faces: np.ndarray,
 def curvature_summary(curvature: np.ndarray, endplate: np.ndarray | None) -> dict[str, float]:
     """Mean |H| and std of H on the endplate vertices and on the rest (1/mm, NaN if empty)."""
     endplate = np.zeros(len(curvature), bool) if endplate is None else np.asarray(endplate) != 0
-    result: dict[str, float] = {"endplate_vertices": int(endplate.sum()),
-                                "curvature_failed_vertices": int(np.sum(~np.isfinite(curvature)))}
+    result: dict[str, float] = {
+        "endplate_vertices": int(endplate.sum()),
+        "curvature_failed_vertices": int(np.sum(~np.isfinite(curvature))),
+    }
     for prefix, mask in (("endplate", endplate), ("rest", ~endplate)):
         values = curvature[mask]
         values = values[np.isfinite(values)]
@@ -162,6 +201,7 @@ def curvature_summary(curvature: np.ndarray, endplate: np.ndarray | None) -> dic
 
 
 # --- rows -----------------------------------------------------------------------------------
+
 
 def _percent_change(value: float, reference: float) -> float:
     return 100.0 * (value - reference) / reference if reference else math.nan
@@ -184,8 +224,9 @@ class RawReference:
 def raw_reference(raw: SurfaceMesh) -> RawReference:
     """The :class:`RawReference` of a raw mesh (world mm)."""
     normals = face_normals(raw.vertices, raw.faces)
-    return RawReference(raw, signed_volume(raw.vertices, raw.faces),
-                        float(_areas(normals).sum()), normals, SurfaceIndex(raw))
+    return RawReference(
+        raw, signed_volume(raw.vertices, raw.faces), float(_areas(normals).sum()), normals, SurfaceIndex(raw)
+    )
 
 
 def _areas(normals: np.ndarray) -> np.ndarray:
@@ -193,12 +234,15 @@ def _areas(normals: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(normals, axis=1)
 
 
-def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
-                 raw: SurfaceMesh | RawReference | None = None,
-                 endplate: np.ndarray | None = None,
-                 curvature: np.ndarray | None = None,
-                 topology: dict[str, int | bool] | None = None,
-                 normals: np.ndarray | None = None) -> dict[str, float | int | bool]:
+def mesh_metrics(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    raw: SurfaceMesh | RawReference | None = None,
+    endplate: np.ndarray | None = None,
+    curvature: np.ndarray | None = None,
+    topology: dict[str, int | bool] | None = None,
+    normals: np.ndarray | None = None,
+) -> dict[str, float | int | bool]:
     """All per-mesh metrics of :data:`METRICS` except the interface ones.
 
     Parameters
@@ -231,8 +275,11 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray,
         row["area_change_pct"] = _percent_change(row["area_mm2"], reference.area_mm2)
         raw_faces = reference.mesh.faces
         if raw_faces.shape == faces.shape and np.array_equal(raw_faces, faces):
-            row["flipped_faces"] = int(flipped_face_mask(
-                reference.mesh.vertices, vertices, faces, reference.face_normals, normals).sum())
+            row["flipped_faces"] = int(
+                flipped_face_mask(
+                    reference.mesh.vertices, vertices, faces, reference.face_normals, normals
+                ).sum()
+            )
         distances = surface_distance(vertices, reference.index)
         row["mean_distance_to_raw_mm"] = float(distances.mean())
         row["max_distance_to_raw_mm"] = float(distances.max())
@@ -249,9 +296,13 @@ def contact_mask(structure: str, meshes: dict[str, SurfaceMesh]) -> np.ndarray |
     return None if values is None else np.asarray(values) != 0
 
 
-def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMesh],
-                      interface: dict[str, float] | None = None,
-                      curvatures: dict[str, np.ndarray] | None = None) -> list[dict]:
+def structure_metrics(
+    subject: str,
+    structure: str,
+    meshes: dict[str, SurfaceMesh],
+    interface: dict[str, float] | None = None,
+    curvatures: dict[str, np.ndarray] | None = None,
+) -> list[dict]:
     """One row per mesh variant of one structure.
 
     Parameters
@@ -283,27 +334,46 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
             continue
         n = len(mesh.vertices)
         variant_mask = mask if mask is not None and len(mask) == n else None
-        known = next((entry for entry in by_faces if entry[1] == n
-                      and entry[0].shape == mesh.faces.shape
-                      and np.array_equal(entry[0], mesh.faces)), None)
+        known = next(
+            (
+                entry
+                for entry in by_faces
+                if entry[1] == n
+                and entry[0].shape == mesh.faces.shape
+                and np.array_equal(entry[0], mesh.faces)
+            ),
+            None,
+        )
         if known is None:
-            known = (mesh.faces, n, topology_counts(mesh.faces, n),
-                     ring_neighbourhood(mesh.faces, n, rings=2))
+            known = (
+                mesh.faces,
+                n,
+                topology_counts(mesh.faces, n),
+                ring_neighbourhood(mesh.faces, n, rings=2),
+            )
             by_faces.append(known)
         normals = face_normals(mesh.vertices, mesh.faces)
         curvature = mean_curvature(mesh.vertices, mesh.faces, known[3], normals)
         if curvatures is not None:
             curvatures[variant] = curvature
-        row = {"subject": subject, "structure": structure, "kind": kind, "label": label,
-               "variant": variant}
-        row.update(mesh_metrics(mesh.vertices, mesh.faces, reference if variant != "raw" else None,
-                                variant_mask, curvature, known[2], normals))
+        row = {"subject": subject, "structure": structure, "kind": kind, "label": label, "variant": variant}
+        row.update(
+            mesh_metrics(
+                mesh.vertices,
+                mesh.faces,
+                reference if variant != "raw" else None,
+                variant_mask,
+                curvature,
+                known[2],
+                normals,
+            )
+        )
         if variant == "raw" and len(meshes) > 1:
-            reference = RawReference(raw, row["volume_mm3"], row["area_mm2"], normals,
-                                     SurfaceIndex(raw))
+            reference = RawReference(raw, row["volume_mm3"], row["area_mm2"], normals, SurfaceIndex(raw))
         if variant == "smoothed" and interface:
-            prefixed = {k if k.startswith("interface_") else f"interface_{k}": v
-                        for k, v in interface.items()}
+            prefixed = {
+                k if k.startswith("interface_") else f"interface_{k}": v for k, v in interface.items()
+            }
             unknown = set(prefixed) - set(INTERFACE_METRICS)
             if unknown:
                 raise ValueError(f"unknown interface metrics {sorted(unknown)}")
@@ -312,9 +382,12 @@ def structure_metrics(subject: str, structure: str, meshes: dict[str, SurfaceMes
     return rows
 
 
-def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
-                   threshold: Callable[[int], float] | None = None,
-                   indexes: dict[int, SurfaceIndex] | None = None) -> dict[str, float] | None:
+def disc_interface(
+    structure: str,
+    meshes: dict[str, dict[str, SurfaceMesh]],
+    threshold: Callable[[int], float] | None = None,
+    indexes: dict[int, SurfaceIndex] | None = None,
+) -> dict[str, float] | None:
     """Interface numbers of a smoothed disc against its smoothed neighbour vertebrae.
 
     ``meshes`` is structure -> variant -> mesh of the whole subject; ``threshold`` maps a
@@ -329,8 +402,11 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
     if kind != "disc" or disc is None:
         return None
     present = {parse_structure_name(n)[1] for n in meshes if n.startswith("vertebra-")}
-    vertebrae = {v: meshes[f"vertebra-{v}"]["smoothed"] for v in disc_neighbours(label, present)
-                 if v is not None and "smoothed" in meshes.get(f"vertebra-{v}", {})}
+    vertebrae = {
+        v: meshes[f"vertebra-{v}"]["smoothed"]
+        for v in disc_neighbours(label, present)
+        if v is not None and "smoothed" in meshes.get(f"vertebra-{v}", {})
+    }
     if not vertebrae:
         return None
     if threshold is None:
@@ -339,8 +415,7 @@ def disc_interface(structure: str, meshes: dict[str, dict[str, SurfaceMesh]],
         for v, vertebra in vertebrae.items():
             if v not in indexes:
                 indexes[v] = SurfaceIndex(vertebra)
-    return interface_metrics(disc, vertebrae, threshold, raw=meshes[structure].get("raw"),
-                             indexes=indexes)
+    return interface_metrics(disc, vertebrae, threshold, raw=meshes[structure].get("raw"), indexes=indexes)
 
 
 def subject_meshes(subject_dir: str | os.PathLike) -> dict[str, dict[str, SurfaceMesh]]:
@@ -349,8 +424,7 @@ def subject_meshes(subject_dir: str | os.PathLike) -> dict[str, dict[str, Surfac
     return variant_meshes({variant: subject_dir / "meshes" / variant for variant in VARIANTS})
 
 
-def variant_meshes(folders: Mapping[str, str | os.PathLike | None]
-                   ) -> dict[str, dict[str, SurfaceMesh]]:
+def variant_meshes(folders: Mapping[str, str | os.PathLike | None]) -> dict[str, dict[str, SurfaceMesh]]:
     """structure name -> variant -> mesh, for every ``{structure}.ply`` in each variant's folder
     (``folders``: variant -> folder; a variant missing or None is skipped)."""
     found: dict[str, dict[str, SurfaceMesh]] = {}
@@ -373,9 +447,12 @@ def structure_sort_key(structure: str) -> tuple[int, int]:
     return CRANIOCAUDAL_ORDER.index(vertebra), int(kind == "disc")
 
 
-def subject_metrics(subject_dir: str | os.PathLike, subject: str | None = None,
-                    interface: dict[str, dict[str, float]] | None = None,
-                    compute_interface: bool = True) -> pd.DataFrame:
+def subject_metrics(
+    subject_dir: str | os.PathLike,
+    subject: str | None = None,
+    interface: dict[str, dict[str, float]] | None = None,
+    compute_interface: bool = True,
+) -> pd.DataFrame:
     """QC rows of every structure and variant of one subject's results folder.
 
     Parameters

@@ -31,12 +31,14 @@ def subject_mesh_folders(subject_dir: str | os.PathLike) -> dict[str, Path]:
     return {variant: subject_dir / "meshes" / variant for variant in qc.VARIANTS}
 
 
-def subject_qc(mesh_folders: MeshFolders | None, subject: str,
-               interface: dict[str, dict[str, float]] | None = None,
-               thresholds: dict[str, dict] | None = None,
-               faces_per_structure: int | None = None,
-               contact_threshold: Callable[[int], float] | None = None
-               ) -> tuple[pd.DataFrame, dict]:
+def subject_qc(
+    mesh_folders: MeshFolders | None,
+    subject: str,
+    interface: dict[str, dict[str, float]] | None = None,
+    thresholds: dict[str, dict] | None = None,
+    faces_per_structure: int | None = None,
+    contact_threshold: Callable[[int], float] | None = None,
+) -> tuple[pd.DataFrame, dict]:
     """Metrics (flagged) and viewer data of one subject, with one curvature pass per mesh.
 
     Parameters
@@ -75,30 +77,35 @@ def subject_qc(mesh_folders: MeshFolders | None, subject: str,
         areas.setdefault(row["structure"], {})[row["variant"]] = row["area_mm2"]
     ordered: dict[str, dict[str, SurfaceMesh]] = {name: meshes[name] for name in order}
     masks = {name: qc.contact_mask(name, meshes[name]) for name in order}
-    view = subject_view(subject, ordered, curvatures, qc.structure_flags(frame), faces_per_structure,
-                        areas, masks)
+    view = subject_view(
+        subject, ordered, curvatures, qc.structure_flags(frame), faces_per_structure, areas, masks
+    )
     return frame, view
 
 
-def write_subject_qc(mesh_folders: MeshFolders | None, metrics_csv: str | os.PathLike,
-                     view_json: str | os.PathLike, subject: str,
-                     interface: dict[str, dict[str, float]] | None = None,
-                     thresholds: dict[str, dict] | None = None,
-                     faces_per_structure: int | None = None,
-                     contact_threshold: Callable[[int], float] | None = None) -> pd.DataFrame:
+def write_subject_qc(
+    mesh_folders: MeshFolders | None,
+    metrics_csv: str | os.PathLike,
+    view_json: str | os.PathLike,
+    subject: str,
+    interface: dict[str, dict[str, float]] | None = None,
+    thresholds: dict[str, dict] | None = None,
+    faces_per_structure: int | None = None,
+    contact_threshold: Callable[[int], float] | None = None,
+) -> pd.DataFrame:
     """Run :func:`subject_qc` and write ``qc/metrics.csv`` and ``qc/view.json`` atomically.
 
     Returns the flagged metrics (one row per structure and variant).
     """
-    frame, view = subject_qc(mesh_folders, subject, interface, thresholds, faces_per_structure,
-                             contact_threshold)
+    frame, view = subject_qc(
+        mesh_folders, subject, interface, thresholds, faces_per_structure, contact_threshold
+    )
     qc.write_csv_atomic(frame, metrics_csv)
     write_json_atomic(view, view_json)
     return frame
 
 
-def write_empty_qc(metrics_csv: str | os.PathLike, view_json: str | os.PathLike,
-                   subject: str) -> None:
+def write_empty_qc(metrics_csv: str | os.PathLike, view_json: str | os.PathLike, subject: str) -> None:
     """The well-formed empty QC outputs of a subject without meshes (or whose QC failed):
     ``metrics.csv`` with the header only, ``view.json`` without structures."""
     write_subject_qc(None, metrics_csv, view_json, subject)

@@ -22,31 +22,31 @@ from ..geometry.measures import ZERO_AREA_MM2
 # Disc interface numbers (spineflow.qc.interface.interface_metrics): key -> meaning.
 DISC_INTERFACE_METRICS: dict[str, str] = {
     "contact_vertices": "disc vertices in the contact zone (raw outside_label is an adjacent "
-                        "vertebra), count",
+    "vertebra), count",
     "shared_vertices": "contact-zone disc vertices whose coordinates equal a vertex of that "
-                       "vertebra exactly, count",
+    "vertebra exactly, count",
     "shared_fraction": "shared_vertices / contact_vertices (1.0 when there is no contact zone)",
     "max_gap_mm": "largest distance from a contact-zone disc vertex to the vertebra surface, mm",
     "mean_gap_mm": "mean distance from contact-zone disc vertices to the vertebra surface, mm",
     "near_vertices": "disc vertices within the level threshold of an adjacent vertebra surface, "
-                     "count (the paper's interface definition)",
+    "count (the paper's interface definition)",
     "near_shared_fraction": "fraction of near_vertices that equal a vertebra vertex exactly",
     "penetrating_vertices": "disc vertices inside any given vertebra by more than 0.05 mm "
-                            "(open3d signed distance), count",
+    "(open3d signed distance), count",
     "max_penetration_mm": "deepest disc vertex inside a vertebra, mm (0 if none inside)",
     "vertebra_penetrating_vertices": "vertices of the given vertebrae inside the disc by more "
-                                     "than 0.05 mm, count (the mirror check)",
+    "than 0.05 mm, count (the mirror check)",
     "conforming_face_fraction": "fraction of disc triangles with all corners shared with one "
-                                "vertebra that are also triangles of that vertebra (1.0 if none)",
+    "vertebra that are also triangles of that vertebra (1.0 if none)",
     "duplicate_collapses": "disc vertices sharing one vertebra vertex with another disc vertex "
-                           "(all but one per vertebra vertex), count",
+    "(all but one per vertebra vertex), count",
     "coincident_vertices": "disc vertices whose coordinates equal another disc vertex's, count",
     "min_face_area_mm2": "smallest disc triangle area, mm^2",
     "zero_area_faces": "disc triangles with area <= 1e-10 mm^2, count",
     "min_face_angle_deg": "smallest triangle angle on the disc, degrees",
     "flipped_faces": "disc triangles whose normal turned by more than 90 degrees against the "
-                     "same corners on the raw mesh (needs ``raw``; triangles using vertices "
-                     "appended to the disc are skipped), count; -1 without a raw mesh",
+    "same corners on the raw mesh (needs ``raw``; triangles using vertices "
+    "appended to the disc are skipped), count; -1 without a raw mesh",
     "boundary_edges": "edges with one face after merging coincident vertices, count",
     "nonmanifold_edges": "edges with more than two faces after merging coincident vertices, count",
 }
@@ -73,10 +73,16 @@ METRICS: tuple[Metric, ...] = (
     Metric("n_faces", "count", "triangles of the mesh"),
     Metric("boundary_edges", "count", "edges used by one face only (holes); 0 when closed"),
     Metric("nonmanifold_edges", "count", "edges used by more than two faces"),
-    Metric("nonmanifold_vertices", "count",
-           "vertices whose faces form more than one fan (two surfaces touching at a point)"),
-    Metric("inconsistent_edges", "count",
-           "edges whose two faces traverse them in the same direction (inconsistent orientation)"),
+    Metric(
+        "nonmanifold_vertices",
+        "count",
+        "vertices whose faces form more than one fan (two surfaces touching at a point)",
+    ),
+    Metric(
+        "inconsistent_edges",
+        "count",
+        "edges whose two faces traverse them in the same direction (inconsistent orientation)",
+    ),
     Metric("components", "count", "connected components of faces (1 for one closed structure)"),
     Metric("watertight", "bool", "every edge is used by exactly two faces"),
     Metric("manifold", "bool", "no non-manifold edge or vertex and a consistent orientation"),
@@ -84,36 +90,66 @@ METRICS: tuple[Metric, ...] = (
     Metric("area_mm2", "mm^2", "surface area"),
     Metric("volume_change_pct", "%", "volume change against the raw mesh", _VS_RAW),
     Metric("area_change_pct", "%", "area change against the raw mesh", _VS_RAW),
-    Metric("self_intersecting_faces", "count",
-           "faces crossing another face of the same mesh (pymeshlab candidates confirmed by an "
-           "exact edge-triangle test; coplanar contact not counted)"),
+    Metric(
+        "self_intersecting_faces",
+        "count",
+        "faces crossing another face of the same mesh (pymeshlab candidates confirmed by an "
+        "exact edge-triangle test; coplanar contact not counted)",
+    ),
     Metric("zero_area_faces", "count", f"faces with area at most {ZERO_AREA_MM2:g} mm^2"),
-    Metric("flipped_faces", "count",
-           "faces whose normal points against the same face's normal on the raw mesh "
-           "(only when the faces are the raw faces)", _VS_RAW),
-    Metric("mean_distance_to_raw_mm", "mm",
-           "mean distance of the vertices to the raw surface (point to surface)", _VS_RAW),
-    Metric("max_distance_to_raw_mm", "mm",
-           "largest distance of a vertex to the raw surface (point to surface)", _VS_RAW),
-    Metric("endplate_vertices", "count",
-           "vertices of the endplate contact selection (vertebrae) or of the disc interface (discs)"),
-    Metric("endplate_abs_h_mean", "1/mm",
-           "mean |H| (mean curvature, quadric fitting) on the endplate / interface vertices; "
-           "stair-steps make it large"),
-    Metric("endplate_h_std", "1/mm",
-           "standard deviation of signed H on the endplate / interface vertices (stair-step "
-           "ridges alternate convex and concave)"),
+    Metric(
+        "flipped_faces",
+        "count",
+        "faces whose normal points against the same face's normal on the raw mesh "
+        "(only when the faces are the raw faces)",
+        _VS_RAW,
+    ),
+    Metric(
+        "mean_distance_to_raw_mm",
+        "mm",
+        "mean distance of the vertices to the raw surface (point to surface)",
+        _VS_RAW,
+    ),
+    Metric(
+        "max_distance_to_raw_mm",
+        "mm",
+        "largest distance of a vertex to the raw surface (point to surface)",
+        _VS_RAW,
+    ),
+    Metric(
+        "endplate_vertices",
+        "count",
+        "vertices of the endplate contact selection (vertebrae) or of the disc interface (discs)",
+    ),
+    Metric(
+        "endplate_abs_h_mean",
+        "1/mm",
+        "mean |H| (mean curvature, quadric fitting) on the endplate / interface vertices; "
+        "stair-steps make it large",
+    ),
+    Metric(
+        "endplate_h_std",
+        "1/mm",
+        "standard deviation of signed H on the endplate / interface vertices (stair-step "
+        "ridges alternate convex and concave)",
+    ),
     Metric("rest_abs_h_mean", "1/mm", "mean |H| on the other vertices"),
-    Metric("curvature_failed_vertices", "count",
-           f"vertices whose quadric fit failed (|H| > {CURVATURE_FIT_LIMIT:g} 1/mm or not finite), "
-           "left out of the curvature columns"),
+    Metric(
+        "curvature_failed_vertices",
+        "count",
+        f"vertices whose quadric fit failed (|H| > {CURVATURE_FIT_LIMIT:g} 1/mm or not finite), "
+        "left out of the curvature columns",
+    ),
     Metric("rest_h_std", "1/mm", "standard deviation of signed H on the other vertices"),
     Metric("min_angle_deg", "deg", "smallest triangle angle of the mesh"),
     Metric("min_angle_p1_deg", "deg", "1st percentile of the per-triangle smallest angle"),
     Metric("min_angle_p5_deg", "deg", "5th percentile of the per-triangle smallest angle"),
     Metric("below_10_deg_pct", "%", "share of triangles whose smallest angle is below 10 deg"),
-    Metric("max_aspect_ratio", "1",
-           "largest triangle aspect ratio, circumradius / (2 inradius): 1 for equilateral"),
+    Metric(
+        "max_aspect_ratio",
+        "1",
+        "largest triangle aspect ratio, circumradius / (2 inradius): 1 for equilateral",
+    ),
 )
 
 
@@ -125,8 +161,10 @@ def _interface_unit(key: str) -> str:
 
 
 # Disc interface numbers (spineflow.qc.interface.interface_metrics), on the smoothed disc rows.
-METRICS += tuple(Metric(f"interface_{key}", _interface_unit(key), meaning, ("smoothed",))
-                 for key, meaning in DISC_INTERFACE_METRICS.items())
+METRICS += tuple(
+    Metric(f"interface_{key}", _interface_unit(key), meaning, ("smoothed",))
+    for key, meaning in DISC_INTERFACE_METRICS.items()
+)
 METRIC_NAMES = tuple(metric.name for metric in METRICS)
 INTERFACE_METRICS = tuple(name for name in METRIC_NAMES if name.startswith("interface_"))
 ID_COLUMNS = ("subject", "structure", "kind", "label", "variant")
@@ -135,8 +173,16 @@ ID_COLUMNS = ("subject", "structure", "kind", "label", "variant")
 # without smoothed neighbours has no interface numbers, a mesh without endplate vertices no
 # endplate curvature, a re-triangulated mesh no flipped-face count. Every other non-finite
 # value of a metric with a rule fails that rule (see flag_rows).
-NAN_MEANS_UNDEFINED = frozenset({"flipped_faces", "endplate_abs_h_mean", "endplate_h_std",
-                                 "rest_abs_h_mean", "rest_h_std", *INTERFACE_METRICS})
+NAN_MEANS_UNDEFINED = frozenset(
+    {
+        "flipped_faces",
+        "endplate_abs_h_mean",
+        "endplate_h_std",
+        "rest_abs_h_mean",
+        "rest_h_std",
+        *INTERFACE_METRICS,
+    }
+)
 _METRIC_VARIANTS = {metric.name: metric.variants for metric in METRICS}
 _RULE_KEYS = {"warn_above", "fail_above", "warn_below", "fail_below", "abs", "variants"}
 
@@ -157,12 +203,19 @@ _BOUND = {"type": "number"}
 THRESHOLDS_SCHEMA: dict = {
     "type": "object",
     "additionalProperties": {
-        "type": "object", "additionalProperties": False,
-        "properties": {**{key: _BOUND for key in ("warn_above", "fail_above", "warn_below",
-                                                  "fail_below")},
-                       "abs": {"type": "boolean"},
-                       "variants": {"type": "array", "minItems": 1, "uniqueItems": True,
-                                    "items": {"enum": list(VARIANTS)}}}},
+        "type": "object",
+        "additionalProperties": False,
+        "properties": {
+            **{key: _BOUND for key in ("warn_above", "fail_above", "warn_below", "fail_below")},
+            "abs": {"type": "boolean"},
+            "variants": {
+                "type": "array",
+                "minItems": 1,
+                "uniqueItems": True,
+                "items": {"enum": list(VARIANTS)},
+            },
+        },
+    },
 }
 
 
@@ -177,8 +230,7 @@ def check_thresholds(thresholds: dict[str, dict]) -> None:
     """Raise ValueError on an unknown metric or rule key, a bound that is not a finite
     number, a non-boolean ``abs`` or an unknown variant (the message names the metric)."""
     if not isinstance(thresholds, dict):
-        raise ValueError(f"QC thresholds must be a mapping metric -> rule, got "
-                         f"{type(thresholds).__name__}")
+        raise ValueError(f"QC thresholds must be a mapping metric -> rule, got {type(thresholds).__name__}")
     for metric, rule in thresholds.items():
         if metric not in METRIC_NAMES:
             raise ValueError(f"QC threshold for unknown metric {metric!r}")
@@ -191,18 +243,19 @@ def check_thresholds(thresholds: dict[str, dict]) -> None:
             bound = rule.get(key)
             if bound is None:
                 continue
-            if (isinstance(bound, bool) or not isinstance(bound, (int, float))
-                    or not math.isfinite(bound)):
-                raise ValueError(f"QC threshold {metric}.{key}: must be a finite number, "
-                                 f"got {bound!r}")
+            if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not math.isfinite(bound):
+                raise ValueError(f"QC threshold {metric}.{key}: must be a finite number, got {bound!r}")
         if "abs" in rule and not isinstance(rule["abs"], bool):
-            raise ValueError(f"QC threshold {metric}.abs: must be true or false, got "
-                             f"{rule['abs']!r}")
+            raise ValueError(f"QC threshold {metric}.abs: must be true or false, got {rule['abs']!r}")
         variants = rule.get("variants", VARIANTS)
-        if (not isinstance(variants, (list, tuple)) or not variants
-                or any(v not in VARIANTS for v in variants)):
-            raise ValueError(f"QC threshold {metric}.variants: must be a list of "
-                             f"{', '.join(VARIANTS)}, got {variants!r}")
+        if (
+            not isinstance(variants, (list, tuple))
+            or not variants
+            or any(v not in VARIANTS for v in variants)
+        ):
+            raise ValueError(
+                f"QC threshold {metric}.variants: must be a list of {', '.join(VARIANTS)}, got {variants!r}"
+            )
 
 
 def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) -> pd.DataFrame:
@@ -242,8 +295,11 @@ def flag_rows(frame: pd.DataFrame, thresholds: dict[str, dict] | None = None) ->
             of_variants[variants] = np.isin(variant, list(variants))
         finite = np.isfinite(values)
         defined = np.isin(variant, list(_METRIC_VARIANTS.get(metric, VARIANTS)))
-        broken_value = of_variants[variants] & ~finite & (
-            np.isinf(values) | (defined & (metric not in NAN_MEANS_UNDEFINED)))
+        broken_value = (
+            of_variants[variants]
+            & ~finite
+            & (np.isinf(values) | (defined & (metric not in NAN_MEANS_UNDEFINED)))
+        )
         for i in np.flatnonzero(broken_value):
             reasons[i].append(f"{metric}={values[i]:g} not finite (fail)")
             level[i] = 2
@@ -320,8 +376,7 @@ def metrics_markdown() -> str:
     """The :data:`METRICS` table as Markdown (for the README)."""
     lines = ["| metric | unit | meaning | variants |", "|---|---|---|---|"]
     for metric in METRICS:
-        lines.append(f"| `{metric.name}` | {metric.unit} | {metric.meaning} | "
-                     f"{', '.join(metric.variants)} |")
+        lines.append(f"| `{metric.name}` | {metric.unit} | {metric.meaning} | {', '.join(metric.variants)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -333,24 +388,27 @@ def metrics_doc() -> str:
     """
     import yaml
 
-    thresholds = yaml.safe_dump({"qc": {"thresholds": default_thresholds()}}, sort_keys=False,
-                                default_flow_style=None)
-    return ("# QC metrics\n\n"
-            "One row per structure (`vertebra-L`, `disc-D`) and mesh variant (raw, smoothed, "
-            "conventional) in `results/{subject}/qc/metrics.csv` and `reports/cohort_metrics.csv`, "
-            "after the identifier columns `subject, structure, kind, label, variant` and followed by "
-            "`flag` (ok / warn / fail) and `flag_reason`. Generated from `spineflow.qc.table.METRICS`.\n\n"
-            + metrics_markdown() +
-            "\n## Flags\n\n"
-            "Each rule compares a metric (its absolute value with `abs: true`) with strict bounds "
-            "`warn_above`, `fail_above`, `warn_below`, `fail_below`, on the listed `variants` (all "
-            "when omitted). A non-finite value fails its rule (`metric=inf not finite`): +-inf "
-            "always, NaN unless the metric is not defined for that row (the interface columns on "
-            "discs without smoothed neighbours, the endplate/rest curvature columns, "
-            "`flipped_faces`, or a variant the metric does not have). A row's flag is its "
-            "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
-            "and smoothed rows. Defaults (`qc.thresholds` in `config/config.yaml`):\n\n"
-            "```yaml\n" + thresholds + "```\n" + TRIANGLE_QUALITY_DOC)
+    thresholds = yaml.safe_dump(
+        {"qc": {"thresholds": default_thresholds()}}, sort_keys=False, default_flow_style=None
+    )
+    return (
+        "# QC metrics\n\n"
+        "One row per structure (`vertebra-L`, `disc-D`) and mesh variant (raw, smoothed, "
+        "conventional) in `results/{subject}/qc/metrics.csv` and `reports/cohort_metrics.csv`, "
+        "after the identifier columns `subject, structure, kind, label, variant` and followed by "
+        "`flag` (ok / warn / fail) and `flag_reason`. Generated from `spineflow.qc.table.METRICS`.\n\n"
+        + metrics_markdown()
+        + "\n## Flags\n\n"
+        "Each rule compares a metric (its absolute value with `abs: true`) with strict bounds "
+        "`warn_above`, `fail_above`, `warn_below`, `fail_below`, on the listed `variants` (all "
+        "when omitted). A non-finite value fails its rule (`metric=inf not finite`): +-inf "
+        "always, NaN unless the metric is not defined for that row (the interface columns on "
+        "discs without smoothed neighbours, the endplate/rest curvature columns, "
+        "`flipped_faces`, or a variant the metric does not have). A row's flag is its "
+        "worst broken bound; a structure's verdict in the report is its worst flag over its raw "
+        "and smoothed rows. Defaults (`qc.thresholds` in `config/config.yaml`):\n\n"
+        "```yaml\n" + thresholds + "```\n" + TRIANGLE_QUALITY_DOC
+    )
 
 
 def metrics_html() -> str:
@@ -358,6 +416,9 @@ def metrics_html() -> str:
     rows = "".join(
         f"<tr><td><code>{html.escape(m.name)}</code></td><td>{html.escape(m.unit)}</td>"
         f"<td>{html.escape(m.meaning)}</td><td>{html.escape(', '.join(m.variants))}</td></tr>"
-        for m in METRICS)
-    return ("<table class=\"metrics\"><thead><tr><th>metric</th><th>unit</th><th>meaning</th>"
-            f"<th>variants</th></tr></thead><tbody>{rows}</tbody></table>")
+        for m in METRICS
+    )
+    return (
+        "<table class=\"metrics\"><thead><tr><th>metric</th><th>unit</th><th>meaning</th>"
+        f"<th>variants</th></tr></thead><tbody>{rows}</tbody></table>"
+    )

@@ -25,8 +25,9 @@ from ..io.ply import SurfaceMesh
 CURVATURE_LIMIT = 1.0  # 1/mm, |H| clipped here before int8 quantisation
 
 
-def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell_mm: float
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cluster_decimate(
+    vertices: np.ndarray, faces: np.ndarray, cell_mm: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertex clustering on a grid of ``cell_mm`` cubes.
 
     Returns
@@ -39,19 +40,19 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell_mm: float
     cells = np.floor((vertices - vertices.min(axis=0)) / cell_mm).astype(np.int64)
     # one int64 per cell, ordered as the cells' rows lexicographically
     size = cells.max(axis=0, initial=0) + 1
-    _, cluster, counts = np.unique((cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2],
-                                   return_inverse=True, return_counts=True)
-    sums = np.stack([np.bincount(cluster, weights=vertices[:, k], minlength=len(counts))
-                     for k in range(3)], axis=1)
+    _, cluster, counts = np.unique(
+        (cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2], return_inverse=True, return_counts=True
+    )
+    sums = np.stack(
+        [np.bincount(cluster, weights=vertices[:, k], minlength=len(counts)) for k in range(3)], axis=1
+    )
     new_vertices = sums / counts[:, None]
     mapped = cluster[faces]
-    keep = ((mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2])
-            & (mapped[:, 0] != mapped[:, 2]))
+    keep = (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 0] != mapped[:, 2])
     mapped = mapped[keep]
     canonical = np.sort(mapped, axis=1)
     k = len(new_vertices)
-    _, first = np.unique((canonical[:, 0] * k + canonical[:, 1]) * k + canonical[:, 2],
-                         return_index=True)
+    _, first = np.unique((canonical[:, 0] * k + canonical[:, 1]) * k + canonical[:, 2], return_index=True)
     mapped = mapped[np.sort(first)]
     used = np.flatnonzero(np.bincount(mapped.reshape(-1), minlength=k))
     renumber = np.full(len(new_vertices), -1, dtype=np.int64)
@@ -72,9 +73,15 @@ def _b64(array: np.ndarray, dtype: str) -> str:
     return base64.b64encode(np.ascontiguousarray(array, dtype=dtype).tobytes()).decode("ascii")
 
 
-def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray | None,
-              origin: np.ndarray, scale: float, faces_target: int,
-              area: float | None = None) -> dict:
+def mesh_view(
+    mesh: SurfaceMesh,
+    curvature: np.ndarray | None,
+    mask: np.ndarray | None,
+    origin: np.ndarray,
+    scale: float,
+    faces_target: int,
+    area: float | None = None,
+) -> dict:
     """One decimated, quantised mesh of the viewer (see the module docstring); ``area`` is
     the mesh's surface area in mm^2 when already known."""
     area = float(face_areas(mesh.vertices, mesh.faces).sum()) if area is None else area
@@ -95,11 +102,15 @@ def mesh_view(mesh: SurfaceMesh, curvature: np.ndarray | None, mask: np.ndarray 
     }
 
 
-def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
-                 curvatures: dict[str, dict[str, np.ndarray]], flags: dict[str, str] | None = None,
-                 faces_per_structure: int | None = None,
-                 areas: dict[str, dict[str, float]] | None = None,
-                 masks: dict[str, np.ndarray | None] | None = None) -> dict:
+def subject_view(
+    subject: str,
+    meshes: dict[str, dict[str, SurfaceMesh]],
+    curvatures: dict[str, dict[str, np.ndarray]],
+    flags: dict[str, str] | None = None,
+    faces_per_structure: int | None = None,
+    areas: dict[str, dict[str, float]] | None = None,
+    masks: dict[str, np.ndarray | None] | None = None,
+) -> dict:
     """Viewer data of one subject.
 
     Parameters
@@ -128,8 +139,13 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
         faces_per_structure = int(default_config()["qc"]["view_faces_per_structure"])
     points = [m.vertices for variants in meshes.values() for m in variants.values() if len(m.vertices)]
     if not points:
-        return {"subject": subject, "origin": [0.0, 0.0, 0.0], "scale": 1.0,
-                "h_limit": CURVATURE_LIMIT, "structures": []}
+        return {
+            "subject": subject,
+            "origin": [0.0, 0.0, 0.0],
+            "scale": 1.0,
+            "h_limit": CURVATURE_LIMIT,
+            "structures": [],
+        }
     stacked = np.concatenate(points)
     origin = stacked.min(axis=0)
     scale = max(float((stacked.max(axis=0) - origin).max()) / 65535.0, 1e-6)
@@ -139,14 +155,31 @@ def subject_view(subject: str, meshes: dict[str, dict[str, SurfaceMesh]],
         views = {}
         for variant, mesh in meshes[name].items():
             variant_mask = mask if mask is not None and len(mask) == len(mesh.vertices) else None
-            views[variant] = mesh_view(mesh, curvatures.get(name, {}).get(variant), variant_mask,
-                                       origin, scale, faces_per_structure,
-                                       (areas or {}).get(name, {}).get(variant))
-        structures.append({"name": name, "kind": name.split("-")[0],
-                           "flag": (flags or {}).get(name, "ok"), "variants": views})
-    return {"subject": subject, "origin": origin.tolist(), "scale": scale,
-            "h_limit": CURVATURE_LIMIT, "faces_per_structure": faces_per_structure,
-            "structures": structures}
+            views[variant] = mesh_view(
+                mesh,
+                curvatures.get(name, {}).get(variant),
+                variant_mask,
+                origin,
+                scale,
+                faces_per_structure,
+                (areas or {}).get(name, {}).get(variant),
+            )
+        structures.append(
+            {
+                "name": name,
+                "kind": name.split("-")[0],
+                "flag": (flags or {}).get(name, "ok"),
+                "variants": views,
+            }
+        )
+    return {
+        "subject": subject,
+        "origin": origin.tolist(),
+        "scale": scale,
+        "h_limit": CURVATURE_LIMIT,
+        "faces_per_structure": faces_per_structure,
+        "structures": structures,
+    }
 
 
 def write_json_atomic(data: dict, path: str | os.PathLike) -> None:

@@ -6,5 +6,4 @@ The report reads only what the QC stage wrote per subject (``status.json``,
 
 from .build import ReportSummary, SubjectQcFiles, build_cohort_report, find_subject_files, json_for_script
 
-__all__ = ["ReportSummary", "SubjectQcFiles", "build_cohort_report", "find_subject_files",
-           "json_for_script"]
+__all__ = ["ReportSummary", "SubjectQcFiles", "build_cohort_report", "find_subject_files", "json_for_script"]

@@ -35,23 +35,36 @@ from ..qc import table as qc
 from .plots import level_box_plot, level_name
 
 KEY_PLOTS = (  # metric, kind, variants, title
-    ("endplate_abs_h_mean", "vertebra", ("raw", "smoothed", "conventional"),
-     "Vertebra endplate mean |H| (stair-step signal)"),
-    ("endplate_h_std", "vertebra", ("raw", "smoothed", "conventional"),
-     "Vertebra endplate std of H"),
-    ("rest_abs_h_mean", "vertebra", ("raw", "smoothed", "conventional"),
-     "Vertebra mean |H| away from the endplates"),
+    (
+        "endplate_abs_h_mean",
+        "vertebra",
+        ("raw", "smoothed", "conventional"),
+        "Vertebra endplate mean |H| (stair-step signal)",
+    ),
+    ("endplate_h_std", "vertebra", ("raw", "smoothed", "conventional"), "Vertebra endplate std of H"),
+    (
+        "rest_abs_h_mean",
+        "vertebra",
+        ("raw", "smoothed", "conventional"),
+        "Vertebra mean |H| away from the endplates",
+    ),
     ("volume_change_pct", "vertebra", ("smoothed", "conventional"), "Vertebra volume change vs raw"),
-    ("max_distance_to_raw_mm", "vertebra", ("smoothed", "conventional"),
-     "Vertebra max distance to raw"),
+    ("max_distance_to_raw_mm", "vertebra", ("smoothed", "conventional"), "Vertebra max distance to raw"),
     ("min_angle_deg", "vertebra", ("raw", "smoothed", "conventional"), "Vertebra min triangle angle"),
     ("volume_change_pct", "disc", ("smoothed",), "Disc volume change vs raw"),
     ("interface_shared_fraction", "disc", ("smoothed",), "Disc interface shared fraction"),
     ("interface_max_gap_mm", "disc", ("smoothed",), "Disc interface max gap"),
     ("interface_penetrating_vertices", "disc", ("smoothed",), "Disc vertices inside a vertebra"),
 )
-TABLE_METRICS = ("volume_change_pct", "max_distance_to_raw_mm", "self_intersecting_faces",
-                 "flipped_faces", "boundary_edges", "min_angle_deg", "interface_max_gap_mm")
+TABLE_METRICS = (
+    "volume_change_pct",
+    "max_distance_to_raw_mm",
+    "self_intersecting_faces",
+    "flipped_faces",
+    "boundary_edges",
+    "min_angle_deg",
+    "interface_max_gap_mm",
+)
 VERDICT_VARIANTS = ("raw", "smoothed")
 
 
@@ -72,8 +85,9 @@ class SubjectQcFiles:
     def in_folder(cls, folder: str | os.PathLike, subject: str) -> SubjectQcFiles:
         """The files of a ``results/{subject}`` folder."""
         folder = Path(folder)
-        return cls(subject, folder / "status.json", folder / "qc" / "metrics.csv",
-                   folder / "qc" / "view.json")
+        return cls(
+            subject, folder / "status.json", folder / "qc" / "metrics.csv", folder / "qc" / "view.json"
+        )
 
 
 @dataclass(eq=False)
@@ -117,8 +131,13 @@ def esc(value: object) -> str:
 def json_for_script(data: object) -> str:
     """JSON text safe inside ``<script type="application/json">`` (no ``</``, ``<!--``)."""
     text = json.dumps(data, separators=(",", ":"), allow_nan=False)
-    return (text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
-            .replace("\u2028", "\\u2028").replace("\u2029", "\\u2029"))
+    return (
+        text.replace("<", "\\u003c")
+        .replace(">", "\\u003e")
+        .replace("&", "\\u0026")
+        .replace("\u2028", "\\u2028")
+        .replace("\u2029", "\\u2029")
+    )
 
 
 def _asset(name: str) -> str:
@@ -145,8 +164,9 @@ def _one_line(value: object, limit: int = 500) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "\u2026"
 
 
-def find_subject_files(results_dir: str | os.PathLike,
-                       subjects: list[str] | None = None) -> list[SubjectQcFiles]:
+def find_subject_files(
+    results_dir: str | os.PathLike, subjects: list[str] | None = None
+) -> list[SubjectQcFiles]:
     """The QC outputs of every subject folder under ``results_dir`` plus any expected subject
     without one (for running the report by hand; the workflow passes its inputs instead).
 
@@ -169,8 +189,9 @@ def find_subject_files(results_dir: str | os.PathLike,
     return sorted(found.values(), key=lambda f: (order.get(f.subject, len(order)), f.subject))
 
 
-def collect_subjects(inputs: Sequence[SubjectQcFiles],
-                     statuses: dict[str, dict] | None = None) -> list[SubjectRecord]:
+def collect_subjects(
+    inputs: Sequence[SubjectQcFiles], statuses: dict[str, dict] | None = None
+) -> list[SubjectRecord]:
     """One record per subject of ``inputs`` (their ``status.json`` read) plus any subject only
     in ``statuses`` (subject -> status dict, overriding the files), in ``inputs`` order, then
     the others by id."""
@@ -178,9 +199,13 @@ def collect_subjects(inputs: Sequence[SubjectQcFiles],
     for files in inputs:
         status = read_status(files.status)
         records[files.subject] = SubjectRecord(
-            files.subject, files, str(status.get("status") or ""),
-            stage=str(status.get("stage") or ""), error=_one_line(status.get("error")),
-            notes=[_one_line(n) for n in status.get("notes") or []])
+            files.subject,
+            files,
+            str(status.get("status") or ""),
+            stage=str(status.get("stage") or ""),
+            error=_one_line(status.get("error")),
+            notes=[_one_line(n) for n in status.get("notes") or []],
+        )
     for subject, status in (statuses or {}).items():
         record = records.setdefault(subject, SubjectRecord(subject, SubjectQcFiles(subject), ""))
         record.status = str(status.get("status") or record.status)
@@ -244,8 +269,7 @@ def _number(value: object) -> str:
 
 
 def _card(ident: str, label: str, value: int, css: str = "") -> str:
-    return (f'<div class="card {css}"><span class="value" id="{ident}">{value}</span>'
-            f'{esc(label)}</div>')
+    return f'<div class="card {css}"><span class="value" id="{ident}">{value}</span>{esc(label)}</div>'
 
 
 def _summary_html(summary: ReportSummary) -> str:
@@ -261,67 +285,91 @@ def _summary_html(summary: ReportSummary) -> str:
         _card("summary-verdict-fail", "structures fail", summary.verdicts["fail"], "fail"),
     ]
     rows = "".join(
-        f'<tr><td>{esc(variant)}</td>' + "".join(
+        f'<tr><td>{esc(variant)}</td>'
+        + "".join(
             f'<td class="num {level}" id="flags-{esc(variant)}-{level}">{counts.get(level, 0)}</td>'
-            for level in qc.FLAG_LEVELS) + "</tr>"
-        for variant, counts in summary.flags_by_variant.items())
-    table = ("<table><thead><tr><th>variant</th><th>ok</th><th>warn</th><th>fail</th></tr></thead>"
-             f"<tbody>{rows}</tbody></table>")
-    return (f'<div class="cards">{"".join(cards)}</div><p>A structure\'s verdict is its worst flag '
-            f'over the {" and ".join(VERDICT_VARIANTS)} meshes. Rows per variant:</p>{table}')
+            for level in qc.FLAG_LEVELS
+        )
+        + "</tr>"
+        for variant, counts in summary.flags_by_variant.items()
+    )
+    table = (
+        "<table><thead><tr><th>variant</th><th>ok</th><th>warn</th><th>fail</th></tr></thead>"
+        f"<tbody>{rows}</tbody></table>"
+    )
+    return (
+        f'<div class="cards">{"".join(cards)}</div><p>A structure\'s verdict is its worst flag '
+        f'over the {" and ".join(VERDICT_VARIANTS)} meshes. Rows per variant:</p>{table}'
+    )
 
 
 def _failed_html(records: list[SubjectRecord], max_rows: int) -> str:
     bad = [r for r in records if r.status != "ok"]
     if not bad:
         return "<p>No failed subjects.</p>"
-    note = (f"<p>Showing {max_rows} of {len(bad)} subjects.</p>" if len(bad) > max_rows else "")
+    note = f"<p>Showing {max_rows} of {len(bad)} subjects.</p>" if len(bad) > max_rows else ""
     bad = bad[:max_rows]
     rows = "".join(
         f'<tr class="failed-subject"><td>{esc(r.subject)}</td><td class="{"fail" if r.status == "failed" else "warn"}">'
         f'{esc(r.status)}</td><td>{esc(r.stage)}</td><td class="error">{esc(r.error)}</td></tr>'
-        for r in bad)
-    return (note + '<div class="scroll"><table class="sortable" id="failed-subjects"><thead><tr><th>subject</th><th>status</th>'
-            f'<th>stage</th><th>error</th></tr></thead><tbody>{rows}</tbody></table></div>')
+        for r in bad
+    )
+    return (
+        note
+        + '<div class="scroll"><table class="sortable" id="failed-subjects"><thead><tr><th>subject</th><th>status</th>'
+        f'<th>stage</th><th>error</th></tr></thead><tbody>{rows}</tbody></table></div>'
+    )
 
 
 def _flagged_html(shown: pd.DataFrame, total: int) -> str:
     if total == 0:
         return "<p>No flagged structures.</p>"
-    header = ("<tr><th>subject</th><th>structure</th><th>level</th><th>variant</th><th>flag</th>"
-              "<th>reason</th>" + "".join(f"<th>{esc(m)}</th>" for m in TABLE_METRICS) + "</tr>")
+    header = (
+        "<tr><th>subject</th><th>structure</th><th>level</th><th>variant</th><th>flag</th>"
+        "<th>reason</th>" + "".join(f"<th>{esc(m)}</th>" for m in TABLE_METRICS) + "</tr>"
+    )
     body = []
     for row in shown.itertuples(index=False):
         values = row._asdict()
-        cells = "".join(f'<td class="num" data-v="{_number(values.get(m))}">{_number(values.get(m))}</td>'
-                        for m in TABLE_METRICS)
+        cells = "".join(
+            f'<td class="num" data-v="{_number(values.get(m))}">{_number(values.get(m))}</td>'
+            for m in TABLE_METRICS
+        )
         body.append(
             f'<tr><td>{esc(values["subject"])}</td><td>{esc(values["structure"])}</td>'
             f'<td>{esc(level_name(values["kind"], int(values["label"])))}</td><td>{esc(values["variant"])}</td>'
             f'<td class="{esc(values["flag"])}" data-v="{0 if values["flag"] == "fail" else 1}">'
-            f'{esc(values["flag"])}</td><td>{esc(values["flag_reason"])}</td>{cells}</tr>')
-    note = (f"<p>Showing {len(shown)} of {total} flagged rows (fail first); "
-            "the CSV has all.</p>" if len(shown) < total else
-            f"<p>{total} flagged rows (click a header to sort).</p>")
-    return (note + '<div class="scroll"><table class="sortable" id="flagged"><thead>'
-            f'{header}</thead><tbody>{"".join(body)}</tbody></table></div>')
+            f'{esc(values["flag"])}</td><td>{esc(values["flag_reason"])}</td>{cells}</tr>'
+        )
+    note = (
+        f"<p>Showing {len(shown)} of {total} flagged rows (fail first); the CSV has all.</p>"
+        if len(shown) < total
+        else f"<p>{total} flagged rows (click a header to sort).</p>"
+    )
+    return (
+        note + '<div class="scroll"><table class="sortable" id="flagged"><thead>'
+        f'{header}</thead><tbody>{"".join(body)}</tbody></table></div>'
+    )
 
 
 def _subjects_html(records: list[SubjectRecord], anchors: dict[str, str], max_rows: int) -> str:
     body = []
     for record in records[:max_rows]:
         verdicts, structures = record.verdicts, record.structures
-        link = (f'<a href="#{anchors[record.subject]}">3D</a>' if record.subject in anchors else "")
+        link = f'<a href="#{anchors[record.subject]}">3D</a>' if record.subject in anchors else ""
         body.append(
             f'<tr><td>{esc(record.subject)}</td><td class="{"ok" if record.status == "ok" else "fail"}">'
             f'{esc(record.status)}</td><td class="num" data-v="{structures}">{structures}</td>'
             f'<td class="num fail" data-v="{verdicts["fail"]}">{verdicts["fail"]}</td>'
             f'<td class="num warn" data-v="{verdicts["warn"]}">{verdicts["warn"]}</td>'
-            f'<td>{esc("; ".join(record.notes))}</td><td>{link}</td></tr>')
-    note = (f"<p>Showing {max_rows} of {len(records)} subjects.</p>" if len(records) > max_rows else "")
-    return (note + '<div class="scroll"><table class="sortable" id="subjects"><thead><tr><th>subject</th>'
-            "<th>status</th><th>structures</th><th>fail</th><th>warn</th><th>notes</th><th>view</th>"
-            f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>')
+            f'<td>{esc("; ".join(record.notes))}</td><td>{link}</td></tr>'
+        )
+    note = f"<p>Showing {max_rows} of {len(records)} subjects.</p>" if len(records) > max_rows else ""
+    return (
+        note + '<div class="scroll"><table class="sortable" id="subjects"><thead><tr><th>subject</th>'
+        "<th>status</th><th>structures</th><th>fail</th><th>warn</th><th>notes</th><th>view</th>"
+        f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>'
+    )
 
 
 def fe_summary(metrics: pd.DataFrame) -> dict | None:
@@ -337,16 +385,18 @@ def fe_summary(metrics: pd.DataFrame) -> dict | None:
     tets = rows["fe_tets"].astype(float)
     total = float(tets.sum())
     shared = pd.to_numeric(rows.get("fe_shared_fraction"), errors="coerce")
-    return {"tets": int(total), "min_dihedral_deg": float(rows["fe_min_dihedral_deg"].min()),
-            "pct_below_10deg": float((rows["fe_pct_below_10deg"] * tets).sum() / total),
-            "pct_below_5deg": float((rows["fe_pct_below_5deg"] * tets).sum() / total),
-            "inverted": int(rows["fe_inverted"].sum()),
-            "edge_mean_mm": _weighted(rows, "fe_edge_mean_mm", tets),
-            "edge_max_mm": _largest(rows, "fe_edge_max_mm"),
-            "files_mb": _largest(rows, "fe_files_mb"),
-            "shared_fraction": float(shared.min()) if shared is not None and shared.notna().any()
-            else None,
-            "element": str(rows["fe_element_type"].iloc[0])}
+    return {
+        "tets": int(total),
+        "min_dihedral_deg": float(rows["fe_min_dihedral_deg"].min()),
+        "pct_below_10deg": float((rows["fe_pct_below_10deg"] * tets).sum() / total),
+        "pct_below_5deg": float((rows["fe_pct_below_5deg"] * tets).sum() / total),
+        "inverted": int(rows["fe_inverted"].sum()),
+        "edge_mean_mm": _weighted(rows, "fe_edge_mean_mm", tets),
+        "edge_max_mm": _largest(rows, "fe_edge_max_mm"),
+        "files_mb": _largest(rows, "fe_files_mb"),
+        "shared_fraction": float(shared.min()) if shared is not None and shared.notna().any() else None,
+        "element": str(rows["fe_element_type"].iloc[0]),
+    }
 
 
 def _weighted(rows: pd.DataFrame, column: str, weights: pd.Series) -> float | None:
@@ -372,52 +422,81 @@ def _fe_html(records: list[SubjectRecord], max_rows: int) -> str:
         fe = record.fe
         if not fe:
             continue
+
         def number(key: str, digits: int) -> str:
             return "-" if fe.get(key) is None else f"{fe[key]:.{digits}f}"
-        cells = [f"{fe['tets']}", number("edge_mean_mm", 2), number("edge_max_mm", 2),
-                 f"{fe['min_dihedral_deg']:.2f}", f"{fe['pct_below_10deg']:.2f}",
-                 f"{fe['pct_below_5deg']:.2f}", f"{fe['inverted']}",
-                 "-" if fe["shared_fraction"] is None else f"{100 * fe['shared_fraction']:.3f}",
-                 number("files_mb", 1)]
-        body.append(f"<tr><td>{esc(record.subject)}</td><td>{esc(fe['element'])}</td>"
-                    + "".join(f'<td class="num" data-v="{c}">{c}</td>' for c in cells) + "</tr>")
+
+        cells = [
+            f"{fe['tets']}",
+            number("edge_mean_mm", 2),
+            number("edge_max_mm", 2),
+            f"{fe['min_dihedral_deg']:.2f}",
+            f"{fe['pct_below_10deg']:.2f}",
+            f"{fe['pct_below_5deg']:.2f}",
+            f"{fe['inverted']}",
+            "-" if fe["shared_fraction"] is None else f"{100 * fe['shared_fraction']:.3f}",
+            number("files_mb", 1),
+        ]
+        body.append(
+            f"<tr><td>{esc(record.subject)}</td><td>{esc(fe['element'])}</td>"
+            + "".join(f'<td class="num" data-v="{c}">{c}</td>' for c in cells)
+            + "</tr>"
+        )
     if not body:
         return "<p>No FE models (the FE stage is off or built none).</p>"
-    return ('<div class="scroll"><table class="sortable" id="fe-models"><thead><tr>'
-            "<th>subject</th><th>elements</th><th>tets</th><th>edge mean (mm)</th>"
-            "<th>edge max (mm)</th><th>min dihedral (deg)</th>"
-            "<th>% tets &lt; 10 deg</th><th>% tets &lt; 5 deg</th><th>inverted</th>"
-            "<th>contact area shared (%, worst pair)</th><th>model files (MB)</th>"
-            f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>')
+    return (
+        '<div class="scroll"><table class="sortable" id="fe-models"><thead><tr>'
+        "<th>subject</th><th>elements</th><th>tets</th><th>edge mean (mm)</th>"
+        "<th>edge max (mm)</th><th>min dihedral (deg)</th>"
+        "<th>% tets &lt; 10 deg</th><th>% tets &lt; 5 deg</th><th>inverted</th>"
+        "<th>contact area shared (%, worst pair)</th><th>model files (MB)</th>"
+        f'</tr></thead><tbody>{"".join(body)}</tbody></table></div>'
+    )
 
 
 def _view_section(index: int, anchor: str, record: SubjectRecord) -> str:
     view = record.view or {}
     structures = view.get("structures", [])
     variants = [v for v in qc.VARIANTS if any(v in s["variants"] for s in structures)]
+
     def variant_select(panel: int, default: str) -> str:
-        options = "".join(f'<option value="{v}"{" selected" if v == default else ""}>{v}</option>'
-                          for v in variants)
+        options = "".join(
+            f'<option value="{v}"{" selected" if v == default else ""}>{v}</option>' for v in variants
+        )
         return f'<select data-control="variant-{panel}">{options}</select>'
+
     left = "smoothed" if "smoothed" in variants else (variants[0] if variants else "raw")
     right = "conventional" if "conventional" in variants else ("raw" if "raw" in variants else left)
     structure_options = '<option value="all">all structures</option>' + "".join(
         f'<option value="{esc(s["name"])}">{esc(s["name"])} ({esc(s.get("flag", "ok"))})</option>'
-        for s in structures)
+        for s in structures
+    )
     frame = record.metrics
     table = ""
     if frame is not None and not frame.empty:
         rows = frame[frame["variant"] == "smoothed"]
-        columns = ("endplate_abs_h_mean", "rest_abs_h_mean", "volume_change_pct",
-                   "max_distance_to_raw_mm", "interface_shared_fraction", "interface_max_gap_mm")
+        columns = (
+            "endplate_abs_h_mean",
+            "rest_abs_h_mean",
+            "volume_change_pct",
+            "max_distance_to_raw_mm",
+            "interface_shared_fraction",
+            "interface_max_gap_mm",
+        )
         body = "".join(
             f'<tr><td>{esc(r["structure"])}</td><td class="{esc(r["flag"])}">{esc(r["flag"])}</td>'
-            + "".join(f'<td class="num" data-v="{_number(r.get(c))}">{_number(r.get(c))}</td>' for c in columns)
+            + "".join(
+                f'<td class="num" data-v="{_number(r.get(c))}">{_number(r.get(c))}</td>' for c in columns
+            )
             + f'<td>{esc(r["flag_reason"])}</td></tr>'
-            for _, r in rows.iterrows())
-        table = ('<details><summary>smoothed structures of this subject</summary><table class="sortable">'
-                 "<thead><tr><th>structure</th><th>flag</th>" + "".join(f"<th>{esc(c)}</th>" for c in columns)
-                 + f"<th>reason</th></tr></thead><tbody>{body}</tbody></table></details>")
+            for _, r in rows.iterrows()
+        )
+        table = (
+            '<details><summary>smoothed structures of this subject</summary><table class="sortable">'
+            "<thead><tr><th>structure</th><th>flag</th>"
+            + "".join(f"<th>{esc(c)}</th>" for c in columns)
+            + f"<th>reason</th></tr></thead><tbody>{body}</tbody></table></details>"
+        )
     return f"""
 <section class="subject-view" id="{anchor}" data-view="{index}">
 <h3>{esc(record.subject)}</h3>
@@ -452,8 +531,7 @@ def _view_section(index: int, anchor: str, record: SubjectRecord) -> str:
 FE_COLUMNS = [name for name in QUALITY_COLUMNS if name.startswith("fe_")]
 CSV_COLUMNS = list(qc.ID_COLUMNS) + list(qc.METRIC_NAMES) + FE_COLUMNS + ["flag", "flag_reason"]
 _PLOT_COLUMNS = sorted({metric for metric, *_ in KEY_PLOTS})
-_FLAGGED_COLUMNS = ["subject", "structure", "kind", "label", "variant", "flag", "flag_reason",
-                    *TABLE_METRICS]
+_FLAGGED_COLUMNS = ["subject", "structure", "kind", "label", "variant", "flag", "flag_reason", *TABLE_METRICS]
 _RANK = {level: i for i, level in enumerate(qc.FLAG_LEVELS)}
 _VARIANT_INDEX = {variant: i for i, variant in enumerate(qc.VARIANTS)}
 
@@ -502,12 +580,21 @@ class CohortRows:
             for i, level in enumerate(qc.FLAG_LEVELS):
                 counts_of[level] += int(per[i])
         n = len(frame)
-        self._plots.append((
-            (frame["kind"].to_numpy() == "disc").astype(np.int8),
-            frame["label"].to_numpy(dtype=np.int16),
-            np.array([_VARIANT_INDEX.get(v, -1) for v in variant], dtype=np.int8),
-            np.column_stack([frame[c].to_numpy(dtype=np.float32, na_value=np.nan) if c in frame
-                             else np.full(n, np.nan, np.float32) for c in _PLOT_COLUMNS])))
+        self._plots.append(
+            (
+                (frame["kind"].to_numpy() == "disc").astype(np.int8),
+                frame["label"].to_numpy(dtype=np.int16),
+                np.array([_VARIANT_INDEX.get(v, -1) for v in variant], dtype=np.int8),
+                np.column_stack(
+                    [
+                        frame[c].to_numpy(dtype=np.float32, na_value=np.nan)
+                        if c in frame
+                        else np.full(n, np.nan, np.float32)
+                        for c in _PLOT_COLUMNS
+                    ]
+                ),
+            )
+        )
         for level in ("fail", "warn"):
             rows = frame[frame["flag"] == level]
             self.flagged_total += len(rows)
@@ -536,13 +623,20 @@ class CohortRows:
         return pd.concat(parts, ignore_index=True).head(self.max_flagged)
 
 
-def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.PathLike,
-                        output_csv: str | os.PathLike, *, source: str = "",
-                        statuses: dict[str, dict] | None = None,
-                        thresholds: dict[str, dict] | None = None, max_3d_subjects: int | None = None,
-                        faces_per_structure: int | None = None, max_table_rows: int = 5000,
-                        title: str = "spineflow cohort QC",
-                        notes: list[str] | None = None) -> ReportSummary:
+def build_cohort_report(
+    inputs: Sequence[SubjectQcFiles],
+    output_html: str | os.PathLike,
+    output_csv: str | os.PathLike,
+    *,
+    source: str = "",
+    statuses: dict[str, dict] | None = None,
+    thresholds: dict[str, dict] | None = None,
+    max_3d_subjects: int | None = None,
+    faces_per_structure: int | None = None,
+    max_table_rows: int = 5000,
+    title: str = "spineflow cohort QC",
+    notes: list[str] | None = None,
+) -> ReportSummary:
     """Write the cohort HTML report and the cohort metrics CSV; never fails on a bad subject.
 
     Parameters
@@ -581,8 +675,19 @@ def build_cohort_report(inputs: Sequence[SubjectQcFiles], output_html: str | os.
     chosen = choose_3d_subjects(records, max_3d_subjects)
     shown = view_sections(records, chosen, thresholds)
     summary = summarise(records, cohort, chosen, shown)
-    page = render_page(title, source, notes, summary, records, cohort, shown, thresholds,
-                       max_3d_subjects, faces_per_structure, max_table_rows)
+    page = render_page(
+        title,
+        source,
+        notes,
+        summary,
+        records,
+        cohort,
+        shown,
+        thresholds,
+        max_3d_subjects,
+        faces_per_structure,
+        max_table_rows,
+    )
     atomic.write_text(output_html, page)
     summary.html_bytes = len(page.encode("utf-8"))
     return summary
@@ -606,8 +711,9 @@ def _add_subject_rows(cohort: CohortRows, record: SubjectRecord, thresholds: dic
         record.error = _one_line(f"{type(error).__name__}: {error}")
 
 
-def write_cohort_csv(records: list[SubjectRecord], output_csv: Path, thresholds: dict,
-                     max_table_rows: int) -> CohortRows:
+def write_cohort_csv(
+    records: list[SubjectRecord], output_csv: Path, thresholds: dict, max_table_rows: int
+) -> CohortRows:
     """Stream every subject's flagged rows into the cohort CSV (written atomically); returns
     what the page needs of them (counts, plot columns, the first flagged rows)."""
     with atomic.atomic_file(output_csv) as temporary_csv:
@@ -623,7 +729,7 @@ def choose_3d_subjects(records: list[SubjectRecord], max_3d_subjects: int) -> li
     first (ties in cohort order), at most ``max_3d_subjects``."""
     candidates = [r for r in records if r.structures > 0]
     chosen = sorted(candidates, key=lambda r: (-r.verdicts["fail"], -r.verdicts["warn"]))
-    return chosen[:max(0, max_3d_subjects)]
+    return chosen[: max(0, max_3d_subjects)]
 
 
 @dataclass
@@ -635,8 +741,9 @@ class ViewSections:
     anchors: dict[str, str] = field(default_factory=dict)  # subject -> section id
 
 
-def view_sections(records: list[SubjectRecord], chosen: list[SubjectRecord],
-                  thresholds: dict) -> ViewSections:
+def view_sections(
+    records: list[SubjectRecord], chosen: list[SubjectRecord], thresholds: dict
+) -> ViewSections:
     """Load the chosen subjects' ``qc/view.json`` (flags recomputed) and their sections; a
     subject whose view cannot be read gets a note instead."""
     shown = ViewSections()
@@ -663,51 +770,72 @@ def view_sections(records: list[SubjectRecord], chosen: list[SubjectRecord],
     return shown
 
 
-def summarise(records: list[SubjectRecord], cohort: CohortRows, chosen: list[SubjectRecord],
-              shown: ViewSections) -> ReportSummary:
+def summarise(
+    records: list[SubjectRecord], cohort: CohortRows, chosen: list[SubjectRecord], shown: ViewSections
+) -> ReportSummary:
     """The numbers of the page's summary."""
     return ReportSummary(
         subjects=len(records),
         subjects_ok=sum(r.status == "ok" for r in records),
         subjects_failed=sum(r.status == "failed" for r in records),
         subjects_missing=sum(r.status not in ("ok", "failed") for r in records),
-        structures=cohort.structures, rows=cohort.rows, verdicts=cohort.verdicts,
+        structures=cohort.structures,
+        rows=cohort.rows,
+        verdicts=cohort.verdicts,
         flags_by_variant=cohort.by_variant,
-        subjects_3d=[r.subject for r in chosen if r.subject in shown.anchors])
+        subjects_3d=[r.subject for r in chosen if r.subject in shown.anchors],
+    )
 
 
 def _plots_html(cohort: CohortRows) -> str:
     plot_rows = cohort.plot_frame()
     if not len(plot_rows):
         return ""
-    return "".join(level_box_plot(plot_rows, metric, kind, variants, title,
-                                  next(m.unit for m in qc.METRICS if m.name == metric))
-                   for metric, kind, variants, title in KEY_PLOTS)
+    return "".join(
+        level_box_plot(
+            plot_rows, metric, kind, variants, title, next(m.unit for m in qc.METRICS if m.name == metric)
+        )
+        for metric, kind, variants, title in KEY_PLOTS
+    )
 
 
-def _three_d_note(shown: ViewSections, subjects: int, max_3d_subjects: int,
-                  faces_per_structure: int) -> str:
+def _three_d_note(shown: ViewSections, subjects: int, max_3d_subjects: int, faces_per_structure: int) -> str:
     targets = sorted({int(v.get("faces_per_structure", faces_per_structure)) for v in shown.views})
-    return (f"3D views for {len(shown.views)} of {subjects} subjects (at most {max_3d_subjects}, "
-            "the subjects with the most failing then warning structures first), meshes "
-            "decimated by vertex clustering to about "
-            f"{' / '.join(map(str, targets or [faces_per_structure]))} triangles; mean "
-            "curvature is computed on the full meshes (quadric fitting) and averaged per cluster.")
+    return (
+        f"3D views for {len(shown.views)} of {subjects} subjects (at most {max_3d_subjects}, "
+        "the subjects with the most failing then warning structures first), meshes "
+        "decimated by vertex clustering to about "
+        f"{' / '.join(map(str, targets or [faces_per_structure]))} triangles; mean "
+        "curvature is computed on the full meshes (quadric fitting) and averaged per cluster."
+    )
 
 
-def render_page(title: str, source: str, notes: list[str] | None, summary: ReportSummary,
-                records: list[SubjectRecord], cohort: CohortRows, shown: ViewSections,
-                thresholds: dict, max_3d_subjects: int, faces_per_structure: int,
-                max_table_rows: int) -> str:
+def render_page(
+    title: str,
+    source: str,
+    notes: list[str] | None,
+    summary: ReportSummary,
+    records: list[SubjectRecord],
+    cohort: CohortRows,
+    shown: ViewSections,
+    thresholds: dict,
+    max_3d_subjects: int,
+    faces_per_structure: int,
+    max_table_rows: int,
+) -> str:
     """The whole HTML page (stylesheet, script and data embedded)."""
     plots = _plots_html(cohort)
     script = _asset("viewer.js")
     style = _asset("report.css")
-    csp = (f"default-src 'none'; script-src {_csp_hash(script)}; style-src {_csp_hash(style)}; "
-           "img-src data:; base-uri 'none'; form-action 'none'")
+    csp = (
+        f"default-src 'none'; script-src {_csp_hash(script)}; style-src {_csp_hash(style)}; "
+        "img-src data:; base-uri 'none'; form-action 'none'"
+    )
     generated = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    threshold_rows = "".join(f"<tr><td><code>{esc(k)}</code></td><td><code>{esc(json.dumps(v))}</code></td></tr>"
-                             for k, v in thresholds.items())
+    threshold_rows = "".join(
+        f"<tr><td><code>{esc(k)}</code></td><td><code>{esc(json.dumps(v))}</code></td></tr>"
+        for k, v in thresholds.items()
+    )
     note_lines = "".join(f"<p class=\"meta\">{esc(n)}</p>" for n in notes or [])
     three_d_note = _three_d_note(shown, len(records), max_3d_subjects, faces_per_structure)
     return f"""<!DOCTYPE html>

@@ -37,8 +37,9 @@ def _nice_ticks(low: float, high: float, count: int = 5) -> list[float]:
     return [first + i * step for i in range(int(math.ceil((high - first) / step)) + 1)]
 
 
-def level_box_plot(frame: pd.DataFrame, metric: str, kind: str, variants: tuple[str, ...],
-                   title: str, unit: str) -> str:
+def level_box_plot(
+    frame: pd.DataFrame, metric: str, kind: str, variants: tuple[str, ...], title: str, unit: str
+) -> str:
     """An SVG box plot (min, quartiles, median, max per level and variant) or '' if no data.
 
     ``frame`` holds QC rows (columns ``kind``, ``label``, ``variant`` and ``metric``).
@@ -50,9 +51,11 @@ def level_box_plot(frame: pd.DataFrame, metric: str, kind: str, variants: tuple[
     rows = rows[np.isfinite(rows["value"])]
     if rows.empty:
         return ""
+
     def order(label: int) -> int:
         vertebra = label if kind == "vertebra" else label - 100
         return CRANIOCAUDAL_ORDER.index(vertebra) if vertebra in CRANIOCAUDAL_ORDER else 99
+
     labels = sorted(rows["label"].astype(int).unique(), key=order)
     present = [v for v in variants if (rows["variant"] == v).any()]
     box, gap = 10, 8
@@ -64,20 +67,30 @@ def level_box_plot(frame: pd.DataFrame, metric: str, kind: str, variants: tuple[
     ticks = _nice_ticks(low, high)
     y0, y1 = min(ticks[0], low), max(ticks[-1], high)
     span = (y1 - y0) or 1.0
+
     def y(value: float) -> float:
         return top + (height - top - bottom) * (1.0 - (value - y0) / span)
-    parts = [f'<svg width="{width}" height="{height}" '
-             f'viewBox="0 0 {width} {height}" role="img" data-metric="{html.escape(metric)}">']
+
+    parts = [
+        f'<svg width="{width}" height="{height}" '
+        f'viewBox="0 0 {width} {height}" role="img" data-metric="{html.escape(metric)}">'
+    ]
     for tick in ticks:
-        parts.append(f'<line x1="{left}" x2="{width - 10}" y1="{y(tick):.1f}" y2="{y(tick):.1f}" '
-                     f'stroke="#e5e5e5"/><text x="{left - 4}" y="{y(tick) + 4:.1f}" '
-                     f'text-anchor="end">{tick:.4g}</text>')
-    parts.append(f'<text x="12" y="{(height - bottom) / 2:.0f}" transform="rotate(-90 12 '
-                 f'{(height - bottom) / 2:.0f})" text-anchor="middle">{html.escape(unit)}</text>')
+        parts.append(
+            f'<line x1="{left}" x2="{width - 10}" y1="{y(tick):.1f}" y2="{y(tick):.1f}" '
+            f'stroke="#e5e5e5"/><text x="{left - 4}" y="{y(tick) + 4:.1f}" '
+            f'text-anchor="end">{tick:.4g}</text>'
+        )
+    parts.append(
+        f'<text x="12" y="{(height - bottom) / 2:.0f}" transform="rotate(-90 12 '
+        f'{(height - bottom) / 2:.0f})" text-anchor="middle">{html.escape(unit)}</text>'
+    )
     for i, label in enumerate(labels):
         x_group = left + i * group + (group - len(present) * box) / 2
-        parts.append(f'<text x="{x_group + len(present) * box / 2:.1f}" y="{height - bottom + 14}" '
-                     f'text-anchor="middle">{html.escape(level_name(kind, int(label)))}</text>')
+        parts.append(
+            f'<text x="{x_group + len(present) * box / 2:.1f}" y="{height - bottom + 14}" '
+            f'text-anchor="middle">{html.escape(level_name(kind, int(label)))}</text>'
+        )
         for j, variant in enumerate(present):
             values = rows[(rows["label"] == label) & (rows["variant"] == variant)]["value"].to_numpy()
             if not len(values):
@@ -85,8 +98,10 @@ def level_box_plot(frame: pd.DataFrame, metric: str, kind: str, variants: tuple[
             q0, q1, q2, q3, q4 = np.percentile(values, [0, 25, 50, 75, 100])
             x = x_group + j * box
             colour = VARIANT_COLOURS.get(variant, "#444")
-            tip = html.escape(f"{level_name(kind, int(label))} {variant}: n={len(values)}, "
-                              f"median={q2:.4g}, min={q0:.4g}, max={q4:.4g} {unit}")
+            tip = html.escape(
+                f"{level_name(kind, int(label))} {variant}: n={len(values)}, "
+                f"median={q2:.4g}, min={q0:.4g}, max={q4:.4g} {unit}"
+            )
             parts.append(
                 f'<g><title>{tip}</title>'
                 f'<line x1="{x + box / 2:.1f}" x2="{x + box / 2:.1f}" y1="{y(q4):.1f}" y2="{y(q0):.1f}" '
@@ -94,11 +109,14 @@ def level_box_plot(frame: pd.DataFrame, metric: str, kind: str, variants: tuple[
                 f'<rect x="{x + 1:.1f}" y="{y(q3):.1f}" width="{box - 2}" '
                 f'height="{max(y(q1) - y(q3), 1):.1f}" fill="{colour}" fill-opacity="0.35" stroke="{colour}"/>'
                 f'<line x1="{x + 1:.1f}" x2="{x + box - 1:.1f}" y1="{y(q2):.1f}" y2="{y(q2):.1f}" '
-                f'stroke="{colour}" stroke-width="2"/></g>')
+                f'stroke="{colour}" stroke-width="2"/></g>'
+            )
     for j, variant in enumerate(present):
         x = left + j * 110
-        parts.append(f'<rect x="{x}" y="{height - 14}" width="10" height="10" '
-                     f'fill="{VARIANT_COLOURS.get(variant, "#444")}"/>'
-                     f'<text x="{x + 14}" y="{height - 5}">{html.escape(variant)}</text>')
+        parts.append(
+            f'<rect x="{x}" y="{height - 14}" width="10" height="10" '
+            f'fill="{VARIANT_COLOURS.get(variant, "#444")}"/>'
+            f'<text x="{x + 14}" y="{height - 5}">{html.escape(variant)}</text>'
+        )
     parts.append("</svg>")
-    return (f'<div class="plot"><h3>{html.escape(title)}</h3>' + "".join(parts) + "</div>")
+    return f'<div class="plot"><h3>{html.escape(title)}</h3>' + "".join(parts) + "</div>"

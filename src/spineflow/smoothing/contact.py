@@ -18,8 +18,9 @@ from ..io.ply import SurfaceMesh
 TOLERANCE_MM = 1e-5  # float32 rounding of the distance query at spine coordinates
 
 
-def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceIndex],
-                 threshold_mm: float) -> np.ndarray:
+def contact_mask(
+    vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceIndex], threshold_mm: float
+) -> np.ndarray:
     """Endplate contact vertices: within ``threshold_mm`` of any of ``discs``.
 
     Parameters
@@ -40,7 +41,8 @@ def contact_mask(vertices: np.ndarray, discs: Sequence[SurfaceMesh | SurfaceInde
     reach = threshold_mm + TOLERANCE_MM
     for disc in discs:
         index = SurfaceIndex(disc) if isinstance(disc, SurfaceMesh) else disc
-        near = np.flatnonzero(np.all((vertices >= index.lower_mm - reach)
-                                     & (vertices <= index.upper_mm + reach), axis=1))
+        near = np.flatnonzero(
+            np.all((vertices >= index.lower_mm - reach) & (vertices <= index.upper_mm + reach), axis=1)
+        )
         selected[near[surface_distance(vertices[near], index) <= reach]] = True
     return selected

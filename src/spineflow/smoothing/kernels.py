@@ -31,8 +31,13 @@ def uniform_laplacian(adjacency: sp.csr_matrix, among: np.ndarray | None = None)
     return (sp.diags(scale) @ matrix + sp.diags(lonely.astype(np.float64))).tocsr()
 
 
-def laplace_smooth(vertices: np.ndarray, average: sp.csr_matrix, lamb: float, iterations: int,
-                   movable: np.ndarray | None = None) -> np.ndarray:
+def laplace_smooth(
+    vertices: np.ndarray,
+    average: sp.csr_matrix,
+    lamb: float,
+    iterations: int,
+    movable: np.ndarray | None = None,
+) -> np.ndarray:
     """Uniform Laplace: ``v += lamb * (mean of neighbours - v)``, ``iterations`` times.
 
     ``average`` is from :func:`uniform_laplacian`; vertices with ``movable`` false stay
@@ -50,8 +55,14 @@ def laplace_smooth(vertices: np.ndarray, average: sp.csr_matrix, lamb: float, it
     return smoothed
 
 
-def taubin_smooth(vertices: np.ndarray, average: sp.csr_matrix, lamb: float, mu: float,
-                  iterations: int, movable: np.ndarray | None = None) -> np.ndarray:
+def taubin_smooth(
+    vertices: np.ndarray,
+    average: sp.csr_matrix,
+    lamb: float,
+    mu: float,
+    iterations: int,
+    movable: np.ndarray | None = None,
+) -> np.ndarray:
     """Taubin lambda|mu smoothing (``lamb`` > 0, ``mu`` < -``lamb``), uniform weights.
 
     One iteration is a shrinking step with ``lamb`` and an inflating step with ``mu``,
@@ -67,8 +78,9 @@ def taubin_smooth(vertices: np.ndarray, average: sp.csr_matrix, lamb: float, mu:
     return smoothed
 
 
-def hc_laplace_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,
-                      beta: float = 0.5) -> np.ndarray:
+def hc_laplace_smooth(
+    vertices: np.ndarray, faces: np.ndarray, iterations: int, beta: float = 0.5
+) -> np.ndarray:
     """HC Laplace (Vollmer et al.) as MeshLab's ``apply_coord_hc_laplacian_smoothing``.
 
     One iteration: ``m = A q`` (mean of the neighbours, each counted once per face that
@@ -111,9 +123,14 @@ def kind_averaging(adjacency: sp.csr_matrix, kind: np.ndarray) -> tuple[sp.csr_m
     return (sp.diags(scale) @ matrix + sp.diags(lonely.astype(np.float64))).tocsr(), rim
 
 
-def fairing_system(vertices: np.ndarray, directions: np.ndarray, average: sp.csr_matrix,
-                   row_weights: np.ndarray | None = None, normals: np.ndarray | None = None,
-                   rows: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
+def fairing_system(
+    vertices: np.ndarray,
+    directions: np.ndarray,
+    average: sp.csr_matrix,
+    row_weights: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    rows: np.ndarray | None = None,
+) -> tuple[sp.csr_matrix, np.ndarray]:
     """Normal equations ``H t = b`` of the edge fairing energy, ``v_j = r_j + t_j d_j``.
 
     The energy is ``sum_i w_i |v_i - (M v)_i|^2``; where ``normals`` has a non-zero row
@@ -205,10 +222,12 @@ class SolverStop:
     tolerance: float
 
 
-def bounded_edge_fairing(problem: FairingProblem, stop: SolverStop,
-                         start: np.ndarray | None = None,
-                         system: tuple[sp.csr_matrix, np.ndarray] | None = None,
-                         ) -> tuple[np.ndarray, np.ndarray, int]:
+def bounded_edge_fairing(
+    problem: FairingProblem,
+    stop: SolverStop,
+    start: np.ndarray | None = None,
+    system: tuple[sp.csr_matrix, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Fairest surface with every vertex kept on its own segment: bounded least squares.
 
     Solves ``problem`` (:class:`FairingProblem`: ``v_i = r_i + t_i d_i``, ``|t_i| <= bound``,
@@ -238,19 +257,21 @@ def bounded_edge_fairing(problem: FairingProblem, stop: SolverStop,
     vertices = np.asarray(problem.vertices, dtype=np.float64)
     directions, bound = problem.directions, problem.bound
     n = len(vertices)
-    pinned = (np.zeros(n, dtype=bool) if problem.movable is None
-              else ~np.asarray(problem.movable, dtype=bool))
+    pinned = np.zeros(n, dtype=bool) if problem.movable is None else ~np.asarray(problem.movable, dtype=bool)
     if pinned.all() or bound <= 0:
         return vertices.copy(), np.zeros(n), 0
-    hessian, rhs = (fairing_system(vertices, directions, problem.average, problem.row_weights,
-                                   problem.normals)
-                    if system is None else system)
+    hessian, rhs = (
+        fairing_system(vertices, directions, problem.average, problem.row_weights, problem.normals)
+        if system is None
+        else system
+    )
     length2 = np.einsum("ij,ij->i", directions, directions)
     alpha = np.broadcast_to(np.asarray(problem.data_weight, dtype=np.float64), (n,))
     hessian = hessian + sp.diags(alpha * length2 + 1e-12 * (length2 + 1.0))
     box = np.where(pinned, 0.0, bound)  # a pinned vertex's box is its raw position
-    t, iterations = box_slab_least_squares(hessian, rhs, box, stop, problem.volume_gradient,
-                                           problem.volume_limit, start)
+    t, iterations = box_slab_least_squares(
+        hessian, rhs, box, stop, problem.volume_gradient, problem.volume_limit, start
+    )
     t = np.where(pinned, 0.0, np.clip(t, -bound, bound))
     faired = vertices.copy()
     moved = np.flatnonzero(~pinned)
@@ -258,10 +279,15 @@ def bounded_edge_fairing(problem: FairingProblem, stop: SolverStop,
     return faired, t, iterations
 
 
-def box_slab_least_squares(hessian: sp.csr_matrix, rhs: np.ndarray, box: np.ndarray,
-                           stop: SolverStop, gradient: np.ndarray | None = None,
-                           limit: float = np.inf, start: np.ndarray | None = None
-                           ) -> tuple[np.ndarray, int]:
+def box_slab_least_squares(
+    hessian: sp.csr_matrix,
+    rhs: np.ndarray,
+    box: np.ndarray,
+    stop: SolverStop,
+    gradient: np.ndarray | None = None,
+    limit: float = np.inf,
+    start: np.ndarray | None = None,
+) -> tuple[np.ndarray, int]:
     """Minimise ``t.H t / 2 - b.t`` subject to ``|t_i| <= box_i`` and ``|g . t| <= limit``.
 
     Accelerated projected gradient (FISTA with Jacobi scaling, step from Gershgorin's
@@ -308,7 +334,7 @@ def box_slab_least_squares(hessian: sp.csr_matrix, rhs: np.ndarray, box: np.ndar
         change = np.subtract(updated, y, out=y)  # y is replaced by updated below
         if (z - updated) @ change > 0:  # the objective would rise: restart the momentum
             momentum = 1.0
-        next_momentum = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * momentum ** 2))
+        next_momentum = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * momentum**2))
         np.multiply(change, (momentum - 1.0) / next_momentum, out=z)
         z += updated
         if iteration % 4 == 0 and np.all(np.abs(change) <= tolerance_scaled):
@@ -319,8 +345,9 @@ def box_slab_least_squares(hessian: sp.csr_matrix, rhs: np.ndarray, box: np.ndar
     return y / scale, iterations
 
 
-def _box_slab_projection(point: np.ndarray, box: np.ndarray, gradient: np.ndarray | None,
-                         limit: float, multiplier: float = 0.0) -> tuple[np.ndarray, float]:
+def _box_slab_projection(
+    point: np.ndarray, box: np.ndarray, gradient: np.ndarray | None, limit: float, multiplier: float = 0.0
+) -> tuple[np.ndarray, float]:
     """Nearest point to ``point`` (k,) with ``|y| <= box`` and ``|gradient . y| <= limit``.
 
     ``y = clip(point - lambda gradient, -box, box)`` with the multiplier ``lambda`` found
@@ -367,5 +394,4 @@ def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndar
     corners = vertices[faces]
     doubled_area = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     per_face = np.einsum("fj,fcj->fc", doubled_area, np.asarray(directions)[faces])
-    return np.bincount(np.asarray(faces).ravel(), weights=per_face.ravel(),
-                       minlength=len(vertices)) / 6.0
+    return np.bincount(np.asarray(faces).ravel(), weights=per_face.ravel(), minlength=len(vertices)) / 6.0

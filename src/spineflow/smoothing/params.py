@@ -54,37 +54,59 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
     "bounded_fairing": {
         "bound_voxels": ("unit", "largest move along the marching-cubes edge, in voxels"),
         "rim_weight": ("nonnegative", "weight of the rim-line fairing terms"),
-        "data_weight": ("nonnegative", "weight of staying near the raw position (keeps the "
-                                       "curvature the voxels show)"),
-        "fairing_passes": ("positive_count", "fairing solves (at least 1); each further one takes "
-                                    "the endplate normals from the previous result"),
-        "volume_tolerance": ("fraction", "largest volume change of the walls, fraction of the "
-                                         "raw volume"),
-        "normals_taubin_lambda": ("unit", "Taubin shrink factor of the copy whose normals the "
-                                          "first pass uses on the disc-facing patch"),
+        "data_weight": (
+            "nonnegative",
+            "weight of staying near the raw position (keeps the curvature the voxels show)",
+        ),
+        "fairing_passes": (
+            "positive_count",
+            "fairing solves (at least 1); each further one takes "
+            "the endplate normals from the previous result",
+        ),
+        "volume_tolerance": ("fraction", "largest volume change of the walls, fraction of the raw volume"),
+        "normals_taubin_lambda": (
+            "unit",
+            "Taubin shrink factor of the copy whose normals the first pass uses on the disc-facing patch",
+        ),
         "normals_taubin_mu": ("negative", "Taubin inflate factor of that copy, mu < -lambda"),
         "normals_taubin_iterations": ("count", "Taubin iterations of that copy"),
-        "normals_pass_tolerance_voxels": ("positive", "solver stop of every pass but the last "
-                                                      "(largest move in one iteration, voxels)"),
-        "solver_tolerance_voxels": ("positive", "solver stop of the last pass (largest move in "
-                                                "one iteration, voxels)"),
+        "normals_pass_tolerance_voxels": (
+            "positive",
+            "solver stop of every pass but the last (largest move in one iteration, voxels)",
+        ),
+        "solver_tolerance_voxels": (
+            "positive",
+            "solver stop of the last pass (largest move in one iteration, voxels)",
+        ),
         "solver_max_iterations": ("count", "iteration limit of each fairing solve"),
-        "flip_repair_area_ratio": ("fraction", "a face whose area seen along its raw normal fell "
-                                               "below this fraction is pulled back toward raw"),
+        "flip_repair_area_ratio": (
+            "fraction",
+            "a face whose area seen along its raw normal fell below this fraction is pulled back toward raw",
+        ),
         "flip_repair_rounds": ("count", "halving rounds of that repair before resetting to raw"),
-        "relax_iterations": ("count", "tangential relaxation steps on the faired surface "
-                                      "(the triangle-quality step; 0: off)"),
-        "relax_step": ("unit", "fraction of the step to the area-weighted centroid per "
-                               "relaxation iteration"),
-        "relax_feature_angle_deg": ("angle", "surface sides meeting at more than this angle "
-                                             "(degrees) make a ridge the relaxation keeps"),
-        "relax_guard_angle_deg": ("angle", "no relaxation move may lower a vertex's smallest "
-                                           "face angle below this (or below what it was), "
-                                           "degrees"),
-        "relax_rescue_iterations": ("count", "rescue steps after the relaxation: the corners of "
-                                             "faces still poor move in their tangent plane"),
-        "relax_rescue_angle_deg": ("angle", "faces with a smaller angle (degrees) than this, or "
-                                            "turned over, are rescued"),
+        "relax_iterations": (
+            "count",
+            "tangential relaxation steps on the faired surface (the triangle-quality step; 0: off)",
+        ),
+        "relax_step": ("unit", "fraction of the step to the area-weighted centroid per relaxation iteration"),
+        "relax_feature_angle_deg": (
+            "angle",
+            "surface sides meeting at more than this angle (degrees) make a ridge the relaxation keeps",
+        ),
+        "relax_guard_angle_deg": (
+            "angle",
+            "no relaxation move may lower a vertex's smallest "
+            "face angle below this (or below what it was), "
+            "degrees",
+        ),
+        "relax_rescue_iterations": (
+            "count",
+            "rescue steps after the relaxation: the corners of faces still poor move in their tangent plane",
+        ),
+        "relax_rescue_angle_deg": (
+            "angle",
+            "faces with a smaller angle (degrees) than this, or turned over, are rescued",
+        ),
     },
     "hc_laplace": {
         "hc_iterations": ("count", "HC Laplace iterations (MeshLab's filter)"),
@@ -173,11 +195,9 @@ def _check(kind: str, value: Any, where: str) -> Any:
         return value
     if kind in ("count", "positive_count"):
         low = 1 if kind == "positive_count" else 0
-        if (not isinstance(value, int) or isinstance(value, bool)
-                or not low <= value <= MAX_ITERATIONS):
+        if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= MAX_ITERATIONS:
             what = "positive" if low else "non-negative"
-            raise ValueError(f"{where}: must be a {what} integer (at most {MAX_ITERATIONS}), "
-                             f"got {value!r}")
+            raise ValueError(f"{where}: must be a {what} integer (at most {MAX_ITERATIONS}), got {value!r}")
         return int(value)
     if not is_number or not math.isfinite(value):
         raise ValueError(f"{where}: must be a finite number, got {value!r}")
@@ -199,8 +219,9 @@ def _check(kind: str, value: Any, where: str) -> Any:
 
 def _label_overrides(overrides: Mapping, label: int) -> Mapping:
     if not isinstance(overrides, Mapping):
-        raise ValueError(f"smoothing.overrides must be a mapping label -> parameters, "
-                         f"got {type(overrides).__name__}")
+        raise ValueError(
+            f"smoothing.overrides must be a mapping label -> parameters, got {type(overrides).__name__}"
+        )
     found: Mapping = {}
     for key, values in overrides.items():
         try:
@@ -211,15 +232,16 @@ def _label_overrides(overrides: Mapping, label: int) -> Mapping:
             raise ValueError(f"smoothing.overrides.{key}: must be a mapping of parameters")
         unknown = set(values) - set(PARAMETER_NAMES)
         if unknown:
-            raise ValueError(f"smoothing.overrides.{key}: unknown parameter(s) {sorted(unknown)} "
-                             f"(known: {', '.join(PARAMETER_NAMES)}; the method is set per preset)")
+            raise ValueError(
+                f"smoothing.overrides.{key}: unknown parameter(s) {sorted(unknown)} "
+                f"(known: {', '.join(PARAMETER_NAMES)}; the method is set per preset)"
+            )
         if key_label == label:
             found = values
     return found
 
 
-def resolve_vertebra_params(config: Mapping | None, label: int,
-                            preset: str | None = None) -> VertebraParams:
+def resolve_vertebra_params(config: Mapping | None, label: int, preset: str | None = None) -> VertebraParams:
     """Parameters of vertebra ``label`` from the workflow config.
 
     Reads the ``smoothing:`` section (preset, presets, per-label overrides) and, for the
@@ -252,8 +274,10 @@ def resolve_vertebra_params(config: Mapping | None, label: int,
         raise ValueError(f"smoothing section must be a mapping, got {type(section).__name__}")
     unknown = set(section) - set(SMOOTHING_SCHEMA["properties"])
     if unknown:
-        raise ValueError(f"smoothing: unknown key(s) {sorted(unknown)} "
-                         f"(known: {', '.join(SMOOTHING_SCHEMA['properties'])})")
+        raise ValueError(
+            f"smoothing: unknown key(s) {sorted(unknown)} "
+            f"(known: {', '.join(SMOOTHING_SCHEMA['properties'])})"
+        )
     name = preset if preset is not None else section.get("preset")
     presets = section.get("presets", {})
     if not isinstance(presets, Mapping):
@@ -273,8 +297,10 @@ def resolve_vertebra_params(config: Mapping | None, label: int,
     values.update({key: value for key, value in override.items() if key in allowed})
     extra = set(values) - set(allowed) - {"method"}
     if extra:
-        raise ValueError(f"{where}: parameter(s) {sorted(extra)} do not apply to method "
-                         f"{method!r} (it takes: {', '.join(sorted(allowed))})")
+        raise ValueError(
+            f"{where}: parameter(s) {sorted(extra)} do not apply to method "
+            f"{method!r} (it takes: {', '.join(sorted(allowed))})"
+        )
     missing = set(allowed) - set(values)
     if missing:
         raise ValueError(f"{where}: missing parameter(s) {sorted(missing)} for method {method!r}")
@@ -286,13 +312,14 @@ def resolve_vertebra_params(config: Mapping | None, label: int,
     for prefix in ("", "normals_"):
         lamb, mu = resolved.get(f"{prefix}taubin_lambda"), resolved.get(f"{prefix}taubin_mu")
         if lamb is not None and not mu < -lamb:
-            raise ValueError(f"{where}: Taubin needs mu < -lambda (label {label}: "
-                             f"{prefix}taubin_lambda {lamb}, {prefix}taubin_mu {mu})")
+            raise ValueError(
+                f"{where}: Taubin needs mu < -lambda (label {label}: "
+                f"{prefix}taubin_lambda {lamb}, {prefix}taubin_mu {mu})"
+            )
     if method in CONTACT_METHODS:
         if "contact_threshold_mm" not in config:
             raise ValueError("config has no contact_threshold_mm table")
-        resolved["contact_threshold_mm"] = contact_threshold_mm(config["contact_threshold_mm"],
-                                                                label)
+        resolved["contact_threshold_mm"] = contact_threshold_mm(config["contact_threshold_mm"], label)
     return VertebraParams(label=int(label), preset=str(name), **resolved, method=method)
 
 
@@ -321,9 +348,14 @@ def _parameters_schema() -> dict[str, Any]:
         for key, (kind, text) in table.items():
             kinds[key] = kind
             descriptions[key] = text
-    return {"type": "object", "additionalProperties": False,
-            "properties": {key: {**_value_schema(kind), "description": descriptions[key]}
-                           for key, kind in sorted(kinds.items())}}
+    return {
+        "type": "object",
+        "additionalProperties": False,
+        "properties": {
+            key: {**_value_schema(kind), "description": descriptions[key]}
+            for key, kind in sorted(kinds.items())
+        },
+    }
 
 
 SMOOTHING_SCHEMA: dict[str, Any] = {
@@ -333,9 +365,11 @@ SMOOTHING_SCHEMA: dict[str, Any] = {
     "properties": {
         "preset": {"type": "string", "minLength": 1},
         "presets": {"type": "object", "additionalProperties": _parameters_schema()},
-        "overrides": {"type": "object",
-                      "propertyNames": {"pattern": "^[0-9]+$"},
-                      "additionalProperties": _parameters_schema()},
+        "overrides": {
+            "type": "object",
+            "propertyNames": {"pattern": "^[0-9]+$"},
+            "additionalProperties": _parameters_schema(),
+        },
     },
     "required": ["preset", "presets", "overrides"],
 }

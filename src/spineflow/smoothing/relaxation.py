@@ -84,14 +84,15 @@ class RelaxParams:
         if self.iterations < 0:
             raise ValueError(f"relaxation iterations must be >= 0, got {self.iterations}")
         if self.rescue_iterations < 0:
-            raise ValueError(f"relaxation rescue iterations must be >= 0, "
-                             f"got {self.rescue_iterations}")
+            raise ValueError(f"relaxation rescue iterations must be >= 0, got {self.rescue_iterations}")
         if not 0 < self.step <= 1:
             raise ValueError(f"relaxation step must be in (0, 1], got {self.step}")
         for name in ("feature_angle_deg", "guard_angle_deg", "rescue_angle_deg"):
             if not 0 < getattr(self, name) < 180:
-                raise ValueError(f"relaxation {name.replace('_deg', '').replace('_', ' ')} "
-                                 f"must be in (0, 180) degrees, got {getattr(self, name)}")
+                raise ValueError(
+                    f"relaxation {name.replace('_deg', '').replace('_', ' ')} "
+                    f"must be in (0, 180) degrees, got {getattr(self, name)}"
+                )
 
     @classmethod
     def from_preset(cls, preset: Any) -> "RelaxParams":
@@ -100,11 +101,14 @@ class RelaxParams:
         ``relax_rescue_iterations`` and ``relax_rescue_angle_deg`` attributes
         (:class:`spineflow.smoothing.params.VertebraParams`,
         :class:`spineflow.discs.conforming.DiscParams`)."""
-        return cls(iterations=preset.relax_iterations, step=preset.relax_step,
-                   feature_angle_deg=preset.relax_feature_angle_deg,
-                   guard_angle_deg=preset.relax_guard_angle_deg,
-                   rescue_iterations=preset.relax_rescue_iterations,
-                   rescue_angle_deg=preset.relax_rescue_angle_deg)
+        return cls(
+            iterations=preset.relax_iterations,
+            step=preset.relax_step,
+            feature_angle_deg=preset.relax_feature_angle_deg,
+            guard_angle_deg=preset.relax_guard_angle_deg,
+            rescue_iterations=preset.relax_rescue_iterations,
+            rescue_angle_deg=preset.relax_rescue_angle_deg,
+        )
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:
@@ -117,12 +121,17 @@ def _per_vertex(faces: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     corners = faces.ravel()
     if values.ndim == 1:
         return np.bincount(corners, weights=np.repeat(values, 3), minlength=n)
-    return np.column_stack([np.bincount(corners, weights=np.repeat(values[:, k], 3),
-                                        minlength=n) for k in range(values.shape[1])])
+    return np.column_stack(
+        [
+            np.bincount(corners, weights=np.repeat(values[:, k], 3), minlength=n)
+            for k in range(values.shape[1])
+        ]
+    )
 
 
-def motion_projectors(vertices: np.ndarray, faces: np.ndarray,
-                      feature_angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+def motion_projectors(
+    vertices: np.ndarray, faces: np.ndarray, feature_angle_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-vertex projector onto the directions it may slide in, from the normal tensor.
 
     Returns ``projectors`` (n, 3, 3) (tangent plane, ridge direction or zero, see the
@@ -144,7 +153,7 @@ def motion_projectors(vertices: np.ndarray, faces: np.ndarray,
     feature = np.where(corner, 2, np.where(ridge, 1, 0)).astype(np.int8)
     smallest = vectors[:, :, 0]
     middle = vectors[:, :, 1]
-    projectors = (smallest[:, :, None] * smallest[:, None, :])
+    projectors = smallest[:, :, None] * smallest[:, None, :]
     flat = feature == 0
     projectors[flat] += middle[flat][:, :, None] * middle[flat][:, None, :]
     projectors[corner] = 0.0
@@ -193,8 +202,7 @@ def _closest_on_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np
     return a + np.clip(t, 0.0, 1.0)[:, None] * ab
 
 
-def smallest_angles(vertices: np.ndarray, faces: np.ndarray,
-                    normals: np.ndarray | None = None) -> np.ndarray:
+def smallest_angles(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """(m,) smallest corner angle of each face, degrees (0 for a degenerate face).
 
     The smallest angle is opposite the shortest side ``a``: ``sin A = |n| / (b c)``
@@ -202,35 +210,36 @@ def smallest_angles(vertices: np.ndarray, faces: np.ndarray,
     """
     corners = vertices[faces]
     normals = face_normals(vertices, faces) if normals is None else normals
-    a, b, c = (np.einsum("ij,ij->i", d, d) for d in
-               (corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 1],
-                corners[:, 0] - corners[:, 2]))
+    a, b, c = (
+        np.einsum("ij,ij->i", d, d)
+        for d in (corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 1], corners[:, 0] - corners[:, 2])
+    )
     others = a * b * c / np.maximum(np.minimum(np.minimum(a, b), c), 1e-300)
     sine = np.linalg.norm(normals, axis=1) / np.sqrt(np.maximum(others, 1e-300))
     return np.degrees(np.arcsin(np.clip(sine, 0.0, 1.0)))
 
 
-def _face_state(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray,
-                raw_normals: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _face_state(
+    vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray, raw_normals: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Area vectors (m, 3), turned over (m,) uint8 (bit 1: against the reference normals,
     bit 2: against the raw ones) and smallest angles (m,) degrees of ``faces``."""
     normals = face_normals(vertices, faces)
     length = np.linalg.norm(normals, axis=1)
-    turned = (np.einsum("ij,ij->i", normals, reference_normals)
-              <= TURNED_COSINE * length).astype(np.uint8)
+    turned = (np.einsum("ij,ij->i", normals, reference_normals) <= TURNED_COSINE * length).astype(np.uint8)
     if raw_normals is not None:
         turned |= (np.einsum("ij,ij->i", normals, raw_normals) <= 0).astype(np.uint8) << 1
     return normals, turned, smallest_angles(vertices, faces, normals)
 
 
-def _turned(vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray,
-            raw_normals: np.ndarray | None) -> np.ndarray:
+def _turned(
+    vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray, raw_normals: np.ndarray | None
+) -> np.ndarray:
     """(m,) bool: faces turned over against the reference normals (or the raw ones)."""
     return _face_state(vertices, faces, reference_normals, raw_normals)[1] > 0
 
 
-def _guard_turned(vertices: np.ndarray, guard: tuple[np.ndarray, np.ndarray, np.ndarray]
-                  ) -> np.ndarray:
+def _guard_turned(vertices: np.ndarray, guard: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     """(k,) bool: guard triangles turned over against their raw normals (see
     :func:`relax_surface`)."""
     guard_faces, guard_points, guard_normals = guard
@@ -249,21 +258,33 @@ def _incidence(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.nd
     return order // 3, starts, has_faces
 
 
-def _vertex_minimum(values: np.ndarray, face_of: np.ndarray, starts: np.ndarray,
-                    has_faces: np.ndarray) -> np.ndarray:
+def _vertex_minimum(
+    values: np.ndarray, face_of: np.ndarray, starts: np.ndarray, has_faces: np.ndarray
+) -> np.ndarray:
     """(n,) smallest per-face ``values`` (m,) over each vertex's faces (inf without)."""
     result = np.full(len(has_faces), np.inf)
     result[has_faces] = np.minimum.reduceat(values[face_of], starts)
     return result
 
 
-def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
-             params: RelaxParams, free_index: np.ndarray, line_index: np.ndarray,
-             line_neighbours: np.ndarray, prev_reference: np.ndarray,
-             next_reference: np.ndarray, projectors: np.ndarray, moving: np.ndarray,
-             scene, reference_normals: np.ndarray, raw_normals: np.ndarray | None,
-             state: dict, guard: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-             ) -> np.ndarray:
+def _iterate(
+    current: np.ndarray,
+    reference: np.ndarray,
+    faces: np.ndarray,
+    params: RelaxParams,
+    free_index: np.ndarray,
+    line_index: np.ndarray,
+    line_neighbours: np.ndarray,
+    prev_reference: np.ndarray,
+    next_reference: np.ndarray,
+    projectors: np.ndarray,
+    moving: np.ndarray,
+    scene,
+    reference_normals: np.ndarray,
+    raw_normals: np.ndarray | None,
+    state: dict,
+    guard: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
     """One relaxation step of the ``free_index`` and ``line_index`` vertices; returns the
     new vertices (n, 3). ``projectors`` (n, 3, 3): the directions each free vertex may take;
     ``moving`` (n,) bool: the vertices this step may move. ``guard``: see
@@ -271,8 +292,7 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
     import open3d as o3d
 
     n = len(current)
-    normals, bad_before, angles_before = _face_state(current, faces, reference_normals,
-                                                     raw_normals)
+    normals, bad_before, angles_before = _face_state(current, faces, reference_normals, raw_normals)
     if guard is not None:
         guard_faces = guard[0]
         guard_before = _guard_turned(current, guard)
@@ -285,14 +305,16 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
     if len(free_index):
         move = params.step * (target[free_index] - current[free_index])
         move = np.einsum("ijk,ik->ij", projectors[free_index], move)
-        answer = scene.compute_closest_points(o3d.core.Tensor(
-            (current[free_index] + move).astype(np.float32)))
+        answer = scene.compute_closest_points(
+            o3d.core.Tensor((current[free_index] + move).astype(np.float32))
+        )
         landed = answer["points"].numpy().astype(np.float64)
         # a closest point on another sheet of the surface (the far side of a thin process,
         # a neighbouring wall) faces away from the vertex: such a vertex stays put
         on_face = answer["primitive_ids"].numpy().astype(np.int64)
-        own_sheet = np.einsum("ij,ij->i", state["face_normals"][on_face],
-                              state["vertex_normals"][free_index]) > 0
+        own_sheet = (
+            np.einsum("ij,ij->i", state["face_normals"][on_face], state["vertex_normals"][free_index]) > 0
+        )
         proposal[free_index] = np.where(own_sheet[:, None], landed, current[free_index])
     if len(line_index):
         before = current[line_neighbours[line_index, 0]]
@@ -304,14 +326,14 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
         here = reference[line_index]
         first = _closest_on_segments(moved, prev_reference, here)
         second = _closest_on_segments(moved, here, next_reference)
-        closer = (np.einsum("ij,ij->i", first - moved, first - moved)
-                  <= np.einsum("ij,ij->i", second - moved, second - moved))
+        closer = np.einsum("ij,ij->i", first - moved, first - moved) <= np.einsum(
+            "ij,ij->i", second - moved, second - moved
+        )
         proposal[line_index] = np.where(closer[:, None], first, second)
     # undo moves that turn a face over, or lower a vertex's smallest angle below the guard
     # (where it was above, else below what it was), until none does
     order, starts, has_faces = state["incidence"]
-    floor = np.minimum(_vertex_minimum(angles_before, order, starts, has_faces),
-                       params.guard_angle_deg)
+    floor = np.minimum(_vertex_minimum(angles_before, order, starts, has_faces), params.guard_angle_deg)
     angles_now = angles_before.copy()
     changed = moving.copy()
     for _ in range(100):
@@ -319,8 +341,11 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
         if not len(check):
             break
         _, turned, angles_now[check] = _face_state(
-            proposal, faces[check], reference_normals[check],
-            None if raw_normals is None else raw_normals[check])
+            proposal,
+            faces[check],
+            reference_normals[check],
+            None if raw_normals is None else raw_normals[check],
+        )
         turned = (turned & ~bad_before[check]) > 0  # newly turned, by either measure
         worse = np.flatnonzero(_vertex_minimum(angles_now, order, starts, has_faces) < floor)
         corners = np.concatenate([faces[check[turned]].ravel(), worse])
@@ -342,8 +367,9 @@ def _iterate(current: np.ndarray, reference: np.ndarray, faces: np.ndarray,
     return proposal
 
 
-def _undo_crossings(current: np.ndarray, before: np.ndarray, faces: np.ndarray,
-                    moved: np.ndarray, rounds: int = 5) -> np.ndarray:
+def _undo_crossings(
+    current: np.ndarray, before: np.ndarray, faces: np.ndarray, moved: np.ndarray, rounds: int = 5
+) -> np.ndarray:
     """Reset ``moved`` vertices (n,) bool of faces that cross another face of the surface
     to their ``before`` positions, until no face at a moved vertex crosses another."""
     from scipy.spatial import cKDTree
@@ -360,8 +386,12 @@ def _undo_crossings(current: np.ndarray, before: np.ndarray, faces: np.ndarray,
             break
         centre = current[faces].mean(axis=1)
         tree = cKDTree(centre)
-        pairs = [(i, j) for i, close in zip(near_moved, tree.query_ball_point(
-            centre[near_moved], reach)) for j in close if j != i]
+        pairs = [
+            (i, j)
+            for i, close in zip(near_moved, tree.query_ball_point(centre[near_moved], reach))
+            for j in close
+            if j != i
+        ]
         if not pairs:
             break
         first, second = np.array(pairs).T
@@ -376,11 +406,16 @@ def _undo_crossings(current: np.ndarray, before: np.ndarray, faces: np.ndarray,
     return current
 
 
-def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | None,
-                  params: RelaxParams, fixed: np.ndarray | None = None,
-                  raw_vertices: np.ndarray | None = None,
-                  guard_triangles: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                  extra_faces: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+def relax_surface(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    kind: np.ndarray | None,
+    params: RelaxParams,
+    fixed: np.ndarray | None = None,
+    raw_vertices: np.ndarray | None = None,
+    guard_triangles: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    extra_faces: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict[str, Any]]:
     """Tangential relaxation of a closed surface on itself (see the module docstring).
 
     Parameters
@@ -417,8 +452,14 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
     fixed = np.zeros(n, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
     info: dict[str, Any] = {"relax_iterations": params.iterations}
     if params.iterations == 0 or n == 0 or len(faces) == 0:
-        info.update(relax_line_vertices=0, relax_ridge_vertices=0, relax_held_vertices=0,
-                    relax_reverted_moves=0, relax_mean_move_mm=0.0, relax_max_move_mm=0.0)
+        info.update(
+            relax_line_vertices=0,
+            relax_ridge_vertices=0,
+            relax_held_vertices=0,
+            relax_reverted_moves=0,
+            relax_mean_move_mm=0.0,
+            relax_max_move_mm=0.0,
+        )
         return reference.copy(), info
     projectors, feature = motion_projectors(reference, faces, params.feature_angle_deg)
     line, line_neighbours = border_lines(faces, kind)
@@ -432,8 +473,9 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
     # reference surface normal at each face: the mean of its corners' vertex normals
     reference_vertex_normals = _unit(_per_vertex(faces, face_normals(reference, faces), n))
     reference_normals = _unit(reference_vertex_normals[faces].sum(axis=1))
-    raw_normals = None if raw_vertices is None else face_normals(
-        np.asarray(raw_vertices, dtype=np.float64), faces)
+    raw_normals = (
+        None if raw_vertices is None else face_normals(np.asarray(raw_vertices, dtype=np.float64), faces)
+    )
     prev_reference = reference[line_neighbours[line_index, 0]]
     next_reference = reference[line_neighbours[line_index, 1]]
     scene = None
@@ -441,29 +483,51 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
         import open3d as o3d
 
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
-                            o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+        scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+        )
     if extra_faces is not None and len(extra_faces):
         extra_faces = np.asarray(extra_faces, dtype=np.int64)
-        reference_normals = np.concatenate([reference_normals, _unit(
-            reference_vertex_normals[extra_faces].sum(axis=1))])
+        reference_normals = np.concatenate(
+            [reference_normals, _unit(reference_vertex_normals[extra_faces].sum(axis=1))]
+        )
         if raw_normals is not None:
-            raw_normals = np.concatenate([raw_normals, face_normals(
-                np.asarray(raw_vertices, dtype=np.float64), extra_faces)])
+            raw_normals = np.concatenate(
+                [raw_normals, face_normals(np.asarray(raw_vertices, dtype=np.float64), extra_faces)]
+            )
         own_faces, faces = faces, np.concatenate([faces, extra_faces])
     else:
         own_faces = faces
-    state = {"reverted": 0, "incidence": _incidence(faces, n),
-             "face_normals": _unit(face_normals(reference, own_faces)),
-             "vertex_normals": reference_vertex_normals}
-    tangent_planes = np.eye(3)[None] - reference_vertex_normals[:, :, None] * \
-        reference_vertex_normals[:, None, :]
+    state = {
+        "reverted": 0,
+        "incidence": _incidence(faces, n),
+        "face_normals": _unit(face_normals(reference, own_faces)),
+        "vertex_normals": reference_vertex_normals,
+    }
+    tangent_planes = (
+        np.eye(3)[None] - reference_vertex_normals[:, :, None] * reference_vertex_normals[:, None, :]
+    )
     current = reference.copy()
     for _ in range(params.iterations):
-        current = _iterate(current, reference, faces, params, free_index, line_index,
-                           line_neighbours, prev_reference, next_reference, projectors,
-                           moving, scene, reference_normals, raw_normals, state,
-                           guard_triangles)
+        current = _iterate(
+            current,
+            reference,
+            faces,
+            params,
+            free_index,
+            line_index,
+            line_neighbours,
+            prev_reference,
+            next_reference,
+            projectors,
+            moving,
+            scene,
+            reference_normals,
+            raw_normals,
+            state,
+            guard_triangles,
+        )
     rescued = np.zeros(n, dtype=bool)
     before_rescue = current.copy()
     for _ in range(params.rescue_iterations):
@@ -483,20 +547,40 @@ def relax_surface(vertices: np.ndarray, faces: np.ndarray, kind: np.ndarray | No
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(
                 o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
-                o3d.core.Tensor(np.ascontiguousarray(own_faces, dtype=np.uint32)))
-        current = _iterate(current, reference, faces, params, np.flatnonzero(corners),
-                           np.zeros(0, dtype=np.int64), line_neighbours, prev_reference[:0],
-                           next_reference[:0], tangent_planes, corners, scene,
-                           reference_normals, raw_normals, state, guard_triangles)
+                o3d.core.Tensor(np.ascontiguousarray(own_faces, dtype=np.uint32)),
+            )
+        current = _iterate(
+            current,
+            reference,
+            faces,
+            params,
+            np.flatnonzero(corners),
+            np.zeros(0, dtype=np.int64),
+            line_neighbours,
+            prev_reference[:0],
+            next_reference[:0],
+            tangent_planes,
+            corners,
+            scene,
+            reference_normals,
+            raw_normals,
+            state,
+            guard_triangles,
+        )
     if rescued.any():
-        current = _undo_crossings(current, before_rescue, faces[:len(own_faces)], rescued)
+        current = _undo_crossings(current, before_rescue, faces[: len(own_faces)], rescued)
     moving = moving | rescued
     reverted = state["reverted"]
     current[~moving] = reference[~moving]
     distance = np.linalg.norm(current - reference, axis=1)
-    info.update(relax_line_vertices=int(line.sum()), relax_ridge_vertices=int((feature == 1).sum()),
-                relax_held_vertices=int(held.sum()), relax_reverted_moves=int(reverted),
-                relax_mean_move_mm=float(distance.mean()), relax_max_move_mm=float(distance.max()))
+    info.update(
+        relax_line_vertices=int(line.sum()),
+        relax_ridge_vertices=int((feature == 1).sum()),
+        relax_held_vertices=int(held.sum()),
+        relax_reverted_moves=int(reverted),
+        relax_mean_move_mm=float(distance.mean()),
+        relax_max_move_mm=float(distance.max()),
+    )
     return current, info
 
 

@@ -51,13 +51,23 @@ from ..io.ply import SurfaceMesh
 from .params import VertebraParams
 from .relaxation import RelaxParams, relax_surface
 from ..geometry.coincidence import exact_matches
-from .kernels import (FairingProblem, SolverStop, bounded_edge_fairing, fairing_system,
-                      hc_laplace_smooth, kind_averaging, laplace_smooth, taubin_smooth,
-                      uniform_laplacian, volume_gradient)
+from .kernels import (
+    FairingProblem,
+    SolverStop,
+    bounded_edge_fairing,
+    fairing_system,
+    hc_laplace_smooth,
+    kind_averaging,
+    laplace_smooth,
+    taubin_smooth,
+    uniform_laplacian,
+    volume_gradient,
+)
 
 
-def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                 min_area_ratio: float, rounds: int) -> tuple[np.ndarray, int]:
+def repair_flips(
+    raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray, min_area_ratio: float, rounds: int
+) -> tuple[np.ndarray, int]:
     """Pull the corners of flipped or collapsed faces back toward raw until none is left.
 
     Each round halves the displacement of every vertex of a face caught by
@@ -72,8 +82,9 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
     touched = np.zeros(len(vertices), dtype=bool)
     checked = np.arange(len(faces))  # only faces at a vertex moved in the last round can flip
     for round_ in range(rounds + 1):
-        flipped = checked[turned_face_mask(raw_vertices, vertices, faces[checked], min_area_ratio,
-                                            raw_normals[checked])]
+        flipped = checked[
+            turned_face_mask(raw_vertices, vertices, faces[checked], min_area_ratio, raw_normals[checked])
+        ]
         if not len(flipped):
             break
         corners = np.unique(faces[flipped])
@@ -81,8 +92,7 @@ def repair_flips(raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarr
         if round_ == rounds:
             vertices[corners] = raw_vertices[corners]
         else:
-            vertices[corners] = raw_vertices[corners] + 0.5 * (vertices[corners] -
-                                                               raw_vertices[corners])
+            vertices[corners] = raw_vertices[corners] + 0.5 * (vertices[corners] - raw_vertices[corners])
         moved = np.zeros(len(vertices), dtype=bool)
         moved[corners] = True
         checked = np.flatnonzero(moved[faces].any(axis=1))
@@ -106,8 +116,13 @@ def conventional_vertebra(raw: SurfaceMesh, iterations: int) -> SurfaceMesh:
     return raw.with_vertices(hc_laplace_smooth(raw.vertices, raw.faces, iterations))
 
 
-def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[SurfaceMesh | SurfaceIndex],
-                    params: VertebraParams, affine: np.ndarray) -> tuple[SurfaceMesh, dict[str, Any]]:
+def smooth_vertebra(
+    raw: SurfaceMesh,
+    label: int,
+    adjacent_discs: Sequence[SurfaceMesh | SurfaceIndex],
+    params: VertebraParams,
+    affine: np.ndarray,
+) -> tuple[SurfaceMesh, dict[str, Any]]:
     """Smooth one raw marching-cubes vertebra.
 
     Parameters
@@ -136,9 +151,14 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
     if affine.shape != (4, 4):
         raise ValueError(f"affine must be (4, 4), got {affine.shape}")
     discs = list(adjacent_discs)
-    record: dict[str, Any] = {"preset": params.preset, "method": params.method, "label": int(label),
-                              "has_adjacent_disc": bool(discs), "adjacent_discs": len(discs),
-                              "passes": []}
+    record: dict[str, Any] = {
+        "preset": params.preset,
+        "method": params.method,
+        "label": int(label),
+        "has_adjacent_disc": bool(discs),
+        "adjacent_discs": len(discs),
+        "passes": [],
+    }
     if params.contact_threshold_mm is not None and discs:
         endplate = contact_mask(raw.vertices, discs, params.contact_threshold_mm)
     else:
@@ -154,8 +174,7 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
         vertices = _relax(raw, vertices, params, discs, record)
     elif params.method == "hc_laplace":
         vertices = hc_laplace_smooth(raw.vertices, raw.faces, params.hc_iterations)
-        record["passes"].append({"name": "hc_laplace", "vertices": "all",
-                                 "iterations": params.hc_iterations})
+        record["passes"].append({"name": "hc_laplace", "vertices": "all", "iterations": params.hc_iterations})
     else:
         raise ValueError(f"unknown smoothing method {params.method!r}")
 
@@ -166,8 +185,13 @@ def smooth_vertebra(raw: SurfaceMesh, label: int, adjacent_discs: Sequence[Surfa
     return raw.with_vertices(vertices, endplate=endplate.astype(np.uint8)), record
 
 
-def _relax(raw: SurfaceMesh, vertices: np.ndarray, params: VertebraParams,
-           discs: Sequence[SurfaceMesh | SurfaceIndex], record: dict[str, Any]) -> np.ndarray:
+def _relax(
+    raw: SurfaceMesh,
+    vertices: np.ndarray,
+    params: VertebraParams,
+    discs: Sequence[SurfaceMesh | SurfaceIndex],
+    record: dict[str, Any],
+) -> np.ndarray:
     """The quality step (:func:`spineflow.smoothing.relaxation.relax_surface`) on the faired surface.
 
     The regions are the raw mesh's ``outside_label`` parts, so each disc-facing patch is
@@ -182,16 +206,30 @@ def _relax(raw: SurfaceMesh, vertices: np.ndarray, params: VertebraParams,
     relax = RelaxParams.from_preset(params)
     kind = raw.vertex_data.get("outside_label")
     foreign, guard = _disc_triangles(raw, discs)
-    relaxed, info = relax_surface(vertices, raw.faces, kind, relax, raw_vertices=raw.vertices,
-                                  guard_triangles=guard, extra_faces=foreign)
-    record["passes"].append({"name": "relaxation", **info, "step": params.relax_step,
-                             "feature_angle_deg": params.relax_feature_angle_deg,
-                             "disc_only_patch_triangles": int(len(foreign))})
+    relaxed, info = relax_surface(
+        vertices,
+        raw.faces,
+        kind,
+        relax,
+        raw_vertices=raw.vertices,
+        guard_triangles=guard,
+        extra_faces=foreign,
+    )
+    record["passes"].append(
+        {
+            "name": "relaxation",
+            **info,
+            "step": params.relax_step,
+            "feature_angle_deg": params.relax_feature_angle_deg,
+            "disc_only_patch_triangles": int(len(foreign)),
+        }
+    )
     return relaxed
 
 
-def _disc_triangles(raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex]
-                    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+def _disc_triangles(
+    raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex]
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """What the relaxation must respect of the adjacent raw discs' triangles.
 
     Returns ``foreign`` (k, 3) int: raw disc triangles whose three corners are all
@@ -233,38 +271,54 @@ def _disc_triangles(raw: SurfaceMesh, discs: Sequence[SurfaceMesh | SurfaceIndex
     held = np.concatenate(held) if held else np.zeros((0, 3), dtype=np.int64)
     if not guard_faces:
         return held, None
-    return held, (np.concatenate(guard_faces), np.concatenate(guard_points),
-                  np.concatenate(guard_normals))
+    return held, (np.concatenate(guard_faces), np.concatenate(guard_points), np.concatenate(guard_normals))
 
 
-def _selective_laplace(raw: SurfaceMesh, endplate: np.ndarray, params: VertebraParams,
-                       record: dict[str, Any]) -> np.ndarray:
+def _selective_laplace(
+    raw: SurfaceMesh, endplate: np.ndarray, params: VertebraParams, record: dict[str, Any]
+) -> np.ndarray:
     average = uniform_laplacian(vertex_adjacency(raw.faces, len(raw.vertices)))
     vertices = raw.vertices
     order = ("taubin", "endplate") if params.order == "taubin_first" else ("endplate", "taubin")
     record["order"] = params.order
     for name in order:
         if name == "taubin":
-            vertices = taubin_smooth(vertices, average, params.taubin_lambda, params.taubin_mu,
-                                     params.taubin_iterations)
-            record["passes"].append({"name": "taubin", "vertices": "all",
-                                     "lambda": params.taubin_lambda, "mu": params.taubin_mu,
-                                     "iterations": params.taubin_iterations})
+            vertices = taubin_smooth(
+                vertices, average, params.taubin_lambda, params.taubin_mu, params.taubin_iterations
+            )
+            record["passes"].append(
+                {
+                    "name": "taubin",
+                    "vertices": "all",
+                    "lambda": params.taubin_lambda,
+                    "mu": params.taubin_mu,
+                    "iterations": params.taubin_iterations,
+                }
+            )
         elif endplate.any():
-            vertices = laplace_smooth(vertices, average, params.endplate_lambda,
-                                      params.endplate_iterations, movable=endplate)
-            record["passes"].append({"name": "endplate_laplace", "vertices": int(endplate.sum()),
-                                     "lambda": params.endplate_lambda,
-                                     "iterations": params.endplate_iterations})
+            vertices = laplace_smooth(
+                vertices, average, params.endplate_lambda, params.endplate_iterations, movable=endplate
+            )
+            record["passes"].append(
+                {
+                    "name": "endplate_laplace",
+                    "vertices": int(endplate.sum()),
+                    "lambda": params.endplate_lambda,
+                    "iterations": params.endplate_iterations,
+                }
+            )
     return vertices
 
 
-def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarray,
-                     record: dict[str, Any]) -> np.ndarray:
+def _bounded_fairing(
+    raw: SurfaceMesh, params: VertebraParams, affine: np.ndarray, record: dict[str, Any]
+) -> np.ndarray:
     for needed in ("outside_label", "edge_axis"):
         if needed not in raw.vertex_data:
-            raise ValueError(f"bounded_fairing needs the raw mesh's vertex property {needed!r} "
-                             "(from spineflow.meshing.surfaces.structure_surfaces)")
+            raise ValueError(
+                f"bounded_fairing needs the raw mesh's vertex property {needed!r} "
+                "(from spineflow.meshing.surfaces.structure_surfaces)"
+            )
     kind = np.asarray(raw.vertex_data["outside_label"], dtype=np.int64)
     adjacency = vertex_adjacency(raw.faces, len(raw.vertices))
     average, rim = kind_averaging(adjacency, kind)
@@ -277,8 +331,7 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     contact = np.isin(kind, sorted(DISC_LABELS)) & ~rim
     # Fairing the walls can swell or shrink the vertebra (it flattens within the bounds):
     # their linearised volume change is held within the tolerance.
-    wall_gradient = np.where(contact | rim, 0.0, volume_gradient(raw.vertices, raw.faces,
-                                                                 directions))
+    wall_gradient = np.where(contact | rim, 0.0, volume_gradient(raw.vertices, raw.faces, directions))
     raw_volume = abs(signed_volume(raw.vertices, raw.faces))
     limit = params.volume_tolerance * raw_volume
     normals = np.zeros_like(raw.vertices)
@@ -286,43 +339,69 @@ def _bounded_fairing(raw: SurfaceMesh, params: VertebraParams, affine: np.ndarra
     iterations = []
     passes = max(1, params.fairing_passes) if contact.any() else 1
     # only the patch rows change between passes (with the normals): the rest is built once
-    fixed_hessian, fixed_rhs = fairing_system(raw.vertices, directions, average, weights,
-                                              rows=~contact)
+    fixed_hessian, fixed_rhs = fairing_system(raw.vertices, directions, average, weights, rows=~contact)
     patch_faces = raw.faces[contact[raw.faces].any(axis=1)]  # all faces at a patch vertex
     for number in range(passes):
         hessian, rhs = fixed_hessian, fixed_rhs
         if contact.any():
-            reference = (taubin_smooth(raw.vertices, uniform_laplacian(adjacency),
-                                       params.normals_taubin_lambda, params.normals_taubin_mu,
-                                       params.normals_taubin_iterations)
-                         if step is None else vertices)
+            reference = (
+                taubin_smooth(
+                    raw.vertices,
+                    uniform_laplacian(adjacency),
+                    params.normals_taubin_lambda,
+                    params.normals_taubin_mu,
+                    params.normals_taubin_iterations,
+                )
+                if step is None
+                else vertices
+            )
             normals[contact] = vertex_normals(reference, patch_faces)[contact]
-            patch_hessian, patch_rhs = fairing_system(raw.vertices, directions, average,
-                                                      weights, normals, rows=contact)
+            patch_hessian, patch_rhs = fairing_system(
+                raw.vertices, directions, average, weights, normals, rows=contact
+            )
             hessian, rhs = fixed_hessian + patch_hessian, fixed_rhs + patch_rhs
-        problem = FairingProblem(raw.vertices, directions, average, params.bound_voxels,
-                                 data_weight=params.data_weight, row_weights=weights,
-                                 movable=on_edge, normals=normals,
-                                 volume_gradient=wall_gradient, volume_limit=limit)
-        stop = SolverStop(max_iterations=params.solver_max_iterations,
-                          tolerance=(params.solver_tolerance_voxels if number == passes - 1
-                                     else params.normals_pass_tolerance_voxels))
-        vertices, step, used = bounded_edge_fairing(problem, stop, start=step,
-                                                    system=(hessian, rhs))
+        problem = FairingProblem(
+            raw.vertices,
+            directions,
+            average,
+            params.bound_voxels,
+            data_weight=params.data_weight,
+            row_weights=weights,
+            movable=on_edge,
+            normals=normals,
+            volume_gradient=wall_gradient,
+            volume_limit=limit,
+        )
+        stop = SolverStop(
+            max_iterations=params.solver_max_iterations,
+            tolerance=(
+                params.solver_tolerance_voxels
+                if number == passes - 1
+                else params.normals_pass_tolerance_voxels
+            ),
+        )
+        vertices, step, used = bounded_edge_fairing(problem, stop, start=step, system=(hessian, rhs))
         iterations.append(used)
     change = float(wall_gradient @ step)
-    vertices, repaired = repair_flips(raw.vertices, vertices, raw.faces,
-                                      params.flip_repair_area_ratio, params.flip_repair_rounds)
-    record["passes"].append({"name": "bounded_fairing", "vertices": "all",
-                             "flip_repaired_vertices": repaired,
-                             "kinds": sorted(set(np.unique(kind).tolist())),
-                             "rim_vertices": int(rim.sum()),
-                             "normal_faired_vertices": int(contact.sum()),
-                             "fairing_passes": passes,
-                             "bound_voxels": params.bound_voxels,
-                             "solver_iterations": iterations,
-                             "solver_converged": max(iterations) <= params.solver_max_iterations,
-                             "wall_volume_change": change / raw_volume if raw_volume else 0.0,
-                             "wall_volume_clamped": bool(abs(change) >= limit * (1 - 1e-6)),
-                             "rim_weight": params.rim_weight, "data_weight": params.data_weight})
+    vertices, repaired = repair_flips(
+        raw.vertices, vertices, raw.faces, params.flip_repair_area_ratio, params.flip_repair_rounds
+    )
+    record["passes"].append(
+        {
+            "name": "bounded_fairing",
+            "vertices": "all",
+            "flip_repaired_vertices": repaired,
+            "kinds": sorted(set(np.unique(kind).tolist())),
+            "rim_vertices": int(rim.sum()),
+            "normal_faired_vertices": int(contact.sum()),
+            "fairing_passes": passes,
+            "bound_voxels": params.bound_voxels,
+            "solver_iterations": iterations,
+            "solver_converged": max(iterations) <= params.solver_max_iterations,
+            "wall_volume_change": change / raw_volume if raw_volume else 0.0,
+            "wall_volume_clamped": bool(abs(change) >= limit * (1 - 1e-6)),
+            "rim_weight": params.rim_weight,
+            "data_weight": params.data_weight,
+        }
+    )
     return vertices

@@ -69,20 +69,25 @@ class Distances:
 
     def mean(self) -> float:
         """Average of the two area-weighted directional means (mm)."""
-        means = [np.average(d, weights=w) for d, w in ((self.truth_to_mesh, self.truth_weights),
-                                                       (self.mesh_to_truth, self.mesh_weights))
-                 if len(d) and w.sum() > 0]
+        means = [
+            np.average(d, weights=w)
+            for d, w in ((self.truth_to_mesh, self.truth_weights), (self.mesh_to_truth, self.mesh_weights))
+            if len(d) and w.sum() > 0
+        ]
         return float(np.mean(means)) if means else float("nan")
 
     def percentile(self, percent: float = 95.0) -> float:
         """Percentile of the pooled distances, each direction weighing half (mm)."""
-        parts = [(d, w / w.sum()) for d, w in ((self.truth_to_mesh, self.truth_weights),
-                                               (self.mesh_to_truth, self.mesh_weights))
-                 if len(d) and w.sum() > 0]
+        parts = [
+            (d, w / w.sum())
+            for d, w in ((self.truth_to_mesh, self.truth_weights), (self.mesh_to_truth, self.mesh_weights))
+            if len(d) and w.sum() > 0
+        ]
         if not parts:
             return float("nan")
-        return weighted_percentile(np.concatenate([d for d, _ in parts]),
-                                   np.concatenate([w for _, w in parts]), percent)
+        return weighted_percentile(
+            np.concatenate([d for d, _ in parts]), np.concatenate([w for _, w in parts]), percent
+        )
 
 
 @dataclass
@@ -104,13 +109,18 @@ class Comparison:
     def distances(self, region: int | None = None) -> Distances:
         """Both directions for truth region ``region`` (None: everywhere)."""
         if region is None:
-            return Distances(self.truth_distance, self.truth_weights,
-                             self.sample_distance, self.sample_weights)
+            return Distances(
+                self.truth_distance, self.truth_weights, self.sample_distance, self.sample_weights
+            )
         truth_region = np.asarray(self.truth.vertex_data["region"])
         inside = truth_region == region
         keep = truth_region[self.sample_vertex] == region
-        return Distances(self.truth_distance[inside], self.truth_weights[inside],
-                         self.sample_distance[keep], self.sample_weights[keep])
+        return Distances(
+            self.truth_distance[inside],
+            self.truth_weights[inside],
+            self.sample_distance[keep],
+            self.sample_weights[keep],
+        )
 
 
 def centred_index(mesh: SurfaceMesh) -> SurfaceIndex:
@@ -119,25 +129,37 @@ def centred_index(mesh: SurfaceMesh) -> SurfaceIndex:
     return SurfaceIndex(mesh, origin)
 
 
-def compare_surfaces(mesh: SurfaceMesh, truth: SurfaceMesh,
-                     truth_index: SurfaceIndex | None = None) -> Comparison:
+def compare_surfaces(
+    mesh: SurfaceMesh, truth: SurfaceMesh, truth_index: SurfaceIndex | None = None
+) -> Comparison:
     """Measure ``mesh`` against ``truth`` (world mm) in both directions, once."""
     truth_index = truth_index or centred_index(truth)
     samples = mesh.vertices[mesh.faces].mean(axis=1)
     sample_distance, sample_vertex = nearest_surface_vertex(samples, truth_index)
-    return Comparison(truth, surface_distance(truth.vertices, centred_index(mesh)),
-                      vertex_areas(truth), sample_distance, face_areas(mesh), sample_vertex)
+    return Comparison(
+        truth,
+        surface_distance(truth.vertices, centred_index(mesh)),
+        vertex_areas(truth),
+        sample_distance,
+        face_areas(mesh),
+        sample_vertex,
+    )
 
 
-def region_distances(mesh: SurfaceMesh, truth: SurfaceMesh, region: int | None = None,
-                     truth_index: SurfaceIndex | None = None) -> Distances:
+def region_distances(
+    mesh: SurfaceMesh, truth: SurfaceMesh, region: int | None = None, truth_index: SurfaceIndex | None = None
+) -> Distances:
     """Symmetric point-to-surface distances between ``mesh`` and ``truth`` (world mm),
     restricted to truth region ``region`` (``truth.vertex_data['region']``) or not (None)."""
     return compare_surfaces(mesh, truth, truth_index).distances(region)
 
 
-def score_surface(mesh: SurfaceMesh, truth: SurfaceMesh, regions: dict[str, int] | None = None,
-                  truth_index: SurfaceIndex | None = None) -> dict[str, float]:
+def score_surface(
+    mesh: SurfaceMesh,
+    truth: SurfaceMesh,
+    regions: dict[str, int] | None = None,
+    truth_index: SurfaceIndex | None = None,
+) -> dict[str, float]:
     """Fidelity of ``mesh`` to ``truth``: symmetric mean and 95th-percentile distance (mm)
     overall and per truth region, signed mean (mesh -> truth, + outside) and volume change.
 
@@ -152,16 +174,16 @@ def score_surface(mesh: SurfaceMesh, truth: SurfaceMesh, regions: dict[str, int]
     comparison = compare_surfaces(mesh, truth, truth_index)
     overall = comparison.distances()
     scores: dict[str, float] = {"overall_mean": overall.mean(), "overall_p95": overall.percentile(95.0)}
-    present = (set(np.unique(truth.vertex_data["region"]).tolist())
-               if "region" in truth.vertex_data else set())
+    present = set(np.unique(truth.vertex_data["region"]).tolist()) if "region" in truth.vertex_data else set()
     for name, value in regions.items():
         if value in present:
             distances = comparison.distances(value)
             scores[f"{name}_mean"] = distances.mean()
             scores[f"{name}_p95"] = distances.percentile(95.0)
     samples = mesh.vertices[mesh.faces].mean(axis=1)
-    scores["signed_mean"] = float(np.average(surface_distance(samples, truth_index, signed=True),
-                                             weights=comparison.sample_weights))
+    scores["signed_mean"] = float(
+        np.average(surface_distance(samples, truth_index, signed=True), weights=comparison.sample_weights)
+    )
     truth_volume = mesh_volume(truth)
     scores["volume_change_pct"] = 100.0 * (mesh_volume(mesh) - truth_volume) / truth_volume
     return scores

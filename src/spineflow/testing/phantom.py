@@ -34,8 +34,7 @@ from ..io.ply import SurfaceMesh, read_ply, write_ply
 
 REGION_WALL, REGION_ENDPLATE, REGION_RIDGE = 0, 1, 2
 
-_AXIS_CODES = {"R": (0, 1.0), "L": (0, -1.0), "A": (1, 1.0), "P": (1, -1.0),
-               "S": (2, 1.0), "I": (2, -1.0)}
+_AXIS_CODES = {"R": (0, 1.0), "L": (0, -1.0), "A": (1, 1.0), "P": (1, -1.0), "S": (2, 1.0), "I": (2, -1.0)}
 
 # Anatomical position (C1 = 1 ... L5 = 24, S1 = 25) of each SPINEPS label.
 _POSITION = {**{x: float(x) for x in range(1, 25)}, 28: 19.5, 25: 24.5, 26: 25.0, 27: 26.0}
@@ -44,24 +43,24 @@ _LUMBAR_OR_CERVICAL = frozenset(list(range(1, 8)) + list(range(20, 28)))
 # Size table in mm at anchor positions C3, C7, T6, T12, L3, L5, S1 (linear in between).
 _ANCHORS = np.array([3.0, 7.0, 13.0, 19.0, 22.0, 24.0, 25.0])
 _SIZES = {
-    "body_a": [9.0, 10.5, 14.0, 20.0, 23.0, 25.0, 25.0],     # half width (left-right)
-    "body_b": [8.0, 9.0, 13.0, 16.0, 18.0, 18.0, 18.0],      # anterior half depth
-    "body_h": [12.0, 13.0, 19.0, 23.0, 27.0, 26.0, 26.0],    # height
-    "disc_h": [5.0, 5.5, 5.0, 7.0, 10.0, 11.0, 11.0],        # disc below, at its centre
-    "dish": [0.8, 1.0, 1.3, 1.6, 2.0, 2.0, 2.0],             # endplate concavity depth
-    "canal_w": [7.0, 7.5, 8.0, 9.5, 11.0, 12.0, 12.0],       # canal half width
-    "canal_d": [12.0, 12.0, 14.0, 15.0, 16.0, 16.0, 16.0],   # canal depth (anterior-posterior)
-    "ped_w": [3.0, 3.5, 4.0, 5.0, 5.5, 6.0, 6.0],            # pedicle width
-    "lam_t": [3.0, 3.5, 4.0, 5.0, 5.5, 5.5, 5.5],            # lamina thickness
-    "sp_len": [12.0, 20.0, 22.0, 24.0, 28.0, 22.0, 18.0],    # spinous process length
-    "sp_h": [5.0, 6.0, 8.0, 11.0, 14.0, 13.0, 11.0],         # spinous process height
-    "sp_t": [4.0, 5.0, 6.0, 7.0, 8.0, 8.0, 8.0],             # spinous process thickness
-    "sp_tilt": [12.0, 10.0, 12.0, 6.0, 0.0, 0.0, 0.0],       # degrees, tip downwards
-    "tp_len": [6.0, 9.0, 13.0, 9.0, 17.0, 14.0, 14.0],       # transverse process length
-    "tp_h": [4.0, 5.0, 7.0, 7.0, 7.0, 8.0, 8.0],             # transverse process height
-    "tp_t": [4.0, 5.0, 6.0, 6.0, 6.0, 7.0, 7.0],             # transverse process thickness
+    "body_a": [9.0, 10.5, 14.0, 20.0, 23.0, 25.0, 25.0],  # half width (left-right)
+    "body_b": [8.0, 9.0, 13.0, 16.0, 18.0, 18.0, 18.0],  # anterior half depth
+    "body_h": [12.0, 13.0, 19.0, 23.0, 27.0, 26.0, 26.0],  # height
+    "disc_h": [5.0, 5.5, 5.0, 7.0, 10.0, 11.0, 11.0],  # disc below, at its centre
+    "dish": [0.8, 1.0, 1.3, 1.6, 2.0, 2.0, 2.0],  # endplate concavity depth
+    "canal_w": [7.0, 7.5, 8.0, 9.5, 11.0, 12.0, 12.0],  # canal half width
+    "canal_d": [12.0, 12.0, 14.0, 15.0, 16.0, 16.0, 16.0],  # canal depth (anterior-posterior)
+    "ped_w": [3.0, 3.5, 4.0, 5.0, 5.5, 6.0, 6.0],  # pedicle width
+    "lam_t": [3.0, 3.5, 4.0, 5.0, 5.5, 5.5, 5.5],  # lamina thickness
+    "sp_len": [12.0, 20.0, 22.0, 24.0, 28.0, 22.0, 18.0],  # spinous process length
+    "sp_h": [5.0, 6.0, 8.0, 11.0, 14.0, 13.0, 11.0],  # spinous process height
+    "sp_t": [4.0, 5.0, 6.0, 7.0, 8.0, 8.0, 8.0],  # spinous process thickness
+    "sp_tilt": [12.0, 10.0, 12.0, 6.0, 0.0, 0.0, 0.0],  # degrees, tip downwards
+    "tp_len": [6.0, 9.0, 13.0, 9.0, 17.0, 14.0, 14.0],  # transverse process length
+    "tp_h": [4.0, 5.0, 7.0, 7.0, 7.0, 8.0, 8.0],  # transverse process height
+    "tp_t": [4.0, 5.0, 6.0, 6.0, 6.0, 7.0, 7.0],  # transverse process thickness
 }
-_WAIST = 0.06            # body wall is this much narrower at mid height than at the endplates
+_WAIST = 0.06  # body wall is this much narrower at mid height than at the endplates
 _POSTERIOR_DEPTH = 0.75  # posterior half depth of the body / anterior half depth
 
 
@@ -78,10 +77,11 @@ def spine_levels(top: int, bottom: int) -> tuple[int, ...]:
     i, j = order.index(top), order.index(bottom)
     if j < i:
         raise ValueError(f"vertebra {bottom} is not below {top}")
-    return tuple(x for x in order[i:j + 1] if x not in (25, 28) or x in (top, bottom))
+    return tuple(x for x in order[i : j + 1] if x not in (25, 28) or x in (top, bottom))
 
 
 # ----------------------------------------------------------------------------- shapes
+
 
 def _local(points: np.ndarray, frame: np.ndarray) -> np.ndarray:
     """``points @ frame`` for (n, 3) points without BLAS threads (slow when cores are busy)."""
@@ -185,17 +185,19 @@ def _row_max(values: np.ndarray) -> np.ndarray:
 
 
 def _frame_corners(centre, frame, low, high) -> np.ndarray:
-    grid = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1])
-                     for z in (low[2], high[2])])
+    grid = np.array(
+        [[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])]
+    )
     return centre + grid @ frame.T
 
 
-def _box(centre: np.ndarray, frame: np.ndarray, half: np.ndarray,
-         buried: tuple[int, ...] = ()) -> Part:
+def _box(centre: np.ndarray, frame: np.ndarray, half: np.ndarray, buried: tuple[int, ...] = ()) -> Part:
     """Box with axes ``frame`` columns; constraint order +s, -s, +t, -t, +w, -w."""
+
     def function(points):
         q = _local(points - centre, frame)
         return np.concatenate([q - half, -q - half], axis=1)[:, [0, 3, 1, 4, 2, 5]]
+
     exposed = np.ones(6, dtype=bool)
     exposed[list(buried)] = False
     return Part(function, exposed, _frame_corners(centre, frame, -half, half))
@@ -227,11 +229,11 @@ class Structure:
         points = np.asarray(points, dtype=np.float64)
         out = np.empty(len(points))
         for start in range(0, len(points), chunk):
-            block = points[start:start + chunk]
+            block = points[start : start + chunk]
             value = np.full(len(block), np.inf)
             for part in self.parts:
                 np.minimum(value, part.value(block), out=value)
-            out[start:start + chunk] = value
+            out[start : start + chunk] = value
         return out
 
     def ridge_mask(self, points: np.ndarray, ridge_mm: float, shared_mm: float = 0.05) -> np.ndarray:
@@ -261,12 +263,22 @@ def _endplate(centre, normal, frame, sizes, dish) -> Endplate:
     axis_s = frame[:, 0] - (frame[:, 0] @ normal) * normal
     axis_s /= np.linalg.norm(axis_s)
     axis_t = np.cross(normal, axis_s)
-    return Endplate(centre, normal, axis_s, axis_t, sizes["body_a"], sizes["body_b"],
-                    _POSTERIOR_DEPTH * sizes["body_b"], sizes["dish"], dish)
+    return Endplate(
+        centre,
+        normal,
+        axis_s,
+        axis_t,
+        sizes["body_a"],
+        sizes["body_b"],
+        _POSTERIOR_DEPTH * sizes["body_b"],
+        sizes["dish"],
+        dish,
+    )
 
 
-def _osteophyte(endplate: Endplate, centre, frame, sizes, length: float, angle_deg: float,
-                half_width_deg: float) -> Part:
+def _osteophyte(
+    endplate: Endplate, centre, frame, sizes, length: float, angle_deg: float, half_width_deg: float
+) -> Part:
     """A sharp lip on the rim of ``endplate``: flush with the endplate plane, reaching
     ``length`` mm past the body wall over the sector ``angle_deg`` +- ``half_width_deg``
     (0 = right, 90 = anterior), tapering to a sharp edge (thickness 0.6 ``length`` at the
@@ -286,20 +298,35 @@ def _osteophyte(endplate: Endplate, centre, frame, sizes, length: float, angle_d
         b = np.where(q[:, 1] >= 0.0, b0, _POSTERIOR_DEPTH * b0)
         radial = _ellipse_distance(q[:, 0], q[:, 1], a0, b)
         height = side * endplate.height(p)
-        return np.stack([height, radial - length, -radial - 1.5,
-                         (-height - thickness * (1.0 - radial / length)) / slope,
-                         q[:, 0] * directions[0][0] + q[:, 1] * directions[0][1],
-                         q[:, 0] * directions[1][0] + q[:, 1] * directions[1][1]], axis=1)
+        return np.stack(
+            [
+                height,
+                radial - length,
+                -radial - 1.5,
+                (-height - thickness * (1.0 - radial / length)) / slope,
+                q[:, 0] * directions[0][0] + q[:, 1] * directions[0][1],
+                q[:, 0] * directions[1][0] + q[:, 1] * directions[1][1],
+            ],
+            axis=1,
+        )
 
     reach = max(a0, b0) + length + 1.0
     level = (endplate.centre - centre) @ frame[:, 2]
-    return Part(function, np.array([True, True, False, True, True, True]),
-                _frame_corners(centre, frame, np.array([-reach, -reach, level - thickness - 3.0]),
-                               np.array([reach, reach, level + thickness + 3.0])))
+    return Part(
+        function,
+        np.array([True, True, False, True, True, True]),
+        _frame_corners(
+            centre,
+            frame,
+            np.array([-reach, -reach, level - thickness - 3.0]),
+            np.array([reach, reach, level + thickness + 3.0]),
+        ),
+    )
 
 
-def _vertebra(label, centre, frame, sizes, upper: Endplate, lower: Endplate,
-              osteophytes: tuple[dict, ...] = ()) -> Structure:
+def _vertebra(
+    label, centre, frame, sizes, upper: Endplate, lower: Endplate, osteophytes: tuple[dict, ...] = ()
+) -> Structure:
     """Vertebral body between ``upper`` and ``lower`` endplates, plus posterior elements
     and optional rim osteophytes (keyword arguments of :func:`_osteophyte` plus
     ``endplate``: ``'upper'`` or ``'lower'``)."""
@@ -314,9 +341,13 @@ def _vertebra(label, centre, frame, sizes, upper: Endplate, lower: Endplate,
         return np.stack([upper.height(p), -lower.height(p), wall], axis=1)
 
     slack = half + 0.15 * max(a0, b0) + sizes["dish"] + 1.0
-    body = Part(body_function, np.ones(3, dtype=bool),
-                _frame_corners(centre, frame, np.array([-a0, -_POSTERIOR_DEPTH * b0, -slack]),
-                               np.array([a0, b0, slack])))
+    body = Part(
+        body_function,
+        np.ones(3, dtype=bool),
+        _frame_corners(
+            centre, frame, np.array([-a0, -_POSTERIOR_DEPTH * b0, -slack]), np.array([a0, b0, slack])
+        ),
+    )
 
     # Neural arch: an elliptic ring behind the body (pedicles + laminae), cut by a plane
     # buried in the body, between two planes in height.
@@ -329,44 +360,82 @@ def _vertebra(label, centre, frame, sizes, upper: Endplate, lower: Endplate,
     narrow = 1.0 - _WAIST
     reach = (outer[0] + 1.5) / (a0 * narrow)
     if reach < 1.0:
-        t_cut = -_POSTERIOR_DEPTH * b0 * narrow * np.sqrt(1.0 - reach ** 2) + 2.5
+        t_cut = -_POSTERIOR_DEPTH * b0 * narrow * np.sqrt(1.0 - reach**2) + 2.5
     else:
         t_cut = t_wall + 1.0
+
     def arch_function(p):
         q = _local(p - centre, frame)
-        return np.stack([_ellipse_distance(q[:, 0], q[:, 1] - t_ring, *outer),
-                         -_ellipse_distance(q[:, 0], q[:, 1] - t_ring, *inner),
-                         q[:, 2] - w_high, w_low - q[:, 2], q[:, 1] - t_cut], axis=1)
+        return np.stack(
+            [
+                _ellipse_distance(q[:, 0], q[:, 1] - t_ring, *outer),
+                -_ellipse_distance(q[:, 0], q[:, 1] - t_ring, *inner),
+                q[:, 2] - w_high,
+                w_low - q[:, 2],
+                q[:, 1] - t_cut,
+            ],
+            axis=1,
+        )
 
-    arch = Part(arch_function, np.ones(5, dtype=bool), _frame_corners(
-        centre, frame, np.array([-outer[0], t_ring - outer[1], w_low]),
-        np.array([outer[0], max(t_cut, t_ring), w_high])))
+    arch = Part(
+        arch_function,
+        np.ones(5, dtype=bool),
+        _frame_corners(
+            centre,
+            frame,
+            np.array([-outer[0], t_ring - outer[1], w_low]),
+            np.array([outer[0], max(t_cut, t_ring), w_high]),
+        ),
+    )
 
     w_mid = (w_low + w_high) / 2.0
     t_back = t_ring - outer[1]
     tilt = _rotation(frame[:, 0], sizes["sp_tilt"])
     sp_frame = tilt @ frame
-    sp_half = np.array([sizes["sp_t"] / 2.0, sizes["sp_len"] / 2.0 + 1.0,
-                        min(sizes["sp_h"], w_high - w_low - 3.0) / 2.0])
+    sp_half = np.array(
+        [sizes["sp_t"] / 2.0, sizes["sp_len"] / 2.0 + 1.0, min(sizes["sp_h"], w_high - w_low - 3.0) / 2.0]
+    )
     attach = centre + frame @ np.array([0.0, t_back + 2.0, w_mid])
     spinous = _box(attach - sp_frame[:, 1] * sp_half[1], sp_frame, sp_half, buried=(2,))
 
-    tp_half = np.array([sizes["tp_len"] / 2.0 + ped_w / 4.0, sizes["tp_t"] / 2.0,
-                        min(sizes["tp_h"], w_high - w_low - 3.0) / 2.0])
+    tp_half = np.array(
+        [
+            sizes["tp_len"] / 2.0 + ped_w / 4.0,
+            sizes["tp_t"] / 2.0,
+            min(sizes["tp_h"], w_high - w_low - 3.0) / 2.0,
+        ]
+    )
     transverse = []
     for side in (1.0, -1.0):
         medial = outer[0] - ped_w / 2.0
         local_centre = np.array([side * (medial + tp_half[0]), t_ring, w_mid + 0.05 * height])
-        transverse.append(_box(centre + frame @ local_centre, frame, tp_half,
-                               buried=(1,) if side > 0 else (0,)))
-    spurs = [_osteophyte(upper if spec["endplate"] == "upper" else lower, centre, frame, sizes,
-                         spec["length"], spec["angle_deg"], spec["half_width_deg"])
-             for spec in osteophytes]
+        transverse.append(
+            _box(centre + frame @ local_centre, frame, tp_half, buried=(1,) if side > 0 else (0,))
+        )
+    spurs = [
+        _osteophyte(
+            upper if spec["endplate"] == "upper" else lower,
+            centre,
+            frame,
+            sizes,
+            spec["length"],
+            spec["angle_deg"],
+            spec["half_width_deg"],
+        )
+        for spec in osteophytes
+    ]
     return Structure(label, [body, arch, spinous, *transverse, *spurs], (upper, lower))
 
 
-def _disc(label, upper_vertebra: Endplate, lower_vertebra: Endplate,
-          sizes_above, sizes_below, frame_above, frame_below) -> Structure:
+def _disc(
+    label,
+    upper_vertebra: Endplate,
+    lower_vertebra: Endplate,
+    sizes_above,
+    sizes_below,
+    frame_above,
+    frame_below,
+) -> Structure:
     """Disc between the lower endplate of the vertebra above and the upper endplate below;
     its wall bulges slightly past both rims and tapers between their sizes."""
     top, bottom = upper_vertebra.centre, lower_vertebra.centre
@@ -395,15 +464,25 @@ def _disc(label, upper_vertebra: Endplate, lower_vertebra: Endplate,
     a_max = grown(max(sizes_above["body_a"], sizes_below["body_a"]))
     b_max = grown(max(sizes_above["body_b"], sizes_below["body_b"]))
     slack = 0.15 * max(a_max, b_max) + max(sizes_above["dish"], sizes_below["dish"]) + 1.0
-    part = Part(function, np.ones(3, dtype=bool),
-                _frame_corners(bottom, frame, np.array([-a_max, -b_max, -slack]),
-                               np.array([a_max, b_max, thickness + slack])))
+    part = Part(
+        function,
+        np.ones(3, dtype=bool),
+        _frame_corners(
+            bottom, frame, np.array([-a_max, -b_max, -slack]), np.array([a_max, b_max, thickness + slack])
+        ),
+    )
     return Structure(label, [part], (upper_vertebra, lower_vertebra))
 
 
-def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float = 3.5,
-                coronal_tilt_deg: float = 8.0, jitter_deg: float = 2.0,
-                size_jitter: float = 0.04, osteophyte_mm: float = 0.0) -> dict[str, Structure]:
+def build_spine(
+    levels=(20, 21, 22, 23, 24),
+    seed: int = 0,
+    lordosis_deg: float = 3.5,
+    coronal_tilt_deg: float = 8.0,
+    jitter_deg: float = 2.0,
+    size_jitter: float = 0.04,
+    osteophyte_mm: float = 0.0,
+) -> dict[str, Structure]:
     """The implicit structures of a spine: ``{'vertebra-20': Structure, 'disc-120': ...}``.
 
     Parameters
@@ -425,7 +504,7 @@ def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float 
     levels = tuple(int(x) for x in levels)
     order = [x for x in CRANIOCAUDAL_ORDER]
     for above, below in zip(levels, levels[1:]):
-        between = order[order.index(above) + 1:order.index(below)]
+        between = order[order.index(above) + 1 : order.index(below)]
         if order.index(below) <= order.index(above) or any(x not in (25, 28) for x in between):
             raise ValueError(f"levels must be consecutive cranial to caudal, got {above} then {below}")
     rng = np.random.default_rng(seed)
@@ -439,12 +518,10 @@ def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float 
                 entry[key] *= scale * (1.0 + rng.uniform(-size_jitter, size_jitter) / 2.0)
         sizes.append(entry)
 
-    steps = [lordosis_deg if above in _LUMBAR_OR_CERVICAL else -0.75 * lordosis_deg
-             for above in levels[:-1]]
+    steps = [lordosis_deg if above in _LUMBAR_OR_CERVICAL else -0.75 * lordosis_deg for above in levels[:-1]]
     theta = -np.concatenate([[0.0], np.cumsum(steps)])
     theta += rng.uniform(-2.0, 2.0) - theta.mean()
-    coronal = _rotation([0.0, 1.0, 0.0], coronal_tilt_deg * rng.choice([-1.0, 1.0])
-                        * rng.uniform(0.85, 1.15))
+    coronal = _rotation([0.0, 1.0, 0.0], coronal_tilt_deg * rng.choice([-1.0, 1.0]) * rng.uniform(0.85, 1.15))
     frames = [coronal @ _rotation([1.0, 0.0, 0.0], angle) for angle in theta]
 
     def jittered(frame):
@@ -462,17 +539,24 @@ def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float 
             axis /= np.linalg.norm(axis)
             upper_centre = prev_lower.centre - prev_size["disc_h"] * axis
             centre = upper_centre - size["body_h"] / 2.0 * frame[:, 2]
-        upper = _endplate(centre + size["body_h"] / 2.0 * frame[:, 2], jittered(frame), frame,
-                          size, -1.0)
-        lower = _endplate(centre - size["body_h"] / 2.0 * frame[:, 2], jittered(frame), frame,
-                          size, 1.0)
+        upper = _endplate(centre + size["body_h"] / 2.0 * frame[:, 2], jittered(frame), frame, size, -1.0)
+        lower = _endplate(centre - size["body_h"] / 2.0 * frame[:, 2], jittered(frame), frame, size, 1.0)
         if previous is not None:
             disc = _disc(100 + prev_label, prev_lower, upper, prev_size, size, prev_frame, frame)
             structures[disc.name] = disc
-        spurs = tuple({"endplate": which, "length": osteophyte_mm * spur_rng.uniform(0.7, 1.0),
-                       "angle_deg": spur_rng.uniform(20.0, 160.0),
-                       "half_width_deg": spur_rng.uniform(20.0, 40.0)}
-                      for which in ("upper", "lower")) if osteophyte_mm > 0 else ()
+        spurs = (
+            tuple(
+                {
+                    "endplate": which,
+                    "length": osteophyte_mm * spur_rng.uniform(0.7, 1.0),
+                    "angle_deg": spur_rng.uniform(20.0, 160.0),
+                    "half_width_deg": spur_rng.uniform(20.0, 40.0),
+                }
+                for which in ("upper", "lower")
+            )
+            if osteophyte_mm > 0
+            else ()
+        )
         vertebra = _vertebra(label, centre, frame, size, upper, lower, spurs)
         structures[vertebra.name] = vertebra
         previous = (label, size, frame, lower)
@@ -481,8 +565,10 @@ def build_spine(levels=(20, 21, 22, 23, 24), seed: int = 0, lordosis_deg: float 
 
 # ---------------------------------------------------------------------- sampling grids
 
-def orientation_affine(orientation: str, spacing_mm, lower: np.ndarray, upper: np.ndarray
-                       ) -> tuple[np.ndarray, tuple[int, int, int]]:
+
+def orientation_affine(
+    orientation: str, spacing_mm, lower: np.ndarray, upper: np.ndarray
+) -> tuple[np.ndarray, tuple[int, int, int]]:
     """Affine (voxel -> world mm) and shape of a grid covering the world box [lower, upper].
 
     ``orientation`` is a three-letter code giving the world direction each voxel axis
@@ -511,9 +597,13 @@ def _grid_points(affine: np.ndarray, index: np.ndarray) -> np.ndarray:
     return _local(index.astype(np.float64), affine[:3, :3].T) + affine[:3, 3]
 
 
-def banded_field(function: Callable[[np.ndarray], np.ndarray], affine: np.ndarray,
-                 shape: tuple[int, int, int], lipschitz: float = 1.5,
-                 blocks: tuple[int, ...] = (16, 4, 2)) -> np.ndarray:
+def banded_field(
+    function: Callable[[np.ndarray], np.ndarray],
+    affine: np.ndarray,
+    shape: tuple[int, int, int],
+    lipschitz: float = 1.5,
+    blocks: tuple[int, ...] = (16, 4, 2),
+) -> np.ndarray:
     """Values of ``function`` on a grid, exact only near its zero level set.
 
     Blocks of grid points (sizes ``blocks``, coarse to fine) whose centre value exceeds
@@ -540,8 +630,11 @@ def banded_field(function: Callable[[np.ndarray], np.ndarray], affine: np.ndarra
             children = (candidates[:, None, :] * factor + offsets[None]).reshape(-1, 3)
             candidates = children[np.all(children < np.array(counts), axis=1)]
         lengths = np.minimum(size, np.array(shape) - candidates * size)
-        exact = (function(_grid_points(affine, candidates * size + (lengths - 1) / 2.0))
-                 if len(candidates) else np.zeros(0))
+        exact = (
+            function(_grid_points(affine, candidates * size + (lengths - 1) / 2.0))
+            if len(candidates)
+            else np.zeros(0)
+        )
         if values is None:
             values = np.empty(counts, dtype=np.float32)
         values[tuple(candidates.T)] = np.where(exact > 0, 1e3, -1e3) if size > 1 else exact
@@ -559,13 +652,18 @@ def _upsample(array: np.ndarray, factor: int, counts: tuple[int, int, int]) -> n
     out[...] = array[:, None, :, None, :, None]
     out = out.reshape(n0 * factor, n1 * factor, n2 * factor)
     if out.shape != tuple(counts):
-        out = out[:counts[0], :counts[1], :counts[2]]
+        out = out[: counts[0], : counts[1], : counts[2]]
     return out
 
 
-def voxelise(structures: dict[str, Structure], spacing_mm, orientation: str = "PIR",
-             margin_mm: float = 6.0, lower: np.ndarray | None = None,
-             upper: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def voxelise(
+    structures: dict[str, Structure],
+    spacing_mm,
+    orientation: str = "PIR",
+    margin_mm: float = 6.0,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Label map of ``structures``: each voxel centre gets the label of the structure it
     lies in (0 background). Returns (labels int16 (I, J, K), affine voxel -> world mm)."""
     if lower is None or upper is None:
@@ -577,8 +675,17 @@ def voxelise(structures: dict[str, Structure], spacing_mm, orientation: str = "P
     inverse = np.linalg.inv(affine)
     for structure in structures.values():
         low, high = structure.bounds()
-        corners = np.array([[x, y, z, 1.0] for x in (low[0], high[0]) for y in (low[1], high[1])
-                            for z in (low[2], high[2])]) @ inverse.T
+        corners = (
+            np.array(
+                [
+                    [x, y, z, 1.0]
+                    for x in (low[0], high[0])
+                    for y in (low[1], high[1])
+                    for z in (low[2], high[2])
+                ]
+            )
+            @ inverse.T
+        )
         start = np.clip(np.floor(corners[:, :3].min(axis=0)).astype(int) - 1, 0, shape)
         stop = np.clip(np.ceil(corners[:, :3].max(axis=0)).astype(int) + 2, 0, shape)
         if np.any(stop <= start):
@@ -614,6 +721,7 @@ def truth_surface(structure: Structure, step_mm: float = 0.2) -> SurfaceMesh:
 
 # ------------------------------------------------------------------------------ phantom
 
+
 @dataclass
 class SpinePhantom:
     """A voxelised synthetic spine and its ground truth.
@@ -648,13 +756,16 @@ class SpinePhantom:
         label = self.structures[name].label
         if label >= 100:
             above = label - 100
-            below = [s.label for s in self.structures.values()
-                     if s.label < 100 and s.label != above]
+            below = [s.label for s in self.structures.values() if s.label < 100 and s.label != above]
             order = list(CRANIOCAUDAL_ORDER)
-            nxt = min((b for b in below if order.index(b) > order.index(above)),
-                      key=order.index, default=None)
-            return [structure_name(x) for x in (above, nxt) if x is not None
-                    and structure_name(x) in self.structures]
+            nxt = min(
+                (b for b in below if order.index(b) > order.index(above)), key=order.index, default=None
+            )
+            return [
+                structure_name(x)
+                for x in (above, nxt)
+                if x is not None and structure_name(x) in self.structures
+            ]
         discs = [n for n, s in self.structures.items() if s.label >= 100]
         return [d for d in discs if name in self.neighbours(d)]
 
@@ -670,8 +781,11 @@ class SpinePhantom:
             region = np.zeros(len(mesh.vertices), dtype=np.uint8)
             for other in self.neighbours(name):
                 region[self.structures[other].evaluate(mesh.vertices) < 0.02] = REGION_ENDPLATE
-            vertebrae = [structure] if structure.label < 100 else [
-                self.structures[other] for other in self.neighbours(name)]
+            vertebrae = (
+                [structure]
+                if structure.label < 100
+                else [self.structures[other] for other in self.neighbours(name)]
+            )
             for vertebra in vertebrae:
                 region[vertebra.ridge_mask(mesh.vertices, self.ridge_mm)] = REGION_RIDGE
             self._truth[name] = SurfaceMesh(mesh.vertices, mesh.faces, {"region": region})
@@ -693,20 +807,29 @@ class SpinePhantom:
         return folder
 
 
-def make_spine_phantom(levels=(20, 21, 22, 23, 24), spacing_mm=(1.0, 1.0, 3.3),
-                       orientation: str = "PIR", seed: int = 0, lordosis_deg: float = 3.5,
-                       coronal_tilt_deg: float = 8.0, jitter_deg: float = 2.0,
-                       size_jitter: float = 0.04, truth_step_mm: float = 0.2,
-                       ridge_mm: float = 1.0, margin_mm: float = 6.0,
-                       osteophyte_mm: float = 0.0) -> SpinePhantom:
+def make_spine_phantom(
+    levels=(20, 21, 22, 23, 24),
+    spacing_mm=(1.0, 1.0, 3.3),
+    orientation: str = "PIR",
+    seed: int = 0,
+    lordosis_deg: float = 3.5,
+    coronal_tilt_deg: float = 8.0,
+    jitter_deg: float = 2.0,
+    size_jitter: float = 0.04,
+    truth_step_mm: float = 0.2,
+    ridge_mm: float = 1.0,
+    margin_mm: float = 6.0,
+    osteophyte_mm: float = 0.0,
+) -> SpinePhantom:
     """A synthetic spine voxelised at ``spacing_mm`` (per voxel axis) in ``orientation``.
 
     See :func:`build_spine` for the shape parameters. The world geometry depends only on
     the shape parameters and ``seed``, not on spacing or orientation. True surfaces are
     computed on first use of :meth:`SpinePhantom.truth_mesh`.
     """
-    structures = build_spine(levels, seed, lordosis_deg, coronal_tilt_deg, jitter_deg, size_jitter,
-                             osteophyte_mm)
+    structures = build_spine(
+        levels, seed, lordosis_deg, coronal_tilt_deg, jitter_deg, size_jitter, osteophyte_mm
+    )
     labels, affine = voxelise(structures, spacing_mm, orientation, margin_mm)
     return SpinePhantom(labels, affine, structures, truth_step_mm, ridge_mm)
 
@@ -722,17 +845,31 @@ def load_phantom_truth(folder: str | os.PathLike) -> tuple[LabelMap, dict[str, S
 
 
 DEMO_SUBJECTS = (
-    {"subject": "synthetic-lumbar-pir", "levels": (20, 21, 22, 23, 24), "spacing_mm": (1.0, 1.0, 3.3),
-     "orientation": "PIR", "seed": 1},
-    {"subject": "synthetic-lumbar-ras", "levels": (20, 21, 22, 23, 24), "spacing_mm": (1.5, 1.5, 1.5),
-     "orientation": "RAS", "seed": 2},
-    {"subject": "synthetic-thoracolumbar-lps", "levels": tuple(range(16, 25)),
-     "spacing_mm": (1.2, 1.2, 2.0), "orientation": "LPS", "seed": 3},
+    {
+        "subject": "synthetic-lumbar-pir",
+        "levels": (20, 21, 22, 23, 24),
+        "spacing_mm": (1.0, 1.0, 3.3),
+        "orientation": "PIR",
+        "seed": 1,
+    },
+    {
+        "subject": "synthetic-lumbar-ras",
+        "levels": (20, 21, 22, 23, 24),
+        "spacing_mm": (1.5, 1.5, 1.5),
+        "orientation": "RAS",
+        "seed": 2,
+    },
+    {
+        "subject": "synthetic-thoracolumbar-lps",
+        "levels": tuple(range(16, 25)),
+        "spacing_mm": (1.2, 1.2, 2.0),
+        "orientation": "LPS",
+        "seed": 3,
+    },
 )
 
 
-def write_demo_phantoms(folder: str | os.PathLike, n: int = 2, truth: bool = False
-                        ) -> list[tuple[str, Path]]:
+def write_demo_phantoms(folder: str | os.PathLike, n: int = 2, truth: bool = False) -> list[tuple[str, Path]]:
     """Write ``n`` (<= 3) varied synthetic subjects to ``folder/{subject}/labels.nii.gz``
     (and their true surfaces with ``truth``). Returns [(subject, label map path)]."""
     if not 1 <= n <= len(DEMO_SUBJECTS):

@@ -41,8 +41,10 @@ def sample_meshes(radius: float = 9.0, tilt: float = 0.0) -> dict[str, dict[str,
     """structure -> variant -> mesh of one synthetic subject."""
     labels, affine = sample_labels(radius, tilt)
     result: dict[str, dict[str, SurfaceMesh]] = {}
-    raw = {label: mask_surface(labels == label, affine, outside_labels=np.where(labels == label, 0, labels))
-           for label in (20, 120, 21)}
+    raw = {
+        label: mask_surface(labels == label, affine, outside_labels=np.where(labels == label, 0, labels))
+        for label in (20, 120, 21)
+    }
     for label in (20, 21):
         mesh = raw[label]
         average = uniform_laplacian(vertex_adjacency(mesh.faces, len(mesh.vertices)))
@@ -64,9 +66,13 @@ def write_status(folder: Path, status: dict) -> None:
     atomic.write_text(folder / "status.json", json.dumps(status))
 
 
-def write_sample_results(results_dir: str | os.PathLike, subjects: tuple[str, ...] = ("sub-01", "sub-02"),
-                         failed: dict[str, str] | None = None, spike_mm: float = 4.0,
-                         qc: bool = False) -> Path:
+def write_sample_results(
+    results_dir: str | os.PathLike,
+    subjects: tuple[str, ...] = ("sub-01", "sub-02"),
+    failed: dict[str, str] | None = None,
+    spike_mm: float = 4.0,
+    qc: bool = False,
+) -> Path:
     """Write synthetic subjects (and failed ones: folder name -> subject id) under ``results_dir``.
 
     The last subject's smoothed ``vertebra-21`` gets one vertex pushed ``spike_mm`` outward,
@@ -87,14 +93,32 @@ def write_sample_results(results_dir: str | os.PathLike, subjects: tuple[str, ..
         for name, variants in meshes.items():
             for variant, mesh in variants.items():
                 write_ply(folder / "meshes" / variant / f"{name}.ply", mesh)
-        write_status(folder, {"subject": subject, "status": "ok", "stage": "done", "error": "",
-                              "notes": [f"synthetic subject {index + 1}"]})
+        write_status(
+            folder,
+            {
+                "subject": subject,
+                "status": "ok",
+                "stage": "done",
+                "error": "",
+                "notes": [f"synthetic subject {index + 1}"],
+            },
+        )
         if qc:
-            write_subject_qc(subject_mesh_folders(folder), folder / "qc" / "metrics.csv",
-                             folder / "qc" / "view.json", subject)
+            write_subject_qc(
+                subject_mesh_folders(folder),
+                folder / "qc" / "metrics.csv",
+                folder / "qc" / "view.json",
+                subject,
+            )
     for folder_name, subject in (failed or {}).items():
-        write_status(results_dir / folder_name,
-                     {"subject": subject, "status": "failed", "stage": "mesh",
-                      "error": f"SubjectInputError: cannot read {subject}.nii.gz <b>bold</b>",
-                      "notes": []})
+        write_status(
+            results_dir / folder_name,
+            {
+                "subject": subject,
+                "status": "failed",
+                "stage": "mesh",
+                "error": f"SubjectInputError: cannot read {subject}.nii.gz <b>bold</b>",
+                "notes": [],
+            },
+        )
     return results_dir
