@@ -2,12 +2,14 @@
 # Compare two runs of the workflow file by file: compare_runs.sh REFERENCE_DIR NEW_DIR
 # (each a --directory of a run, e.g. two `spineflow demo-cohort DIR` + snakemake runs of
 # different commits). Prints every file under results/ and reports/ that is not byte-identical;
-# a difference that disappears once the report's "Generated ..." timestamp and the two run
-# folders' paths are masked is counted as path/timestamp-only. Logs are not compared.
+# a difference that disappears once the report's "Generated ..." timestamp, the stages' measured
+# "seconds" and the two run folders' paths are masked is counted as path/timestamp-only. Logs are
+# not compared.
 set -euo pipefail
 ref=$(cd "$1" && pwd); new=$(cd "$2" && pwd)
 total=0; same=0; masked=0; different=0
-mask() { sed -e "s#$2#RUN#g" -e 's/Generated [0-9-]* [0-9:]* UTC/Generated TIME/' "$1"; }
+mask() { sed -e "s#$2#RUN#g" -e 's/Generated [0-9-]* [0-9:]* UTC/Generated TIME/' \
+  -e 's/"seconds": [0-9.e+-]*/"seconds": TIME/' "$1"; }
 while IFS= read -r file; do
   case "$file" in *.log|*/.snakemake_timestamp) continue;; esac
   total=$((total + 1))
