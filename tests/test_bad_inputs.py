@@ -134,7 +134,13 @@ def test_bad_inputs_one_cohort(tmp_path):
     rows = [(s, files[s], *SCHEMES.get(s, ("spineps", ""))) for s in [*SUCCEEDING, *FAILING]]
     rows += [("dup", MRI, "spineps", ""), ("dup", MRI, "spineps", "")]
     rows += [(s, MRI, "spineps", "") for s in REJECTED if s != "dup"]
-    write_cohort(work, rows, header=("subject", "segmentation", "scheme", "first_level"))
+    # input handling only: the FE stage (tests/test_fe*.py, test_workflow.py) is off here
+    write_cohort(
+        work,
+        rows,
+        config="samples: samples.tsv\nfe: {enabled: false}\n",
+        header=("subject", "segmentation", "scheme", "first_level"),
+    )
     before = tree(tmp_path)
 
     result = run_snakemake(work, "--cores", "2", limit_s=500)

@@ -44,6 +44,8 @@ def test_requests_grow_with_input_and_survive_bad_input(tmp_path):
     assert resources.smooth_mem_mb([folder]) == 1728  # (330 + 26 * 40) * 1.25 = 1712.5
     assert resources.smooth_mem_mb([tmp_path / "not-yet"]) == 416  # the 330 MB base + 25 %
     assert resources.qc_mem_mb([folder]) == 864  # (360 + 8 * 40) * 1.25 = 850
+    assert resources.fe_mem_mb([folder]) == 1664  # (435 + 22 * 40) * 1.25 = 1643.75
+    assert resources.fe_runtime_min([folder]) == 50
     assert resources.smooth_runtime_min([folder]) == 50 and resources.qc_runtime_min([folder]) == 30
 
 

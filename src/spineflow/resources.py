@@ -51,6 +51,11 @@ smooth 311-867 MB, qc 345-761 MB): smooth = 330 MB + 26 MB per MB of raw PLY; qc
 8 MB per MB of the three mesh folders it reads (raw + smoothed + conventional is ~2.8 x raw).
 Longest wall times there: mesh 8 s, smooth 187 s, qc 28 s.
 
+FE (measured 2026-12-16, ``/usr/bin/time -f %M`` of one ``spineflow.fe.stage.fe_subject``
+process at element size 2.0 mm): TPTBox MRI (1.25 MB of smoothed PLY) 462 MB, 1 mm C3-L5
+phantom (12.0 MB) 693 MB; at the default 2.25 mm ``benchmarks/speed.py --inputs phantom-1mm``
+measured 662 MB and 58 s on one core. fe = 435 MB + 22 MB per MB of smoothed PLY.
+
 Requests add 25 % and round up to 32 MB (at least 96 MB).
 """
 
@@ -375,8 +380,9 @@ class FolderSizeModel:
         return int(self.base_min + math.ceil(self.min_per_input_mb * folder_mb(paths)))
 
 
-# fitted to the measurements of the module docstring (smooth and qc)
+# fitted to the measurements of the module docstring (smooth, fe and qc)
 SMOOTH_MODEL = FolderSizeModel(base_mb=330.0, mb_per_input_mb=26.0, base_min=10, min_per_input_mb=1.0)
+FE_MODEL = FolderSizeModel(base_mb=435.0, mb_per_input_mb=22.0, base_min=10, min_per_input_mb=1.0)
 QC_MODEL = FolderSizeModel(base_mb=360.0, mb_per_input_mb=8.0, base_min=10, min_per_input_mb=0.5)
 
 
@@ -388,6 +394,16 @@ def smooth_mem_mb(paths) -> int:
 def smooth_runtime_min(paths) -> int:
     """Wall-time request (minutes) of the smooth stage: 10 min + 1 min per MB of raw PLY."""
     return SMOOTH_MODEL.runtime_min(paths)
+
+
+def fe_mem_mb(paths) -> int:
+    """Memory request (MB) of the fe stage for the smoothed mesh folder(s) ``paths``."""
+    return FE_MODEL.mem_mb(paths)
+
+
+def fe_runtime_min(paths) -> int:
+    """Wall-time request (minutes) of the fe stage: 10 min + 1 min per MB of smoothed PLY."""
+    return FE_MODEL.runtime_min(paths)
 
 
 def qc_mem_mb(paths) -> int:

@@ -1,5 +1,6 @@
 rule fe:
-    """Smoothed surfaces -> one conforming tetrahedral model: mesh.inp, model.inp, mesh.vtu."""
+    """Smoothed surfaces -> FE models remeshed to fe.element_size_mm: the stack (mesh.inp,
+    model.inp, mesh.vtu) and one deck per motion segment (segment-<upper>-<lower>/)."""
     input:
         smoothed=f"{RESULTS}/{{subject}}/meshes/smoothed",
         raw=f"{RESULTS}/{{subject}}/meshes/raw",
@@ -11,7 +12,7 @@ rule fe:
         config=lambda wildcards: config["fe"],
     threads: 1
     resources:
-        mem_mb=lambda wildcards, input: sizing.smooth_mem_mb(input.smoothed),
-        runtime=lambda wildcards, input: sizing.smooth_runtime_min(input.smoothed),
+        mem_mb=lambda wildcards, input: sizing.fe_mem_mb(input.smoothed),
+        runtime=lambda wildcards, input: sizing.fe_runtime_min(input.smoothed),
     script:
         "../scripts/fe.py"
