@@ -98,26 +98,12 @@ def test_level_table_sizes_each_structure(lumbar):
 
 
 def test_wall_thickness_of_a_slab():
+    from test_contact import box
+
     # a closed 10 x 10 x 0.8 mm box: from either large face the far side is 0.8 mm away
-    corners = np.array([[x, y, z] for x in (0, 10) for y in (0, 10) for z in (0, 0.8)], float)
-    faces = np.array(
-        [
-            [0, 2, 6],
-            [0, 6, 4],
-            [1, 5, 7],
-            [1, 7, 3],
-            [0, 1, 3],
-            [0, 3, 2],
-            [4, 6, 7],
-            [4, 7, 5],
-            [0, 4, 5],
-            [0, 5, 1],
-            [2, 3, 7],
-            [2, 7, 6],
-        ]
-    )
-    assert closed_and_oriented(faces)
-    thickness = wall_thickness_mm(corners, faces)
+    slab = box((0, 0, 0), (10, 10, 0.8))
+    assert closed_and_oriented(slab.faces)
+    thickness = wall_thickness_mm(slab.vertices, slab.faces)
     assert np.all(np.isfinite(thickness))
     assert np.allclose(np.sort(thickness)[:4], 0.8, atol=0.01)
 
