@@ -116,15 +116,12 @@ class SurfaceComplex:
 
 def surface_complex(assembly: Assembly) -> SurfaceComplex:
     """The assembly's surfaces as one complex (a shared contact triangle stored once)."""
-    size = len(assembly.points)
     faces, owners = [], []
     for surface in assembly.structures.values():  # vertebrae first
         faces.append(surface.nodes[surface.faces])
         owners.append(np.full(len(surface.faces), surface.label, dtype=np.int64))
     faces, owners = np.concatenate(faces), np.concatenate(owners)
-    ordered = np.sort(faces, axis=1)
-    keys = (ordered[:, 0] * size + ordered[:, 1]) * size + ordered[:, 2]
-    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    _, first, inverse = np.unique(np.sort(faces, axis=1), axis=0, return_index=True, return_inverse=True)
     inverse = inverse.ravel()
     holders: dict[int, list[int]] = {}
     for index, owner in zip(inverse.tolist(), owners.tolist()):
@@ -147,7 +144,9 @@ def ray_distance_mm(
 ) -> np.ndarray:
     """(k,) distance (mm) along each unit ray (origins, directions (k, 3)) to the first
     triangle of the surface (``inf`` where the ray hits nothing)."""
-    import open3d as o3d
+    from ..geometry._open3d import open3d
+
+    o3d = open3d()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
