@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from spineflow.fe.assembly import assemble, closed_and_oriented
-from spineflow.fe.remesh import RemeshSettings, crossing_centres_mm, surface_complex, wall_thickness_mm
+from spineflow.fe.remesh import (
+    RemeshSettings,
+    crossing_centres_mm,
+    open_structures,
+    surface_complex,
+    wall_thickness_mm,
+)
 from spineflow.fe.segments import segment_meshes, segment_name
 from spineflow.fe.stage import build_model, fe_settings, fe_subject
 from spineflow.geometry.distance import SurfaceIndex, surface_distance
@@ -52,6 +58,16 @@ def test_surface_complex_stores_each_contact_once_and_rebuilds_every_surface(lum
             return np.stack([faces[np.arange(len(faces)), (start + k) % 3] for k in range(3)], 1)
 
         assert sorted(map(tuple, rotated(rebuilt).tolist())) == sorted(map(tuple, rotated(original).tolist()))
+
+
+def test_an_open_structure_is_found(lumbar):
+    _, surfaces = lumbar
+    complex_ = surface_complex(assemble(surfaces))
+    assert open_structures(complex_) == set()
+    own = np.flatnonzero(complex_.refs == complex_.patches.index((23,)) + 1)
+    complex_.triangles = np.delete(complex_.triangles, own[0], axis=0)
+    complex_.refs = np.delete(complex_.refs, own[0])
+    assert open_structures(complex_) == {23}
 
 
 def test_remeshed_model_conforms_keeps_the_surface_and_has_the_element_size(lumbar):

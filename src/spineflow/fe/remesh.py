@@ -294,6 +294,18 @@ def crossing_centres_mm(complex_: SurfaceComplex) -> dict[int, np.ndarray]:
     return found
 
 
+def open_structures(complex_: SurfaceComplex) -> set[int]:
+    """Labels of the structures whose surface in ``complex_`` is not closed and oriented."""
+    labels = {label for patch in complex_.patches for label in patch}
+    return {
+        label
+        for label in labels
+        if not closed_and_oriented(
+            np.unique(complex_.structure_faces(label), return_inverse=True)[1].reshape(-1, 3)
+        )
+    }
+
+
 def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
     """The structures of a remeshed complex as an :class:`Assembly` (names, pairs and
     vertebra contacts of ``source``). Raises :class:`AssemblyError` when a structure's
@@ -319,7 +331,8 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     required triangles) and the complex is remeshed again, up to ``repair_rounds`` times.
     Crossings already in the input (``input_crossings`` of the record) are kept as they
     are from the start and not counted. When crossings remain after those rounds, the
-    structures involved keep all their smoothed triangles (``kept_structures``).
+    structures involved keep all their smoothed triangles (``kept_structures``), as does a
+    structure whose remeshed surface MMGS left open.
 
     Returns (remeshed assembly, record: ``rounds`` run, ``kept_input_triangles``,
     ``refined`` (structures repaired per round), ``kept_structures``,
@@ -350,9 +363,25 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         "refined": [],
     }
     record["kept_structures"] = []
+
+    def keep_whole(labels: set[int], why: str) -> None:
+        whole = np.isin(
+            complex_.refs, [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & labels]
+        )
+        names = ", ".join(sorted(structure_name(label) for label in labels))
+        if required[whole].all():
+            raise AssemblyError(f"{names}: remeshed surface {why} with every smoothed triangle kept")
+        required[whole] = True
+        record["kept_structures"] += sorted(structure_name(label) for label in labels)
+
     round_ = 0
     while True:
         remeshed = remesh_complex(complex_, sizes, settings, required)
+        round_ += 1
+        broken = open_structures(remeshed)
+        if broken:  # MMGS left a structure's surface open: that structure is not remeshed
+            keep_whole(broken, "is not closed")
+            continue
         crossings = {}
         for label, centres in crossing_centres_mm(remeshed).items():
             if known is not None:
@@ -361,22 +390,15 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
                 crossings[label] = centres
         if not crossings:
             break
-        names = sorted(structure_name(label) for label in crossings)
-        record["refined"].append(names)
-        round_ += 1
-        if round_ <= settings.repair_rounds:
-            keep_around(np.concatenate(list(crossings.values())), settings.repair_radius_mm * round_)
+        record["refined"].append(sorted(structure_name(label) for label in crossings))
+        if len(record["refined"]) <= settings.repair_rounds:
+            keep_around(
+                np.concatenate(list(crossings.values())), settings.repair_radius_mm * len(record["refined"])
+            )
             continue
         # still crossing: these structures keep all their smoothed triangles
-        whole = [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & set(crossings)]
-        if required[np.isin(complex_.refs, whole)].all():
-            raise AssemblyError(
-                f"{', '.join(names)}: remeshed surface crosses itself or an "
-                "adjacent structure with every smoothed triangle kept"
-            )
-        required[np.isin(complex_.refs, whole)] = True
-        record["kept_structures"] += names
-    record["rounds"] = round_ + 1
+        keep_whole(set(crossings), "crosses itself or an adjacent structure")
+    record["rounds"] = round_
     record["kept_input_triangles"] = int(required.sum())
     record["triangles_after"] = int(len(remeshed.triangles))
     return complex_assembly(remeshed, assembly), record
