@@ -21,19 +21,21 @@ from pathlib import Path
 import numpy as np
 
 
-def smoothed_phantom(cache: Path, spacing_mm: float, levels: tuple[str, str], seed: int) -> Path:
+def smoothed_phantom(
+    cache: Path, spacing_mm: float, levels: tuple[str, str], seed: int, orientation: str = "PIR"
+) -> Path:
     """The smoothed meshes folder of the phantom (built on first use)."""
     from spineflow.pipeline import mesh_subject, smooth_subject
     from spineflow.testing.phantom import make_spine_phantom, spine_levels
 
-    folder = cache / f"fe-size-{levels[0]}-{levels[1]}-{spacing_mm}mm-seed{seed}"
+    folder = cache / f"fe-size-{levels[0]}-{levels[1]}-{spacing_mm}mm-{orientation}-seed{seed}"
     if not (folder / "smoothed" / "manifest.json").is_file():
         from spineflow.io.labels import LEVEL_LABELS
 
         phantom = make_spine_phantom(
             levels=spine_levels(LEVEL_LABELS[levels[0]], LEVEL_LABELS[levels[1]]),
             spacing_mm=(spacing_mm,) * 3,
-            orientation="PIR",
+            orientation=orientation,
             seed=seed,
         )
         phantom.save(folder / "src", truth=False)
@@ -52,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spacing", type=float, default=1.0, help="phantom voxel size (mm)")
     parser.add_argument("--levels", default="C3-L5", help="first-last vertebra of the phantom")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--orientation", default="PIR", help="voxel axes code of the phantom")
     parser.add_argument("--solve", default="", help="segments to solve, e.g. L4-L5,L3-L4")
     parser.add_argument("--threads", type=int, default=2, help="ccx solver threads")
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "spineflow-fe-size")
@@ -65,10 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     from spineflow.pipeline import read_meshes
 
     first, last = args.levels.split("-")
-    smoothed = smoothed_phantom(args.cache, args.spacing, (first, last), args.seed)
+    smoothed = smoothed_phantom(args.cache, args.spacing, (first, last), args.seed, args.orientation)
     surfaces = read_meshes(smoothed)
     print(
-        f"phantom {args.levels} {args.spacing} mm seed {args.seed}: "
+        f"phantom {args.levels} {args.spacing} mm {args.orientation} seed {args.seed}: "
         f"{sum(len(m.vertices) for m in surfaces.values()):,} smoothed surface vertices",
         file=sys.stderr,
     )

@@ -890,18 +890,7 @@ def markdown_tables(rows: list[dict]) -> str:
     """Markdown table of a results CSV: one row per input and preset, median wall seconds
     per spineflow stage, the whole chain's CPU seconds, the reference's wall time, the
     ratio (wall; CPU) and the child process's peak RSS."""
-    stages = (
-        "load",
-        "mesh",
-        "vertebra",
-        "conventional",
-        "disc",
-        "smooth_io",
-        "qc",
-        "report",
-        "total",
-        "mesh_smooth_snap",
-    )
+    stages = tuple(stage for stage in SPINEFLOW_STAGES if stage != "fe")
     table = {(r["input"], r["preset"], r["pipeline"], r["stage"]): r for r in rows}
     keys = list(dict.fromkeys((r["input"], r["preset"]) for r in rows))
     lines = [

@@ -79,24 +79,10 @@ def icosphere(radius: float, subdivisions: int = 4, centre=(0.0, 0.0, 0.0)) -> t
 
 def box(size=(2.0, 3.0, 4.0)) -> tuple[np.ndarray, np.ndarray]:
     """Outward 12-triangle box from the origin to ``size`` (mm)."""
-    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
-    faces = np.array(
-        [
-            [0, 1, 3],
-            [0, 3, 2],
-            [4, 6, 7],
-            [4, 7, 5],
-            [0, 4, 5],
-            [0, 5, 1],
-            [2, 3, 7],
-            [2, 7, 6],
-            [0, 2, 6],
-            [0, 6, 4],
-            [1, 5, 7],
-            [1, 7, 3],
-        ]
-    )
-    return corners * np.asarray(size), faces
+    from test_contact import box as contact_box
+
+    mesh = contact_box((0.0, 0.0, 0.0), size)
+    return mesh.vertices, mesh.faces
 
 
 def test_icosphere_is_outward_and_closed():

@@ -258,3 +258,31 @@ def test_failed_subject_with_empty_qc_files_takes_no_3d_slot(tmp_path):
         find_subject_files(results), tmp_path / "r.html", tmp_path / "r.csv", thresholds={}, max_3d_subjects=1
     )
     assert summary.subjects_3d == ["sub-b"] and summary.subjects_failed == 1
+
+
+def test_fe_summary_weights_edges_by_tets_and_takes_the_largest_files():
+    from spineflow.report.build import fe_summary
+
+    metrics = pd.DataFrame(
+        {
+            "structure": ["vertebra-20", "disc-120", "vertebra-20"],
+            "variant": ["smoothed", "smoothed", "raw"],
+            "fe_element_type": ["C3D4", "C3D4", None],
+            "fe_tets": [300.0, 100.0, None],
+            "fe_edge_mean_mm": [2.0, 1.0, None],
+            "fe_edge_max_mm": [7.5, 4.0, None],
+            "fe_files_mb": [12.5, 12.5, None],
+            "fe_min_dihedral_deg": [3.0, 6.0, None],
+            "fe_pct_below_10deg": [1.0, 0.0, None],
+            "fe_pct_below_5deg": [0.4, 0.0, None],
+            "fe_inverted": [0, 0, None],
+            "fe_shared_fraction": [1.0, 0.998, None],
+        }
+    )
+    fe = fe_summary(metrics)
+    assert fe["tets"] == 400 and fe["edge_mean_mm"] == pytest.approx(1.75)  # (300 * 2 + 100) / 400
+    assert (fe["edge_max_mm"], fe["files_mb"], fe["min_dihedral_deg"]) == (7.5, 12.5, 3.0)
+    assert fe["pct_below_5deg"] == pytest.approx(0.3) and fe["shared_fraction"] == 0.998
+    # a metrics file from before these columns existed: the numbers are missing, not invented
+    old = fe_summary(metrics.drop(columns=["fe_edge_mean_mm", "fe_edge_max_mm", "fe_files_mb"]))
+    assert (old["edge_mean_mm"], old["edge_max_mm"], old["files_mb"]) == (None, None, None)

@@ -51,15 +51,24 @@ def level_value(value: Any, label: int, where: str) -> Any:
     return best[1]
 
 
+def positive_level_value(value: Any, label: int, where: str) -> float:
+    """:func:`level_value` of ``label`` that must be a number > 0 (``where`` names the key).
+
+    Raises
+    ------
+    ValueError
+        A malformed table, or a value that is not a number > 0.
+    """
+    found = level_value(value, int(label), where)
+    if isinstance(found, bool) or not isinstance(found, (int, float)) or not found > 0:
+        raise ValueError(f"{where}: must be > 0 (a number), got {found!r} (label {label})")
+    return float(found)
+
+
 def contact_threshold_mm(table: Sequence[Mapping[str, Any]], vertebra_label: int) -> float:
     """Contact distance threshold in mm of ``vertebra_label`` from the config's
     ``contact_threshold_mm`` level table."""
-    value = level_value(list(table), int(vertebra_label), "contact_threshold_mm")
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-        raise ValueError(
-            f"contact_threshold_mm: must be > 0 (a number), got {value!r} (label {vertebra_label})"
-        )
-    return float(value)
+    return positive_level_value(list(table), vertebra_label, "contact_threshold_mm")
 
 
 LEVEL_ROW_SCHEMA: dict[str, Any] = {

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..io.labels import structure_name
-from ..levels import level_value
+from ..levels import positive_level_value
 from .assembly import Assembly, AssemblyError, StructureSurface, closed_and_oriented
 
 
@@ -46,7 +46,8 @@ class RemeshSettings:
         smaller of its two structures' sizes).
     gradation : largest ratio of the sizes of adjacent edges.
     min_size_mm : no edge is made shorter than this (thin walls, curvature, repairs).
-    thin_wall_factor : a vertex's size is at most this times the local wall thickness.
+    thin_wall_factor : a vertex's size is at most this times the local wall thickness and
+        this times the gap to a bonded neighbour.
     ridge_angle_deg : dihedral angle above which an edge is a ridge MMGS keeps.
     repair_rounds : remeshing rounds that keep the input triangles around crossings.
     repair_radius_mm : input triangles kept within this distance of a crossing (times
@@ -80,10 +81,7 @@ class RemeshSettings:
     def size_mm(self, label: int) -> float:
         """Element size (mm) of structure ``label`` (vertebra L or disc 100 + L)."""
         level = label - 100 if label >= 100 else label
-        value = level_value(self.element_size_mm, level, "fe.element_size_mm")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-            raise ValueError(f"fe.element_size_mm: must be > 0 (a number), got {value!r} (label {label})")
-        return float(value)
+        return positive_level_value(self.element_size_mm, level, "fe.element_size_mm")
 
 
 @dataclass
@@ -267,7 +265,10 @@ def remesh_complex(
 
 def crossing_centres_mm(complex_: SurfaceComplex) -> dict[int, np.ndarray]:
     """Per structure label: (k, 3) centroids (mm) of its triangles that cross another of its
-    triangles or one of an adjacent structure's (a disc with each of its vertebrae)."""
+    triangles or one of an adjacent structure's (a disc with each of its vertebrae).
+
+    One candidate search over the whole complex; a crossing pair counts for structure L
+    when one triangle is L's and the other lies on L or on a structure bonded to it."""
     from ..geometry.intersection import faces_intersect
     from ..geometry._kernels import crossing_candidate_pairs
 
@@ -275,35 +276,46 @@ def crossing_centres_mm(complex_: SurfaceComplex) -> dict[int, np.ndarray]:
     for patch in complex_.patches:
         for label in patch:
             groups.setdefault(label, set()).update(patch)
+    # counts[label][p, q]: a pair of triangles on patches p, q counts for ``label``
+    counts = {
+        label: np.array(
+            [
+                [
+                    (label in p and set(q) <= members) or (label in q and set(p) <= members)
+                    for q in complex_.patches
+                ]
+                for p in complex_.patches
+            ]
+        )
+        for label, members in groups.items()
+    }
+    related = np.logical_or.reduce(list(counts.values()))
+    pairs = crossing_candidate_pairs(complex_.points, complex_.triangles)
+    if len(pairs) == 0:
+        return {}
+    patch_pairs = complex_.refs[pairs] - 1
+    pairs = pairs[related[patch_pairs[:, 0], patch_pairs[:, 1]]]
+    crossing = faces_intersect(complex_.points, complex_.triangles, pairs[:, 0], pairs[:, 1])
+    pairs = pairs[crossing]
+    patch_pairs = complex_.refs[pairs] - 1
     found = {}
-    for label, members in groups.items():
-        wanted = [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) <= members]
-        own_refs = [ref for ref, patch in enumerate(complex_.patches, start=1) if label in patch]
-        in_group = np.isin(complex_.refs, wanted)
-        faces = complex_.triangles[in_group]
-        own = np.isin(complex_.refs[in_group], own_refs)
-        pairs = crossing_candidate_pairs(complex_.points, faces)
-        if len(pairs):
-            pairs = pairs[own[pairs[:, 0]] | own[pairs[:, 1]]]
-        if len(pairs) == 0:
-            continue
-        crossing = faces_intersect(complex_.points, faces, pairs[:, 0], pairs[:, 1])
-        if crossing.any():
-            bad = np.unique(pairs[crossing].ravel())
-            found[label] = complex_.points[faces[bad]].mean(axis=1)
+    for label, table in counts.items():
+        mine = pairs[table[patch_pairs[:, 0], patch_pairs[:, 1]]]
+        if len(mine):
+            found[label] = complex_.points[complex_.triangles[np.unique(mine.ravel())]].mean(axis=1)
     return found
+
+
+def _structure_surface(complex_: SurfaceComplex, label: int) -> tuple[np.ndarray, np.ndarray]:
+    """(node ids (n,), faces (k, 3) in local 0..n-1 numbering) of structure ``label``."""
+    nodes, local = np.unique(complex_.structure_faces(label), return_inverse=True)
+    return nodes, local.reshape(-1, 3)
 
 
 def open_structures(complex_: SurfaceComplex) -> set[int]:
     """Labels of the structures whose surface in ``complex_`` is not closed and oriented."""
     labels = {label for patch in complex_.patches for label in patch}
-    return {
-        label
-        for label in labels
-        if not closed_and_oriented(
-            np.unique(complex_.structure_faces(label), return_inverse=True)[1].reshape(-1, 3)
-        )
-    }
+    return {label for label in labels if not closed_and_oriented(_structure_surface(complex_, label)[1])}
 
 
 def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
@@ -312,9 +324,7 @@ def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
     surface is not closed and oriented."""
     structures: dict[str, StructureSurface] = {}
     for name, old in source.structures.items():
-        faces = complex_.structure_faces(old.label)
-        nodes, local = np.unique(faces, return_inverse=True)
-        local = local.reshape(-1, 3)
+        nodes, local = _structure_surface(complex_, old.label)
         if not closed_and_oriented(local):
             raise AssemblyError(f"{name}: remeshed surface is not closed, manifold and oriented")
         structures[name] = StructureSurface(name, old.label, nodes, complex_.points[nodes], local)

@@ -1,8 +1,11 @@
 """The per-subject FE stage: smoothed surfaces -> ``results/{subject}/fe/``.
 
-Writes ``mesh.inp``, ``model.inp``, ``mesh.vtu``, ``quality.csv`` (one FE QC row per
-structure), ``interfaces.json`` (the conformity check's per-pair numbers) and
-``manifest.json``, all into one folder renamed into place when complete. A subject whose
+The surfaces are remeshed to ``fe.element_size_mm`` (:mod:`spineflow.fe.remesh`) and
+tetrahedralised; with ``fe.models`` ``stack`` it writes ``mesh.inp``, ``model.inp`` and
+``mesh.vtu``, with ``segments`` one ``segment-<upper>-<lower>/`` folder (``mesh.inp``,
+``model.inp``) per motion segment; always ``quality.csv`` (one FE QC row per structure),
+``interfaces.json`` (the conformity check's per-pair numbers) and ``manifest.json``, all
+into one folder renamed into place when complete. A subject whose
 model fails the conformity check gets ``status: failed`` with the check's one-line reason
 and no model files.
 """
