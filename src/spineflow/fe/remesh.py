@@ -378,11 +378,13 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         whole = np.isin(
             complex_.refs, [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & labels]
         )
-        names = ", ".join(sorted(structure_name(label) for label in labels))
+        names = sorted(structure_name(label) for label in labels)
         if required[whole].all():
-            raise AssemblyError(f"{names}: remeshed surface {why} with every smoothed triangle kept")
+            raise AssemblyError(
+                f"{', '.join(names)}: remeshed surface {why} with every smoothed triangle kept"
+            )
         required[whole] = True
-        record["kept_structures"] += sorted(structure_name(label) for label in labels)
+        record["kept_structures"] += [name for name in names if name not in record["kept_structures"]]
 
     round_ = 0
     while True:
