@@ -234,6 +234,7 @@ fe:
     repair_radius_mm: 3.0  # kept within this distance (x the round) of a crossing
   models: [stack, segments]  # stack: all structures in fe/; segments: fe/segment-<upper>-<lower>/
   peel_slivers_below_deg: 10.0  # remove flat tets on free surfaces below this angle (0: off)
+  optimise_tets: true      # then MMG3D swaps/moves slivers away inside each structure (surface kept)
   check_tolerance_mm: 0.001     # a boundary triangle this close to another structure is contact
   min_shared_fraction: 0.999    # the pre-solver check fails a contact below this shared area
   load_n: 500.0            # axial compression of model.inp (N)

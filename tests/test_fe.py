@@ -24,7 +24,7 @@ from spineflow.testing.phantom import make_spine_phantom
 from spineflow.pipeline import mesh_subject, read_meshes, smooth_subject
 
 # Test models: surface nodes only (no interior Steiner points), so the direct solver is quick.
-SMALL = {"tetgen_switches": "pYQ", "load_n": 500.0}
+SMALL = {"tetgen_switches": "pYQ", "optimise_tets": False, "load_n": 500.0}
 DISC = {"youngs_modulus_mpa": 4.2, "poisson_ratio": 0.45, "source": "test"}
 MATERIALS = {"bone": {"youngs_modulus_mpa": 12000.0, "poisson_ratio": 0.3, "source": "test"}, "disc": DISC}
 

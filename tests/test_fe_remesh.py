@@ -7,17 +7,23 @@ import numpy as np
 import pytest
 
 from spineflow.fe.assembly import assemble, closed_and_oriented
+from spineflow.fe.quality import min_dihedral_deg
 from spineflow.fe.remesh import (
     RemeshSettings,
     crossing_centres_mm,
+    non_manifold_edges,
     open_structures,
+    remesh_complex,
     surface_complex,
+    target_sizes_mm,
     wall_thickness_mm,
 )
 from spineflow.fe.segments import segment_meshes, segment_name
 from spineflow.fe.stage import build_model, fe_settings, fe_subject
+from spineflow.fe.tetra import boundary_faces, optimise_tets, signed_volumes, tetrahedralise_structure
 from spineflow.geometry.distance import SurfaceIndex, surface_distance
 from spineflow.pipeline import mesh_subject, read_meshes, smooth_subject
+from spineflow.smoothing.relaxation import smallest_angles
 from spineflow.testing.phantom import make_spine_phantom
 
 
@@ -204,3 +210,65 @@ def test_a_lumbar_segment_of_the_demo_data_solves_with_the_direct_solver(tmp_pat
     case = load_case(segment, 500.0)
     assert (segment.names[case.loaded], segment.names[case.fixed]) == ("vertebra-23", "vertebra-24")
     _solve_and_check(deck, segment, case)
+
+
+@pytest.fixture(scope="module")
+def totalseg_surfaces(tmp_path_factory, real_samples):
+    """Smoothed vertebrae and discs of the TotalSegmentator CT sample (3 mm voxels)."""
+    tmp = tmp_path_factory.mktemp("remesh_totalseg")
+    mesh_subject(
+        "ts", real_samples["totalseg"], tmp / "raw", "totalsegmentator", real_samples["totalseg_discs"]
+    )
+    manifest = smooth_subject("ts", tmp / "raw", tmp / "smoothed", tmp / "conv", tmp / "ifaces")
+    assert manifest["status"] == "ok", manifest
+    return read_meshes(tmp / "smoothed")
+
+
+def test_rims_are_remeshed_along_themselves_without_needles(totalseg_surfaces):
+    # left to MMGS's non-manifold handling, this sample's rims (three triangles to an edge)
+    # came out split into 0.09 mm pieces (median) with needle triangles beside them, 7.6 %
+    # of all triangles below 10 deg; given as ridges they come out near the element size
+    assembly = assemble(totalseg_surfaces)
+    settings = RemeshSettings.from_config(fe_settings(None))
+    complex_ = remesh_complex(surface_complex(assembly), target_sizes_mm(assembly, settings), settings)
+    rims = non_manifold_edges(complex_.triangles)
+    assert len(rims) > 300
+    rim_lengths = np.linalg.norm(complex_.points[rims[:, 0]] - complex_.points[rims[:, 1]], axis=1)
+    assert np.median(rim_lengths) > 0.5 * settings.size_mm(20), np.median(rim_lengths)
+    angles = smallest_angles(complex_.points, complex_.triangles)
+    assert np.percentile(angles, 1) >= 15.0 and np.mean(angles < 10.0) < 0.005, (
+        np.percentile(angles, 1),
+        np.mean(angles < 10.0),
+    )
+
+
+def test_default_model_meets_the_tet_quality_targets(lumbar):
+    # issue 13's targets at the default element size: < 1 % of tets below 10 deg, < 0.1 %
+    # below 5 deg, none inverted; without the MMG3D step TetGen's tets miss the 5 deg one
+    _, surfaces = lumbar
+    for optimise, meets in ((True, True), (False, False)):
+        mesh, _, report = build_model(surfaces, {"optimise_tets": optimise})
+        angles = min_dihedral_deg(mesh.nodes, mesh.elements)
+        assert np.all(signed_volumes(mesh.nodes, mesh.elements) > 0)
+        assert all(p["shared_fraction"] == 1.0 for p in report["pairs"].values())
+        below_5, below_10 = np.mean(angles < 5.0), np.mean(angles < 10.0)
+        assert ((below_5 < 0.001) and (below_10 < 0.01)) == meets, (optimise, below_5, below_10)
+
+
+def test_optimised_tets_keep_the_surface_bit_identical(lumbar):
+    _, surfaces = lumbar
+    surface = surfaces["vertebra-23"]
+    nodes, tets = tetrahedralise_structure(surface.vertices, surface.faces, "vertebra-23")
+    new_nodes, new_tets = optimise_tets(nodes, tets)
+    n = len(surface.vertices)
+    assert np.array_equal(new_nodes[:n], nodes[:n])
+    key = lambda f: set(map(tuple, np.sort(f, axis=1).tolist()))  # noqa: E731
+    assert key(boundary_faces(new_tets)) == key(surface.faces)
+    assert np.all(signed_volumes(new_nodes, new_tets) > 0)
+    before, after = min_dihedral_deg(nodes, tets), min_dihedral_deg(new_nodes, new_tets)
+    assert np.count_nonzero(after < 5.0) < 0.5 * np.count_nonzero(before < 5.0), (
+        np.count_nonzero(before < 5.0),
+        np.count_nonzero(after < 5.0),
+    )
+    # same volume: the surface is the same closed surface
+    assert np.isclose(signed_volumes(new_nodes, new_tets).sum(), signed_volumes(nodes, tets).sum(), rtol=1e-9)

@@ -69,6 +69,7 @@ properties:
         uniqueItems: true
         items: {enum: [stack, segments]}
       peel_slivers_below_deg: {type: number, minimum: 0, maximum: 60}
+      optimise_tets: {type: boolean}
       check_tolerance_mm: {type: number, exclusiveMinimum: 0}
       min_shared_fraction: {type: number, minimum: 0, maximum: 1}
       load_n: {type: number, exclusiveMinimum: 0}

@@ -7,8 +7,12 @@ is stored once, a disc-vertebra contact triangle belonging to both structures, s
 contact patch is remeshed once and both structures keep using it, and the lines where
 patches meet (the endplate rims) stay polylines of the new mesh. The remesher is MMGS
 (MMG 5.8, LGPL-3.0, through ``mmgpy``), isotropic, with a per-vertex target size, a
-Hausdorff bound to the input surface, ridge detection and the rims kept as reference
-edges. Vertebrae that touch keep distinct nodes as in the assembly.
+Hausdorff bound to the input surface, ridge detection, and the rims (the edges where a
+contact patch meets both structures' free surfaces, three triangles to an edge) given to
+MMGS as ridge edges: they are remeshed along themselves to the target size. Left to
+MMGS's own non-manifold handling, a 3 mm CT's rim edges came out split into 0.09 mm
+pieces (median) with needle triangles beside them (7.6 % of triangles below 10 deg; as
+ridges: 0.05 %). Vertebrae that touch keep distinct nodes as in the assembly.
 
 The target size at a vertex is its structure's element size, reduced where the structure
 is thinner than that (ray-cast inward wall thickness) or where a bonded neighbour is that
@@ -208,6 +212,14 @@ def target_sizes_mm(assembly: Assembly, settings: RemeshSettings) -> np.ndarray:
 MMGS_MEAN_EDGE_RATIO = 0.67
 
 
+def non_manifold_edges(triangles: np.ndarray) -> np.ndarray:
+    """(k, 2) int64 edges (sorted node pairs) used by three or more of ``triangles``
+    (m, 3): in a surface complex, the rims where a contact patch meets two free surfaces."""
+    edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    return unique[counts >= 3]
+
+
 def remesh_complex(
     complex_: SurfaceComplex,
     sizes_mm: np.ndarray,
@@ -219,13 +231,17 @@ def remesh_complex(
     (m,) bool is set are kept as they are."""
     from mmgpy._mmgpy import MmgMeshS
 
+    rims = non_manifold_edges(complex_.triangles)
     mesh = MmgMeshS()
-    mesh.set_mesh_size(vertices=len(complex_.points), triangles=len(complex_.triangles))
+    mesh.set_mesh_size(vertices=len(complex_.points), triangles=len(complex_.triangles), edges=len(rims))
     mesh.set_vertices(np.ascontiguousarray(complex_.points, dtype=np.float64))
     mesh.set_triangles(
         np.ascontiguousarray(complex_.triangles, dtype=np.int32),
         np.ascontiguousarray(complex_.refs, dtype=np.int32),
     )
+    if len(rims):
+        mesh.set_edges(np.ascontiguousarray(rims, dtype=np.int32))
+        mesh.set_ridge_edges(np.arange(len(rims), dtype=np.int32))
     if required is not None and required.any():
         mesh.set_required_triangles(np.flatnonzero(required).astype(np.int32))
     targets = np.ascontiguousarray(sizes_mm, dtype=np.float64) / MMGS_MEAN_EDGE_RATIO

@@ -105,6 +105,7 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "", r
                 settings["tetgen_switches"],
                 order=2 if settings["element"] == "C3D10" else 1,
                 peel_below_deg=settings["peel_slivers_below_deg"] or None,
+                optimise=settings["optimise_tets"],
             )
             break
         except TetGenRejected as error:

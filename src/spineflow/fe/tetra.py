@@ -189,6 +189,87 @@ def peel_surface_slivers(
     return tets, removed_total
 
 
+def boundary_faces(tets: np.ndarray) -> np.ndarray:
+    """(m, 3) int64 faces of C3D4-oriented ``tets`` (t, 4) used by one tet only, outward."""
+    faces = np.concatenate([tets[:, list(f)] for f in _TET_FACES])
+    unique, inverse, counts = np.unique(_face_key(faces), return_inverse=True, return_counts=True)
+    return faces[counts[inverse.ravel()] == 1]
+
+
+# MMG3D's target edge length at a node: this times the node's mean edge length in TetGen's
+# mesh. Measured on the demo's synthetic-lumbar-pir and totalseg-ct (whole structures):
+# 1.0 added 13 % tets, 1.3 kept TetGen's count (+1 %, -0.1 %) with the same slivers
+# left, 1.6 took 7 % off but 25 % longer.
+OPTIMISE_SIZE_FACTOR = 1.3
+
+
+def mean_edge_length_mm(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(k,) mean length (mm) of the tet edges at each node of ``tets`` (t, 4); 0 if unused."""
+    edges = np.unique(np.sort(np.concatenate([tets[:, list(e)] for e in C3D10_EDGES]), axis=1), axis=0)
+    lengths = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
+    total = np.bincount(edges[:, 0], lengths, len(nodes)) + np.bincount(edges[:, 1], lengths, len(nodes))
+    return total / np.maximum(np.bincount(edges.ravel(), minlength=len(nodes)), 1)
+
+
+def optimise_tets(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Remove slivers from one structure's tets with MMG3D, its surface kept exactly.
+
+    MMG3D (MMG 5.8 through ``mmgpy``, LGPL-3.0) runs with ``nosurf`` (the structure's
+    boundary triangles required) and a size map of :data:`OPTIMISE_SIZE_FACTOR` times
+    the local edge length, so it swaps, moves, inserts and collapses interior nodes for
+    quality while the tet count stays about TetGen's. MMG rescales coordinates
+    internally: the surface nodes are matched back and get their input coordinates.
+
+    Parameters
+    ----------
+    nodes : (k, 3) float64 world mm, the structure's surface nodes first (as TetGen's
+        output with ``Y``).
+    tets : (t, 4) int64 C3D4-oriented.
+
+    Returns (nodes (k', 3), tets (t', 4) int64 C3D4-oriented) with every surface node in
+    its row, bit-identical. The input is returned unchanged when MMG3D fails, changes the
+    surface, inverts a tet or leaves more tets below 5 or 10 degrees than there were.
+    """
+    from mmgpy._mmgpy import MmgMesh3D
+    from scipy.spatial import cKDTree
+
+    from .quality import min_dihedral_deg
+
+    faces = boundary_faces(tets)
+    n_surface = int(faces.max()) + 1
+    mesh = MmgMesh3D()
+    mesh.set_mesh_size(vertices=len(nodes), tetrahedra=len(tets), triangles=len(faces))
+    mesh.set_vertices(np.ascontiguousarray(nodes, dtype=np.float64))
+    mesh.set_tetrahedra(np.ascontiguousarray(tets, dtype=np.int32))
+    mesh.set_triangles(np.ascontiguousarray(faces, dtype=np.int32))
+    mesh.set_required_triangles(np.arange(len(faces), dtype=np.int32))
+    mesh["metric"] = (OPTIMISE_SIZE_FACTOR * mean_edge_length_mm(nodes, tets)).reshape(-1, 1)
+    info = mesh.remesh(nosurf=True, hgrad=-1.0, verbose=-1)
+    if info.get("return_code", 0) != 0:
+        return nodes, tets
+    out_nodes = np.asarray(mesh.get_vertices(), dtype=np.float64)
+    out_tets = np.asarray(mesh.get_tetrahedra(), dtype=np.int64)
+    scale = float(np.ptp(nodes, axis=0).max())
+    distance, found = cKDTree(out_nodes).query(nodes[:n_surface])
+    if distance.max() > 1e-9 * scale or np.unique(found).size != n_surface:
+        return nodes, tets
+    order = np.concatenate([found, np.setdiff1d(np.arange(len(out_nodes)), found)])
+    renumber = np.empty(len(out_nodes), dtype=np.int64)
+    renumber[order] = np.arange(len(out_nodes))
+    out_nodes = out_nodes[order]
+    out_nodes[:n_surface] = nodes[:n_surface]
+    out_tets = renumber[out_tets]
+    flip = signed_volumes(out_nodes, out_tets) < 0
+    out_tets[flip] = out_tets[flip][:, [0, 2, 1, 3]]
+    same_surface = np.array_equal(np.unique(_face_key(boundary_faces(out_tets))), np.unique(_face_key(faces)))
+    if not same_surface or np.any(signed_volumes(out_nodes, out_tets) <= 0):
+        return nodes, tets
+    before, after = min_dihedral_deg(nodes, tets), min_dihedral_deg(out_nodes, out_tets)
+    if any(np.count_nonzero(after < limit) > np.count_nonzero(before < limit) for limit in (5.0, 10.0)):
+        return nodes, tets
+    return out_nodes, out_tets
+
+
 def _face_key(faces: np.ndarray) -> np.ndarray:
     s = np.sort(np.asarray(faces, dtype=np.int64).reshape(-1, 3), axis=1)
     return (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
@@ -214,14 +295,19 @@ def _contact_keys(assembly: Assembly) -> dict[str, np.ndarray]:
 
 
 def tetrahedralise(
-    assembly: Assembly, switches: str = DEFAULT_SWITCHES, order: int = 1, peel_below_deg: float | None = 10.0
+    assembly: Assembly,
+    switches: str = DEFAULT_SWITCHES,
+    order: int = 1,
+    peel_below_deg: float | None = 10.0,
+    optimise: bool = True,
 ) -> TetMesh:
     """Mesh every structure of ``assembly`` and join them on the shared nodes.
 
     ``order`` 1 gives C3D4, 2 gives C3D10 (midside nodes shared along common edges).
     ``peel_below_deg``: remove surface slivers below this dihedral angle from the free
-    surfaces (:func:`peel_surface_slivers`; None keeps TetGen's tets). Surface nodes keep
-    their global ids 0..N_surface-1; interior nodes follow.
+    surfaces (:func:`peel_surface_slivers`; None keeps TetGen's tets). ``optimise``: then
+    remove slivers with MMG3D inside each structure, its surface kept (:func:`optimise_tets`). Surface nodes
+    keep their global ids 0..N_surface-1; interior nodes follow.
     """
     contact = _contact_keys(assembly) if peel_below_deg else {}
     if order not in (1, 2):
@@ -233,6 +319,8 @@ def tetrahedralise(
         local_nodes, tets = tetrahedralise_structure(surface.vertices, surface.faces, name, switches)
         if peel_below_deg:
             tets, _ = peel_surface_slivers(local_nodes, tets, contact[name], peel_below_deg)
+        if optimise:
+            local_nodes, tets = optimise_tets(local_nodes, tets)
         mapping = np.concatenate([surface.nodes, count + np.arange(len(local_nodes) - len(surface.nodes))])
         node_blocks.append(local_nodes[len(surface.nodes) :])
         count += len(local_nodes) - len(surface.nodes)
