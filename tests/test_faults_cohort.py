@@ -18,6 +18,10 @@ from conftest import CT, MRI
 
 pytestmark = pytest.mark.workflow
 
+# the faults hit every stage's writes alike; the FE stage (tests/test_fe*.py, test_workflow.py)
+# is off here to keep the test run in budget
+NO_FE = "samples: samples.tsv\nfe: {enabled: false}\n"
+
 
 def _mount(*args: str) -> None:
     result = subprocess.run(["mount", *args], capture_output=True, text=True)
@@ -51,7 +55,7 @@ def statuses(work: Path) -> dict[str, dict]:
 
 def test_full_disk_fails_the_jobs_and_a_plain_rerun_completes(tmp_path):
     work = tmp_path / "work"
-    write_cohort(work, [("mri", MRI, "spineps"), ("ct", CT, "spineps")])
+    write_cohort(work, [("mri", MRI, "spineps"), ("ct", CT, "spineps")], config=NO_FE)
     with tmpfs(work / "results", "3m"):
         full = run_snakemake(work, "--cores", "2", limit_s=400)
         log = full.stdout + full.stderr
@@ -82,14 +86,16 @@ def test_full_disk_fails_the_jobs_and_a_plain_rerun_completes(tmp_path):
 
 def test_output_tree_problems_fail_only_that_subject(tmp_path):
     work = tmp_path / "work"
-    write_cohort(work, [("good", MRI, "spineps"), ("frozen", CT, "spineps")])
+    write_cohort(work, [("good", MRI, "spineps"), ("frozen", CT, "spineps")], config=NO_FE)
     first = run_snakemake(work, "--cores", "2", limit_s=400)
     assert first.returncode == 0, (first.stdout + first.stderr)[-3000:]
     smoothed = work / "results" / "frozen" / "meshes" / "smoothed"
     before = {p.name: p.read_bytes() for p in smoothed.iterdir()}
     assert len(before) > 2
     (work / "results" / "blocked").write_text("a stray file where a subject folder belongs\n")
-    write_cohort(work, [("good", MRI, "spineps"), ("frozen", CT, "spineps"), ("blocked", MRI, "spineps")])
+    write_cohort(
+        work, [("good", MRI, "spineps"), ("frozen", CT, "spineps"), ("blocked", MRI, "spineps")], config=NO_FE
+    )
     with read_only(smoothed):
         second = run_snakemake(work, "--cores", "2", limit_s=400)
         log = second.stdout + second.stderr

@@ -78,8 +78,9 @@ def test_an_open_structure_is_found(lumbar):
 
 def test_remeshed_model_conforms_keeps_the_surface_and_has_the_element_size(lumbar):
     _, surfaces = lumbar
-    fine, _, _ = build_model(surfaces, {"element_size_mm": None})
-    mesh, assembly, report = build_model(surfaces, {"element_size_mm": 2.0})
+    # surface properties only: the MMG3D tet step (tested below) is off to save time
+    fine, _, _ = build_model(surfaces, {"element_size_mm": None, "optimise_tets": False})
+    mesh, assembly, report = build_model(surfaces, {"element_size_mm": 2.0, "optimise_tets": False})
     settings = RemeshSettings.from_config(fe_settings(None))
     assert all(p["shared_fraction"] == 1.0 for p in report["pairs"].values())
     assert len(report["pairs"]) == 4
@@ -109,7 +110,7 @@ def test_remeshed_model_conforms_keeps_the_surface_and_has_the_element_size(lumb
 def test_level_table_sizes_each_structure(lumbar):
     _, surfaces = lumbar
     table = [{"labels": [24, 24], "value": 1.2}, {"labels": [1, 28], "value": 2.5}]
-    mesh, _, _ = build_model(surfaces, {"element_size_mm": table})
+    mesh, _, _ = build_model(surfaces, {"element_size_mm": table, "optimise_tets": False})
     means = {name: _edge_lengths(mesh.nodes, mesh.surfaces[name]).mean() for name in mesh.surfaces}
     assert (
         means["vertebra-24"] < 1.3 < 1.5 < min(means["vertebra-22"], means["vertebra-23"], means["disc-122"])
@@ -163,7 +164,7 @@ def test_crossing_surfaces_are_found_per_structure():
 
 def test_segments_are_cut_from_the_stack_node_for_node(lumbar):
     _, surfaces = lumbar
-    mesh, _, _ = build_model(surfaces, {"element_size_mm": 2.5})
+    mesh, _, _ = build_model(surfaces, {"element_size_mm": 2.5, "optimise_tets": False})
     segments = segment_meshes(mesh)
     assert (
         list(segments) == [segment_name(22, 23), segment_name(23, 24)] == ["segment-L3-L4", "segment-L4-L5"]
