@@ -46,7 +46,9 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry._open3d import open3d
 from ..geometry.measures import face_normals
+from . import _relax_kernels as _k
 
 # A face counts as turned over when its unit normal makes an angle of more than about
 # 84 degrees with the reference normal there (cosine below this value).
@@ -219,58 +221,95 @@ def smallest_angles(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
     return np.degrees(np.arcsin(np.clip(sine, 0.0, 1.0)))
 
 
-def _face_state(
-    vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray, raw_normals: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area vectors (m, 3), turned over (m,) uint8 (bit 1: against the reference normals,
-    bit 2: against the raw ones) and smallest angles (m,) degrees of ``faces``."""
-    normals = face_normals(vertices, faces)
-    length = np.linalg.norm(normals, axis=1)
-    turned = (np.einsum("ij,ij->i", normals, reference_normals) <= TURNED_COSINE * length).astype(np.uint8)
-    if raw_normals is not None:
-        turned |= (np.einsum("ij,ij->i", normals, raw_normals) <= 0).astype(np.uint8) << 1
-    return normals, turned, smallest_angles(vertices, faces, normals)
+def _angles(sines: np.ndarray) -> np.ndarray:
+    """Smallest angles, degrees, from their sines (:func:`smallest_angles`' last step)."""
+    return np.degrees(np.arcsin(np.clip(sines, 0.0, 1.0)))
 
 
-def _turned(
-    vertices: np.ndarray, faces: np.ndarray, reference_normals: np.ndarray, raw_normals: np.ndarray | None
-) -> np.ndarray:
-    """(m,) bool: faces turned over against the reference normals (or the raw ones)."""
-    return _face_state(vertices, faces, reference_normals, raw_normals)[1] > 0
+def _incidence(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Faces grouped by vertex: ``(indptr (n + 1,), face_of (3 m,))``, the faces at vertex
+    ``i`` being ``face_of[indptr[i]:indptr[i + 1]]`` in the order of their flat corner index
+    (so a sum over them adds in ``np.bincount``'s order)."""
+    order = np.argsort(faces.ravel(), kind="stable")
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(faces.ravel(), minlength=n))])
+    return indptr.astype(np.int64), (order // 3).astype(np.int64)
 
 
-def _guard_turned(vertices: np.ndarray, guard: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
-    """(k,) bool: guard triangles turned over against their raw normals (see
-    :func:`relax_surface`)."""
-    guard_faces, guard_points, guard_normals = guard
-    combined = np.concatenate([vertices, guard_points])
-    return np.einsum("ij,ij->i", face_normals(combined, guard_faces), guard_normals) <= 0
+@dataclass
+class _Surface:
+    """What the relaxation steps share: the faces (own and extra), their reference and raw
+    normals, the reference surface to land on, and the state of every face at the current
+    vertices (area vectors, turned bits, smallest-angle sines and angles), kept up to date by
+    each step for the next (a face's state depends only on its three corners)."""
 
+    faces: np.ndarray  # (m, 3) int64, own faces then extra faces
+    indptr: np.ndarray  # incidence of ``faces`` (:func:`_incidence`)
+    face_of: np.ndarray
+    reference_normals: np.ndarray  # (m, 3)
+    raw_normals: np.ndarray  # (m, 3), or (0, 3) without raw vertices
+    face_unit_normals: np.ndarray  # (own m, 3) unit reference normals of the own faces
+    vertex_normals: np.ndarray  # (n, 3) unit reference vertex normals
+    guard: tuple[np.ndarray, np.ndarray, np.ndarray]  # guard faces, points, raw normals (maybe empty)
+    scene: Any = None  # open3d raycasting scene of the reference surface (own faces)
+    normals: np.ndarray = None  # (m, 3) area vectors at the current vertices
+    turned: np.ndarray = None  # (m,) uint8 turned bits
+    sines: np.ndarray = None  # (m,) smallest-angle sines
+    angles: np.ndarray = None  # (m,) smallest angles, degrees
+    face_mark: np.ndarray = None  # (m,) bool scratch of the kernels
+    vertex_mark: np.ndarray = None  # (n,) bool scratch of the kernels
+    reverted: int = 0
 
-def _incidence(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Faces grouped by vertex for :func:`_vertex_minimum`: (face of each corner sorted by
-    vertex, start of each vertex's run, vertices with a face)."""
-    corners = faces.ravel()
-    order = np.argsort(corners, kind="stable")
-    count = np.bincount(corners, minlength=n)
-    has_faces = count > 0
-    starts = np.concatenate([[0], np.cumsum(count)[:-1]])[has_faces]
-    return order // 3, starts, has_faces
+    def measure(self, vertices: np.ndarray) -> None:
+        """The state of every face at ``vertices``."""
+        m = len(self.faces)
+        self.normals = np.empty((m, 3))
+        self.turned = np.empty(m, dtype=np.uint8)
+        self.sines = np.empty(m)
+        _k.face_states(
+            vertices,
+            self.faces,
+            self.reference_normals,
+            self.raw_normals,
+            self.normals,
+            self.turned,
+            self.sines,
+        )
+        self.angles = _angles(self.sines)
+        self.face_mark = np.zeros(m, dtype=bool)
+        self.vertex_mark = np.zeros(len(vertices), dtype=bool)
 
+    def remeasure(self, vertices: np.ndarray, changed: np.ndarray) -> np.ndarray:
+        """Update the state of the faces at the ``changed`` vertices; returns those faces."""
+        check = _k.faces_at_states(
+            vertices,
+            self.faces,
+            changed,
+            self.indptr,
+            self.face_of,
+            self.face_mark,
+            self.reference_normals,
+            self.raw_normals,
+            self.normals,
+            self.turned,
+            self.sines,
+        )
+        self.angles[check] = _angles(self.sines[check])
+        return check
 
-def _vertex_minimum(
-    values: np.ndarray, face_of: np.ndarray, starts: np.ndarray, has_faces: np.ndarray
-) -> np.ndarray:
-    """(n,) smallest per-face ``values`` (m,) over each vertex's faces (inf without)."""
-    result = np.full(len(has_faces), np.inf)
-    result[has_faces] = np.minimum.reduceat(values[face_of], starts)
-    return result
+    def build_scene(self, reference: np.ndarray, own_faces: np.ndarray) -> None:
+        if self.scene is None:
+            o3d = open3d()
+            self.scene = o3d.t.geometry.RaycastingScene()
+            self.scene.add_triangles(
+                o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
+                o3d.core.Tensor(np.ascontiguousarray(own_faces, dtype=np.uint32)),
+            )
 
 
 def _iterate(
     current: np.ndarray,
     reference: np.ndarray,
-    faces: np.ndarray,
+    surface: _Surface,
     params: RelaxParams,
     free_index: np.ndarray,
     line_index: np.ndarray,
@@ -279,91 +318,70 @@ def _iterate(
     next_reference: np.ndarray,
     projectors: np.ndarray,
     moving: np.ndarray,
-    scene,
-    reference_normals: np.ndarray,
-    raw_normals: np.ndarray | None,
-    state: dict,
-    guard: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """One relaxation step of the ``free_index`` and ``line_index`` vertices; returns the
-    new vertices (n, 3). ``projectors`` (n, 3, 3): the directions each free vertex may take;
-    ``moving`` (n,) bool: the vertices this step may move. ``guard``: see
-    :func:`relax_surface` (``guard_triangles``)."""
-    import open3d as o3d
-
-    n = len(current)
-    normals, bad_before, angles_before = _face_state(current, faces, reference_normals, raw_normals)
-    if guard is not None:
-        guard_faces = guard[0]
-        guard_before = _guard_turned(current, guard)
-    area = np.linalg.norm(normals, axis=1)
-    centroid = current[faces].mean(axis=1)
-    weight = _per_vertex(faces, area, n)
-    target = _per_vertex(faces, centroid * area[:, None], n)
-    target = np.divide(target, weight[:, None], out=current.copy(), where=weight[:, None] > 0)
+    new vertices (n, 3) and leaves ``surface``'s face state at them. ``projectors``
+    (n, 3, 3): the directions each free vertex may take; ``moving`` (n,) bool: the vertices
+    this step may move."""
+    s = surface
+    turned_before = s.turned.copy()
+    floor = _k.vertex_floor(s.angles, s.indptr, s.face_of, params.guard_angle_deg)
+    guard_before = _k.guard_turned(current, *s.guard)
     proposal = current.copy()
     if len(free_index):
-        move = params.step * (target[free_index] - current[free_index])
-        move = np.einsum("ijk,ik->ij", projectors[free_index], move)
-        answer = scene.compute_closest_points(
-            o3d.core.Tensor((current[free_index] + move).astype(np.float32))
+        query = _k.free_queries(
+            current, s.faces, s.normals, s.indptr, s.face_of, free_index, projectors, params.step
         )
-        landed = answer["points"].numpy().astype(np.float64)
+        answer = s.scene.compute_closest_points(open3d().core.Tensor(query))
         # a closest point on another sheet of the surface (the far side of a thin process,
         # a neighbouring wall) faces away from the vertex: such a vertex stays put
-        on_face = answer["primitive_ids"].numpy().astype(np.int64)
-        own_sheet = (
-            np.einsum("ij,ij->i", state["face_normals"][on_face], state["vertex_normals"][free_index]) > 0
+        _k.land_free(
+            proposal,
+            current,
+            free_index,
+            np.ascontiguousarray(answer["points"].numpy()),
+            answer["primitive_ids"].numpy().astype(np.int64),
+            s.face_unit_normals,
+            s.vertex_normals,
         )
-        proposal[free_index] = np.where(own_sheet[:, None], landed, current[free_index])
     if len(line_index):
-        before = current[line_neighbours[line_index, 0]]
-        after = current[line_neighbours[line_index, 1]]
-        tangent = _unit(after - before)
-        middle = 0.5 * (before + after) - current[line_index]
-        move = params.step * np.einsum("ij,ij->i", middle, tangent)[:, None] * tangent
-        moved = current[line_index] + move
-        here = reference[line_index]
-        first = _closest_on_segments(moved, prev_reference, here)
-        second = _closest_on_segments(moved, here, next_reference)
-        closer = np.einsum("ij,ij->i", first - moved, first - moved) <= np.einsum(
-            "ij,ij->i", second - moved, second - moved
+        _k.line_moves(
+            proposal,
+            current,
+            reference,
+            line_index,
+            line_neighbours,
+            prev_reference,
+            next_reference,
+            params.step,
         )
-        proposal[line_index] = np.where(closer[:, None], first, second)
     # undo moves that turn a face over, or lower a vertex's smallest angle below the guard
     # (where it was above, else below what it was), until none does
-    order, starts, has_faces = state["incidence"]
-    floor = np.minimum(_vertex_minimum(angles_before, order, starts, has_faces), params.guard_angle_deg)
-    angles_now = angles_before.copy()
-    changed = moving.copy()
+    changed = np.flatnonzero(moving)
     for _ in range(100):
-        check = np.flatnonzero(changed[faces[:, 0]] | changed[faces[:, 1]] | changed[faces[:, 2]])
+        check = s.remeasure(proposal, changed)
         if not len(check):
             break
-        _, turned, angles_now[check] = _face_state(
+        changed = _k.revert_round(
             proposal,
-            faces[check],
-            reference_normals[check],
-            None if raw_normals is None else raw_normals[check],
+            current,
+            s.faces,
+            check,
+            s.turned,
+            turned_before,
+            s.angles,
+            floor,
+            s.indptr,
+            s.face_of,
+            s.vertex_mark,
+            *s.guard,
+            guard_before,
         )
-        turned = (turned & ~bad_before[check]) > 0  # newly turned, by either measure
-        worse = np.flatnonzero(_vertex_minimum(angles_now, order, starts, has_faces) < floor)
-        corners = np.concatenate([faces[check[turned]].ravel(), worse])
-        if guard is not None:
-            guard_bad = _guard_turned(proposal, guard) & ~guard_before
-            corners = np.concatenate([corners, guard_faces[guard_bad].ravel()])
-            corners = corners[corners < n]
-        if not len(corners):
+        if not len(changed):
             break
-        corners = np.unique(corners)
-        differs = proposal[corners] != current[corners]
-        corners = corners[differs[:, 0] | differs[:, 1] | differs[:, 2]]
-        if not len(corners):
-            break
-        state["reverted"] += len(corners)
-        proposal[corners] = current[corners]
-        changed = np.zeros(n, dtype=bool)
-        changed[corners] = True
+        s.reverted += len(changed)
+    else:
+        s.remeasure(proposal, changed)  # the faces at the last reverted vertices
     return proposal
 
 
@@ -371,34 +389,22 @@ def _undo_crossings(
     current: np.ndarray, before: np.ndarray, faces: np.ndarray, moved: np.ndarray, rounds: int = 5
 ) -> np.ndarray:
     """Reset ``moved`` vertices (n,) bool of faces that cross another face of the surface
-    to their ``before`` positions, until no face at a moved vertex crosses another."""
-    from scipy.spatial import cKDTree
+    to their ``before`` positions, until no face at a moved vertex crosses another.
 
-    from ..geometry.intersection import faces_intersect
-
+    Only pairs of faces whose centroids are at most twice the largest centroid-to-corner
+    distance (at the start) apart are tested: faces farther apart cannot meet."""
     current = current.copy()
     corners = current[faces]
     centre = corners.mean(axis=1)
     reach = 2.0 * float(np.linalg.norm(corners - centre[:, None], axis=2).max())
+    near = moved[faces].any(axis=1)
+    if not near.any():
+        return current
     for _ in range(rounds):
-        near_moved = np.flatnonzero(moved[faces].any(axis=1))
-        if not len(near_moved):
-            break
-        centre = current[faces].mean(axis=1)
-        tree = cKDTree(centre)
-        pairs = [
-            (i, j)
-            for i, close in zip(near_moved, tree.query_ball_point(centre[near_moved], reach))
-            for j in close
-            if j != i
-        ]
-        if not pairs:
-            break
-        first, second = np.array(pairs).T
-        crossing = faces_intersect(current, faces, first, second)
+        crossing = _k.crossing_faces(current, faces, near, reach)
         if not crossing.any():
             break
-        reset = np.unique(faces[np.concatenate([first[crossing], second[crossing]])])
+        reset = np.unique(faces[crossing])
         reset = reset[moved[reset]]
         if not len(reset):
             break
@@ -445,8 +451,8 @@ def relax_surface(
         ``relax_reverted_moves`` (vertex moves undone against a flip, summed over the
         iterations), ``relax_mean_move_mm``, ``relax_max_move_mm``.
     """
-    reference = np.asarray(vertices, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64)
+    reference = np.ascontiguousarray(vertices, dtype=np.float64)
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
     n = len(reference)
     kind = np.zeros(n, dtype=np.int64) if kind is None else np.asarray(kind, dtype=np.int64)
     fixed = np.zeros(n, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
@@ -474,46 +480,49 @@ def relax_surface(
     reference_vertex_normals = _unit(_per_vertex(faces, face_normals(reference, faces), n))
     reference_normals = _unit(reference_vertex_normals[faces].sum(axis=1))
     raw_normals = (
-        None if raw_vertices is None else face_normals(np.asarray(raw_vertices, dtype=np.float64), faces)
+        np.zeros((0, 3))
+        if raw_vertices is None
+        else face_normals(np.asarray(raw_vertices, dtype=np.float64), faces)
     )
-    prev_reference = reference[line_neighbours[line_index, 0]]
-    next_reference = reference[line_neighbours[line_index, 1]]
-    scene = None
-    if len(free_index):
-        import open3d as o3d
-
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
-        )
+    prev_reference = np.ascontiguousarray(reference[line_neighbours[line_index, 0]])
+    next_reference = np.ascontiguousarray(reference[line_neighbours[line_index, 1]])
+    own_faces = faces
     if extra_faces is not None and len(extra_faces):
         extra_faces = np.asarray(extra_faces, dtype=np.int64)
         reference_normals = np.concatenate(
             [reference_normals, _unit(reference_vertex_normals[extra_faces].sum(axis=1))]
         )
-        if raw_normals is not None:
+        if raw_vertices is not None:
             raw_normals = np.concatenate(
                 [raw_normals, face_normals(np.asarray(raw_vertices, dtype=np.float64), extra_faces)]
             )
-        own_faces, faces = faces, np.concatenate([faces, extra_faces])
+        faces = np.concatenate([faces, extra_faces])
+    if guard_triangles is None:
+        guard = (np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
     else:
-        own_faces = faces
-    state = {
-        "reverted": 0,
-        "incidence": _incidence(faces, n),
-        "face_normals": _unit(face_normals(reference, own_faces)),
-        "vertex_normals": reference_vertex_normals,
-    }
-    tangent_planes = (
-        np.eye(3)[None] - reference_vertex_normals[:, :, None] * reference_vertex_normals[:, None, :]
+        guard = (
+            np.ascontiguousarray(guard_triangles[0], dtype=np.int64),
+            np.ascontiguousarray(guard_triangles[1], dtype=np.float64),
+            np.ascontiguousarray(guard_triangles[2], dtype=np.float64),
+        )
+    surface = _Surface(
+        faces,
+        *_incidence(faces, n),
+        np.ascontiguousarray(reference_normals),
+        np.ascontiguousarray(raw_normals, dtype=np.float64),
+        _unit(face_normals(reference, own_faces)),
+        reference_vertex_normals,
+        guard,
     )
+    if len(free_index):
+        surface.build_scene(reference, own_faces)
     current = reference.copy()
+    surface.measure(current)
     for _ in range(params.iterations):
         current = _iterate(
             current,
             reference,
-            faces,
+            surface,
             params,
             free_index,
             line_index,
@@ -522,37 +531,29 @@ def relax_surface(
             next_reference,
             projectors,
             moving,
-            scene,
-            reference_normals,
-            raw_normals,
-            state,
-            guard_triangles,
         )
     rescued = np.zeros(n, dtype=bool)
     before_rescue = current.copy()
+    tangent_planes = None
     for _ in range(params.rescue_iterations):
         # faces still poor or turned over: their corners (other than ``fixed``) may leave
         # lines and ridges, in the tangent plane
-        _, turned, angles = _face_state(current, faces, reference_normals, raw_normals)
-        poor = (angles < params.rescue_angle_deg) | (turned > 0)
+        poor = (surface.angles < params.rescue_angle_deg) | (surface.turned > 0)
         corners = np.zeros(n, dtype=bool)
         corners[faces[poor].ravel()] = True
         corners &= ~fixed
         if not corners.any():
             break
         rescued |= corners
-        if scene is None:
-            import open3d as o3d
-
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(
-                o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
-                o3d.core.Tensor(np.ascontiguousarray(own_faces, dtype=np.uint32)),
+        surface.build_scene(reference, own_faces)
+        if tangent_planes is None:
+            tangent_planes = (
+                np.eye(3)[None] - reference_vertex_normals[:, :, None] * reference_vertex_normals[:, None, :]
             )
         current = _iterate(
             current,
             reference,
-            faces,
+            surface,
             params,
             np.flatnonzero(corners),
             np.zeros(0, dtype=np.int64),
@@ -561,23 +562,17 @@ def relax_surface(
             next_reference[:0],
             tangent_planes,
             corners,
-            scene,
-            reference_normals,
-            raw_normals,
-            state,
-            guard_triangles,
         )
     if rescued.any():
-        current = _undo_crossings(current, before_rescue, faces[: len(own_faces)], rescued)
+        current = _undo_crossings(current, before_rescue, own_faces, rescued)
     moving = moving | rescued
-    reverted = state["reverted"]
     current[~moving] = reference[~moving]
     distance = np.linalg.norm(current - reference, axis=1)
     info.update(
         relax_line_vertices=int(line.sum()),
         relax_ridge_vertices=int((feature == 1).sum()),
         relax_held_vertices=int(held.sum()),
-        relax_reverted_moves=int(reverted),
+        relax_reverted_moves=int(surface.reverted),
         relax_mean_move_mm=float(distance.mean()),
         relax_max_move_mm=float(distance.max()),
     )

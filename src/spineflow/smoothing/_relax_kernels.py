@@ -1,0 +1,449 @@
+"""Compiled (numba) loops of the tangential relaxation (:mod:`spineflow.smoothing.relaxation`).
+
+Each kernel computes, face by face or vertex by vertex, the numbers the vectorised numpy code of
+the relaxation computed before them, bit for bit, in numpy's evaluation order on this numpy
+(checked by ``tests/test_relaxation.py`` against the numpy expressions):
+
+- a cross product as ``np.cross`` (``a1 b2 - a2 b1``, ...); a row norm as ``np.linalg.norm(x,
+  axis=1)``, ``sqrt((x^2 + y^2) + z^2)``; a row dot product as ``np.einsum("ij,ij->i")``, and a
+  3 x 3 projector times a vector as ``np.einsum("ijk,ik->ij")``, both ``(x + z) + y``
+  (:func:`spineflow.geometry._kernels.einsum_order_matches`); a face centroid as
+  ``corners.mean(axis=1)``, ``((a + b) + c) / 3``;
+- a per-vertex sum over its faces as ``np.bincount`` over ``faces.ravel()``: in the order of
+  the flat corner index, which is the order of the vertex's run in the stable incidence
+  (``indptr``, ``face_of``: the faces at vertex ``i`` are ``face_of[indptr[i]:indptr[i + 1]]``).
+
+The smallest angles take ``np.arcsin`` of the sines these kernels return, in numpy (its
+vectorised arcsin differs from the C library's in the last bit for some inputs): each guard
+round is two kernel calls with one numpy call between them.
+
+Compiled functions are cached on disk (``cache=True``) in the folder
+:mod:`spineflow.geometry._kernels` chooses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import _kernels  # noqa: F401  (chooses numba's cache folder before numba is imported)
+
+import numba  # noqa: E402
+
+TURNED_COSINE = 0.1  # see spineflow.smoothing.relaxation.TURNED_COSINE
+
+
+@numba.njit(cache=True, nogil=True)
+def _state_of_face(vertices, faces, f, reference_normals, raw_normals, normals, turned, sines):
+    """Area vector, turned bits and smallest-angle sine of face ``f`` into ``normals[f]``,
+    ``turned[f]`` (bit 1: against ``reference_normals``, bit 2: against ``raw_normals`` if it
+    has rows) and ``sines[f]`` (``relaxation._face_state`` / ``smallest_angles``)."""
+    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+    ax, ay, az = vertices[a, 0], vertices[a, 1], vertices[a, 2]
+    bx, by, bz = vertices[b, 0], vertices[b, 1], vertices[b, 2]
+    cx, cy, cz = vertices[c, 0], vertices[c, 1], vertices[c, 2]
+    e1x, e1y, e1z = bx - ax, by - ay, bz - az
+    e2x, e2y, e2z = cx - ax, cy - ay, cz - az
+    nx = e1y * e2z - e1z * e2y
+    ny = e1z * e2x - e1x * e2z
+    nz = e1x * e2y - e1y * e2x
+    normals[f, 0] = nx
+    normals[f, 1] = ny
+    normals[f, 2] = nz
+    length = np.sqrt((nx * nx + ny * ny) + nz * nz)
+    rx, ry, rz = reference_normals[f, 0], reference_normals[f, 1], reference_normals[f, 2]
+    bits = 1 if (nx * rx + nz * rz) + ny * ry <= TURNED_COSINE * length else 0
+    if len(raw_normals):
+        rx, ry, rz = raw_normals[f, 0], raw_normals[f, 1], raw_normals[f, 2]
+        if (nx * rx + nz * rz) + ny * ry <= 0:
+            bits += 2
+    turned[f] = bits
+    # sides a: b - a, b: c - b, c: a - c; the smallest angle is opposite the shortest side
+    s1 = (e1x * e1x + e1z * e1z) + e1y * e1y
+    dx, dy, dz = cx - bx, cy - by, cz - bz
+    s2 = (dx * dx + dz * dz) + dy * dy
+    dx, dy, dz = ax - cx, ay - cy, az - cz
+    s3 = (dx * dx + dz * dz) + dy * dy
+    shortest = min(min(s1, s2), s3)
+    others = s1 * s2 * s3 / max(shortest, 1e-300)
+    sines[f] = length / np.sqrt(max(others, 1e-300))
+
+
+@numba.njit(cache=True, nogil=True)
+def face_states(vertices, faces, reference_normals, raw_normals, normals, turned, sines):
+    """:func:`_state_of_face` of every face."""
+    for f in range(len(faces)):
+        _state_of_face(vertices, faces, f, reference_normals, raw_normals, normals, turned, sines)
+
+
+@numba.njit(cache=True, nogil=True)
+def faces_at_states(
+    vertices,
+    faces,
+    changed,
+    indptr,
+    face_of,
+    face_mark,
+    reference_normals,
+    raw_normals,
+    normals,
+    turned,
+    sines,
+):
+    """The faces at the ``changed`` vertices (each once, in no particular order), with their
+    :func:`_state_of_face` updated; ``face_mark`` (m,) bool scratch, False on entry and exit."""
+    count = 0
+    for i in changed:
+        count += indptr[i + 1] - indptr[i]
+    check = np.empty(count, dtype=np.int64)
+    count = 0
+    for i in changed:
+        for p in range(indptr[i], indptr[i + 1]):
+            f = face_of[p]
+            if not face_mark[f]:
+                face_mark[f] = True
+                check[count] = f
+                count += 1
+    check = check[:count]
+    for f in check:
+        face_mark[f] = False
+        _state_of_face(vertices, faces, f, reference_normals, raw_normals, normals, turned, sines)
+    return check
+
+
+@numba.njit(cache=True, nogil=True)
+def vertex_floor(angles, indptr, face_of, guard_angle):
+    """(n,) ``min(smallest angle over the vertex's faces, guard_angle)`` (``guard_angle``
+    for a vertex without faces)."""
+    n = len(indptr) - 1
+    floor = np.empty(n)
+    for i in range(n):
+        low = np.inf
+        for p in range(indptr[i], indptr[i + 1]):
+            low = min(low, angles[face_of[p]])
+        floor[i] = min(low, guard_angle)
+    return floor
+
+
+@numba.njit(cache=True, nogil=True)
+def _guard_turned_one(vertices, guard_faces, guard_points, guard_normals, g):
+    n = len(vertices)
+    p = np.empty((3, 3))
+    for k in range(3):
+        corner = guard_faces[g, k]
+        for axis in range(3):
+            p[k, axis] = vertices[corner, axis] if corner < n else guard_points[corner - n, axis]
+    e1x, e1y, e1z = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
+    e2x, e2y, e2z = p[2, 0] - p[0, 0], p[2, 1] - p[0, 1], p[2, 2] - p[0, 2]
+    nx = e1y * e2z - e1z * e2y
+    ny = e1z * e2x - e1x * e2z
+    nz = e1x * e2y - e1y * e2x
+    return (nx * guard_normals[g, 0] + nz * guard_normals[g, 2]) + ny * guard_normals[g, 1] <= 0
+
+
+@numba.njit(cache=True, nogil=True)
+def guard_turned(vertices, guard_faces, guard_points, guard_normals):
+    """(k,) bool: guard triangles turned over against their raw normals
+    (``relaxation._guard_turned``)."""
+    result = np.empty(len(guard_faces), dtype=np.bool_)
+    for g in range(len(guard_faces)):
+        result[g] = _guard_turned_one(vertices, guard_faces, guard_points, guard_normals, g)
+    return result
+
+
+@numba.njit(cache=True, nogil=True)
+def revert_round(
+    proposal,
+    current,
+    faces,
+    check,
+    turned,
+    turned_before,
+    angles,
+    floor,
+    indptr,
+    face_of,
+    vertex_mark,
+    guard_faces,
+    guard_points,
+    guard_normals,
+    guard_before,
+):
+    """One round of the guard: the vertices of newly turned ``check`` faces, the vertices of
+    ``check`` faces whose smallest angle fell below their ``floor``, and the own-surface corners
+    of newly turned guard triangles, as far as they moved (``proposal`` differs from
+    ``current``), are put back to ``current``. Returns them (each once, in no particular
+    order). ``vertex_mark`` (n,) bool scratch, False on entry and exit."""
+    n = len(current)
+    candidates = np.empty(3 * len(check) + 3 * len(guard_faces), dtype=np.int64)
+    count = 0
+    for f in check:
+        newly = (turned[f] & ~turned_before[f]) != 0
+        for k in range(3):
+            i = faces[f, k]
+            if vertex_mark[i]:
+                continue
+            hit = newly
+            if not hit:
+                low = np.inf
+                for p in range(indptr[i], indptr[i + 1]):
+                    low = min(low, angles[face_of[p]])
+                hit = low < floor[i]
+            if hit:
+                vertex_mark[i] = True
+                candidates[count] = i
+                count += 1
+    for g in range(len(guard_faces)):
+        if guard_before[g]:
+            continue
+        if _guard_turned_one(proposal, guard_faces, guard_points, guard_normals, g):
+            for k in range(3):
+                i = guard_faces[g, k]
+                if i < n and not vertex_mark[i]:
+                    vertex_mark[i] = True
+                    candidates[count] = i
+                    count += 1
+    reverted = np.empty(count, dtype=np.int64)
+    kept = 0
+    for q in range(count):
+        i = candidates[q]
+        vertex_mark[i] = False
+        if (
+            proposal[i, 0] != current[i, 0]
+            or proposal[i, 1] != current[i, 1]
+            or proposal[i, 2] != current[i, 2]
+        ):
+            reverted[kept] = i
+            kept += 1
+    reverted = reverted[:kept]
+    for i in reverted:
+        for axis in range(3):
+            proposal[i, axis] = current[i, axis]
+    return reverted
+
+
+@numba.njit(cache=True, nogil=True)
+def free_queries(current, faces, normals, indptr, face_of, free_index, projectors, step):
+    """float32 (k, 3) query points of the free vertices: each steps ``step`` of the way to the
+    area-weighted centroid of its faces, restricted by its projector (``relaxation._iterate``)."""
+    m = len(faces)
+    area = np.empty(m)
+    centroid = np.empty((m, 3))
+    for f in range(m):
+        nx, ny, nz = normals[f, 0], normals[f, 1], normals[f, 2]
+        area[f] = np.sqrt((nx * nx + ny * ny) + nz * nz)
+        for axis in range(3):
+            centroid[f, axis] = (
+                (current[faces[f, 0], axis] + current[faces[f, 1], axis]) + current[faces[f, 2], axis]
+            ) / 3.0
+    query = np.empty((len(free_index), 3), dtype=np.float32)
+    move = np.empty(3)
+    for q in range(len(free_index)):
+        i = free_index[q]
+        weight = 0.0
+        tx = 0.0
+        ty = 0.0
+        tz = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            f = face_of[p]
+            weight += area[f]
+            tx += centroid[f, 0] * area[f]
+            ty += centroid[f, 1] * area[f]
+            tz += centroid[f, 2] * area[f]
+        if weight > 0:
+            tx /= weight
+            ty /= weight
+            tz /= weight
+        else:
+            tx, ty, tz = current[i, 0], current[i, 1], current[i, 2]
+        move[0] = step * (tx - current[i, 0])
+        move[1] = step * (ty - current[i, 1])
+        move[2] = step * (tz - current[i, 2])
+        for r in range(3):
+            projected = (projectors[i, r, 0] * move[0] + projectors[i, r, 2] * move[2]) + (
+                projectors[i, r, 1] * move[1]
+            )
+            query[q, r] = np.float32(current[i, r] + projected)
+    return query
+
+
+@numba.njit(cache=True, nogil=True)
+def land_free(proposal, current, free_index, landed, on_face, face_unit_normals, vertex_normals):
+    """Put each free vertex on its closest reference point ``landed`` (float32), unless that
+    lies on a face turned away from the vertex's reference normal (another sheet)."""
+    for q in range(len(free_index)):
+        i = free_index[q]
+        f = on_face[q]
+        facing = (
+            face_unit_normals[f, 0] * vertex_normals[i, 0] + face_unit_normals[f, 2] * vertex_normals[i, 2]
+        ) + (face_unit_normals[f, 1] * vertex_normals[i, 1])
+        for axis in range(3):
+            proposal[i, axis] = np.float64(landed[q, axis]) if facing > 0 else current[i, axis]
+
+
+@numba.njit(cache=True, nogil=True)
+def _closest_on_segment(px, py, pz, a, b):
+    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    length2 = (abx * abx + abz * abz) + aby * aby
+    dx, dy, dz = px - a[0], py - a[1], pz - a[2]
+    t = ((dx * abx + dz * abz) + dy * aby) / max(length2, 1e-300)
+    if t < 0.0:
+        t = 0.0
+    elif t > 1.0:
+        t = 1.0
+    return a[0] + t * abx, a[1] + t * aby, a[2] + t * abz
+
+
+@numba.njit(cache=True, nogil=True)
+def line_moves(
+    proposal, current, reference, line_index, line_neighbours, prev_reference, next_reference, step
+):
+    """Border-line vertices: a step towards the middle of their two line neighbours, along
+    the line, put back on the nearer of their two reference segments."""
+    for q in range(len(line_index)):
+        i = line_index[q]
+        b = line_neighbours[i, 0]
+        c = line_neighbours[i, 1]
+        dx = current[c, 0] - current[b, 0]
+        dy = current[c, 1] - current[b, 1]
+        dz = current[c, 2] - current[b, 2]
+        length = np.sqrt((dx * dx + dy * dy) + dz * dz)
+        if length > 0:
+            dx /= length
+            dy /= length
+            dz /= length
+        else:
+            dx = dy = dz = 0.0
+        mx = 0.5 * (current[b, 0] + current[c, 0]) - current[i, 0]
+        my = 0.5 * (current[b, 1] + current[c, 1]) - current[i, 1]
+        mz = 0.5 * (current[b, 2] + current[c, 2]) - current[i, 2]
+        along = step * ((mx * dx + mz * dz) + my * dy)
+        px = current[i, 0] + along * dx
+        py = current[i, 1] + along * dy
+        pz = current[i, 2] + along * dz
+        fx, fy, fz = _closest_on_segment(px, py, pz, prev_reference[q], reference[i])
+        sx, sy, sz = _closest_on_segment(px, py, pz, reference[i], next_reference[q])
+        ex, ey, ez = fx - px, fy - py, fz - pz
+        gx, gy, gz = sx - px, sy - py, sz - pz
+        if (ex * ex + ez * ez) + ey * ey <= (gx * gx + gz * gz) + gy * gy:
+            proposal[i, 0], proposal[i, 1], proposal[i, 2] = fx, fy, fz
+        else:
+            proposal[i, 0], proposal[i, 1], proposal[i, 2] = sx, sy, sz
+
+
+# --- crossings of rescued faces (relaxation._undo_crossings) ----------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_crosses(vertices, s, e, a, b, c, eps):
+    """``spineflow.geometry.intersection.segments_cross_triangles`` for one segment and one
+    triangle (vertex numbers), in its evaluation order."""
+    ax, ay, az = vertices[a, 0], vertices[a, 1], vertices[a, 2]
+    e1x, e1y, e1z = vertices[b, 0] - ax, vertices[b, 1] - ay, vertices[b, 2] - az
+    e2x, e2y, e2z = vertices[c, 0] - ax, vertices[c, 1] - ay, vertices[c, 2] - az
+    nx = e1y * e2z - e1z * e2y
+    ny = e1z * e2x - e1x * e2z
+    nz = e1x * e2y - e1y * e2x
+    s0x, s0y, s0z = vertices[s, 0], vertices[s, 1], vertices[s, 2]
+    s1x, s1y, s1z = vertices[e, 0], vertices[e, 1], vertices[e, 2]
+    qx, qy, qz = s0x - ax, s0y - ay, s0z - az
+    d0 = (nx * qx + nz * qz) + ny * qy
+    qx, qy, qz = s1x - ax, s1y - ay, s1z - az
+    d1 = (nx * qx + nz * qz) + ny * qy
+    dx, dy, dz = s1x - s0x, s1y - s0y, s1z - s0z
+    scale = np.sqrt((nx * nx + ny * ny) + nz * nz) * np.sqrt((dx * dx + dy * dy) + dz * dz)
+    crossing = d0 * d1 < 0 and abs(d0 - d1) > eps * scale
+    if not crossing:
+        return False
+    denominator = d0 - d1
+    t = d0 / (1.0 if denominator == 0 else denominator)
+    px, py, pz = s0x + t * dx, s0y + t * dy, s0z + t * dz
+    area2 = (nx * nx + nz * nz) + ny * ny
+    if not area2 > 0:
+        area2 = np.inf
+    bx, by, bz = vertices[b, 0] - px, vertices[b, 1] - py, vertices[b, 2] - pz
+    cx, cy, cz = vertices[c, 0] - px, vertices[c, 1] - py, vertices[c, 2] - pz
+    wx, wy, wz = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx
+    u = ((wx * nx + wz * nz) + wy * ny) / area2
+    qx, qy, qz = ax - px, ay - py, az - pz
+    wx, wy, wz = cy * qz - cz * qy, cz * qx - cx * qz, cx * qy - cy * qx
+    v = ((wx * nx + wz * nz) + wy * ny) / area2
+    w = 1.0 - u - v
+    return u > eps and v > eps and w > eps and t > eps and t < 1 - eps
+
+
+@numba.njit(cache=True, nogil=True)
+def _edges_cross(vertices, faces, one, other):
+    a, b, c = faces[other, 0], faces[other, 1], faces[other, 2]
+    for k in range(3):
+        start = faces[one, k]
+        end = faces[one, (k + 1) % 3]
+        if start == a or start == b or start == c or end == a or end == b or end == c:
+            continue
+        if _segment_crosses(vertices, start, end, a, b, c, 1e-9):
+            return True
+    return False
+
+
+@numba.njit(cache=True, nogil=True)
+def faces_cross(vertices, faces, f, g):
+    """``spineflow.geometry.intersection.faces_intersect`` for one pair of faces."""
+    return _edges_cross(vertices, faces, f, g) or _edges_cross(vertices, faces, g, f)
+
+
+@numba.njit(cache=True, nogil=True)
+def crossing_faces(vertices, faces, near, reach):
+    """(m,) bool: faces that cross another face whose centroid is within ``reach`` (mm) of
+    theirs, where one of the two is a ``near`` (m,) bool face (the pairs
+    ``relaxation._undo_crossings`` tested with a k-d tree, here from a grid of cells of
+    edge ``reach``)."""
+    m = len(faces)
+    centre = np.empty((m, 3))
+    for f in range(m):
+        for axis in range(3):
+            centre[f, axis] = (
+                (vertices[faces[f, 0], axis] + vertices[faces[f, 1], axis]) + vertices[faces[f, 2], axis]
+            ) / 3.0
+    crossing = np.zeros(m, dtype=np.bool_)
+    if m == 0 or not reach > 0:
+        return crossing
+    low = np.empty(3)
+    shape = np.empty(3, dtype=np.int64)
+    for axis in range(3):
+        low[axis] = np.inf
+        high = -np.inf
+        for f in range(m):
+            low[axis] = min(low[axis], centre[f, axis])
+            high = max(high, centre[f, axis])
+        shape[axis] = min(int((high - low[axis]) / reach) + 1, 1024)
+    cell = np.empty((m, 3), dtype=np.int64)
+    key = np.empty(m, dtype=np.int64)
+    for f in range(m):
+        for axis in range(3):
+            cell[f, axis] = min(int((centre[f, axis] - low[axis]) / reach), shape[axis] - 1)
+        key[f] = (cell[f, 0] * shape[1] + cell[f, 1]) * shape[2] + cell[f, 2]
+    order = np.argsort(key)
+    sorted_key = key[order]
+    reach2 = reach * reach
+    for f in range(m):
+        if not near[f]:
+            continue
+        for ix in range(max(cell[f, 0] - 1, 0), min(cell[f, 0] + 2, shape[0])):
+            for iy in range(max(cell[f, 1] - 1, 0), min(cell[f, 1] + 2, shape[1])):
+                for iz in range(max(cell[f, 2] - 1, 0), min(cell[f, 2] + 2, shape[2])):
+                    k = (ix * shape[1] + iy) * shape[2] + iz
+                    start = np.searchsorted(sorted_key, k)
+                    for p in range(start, m):
+                        if sorted_key[p] != k:
+                            break
+                        g = order[p]
+                        if g == f or (near[g] and g < f):
+                            continue  # a near pair is tested once, from its smaller face
+                        dx = centre[g, 0] - centre[f, 0]
+                        dy = centre[g, 1] - centre[f, 1]
+                        dz = centre[g, 2] - centre[f, 2]
+                        if (dx * dx + dy * dy) + dz * dz > reach2:
+                            continue
+                        if faces_cross(vertices, faces, f, g):
+                            crossing[f] = True
+                            crossing[g] = True
+    return crossing
