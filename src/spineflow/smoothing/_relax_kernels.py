@@ -33,6 +33,19 @@ TURNED_COSINE = 0.1  # see spineflow.smoothing.relaxation.TURNED_COSINE
 
 
 @numba.njit(cache=True, nogil=True)
+def per_vertex_sums(faces, values, n):
+    """(n, k) sums of the per-face ``values`` (m, k) over each vertex's faces, added in the
+    order of the flat corner index (``np.bincount(faces.ravel(), np.repeat(column, 3))``)."""
+    sums = np.zeros((n, values.shape[1]))
+    for f in range(len(faces)):
+        for c in range(3):
+            i = faces[f, c]
+            for k in range(values.shape[1]):
+                sums[i, k] += values[f, k]
+    return sums
+
+
+@numba.njit(cache=True, nogil=True)
 def _state_of_face(vertices, faces, f, reference_normals, raw_normals, normals, turned, sines):
     """Area vector, turned bits and smallest-angle sine of face ``f`` into ``normals[f]``,
     ``turned[f]`` (bit 1: against ``reference_normals``, bit 2: against ``raw_normals`` if it
@@ -388,6 +401,24 @@ def _edges_cross(vertices, faces, one, other):
 def faces_cross(vertices, faces, f, g):
     """``spineflow.geometry.intersection.faces_intersect`` for one pair of faces."""
     return _edges_cross(vertices, faces, f, g) or _edges_cross(vertices, faces, g, f)
+
+
+@numba.njit(cache=True, nogil=True)
+def largest_corner_distance(vertices, faces):
+    """Largest distance (mm) of a face corner from its face's centroid."""
+    largest = 0.0
+    for f in range(len(faces)):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        cx = ((vertices[a, 0] + vertices[b, 0]) + vertices[c, 0]) / 3.0
+        cy = ((vertices[a, 1] + vertices[b, 1]) + vertices[c, 1]) / 3.0
+        cz = ((vertices[a, 2] + vertices[b, 2]) + vertices[c, 2]) / 3.0
+        for k in range(3):
+            i = faces[f, k]
+            dx, dy, dz = vertices[i, 0] - cx, vertices[i, 1] - cy, vertices[i, 2] - cz
+            distance = np.sqrt((dx * dx + dy * dy) + dz * dz)
+            if distance > largest or np.isnan(distance):
+                largest = distance
+    return largest
 
 
 @numba.njit(cache=True, nogil=True)

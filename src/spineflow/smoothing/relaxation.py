@@ -119,28 +119,24 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 
 def _per_vertex(faces: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Sum of per-face ``values`` (m,) or (m, k) over each vertex's faces, (n,) or (n, k)."""
-    corners = faces.ravel()
-    if values.ndim == 1:
-        return np.bincount(corners, weights=np.repeat(values, 3), minlength=n)
-    return np.column_stack(
-        [
-            np.bincount(corners, weights=np.repeat(values[:, k], 3), minlength=n)
-            for k in range(values.shape[1])
-        ]
-    )
+    """Sum of per-face ``values`` (m,) or (m, k) over each vertex's faces, (n,) or (n, k)
+    (as ``np.bincount`` over ``faces.ravel()`` adds them)."""
+    columns = np.ascontiguousarray(values, dtype=np.float64).reshape(len(faces), -1)
+    sums = _k.per_vertex_sums(np.ascontiguousarray(faces, dtype=np.int64), columns, n)
+    return sums[:, 0] if values.ndim == 1 else sums
 
 
 def motion_projectors(
-    vertices: np.ndarray, faces: np.ndarray, feature_angle_deg: float
+    vertices: np.ndarray, faces: np.ndarray, feature_angle_deg: float, area_vectors: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-vertex projector onto the directions it may slide in, from the normal tensor.
 
     Returns ``projectors`` (n, 3, 3) (tangent plane, ridge direction or zero, see the
     module docstring) and ``feature`` (n,) int8: 0 flat, 1 ridge, 2 corner.
+    ``area_vectors``: ``face_normals(vertices, faces)`` if already computed.
     """
     n = len(vertices)
-    area_vectors = face_normals(vertices, faces)
+    area_vectors = face_normals(vertices, faces) if area_vectors is None else area_vectors
     doubled = np.linalg.norm(area_vectors, axis=1)
     unit = _unit(area_vectors)
     outer = (unit[:, :, None] * unit[:, None, :]).reshape(-1, 9) * doubled[:, None]
@@ -394,9 +390,7 @@ def _undo_crossings(
     Only pairs of faces whose centroids are at most twice the largest centroid-to-corner
     distance (at the start) apart are tested: faces farther apart cannot meet."""
     current = current.copy()
-    corners = current[faces]
-    centre = corners.mean(axis=1)
-    reach = 2.0 * float(np.linalg.norm(corners - centre[:, None], axis=2).max())
+    reach = 2.0 * _k.largest_corner_distance(current, faces)
     near = moved[faces].any(axis=1)
     if not near.any():
         return current
@@ -467,7 +461,8 @@ def relax_surface(
             relax_max_move_mm=0.0,
         )
         return reference.copy(), info
-    projectors, feature = motion_projectors(reference, faces, params.feature_angle_deg)
+    area_vectors = face_normals(reference, faces)
+    projectors, feature = motion_projectors(reference, faces, params.feature_angle_deg, area_vectors)
     line, line_neighbours = border_lines(faces, kind)
     on_line = line & (line_neighbours[:, 0] >= 0)
     held = fixed | (line & ~on_line) | (feature == 2)
@@ -477,7 +472,7 @@ def relax_surface(
     line_index = np.flatnonzero(sliding)
     moving = free | sliding
     # reference surface normal at each face: the mean of its corners' vertex normals
-    reference_vertex_normals = _unit(_per_vertex(faces, face_normals(reference, faces), n))
+    reference_vertex_normals = _unit(_per_vertex(faces, area_vectors, n))
     reference_normals = _unit(reference_vertex_normals[faces].sum(axis=1))
     raw_normals = (
         np.zeros((0, 3))
@@ -510,7 +505,7 @@ def relax_surface(
         *_incidence(faces, n),
         np.ascontiguousarray(reference_normals),
         np.ascontiguousarray(raw_normals, dtype=np.float64),
-        _unit(face_normals(reference, own_faces)),
+        _unit(area_vectors),
         reference_vertex_normals,
         guard,
     )
