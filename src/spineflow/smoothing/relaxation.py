@@ -48,7 +48,6 @@ import numpy as np
 
 from ..geometry._open3d import open3d
 from ..geometry.measures import face_normals
-from . import _relax_kernels as _k
 
 # A face counts as turned over when its unit normal makes an angle of more than about
 # 84 degrees with the reference normal there (cosine below this value).
@@ -113,6 +112,14 @@ class RelaxParams:
         )
 
 
+def _kernels():
+    """The compiled steps (:mod:`spineflow.smoothing._relax_kernels`), imported on first use:
+    numba stays out of the jobs that only read the configuration."""
+    from . import _relax_kernels
+
+    return _relax_kernels
+
+
 def _unit(vectors: np.ndarray) -> np.ndarray:
     length = np.linalg.norm(vectors, axis=-1, keepdims=True)
     return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
@@ -122,7 +129,7 @@ def _per_vertex(faces: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """Sum of per-face ``values`` (m,) or (m, k) over each vertex's faces, (n,) or (n, k)
     (as ``np.bincount`` over ``faces.ravel()`` adds them)."""
     columns = np.ascontiguousarray(values, dtype=np.float64).reshape(len(faces), -1)
-    sums = _k.per_vertex_sums(np.ascontiguousarray(faces, dtype=np.int64), columns, n)
+    sums = _kernels().per_vertex_sums(np.ascontiguousarray(faces, dtype=np.int64), columns, n)
     return sums[:, 0] if values.ndim == 1 else sums
 
 
@@ -261,7 +268,7 @@ class _Surface:
         self.normals = np.empty((m, 3))
         self.turned = np.empty(m, dtype=np.uint8)
         self.sines = np.empty(m)
-        _k.face_states(
+        _kernels().face_states(
             vertices,
             self.faces,
             self.reference_normals,
@@ -276,7 +283,7 @@ class _Surface:
 
     def remeasure(self, vertices: np.ndarray, changed: np.ndarray) -> np.ndarray:
         """Update the state of the faces at the ``changed`` vertices; returns those faces."""
-        check = _k.faces_at_states(
+        check = _kernels().faces_at_states(
             vertices,
             self.faces,
             changed,
@@ -319,19 +326,19 @@ def _iterate(
     new vertices (n, 3) and leaves ``surface``'s face state at them. ``projectors``
     (n, 3, 3): the directions each free vertex may take; ``moving`` (n,) bool: the vertices
     this step may move."""
-    s = surface
+    s, kernels = surface, _kernels()
     turned_before = s.turned.copy()
-    floor = _k.vertex_floor(s.angles, s.indptr, s.face_of, params.guard_angle_deg)
-    guard_before = _k.guard_turned(current, *s.guard)
+    floor = kernels.vertex_floor(s.angles, s.indptr, s.face_of, params.guard_angle_deg)
+    guard_before = kernels.guard_turned(current, *s.guard)
     proposal = current.copy()
     if len(free_index):
-        query = _k.free_queries(
+        query = kernels.free_queries(
             current, s.faces, s.normals, s.indptr, s.face_of, free_index, projectors, params.step
         )
         answer = s.scene.compute_closest_points(open3d().core.Tensor(query))
         # a closest point on another sheet of the surface (the far side of a thin process,
         # a neighbouring wall) faces away from the vertex: such a vertex stays put
-        _k.land_free(
+        kernels.land_free(
             proposal,
             current,
             free_index,
@@ -341,7 +348,7 @@ def _iterate(
             s.vertex_normals,
         )
     if len(line_index):
-        _k.line_moves(
+        kernels.line_moves(
             proposal,
             current,
             reference,
@@ -358,7 +365,7 @@ def _iterate(
         check = s.remeasure(proposal, changed)
         if not len(check):
             break
-        changed = _k.revert_round(
+        changed = kernels.revert_round(
             proposal,
             current,
             s.faces,
@@ -389,13 +396,14 @@ def _undo_crossings(
 
     Only pairs of faces whose centroids are at most twice the largest centroid-to-corner
     distance (at the start) apart are tested: faces farther apart cannot meet."""
+    kernels = _kernels()
     current = current.copy()
-    reach = 2.0 * _k.largest_corner_distance(current, faces)
+    reach = 2.0 * kernels.largest_corner_distance(current, faces)
     near = moved[faces].any(axis=1)
     if not near.any():
         return current
     for _ in range(rounds):
-        crossing = _k.crossing_faces(current, faces, near, reach)
+        crossing = kernels.crossing_faces(current, faces, near, reach)
         if not crossing.any():
             break
         reset = np.unique(faces[crossing])
