@@ -326,18 +326,18 @@ def box_slab_least_squares(
     z, momentum = y.copy(), 1.0
     tolerance_scaled = tolerance * scale
     iterations = max_iterations + 1
+    compiled = _solver_kernels()
     for iteration in range(1, max_iterations + 1):
-        descent = stepped @ z
-        descent -= step_rhs
-        np.subtract(z, descent, out=descent)
-        updated, multiplier = _box_slab_projection(descent, box, gradient, limit, multiplier)
-        change = np.subtract(updated, y, out=y)  # y is replaced by updated below
-        if (z - updated) @ change > 0:  # the objective would rise: restart the momentum
+        # descent = z - (stepped @ z - step_rhs), and its clip to the box
+        descent, clipped = compiled.descend(stepped @ z, z, step_rhs, box)
+        updated, multiplier = _box_slab_projection(descent, box, gradient, limit, multiplier, clipped)
+        away = compiled.change_from(updated, y, z)  # y becomes the change; replaced by updated below
+        change = y
+        if away @ change > 0:  # the objective would rise: restart the momentum
             momentum = 1.0
         next_momentum = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * momentum**2))
-        np.multiply(change, (momentum - 1.0) / next_momentum, out=z)
-        z += updated
-        if iteration % 4 == 0 and np.all(np.abs(change) <= tolerance_scaled):
+        small = compiled.extrapolate(change, (momentum - 1.0) / next_momentum, updated, z, tolerance_scaled)
+        if iteration % 4 == 0 and small:
             iterations = iteration
             y = updated
             break
@@ -345,17 +345,32 @@ def box_slab_least_squares(
     return y / scale, iterations
 
 
+def _solver_kernels():
+    """The solver's compiled steps (:mod:`spineflow.smoothing._solver_kernels`), imported on
+    first use."""
+    from . import _solver_kernels
+
+    return _solver_kernels
+
+
 def _box_slab_projection(
-    point: np.ndarray, box: np.ndarray, gradient: np.ndarray | None, limit: float, multiplier: float = 0.0
+    point: np.ndarray,
+    box: np.ndarray,
+    gradient: np.ndarray | None,
+    limit: float,
+    multiplier: float = 0.0,
+    clipped: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """Nearest point to ``point`` (k,) with ``|y| <= box`` and ``|gradient . y| <= limit``.
 
     ``y = clip(point - lambda gradient, -box, box)`` with the multiplier ``lambda`` found
     by safeguarded Newton steps on the monotone piecewise-linear ``gradient . y``,
     starting from ``multiplier`` (the previous iteration's). Returns ``y`` and ``lambda``.
+    ``clipped``: ``clip(point, -box, box)`` if already computed.
     """
-    clipped = np.minimum(point, box)
-    np.maximum(clipped, -box, out=clipped)
+    if clipped is None:
+        clipped = np.minimum(point, box)
+        np.maximum(clipped, -box, out=clipped)
     if gradient is None:
         return clipped, 0.0
     value = float(gradient @ clipped)
@@ -365,8 +380,8 @@ def _box_slab_projection(
     low, high = (0.0, np.inf) if value > target else (-np.inf, 0.0)
     lam = multiplier if low < multiplier < high else 0.0
     for _ in range(100):
-        shifted = point - lam * gradient
-        clipped = np.maximum(np.minimum(shifted, box), -box)
+        # shifted = point - lam gradient, clipped to the box; the gradient where not clipped
+        shifted, clipped, free_gradient = _solver_kernels().slab_step(point, gradient, box, lam)
         excess = float(gradient @ clipped) - target
         if abs(excess) <= 1e-10 * max(abs(target), 1e-9):
             break
@@ -374,8 +389,7 @@ def _box_slab_projection(
             low = lam
         else:
             high = lam
-        free = np.abs(shifted) < box
-        slope = float(gradient[free] @ gradient[free])
+        slope = float(free_gradient @ free_gradient)
         newton = lam + excess / slope if slope > 0 else np.nan
         if low < newton < high:
             lam = newton
