@@ -185,48 +185,59 @@ def revert_round(
     ``check`` faces whose smallest angle fell below their ``floor``, and the own-surface corners
     of newly turned guard triangles, as far as they moved (``proposal`` differs from
     ``current``), are put back to ``current``. Returns them (each once, in no particular
-    order). ``vertex_mark`` (n,) bool scratch, False on entry and exit."""
+    order). ``vertex_mark`` (n,) uint8 scratch, 0 on entry and exit (1: reverted, 2: looked at
+    and kept)."""
     n = len(current)
-    candidates = np.empty(3 * len(check) + 3 * len(guard_faces), dtype=np.int64)
+    seen = np.empty(3 * len(check) + 3 * len(guard_faces), dtype=np.int64)
     count = 0
     for f in check:
         newly = (turned[f] & ~turned_before[f]) != 0
         for k in range(3):
             i = faces[f, k]
-            if vertex_mark[i]:
+            if vertex_mark[i] == 1 or (vertex_mark[i] == 2 and not newly):
                 continue
+            if (
+                proposal[i, 0] == current[i, 0]
+                and proposal[i, 1] == current[i, 1]
+                and proposal[i, 2] == current[i, 2]
+            ):
+                continue  # did not move: nothing to put back
             hit = newly
             if not hit:
                 low = np.inf
                 for p in range(indptr[i], indptr[i + 1]):
                     low = min(low, angles[face_of[p]])
                 hit = low < floor[i]
-            if hit:
-                vertex_mark[i] = True
-                candidates[count] = i
+            if vertex_mark[i] == 0:
+                seen[count] = i
                 count += 1
+            vertex_mark[i] = 1 if hit else 2
     for g in range(len(guard_faces)):
         if guard_before[g]:
             continue
         if _guard_turned_one(proposal, guard_faces, guard_points, guard_normals, g):
             for k in range(3):
                 i = guard_faces[g, k]
-                if i < n and not vertex_mark[i]:
-                    vertex_mark[i] = True
-                    candidates[count] = i
+                if i >= n or vertex_mark[i] == 1:
+                    continue
+                if (
+                    proposal[i, 0] == current[i, 0]
+                    and proposal[i, 1] == current[i, 1]
+                    and proposal[i, 2] == current[i, 2]
+                ):
+                    continue
+                if vertex_mark[i] == 0:
+                    seen[count] = i
                     count += 1
+                vertex_mark[i] = 1
     reverted = np.empty(count, dtype=np.int64)
     kept = 0
     for q in range(count):
-        i = candidates[q]
-        vertex_mark[i] = False
-        if (
-            proposal[i, 0] != current[i, 0]
-            or proposal[i, 1] != current[i, 1]
-            or proposal[i, 2] != current[i, 2]
-        ):
+        i = seen[q]
+        if vertex_mark[i] == 1:
             reverted[kept] = i
             kept += 1
+        vertex_mark[i] = 0
     reverted = reverted[:kept]
     for i in reverted:
         for axis in range(3):

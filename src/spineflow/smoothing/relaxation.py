@@ -259,7 +259,7 @@ class _Surface:
     sines: np.ndarray = None  # (m,) smallest-angle sines
     angles: np.ndarray = None  # (m,) smallest angles, degrees
     face_mark: np.ndarray = None  # (m,) bool scratch of the kernels
-    vertex_mark: np.ndarray = None  # (n,) bool scratch of the kernels
+    vertex_mark: np.ndarray = None  # (n,) uint8 scratch of the kernels
     reverted: int = 0
 
     def measure(self, vertices: np.ndarray) -> None:
@@ -279,7 +279,7 @@ class _Surface:
         )
         self.angles = _angles(self.sines)
         self.face_mark = np.zeros(m, dtype=bool)
-        self.vertex_mark = np.zeros(len(vertices), dtype=bool)
+        self.vertex_mark = np.zeros(len(vertices), dtype=np.uint8)
 
     def remeasure(self, vertices: np.ndarray, changed: np.ndarray) -> np.ndarray:
         """Update the state of the faces at the ``changed`` vertices; returns those faces."""
