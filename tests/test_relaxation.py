@@ -353,3 +353,82 @@ def test_no_face_crosses_another_after_relaxation():
     structures, _ = smoothed_structures(make_spine_phantom(**spec).label_map())
     for name, (_, mesh) in structures.items():
         assert self_intersecting_faces(mesh.vertices, mesh.faces) == 0, name
+
+
+def _numpy_face_state(vertices, faces, reference_normals, raw_normals):
+    """The vectorised numpy face state the compiled relaxation replaced (area vectors,
+    turned bits, smallest angles)."""
+    from spineflow.geometry.measures import face_normals
+
+    normals = face_normals(vertices, faces)
+    length = np.linalg.norm(normals, axis=1)
+    turned = (np.einsum("ij,ij->i", normals, reference_normals) <= 0.1 * length).astype(np.uint8)
+    turned |= (np.einsum("ij,ij->i", normals, raw_normals) <= 0).astype(np.uint8) << 1
+    return normals, turned, smallest_angles(vertices, faces, normals)
+
+
+def test_compiled_relaxation_steps_equal_the_numpy_expressions_bit_for_bit():
+    from spineflow.geometry._kernels import einsum_order_matches
+    from spineflow.smoothing import _relax_kernels as kernels
+    from spineflow.smoothing.relaxation import _angles, _incidence, _per_vertex, _unit
+
+    if not einsum_order_matches():
+        pytest.skip("this numpy's einsum adds in another order than the kernels")
+    rng = np.random.default_rng(12)
+    mesh = mask_surface(rng.random((14, 12, 10)) > 0.45, np.diag([1.0, 0.9, 1.3, 1.0]))
+    vertices = mesh.vertices + rng.normal(0.0, 0.05, mesh.vertices.shape)
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    n, m = len(vertices), len(faces)
+    reference_normals = _unit(rng.normal(size=(m, 3)))
+    raw_normals = rng.normal(size=(m, 3))
+    normals, turned, sines = np.empty((m, 3)), np.empty(m, dtype=np.uint8), np.empty(m)
+    kernels.face_states(vertices, faces, reference_normals, raw_normals, normals, turned, sines)
+    expected = _numpy_face_state(vertices, faces, reference_normals, raw_normals)
+    for got, want in zip((normals, turned, _angles(sines)), expected):
+        np.testing.assert_array_equal(got, want)
+    # per-vertex sums in np.bincount's order
+    values = rng.normal(size=(m, 4))
+    corners = faces.ravel()
+    for k in range(4):
+        np.testing.assert_array_equal(
+            _per_vertex(faces, values, n)[:, k],
+            np.bincount(corners, weights=np.repeat(values[:, k], 3), minlength=n),
+        )
+    # the free step: area-weighted centroid, projected move, float32 query points
+    indptr, face_of = _incidence(faces, n)
+    free_index = np.flatnonzero(rng.random(n) < 0.7)
+    projectors = rng.normal(size=(n, 3, 3))
+    area = np.linalg.norm(normals, axis=1)
+    weight = np.bincount(corners, weights=np.repeat(area, 3), minlength=n)
+    centroid = vertices[faces].mean(axis=1) * area[:, None]
+    target = np.column_stack(
+        [np.bincount(corners, weights=np.repeat(centroid[:, k], 3), minlength=n) for k in range(3)]
+    )
+    target = np.divide(target, weight[:, None], out=vertices.copy(), where=weight[:, None] > 0)
+    move = np.einsum("ijk,ik->ij", projectors[free_index], 0.8 * (target[free_index] - vertices[free_index]))
+    np.testing.assert_array_equal(
+        kernels.free_queries(vertices, faces, normals, indptr, face_of, free_index, projectors, 0.8),
+        (vertices[free_index] + move).astype(np.float32),
+    )
+
+
+def test_compiled_fairing_clip_equals_numpy_minimum_maximum_bit_for_bit():
+    from spineflow.smoothing import _solver_kernels as kernels
+
+    rng = np.random.default_rng(3)
+    point = np.concatenate([rng.normal(size=200), [0.0, -0.0, 0.5, -0.5, np.nan, 1.0, -1.0] * 3])
+    box = np.concatenate([np.abs(rng.normal(size=200)), np.repeat([0.0, 0.0, 1.0], 7)])
+    product = rng.normal(size=len(point))
+    z = rng.normal(size=len(point))
+    descent = z - (product - 0.0)
+    expected = np.maximum(np.minimum(descent, box), -box)
+    got_descent, got_clipped = kernels.descend(product.copy(), z, np.zeros(len(z)), box)
+    np.testing.assert_array_equal(got_descent.view(np.uint64), descent.view(np.uint64))
+    np.testing.assert_array_equal(got_clipped.view(np.uint64), expected.view(np.uint64))
+    shifted, clipped, free = kernels.slab_step(point, product, box, 0.3)
+    want = point - 0.3 * product
+    np.testing.assert_array_equal(shifted.view(np.uint64), want.view(np.uint64))
+    np.testing.assert_array_equal(
+        clipped.view(np.uint64), np.maximum(np.minimum(want, box), -box).view(np.uint64)
+    )
+    np.testing.assert_array_equal(free, product[np.abs(want) < box])
