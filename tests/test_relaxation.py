@@ -432,3 +432,25 @@ def test_compiled_fairing_clip_equals_numpy_minimum_maximum_bit_for_bit():
         clipped.view(np.uint64), np.maximum(np.minimum(want, box), -box).view(np.uint64)
     )
     np.testing.assert_array_equal(free, product[np.abs(want) < box])
+
+
+def test_compiled_crossing_search_finds_the_pairs_the_exact_test_finds():
+    from spineflow.geometry.intersection import faces_intersect
+    from spineflow.smoothing import _relax_kernels as kernels
+
+    rng = np.random.default_rng(8)
+    mesh = mask_surface(rng.random((8, 7, 6)) > 0.4, np.eye(4))
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    vertices = mesh.vertices + rng.normal(0.0, 0.3, mesh.vertices.shape)
+    near = rng.random(len(faces)) < 0.5
+    reach = 2.0 * kernels.largest_corner_distance(vertices, faces)
+    centre = vertices[faces].mean(axis=1)
+    first, second = np.triu_indices(len(faces), 1)
+    close = np.linalg.norm(centre[first] - centre[second], axis=1) <= reach
+    tested = close & (near[first] | near[second])
+    first, second = first[tested], second[tested]
+    crossing = faces_intersect(vertices, faces, first, second)
+    expected = np.zeros(len(faces), dtype=bool)
+    expected[first[crossing]] = expected[second[crossing]] = True
+    assert expected.any()
+    np.testing.assert_array_equal(kernels.crossing_faces(vertices, faces, near, reach), expected)

@@ -409,7 +409,7 @@ def _edges_cross(vertices, faces, one, other):
 
 
 @numba.njit(cache=True, nogil=True)
-def faces_cross(vertices, faces, f, g):
+def _faces_cross(vertices, faces, f, g):
     """``spineflow.geometry.intersection.faces_intersect`` for one pair of faces."""
     return _edges_cross(vertices, faces, f, g) or _edges_cross(vertices, faces, g, f)
 
@@ -437,7 +437,7 @@ def crossing_faces(vertices, faces, near, reach):
     """(m,) bool: faces that cross another face whose centroid is within ``reach`` (mm) of
     theirs, where one of the two is a ``near`` (m,) bool face (the pairs
     ``relaxation._undo_crossings`` tested with a k-d tree, here from a grid of cells of
-    edge ``reach``)."""
+    edge ``reach`` or more)."""
     m = len(faces)
     centre = np.empty((m, 3))
     for f in range(m):
@@ -448,36 +448,52 @@ def crossing_faces(vertices, faces, near, reach):
     crossing = np.zeros(m, dtype=np.bool_)
     if m == 0 or not reach > 0:
         return crossing
-    low = np.empty(3)
-    shape = np.empty(3, dtype=np.int64)
-    for axis in range(3):
-        low[axis] = np.inf
-        high = -np.inf
-        for f in range(m):
-            low[axis] = min(low[axis], centre[f, axis])
-            high = max(high, centre[f, axis])
-        shape[axis] = min(int((high - low[axis]) / reach) + 1, 1024)
-    cell = np.empty((m, 3), dtype=np.int64)
-    key = np.empty(m, dtype=np.int64)
+    finite = np.empty(m, dtype=np.bool_)
+    low = np.full(3, np.inf)
+    high = np.full(3, -np.inf)
     for f in range(m):
+        finite[f] = np.isfinite(centre[f, 0]) and np.isfinite(centre[f, 1]) and np.isfinite(centre[f, 2])
+        if finite[f]:  # a face with a non-finite corner crosses nothing
+            for axis in range(3):
+                low[axis] = min(low[axis], centre[f, axis])
+                high[axis] = max(high[axis], centre[f, axis])
+    # cells of edge >= reach (a pair within reach lies in neighbouring cells), at most ~8 m
+    size = reach
+    shape = np.empty(3, dtype=np.int64)
+    while True:
+        cells = 1.0
         for axis in range(3):
-            cell[f, axis] = min(int((centre[f, axis] - low[axis]) / reach), shape[axis] - 1)
-        key[f] = (cell[f, 0] * shape[1] + cell[f, 1]) * shape[2] + cell[f, 2]
-    order = np.argsort(key)
-    sorted_key = key[order]
+            shape[axis] = int((high[axis] - low[axis]) / size) + 1 if high[axis] >= low[axis] else 1
+            cells *= shape[axis]
+        if cells <= 8.0 * m + 64:
+            break
+        size *= 2.0
+    cell = np.zeros((m, 3), dtype=np.int64)
+    start = np.zeros(shape[0] * shape[1] * shape[2] + 1, dtype=np.int64)
+    for f in range(m):
+        if finite[f]:
+            for axis in range(3):
+                cell[f, axis] = min(int((centre[f, axis] - low[axis]) / size), shape[axis] - 1)
+            start[(cell[f, 0] * shape[1] + cell[f, 1]) * shape[2] + cell[f, 2] + 1] += 1
+    for k in range(len(start) - 1):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    members = np.empty(start[-1], dtype=np.int64)
+    for f in range(m):
+        if finite[f]:
+            k = (cell[f, 0] * shape[1] + cell[f, 1]) * shape[2] + cell[f, 2]
+            members[fill[k]] = f
+            fill[k] += 1
     reach2 = reach * reach
     for f in range(m):
-        if not near[f]:
+        if not near[f] or not finite[f]:
             continue
         for ix in range(max(cell[f, 0] - 1, 0), min(cell[f, 0] + 2, shape[0])):
             for iy in range(max(cell[f, 1] - 1, 0), min(cell[f, 1] + 2, shape[1])):
                 for iz in range(max(cell[f, 2] - 1, 0), min(cell[f, 2] + 2, shape[2])):
                     k = (ix * shape[1] + iy) * shape[2] + iz
-                    start = np.searchsorted(sorted_key, k)
-                    for p in range(start, m):
-                        if sorted_key[p] != k:
-                            break
-                        g = order[p]
+                    for p in range(start[k], start[k + 1]):
+                        g = members[p]
                         if g == f or (near[g] and g < f):
                             continue  # a near pair is tested once, from its smaller face
                         dx = centre[g, 0] - centre[f, 0]
@@ -485,7 +501,7 @@ def crossing_faces(vertices, faces, near, reach):
                         dz = centre[g, 2] - centre[f, 2]
                         if (dx * dx + dy * dy) + dz * dz > reach2:
                             continue
-                        if faces_cross(vertices, faces, f, g):
+                        if _faces_cross(vertices, faces, f, g):
                             crossing[f] = True
                             crossing[g] = True
     return crossing
