@@ -372,6 +372,9 @@ def test_compiled_relaxation_steps_equal_the_numpy_expressions_bit_for_bit():
     from spineflow.smoothing import _relax_kernels as kernels
     from spineflow.smoothing.relaxation import _angles, _incidence, _per_vertex, _unit
 
+    from spineflow.smoothing.relaxation import TURNED_COSINE
+
+    assert kernels.TURNED_COSINE == TURNED_COSINE
     if not einsum_order_matches():
         pytest.skip("this numpy's einsum adds in another order than the kernels")
     rng = np.random.default_rng(12)

@@ -29,7 +29,7 @@ from ..geometry import _kernels  # noqa: F401  (chooses numba's cache folder bef
 
 import numba  # noqa: E402
 
-TURNED_COSINE = 0.1  # see spineflow.smoothing.relaxation.TURNED_COSINE
+TURNED_COSINE = 0.1  # spineflow.smoothing.relaxation.TURNED_COSINE (a constant here: numba caches it)
 
 
 @numba.njit(cache=True, nogil=True)

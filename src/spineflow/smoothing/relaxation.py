@@ -34,6 +34,10 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
    too close cannot be separated along the ridge alone. A freed vertex can fold its faces
    over a crease: rescue moves whose faces cross another face of the surface are undone.
 
+The steps run compiled (:mod:`spineflow.smoothing._relax_kernels`, numba), each face's state
+kept from one step to the next and measured again only where a corner moved; they compute
+the numbers the vectorised numpy steps did, bit for bit.
+
 Vertices with ``fixed`` set are bit-identical on output (the disc's shared contact
 vertices, which are the vertebra's already relaxed nodes). Vertex order and faces never
 change: relaxed vertex ``i`` is input vertex ``i``.
@@ -50,7 +54,8 @@ from ..geometry._open3d import open3d
 from ..geometry.measures import face_normals
 
 # A face counts as turned over when its unit normal makes an angle of more than about
-# 84 degrees with the reference normal there (cosine below this value).
+# 84 degrees with the reference normal there (cosine below this value). The compiled steps
+# hold their own copy (spineflow.smoothing._relax_kernels.TURNED_COSINE; a test checks both).
 TURNED_COSINE = 0.1
 
 
