@@ -244,7 +244,10 @@ def optimise_tets(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.n
     mesh.set_triangles(np.ascontiguousarray(faces, dtype=np.int32))
     mesh.set_required_triangles(np.arange(len(faces), dtype=np.int32))
     mesh["metric"] = (OPTIMISE_SIZE_FACTOR * mean_edge_length_mm(nodes, tets)).reshape(-1, 1)
-    info = mesh.remesh(nosurf=True, hgrad=-1.0, verbose=-1)
+    try:
+        info = mesh.remesh(nosurf=True, hgrad=-1.0, verbose=-1)
+    except RuntimeError:  # mmgpy raises when MMG3D gives up
+        return nodes, tets
     if info.get("return_code", 0) != 0:
         return nodes, tets
     out_nodes = np.asarray(mesh.get_vertices(), dtype=np.float64)
@@ -306,8 +309,9 @@ def tetrahedralise(
     ``order`` 1 gives C3D4, 2 gives C3D10 (midside nodes shared along common edges).
     ``peel_below_deg``: remove surface slivers below this dihedral angle from the free
     surfaces (:func:`peel_surface_slivers`; None keeps TetGen's tets). ``optimise``: then
-    remove slivers with MMG3D inside each structure, its surface kept (:func:`optimise_tets`). Surface nodes
-    keep their global ids 0..N_surface-1; interior nodes follow.
+    remove slivers with MMG3D inside each structure, its surface kept
+    (:func:`optimise_tets`). Surface nodes keep their global ids 0..N_surface-1; interior
+    nodes follow.
     """
     contact = _contact_keys(assembly) if peel_below_deg else {}
     if order not in (1, 2):
