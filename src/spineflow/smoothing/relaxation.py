@@ -204,14 +204,6 @@ def border_lines(faces: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.nd
     return line, neighbours
 
 
-def _closest_on_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(k, 3) closest points of ``points`` (k, 3) on the segments ``a``-``b`` (k, 3)."""
-    ab = b - a
-    length2 = np.einsum("ij,ij->i", ab, ab)
-    t = np.einsum("ij,ij->i", points - a, ab) / np.maximum(length2, 1e-300)
-    return a + np.clip(t, 0.0, 1.0)[:, None] * ab
-
-
 def smallest_angles(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """(m,) smallest corner angle of each face, degrees (0 for a degenerate face).
 
