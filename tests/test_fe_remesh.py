@@ -20,7 +20,13 @@ from spineflow.fe.remesh import (
 )
 from spineflow.fe.segments import segment_meshes, segment_name
 from spineflow.fe.stage import build_model, fe_settings, fe_subject
-from spineflow.fe.tetra import boundary_faces, optimise_tets, signed_volumes, tetrahedralise_structure
+from spineflow.fe.tetra import (
+    boundary_faces,
+    optimise_structures,
+    optimise_tets,
+    signed_volumes,
+    tetrahedralise_structure,
+)
 from spineflow.geometry.distance import SurfaceIndex, surface_distance
 from spineflow.pipeline import mesh_subject, read_meshes, smooth_subject
 from spineflow.smoothing.relaxation import smallest_angles
@@ -256,20 +262,57 @@ def test_default_model_meets_the_tet_quality_targets(lumbar):
         assert ((below_5 < 0.001) and (below_10 < 0.01)) == meets, (optimise, below_5, below_10)
 
 
-def test_optimised_tets_keep_the_surface_bit_identical(lumbar):
+def test_optimised_tets_keep_every_surface_bit_identical(lumbar):
+    # one MMG3D run for a vertebra, its disc and the next vertebra, whose surfaces share
+    # coordinates at the contacts: each keeps its own surface and loses slivers
     _, surfaces = lumbar
-    surface = surfaces["vertebra-23"]
-    nodes, tets = tetrahedralise_structure(surface.vertices, surface.faces, "vertebra-23")
-    new_nodes, new_tets = optimise_tets(nodes, tets)
-    n = len(surface.vertices)
-    assert np.array_equal(new_nodes[:n], nodes[:n])
+    names = ["vertebra-23", "disc-123", "vertebra-24"]
+    inputs = [tetrahedralise_structure(surfaces[n].vertices, surfaces[n].faces, n) for n in names]
+    outputs = optimise_structures(inputs)
+    assert len(outputs) == len(names)
     key = lambda f: set(map(tuple, np.sort(f, axis=1).tolist()))  # noqa: E731
-    assert key(boundary_faces(new_tets)) == key(surface.faces)
-    assert np.all(signed_volumes(new_nodes, new_tets) > 0)
-    before, after = min_dihedral_deg(nodes, tets), min_dihedral_deg(new_nodes, new_tets)
-    assert np.count_nonzero(after < 5.0) < 0.5 * np.count_nonzero(before < 5.0), (
-        np.count_nonzero(before < 5.0),
-        np.count_nonzero(after < 5.0),
+    for name, (nodes, tets), (new_nodes, new_tets) in zip(names, inputs, outputs):
+        n = len(surfaces[name].vertices)
+        assert np.array_equal(new_nodes[:n], nodes[:n]), name
+        assert key(boundary_faces(new_tets)) == key(surfaces[name].faces), name
+        assert np.all(signed_volumes(new_nodes, new_tets) > 0), name
+        before, after = min_dihedral_deg(nodes, tets), min_dihedral_deg(new_nodes, new_tets)
+        assert np.count_nonzero(after < 5.0) < 0.5 * np.count_nonzero(before < 5.0), (
+            name,
+            np.count_nonzero(before < 5.0),
+            np.count_nonzero(after < 5.0),
+        )
+        # same volume: the surface is the same closed surface
+        volume_before, volume_after = (
+            signed_volumes(nodes, tets).sum(),
+            signed_volumes(new_nodes, new_tets).sum(),
+        )
+        assert np.isclose(volume_after, volume_before, rtol=1e-9), name
+    # one structure alone gets the same treatment
+    alone_nodes, alone_tets = optimise_tets(*inputs[0])
+    assert np.array_equal(
+        alone_nodes[: len(surfaces[names[0]].vertices)], inputs[0][0][: len(surfaces[names[0]].vertices)]
     )
-    # same volume: the surface is the same closed surface
-    assert np.isclose(signed_volumes(new_nodes, new_tets).sum(), signed_volumes(nodes, tets).sum(), rtol=1e-9)
+    assert key(boundary_faces(alone_tets)) == key(surfaces[names[0]].faces)
+
+
+def test_a_failed_joint_mmg3d_run_optimises_each_structure_alone(lumbar, monkeypatch):
+    from mmgpy._mmgpy import MmgMesh3D
+
+    _, surfaces = lumbar
+    names = ["vertebra-23", "disc-123"]
+    inputs = [tetrahedralise_structure(surfaces[n].vertices, surfaces[n].faces, n) for n in names]
+    alone = [optimise_tets(*structure) for structure in inputs]
+    real_remesh, calls = MmgMesh3D.remesh, []
+
+    def fail_first(self, *args, **kwargs):
+        calls.append(len(calls))
+        if len(calls) == 1:
+            raise RuntimeError("Remeshing failed in MMG3D_mmg3dlib")
+        return real_remesh(self, *args, **kwargs)
+
+    monkeypatch.setattr(MmgMesh3D, "remesh", fail_first)
+    outputs = optimise_structures(inputs)
+    assert len(calls) == 1 + len(names)  # the joint run, then one run per structure
+    for (nodes, tets), (new_nodes, new_tets) in zip(alone, outputs):
+        assert np.array_equal(new_nodes, nodes) and np.array_equal(new_tets, tets)

@@ -205,57 +205,94 @@ OPTIMISE_SIZE_FACTOR = 1.3
 
 def mean_edge_length_mm(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(k,) mean length (mm) of the tet edges at each node of ``tets`` (t, 4); 0 if unused."""
-    edges = np.unique(np.sort(np.concatenate([tets[:, list(e)] for e in C3D10_EDGES]), axis=1), axis=0)
+    keys = np.unique(_edge_key(np.concatenate([tets[:, list(e)] for e in C3D10_EDGES])))
+    edges = np.column_stack([keys >> 32, keys & 0xFFFFFFFF])
     lengths = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
     total = np.bincount(edges[:, 0], lengths, len(nodes)) + np.bincount(edges[:, 1], lengths, len(nodes))
     return total / np.maximum(np.bincount(edges.ravel(), minlength=len(nodes)), 1)
 
 
 def optimise_tets(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Remove slivers from one structure's tets with MMG3D, its surface kept exactly.
+    """Remove slivers from one structure's tets with MMG3D, its surface kept exactly
+    (:func:`optimise_structures` of one structure; see there)."""
+    return optimise_structures([(nodes, tets)])[0]
 
-    MMG3D (MMG 5.8 through ``mmgpy``, LGPL-3.0) runs with ``nosurf`` (the structure's
+
+def optimise_structures(
+    structures: list[tuple[np.ndarray, np.ndarray]],
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Remove slivers from each structure's tets with MMG3D, every surface kept exactly.
+
+    MMG3D (MMG 5.8 through ``mmgpy``, LGPL-3.0) runs with ``nosurf`` (the structures'
     boundary triangles required) and a size map of :data:`OPTIMISE_SIZE_FACTOR` times
     the local edge length, so it swaps, moves, inserts and collapses interior nodes for
-    quality while the tet count stays about TetGen's. MMG rescales coordinates
-    internally: the surface nodes are matched back and get their input coordinates.
+    quality while the tet count stays about TetGen's. All structures go to one MMG3D run
+    as separate components (own nodes, tet reference = structure): MMG3D's fixed cost per
+    run (about 0.4 s: its allocation and analysis) is paid once, not per structure. MMG
+    rescales coordinates internally: each structure's surface nodes are matched back
+    within its own component and get their input coordinates.
 
     Parameters
     ----------
-    nodes : (k, 3) float64 world mm, the structure's surface nodes first (as TetGen's
-        output with ``Y``).
-    tets : (t, 4) int64 C3D4-oriented.
+    structures : per structure (nodes (k, 3) float64 world mm, the structure's surface
+        nodes first, as TetGen's output with ``Y``; tets (t, 4) int64 C3D4-oriented).
 
-    Returns (nodes (k', 3), tets (t', 4) int64 C3D4-oriented) with every surface node in
-    its row, bit-identical. The input is returned unchanged when MMG3D fails, changes the
-    surface, inverts a tet or leaves more tets below 5 or 10 degrees than there were.
+    Returns, per structure, (nodes (k', 3), tets (t', 4) int64 C3D4-oriented) with every
+    surface node in its row, bit-identical. A structure's input is returned unchanged when
+    MMG3D changed its surface, inverted one of its tets or left more of its tets below 5
+    or 10 degrees than there were; when the joint run fails, each structure is run alone.
     """
     from mmgpy._mmgpy import MmgMesh3D
+
+    faces = [boundary_faces(tets) for _, tets in structures]
+    offsets = np.cumsum([0] + [len(nodes) for nodes, _ in structures])
+    all_faces = np.concatenate([f + offset for f, offset in zip(faces, offsets)])
+    all_tets = np.concatenate([tets + offset for (_, tets), offset in zip(structures, offsets)])
+    refs = np.concatenate([np.full(len(tets), i + 1) for i, (_, tets) in enumerate(structures)])
+    mesh = MmgMesh3D()
+    mesh.set_mesh_size(vertices=int(offsets[-1]), tetrahedra=len(all_tets), triangles=len(all_faces))
+    all_nodes = np.concatenate([nodes for nodes, _ in structures])
+    mesh.set_vertices(np.ascontiguousarray(all_nodes, dtype=np.float64))
+    mesh.set_tetrahedra(np.ascontiguousarray(all_tets, dtype=np.int32), refs.astype(np.int32))
+    mesh.set_triangles(np.ascontiguousarray(all_faces, dtype=np.int32))
+    mesh.set_required_triangles(np.arange(len(all_faces), dtype=np.int32))
+    sizes = [OPTIMISE_SIZE_FACTOR * mean_edge_length_mm(nodes, tets) for nodes, tets in structures]
+    mesh["metric"] = np.concatenate(sizes).reshape(-1, 1)
+    try:
+        info = mesh.remesh(nosurf=True, hgrad=-1.0, verbose=-1)
+        failed = info.get("return_code", 0) != 0
+    except RuntimeError:  # mmgpy raises when MMG3D gives up
+        failed = True
+    if failed:
+        return structures if len(structures) == 1 else [optimise_tets(*structure) for structure in structures]
+    out_nodes = np.asarray(mesh.get_vertices(), dtype=np.float64)
+    out_tets, out_refs = (np.asarray(x, dtype=np.int64) for x in mesh.get_tetrahedra_with_refs())
+    result = []
+    for i, ((nodes, tets), own_faces) in enumerate(zip(structures, faces)):
+        mine = out_tets[out_refs == i + 1]
+        used, local = np.unique(mine, return_inverse=True)
+        candidate = _matched_back(nodes, tets, own_faces, out_nodes[used], local.reshape(-1, 4))
+        result.append(candidate if candidate is not None else (nodes, tets))
+    return result
+
+
+def _matched_back(
+    nodes: np.ndarray, tets: np.ndarray, faces: np.ndarray, out_nodes: np.ndarray, out_tets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """MMG3D's result for one structure (``out_nodes``, ``out_tets``) renumbered so that the
+    input's surface nodes come first with their input coordinates; None when the surface
+    changed, a tet is inverted or more tets are below 5 or 10 degrees than in ``tets``."""
     from scipy.spatial import cKDTree
 
     from .quality import min_dihedral_deg
 
-    faces = boundary_faces(tets)
     n_surface = int(faces.max()) + 1
-    mesh = MmgMesh3D()
-    mesh.set_mesh_size(vertices=len(nodes), tetrahedra=len(tets), triangles=len(faces))
-    mesh.set_vertices(np.ascontiguousarray(nodes, dtype=np.float64))
-    mesh.set_tetrahedra(np.ascontiguousarray(tets, dtype=np.int32))
-    mesh.set_triangles(np.ascontiguousarray(faces, dtype=np.int32))
-    mesh.set_required_triangles(np.arange(len(faces), dtype=np.int32))
-    mesh["metric"] = (OPTIMISE_SIZE_FACTOR * mean_edge_length_mm(nodes, tets)).reshape(-1, 1)
-    try:
-        info = mesh.remesh(nosurf=True, hgrad=-1.0, verbose=-1)
-    except RuntimeError:  # mmgpy raises when MMG3D gives up
-        return nodes, tets
-    if info.get("return_code", 0) != 0:
-        return nodes, tets
-    out_nodes = np.asarray(mesh.get_vertices(), dtype=np.float64)
-    out_tets = np.asarray(mesh.get_tetrahedra(), dtype=np.int64)
+    if len(out_tets) == 0 or len(out_nodes) < n_surface:
+        return None
     scale = float(np.ptp(nodes, axis=0).max())
     distance, found = cKDTree(out_nodes).query(nodes[:n_surface])
     if distance.max() > 1e-9 * scale or np.unique(found).size != n_surface:
-        return nodes, tets
+        return None
     order = np.concatenate([found, np.setdiff1d(np.arange(len(out_nodes)), found)])
     renumber = np.empty(len(out_nodes), dtype=np.int64)
     renumber[order] = np.arange(len(out_nodes))
@@ -266,10 +303,10 @@ def optimise_tets(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.n
     out_tets[flip] = out_tets[flip][:, [0, 2, 1, 3]]
     same_surface = np.array_equal(np.unique(_face_key(boundary_faces(out_tets))), np.unique(_face_key(faces)))
     if not same_surface or np.any(signed_volumes(out_nodes, out_tets) <= 0):
-        return nodes, tets
+        return None
     before, after = min_dihedral_deg(nodes, tets), min_dihedral_deg(out_nodes, out_tets)
     if any(np.count_nonzero(after < limit) > np.count_nonzero(before < limit) for limit in (5.0, 10.0)):
-        return nodes, tets
+        return None
     return out_nodes, out_tets
 
 
@@ -310,8 +347,8 @@ def tetrahedralise(
     ``peel_below_deg``: remove surface slivers below this dihedral angle from the free
     surfaces (:func:`peel_surface_slivers`; None keeps TetGen's tets). ``optimise``: then
     remove slivers with MMG3D inside each structure, its surface kept
-    (:func:`optimise_tets`). Surface nodes keep their global ids 0..N_surface-1; interior
-    nodes follow.
+    (:func:`optimise_structures`, one MMG3D run for all structures). Surface nodes keep
+    their global ids 0..N_surface-1; interior nodes follow.
     """
     contact = _contact_keys(assembly) if peel_below_deg else {}
     if order not in (1, 2):
@@ -319,12 +356,15 @@ def tetrahedralise(
     node_blocks = [assembly.points]
     count = len(assembly.points)
     elements, labels, names, surfaces = [], [], {}, {}
+    local = []
     for name, surface in assembly.structures.items():
         local_nodes, tets = tetrahedralise_structure(surface.vertices, surface.faces, name, switches)
         if peel_below_deg:
             tets, _ = peel_surface_slivers(local_nodes, tets, contact[name], peel_below_deg)
-        if optimise:
-            local_nodes, tets = optimise_tets(local_nodes, tets)
+        local.append((local_nodes, tets))
+    if optimise:
+        local = optimise_structures(local)
+    for (name, surface), (local_nodes, tets) in zip(assembly.structures.items(), local):
         mapping = np.concatenate([surface.nodes, count + np.arange(len(local_nodes) - len(surface.nodes))])
         node_blocks.append(local_nodes[len(surface.nodes) :])
         count += len(local_nodes) - len(surface.nodes)
