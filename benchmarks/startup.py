@@ -19,7 +19,9 @@ a small prepared subject (a two-level phantom, 1.5 mm) in-process. It records CP
   pandas, skimage, nibabel, scipy.ndimage, scipy.sparse the process had imported at the end.
 
 Medians over ``--repeats`` children. ``--compile`` adds rows for the numba kernels: a child
-with an empty ``NUMBA_CACHE_DIR`` (compiles and writes the cache) and one reading that cache.
+running :func:`spineflow.warm_up.compile_kernels` (QC kernels, and a two-vertebra phantom meshed
+and smoothed: fairing and relaxation kernels) with an empty ``NUMBA_CACHE_DIR`` (compiles and
+writes the cache), and the same reading that cache; the difference is the compile cost.
 """
 
 from __future__ import annotations
@@ -68,18 +70,13 @@ print(json.dumps({{"imports": imports, "first": times[0], "second": times[1], "h
 """
 
 COMPILE = r"""
-import resource, time
-import numpy as np
+import resource
 def cpu():
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
 start = cpu()
-from spineflow.qc import metrics
-from spineflow.qc.curvature import mean_curvature
-vertices = np.random.default_rng(0).random((12, 3))
-faces = np.array([[0, 1, 2], [3, 4, 5], [0, 3, 6], [6, 7, 8], [8, 9, 10], [9, 10, 11]])
-metrics.self_intersecting_faces(vertices, faces)
-mean_curvature(vertices, faces)
+from spineflow.warm_up import compile_kernels
+compile_kernels()
 print(cpu() - start)
 """
 

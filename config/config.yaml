@@ -229,7 +229,7 @@ fe:
     gradation: 1.3         # largest size ratio of adjacent edges
     min_size_mm: 0.3       # shortest edge (thin walls, curvature, repairs)
     thin_wall_factor: 1.0  # a vertex's size is at most this times its wall thickness or gap
-    ridge_angle_deg: 45.0  # edges sharper than this stay ridges
+    ridge_angle_deg: 80.0  # edges sharper than this (normals apart) stay ridges
     repair_rounds: 4       # rounds keeping the smoothed triangles around crossings
     repair_radius_mm: 3.0  # kept within this distance (x the round) of a crossing
   models: [stack, segments]  # stack: all structures in fe/; segments: fe/segment-<upper>-<lower>/

@@ -27,23 +27,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[test,bench,cluster]"
-# compile (and cache) the numba QC kernels once here, not in a cohort's first QC jobs
-.venv/bin/python -c "
-import numpy as np
-from spineflow.qc.metrics import mean_curvature, self_intersecting_faces
-v = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-mean_curvature(v, f); self_intersecting_faces(v, f)"
-# and the smoothing kernels (relaxation, fairing): smooth a two-vertebra phantom once
-.venv/bin/python -c "
-import tempfile
-from pathlib import Path
-from spineflow.pipeline import mesh_subject, smooth_subject
-from spineflow.testing.phantom import make_spine_phantom
-with tempfile.TemporaryDirectory() as folder:
-    tmp = Path(folder)
-    make_spine_phantom(levels=(23, 24), spacing_mm=(2.0, 2.0, 2.0), seed=1).save(tmp / 'src', truth=False)
-    mesh_subject('warm-up', tmp / 'src' / 'labels.nii.gz', tmp / 'raw')
-    smooth_subject('warm-up', tmp / 'raw', tmp / 'smoothed', tmp / 'conv', tmp / 'ifaces')"
+# compile (and cache) the numba kernels (QC, fairing, relaxation) once here, not in a
+# cohort's first jobs
+.venv/bin/python -m spineflow.warm_up
 .venv/bin/python -c "import open3d, pymeshlab, nibabel, skimage, snakemake, tetgen, meshio, spineflow" \
   && echo "spineflow is set up in $repo/.venv"

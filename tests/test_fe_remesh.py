@@ -9,6 +9,8 @@ import pytest
 from spineflow.fe.assembly import assemble, closed_and_oriented
 from spineflow.fe.quality import min_dihedral_deg
 from spineflow.fe.remesh import (
+    border_edges,
+    sub_complex,
     RemeshSettings,
     crossing_centres_mm,
     non_manifold_edges,
@@ -231,17 +233,22 @@ def totalseg_surfaces(tmp_path_factory, real_samples):
     return read_meshes(tmp / "smoothed")
 
 
-def test_rims_are_remeshed_along_themselves_without_needles(totalseg_surfaces):
+def test_rims_keep_their_input_edges_without_needles(totalseg_surfaces):
     # left to MMGS's non-manifold handling, this sample's rims (three triangles to an edge)
     # came out split into 0.09 mm pieces (median) with needle triangles beside them, 7.6 %
-    # of all triangles below 10 deg; given as ridges they come out near the element size
+    # of all triangles below 10 deg; kept as required edges they stay the input's polylines
     assembly = assemble(totalseg_surfaces)
     settings = RemeshSettings.from_config(fe_settings(None))
-    complex_ = remesh_complex(surface_complex(assembly), target_sizes_mm(assembly, settings), settings)
-    rims = non_manifold_edges(complex_.triangles)
-    assert len(rims) > 300
-    rim_lengths = np.linalg.norm(complex_.points[rims[:, 0]] - complex_.points[rims[:, 1]], axis=1)
-    assert np.median(rim_lengths) > 0.5 * settings.size_mm(20), np.median(rim_lengths)
+    source = surface_complex(assembly)
+    complex_ = remesh_complex(source, target_sizes_mm(assembly, settings), settings)
+    rims_in = source.points[non_manifold_edges(source.triangles)]
+    rims_out = complex_.points[non_manifold_edges(complex_.triangles)]
+    assert len(rims_in) > 300
+
+    def as_set(segments: np.ndarray) -> set:
+        return {tuple(sorted(map(tuple, segment))) for segment in segments.tolist()}
+
+    assert as_set(rims_out) == as_set(rims_in)  # the same segments, coordinates bit-identical
     angles = smallest_angles(complex_.points, complex_.triangles)
     assert np.percentile(angles, 1) >= 15.0 and np.mean(angles < 10.0) < 0.005, (
         np.percentile(angles, 1),
@@ -316,3 +323,32 @@ def test_a_failed_joint_mmg3d_run_optimises_each_structure_alone(lumbar, monkeyp
     assert len(calls) == 1 + len(names)  # the joint run, then one run per structure
     for (nodes, tets), (new_nodes, new_tets) in zip(alone, outputs):
         assert np.array_equal(new_nodes, nodes) and np.array_equal(new_tets, tets)
+
+
+def test_a_disc_remeshed_alone_keeps_its_borders_and_orientation(lumbar):
+    # MMGS orients each manifold piece consistently: alone, the disc's contact patches
+    # (stored outward of their vertebrae) were turned over (181 inconsistent edges)
+    _, surfaces = lumbar
+    assembly = assemble(surfaces)
+    settings = RemeshSettings.from_config(fe_settings(None))
+    complex_ = surface_complex(assembly)
+    refs = np.array([ref for ref, patch in enumerate(complex_.patches, start=1) if 123 in patch])
+    part, nodes, _ = sub_complex(complex_, refs)
+    borders = border_edges(part.triangles, part.refs)
+    out = remesh_complex(part, target_sizes_mm(assembly, settings)[nodes], settings)
+    assert len(out.triangles) < 0.6 * len(part.triangles)  # it was remeshed
+    # every border node is kept, first and with its input coordinates
+    assert np.array_equal(out.points[: len(out.source)], part.points[out.source])
+    assert set(np.unique(borders).tolist()) <= set(out.source.tolist())
+    disc = out.structure_faces(123)
+    _, local = np.unique(disc, return_inverse=True)
+    assert closed_and_oriented(local.reshape(-1, 3))
+    # each contact patch still faces out of its vertebra: towards the disc's inside
+    for ref in refs[[len(complex_.patches[r - 1]) == 2 for r in refs]]:
+        faces = out.triangles[out.refs == ref]
+        normals = np.cross(
+            out.points[faces[:, 1]] - out.points[faces[:, 0]],
+            out.points[faces[:, 2]] - out.points[faces[:, 0]],
+        )
+        inward = out.points[disc].mean(axis=(0, 1)) - out.points[faces].mean(axis=1)
+        assert np.mean(np.einsum("ij,ij->i", normals, inward) > 0) > 0.9, ref

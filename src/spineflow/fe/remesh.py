@@ -4,23 +4,24 @@ The smoothed surfaces' triangles are as small as the voxels; a solver wants 1-2 
 elements. :func:`remesh_assembly` remeshes all structures of an
 :class:`~spineflow.fe.assembly.Assembly` together as one surface complex: every triangle
 is stored once, a disc-vertebra contact triangle belonging to both structures, so each
-contact patch is remeshed once and both structures keep using it, and the lines where
-patches meet (the endplate rims) stay polylines of the new mesh. The remesher is MMGS
+contact patch is remeshed once and both structures keep using it. The remesher is MMGS
 (MMG 5.8, LGPL-3.0, through ``mmgpy``), isotropic, with a per-vertex target size, a
-Hausdorff bound to the input surface, ridge detection, and the rims (the edges where a
-contact patch meets both structures' free surfaces, three triangles to an edge) given to
-MMGS as ridge edges: they are remeshed along themselves to the target size. Left to
-MMGS's own non-manifold handling, a 3 mm CT's rim edges came out split into 0.09 mm
-pieces (median) with needle triangles beside them (7.6 % of triangles below 10 deg; as
-ridges: 0.05 %). Vertebrae that touch keep distinct nodes as in the assembly.
+Hausdorff bound to the input surface and ridge detection. The lines where patches meet
+(the endplate rims: contact patch, vertebra and disc free surface, three triangles to an
+edge) are given to MMGS as required edges: they keep the smoothed surface's nodes and
+edges, so every patch can be remeshed again on its own and still fit its neighbours.
+(Left to MMGS's own non-manifold handling, a 3 mm CT's rim edges came out split into
+0.09 mm pieces with needle triangles beside them: 7.6 % of triangles below 10 deg.)
+Vertebrae that touch keep distinct nodes as in the assembly.
 
 The target size at a vertex is its structure's element size, reduced where the structure
 is thinner than that (ray-cast inward wall thickness) or where a bonded neighbour is that
 close (outward gap, at the rims), so that the two sides of a thin wall or gap do not
 cross. Where the new surface still crosses itself (or an adjacent structure), the input
-triangles around the crossings are kept as they are and the complex is remeshed again,
-up to ``repair_rounds`` times; then the structures still crossing keep all their input
-triangles. Crossings already in the input are kept as they are and not counted.
+triangles around the crossings are kept as they are and the patches holding them are
+remeshed again, up to ``repair_rounds`` times; then the structures still crossing keep
+all their input triangles. Crossings already in the input are kept as they are and not
+counted.
 
 All coordinates are world mm; vertices float64 (n, 3), triangles int64 (m, 3).
 """
@@ -52,8 +53,10 @@ class RemeshSettings:
     min_size_mm : no edge is made shorter than this (thin walls, curvature, repairs).
     thin_wall_factor : a vertex's size is at most this times the local wall thickness and
         this times the gap to a bonded neighbour.
-    ridge_angle_deg : dihedral angle above which an edge is a ridge MMGS keeps.
-    repair_rounds : remeshing rounds that keep the input triangles around crossings.
+    ridge_angle_deg : angle (deg) between the normals of two triangles above which their
+        edge is a ridge MMGS keeps.
+    repair_rounds : remeshing rounds (of the patches concerned) that keep the input
+        triangles around crossings.
     repair_radius_mm : input triangles kept within this distance of a crossing (times
         the round number).
     """
@@ -99,12 +102,15 @@ class SurfaceComplex:
     refs : (m,) int64 patch number (1-based) of each triangle.
     patches : the structure labels of each patch: ``(L,)`` a structure's own surface,
         ``(V, D)`` the contact of vertebra V and disc D (outward of the vertebra).
+    source : (k,) for a remeshed complex, the input node ids of its first k nodes (the
+        nodes it kept), else None.
     """
 
     points: np.ndarray
     triangles: np.ndarray
     refs: np.ndarray
     patches: list[tuple[int, ...]]
+    source: np.ndarray | None = None
 
     def structure_faces(self, label: int) -> np.ndarray:
         """(k, 3) the closed surface of structure ``label``, outward, in node ids."""
@@ -220,33 +226,56 @@ def non_manifold_edges(triangles: np.ndarray) -> np.ndarray:
     return unique[counts >= 3]
 
 
+def border_edges(triangles: np.ndarray, refs: np.ndarray) -> np.ndarray:
+    """(k, 2) int64 edges (sorted node pairs) of ``triangles`` (m, 3) whose triangles lie on
+    more than one patch (``refs`` (m,)): the rims and any other line where patches meet."""
+    edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    rows = np.unique(np.column_stack([edges, np.repeat(refs, 3)]), axis=0)
+    unique, counts = np.unique(rows[:, :2], axis=0, return_counts=True)
+    return unique[counts > 1]
+
+
 def remesh_complex(
     complex_: SurfaceComplex,
     sizes_mm: np.ndarray,
     settings: RemeshSettings,
     required: np.ndarray | None = None,
+    borders: np.ndarray | None = None,
 ) -> SurfaceComplex:
-    """One MMGS run over the whole complex with target sizes ``sizes_mm`` (N,) per node
-    (mean edge lengths, see :data:`MMGS_MEAN_EDGE_RATIO`); triangles where ``required``
-    (m,) bool is set are kept as they are."""
-    from mmgpy._mmgpy import MmgMeshS
+    """One MMGS run over ``complex_`` with target sizes ``sizes_mm`` (N,) per node (mean
+    edge lengths, see :data:`MMGS_MEAN_EDGE_RATIO`); triangles where ``required`` (m,)
+    bool is set are kept as they are, and so are the ``borders`` (k, 2) node pairs (default:
+    :func:`border_edges` of the complex): the lines where patches meet keep their nodes
+    and edges, so patches remeshed in different runs still fit together.
 
-    rims = non_manifold_edges(complex_.triangles)
+    The returned complex's nodes that are input nodes (matched by position: MMG rescales
+    coordinates internally) come first, in input order and with their input coordinates
+    bit-identically; its ``source`` (n_kept,) gives their input node ids. Raises
+    :class:`AssemblyError` when MMGS fails or moves a border node.
+    """
+    from mmgpy._mmgpy import MmgMeshS
+    from scipy.spatial import cKDTree
+
+    if borders is None:
+        borders = border_edges(complex_.triangles, complex_.refs)
     mesh = MmgMeshS()
-    mesh.set_mesh_size(vertices=len(complex_.points), triangles=len(complex_.triangles), edges=len(rims))
+    mesh.set_mesh_size(vertices=len(complex_.points), triangles=len(complex_.triangles), edges=len(borders))
     mesh.set_vertices(np.ascontiguousarray(complex_.points, dtype=np.float64))
     mesh.set_triangles(
         np.ascontiguousarray(complex_.triangles, dtype=np.int32),
         np.ascontiguousarray(complex_.refs, dtype=np.int32),
     )
-    if len(rims):
-        mesh.set_edges(np.ascontiguousarray(rims, dtype=np.int32))
-        mesh.set_ridge_edges(np.arange(len(rims), dtype=np.int32))
+    if len(borders):
+        mesh.set_edges(np.ascontiguousarray(borders, dtype=np.int32))
+        mesh.set_required_edges(np.arange(len(borders), dtype=np.int32))
     if required is not None and required.any():
         mesh.set_required_triangles(np.flatnonzero(required).astype(np.int32))
     targets = np.ascontiguousarray(sizes_mm, dtype=np.float64) / MMGS_MEAN_EDGE_RATIO
     mesh["metric"] = targets.reshape(-1, 1)
-    patch_sizes = [min(settings.size_mm(label) for label in patch) for patch in complex_.patches]
+    present = np.unique(complex_.refs)
+    patch_sizes = {
+        int(ref): min(settings.size_mm(label) for label in complex_.patches[ref - 1]) for ref in present
+    }
     mesh.set_local_parameters(
         [
             {
@@ -256,27 +285,85 @@ def remesh_complex(
                 "hmax": size / MMGS_MEAN_EDGE_RATIO,
                 "hausd": settings.hausdorff_fraction * size,
             }
-            for ref, size in enumerate(patch_sizes, start=1)
+            for ref, size in patch_sizes.items()
         ]
     )
-    largest = float(np.max(targets))
     info = mesh.remesh(
         hmin=settings.min_size_mm,
-        hmax=largest,
-        hausd=settings.hausdorff_fraction * min(patch_sizes),
+        hmax=float(np.max(targets)),
+        hausd=settings.hausdorff_fraction * min(patch_sizes.values()),
         hgrad=settings.gradation,
         ar=settings.ridge_angle_deg,
         verbose=-1,
     )
     if info.get("return_code", 0) != 0:
         raise AssemblyError(f"MMGS remeshing failed (return code {info['return_code']})")
-    triangles, refs = mesh.get_triangles_with_refs()
-    return SurfaceComplex(
-        np.asarray(mesh.get_vertices(), dtype=np.float64),
-        np.asarray(triangles, dtype=np.int64),
-        np.asarray(refs, dtype=np.int64),
-        complex_.patches,
+    points = np.asarray(mesh.get_vertices(), dtype=np.float64)
+    triangles, refs = (np.asarray(x, dtype=np.int64) for x in mesh.get_triangles_with_refs())
+    scale = float(np.ptp(complex_.points, axis=0).max())
+    distance, nearest = cKDTree(complex_.points).query(points)
+    kept = distance <= 1e-9 * scale
+    border_nodes = np.unique(borders)
+    if not np.isin(border_nodes, nearest[kept]).all():
+        raise AssemblyError("MMGS moved or removed a node where patches meet")
+    order = np.concatenate([np.flatnonzero(kept), np.flatnonzero(~kept)])
+    renumber = np.empty(len(points), dtype=np.int64)
+    renumber[order] = np.arange(len(points))
+    points = points[order]
+    source = nearest[order[: kept.sum()]]
+    points[: len(source)] = complex_.points[source]
+    triangles = _oriented_as(complex_, points, renumber[triangles], refs)
+    return SurfaceComplex(points, triangles, refs, complex_.patches, source)
+
+
+def _oriented_as(
+    complex_: SurfaceComplex, points: np.ndarray, triangles: np.ndarray, refs: np.ndarray
+) -> np.ndarray:
+    """``triangles`` (m, 3) of a remeshed ``complex_`` (on ``points``, patches ``refs``)
+    turned back to the input's orientation: MMGS orients each manifold piece of a surface
+    consistently, which turns a contact patch (stored outward of its vertebra) over when
+    only the disc's patches are remeshed. Each connected piece of a patch keeps or turns
+    as the area-weighted majority of its triangles' normals against the nearest input
+    triangle of that patch says."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    from ..geometry.measures import face_normals
+
+    triangles = triangles.copy()
+    input_centroids = complex_.points[complex_.triangles].mean(axis=1)
+    input_normals = face_normals(complex_.points, complex_.triangles)
+    for ref in np.unique(refs):
+        mine = np.flatnonzero(refs == ref)
+        faces = triangles[mine]
+        theirs = np.flatnonzero(complex_.refs == ref)
+        cross = np.cross(points[faces[:, 1]] - points[faces[:, 0]], points[faces[:, 2]] - points[faces[:, 0]])
+        nearest = cKDTree(input_centroids[theirs]).query(points[faces].mean(axis=1))[1]
+        agreement = np.einsum("ij,ij->i", cross, input_normals[theirs[nearest]])
+        edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        keys = _edge_keys(edges, len(points))
+        owner = np.repeat(np.arange(len(faces)), 3)
+        order = np.argsort(keys, kind="stable")
+        same = np.flatnonzero(keys[order][1:] == keys[order][:-1])
+        a, b = owner[order][same], owner[order][same + 1]
+        graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(faces), len(faces)))
+        _, piece = connected_components(graph, directed=False)
+        turn = np.bincount(piece, agreement) < 0
+        flip = mine[turn[piece]]
+        triangles[flip] = triangles[flip][:, ::-1]
+    return triangles
+
+
+def sub_complex(complex_: SurfaceComplex, refs: np.ndarray) -> tuple[SurfaceComplex, np.ndarray, np.ndarray]:
+    """The patches ``refs`` of ``complex_`` alone: (complex with its own node numbering,
+    its nodes' ids (n,) in ``complex_``, mask (m,) of the triangles taken)."""
+    taken = np.isin(complex_.refs, refs)
+    nodes, local = np.unique(complex_.triangles[taken], return_inverse=True)
+    part = SurfaceComplex(
+        complex_.points[nodes], local.reshape(-1, 3), complex_.refs[taken], complex_.patches
     )
+    return part, nodes, taken
 
 
 def crossing_centres_mm(complex_: SurfaceComplex) -> dict[int, np.ndarray]:
@@ -352,15 +439,18 @@ def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
 def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assembly, dict]:
     """``assembly`` remeshed to the element sizes of ``settings`` (see the module docstring).
 
-    Where the remeshed surface crosses itself or an adjacent structure, the input
-    triangles within ``repair_radius_mm`` of the crossings are kept as they are (MMG
-    required triangles) and the complex is remeshed again, up to ``repair_rounds`` times.
-    Crossings already in the input (``input_crossings`` of the record) are kept as they
-    are from the start and not counted. When crossings remain after those rounds, the
-    structures involved keep all their smoothed triangles (``kept_structures``), as does a
-    structure whose remeshed surface MMGS left open.
+    The first MMGS run remeshes every patch; the lines where patches meet keep their
+    nodes and edges, so any patch can be remeshed again alone and still fit its
+    neighbours. Where the remeshed surface crosses itself or an adjacent structure, the
+    input triangles within ``repair_radius_mm`` of the crossings are kept as they are (MMG
+    required triangles) and only the patches holding the crossing or the kept triangles
+    are remeshed again, up to ``repair_rounds`` times. Crossings already in the input
+    (``input_crossings`` of the record) are kept as they are from the start and not
+    counted. When crossings remain after those rounds, the structures involved keep all
+    their smoothed triangles (``kept_structures``), as does a structure whose remeshed
+    surface MMGS left open.
 
-    Returns (remeshed assembly, record: ``rounds`` run, ``kept_input_triangles``,
+    Returns (remeshed assembly, record: ``rounds`` (MMGS runs), ``kept_input_triangles``,
     ``refined`` (structures repaired per round), ``kept_structures``,
     ``triangles_before`` / ``_after``). Raises :class:`AssemblyError` naming the
     structures that cross with all their smoothed triangles kept (not expected: the
@@ -368,14 +458,24 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     """
     from scipy.spatial import cKDTree
 
+    from ..geometry.topology import in_sorted
+
     complex_ = surface_complex(assembly)
     sizes = target_sizes_mm(assembly, settings)
+    n_input = len(complex_.points)
+    border_keys = np.sort(_edge_keys(border_edges(complex_.triangles, complex_.refs), n_input))
     tree = cKDTree(complex_.points[complex_.triangles].mean(axis=1))
     required = np.zeros(len(complex_.triangles), dtype=bool)
+    all_refs = np.arange(1, len(complex_.patches) + 1)
 
-    def keep_around(centres: np.ndarray, radius: float) -> None:
-        near = tree.query_ball_point(centres, radius)
-        required[np.concatenate([np.asarray(x, dtype=np.int64) for x in near])] = True
+    def keep_around(centres: np.ndarray, radius: float) -> np.ndarray:
+        """Require the input triangles near ``centres``; the refs of those newly required."""
+        near = np.unique(
+            np.concatenate([np.asarray(x, dtype=np.int64) for x in tree.query_ball_point(centres, radius)])
+        )
+        new = near[~required[near]]
+        required[new] = True
+        return np.unique(complex_.refs[new])
 
     # crossings already in the smoothed surfaces (a disc's free surface through its
     # vertebra's near a rim) are kept as they are and not counted as the remesher's
@@ -390,10 +490,9 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     }
     record["kept_structures"] = []
 
-    def keep_whole(labels: set[int], why: str) -> None:
-        whole = np.isin(
-            complex_.refs, [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & labels]
-        )
+    def keep_whole(labels: set[int], why: str) -> np.ndarray:
+        refs = np.array([ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & labels])
+        whole = np.isin(complex_.refs, refs)
         names = sorted(structure_name(label) for label in labels)
         if required[whole].all():
             raise AssemblyError(
@@ -401,14 +500,43 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
             )
         required[whole] = True
         record["kept_structures"] += [name for name in names if name not in record["kept_structures"]]
+        return refs
 
+    new_points: list[np.ndarray] = []
+    patch_triangles: dict[int, np.ndarray] = {}
+
+    def remesh_patches(refs: np.ndarray) -> None:
+        """Remesh the patches ``refs`` from the input; their triangles in global node ids
+        (input nodes keep their ids, new nodes are numbered after every earlier one)."""
+        part, nodes, taken = sub_complex(complex_, refs)
+        edges = np.unique(np.sort(part.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+        on_border = in_sorted(_edge_keys(nodes[edges], n_input), border_keys)
+        out = remesh_complex(part, sizes[nodes], settings, required[taken], edges[on_border])
+        ids = np.empty(len(out.points), dtype=np.int64)
+        ids[: len(out.source)] = nodes[out.source]
+        first_new = n_input + sum(len(x) for x in new_points)
+        ids[len(out.source) :] = first_new + np.arange(len(out.points) - len(out.source))
+        new_points.append(out.points[len(out.source) :])
+        for ref in refs:
+            patch_triangles[int(ref)] = ids[out.triangles[out.refs == ref]]
+
+    def current() -> SurfaceComplex:
+        refs = sorted(patch_triangles)
+        triangles = np.concatenate([patch_triangles[ref] for ref in refs])
+        triangle_refs = np.concatenate([np.full(len(patch_triangles[ref]), ref) for ref in refs])
+        used, local = np.unique(triangles, return_inverse=True)
+        points = np.concatenate([complex_.points, *new_points])[used]
+        return SurfaceComplex(points, local.reshape(-1, 3), triangle_refs, complex_.patches)
+
+    to_remesh = all_refs
     round_ = 0
     while True:
-        remeshed = remesh_complex(complex_, sizes, settings, required)
+        remesh_patches(to_remesh)
         round_ += 1
+        remeshed = current()
         broken = open_structures(remeshed)
         if broken:  # MMGS left a structure's surface open: that structure is not remeshed
-            keep_whole(broken, "is not closed")
+            to_remesh = keep_whole(broken, "is not closed")
             continue
         crossings = {}
         for label, centres in crossing_centres_mm(remeshed).items():
@@ -419,14 +547,21 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         if not crossings:
             break
         record["refined"].append(sorted(structure_name(label) for label in crossings))
+        centres = np.concatenate(list(crossings.values()))
+        centroids = remeshed.points[remeshed.triangles].mean(axis=1)
+        crossing_refs = np.unique(remeshed.refs[cKDTree(centroids).query(centres)[1]])
         if len(record["refined"]) <= settings.repair_rounds:
-            keep_around(
-                np.concatenate(list(crossings.values())), settings.repair_radius_mm * len(record["refined"])
-            )
+            grown = keep_around(centres, settings.repair_radius_mm * len(record["refined"]))
+            to_remesh = np.union1d(crossing_refs, grown)
             continue
         # still crossing: these structures keep all their smoothed triangles
-        keep_whole(set(crossings), "crosses itself or an adjacent structure")
+        to_remesh = keep_whole(set(crossings), "crosses itself or an adjacent structure")
     record["rounds"] = round_
     record["kept_input_triangles"] = int(required.sum())
     record["triangles_after"] = int(len(remeshed.triangles))
     return complex_assembly(remeshed, assembly), record
+
+
+def _edge_keys(edges: np.ndarray, n: int) -> np.ndarray:
+    """(k,) int64 keys of sorted node pairs ``edges`` (k, 2) with node ids below ``n``."""
+    return edges[:, 0].astype(np.int64) * n + edges[:, 1]
