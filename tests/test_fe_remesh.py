@@ -9,6 +9,7 @@ import pytest
 from spineflow.fe.assembly import assemble, closed_and_oriented
 from spineflow.fe.quality import min_dihedral_deg
 from spineflow.fe.remesh import (
+    open_edge_points_mm,
     border_edges,
     sub_complex,
     RemeshSettings,
@@ -79,9 +80,19 @@ def test_an_open_structure_is_found(lumbar):
     complex_ = surface_complex(assemble(surfaces))
     assert open_structures(complex_) == set()
     own = np.flatnonzero(complex_.refs == complex_.patches.index((23,)) + 1)
+    assert len(open_edge_points_mm(complex_, 23)) == 0
+    removed = complex_.points[complex_.triangles[own[0]]]
     complex_.triangles = np.delete(complex_.triangles, own[0], axis=0)
     complex_.refs = np.delete(complex_.refs, own[0])
     assert open_structures(complex_) == {23}
+    # the faulty edges are found where the triangle was: its three edges' midpoints
+    expected = (removed + removed[[1, 2, 0]]) / 2
+    found = open_edge_points_mm(complex_, 23)
+    assert len(found) == 3 and np.allclose(np.sort(found, axis=0), np.sort(expected, axis=0))
+    # a turned triangle: its three edges are used twice but in one direction
+    far = own[len(own) // 2] - 1  # one of its own, not next to the removed one (shifted by the delete)
+    complex_.triangles[far] = complex_.triangles[far][::-1]
+    assert len(open_edge_points_mm(complex_, 23)) == 6
 
 
 def test_remeshed_model_conforms_keeps_the_surface_and_has_the_element_size(lumbar):

@@ -421,6 +421,20 @@ def open_structures(complex_: SurfaceComplex) -> set[int]:
     return {label for label in labels if not closed_and_oriented(_structure_surface(complex_, label)[1])}
 
 
+def open_edge_points_mm(complex_: SurfaceComplex, label: int) -> np.ndarray:
+    """(k, 3) midpoints (mm) of the edges of structure ``label``'s surface in ``complex_``
+    that are not used once in each direction (open, non-manifold or misoriented edges)."""
+    nodes, faces = _structure_surface(complex_, label)
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    keys = _edge_keys(np.sort(directed, axis=1), len(nodes))
+    forward = np.where(directed[:, 0] < directed[:, 1], 1, -1)
+    unique, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    balance = np.bincount(inverse, forward)
+    bad = (counts != 2) | (balance != 0)
+    pairs = np.column_stack([unique[bad] // len(nodes), unique[bad] % len(nodes)])
+    return complex_.points[nodes[pairs]].mean(axis=1)
+
+
 def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
     """The structures of a remeshed complex as an :class:`Assembly` (names, pairs and
     vertebra contacts of ``source``). Raises :class:`AssemblyError` when a structure's
@@ -444,11 +458,11 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     neighbours. Where the remeshed surface crosses itself or an adjacent structure, the
     input triangles within ``repair_radius_mm`` of the crossings are kept as they are (MMG
     required triangles) and only the patches holding the crossing or the kept triangles
-    are remeshed again, up to ``repair_rounds`` times. Crossings already in the input
+    are remeshed again, up to ``repair_rounds`` times; so is a structure whose remeshed
+    surface MMGS left open, around its faulty edges. Crossings already in the input
     (``input_crossings`` of the record) are kept as they are from the start and not
-    counted. When crossings remain after those rounds, the structures involved keep all
-    their smoothed triangles (``kept_structures``), as does a structure whose remeshed
-    surface MMGS left open.
+    counted. When crossings or open edges remain after those rounds, the structures
+    involved keep all their smoothed triangles (``kept_structures``).
 
     Returns (remeshed assembly, record: ``rounds`` (MMGS runs), ``kept_input_triangles``,
     ``refined`` (structures repaired per round), ``kept_structures``,
@@ -534,28 +548,27 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         remesh_patches(to_remesh)
         round_ += 1
         remeshed = current()
-        broken = open_structures(remeshed)
-        if broken:  # MMGS left a structure's surface open: that structure is not remeshed
-            to_remesh = keep_whole(broken, "is not closed")
-            continue
-        crossings = {}
-        for label, centres in crossing_centres_mm(remeshed).items():
-            if known is not None:
-                centres = centres[known.query(centres)[0] > 1e-9]
-            if len(centres):
-                crossings[label] = centres
-        if not crossings:
+        # a structure MMGS left open (an edge of its surface not used by two of its
+        # triangles) is repaired like a crossing, around its faulty edges
+        defects = {label: open_edge_points_mm(remeshed, label) for label in open_structures(remeshed)}
+        if not defects:
+            for label, centres in crossing_centres_mm(remeshed).items():
+                if known is not None:
+                    centres = centres[known.query(centres)[0] > 1e-9]
+                if len(centres):
+                    defects[label] = centres
+        if not defects:
             break
-        record["refined"].append(sorted(structure_name(label) for label in crossings))
-        centres = np.concatenate(list(crossings.values()))
+        record["refined"].append(sorted(structure_name(label) for label in defects))
+        centres = np.concatenate(list(defects.values()))
         centroids = remeshed.points[remeshed.triangles].mean(axis=1)
-        crossing_refs = np.unique(remeshed.refs[cKDTree(centroids).query(centres)[1]])
+        at_defects = np.unique(remeshed.refs[cKDTree(centroids).query(centres)[1]])
         if len(record["refined"]) <= settings.repair_rounds:
             grown = keep_around(centres, settings.repair_radius_mm * len(record["refined"]))
-            to_remesh = np.union1d(crossing_refs, grown)
+            to_remesh = np.union1d(at_defects, grown)
             continue
-        # still crossing: these structures keep all their smoothed triangles
-        to_remesh = keep_whole(set(crossings), "crosses itself or an adjacent structure")
+        # still crossing or open: these structures keep all their smoothed triangles
+        to_remesh = keep_whole(set(defects), "crosses itself or an adjacent structure or is not closed")
     record["rounds"] = round_
     record["kept_input_triangles"] = int(required.sum())
     record["triangles_after"] = int(len(remeshed.triangles))
