@@ -9,6 +9,7 @@ import pytest
 from spineflow.fe.assembly import assemble, closed_and_oriented
 from spineflow.fe.quality import min_dihedral_deg
 from spineflow.fe.remesh import (
+    SurfaceComplex,
     open_edge_points_mm,
     border_edges,
     sub_complex,
@@ -363,3 +364,35 @@ def test_a_disc_remeshed_alone_keeps_its_borders_and_orientation(lumbar):
         )
         inward = out.points[disc].mean(axis=(0, 1)) - out.points[faces].mean(axis=1)
         assert np.mean(np.einsum("ij,ij->i", normals, inward) > 0) > 0.9, ref
+
+
+def test_touching_structures_keep_their_own_nodes_through_the_remesher():
+    # two boxes face to face (vertebrae that touch): coincident but distinct nodes on the
+    # shared plane, which matching MMGS's output by position alone merged
+    from skimage.measure import marching_cubes
+
+    volume = np.zeros((14, 12, 12))
+    volume[2:12, 2:10, 2:10] = 1.0
+    vertices, faces, _, _ = marching_cubes(volume, 0.5)
+    vertices = np.round(vertices * 2.0) / 2.0  # on a half-voxel grid: the copy coincides exactly
+    width = vertices[:, 0].max() - vertices[:, 0].min()
+    second = vertices + [width, 0.0, 0.0]
+    points = np.concatenate([vertices, second])
+    triangles = np.concatenate([faces, faces + len(vertices)]).astype(np.int64)
+    refs = np.repeat([1, 2], len(faces))
+    complex_ = SurfaceComplex(points, triangles, refs, [(20,), (21,)])
+    settings = RemeshSettings.from_config(fe_settings({"element_size_mm": 3.0}))
+    coincident = set(map(tuple, second.tolist())) & set(map(tuple, vertices.tolist()))
+    assert len(coincident) > 20
+    # the triangles on the shared plane kept as they are: their coincident nodes stay
+    plane = vertices[:, 0].max()
+    required = np.all(points[triangles][:, :, 0] == plane, axis=1)
+    assert required.sum() > 20
+    out = remesh_complex(complex_, np.full(len(points), 3.0), settings, required)
+    first_nodes = np.unique(out.triangles[out.refs == 1])
+    second_nodes = np.unique(out.triangles[out.refs == 2])
+    assert len(np.intersect1d(first_nodes, second_nodes)) == 0
+    assert len(np.unique(out.source)) == len(out.source)
+    for ref in (1, 2):
+        own = out.triangles[out.refs == ref]
+        assert closed_and_oriented(np.unique(own, return_inverse=True)[1].reshape(-1, 3))

@@ -10,9 +10,11 @@
 # SLURM_* variable, so the config must be at the default path; an existing file not
 # written by this script is never overwritten), then starts munged, slurmctld and slurmd
 # without systemd and records their pids in STATE_DIR/pids for down.sh. Job status goes
-# through squeue (no slurmdbd/MariaDB): MinJobAge=300 s keeps finished jobs visible,
+# through squeue (no slurmdbd/MariaDB): MinJobAge=1800 s keeps finished jobs visible,
 # which snakemake-executor-plugin-slurm needs (MinJobAge >= 3 x
-# --slurm-init-seconds-before-status-checks, or it falls back to sacct and hangs).
+# --slurm-init-seconds-before-status-checks, or it falls back to sacct and hangs), and
+# for the whole of a demo cohort run (at 300 s a slow machine's first jobs were gone
+# from squeue before the test read their states).
 set -euo pipefail
 state="${1:-${SPINEFLOW_SLURM_STATE:-/tmp/spineflow-slurm}}"
 marker="# written by spineflow scripts/slurm/up.sh"
@@ -84,7 +86,7 @@ AccountingStorageType=accounting_storage/none
 SelectType=select/cons_tres
 SelectTypeParameters=CR_Core
 ReturnToService=2
-MinJobAge=300
+MinJobAge=1800
 SchedulerType=sched/backfill
 SchedulerParameters=sched_interval=1
 MpiDefault=none

@@ -254,13 +254,16 @@ def remesh_complex(
     :class:`AssemblyError` when MMGS fails or moves a border node.
     """
     from mmgpy._mmgpy import MmgMeshS
-    from scipy.spatial import cKDTree
 
     if borders is None:
         borders = border_edges(complex_.triangles, complex_.refs)
     mesh = MmgMeshS()
     mesh.set_mesh_size(vertices=len(complex_.points), triangles=len(complex_.triangles), edges=len(borders))
-    mesh.set_vertices(np.ascontiguousarray(complex_.points, dtype=np.float64))
+    # each input node carries its id + 1 as its MMG reference: coincident distinct nodes
+    # (vertebrae that touch) must not be matched to one input node
+    mesh.set_vertices(
+        np.ascontiguousarray(complex_.points, dtype=np.float64), np.arange(1, len(complex_.points) + 1)
+    )
     mesh.set_triangles(
         np.ascontiguousarray(complex_.triangles, dtype=np.int32),
         np.ascontiguousarray(complex_.refs, dtype=np.int32),
@@ -298,11 +301,15 @@ def remesh_complex(
     )
     if info.get("return_code", 0) != 0:
         raise AssemblyError(f"MMGS remeshing failed (return code {info['return_code']})")
-    points = np.asarray(mesh.get_vertices(), dtype=np.float64)
+    points, point_refs = (np.asarray(x) for x in mesh.get_vertices_with_refs())
+    points = points.astype(np.float64)
     triangles, refs = (np.asarray(x, dtype=np.int64) for x in mesh.get_triangles_with_refs())
     scale = float(np.ptp(complex_.points, axis=0).max())
-    distance, nearest = cKDTree(complex_.points).query(points)
-    kept = distance <= 1e-9 * scale
+    # a kept node has its input id as reference and its input position (new nodes on a
+    # border may inherit a reference but not the position)
+    nearest = np.clip(point_refs.astype(np.int64) - 1, 0, len(complex_.points) - 1)
+    distance = np.linalg.norm(points - complex_.points[nearest], axis=1)
+    kept = (point_refs > 0) & (distance <= 1e-9 * scale)
     border_nodes = np.unique(borders)
     if not np.isin(border_nodes, nearest[kept]).all():
         raise AssemblyError("MMGS moved or removed a node where patches meet")
