@@ -248,9 +248,10 @@ def remesh_complex(
     :func:`border_edges` of the complex): the lines where patches meet keep their nodes
     and edges, so patches remeshed in different runs still fit together.
 
-    The returned complex's nodes that are input nodes (matched by position: MMG rescales
-    coordinates internally) come first, in input order and with their input coordinates
-    bit-identically; its ``source`` (n_kept,) gives their input node ids. Raises
+    The returned complex's nodes that are input nodes (each input node carries its id as
+    MMG reference; MMG rescales coordinates internally, so a node counts as kept when its
+    reference names an input node at its position) come first, with their input
+    coordinates bit-identically; its ``source`` (n_kept,) gives their input node ids. Raises
     :class:`AssemblyError` when MMGS fails or moves a border node.
     """
     from mmgpy._mmgpy import MmgMeshS
