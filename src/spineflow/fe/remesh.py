@@ -218,10 +218,16 @@ def target_sizes_mm(assembly: Assembly, settings: RemeshSettings) -> np.ndarray:
 MMGS_MEAN_EDGE_RATIO = 0.67
 
 
+def _face_edges(triangles: np.ndarray) -> np.ndarray:
+    """(3m, 2) directed edges of ``triangles`` (m, 3), triangle by triangle (rows 3i..3i+2
+    are triangle i's)."""
+    return triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+
+
 def non_manifold_edges(triangles: np.ndarray) -> np.ndarray:
     """(k, 2) int64 edges (sorted node pairs) used by three or more of ``triangles``
     (m, 3): in a surface complex, the rims where a contact patch meets two free surfaces."""
-    edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    edges = np.sort(_face_edges(triangles), axis=1)
     unique, counts = np.unique(edges, axis=0, return_counts=True)
     return unique[counts >= 3]
 
@@ -229,7 +235,7 @@ def non_manifold_edges(triangles: np.ndarray) -> np.ndarray:
 def border_edges(triangles: np.ndarray, refs: np.ndarray) -> np.ndarray:
     """(k, 2) int64 edges (sorted node pairs) of ``triangles`` (m, 3) whose triangles lie on
     more than one patch (``refs`` (m,)): the rims and any other line where patches meet."""
-    edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    edges = np.sort(_face_edges(triangles), axis=1)
     rows = np.unique(np.column_stack([edges, np.repeat(refs, 3)]), axis=0)
     unique, counts = np.unique(rows[:, :2], axis=0, return_counts=True)
     return unique[counts > 1]
@@ -349,7 +355,7 @@ def _oriented_as(
         cross = np.cross(points[faces[:, 1]] - points[faces[:, 0]], points[faces[:, 2]] - points[faces[:, 0]])
         nearest = cKDTree(input_centroids[theirs]).query(points[faces].mean(axis=1))[1]
         agreement = np.einsum("ij,ij->i", cross, input_normals[theirs[nearest]])
-        edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        edges = np.sort(_face_edges(faces), axis=1)
         keys = _edge_keys(edges, len(points))
         owner = np.repeat(np.arange(len(faces)), 3)
         order = np.argsort(keys, kind="stable")
@@ -433,7 +439,7 @@ def open_edge_points_mm(complex_: SurfaceComplex, label: int) -> np.ndarray:
     """(k, 3) midpoints (mm) of the edges of structure ``label``'s surface in ``complex_``
     that are not used once in each direction (open, non-manifold or misoriented edges)."""
     nodes, faces = _structure_surface(complex_, label)
-    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    directed = _face_edges(faces)
     keys = _edge_keys(np.sort(directed, axis=1), len(nodes))
     forward = np.where(directed[:, 0] < directed[:, 1], 1, -1)
     unique, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
@@ -531,7 +537,7 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         """Remesh the patches ``refs`` from the input; their triangles in global node ids
         (input nodes keep their ids, new nodes are numbered after every earlier one)."""
         part, nodes, taken = sub_complex(complex_, refs)
-        edges = np.unique(np.sort(part.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+        edges = np.unique(np.sort(_face_edges(part.triangles), axis=1), axis=0)
         on_border = in_sorted(_edge_keys(nodes[edges], n_input), border_keys)
         out = remesh_complex(part, sizes[nodes], settings, required[taken], edges[on_border])
         ids = np.empty(len(out.points), dtype=np.int64)
