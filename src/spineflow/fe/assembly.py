@@ -173,14 +173,18 @@ def conform_pair(
     needed, unused disc vertices dropped), ``record`` counts of what was done.
     """
     record = {"patches_replaced": 0, "patches_left": 0, "common_faces": 0}
-    to_local = {int(g): i for i, g in enumerate(disc_nodes) if g >= 0}
-    shared_v = np.array([int(g) in to_local for g in vertebra.nodes])
+    # the disc vertex carrying each vertebra node (the last one, should two carry it)
+    assigned = np.flatnonzero(disc_nodes >= 0)
+    by_node = np.argsort(disc_nodes[assigned], kind="stable")
+    carried = disc_nodes[assigned][by_node]
+    slot = np.searchsorted(carried, vertebra.nodes, side="right") - 1
+    shared_v = (slot >= 0) & (carried[np.maximum(slot, 0)] == vertebra.nodes) if len(carried) else slot >= 0
     if not shared_v.any():
         return disc_vertices, disc_faces, disc_nodes, record
     # one index space: disc vertices 0..n-1, vertebra-only vertices n.., as disc indices
     n = len(disc_vertices)
     v_index = np.empty(len(vertebra.nodes), dtype=np.int64)
-    v_index[shared_v] = [to_local[int(g)] for g in vertebra.nodes[shared_v]]
+    v_index[shared_v] = assigned[by_node[slot[shared_v]]]
     v_index[~shared_v] = n + np.arange(int((~shared_v).sum()))
     size = n + int((~shared_v).sum())
     theirs = v_index[vertebra.faces][:, ::-1]  # reversed: outward of the disc
@@ -255,6 +259,16 @@ def conform_pair(
     return vertices[used], renumber[faces], nodes[used], record
 
 
+def _box(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned bounding box (lower (3,), upper (3,) corner, world mm) of ``vertices``."""
+    return vertices.min(axis=0), vertices.max(axis=0)
+
+
+def _boxes_meet(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
+    """Whether two closed boxes of :func:`_box` have a point in common."""
+    return bool(np.all(a[0] <= b[1]) and np.all(b[0] <= a[1]))
+
+
 def assemble(surfaces: dict[str, SurfaceMesh]) -> Assembly:
     """One node numbering for all structures of a subject.
 
@@ -298,8 +312,11 @@ def assemble(surfaces: dict[str, SurfaceMesh]) -> Assembly:
         lookup[label] = {tuple(p): int(g) for p, g in zip(vertices.tolist(), nodes)}
     # vertebra-vertebra contacts: coincident vertices stay distinct nodes
     labels = sorted(lookup)
+    boxes = {label: _box(structures[f"vertebra-{label}"].vertices) for label in labels}
     for i, a in enumerate(labels):
         for b in labels[i + 1 :]:
+            if not _boxes_meet(boxes[a], boxes[b]):
+                continue
             common = len(lookup[a].keys() & lookup[b].keys())
             if common:
                 assembly.vertebra_contacts[(a, b)] = common
@@ -313,6 +330,8 @@ def assemble(surfaces: dict[str, SurfaceMesh]) -> Assembly:
         keys = [tuple(p) for p in vertices.tolist()]
         record: dict = {"vertebrae": {}}
         for vlabel in labels:
+            if not _boxes_meet(_box(vertices), boxes[vlabel]):
+                continue  # no vertex of one can be a vertex of the other
             table = lookup[vlabel]
             hits = np.array([table.get(k, -1) for k in keys], dtype=np.int64)
             # a disc vertex on two vertebrae (where they touch) keeps the first one only

@@ -50,26 +50,41 @@ def _area(nodes: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
 
 
-def _distance_to_surface(points: np.ndarray, nodes: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def _distance_to_surface(nodes: np.ndarray, faces: np.ndarray):
+    """A function of points (k, 3) giving their distances (k,) (mm) to the triangles
+    ``faces`` over ``nodes`` (open3d, float32; the surface's search tree built once)."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(nodes.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    query = o3d.core.Tensor(points.astype(np.float32))
-    return scene.compute_distance(query).numpy().astype(np.float64)
+
+    def distance(points: np.ndarray) -> np.ndarray:
+        query = o3d.core.Tensor(points.astype(np.float32))
+        return scene.compute_distance(query).numpy().astype(np.float64)
+
+    return distance
 
 
 def _on_surface(nodes: np.ndarray, faces: np.ndarray, other: np.ndarray, tol_mm: float) -> np.ndarray:
     """(m,) bool: triangles ``faces`` lying on the surface ``other`` (centroid and all three
     corners within ``tol_mm``). A triangle that only crosses or grazes it is not contact."""
-    if len(faces) == 0:
-        return np.zeros(0, dtype=bool)
-    centroid = _distance_to_surface(nodes[faces].mean(1), nodes, other) <= tol_mm
-    index = np.flatnonzero(centroid)
+    on = np.zeros(len(faces), dtype=bool)
+    if len(faces) == 0 or len(other) == 0:
+        return on
+    centres = nodes[faces].mean(1)
+    # only a centroid within tol_mm of the other surface's bounding box can be on it
+    other_nodes = nodes[other.ravel()]
+    low, high = other_nodes.min(0) - 2 * tol_mm, other_nodes.max(0) + 2 * tol_mm
+    near = np.flatnonzero(((centres >= low) & (centres <= high)).all(axis=1))
+    if len(near) == 0:
+        return on
+    distance = _distance_to_surface(nodes, other)
+    on[near] = distance(centres[near]) <= tol_mm
+    index = np.flatnonzero(on)
     if len(index):
-        corners = _distance_to_surface(nodes[faces[index]].reshape(-1, 3), nodes, other)
-        centroid[index] = (corners.reshape(-1, 3) <= tol_mm).all(axis=1)
-    return centroid
+        corners = distance(nodes[faces[index]].reshape(-1, 3))
+        on[index] = (corners.reshape(-1, 3) <= tol_mm).all(axis=1)
+    return on
 
 
 def interface_report(mesh: TetMesh, tol_mm: float = 1e-3) -> dict:

@@ -131,20 +131,28 @@ def surface_complex(assembly: Assembly) -> SurfaceComplex:
     faces, owners = np.concatenate(faces), np.concatenate(owners)
     _, first, inverse = np.unique(np.sort(faces, axis=1), axis=0, return_index=True, return_inverse=True)
     inverse = inverse.ravel()
-    holders: dict[int, list[int]] = {}
-    for index, owner in zip(inverse.tolist(), owners.tolist()):
-        holders.setdefault(index, []).append(owner)
-    patch_of: dict[tuple[int, ...], int] = {}
-    refs = np.empty(len(first), dtype=np.int64)
-    for index in range(len(first)):
-        patch = tuple(holders[index])
-        if len(patch) > 2:
-            raise AssemblyError(
-                f"{', '.join(structure_name(x) for x in patch)}: one triangle "
-                "is shared by more than two structures"
-            )
-        refs[index] = patch_of.setdefault(patch, len(patch_of) + 1)
-    return SurfaceComplex(assembly.points, faces[first], refs, list(patch_of))
+    # the structures holding each distinct triangle, in the order they come (vertebrae first)
+    by_triangle = np.argsort(inverse, kind="stable")
+    holders = np.bincount(inverse, minlength=len(first))
+    start = np.cumsum(holders) - holders
+    if (holders > 2).any():
+        index = int(np.flatnonzero(holders > 2)[0])
+        patch = owners[by_triangle[start[index] : start[index] + holders[index]]].tolist()
+        raise AssemblyError(
+            f"{', '.join(structure_name(x) for x in patch)}: one triangle "
+            "is shared by more than two structures"
+        )
+    second = np.where(holders == 2, owners[by_triangle[np.minimum(start + 1, len(faces) - 1)]], -1)
+    # patches numbered 1, 2, ... in the order of their first triangle
+    base = int(owners.max()) + 2
+    keys, first_triangle, patch_index = np.unique(
+        owners[by_triangle[start]] * base + second + 1, return_index=True, return_inverse=True
+    )
+    order = np.argsort(first_triangle)
+    number = np.empty(len(order), dtype=np.int64)
+    number[order] = np.arange(1, len(order) + 1)
+    patches = [(k // base,) if k % base == 0 else (k // base, k % base - 1) for k in keys[order].tolist()]
+    return SurfaceComplex(assembly.points, faces[first], number[patch_index.ravel()], patches)
 
 
 def ray_distance_mm(
@@ -224,21 +232,45 @@ def _face_edges(triangles: np.ndarray) -> np.ndarray:
     return triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
 
 
+def _sorted_edge_keys(triangles: np.ndarray) -> tuple[np.ndarray, int]:
+    """(3m,) int64 keys ``a * n + b`` of the sorted node pairs (a < b) of the edges of
+    ``triangles`` (m, 3), triangle by triangle, and ``n`` (one more than the largest node
+    id): key order is the lexicographic order of the pairs."""
+    edges = np.sort(_face_edges(triangles), axis=1).astype(np.int64)
+    n = int(edges.max()) + 1 if len(edges) else 1
+    return edges[:, 0] * n + edges[:, 1], n
+
+
+def _pairs_of_keys(keys: np.ndarray, n: int) -> np.ndarray:
+    """(k, 2) int64 node pairs of edge keys ``keys`` (k,) from :func:`_sorted_edge_keys`."""
+    return np.column_stack([keys // n, keys % n])
+
+
+def unique_edges(triangles: np.ndarray) -> np.ndarray:
+    """(k, 2) int64 edges (sorted node pairs, in lexicographic order) of ``triangles`` (m, 3)."""
+    keys, n = _sorted_edge_keys(triangles)
+    return _pairs_of_keys(np.unique(keys), n)
+
+
 def non_manifold_edges(triangles: np.ndarray) -> np.ndarray:
     """(k, 2) int64 edges (sorted node pairs) used by three or more of ``triangles``
     (m, 3): in a surface complex, the rims where a contact patch meets two free surfaces."""
-    edges = np.sort(_face_edges(triangles), axis=1)
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
-    return unique[counts >= 3]
+    keys, n = _sorted_edge_keys(triangles)
+    unique, counts = np.unique(keys, return_counts=True)
+    return _pairs_of_keys(unique[counts >= 3], n)
 
 
 def border_edges(triangles: np.ndarray, refs: np.ndarray) -> np.ndarray:
     """(k, 2) int64 edges (sorted node pairs) of ``triangles`` (m, 3) whose triangles lie on
-    more than one patch (``refs`` (m,)): the rims and any other line where patches meet."""
-    edges = np.sort(_face_edges(triangles), axis=1)
-    rows = np.unique(np.column_stack([edges, np.repeat(refs, 3)]), axis=0)
-    unique, counts = np.unique(rows[:, :2], axis=0, return_counts=True)
-    return unique[counts > 1]
+    more than one patch (``refs`` (m,) non-negative): the rims and any other line where
+    patches meet."""
+    keys, n = _sorted_edge_keys(triangles)
+    if len(keys) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    patches = int(refs.max()) + 1
+    edge_in_patch = np.unique(keys * patches + np.repeat(refs.astype(np.int64), 3))
+    unique, counts = np.unique(edge_in_patch // patches, return_counts=True)
+    return _pairs_of_keys(unique[counts > 1], n)
 
 
 def remesh_complex(
@@ -537,7 +569,7 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         """Remesh the patches ``refs`` from the input; their triangles in global node ids
         (input nodes keep their ids, new nodes are numbered after every earlier one)."""
         part, nodes, taken = sub_complex(complex_, refs)
-        edges = np.unique(np.sort(_face_edges(part.triangles), axis=1), axis=0)
+        edges = unique_edges(part.triangles)
         on_border = in_sorted(_edge_keys(nodes[edges], n_input), border_keys)
         out = remesh_complex(part, sizes[nodes], settings, required[taken], edges[on_border])
         ids = np.empty(len(out.points), dtype=np.int64)

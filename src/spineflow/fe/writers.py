@@ -38,18 +38,32 @@ def _write_text(path: Path, text: str) -> None:
     atomic.write_text(path, text, encoding="ascii")
 
 
+def _lines(template: str, rows: np.ndarray) -> str:
+    """``template`` (one line's %-format) applied to each row of ``rows`` (k, c): one
+    %-format call for the whole block (``%d`` of a float64 holding an integer prints it
+    as an integer)."""
+    rows = np.asarray(rows)
+    return (template * len(rows)) % tuple(rows.ravel().tolist())
+
+
 def _rows(values: np.ndarray, per_line: int = 16) -> str:
-    values = np.asarray(values).ravel()
-    lines = [
-        ", ".join(str(int(v)) for v in values[i : i + per_line]) for i in range(0, len(values), per_line)
-    ]
-    return "\n".join(lines) + "\n"
+    """Integers ``values``, ``per_line`` to a line, comma separated (a set's data lines)."""
+    values = np.asarray(values, dtype=np.int64).ravel()
+    full = len(values) // per_line * per_line
+    text = _lines(", ".join(["%d"] * per_line) + "\n", values[:full].reshape(-1, per_line))
+    if full < len(values):
+        text += ", ".join(["%d"] * (len(values) - full)) % tuple(values[full:].tolist()) + "\n"
+    return text
 
 
-def interface_faces(mesh: TetMesh, disc: int, vertebra: int) -> tuple[np.ndarray, np.ndarray]:
-    """Shared triangles of a pair: (node ids (k, 3), vertebra (element, face 0..3) (k, 2))."""
-    fd, _ = boundary_faces(mesh, disc)
-    fv, owner_v = boundary_faces(mesh, vertebra)
+def interface_faces(
+    mesh: TetMesh, disc: int, vertebra: int, boundaries: dict | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shared triangles of a pair: (node ids (k, 3), vertebra (element, face 0..3) (k, 2)).
+    ``boundaries``: :func:`~spineflow.fe.check.boundary_faces` by label, where already known."""
+    boundaries = boundaries or {}
+    fd, _ = boundaries.get(disc) or boundary_faces(mesh, disc)
+    fv, owner_v = boundaries.get(vertebra) or boundary_faces(mesh, vertebra)
     shared = np.isin(_keys(fv), _keys(fd))
     return fv[shared], owner_v[shared]
 
@@ -68,31 +82,23 @@ def mesh_inp_text(mesh: TetMesh, subject: str = "") -> str:
         f"{len(mesh.elements)} {mesh.element_type} elements, world mm\n"
     )
     out.write("*NODE\n")
-    ids = np.arange(1, len(mesh.nodes) + 1)
-    out.write(
-        "".join(
-            f"{i}, {x:.13g}, {y:.13g}, {z:.13g}\n" for i, (x, y, z) in zip(ids.tolist(), mesh.nodes.tolist())
-        )
-    )
+    ids = np.arange(1, len(mesh.nodes) + 1, dtype=np.float64)
+    out.write(_lines("%d, %.13g, %.13g, %.13g\n", np.column_stack([ids, mesh.nodes])))
     order = element_order(mesh)
     number = np.empty(len(order), dtype=np.int64)
     number[order] = np.arange(1, len(order) + 1)
-    for label in sorted(set(mesh.labels.tolist())):
+    for label in np.unique(mesh.labels).tolist():
         index = order[mesh.labels[order] == label]
         out.write(f"*ELEMENT, TYPE={mesh.element_type}, ELSET={set_name(label)}\n")
         block = np.column_stack([number[index], mesh.elements[index] + 1])
-        out.write("".join(", ".join(map(str, row)) + "\n" for row in block.tolist()))
+        out.write(_lines(", ".join(["%d"] * block.shape[1]) + "\n", block))
+    boundaries = {label: boundary_faces(mesh, label) for label in {x for pair in mesh.pairs for x in pair}}
     for disc, vertebra in sorted(mesh.pairs):
-        faces, owner = interface_faces(mesh, disc, vertebra)
+        faces, owner = interface_faces(mesh, disc, vertebra, boundaries)
         out.write(f"*NSET, NSET=IFACE_{disc}_{vertebra}\n")
         out.write(_rows(np.unique(faces) + 1))
         out.write(f"*SURFACE, NAME=ENDPLATE_{vertebra}_{disc}, TYPE=ELEMENT\n")
-        out.write(
-            "".join(
-                f"{e}, S{s}\n"
-                for e, s in zip(number[owner[:, 0]].tolist(), _ABAQUS_FACE[owner[:, 1]].tolist())
-            )
-        )
+        out.write(_lines("%d, S%d\n", np.column_stack([number[owner[:, 0]], _ABAQUS_FACE[owner[:, 1]]])))
     return out.getvalue()
 
 
@@ -151,7 +157,7 @@ def load_case(mesh: TetMesh, force_n: float) -> LoadCase:
     piece = element_components(mesh)
     main = np.bincount(piece).argmax()
     in_main = piece == main
-    vertebrae = sorted({int(x) for x in mesh.labels[in_main] if x < 100}, key=craniocaudal_key)
+    vertebrae = sorted((x for x in np.unique(mesh.labels[in_main]).tolist() if x < 100), key=craniocaudal_key)
     if len(vertebrae) < 2:
         raise ValueError("no two vertebrae bonded through a disc: no stack to compress")
     loaded, fixed = vertebrae[0], vertebrae[-1]
@@ -162,7 +168,7 @@ def load_case(mesh: TetMesh, force_n: float) -> LoadCase:
     axis /= np.linalg.norm(axis)
     loaded_nodes = np.unique(mesh.elements[in_main & (mesh.labels == loaded)])
     fixed_nodes = np.unique(mesh.elements[in_main & (mesh.labels == fixed)])
-    held = sorted({mesh.names[int(x)] for x in mesh.labels[~in_main]})
+    held = sorted(mesh.names[x] for x in np.unique(mesh.labels[~in_main]).tolist())
     if held:
         outside = np.unique(mesh.elements[~in_main])
         fixed_nodes = np.union1d(fixed_nodes, outside)
@@ -205,9 +211,10 @@ def model_inp_text(
     out.write("*NSET, NSET=LOADED\n" + _rows(loaded + 1))
     out.write("*BOUNDARY\nFIXED, 1, 3, 0.\n*STEP\n*STATIC\n*CLOAD\n")
     per_node = -case.axis * case.force_n / len(loaded)
-    out.write(
-        "".join(f"{n}, {d + 1}, {float(per_node[d]):.13g}\n" for n in (loaded + 1).tolist() for d in range(3))
+    loads = np.column_stack(
+        [np.repeat(loaded + 1, 3), np.tile([1, 2, 3], len(loaded)), np.tile(per_node, len(loaded))]
     )
+    out.write(_lines("%d, %d, %.13g\n", loads))
     out.write("*NODE PRINT, NSET=FIXED, TOTALS=ONLY\nRF\n*NODE PRINT, NSET=LOADED\nU\n*END STEP\n")
     return out.getvalue()
 
