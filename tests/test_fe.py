@@ -18,7 +18,7 @@ from spineflow.fe.check import InterfaceError, check_conforming, interface_repor
 from spineflow.fe.quality import min_dihedral_deg, quality_rows
 from spineflow.fe.solver import run_ccx
 from spineflow.fe.stage import axial_stiffness_estimate, build_model, fe_subject
-from spineflow.fe.tetra import quadratic, signed_volumes
+from spineflow.fe.tetra import TetMesh, quadratic, signed_volumes
 from spineflow.fe.writers import load_case, write_model_inp
 from spineflow.testing.phantom import make_spine_phantom
 from spineflow.pipeline import mesh_subject, read_meshes, smooth_subject
@@ -155,7 +155,6 @@ def test_phantom_model_solves_and_unshared_interface_is_caught(phantom_surfaces,
 
 def _unshare(mesh, disc):
     """A copy of ``mesh`` whose disc ``disc`` uses its own copies of all its nodes."""
-    from spineflow.fe.tetra import TetMesh
 
     elements = mesh.elements.copy()
     mine = mesh.labels == disc
@@ -204,7 +203,17 @@ def test_quadratic_elements_share_midside_nodes(phantom_surfaces):
         axis=0,
     )
     assert len(quad.nodes) == len(mesh.nodes) + len(edges)
-    assert check_conforming(quad)["coincident_disc_nodes"] == 0
+    report = check_conforming(quad)
+    assert report["coincident_disc_nodes"] == 0
+    # faces are made of corner nodes only: midside nodes numbered beyond the face keys'
+    # 2**21 (a big C3D10 model) leave the check's answer as it is
+    pad = 1 << 21
+    elements = quad.elements.copy()
+    elements[:, 4:] += pad
+    corner_count = len(mesh.nodes)
+    nodes = np.concatenate([quad.nodes[:corner_count], np.zeros((pad, 3)), quad.nodes[corner_count:]])
+    big = TetMesh(nodes, elements, quad.labels, quad.names, quad.surfaces, quad.pairs)
+    assert check_conforming(big) == report
 
 
 def test_dihedral_angles_of_known_tets():

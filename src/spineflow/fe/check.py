@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .tetra import TetMesh
+from .tetra import MAX_FACE_KEY_NODES, TetMesh, _face_key
 
 _TET_FACES = ((1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1))
 
@@ -35,14 +35,9 @@ def boundary_faces(mesh: TetMesh, label: int) -> tuple[np.ndarray, np.ndarray]:
     tets = mesh.elements[index, :4]
     faces = np.concatenate([tets[:, list(f)] for f in _TET_FACES])
     owner = np.concatenate([np.stack([index, np.full(len(index), k)], 1) for k in range(4)])
-    _, inverse, counts = np.unique(_keys(faces), return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(_face_key(faces), return_inverse=True, return_counts=True)
     once = counts[inverse.ravel()] == 1
     return faces[once], owner[once]
-
-
-def _keys(faces: np.ndarray) -> np.ndarray:
-    s = np.sort(faces, axis=1).astype(np.int64)
-    return (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
 
 
 def _area(nodes: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -95,8 +90,9 @@ def interface_report(mesh: TetMesh, tol_mm: float = 1e-3) -> dict:
 
     Returns ``{"pairs": {"DISC_VERT": {...}}, "coincident_disc_nodes": int}``.
     """
-    if len(mesh.nodes) >= 1 << 21:
-        raise ValueError("interface check supports up to 2**21 nodes")
+    if len(mesh.elements) and int(mesh.elements[:, :4].max()) >= MAX_FACE_KEY_NODES:
+        # only corner nodes make faces: a C3D10 model's midside nodes come after them
+        raise ValueError(f"interface check supports up to {MAX_FACE_KEY_NODES} corner nodes")
     corner = mesh.elements[:, :4]
     boundary = {label: boundary_faces(mesh, label)[0] for label in mesh.names}
     discs = [label for label in mesh.names if label >= 100]
@@ -110,7 +106,7 @@ def interface_report(mesh: TetMesh, tol_mm: float = 1e-3) -> dict:
             lo, hi = mesh.nodes[fv.ravel()].min(0), mesh.nodes[fv.ravel()].max(0)
             if np.any(lo > box_d[1]) or np.any(hi < box_d[0]):
                 continue
-            kd, kv = _keys(fd), _keys(fv)
+            kd, kv = _face_key(fd), _face_key(fv)
             shared_d, shared_v = np.isin(kd, kv), np.isin(kv, kd)
             cand_d, cand_v = fd[~shared_d], fv[~shared_v]
             near_d, near_v = (

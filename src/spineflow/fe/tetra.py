@@ -310,7 +310,13 @@ def _matched_back(
     return out_nodes, out_tets
 
 
+# a face key packs three node ids of 21 bits each into one int64
+MAX_FACE_KEY_NODES = 1 << 21
+
+
 def _face_key(faces: np.ndarray) -> np.ndarray:
+    """(m,) int64 key of each triangle ``faces`` (m, 3) (node ids below
+    :data:`MAX_FACE_KEY_NODES`), the same for any order of its corners."""
     s = np.sort(np.asarray(faces, dtype=np.int64).reshape(-1, 3), axis=1)
     return (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
 

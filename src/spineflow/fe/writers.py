@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic
-from .check import boundary_faces, _keys
-from .tetra import TetMesh
+from .check import boundary_faces
+from .tetra import TetMesh, _face_key
 
 # CalculiX reads at most 20 characters per number: 13 significant digits (1e-13 relative)
 # fit any float64 with its exponent.
@@ -64,7 +64,7 @@ def interface_faces(
     boundaries = boundaries or {}
     fd, _ = boundaries.get(disc) or boundary_faces(mesh, disc)
     fv, owner_v = boundaries.get(vertebra) or boundary_faces(mesh, vertebra)
-    shared = np.isin(_keys(fv), _keys(fd))
+    shared = np.isin(_face_key(fv), _face_key(fd))
     return fv[shared], owner_v[shared]
 
 
