@@ -155,7 +155,6 @@ def test_phantom_model_solves_and_unshared_interface_is_caught(phantom_surfaces,
 
 def _unshare(mesh, disc):
     """A copy of ``mesh`` whose disc ``disc`` uses its own copies of all its nodes."""
-
     elements = mesh.elements.copy()
     mine = mesh.labels == disc
     used = np.unique(elements[mine])
