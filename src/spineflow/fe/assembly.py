@@ -328,9 +328,10 @@ def assemble(surfaces: dict[str, SurfaceMesh]) -> Assembly:
         vertices, faces = mesh.vertices, mesh.faces
         nodes = np.full(len(vertices), -1, dtype=np.int64)
         keys = [tuple(p) for p in vertices.tolist()]
+        box = _box(vertices)
         record: dict = {"vertebrae": {}}
         for vlabel in labels:
-            if not _boxes_meet(_box(vertices), boxes[vlabel]):
+            if not _boxes_meet(box, boxes[vlabel]):
                 continue  # no vertex of one can be a vertex of the other
             table = lookup[vlabel]
             hits = np.array([table.get(k, -1) for k in keys], dtype=np.int64)
@@ -345,6 +346,7 @@ def assemble(surfaces: dict[str, SurfaceMesh]) -> Assembly:
                 vertices, faces, nodes, structures[f"vertebra-{vlabel}"]
             )
             keys = [tuple(p) for p in vertices.tolist()]
+            box = _box(vertices)
             pair["shared_nodes"] = int(np.isin(nodes, structures[f"vertebra-{vlabel}"].nodes).sum())
             record["vertebrae"][vlabel] = pair
             assembly.pairs.append((label, vlabel))

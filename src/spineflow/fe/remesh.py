@@ -236,9 +236,9 @@ def _sorted_edge_keys(triangles: np.ndarray) -> tuple[np.ndarray, int]:
     """(3m,) int64 keys ``a * n + b`` of the sorted node pairs (a < b) of the edges of
     ``triangles`` (m, 3), triangle by triangle, and ``n`` (one more than the largest node
     id): key order is the lexicographic order of the pairs."""
-    edges = np.sort(_face_edges(triangles), axis=1).astype(np.int64)
+    edges = np.sort(_face_edges(triangles), axis=1)
     n = int(edges.max()) + 1 if len(edges) else 1
-    return edges[:, 0] * n + edges[:, 1], n
+    return _edge_keys(edges, n), n
 
 
 def _pairs_of_keys(keys: np.ndarray, n: int) -> np.ndarray:
@@ -387,8 +387,7 @@ def _oriented_as(
         cross = np.cross(points[faces[:, 1]] - points[faces[:, 0]], points[faces[:, 2]] - points[faces[:, 0]])
         nearest = cKDTree(input_centroids[theirs]).query(points[faces].mean(axis=1))[1]
         agreement = np.einsum("ij,ij->i", cross, input_normals[theirs[nearest]])
-        edges = np.sort(_face_edges(faces), axis=1)
-        keys = _edge_keys(edges, len(points))
+        keys, _ = _sorted_edge_keys(faces)
         owner = np.repeat(np.arange(len(faces)), 3)
         order = np.argsort(keys, kind="stable")
         same = np.flatnonzero(keys[order][1:] == keys[order][:-1])
@@ -472,13 +471,12 @@ def open_edge_points_mm(complex_: SurfaceComplex, label: int) -> np.ndarray:
     that are not used once in each direction (open, non-manifold or misoriented edges)."""
     nodes, faces = _structure_surface(complex_, label)
     directed = _face_edges(faces)
-    keys = _edge_keys(np.sort(directed, axis=1), len(nodes))
+    keys, n = _sorted_edge_keys(faces)
     forward = np.where(directed[:, 0] < directed[:, 1], 1, -1)
     unique, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
     balance = np.bincount(inverse, forward)
     bad = (counts != 2) | (balance != 0)
-    pairs = np.column_stack([unique[bad] // len(nodes), unique[bad] % len(nodes)])
-    return complex_.points[nodes[pairs]].mean(axis=1)
+    return complex_.points[nodes[_pairs_of_keys(unique[bad], n)]].mean(axis=1)
 
 
 def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
