@@ -232,6 +232,9 @@ fe:
     ridge_angle_deg: 80.0  # edges sharper than this (normals apart) stay ridges
     repair_rounds: 4       # rounds keeping the smoothed triangles around crossings
     repair_radius_mm: 3.0  # kept within this distance (x the round) of a crossing
+    # smoothed triangles whose target size, lowered by a thin wall or a narrow gap, is below
+    # this x their own mean edge (MMGS would only refine them) are kept as they are; 0: none
+    keep_below_edge_ratio: 1.0
   models: [stack, segments]  # stack: all structures in fe/; segments: fe/segment-<upper>-<lower>/
   peel_slivers_below_deg: 10.0  # remove flat tets on free surfaces below this angle (0: off)
   optimise_tets: true      # then MMG3D swaps/moves slivers away inside each structure (surface kept)

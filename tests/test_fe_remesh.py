@@ -3,6 +3,8 @@ segment models cut from the stack; a lumbar segment of the demo data solved by C
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -15,8 +17,11 @@ from spineflow.fe.remesh import (
     sub_complex,
     RemeshSettings,
     crossing_centres_mm,
+    finer_than_target,
     non_manifold_edges,
+    patch_element_sizes_mm,
     open_structures,
+    remesh_assembly,
     remesh_complex,
     surface_complex,
     target_sizes_mm,
@@ -396,3 +401,40 @@ def test_touching_structures_keep_their_own_nodes_through_the_remesher():
     for ref in (1, 2):
         own = out.triangles[out.refs == ref]
         assert closed_and_oriented(np.unique(own, return_inverse=True)[1].reshape(-1, 3))
+
+
+def test_triangles_finer_than_their_target_are_kept_as_they_are(lumbar):
+    # thin walls and narrow gaps: the target size there is below the smoothed triangles' own
+    # edges, MMGS would only refine them, and refining made the remesher's self-crossings
+    _, surfaces = lumbar
+    assembly = assemble(surfaces)
+    settings = RemeshSettings.from_config(fe_settings(None))
+    assert settings.keep_below_edge_ratio == 1.0
+    complex_ = surface_complex(assembly)
+    sizes = target_sizes_mm(assembly, settings)
+    element = patch_element_sizes_mm(complex_, settings)
+    fine = finer_than_target(complex_, sizes, element, settings.keep_below_edge_ratio)
+    corners = complex_.points[complex_.triangles]
+    mean_edge = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).mean(axis=1)
+    target = sizes[complex_.triangles].min(axis=1)
+    assert 0 < fine.sum() < 0.1 * len(fine)
+    assert (target[fine] < mean_edge[fine]).all() and (target[fine] < element[fine]).all()
+    assert not finer_than_target(complex_, sizes, element, 0.0).any()
+    # coarse triangles (edges longer than the element size) are remeshed, not kept
+    assert not finer_than_target(complex_, np.full(len(sizes), 2.25), np.full(len(fine), 2.25), 10.0).any()
+
+    def kept(ratio: float) -> tuple[int, dict]:
+        out, record = remesh_assembly(assembly, dataclasses.replace(settings, keep_below_edge_ratio=ratio))
+        triangles = {
+            tuple(sorted(map(tuple, out.points[s.nodes[f]].tolist())))
+            for s in out.structures.values()
+            for f in s.faces
+        }
+        wanted = [tuple(sorted(map(tuple, t.tolist()))) for t in corners[fine]]
+        return sum(t in triangles for t in wanted), record
+
+    count, record = kept(1.0)
+    assert count == fine.sum() and record["kept_finer_than_target"] == fine.sum()
+    # without the setting MMGS remeshes most of them
+    count, record = kept(0.0)
+    assert count < 0.5 * fine.sum() and record["kept_finer_than_target"] == 0

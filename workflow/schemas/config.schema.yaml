@@ -61,8 +61,9 @@ properties:
           ridge_angle_deg: {type: number, exclusiveMinimum: 0, maximum: 180}
           repair_rounds: {type: integer, minimum: 0}
           repair_radius_mm: {type: number, exclusiveMinimum: 0}
+          keep_below_edge_ratio: {type: number, minimum: 0}
         required: [hausdorff_fraction, gradation, min_size_mm, thin_wall_factor, ridge_angle_deg,
-                   repair_rounds, repair_radius_mm]
+                   repair_rounds, repair_radius_mm, keep_below_edge_ratio]
       models:
         type: array
         minItems: 1

@@ -59,6 +59,10 @@ class RemeshSettings:
         triangles around crossings.
     repair_radius_mm : input triangles kept within this distance of a crossing (times
         the round number).
+    keep_below_edge_ratio : input triangles whose target size (the smallest at their
+        corners) is below their element size and below this times their own mean edge
+        length are kept as they are from the first run on (:func:`finer_than_target`);
+        0 keeps none.
     """
 
     element_size_mm: float | list
@@ -69,6 +73,7 @@ class RemeshSettings:
     ridge_angle_deg: float
     repair_rounds: int
     repair_radius_mm: float
+    keep_below_edge_ratio: float
 
     @classmethod
     def from_config(cls, fe: Mapping) -> "RemeshSettings":
@@ -83,6 +88,7 @@ class RemeshSettings:
             ridge_angle_deg=float(remesh["ridge_angle_deg"]),
             repair_rounds=int(remesh["repair_rounds"]),
             repair_radius_mm=float(remesh["repair_radius_mm"]),
+            keep_below_edge_ratio=float(remesh["keep_below_edge_ratio"]),
         )
 
     def size_mm(self, label: int) -> float:
@@ -224,6 +230,32 @@ def target_sizes_mm(assembly: Assembly, settings: RemeshSettings) -> np.ndarray:
 # measured on the phantom surfaces (L3-L5 at 1 x 1 x 2 mm, target 2 mm: mean 1.34 mm);
 # the target handed to MMGS is the element size divided by it, so the mean edge is the size
 MMGS_MEAN_EDGE_RATIO = 0.67
+
+
+def finer_than_target(
+    complex_: SurfaceComplex, sizes_mm: np.ndarray, element_mm: np.ndarray, ratio: float
+) -> np.ndarray:
+    """(m,) bool: the triangles of ``complex_`` in thin walls and narrow gaps that are
+    already finer than their target: their target size (the smallest of ``sizes_mm`` (N,)
+    at their corners, mm) is below their patch's element size (``element_mm`` (m,), so the
+    wall thickness or the gap set it) and below ``ratio`` times their mean edge length.
+
+    MMGS would only refine them, and refining them made most of the crossings of the first
+    run (a vertebra's surface through itself); kept as they are, they need no repair.
+    Triangles coarser than the element size itself (coarse voxels) are remeshed as usual.
+    """
+    if ratio <= 0 or not len(complex_.triangles):
+        return np.zeros(len(complex_.triangles), dtype=bool)
+    corners = complex_.points[complex_.triangles]
+    mean_edge = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).mean(axis=1)
+    target = sizes_mm[complex_.triangles].min(axis=1)
+    return (target < element_mm) & (target < ratio * mean_edge)
+
+
+def patch_element_sizes_mm(complex_: SurfaceComplex, settings: "RemeshSettings") -> np.ndarray:
+    """(m,) element size (mm) of each triangle's patch: the smallest of its structures'."""
+    per_patch = np.array([min(settings.size_mm(label) for label in patch) for patch in complex_.patches])
+    return per_patch[complex_.refs - 1]
 
 
 def _face_edges(triangles: np.ndarray) -> np.ndarray:
@@ -497,22 +529,24 @@ def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
 def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assembly, dict]:
     """``assembly`` remeshed to the element sizes of ``settings`` (see the module docstring).
 
-    The first MMGS run remeshes every patch; the lines where patches meet keep their
-    nodes and edges, so any patch can be remeshed again alone and still fit its
-    neighbours. Where the remeshed surface crosses itself or an adjacent structure, the
-    input triangles within ``repair_radius_mm`` of the crossings are kept as they are (MMG
-    required triangles) and only the patches holding the crossing or the kept triangles
-    are remeshed again, up to ``repair_rounds`` times; so is a structure whose remeshed
-    surface MMGS left open, around its faulty edges. Crossings already in the input
-    (``input_crossings`` of the record) are kept as they are from the start and not
-    counted. When crossings or open edges remain after those rounds, the structures
+    The first MMGS run remeshes every patch, except the input triangles that are finer
+    than their target already (:func:`finer_than_target` with ``keep_below_edge_ratio``;
+    ``kept_finer_than_target`` of the record), which are kept as they are in every run;
+    the lines where patches meet keep their nodes and edges, so any patch can be remeshed
+    again alone and still fit its neighbours. Where the remeshed surface crosses itself or
+    an adjacent structure, the input triangles within ``repair_radius_mm`` of the crossings
+    are kept as they are (MMG required triangles) and only the patches holding the crossing
+    or the kept triangles are remeshed again, up to ``repair_rounds`` times; so is a
+    structure whose remeshed surface MMGS left open, around its faulty edges. Crossings
+    already in the input (``input_crossings`` of the record) are kept as they are from the
+    start and not counted. When crossings or open edges remain after those rounds, the structures
     involved keep all their smoothed triangles (``kept_structures``).
 
-    Returns (remeshed assembly, record: ``rounds`` (MMGS runs), ``kept_input_triangles``,
-    ``refined`` (structures repaired per round), ``kept_structures``,
-    ``triangles_before`` / ``_after``). Raises :class:`AssemblyError` naming the
-    structures that cross with all their smoothed triangles kept (not expected: the
-    smoothed surfaces' own crossings are not counted).
+    Returns (remeshed assembly, record: ``rounds`` (MMGS runs), ``kept_input_triangles``
+    (all input triangles kept), ``kept_finer_than_target``, ``refined`` (structures
+    repaired per round), ``kept_structures``, ``triangles_before`` / ``_after``). Raises
+    :class:`AssemblyError` naming the structures that cross with all their smoothed
+    triangles kept (not expected: the smoothed surfaces' own crossings are not counted).
     """
     from scipy.spatial import cKDTree
 
@@ -523,7 +557,10 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     n_input = len(complex_.points)
     border_keys = np.sort(_edge_keys(border_edges(complex_.triangles, complex_.refs), n_input))
     tree = cKDTree(complex_.points[complex_.triangles].mean(axis=1))
-    required = np.zeros(len(complex_.triangles), dtype=bool)
+    required = finer_than_target(
+        complex_, sizes, patch_element_sizes_mm(complex_, settings), settings.keep_below_edge_ratio
+    )
+    kept_fine = int(required.sum())
     all_refs = np.arange(1, len(complex_.patches) + 1)
 
     def keep_around(centres: np.ndarray, radius: float) -> np.ndarray:
@@ -544,6 +581,7 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     record: dict = {
         "triangles_before": int(len(complex_.triangles)),
         "input_crossings": {structure_name(k): len(v) for k, v in before.items()},
+        "kept_finer_than_target": kept_fine,
         "refined": [],
     }
     record["kept_structures"] = []
