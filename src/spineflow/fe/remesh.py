@@ -17,11 +17,13 @@ Vertebrae that touch keep distinct nodes as in the assembly.
 The target size at a vertex is its structure's element size, reduced where the structure
 is thinner than that (ray-cast inward wall thickness) or where a bonded neighbour is that
 close (outward gap, at the rims), so that the two sides of a thin wall or gap do not
-cross. Where the new surface still crosses itself (or an adjacent structure), the input
-triangles around the crossings are kept as they are and the patches holding them are
-remeshed again, up to ``repair_rounds`` times; then the structures still crossing keep
-all their input triangles. Crossings already in the input are kept as they are and not
-counted.
+cross. Where that target is below the input triangles' own edges, MMGS would only refine
+them, and refining thin walls made most of the crossings: those triangles are kept as they
+are from the first run on (``keep_below_edge_ratio``). Where the new surface still crosses
+itself (or an adjacent structure), the input triangles around the crossings are kept as
+they are and the patches holding them are remeshed again, up to ``repair_rounds`` times;
+then the structures still crossing keep all their input triangles. Crossings already in
+the input are kept as they are and not counted.
 
 All coordinates are world mm; vertices float64 (n, 3), triangles int64 (m, 3).
 """
@@ -539,8 +541,8 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     or the kept triangles are remeshed again, up to ``repair_rounds`` times; so is a
     structure whose remeshed surface MMGS left open, around its faulty edges. Crossings
     already in the input (``input_crossings`` of the record) are kept as they are from the
-    start and not counted. When crossings or open edges remain after those rounds, the structures
-    involved keep all their smoothed triangles (``kept_structures``).
+    start and not counted. When crossings or open edges remain after those rounds, the
+    structures involved keep all their smoothed triangles (``kept_structures``).
 
     Returns (remeshed assembly, record: ``rounds`` (MMGS runs), ``kept_input_triangles``
     (all input triangles kept), ``kept_finer_than_target``, ``refined`` (structures
