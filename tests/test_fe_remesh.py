@@ -415,7 +415,7 @@ def test_triangles_finer_than_their_target_are_kept_as_they_are(lumbar):
     element = patch_element_sizes_mm(complex_, settings)
     fine = finer_than_target(complex_, sizes, element, settings.keep_below_edge_ratio)
     corners = complex_.points[complex_.triangles]
-    mean_edge = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).mean(axis=1)
+    mean_edge = _edge_lengths(complex_.points, complex_.triangles).reshape(-1, 3).mean(axis=1)
     target = sizes[complex_.triangles].min(axis=1)
     assert 0 < fine.sum() < 0.1 * len(fine)
     assert (target[fine] < mean_edge[fine]).all() and (target[fine] < element[fine]).all()
