@@ -170,7 +170,7 @@ def test_relaxation_stays_on_the_faired_surface_and_keeps_the_rims(mri, mri_fair
         moved = np.linalg.norm(after.vertices - before.vertices, axis=1)
         assert moved.mean() > 0.05, f"{name}: the relaxation did not run"
         if name.startswith("vertebra-"):
-            # every relaxed vertex is on the faired surface (open3d works in float32)
+            # every relaxed vertex is on the faired surface (open3d measures in float32)
             assert surface_distance(after.vertices, before).max() < 1e-4
             assert crest_distance(before, after.vertices) < 0.12
         volume_change = (
@@ -397,7 +397,7 @@ def test_compiled_relaxation_steps_equal_the_numpy_expressions_bit_for_bit():
             _per_vertex(faces, values, n)[:, k],
             np.bincount(corners, weights=np.repeat(values[:, k], 3), minlength=n),
         )
-    # the free step: area-weighted centroid, projected move, float32 query points
+    # the free step: area-weighted centroid, projected move
     indptr, face_of = _incidence(faces, n)
     free_index = np.flatnonzero(rng.random(n) < 0.7)
     projectors = rng.normal(size=(n, 3, 3))
@@ -411,8 +411,101 @@ def test_compiled_relaxation_steps_equal_the_numpy_expressions_bit_for_bit():
     move = np.einsum("ijk,ik->ij", projectors[free_index], 0.8 * (target[free_index] - vertices[free_index]))
     np.testing.assert_array_equal(
         kernels.free_queries(vertices, faces, normals, indptr, face_of, free_index, projectors, 0.8),
-        (vertices[free_index] + move).astype(np.float32),
+        vertices[free_index] + move,
     )
+
+
+def test_closed_form_projectors_equal_those_of_numpy_eigh():
+    # normal tensors of a vertebra's vertices and random ones with ridge-like and
+    # corner-like spectra: same features, projectors to 1e-9, against numpy's eigh
+    from spineflow.smoothing import _relax_kernels as kernels
+
+    phantom = make_spine_phantom(levels=(22,), spacing_mm=(1.0, 1.0, 1.0), seed=4)
+    surface = mask_surface(phantom.labels == 22, phantom.affine)
+    normals = np.cross(
+        surface.vertices[surface.faces[:, 1]] - surface.vertices[surface.faces[:, 0]],
+        surface.vertices[surface.faces[:, 2]] - surface.vertices[surface.faces[:, 0]],
+    )
+    doubled = np.linalg.norm(normals, axis=1)
+    unit = normals / doubled[:, None]
+    outer = (unit[:, :, None] * unit[:, None, :]).reshape(-1, 9) * doubled[:, None]
+    n = len(surface.vertices)
+    corners = surface.faces.ravel()
+    tensors = np.stack([np.bincount(corners, np.repeat(outer[:, k], 3), minlength=n) for k in range(9)], 1)
+    weight = np.bincount(corners, np.repeat(doubled, 3), minlength=n)
+    tensors = (tensors / weight[:, None]).reshape(n, 3, 3)
+    rng = np.random.default_rng(5)
+    directions = rng.normal(size=(3000, 3, 3))
+    directions /= np.linalg.norm(directions, axis=2)[:, :, None]
+    spectrum = rng.uniform(0, 1, size=(3000, 3)) ** np.array([1.0, 2.0, 6.0])
+    random = np.einsum("ik,ikj,ikl->ijl", spectrum, directions, directions)
+    tensors = np.concatenate([tensors, random / np.trace(random, axis1=1, axis2=2)[:, None, None]])
+    weight = np.concatenate([weight, np.ones(3000), [0.0]])
+    tensors = np.concatenate([tensors, np.zeros((1, 3, 3))])
+    ratio = np.tan(np.radians(35.0) / 2.0) ** 2
+
+    values, vectors = np.linalg.eigh(tensors)
+    top = np.maximum(values[:, 2], 1e-300)
+    corner = values[:, 0] > ratio * top
+    ridge = values[:, 1] > ratio * top
+    expected_feature = np.where(corner, 2, np.where(ridge, 1, 0))
+    expected = vectors[:, :, 0, None] * vectors[:, None, :, 0]
+    flat = expected_feature == 0
+    expected[flat] += vectors[flat][:, :, 1, None] * vectors[flat][:, None, :, 1]
+    expected[corner | (weight <= 0)] = 0.0
+    projectors, feature = kernels.tensor_projectors(np.ascontiguousarray(tensors), weight, ratio)
+    assert {0, 1, 2} <= set(expected_feature.tolist())
+    # away from the thresholds (where rounding decides) the features are the same
+    margin = np.minimum(np.abs(values[:, 0] - ratio * top), np.abs(values[:, 1] - ratio * top)) > 1e-9
+    np.testing.assert_array_equal(feature[margin], expected_feature[margin])
+    np.testing.assert_allclose(projectors[margin], expected[margin], atol=1e-9)
+
+
+def test_local_closest_point_search_finds_the_closest_point_of_the_whole_surface():
+    # vertices of a marching-cubes vertebra pushed off it by up to half a mean edge, each searched
+    # from a face at it: the point found is on the surface and as close as open3d's
+    # global search over every face finds (float32, so to 1e-5 mm)
+    import open3d as o3d
+
+    from spineflow.smoothing import _relax_kernels as kernels
+    from spineflow.smoothing.relaxation import _incidence
+
+    phantom = make_spine_phantom(levels=(22,), spacing_mm=(1.0, 1.0, 1.0), seed=4)
+    surface = mask_surface(phantom.labels == 22, phantom.affine)
+    vertices, faces = surface.vertices, surface.faces.astype(np.int64)
+    n = len(vertices)
+    edge = np.linalg.norm(vertices[faces[:, 0]] - vertices[faces[:, 1]], axis=1).mean()
+    rng = np.random.default_rng(0)
+    free_index = np.arange(n, dtype=np.int64)
+    query = vertices + rng.uniform(-0.5 * edge / np.sqrt(3), 0.5 * edge / np.sqrt(3), size=(n, 3))
+    indptr, face_of = _incidence(faces, n)
+    landed_face = face_of[indptr[:-1]].astype(np.int64)
+    stamp = np.zeros(len(faces) + 1, dtype=np.int64)
+    points, on_face = kernels.closest_reference_points(
+        query,
+        free_index,
+        vertices,
+        faces,
+        kernels.face_spheres(vertices, faces, len(faces)),
+        indptr,
+        face_of,
+        landed_face,
+        stamp,
+    )
+    np.testing.assert_array_equal(landed_face, on_face)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+    )
+    global_distance = scene.compute_distance(o3d.core.Tensor(query.astype(np.float32))).numpy()
+    local_distance = np.linalg.norm(points - query, axis=1)
+    assert np.abs(local_distance - global_distance).max() < 1e-5
+    assert scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().max() < 1e-5
+    # and the point found is on the face it names
+    corners = vertices[faces[on_face]]
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normal /= np.linalg.norm(normal, axis=1)[:, None]
+    assert np.abs(np.einsum("ij,ij->i", points - corners[:, 0], normal)).max() < 1e-9
 
 
 def test_compiled_fairing_clip_equals_numpy_minimum_maximum_bit_for_bit():
@@ -457,3 +550,86 @@ def test_compiled_crossing_search_finds_the_pairs_the_exact_test_finds():
     expected[first[crossing]] = expected[second[crossing]] = True
     assert expected.any()
     np.testing.assert_array_equal(kernels.crossing_faces(vertices, faces, near, reach), expected)
+
+
+def _grid(n):
+    xs, ys = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float), indexing="ij")
+    vertices = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(n * n)])
+    quads = [(a, a + n, a + n + 1, a + 1) for a in (i * n + j for i in range(n - 1) for j in range(n - 1))]
+    return vertices, np.array([f for a, b, c, d in quads for f in ((a, b, c), (a, c, d))])
+
+
+def test_rescue_frees_a_held_node_under_a_needle_of_the_other_mesh():
+    # a flat 6 x 6 grid, outward +z, its rim fixed; vertices p (2, 2) and r (2, 3) are a
+    # two-vertex border line (kind 1 in kind 0), so both are held; p sits off its place, its
+    # own triangles fine, but a guard triangle of another mesh on p (two points of that mesh
+    # at x = 2.3) is a needle there: the rescue must free p and open the needle up
+    n = 6
+    vertices, faces = _grid(n)
+    xs, ys = vertices[:, 0], vertices[:, 1]
+    p, r = 2 * n + 2, 2 * n + 3
+    kind = np.zeros(n * n, dtype=np.int64)
+    kind[[p, r]] = 1
+    line, neighbours = border_lines(faces, kind)
+    assert np.flatnonzero(line).tolist() == [p, r] and (neighbours[[p, r]] == -1).all()
+    vertices[p, :2] = (2.3, 2.3)
+    fixed = (xs == 0) | (xs == n - 1) | (ys == 0) | (ys == n - 1)
+    assert smallest_angles(vertices, faces[(faces == p).any(axis=1)]).min() > DEFAULT_RELAX.rescue_angle_deg
+    guard_points = np.array([[2.3, 1.3, 0.0], [2.3, 3.3, 0.0]])
+    needle = np.array([[p, n * n, n * n + 1]])
+    guard = (needle, guard_points, np.array([[0.0, 0.0, 1.0]]))
+    guard_angle = smallest_angles(np.concatenate([vertices, guard_points]), needle)[0]
+    assert guard_angle < 1.0
+    relaxed, _ = relax_surface(vertices, faces, kind, DEFAULT_RELAX, fixed=fixed, guard_triangles=guard)
+    after = smallest_angles(np.concatenate([relaxed, guard_points]), needle)[0]
+    assert after > 5.0  # the smallest-angle target of FE-grade triangles
+    assert np.abs(relaxed[:, 2]).max() == 0.0 and (relaxed[fixed] == vertices[fixed]).all()
+    # the needle's raw orientation (+z) is kept
+    corners = np.concatenate([relaxed, guard_points])[needle[0]]
+    assert np.cross(corners[1] - corners[0], corners[2] - corners[0])[2] > 0
+
+
+def test_rescue_opens_a_flat_triangle_whose_free_corner_lies_on_the_line_of_the_other_two():
+    # a disc triangle on two shared (fixed) nodes whose third, free corner lies almost on
+    # their line (tests/data/relaxation/README.md): centroid steps leave it at 3.2 deg; the
+    # opening step moves the corner off the line, on the surface, and no face ends worse
+    from pathlib import Path
+
+    case = np.load(Path(__file__).parent / "data" / "relaxation" / "flat_cap_disc.npz")
+    vertices, faces, fixed, cap = case["vertices"], case["faces"], case["fixed"], int(case["cap"])
+    before = smallest_angles(vertices, faces)
+    assert before[cap] < 5.0 and fixed[faces[cap]].sum() == 2
+    relaxed, _ = relax_surface(
+        vertices, faces, case["kind"], DEFAULT_RELAX, fixed=fixed, raw_vertices=case["raw_vertices"]
+    )
+    after = smallest_angles(relaxed, faces)
+    assert after[cap] > 5.0  # the smallest-angle target of FE-grade triangles
+    assert after.min() > 5.0
+    assert (relaxed[fixed] == vertices[fixed]).all()
+    normals = np.cross(
+        relaxed[faces[:, 1]] - relaxed[faces[:, 0]], relaxed[faces[:, 2]] - relaxed[faces[:, 0]]
+    )
+    raw = case["raw_vertices"]
+    raw_normals = np.cross(raw[faces[:, 1]] - raw[faces[:, 0]], raw[faces[:, 2]] - raw[faces[:, 0]])
+    assert (np.einsum("ij,ij->i", normals, raw_normals) > 0).all()
+
+
+def test_short_closed_border_lines_are_held_and_long_ones_slide():
+    # a patch of one triangle has a closed border line of 3 vertices: sliding them towards
+    # their line neighbours' middles would draw them together, so they are held; the
+    # 8-vertex border of a 3 x 3 patch slides
+    n = 8
+    _, faces = _grid(n)
+    island = faces[30]
+    kind = np.zeros(n * n, dtype=np.int64)
+    kind[island] = 1
+    line, neighbours = border_lines(faces, kind)
+    assert np.flatnonzero(line).tolist() == sorted(island.tolist())
+    assert (neighbours[island] == -1).all()
+    kind[:] = 0
+    block = [i * n + j for i in range(2, 5) for j in range(2, 5)]
+    kind[block] = 1
+    line, neighbours = border_lines(faces, kind)
+    ring = [v for v in block if v != 3 * n + 3]
+    assert np.flatnonzero(line).tolist() == ring
+    assert (neighbours[ring] >= 0).all()

@@ -13,6 +13,10 @@ the relaxation computed before them, bit for bit, in numpy's evaluation order on
   the flat corner index, which is the order of the vertex's run in the stable incidence
   (``indptr``, ``face_of``: the faces at vertex ``i`` are ``face_of[indptr[i]:indptr[i + 1]]``).
 
+Two kernels replace other computations instead: :func:`tensor_projectors` solves the 3 x 3
+eigenproblems in closed form (``np.linalg.eigh`` to 1e-9), :func:`closest_reference_points`
+searches the reference surface locally in float64 (open3d's global float32 search to 1e-5 mm).
+
 The smallest angles take ``np.arcsin`` of the sines these kernels return, in numpy (its
 vectorised arcsin differs from the C library's in the last bit for some inputs): each guard
 round is two kernel calls with one numpy call between them.
@@ -43,6 +47,76 @@ def per_vertex_sums(faces, values, n):
             for k in range(values.shape[1]):
                 sums[i, k] += values[f, k]
     return sums
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _eigenvector(t, value):
+    """Unit eigenvector of the symmetric 3 x 3 ``t`` for its simple eigenvalue ``value``:
+    the longest cross product of two rows of ``t - value I``."""
+    r = t.copy()
+    for k in range(3):
+        r[k, k] -= value
+    best = -1.0
+    vx = vy = vz = 0.0
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        cx = r[a, 1] * r[b, 2] - r[a, 2] * r[b, 1]
+        cy = r[a, 2] * r[b, 0] - r[a, 0] * r[b, 2]
+        cz = r[a, 0] * r[b, 1] - r[a, 1] * r[b, 0]
+        length = cx * cx + cy * cy + cz * cz
+        if length > best:
+            best, vx, vy, vz = length, cx, cy, cz
+    length = np.sqrt(best)
+    if length == 0.0:
+        return 0.0, 0.0, 0.0
+    return vx / length, vy / length, vz / length
+
+
+@numba.njit(cache=True, nogil=True)
+def tensor_projectors(tensors, weight, ratio):
+    """Projectors (n, 3, 3) and features (n,) int8 of the normal tensors (n, 3, 3)
+    (``relaxation.motion_projectors``), eigenvalues ``l1 >= l2 >= l3`` in closed form
+    (the trigonometric solution of the characteristic cubic): 0 flat (``l2 <= ratio l1``):
+    ``I - v1 v1^T``; 1 ridge (``l3 <= ratio l1 < l2``): ``v3 v3^T``; 2 corner (``l3 >
+    ratio l1``) and zero ``weight``: 0."""
+    n = len(tensors)
+    projectors = np.zeros((n, 3, 3))
+    feature = np.zeros(n, dtype=np.int8)
+    for i in range(n):
+        t = tensors[i]
+        off = t[0, 1] * t[0, 1] + t[0, 2] * t[0, 2] + t[1, 2] * t[1, 2]
+        q = (t[0, 0] + t[1, 1] + t[2, 2]) / 3.0
+        d0, d1, d2 = t[0, 0] - q, t[1, 1] - q, t[2, 2] - q
+        p = np.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * off) / 6.0)
+        if p == 0.0:
+            largest = middle = smallest = q
+        else:
+            b00, b11, b22 = d0 / p, d1 / p, d2 / p
+            b01, b02, b12 = t[0, 1] / p, t[0, 2] / p, t[1, 2] / p
+            half_det = 0.5 * (
+                b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+            )
+            phi = np.arccos(min(1.0, max(-1.0, half_det))) / 3.0
+            largest = q + 2.0 * p * np.cos(phi)
+            smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+            middle = 3.0 * q - largest - smallest
+        top = max(largest, 1e-300)
+        if weight[i] <= 0 or smallest > ratio * top:
+            feature[i] = 2 if smallest > ratio * top else 0
+            continue
+        if middle > ratio * top:
+            feature[i] = 1
+            x, y, z = _eigenvector(t, smallest)
+            v = (x, y, z)
+            for a in range(3):
+                for b in range(3):
+                    projectors[i, a, b] = v[a] * v[b]
+        else:
+            x, y, z = _eigenvector(t, largest)
+            v = (x, y, z)
+            for a in range(3):
+                for b in range(3):
+                    projectors[i, a, b] = (1.0 if a == b else 0.0) - v[a] * v[b]
+    return projectors, feature
 
 
 @numba.njit(cache=True, nogil=True)
@@ -247,7 +321,7 @@ def revert_round(
 
 @numba.njit(cache=True, nogil=True)
 def free_queries(current, faces, normals, indptr, face_of, free_index, projectors, step):
-    """float32 (k, 3) query points of the free vertices: each steps ``step`` of the way to the
+    """(k, 3) float64 query points of the free vertices: each steps ``step`` of the way to the
     area-weighted centroid of its faces, restricted by its projector (``relaxation._iterate``)."""
     m = len(faces)
     area = np.empty(m)
@@ -259,7 +333,7 @@ def free_queries(current, faces, normals, indptr, face_of, free_index, projector
             centroid[f, axis] = (
                 (current[faces[f, 0], axis] + current[faces[f, 1], axis]) + current[faces[f, 2], axis]
             ) / 3.0
-    query = np.empty((len(free_index), 3), dtype=np.float32)
+    query = np.empty((len(free_index), 3))
     move = np.empty(3)
     for q in range(len(free_index)):
         i = free_index[q]
@@ -286,14 +360,58 @@ def free_queries(current, faces, normals, indptr, face_of, free_index, projector
             projected = (projectors[i, r, 0] * move[0] + projectors[i, r, 2] * move[2]) + (
                 projectors[i, r, 1] * move[1]
             )
-            query[q, r] = np.float32(current[i, r] + projected)
+            query[q, r] = current[i, r] + projected
+    return query
+
+
+@numba.njit(cache=True, nogil=True)
+def opening_queries(current, faces, opened, opened_face, vertex_normals, tangent_planes, tan_target):
+    """(k, 3) query points that open face ``opened_face[q]`` at its corner ``opened[q]``:
+    the corner moved away from the line through the face's other two corners (on the side
+    where the face is oriented with the corner's reference normal), in its tangent plane,
+    to the height at which the face's smaller base angle has tangent ``tan_target``; a
+    corner already that high stays. World mm."""
+    query = np.empty((len(opened), 3))
+    for q in range(len(opened)):
+        i, f = opened[q], opened_face[q]
+        k = 0
+        while faces[f, k] != i:
+            k += 1
+        a, b = faces[f, (k + 1) % 3], faces[f, (k + 2) % 3]
+        ex, ey, ez = (
+            current[b, 0] - current[a, 0],
+            current[b, 1] - current[a, 1],
+            current[b, 2] - current[a, 2],
+        )
+        nx, ny, nz = vertex_normals[i, 0], vertex_normals[i, 1], vertex_normals[i, 2]
+        dx, dy, dz = ny * ez - nz * ey, nz * ex - nx * ez, nx * ey - ny * ex  # n x (b - a)
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        base = np.sqrt(ex * ex + ey * ey + ez * ez)
+        px, py, pz = (
+            current[i, 0] - current[a, 0],
+            current[i, 1] - current[a, 1],
+            current[i, 2] - current[a, 2],
+        )
+        rise = 0.0
+        if length > 0.0 and base > 0.0:
+            dx, dy, dz = dx / length, dy / length, dz / length
+            height = px * dx + py * dy + pz * dz
+            along = (px * ex + py * ey + pz * ez) / base
+            reach = max(abs(along), abs(base - along))
+            rise = max(0.0, tan_target * reach - height)
+        move = (rise * dx, rise * dy, rise * dz) if rise > 0.0 else (0.0, 0.0, 0.0)
+        for r in range(3):
+            query[q, r] = current[i, r] + (
+                (tangent_planes[i, r, 0] * move[0] + tangent_planes[i, r, 2] * move[2])
+                + tangent_planes[i, r, 1] * move[1]
+            )
     return query
 
 
 @numba.njit(cache=True, nogil=True)
 def land_free(proposal, current, free_index, landed, on_face, face_unit_normals, vertex_normals):
-    """Put each free vertex on its closest reference point ``landed`` (float32), unless that
-    lies on a face turned away from the vertex's reference normal (another sheet)."""
+    """Put each free vertex on its closest reference point ``landed`` (k, 3), unless that
+    lies on face ``on_face`` turned away from the vertex's reference normal (a fold)."""
     for q in range(len(free_index)):
         i = free_index[q]
         f = on_face[q]
@@ -301,7 +419,133 @@ def land_free(proposal, current, free_index, landed, on_face, face_unit_normals,
             face_unit_normals[f, 0] * vertex_normals[i, 0] + face_unit_normals[f, 2] * vertex_normals[i, 2]
         ) + (face_unit_normals[f, 1] * vertex_normals[i, 1])
         for axis in range(3):
-            proposal[i, axis] = np.float64(landed[q, axis]) if facing > 0 else current[i, axis]
+            proposal[i, axis] = landed[q, axis] if facing > 0 else current[i, axis]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _closest_on_triangle(px, py, pz, reference, faces, f):
+    """The point of face ``f`` closest to ``(px, py, pz)`` (Ericson, Real-Time Collision
+    Detection, 5.1.5: by the Voronoi region of the point), world mm."""
+    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+    ax, ay, az = reference[a, 0], reference[a, 1], reference[a, 2]
+    abx, aby, abz = reference[b, 0] - ax, reference[b, 1] - ay, reference[b, 2] - az
+    acx, acy, acz = reference[c, 0] - ax, reference[c, 1] - ay, reference[c, 2] - az
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0.0 and d2 <= 0.0:
+        return ax, ay, az
+    bpx, bpy, bpz = px - reference[b, 0], py - reference[b, 1], pz - reference[b, 2]
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0.0 and d4 <= d3:
+        return reference[b, 0], reference[b, 1], reference[b, 2]
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3)
+        return ax + t * abx, ay + t * aby, az + t * abz
+    cpx, cpy, cpz = px - reference[c, 0], py - reference[c, 1], pz - reference[c, 2]
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0.0 and d5 <= d6:
+        return reference[c, 0], reference[c, 1], reference[c, 2]
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6)
+        return ax + t * acx, ay + t * acy, az + t * acz
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        bx, by, bz = reference[b, 0], reference[b, 1], reference[b, 2]
+        return (
+            bx + t * (reference[c, 0] - bx),
+            by + t * (reference[c, 1] - by),
+            bz + t * (reference[c, 2] - bz),
+        )
+    total = va + vb + vc
+    if total <= 0.0:  # a degenerate face: its corner nearest the point
+        best, bx, by, bz = np.inf, ax, ay, az
+        for corner in (a, b, c):
+            dx, dy, dz = px - reference[corner, 0], py - reference[corner, 1], pz - reference[corner, 2]
+            d = dx * dx + dy * dy + dz * dz
+            if d < best:
+                best, bx, by, bz = d, reference[corner, 0], reference[corner, 1], reference[corner, 2]
+        return bx, by, bz
+    v = vb / total
+    w = vc / total
+    return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w
+
+
+@numba.njit(cache=True, nogil=True)
+def face_spheres(reference, faces, own_count):
+    """(own_count, 4) bounding sphere of each own face: centroid and the largest
+    centroid-to-corner distance (grown by 1e-9 mm), world mm."""
+    spheres = np.empty((own_count, 4))
+    for f in range(own_count):
+        for axis in range(3):
+            spheres[f, axis] = (
+                reference[faces[f, 0], axis] + reference[faces[f, 1], axis] + reference[faces[f, 2], axis]
+            ) / 3.0
+        radius = 0.0
+        for corner in range(3):
+            u = faces[f, corner]
+            dx = reference[u, 0] - spheres[f, 0]
+            dy = reference[u, 1] - spheres[f, 1]
+            dz = reference[u, 2] - spheres[f, 2]
+            radius = max(radius, np.sqrt(dx * dx + dy * dy + dz * dz))
+        spheres[f, 3] = radius + 1e-9
+    return spheres
+
+
+@numba.njit(cache=True, nogil=True)
+def closest_reference_points(
+    query, free_index, reference, faces, spheres, indptr, face_of, landed_face, stamp
+):
+    """The reference surface's closest points (k, 3) float64 to the ``query`` points (k, 3)
+    of the ``free_index`` vertices, world mm, and their faces (k,) int64.
+
+    Searched locally: over the faces that share a corner with the face the vertex landed on
+    last (``landed_face`` (n,), updated), walking on while the best face changes (a step
+    moves a vertex less than one triangle). Only own faces count (``f < len(spheres)``,
+    their bounding spheres (:func:`face_spheres`) skip the faces that cannot be nearer);
+    ``indptr``/``face_of`` is the incidence of ``faces``; ``stamp`` (m + 1,) int64 scratch."""
+    own_count = len(spheres)
+    points = np.empty((len(free_index), 3))
+    on_face = np.empty(len(free_index), dtype=np.int64)
+    mark = stamp[0]
+    for q in range(len(free_index)):
+        i = free_index[q]
+        px, py, pz = query[q, 0], query[q, 1], query[q, 2]
+        centre = landed_face[i]
+        mark += 1
+        stamp[centre + 1] = mark
+        bx, by, bz = _closest_on_triangle(px, py, pz, reference, faces, centre)
+        best = ((px - bx) * (px - bx) + (py - by) * (py - by)) + (pz - bz) * (pz - bz)
+        best_face = centre
+        for _walk in range(8):
+            for corner in range(3):
+                u = faces[centre, corner]
+                for p in range(indptr[u], indptr[u + 1]):
+                    g = face_of[p]
+                    if g >= own_count or stamp[g + 1] == mark:
+                        continue
+                    stamp[g + 1] = mark
+                    dx, dy, dz = px - spheres[g, 0], py - spheres[g, 1], pz - spheres[g, 2]
+                    reach = np.sqrt(dx * dx + dy * dy + dz * dz) - spheres[g, 3]
+                    if reach > 0.0 and reach * reach >= best:
+                        continue
+                    x, y, z = _closest_on_triangle(px, py, pz, reference, faces, g)
+                    d = ((px - x) * (px - x) + (py - y) * (py - y)) + (pz - z) * (pz - z)
+                    if d < best:
+                        best, best_face, bx, by, bz = d, g, x, y, z
+            if best_face == centre:
+                break
+            centre = best_face
+        points[q, 0], points[q, 1], points[q, 2] = bx, by, bz
+        on_face[q] = best_face
+        landed_face[i] = best_face
+    stamp[0] = mark
+    return points, on_face
 
 
 @numba.njit(cache=True, nogil=True)

@@ -19,24 +19,38 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
    ``0``). A border vertex moves only along its line (towards the middle of its two line
    neighbours) and is put back on the reference border polyline (its two reference
    segments), so the patch border is kept as a curve; a border vertex with other than
-   two line neighbours (a junction, a one-vertex-wide patch) is held.
-4. Every other moved vertex is put back onto the reference surface (its closest point;
-   a vertex whose closest point lies on a face turned away from it, another sheet of the
-   surface such as the far side of a thin process, stays where it was).
+   two line neighbours (a junction, a one-vertex-wide patch) is held, and so are the
+   vertices of a closed border line of fewer than 6 (sliding would draw them together).
+4. Every other moved vertex is put back onto the reference surface: its closest point,
+   searched over the faces that share a corner with the face it landed on last, walking
+   on while a nearer face turns up (a step is shorter than a triangle, so the search
+   stays on the vertex's own sheet, never on the far side of a thin wall); a vertex whose
+   closest point lies on a face turned away from it (a fold) stays where it was.
 5. A vertex is reverted to its previous position while any of its faces would turn
    over against the reference surface's normal there, or against the raw face normal
    (no triangle flips; a face already bad before the step is not held against it), or
    while the smallest angle of its faces would fall below ``guard_angle_deg`` where it
    was above, or below what it was (the worst triangles never get worse).
 6. Rescue: ``rescue_iterations`` more steps move only the corners of faces still below
-   ``rescue_angle_deg`` (or turned over), in their tangent plane even on a ridge, a
-   corner or a border line (``fixed`` vertices excepted): two ridge vertices that came
-   too close cannot be separated along the ridge alone. A freed vertex can fold its faces
-   over a crease: rescue moves whose faces cross another face of the surface are undone.
+   ``rescue_angle_deg`` (or turned over), and this surface's corners of guard triangles
+   below it (another mesh's triangle on two patch-border nodes that came too close is a
+   needle even where this surface's own triangles there are fine), in their tangent
+   plane even on a ridge, a corner or a border line (``fixed`` vertices excepted): two
+   ridge vertices that came too close cannot be separated along the ridge alone. A freed
+   vertex can fold its faces over a crease: rescue moves whose faces cross another face
+   of the surface are undone. Rescued corners that share a face or guard triangle move
+   in turn, not together (a step undoes every moved corner of a face it made worse).
+   A face still below ``rescue_angle_deg`` after such a step is then opened: each of its
+   movable corners steps away from the line through the other two, in its tangent plane,
+   to the height that would give the face that angle (a corner at the end of a cap's long
+   edge, next to two held nodes, is pulled along that line by its centroid step), under
+   the same guards.
 
 The steps run compiled (:mod:`spineflow.smoothing._relax_kernels`, numba), each face's state
 kept from one step to the next and measured again only where a corner moved; they compute
-the numbers the vectorised numpy steps did, bit for bit.
+the numbers the vectorised numpy steps did, bit for bit, except two that are cheaper and
+tested against what they replaced: the normal tensors' eigenvectors in closed form (numpy's
+``eigh`` to 1e-9) and the local closest-point search (a global search to 1e-5 mm).
 
 Vertices with ``fixed`` set are bit-identical on output (the disc's shared contact
 vertices, which are the vertebra's already relaxed nodes). Vertex order and faces never
@@ -45,12 +59,12 @@ change: relaxed vertex ``i`` is input vertex ``i``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ..geometry._open3d import open3d
 from ..geometry.measures import face_normals
 
 # A face counts as turned over when its unit normal makes an angle of more than about
@@ -155,20 +169,7 @@ def motion_projectors(
     tensor = _per_vertex(faces, outer, n).reshape(n, 3, 3)
     weight = _per_vertex(faces, doubled, n)
     tensor /= np.maximum(weight, 1e-300)[:, None, None]
-    values, vectors = np.linalg.eigh(tensor)  # ascending: values[:, 2] is the largest
-    ratio = np.tan(np.radians(feature_angle_deg) / 2.0) ** 2
-    top = np.maximum(values[:, 2], 1e-300)
-    ridge = values[:, 1] > ratio * top
-    corner = values[:, 0] > ratio * top
-    feature = np.where(corner, 2, np.where(ridge, 1, 0)).astype(np.int8)
-    smallest = vectors[:, :, 0]
-    middle = vectors[:, :, 1]
-    projectors = smallest[:, :, None] * smallest[:, None, :]
-    flat = feature == 0
-    projectors[flat] += middle[flat][:, :, None] * middle[flat][:, None, :]
-    projectors[corner] = 0.0
-    projectors[weight <= 0] = 0.0
-    return projectors, feature
+    return _kernels().tensor_projectors(tensor, weight, np.tan(np.radians(feature_angle_deg) / 2.0) ** 2)
 
 
 def border_lines(faces: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -177,7 +178,8 @@ def border_lines(faces: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.nd
     A line edge joins two vertices of one kind ``k`` and lies on a face whose third vertex
     has a smaller kind (so the larger kind's row is the line). Returns ``line`` (n,) bool
     (vertices on a line edge) and ``neighbours`` (n, 2) int: the two line neighbours of a
-    line vertex with exactly two, -1 otherwise (such line vertices are held).
+    line vertex with exactly two, -1 otherwise and on closed lines shorter than
+    :data:`SHORTEST_SLIDING_LOOP` (such line vertices are held).
     """
     n = len(kind)
     kind = np.asarray(kind)
@@ -201,7 +203,29 @@ def border_lines(faces: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.nd
     two = np.flatnonzero(count == 2)
     neighbours[two, 0] = ends[start[two], 1]
     neighbours[two, 1] = ends[start[two] + 1, 1]
+    neighbours[_short_loops(pairs, count == 2, n)] = -1
     return line, neighbours
+
+
+SHORTEST_SLIDING_LOOP = 6
+"""Closed border lines of fewer vertices are held: sliding each vertex towards the middle of
+its two line neighbours draws a loop of 3 together (a one-triangle patch island)."""
+
+
+def _short_loops(pairs: np.ndarray, has_two: np.ndarray, n: int) -> np.ndarray:
+    """(n,) bool: the vertices of closed border lines (every vertex with two line
+    neighbours, ``has_two``) of fewer than :data:`SHORTEST_SLIDING_LOOP` vertices;
+    ``pairs`` (k, 2) the line edges."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, component = connected_components(graph, directed=False)
+    on_line = np.zeros(n, dtype=bool)
+    on_line[pairs.ravel()] = True
+    size = np.bincount(component[on_line], minlength=component.max() + 1)
+    open_end = np.bincount(component[on_line & ~has_two], minlength=len(size))
+    return on_line & (size[component] < SHORTEST_SLIDING_LOOP) & (open_end[component] == 0)
 
 
 def smallest_angles(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
@@ -250,7 +274,9 @@ class _Surface:
     face_unit_normals: np.ndarray  # (own m, 3) unit reference normals of the own faces
     vertex_normals: np.ndarray  # (n, 3) unit reference vertex normals
     guard: tuple[np.ndarray, np.ndarray, np.ndarray]  # guard faces, points, raw normals (maybe empty)
-    scene: Any = None  # open3d raycasting scene of the reference surface (own faces)
+    spheres: np.ndarray = None  # (own m, 4) bounding spheres of the own faces (the reference surface)
+    landed_face: np.ndarray = None  # (n,) int64 the own face each vertex last landed on
+    stamp: np.ndarray = None  # (m + 1,) int64 scratch of the closest-point search
     normals: np.ndarray = None  # (m, 3) area vectors at the current vertices
     turned: np.ndarray = None  # (m,) uint8 turned bits
     sines: np.ndarray = None  # (m,) smallest-angle sines
@@ -296,14 +322,12 @@ class _Surface:
         self.angles[check] = _angles(self.sines[check])
         return check
 
-    def build_scene(self, reference: np.ndarray, own_faces: np.ndarray) -> None:
-        if self.scene is None:
-            o3d = open3d()
-            self.scene = o3d.t.geometry.RaycastingScene()
-            self.scene.add_triangles(
-                o3d.core.Tensor(np.ascontiguousarray(reference, dtype=np.float32)),
-                o3d.core.Tensor(np.ascontiguousarray(own_faces, dtype=np.uint32)),
-            )
+    def start_landing(self, reference: np.ndarray, own_count: int) -> None:
+        """Each vertex starts the closest-point search from its first own face."""
+        if self.landed_face is None:
+            self.landed_face = self.face_of[self.indptr[:-1]].astype(np.int64)
+            self.stamp = np.zeros(len(self.faces) + 1, dtype=np.int64)
+            self.spheres = _kernels().face_spheres(reference, self.faces, own_count)
 
 
 def _iterate(
@@ -318,31 +342,30 @@ def _iterate(
     next_reference: np.ndarray,
     projectors: np.ndarray,
     moving: np.ndarray,
+    query: np.ndarray | None = None,
 ) -> np.ndarray:
     """One relaxation step of the ``free_index`` and ``line_index`` vertices; returns the
     new vertices (n, 3) and leaves ``surface``'s face state at them. ``projectors``
     (n, 3, 3): the directions each free vertex may take; ``moving`` (n,) bool: the vertices
-    this step may move."""
+    this step may move; ``query`` (k, 3): where the free vertices step to before landing
+    (default: towards their centroids)."""
     s, kernels = surface, _kernels()
     turned_before = s.turned.copy()
     floor = kernels.vertex_floor(s.angles, s.indptr, s.face_of, params.guard_angle_deg)
     guard_before = kernels.guard_turned(current, *s.guard)
     proposal = current.copy()
     if len(free_index):
-        query = kernels.free_queries(
-            current, s.faces, s.normals, s.indptr, s.face_of, free_index, projectors, params.step
+        if query is None:
+            query = kernels.free_queries(
+                current, s.faces, s.normals, s.indptr, s.face_of, free_index, projectors, params.step
+            )
+        landed, on_face = kernels.closest_reference_points(
+            query, free_index, reference, s.faces, s.spheres, s.indptr, s.face_of, s.landed_face, s.stamp
         )
-        answer = s.scene.compute_closest_points(open3d().core.Tensor(query))
-        # a closest point on another sheet of the surface (the far side of a thin process,
-        # a neighbouring wall) faces away from the vertex: such a vertex stays put
+        # a closest point on a face turned away from the vertex (a fold of the faired
+        # surface) would move it to the other side: such a vertex stays put
         kernels.land_free(
-            proposal,
-            current,
-            free_index,
-            np.ascontiguousarray(answer["points"].numpy()),
-            answer["primitive_ids"].numpy().astype(np.int64),
-            s.face_unit_normals,
-            s.vertex_normals,
+            proposal, current, free_index, landed, on_face, s.face_unit_normals, s.vertex_normals
         )
     if len(line_index):
         kernels.line_moves(
@@ -385,12 +408,109 @@ def _iterate(
     return proposal
 
 
+def _poor_guard_corners(
+    current: np.ndarray, guard: tuple[np.ndarray, np.ndarray, np.ndarray], rescue_angle_deg: float
+) -> np.ndarray:
+    """This surface's corners (indices below ``len(current)``) of the guard triangles whose
+    smallest angle is below ``rescue_angle_deg`` at ``current`` (the other mesh's own
+    corners at their guard points): two nodes of a patch border that came too close make
+    a needle of the other mesh's triangle on them even where this surface's are fine."""
+    guard_faces, guard_points, _ = guard
+    if not len(guard_faces):
+        return np.zeros(0, dtype=np.int64)
+    points = np.concatenate([current, guard_points])
+    poor = smallest_angles(points, guard_faces) < rescue_angle_deg
+    corners = guard_faces[poor].ravel()
+    return corners[corners < len(current)]
+
+
+def _independent_groups(
+    vertices: np.ndarray, surface: "_Surface", guard_faces: np.ndarray
+) -> list[np.ndarray]:
+    """``vertices`` (k,) split into groups of which no two share a face of ``surface`` or
+    a guard triangle (greedy colouring in index order), each (j,) int64.
+
+    A step undoes every moved corner of a face it made worse, so two rescued corners of one
+    face moved together can each undo the other's good move; moved in turn, they cannot."""
+    n = len(surface.indptr) - 1
+    partners: dict[int, set[int]] = {int(v): set() for v in vertices}
+    for v in partners:
+        partners[v].update(
+            surface.faces[surface.face_of[surface.indptr[v] : surface.indptr[v + 1]]].ravel().tolist()
+        )
+    for triangle in guard_faces[np.isin(guard_faces, vertices).any(axis=1)]:
+        own = [int(c) for c in triangle if c < n]
+        for c in own:
+            if c in partners:
+                partners[c].update(own)
+    colour: dict[int, int] = {}
+    for v in partners:
+        taken = {colour[u] for u in partners[v] if u in colour and u != v}
+        colour[v] = next(c for c in range(len(partners) + 1) if c not in taken)
+    groups = [[v for v in partners if colour[v] == c] for c in range(max(colour.values(), default=-1) + 1)]
+    return [np.array(g, dtype=np.int64) for g in groups]
+
+
+def _rescue_step(
+    current: np.ndarray,
+    reference: np.ndarray,
+    surface: "_Surface",
+    params: RelaxParams,
+    group: np.ndarray,
+    tangent_planes: np.ndarray,
+    line_neighbours: np.ndarray,
+    query: np.ndarray | None = None,
+) -> np.ndarray:
+    """One step of the ``group`` (k,) vertices alone, in their tangent planes (n, 3, 3)."""
+    alone = np.zeros(len(current), dtype=bool)
+    alone[group] = True
+    return _iterate(
+        current,
+        reference,
+        surface,
+        params,
+        group,
+        np.zeros(0, dtype=np.int64),
+        line_neighbours,
+        np.zeros((0, 3)),
+        np.zeros((0, 3)),
+        tangent_planes,
+        alone,
+        query,
+    )
+
+
+def _openings(
+    surface: "_Surface", rescue_angle_deg: float, fixed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The movable corners (k,) of the faces below ``rescue_angle_deg`` or turned over, each
+    with the worst such face it is a corner of (k,)."""
+    poor = np.flatnonzero((surface.angles < rescue_angle_deg) | (surface.turned > 0))
+    corners = surface.faces[poor].ravel()
+    face = np.repeat(poor, 3)
+    movable = ~fixed[corners]
+    corners, face = corners[movable], face[movable]
+    order = np.lexsort((surface.angles[face], corners))
+    corners, face = corners[order], face[order]
+    first = np.ones(len(corners), dtype=bool)
+    first[1:] = corners[1:] != corners[:-1]
+    return corners[first].astype(np.int64), face[first].astype(np.int64)
+
+
 def _undo_crossings(
-    current: np.ndarray, before: np.ndarray, faces: np.ndarray, moved: np.ndarray, rounds: int = 5
+    current: np.ndarray,
+    before: np.ndarray,
+    faces: np.ndarray,
+    moved: np.ndarray,
+    retry: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    rounds: int = 5,
 ) -> np.ndarray:
     """Reset ``moved`` vertices (n,) bool of faces that cross another face of the surface
     to their ``before`` positions, until no face at a moved vertex crosses another.
 
+    With ``retry(vertices, reset, targets)``, the first two rounds move the reset vertices
+    (k,) again, a half and then a quarter of the way to where they were (``targets``
+    (k, 3)), each move landed and guarded as a relaxation step; later rounds only reset.
     Only pairs of faces whose centroids are at most twice the largest centroid-to-corner
     distance (at the start) apart are tested: faces farther apart cannot meet."""
     kernels = _kernels()
@@ -399,7 +519,7 @@ def _undo_crossings(
     near = moved[faces].any(axis=1)
     if not near.any():
         return current
-    for _ in range(rounds):
+    for round_ in range(rounds):
         crossing = kernels.crossing_faces(current, faces, near, reach)
         if not crossing.any():
             break
@@ -407,7 +527,10 @@ def _undo_crossings(
         reset = reset[moved[reset]]
         if not len(reset):
             break
+        moved_to = current[reset]
         current[reset] = before[reset]
+        if retry is not None and round_ < 2:
+            current = retry(current, reset, before[reset] + 0.5 ** (round_ + 1) * (moved_to - before[reset]))
     return current
 
 
@@ -514,8 +637,7 @@ def relax_surface(
         reference_vertex_normals,
         guard,
     )
-    if len(free_index):
-        surface.build_scene(reference, own_faces)
+    surface.start_landing(reference, len(own_faces))
     current = reference.copy()
     surface.measure(current)
     for _ in range(params.iterations):
@@ -541,30 +663,56 @@ def relax_surface(
         poor = (surface.angles < params.rescue_angle_deg) | (surface.turned > 0)
         corners = np.zeros(n, dtype=bool)
         corners[faces[poor].ravel()] = True
+        corners[_poor_guard_corners(current, guard, params.rescue_angle_deg)] = True
         corners &= ~fixed
         if not corners.any():
             break
         rescued |= corners
-        surface.build_scene(reference, own_faces)
         if tangent_planes is None:
             tangent_planes = (
                 np.eye(3)[None] - reference_vertex_normals[:, :, None] * reference_vertex_normals[:, None, :]
             )
-        current = _iterate(
-            current,
-            reference,
-            surface,
-            params,
-            np.flatnonzero(corners),
-            np.zeros(0, dtype=np.int64),
-            line_neighbours,
-            prev_reference[:0],
-            next_reference[:0],
-            tangent_planes,
-            corners,
-        )
+        for group in _independent_groups(np.flatnonzero(corners), surface, guard[0]):
+            current = _rescue_step(
+                current, reference, surface, params, group, tangent_planes, line_neighbours
+            )
+        # a face still poor is opened at its movable corners: each moves away from the
+        # line through the other two (a centroid step can leave a corner on that line)
+        opened, opened_face = _openings(surface, params.rescue_angle_deg, fixed)
+        rescued[opened] = True
+        for group in _independent_groups(opened, surface, guard[0]):
+            in_group = np.isin(opened, group)
+            query = _kernels().opening_queries(
+                current,
+                surface.faces,
+                opened[in_group],
+                opened_face[in_group],
+                surface.vertex_normals,
+                tangent_planes,
+                np.tan(np.radians(params.rescue_angle_deg)),
+            )
+            current = _rescue_step(
+                current, reference, surface, params, opened[in_group], tangent_planes, line_neighbours, query
+            )
     if rescued.any():
-        current = _undo_crossings(current, before_rescue, own_faces, rescued)
+
+        def retry(vertices: np.ndarray, reset: np.ndarray, targets: np.ndarray) -> np.ndarray:
+            surface.remeasure(vertices, reset)
+            for group in _independent_groups(reset, surface, guard[0]):
+                in_group = np.isin(reset, group)
+                vertices = _rescue_step(
+                    vertices,
+                    reference,
+                    surface,
+                    params,
+                    reset[in_group],
+                    tangent_planes,
+                    line_neighbours,
+                    targets[in_group],
+                )
+            return vertices
+
+        current = _undo_crossings(current, before_rescue, own_faces, rescued, retry)
     moving = moving | rescued
     current[~moving] = reference[~moving]
     distance = np.linalg.norm(current - reference, axis=1)
