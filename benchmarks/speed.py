@@ -91,10 +91,13 @@ REAL = REPO / "tests" / "data" / "real"
 BASELINE = REPO / "benchmarks" / "baseline_speed.csv"
 DEFAULT_OUT = REPO / "benchmarks" / "results" / "speed.csv"
 
-# name -> how to get it: a phantom (spacing in mm) or a real file with its scheme.
+# name -> how to get it: a phantom (spacing in mm; seed and orientation other than the
+# defaults below if given) or a real file with its scheme.
 INPUTS: dict[str, dict[str, Any]] = {
     "phantom-1mm": {"phantom": 1.0},
     "phantom-0.5mm": {"phantom": 0.5},
+    # heavier: about 270,000 raw vertices, like a real 1 mm full spine's 278,000 (issue 15)
+    "phantom-0.9mm-ras": {"phantom": 0.9, "seed": 7, "orientation": "RAS"},
     "mri": {"path": REAL / "tptbox_mri" / "sub-mri_seg-vert_label-6_msk.nii.gz", "scheme": "spineps"},
     "ct": {"path": REAL / "tptbox_ct" / "sub-ct_seg-vert_label-22_msk.nii.gz", "scheme": "spineps"},
     "totalseg": {
@@ -107,6 +110,7 @@ INPUTS: dict[str, dict[str, Any]] = {
 }
 PHANTOM_LEVELS = (3, 24)  # C3-L5
 PHANTOM_SEED = 0
+PHANTOM_ORIENTATION = "PIR"
 
 SPINEFLOW_STAGES = (
     "load",
@@ -634,14 +638,18 @@ def prepare_input(name: str, cache: Path) -> dict:
         import spineflow.testing.phantom as phantom_module
 
         spacing = entry["phantom"]
+        seed = entry.get("seed", PHANTOM_SEED)
+        orientation = entry.get("orientation", PHANTOM_ORIENTATION)
         version = hashlib.sha1(Path(phantom_module.__file__).read_bytes()).hexdigest()[:10]
-        folder = cache / f"phantom-C3-L5-{spacing}mm-seed{PHANTOM_SEED}-{version}"
+        folder = cache / f"phantom-C3-L5-{spacing}mm-seed{seed}-{orientation}-{version}"
+        if orientation == PHANTOM_ORIENTATION:  # the folder name of the first phantoms
+            folder = cache / f"phantom-C3-L5-{spacing}mm-seed{seed}-{version}"
         if not (folder / "labels.nii.gz").is_file():
             phantom = phantom_module.make_spine_phantom(
                 levels=phantom_module.spine_levels(*PHANTOM_LEVELS),
                 spacing_mm=(spacing,) * 3,
-                orientation="PIR",
-                seed=PHANTOM_SEED,
+                orientation=orientation,
+                seed=seed,
             )
             phantom.save(folder, truth=False)
         spec = {"segmentation": str(folder / "labels.nii.gz"), "scheme": "spineps"}
