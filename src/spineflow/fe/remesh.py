@@ -254,9 +254,16 @@ def finer_than_target(
     return (target < element_mm) & (target < ratio * mean_edge)
 
 
+def _patch_size_mm(complex_: SurfaceComplex, settings: "RemeshSettings", ref: int) -> float:
+    """Element size (mm) of patch ``ref`` (1-based): the smallest of its structures'."""
+    return min(settings.size_mm(label) for label in complex_.patches[ref - 1])
+
+
 def patch_element_sizes_mm(complex_: SurfaceComplex, settings: "RemeshSettings") -> np.ndarray:
     """(m,) element size (mm) of each triangle's patch: the smallest of its structures'."""
-    per_patch = np.array([min(settings.size_mm(label) for label in patch) for patch in complex_.patches])
+    per_patch = np.array(
+        [_patch_size_mm(complex_, settings, ref) for ref in range(1, len(complex_.patches) + 1)]
+    )
     return per_patch[complex_.refs - 1]
 
 
@@ -349,9 +356,7 @@ def remesh_complex(
     targets = np.ascontiguousarray(sizes_mm, dtype=np.float64) / MMGS_MEAN_EDGE_RATIO
     mesh["metric"] = targets.reshape(-1, 1)
     present = np.unique(complex_.refs)
-    patch_sizes = {
-        int(ref): min(settings.size_mm(label) for label in complex_.patches[ref - 1]) for ref in present
-    }
+    patch_sizes = {int(ref): _patch_size_mm(complex_, settings, int(ref)) for ref in present}
     mesh.set_local_parameters(
         [
             {

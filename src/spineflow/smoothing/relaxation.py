@@ -657,6 +657,22 @@ def relax_surface(
     rescued = np.zeros(n, dtype=bool)
     before_rescue = current.copy()
     tangent_planes = None
+
+    def move_in_groups(
+        at: np.ndarray,
+        vertices: np.ndarray,
+        queries: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    ) -> np.ndarray:
+        """Rescue steps of ``vertices`` (k,), one independent group after the other; each
+        group's query points ``queries(at, in_group)`` (default: towards centroids)."""
+        for group in _independent_groups(vertices, surface, guard[0]):
+            in_group = np.isin(vertices, group)
+            query = None if queries is None else queries(at, in_group)
+            at = _rescue_step(
+                at, reference, surface, params, vertices[in_group], tangent_planes, line_neighbours, query
+            )
+        return at
+
     for _ in range(params.rescue_iterations):
         # faces still poor or turned over: their corners (other than ``fixed``) may leave
         # lines and ridges, in the tangent plane
@@ -672,45 +688,30 @@ def relax_surface(
             tangent_planes = (
                 np.eye(3)[None] - reference_vertex_normals[:, :, None] * reference_vertex_normals[:, None, :]
             )
-        for group in _independent_groups(np.flatnonzero(corners), surface, guard[0]):
-            current = _rescue_step(
-                current, reference, surface, params, group, tangent_planes, line_neighbours
-            )
+        current = move_in_groups(current, np.flatnonzero(corners))
         # a face still poor is opened at its movable corners: each moves away from the
         # line through the other two (a centroid step can leave a corner on that line)
         opened, opened_face = _openings(surface, params.rescue_angle_deg, fixed)
         rescued[opened] = True
-        for group in _independent_groups(opened, surface, guard[0]):
-            in_group = np.isin(opened, group)
-            query = _kernels().opening_queries(
-                current,
+        tan_rescue = np.tan(np.radians(params.rescue_angle_deg))
+        current = move_in_groups(
+            current,
+            opened,
+            lambda at, in_group: _kernels().opening_queries(
+                at,
                 surface.faces,
                 opened[in_group],
                 opened_face[in_group],
                 surface.vertex_normals,
                 tangent_planes,
-                np.tan(np.radians(params.rescue_angle_deg)),
-            )
-            current = _rescue_step(
-                current, reference, surface, params, opened[in_group], tangent_planes, line_neighbours, query
-            )
+                tan_rescue,
+            ),
+        )
     if rescued.any():
 
         def retry(vertices: np.ndarray, reset: np.ndarray, targets: np.ndarray) -> np.ndarray:
             surface.remeasure(vertices, reset)
-            for group in _independent_groups(reset, surface, guard[0]):
-                in_group = np.isin(reset, group)
-                vertices = _rescue_step(
-                    vertices,
-                    reference,
-                    surface,
-                    params,
-                    reset[in_group],
-                    tangent_planes,
-                    line_neighbours,
-                    targets[in_group],
-                )
-            return vertices
+            return move_in_groups(vertices, reset, lambda at, in_group: targets[in_group])
 
         current = _undo_crossings(current, before_rescue, own_faces, rescued, retry)
     moving = moving | rescued
