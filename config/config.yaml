@@ -110,13 +110,16 @@ smoothing:
       # relaxation on the faired surface, rims/ridges sharper than the feature angle and patch
       # borders slide only along themselves; 0 iterations: off. No move may lower a vertex's
       # smallest face angle below the guard angle (or below what it was); then the rescue steps
-      # free the corners of faces still below the rescue angle (or turned over)
+      # free the corners of faces still below the rescue angle (or turned over). A surface's
+      # rescue angle is its raw marching-cubes triangles' smallest angle within [rescue angle,
+      # rescue angle max]: 20 deg on cubic voxels, 11.8 on 1 x 1 x 3.3 mm (higher pulls rims)
       relax_iterations: 6
       relax_step: 0.8
       relax_feature_angle_deg: 35.0
       relax_guard_angle_deg: 15.0
       relax_rescue_iterations: 3
       relax_rescue_angle_deg: 10.0
+      relax_rescue_angle_max_deg: 20.0
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
 discs:
@@ -140,6 +143,7 @@ discs:
       relax_guard_angle_deg: 15.0
       relax_rescue_iterations: 3
       relax_rescue_angle_deg: 10.0
+      relax_rescue_angle_max_deg: 10.0
     default:
       method: conforming
       taubin_lambda: 0.5
@@ -161,6 +165,7 @@ discs:
       relax_guard_angle_deg: 15.0
       relax_rescue_iterations: 3
       relax_rescue_angle_deg: 10.0
+      relax_rescue_angle_max_deg: 20.0
 qc:
   thresholds:
     boundary_edges: {fail_above: 0}

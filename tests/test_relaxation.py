@@ -119,10 +119,7 @@ def test_angle_targets_on_the_ct_samples(path, scheme, discs):
     for name, (_, mesh) in structures.items():
         smallest, p1 = quality(mesh)
         assert smallest >= 5.0, f"{name}: smallest angle {smallest:.2f} deg"
-        if name.startswith("vertebra-"):
-            assert p1 >= 20.0, f"{name}: 1st percentile {p1:.2f} deg"
-        else:  # TotalSegmentator's 3 mm discs: disc-119 reaches 18.4 deg
-            assert p1 >= 15.0, f"{name}: 1st percentile {p1:.2f} deg"
+        assert p1 >= 20.0, f"{name}: 1st percentile {p1:.2f} deg"
 
 
 def test_angle_targets_on_an_unseen_phantom(phantom_iso):
@@ -132,6 +129,36 @@ def test_angle_targets_on_an_unseen_phantom(phantom_iso):
         smallest, p1 = quality(mesh)
         assert smallest >= 5.0, f"{name}: smallest angle {smallest:.2f} deg"
         assert p1 >= 20.0, f"{name}: 1st percentile {p1:.2f} deg"
+
+
+@pytest.mark.parametrize(
+    "first, spacing, orientation, seed, count",
+    [
+        # 2 mm: a rescue angle of 10 deg left two discs' 1st percentiles at 17.2 deg
+        (8, 2.0, "SPL", 51, 33),
+        # 2.5 mm: opening disc-111's 2.5 deg triangle to 20 deg in one step was guarded off
+        # (another face at the corner would drop below 15 deg); half of it is not
+        (3, 2.5, "PIR", 45, 41),
+    ],
+)
+def test_angle_targets_on_coarse_full_spines(first, spacing, orientation, seed, count):
+    label_map = make_spine_phantom(
+        levels=tuple(range(first, 25)), spacing_mm=(spacing,) * 3, orientation=orientation, seed=seed
+    ).label_map()
+    structures, records = smoothed_structures(label_map)
+    assert len(structures) == count
+    for name, (_, mesh) in structures.items():
+        smallest, p1 = quality(mesh)
+        assert smallest >= 5.0, f"{name}: smallest angle {smallest:.2f} deg"
+        assert p1 >= 20.0, f"{name}: 1st percentile {p1:.2f} deg"
+    for disc_name, rows in records.items():  # each disc takes its vertebrae's relaxed nodes
+        raw_disc, disc = structures[disc_name]
+        for record in rows:
+            vertebra = structures[f"vertebra-{record.vertebra_label}"][1]
+            shared = vertebra.vertices[record.vertebra_vertex]
+            assert np.array_equal(disc.vertices[record.disc_vertex], shared)
+            facing = np.flatnonzero(raw_disc.vertex_data["outside_label"] == record.vertebra_label)
+            assert len(facing) and np.isin(facing, record.disc_vertex).all()
 
 
 def test_anisotropic_phantom_improves_on_raw_marching_cubes():
@@ -328,17 +355,59 @@ def test_guard_and_rescue_come_from_the_config():
     for preset in (resolve_vertebra_params(config, 20), DiscParams.from_config(config)):
         relax = RelaxParams.from_preset(preset)
         assert (relax.guard_angle_deg, relax.rescue_iterations, relax.rescue_angle_deg) == (12.5, 1, 7.5)
-    assert DEFAULT_RELAX == RelaxParams(6, 0.8, 35.0, 15.0, 3, 10.0)
+    assert DEFAULT_RELAX == RelaxParams(6, 0.8, 35.0, 15.0, 3, 10.0, 20.0)
     with pytest.raises(ValueError, match="relax_guard_angle_deg"):
         resolve_vertebra_params(config_with({"relax_guard_angle_deg": 0.0}), 20)
     with pytest.raises(ValueError, match="relax_rescue_iterations"):
         resolve_vertebra_params(config_with({"relax_rescue_iterations": -1}), 20)
     with pytest.raises(ValueError, match="rescue angle"):
         DiscParams.from_config(config_with(disc={"relax_rescue_angle_deg": 180.0}))
+    with pytest.raises(ValueError, match="rescue angle max"):
+        DiscParams.from_config(config_with(disc={"relax_rescue_angle_max_deg": 9.0}))
+    with pytest.raises(ValueError, match="rescue angle max"):
+        resolve_vertebra_params(config_with({"relax_rescue_angle_max_deg": 9.0}), 20)
     missing = default_config()
     del missing["discs"]["presets"]["default"]["relax_guard_angle_deg"]
     with pytest.raises(ValueError, match="relax_guard_angle_deg"):
         DiscParams.from_config(missing)
+
+
+@pytest.mark.parametrize(
+    "spacing_mm, expected_deg",
+    [
+        ((1.0, 1.0, 1.0), 20.0),  # raw 30 deg: capped at the max
+        ((1.0, 1.0, 3.3), None),  # raw 11.8 deg: the raw smallest angle itself
+        ((0.5, 0.5, 4.0), 10.0),  # raw below 10 deg: the rescue angle
+    ],
+)
+def test_rescue_angle_follows_the_raw_triangles(spacing_mm, expected_deg):
+    mask = np.zeros((24, 24, 10), dtype=bool)
+    mask[4:20, 6:18, 2:8] = True
+    mask[8:16, 3:21, 3:7] = True
+    raw = mask_surface(mask, np.diag([*spacing_mm, 1.0]))
+    raw_smallest = smallest_angles(raw.vertices, raw.faces).min()
+    relax = DEFAULT_RELAX.for_raw_surface(raw.vertices, raw.faces)
+    expected = raw_smallest if expected_deg is None else expected_deg
+    if expected_deg is None:
+        assert DEFAULT_RELAX.rescue_angle_deg < raw_smallest < DEFAULT_RELAX.rescue_angle_max_deg
+    assert relax.rescue_angle_deg == pytest.approx(expected, abs=1e-9)
+    assert dataclasses.replace(relax, rescue_angle_deg=DEFAULT_RELAX.rescue_angle_deg) == DEFAULT_RELAX
+
+
+def test_the_smoothing_records_each_surfaces_rescue_angle(mri):
+    # recorded where the manifest keeps it: the vertebra's relaxation pass, the disc's record
+    structures, _ = mri
+    label_map = load_label_map(MRI)
+    raw = {name: pair[0] for name, pair in structures.items()}
+    params = resolve_vertebra_params(default_config(), 6)
+    discs = [raw["disc-105"], raw["disc-106"]]
+    _, record = smooth_vertebra(raw["vertebra-6"], 6, discs, params, label_map.affine)
+    relaxation = next(p for p in record["passes"] if p["name"] == "relaxation")
+    assert relaxation["relax_rescue_angle_deg"] == 20.0  # 1.5 mm isotropic: raw 30 deg
+    nearby = {label: structures[f"vertebra-{label}"] for label in (5, 6)}
+    disc_params = DiscParams.from_config(default_config())
+    _, _, info = smooth_disc(raw["disc-105"], 105, nearby, disc_params, label_map.affine)
+    assert info.relaxation["relax_rescue_angle_deg"] == 20.0
 
 
 def test_no_face_crosses_another_after_relaxation():

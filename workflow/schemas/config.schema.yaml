@@ -97,8 +97,9 @@ properties:
     description: >-
       vertebra smoothing presets (schema from spineflow.smoothing.params.SMOOTHING_SCHEMA;
       the bounded_fairing method's quality step: relax_iterations and relax_rescue_iterations
-      integers >= 0, relax_step in (0, 1], relax_feature_angle_deg, relax_guard_angle_deg and
-      relax_rescue_angle_deg in (0, 180))
+      integers >= 0, relax_step in (0, 1], relax_feature_angle_deg, relax_guard_angle_deg,
+      relax_rescue_angle_deg and relax_rescue_angle_max_deg in (0, 180), the max at least the
+      rescue angle)
     type: object
   discs:
     description: >-

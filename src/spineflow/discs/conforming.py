@@ -92,7 +92,8 @@ class DiscParams:
         vertebra's triangles, appending its cube-centre vertices to the disc, so both
         meshes have the same nodes and the same triangles on the contact patch.
     relax_iterations, relax_step, relax_feature_angle_deg, relax_guard_angle_deg,
-    relax_rescue_iterations, relax_rescue_angle_deg : ``conforming`` only: the
+    relax_rescue_iterations, relax_rescue_angle_deg, relax_rescue_angle_max_deg :
+        ``conforming`` only: the
         triangle-quality step (:func:`spineflow.smoothing.relaxation.relax_surface`, its
         :class:`~spineflow.smoothing.relaxation.RelaxParams`) on the disc's own vertices, last;
         the shared nodes (already relaxed on the vertebra) and
@@ -118,6 +119,7 @@ class DiscParams:
     relax_guard_angle_deg: float
     relax_rescue_iterations: int
     relax_rescue_angle_deg: float
+    relax_rescue_angle_max_deg: float
     contact_threshold_table: tuple[tuple[int, int, float], ...]
 
     def __post_init__(self) -> None:
@@ -183,6 +185,7 @@ _PRESET_SCHEMA = {
         "relax_guard_angle_deg": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
         "relax_rescue_iterations": {"type": "integer", "minimum": 0},
         "relax_rescue_angle_deg": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
+        "relax_rescue_angle_max_deg": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
     },
 }
 _PRESET_KEYS = tuple(_PRESET_SCHEMA["properties"])
@@ -385,7 +388,7 @@ def _relax_disc(
         mesh.vertices,
         mesh.faces,
         mesh.vertex_data.get("outside_label"),
-        RelaxParams.from_preset(params),
+        RelaxParams.from_preset(params).for_raw_surface(raw.vertices, raw.faces),
         fixed=fixed,
         raw_vertices=reference_raw,
     )

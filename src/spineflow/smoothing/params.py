@@ -107,6 +107,10 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
             "angle",
             "faces with a smaller angle (degrees) than this, or turned over, are rescued",
         ),
+        "relax_rescue_angle_max_deg": (
+            "angle",
+            "the rescue angle rises to the raw mesh's smallest triangle angle, up to this (degrees)",
+        ),
     },
     "hc_laplace": {
         "hc_iterations": ("count", "HC Laplace iterations (MeshLab's filter)"),
@@ -142,7 +146,8 @@ class VertebraParams:
         ``bounded_fairing``: stop of the passes before the last, of the last, iteration cap.
     flip_repair_area_ratio, flip_repair_rounds : ``bounded_fairing``: the final flip repair.
     relax_iterations, relax_step, relax_feature_angle_deg, relax_guard_angle_deg,
-    relax_rescue_iterations, relax_rescue_angle_deg : ``bounded_fairing``: the tangential
+    relax_rescue_iterations, relax_rescue_angle_deg, relax_rescue_angle_max_deg :
+        ``bounded_fairing``: the tangential
         relaxation after fairing (:class:`spineflow.smoothing.relaxation.RelaxParams`).
     hc_iterations : ``hc_laplace``: iterations.
     """
@@ -176,6 +181,7 @@ class VertebraParams:
     relax_guard_angle_deg: float | None = None
     relax_rescue_iterations: int | None = None
     relax_rescue_angle_deg: float | None = None
+    relax_rescue_angle_max_deg: float | None = None
     hc_iterations: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -316,6 +322,13 @@ def resolve_vertebra_params(config: Mapping | None, label: int, preset: str | No
                 f"{where}: Taubin needs mu < -lambda (label {label}: "
                 f"{prefix}taubin_lambda {lamb}, {prefix}taubin_mu {mu})"
             )
+    max_rescue = resolved.get("relax_rescue_angle_max_deg")
+    if max_rescue is not None and max_rescue < resolved["relax_rescue_angle_deg"]:
+        raise ValueError(
+            f"{where}: relaxation rescue angle max must be at least the rescue angle (label {label}: "
+            f"relax_rescue_angle_deg {resolved['relax_rescue_angle_deg']}, "
+            f"relax_rescue_angle_max_deg {max_rescue})"
+        )
     if method in CONTACT_METHODS:
         if "contact_threshold_mm" not in config:
             raise ValueError("config has no contact_threshold_mm table")

@@ -44,7 +44,10 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
    movable corners steps away from the line through the other two, in its tangent plane,
    to the height that would give the face that angle (a corner at the end of a cap's long
    edge, next to two held nodes, is pulled along that line by its centroid step), under
-   the same guards.
+   the same guards; an opening the guards undo is tried at a half and a quarter of its
+   length. A caller takes the rescue angle from the raw surface
+   (:meth:`RelaxParams.for_raw_surface`): as high as its raw triangles' smallest angle, within
+   the configured range.
 
 The steps run compiled (:mod:`spineflow.smoothing._relax_kernels`, numba), each face's state
 kept from one step to the next and measured again only where a corner moved; they compute
@@ -60,7 +63,7 @@ change: relaxed vertex ``i`` is input vertex ``i``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -91,6 +94,9 @@ class RelaxParams:
     rescue_iterations, rescue_angle_deg : the rescue steps (item 6 of the module docstring):
         how many, and the smallest face angle (degrees) below which a face's corners are
         rescued; ``relax_rescue_iterations``, ``relax_rescue_angle_deg``.
+    rescue_angle_max_deg : a surface's rescue angle may rise to this (degrees, at least
+        ``rescue_angle_deg``) where its raw marching-cubes triangles allow it
+        (:meth:`for_raw_surface`); ``relax_rescue_angle_max_deg``.
     """
 
     iterations: int
@@ -99,6 +105,7 @@ class RelaxParams:
     guard_angle_deg: float
     rescue_iterations: int
     rescue_angle_deg: float
+    rescue_angle_max_deg: float
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
@@ -107,18 +114,24 @@ class RelaxParams:
             raise ValueError(f"relaxation rescue iterations must be >= 0, got {self.rescue_iterations}")
         if not 0 < self.step <= 1:
             raise ValueError(f"relaxation step must be in (0, 1], got {self.step}")
-        for name in ("feature_angle_deg", "guard_angle_deg", "rescue_angle_deg"):
+        for name in ("feature_angle_deg", "guard_angle_deg", "rescue_angle_deg", "rescue_angle_max_deg"):
             if not 0 < getattr(self, name) < 180:
                 raise ValueError(
                     f"relaxation {name.replace('_deg', '').replace('_', ' ')} "
                     f"must be in (0, 180) degrees, got {getattr(self, name)}"
                 )
+        if self.rescue_angle_max_deg < self.rescue_angle_deg:
+            raise ValueError(
+                f"relaxation rescue angle max ({self.rescue_angle_max_deg} deg) must be at least "
+                f"the rescue angle ({self.rescue_angle_deg} deg)"
+            )
 
     @classmethod
     def from_preset(cls, preset: Any) -> "RelaxParams":
         """The relaxation of a resolved preset: any object with the ``relax_iterations``,
         ``relax_step``, ``relax_feature_angle_deg``, ``relax_guard_angle_deg``,
-        ``relax_rescue_iterations`` and ``relax_rescue_angle_deg`` attributes
+        ``relax_rescue_iterations``, ``relax_rescue_angle_deg`` and
+        ``relax_rescue_angle_max_deg`` attributes
         (:class:`spineflow.smoothing.params.VertebraParams`,
         :class:`spineflow.discs.conforming.DiscParams`)."""
         return cls(
@@ -128,7 +141,21 @@ class RelaxParams:
             guard_angle_deg=preset.relax_guard_angle_deg,
             rescue_iterations=preset.relax_rescue_iterations,
             rescue_angle_deg=preset.relax_rescue_angle_deg,
+            rescue_angle_max_deg=preset.relax_rescue_angle_max_deg,
         )
+
+    def for_raw_surface(self, raw_vertices: np.ndarray, raw_faces: np.ndarray) -> "RelaxParams":
+        """These parameters for one surface: its rescue angle the smallest triangle angle of
+        its raw marching-cubes mesh (``raw_vertices`` (n, 3) world mm, ``raw_faces`` (m, 3)),
+        clipped to ``[rescue_angle_deg, rescue_angle_max_deg]``.
+
+        Raw triangles are as good as the voxels allow (30 deg on cubic voxels, 11.8 deg on
+        1 x 1 x 3.3 mm ones) and relaxation keeps their connectivity, so rescuing faces up to
+        a higher angle only pulls vertices off the rims.
+        """
+        raw_smallest = float(smallest_angles(raw_vertices, raw_faces).min(initial=180.0))
+        angle = min(max(raw_smallest, self.rescue_angle_deg), self.rescue_angle_max_deg)
+        return replace(self, rescue_angle_deg=angle)
 
 
 def _kernels():
@@ -497,6 +524,44 @@ def _openings(
     return corners[first].astype(np.int64), face[first].astype(np.int64)
 
 
+def _open_faces(
+    current: np.ndarray,
+    opened: np.ndarray,
+    opened_face: np.ndarray,
+    surface: "_Surface",
+    params: RelaxParams,
+    tangent_planes: np.ndarray,
+    move_in_groups: Callable[..., np.ndarray],
+) -> np.ndarray:
+    """Open each face ``opened_face`` (k,) at its corner ``opened`` (k,): the corner steps to
+    the height that gives the face the rescue angle; a corner whose step the guards undid
+    (another of its faces would get too poor) tries a half and then a quarter of it."""
+    tan_rescue = np.tan(np.radians(params.rescue_angle_deg))
+    for fraction in (1.0, 0.5, 0.25):
+
+        def queries(at: np.ndarray, in_group: np.ndarray, fraction: float = fraction) -> np.ndarray:
+            corners = opened[in_group]
+            full = _kernels().opening_queries(
+                at,
+                surface.faces,
+                corners,
+                opened_face[in_group],
+                surface.vertex_normals,
+                tangent_planes,
+                tan_rescue,
+            )
+            return full if fraction == 1.0 else at[corners] + fraction * (full - at[corners])
+
+        before = current[opened]
+        current = move_in_groups(current, opened, queries)
+        still_poor = surface.angles[opened_face] < params.rescue_angle_deg
+        undone = (current[opened] == before).all(axis=1) & still_poor
+        opened, opened_face = opened[undone], opened_face[undone]
+        if not len(opened):
+            break
+    return current
+
+
 def _undo_crossings(
     current: np.ndarray,
     before: np.ndarray,
@@ -568,7 +633,8 @@ def relax_surface(
     Returns
     -------
     vertices : (n, 3) float64 relaxed vertices, world mm, on the reference surface.
-    info : ``relax_iterations``, ``relax_line_vertices``, ``relax_ridge_vertices``,
+    info : ``relax_iterations``, ``relax_rescue_angle_deg`` (``params.rescue_angle_deg``),
+        ``relax_line_vertices``, ``relax_ridge_vertices``,
         ``relax_held_vertices`` (corners, junctions and ``fixed``),
         ``relax_reverted_moves`` (vertex moves undone against a flip, summed over the
         iterations), ``relax_mean_move_mm``, ``relax_max_move_mm``.
@@ -578,7 +644,10 @@ def relax_surface(
     n = len(reference)
     kind = np.zeros(n, dtype=np.int64) if kind is None else np.asarray(kind, dtype=np.int64)
     fixed = np.zeros(n, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
-    info: dict[str, Any] = {"relax_iterations": params.iterations}
+    info: dict[str, Any] = {
+        "relax_iterations": params.iterations,
+        "relax_rescue_angle_deg": params.rescue_angle_deg,
+    }
     if params.iterations == 0 or n == 0 or len(faces) == 0:
         info.update(
             relax_line_vertices=0,
@@ -693,20 +762,7 @@ def relax_surface(
         # line through the other two (a centroid step can leave a corner on that line)
         opened, opened_face = _openings(surface, params.rescue_angle_deg, fixed)
         rescued[opened] = True
-        tan_rescue = np.tan(np.radians(params.rescue_angle_deg))
-        current = move_in_groups(
-            current,
-            opened,
-            lambda at, in_group: _kernels().opening_queries(
-                at,
-                surface.faces,
-                opened[in_group],
-                opened_face[in_group],
-                surface.vertex_normals,
-                tangent_planes,
-                tan_rescue,
-            ),
-        )
+        current = _open_faces(current, opened, opened_face, surface, params, tangent_planes, move_in_groups)
     if rescued.any():
 
         def retry(vertices: np.ndarray, reset: np.ndarray, targets: np.ndarray) -> np.ndarray:

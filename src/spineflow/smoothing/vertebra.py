@@ -203,7 +203,7 @@ def _relax(
     """
     if not params.relax_iterations:
         return vertices
-    relax = RelaxParams.from_preset(params)
+    relax = RelaxParams.from_preset(params).for_raw_surface(raw.vertices, raw.faces)
     kind = raw.vertex_data.get("outside_label")
     foreign, guard = _disc_triangles(raw, discs)
     relaxed, info = relax_surface(
