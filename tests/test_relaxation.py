@@ -173,6 +173,57 @@ def test_anisotropic_phantom_improves_on_raw_marching_cubes():
         assert smallest >= 2.0, f"{name}: smallest angle {smallest:.2f} deg"
 
 
+@pytest.mark.parametrize("seed, orientation", [(2, "PIR"), (3, "LPS")])
+def test_search_separates_rim_corners_drawn_together_on_anisotropic_voxels(seed, orientation):
+    # 1 x 1 x 3.3 mm: the fairing draws two rim corners along their 3.3 mm marching-cubes
+    # edges to the voxel corner they share (0.16 mm apart), a needle that neither the
+    # centroid nor the opening steps of the rescue open (3.6 and 4.1 deg without the
+    # search); the search finds a tangent move that does, on the faired surface
+    label_map = make_spine_phantom(
+        levels=(20, 21, 22), spacing_mm=(1.0, 1.0, 3.3), orientation=orientation, seed=seed
+    ).label_map()
+    raw, _ = structure_surfaces(label_map)
+    config = default_config()
+    for label in (20, 21, 22):
+        discs = [raw[f"disc-{d}"] for d in (100 + label - 1, 100 + label) if f"disc-{d}" in raw]
+        params = resolve_vertebra_params(config, label)
+        mesh, record = smooth_vertebra(raw[f"vertebra-{label}"], label, discs, params, label_map.affine)
+        (relaxation,) = [p for p in record["passes"] if p["name"] == "relaxation"]
+        rescue_angle = relaxation["relax_rescue_angle_deg"]
+        smallest = smallest_angles(mesh.vertices, mesh.faces).min()
+        assert smallest >= min(10.0, rescue_angle), f"vertebra-{label}: {smallest:.2f} deg"
+        assert signed_volume(mesh.vertices, mesh.faces) > 0
+
+
+def test_compiled_colouring_equals_greedy_colouring_in_order():
+    # the rescue's independent groups: no two vertices of a group share a face or a guard
+    # triangle, colours given greedily in the order of the vertices (as a dict-based loop)
+    from spineflow.smoothing.relaxation import _incidence, _independent_groups, _Surface
+
+    rng = np.random.default_rng(3)
+    n = 12
+    vertices, faces = _grid(n)
+    guard_faces = np.array([[5, 6, n * n], [40, n * n + 1, n * n + 2], [77, 78, 90]])
+    surface = _Surface(
+        faces, *_incidence(faces, n * n), None, None, None, None, (guard_faces, np.zeros((3, 3)), None)
+    )
+    for _ in range(20):
+        chosen = rng.permutation(n * n)[: rng.integers(1, 60)]
+        partners = {int(v): set(faces[(faces == v).any(axis=1)].ravel().tolist()) for v in chosen}
+        for triangle in guard_faces:
+            own = [int(c) for c in triangle if c < n * n]
+            for c in own:
+                if c in partners:
+                    partners[c].update(own)
+        colour: dict[int, int] = {}
+        for v in partners:
+            taken = {colour[u] for u in partners[v] if u in colour and u != v}
+            colour[v] = next(c for c in range(len(partners) + 1) if c not in taken)
+        expected = [[v for v in partners if colour[v] == c] for c in range(max(colour.values()) + 1)]
+        groups = _independent_groups(chosen, surface)
+        assert [g.tolist() for g in groups] == expected
+
+
 @pytest.fixture(scope="module")
 def mri_faired():
     return smoothed_structures(load_label_map(MRI), NO_RELAX)[0]

@@ -749,3 +749,46 @@ def crossing_faces(vertices, faces, near, reach):
                             crossing[f] = True
                             crossing[g] = True
     return crossing
+
+
+@numba.njit(cache=True, nogil=True)
+def independent_colours(vertices, faces, indptr, face_of, guard_faces, guard_indptr, guard_of):
+    """(k,) greedy colour of each of the distinct ``vertices`` (k,), in their order: the
+    smallest colour none of its partners coloured before it has. Partners: the corners of
+    its faces (``indptr`` / ``face_of``) and this surface's corners (``< n``) of the guard
+    triangles at it (``guard_indptr`` / ``guard_of`` over ``guard_faces``)."""
+    n = len(indptr) - 1
+    k = len(vertices)
+    colour_of = np.full(n, -1, dtype=np.int64)
+    taken = np.zeros(k + 1, dtype=np.bool_)
+    colours = np.empty(k, dtype=np.int64)
+    for q in range(k):
+        v = vertices[q]
+        for p in range(indptr[v], indptr[v + 1]):
+            for c in range(3):
+                u = faces[face_of[p], c]
+                if u != v and colour_of[u] >= 0:
+                    taken[colour_of[u]] = True
+        if v + 1 < len(guard_indptr):
+            for p in range(guard_indptr[v], guard_indptr[v + 1]):
+                for c in range(3):
+                    u = guard_faces[guard_of[p], c]
+                    if u < n and u != v and colour_of[u] >= 0:
+                        taken[colour_of[u]] = True
+        colour = 0
+        while taken[colour]:
+            colour += 1
+        colour_of[v] = colour
+        colours[q] = colour
+        for p in range(indptr[v], indptr[v + 1]):
+            for c in range(3):
+                u = faces[face_of[p], c]
+                if colour_of[u] >= 0:
+                    taken[colour_of[u]] = False
+        if v + 1 < len(guard_indptr):
+            for p in range(guard_indptr[v], guard_indptr[v + 1]):
+                for c in range(3):
+                    u = guard_faces[guard_of[p], c]
+                    if u < n and colour_of[u] >= 0:
+                        taken[colour_of[u]] = False
+    return colours

@@ -45,7 +45,12 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
    to the height that would give the face that angle (a corner at the end of a cap's long
    edge, next to two held nodes, is pulled along that line by its centroid step), under
    the same guards; an opening the guards undo is tried at a half and a quarter of its
-   length. A caller takes the rescue angle from the raw surface
+   length. Last, a face still below ``rescue_angle_deg`` is searched for: each of its
+   movable corners tries 12 directions in its tangent plane at a whole, a half and a
+   quarter of half its mean edge, each landed and guarded as above, and keeps a move only
+   where its own worst face gets better (two corners of a rim that the fairing drew
+   together at one voxel corner, where no centroid or opening step helps). A caller takes
+   the rescue angle from the raw surface
    (:meth:`RelaxParams.for_raw_surface`): as high as its raw triangles' smallest angle, within
    the configured range.
 
@@ -310,6 +315,8 @@ class _Surface:
     angles: np.ndarray = None  # (m,) smallest angles, degrees
     face_mark: np.ndarray = None  # (m,) bool scratch of the kernels
     vertex_mark: np.ndarray = None  # (n,) uint8 scratch of the kernels
+    guard_indptr: np.ndarray = None  # incidence of the guard faces (:func:`_incidence`)
+    guard_of: np.ndarray = None
     reverted: int = 0
 
     def measure(self, vertices: np.ndarray) -> None:
@@ -451,31 +458,28 @@ def _poor_guard_corners(
     return corners[corners < len(current)]
 
 
-def _independent_groups(
-    vertices: np.ndarray, surface: "_Surface", guard_faces: np.ndarray
-) -> list[np.ndarray]:
-    """``vertices`` (k,) split into groups of which no two share a face of ``surface`` or
-    a guard triangle (greedy colouring in index order), each (j,) int64.
+def _independent_groups(vertices: np.ndarray, surface: "_Surface") -> list[np.ndarray]:
+    """The distinct ``vertices`` (k,) split into groups of which no two share a face of
+    ``surface`` or a guard triangle (greedy colouring in their order), each (j,) int64.
 
     A step undoes every moved corner of a face it made worse, so two rescued corners of one
     face moved together can each undo the other's good move; moved in turn, they cannot."""
-    n = len(surface.indptr) - 1
-    partners: dict[int, set[int]] = {int(v): set() for v in vertices}
-    for v in partners:
-        partners[v].update(
-            surface.faces[surface.face_of[surface.indptr[v] : surface.indptr[v + 1]]].ravel().tolist()
+    if surface.guard_indptr is None:
+        guard_faces = surface.guard[0]
+        surface.guard_indptr, surface.guard_of = _incidence(
+            guard_faces, max(len(surface.indptr) - 1, int(guard_faces.max(initial=-1)) + 1)
         )
-    for triangle in guard_faces[np.isin(guard_faces, vertices).any(axis=1)]:
-        own = [int(c) for c in triangle if c < n]
-        for c in own:
-            if c in partners:
-                partners[c].update(own)
-    colour: dict[int, int] = {}
-    for v in partners:
-        taken = {colour[u] for u in partners[v] if u in colour and u != v}
-        colour[v] = next(c for c in range(len(partners) + 1) if c not in taken)
-    groups = [[v for v in partners if colour[v] == c] for c in range(max(colour.values(), default=-1) + 1)]
-    return [np.array(g, dtype=np.int64) for g in groups]
+    vertices = np.asarray(vertices, dtype=np.int64)
+    colours = _kernels().independent_colours(
+        vertices,
+        surface.faces,
+        surface.indptr,
+        surface.face_of,
+        surface.guard[0],
+        surface.guard_indptr,
+        surface.guard_of,
+    )
+    return [vertices[colours == c] for c in range(int(colours.max(initial=-1)) + 1)]
 
 
 def _rescue_step(
@@ -560,6 +564,83 @@ def _open_faces(
         if not len(opened):
             break
     return current
+
+
+SEARCH_DIRECTIONS = 12  # candidate directions per vertex in its tangent plane
+SEARCH_FRACTIONS = (1.0, 0.5, 0.25)  # of half the vertex's mean edge: the candidate steps
+
+
+def _poor_corners(surface: "_Surface", angle_deg: float, fixed: np.ndarray) -> np.ndarray:
+    """The movable corners (k,) int64 of the faces whose smallest angle is below ``angle_deg``."""
+    corners = np.unique(surface.faces[surface.angles < angle_deg].ravel())
+    return corners[~fixed[corners]].astype(np.int64)
+
+
+def _vertex_faces(surface: "_Surface", vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The faces of each of ``vertices`` (k,), concatenated (j,), and where each vertex's
+    run starts (k,)."""
+    starts, stops = surface.indptr[vertices], surface.indptr[vertices + 1]
+    counts = stops - starts
+    ends = counts.cumsum()
+    offsets = ends - counts
+    return surface.face_of[np.repeat(starts - offsets, counts) + np.arange(ends[-1])], offsets
+
+
+def _vertex_worst_angles(surface: "_Surface", vertices: np.ndarray) -> np.ndarray:
+    """(k,) the smallest angle (degrees) over the faces of each of ``vertices`` (k,)."""
+    faces, offsets = _vertex_faces(surface, vertices)
+    return np.minimum.reduceat(surface.angles[faces], offsets)
+
+
+def _mean_edges(current: np.ndarray, surface: "_Surface", vertices: np.ndarray) -> np.ndarray:
+    """(k,) mean length (mm) of the edges at each of ``vertices`` (k,) over its faces."""
+    faces, offsets = _vertex_faces(surface, vertices)
+    counts = np.diff(offsets, append=len(faces))
+    owner = np.repeat(vertices, counts)
+    lengths = np.linalg.norm(current[surface.faces[faces]] - current[owner][:, None], axis=2).sum(axis=1)
+    return np.add.reduceat(lengths, offsets) / (2.0 * counts)
+
+
+def _search_faces(
+    current: np.ndarray,
+    surface: "_Surface",
+    params: RelaxParams,
+    fixed: np.ndarray,
+    step_group: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Last resort for faces still below ``rescue_angle_deg``: each movable corner tries
+    :data:`SEARCH_DIRECTIONS` directions in its tangent plane at the steps
+    :data:`SEARCH_FRACTIONS` of half its mean edge (world mm), each landed and guarded as a
+    rescue step (``step_group(vertices, group, query points)``), and keeps a move only where
+    its own worst face gets better. Returns the vertices (n, 3) and the corners (k,) moved."""
+    searched = np.zeros(len(current), dtype=bool)
+    normals = surface.vertex_normals
+    for f_index, fraction in enumerate(SEARCH_FRACTIONS):
+        corners = _poor_corners(surface, params.rescue_angle_deg, fixed)
+        if not len(corners):
+            break
+        helper = np.eye(3)[np.argmin(np.abs(normals[corners]), axis=1)]
+        first = _unit(np.cross(normals[corners], helper))
+        second = np.cross(normals[corners], first)
+        reach = 0.5 * fraction * _mean_edges(current, surface, corners)
+        groups = [np.flatnonzero(np.isin(corners, g)) for g in _independent_groups(corners, surface)]
+        for k in range(SEARCH_DIRECTIONS):
+            theta = 2.0 * np.pi * (k + 0.5 * f_index) / SEARCH_DIRECTIONS
+            direction = np.cos(theta) * first + np.sin(theta) * second
+            for members in groups:
+                worst = _vertex_worst_angles(surface, corners[members])
+                members = members[worst < params.rescue_angle_deg]
+                if not len(members):
+                    continue
+                group, worst = corners[members], worst[worst < params.rescue_angle_deg]
+                before = current[group].copy()
+                current = step_group(current, group, before + reach[members, None] * direction[members])
+                kept = _vertex_worst_angles(surface, group) > worst + 1e-3
+                if not kept.all():
+                    current[group[~kept]] = before[~kept]
+                    surface.remeasure(current, group[~kept])
+                searched[group[kept]] = True
+    return current, np.flatnonzero(searched)
 
 
 def _undo_crossings(
@@ -734,7 +815,7 @@ def relax_surface(
     ) -> np.ndarray:
         """Rescue steps of ``vertices`` (k,), one independent group after the other; each
         group's query points ``queries(at, in_group)`` (default: towards centroids)."""
-        for group in _independent_groups(vertices, surface, guard[0]):
+        for group in _independent_groups(vertices, surface):
             in_group = np.isin(vertices, group)
             query = None if queries is None else queries(at, in_group)
             at = _rescue_step(
@@ -763,6 +844,13 @@ def relax_surface(
         opened, opened_face = _openings(surface, params.rescue_angle_deg, fixed)
         rescued[opened] = True
         current = _open_faces(current, opened, opened_face, surface, params, tangent_planes, move_in_groups)
+    if params.rescue_iterations and tangent_planes is not None:
+
+        def step_group(at: np.ndarray, group: np.ndarray, query: np.ndarray) -> np.ndarray:
+            return _rescue_step(at, reference, surface, params, group, tangent_planes, line_neighbours, query)
+
+        current, searched = _search_faces(current, surface, params, fixed, step_group)
+        rescued[searched] = True
     if rescued.any():
 
         def retry(vertices: np.ndarray, reset: np.ndarray, targets: np.ndarray) -> np.ndarray:
