@@ -849,8 +849,16 @@ def relax_surface(
         def step_group(at: np.ndarray, group: np.ndarray, query: np.ndarray) -> np.ndarray:
             return _rescue_step(at, reference, surface, params, group, tangent_planes, line_neighbours, query)
 
+        before_search = current.copy()
         current, searched = _search_faces(current, surface, params, fixed, step_group)
-        rescued[searched] = True
+        if len(searched):
+            # a searched move whose faces cross another face is undone here, so the crossing
+            # undo below resets no rescued vertex for it
+            moved = np.zeros(n, dtype=bool)
+            moved[searched] = True
+            current = _undo_crossings(current, before_search, own_faces, moved)
+            surface.remeasure(current, searched)
+            rescued[searched] = True
     if rescued.any():
 
         def retry(vertices: np.ndarray, reset: np.ndarray, targets: np.ndarray) -> np.ndarray:
