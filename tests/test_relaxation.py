@@ -406,7 +406,10 @@ def test_guard_and_rescue_come_from_the_config():
     for preset in (resolve_vertebra_params(config, 20), DiscParams.from_config(config)):
         relax = RelaxParams.from_preset(preset)
         assert (relax.guard_angle_deg, relax.rescue_iterations, relax.rescue_angle_deg) == (12.5, 1, 7.5)
-    assert DEFAULT_RELAX == RelaxParams(6, 0.8, 35.0, 15.0, 3, 10.0, 20.0)
+        # the search takes the configured floor of the rescue angle, whatever a surface's is
+        on_grid = relax.for_raw_surface(*_grid(4))  # raw triangles of 45 deg: rescue at the max
+        assert (on_grid.rescue_angle_deg, on_grid.search_angle_deg) == (20.0, 7.5)
+    assert DEFAULT_RELAX == RelaxParams(6, 0.8, 35.0, 15.0, 3, 10.0, 20.0, 10.0)
     with pytest.raises(ValueError, match="relax_guard_angle_deg"):
         resolve_vertebra_params(config_with({"relax_guard_angle_deg": 0.0}), 20)
     with pytest.raises(ValueError, match="relax_rescue_iterations"):

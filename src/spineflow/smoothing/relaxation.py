@@ -45,10 +45,11 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
    to the height that would give the face that angle (a corner at the end of a cap's long
    edge, next to two held nodes, is pulled along that line by its centroid step), under
    the same guards; an opening the guards undo is tried at a half and a quarter of its
-   length. Last, a face still below ``rescue_angle_deg`` is searched for: each of its
+   length. Last, a face still below ``rescue_angle_deg`` and ``search_angle_deg`` (the
+   configured floor of the rescue angle, 10 deg) is searched for: each of its
    movable corners tries 12 directions in its tangent plane at a whole, a half and a
    quarter of half its mean edge, each landed and guarded as above, and keeps a move only
-   where its own worst face gets better (two corners of a rim that the fairing drew
+   where its worst face or guard triangle gets better (two corners of a rim that the fairing drew
    together at one voxel corner, where no centroid or opening step helps). A caller takes
    the rescue angle from the raw surface
    (:meth:`RelaxParams.for_raw_surface`): as high as its raw triangles' smallest angle, within
@@ -102,6 +103,11 @@ class RelaxParams:
     rescue_angle_max_deg : a surface's rescue angle may rise to this (degrees, at least
         ``rescue_angle_deg``) where its raw marching-cubes triangles allow it
         (:meth:`for_raw_surface`); ``relax_rescue_angle_max_deg``.
+    search_angle_deg : faces still below this after the rescue steps (and below the rescue
+        angle) are searched for (degrees). :meth:`from_preset` sets it to
+        ``relax_rescue_angle_deg``, the floor of every surface's rescue angle
+        (:meth:`for_raw_surface` keeps it), so only the faces that stay poor by any measure
+        move again.
     """
 
     iterations: int
@@ -111,6 +117,7 @@ class RelaxParams:
     rescue_iterations: int
     rescue_angle_deg: float
     rescue_angle_max_deg: float
+    search_angle_deg: float
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
@@ -119,7 +126,13 @@ class RelaxParams:
             raise ValueError(f"relaxation rescue iterations must be >= 0, got {self.rescue_iterations}")
         if not 0 < self.step <= 1:
             raise ValueError(f"relaxation step must be in (0, 1], got {self.step}")
-        for name in ("feature_angle_deg", "guard_angle_deg", "rescue_angle_deg", "rescue_angle_max_deg"):
+        for name in (
+            "feature_angle_deg",
+            "guard_angle_deg",
+            "rescue_angle_deg",
+            "rescue_angle_max_deg",
+            "search_angle_deg",
+        ):
             if not 0 < getattr(self, name) < 180:
                 raise ValueError(
                     f"relaxation {name.replace('_deg', '').replace('_', ' ')} "
@@ -147,6 +160,7 @@ class RelaxParams:
             rescue_iterations=preset.relax_rescue_iterations,
             rescue_angle_deg=preset.relax_rescue_angle_deg,
             rescue_angle_max_deg=preset.relax_rescue_angle_max_deg,
+            search_angle_deg=preset.relax_rescue_angle_deg,
         )
 
     def for_raw_surface(self, raw_vertices: np.ndarray, raw_faces: np.ndarray) -> "RelaxParams":
@@ -586,10 +600,21 @@ def _vertex_faces(surface: "_Surface", vertices: np.ndarray) -> tuple[np.ndarray
     return surface.face_of[np.repeat(starts - offsets, counts) + np.arange(ends[-1])], offsets
 
 
-def _vertex_worst_angles(surface: "_Surface", vertices: np.ndarray) -> np.ndarray:
-    """(k,) the smallest angle (degrees) over the faces of each of ``vertices`` (k,)."""
+def _vertex_worst_angles(surface: "_Surface", vertices: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """(k,) the smallest angle (degrees) over the faces and the guard triangles (the other
+    mesh's triangles, at ``current`` (n, 3)) of each of ``vertices`` (k,)."""
     faces, offsets = _vertex_faces(surface, vertices)
-    return np.minimum.reduceat(surface.angles[faces], offsets)
+    worst = np.minimum.reduceat(surface.angles[faces], offsets)
+    guard_faces, guard_points, _ = surface.guard
+    starts, stops = surface.guard_indptr[vertices], surface.guard_indptr[vertices + 1]
+    counts = stops - starts
+    if counts.any():
+        ends = counts.cumsum()
+        at = surface.guard_of[np.repeat(starts - (ends - counts), counts) + np.arange(ends[-1])]
+        angles = smallest_angles(np.concatenate([current, guard_points]), guard_faces[at])
+        owner = np.repeat(np.arange(len(vertices)), counts)
+        np.minimum.at(worst, owner, angles)
+    return worst
 
 
 def _mean_edges(current: np.ndarray, surface: "_Surface", vertices: np.ndarray) -> np.ndarray:
@@ -608,15 +633,17 @@ def _search_faces(
     fixed: np.ndarray,
     step_group: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Last resort for faces still below ``rescue_angle_deg``: each movable corner tries
-    :data:`SEARCH_DIRECTIONS` directions in its tangent plane at the steps
-    :data:`SEARCH_FRACTIONS` of half its mean edge (world mm), each landed and guarded as a
+    """Last resort for faces still below ``rescue_angle_deg`` and ``search_angle_deg``: each
+    movable corner tries :data:`SEARCH_DIRECTIONS` directions in its tangent plane at the
+    steps :data:`SEARCH_FRACTIONS` of half its mean edge (world mm), each landed and guarded as a
     rescue step (``step_group(vertices, group, query points)``), and keeps a move only where
-    its own worst face gets better. Returns the vertices (n, 3) and the corners (k,) moved."""
+    its worst face or guard triangle gets better. Returns the vertices (n, 3) and the
+    corners (k,) moved."""
     searched = np.zeros(len(current), dtype=bool)
     normals = surface.vertex_normals
+    limit = min(params.rescue_angle_deg, params.search_angle_deg)
     for f_index, fraction in enumerate(SEARCH_FRACTIONS):
-        corners = _poor_corners(surface, params.rescue_angle_deg, fixed)
+        corners = _poor_corners(surface, limit, fixed)
         if not len(corners):
             break
         helper = np.eye(3)[np.argmin(np.abs(normals[corners]), axis=1)]
@@ -628,14 +655,14 @@ def _search_faces(
             theta = 2.0 * np.pi * (k + 0.5 * f_index) / SEARCH_DIRECTIONS
             direction = np.cos(theta) * first + np.sin(theta) * second
             for members in groups:
-                worst = _vertex_worst_angles(surface, corners[members])
-                members = members[worst < params.rescue_angle_deg]
+                worst = _vertex_worst_angles(surface, corners[members], current)
+                members = members[worst < limit]
                 if not len(members):
                     continue
-                group, worst = corners[members], worst[worst < params.rescue_angle_deg]
+                group, worst = corners[members], worst[worst < limit]
                 before = current[group].copy()
                 current = step_group(current, group, before + reach[members, None] * direction[members])
-                kept = _vertex_worst_angles(surface, group) > worst + 1e-3
+                kept = _vertex_worst_angles(surface, group, current) > worst + 1e-3
                 if not kept.all():
                     current[group[~kept]] = before[~kept]
                     surface.remeasure(current, group[~kept])
