@@ -111,7 +111,7 @@ smoothing:
       # borders slide only along themselves; 0 iterations: off. No move may lower a vertex's
       # smallest face angle below the guard angle (or below what it was); then the rescue steps
       # free the corners of faces still below the rescue angle (or turned over), and a local
-      # search moves the corners of those still below it where that helps. A surface's
+      # search moves the corners of those still below relax_rescue_angle_deg. A surface's
       # rescue angle is its raw marching-cubes triangles' smallest angle within [rescue angle,
       # rescue angle max]: 20 deg on cubic voxels, 11.8 on 1 x 1 x 3.3 mm (higher pulls rims)
       relax_iterations: 6

@@ -105,7 +105,8 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
         ),
         "relax_rescue_angle_deg": (
             "angle",
-            "faces with a smaller angle (degrees) than this, or turned over, are rescued",
+            "faces with a smaller angle (degrees) than this, or turned over, are rescued; those still"
+            " below it after the rescue steps are searched for",
         ),
         "relax_rescue_angle_max_deg": (
             "angle",
