@@ -195,6 +195,25 @@ def test_search_separates_rim_corners_drawn_together_on_anisotropic_voxels(seed,
         assert signed_volume(mesh.vertices, mesh.faces) > 0
 
 
+def test_crossing_undo_tests_the_faces_the_fe_assembly_will_flip_in():
+    # the FE assembly flips a vertebra's quad to contain the disc's triangle over its corners
+    # (fe.assembly.conform_pair); the relaxation must keep those faces from crossing too
+    from spineflow.smoothing.relaxation import _with_assembled_faces
+
+    n = 4
+    _, faces = _grid(n)
+    quad = faces[:2]  # (a, a + n, a + n + 1) and (a, a + n + 1, a + 1) with a = 0
+    a, b, c, d = 0, n, n + 1, 1
+    assert {tuple(sorted(f)) for f in quad.tolist()} == {(a, b, c), (a, c, d)}
+    extra = np.array([[a, b, d]])  # the other diagonal's triangle, as the disc has it
+    tested = _with_assembled_faces(faces, extra, n * n)
+    assert len(tested) == len(faces) + 2
+    added = {tuple(sorted(f)) for f in tested[len(faces) :].tolist()}
+    assert added == {(a, b, d), (b, c, d)}
+    assert np.array_equal(tested[: len(faces)], faces)
+    assert _with_assembled_faces(faces, faces[:1], n * n) is faces  # nothing to flip
+
+
 def test_compiled_colouring_equals_greedy_colouring_in_order():
     # the rescue's independent groups: no two vertices of a group share a face or a guard
     # triangle, colours given greedily in the order of the vertices (as a dict-based loop)

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from ..geometry.topology import flip_edges_to_contain
 from ..io.labels import parse_structure_name
 from ..io.ply import SurfaceMesh
 
@@ -117,43 +118,6 @@ def closed_and_oriented(faces: np.ndarray) -> bool:
     )
 
 
-def _flip_to_match(faces: np.ndarray, targets: np.ndarray, size: int) -> tuple[np.ndarray, int]:
-    """Flip edges of ``faces`` (m, 3) so that they contain the triangles ``targets`` (k, 3).
-
-    For each target, two faces sharing an edge whose quad holds the target's three corners
-    are flipped to the quad's other diagonal when one of the two new faces is the target
-    and the new diagonal is not an edge yet. Returns (faces, flips made)."""
-    faces = faces.copy()
-    flips = 0
-    for target in targets.tolist():
-        want = tuple(sorted(target))
-        around = np.flatnonzero(np.isin(faces, target).sum(axis=1) >= 2)
-        done = False
-        for i in around.tolist():
-            for j in around.tolist():
-                if j <= i or done:
-                    continue
-                f1, f2 = faces[i].tolist(), faces[j].tolist()
-                common = set(f1) & set(f2)
-                if len(common) != 2:
-                    continue
-                k = f1.index(next(x for x in f1 if x not in common))
-                u, v, w1 = f1[(k + 1) % 3], f1[(k + 2) % 3], f1[k]
-                if (v, u) not in ((f2[0], f2[1]), (f2[1], f2[2]), (f2[2], f2[0])):
-                    continue
-                w2 = next(x for x in f2 if x not in common)
-                new1, new2 = (w1, u, w2), (w2, v, w1)
-                if want not in (tuple(sorted(new1)), tuple(sorted(new2))):
-                    continue
-                edges = _edge_keys(faces, size).ravel()
-                if min(w1, w2) * size + max(w1, w2) in edges:
-                    continue
-                faces[i], faces[j] = new1, new2
-                flips += 1
-                done = True
-    return faces, flips
-
-
 def conform_pair(
     disc_vertices: np.ndarray, disc_faces: np.ndarray, disc_nodes: np.ndarray, vertebra: StructureSurface
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -193,7 +157,7 @@ def conform_pair(
     # one disc-only vertex at the rim: flip that disc edge so the disc uses the triangle
     lonely = theirs[~np.isin(key_v, key_d) & (theirs < n).all(axis=1)]
     if len(lonely):
-        disc_faces, flips = _flip_to_match(disc_faces, lonely, size)
+        disc_faces, flips = flip_edges_to_contain(disc_faces, lonely, size)
         record["rim_flips"] = flips
         key_d = _face_keys(disc_faces, size)
     # and the other way round: a disc triangle on shared corners that the vertebra covers
@@ -204,7 +168,7 @@ def conform_pair(
     if len(lonely_d):
         to_vertebra = np.full(size, -1, dtype=np.int64)
         to_vertebra[v_index] = np.arange(len(v_index))
-        vertebra.faces, flips = _flip_to_match(
+        vertebra.faces, flips = flip_edges_to_contain(
             vertebra.faces, to_vertebra[lonely_d][:, ::-1], len(vertebra.vertices)
         )
         record["vertebra_rim_flips"] = flips

@@ -166,3 +166,43 @@ def closed_and_oriented(faces: np.ndarray) -> bool:
         and np.all(start != end)
         and np.array_equal(np.sort(end * size + start, kind="stable"), directed)
     )
+
+
+def flip_edges_to_contain(faces: np.ndarray, targets: np.ndarray, size: int) -> tuple[np.ndarray, int]:
+    """Flip edges of ``faces`` (m, 3) so that they contain the triangles ``targets`` (k, 3).
+
+    For each target, two faces sharing an edge whose quad holds the target's three corners
+    are flipped to the quad's other diagonal when one of the two new faces is the target
+    and the new diagonal is not an edge yet (vertex numbers below ``size``). Returns
+    (faces, flips made). The FE assembly makes a vertebra contain the disc's triangles of
+    their contact patch this way, and the relaxation checks the faces it will get."""
+    faces = faces.copy()
+    flips = 0
+    for target in targets.tolist():
+        want = tuple(sorted(target))
+        around = np.flatnonzero(np.isin(faces, target).sum(axis=1) >= 2)
+        done = False
+        for i in around.tolist():
+            for j in around.tolist():
+                if j <= i or done:
+                    continue
+                f1, f2 = faces[i].tolist(), faces[j].tolist()
+                common = set(f1) & set(f2)
+                if len(common) != 2:
+                    continue
+                k = f1.index(next(x for x in f1 if x not in common))
+                u, v, w1 = f1[(k + 1) % 3], f1[(k + 2) % 3], f1[k]
+                if (v, u) not in ((f2[0], f2[1]), (f2[1], f2[2]), (f2[2], f2[0])):
+                    continue
+                w2 = next(x for x in f2 if x not in common)
+                new1, new2 = (w1, u, w2), (w2, v, w1)
+                if want not in (tuple(sorted(new1)), tuple(sorted(new2))):
+                    continue
+                a, b = faces[:, [0, 1, 2]], faces[:, [1, 2, 0]]
+                edges = (np.minimum(a, b) * size + np.maximum(a, b)).ravel()
+                if min(w1, w2) * size + max(w1, w2) in edges:
+                    continue
+                faces[i], faces[j] = new1, new2
+                flips += 1
+                done = True
+    return faces, flips

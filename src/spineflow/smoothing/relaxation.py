@@ -75,6 +75,7 @@ from typing import Any
 import numpy as np
 
 from ..geometry.measures import face_normals
+from ..geometry.topology import face_keys, flip_edges_to_contain, in_sorted
 
 # A face counts as turned over when its unit normal makes an angle of more than about
 # 84 degrees with the reference normal there (cosine below this value). The compiled steps
@@ -670,6 +671,18 @@ def _search_faces(
     return current, np.flatnonzero(searched)
 
 
+def _with_assembled_faces(faces: np.ndarray, extra_faces: np.ndarray, n: int) -> np.ndarray:
+    """``faces`` (m, 3) and the faces (k, 3) the FE assembly's edge flips make where the
+    other mesh's ``extra_faces`` replace some of them
+    (:func:`spineflow.geometry.topology.flip_edges_to_contain`, as
+    :func:`spineflow.fe.assembly.conform_pair` does it to a vertebra): the faces no move may
+    make cross each other. The two triangulations of one flipped quad share two corners,
+    so they never count as crossing each other."""
+    assembled, _ = flip_edges_to_contain(faces, extra_faces, n)
+    new = ~in_sorted(face_keys(assembled, n), np.sort(face_keys(faces, n)))
+    return np.concatenate([faces, assembled[new]]) if new.any() else faces
+
+
 def _undo_crossings(
     current: np.ndarray,
     before: np.ndarray,
@@ -787,8 +800,10 @@ def relax_surface(
     prev_reference = np.ascontiguousarray(reference[line_neighbours[line_index, 0]])
     next_reference = np.ascontiguousarray(reference[line_neighbours[line_index, 1]])
     own_faces = faces
+    crossing_test_faces = own_faces
     if extra_faces is not None and len(extra_faces):
         extra_faces = np.asarray(extra_faces, dtype=np.int64)
+        crossing_test_faces = _with_assembled_faces(own_faces, extra_faces, n)
         reference_normals = np.concatenate(
             [reference_normals, _unit(reference_vertex_normals[extra_faces].sum(axis=1))]
         )
@@ -883,7 +898,7 @@ def relax_surface(
             # undo below resets no rescued vertex for it
             moved = np.zeros(n, dtype=bool)
             moved[searched] = True
-            current = _undo_crossings(current, before_search, own_faces, moved)
+            current = _undo_crossings(current, before_search, crossing_test_faces, moved)
             surface.remeasure(current, searched)
             rescued[searched] = True
     if rescued.any():
@@ -892,7 +907,7 @@ def relax_surface(
             surface.remeasure(vertices, reset)
             return move_in_groups(vertices, reset, lambda at, in_group: targets[in_group])
 
-        current = _undo_crossings(current, before_rescue, own_faces, rescued, retry)
+        current = _undo_crossings(current, before_rescue, crossing_test_faces, rescued, retry)
     moving = moving | rescued
     current[~moving] = reference[~moving]
     distance = np.linalg.norm(current - reference, axis=1)
