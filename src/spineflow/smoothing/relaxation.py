@@ -38,7 +38,8 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
    plane even on a ridge, a corner or a border line (``fixed`` vertices excepted): two
    ridge vertices that came too close cannot be separated along the ridge alone. A freed
    vertex can fold its faces over a crease: rescue moves whose faces cross another face
-   of the surface are undone. Rescued corners that share a face or guard triangle move
+   of the surface (or one of the faces the FE assembly flips in where ``extra_faces``
+   replace some of this surface's) are undone. Rescued corners that share a face or guard triangle move
    in turn, not together (a step undoes every moved corner of a face it made worse).
    A face still below ``rescue_angle_deg`` after such a step is then opened: each of its
    movable corners steps away from the line through the other two, in its tangent plane,
