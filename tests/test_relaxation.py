@@ -204,12 +204,12 @@ def test_crossing_undo_tests_the_faces_the_fe_assembly_will_flip_in():
     _, faces = _grid(n)
     quad = faces[:2]  # (a, a + n, a + n + 1) and (a, a + n + 1, a + 1) with a = 0
     a, b, c, d = 0, n, n + 1, 1
-    assert {tuple(sorted(f)) for f in quad.tolist()} == {(a, b, c), (a, c, d)}
+    assert {tuple(sorted(f)) for f in quad.tolist()} == {tuple(sorted(t)) for t in ((a, b, c), (a, c, d))}
     extra = np.array([[a, b, d]])  # the other diagonal's triangle, as the disc has it
     tested = _with_assembled_faces(faces, extra, n * n)
     assert len(tested) == len(faces) + 2
     added = {tuple(sorted(f)) for f in tested[len(faces) :].tolist()}
-    assert added == {(a, b, d), (b, c, d)}
+    assert added == {tuple(sorted(t)) for t in ((a, b, d), (b, c, d))}
     assert np.array_equal(tested[: len(faces)], faces)
     assert _with_assembled_faces(faces, faces[:1], n * n) is faces  # nothing to flip
 

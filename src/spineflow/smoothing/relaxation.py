@@ -372,6 +372,15 @@ class _Surface:
         self.angles[check] = _angles(self.sines[check])
         return check
 
+    def guard_incidence(self) -> tuple[np.ndarray, np.ndarray]:
+        """Guard triangles grouped by this surface's corners (:func:`_incidence`; corners of
+        the other mesh, numbered from n, have entries too), computed once."""
+        if self.guard_indptr is None:
+            guard_faces = self.guard[0]
+            size = max(len(self.indptr) - 1, int(guard_faces.max(initial=-1)) + 1)
+            self.guard_indptr, self.guard_of = _incidence(guard_faces, size)
+        return self.guard_indptr, self.guard_of
+
     def start_landing(self, reference: np.ndarray, own_count: int) -> None:
         """Each vertex starts the closest-point search from its first own face."""
         if self.landed_face is None:
@@ -480,20 +489,9 @@ def _independent_groups(vertices: np.ndarray, surface: "_Surface") -> list[np.nd
 
     A step undoes every moved corner of a face it made worse, so two rescued corners of one
     face moved together can each undo the other's good move; moved in turn, they cannot."""
-    if surface.guard_indptr is None:
-        guard_faces = surface.guard[0]
-        surface.guard_indptr, surface.guard_of = _incidence(
-            guard_faces, max(len(surface.indptr) - 1, int(guard_faces.max(initial=-1)) + 1)
-        )
     vertices = np.asarray(vertices, dtype=np.int64)
     colours = _kernels().independent_colours(
-        vertices,
-        surface.faces,
-        surface.indptr,
-        surface.face_of,
-        surface.guard[0],
-        surface.guard_indptr,
-        surface.guard_of,
+        vertices, surface.faces, surface.indptr, surface.face_of, surface.guard[0], *surface.guard_incidence()
     )
     return [vertices[colours == c] for c in range(int(colours.max(initial=-1)) + 1)]
 
@@ -592,14 +590,21 @@ def _poor_corners(surface: "_Surface", angle_deg: float, fixed: np.ndarray) -> n
     return corners[~fixed[corners]].astype(np.int64)
 
 
+def _gather(indptr: np.ndarray, items: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The entries ``items[indptr[v]:indptr[v + 1]]`` of each of ``vertices`` (k,),
+    concatenated (j,), and how many each vertex has (k,)."""
+    starts, stops = indptr[vertices], indptr[vertices + 1]
+    counts = stops - starts
+    ends = counts.cumsum()
+    total = int(ends[-1]) if len(ends) else 0
+    return items[np.repeat(starts - (ends - counts), counts) + np.arange(total)], counts
+
+
 def _vertex_faces(surface: "_Surface", vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The faces of each of ``vertices`` (k,), concatenated (j,), and where each vertex's
     run starts (k,)."""
-    starts, stops = surface.indptr[vertices], surface.indptr[vertices + 1]
-    counts = stops - starts
-    ends = counts.cumsum()
-    offsets = ends - counts
-    return surface.face_of[np.repeat(starts - offsets, counts) + np.arange(ends[-1])], offsets
+    faces, counts = _gather(surface.indptr, surface.face_of, vertices)
+    return faces, counts.cumsum() - counts
 
 
 def _vertex_worst_angles(surface: "_Surface", vertices: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -608,14 +613,10 @@ def _vertex_worst_angles(surface: "_Surface", vertices: np.ndarray, current: np.
     faces, offsets = _vertex_faces(surface, vertices)
     worst = np.minimum.reduceat(surface.angles[faces], offsets)
     guard_faces, guard_points, _ = surface.guard
-    starts, stops = surface.guard_indptr[vertices], surface.guard_indptr[vertices + 1]
-    counts = stops - starts
-    if counts.any():
-        ends = counts.cumsum()
-        at = surface.guard_of[np.repeat(starts - (ends - counts), counts) + np.arange(ends[-1])]
+    at, counts = _gather(*surface.guard_incidence(), vertices)
+    if len(at):
         angles = smallest_angles(np.concatenate([current, guard_points]), guard_faces[at])
-        owner = np.repeat(np.arange(len(vertices)), counts)
-        np.minimum.at(worst, owner, angles)
+        np.minimum.at(worst, np.repeat(np.arange(len(vertices)), counts), angles)
     return worst
 
 
