@@ -680,8 +680,11 @@ def _with_assembled_faces(faces: np.ndarray, extra_faces: np.ndarray, n: int) ->
     :func:`spineflow.fe.assembly.conform_pair` does it to a vertebra): the faces no move may
     make cross each other. The two triangulations of one flipped quad share two corners,
     so they never count as crossing each other."""
-    assembled, _ = flip_edges_to_contain(faces, extra_faces, n)
-    new = ~in_sorted(face_keys(assembled, n), np.sort(face_keys(faces, n)))
+    # a flip only touches faces with two corners on its target (so both of its quad's apexes,
+    # and any face already on the new diagonal): the faces on two extra-face corners suffice
+    near = faces[np.isin(faces, extra_faces).sum(axis=1) >= 2]
+    assembled, _ = flip_edges_to_contain(near, extra_faces, n)
+    new = ~in_sorted(face_keys(assembled, n), np.sort(face_keys(near, n)))
     return np.concatenate([faces, assembled[new]]) if new.any() else faces
 
 
