@@ -19,7 +19,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ..geometry.topology import flip_edges_to_contain
+from ..geometry.topology import face_edge_keys, flip_edges_to_contain
 from ..io.labels import parse_structure_name
 from ..io.ply import SurfaceMesh
 
@@ -76,18 +76,11 @@ def _face_keys(faces: np.ndarray, size: int) -> np.ndarray:
     return (s[:, 0] * size + s[:, 1]) * size + s[:, 2]
 
 
-def _edge_keys(faces: np.ndarray, size: int) -> np.ndarray:
-    """(m, 3) undirected edge keys of each face's edges (01, 12, 20)."""
-    a = faces[:, [0, 1, 2]]
-    b = faces[:, [1, 2, 0]]
-    return np.minimum(a, b) * size + np.maximum(a, b)
-
-
 def _components(faces: np.ndarray, size: int, blocked: np.ndarray) -> np.ndarray:
     """Face components of ``faces`` connected across edges not in ``blocked`` (keys)."""
     if len(faces) == 0:
         return np.zeros(0, dtype=np.int64)
-    keys = _edge_keys(faces, size)
+    keys = face_edge_keys(faces, size)
     flat = keys.ravel()
     _, edge_id = np.unique(flat, return_inverse=True)
     open_edge = ~np.isin(flat, blocked)
@@ -100,7 +93,7 @@ def _components(faces: np.ndarray, size: int, blocked: np.ndarray) -> np.ndarray
 
 def _boundary_edges(faces: np.ndarray, size: int) -> np.ndarray:
     """Sorted undirected keys of the edges used once by ``faces``."""
-    keys, counts = np.unique(_edge_keys(faces, size).ravel(), return_counts=True)
+    keys, counts = np.unique(face_edge_keys(faces, size).ravel(), return_counts=True)
     return keys[counts == 1]
 
 
@@ -178,7 +171,7 @@ def conform_pair(
     record["common_faces"] = int(common_d.sum())
     if not common_d.any():
         return disc_vertices, disc_faces, disc_nodes, record
-    blocked = np.unique(_edge_keys(disc_faces[common_d], size).ravel())
+    blocked = np.unique(face_edge_keys(disc_faces[common_d], size).ravel())
     rest_d, rest_v = disc_faces[~common_d], theirs[~common_v]
     comp_d, comp_v = _components(rest_d, size, blocked), _components(rest_v, size, blocked)
     # small vertebra components keyed by their boundary

@@ -168,6 +168,14 @@ def closed_and_oriented(faces: np.ndarray) -> bool:
     )
 
 
+def face_edge_keys(faces: np.ndarray, size: int) -> np.ndarray:
+    """(m, 3) undirected edge keys of each face's edges (01, 12, 20), vertex numbers below
+    ``size``."""
+    a = faces[:, [0, 1, 2]]
+    b = faces[:, [1, 2, 0]]
+    return np.minimum(a, b) * size + np.maximum(a, b)
+
+
 def flip_edges_to_contain(faces: np.ndarray, targets: np.ndarray, size: int) -> tuple[np.ndarray, int]:
     """Flip edges of ``faces`` (m, 3) so that they contain the triangles ``targets`` (k, 3).
 
@@ -198,8 +206,7 @@ def flip_edges_to_contain(faces: np.ndarray, targets: np.ndarray, size: int) -> 
                 new1, new2 = (w1, u, w2), (w2, v, w1)
                 if want not in (tuple(sorted(new1)), tuple(sorted(new2))):
                     continue
-                a, b = faces[:, [0, 1, 2]], faces[:, [1, 2, 0]]
-                edges = (np.minimum(a, b) * size + np.maximum(a, b)).ravel()
+                edges = face_edge_keys(faces, size).ravel()
                 if min(w1, w2) * size + max(w1, w2) in edges:
                     continue
                 faces[i], faces[j] = new1, new2

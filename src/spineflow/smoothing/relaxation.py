@@ -600,18 +600,11 @@ def _gather(indptr: np.ndarray, items: np.ndarray, vertices: np.ndarray) -> tupl
     return items[np.repeat(starts - (ends - counts), counts) + np.arange(total)], counts
 
 
-def _vertex_faces(surface: "_Surface", vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The faces of each of ``vertices`` (k,), concatenated (j,), and where each vertex's
-    run starts (k,)."""
-    faces, counts = _gather(surface.indptr, surface.face_of, vertices)
-    return faces, counts.cumsum() - counts
-
-
 def _vertex_worst_angles(surface: "_Surface", vertices: np.ndarray, current: np.ndarray) -> np.ndarray:
     """(k,) the smallest angle (degrees) over the faces and the guard triangles (the other
     mesh's triangles, at ``current`` (n, 3)) of each of ``vertices`` (k,)."""
-    faces, offsets = _vertex_faces(surface, vertices)
-    worst = np.minimum.reduceat(surface.angles[faces], offsets)
+    faces, counts = _gather(surface.indptr, surface.face_of, vertices)
+    worst = np.minimum.reduceat(surface.angles[faces], counts.cumsum() - counts)
     guard_faces, guard_points, _ = surface.guard
     at, counts = _gather(*surface.guard_incidence(), vertices)
     if len(at):
@@ -622,11 +615,10 @@ def _vertex_worst_angles(surface: "_Surface", vertices: np.ndarray, current: np.
 
 def _mean_edges(current: np.ndarray, surface: "_Surface", vertices: np.ndarray) -> np.ndarray:
     """(k,) mean length (mm) of the edges at each of ``vertices`` (k,) over its faces."""
-    faces, offsets = _vertex_faces(surface, vertices)
-    counts = np.diff(offsets, append=len(faces))
+    faces, counts = _gather(surface.indptr, surface.face_of, vertices)
     owner = np.repeat(vertices, counts)
     lengths = np.linalg.norm(current[surface.faces[faces]] - current[owner][:, None], axis=2).sum(axis=1)
-    return np.add.reduceat(lengths, offsets) / (2.0 * counts)
+    return np.add.reduceat(lengths, counts.cumsum() - counts) / (2.0 * counts)
 
 
 def _search_faces(
