@@ -226,3 +226,22 @@ def test_dihedral_angles_of_known_tets():
     )
     flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.3, 0.3, 1e-3]], float)
     assert min_dihedral_deg(flat, np.array([[0, 1, 2, 3]]))[0] < 1.0
+
+
+def test_tetgen_rejects_a_crossing_surface_and_leaves_no_file_in_the_working_folder(tmp_path, monkeypatch):
+    """Two overlapping spheres as one surface: TetGen refuses it with an error naming the
+    structure, and its skipped-faces dump goes to a scratch folder, not the working folder."""
+    from spineflow.fe.tetra import TetGenRejected, tetrahedralise_structure
+    from test_qc import icosphere
+
+    first, first_faces = icosphere(10.0, 3)
+    second, second_faces = icosphere(10.0, 3, centre=(10.3, 0.17, 0.11))
+    vertices = np.vstack([first, second])
+    faces = np.vstack([first_faces, second_faces + len(first)])
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(TetGenRejected, match="vertebra-20: TetGen failed: .*self-intersections"):
+        tetrahedralise_structure(vertices, faces, "vertebra-20")
+    assert list(tmp_path.iterdir()) == []
+    nodes, tets = tetrahedralise_structure(first, first_faces, "vertebra-21")
+    assert np.array_equal(nodes[: len(first)], first) and len(tets) > 1000
+    assert list(tmp_path.iterdir()) == []

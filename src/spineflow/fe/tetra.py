@@ -16,6 +16,8 @@ Nodes are float64 (N, 3) world mm; C3D4 elements int64 (E, 4) with
 
 from __future__ import annotations
 
+import contextlib
+import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,6 +77,11 @@ def tetrahedralise_structure(
     Returns (nodes (k, 3) float64 whose first len(vertices) rows are ``vertices`` exactly,
     tets (t, 4) int64 in C3D4 orientation). Raises :class:`AssemblyError` naming ``name``
     when TetGen fails or moves an input vertex.
+
+    TetGen runs in a temporary working folder: on a surface that crosses itself it writes
+    ``tetgen-tmpfile_skipped.node`` / ``.face`` into the working folder, which would otherwise
+    be the user's (the workflow's) folder. The process's working folder changes meanwhile, so
+    do not call this from several threads at once.
     """
     import tetgen
 
@@ -84,7 +91,8 @@ def tetrahedralise_structure(
         generator = tetgen.TetGen(
             np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int32)
         )
-        result = generator.tetrahedralize(switches=switches)
+        with tempfile.TemporaryDirectory(prefix="spineflow-tetgen-") as scratch, contextlib.chdir(scratch):
+            result = generator.tetrahedralize(switches=switches)
     except Exception as error:  # TetGen reports through RuntimeError and friends
         raise TetGenRejected(name, f"{name}: TetGen failed: {str(error).splitlines()[0]}") from None
     nodes, tets = np.asarray(result[0], dtype=np.float64), np.asarray(result[1], dtype=np.int64)
