@@ -5,10 +5,11 @@ Run from the repository root on any results folder of the workflow::
     .venv/bin/python benchmarks/qc_kernels.py RESULTS_FOLDER [--repeats 3]
 
 For every ``RESULTS_FOLDER/*/meshes/*/*.ply`` it computes the self-intersecting face count
-(``spineflow.qc.metrics.self_intersecting_faces``) and the quadric mean curvature
+(``spineflow.qc.metrics.self_intersecting_faces``), the quadric mean curvature
 (``spineflow.qc.curvature.mean_curvature``, with the 2-ring and vertex normals given, as the QC
-stage calls it) with the compiled kernels and with the numpy code they replaced
-(``tests/qc_reference.py``), checks that the counts are equal and the curvatures bit-identical,
+stage calls it) and the triangle quality (``spineflow.qc.metrics.triangle_quality``) with the
+compiled kernels and with the numpy code they replaced (``tests/qc_reference.py``), checks that
+the counts are equal and the curvatures and triangle-quality numbers bit-identical,
 and prints the CPU seconds (``time.process_time``, minimum over ``--repeats``) of each, summed
 over the meshes. The first call of the compiled kernels (loading numba's cache, or compiling
 when it is empty) is timed apart.
@@ -48,7 +49,18 @@ def main(argv: list[str] | None = None) -> int:
     paths = sorted(args.results.glob("*/meshes/*/*.ply"))
     if not paths:
         parser.error(f"no meshes under {args.results}/*/meshes/*/")
-    totals = dict.fromkeys(("self_new", "self_old", "curv_new", "curv_old"), 0.0)
+    totals = dict.fromkeys(("self_new", "self_old", "curv_new", "curv_old", "tri_new", "tri_old"), 0.0)
+
+    def reference_quality(v, f):
+        min_angle, aspect = reference.face_angle_quality(v, f)
+        return {
+            "min_angle_deg": float(min_angle.min()),
+            "min_angle_p1_deg": float(np.percentile(min_angle, 1)),
+            "min_angle_p5_deg": float(np.percentile(min_angle, 5)),
+            "below_10_deg_pct": float(100.0 * np.mean(min_angle < 10.0)),
+            "max_aspect_ratio": float(aspect.max()),
+        }
+
     faces_total, crossing_meshes = 0, 0
 
     def best(function):
@@ -78,14 +90,24 @@ def main(argv: list[str] | None = None) -> int:
         totals["curv_old"] += seconds
         if not np.array_equal(h_new, h_old, equal_nan=True):
             raise SystemExit(f"{path}: mean curvature differs from the numpy reference")
+        seconds, q_new = best(lambda: metrics.triangle_quality(v, f))
+        totals["tri_new"] += seconds
+        seconds, q_old = best(lambda: reference_quality(v, f))
+        totals["tri_old"] += seconds
+        if q_new != q_old:
+            raise SystemExit(f"{path}: triangle quality {q_new} != {q_old} (numpy reference)")
     print(
         f"{len(paths)} meshes, {faces_total} faces, {crossing_meshes} with crossings; "
-        "counts equal and curvatures bit-identical to the numpy reference"
+        "counts equal, curvatures and triangle quality bit-identical to the numpy reference"
     )
     print(f"first compiled call (cache load or compile): {first_call:.3f} CPU s")
     print("| kernel | numpy reference CPU s | compiled CPU s | ratio |")
     print("|---|---|---|---|")
-    for name, key in (("self_intersecting_faces", "self"), ("mean_curvature", "curv")):
+    for name, key in (
+        ("self_intersecting_faces", "self"),
+        ("mean_curvature", "curv"),
+        ("triangle_quality", "tri"),
+    ):
         old, new = totals[f"{key}_old"], totals[f"{key}_new"]
         print(f"| {name} | {old:.3f} | {new:.3f} | {new / old:.2f} |")
     return 0

@@ -1,4 +1,5 @@
-"""The QC kernels as they were before the compiled ones (main 9a08ed3 / 883f6b8), verbatim.
+"""The QC kernels as they were before the compiled ones (main 9a08ed3 / 883f6b8; the per-face
+triangle quality and the topology counts of main 03f5ee5), verbatim.
 
 Kept only as the reference the compiled kernels are compared against (tests/test_qc_kernels.py);
 the package never imports this file.
@@ -7,8 +8,11 @@ the package never imports this file.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from spineflow.geometry.measures import vertex_normals
+from spineflow.geometry.topology import directed_edges
 from spineflow.qc.curvature import _tangent_frames, ring_neighbourhood
 
 
@@ -131,3 +135,115 @@ def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
     i, j = candidates[i[overlap]], candidates[j[overlap]]
     crossing = _faces_intersect(vertices, faces, i, j)
     return int(len(np.unique(np.concatenate([i[crossing], j[crossing]]))))
+
+
+def face_angle_quality(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(m,) smallest angle in degrees and (m,) aspect ratio of every face, as
+    ``spineflow.qc.metrics.triangle_quality`` computed them with numpy (03f5ee5)."""
+    corners = vertices[faces]
+    edges = [corners[:, (k + 1) % 3] - corners[:, k] for k in range(3)]
+    lengths = np.stack([np.linalg.norm(edges[(k + 1) % 3], axis=1) for k in range(3)], axis=1)
+    angles = []
+    for k in range(3):
+        before = edges[(k + 2) % 3]
+        cross = np.cross(edges[k], before)
+        angles.append(np.arctan2(np.linalg.norm(cross, axis=1), -np.einsum("ij,ij->i", edges[k], before)))
+    min_angle = np.degrees(np.minimum(np.minimum(angles[0], angles[1]), angles[2]))
+    a, b, c = lengths.T
+    s = 0.5 * (a + b + c)
+    area = np.sqrt(np.clip(s * (s - a) * (s - b) * (s - c), 0.0, None))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        aspect = (a * b * c) * s / (8.0 * area * area)
+    return min_angle, np.where(area > 0, aspect, np.inf)
+
+
+def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[str, int | bool]:
+    """Edge and vertex topology of a triangle mesh, in O(m log m).
+
+    Parameters
+    ----------
+    faces : (m, 3) int vertex indices.
+    n_vertices : number of vertices (default: ``faces.max() + 1``).
+
+    Returns
+    -------
+    dict with ``boundary_edges`` (edges of one face), ``nonmanifold_edges`` (edges of more
+    than two faces), ``inconsistent_edges`` (two-face edges traversed in the same direction
+    by both), ``nonmanifold_vertices`` (vertices whose incident faces form more than one
+    edge-connected fan), ``components`` (edge-connected face components), ``watertight``
+    (no boundary or non-manifold edge) and ``manifold`` (no non-manifold edge or vertex, and
+    consistently oriented).
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    m = len(faces)
+    if m == 0:
+        return {
+            "boundary_edges": 0,
+            "nonmanifold_edges": 0,
+            "inconsistent_edges": 0,
+            "nonmanifold_vertices": 0,
+            "components": 0,
+            "watertight": False,
+            "manifold": False,
+        }
+    n = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
+    directed = directed_edges(faces)
+    lo, hi = directed.min(axis=1), directed.max(axis=1)
+    key = lo * n + hi
+    order = np.argsort(key)
+    sorted_key = key[order]
+    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+    counts = np.diff(np.r_[starts, len(sorted_key)])
+    boundary = int(np.sum(counts == 1))
+    nonmanifold = int(np.sum(counts > 2))
+
+    pair_starts = starts[counts == 2]
+    first, second = order[pair_starts], order[pair_starts + 1]
+
+    # Corners (face, vertex) joined across every two-face edge; a vertex whose corners fall
+    # into more than one group is a pinch point (non-manifold vertex). A vertex repeated in a
+    # face is that face's first corner with it.
+    face_of = np.arange(3 * m) % m
+    f1, f2 = face_of[first], face_of[second]
+    k = np.stack(
+        [
+            np.zeros(m, dtype=np.int64),
+            np.where(faces[:, 1] == faces[:, 0], 0, 1),
+            np.where(faces[:, 2] == faces[:, 0], 0, np.where(faces[:, 2] == faces[:, 1], 1, 2)),
+        ],
+        axis=1,
+    )
+    corner = 3 * np.arange(m)[:, None] + k  # (m, 3) corner id of each face's vertex
+    start_corner = corner.T.reshape(-1)  # of each directed edge's start (edge e of face e % m)
+    end_corner = corner[:, [1, 2, 0]].T.reshape(-1)
+    same_start = directed[first, 0] == directed[second, 0]
+    links = np.concatenate(
+        [
+            np.stack(
+                [start_corner[first], np.where(same_start, start_corner[second], end_corner[second])], axis=1
+            ),
+            np.stack(
+                [end_corner[first], np.where(same_start, end_corner[second], start_corner[second])], axis=1
+            ),
+        ]
+    )
+    graph = sp.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
+    _, corner_group = connected_components(graph, directed=False)
+    inconsistent = int(np.sum(same_start))
+    # links join corners of one vertex, so every group (fan) belongs to one vertex
+    vertex_of_group = np.empty(int(corner_group.max()) + 1, dtype=np.int64)
+    vertex_of_group[corner_group] = faces.reshape(-1)
+    fans_per_vertex = np.bincount(vertex_of_group, minlength=n)
+    nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
+
+    face_graph = sp.coo_matrix((np.ones(len(first)), (f1, f2)), shape=(m, m))
+    components = int(connected_components(face_graph, directed=False)[0])
+    return {
+        "boundary_edges": boundary,
+        "nonmanifold_edges": nonmanifold,
+        "inconsistent_edges": inconsistent,
+        "nonmanifold_vertices": nonmanifold_vertices,
+        "components": components,
+        "watertight": boundary == 0 and nonmanifold == 0,
+        "manifold": nonmanifold == 0 and nonmanifold_vertices == 0 and inconsistent == 0,
+    }

@@ -3,6 +3,7 @@ exactly, on the real samples, on phantoms and on meshes made to cross themselves
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -60,6 +61,7 @@ def _variants(mesh):
         "raw": mesh.vertices,
         "smooth": hc_laplace_smooth(mesh.vertices, mesh.faces, 10),
         "jitter": _jittered(mesh, 0.45, 0),
+        "light jitter": _jittered(mesh, 0.2, 2),  # most fans stay embedded, a few fold
     }
 
 
@@ -113,8 +115,8 @@ def test_candidate_pairs_hold_every_exactly_crossing_pair(sample_meshes):
     confirms (checked against all overlapping pairs, found by brute force with a KD-tree)."""
     from scipy.spatial import cKDTree
 
-    for name, mesh in list(sample_meshes.items())[::3]:
-        vertices = _jittered(mesh, 0.6, 1)
+    for (name, mesh), amplitude in zip(list(sample_meshes.items())[::3], itertools.cycle((0.6, 0.35))):
+        vertices = _jittered(mesh, amplitude, 1)
         corners = vertices[mesh.faces]
         low, high = corners.min(axis=1), corners.max(axis=1)
         centre, radius = 0.5 * (low + high), 0.5 * np.linalg.norm(high - low, axis=1)
@@ -169,3 +171,111 @@ def test_numba_cache_goes_to_a_writable_folder(tmp_path, monkeypatch):
     environment = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
     subprocess.run([sys.executable, "-c", code], check=True, env=environment, timeout=600)
     assert list(cache.rglob("*.nbi")), "no numba index file in NUMBA_CACHE_DIR"
+
+
+def _fan(link_xy: np.ndarray, heights: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A vertex at the origin with link vertices ``link_xy`` (k, 2) at ``heights`` (k,), its
+    faces (0, order[i], order[i + 1]) round the cycle ``order``."""
+    vertices = np.vstack([[0.0, 0.0, 0.0], np.column_stack([link_xy, heights])])
+    faces = np.array([[0, 1 + order[i], 1 + order[(i + 1) % len(order)]] for i in range(len(order))])
+    return vertices, faces
+
+
+def test_embedded_fans_certify_only_fans_that_wind_once():
+    """A vertex's fan is certified crossing-free only when it is one closed cycle winding once
+    round the vertex; a doubly wound (pentagram) fan is refused, and its faces that cross are
+    counted as the reference counts them."""
+    vertices, faces = icosphere(10.0, 3)
+    normals = _kernels._face_normals(vertices, faces.astype(np.int64))
+    assert _kernels._embedded_fans(vertices, faces.astype(np.int64), normals).all()
+
+    angles = np.radians(np.arange(5) * 72.0)
+    ring = np.column_stack([np.cos(angles), np.sin(angles)])
+    once = _fan(ring, np.zeros(5), np.arange(5))
+    twice = _fan(ring, np.array([0.0, 0.6, -0.6, 0.3, -0.3]), np.array([0, 2, 4, 1, 3]))
+    open_fan = (once[0], once[1][:4])
+    verdicts = {}
+    for name, (v, f) in {"once": once, "twice": twice, "open": open_fan}.items():
+        f = f.astype(np.int64)
+        verdicts[name] = bool(_kernels._embedded_fans(v, f, _kernels._face_normals(v, f))[0])
+    assert verdicts == {"once": True, "twice": False, "open": False}
+    crossing = qc.self_intersecting_faces(*twice)
+    assert crossing == reference.self_intersecting_faces(*twice)
+    assert crossing >= 2
+
+
+def test_triangle_quality_kernel_equals_the_numpy_reference(sample_meshes):
+    """Per face, the compiled smallest angle and aspect ratio are numpy's to the bit (where
+    numpy's einsum adds (x + z) + y; within 2 ulp elsewhere), degenerate faces included."""
+    compared = 0
+    exact = _kernels.einsum_order_matches()
+    for name, mesh in sample_meshes.items():
+        for variant, vertices in _variants(mesh).items():
+            faces = np.asarray(mesh.faces, dtype=np.int64)
+            if variant == "raw":  # a collapsed face and a needle
+                vertices = np.vstack([vertices, [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1e-9, 0]]])
+                n = len(vertices)
+                faces = np.vstack([faces, [[n - 4, n - 3, n - 2], [n - 4, n - 3, n - 1]]])
+            new = _kernels.face_angle_quality(vertices, faces)
+            old = reference.face_angle_quality(vertices, faces)
+            for got, expected in zip(new, old):
+                if exact:
+                    assert np.array_equal(got, expected, equal_nan=True), f"{name} {variant}"
+                else:
+                    np.testing.assert_allclose(got, expected, rtol=5e-16, atol=0, err_msg=f"{name} {variant}")
+            compared += len(faces)
+    assert compared > 200_000
+
+
+def test_topology_counts_equal_the_numpy_reference(sample_meshes):
+    """The compiled topology counts equal the numpy / scipy code's on every sample mesh and on
+    meshes broken on purpose: holes, a duplicated and a flipped face, a pinched vertex, a
+    repeated vertex in a face, an extra edge-sharing face, unreferenced vertices."""
+    from spineflow.geometry.topology import topology_counts
+
+    cases = {}
+    for name, mesh in sample_meshes.items():
+        f = np.asarray(mesh.faces, dtype=np.int64)
+        n = len(mesh.vertices)
+        cases[name] = (f, n)
+        cases[f"{name} holes"] = (f[5:], n)
+        cases[f"{name} flipped"] = (np.vstack([f[:1, ::-1], f[1:]]), n)
+        cases[f"{name} duplicate"] = (np.vstack([f, f[:1]]), n + 3)
+        cases[f"{name} fin"] = (np.vstack([f, [[f[0, 0], f[0, 1], n]]]), n + 1)
+        cases[f"{name} repeated corner"] = (np.vstack([f, [[f[0, 0], f[0, 0], f[9, 2]]]]), n)
+    v, f = icosphere(5.0, 2)
+    twin = np.vstack([f, f + len(v)])
+    pinched = np.where(twin == len(v), 0, twin)  # two spheres sharing vertex 0
+    cases["pinched spheres"] = (pinched, 2 * len(v))
+    seen = set()
+    for name, (faces, n) in cases.items():
+        new, old = topology_counts(faces, n), reference.topology_counts(faces, n)
+        assert new == old, f"{name}: {new} != {old}"
+        seen.add(
+            tuple(sorted(k for k, value in new.items() if value and k not in ("watertight", "manifold")))
+        )
+    assert topology_counts(pinched, 2 * len(v))["nonmanifold_vertices"] == 1
+    assert len(seen) >= 5  # the broken meshes reach every kind of count
+
+
+def test_two_ring_lists_the_neighbours_in_scipys_order(sample_meshes):
+    """The compiled two-ring neighbourhood is scipy's sparse-product one, entry for entry and
+    in the same order (the curvature sums follow it), also with a repeated vertex in a face
+    and unreferenced vertices; three rings still come from scipy."""
+    from spineflow.qc.curvature import sparse_ring_neighbourhood
+
+    cases = {
+        name: (np.asarray(mesh.faces, dtype=np.int64), len(mesh.vertices))
+        for name, mesh in sample_meshes.items()
+    }
+    faces, n = cases[next(iter(cases))]
+    cases["repeated corner, unreferenced vertices"] = (
+        np.vstack([faces, [[faces[0, 0], faces[0, 0], faces[7, 1]]]]),
+        n + 5,
+    )
+    for name, (faces, n) in cases.items():
+        new, old = ring_neighbourhood(faces, n), sparse_ring_neighbourhood(faces, n, 2)
+        assert np.array_equal(new[0], old[0]) and np.array_equal(new[1], old[1]), name
+    three = ring_neighbourhood(faces, n, rings=3)
+    assert np.array_equal(three[0], sparse_ring_neighbourhood(faces, n, 3)[0])
+    assert three[1].sum() > ring_neighbourhood(faces, n)[1].sum()

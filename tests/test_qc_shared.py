@@ -107,8 +107,6 @@ def test_cluster_decimate_equals_row_wise_unique():
 
 
 def test_triangle_quality_equals_the_per_corner_formula():
-    from spineflow.geometry.measures import face_normals
-
     mesh = sample_meshes()["vertebra-20"]["smoothed"]
     v, f = mesh.vertices, mesh.faces
     p = [v[f[:, k]] for k in range(3)]
@@ -117,7 +115,6 @@ def test_triangle_quality_equals_the_per_corner_formula():
         a, b = p[(k + 1) % 3] - p[k], p[(k + 2) % 3] - p[k]
         angles.append(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b)))
     smallest = np.degrees(np.min(angles, axis=0))
-    for normals in (None, face_normals(v, f)):
-        quality = qc.triangle_quality(v, f, normals)
-        assert quality["min_angle_deg"] == float(smallest.min())
-        assert quality["min_angle_p5_deg"] == float(np.percentile(smallest, 5))
+    quality = qc.triangle_quality(v, f)
+    assert quality["min_angle_deg"] == float(smallest.min())
+    assert quality["min_angle_p5_deg"] == float(np.percentile(smallest, 5))

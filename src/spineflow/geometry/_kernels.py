@@ -1,6 +1,7 @@
-"""Compiled (numba) loops of the QC stage: quadric normal equations and face-pair pruning.
+"""Compiled (numba) loops of the QC stage: quadric normal equations, face-pair pruning and
+per-face triangle quality.
 
-Both kernels reproduce numbers that numpy code computed before them, bit for bit:
+The kernels reproduce numbers that numpy code computed before them, bit for bit:
 
 - :func:`quadric_normal_equations` sums each vertex's 2-ring products in the order numpy's
   ``np.add.reduceat`` does (the segment's first value plus numpy's pairwise sum of the rest,
@@ -14,7 +15,12 @@ Both kernels reproduce numbers that numpy code computed before them, bit for bit
   The loosening (1e-7 on barycentric coordinates and the segment parameter, against the exact
   test's 1e-9) covers the rounding differences of the two evaluation orders for any triangle
   short of extreme slivers (aspect ratio beyond about 1e8, where the exact test's own rounding
-  is of that size).
+  is of that size). Pairs of faces that share one vertex are skipped when that vertex's fan is
+  embedded (:func:`_embedded_fans`: one closed cycle of faces whose projections onto the plane
+  normal to their summed normals wind once round it); two faces of such a fan meet only at the
+  vertex. On smoothed and raw spine meshes that holds at 99.7 % of the vertices.
+- :func:`face_angle_quality` computes each face's smallest angle and aspect ratio with the
+  operations, in the order, of the numpy code ``spineflow.qc.metrics.triangle_quality`` had.
 
 Compiled functions are cached on disk (``cache=True``). numba writes its cache beside this file
 (``__pycache__``) when that is writable, else under ``NUMBA_CACHE_DIR``; when neither is set
@@ -349,6 +355,120 @@ def _face_normals(vertices, faces):
     return normals
 
 
+_FAN_ANGLE_MARGIN = 1e-5  # rad: smallest projected angle at the vertex of an embedded fan
+
+
+@numba.njit(cache=True, nogil=True)
+def _projected(vertices, corner, apex, wx, wy, wz):
+    """Edge apex -> corner projected onto the plane normal to the unit vector w."""
+    ex = vertices[corner, 0] - vertices[apex, 0]
+    ey = vertices[corner, 1] - vertices[apex, 1]
+    ez = vertices[corner, 2] - vertices[apex, 2]
+    d = ex * wx + ey * wy + ez * wz
+    return ex - d * wx, ey - d * wy, ez - d * wz
+
+
+@numba.njit(cache=True, nogil=True)
+def _turn(ax, ay, az, bx, by, bz, wx, wy, wz):
+    """(a x b) . w: positive when b lies counter-clockwise of a seen from w."""
+    return (ay * bz - az * by) * wx + (az * bx - ax * bz) * wy + (ax * by - ay * bx) * wz
+
+
+@numba.njit(cache=True, nogil=True)
+def _embedded_fans(vertices, faces, normals):
+    """(n,) bool: the faces around each vertex form one closed, consistently wound fan that
+    projects without overlap onto the plane normal to their summed ``normals`` (m, 4): each
+    face's projected angle at the vertex positive (its sine above :data:`_FAN_ANGLE_MARGIN`)
+    and the faces winding round the vertex once. Two faces of such a fan that share only this
+    vertex project into disjoint sectors, and each projects one-to-one, so they meet only at
+    the vertex: they never cross."""
+    n = len(vertices)
+    m = len(faces)
+    start = np.zeros(n + 1, dtype=np.int64)
+    for f in range(m):
+        for k in range(3):
+            start[faces[f, k] + 1] += 1
+    for v in range(n):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    incident = np.empty(3 * m, dtype=np.int64)
+    after = np.empty(3 * m, dtype=np.int64)  # the corner after the vertex in its face
+    before = np.empty(3 * m, dtype=np.int64)  # and the one before it
+    for f in range(m):
+        for k in range(3):
+            v = faces[f, k]
+            incident[fill[v]] = f
+            after[fill[v]] = faces[f, (k + 1) % 3]
+            before[fill[v]] = faces[f, (k + 2) % 3]
+            fill[v] += 1
+    embedded = np.zeros(n, dtype=np.bool_)
+    for v in range(n):
+        begin, end = start[v], start[v + 1]
+        k = end - begin
+        if k < 3:
+            continue
+        ok = True
+        for p in range(begin, end):
+            if after[p] == v or before[p] == v or after[p] == before[p]:
+                ok = False
+            for q in range(p + 1, end):
+                if after[p] == after[q] or before[p] == before[q]:
+                    ok = False  # then a -> b is not a permutation of the link
+        if not ok:
+            continue
+        # a -> b permutes the link vertices: its orbit through the first must hold all k
+        first, current, steps = after[begin], before[begin], 1
+        while current != first and steps <= k:
+            found = False
+            for q in range(begin, end):
+                if after[q] == current:
+                    current = before[q]
+                    found = True
+                    break
+            if not found:
+                break
+            steps += 1
+        if current != first or steps != k:
+            continue
+        wx, wy, wz = 0.0, 0.0, 0.0
+        for p in range(begin, end):
+            wx += normals[incident[p], 0]
+            wy += normals[incident[p], 1]
+            wz += normals[incident[p], 2]
+        length = np.sqrt(wx * wx + wy * wy + wz * wz)
+        if not length > 0.0:
+            continue
+        wx, wy, wz = wx / length, wy / length, wz / length
+        # the sectors wind round the vertex sum(angles) / 2 pi times: as often as they hold
+        # the direction r of the first link vertex (each sector half-open, [start, end))
+        winding = 0
+        rx, ry, rz = 0.0, 0.0, 0.0
+        for p in range(begin, end):
+            p1x, p1y, p1z = _projected(vertices, after[p], v, wx, wy, wz)
+            p2x, p2y, p2z = _projected(vertices, before[p], v, wx, wy, wz)
+            if p == begin:
+                rx, ry, rz = p1x, p1y, p1z
+            size = np.sqrt((p1x * p1x + p1y * p1y + p1z * p1z) * (p2x * p2x + p2y * p2y + p2z * p2z))
+            if not _turn(p1x, p1y, p1z, p2x, p2y, p2z, wx, wy, wz) > _FAN_ANGLE_MARGIN * size:
+                ok = False  # a sector below the margin or turning the wrong way
+                break
+            into = _turn(p1x, p1y, p1z, rx, ry, rz, wx, wy, wz)
+            out = _turn(rx, ry, rz, p2x, p2y, p2z, wx, wy, wz)
+            if p != begin and after[p] != first and before[p] != first:
+                r_size = np.sqrt(rx * rx + ry * ry + rz * rz)
+                reach = _FAN_ANGLE_MARGIN * r_size * np.sqrt(p1x * p1x + p1y * p1y + p1z * p1z)
+                reach_out = _FAN_ANGLE_MARGIN * r_size * np.sqrt(p2x * p2x + p2y * p2y + p2z * p2z)
+                ahead = p1x * rx + p1y * ry + p1z * rz > 0.0
+                ahead_out = p2x * rx + p2y * ry + p2z * rz > 0.0
+                if abs(into) < reach and ahead or abs(out) < reach_out and ahead_out:
+                    ok = False  # a side of this sector too close to r to tell
+                    break
+            if into >= 0.0 and out > 0.0:
+                winding += 1
+        embedded[v] = ok and winding == 1
+    return embedded
+
+
 @numba.njit(cache=True, nogil=True)
 def _cell_range(low, high, origin, cell, shape):
     m = len(low)
@@ -369,7 +489,8 @@ def _cell_range(low, high, origin, cell, shape):
 
 @numba.njit(cache=True, nogil=True)
 def _cell_lists(first, last, shape):
-    """Faces of every grid cell (CSR: ``entry_face[entry_start[key]:entry_start[key + 1]]``)."""
+    """Faces of every grid cell (CSR: ``entry_face[entry_start[key]:entry_start[key + 1]]``),
+    and per entry the axes on which the face's box starts in that cell (bits 1, 2, 4)."""
     n_cells = shape[0] * shape[1] * shape[2]
     entry_start = np.zeros(n_cells + 1, dtype=np.int64)
     for f in range(len(first)):
@@ -381,18 +502,22 @@ def _cell_lists(first, last, shape):
         entry_start[key + 1] += entry_start[key]
     fill = entry_start[:-1].copy()
     entry_face = np.empty(entry_start[-1], dtype=np.int64)
+    entry_starts = np.empty(entry_start[-1], dtype=np.uint8)
     for f in range(len(first)):
         for ix in range(first[f, 0], last[f, 0] + 1):
             for iy in range(first[f, 1], last[f, 1] + 1):
                 for iz in range(first[f, 2], last[f, 2] + 1):
                     key = (ix * shape[1] + iy) * shape[2] + iz
                     entry_face[fill[key]] = f
+                    entry_starts[fill[key]] = (
+                        (ix == first[f, 0]) * 1 + (iy == first[f, 1]) * 2 + (iz == first[f, 2]) * 4
+                    )
                     fill[key] += 1
-    return entry_face, entry_start
+    return entry_face, entry_start, entry_starts
 
 
 @numba.njit(cache=True, nogil=True)
-def _candidate_pairs(vertices, faces, normals, low, high, shape, first_cell, entry_face, entry_start):
+def _candidate_pairs(vertices, faces, normals, low, high, entry_face, entry_start, entry_starts, embedded):
     found = np.empty((16, 2), dtype=np.int64)
     count = 0
     n_cells = len(entry_start) - 1
@@ -400,12 +525,13 @@ def _candidate_pairs(vertices, faces, normals, low, high, shape, first_cell, ent
         begin, end = entry_start[key], entry_start[key + 1]
         if end - begin < 2:
             continue
-        ix = key // (shape[1] * shape[2])
-        iy = (key // shape[2]) % shape[1]
-        iz = key % shape[2]
         for p in range(begin, end):
             f = entry_face[p]
             for q in range(p + 1, end):
+                # report the pair only in the cell holding the low corner of the boxes'
+                # overlap: on each axis, one of the two boxes starts in this cell
+                if entry_starts[p] | entry_starts[q] != 7:
+                    continue
                 g = entry_face[q]
                 overlap = True
                 for axis in range(3):
@@ -414,21 +540,16 @@ def _candidate_pairs(vertices, faces, normals, low, high, shape, first_cell, ent
                 if not overlap:
                     continue
                 shared = 0
+                common = -1
                 for k in range(3):
                     corner = faces[g, k]
                     if corner == faces[f, 0] or corner == faces[f, 1] or corner == faces[f, 2]:
                         shared += 1
+                        common = corner
                 if shared >= 2:
                     continue  # every edge of both touches a shared vertex: never a crossing
-                # report the pair only in the cell holding the low corner of the boxes' overlap
-                # (floor is monotonic: that corner's cell is the larger of the first cells)
-                home = (
-                    max(first_cell[f, 0], first_cell[g, 0]) == ix
-                    and max(first_cell[f, 1], first_cell[g, 1]) == iy
-                    and max(first_cell[f, 2], first_cell[g, 2]) == iz
-                )
-                if not home:
-                    continue
+                if shared == 1 and embedded[common]:
+                    continue  # two faces of an embedded fan meet only at its vertex
                 size = 0.0
                 for axis in range(3):
                     size = max(size, max(high[f, axis], high[g, axis]) - min(low[f, axis], low[g, axis]))
@@ -476,9 +597,11 @@ def _crossing_pairs(vertices, faces, cell_factor):
             if entries <= 32 * m:
                 break
         cell *= 2.0
-    entry_face, entry_start = _cell_lists(first_cell, last_cell, shape)
+    entry_face, entry_start, entry_starts = _cell_lists(first_cell, last_cell, shape)
+    normals = _face_normals(vertices, faces)
+    embedded = _embedded_fans(vertices, faces, normals)
     return _candidate_pairs(
-        vertices, faces, _face_normals(vertices, faces), low, high, shape, first_cell, entry_face, entry_start
+        vertices, faces, normals, low, high, entry_face, entry_start, entry_starts, embedded
     )
 
 
@@ -501,3 +624,234 @@ def crossing_candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndar
         keep = np.flatnonzero(finite)
         return keep[crossing_candidate_pairs(vertices, faces[keep])]
     return _crossing_pairs(vertices, faces, CELL_FACTOR)
+
+
+# --- triangle quality ----------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _corner_angle(ux, uy, uz, vx, vy, vz):
+    """Angle (rad) at a corner between its edges -u and v: arctan2(|u x v|, -u . v), the dot
+    product added (x + z) + y as ``np.einsum("ij,ij->i")`` adds it (:func:`einsum_order_matches`)."""
+    cx = uy * vz - uz * vy
+    cy = uz * vx - ux * vz
+    cz = ux * vy - uy * vx
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), -((ux * vx + uz * vz) + uy * vy))
+
+
+@numba.njit(cache=True, nogil=True)
+def face_angle_quality(vertices, faces):
+    """Per face: its smallest angle (degrees) and its aspect ratio R / (2 r) (1 for an
+    equilateral triangle, inf for a degenerate one); (m,) float64 each.
+
+    The operations and their order are those of the numpy code that came before it in
+    ``spineflow.qc.metrics.triangle_quality``: the same numbers to the bit wherever numpy's
+    einsum adds three products (x + z) + y (:func:`einsum_order_matches`), within an ulp else.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64, world mm.
+    faces : (m, 3) int64 vertex indices.
+    """
+    m = len(faces)
+    min_angle = np.empty(m)
+    aspect = np.empty(m)
+    to_degrees = 180.0 / np.pi
+    for f in range(m):
+        p0, p1, p2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        # edge k runs from corner k to corner k + 1: the side opposite corner k + 2
+        e0x = vertices[p1, 0] - vertices[p0, 0]
+        e0y = vertices[p1, 1] - vertices[p0, 1]
+        e0z = vertices[p1, 2] - vertices[p0, 2]
+        e1x = vertices[p2, 0] - vertices[p1, 0]
+        e1y = vertices[p2, 1] - vertices[p1, 1]
+        e1z = vertices[p2, 2] - vertices[p1, 2]
+        e2x = vertices[p0, 0] - vertices[p2, 0]
+        e2y = vertices[p0, 1] - vertices[p2, 1]
+        e2z = vertices[p0, 2] - vertices[p2, 2]
+        angle0 = _corner_angle(e0x, e0y, e0z, e2x, e2y, e2z)
+        angle1 = _corner_angle(e1x, e1y, e1z, e0x, e0y, e0z)
+        angle2 = _corner_angle(e2x, e2y, e2z, e1x, e1y, e1z)
+        min_angle[f] = min(min(angle0, angle1), angle2) * to_degrees
+        a = np.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+        b = np.sqrt(e2x * e2x + e2y * e2y + e2z * e2z)
+        c = np.sqrt(e0x * e0x + e0y * e0y + e0z * e0z)
+        s = 0.5 * (a + b + c)
+        heron = s * (s - a) * (s - b) * (s - c)
+        area = np.sqrt(heron if not heron < 0.0 else 0.0)
+        aspect[f] = (a * b * c) * s / (8.0 * area * area) if area > 0.0 else np.inf
+    return min_angle, aspect
+
+
+# --- topology -------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _root(parent, node):
+    while parent[node] != node:
+        parent[node] = parent[parent[node]]
+        node = parent[node]
+    return node
+
+
+@numba.njit(cache=True, nogil=True)
+def _join(parent, a, b):
+    a, b = _root(parent, a), _root(parent, b)
+    if a != b:
+        parent[max(a, b)] = min(a, b)
+
+
+@numba.njit(cache=True, nogil=True)
+def topology_numbers(faces, n, key, order):
+    """(boundary edges, non-manifold edges, inconsistent edges, non-manifold vertices,
+    components) of a triangle mesh: faces (m >= 1, 3) int64, vertex indices below ``n``.
+
+    ``key`` (3 m,) is the undirected key min * n + max of every directed edge (edge k of face
+    f at k m + f) and ``order`` its argsort (numpy's sort is faster than numba's). The counts
+    of ``spineflow.geometry.topology.topology_counts`` (see there), with union-find in place
+    of scipy's connected components. A vertex repeated in a face joins that face's fan at its
+    first corner; the face's other corners of it count as fans of their own."""
+    m = len(faces)
+    # corner[f, k]: the corner (3 f + first position of that vertex in face f)
+    corner = np.empty((m, 3), dtype=np.int64)
+    for f in range(m):
+        corner[f, 0] = 3 * f
+        corner[f, 1] = 3 * f + (0 if faces[f, 1] == faces[f, 0] else 1)
+        corner[f, 2] = 3 * f + (0 if faces[f, 2] == faces[f, 0] else (1 if faces[f, 2] == faces[f, 1] else 2))
+    corner_parent = np.arange(3 * m)
+    face_parent = np.arange(m)
+    boundary = 0
+    nonmanifold = 0
+    inconsistent = 0
+    run = 0
+    while run < 3 * m:
+        end = run + 1
+        while end < 3 * m and key[order[end]] == key[order[run]]:
+            end += 1
+        count = end - run
+        if count == 1:
+            boundary += 1
+        elif count > 2:
+            nonmanifold += 1
+        else:
+            one, other = order[run], order[run + 1]
+            f1, k1 = one % m, one // m
+            f2, k2 = other % m, other // m
+            same_start = faces[f1, k1] == faces[f2, k2]
+            if same_start:
+                inconsistent += 1
+                _join(corner_parent, corner[f1, k1], corner[f2, k2])
+                _join(corner_parent, corner[f1, (k1 + 1) % 3], corner[f2, (k2 + 1) % 3])
+            else:
+                _join(corner_parent, corner[f1, k1], corner[f2, (k2 + 1) % 3])
+                _join(corner_parent, corner[f1, (k1 + 1) % 3], corner[f2, k2])
+            _join(face_parent, f1, f2)
+        run = end
+    fans = np.zeros(n, dtype=np.int64)
+    for c in range(3 * m):
+        if _root(corner_parent, c) == c:
+            fans[faces[c // 3, c % 3]] += 1
+    nonmanifold_vertices = 0
+    for v in range(n):
+        if fans[v] > 1:
+            nonmanifold_vertices += 1
+    components = 0
+    for f in range(m):
+        if _root(face_parent, f) == f:
+            components += 1
+    return boundary, nonmanifold, inconsistent, nonmanifold_vertices, components
+
+
+# --- two-ring neighbourhoods --------------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _sorted_adjacency(faces, n):
+    """Vertex adjacency of the faces as canonical CSR (each row's columns sorted, unique; a
+    vertex repeated in a face is its own neighbour), as scipy builds it from COO."""
+    start = np.zeros(n + 1, dtype=np.int64)
+    for f in range(len(faces)):
+        for k in range(3):
+            start[faces[f, k] + 1] += 2
+    for v in range(n):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    column = np.empty(start[-1], dtype=np.int64)
+    for f in range(len(faces)):
+        for k in range(3):
+            a, b = faces[f, k], faces[f, (k + 1) % 3]
+            column[fill[a]] = b
+            fill[a] += 1
+            column[fill[b]] = a
+            fill[b] += 1
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    indices = np.empty(start[-1], dtype=np.int64)
+    count = 0
+    for v in range(n):
+        begin, end = start[v], start[v + 1]
+        for p in range(begin + 1, end):  # insertion sort: rows hold a dozen entries
+            value = column[p]
+            q = p - 1
+            while q >= begin and column[q] > value:
+                column[q + 1] = column[q]
+                q -= 1
+            column[q + 1] = value
+        for p in range(begin, end):
+            if p == begin or column[p] != column[p - 1]:
+                indices[count] = column[p]
+                count += 1
+        indptr[v + 1] = count
+    return indptr, indices[:count]
+
+
+@numba.njit(cache=True, nogil=True)
+def two_ring(faces, n):
+    """The vertices within two edge rings of every vertex, itself excluded, in the order of
+    scipy's ``(A + A @ A).tocsr()`` rows for the canonical adjacency A (its sparse product
+    lists a row's columns in reverse order of first reach, and the general sum of a canonical
+    and a non-canonical matrix lists them in reverse order of first reach over A's row, then
+    the product's). Returns (neighbour (p,) int64 in CSR order, counts (n,) int64)."""
+    indptr, indices = _sorted_adjacency(faces, n)
+    seen_product = np.zeros(n, dtype=np.bool_)
+    seen_sum = np.zeros(n, dtype=np.bool_)
+    reached = np.empty(n, dtype=np.int64)
+    order = np.empty(n, dtype=np.int64)
+    counts = np.zeros(n, dtype=np.int64)
+    capacity = max(16, 24 * n)
+    neighbour = np.empty(capacity, dtype=np.int64)
+    total = 0
+    for i in range(n):
+        reach = 0
+        for jj in range(indptr[i], indptr[i + 1]):
+            j = indices[jj]
+            for kk in range(indptr[j], indptr[j + 1]):
+                k = indices[kk]
+                if not seen_product[k]:
+                    seen_product[k] = True
+                    reached[reach] = k
+                    reach += 1
+        length = 0
+        for jj in range(indptr[i], indptr[i + 1]):
+            j = indices[jj]
+            seen_sum[j] = True
+            order[length] = j
+            length += 1
+        for r in range(reach - 1, -1, -1):  # the product's row, in its own order
+            k = reached[r]
+            seen_product[k] = False
+            if not seen_sum[k]:
+                seen_sum[k] = True
+                order[length] = k
+                length += 1
+        if total + length > len(neighbour):
+            grown = np.empty(2 * (total + length), dtype=np.int64)
+            grown[:total] = neighbour[:total]
+            neighbour = grown
+        for r in range(length - 1, -1, -1):
+            k = order[r]
+            seen_sum[k] = False
+            if k != i:
+                neighbour[total] = k
+                total += 1
+                counts[i] += 1
+    return neighbour[:total], counts

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from .coincidence import coordinate_groups
 
@@ -36,7 +35,8 @@ def directed_edges(faces: np.ndarray) -> np.ndarray:
 
 
 def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[str, int | bool]:
-    """Edge and vertex topology of a triangle mesh, in O(m log m).
+    """Edge and vertex topology of a triangle mesh, in O(m log m) (compiled:
+    :func:`spineflow.geometry._kernels.topology_numbers`).
 
     Parameters
     ----------
@@ -64,58 +64,14 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
             "watertight": False,
             "manifold": False,
         }
+    from ._kernels import topology_numbers  # numba: compiled on first use
+
     n = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
     directed = directed_edges(faces)
-    lo, hi = directed.min(axis=1), directed.max(axis=1)
-    key = lo * n + hi
-    order = np.argsort(key)
-    sorted_key = key[order]
-    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
-    counts = np.diff(np.r_[starts, len(sorted_key)])
-    boundary = int(np.sum(counts == 1))
-    nonmanifold = int(np.sum(counts > 2))
-
-    pair_starts = starts[counts == 2]
-    first, second = order[pair_starts], order[pair_starts + 1]
-
-    # Corners (face, vertex) joined across every two-face edge; a vertex whose corners fall
-    # into more than one group is a pinch point (non-manifold vertex). A vertex repeated in a
-    # face is that face's first corner with it.
-    face_of = np.arange(3 * m) % m
-    f1, f2 = face_of[first], face_of[second]
-    k = np.stack(
-        [
-            np.zeros(m, dtype=np.int64),
-            np.where(faces[:, 1] == faces[:, 0], 0, 1),
-            np.where(faces[:, 2] == faces[:, 0], 0, np.where(faces[:, 2] == faces[:, 1], 1, 2)),
-        ],
-        axis=1,
+    key = directed.min(axis=1) * n + directed.max(axis=1)
+    boundary, nonmanifold, inconsistent, nonmanifold_vertices, components = (
+        int(count) for count in topology_numbers(np.ascontiguousarray(faces), n, key, np.argsort(key))
     )
-    corner = 3 * np.arange(m)[:, None] + k  # (m, 3) corner id of each face's vertex
-    start_corner = corner.T.reshape(-1)  # of each directed edge's start (edge e of face e % m)
-    end_corner = corner[:, [1, 2, 0]].T.reshape(-1)
-    same_start = directed[first, 0] == directed[second, 0]
-    links = np.concatenate(
-        [
-            np.stack(
-                [start_corner[first], np.where(same_start, start_corner[second], end_corner[second])], axis=1
-            ),
-            np.stack(
-                [end_corner[first], np.where(same_start, end_corner[second], start_corner[second])], axis=1
-            ),
-        ]
-    )
-    graph = sp.coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(3 * m, 3 * m))
-    _, corner_group = connected_components(graph, directed=False)
-    inconsistent = int(np.sum(same_start))
-    # links join corners of one vertex, so every group (fan) belongs to one vertex
-    vertex_of_group = np.empty(int(corner_group.max()) + 1, dtype=np.int64)
-    vertex_of_group[corner_group] = faces.reshape(-1)
-    fans_per_vertex = np.bincount(vertex_of_group, minlength=n)
-    nonmanifold_vertices = int(np.sum(fans_per_vertex > 1))
-
-    face_graph = sp.coo_matrix((np.ones(len(first)), (f1, f2)), shape=(m, m))
-    components = int(connected_components(face_graph, directed=False)[0])
     return {
         "boundary_edges": boundary,
         "nonmanifold_edges": nonmanifold,

@@ -33,7 +33,10 @@ def ring_neighbourhood(faces: np.ndarray, n_vertices: int, rings: int = 2) -> tu
     """The vertices within ``rings`` edge rings of every vertex (the vertex itself excluded).
 
     It depends on the faces only, so meshes sharing faces (raw, smoothed and conventional
-    variants of one structure) can share it.
+    variants of one structure) can share it. The neighbours of each vertex come in the order
+    of the rows of scipy's sparse product ``R = A; R = R + R @ A`` (``rings - 1`` times, A the
+    vertex adjacency), the order the curvature sums follow; two rings (the QC's) come from the
+    compiled :func:`spineflow.geometry._kernels.two_ring`, which lists them in that order.
 
     Parameters
     ----------
@@ -46,6 +49,18 @@ def ring_neighbourhood(faces: np.ndarray, n_vertices: int, rings: int = 2) -> tu
     neighbour : (p,) int, the neighbours of vertex 0, then of vertex 1, ... (CSR order).
     counts : (n,) int, neighbours per vertex.
     """
+    faces = np.asarray(faces, dtype=np.int64)
+    if rings == 2:
+        from ..geometry._kernels import two_ring  # numba, imported by the stages that fit
+
+        return two_ring(np.ascontiguousarray(faces), int(n_vertices))
+    return sparse_ring_neighbourhood(faces, n_vertices, rings)
+
+
+def sparse_ring_neighbourhood(
+    faces: np.ndarray, n_vertices: int, rings: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ring_neighbourhood` by scipy's sparse products (any number of rings)."""
     faces = np.asarray(faces, dtype=np.int64)
     adjacency = vertex_adjacency(faces, n_vertices)
     reach = adjacency.copy()

@@ -69,13 +69,11 @@ def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(face_areas(vertices, faces).sum())
 
 
-def triangle_quality(
-    vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None
-) -> dict[str, float]:
-    """Triangle angles and aspect ratios.
+def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float]:
+    """Triangle angles and aspect ratios of a mesh (world mm).
 
-    ``normals`` is ``spineflow.geometry.measures.face_normals(vertices, faces)`` (m, 3) when already
-    computed (it is the cross product at corner 0).
+    Per-face values come from the compiled
+    :func:`spineflow.geometry._kernels.face_angle_quality`.
 
     Returns
     -------
@@ -85,6 +83,8 @@ def triangle_quality(
     ``max_aspect_ratio`` (largest circumradius / (2 inradius), 1 for an equilateral
     triangle, inf for a degenerate one).
     """
+    from ..geometry._kernels import face_angle_quality  # numba: compiled on first use
+
     if len(faces) == 0:
         return {
             "min_angle_deg": math.nan,
@@ -93,25 +93,9 @@ def triangle_quality(
             "below_10_deg_pct": math.nan,
             "max_aspect_ratio": math.nan,
         }
-    corners = vertices[faces]
-    # edges[k] runs from corner k to corner k + 1, so it is the side opposite corner k + 2,
-    # and corner k sits between edges[k] and -edges[k - 1]
-    edges = [corners[:, (k + 1) % 3] - corners[:, k] for k in range(3)]
-    lengths = np.stack(
-        [np.linalg.norm(edges[(k + 1) % 3], axis=1) for k in range(3)], axis=1
-    )  # lengths[:, k] is the side opposite corner k
-    angles = []
-    for k in range(3):
-        before = edges[(k + 2) % 3]
-        cross = normals if k == 0 and normals is not None else np.cross(edges[k], before)
-        angles.append(np.arctan2(np.linalg.norm(cross, axis=1), -np.einsum("ij,ij->i", edges[k], before)))
-    min_angle = np.degrees(np.minimum(np.minimum(angles[0], angles[1]), angles[2]))
-    a, b, c = lengths.T
-    s = 0.5 * (a + b + c)
-    area = np.sqrt(np.clip(s * (s - a) * (s - b) * (s - c), 0.0, None))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        aspect = (a * b * c) * s / (8.0 * area * area)  # R / (2 r) with R = abc/4A, r = A/s
-    aspect = np.where(area > 0, aspect, np.inf)
+    min_angle, aspect = face_angle_quality(
+        np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)
+    )
     return {
         "min_angle_deg": float(min_angle.min()),
         "min_angle_p1_deg": float(np.percentile(min_angle, 1)),
@@ -265,7 +249,7 @@ def mesh_metrics(
     row["area_mm2"] = float(areas.sum())
     row["self_intersecting_faces"] = self_intersecting_faces(vertices, faces)
     row["zero_area_faces"] = int(zero_area_mask(areas).sum())
-    row.update(triangle_quality(vertices, faces, normals))
+    row.update(triangle_quality(vertices, faces))
     if curvature is None:
         curvature = mean_curvature(vertices, faces)
     row.update(curvature_summary(curvature, endplate))
