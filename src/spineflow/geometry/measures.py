@@ -11,10 +11,19 @@ import numpy as np
 ZERO_AREA_MM2 = 1e-10  # a triangle of at most this area counts as collapsed
 
 
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(k, 3) row-wise cross products of ``a`` and ``b`` (k, 3): the arithmetic of
+    ``np.cross`` (``a1 b2 - a2 b1``, ...), so the same numbers, without its axis juggling."""
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    return np.column_stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m, 3) unnormalised face normals (cross products; length = 2 x area, mm^2)."""
-    corners = vertices[faces]
-    return np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    faces = np.asarray(faces)
+    first = vertices[faces[:, 0]]
+    return cross_rows(vertices[faces[:, 1]] - first, vertices[faces[:, 2]] - first)
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -25,7 +34,7 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Enclosed volume in mm^3 by the divergence theorem; positive for outward faces."""
     corners = vertices[faces]
-    return float(np.einsum("ij,ij->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) / 6.0)
+    return float(np.einsum("ij,ij->", corners[:, 0], cross_rows(corners[:, 1], corners[:, 2])) / 6.0)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray, per_face: np.ndarray | None = None) -> np.ndarray:

@@ -17,16 +17,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry.measures import vertex_normals
+from ..geometry.measures import cross_rows, vertex_normals
 from ..geometry.topology import vertex_adjacency
 
 
 def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit tangents per normal, (n, 3) each, completing a right-handed frame."""
     helper = np.where(np.abs(normals[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    first = np.cross(normals, helper)
+    first = cross_rows(normals, helper)
     first /= np.maximum(np.linalg.norm(first, axis=1, keepdims=True), 1e-300)
-    return first, np.cross(normals, first)
+    return first, cross_rows(normals, first)
 
 
 def ring_neighbourhood(faces: np.ndarray, n_vertices: int, rings: int = 2) -> tuple[np.ndarray, np.ndarray]:

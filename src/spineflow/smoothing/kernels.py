@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..geometry.measures import face_normals
 from ..geometry.topology import face_edge_counts
 
 
@@ -405,7 +406,6 @@ def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndar
 
     ``dV/dt_i = d_i . (1/6) sum over faces f at i of (v1 - v0) x (v2 - v0)``, shape (n,).
     """
-    corners = vertices[faces]
-    doubled_area = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    doubled_area = face_normals(vertices, faces)
     per_face = np.einsum("fj,fcj->fc", doubled_area, np.asarray(directions)[faces])
     return np.bincount(np.asarray(faces).ravel(), weights=per_face.ravel(), minlength=len(vertices)) / 6.0

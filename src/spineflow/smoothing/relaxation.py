@@ -75,7 +75,7 @@ from typing import Any
 
 import numpy as np
 
-from ..geometry.measures import face_normals
+from ..geometry.measures import cross_rows, face_normals
 from ..geometry.topology import face_keys, flip_edges_to_contain, in_sorted
 
 # A face counts as turned over when its unit normal makes an angle of more than about
@@ -642,8 +642,8 @@ def _search_faces(
         if not len(corners):
             break
         helper = np.eye(3)[np.argmin(np.abs(normals[corners]), axis=1)]
-        first = _unit(np.cross(normals[corners], helper))
-        second = np.cross(normals[corners], first)
+        first = _unit(cross_rows(normals[corners], helper))
+        second = cross_rows(normals[corners], first)
         reach = 0.5 * fraction * _mean_edges(current, surface, corners)
         groups = [np.flatnonzero(np.isin(corners, g)) for g in _independent_groups(corners, surface)]
         for k in range(SEARCH_DIRECTIONS):
