@@ -7,9 +7,11 @@ Run from the repository root on any results folder of the workflow::
 For every ``RESULTS_FOLDER/*/meshes/*/*.ply`` it computes the self-intersecting face count
 (``spineflow.qc.metrics.self_intersecting_faces``), the quadric mean curvature
 (``spineflow.qc.curvature.mean_curvature``, with the 2-ring and vertex normals given, as the QC
-stage calls it) and the triangle quality (``spineflow.qc.metrics.triangle_quality``) with the
-compiled kernels and with the numpy code they replaced (``tests/qc_reference.py``), checks that
-the counts are equal and the curvatures and triangle-quality numbers bit-identical,
+stage calls it), the triangle quality (``spineflow.qc.metrics.triangle_quality``), the topology
+counts (``spineflow.geometry.topology.topology_counts``) and the two-ring neighbourhood
+(``spineflow.qc.curvature.ring_neighbourhood``) with the compiled kernels and with the numpy /
+scipy code they replaced (``tests/qc_reference.py``; scipy's sparse products for the two-ring),
+checks that the counts are equal and the other numbers bit-identical (the two-ring in order),
 and prints the CPU seconds (``time.process_time``, minimum over ``--repeats``) of each, summed
 over the meshes. The first call of the compiled kernels (loading numba's cache, or compiling
 when it is empty) is timed apart.
@@ -36,20 +38,28 @@ def main(argv: list[str] | None = None) -> int:
     import qc_reference as reference
 
     from spineflow.geometry.measures import face_normals, vertex_normals
+    from spineflow.geometry.topology import topology_counts
     from spineflow.io.ply import read_ply
-    from spineflow.qc import metrics
+    from spineflow.qc import curvature, metrics
     from spineflow.qc.curvature import mean_curvature, ring_neighbourhood
+
+    # scipy's two-ring (before the compiled one it was ring_neighbourhood itself)
+    sparse_ring = getattr(curvature, "sparse_ring_neighbourhood", ring_neighbourhood)
 
     start = time.process_time()
     tiny = np.random.default_rng(0).random((7, 3))
-    metrics.self_intersecting_faces(tiny, np.array([[0, 1, 2], [3, 4, 5], [0, 3, 6]]))
-    mean_curvature(tiny, np.array([[0, 1, 2], [3, 4, 5], [0, 3, 6]]))
+    tiny_faces = np.array([[0, 1, 2], [3, 4, 5], [0, 3, 6]])
+    metrics.self_intersecting_faces(tiny, tiny_faces)
+    mean_curvature(tiny, tiny_faces)
+    metrics.triangle_quality(tiny, tiny_faces)
+    topology_counts(tiny_faces, len(tiny))
     first_call = time.process_time() - start
 
     paths = sorted(args.results.glob("*/meshes/*/*.ply"))
     if not paths:
         parser.error(f"no meshes under {args.results}/*/meshes/*/")
-    totals = dict.fromkeys(("self_new", "self_old", "curv_new", "curv_old", "tri_new", "tri_old"), 0.0)
+    kernels = ("self", "curv", "tri", "topo", "ring")
+    totals = {f"{kernel}_{version}": 0.0 for kernel in kernels for version in ("new", "old")}
 
     def reference_quality(v, f):
         min_angle, aspect = reference.face_angle_quality(v, f)
@@ -96,9 +106,21 @@ def main(argv: list[str] | None = None) -> int:
         totals["tri_old"] += seconds
         if q_new != q_old:
             raise SystemExit(f"{path}: triangle quality {q_new} != {q_old} (numpy reference)")
+        seconds, t_new = best(lambda: topology_counts(f, len(v)))
+        totals["topo_new"] += seconds
+        seconds, t_old = best(lambda: reference.topology_counts(f, len(v)))
+        totals["topo_old"] += seconds
+        if t_new != t_old:
+            raise SystemExit(f"{path}: topology {t_new} != {t_old} (numpy reference)")
+        seconds, r_new = best(lambda: ring_neighbourhood(f, len(v)))
+        totals["ring_new"] += seconds
+        seconds, r_old = best(lambda: sparse_ring(f, len(v), 2))
+        totals["ring_old"] += seconds
+        if not all(np.array_equal(a, b) for a, b in zip(r_new, r_old)):
+            raise SystemExit(f"{path}: two-ring neighbourhood differs from scipy's")
     print(
         f"{len(paths)} meshes, {faces_total} faces, {crossing_meshes} with crossings; "
-        "counts equal, curvatures and triangle quality bit-identical to the numpy reference"
+        "counts equal, curvatures, triangle quality, topology and two-rings identical to the references"
     )
     print(f"first compiled call (cache load or compile): {first_call:.3f} CPU s")
     print("| kernel | numpy reference CPU s | compiled CPU s | ratio |")
@@ -107,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         ("self_intersecting_faces", "self"),
         ("mean_curvature", "curv"),
         ("triangle_quality", "tri"),
+        ("topology_counts", "topo"),
+        ("ring_neighbourhood (2 rings)", "ring"),
     ):
         old, new = totals[f"{key}_old"], totals[f"{key}_new"]
         print(f"| {name} | {old:.3f} | {new:.3f} | {new / old:.2f} |")
