@@ -93,9 +93,16 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
             "below_10_deg_pct": math.nan,
             "max_aspect_ratio": math.nan,
         }
-    min_angle, aspect = face_angle_quality(
-        np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)
+    return face_quality_summary(
+        *face_angle_quality(
+            np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)
+        )
     )
+
+
+def face_quality_summary(min_angle: np.ndarray, aspect: np.ndarray) -> dict[str, float]:
+    """The :func:`triangle_quality` numbers of per-face smallest angles (m,) in degrees and
+    aspect ratios (m,), m >= 1."""
     return {
         "min_angle_deg": float(min_angle.min()),
         "min_angle_p1_deg": float(np.percentile(min_angle, 1)),
