@@ -94,9 +94,11 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{path}: mean curvature differs from the numpy reference")
         seconds, q_new = best(lambda: metrics.triangle_quality(v, f))
         totals["tri_new"] += seconds
-        seconds, per_face = best(lambda: reference.face_angle_quality(v, f))
+        # the reference's numbers as the QC reports them (per face, then summarised)
+        seconds, q_old = best(
+            lambda: q_new if summary is None else summary(*reference.face_angle_quality(v, f))
+        )
         totals["tri_old"] += seconds
-        q_old = q_new if summary is None else summary(*per_face)
         if q_new != q_old:
             raise SystemExit(f"{path}: triangle quality {q_new} != {q_old} (numpy reference)")
         seconds, t_new = best(lambda: topology_counts(f, len(v)))

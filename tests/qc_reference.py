@@ -12,7 +12,6 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from spineflow.geometry.measures import vertex_normals
-from spineflow.geometry.topology import directed_edges
 from spineflow.qc.curvature import _tangent_frames, ring_neighbourhood
 
 
@@ -155,6 +154,11 @@ def face_angle_quality(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndar
     with np.errstate(divide="ignore", invalid="ignore"):
         aspect = (a * b * c) * s / (8.0 * area * area)
     return min_angle, np.where(area > 0, aspect, np.inf)
+
+
+def directed_edges(faces: np.ndarray) -> np.ndarray:
+    """(3m, 2) directed edges a->b of every face, in face order (face i gives rows i, m+i, 2m+i)."""
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
 
 
 def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[str, int | bool]:

@@ -29,11 +29,6 @@ def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     return adjacency
 
 
-def directed_edges(faces: np.ndarray) -> np.ndarray:
-    """(3m, 2) directed edges a->b of every face, in face order (face i gives rows i, m+i, 2m+i)."""
-    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-
-
 def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[str, int | bool]:
     """Edge and vertex topology of a triangle mesh, in O(m log m) (compiled:
     :func:`spineflow.geometry._kernels.topology_numbers`).
@@ -67,8 +62,7 @@ def topology_counts(faces: np.ndarray, n_vertices: int | None = None) -> dict[st
     from ._kernels import topology_numbers  # numba: compiled on first use
 
     n = int(faces.max()) + 1 if n_vertices is None else int(n_vertices)
-    directed = directed_edges(faces)
-    key = directed.min(axis=1) * n + directed.max(axis=1)
+    key = face_edge_keys(faces, n).T.ravel()  # edge k of face f at k m + f
     boundary, nonmanifold, inconsistent, nonmanifold_vertices, components = (
         int(count) for count in topology_numbers(np.ascontiguousarray(faces), n, key, np.argsort(key))
     )
