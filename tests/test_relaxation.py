@@ -650,26 +650,33 @@ def test_local_closest_point_search_finds_the_closest_point_of_the_whole_surface
     assert np.abs(np.einsum("ij,ij->i", points - corners[:, 0], normal)).max() < 1e-9
 
 
-def test_compiled_fairing_clip_equals_numpy_minimum_maximum_bit_for_bit():
+def test_compiled_fairing_solver_steps_equal_numpy_and_scipy_bit_for_bit():
+    import scipy.sparse as sp
+
     from spineflow.smoothing import _solver_kernels as kernels
+    from spineflow.smoothing.kernels import _unsigned
 
     rng = np.random.default_rng(3)
     point = np.concatenate([rng.normal(size=200), [0.0, -0.0, 0.5, -0.5, np.nan, 1.0, -1.0] * 3])
     box = np.concatenate([np.abs(rng.normal(size=200)), np.repeat([0.0, 0.0, 1.0], 7)])
-    product = rng.normal(size=len(point))
-    z = rng.normal(size=len(point))
-    descent = z - (product - 0.0)
-    expected = np.maximum(np.minimum(descent, box), -box)
-    got_descent, got_clipped = kernels.descend(product.copy(), z, np.zeros(len(z)), box)
-    np.testing.assert_array_equal(got_descent.view(np.uint64), descent.view(np.uint64))
-    np.testing.assert_array_equal(got_clipped.view(np.uint64), expected.view(np.uint64))
-    shifted, clipped, free = kernels.slab_step(point, product, box, 0.3)
-    want = point - 0.3 * product
-    np.testing.assert_array_equal(shifted.view(np.uint64), want.view(np.uint64))
-    np.testing.assert_array_equal(
-        clipped.view(np.uint64), np.maximum(np.minimum(want, box), -box).view(np.uint64)
+    expected = np.maximum(np.minimum(point, box), -box)
+    got = np.array([kernels._clip(value, bound) for value, bound in zip(point, box)])
+    np.testing.assert_array_equal(got.view(np.uint64), expected.view(np.uint64))
+    # the sparse product and the Jacobi-scaled step matrix, as scipy computes them
+    matrix = sp.random(300, 300, density=0.03, random_state=4, format="csr")
+    matrix = (matrix + matrix.T + sp.diags(rng.uniform(1.0, 2.0, 300))).tocsr()
+    x = rng.normal(size=300)
+    product = np.empty(300)
+    kernels.csr_product(_unsigned(matrix.indptr), _unsigned(matrix.indices), matrix.data, x, product)
+    np.testing.assert_array_equal(product.view(np.uint64), (matrix @ x).view(np.uint64))
+    scale, stepped, step = kernels.jacobi_scaled(
+        _unsigned(matrix.indptr), _unsigned(matrix.indices), matrix.data
     )
-    np.testing.assert_array_equal(free, product[np.abs(want) < box])
+    np.testing.assert_array_equal(scale, np.sqrt(matrix.diagonal()))
+    unscale = sp.diags(1.0 / scale)
+    scaled = (unscale @ matrix @ unscale).tocsr()
+    assert step == 1.0 / float(abs(scaled).sum(axis=1).max())
+    np.testing.assert_array_equal(stepped, (step * scaled).tocsr().data)
 
 
 def test_compiled_crossing_search_finds_the_pairs_the_exact_test_finds():

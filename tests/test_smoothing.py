@@ -198,6 +198,39 @@ def test_hc_laplace_equals_pymeshlab_filter():
     assert np.abs(smoothed - raw.vertices).max() > 0.1
 
 
+def test_fairing_system_is_the_least_squares_normal_equations_of_its_energy():
+    # dense reference: one residual row per summed vertex and axis (the normal component
+    # alone where a normal is given), sqrt(w_i) (L_i (r + t d)); H = S^T S, b = -S^T c
+    vertices, faces = grid_mesh(7, noise=0.3, seed=5)
+    n = len(vertices)
+    rng = np.random.default_rng(6)
+    directions = rng.normal(size=(n, 3))
+    kind = (vertices[:, 0] >= 3).astype(int) + (vertices[:, 1] >= 4)
+    average, rim = kind_averaging(vertex_adjacency(faces, n), kind)
+    assert (average.toarray() != 0).sum() != ((average.toarray() + average.toarray().T) != 0).sum()
+    weights = np.where(rim, 1.7, 1.0) * rng.uniform(0.5, 1.5, n)
+    normals = np.zeros((n, 3))
+    patch = kind == 0
+    normals[patch] = rng.normal(size=(int(patch.sum()), 3))
+    laplacian = np.eye(n) - average.toarray()
+    for rows in (None, patch, ~patch, rim):
+        blocks, constants = [], []
+        for i in range(n) if rows is None else np.flatnonzero(rows):
+            root = np.sqrt(weights[i])
+            if patch[i]:
+                blocks.append(root * laplacian[i] * (directions @ normals[i]))
+                constants.append(root * normals[i] @ (laplacian[i] @ vertices))
+            else:
+                for axis in range(3):
+                    blocks.append(root * laplacian[i] * directions[:, axis])
+                    constants.append(root * laplacian[i] @ vertices[:, axis])
+        system = np.array(blocks)
+        hessian, rhs = fairing_system(vertices, directions, average, weights, normals, rows=rows)
+        np.testing.assert_allclose(hessian.toarray(), system.T @ system, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rhs, -system.T @ np.array(constants), rtol=0, atol=1e-12)
+        assert hessian.has_sorted_indices
+
+
 def test_fairing_systems_of_disjoint_rows_add_up_to_the_whole():
     vertices, faces = grid_mesh(7, noise=0.3, seed=8)
     directions = np.tile([0.0, 0.0, 1.0], (len(vertices), 1))

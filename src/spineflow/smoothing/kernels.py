@@ -142,29 +142,27 @@ def fairing_system(
     """
     n = len(vertices)
     laplacian = (sp.identity(n, format="csr") - average).tocsr()
-    if row_weights is not None:
-        laplacian = sp.diags(np.sqrt(np.asarray(row_weights, dtype=np.float64))) @ laplacian
-    projected = np.zeros(n, dtype=bool) if normals is None else np.any(normals != 0, axis=1)
+    laplacian.sum_duplicates()
+    weights = np.ones(n) if row_weights is None else np.asarray(row_weights, dtype=np.float64)
+    normals = np.zeros((n, 3)) if normals is None else np.asarray(normals, dtype=np.float64)
     summed = np.ones(n, dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
-    blocks, targets = [], []
-    full = laplacian[np.flatnonzero(~projected & summed)]
-    for axis in range(3):
-        block = full.copy()
-        block.data *= directions[block.indices, axis]
-        blocks.append(block)
-        targets.append(-(full @ vertices[:, axis]))
-    patch_index = np.flatnonzero(projected & summed)
-    if len(patch_index):
-        # normal rows: sum_j L_ij (n_i . d_j) t_j
-        patch = laplacian[patch_index]
-        patch_normals = normals[patch_index]
-        row_of_entry = np.repeat(np.arange(len(patch_index)), np.diff(patch.indptr))
-        along = patch.copy()
-        along.data *= np.einsum("ij,ij->i", patch_normals[row_of_entry], directions[patch.indices])
-        blocks.append(along)
-        targets.append(-np.einsum("ij,ij->i", patch_normals, patch @ vertices))
-    system = sp.vstack(blocks, format="csr")
-    return (system.T @ system).tocsr(), system.T @ np.concatenate(targets)
+    transposed = sp.csr_matrix(
+        (np.arange(laplacian.nnz, dtype=np.float64), laplacian.indices, laplacian.indptr), shape=(n, n)
+    ).T.tocsr()
+    h_indptr, h_indices, h_data, rhs = _solver_kernels().fairing_normal_equations(
+        _unsigned(laplacian.indptr),
+        _unsigned(laplacian.indices),
+        laplacian.data,
+        _unsigned(transposed.indptr),
+        _unsigned(transposed.indices),
+        transposed.data.astype(np.uint64),
+        summed,
+        weights,
+        np.ascontiguousarray(directions, dtype=np.float64),
+        np.ascontiguousarray(normals),
+        np.ascontiguousarray(vertices, dtype=np.float64),
+    )
+    return sp.csr_matrix((h_data, h_indices, h_indptr), shape=(n, n)), rhs
 
 
 @dataclass(frozen=True, eq=False)
@@ -311,94 +309,56 @@ def box_slab_least_squares(
     t : (n,) the solution (unclipped iterate; within ``box`` up to rounding).
     iterations : iterations run (``stop.max_iterations`` + 1 if it stopped unconverged).
     """
-    max_iterations, tolerance = stop.max_iterations, stop.tolerance
-    n = len(rhs)
     # Jacobi scaling y = s t, s = sqrt(diag H): the scaled Hessian has unit diagonal
-    scale = np.sqrt(hessian.diagonal())
-    unscale = sp.diags(1.0 / scale)
-    scaled = (unscale @ hessian @ unscale).tocsr()
-    step = 1.0 / float(abs(scaled).sum(axis=1).max())
-    stepped = (step * scaled).tocsr()
-    step_rhs = step * rhs / scale
-    box = box * scale
-    gradient = None if gradient is None else np.asarray(gradient, float) / scale
-    y = np.zeros(n) if start is None else np.asarray(start, float) * scale
-    y, multiplier = _box_slab_projection(y, box, gradient, limit)
-    z, momentum = y.copy(), 1.0
-    tolerance_scaled = tolerance * scale
-    iterations = max_iterations + 1
     compiled = _solver_kernels()
-    for iteration in range(1, max_iterations + 1):
-        # descent = z - (stepped @ z - step_rhs), and its clip to the box
-        descent, clipped = compiled.descend(stepped @ z, z, step_rhs, box)
-        updated, multiplier = _box_slab_projection(descent, box, gradient, limit, multiplier, clipped)
-        away = compiled.change_from(updated, y, z)  # y becomes the change; replaced by updated below
-        change = y
-        if away @ change > 0:  # the objective would rise: restart the momentum
-            momentum = 1.0
-        next_momentum = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * momentum**2))
-        small = compiled.extrapolate(change, (momentum - 1.0) / next_momentum, updated, z, tolerance_scaled)
-        if iteration % 4 == 0 and small:
-            iterations = iteration
-            y = updated
-            break
-        y, momentum = updated, next_momentum
-    return y / scale, iterations
+    hessian = sp.csr_matrix(hessian)
+    if not hessian.has_canonical_format:
+        hessian = hessian.copy()
+        hessian.sum_duplicates()
+    indptr, indices = _unsigned(hessian.indptr), _unsigned(hessian.indices)
+    scale, stepped, step = compiled.jacobi_scaled(indptr, indices, hessian.data)
+    y, iterations = compiled.accelerated_projected_gradient(
+        indptr,
+        indices,
+        stepped,
+        step * rhs / scale,
+        box * scale,
+        np.zeros(0) if gradient is None else np.asarray(gradient, float) / scale,
+        float(limit),
+        np.zeros(len(rhs)) if start is None else np.asarray(start, float) * scale,
+        stop.tolerance * scale,
+        stop.max_iterations,
+    )
+    return y / scale, int(iterations)
+
+
+def _unsigned(index: np.ndarray) -> np.ndarray:
+    """A view of non-negative int32 / int64 indices as uint32 / uint64 (no copy)."""
+    return index.view(np.uint32 if index.dtype.itemsize == 4 else np.uint64)
 
 
 def _solver_kernels():
-    """The solver's compiled steps (:mod:`spineflow.smoothing._solver_kernels`), imported on
-    first use."""
+    """The compiled solver (:mod:`spineflow.smoothing._solver_kernels`), imported on first use."""
     from . import _solver_kernels
 
     return _solver_kernels
 
 
 def _box_slab_projection(
-    point: np.ndarray,
-    box: np.ndarray,
-    gradient: np.ndarray | None,
-    limit: float,
-    multiplier: float = 0.0,
-    clipped: np.ndarray | None = None,
+    point: np.ndarray, box: np.ndarray, gradient: np.ndarray | None, limit: float, multiplier: float = 0.0
 ) -> tuple[np.ndarray, float]:
-    """Nearest point to ``point`` (k,) with ``|y| <= box`` and ``|gradient . y| <= limit``.
-
-    ``y = clip(point - lambda gradient, -box, box)`` with the multiplier ``lambda`` found
-    by safeguarded Newton steps on the monotone piecewise-linear ``gradient . y``,
-    starting from ``multiplier`` (the previous iteration's). Returns ``y`` and ``lambda``.
-    ``clipped``: ``clip(point, -box, box)`` if already computed.
-    """
-    if clipped is None:
-        clipped = np.minimum(point, box)
-        np.maximum(clipped, -box, out=clipped)
-    if gradient is None:
-        return clipped, 0.0
-    value = float(gradient @ clipped)
-    if abs(value) <= limit:
-        return clipped, 0.0
-    target = np.sign(value) * limit
-    low, high = (0.0, np.inf) if value > target else (-np.inf, 0.0)
-    lam = multiplier if low < multiplier < high else 0.0
-    for _ in range(100):
-        # shifted = point - lam gradient, clipped to the box; the gradient where not clipped
-        shifted, clipped, free_gradient = _solver_kernels().slab_step(point, gradient, box, lam)
-        excess = float(gradient @ clipped) - target
-        if abs(excess) <= 1e-10 * max(abs(target), 1e-9):
-            break
-        if excess > 0:
-            low = lam
-        else:
-            high = lam
-        slope = float(free_gradient @ free_gradient)
-        newton = lam + excess / slope if slope > 0 else np.nan
-        if low < newton < high:
-            lam = newton
-        elif np.isfinite(low) and np.isfinite(high):
-            lam = 0.5 * (low + high)
-        else:
-            lam = 2.0 * lam + (1.0 if np.isinf(high) else -1.0) * (1.0 + abs(lam))
-    return clipped, lam
+    """Nearest point to ``point`` (k,) with ``|y| <= box`` and ``|gradient . y| <= limit``
+    (:func:`spineflow.smoothing._solver_kernels.box_slab_projection`): ``y = clip(point -
+    lambda gradient, -box, box)``, the multiplier ``lambda`` found by safeguarded Newton
+    steps from ``multiplier``. Returns ``y`` and ``lambda``."""
+    point = np.asarray(point, dtype=np.float64)
+    box = np.asarray(box, dtype=np.float64)
+    clipped = np.maximum(np.minimum(point, box), -box)
+    slab = np.zeros(0) if gradient is None else np.asarray(gradient, dtype=np.float64)
+    multiplier = _solver_kernels().box_slab_projection(
+        point, box, slab, float(limit), float(multiplier), clipped
+    )
+    return clipped, multiplier
 
 
 def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:

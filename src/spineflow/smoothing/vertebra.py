@@ -38,6 +38,7 @@ Methods (chosen by :attr:`VertebraParams.method`, see :mod:`spineflow.smoothing.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -382,7 +383,7 @@ def _bounded_fairing(
         )
         vertices, step, used = bounded_edge_fairing(problem, stop, start=step, system=(hessian, rhs))
         iterations.append(used)
-    change = float(wall_gradient @ step)
+    change = math.fsum(wall_gradient * step)  # exactly rounded: the same on any BLAS
     vertices, repaired = repair_flips(
         raw.vertices, vertices, raw.faces, params.flip_repair_area_ratio, params.flip_repair_rounds
     )
