@@ -763,6 +763,34 @@ def test_rescue_opens_a_flat_triangle_whose_free_corner_lies_on_the_line_of_the_
     assert (np.einsum("ij,ij->i", normals, raw_normals) > 0).all()
 
 
+def test_relaxation_leaves_no_crossing_faces_at_a_thin_wall():
+    # a 0.5 mm vertebra's thin wall (tests/data/relaxation/README.md): the relaxation steps
+    # made faces of its two sides cross; their moved corners go back to the faired surface
+    from pathlib import Path
+
+    import spineflow.smoothing.relaxation as relaxation
+    from spineflow.qc.metrics import self_intersecting_faces
+
+    case = np.load(Path(__file__).parent / "data" / "relaxation" / "thin_wall_vertebra.npz")
+    vertices, faces, fixed = case["vertices"], case["faces"], case["fixed"]
+    params = dataclasses.replace(DEFAULT_RELAX, rescue_angle_deg=20.0, rescue_angle_max_deg=20.0)
+    arguments = (vertices, faces, case["kind"], params, fixed, case["raw_vertices"])
+    assert self_intersecting_faces(vertices, faces) == 0
+    relaxed, _ = relax_surface(*arguments)
+    assert self_intersecting_faces(relaxed, faces) == 0
+    assert (relaxed[fixed] == vertices[fixed]).all()
+    moved = (relaxed != vertices).any(axis=1)
+    assert moved.sum() > 0.9 * (~fixed).sum()
+    # without the undo the same steps cross
+    undo = relaxation._undo_new_crossings
+    relaxation._undo_new_crossings = lambda current, *rest, **keywords: current
+    try:
+        crossed, _ = relax_surface(*arguments)
+    finally:
+        relaxation._undo_new_crossings = undo
+    assert self_intersecting_faces(crossed, faces) > 0
+
+
 def test_short_closed_border_lines_are_held_and_long_ones_slide():
     # a patch of one triangle has a closed border line of 3 vertices: sliding them towards
     # their line neighbours' middles would draw them together, so they are held; the

@@ -681,14 +681,18 @@ def crossing_faces(vertices, faces, near, reach):
     """(m,) bool: faces that cross another face whose centroid is within ``reach`` (mm) of
     theirs, where one of the two is a ``near`` (m,) bool face (the pairs
     ``relaxation._undo_crossings`` tested with a k-d tree, here from a grid of cells of
-    edge ``reach`` or more)."""
+    edge ``reach`` or more). Pairs whose bounding boxes (grown by 1e-6 mm) are apart are
+    not tested: a crossing point lies strictly inside both faces."""
     m = len(faces)
     centre = np.empty((m, 3))
+    box_low = np.empty((m, 3))
+    box_high = np.empty((m, 3))
     for f in range(m):
         for axis in range(3):
-            centre[f, axis] = (
-                (vertices[faces[f, 0], axis] + vertices[faces[f, 1], axis]) + vertices[faces[f, 2], axis]
-            ) / 3.0
+            x0, x1, x2 = vertices[faces[f, 0], axis], vertices[faces[f, 1], axis], vertices[faces[f, 2], axis]
+            centre[f, axis] = ((x0 + x1) + x2) / 3.0
+            box_low[f, axis] = min(x0, x1, x2) - 1e-6
+            box_high[f, axis] = max(x0, x1, x2) + 1e-6
     crossing = np.zeros(m, dtype=np.bool_)
     if m == 0 or not reach > 0:
         return crossing
@@ -744,6 +748,15 @@ def crossing_faces(vertices, faces, near, reach):
                         dy = centre[g, 1] - centre[f, 1]
                         dz = centre[g, 2] - centre[f, 2]
                         if (dx * dx + dy * dy) + dz * dz > reach2:
+                            continue
+                        if (
+                            box_low[g, 0] > box_high[f, 0]
+                            or box_low[f, 0] > box_high[g, 0]
+                            or box_low[g, 1] > box_high[f, 1]
+                            or box_low[f, 1] > box_high[g, 1]
+                            or box_low[g, 2] > box_high[f, 2]
+                            or box_low[f, 2] > box_high[g, 2]
+                        ):
                             continue
                         if _faces_cross(vertices, faces, f, g):
                             crossing[f] = True

@@ -30,7 +30,9 @@ vertices *along* the faired surface instead, so the shape stays and the triangle
    over against the reference surface's normal there, or against the raw face normal
    (no triangle flips; a face already bad before the step is not held against it), or
    while the smallest angle of its faces would fall below ``guard_angle_deg`` where it
-   was above, or below what it was (the worst triangles never get worse).
+   was above, or below what it was (the worst triangles never get worse). After the
+   steps, the moved corners of faces that cross another face of the surface go back to
+   the reference surface (:func:`_undo_new_crossings`; a thin wall at 0.5 mm voxels).
 6. Rescue: ``rescue_iterations`` more steps move only the corners of faces still below
    ``rescue_angle_deg`` (or turned over), and this surface's corners of guard triangles
    below it (another mesh's triangle on two patch-border nodes that came too close is a
@@ -717,6 +719,40 @@ def _undo_crossings(
     return current
 
 
+def _undo_new_crossings(
+    current: np.ndarray, reference: np.ndarray, faces: np.ndarray, moved: np.ndarray, rounds: int = 5
+) -> np.ndarray:
+    """``current`` (n, 3) with the ``moved`` (n,) bool corners of faces (m, 3) that cross
+    another face put back at their ``reference`` positions, until no face at a reset vertex
+    crosses another (at most ``rounds`` times). The whole surface is searched first, as the
+    QC searches it (:func:`spineflow.geometry._kernels.crossing_candidate_pairs`, then the
+    exact test), then only the faces at the vertices reset."""
+    from ..geometry._kernels import crossing_candidate_pairs
+    from ..geometry.intersection import faces_intersect
+
+    pairs = crossing_candidate_pairs(current, faces)
+    if len(pairs):
+        pairs = pairs[faces_intersect(current, faces, pairs[:, 0], pairs[:, 1])]
+    if not len(pairs):
+        return current
+    current = current.copy()
+    crossing = np.zeros(len(faces), dtype=bool)
+    crossing[pairs.ravel()] = True
+    reach = 2.0 * _kernels().largest_corner_distance(current, faces)
+    for _ in range(rounds):
+        reset = np.unique(faces[crossing])
+        reset = reset[moved[reset] & (current[reset] != reference[reset]).any(axis=1)]
+        if not len(reset):
+            break
+        current[reset] = reference[reset]
+        at_reset = np.zeros(len(current), dtype=bool)
+        at_reset[reset] = True
+        crossing = _kernels().crossing_faces(current, faces, at_reset[faces].any(axis=1), reach)
+        if not crossing.any():
+            break
+    return current
+
+
 def relax_surface(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -843,6 +879,10 @@ def relax_surface(
             projectors,
             moving,
         )
+    undone = _undo_new_crossings(current, reference, crossing_test_faces, moving)
+    if undone is not current:
+        surface.remeasure(undone, np.flatnonzero((undone != current).any(axis=1)))
+        current = undone
     rescued = np.zeros(n, dtype=bool)
     before_rescue = current.copy()
     tangent_planes = None
