@@ -241,6 +241,9 @@ fe:
     # smoothed triangles whose target size, lowered by a thin wall or a narrow gap, is below
     # this x their own mean edge (MMGS would only refine them) are kept as they are; 0: none
     keep_below_edge_ratio: 1.0
+    # where such a kept triangle touches a rim, the smoothed triangles within this many rings
+    # of that rim node are kept on every patch there (both sides of the rim wedge); 0: none
+    keep_rim_rings: 2
   models: [stack, segments]  # stack: all structures in fe/; segments: fe/segment-<upper>-<lower>/
   peel_slivers_below_deg: 10.0  # remove flat tets on free surfaces below this angle (0: off)
   optimise_tets: true      # then MMG3D swaps/moves slivers away inside each structure (surface kept)

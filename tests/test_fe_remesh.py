@@ -23,6 +23,7 @@ from spineflow.fe.remesh import (
     open_structures,
     remesh_assembly,
     remesh_complex,
+    rim_rings,
     surface_complex,
     target_sizes_mm,
     wall_thickness_mm,
@@ -401,6 +402,47 @@ def test_touching_structures_keep_their_own_nodes_through_the_remesher():
     for ref in (1, 2):
         own = out.triangles[out.refs == ref]
         assert closed_and_oriented(np.unique(own, return_inverse=True)[1].reshape(-1, 3))
+
+
+def test_rim_rings_keep_both_sides_of_a_rim_where_one_side_is_kept(lumbar):
+    # a rim node at a kept triangle: every triangle within two rings of it, on every patch
+    # at the rim, is kept too, and nothing farther; the remesher keeps them as they are
+    _, surfaces = lumbar
+    assembly = assemble(surfaces)
+    settings = RemeshSettings.from_config(fe_settings(None))
+    assert settings.keep_rim_rings == 2
+    complex_ = surface_complex(assembly)
+    triangles = complex_.triangles
+    fine = finer_than_target(
+        complex_,
+        target_sizes_mm(assembly, settings),
+        patch_element_sizes_mm(complex_, settings),
+        settings.keep_below_edge_ratio,
+    )
+    rim_nodes = np.unique(border_edges(triangles, complex_.refs))
+    seeds = np.intersect1d(rim_nodes, triangles[fine])
+    assert len(seeds) > 0
+    first, second = rim_rings(complex_, fine, 1), rim_rings(complex_, fine, 2)
+    np.testing.assert_array_equal(first, np.isin(triangles, seeds).any(axis=1))
+    ring_nodes = np.unique(triangles[first])
+    np.testing.assert_array_equal(second, np.isin(triangles, ring_nodes).any(axis=1))
+    # both sides: at every seed, triangles of at least two patches (three at a disc's rim)
+    patches_at_seed = [np.unique(complex_.refs[(triangles == node).any(axis=1)]) for node in seeds]
+    assert min(len(refs) for refs in patches_at_seed) >= 2
+    assert max(len(refs) for refs in patches_at_seed) == 3
+    assert not rim_rings(complex_, fine, 0).any()
+    assert not rim_rings(complex_, np.zeros(len(triangles), dtype=bool), 2).any()
+    extra = second & ~fine
+    assert 0 < extra.sum() < 0.2 * len(triangles)
+    out, record = remesh_assembly(assembly, settings)
+    assert record["kept_at_rims"] == int(extra.sum())
+    kept = {
+        tuple(sorted(map(tuple, out.points[s.nodes[f]].tolist())))
+        for s in out.structures.values()
+        for f in s.faces
+    }
+    corners = complex_.points[triangles[extra]]
+    assert all(tuple(sorted(map(tuple, t.tolist()))) in kept for t in corners)
 
 
 def test_triangles_finer_than_their_target_are_kept_as_they_are(lumbar):

@@ -62,8 +62,9 @@ properties:
           repair_rounds: {type: integer, minimum: 0}
           repair_radius_mm: {type: number, exclusiveMinimum: 0}
           keep_below_edge_ratio: {type: number, minimum: 0}
+          keep_rim_rings: {type: integer, minimum: 0}
         required: [hausdorff_fraction, gradation, min_size_mm, thin_wall_factor, ridge_angle_deg,
-                   repair_rounds, repair_radius_mm, keep_below_edge_ratio]
+                   repair_rounds, repair_radius_mm, keep_below_edge_ratio, keep_rim_rings]
       models:
         type: array
         minItems: 1

@@ -19,7 +19,9 @@ is thinner than that (ray-cast inward wall thickness) or where a bonded neighbou
 close (outward gap, at the rims), so that the two sides of a thin wall or gap do not
 cross. Where that target is below the input triangles' own edges, MMGS would only refine
 them, and refining thin walls made most of the crossings: those triangles are kept as they
-are from the first run on (``keep_below_edge_ratio``). Where the new surface still crosses
+are from the first run on (``keep_below_edge_ratio``), and where one of them touches a rim,
+so are the triangles of every patch within ``keep_rim_rings`` rings of that rim node (one
+side of a rim wedge kept and the other remeshed cut each other). Where the new surface still crosses
 itself (or an adjacent structure), the input triangles around the crossings are kept as
 they are and the patches holding them are remeshed again, up to ``repair_rounds`` times;
 then the structures still crossing keep all their input triangles. Crossings already in
@@ -65,6 +67,9 @@ class RemeshSettings:
         corners) is below their element size and below this times their own mean edge
         length are kept as they are from the first run on (:func:`finer_than_target`);
         0 keeps none.
+    keep_rim_rings : where such a kept triangle touches a rim (a line where patches meet),
+        the input triangles within this many rings of that rim node are kept too, on
+        every patch (:func:`rim_rings`); 0 keeps none.
     """
 
     element_size_mm: float | list
@@ -76,6 +81,7 @@ class RemeshSettings:
     repair_rounds: int
     repair_radius_mm: float
     keep_below_edge_ratio: float
+    keep_rim_rings: int
 
     @classmethod
     def from_config(cls, fe: Mapping) -> "RemeshSettings":
@@ -91,6 +97,7 @@ class RemeshSettings:
             repair_rounds=int(remesh["repair_rounds"]),
             repair_radius_mm=float(remesh["repair_radius_mm"]),
             keep_below_edge_ratio=float(remesh["keep_below_edge_ratio"]),
+            keep_rim_rings=int(remesh["keep_rim_rings"]),
         )
 
     def size_mm(self, label: int) -> float:
@@ -252,6 +259,34 @@ def finer_than_target(
     mean_edge = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).mean(axis=1)
     target = sizes_mm[complex_.triangles].min(axis=1)
     return (target < element_mm) & (target < ratio * mean_edge)
+
+
+def rim_rings(complex_: SurfaceComplex, kept: np.ndarray, rings: int) -> np.ndarray:
+    """(m,) bool: the triangles of ``complex_`` within ``rings`` rings of the rim nodes (on
+    a line where patches meet) that are corners of a ``kept`` (m,) triangle, on every patch
+    at those nodes; ring 1 is the triangles at the nodes, ring k + 1 adds those at ring k's
+    corners.
+
+    At a rim the disc's free surface meets its vertebra's at an acute wedge. Where only one
+    side keeps its smoothed triangles (:func:`finer_than_target` decides per triangle, by
+    its own edges) and MMGS remeshes the other, the new triangles next to the rim cut
+    through the kept ones; on the 0.5 mm C3-L5 phantom 244 of the first run's 308 new
+    crossing pairs were such, a median 0.22 mm from the rim. Kept on both sides, the wedge
+    keeps its smoothed shape.
+    """
+    triangles = complex_.triangles
+    near = np.zeros(len(triangles), dtype=bool)
+    if rings <= 0 or not kept.any():
+        return near
+    on_rim = np.zeros(len(complex_.points), dtype=bool)
+    on_rim[border_edges(triangles, complex_.refs).ravel()] = True
+    reached = np.zeros(len(complex_.points), dtype=bool)
+    reached[triangles[kept].ravel()] = True
+    reached &= on_rim
+    for _ in range(rings):
+        near = reached[triangles].any(axis=1)
+        reached[triangles[near].ravel()] = True
+    return near
 
 
 def _patch_size_mm(complex_: SurfaceComplex, settings: "RemeshSettings", ref: int) -> float:
@@ -550,7 +585,8 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     structures involved keep all their smoothed triangles (``kept_structures``).
 
     Returns (remeshed assembly, record: ``rounds`` (MMGS runs), ``kept_input_triangles``
-    (all input triangles kept), ``kept_finer_than_target``, ``refined`` (structures
+    (all input triangles kept), ``kept_finer_than_target``, ``kept_at_rims`` (the further
+    triangles :func:`rim_rings` keeps next to them), ``refined`` (structures
     repaired per round), ``kept_structures``, ``triangles_before`` / ``_after``). Raises
     :class:`AssemblyError` naming the structures that cross with all their smoothed
     triangles kept (not expected: the smoothed surfaces' own crossings are not counted).
@@ -568,6 +604,8 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         complex_, sizes, patch_element_sizes_mm(complex_, settings), settings.keep_below_edge_ratio
     )
     kept_fine = int(required.sum())
+    at_rims = rim_rings(complex_, required, settings.keep_rim_rings) & ~required
+    required |= at_rims
     all_refs = np.arange(1, len(complex_.patches) + 1)
 
     def keep_around(centres: np.ndarray, radius: float) -> np.ndarray:
@@ -589,6 +627,7 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         "triangles_before": int(len(complex_.triangles)),
         "input_crossings": {structure_name(k): len(v) for k, v in before.items()},
         "kept_finer_than_target": kept_fine,
+        "kept_at_rims": int(at_rims.sum()),
         "refined": [],
     }
     record["kept_structures"] = []
