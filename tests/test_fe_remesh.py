@@ -48,6 +48,20 @@ def _edge_lengths(vertices, faces):
     return np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2).ravel()
 
 
+def _corner_keys(corners):
+    """Each triangle of ``corners`` (k, 3, 3), mm, as the sorted tuple of its corners."""
+    return [tuple(sorted(map(tuple, triangle.tolist()))) for triangle in corners]
+
+
+def _assembly_triangles(assembly):
+    """The set of :func:`_corner_keys` of every structure's triangles in ``assembly``."""
+    return {
+        key
+        for surface in assembly.structures.values()
+        for key in _corner_keys(assembly.points[surface.nodes[surface.faces]])
+    }
+
+
 @pytest.fixture(scope="module")
 def lumbar(tmp_path_factory):
     """Smoothed L3-L5 of a 1 x 1 x 2 mm phantom."""
@@ -404,21 +418,24 @@ def test_touching_structures_keep_their_own_nodes_through_the_remesher():
         assert closed_and_oriented(np.unique(own, return_inverse=True)[1].reshape(-1, 3))
 
 
+def _finer_than_target_case(lumbar):
+    """The lumbar phantom's assembly, the default remesh settings, its surface complex, target
+    sizes (N,), patch element sizes (m,) and the triangles finer than their target (m,)."""
+    assembly = assemble(lumbar[1])
+    settings = RemeshSettings.from_config(fe_settings(None))
+    complex_ = surface_complex(assembly)
+    sizes = target_sizes_mm(assembly, settings)
+    element = patch_element_sizes_mm(complex_, settings)
+    fine = finer_than_target(complex_, sizes, element, settings.keep_below_edge_ratio)
+    return assembly, settings, complex_, sizes, element, fine
+
+
 def test_rim_rings_keep_both_sides_of_a_rim_where_one_side_is_kept(lumbar):
     # a rim node at a kept triangle: every triangle within two rings of it, on every patch
     # at the rim, is kept too, and nothing farther; the remesher keeps them as they are
-    _, surfaces = lumbar
-    assembly = assemble(surfaces)
-    settings = RemeshSettings.from_config(fe_settings(None))
+    assembly, settings, complex_, _, _, fine = _finer_than_target_case(lumbar)
     assert settings.keep_rim_rings == 2
-    complex_ = surface_complex(assembly)
     triangles = complex_.triangles
-    fine = finer_than_target(
-        complex_,
-        target_sizes_mm(assembly, settings),
-        patch_element_sizes_mm(complex_, settings),
-        settings.keep_below_edge_ratio,
-    )
     rim_nodes = np.unique(border_edges(triangles, complex_.refs))
     seeds = np.intersect1d(rim_nodes, triangles[fine])
     assert len(seeds) > 0
@@ -436,26 +453,15 @@ def test_rim_rings_keep_both_sides_of_a_rim_where_one_side_is_kept(lumbar):
     assert 0 < extra.sum() < 0.2 * len(triangles)
     out, record = remesh_assembly(assembly, settings)
     assert record["kept_at_rims"] == int(extra.sum())
-    kept = {
-        tuple(sorted(map(tuple, out.points[s.nodes[f]].tolist())))
-        for s in out.structures.values()
-        for f in s.faces
-    }
-    corners = complex_.points[triangles[extra]]
-    assert all(tuple(sorted(map(tuple, t.tolist()))) in kept for t in corners)
+    kept = _assembly_triangles(out)
+    assert all(key in kept for key in _corner_keys(complex_.points[triangles[extra]]))
 
 
 def test_triangles_finer_than_their_target_are_kept_as_they_are(lumbar):
     # thin walls and narrow gaps: the target size there is below the smoothed triangles' own
     # edges, MMGS would only refine them, and refining made the remesher's self-crossings
-    _, surfaces = lumbar
-    assembly = assemble(surfaces)
-    settings = RemeshSettings.from_config(fe_settings(None))
+    assembly, settings, complex_, sizes, element, fine = _finer_than_target_case(lumbar)
     assert settings.keep_below_edge_ratio == 1.0
-    complex_ = surface_complex(assembly)
-    sizes = target_sizes_mm(assembly, settings)
-    element = patch_element_sizes_mm(complex_, settings)
-    fine = finer_than_target(complex_, sizes, element, settings.keep_below_edge_ratio)
     corners = complex_.points[complex_.triangles]
     mean_edge = _edge_lengths(complex_.points, complex_.triangles).reshape(-1, 3).mean(axis=1)
     target = sizes[complex_.triangles].min(axis=1)
@@ -467,13 +473,8 @@ def test_triangles_finer_than_their_target_are_kept_as_they_are(lumbar):
 
     def kept(ratio: float) -> tuple[int, dict]:
         out, record = remesh_assembly(assembly, dataclasses.replace(settings, keep_below_edge_ratio=ratio))
-        triangles = {
-            tuple(sorted(map(tuple, out.points[s.nodes[f]].tolist())))
-            for s in out.structures.values()
-            for f in s.faces
-        }
-        wanted = [tuple(sorted(map(tuple, t.tolist()))) for t in corners[fine]]
-        return sum(t in triangles for t in wanted), record
+        triangles = _assembly_triangles(out)
+        return sum(key in triangles for key in _corner_keys(corners[fine])), record
 
     count, record = kept(1.0)
     assert count == fine.sum() and record["kept_finer_than_target"] == fine.sum()
