@@ -492,3 +492,41 @@ def test_unfold_steps_come_from_the_config_and_undo_a_fold():
     fixed, moved, bad = _unfold(folded.copy(), raw, average, free, 20)
     assert (moved, bad) == (1, 0)
     assert 0 < fixed[12, 0] - 2.0 < 1.0  # pulled back toward raw, no further than needed
+
+
+def test_disc_vertices_the_quality_step_moved_into_a_vertebra_go_back():
+    # the disc's relaxation lands vertices on the disc's own surface, whose faces can dip
+    # into a vertebra between outside vertices (a 0.7 mm phantom's disc-105: one vertex
+    # 0.051 mm deep); such a vertex goes back, and so does nothing else
+    from spineflow.discs.conforming import _undo_penetrations
+    from spineflow.geometry.distance import SurfaceIndex, inside_depth
+    from spineflow.geometry.measures import face_normals
+    from spineflow.meshing.surfaces import mask_surface
+
+    block = np.zeros((8, 8, 5), dtype=bool)
+    block[1:7, 1:7, 1:4] = True
+    vertebra = mask_surface(block, np.eye(4))
+    top = vertebra.vertices[:, 2].max()
+    x, y = np.meshgrid(np.linspace(2.0, 6.0, 9), np.linspace(2.0, 6.0, 9), indexing="ij")
+    before = np.stack([x.ravel(), y.ravel(), np.full(x.size, top + 0.1)], axis=1)
+    index = np.arange(81).reshape(9, 9)
+    a, b, c, d = index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    relaxed = before.copy()
+    relaxed[40, 2] = top - 0.2  # 0.2 mm inside
+    relaxed[41, :2] += 0.1  # moved along the surface, outside
+    relaxed[10, 2] = top - 0.01  # inside, but within the limit
+    free = np.ones(81, dtype=bool)
+    free[50] = False
+    relaxed[50, 2] = top - 0.3  # inside, but held: not the step's doing
+    normals = face_normals(before, faces)
+    indexes = {5: SurfaceIndex(vertebra)}
+    out, count = _undo_penetrations(relaxed, before, faces, free, indexes, 0.025, before, normals)
+    assert count == 1
+    np.testing.assert_array_equal(out[40], before[40])
+    changed = np.flatnonzero((out != relaxed).any(axis=1))
+    assert changed.tolist() == [40]
+    depth = inside_depth(out[free], indexes[5])
+    assert depth.max() <= 0.025 + 1e-6
+    same, none = _undo_penetrations(before, before, faces, free, indexes, 0.025, before, normals)
+    assert none == 0 and same is before

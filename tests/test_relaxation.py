@@ -240,7 +240,7 @@ def test_compiled_colouring_equals_greedy_colouring_in_order():
             colour[v] = next(c for c in range(len(partners) + 1) if c not in taken)
         expected = [[v for v in partners if colour[v] == c] for c in range(max(colour.values()) + 1)]
         groups = _independent_groups(chosen, surface)
-        assert [g.tolist() for g in groups] == expected
+        assert [chosen[g].tolist() for g in groups] == expected
 
 
 @pytest.fixture(scope="module")

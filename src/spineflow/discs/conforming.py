@@ -376,10 +376,17 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
 
 
 def _relax_disc(
-    mesh: SurfaceMesh, raw: SurfaceMesh, held: np.ndarray, params: DiscParams, info: "DiscRecord"
+    mesh: SurfaceMesh,
+    raw: SurfaceMesh,
+    held: np.ndarray,
+    params: DiscParams,
+    info: "DiscRecord",
+    indexes: Mapping[int, SurfaceIndex],
 ) -> SurfaceMesh:
     """The quality step on the disc's free vertices; ``held`` (n,) (the shared nodes, the
-    vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared."""
+    vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared.
+    A free vertex the step moves more than half ``penetration_tolerance`` into one of the
+    vertebrae (``indexes``) goes back where it was (:func:`_undo_penetrations`)."""
     n = len(raw.vertices)
     fixed = np.ones(len(mesh.vertices), dtype=bool)
     fixed[:n] = held[:n]
@@ -392,11 +399,58 @@ def _relax_disc(
         fixed=fixed,
         raw_vertices=reference_raw,
     )
-    info.relaxation.update(relax_info)
-    info.bad_faces = int(
-        _bad_faces(reference_raw, relaxed, mesh.faces, face_normals(reference_raw, mesh.faces)).sum()
+    raw_normals = face_normals(reference_raw, mesh.faces)
+    relaxed, relax_info["relax_inside_reverted"] = _undo_penetrations(
+        relaxed,
+        mesh.vertices,
+        mesh.faces,
+        ~fixed,
+        indexes,
+        params.penetration_tolerance / 2,
+        reference_raw,
+        raw_normals,
     )
+    info.relaxation.update(relax_info)
+    info.bad_faces = int(_bad_faces(reference_raw, relaxed, mesh.faces, raw_normals).sum())
     return mesh.with_vertices(relaxed)
+
+
+def _undo_penetrations(
+    relaxed: np.ndarray,
+    before: np.ndarray,
+    faces: np.ndarray,
+    free: np.ndarray,
+    indexes: Mapping[int, SurfaceIndex],
+    limit_mm: float,
+    raw_vertices: np.ndarray,
+    raw_normals: np.ndarray,
+    rounds: int = 5,
+) -> tuple[np.ndarray, int]:
+    """``relaxed`` (n, 3) with the ``free`` (n,) vertices that moved deeper than ``limit_mm``
+    into a vertebra (``indexes``) back at their ``before`` positions, and then the corners of
+    faces that reverting turned bad (flipped against ``raw_normals`` or of zero area, where
+    they were not before) too, up to ``rounds`` times. Returns the vertices and how many
+    went back. The relaxation lands a vertex on the disc's own surface, and that surface's
+    faces can dip into a vertebra between vertices that are outside it."""
+    moved = np.flatnonzero(free & (relaxed != before).any(axis=1))
+    back = np.zeros(len(relaxed), dtype=bool)
+    for index in indexes.values():
+        back[moved[inside_depth(relaxed[moved], index) > limit_mm]] = True
+    if not back.any():
+        return relaxed, 0
+    relaxed = relaxed.copy()
+    bad_before = _bad_faces(raw_vertices, before, faces, raw_normals)
+    reverted = back.copy()
+    for _ in range(rounds):
+        relaxed[back] = before[back]
+        worse = _bad_faces(raw_vertices, relaxed, faces, raw_normals) & ~bad_before
+        back = np.zeros(len(relaxed), dtype=bool)
+        back[faces[worse].ravel()] = True
+        back &= free & (relaxed != before).any(axis=1)
+        if not back.any():
+            break
+        reverted |= back
+    return relaxed, int(reverted.sum())
 
 
 def _project_offenders(smoothed, free, vertebrae, indexes, params) -> np.ndarray:
@@ -772,7 +826,7 @@ def smooth_disc(
         interface = mesh.vertex_data["interface"] == 1
         owner = mesh.vertex_data["interface_vertebra"]
     if params.method == "conforming" and params.relax_iterations:
-        mesh = _relax_disc(mesh, raw_disc, interface[: len(held)] | held, params, info)
+        mesh = _relax_disc(mesh, raw_disc, interface[: len(held)] | held, params, info, indexes)
         vertices = mesh.vertices
     records = _interface_records(disc_label, sorted(vertebrae), vertices, interface, owner, partner, info)
     return mesh, records, info

@@ -487,7 +487,8 @@ def _poor_guard_corners(
 
 def _independent_groups(vertices: np.ndarray, surface: "_Surface") -> list[np.ndarray]:
     """The distinct ``vertices`` (k,) split into groups of which no two share a face of
-    ``surface`` or a guard triangle (greedy colouring in their order), each (j,) int64.
+    ``surface`` or a guard triangle (greedy colouring in their order), each the (j,) int64
+    positions of its members in ``vertices``, ascending.
 
     A step undoes every moved corner of a face it made worse, so two rescued corners of one
     face moved together can each undo the other's good move; moved in turn, they cannot."""
@@ -495,7 +496,7 @@ def _independent_groups(vertices: np.ndarray, surface: "_Surface") -> list[np.nd
     colours = _kernels().independent_colours(
         vertices, surface.faces, surface.indptr, surface.face_of, surface.guard[0], *surface.guard_incidence()
     )
-    return [vertices[colours == c] for c in range(int(colours.max(initial=-1)) + 1)]
+    return [np.flatnonzero(colours == c) for c in range(int(colours.max(initial=-1)) + 1)]
 
 
 def _rescue_step(
@@ -647,7 +648,7 @@ def _search_faces(
         first = _unit(cross_rows(normals[corners], helper))
         second = cross_rows(normals[corners], first)
         reach = 0.5 * fraction * _mean_edges(current, surface, corners)
-        groups = [np.flatnonzero(np.isin(corners, g)) for g in _independent_groups(corners, surface)]
+        groups = _independent_groups(corners, surface)
         for k in range(SEARCH_DIRECTIONS):
             theta = 2.0 * np.pi * (k + 0.5 * f_index) / SEARCH_DIRECTIONS
             direction = np.cos(theta) * first + np.sin(theta) * second
@@ -894,8 +895,7 @@ def relax_surface(
     ) -> np.ndarray:
         """Rescue steps of ``vertices`` (k,), one independent group after the other; each
         group's query points ``queries(at, in_group)`` (default: towards centroids)."""
-        for group in _independent_groups(vertices, surface):
-            in_group = np.isin(vertices, group)
+        for in_group in _independent_groups(vertices, surface):
             query = None if queries is None else queries(at, in_group)
             at = _rescue_step(
                 at, reference, surface, params, vertices[in_group], tangent_planes, line_neighbours, query

@@ -1,0 +1,95 @@
+"""Run one synthetic spine through every per-subject stage and print what a user would check.
+
+Mesh, smooth, QC and (unless ``--no-fe``) the FE stage, with the repository's config, on a
+phantom of the given levels, spacing, orientation and seed (``spineflow.testing.phantom``),
+for checking the pipeline on phantoms it was not tuned on. Run from the repository root::
+
+    .venv/bin/python benchmarks/phantom_check.py --levels 3-24 --spacing 0.7 --orientation LPS \\
+        --seed 11 --out /tmp/phantom-check
+
+Prints one JSON line: QC flags of the smoothed structures (and the reasons of those not ok),
+their faces crossing another face, the smallest triangle angle, seconds, and the FE outcome
+(status, tets, MMGS runs, structures kept at smoothed triangles, raw fallbacks, % of tets
+below 5 and 10 deg, smallest dihedral angle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--levels", default="20-24", help="first-last vertebra label, e.g. 3-24 (C3-L5)")
+    parser.add_argument("--spacing", default="1.0", help="mm: one value, or three comma-separated")
+    parser.add_argument("--orientation", default="PIR")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True, help="work folder (emptied first)")
+    parser.add_argument("--no-fe", action="store_true", help="skip the FE stage")
+    args = parser.parse_args()
+
+    import pandas as pd
+
+    import spineflow
+    import spineflow.pipeline as pipeline
+    from spineflow.config import workflow_config
+    from spineflow.fe.stage import fe_subject
+    from spineflow.testing.phantom import make_spine_phantom
+
+    first, last = (int(x) for x in args.levels.split("-"))
+    spacing = [float(x) for x in args.spacing.split(",")]
+    spacing = tuple(spacing * 3 if len(spacing) == 1 else spacing)
+    shutil.rmtree(args.out, ignore_errors=True)
+    phantom = make_spine_phantom(
+        levels=tuple(range(first, last + 1)), spacing_mm=spacing, orientation=args.orientation, seed=args.seed
+    )
+    phantom.save(args.out / "src", truth=False)
+    config = workflow_config({"samples": "unused.tsv"}, Path(spineflow.__file__).resolve().parents[2])
+    name, out = "phantom", args.out
+    started = time.perf_counter()
+    pipeline.mesh_subject(name, out / "src" / "labels.nii.gz", out / "raw", "spineps", None, config)
+    pipeline.smooth_subject(
+        name, out / "raw", out / "smoothed", out / "conventional", out / "interfaces", config
+    )
+    pipeline.qc_subject(
+        name, out / "raw", out / "smoothed", out / "conventional", out / "qc", out / "status.json", config
+    )
+    chain = time.perf_counter() - started
+    metrics = pd.read_csv(out / "qc" / "metrics.csv")
+    smoothed = metrics[metrics.variant == "smoothed"]
+    report = {
+        "phantom": f"levels {args.levels}, {args.spacing} mm, {args.orientation}, seed {args.seed}",
+        "structures": int(len(smoothed)),
+        "flags": {k: int(v) for k, v in smoothed.flag.value_counts().items()},
+        "not_ok": smoothed[smoothed.flag != "ok"][["structure", "flag_reason"]].values.tolist(),
+        "self_intersecting_faces": int(smoothed.self_intersecting_faces.sum()),
+        "smallest_angle_deg": round(float(smoothed.min_angle_deg.min()), 2),
+        "mesh_smooth_qc_s": round(chain, 1),
+    }
+    if not args.no_fe:
+        started = time.perf_counter()
+        manifest = fe_subject(name, out / "smoothed", out / "fe", config["fe"])
+        remesh = manifest.get("assembly", {}).get("remesh", {})
+        report.update(fe_s=round(time.perf_counter() - started, 1), fe_status=manifest["status"])
+        report.update(
+            fe_error=manifest.get("error"), tets=manifest.get("elements"), mmgs_runs=remesh.get("rounds")
+        )
+        report.update(
+            kept_structures=remesh.get("kept_structures"), raw_fallback=manifest.get("raw_fallback")
+        )
+        if (out / "fe" / "quality.csv").exists():
+            whole = pd.read_csv(out / "fe" / "quality.csv").set_index("structure").loc["all"]
+            report.update(
+                pct_below_5_deg=round(float(whole.fe_pct_below_5deg), 4),
+                pct_below_10_deg=round(float(whole.fe_pct_below_10deg), 4),
+                min_dihedral_deg=round(float(whole.fe_min_dihedral_deg), 3),
+            )
+    print(json.dumps(report))
+
+
+if __name__ == "__main__":
+    main()
