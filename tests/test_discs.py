@@ -530,3 +530,37 @@ def test_disc_vertices_the_quality_step_moved_into_a_vertebra_go_back():
     assert depth.max() <= 0.025 + 1e-6
     same, none = _undo_penetrations(before, before, faces, free, indexes, 0.025, before, normals)
     assert none == 0 and same is before
+
+
+def test_contact_vertex_of_an_ambiguous_cube_keeps_its_triangles_valid():
+    # tests/data/discs/ambiguous_contact/README.md: a contact vertex with no bit-identical
+    # vertebra vertex goes onto the vertebra surface from the middle of its shared
+    # neighbours, not from the disc's smoothed position (which made a flipped 0.33 deg face)
+    import json
+
+    from spineflow.geometry.measures import face_normals
+    from spineflow.io.ply import read_ply
+    from spineflow.smoothing.relaxation import smallest_angles
+
+    case = Path(__file__).parent / "data" / "discs" / "ambiguous_contact"
+    raw = read_ply(case / "raw-disc-115.ply")
+    vertebrae = {
+        label: (
+            read_ply(case / f"raw-vertebra-{label}.ply"),
+            read_ply(case / f"smoothed-vertebra-{label}.ply"),
+        )
+        for label in (15, 16)
+    }
+    affine = np.asarray(json.loads((case / "affine.json").read_text())["affine"])
+    disc, _, info = smooth_disc(raw, 115, vertebrae, disc_params("default"), affine)
+    assert info.surface_pinned_vertices == 1 and info.unmatched_contact_vertices == {15: 0, 16: 1}
+    n = len(raw.vertices)
+    reference = np.concatenate([raw.vertices, disc.vertices[n:]])
+    turned = np.einsum(
+        "ij,ij->i", face_normals(reference, disc.faces), face_normals(disc.vertices, disc.faces)
+    )
+    assert (turned > 0).all()
+    assert smallest_angles(disc.vertices, disc.faces).min() > 5.0
+    lonely = np.flatnonzero((raw.vertex_data["outside_label"] == 16) & (disc.vertex_data["interface"] == 0))
+    assert len(lonely) == 1
+    assert surface_distance(disc.vertices[lonely], vertebrae[16][1])[0] < 1e-4

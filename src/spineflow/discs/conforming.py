@@ -345,12 +345,14 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         owner[contact] = label
         partner[contact] = match
     interface = pinned.copy()
-    average = uniform_laplacian(vertex_adjacency(raw.faces, n))
+    adjacency = vertex_adjacency(raw.faces, n)
+    average = uniform_laplacian(adjacency)
     smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
     on_surface = np.zeros(n, dtype=bool)
     for label, index in unmatched.items():
         if len(index):
-            positions[index] = closest_points(smoothed[index], indexes[label])
+            start = _shared_neighbour_means(smoothed, index, adjacency, interface)
+            positions[index] = closest_points(start, indexes[label])
             on_surface[index] = pinned[index] = True
     if on_surface.any():
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
@@ -373,6 +375,27 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         smoothed, raw, average, ~pinned, params.unfold_steps
     )
     return smoothed, interface, owner, partner, pinned
+
+
+def _shared_neighbour_means(
+    vertices: np.ndarray, index: np.ndarray, adjacency, shared: np.ndarray
+) -> np.ndarray:
+    """(k, 3) for each of the vertices ``index`` (k,): the mean of its neighbours (``adjacency``
+    (n, n) CSR) that are ``shared`` (n,) nodes, at ``vertices`` (n, 3) world mm; its own
+    position where fewer than two neighbours are shared.
+
+    A contact vertex without a bit-identical vertebra vertex is the centre of an ambiguous
+    marching-cubes cube, between shared contact nodes. Put on the vertebra surface from the
+    middle of those nodes it stays inside their fan; from the disc's smoothed position (moved
+    along the coarse axis with the free wall) it could land next to one of them and make a
+    needle or a flipped triangle (a 0.8 x 0.8 x 3 mm phantom's discs 115, 117, 118)."""
+    means = vertices[index].copy()
+    for row, vertex in enumerate(index):
+        neighbours = adjacency.indices[adjacency.indptr[vertex] : adjacency.indptr[vertex + 1]]
+        neighbours = neighbours[shared[neighbours]]
+        if len(neighbours) >= 2:
+            means[row] = vertices[neighbours].mean(axis=0)
+    return means
 
 
 def _relax_disc(
