@@ -13,7 +13,6 @@ from spineflow.geometry.topology import vertex_adjacency
 from spineflow.smoothing.kernels import (
     FairingProblem,
     SolverStop,
-    _box_slab_projection,
     bounded_edge_fairing,
     fairing_system,
     hc_laplace_smooth,
@@ -167,6 +166,14 @@ def test_bounded_fairing_holds_the_volume_slab():
     assert abs(gradient @ free) > limit
     assert abs(gradient @ held) == pytest.approx(limit, rel=1e-6)
     assert np.abs(held).max() <= 0.3
+
+
+def _box_slab_projection(point, box, gradient, limit):
+    """The compiled projection onto ``|y| <= box``, ``|gradient . y| <= limit``: (y, lambda)."""
+    from spineflow.smoothing import _solver_kernels
+
+    clipped = np.maximum(np.minimum(point, box), -box)
+    return clipped, _solver_kernels.box_slab_projection(point, box, gradient, float(limit), 0.0, clipped)
 
 
 def test_box_slab_projection_satisfies_its_optimality_conditions():

@@ -261,7 +261,9 @@ def finer_than_target(
     return (target < element_mm) & (target < ratio * mean_edge)
 
 
-def rim_rings(complex_: SurfaceComplex, kept: np.ndarray, rings: int) -> np.ndarray:
+def rim_rings(
+    complex_: SurfaceComplex, kept: np.ndarray, rings: int, borders: np.ndarray | None = None
+) -> np.ndarray:
     """(m,) bool: the triangles of ``complex_`` within ``rings`` rings of the rim nodes (on
     a line where patches meet) that are corners of a ``kept`` (m,) triangle, on every patch
     at those nodes; ring 1 is the triangles at the nodes, ring k + 1 adds those at ring k's
@@ -272,14 +274,17 @@ def rim_rings(complex_: SurfaceComplex, kept: np.ndarray, rings: int) -> np.ndar
     its own edges) and MMGS remeshes the other, the new triangles next to the rim cut
     through the kept ones; on the 0.5 mm C3-L5 phantom 244 of the first run's 308 new
     crossing pairs were such, a median 0.22 mm from the rim. Kept on both sides, the wedge
-    keeps its smoothed shape.
+    keeps its smoothed shape. ``borders``: :func:`border_edges` of the complex, if already
+    computed.
     """
     triangles = complex_.triangles
     near = np.zeros(len(triangles), dtype=bool)
     if rings <= 0 or not kept.any():
         return near
     on_rim = np.zeros(len(complex_.points), dtype=bool)
-    on_rim[border_edges(triangles, complex_.refs).ravel()] = True
+    if borders is None:
+        borders = border_edges(triangles, complex_.refs)
+    on_rim[borders.ravel()] = True
     reached = np.zeros(len(complex_.points), dtype=bool)
     reached[triangles[kept].ravel()] = True
     reached &= on_rim
@@ -598,13 +603,14 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     complex_ = surface_complex(assembly)
     sizes = target_sizes_mm(assembly, settings)
     n_input = len(complex_.points)
-    border_keys = np.sort(_edge_keys(border_edges(complex_.triangles, complex_.refs), n_input))
+    borders = border_edges(complex_.triangles, complex_.refs)
+    border_keys = np.sort(_edge_keys(borders, n_input))
     tree = cKDTree(complex_.points[complex_.triangles].mean(axis=1))
     required = finer_than_target(
         complex_, sizes, patch_element_sizes_mm(complex_, settings), settings.keep_below_edge_ratio
     )
     kept_fine = int(required.sum())
-    at_rims = rim_rings(complex_, required, settings.keep_rim_rings) & ~required
+    at_rims = rim_rings(complex_, required, settings.keep_rim_rings, borders) & ~required
     required |= at_rims
     all_refs = np.arange(1, len(complex_.patches) + 1)
 

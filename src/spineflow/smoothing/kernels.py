@@ -292,7 +292,7 @@ def box_slab_least_squares(
     Accelerated projected gradient (FISTA with Jacobi scaling, step from Gershgorin's
     bound, restart when the objective would rise): one sparse product per iteration, no
     factorisation; the projection onto the box and the slab is exact
-    (:func:`_box_slab_projection`).
+    (:func:`spineflow.smoothing._solver_kernels.box_slab_projection`).
 
     Parameters
     ----------
@@ -342,23 +342,6 @@ def _solver_kernels():
     from . import _solver_kernels
 
     return _solver_kernels
-
-
-def _box_slab_projection(
-    point: np.ndarray, box: np.ndarray, gradient: np.ndarray | None, limit: float, multiplier: float = 0.0
-) -> tuple[np.ndarray, float]:
-    """Nearest point to ``point`` (k,) with ``|y| <= box`` and ``|gradient . y| <= limit``
-    (:func:`spineflow.smoothing._solver_kernels.box_slab_projection`): ``y = clip(point -
-    lambda gradient, -box, box)``, the multiplier ``lambda`` found by safeguarded Newton
-    steps from ``multiplier``. Returns ``y`` and ``lambda``."""
-    point = np.asarray(point, dtype=np.float64)
-    box = np.asarray(box, dtype=np.float64)
-    clipped = np.maximum(np.minimum(point, box), -box)
-    slab = np.zeros(0) if gradient is None else np.asarray(gradient, dtype=np.float64)
-    multiplier = _solver_kernels().box_slab_projection(
-        point, box, slab, float(limit), float(multiplier), clipped
-    )
-    return clipped, multiplier
 
 
 def volume_gradient(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
