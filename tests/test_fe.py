@@ -245,3 +245,98 @@ def test_tetgen_rejects_a_crossing_surface_and_leaves_no_file_in_the_working_fol
     nodes, tets = tetrahedralise_structure(first, first_faces, "vertebra-21")
     assert np.array_equal(nodes[: len(first)], first) and len(tets) > 1000
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_structure_tetgen_rejects_once_remeshed_keeps_its_smoothed_triangles(phantom_surfaces, monkeypatch):
+    """TetGen rejecting a remeshed disc: the model is built again with that disc's smoothed
+    triangles kept as they are (every other structure still remeshed), not given up."""
+    import spineflow.fe.tetra as tetra
+
+    real = tetra.tetrahedralise_structure
+    smoothed = {name: {tuple(p) for p in mesh.vertices.tolist()} for name, mesh in phantom_surfaces.items()}
+    calls = []
+
+    def rejects_remeshed_disc(vertices, faces, name, *args, **kwargs):
+        calls.append(name)
+        if name == "disc-121" and {tuple(p) for p in vertices.tolist()} != smoothed[name]:
+            raise tetra.TetGenRejected(name, f"{name}: TetGen failed: (test) a remeshed disc")
+        return real(vertices, faces, name, *args, **kwargs)
+
+    monkeypatch.setattr(tetra, "tetrahedralise_structure", rejects_remeshed_disc)
+    mesh, assembly, report = build_model(phantom_surfaces, SMALL)
+    assert calls.count("disc-121") == 2
+    assert assembly.records["kept_for_tetgen"] == ["disc-121"]
+    assert "disc-121" in assembly.records["remesh"]["kept_structures"]
+    label = next(k for k, v in mesh.names.items() if v == "disc-121")
+    disc_nodes = np.unique(mesh.elements[mesh.labels == label])
+    on_surface = {tuple(p) for p in mesh.nodes[np.unique(mesh.surfaces["disc-121"])].tolist()}
+    assert on_surface == smoothed["disc-121"]
+    assert len(disc_nodes) >= len(on_surface)
+    for name in ("vertebra-20", "vertebra-22"):  # not touching disc 121: remeshed
+        surface = {tuple(p) for p in mesh.nodes[np.unique(mesh.surfaces[name])].tolist()}
+        assert surface != smoothed[name]
+    assert all(p["shared_fraction"] == 1.0 for p in report["pairs"].values())
+
+
+def test_a_rim_flip_that_folds_the_surface_flat_is_refused():
+    """The flip to the diagonal w1-w2 of quad w1-u-w2-v: made where the quad is convex,
+    refused where v lies inside triangle w1-u-w2 (the new faces would fold onto each other)."""
+    from spineflow.fe.assembly import _flip_allowed
+    from spineflow.geometry.topology import flip_edges_to_contain
+
+    faces = np.array([[0, 1, 3], [2, 3, 1]])  # (w1, u, v), (w2, v, u)
+    target = np.array([[0, 1, 2]])  # (w1, u, w2)
+    for v, convex in (((-2.0, 2.0, 0.0), True), ((1.0, 1.0, 0.0), False)):
+        vertices = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 4.0, 0.0], v])
+        flipped, made, refused = flip_edges_to_contain(faces, target, 4, _flip_allowed(vertices))
+        assert (made, refused) == ((1, 0) if convex else (0, 1))
+        assert np.array_equal(flipped, [[0, 1, 2], [2, 3, 0]] if convex else faces)
+        assert flip_edges_to_contain(faces, target, 4)[1] == 1  # unguarded, it flips either way
+
+
+def test_a_disc_keeps_its_rim_triangles_where_the_flip_would_fold_it():
+    """A disc of a 0.5 x 0.5 x 4 mm phantom whose rim has a disc-only vertex inside a
+    vertebra triangle (tests/data/fe/README.md): flipping the disc's edge to contain that
+    triangle folds the disc onto itself and TetGen rejected the disc; the guarded flip
+    leaves those two triangles, and TetGen meshes the disc."""
+    from pathlib import Path
+
+    import spineflow.fe.assembly as assembly_module
+    from spineflow.fe.assembly import StructureSurface, conform_pair
+    from spineflow.fe.tetra import TetGenRejected, tetrahedralise_structure
+    from spineflow.geometry._kernels import crossing_candidate_pairs
+    from spineflow.geometry.coincidence import exact_matches
+    from spineflow.geometry.intersection import faces_intersect
+
+    case = np.load(Path(__file__).parent / "data" / "fe" / "folded_rim_flip.npz")
+    vertebra_vertices = case["vertebra_vertices"]
+
+    def conformed(allow_every_flip: bool):
+        vertebra = StructureSurface(
+            "vertebra-24",
+            24,
+            np.arange(len(vertebra_vertices)),
+            vertebra_vertices,
+            case["vertebra_faces"].astype(np.int64),
+        )
+        nodes = exact_matches(case["disc_vertices"], vertebra_vertices)
+        disc_faces = case["disc_faces"].astype(np.int64)
+        with pytest.MonkeyPatch.context() as patch:
+            if allow_every_flip:
+                patch.setattr(assembly_module, "_flip_allowed", lambda vertices: None)
+            return conform_pair(case["disc_vertices"], disc_faces, nodes, vertebra)
+
+    def crossings(vertices, faces):
+        pairs = crossing_candidate_pairs(vertices, faces)
+        return int(faces_intersect(vertices, faces, pairs[:, 0], pairs[:, 1]).sum()) if len(pairs) else 0
+
+    vertices, faces, _, record = conformed(allow_every_flip=False)
+    assert record["rim_flips_refused"] == 1 and record["rim_flips"] == 6
+    assert crossings(vertices, faces) == 0
+    nodes, tets = tetrahedralise_structure(vertices, faces, "disc-123")
+    assert len(tets) > 10_000
+    unguarded_vertices, unguarded_faces, _, unguarded = conformed(allow_every_flip=True)
+    assert unguarded["rim_flips"] == 7
+    assert crossings(unguarded_vertices, unguarded_faces) > 0
+    with pytest.raises(TetGenRejected, match="self-intersections"):
+        tetrahedralise_structure(unguarded_vertices, unguarded_faces, "disc-123")

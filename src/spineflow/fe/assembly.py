@@ -19,6 +19,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from ..geometry.intersection import faces_cross_surface
+from ..geometry.measures import face_normals
 from ..geometry.topology import face_edge_keys, flip_edges_to_contain
 from ..io.labels import parse_structure_name
 from ..io.ply import SurfaceMesh
@@ -111,6 +113,30 @@ def closed_and_oriented(faces: np.ndarray) -> bool:
     )
 
 
+# two new faces of a flip whose normals are further apart than this fold flat onto each
+# other (a quad that was not convex: a disc-only vertex inside the vertebra's triangle);
+# rim quads legitimately bend by up to 155 deg (4 mm slices)
+FOLDED_FLIP_DEG = 170.0
+
+
+def _flip_allowed(vertices: np.ndarray):
+    """The ``allow`` of :func:`flip_edges_to_contain` for a surface at ``vertices`` (world
+    mm): a flip whose two new faces fold flat onto each other (normals more than
+    :data:`FOLDED_FLIP_DEG` apart) or cross another face of the surface is refused, and the
+    surface keeps its two triangles there (a node of one side inside the other's triangle,
+    not a crossing)."""
+    limit = np.cos(np.radians(FOLDED_FLIP_DEG))
+
+    def allow(faces: np.ndarray, i: int, j: int) -> bool:
+        first, second = face_normals(vertices, faces[[i, j]])
+        lengths = np.linalg.norm(first) * np.linalg.norm(second)
+        if not lengths > 0 or first @ second < limit * lengths:
+            return False
+        return not faces_cross_surface(vertices, faces, np.array([i, j]))
+
+    return allow
+
+
 def conform_pair(
     disc_vertices: np.ndarray, disc_faces: np.ndarray, disc_nodes: np.ndarray, vertebra: StructureSurface
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -127,7 +153,10 @@ def conform_pair(
     -------
     (vertices, faces, nodes, record): the disc with each mismatch patch enclosed by common
     triangles replaced by the vertebra's reversed triangles (vertebra vertices appended as
-    needed, unused disc vertices dropped), ``record`` counts of what was done.
+    needed, unused disc vertices dropped), ``record`` counts of what was done. At the rim,
+    edges of one side are flipped to contain the other's triangles on shared corners
+    (``rim_flips``, ``vertebra_rim_flips``), except where the flip would fold or cross
+    that surface (``rim_flips_refused``, ``vertebra_rim_flips_refused``).
     """
     record = {"patches_replaced": 0, "patches_left": 0, "common_faces": 0}
     # the disc vertex carrying each vertebra node (the last one, should two carry it)
@@ -150,8 +179,11 @@ def conform_pair(
     # one disc-only vertex at the rim: flip that disc edge so the disc uses the triangle
     lonely = theirs[~np.isin(key_v, key_d) & (theirs < n).all(axis=1)]
     if len(lonely):
-        disc_faces, flips = flip_edges_to_contain(disc_faces, lonely, size)
+        disc_faces, flips, refused = flip_edges_to_contain(
+            disc_faces, lonely, size, _flip_allowed(disc_vertices)
+        )
         record["rim_flips"] = flips
+        record["rim_flips_refused"] = refused
         key_d = _face_keys(disc_faces, size)
     # and the other way round: a disc triangle on shared corners that the vertebra covers
     # with two triangles over a vertebra-only vertex (the vertebra's copy is edited)
@@ -161,10 +193,14 @@ def conform_pair(
     if len(lonely_d):
         to_vertebra = np.full(size, -1, dtype=np.int64)
         to_vertebra[v_index] = np.arange(len(v_index))
-        vertebra.faces, flips = flip_edges_to_contain(
-            vertebra.faces, to_vertebra[lonely_d][:, ::-1], len(vertebra.vertices)
+        vertebra.faces, flips, refused = flip_edges_to_contain(
+            vertebra.faces,
+            to_vertebra[lonely_d][:, ::-1],
+            len(vertebra.vertices),
+            _flip_allowed(vertebra.vertices),
         )
         record["vertebra_rim_flips"] = flips
+        record["vertebra_rim_flips_refused"] = refused
         theirs = v_index[vertebra.faces][:, ::-1]
         key_v = _face_keys(theirs, size)
     common_d, common_v = np.isin(key_d, key_v), np.isin(key_v, key_d)

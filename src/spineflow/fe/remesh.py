@@ -32,7 +32,7 @@ All coordinates are world mm; vertices float64 (n, 3), triangles int64 (m, 3).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -573,8 +573,14 @@ def complex_assembly(complex_: SurfaceComplex, source: Assembly) -> Assembly:
     )
 
 
-def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assembly, dict]:
+def remesh_assembly(
+    assembly: Assembly, settings: RemeshSettings, keep_structures: Collection[str] = ()
+) -> tuple[Assembly, dict]:
     """``assembly`` remeshed to the element sizes of ``settings`` (see the module docstring).
+
+    The structures named in ``keep_structures`` keep all their input triangles from the
+    start (every patch they have, so their contact patches too; e.g. one whose remeshed
+    surface TetGen rejected).
 
     The first MMGS run remeshes every patch, except the input triangles that are finer
     than their target already (:func:`finer_than_target` with ``keep_below_edge_ratio``;
@@ -587,7 +593,8 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     structure whose remeshed surface MMGS left open, around its faulty edges. Crossings
     already in the input (``input_crossings`` of the record) are kept as they are from the
     start and not counted. When crossings or open edges remain after those rounds, the
-    structures involved keep all their smoothed triangles (``kept_structures``).
+    structures involved keep all their smoothed triangles (``kept_structures``, with those
+    of ``keep_structures``).
 
     Returns (remeshed assembly, record: ``rounds`` (MMGS runs), ``kept_input_triangles``
     (all input triangles kept), ``kept_finer_than_target``, ``kept_at_rims`` (the further
@@ -638,11 +645,13 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
     }
     record["kept_structures"] = []
 
-    def keep_whole(labels: set[int], why: str) -> np.ndarray:
+    def keep_whole(labels: set[int], why: str | None) -> np.ndarray:
+        """Require every triangle of the patches of ``labels``; their refs. With ``why``,
+        raises :class:`AssemblyError` when they were all required already."""
         refs = np.array([ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & labels])
         whole = np.isin(complex_.refs, refs)
         names = sorted(structure_name(label) for label in labels)
-        if required[whole].all():
+        if why is not None and required[whole].all():
             raise AssemblyError(
                 f"{', '.join(names)}: remeshed surface {why} with every smoothed triangle kept"
             )
@@ -676,6 +685,11 @@ def remesh_assembly(assembly: Assembly, settings: RemeshSettings) -> tuple[Assem
         points = np.concatenate([complex_.points, *new_points])[used]
         return SurfaceComplex(points, local.reshape(-1, 3), triangle_refs, complex_.patches)
 
+    unknown = set(keep_structures) - set(assembly.structures)
+    if unknown:
+        raise ValueError(f"keep_structures: no such structure {sorted(unknown)}")
+    if keep_structures:
+        keep_whole({assembly.structures[name].label for name in keep_structures}, None)
     to_remesh = all_refs
     round_ = 0
     while True:

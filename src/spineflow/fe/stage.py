@@ -78,11 +78,16 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "", r
     (:func:`spineflow.fe.remesh.remesh_assembly`; its record in
     ``assembly.records["remesh"]``); null keeps the smoothed triangles.
 
-    When TetGen rejects a smoothed vertebra (it checks self-intersection more strictly than
-    the QC) and ``raw`` (the raw meshes) is given, that vertebra is meshed from its raw
-    surface (:func:`raw_vertebra_fallback`), recorded in ``assembly.records["raw_fallback"]``.
+    When TetGen rejects a structure's remeshed surface (it checks self-intersection more
+    strictly than the remesher's own crossing test), the surfaces are remeshed again with
+    that structure keeping all its smoothed triangles (``assembly.records["kept_for_tetgen"]``).
+    When TetGen rejects a vertebra's smoothed triangles too (or there is no remeshing) and
+    ``raw`` (the raw meshes) is given, that vertebra is meshed from its raw surface
+    (:func:`raw_vertebra_fallback`; remeshed, and then kept as it is if TetGen rejects that
+    too), recorded in ``assembly.records["raw_fallback"]``.
 
-    Raises :class:`~spineflow.fe.assembly.AssemblyError` or
+    Raises :class:`~spineflow.fe.assembly.AssemblyError` (a
+    :class:`~spineflow.fe.tetra.TetGenRejected` when no step above is left) or
     :class:`~spineflow.fe.check.InterfaceError` (names the structure or pair).
     """
     from .assembly import assemble
@@ -94,10 +99,11 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "", r
     remesh = RemeshSettings.from_config(settings) if settings["element_size_mm"] else None
     surfaces = dict(surfaces)
     fallbacks: list[str] = []
+    kept: list[str] = []  # structures whose input triangles TetGen gets, not remeshed ones
     while True:
         assembly = assemble(surfaces)
         if remesh is not None:
-            assembly, record = remesh_assembly(assembly, remesh)
+            assembly, record = remesh_assembly(assembly, remesh, kept)
             assembly.records["remesh"] = record
         try:
             mesh = tetrahedralise(
@@ -109,16 +115,20 @@ def build_model(surfaces: dict, config: dict | None = None, subject: str = "", r
             )
             break
         except TetGenRejected as error:
-            if (
-                raw is None
-                or error.name in fallbacks
-                or error.name not in raw
-                or not error.name.startswith("vertebra-")
-            ):
+            name = error.name
+            if remesh is not None and name not in kept and name in assembly.structures:
+                log.warning("subject %s: %s; remeshing again with its input triangles kept", subject, error)
+                kept.append(name)
+            elif raw is not None and name not in fallbacks and name in raw and name.startswith("vertebra-"):
+                log.warning("subject %s: %s; meshing its raw surface instead", subject, error)
+                surfaces = raw_vertebra_fallback(surfaces, raw, name)
+                fallbacks.append(name)
+                if name in kept:
+                    kept.remove(name)
+            else:
                 raise
-            surfaces = raw_vertebra_fallback(surfaces, raw, error.name)
-            fallbacks.append(error.name)
     assembly.records["raw_fallback"] = fallbacks
+    assembly.records["kept_for_tetgen"] = kept
     report = check_conforming(mesh, settings["check_tolerance_mm"], subject, settings["min_shared_fraction"])
     return mesh, assembly, report
 
@@ -249,6 +259,7 @@ def fe_subject(
                     elements=len(mesh.elements),
                     assembly=assembly.records,
                     raw_fallback=assembly.records.get("raw_fallback", []),
+                    kept_for_tetgen=assembly.records.get("kept_for_tetgen", []),
                     vertebra_contacts=[
                         {"vertebrae": list(k), "coincident_nodes": n, "note": "distinct nodes, not bonded"}
                         for k, n in assembly.vertebra_contacts.items()

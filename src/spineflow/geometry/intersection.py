@@ -55,3 +55,18 @@ def faces_intersect(
                 vertices[tri[:, 2]],
             )
     return result
+
+
+def faces_cross_surface(vertices: np.ndarray, faces: np.ndarray, rows: np.ndarray) -> bool:
+    """Whether one of the faces ``rows`` (k,) of ``faces`` (m, 3) crosses another face of
+    them (:func:`faces_intersect`; only pairs whose bounding boxes meet are tested).
+    ``vertices`` (n, 3) float64, world mm."""
+    corners = vertices[faces]
+    low, high = corners.min(axis=1), corners.max(axis=1)
+    for row in np.asarray(rows, dtype=np.int64).tolist():
+        meet = np.all(low <= high[row], axis=1) & np.all(high >= low[row], axis=1)
+        meet[row] = False
+        others = np.flatnonzero(meet)
+        if faces_intersect(vertices, faces, np.full(len(others), row), others).any():
+            return True
+    return False

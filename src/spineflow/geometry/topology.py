@@ -6,6 +6,8 @@ looks at coordinates except :func:`merged_edge_counts`, which merges coincident 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -126,16 +128,23 @@ def face_edge_keys(faces: np.ndarray, size: int) -> np.ndarray:
     return np.minimum(a, b) * size + np.maximum(a, b)
 
 
-def flip_edges_to_contain(faces: np.ndarray, targets: np.ndarray, size: int) -> tuple[np.ndarray, int]:
+def flip_edges_to_contain(
+    faces: np.ndarray,
+    targets: np.ndarray,
+    size: int,
+    allow: Callable[[np.ndarray, int, int], bool] | None = None,
+) -> tuple[np.ndarray, int, int]:
     """Flip edges of ``faces`` (m, 3) so that they contain the triangles ``targets`` (k, 3).
 
     For each target, two faces sharing an edge whose quad holds the target's three corners
     are flipped to the quad's other diagonal when one of the two new faces is the target
-    and the new diagonal is not an edge yet (vertex numbers below ``size``). Returns
-    (faces, flips made). The FE assembly makes a vertebra contain the disc's triangles of
-    their contact patch this way, and the relaxation checks the faces it will get."""
+    and the new diagonal is not an edge yet (vertex numbers below ``size``). ``allow``,
+    when given, is asked ``allow(faces, i, j)`` with the flip made in ``faces`` (rows ``i``
+    and ``j`` the new faces); a flip it refuses is undone. Returns (faces, flips made,
+    flips refused). The FE assembly makes a vertebra contain the disc's triangles of their
+    contact patch this way, and the relaxation checks the faces it will get."""
     faces = faces.copy()
-    flips = 0
+    flips = refused = 0
     for target in targets.tolist():
         want = tuple(sorted(target))
         around = np.flatnonzero(np.isin(faces, target).sum(axis=1) >= 2)
@@ -160,6 +169,10 @@ def flip_edges_to_contain(faces: np.ndarray, targets: np.ndarray, size: int) -> 
                 if min(w1, w2) * size + max(w1, w2) in edges:
                     continue
                 faces[i], faces[j] = new1, new2
-                flips += 1
                 done = True
-    return faces, flips
+                if allow is not None and not allow(faces, i, j):
+                    faces[i], faces[j] = f1, f2
+                    refused += 1
+                else:
+                    flips += 1
+    return faces, flips, refused

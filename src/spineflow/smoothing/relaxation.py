@@ -678,7 +678,7 @@ def _with_assembled_faces(faces: np.ndarray, extra_faces: np.ndarray, n: int) ->
     # a flip only touches faces with two corners on its target (so both of its quad's apexes,
     # and any face already on the new diagonal): the faces on two extra-face corners suffice
     near = faces[np.isin(faces, extra_faces).sum(axis=1) >= 2]
-    assembled, _ = flip_edges_to_contain(near, extra_faces, n)
+    assembled, _, _ = flip_edges_to_contain(near, extra_faces, n)
     new = ~in_sorted(face_keys(assembled, n), np.sort(face_keys(near, n)))
     return np.concatenate([faces, assembled[new]]) if new.any() else faces
 
