@@ -30,6 +30,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, required=True, help="work folder (emptied first)")
     parser.add_argument("--no-fe", action="store_true", help="skip the FE stage")
+    parser.add_argument("--osteophyte-mm", type=float, default=0.0, help="rim osteophyte height, mm")
+    parser.add_argument("--lordosis-deg", type=float, default=3.5, help="sagittal bend per level, degrees")
+    parser.add_argument("--coronal-tilt-deg", type=float, default=8.0, help="coronal tilt, degrees")
     args = parser.parse_args()
 
     import pandas as pd
@@ -45,7 +48,13 @@ def main() -> None:
     spacing = tuple(spacing * 3 if len(spacing) == 1 else spacing)
     shutil.rmtree(args.out, ignore_errors=True)
     phantom = make_spine_phantom(
-        levels=tuple(range(first, last + 1)), spacing_mm=spacing, orientation=args.orientation, seed=args.seed
+        levels=tuple(range(first, last + 1)),
+        spacing_mm=spacing,
+        orientation=args.orientation,
+        seed=args.seed,
+        lordosis_deg=args.lordosis_deg,
+        coronal_tilt_deg=args.coronal_tilt_deg,
+        osteophyte_mm=args.osteophyte_mm,
     )
     phantom.save(args.out / "src", truth=False)
     config = workflow_config({"samples": "unused.tsv"}, Path(spineflow.__file__).resolve().parents[2])
@@ -62,7 +71,11 @@ def main() -> None:
     metrics = pd.read_csv(out / "qc" / "metrics.csv")
     smoothed = metrics[metrics.variant == "smoothed"]
     report = {
-        "phantom": f"levels {args.levels}, {args.spacing} mm, {args.orientation}, seed {args.seed}",
+        "phantom": (
+            f"levels {args.levels}, {args.spacing} mm, {args.orientation}, seed {args.seed}, "
+            f"osteophyte {args.osteophyte_mm} mm, lordosis {args.lordosis_deg} deg, "
+            f"coronal tilt {args.coronal_tilt_deg} deg"
+        ),
         "structures": int(len(smoothed)),
         "flags": {k: int(v) for k, v in smoothed.flag.value_counts().items()},
         "not_ok": smoothed[smoothed.flag != "ok"][["structure", "flag_reason"]].values.tolist(),
