@@ -195,6 +195,33 @@ def test_search_separates_rim_corners_drawn_together_on_anisotropic_voxels(seed,
         assert signed_volume(mesh.vertices, mesh.faces) > 0
 
 
+def test_search_keeps_the_moves_that_cross_nothing_on_an_osteophyte_rim():
+    # 0.6 x 0.6 x 3.5 mm with 2 mm rim osteophytes: the fairing takes a rim vertex 1.7 mm
+    # along its 3.5 mm edge, 0.06 mm from its neighbour; the search's way out folded a face
+    # over its neighbours, the undo of that took the whole group back, and vertebra-21 kept
+    # a 3.05 deg triangle (0.87 deg in the ten-level spine); moves that cross are refused
+    # one by one now, so the rest of the group's moves stay
+    from spineflow.qc.metrics import self_intersecting_faces
+
+    levels = (20, 21, 22)
+    label_map = make_spine_phantom(
+        levels=levels,
+        spacing_mm=(0.6, 0.6, 3.5),
+        orientation="LIA",
+        seed=42,
+        osteophyte_mm=2.0,
+        lordosis_deg=6.0,
+    ).label_map()
+    raw, _ = structure_surfaces(label_map)
+    discs = [raw["disc-120"], raw["disc-121"]]
+    params = resolve_vertebra_params(default_config(), 21)
+    mesh, _ = smooth_vertebra(raw["vertebra-21"], 21, discs, params, label_map.affine)
+    smallest = smallest_angles(mesh.vertices, mesh.faces).min()
+    assert smallest >= 5.0, f"vertebra-21: {smallest:.2f} deg"
+    assert self_intersecting_faces(mesh.vertices, mesh.faces) == 0
+    assert signed_volume(mesh.vertices, mesh.faces) > 0
+
+
 def test_crossing_undo_tests_the_faces_the_fe_assembly_will_flip_in():
     # the FE assembly flips a vertebra's quad to contain the disc's triangle over its corners
     # (fe.assembly.conform_pair); the relaxation must keep those faces from crossing too

@@ -624,19 +624,52 @@ def _mean_edges(current: np.ndarray, surface: "_Surface", vertices: np.ndarray) 
     return np.add.reduceat(lengths, counts.cumsum() - counts) / (2.0 * counts)
 
 
+class _LocalCrossings:
+    """Which moved vertices have a face that crosses another face near it.
+
+    ``faces`` (m, 3) are the faces no move may make cross (as :func:`_undo_crossings` tests
+    them); the faces near a vertex are found from a k-d tree of the face centroids at
+    ``vertices`` (n, 3), built once: a search step moves a vertex by half a mean edge at
+    most, which the query radius allows for."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        from scipy.spatial import cKDTree
+
+        self.faces = faces
+        self.reach = 2.0 * _kernels().largest_corner_distance(vertices, faces)
+        self.tree = cKDTree(vertices[faces].mean(axis=1))
+
+    def __call__(self, vertices: np.ndarray, group: np.ndarray) -> np.ndarray:
+        """(k,) bool: which of ``group`` (k,) are corners of a face crossing another at
+        ``vertices`` (n, 3)."""
+        nearby = self.tree.query_ball_point(vertices[group], 1.5 * self.reach, return_sorted=False)
+        candidates = np.unique(np.concatenate([np.asarray(c, dtype=np.int64) for c in nearby]))
+        local = self.faces[candidates]
+        at_group = np.zeros(len(vertices), dtype=bool)
+        at_group[group] = True
+        crossing = _kernels().crossing_faces(vertices, local, at_group[local].any(axis=1), self.reach)
+        bad = np.zeros(len(vertices), dtype=bool)
+        bad[local[crossing].ravel()] = True
+        return bad[group]
+
+
 def _search_faces(
     current: np.ndarray,
     surface: "_Surface",
     params: RelaxParams,
     fixed: np.ndarray,
     step_group: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+    crossings: Callable[[np.ndarray, np.ndarray], np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray]:
     """Last resort for faces still below ``rescue_angle_deg`` and ``search_angle_deg``: each
     movable corner tries :data:`SEARCH_DIRECTIONS` directions in its tangent plane at the
     steps :data:`SEARCH_FRACTIONS` of half its mean edge (world mm), each landed and guarded as a
     rescue step (``step_group(vertices, group, query points)``), and keeps a move only where
-    its worst face or guard triangle gets better. Returns the vertices (n, 3) and the
-    corners (k,) moved."""
+    its worst face or guard triangle gets better and, unless one of its faces already crossed
+    another, ``crossings(vertices, group)`` (k,) bool finds none crossing after it (a move on
+    a fold can improve its angles by folding further; undone later, it would take the
+    group's good moves with it).
+    Returns the vertices (n, 3) and the corners (k,) moved."""
     searched = np.zeros(len(current), dtype=bool)
     normals = surface.vertex_normals
     limit = min(params.rescue_angle_deg, params.search_angle_deg)
@@ -659,8 +692,11 @@ def _search_faces(
                     continue
                 group, worst = corners[members], worst[worst < limit]
                 before = current[group].copy()
+                crossing_before = crossings(current, group)
                 current = step_group(current, group, before + reach[members, None] * direction[members])
                 kept = _vertex_worst_angles(surface, group, current) > worst + 1e-3
+                if kept.any():
+                    kept[kept] = crossing_before[kept] | ~crossings(current, group[kept])
                 if not kept.all():
                     current[group[~kept]] = before[~kept]
                     surface.remeasure(current, group[~kept])
@@ -929,7 +965,8 @@ def relax_surface(
             return _rescue_step(at, reference, surface, params, group, tangent_planes, line_neighbours, query)
 
         before_search = current.copy()
-        current, searched = _search_faces(current, surface, params, fixed, step_group)
+        crossings = _LocalCrossings(current, crossing_test_faces)
+        current, searched = _search_faces(current, surface, params, fixed, step_group, crossings)
         if len(searched):
             # a searched move whose faces cross another face is undone here, so the crossing
             # undo below resets no rescued vertex for it
