@@ -244,6 +244,10 @@ fe:
     # where such a kept triangle touches a rim, the smoothed triangles within this many rings
     # of that rim node are kept on every patch there (both sides of the rim wedge); 0: none
     keep_rim_rings: 2
+    # after MMGS: an edge of a triangle whose smallest angle is below this (deg) is flipped
+    # inside its patch where the quad is nearly flat (10 deg bend at most) and the flip
+    # widens it; 0: none
+    flip_below_deg: 10.0
   models: [stack, segments]  # stack: all structures in fe/; segments: fe/segment-<upper>-<lower>/
   peel_slivers_below_deg: 10.0  # remove flat tets on free surfaces below this angle (0: off)
   optimise_tets: true      # then MMG3D swaps/moves slivers away inside each structure (surface kept)

@@ -481,3 +481,35 @@ def test_triangles_finer_than_their_target_are_kept_as_they_are(lumbar):
     # without the setting MMGS remeshes most of them
     count, record = kept(0.0)
     assert count < 0.5 * fine.sum() and record["kept_finer_than_target"] == 0
+
+
+def test_edge_flips_widen_the_remeshed_triangles_and_keep_the_surfaces_and_contacts(lumbar):
+    # MMGS leaves needles where its new nodes meet the smoothed triangles it keeps; the flips
+    # after it widen them without moving a node, inside patches, and every structure stays
+    # closed and oriented with its contacts shared triangle for triangle
+    assembly = assemble(lumbar[1])
+    settings = RemeshSettings.from_config(fe_settings(None))
+    assert settings.flip_below_deg == 10.0
+    flipped, record = remesh_assembly(assembly, settings)
+    unflipped, record_off = remesh_assembly(assembly, dataclasses.replace(settings, flip_below_deg=0.0))
+    assert record_off["quality_flips"] == 0 and record["quality_flips"] > 0
+    assert np.array_equal(flipped.points, unflipped.points)  # no node moved or added
+
+    def poor(out, below):
+        angles = [smallest_angles(out.points, s.nodes[s.faces]) for s in out.structures.values()]
+        return int(sum((a < below).sum() for a in angles))
+
+    assert poor(flipped, 10.0) < poor(unflipped, 10.0)
+    assert poor(flipped, 5.0) <= poor(unflipped, 5.0)
+    for name, surface in flipped.structures.items():
+        assert closed_and_oriented(surface.faces), name
+        assert len(surface.faces) == len(unflipped.structures[name].faces), name
+    complex_, before = surface_complex(flipped), surface_complex(unflipped)
+    # no new crossing (this phantom's smoothed surfaces cross at a few places already, which
+    # the remesher keeps as they are)
+    crossings = {label: len(c) for label, c in crossing_centres_mm(complex_).items()}
+    assert crossings == {label: len(c) for label, c in crossing_centres_mm(before).items()}
+    # a contact triangle is one triangle of both structures: the complex stores it once and
+    # each contact patch has the same number of triangles as before the flips
+    assert complex_.patches == before.patches
+    assert np.array_equal(np.bincount(complex_.refs), np.bincount(before.refs))

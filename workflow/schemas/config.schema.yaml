@@ -63,8 +63,10 @@ properties:
           repair_radius_mm: {type: number, exclusiveMinimum: 0}
           keep_below_edge_ratio: {type: number, minimum: 0}
           keep_rim_rings: {type: integer, minimum: 0}
+          flip_below_deg: {type: number, minimum: 0, maximum: 60}
         required: [hausdorff_fraction, gradation, min_size_mm, thin_wall_factor, ridge_angle_deg,
-                   repair_rounds, repair_radius_mm, keep_below_edge_ratio, keep_rim_rings]
+                   repair_rounds, repair_radius_mm, keep_below_edge_ratio, keep_rim_rings,
+                   flip_below_deg]
       models:
         type: array
         minItems: 1

@@ -25,7 +25,10 @@ side of a rim wedge kept and the other remeshed cut each other). Where the new s
 itself (or an adjacent structure), the input triangles around the crossings are kept as
 they are and the patches holding them are remeshed again, up to ``repair_rounds`` times;
 then the structures still crossing keep all their input triangles. Crossings already in
-the input are kept as they are and not counted.
+the input are kept as they are and not counted. Last, edges of the triangles still poorer
+than ``flip_below_deg`` are flipped inside their patches where that widens them
+(:func:`spineflow.geometry.flips.flip_poor_triangles`): MMGS leaves such triangles where
+its new nodes meet the kept input triangles, and TetGen's slivers stand on them.
 
 All coordinates are world mm; vertices float64 (n, 3), triangles int64 (m, 3).
 """
@@ -33,7 +36,7 @@ All coordinates are world mm; vertices float64 (n, 3), triangles int64 (m, 3).
 from __future__ import annotations
 
 from collections.abc import Collection, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -70,6 +73,10 @@ class RemeshSettings:
     keep_rim_rings : where such a kept triangle touches a rim (a line where patches meet),
         the input triangles within this many rings of that rim node are kept too, on
         every patch (:func:`rim_rings`); 0 keeps none.
+    flip_below_deg : after the last MMGS run, edges of triangles whose smallest angle is
+        below this (degrees) are flipped inside their patch where the quad is nearly flat
+        and the flip widens them (:func:`spineflow.geometry.flips.flip_poor_triangles`);
+        0: none.
     """
 
     element_size_mm: float | list
@@ -82,6 +89,7 @@ class RemeshSettings:
     repair_radius_mm: float
     keep_below_edge_ratio: float
     keep_rim_rings: int
+    flip_below_deg: float
 
     @classmethod
     def from_config(cls, fe: Mapping) -> "RemeshSettings":
@@ -98,6 +106,7 @@ class RemeshSettings:
             repair_radius_mm=float(remesh["repair_radius_mm"]),
             keep_below_edge_ratio=float(remesh["keep_below_edge_ratio"]),
             keep_rim_rings=int(remesh["keep_rim_rings"]),
+            flip_below_deg=float(remesh["flip_below_deg"]),
         )
 
     def size_mm(self, label: int) -> float:
@@ -718,9 +727,41 @@ def remesh_assembly(
         # still crossing or open: these structures keep all their smoothed triangles
         to_remesh = keep_whole(set(defects), "crosses itself or an adjacent structure or is not closed")
     record["rounds"] = round_
+    remeshed, record["quality_flips"] = _flip_poor_triangles(remeshed, settings.flip_below_deg, known)
     record["kept_input_triangles"] = int(required.sum())
     record["triangles_after"] = int(len(remeshed.triangles))
     return complex_assembly(remeshed, assembly), record
+
+
+def _flip_poor_triangles(
+    complex_: SurfaceComplex, below_deg: float, known_crossings
+) -> tuple[SurfaceComplex, int]:
+    """``complex_`` with the edges of its triangles below ``below_deg`` flipped inside their
+    patches (rims and patch borders stay); the flips of a structure whose surface then
+    crosses itself or a bonded neighbour where it did not before (``known_crossings``: a
+    k-d tree of the input's crossing centres, or None) are taken back. Returns the complex
+    and the number of flips kept."""
+    from ..geometry.flips import flip_poor_triangles
+
+    if below_deg <= 0:
+        return complex_, 0
+    flipped, flips = flip_poor_triangles(complex_.points, complex_.triangles, complex_.refs, below_deg)
+    if not flips:
+        return complex_, 0
+    candidate = replace(complex_, triangles=flipped)
+    crossing = []
+    for label, centres in crossing_centres_mm(candidate).items():
+        if known_crossings is not None:
+            centres = centres[known_crossings.query(centres)[0] > 1e-9]
+        if len(centres):
+            crossing.append(label)
+    if crossing:
+        refs = [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & set(crossing)]
+        back = np.isin(complex_.refs, refs)
+        flipped[back] = complex_.triangles[back]
+        candidate = replace(complex_, triangles=flipped)
+        flips = int((flipped != complex_.triangles).any(axis=1).sum() // 2)
+    return candidate, flips
 
 
 def _edge_keys(edges: np.ndarray, n: int) -> np.ndarray:

@@ -96,3 +96,20 @@ def turned_face_mask(
     return np.einsum(
         "ij,ij->i", reference_normals, face_normals(vertices, faces)
     ) <= min_area_ratio * np.einsum("ij,ij->i", reference_normals, reference_normals)
+
+
+def smallest_angles(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+    """(m,) smallest corner angle of each face, degrees (0 for a degenerate face).
+
+    The smallest angle is opposite the shortest side ``a``: ``sin A = |n| / (b c)``
+    (``n`` the area vector, :func:`spineflow.geometry.face_normals`, if already computed).
+    """
+    corners = vertices[faces]
+    normals = face_normals(vertices, faces) if normals is None else normals
+    a, b, c = (
+        np.einsum("ij,ij->i", d, d)
+        for d in (corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 1], corners[:, 0] - corners[:, 2])
+    )
+    others = a * b * c / np.maximum(np.minimum(np.minimum(a, b), c), 1e-300)
+    sine = np.linalg.norm(normals, axis=1) / np.sqrt(np.maximum(others, 1e-300))
+    return np.degrees(np.arcsin(np.clip(sine, 0.0, 1.0)))

@@ -77,7 +77,7 @@ from typing import Any
 
 import numpy as np
 
-from ..geometry.measures import cross_rows, face_normals
+from ..geometry.measures import cross_rows, face_normals, smallest_angles
 from ..geometry.topology import face_keys, flip_edges_to_contain, in_sorted
 
 # A face counts as turned over when its unit normal makes an angle of more than about
@@ -276,23 +276,6 @@ def _short_loops(pairs: np.ndarray, has_two: np.ndarray, n: int) -> np.ndarray:
     size = np.bincount(component[on_line], minlength=component.max() + 1)
     open_end = np.bincount(component[on_line & ~has_two], minlength=len(size))
     return on_line & (size[component] < SHORTEST_SLIDING_LOOP) & (open_end[component] == 0)
-
-
-def smallest_angles(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
-    """(m,) smallest corner angle of each face, degrees (0 for a degenerate face).
-
-    The smallest angle is opposite the shortest side ``a``: ``sin A = |n| / (b c)``
-    (``n`` the area vector, :func:`spineflow.geometry.face_normals`, if already computed).
-    """
-    corners = vertices[faces]
-    normals = face_normals(vertices, faces) if normals is None else normals
-    a, b, c = (
-        np.einsum("ij,ij->i", d, d)
-        for d in (corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 1], corners[:, 0] - corners[:, 2])
-    )
-    others = a * b * c / np.maximum(np.minimum(np.minimum(a, b), c), 1e-300)
-    sine = np.linalg.norm(normals, axis=1) / np.sqrt(np.maximum(others, 1e-300))
-    return np.degrees(np.arcsin(np.clip(sine, 0.0, 1.0)))
 
 
 def _angles(sines: np.ndarray) -> np.ndarray:
@@ -996,4 +979,4 @@ def relax_surface(
     return current, info
 
 
-__all__ = ["RelaxParams", "relax_surface", "motion_projectors", "border_lines"]
+__all__ = ["RelaxParams", "relax_surface", "motion_projectors", "border_lines", "smallest_angles"]
