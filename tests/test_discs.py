@@ -1,5 +1,6 @@
 """Adaptive disc smoothing: exact shared nodes, no penetration, valid closed discs."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -564,3 +565,38 @@ def test_contact_vertex_of_an_ambiguous_cube_keeps_its_triangles_valid():
     lonely = np.flatnonzero((raw.vertex_data["outside_label"] == 16) & (disc.vertex_data["interface"] == 0))
     assert len(lonely) == 1
     assert surface_distance(disc.vertices[lonely], vertebrae[16][1])[0] < 1e-4
+
+
+def test_a_fold_without_a_flipped_face_at_the_contact_border_is_unfolded():
+    # tests/data/discs/folded_border/README.md: next to the contact patch the pinned nodes
+    # (moved 0.57 mm by the vertebra's smoothing) and the bounded Taubin of the free ones
+    # folded four faces over each other, none turned over against raw, so the unfolding
+    # (flipped and zero-area faces only) left them; TetGen rejected the disc
+    from spineflow.geometry.intersection import crossing_faces_mask
+    from spineflow.io.ply import SurfaceMesh
+    from spineflow.qc.metrics import self_intersecting_faces
+    from spineflow.smoothing.relaxation import smallest_angles
+
+    case = np.load(Path(__file__).parent / "data" / "discs" / "folded_border" / "case.npz")
+
+    def mesh(name: str, vertices: str = "raw") -> SurfaceMesh:
+        data = {key: case[f"{name}_{key}"] for key in ("outside_label", "edge_axis")}
+        return SurfaceMesh(case[f"{name}_{vertices}_vertices"], case[f"{name}_faces"], data)
+
+    raw = mesh("disc110")
+    vertebrae = {v: (mesh(f"vertebra{v}"), mesh(f"vertebra{v}", "smoothed")) for v in (10, 11)}
+    params = disc_params("default")
+    disc, records, info = smooth_disc(raw, 110, vertebrae, params, case["affine"])
+    assert self_intersecting_faces(disc.vertices, disc.faces) == 0
+    assert 0 < info.unfolded_vertices <= 20 and info.bad_faces == 0
+    assert smallest_angles(disc.vertices, disc.faces).min() > 5.0
+    # the shared nodes stay the vertebrae's, bit for bit
+    for record in records:
+        smoothed = vertebrae[record.vertebra_label][1]
+        assert len(record) > 100
+        shared = disc.vertices[record.disc_vertex]
+        np.testing.assert_array_equal(shared, smoothed.vertices[record.vertebra_vertex])
+    # without crossings in the unfolding's test the fold stays
+    unfold_off = replace(params, unfold_steps=0)
+    folded, _, _ = smooth_disc(raw, 110, vertebrae, unfold_off, case["affine"])
+    assert crossing_faces_mask(folded.vertices, folded.faces).sum() >= 4

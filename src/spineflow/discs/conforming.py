@@ -56,6 +56,7 @@ import numpy as np
 
 from ..geometry.coincidence import exact_matches
 from ..geometry.distance import SurfaceIndex, closest_points, in_box, inside_depth, surface_distance
+from ..geometry.intersection import crossing_faces_mask
 from ..geometry.measures import face_areas, face_normals, flipped_face_mask, zero_area_mask
 from ..geometry.topology import closed_and_oriented, in_sorted, vertex_adjacency
 from ..io.atomic import atomic_file
@@ -501,16 +502,28 @@ def _bad_faces(
 
 
 def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int):
-    """Undo flipped or zero-area faces by moving their free corners back toward raw.
+    """Undo flipped or zero-area faces, and faces crossing another face of the disc, by
+    moving their free corners back toward raw.
 
     Each step halves the free corners' displacement from raw; after ``steps // 2`` steps
     it switches to local Laplace steps (for a fold that the raw position of the free
     corners does not undo, since the pinned corners moved). Returns the vertices, the
     number of vertices moved and the number of bad faces left.
+
+    A crossing without a flipped face: next to the contact patch of a 1 mm phantom
+    (disc-110 of C1-L5 RPI, seed 5) the pinned nodes, moved 0.57 mm by the vertebra's
+    smoothing, and the bounded Taubin of the free ones folded four faces over each other,
+    none turned over against raw; TetGen rejected the disc and the subject got no model.
     """
     moved = np.zeros(len(smoothed), dtype=bool)
     raw_normals = face_normals(raw.vertices, raw.faces)
-    bad = _bad_faces(raw.vertices, smoothed, raw.faces, raw_normals)
+
+    def bad_faces(vertices: np.ndarray) -> np.ndarray:
+        return _bad_faces(raw.vertices, vertices, raw.faces, raw_normals) | crossing_faces_mask(
+            vertices, raw.faces
+        )
+
+    bad = bad_faces(smoothed)
     for step in range(steps):
         corners = np.unique(raw.faces[bad])
         corners = corners[free[corners]]
@@ -521,7 +534,7 @@ def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int):
             smoothed[corners] = 0.5 * (smoothed[corners] + raw.vertices[corners])
         else:
             smoothed[corners] += 0.5 * (average @ smoothed - smoothed)[corners]
-        bad = _bad_faces(raw.vertices, smoothed, raw.faces, raw_normals)
+        bad = bad_faces(smoothed)
     return smoothed, int(moved.sum()), int(bad.sum())
 
 

@@ -70,3 +70,21 @@ def faces_cross_surface(vertices: np.ndarray, faces: np.ndarray, rows: np.ndarra
         if faces_intersect(vertices, faces, np.full(len(others), row), others).any():
             return True
     return False
+
+
+def crossing_faces_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: the faces of ``faces`` (m, 3) that cross another of them, world mm
+    ``vertices`` (n, 3) (candidate pairs from
+    :func:`spineflow.geometry._kernels.crossing_candidate_pairs`, then :func:`faces_intersect`)."""
+    from ._kernels import crossing_candidate_pairs  # numba: compiled on first use
+
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    crossing = np.zeros(len(faces), dtype=bool)
+    if len(faces) < 2:
+        return crossing
+    pairs = crossing_candidate_pairs(vertices, faces)
+    if len(pairs):
+        pairs = pairs[faces_intersect(vertices, faces, pairs[:, 0], pairs[:, 1])]
+        crossing[pairs.ravel()] = True
+    return crossing

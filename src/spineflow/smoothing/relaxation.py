@@ -747,17 +747,12 @@ def _undo_new_crossings(
     crosses another (at most ``rounds`` times). The whole surface is searched first, as the
     QC searches it (:func:`spineflow.geometry._kernels.crossing_candidate_pairs`, then the
     exact test), then only the faces at the vertices reset."""
-    from ..geometry._kernels import crossing_candidate_pairs
-    from ..geometry.intersection import faces_intersect
+    from ..geometry.intersection import crossing_faces_mask
 
-    pairs = crossing_candidate_pairs(current, faces)
-    if len(pairs):
-        pairs = pairs[faces_intersect(current, faces, pairs[:, 0], pairs[:, 1])]
-    if not len(pairs):
+    crossing = crossing_faces_mask(current, faces)
+    if not crossing.any():
         return current
     current = current.copy()
-    crossing = np.zeros(len(faces), dtype=bool)
-    crossing[pairs.ravel()] = True
     reach = 2.0 * _kernels().largest_corner_distance(current, faces)
     for _ in range(rounds):
         reset = np.unique(faces[crossing])
