@@ -1,6 +1,5 @@
 """Adaptive disc smoothing: exact shared nodes, no penetration, valid closed discs."""
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -572,7 +571,6 @@ def test_a_fold_without_a_flipped_face_at_the_contact_border_is_unfolded():
     # (moved 0.57 mm by the vertebra's smoothing) and the bounded Taubin of the free ones
     # folded four faces over each other, none turned over against raw, so the unfolding
     # (flipped and zero-area faces only) left them; TetGen rejected the disc
-    from spineflow.geometry.intersection import crossing_faces_mask
     from spineflow.io.ply import SurfaceMesh
     from spineflow.qc.metrics import self_intersecting_faces
     from spineflow.smoothing.relaxation import smallest_angles
@@ -588,7 +586,7 @@ def test_a_fold_without_a_flipped_face_at_the_contact_border_is_unfolded():
     params = disc_params("default")
     disc, records, info = smooth_disc(raw, 110, vertebrae, params, case["affine"])
     assert self_intersecting_faces(disc.vertices, disc.faces) == 0
-    assert 0 < info.unfolded_vertices <= 20 and info.bad_faces == 0
+    assert info.bad_faces == 0
     assert smallest_angles(disc.vertices, disc.faces).min() > 5.0
     # the shared nodes stay the vertebrae's, bit for bit
     for record in records:
@@ -596,7 +594,6 @@ def test_a_fold_without_a_flipped_face_at_the_contact_border_is_unfolded():
         assert len(record) > 100
         shared = disc.vertices[record.disc_vertex]
         np.testing.assert_array_equal(shared, smoothed.vertices[record.vertebra_vertex])
-    # without crossings in the unfolding's test the fold stays
-    unfold_off = replace(params, unfold_steps=0)
-    folded, _, _ = smooth_disc(raw, 110, vertebrae, unfold_off, case["affine"])
-    assert crossing_faces_mask(folded.vertices, folded.faces).sum() >= 4
+    # the unfolding is what took the fold out: its four vertices (none moved before it also
+    # tested crossings), before the relaxation
+    assert info.unfolded_vertices == 4

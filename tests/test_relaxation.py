@@ -222,6 +222,26 @@ def test_search_keeps_the_moves_that_cross_nothing_on_an_osteophyte_rim():
     assert signed_volume(mesh.vertices, mesh.faces) > 0
 
 
+def test_rescue_steps_that_fold_go_back_at_once_on_thick_slices():
+    # 0.5 x 0.5 x 4 mm: next to the disc-121 patch the rescue widened a needle by folding it
+    # over its neighbours; the crossing undo after the rescue took the whole group back to the
+    # faired surface (4.93 deg, 2.46 deg in the six-level spine); refused step by step, the
+    # rest of the rescue stays
+    from spineflow.qc.metrics import self_intersecting_faces
+
+    label_map = make_spine_phantom(
+        levels=(21, 22, 23), spacing_mm=(0.5, 0.5, 4.0), orientation="SAR", seed=8
+    ).label_map()
+    raw, _ = structure_surfaces(label_map)
+    params = resolve_vertebra_params(default_config(), 22)
+    mesh, _ = smooth_vertebra(
+        raw["vertebra-22"], 22, [raw["disc-121"], raw["disc-122"]], params, label_map.affine
+    )
+    smallest = smallest_angles(mesh.vertices, mesh.faces).min()
+    assert smallest >= 5.0, f"vertebra-22: {smallest:.2f} deg"
+    assert self_intersecting_faces(mesh.vertices, mesh.faces) == 0
+
+
 def test_crossing_undo_tests_the_faces_the_fe_assembly_will_flip_in():
     # the FE assembly flips a vertebra's quad to contain the disc's triangle over its corners
     # (fe.assembly.conform_pair); the relaxation must keep those faces from crossing too

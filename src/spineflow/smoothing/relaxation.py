@@ -611,29 +611,37 @@ class _LocalCrossings:
     """Which moved vertices have a face that crosses another face near it.
 
     ``faces`` (m, 3) are the faces no move may make cross (as :func:`_undo_crossings` tests
-    them); the faces near a vertex are found from a k-d tree of the face centroids at
-    ``vertices`` (n, 3), built once: a search step moves a vertex by half a mean edge at
-    most, which the query radius allows for."""
+    them); the faces tested for a vertex are those of its two rings of faces (a step folds a
+    face over its neighbours; a crossing farther away is left to the crossing undo)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        from scipy.spatial import cKDTree
-
         self.faces = faces
         self.reach = 2.0 * _kernels().largest_corner_distance(vertices, faces)
-        self.tree = cKDTree(vertices[faces].mean(axis=1))
+        corners = faces.ravel()
+        order = np.argsort(corners, kind="stable")
+        self.face_of = order // 3
+        self.indptr = np.searchsorted(corners[order], np.arange(len(vertices) + 1))
 
     def __call__(self, vertices: np.ndarray, group: np.ndarray) -> np.ndarray:
         """(k,) bool: which of ``group`` (k,) are corners of a face crossing another at
         ``vertices`` (n, 3)."""
-        nearby = self.tree.query_ball_point(vertices[group], 1.5 * self.reach, return_sorted=False)
-        candidates = np.unique(np.concatenate([np.asarray(c, dtype=np.int64) for c in nearby]))
-        local = self.faces[candidates]
+        first_ring, _ = _gather(self.indptr, self.face_of, group)
+        second_ring, _ = _gather(self.indptr, self.face_of, np.unique(self.faces[first_ring]))
+        local = self.faces[np.unique(second_ring)]
         at_group = np.zeros(len(vertices), dtype=bool)
         at_group[group] = True
         crossing = _kernels().crossing_faces(vertices, local, at_group[local].any(axis=1), self.reach)
         bad = np.zeros(len(vertices), dtype=bool)
         bad[local[crossing].ravel()] = True
         return bad[group]
+
+    def new(self, before: np.ndarray, after: np.ndarray, group: np.ndarray) -> np.ndarray:
+        """(k,) bool: which of ``group`` (k,) are corners of a face crossing another at
+        ``after`` (n, 3) but at none at ``before``."""
+        crossing = self(after, group)
+        if crossing.any():
+            crossing[crossing] = ~self(before, group[crossing])
+        return crossing
 
 
 def _search_faces(
@@ -642,16 +650,16 @@ def _search_faces(
     params: RelaxParams,
     fixed: np.ndarray,
     step_group: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
-    crossings: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    crossings: "_LocalCrossings",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Last resort for faces still below ``rescue_angle_deg`` and ``search_angle_deg``: each
     movable corner tries :data:`SEARCH_DIRECTIONS` directions in its tangent plane at the
     steps :data:`SEARCH_FRACTIONS` of half its mean edge (world mm), each landed and guarded as a
     rescue step (``step_group(vertices, group, query points)``), and keeps a move only where
-    its worst face or guard triangle gets better and, unless one of its faces already crossed
-    another, ``crossings(vertices, group)`` (k,) bool finds none crossing after it (a move on
-    a fold can improve its angles by folding further; undone later, it would take the
-    group's good moves with it).
+    its worst face or guard triangle gets better and ``crossings``
+    (:meth:`_LocalCrossings.new`) finds none of its faces crossing another that did not
+    before (a move on a fold can improve its angles by folding further; undone later, it
+    would take the group's good moves with it).
     Returns the vertices (n, 3) and the corners (k,) moved."""
     searched = np.zeros(len(current), dtype=bool)
     normals = surface.vertex_normals
@@ -675,11 +683,11 @@ def _search_faces(
                     continue
                 group, worst = corners[members], worst[worst < limit]
                 before = current[group].copy()
-                crossing_before = crossings(current, group)
+                previous = current
                 current = step_group(current, group, before + reach[members, None] * direction[members])
                 kept = _vertex_worst_angles(surface, group, current) > worst + 1e-3
                 if kept.any():
-                    kept[kept] = crossing_before[kept] | ~crossings(current, group[kept])
+                    kept[kept] = ~crossings.new(previous, current, group[kept])
                 if not kept.all():
                     current[group[~kept]] = before[~kept]
                     surface.remeasure(current, group[~kept])
@@ -902,18 +910,36 @@ def relax_surface(
     before_rescue = current.copy()
     tangent_planes = None
 
+    found_crossings: list[_LocalCrossings] = []  # built when the first rescue step needs it
+
+    def crossings() -> _LocalCrossings:
+        if not found_crossings:
+            found_crossings.append(_LocalCrossings(current, crossing_test_faces))
+        return found_crossings[0]
+
     def move_in_groups(
         at: np.ndarray,
         vertices: np.ndarray,
         queries: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     ) -> np.ndarray:
         """Rescue steps of ``vertices`` (k,), one independent group after the other; each
-        group's query points ``queries(at, in_group)`` (default: towards centroids)."""
+        group's query points ``queries(at, in_group)`` (default: towards centroids). A
+        vertex whose step makes one of its faces cross another face (that did not before)
+        goes back: the steps widen a triangle by folding it over its neighbours too, and the
+        crossing undo after the rescue then took whole groups back to the faired surface."""
         for in_group in _independent_groups(vertices, surface):
             query = None if queries is None else queries(at, in_group)
-            at = _rescue_step(
-                at, reference, surface, params, vertices[in_group], tangent_planes, line_neighbours, query
+            group = vertices[in_group]
+            stepped = _rescue_step(
+                at, reference, surface, params, group, tangent_planes, line_neighbours, query
             )
+            moved = group[(stepped[group] != at[group]).any(axis=1)]
+            if len(moved):
+                folded = crossings().new(at, stepped, moved)
+                if folded.any():
+                    stepped[moved[folded]] = at[moved[folded]]
+                    surface.remeasure(stepped, moved[folded])
+            at = stepped
         return at
 
     for _ in range(params.rescue_iterations):
@@ -943,8 +969,7 @@ def relax_surface(
             return _rescue_step(at, reference, surface, params, group, tangent_planes, line_neighbours, query)
 
         before_search = current.copy()
-        crossings = _LocalCrossings(current, crossing_test_faces)
-        current, searched = _search_faces(current, surface, params, fixed, step_group, crossings)
+        current, searched = _search_faces(current, surface, params, fixed, step_group, crossings())
         if len(searched):
             # a searched move whose faces cross another face is undone here, so the crossing
             # undo below resets no rescued vertex for it
