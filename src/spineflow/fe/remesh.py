@@ -709,11 +709,7 @@ def remesh_assembly(
         # triangles) is repaired like a crossing, around its faulty edges
         defects = {label: open_edge_points_mm(remeshed, label) for label in open_structures(remeshed)}
         if not defects:
-            for label, centres in crossing_centres_mm(remeshed).items():
-                if known is not None:
-                    centres = centres[known.query(centres)[0] > 1e-9]
-                if len(centres):
-                    defects[label] = centres
+            defects = _new_crossing_centres_mm(remeshed, known)
         if not defects:
             break
         record["refined"].append(sorted(structure_name(label) for label in defects))
@@ -733,6 +729,18 @@ def remesh_assembly(
     return complex_assembly(remeshed, assembly), record
 
 
+def _new_crossing_centres_mm(complex_: SurfaceComplex, known) -> dict[int, np.ndarray]:
+    """:func:`crossing_centres_mm` without the crossings the input had already (``known``: a
+    k-d tree of their centres, or None)."""
+    found = {}
+    for label, centres in crossing_centres_mm(complex_).items():
+        if known is not None:
+            centres = centres[known.query(centres)[0] > 1e-9]
+        if len(centres):
+            found[label] = centres
+    return found
+
+
 def _flip_poor_triangles(
     complex_: SurfaceComplex, below_deg: float, known_crossings
 ) -> tuple[SurfaceComplex, int]:
@@ -749,14 +757,9 @@ def _flip_poor_triangles(
     if not flips:
         return complex_, 0
     candidate = replace(complex_, triangles=flipped)
-    crossing = []
-    for label, centres in crossing_centres_mm(candidate).items():
-        if known_crossings is not None:
-            centres = centres[known_crossings.query(centres)[0] > 1e-9]
-        if len(centres):
-            crossing.append(label)
+    crossing = set(_new_crossing_centres_mm(candidate, known_crossings))
     if crossing:
-        refs = [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & set(crossing)]
+        refs = [ref for ref, patch in enumerate(complex_.patches, start=1) if set(patch) & crossing]
         back = np.isin(complex_.refs, refs)
         flipped[back] = complex_.triangles[back]
         candidate = replace(complex_, triangles=flipped)

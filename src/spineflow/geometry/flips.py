@@ -16,10 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from .measures import face_normals, smallest_angles
-
-
-def _edge_keys(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
-    return np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b)
+from .topology import face_edge_keys
 
 
 def flip_poor_triangles(
@@ -63,7 +60,7 @@ def flip_poor_triangles(
         poor = np.flatnonzero(angles < below_deg)
         if not len(poor):
             break
-        keys = _edge_keys(triangles, np.roll(triangles, -1, axis=1), n).ravel()  # edge k of row f: 3f + k
+        keys = face_edge_keys(triangles, n).ravel()  # edge k of row f (k to k + 1): 3 f + k
         order = np.argsort(keys, kind="stable")
         sorted_keys = keys[order]
         existing = set(np.unique(sorted_keys).tolist())
@@ -83,9 +80,9 @@ def flip_poor_triangles(
                 u = int(order[lo] // 3) if order[lo] // 3 != t else int(order[lo + 1] // 3)
                 if touched[u] or refs[u] != refs[t]:
                     continue
-                a, b, c = triangles[t, k], triangles[t, (k + 1) % 3], triangles[t, (k + 2) % 3]
+                a, b, c = (int(x) for x in triangles[t, [k, (k + 1) % 3, (k + 2) % 3]])
                 d = int(np.setdiff1d(triangles[u], (a, b))[0])
-                if int(_edge_keys(np.array([c]), np.array([d]), n)[0]) in existing:
+                if min(c, d) * n + max(c, d) in existing:
                     continue
                 new = np.array([[a, d, c], [d, b, c]])
                 new_normals = face_normals(vertices, new)
@@ -104,7 +101,7 @@ def flip_poor_triangles(
                 continue
             _, u, new, c, d = best
             triangles[t], triangles[u] = new
-            existing.add(int(_edge_keys(np.array([c]), np.array([d]), n)[0]))
+            existing.add(min(c, d) * n + max(c, d))
             touched[t] = touched[u] = True
             done += 1
         flips += done

@@ -617,10 +617,7 @@ class _LocalCrossings:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         self.faces = faces
         self.reach = 2.0 * _kernels().largest_corner_distance(vertices, faces)
-        corners = faces.ravel()
-        order = np.argsort(corners, kind="stable")
-        self.face_of = order // 3
-        self.indptr = np.searchsorted(corners[order], np.arange(len(vertices) + 1))
+        self.indptr, self.face_of = _incidence(faces, len(vertices))
 
     def __call__(self, vertices: np.ndarray, group: np.ndarray) -> np.ndarray:
         """(k,) bool: which of ``group`` (k,) are corners of a face crossing another at
