@@ -1,7 +1,8 @@
 """Ground-truth fidelity benchmark: every smoothing method against the true surfaces.
 
 Builds synthetic lumbar phantoms (:mod:`spineflow.testing.phantom`) at about 1 x 1 x 3.3 mm
-(PIR) and at 1.5 mm isotropic (RAS), meshes them with
+(PIR) and at 1.5 mm isotropic (RAS) (``--cases sweep``: other spacings, thick axes,
+orientations, spine regions and curvatures, :data:`SWEEP`), meshes them with
 :func:`spineflow.meshing.surfaces.structure_surfaces`, runs each method of :data:`METHODS`
 and scores every vertebra with :func:`spineflow.testing.fidelity.score_surface` (symmetric
 point-to-surface distance on the endplate region, on sharp rims and ridges and
@@ -40,7 +41,42 @@ Meshes = dict[str, SurfaceMesh]
 CASES = {
     "1x1x3.3mm PIR": {"spacing_mm": (1.0, 1.0, 3.3), "orientation": "PIR", "seed": 1},
     "1.5mm iso RAS": {"spacing_mm": (1.5, 1.5, 1.5), "orientation": "RAS", "seed": 2},
+    # The sweep (``--cases sweep``): spacings, thick axes, orientations, seeds and spine
+    # regions and curvatures the two cases above do not have. "levels" overrides --levels;
+    # the other keys go to make_spine_phantom.
+    "0.8x0.8x4mm ASL": {"spacing_mm": (0.8, 0.8, 4.0), "orientation": "ASL", "seed": 3},
+    "0.5x0.5x3mm LPS": {"spacing_mm": (0.5, 0.5, 3.0), "orientation": "LPS", "seed": 4},
+    "0.7x0.7x3mm RAS axial": {"spacing_mm": (0.7, 0.7, 3.0), "orientation": "RAS", "seed": 5},
+    "1x3x1mm LAI coronal": {"spacing_mm": (1.0, 3.0, 1.0), "orientation": "LAI", "seed": 6},
+    "1.2mm iso LIP": {"spacing_mm": (1.2, 1.2, 1.2), "orientation": "LIP", "seed": 7},
+    "1x1x3.3mm PIR thoracic": {
+        "spacing_mm": (1.0, 1.0, 3.3),
+        "orientation": "PIR",
+        "seed": 8,
+        "levels": (14, 15, 16, 17, 18),
+    },
+    "1x1x3.3mm PIR bent": {
+        "spacing_mm": (1.0, 1.0, 3.3),
+        "orientation": "PIR",
+        "seed": 10,
+        "lordosis_deg": 7.0,
+        "coronal_tilt_deg": 15.0,
+    },
+    "0.7x0.7x3mm RAS axial bent": {
+        "spacing_mm": (0.7, 0.7, 3.0),
+        "orientation": "RAS",
+        "seed": 11,
+        "lordosis_deg": 7.0,
+        "coronal_tilt_deg": 15.0,
+    },
+    "0.8mm iso RPS cervical": {
+        "spacing_mm": (0.8, 0.8, 0.8),
+        "orientation": "RPS",
+        "seed": 9,
+        "levels": (3, 4, 5, 6, 7),
+    },
 }
+SWEEP = tuple(list(CASES)[2:])
 
 METRICS = (
     "endplate_mean",
@@ -277,6 +313,7 @@ METHODS: dict[str, Callable[[Meshes, LabelMap], Meshes]] = {
     "slicer": slicer,
     "paper": _preset("paper"),
     "default_no_relax": _preset("default", {"relax_iterations": 0}),
+    "default_patch_mm": _preset("default", {"patch_data_units": "mm"}),
     "default": _preset("default"),
     "fe": _fe(),
     "fe_smoothed_triangles": _fe({"element_size_mm": None}),
@@ -290,6 +327,8 @@ def run_case(
     case: str, spec: dict, methods: dict, rows: list[dict], levels, osteophyte_mm: float = 0.0
 ) -> None:
     started = time.perf_counter()
+    spec = dict(spec)
+    levels = spec.pop("levels", levels)
     phantom = make_spine_phantom(levels=levels, osteophyte_mm=osteophyte_mm, **spec)
     case_name = case
     case = f"{case} s{spec['seed']}"
@@ -376,7 +415,12 @@ def main(argv: list[str] | None = None) -> int:
         "--methods", default=",".join(METHODS), help="comma-separated subset of: " + ", ".join(METHODS)
     )
     parser.add_argument(
-        "--cases", default=",".join(CASES), help="comma-separated subset of: " + ", ".join(CASES)
+        "--cases",
+        default=",".join(list(CASES)[:2]),
+        help="comma-separated subset of: "
+        + ", ".join(CASES)
+        + "; 'sweep' stands for the last "
+        + str(len(SWEEP)),
     )
     parser.add_argument("--levels", default="20,21,22,23,24", help="vertebra labels of the phantom")
     parser.add_argument(
@@ -408,7 +452,8 @@ def main(argv: list[str] | None = None) -> int:
     methods = {name: METHODS[name] for name in args.methods.split(",")}
     levels = tuple(int(x) for x in args.levels.split(","))
     rows: list[dict] = []
-    for case in args.cases.split(","):
+    cases = [name for case in args.cases.split(",") for name in (SWEEP if case == "sweep" else (case,))]
+    for case in cases:
         for extra in range(args.seeds):
             spec = dict(CASES[case], seed=CASES[case]["seed"] + 10 * extra)
             run_case(case, spec, methods, rows, levels, args.osteophyte_mm)

@@ -90,6 +90,10 @@ smoothing:
       bound_voxels: 0.5
       rim_weight: 1.0
       data_weight: 0.003
+      # on the disc-facing patch the pull toward raw counts moves along the patch axis in
+      # voxels of the finest spacing ('mm': as on the walls): thick axial slices otherwise
+      # keep the endplate terraced (benchmarks/fidelity.py --cases sweep)
+      patch_data_units: voxel
       fairing_passes: 2
       volume_tolerance: 0.01
       # the first pass fairs the disc-facing patch along the normals of a Taubin copy

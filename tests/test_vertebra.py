@@ -216,3 +216,33 @@ def test_raw_mesh_read_back_from_ply_smooths_identically(sample, tmp_path):
     from_file, _ = smooth_vertebra(again, 6, [scenes[105], scenes[106]], params, label_map.affine)
     in_memory, _ = run(sample, 6, "default")
     assert np.array_equal(from_file.vertices, in_memory.vertices)
+
+
+def test_default_levels_the_endplate_steps_of_thick_axial_slices():
+    """Axial 3 mm slices cut across the endplates: the default preset measures each endplate
+    move along the patch axis in voxels (``patch_data_units: voxel``), so the stair steps
+    level instead of staying terraced. Against the phantom's true surface its endplate error
+    beats the paper's preset and the same fairing with the pull measured in mm (measured:
+    raw 0.690, paper 0.525, mm 0.438, voxel 0.336 mm)."""
+    from spineflow.testing.fidelity import score_surface
+    from spineflow.testing.phantom import make_spine_phantom
+
+    phantom = make_spine_phantom(levels=(23, 24), spacing_mm=(1.0, 1.0, 3.0), orientation="RAS", seed=3)
+    label_map = phantom.label_map()
+    raw, _ = structure_surfaces(label_map)
+    truth = phantom.truth_mesh("vertebra-23")
+    discs = [raw["disc-123"]]
+    error_mm = {}
+    for name, preset, section in (
+        ("paper", "paper", None),
+        ("mm", "default", {"presets": {"default": {"patch_data_units": "mm"}}}),
+        ("voxel", "default", None),
+    ):
+        config = None if section is None else deep_merge(default_config(), {"smoothing": section})
+        params = resolve_vertebra_params(config, 23, preset)
+        mesh, record = smooth_vertebra(raw["vertebra-23"], 23, discs, params, label_map.affine)
+        error_mm[name] = score_surface(mesh, truth)["endplate_mean"]
+    assert record["passes"][0]["patch_data_units"] == "voxel"
+    assert error_mm["voxel"] < 0.75 * error_mm["paper"], error_mm
+    assert error_mm["voxel"] < 0.85 * error_mm["mm"], error_mm
+    assert error_mm["voxel"] < 0.4, error_mm

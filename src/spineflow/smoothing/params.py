@@ -38,6 +38,8 @@ from ..levels import contact_threshold_mm, level_table_schema, level_value
 METHODS = ("selective_laplace", "bounded_fairing", "hc_laplace")
 MAX_ITERATIONS = 10000  # upper bound of every iteration / pass count
 ORDERS = ("taubin_first", "endplate_first")
+# units of the disc-facing patch's pull toward raw along the patch axis (bounded_fairing)
+PATCH_DATA_UNITS = ("mm", "voxel")
 # methods that select the endplate contact vertices (the table is config's contact_threshold_mm)
 CONTACT_METHODS = ("selective_laplace", "bounded_fairing")
 
@@ -57,6 +59,12 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
         "data_weight": (
             "nonnegative",
             "weight of staying near the raw position (keeps the curvature the voxels show)",
+        ),
+        "patch_data_units": (
+            "patch_data_units",
+            "'voxel': the disc-facing patch's pull toward raw counts moves along the patch axis in"
+            " fractions of the finest voxel spacing (thick slices across the endplate level their"
+            " steps); 'mm': in mm, as everywhere else",
         ),
         "fairing_passes": (
             "positive_count",
@@ -139,6 +147,8 @@ class VertebraParams:
     bound_voxels : ``bounded_fairing``: largest move along a vertex's voxel edge, voxels.
     rim_weight : ``bounded_fairing``: weight of the rim-line fairing rows.
     data_weight : ``bounded_fairing``: weight of the distance to the raw position.
+    patch_data_units : ``bounded_fairing``: 'voxel' or 'mm', see
+        :func:`spineflow.smoothing.vertebra.patch_data_weights`.
     fairing_passes : ``bounded_fairing``: solves, normals re-estimated between them.
     volume_tolerance : ``bounded_fairing``: largest wall volume change, fraction of raw.
     normals_taubin_lambda, normals_taubin_mu, normals_taubin_iterations : ``bounded_fairing``:
@@ -166,6 +176,7 @@ class VertebraParams:
     bound_voxels: float | None = None
     rim_weight: float | None = None
     data_weight: float | None = None
+    patch_data_units: str | None = None
     fairing_passes: int | None = None
     volume_tolerance: float | None = None
     normals_taubin_lambda: float | None = None
@@ -199,6 +210,10 @@ def _check(kind: str, value: Any, where: str) -> Any:
     if kind == "order":
         if value not in ORDERS:
             raise ValueError(f"{where}: order must be one of {', '.join(ORDERS)}, got {value!r}")
+        return value
+    if kind == "patch_data_units":
+        if value not in PATCH_DATA_UNITS:
+            raise ValueError(f"{where}: must be one of {', '.join(PATCH_DATA_UNITS)}, got {value!r}")
         return value
     if kind in ("count", "positive_count"):
         low = 1 if kind == "positive_count" else 0
@@ -341,6 +356,7 @@ def _value_schema(kind: str) -> dict[str, Any]:
     scalar: dict[str, Any] = {
         "method": {"enum": list(METHODS)},
         "order": {"enum": list(ORDERS)},
+        "patch_data_units": {"enum": list(PATCH_DATA_UNITS)},
         "count": {"type": "integer", "minimum": 0, "maximum": MAX_ITERATIONS},
         "positive_count": {"type": "integer", "minimum": 1, "maximum": MAX_ITERATIONS},
         "positive": {"type": "number", "exclusiveMinimum": 0},
@@ -350,7 +366,7 @@ def _value_schema(kind: str) -> dict[str, Any]:
         "negative": {"type": "number", "exclusiveMaximum": 0},
         "angle": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
     }[kind]
-    if kind in ("method", "order"):
+    if kind in ("method", "order", "patch_data_units"):
         return scalar
     return {"oneOf": [scalar, level_table_schema(scalar)]}
 

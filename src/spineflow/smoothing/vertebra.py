@@ -109,6 +109,44 @@ def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
     return steps[np.minimum(np.asarray(edge_axis, dtype=np.int64), 3)]
 
 
+def patch_data_weights(
+    data_weight: float, directions: np.ndarray, affine: np.ndarray, normals: np.ndarray, patch: np.ndarray
+) -> np.ndarray:
+    """(n,) weight of each vertex's pull toward its raw position, with the disc-facing
+    patch's pull measured in voxels along the patch axis.
+
+    The fairing energy weighs a move ``t_i d_i`` along a marching-cubes edge in mm^2, so an
+    edge of a thick slice (``|d_i|`` mm long) holds its vertex at the stair step's midpoint
+    ``(|d_i| / h)^2`` times harder, per fraction of its edge, than an edge of the finest
+    spacing ``h`` does. Where the thick axis crosses the endplate (axial slices), the patch
+    then stays terraced. On the patch the weight is ``data_weight (1 - (1 - (h / |d_i|)^2)
+    c_i^2)``, ``c_i`` the cosine between the edge and the patch axis (the principal
+    direction of the patch ``normals``): an edge along the axis is held per voxel fraction
+    like a finest-spacing edge, an edge across it (thick slices beside the endplate, as in
+    sagittal MRI) as before. Elsewhere, and on cubic voxels everywhere, ``data_weight``.
+
+    Parameters
+    ----------
+    data_weight : the fairing's ``alpha`` (dimensionless: mm^2 of data term per mm^2 moved).
+    directions : (n, 3) one voxel step along each vertex's edge, world mm (zero rows: no edge).
+    affine : (4, 4) voxel index -> world mm of the label map.
+    normals : (n, 3) unit normals; rows of ``patch`` used.
+    patch : (n,) bool, the disc-facing patch.
+    """
+    weights = np.full(len(directions), float(data_weight))
+    if not patch.any():
+        return weights
+    finest_mm = float(np.linalg.norm(np.asarray(affine, dtype=np.float64)[:3, :3], axis=0).min())
+    length_mm = np.linalg.norm(directions, axis=1)
+    on_patch = patch & (length_mm > 0)
+    patch_normals = normals[patch]
+    axis = np.linalg.eigh(patch_normals.T @ patch_normals)[1][:, -1]
+    cosine = directions[on_patch] @ axis / length_mm[on_patch]
+    held = (finest_mm / length_mm[on_patch]) ** 2
+    weights[on_patch] *= 1.0 - (1.0 - held) * cosine**2
+    return weights
+
+
 def conventional_vertebra(raw: SurfaceMesh, iterations: int) -> SurfaceMesh:
     """The paper's conventional baseline: HC Laplace (as MeshLab) ``iterations`` times.
 
@@ -366,7 +404,11 @@ def _bounded_fairing(
             directions,
             average,
             params.bound_voxels,
-            data_weight=params.data_weight,
+            data_weight=(
+                patch_data_weights(params.data_weight, directions, affine, normals, contact)
+                if params.patch_data_units == "voxel"
+                else params.data_weight
+            ),
             row_weights=weights,
             movable=on_edge,
             normals=normals,
@@ -403,6 +445,7 @@ def _bounded_fairing(
             "wall_volume_clamped": bool(abs(change) >= limit * (1 - 1e-6)),
             "rim_weight": params.rim_weight,
             "data_weight": params.data_weight,
+            "patch_data_units": params.patch_data_units,
         }
     )
     return vertices
