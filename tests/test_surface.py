@@ -96,9 +96,14 @@ def test_fragments_dropped_and_small_structures_skipped():
 
 def _slow_surface(mask, affine, offset, outside_labels):
     """The marching cubes of one padded crop as first written: skimage's degenerate-face
-    pass, and the most common outside label of all 8 corners of every vertex."""
+    pass, and the most common outside label of all 8 corners of every vertex; where level
+    0.5 leaves edges not in two faces, level 0.499 snapped to the half-voxel grid."""
     padded = np.pad(mask.astype(np.float32), 1)
     vertices, faces, _, _ = measure.marching_cubes(padded, level=0.5, allow_degenerate=False)
+    if edge_counts(faces)[:2] != (0, 0):
+        vertices, faces, _, _ = measure.marching_cubes(padded, level=0.499, allow_degenerate=False)
+        close = np.abs(2 * vertices.astype(np.float64) - np.round(2 * vertices)) < 0.01
+        vertices = np.where(close, np.round(2 * vertices) / 2, vertices)
     vertices = vertices.astype(np.float64) - 1.0
     faces = faces[:, ::-1]
     fractional = np.abs(vertices - np.round(vertices)) > 0.25
@@ -145,6 +150,7 @@ def test_structure_surfaces_equal_the_slow_formula(mirrored):
         world, faces, outside_label, edge_axis = _slow_surface(
             mask, affine, np.array([s.start for s in crop]), np.where(labels[crop] == label, 0, labels[crop])
         )
+        assert edge_counts(mesh.faces) == (0, 0, 0), name
         assert np.array_equal(mesh.vertices, world), name
         assert np.array_equal(mesh.faces, faces), name
         assert np.array_equal(mesh.vertex_data["outside_label"], outside_label), name
@@ -167,3 +173,32 @@ def test_fill_holes_and_fragments_equal_scipy():
         assert record.kept_voxels == expected.sum()
         assert record.dropped_voxels == mask.sum() - np.isin(components, keep).sum()
         assert record.dropped_components == count - len(keep)
+
+
+def test_tied_ambiguity_tests_still_give_a_manifold_surface():
+    """Four voxels that meet only across face diagonals (from C5 of a 0.9 x 0.9 x 3 mm
+    phantom): every ambiguity test of a 0/1 volume at level 0.5 ties, skimage resolves a
+    shared face differently in its two cubes and leaves edges of four faces; the window is
+    then meshed just below 0.5 and snapped back to the edge midpoints."""
+    from skimage import measure as skimage_measure
+
+    from spineflow.meshing.surfaces import TIE_FREE_LEVEL
+
+    labels = np.zeros((5, 5, 5), np.int16)
+    for index in [(2, 2, 1), (2, 2, 3), (2, 3, 2), (3, 2, 2)]:
+        labels[index] = 5
+    affine = np.diag([0.9, 0.9, 3.0, 1.0])
+    affine[:3, 3] = [10.0, -20.0, 30.0]
+    params = MeshingParams(min_fragment_fraction=0.0, min_structure_voxels=1, fill_cavities=False)
+    meshes, records = structure_surfaces(LabelMap(labels, affine, "spineps"), params)
+    mesh = meshes["vertebra-5"]
+    assert edge_counts(mesh.faces) == (0, 0, 0)
+    assert signed_volume(mesh.vertices, mesh.faces) > 0
+    index = np.round(2 * (mesh.vertices - affine[:3, 3]) / np.diag(affine)[:3]) / 2
+    assert np.array_equal(mesh.vertices, index @ affine[:3, :3].T + affine[:3, 3])  # exact midpoints
+    assert np.all(np.sum(index != np.round(index), axis=1) == 1)  # each on one voxel edge
+    _, plain_faces, _, _ = skimage_measure.marching_cubes(
+        np.pad((labels == 5).astype(np.float32), 1), level=0.5, method="lewiner"
+    )
+    if edge_counts(plain_faces)[1]:  # the tie this guards against (skimage 0.26)
+        assert any(f"level {TIE_FREE_LEVEL}" in note for note in records["vertebra-5"].notes)

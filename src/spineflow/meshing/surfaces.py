@@ -25,6 +25,13 @@ from ..io.ply import SurfaceMesh
 
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 CUBE_CENTRE = 3  # edge_axis of a vertex Lewiner's marching cubes adds inside a cube
+# Every face test of a 0/1 volume at level 0.5 ties (a c - b d = 0.25 - 0.25), and skimage's
+# Lewiner now and then resolves a face that two cubes share differently in each, leaving edges
+# of four faces (C5 of a 0.9 x 0.9 x 3 mm phantom). Such a window is meshed again just below
+# 0.5, where every test decides, the same way from both cubes, for joining inside voxels that
+# meet across a face diagonal (as the tie does nearly everywhere); its vertices are then
+# snapped back to the exact edge midpoints.
+TIE_FREE_LEVEL = 0.5 - 1e-3
 
 
 @dataclass(frozen=True)
@@ -168,6 +175,7 @@ def _window_surface(
     affine: np.ndarray,
     origin: np.ndarray,
     own_label: int | None = None,
+    notes: list[str] | None = None,
 ) -> SurfaceMesh:
     """Marching-cubes surface of a 0/1 window whose outer voxel layer is all 0.
 
@@ -179,16 +187,13 @@ def _window_surface(
     origin : (3,) int, full-image index of ``volume[0, 0, 0]`` (may be -1).
     own_label : the structure's label, background where ``around`` holds it outside
         (its dropped fragments).
+    notes : where to say that the window had to be meshed again (see :data:`TIE_FREE_LEVEL`).
 
     Returns
     -------
     SurfaceMesh as :func:`mask_surface` describes it.
     """
-    # On a 0/1 volume at level 0.5 every vertex is the midpoint of a voxel edge or the
-    # centre of a cube, one per edge or cube, so no face is degenerate: skimage's
-    # allow_degenerate=False pass (once over every face) would return the same arrays.
-    vertices, faces, _, _ = measure.marching_cubes(volume, level=0.5, allow_degenerate=True, method="lewiner")
-    vertices = vertices.astype(np.float64)  # window index; midpoints and centres are exact
+    vertices, faces = _binary_marching_cubes(volume, notes)
     fractional = np.abs(vertices - np.round(vertices)) > 0.25
     on_edge = fractional[:, 0].astype(np.uint8) + fractional[:, 1] + fractional[:, 2] == 1
     edge_axis = np.where(
@@ -225,6 +230,60 @@ def _window_surface(
     return SurfaceMesh(
         vertices_world, faces.astype(np.int64), {"outside_label": outside_label, "edge_axis": edge_axis}
     )
+
+
+def _binary_marching_cubes(
+    volume: np.ndarray, notes: list[str] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lewiner's marching cubes of a 0/1 ``volume``: vertices (n, 3) float64 in window index
+    units, faces (m, 3), every edge in exactly two faces (see :data:`TIE_FREE_LEVEL`).
+
+    On a 0/1 volume at level 0.5 every vertex is the midpoint of a voxel edge or the centre
+    of a cube, one per edge or cube, so no face is degenerate: skimage's
+    ``allow_degenerate=False`` pass (once over every face) would return the same arrays.
+    """
+    vertices, faces, _, _ = measure.marching_cubes(volume, level=0.5, allow_degenerate=True, method="lewiner")
+    if _every_edge_twice(faces):
+        return vertices.astype(np.float64), faces  # midpoints and centres are exact
+    lost = _edges_not_twice(faces)
+    vertices, faces, _, _ = measure.marching_cubes(
+        volume, level=TIE_FREE_LEVEL, allow_degenerate=True, method="lewiner"
+    )
+    doubled = 2.0 * vertices.astype(np.float64)
+    nearest = np.round(doubled)
+    vertices = np.where(np.abs(doubled - nearest) < 0.01, nearest / 2.0, doubled / 2.0)
+    if notes is not None:
+        notes.append(
+            f"marching cubes at level 0.5 left {lost} edges not in exactly two faces (tied "
+            f"ambiguity tests); meshed at level {TIE_FREE_LEVEL} instead, "
+            f"{_edges_not_twice(faces)} left"
+        )
+    return vertices, faces
+
+
+def _sorted_edge_keys(faces: np.ndarray) -> np.ndarray:
+    """(3m,) sorted int64 keys of the faces' undirected edges, one per face side (as
+    ``geometry.topology.face_edge_keys``, which would bring scipy.sparse into the mesh job)."""
+    faces = np.asarray(faces, dtype=np.int64)
+    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    keys = np.minimum(start, end) * (int(faces.max(initial=0)) + 1) + np.maximum(start, end)
+    keys.sort()
+    return keys
+
+
+def _every_edge_twice(faces: np.ndarray) -> bool:
+    """Is every undirected edge of ``faces`` (m, 3) in exactly two of them?"""
+    keys = _sorted_edge_keys(faces)
+    if len(keys) % 2:
+        return False
+    pairs = keys.reshape(-1, 2)
+    return bool(np.all(pairs[:, 0] == pairs[:, 1]) and np.all(pairs[1:, 0] != pairs[:-1, 1]))
+
+
+def _edges_not_twice(faces: np.ndarray) -> int:
+    """How many undirected edges of ``faces`` (m, 3) are in fewer or more than two faces."""
+    _, counts = np.unique(_sorted_edge_keys(faces), return_counts=True)
+    return int(np.count_nonzero(counts != 2))
 
 
 def _most_common_per_row(values: np.ndarray) -> np.ndarray:
@@ -285,5 +344,5 @@ def structure_surfaces(
         crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n)) for s, n in zip(region, labels.shape))
         around[tuple(slice(c.start - o, c.stop - o) for c, o in zip(crop, origin))] = labels[crop]
         np.copyto(around[1:-1, 1:-1, 1:-1], -1, where=mask)
-        meshes[name] = _window_surface(volume, around, label_map.affine, origin, label)
+        meshes[name] = _window_surface(volume, around, label_map.affine, origin, label, record.notes)
     return meshes, records
