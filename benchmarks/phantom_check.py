@@ -22,6 +22,33 @@ import time
 from pathlib import Path
 
 
+def ragged_borders(path: Path, fraction: float, seed: int) -> None:
+    """Give ``fraction`` of the voxels of the label map at ``path`` that have a face neighbour
+    of another label that neighbour's label (one random face direction per voxel; rewritten
+    in place, same affine and data type)."""
+    import nibabel as nib
+    import numpy as np
+
+    image = nib.load(path)
+    labels = np.asarray(image.dataobj)
+    rng = np.random.default_rng(seed)
+    padded = np.pad(labels, 1, mode="edge")
+    centre = (slice(1, -1),) * 3
+    neighbours = []
+    for axis in range(3):
+        for step in (-1, 1):
+            window = list(centre)
+            window[axis] = slice(1 + step, padded.shape[axis] - 1 + step)
+            neighbours.append(padded[tuple(window)])
+    neighbours = np.stack(neighbours)
+    on_border = (neighbours != labels).any(axis=0)
+    direction = rng.integers(0, 6, size=labels.shape)
+    chosen = np.take_along_axis(neighbours, direction[None], axis=0)[0]
+    change = on_border & (rng.random(labels.shape) < fraction) & (chosen != labels)
+    noisy = np.where(change, chosen, labels).astype(labels.dtype)
+    nib.save(nib.Nifti1Image(noisy, image.affine, image.header), path)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--levels", default="20-24", help="first-last vertebra label, e.g. 3-24 (C3-L5)")
@@ -33,6 +60,13 @@ def main() -> None:
     parser.add_argument("--osteophyte-mm", type=float, default=0.0, help="rim osteophyte height, mm")
     parser.add_argument("--lordosis-deg", type=float, default=3.5, help="sagittal bend per level, degrees")
     parser.add_argument("--coronal-tilt-deg", type=float, default=8.0, help="coronal tilt, degrees")
+    parser.add_argument(
+        "--boundary-noise",
+        type=float,
+        default=0.0,
+        help="fraction of the voxels on a label boundary that take a random face neighbour's "
+        "label, as a segmentation network's ragged borders (0: none)",
+    )
     args = parser.parse_args()
 
     import pandas as pd
@@ -57,6 +91,8 @@ def main() -> None:
         osteophyte_mm=args.osteophyte_mm,
     )
     phantom.save(args.out / "src", truth=False)
+    if args.boundary_noise > 0:
+        ragged_borders(args.out / "src" / "labels.nii.gz", args.boundary_noise, args.seed)
     config = workflow_config({"samples": "unused.tsv"}, Path(spineflow.__file__).resolve().parents[2])
     name, out = "phantom", args.out
     started = time.perf_counter()
@@ -74,7 +110,7 @@ def main() -> None:
         "phantom": (
             f"levels {args.levels}, {args.spacing} mm, {args.orientation}, seed {args.seed}, "
             f"osteophyte {args.osteophyte_mm} mm, lordosis {args.lordosis_deg} deg, "
-            f"coronal tilt {args.coronal_tilt_deg} deg"
+            f"coronal tilt {args.coronal_tilt_deg} deg, boundary noise {args.boundary_noise}"
         ),
         "structures": int(len(smoothed)),
         "flags": {k: int(v) for k, v in smoothed.flag.value_counts().items()},

@@ -142,13 +142,24 @@ def test_structure_surfaces_equal_the_slow_formula(mirrored):
     )
     assert any(record.touches_field_of_view for record in records.values())
     assert len(meshes) == 4
+    # the label map the cleaned masks make: dropped fragments background, cavities filled
+    # by the structure that encloses them (taking them from any other)
+    consistent = labels.copy()
+    cleaned = {}
+    for label in (20, 21, 22, 120):
+        region = ndimage.find_objects((labels == label).astype(np.uint8))[0]
+        cleaned[label] = (region, clean_mask(labels[region] == label, 0.05, True)[0])
+        consistent[region][(labels[region] == label) & ~cleaned[label][1]] = 0
+    for label, (region, mask) in cleaned.items():
+        consistent[region][mask] = label
+    assert any(note.endswith("(filled as its cavity)") for r in records.values() for note in r.notes)
     for name, mesh in meshes.items():
         label = int(name.split("-")[1])
-        region = ndimage.find_objects((labels == label).astype(np.uint8))[0]
+        region = cleaned[label][0]
         crop = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n)) for s, n in zip(region, labels.shape))
-        mask, _ = clean_mask(labels[crop] == label, 0.05, True)
+        mask = consistent[crop] == label
         world, faces, outside_label, edge_axis = _slow_surface(
-            mask, affine, np.array([s.start for s in crop]), np.where(labels[crop] == label, 0, labels[crop])
+            mask, affine, np.array([s.start for s in crop]), np.where(mask, 0, consistent[crop])
         )
         assert edge_counts(mesh.faces) == (0, 0, 0), name
         assert np.array_equal(mesh.vertices, world), name
@@ -202,3 +213,32 @@ def test_tied_ambiguity_tests_still_give_a_manifold_surface():
     )
     if edge_counts(plain_faces)[1]:  # the tie this guards against (skimage 0.26)
         assert any(f"level {TIE_FREE_LEVEL}" in note for note in records["vertebra-5"].notes)
+
+
+def test_neighbours_see_the_cleaned_masks():
+    """A disc voxel enclosed by its vertebra (joined to the disc only across a corner) is
+    filled as the vertebra's cavity and leaves the disc; a vertebra fragment dropped beside
+    the disc is background to it. Either way every disc vertex facing the vertebra has a
+    bit-identical vertebra vertex (before: 6 disc vertices round the enclosed voxel faced
+    vertebra-20 without one, and the disc's smoothing pinned them on its surface)."""
+    from spineflow.geometry.coincidence import exact_matches
+
+    labels = np.zeros((12, 12, 16), np.int16)
+    labels[2:10, 2:10, 2:8] = 20
+    labels[2:10, 2:10, 8:12] = 120
+    labels[7, 7, 7] = 120  # a disc voxel in the vertebra's top layer, face-joined to the disc
+    labels[6, 6, 6] = 120  # enclosed by the vertebra, corner-joined to the voxel above
+    labels[1, 5, 9] = 20  # a one-voxel vertebra fragment against the disc's side
+    affine = np.diag([0.8, 0.8, 3.0, 1.0])
+    params = MeshingParams(min_fragment_fraction=0.05, min_structure_voxels=1, fill_cavities=True)
+    meshes, records = structure_surfaces(LabelMap(labels, affine, "spineps"), params)
+    assert records["vertebra-20"].dropped_voxels == 1
+    assert records["vertebra-20"].filled_cavity_voxels == 1
+    assert any("given to it" in note for note in records["disc-120"].notes)
+    assert records["disc-120"].kept_voxels == 8 * 8 * 4 + 1
+    disc, vertebra = meshes["disc-120"], meshes["vertebra-20"]
+    facing = np.flatnonzero(disc.vertex_data["outside_label"] == 20)
+    assert len(facing) > 60
+    assert np.all(exact_matches(disc.vertices[facing], vertebra.vertices) >= 0)
+    for mesh in meshes.values():
+        assert edge_counts(mesh.faces) == (0, 0, 0)

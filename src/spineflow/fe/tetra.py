@@ -99,7 +99,7 @@ def tetrahedralise_structure(
     if len(tets) == 0:
         raise AssemblyError(f"{name}: TetGen produced no tetrahedra")
     if len(nodes) < len(vertices) or not np.array_equal(nodes[: len(vertices)], vertices):
-        raise AssemblyError(f"{name}: TetGen moved or dropped surface vertices")
+        raise TetGenRejected(name, f"{name}: TetGen moved or dropped surface vertices")
     tets = tets[:, :4]
     flip = signed_volumes(nodes, tets) < 0
     tets[flip] = tets[flip][:, [0, 2, 1, 3]]

@@ -138,6 +138,53 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return inside[background] if inside[1:].any() else mask
 
 
+def _consistent_labels(
+    labels: np.ndarray,
+    regions: list[tuple[slice, ...] | None],
+    masks: dict[int, np.ndarray],
+    records: dict[str, FragmentRecord],
+) -> np.ndarray:
+    """The label map as the cleaned masks have it, for every structure's neighbours to see.
+
+    Each structure's dropped fragments become background and its filled cavities its own,
+    so a neighbour's vertices never face voxels that no mesh encloses (a dropped fragment)
+    or that another mesh also encloses (a lone disc voxel inside a vertebra, filled as the
+    vertebra's cavity); a voxel so given to another structure leaves its own structure's
+    mask (``masks`` and ``records`` are updated in place). ``labels`` itself when no mask
+    changed.
+    """
+    changed = [
+        label
+        for label, mask in masks.items()
+        if records[structure_name(label)].dropped_voxels
+        or records[structure_name(label)].filled_cavity_voxels
+    ]
+    if not changed:
+        return labels
+    consistent = labels.copy()
+    for label in changed:
+        region = regions[label - 1]
+        view = consistent[region]
+        view[(labels[region] == label) & ~masks[label]] = 0
+    for label in changed:
+        region = regions[label - 1]
+        consistent[region][masks[label]] = label
+    for label, mask in masks.items():
+        region = regions[label - 1]
+        given = mask & (consistent[region] != label)
+        lost = int(np.count_nonzero(given))
+        if lost:
+            masks[label] = mask & ~given
+            record = records[structure_name(label)]
+            record.kept_voxels -= lost
+            owners = sorted({int(x) for x in np.unique(consistent[region][given])})
+            record.notes.append(
+                f"{lost} voxel(s) enclosed by {', '.join(structure_name(x) for x in owners)} "
+                "given to it (filled as its cavity)"
+            )
+    return consistent
+
+
 def mask_surface(
     mask: np.ndarray,
     affine: np.ndarray,
@@ -316,15 +363,22 @@ def structure_surfaces(
     labels = label_map.labels
     regions = label_map.regions()
     present = {index + 1 for index, region in enumerate(regions) if region is not None}
-    meshes: dict[str, SurfaceMesh] = {}
     records: dict[str, FragmentRecord] = {}
+    masks: dict[int, np.ndarray] = {}
     for label in ordered_structures(present):
         region = regions[label - 1]
         # the bounding box's own fragments and cavities are those of a box one voxel larger
-        mask, record = clean_mask(labels[region] == label, params.min_fragment_fraction, params.fill_cavities)
+        masks[label], record = clean_mask(
+            labels[region] == label, params.min_fragment_fraction, params.fill_cavities
+        )
         record.touches_field_of_view = any(s.start == 0 or s.stop == n for s, n in zip(region, labels.shape))
+        records[structure_name(label)] = record
+    labels = _consistent_labels(labels, regions, masks, records)
+    meshes: dict[str, SurfaceMesh] = {}
+    for label, mask in masks.items():
+        region = regions[label - 1]
         name = structure_name(label)
-        records[name] = record
+        record = records[name]
         if record.kept_voxels < params.min_structure_voxels:
             record.notes.append(
                 f"not meshed: {record.kept_voxels} voxels < "
