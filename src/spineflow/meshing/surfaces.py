@@ -155,13 +155,12 @@ def _consistent_labels(
     """
     changed = [
         label
-        for label, mask in masks.items()
-        if records[structure_name(label)].dropped_voxels
-        or records[structure_name(label)].filled_cavity_voxels
+        for label, record in ((label, records[structure_name(label)]) for label in masks)
+        if record.dropped_voxels or record.filled_cavity_voxels
     ]
     if not changed:
         return labels
-    consistent = labels.copy()
+    consistent = labels.copy(order="K")  # NIfTI volumes arrive Fortran-ordered: keep it
     for label in changed:
         region = regions[label - 1]
         view = consistent[region]
