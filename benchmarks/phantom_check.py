@@ -22,30 +22,16 @@ import time
 from pathlib import Path
 
 
-def ragged_borders(path: Path, fraction: float, seed: int) -> None:
-    """Give ``fraction`` of the voxels of the label map at ``path`` that have a face neighbour
-    of another label that neighbour's label (one random face direction per voxel; rewritten
-    in place, same affine and data type)."""
+def ragged_borders_in_place(path: Path, fraction: float, seed: int) -> None:
+    """:func:`spineflow.testing.phantom.ragged_borders` on the label map at ``path``
+    (rewritten in place, same affine and data type)."""
     import nibabel as nib
     import numpy as np
 
+    from spineflow.testing.phantom import ragged_borders
+
     image = nib.load(path)
-    labels = np.asarray(image.dataobj)
-    rng = np.random.default_rng(seed)
-    padded = np.pad(labels, 1, mode="edge")
-    centre = (slice(1, -1),) * 3
-    neighbours = []
-    for axis in range(3):
-        for step in (-1, 1):
-            window = list(centre)
-            window[axis] = slice(1 + step, padded.shape[axis] - 1 + step)
-            neighbours.append(padded[tuple(window)])
-    neighbours = np.stack(neighbours)
-    on_border = (neighbours != labels).any(axis=0)
-    direction = rng.integers(0, 6, size=labels.shape)
-    chosen = np.take_along_axis(neighbours, direction[None], axis=0)[0]
-    change = on_border & (rng.random(labels.shape) < fraction) & (chosen != labels)
-    noisy = np.where(change, chosen, labels).astype(labels.dtype)
+    noisy = ragged_borders(np.asarray(image.dataobj), fraction, seed)
     nib.save(nib.Nifti1Image(noisy, image.affine, image.header), path)
 
 
@@ -92,7 +78,7 @@ def main() -> None:
     )
     phantom.save(args.out / "src", truth=False)
     if args.boundary_noise > 0:
-        ragged_borders(args.out / "src" / "labels.nii.gz", args.boundary_noise, args.seed)
+        ragged_borders_in_place(args.out / "src" / "labels.nii.gz", args.boundary_noise, args.seed)
     config = workflow_config({"samples": "unused.tsv"}, Path(spineflow.__file__).resolve().parents[2])
     name, out = "phantom", args.out
     started = time.perf_counter()

@@ -242,3 +242,26 @@ def test_neighbours_see_the_cleaned_masks():
     assert np.all(exact_matches(disc.vertices[facing], vertebra.vertices) >= 0)
     for mesh in meshes.values():
         assert edge_counts(mesh.faces) == (0, 0, 0)
+
+
+@pytest.mark.parametrize("seed", [61, 62, 63])
+def test_ragged_borders_leave_no_edge_vertex_without_its_partner(seed):
+    """A tenth of the border voxels of a 1 mm phantom take a random face neighbour's label
+    (``ragged_borders``): every disc vertex on a voxel edge facing a vertebra is also a
+    vertex of that vertebra (only cube-centre vertices of ambiguous cubes may lack one)."""
+    from spineflow.geometry.coincidence import exact_matches
+    from spineflow.testing.phantom import make_spine_phantom, ragged_borders
+
+    phantom = make_spine_phantom(levels=(22, 23, 24), spacing_mm=(1.0,) * 3, orientation="RAS", seed=seed)
+    clean = phantom.label_map()
+    noisy = ragged_borders(clean.labels, 0.1, seed)
+    assert 0.0005 < np.mean(noisy != clean.labels) < 0.01
+    meshes, records = structure_surfaces(LabelMap(noisy, clean.affine, "spineps"))
+    assert any("given to it" in note for record in records.values() for note in record.notes)
+    for disc_label in (122, 123):
+        disc = meshes[f"disc-{disc_label}"]
+        for vertebra_label in (disc_label - 100, disc_label - 99):
+            on_edge = disc.vertex_data["edge_axis"] < 3
+            facing = (disc.vertex_data["outside_label"] == vertebra_label) & on_edge
+            partner = exact_matches(disc.vertices[facing], meshes[f"vertebra-{vertebra_label}"].vertices)
+            assert facing.sum() > 100 and np.all(partner >= 0), (disc_label, vertebra_label)

@@ -702,6 +702,28 @@ def voxelise(
     return labels, affine
 
 
+def ragged_borders(labels: np.ndarray, fraction: float, seed: int = 0) -> np.ndarray:
+    """``labels`` (I, J, K) int with a segmentation network's ragged borders: ``fraction`` of
+    the voxels that have a face neighbour of another label take the label of one random face
+    neighbour (one direction drawn per voxel; a voxel whose drawn neighbour has its own label
+    keeps it). Returns a new array of the same dtype; voxels at the array border see
+    themselves beyond it."""
+    rng = np.random.default_rng(seed)
+    padded = np.pad(labels, 1, mode="edge")
+    neighbours = []
+    for axis in range(3):
+        for step in (-1, 1):
+            window = [slice(1, -1)] * 3
+            window[axis] = slice(1 + step, padded.shape[axis] - 1 + step)
+            neighbours.append(padded[tuple(window)])
+    neighbours = np.stack(neighbours)
+    on_border = (neighbours != labels).any(axis=0)
+    direction = rng.integers(0, 6, size=labels.shape)
+    chosen = np.take_along_axis(neighbours, direction[None], axis=0)[0]
+    change = on_border & (rng.random(labels.shape) < fraction)
+    return np.where(change, chosen, labels).astype(labels.dtype)
+
+
 def truth_surface(structure: Structure, step_mm: float = 0.2) -> SurfaceMesh:
     """Marching cubes of ``structure``'s implicit function on the world lattice of
     ``step_mm``: closed, outward faces, world mm."""
