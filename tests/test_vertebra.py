@@ -246,3 +246,22 @@ def test_default_levels_the_endplate_steps_of_thick_axial_slices():
     assert error_mm["voxel"] < 0.75 * error_mm["paper"], error_mm
     assert error_mm["voxel"] < 0.85 * error_mm["mm"], error_mm
     assert error_mm["voxel"] < 0.4, error_mm
+
+
+def test_vertices_the_fairing_takes_to_one_voxel_centre_are_parted():
+    """Two vertices on the two x-edges that end at one voxel centre, both moved the full half
+    voxel, are one point twice: each goes back 0.02 of its edge; a third vertex at the end of
+    its edge, alone there, and one short of it keep their steps."""
+    from spineflow.smoothing.vertebra import part_coincident_edge_ends
+
+    spacing = np.array([0.6, 0.6, 2.5])
+    raw = np.array([[0.3, 0.0, 0.0], [-0.3, 0.0, 0.0], [0.0, 1.25, 5.0], [3.0, 0.0, 0.0]])
+    directions = np.array([[0.6, 0, 0], [0.6, 0, 0], [0, 0, 2.5], [0.6, 0, 0]])
+    step = np.array([-0.5, 0.5, 0.5, 0.3])
+    assert np.allclose(raw[0] + step[0] * directions[0], raw[1] + step[1] * directions[1])
+    parted, count = part_coincident_edge_ends(raw, directions, step, 0.5)
+    assert count == 2
+    assert np.array_equal(parted, [-0.48, 0.48, 0.5, 0.3])
+    moved = raw + parted[:, None] * directions
+    assert np.linalg.norm(moved[0] - moved[1]) == pytest.approx(0.04 * spacing[0])
+    assert part_coincident_edge_ends(raw, directions, np.array([-0.5, 0.4, 0.5, 0.3]), 0.5)[1] == 0

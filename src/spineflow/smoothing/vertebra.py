@@ -109,6 +109,31 @@ def edge_directions(edge_axis: np.ndarray, affine: np.ndarray) -> np.ndarray:
     return steps[np.minimum(np.asarray(edge_axis, dtype=np.int64), 3)]
 
 
+def part_coincident_edge_ends(
+    raw_vertices: np.ndarray, directions: np.ndarray, step: np.ndarray, bound: float, margin: float = 0.02
+) -> tuple[np.ndarray, int]:
+    """``step`` (n,) with vertices that the fairing took to the same point pulled back.
+
+    A vertex moved the full half voxel (``|t| = bound = 0.5``) sits on the voxel centre at
+    its edge's end, where other edges end too: two of them there are one point of the surface
+    twice (on a 0.6 x 0.6 x 2.5 mm phantom two vertebra-20 vertices on one voxel row, and the
+    disc that takes both crossed itself there). Each vertex of such a group goes back to
+    ``bound - margin`` of its edge. ``raw_vertices`` (n, 3) and ``directions`` (n, 3) world mm
+    as in :func:`bounded_edge_fairing`. Returns the steps and how many vertices moved back.
+    """
+    at_end = np.flatnonzero(np.abs(step) >= bound - 1e-9)
+    if len(at_end) < 2:
+        return step, 0
+    ends_mm = raw_vertices[at_end] + step[at_end, None] * directions[at_end]
+    _, group, counts = np.unique(np.round(ends_mm, 6), axis=0, return_inverse=True, return_counts=True)
+    together = at_end[counts[group.ravel()] > 1]
+    if len(together) == 0:
+        return step, 0
+    step = step.copy()
+    step[together] = np.sign(step[together]) * (bound - margin)
+    return step, int(len(together))
+
+
 def patch_data_weights(
     data_weight: float, directions: np.ndarray, affine: np.ndarray, normals: np.ndarray, patch: np.ndarray
 ) -> np.ndarray:
@@ -425,6 +450,9 @@ def _bounded_fairing(
         )
         vertices, step, used = bounded_edge_fairing(problem, stop, start=step, system=(hessian, rhs))
         iterations.append(used)
+    step, parted = part_coincident_edge_ends(raw.vertices, directions, step, params.bound_voxels)
+    if parted:
+        vertices = raw.vertices + step[:, None] * directions
     change = math.fsum(wall_gradient * step)  # exactly rounded: the same on any BLAS
     vertices, repaired = repair_flips(
         raw.vertices, vertices, raw.faces, params.flip_repair_area_ratio, params.flip_repair_rounds
@@ -434,6 +462,7 @@ def _bounded_fairing(
             "name": "bounded_fairing",
             "vertices": "all",
             "flip_repaired_vertices": repaired,
+            "parted_edge_ends": parted,
             "kinds": sorted(set(np.unique(kind).tolist())),
             "rim_vertices": int(rim.sum()),
             "normal_faired_vertices": int(contact.sum()),
