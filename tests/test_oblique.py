@@ -38,8 +38,8 @@ def test_raw_meshes_are_the_rotated_straight_ones(straight_and_oblique):
 
 def test_smoothed_vertebrae_and_discs_are_the_rotated_straight_ones(straight_and_oblique):
     """The smoothing takes discrete decisions (a relaxation move kept or refused) on floats
-    that the rotation perturbs at 1e-15 mm, so a few vertices may end elsewhere (here 57 of
-    vertebra-6's 7,950, up to 0.44 mm, and 1-3 % of the discs next to it, up to 0.03 mm);
+    that the rotation perturbs at 1e-15 mm, so a few vertices may end elsewhere (here 53 of
+    vertebra-6's 7,950, up to 0.44 mm, and up to 3 % of the discs next to it, up to 0.03 mm);
     every contact selection and the rest must agree."""
     (straight_map, straight_raw, straight), (oblique_map, oblique_raw, oblique) = straight_and_oblique
     assert sorted(straight) == sorted(oblique)
