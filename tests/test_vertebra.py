@@ -223,7 +223,7 @@ def test_default_levels_the_endplate_steps_of_thick_axial_slices():
     move along the patch axis in voxels (``patch_data_units: voxel``), so the stair steps
     level instead of staying terraced. Against the phantom's true surface its endplate error
     beats the paper's preset and the same fairing with the pull measured in mm (measured:
-    raw 0.690, paper 0.525, mm 0.438, voxel 0.336 mm)."""
+    raw 0.690, paper 0.525, mm 0.437, voxel 0.336 mm)."""
     from spineflow.testing.fidelity import score_surface
     from spineflow.testing.phantom import make_spine_phantom
 

@@ -153,11 +153,11 @@ def _consistent_labels(
     mask (``masks`` and ``records`` are updated in place). ``labels`` itself when no mask
     changed.
     """
-    changed = [
-        label
-        for label, record in ((label, records[structure_name(label)]) for label in masks)
-        if record.dropped_voxels or record.filled_cavity_voxels
-    ]
+    changed = []
+    for label in masks:
+        record = records[structure_name(label)]
+        if record.dropped_voxels or record.filled_cavity_voxels:
+            changed.append(label)
     if not changed:
         return labels
     consistent = labels.copy(order="K")  # NIfTI volumes arrive Fortran-ordered: keep it

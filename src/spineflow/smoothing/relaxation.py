@@ -71,6 +71,7 @@ change: relaxed vertex ``i`` is input vertex ``i``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -907,12 +908,9 @@ def relax_surface(
     before_rescue = current.copy()
     tangent_planes = None
 
-    found_crossings: list[_LocalCrossings] = []  # built when the first rescue step needs it
-
-    def crossings() -> _LocalCrossings:
-        if not found_crossings:
-            found_crossings.append(_LocalCrossings(current, crossing_test_faces))
-        return found_crossings[0]
+    @functools.cache
+    def crossings() -> _LocalCrossings:  # built when the first rescue step needs it
+        return _LocalCrossings(current, crossing_test_faces)
 
     def move_in_groups(
         at: np.ndarray,
