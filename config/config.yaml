@@ -34,6 +34,11 @@ meshing:
   min_structure_voxels: 100
   # Fill cavities enclosed inside a structure before meshing.
   fill_cavities: true
+  # Give each disc the touching vertebra's own triangles where the two marching-cubes
+  # triangulations of their shared voxel faces differ (ambiguous cubes resolved differently;
+  # cube-centre disc vertices with no vertebra node are removed), so every contact vertex of
+  # the raw disc is a raw vertebra vertex.
+  conform_disc_contacts: true
 
 # ---- This file is the only home of every default; the package resolves it, never merges
 # defaults of its own (workflow/schemas/config.schema.yaml and the package's section schemas

@@ -55,6 +55,7 @@ def test_config_defaults_and_validation():
         "min_fragment_fraction": 0.05,
         "min_structure_voxels": 10,
         "fill_cavities": True,
+        "conform_disc_contacts": True,
     }
     with pytest.raises(ConfigError, match="meshing.min_fragment_fraction"):
         workflow_config({"samples": "s.tsv", "meshing": {"min_fragment_fraction": 2}}, REPO)

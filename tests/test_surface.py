@@ -138,7 +138,9 @@ def test_structure_surfaces_equal_the_slow_formula(mirrored):
         affine[0] *= -1
     meshes, records = structure_surfaces(
         LabelMap(labels, affine, "spineps"),
-        dataclasses.replace(MeshingParams.from_config(default_config()), min_structure_voxels=1),
+        dataclasses.replace(
+            MeshingParams.from_config(default_config()), min_structure_voxels=1, conform_disc_contacts=False
+        ),
     )
     assert any(record.touches_field_of_view for record in records.values())
     assert len(meshes) == 4
@@ -200,7 +202,9 @@ def test_tied_ambiguity_tests_still_give_a_manifold_surface():
         labels[index] = 5
     affine = np.diag([0.9, 0.9, 3.0, 1.0])
     affine[:3, 3] = [10.0, -20.0, 30.0]
-    params = MeshingParams(min_fragment_fraction=0.0, min_structure_voxels=1, fill_cavities=False)
+    params = MeshingParams(
+        min_fragment_fraction=0.0, min_structure_voxels=1, fill_cavities=False, conform_disc_contacts=False
+    )
     meshes, records = structure_surfaces(LabelMap(labels, affine, "spineps"), params)
     mesh = meshes["vertebra-5"]
     assert edge_counts(mesh.faces) == (0, 0, 0)
@@ -230,7 +234,9 @@ def test_neighbours_see_the_cleaned_masks():
     labels[6, 6, 6] = 120  # enclosed by the vertebra, corner-joined to the voxel above
     labels[1, 5, 9] = 20  # a one-voxel vertebra fragment against the disc's side
     affine = np.diag([0.8, 0.8, 3.0, 1.0])
-    params = MeshingParams(min_fragment_fraction=0.05, min_structure_voxels=1, fill_cavities=True)
+    params = MeshingParams(
+        min_fragment_fraction=0.05, min_structure_voxels=1, fill_cavities=True, conform_disc_contacts=False
+    )
     meshes, records = structure_surfaces(LabelMap(labels, affine, "spineps"), params)
     assert records["vertebra-20"].dropped_voxels == 1
     assert records["vertebra-20"].filled_cavity_voxels == 1
@@ -265,3 +271,62 @@ def test_ragged_borders_leave_no_edge_vertex_without_its_partner(seed):
             facing = (disc.vertex_data["outside_label"] == vertebra_label) & on_edge
             partner = exact_matches(disc.vertices[facing], meshes[f"vertebra-{vertebra_label}"].vertices)
             assert facing.sum() > 100 and np.all(partner >= 0), (disc_label, vertebra_label)
+
+
+@pytest.mark.parametrize("seed", [61, 62])
+def test_raw_discs_take_the_vertebra_triangulation_of_their_contact(seed):
+    """On a 1 mm phantom with a fifth of its border voxels relabelled, per-structure marching
+    cubes leaves disc cube-centre vertices facing a vertebra without a vertebra vertex to be,
+    and disc triangles on shared vertices that are no vertebra triangle. With
+    ``conform_disc_contacts`` no such vertex is left, most such triangles are gone (those
+    left are at the patch rim, where the vertebra's surface leaves the disc's), a second pass
+    finds nothing to swap, and the discs stay closed and consistently oriented."""
+    from spineflow.geometry.coincidence import exact_matches
+    from spineflow.geometry.topology import closed_and_oriented
+    from spineflow.meshing.contact_faces import conform_raw_contact
+    from spineflow.testing.phantom import make_spine_phantom, ragged_borders
+
+    phantom = make_spine_phantom(levels=(20, 21, 22, 23), spacing_mm=(1.0,) * 3, orientation="RAS", seed=seed)
+    clean = phantom.label_map()
+    label_map = LabelMap(ragged_borders(clean.labels, 0.2, seed), clean.affine, "spineps")
+    params = MeshingParams.from_config(default_config())
+    plain, _ = structure_surfaces(label_map, dataclasses.replace(params, conform_disc_contacts=False))
+    meshes, records = structure_surfaces(label_map, params)
+
+    def unmatched_and_foreign(found: dict, disc_label: int) -> tuple[int, int]:
+        """Disc vertices facing a vertebra without its vertex; disc triangles on vertebra
+        vertices that are no vertebra triangle."""
+        disc, unmatched, foreign = found[f"disc-{disc_label}"], 0, 0
+        for vertebra_label in (disc_label - 100, disc_label - 99):
+            vertebra = found[f"vertebra-{vertebra_label}"]
+            partner = exact_matches(disc.vertices, vertebra.vertices)
+            unmatched += int(np.sum((disc.vertex_data["outside_label"] == vertebra_label) & (partner < 0)))
+            on_vertebra = partner[disc.faces[(partner[disc.faces] >= 0).all(axis=1)]][:, ::-1]
+            own = {tuple(np.roll(f, -int(np.argmin(f)))) for f in vertebra.faces.tolist()}
+            foreign += sum(tuple(np.roll(f, -int(np.argmin(f)))) not in own for f in on_vertebra.tolist())
+        return unmatched, foreign
+
+    before = [unmatched_and_foreign(plain, d) for d in (120, 121, 122)]
+    assert sum(u for u, _ in before) > 0 and sum(f for _, f in before) > 20
+    after = [unmatched_and_foreign(meshes, d) for d in (120, 121, 122)]
+    assert [u for u, _ in after] == [0, 0, 0]
+    assert sum(f for _, f in after) < 0.4 * sum(f for _, f in before)
+    removed = 0
+    for disc_label in (120, 121, 122):
+        disc, record = meshes[f"disc-{disc_label}"], records[f"disc-{disc_label}"]
+        assert closed_and_oriented(disc.faces)
+        assert len(disc.vertices) == (
+            len(plain[f"disc-{disc_label}"].vertices)
+            - record.contact_vertices_removed
+            + record.contact_vertices_appended
+        )
+        for vertebra_label in (disc_label - 100, disc_label - 99):
+            vertebra = meshes[f"vertebra-{vertebra_label}"]
+            again, change = conform_raw_contact(disc, disc_label, vertebra, vertebra_label)
+            assert change.regions == 0 and again is disc
+        removed += record.contact_vertices_removed
+    assert removed > 0
+    for name in meshes:
+        if name.startswith("vertebra-"):
+            assert np.array_equal(meshes[name].vertices, plain[name].vertices)
+            assert np.array_equal(meshes[name].faces, plain[name].faces)

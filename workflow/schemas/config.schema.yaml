@@ -29,7 +29,8 @@ properties:
       min_fragment_fraction: {type: number, minimum: 0, maximum: 1}
       min_structure_voxels: {type: integer, minimum: 1}
       fill_cavities: {type: boolean}
-    required: [min_fragment_fraction, min_structure_voxels, fill_cavities]
+      conform_disc_contacts: {type: boolean}
+    required: [min_fragment_fraction, min_structure_voxels, fill_cavities, conform_disc_contacts]
   fe:
     type: object
     additionalProperties: false

@@ -16,9 +16,12 @@ Two methods, chosen by :class:`DiscParams` ``method``:
     vertex takes the smoothed position of its vertebra vertex (smoothing keeps vertebra
     vertex order), is pinned, and only the other disc vertices are Taubin-smoothed, each
     kept within ``max_displacement_voxels`` of its raw position along every voxel axis. No
-    dilation. A contact vertex without a partner (``outside_label`` names the vertebra, but
-    it is a cube-centre vertex of an ambiguous marching-cubes case that the vertebra
-    resolved without one; rare) is put on the vertebra surface and pinned. Free disc
+    dilation. The meshing stage has given the raw disc the vertebra's triangulation of their
+    shared voxel faces (:mod:`spineflow.meshing.contact_faces`), removing disc cube-centre
+    vertices with no vertebra vertex; a contact vertex without a partner left after it
+    (``outside_label`` names the vertebra, but it is a cube-centre vertex of an ambiguous
+    cube that could not be swapped, or meshing ran without ``conform_disc_contacts``) is put
+    on the vertebra surface and pinned. Free disc
     vertices that end inside a vertebra by more than half the tolerance are projected onto
     its surface and pinned, and the free vertices are smoothed again, for ``repair_rounds``
     rounds; after the last round any offender left is projected without further smoothing.
@@ -30,14 +33,15 @@ Two methods, chosen by :class:`DiscParams` ``method``:
     triangles (:mod:`spineflow.smoothing.relaxation`), the shared nodes held: they already
     are the vertebra's relaxed nodes.
 
-Measured (``benchmarks/disc_interface.py``, phantoms at 1 x 1 x 3.3 mm and 1.5 mm, seeds
-0-2, 24 discs, and the TPTBox MRI sample): the default shares every contact vertex except
-one cube-centre vertex in one disc (which lies on the vertebra surface), no disc vertex
-inside a vertebra, no zero-area or flipped face, volume -1.5 % to 0 % of the truth (raw
--1.5 % to +0.2 %), symmetric mean distance to the true disc surface 0.13-0.20 mm (raw
-0.25-0.30 mm). The paper preset: 61-90 % shared, gaps up to 2.5 mm, up to 404 vertices
-inside a vertebra by up to 1.6 mm, up to 100 collapsed vertex pairs and 198 zero-area
-faces, volume +13 % to +16 %, distance 0.54-0.68 mm.
+Measured (``benchmarks/disc_interface.py --seeds 0 1 2``, phantoms at 1 x 1 x 3.3 mm and
+1.5 mm, 18 discs, and the TPTBox MRI sample; ``benchmarks/results/disc_interface_3seeds.csv``):
+the default shares every contact vertex except one without a vertebra vertex in one disc
+(put on the vertebra surface), no disc vertex inside a vertebra, no zero-area or
+flipped face, smallest angle 10.2 deg, volume -2.1 % to -0.2 % of the truth (raw -2.0 % to
++0.4 %), symmetric mean distance to the true disc surface 0.14-0.19 mm (raw 0.25-0.31 mm).
+The paper preset: 71-90 % shared, gaps up to 2.7 mm, up to 91 vertices inside a vertebra by up
+to 1.5 mm (404 on TPTBox), up to 108 collapsed vertex pairs and 208 zero-area faces, volume
++13.5 % to +16.2 %, distance 0.52-0.70 mm.
 
 Vertex order never changes, so disc vertex ``i`` is raw disc vertex ``i`` and per-vertex
 properties of the raw mesh carry over; faces change only where ``conform_faces`` swaps in
@@ -58,11 +62,12 @@ from ..geometry.coincidence import exact_matches
 from ..geometry.distance import SurfaceIndex, closest_points, in_box, inside_depth, surface_distance
 from ..geometry.intersection import crossing_faces_mask
 from ..geometry.measures import face_areas, face_normals, flipped_face_mask, zero_area_mask
-from ..geometry.topology import closed_and_oriented, in_sorted, vertex_adjacency
+from ..geometry.topology import vertex_adjacency
 from ..io.atomic import atomic_file
 from ..io.labels import disc_neighbours
 from ..io.ply import SurfaceMesh
 from ..levels import contact_threshold_mm
+from ..meshing.contact_faces import swap_contact_faces
 from ..smoothing.kernels import taubin_smooth, uniform_laplacian
 from ..smoothing.relaxation import RelaxParams, relax_surface
 
@@ -274,11 +279,6 @@ def read_interface(path: str | os.PathLike) -> InterfaceRecord:
     return InterfaceRecord(int(ints[0, 0]), int(ints[0, 1]), ints[:, 2], ints[:, 3], xyz)
 
 
-def _all_corners(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) bool: faces (m, 3) whose three corners are all set in the vertex ``mask``."""
-    return mask[faces[:, 0]] & mask[faces[:, 1]] & mask[faces[:, 2]]
-
-
 def _bounded_taubin(
     vertices: np.ndarray,
     raw: np.ndarray,
@@ -335,7 +335,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
         positions[contact] = vertebra_smooth.vertices[match]
         matched = np.zeros(len(vertebra_smooth.vertices), dtype=bool)
         matched[match] = True
-        patch = vertebra_smooth.faces[_all_corners(matched, vertebra_smooth.faces)]
+        patch = vertebra_smooth.faces[matched[vertebra_smooth.faces].all(axis=1)]
         inherited = int(zero_area_mask(face_areas(vertebra_smooth.vertices, patch)).sum())
         if inherited:
             info.notes.append(
@@ -573,150 +573,6 @@ def _paper(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, info):
     return smoothed, interface, owner, partner
 
 
-def _oriented_boundary(faces: np.ndarray) -> set[tuple[int, int]]:
-    directed = {(int(a), int(b)) for f in faces for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
-    return {edge for edge in directed if (edge[1], edge[0]) not in directed}
-
-
-def _swappable(mine: np.ndarray, other: np.ndarray) -> bool:
-    """Same oriented boundary, and no vertex of ``mine`` left out of ``other``."""
-    return _oriented_boundary(mine) == _oriented_boundary(other) and set(np.unique(mine).tolist()) <= set(
-        np.unique(other).tolist()
-    )
-
-
-def _quads(faces: np.ndarray) -> dict[tuple[int, ...], np.ndarray]:
-    """Pairs of ``faces`` sharing an edge, keyed by their four sorted vertices."""
-    by_edge: dict[tuple[int, int], list[int]] = {}
-    for i, f in enumerate(faces):
-        for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
-            by_edge.setdefault((min(a, b), max(a, b)), []).append(i)
-    quads = {}
-    for pair in by_edge.values():
-        if len(pair) == 2:
-            key = tuple(sorted(set(faces[pair].ravel().tolist())))
-            if len(key) == 4:
-                quads[key] = faces[pair]
-    return quads
-
-
-@dataclass
-class _ContactPatch:
-    """The two triangulations of a disc's contact patch with one vertebra, in one numbering:
-    disc vertex ``i < n`` is ``i``; the vertebra's disc-facing vertices without a disc
-    partner are ``n + k`` (``extra[k]`` their vertebra index), ``size`` = n + len(extra).
-
-    ``ours`` (a, 3): disc triangles whose corners are all shared with the vertebra;
-    ``theirs`` (b, 3): vertebra triangles whose corners all face the disc, reversed (so they
-    face out of the disc), in this numbering."""
-
-    ours: np.ndarray
-    theirs: np.ndarray
-    extra: np.ndarray
-    size: int
-
-
-def _triangle_keys(faces: np.ndarray, size: int) -> np.ndarray:
-    """(m,) one integer per triangle (m, 3) of vertex numbers below ``size``, whatever its
-    corner order."""
-    return np.sort(faces, axis=1) @ np.array([size * size, size, 1])
-
-
-def _contact_patch(
-    disc: SurfaceMesh, disc_label: int, vertebra_label: int, vertebra: SurfaceMesh, partner: np.ndarray
-) -> _ContactPatch | None:
-    """Both triangulations of the shared patch (:class:`_ContactPatch`); None when the
-    vertebra has no ``outside_label`` or the disc shares no vertex with it."""
-    n = len(disc.vertices)
-    shared = (disc.vertex_data["interface"] == 1) & (disc.vertex_data["interface_vertebra"] == vertebra_label)
-    facing = vertebra.vertex_data.get("outside_label")
-    if facing is None or not shared.any():
-        return None
-    to_disc = np.full(len(vertebra.vertices), -1, dtype=np.int64)
-    to_disc[partner[shared]] = np.flatnonzero(shared)
-    facing = np.asarray(facing) == disc_label
-    extra = np.flatnonzero(facing & (to_disc < 0))
-    to_disc[extra] = n + np.arange(len(extra))
-    ours = disc.faces[_all_corners(shared, disc.faces)]
-    theirs = to_disc[vertebra.faces[_all_corners(facing, vertebra.faces)]][:, ::-1]
-    if np.any(theirs < 0):
-        theirs = theirs[(theirs >= 0).all(axis=1)]
-    return _ContactPatch(ours, theirs, extra, n + len(extra))
-
-
-def _differing_triangles(patch: _ContactPatch) -> tuple[np.ndarray, np.ndarray]:
-    """The triangles of ``patch.ours`` the vertebra lacks and of ``patch.theirs`` the disc
-    lacks, (a', 3) and (b', 3)."""
-    key_ours = _triangle_keys(patch.ours, patch.size)
-    key_theirs = _triangle_keys(patch.theirs, patch.size)
-    ours_only = patch.ours[~in_sorted(key_ours, np.sort(key_theirs, kind="stable"))]
-    theirs_only = patch.theirs[~in_sorted(key_theirs, np.sort(key_ours, kind="stable"))]
-    return ours_only, theirs_only
-
-
-def _edge_connected_regions(candidates: np.ndarray, size: int) -> np.ndarray:
-    """(m,) region label of each triangle of ``candidates`` (m, 3): triangles sharing an edge,
-    directly or through others, have one label (labels in order of the lowest triangle)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    edges = np.sort(
-        np.concatenate([candidates[:, [0, 1]], candidates[:, [1, 2]], candidates[:, [2, 0]]]), axis=1
-    )
-    _, edge_id = np.unique(edges[:, 0] * size + edges[:, 1], return_inverse=True)
-    # faces and edges as nodes of one graph, faces first: components are labelled in order
-    # of their lowest node, so the faces get the labels of the face-adjacency graph
-    nodes = len(candidates) + int(edge_id.max()) + 1
-    face_id = np.tile(np.arange(len(candidates)), 3)
-    incidence = coo_matrix(
-        (np.ones(len(face_id)), (face_id, len(candidates) + edge_id)), shape=(nodes, nodes)
-    )
-    return connected_components(incidence, directed=False)[1][: len(candidates)]
-
-
-def _region_swaps(
-    candidates: np.ndarray, side: np.ndarray, component: np.ndarray
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Which disc triangles to remove and which vertebra triangles to add, region by region.
-
-    ``side`` (m,) bool: True for the vertebra's triangles among ``candidates``. A region is
-    swapped whole when :func:`_swappable`; a region touching the rim (not swappable whole)
-    swaps the quads inside it that match. Returns the lists ``remove`` and ``add`` of (k, 3)
-    arrays, pairwise."""
-    remove, add = [], []
-    for c in np.unique(component):
-        mine, other = candidates[(component == c) & ~side], candidates[(component == c) & side]
-        if len(other) == 0:  # nothing to swap in, and mine alone leaves its vertices unused
-            continue
-        if _swappable(mine, other):
-            remove.append(mine)
-            add.append(other)
-        elif len(mine):  # a region touching the rim: swap the quads inside it that match
-            mine_quads, other_quads = _quads(mine), _quads(other)
-            for quad in mine_quads.keys() & other_quads.keys():
-                if _swappable(mine_quads[quad], other_quads[quad]):
-                    remove.append(mine_quads[quad])
-                    add.append(other_quads[quad])
-    return remove, add
-
-
-def _swapped_faces(
-    faces: np.ndarray, remove: list[np.ndarray], add: list[np.ndarray], n: int, size: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """``faces`` (m, 3) of the disc's ``n`` vertices without ``remove`` and with ``add``,
-    the patch numbers ``>= n`` they use renumbered ``n, n + 1, ...`` in increasing order.
-    Returns the faces and ``used`` (k,): the patch numbers taken, in that order."""
-    drop = in_sorted(
-        _triangle_keys(faces, size), np.sort(_triangle_keys(np.concatenate(remove), size), kind="stable")
-    )
-    faces = np.concatenate([faces[~drop], np.concatenate(add)])
-    used = np.unique(faces[faces >= n])
-    renumber = np.full(size, -1, dtype=np.int64)
-    renumber[:n] = np.arange(n)
-    renumber[used] = n + np.arange(len(used))
-    return renumber[faces], used
-
-
 def _with_appended_vertices(
     disc: SurfaceMesh, vertebra: SurfaceMesh, faces: np.ndarray, appended: np.ndarray, vertebra_label: int
 ) -> SurfaceMesh:
@@ -743,20 +599,10 @@ def conform_contact_faces(
 ) -> tuple[SurfaceMesh, np.ndarray, int, int]:
     """Give the disc the vertebra's own triangles on their shared contact patch.
 
-    Disc triangles whose corners are all shared with ``vertebra`` and vertebra triangles
-    whose corners all face the disc (``outside_label == disc_label``) differ in a few places
-    (marching-cubes ambiguities resolved differently, cube-centre vertices on one side only).
-    Each connected region of differing triangles is replaced by the vertebra's triangles
-    (reversed, so they face out of the disc) when both have the same oriented boundary and
-    no disc vertex is left unused; vertebra vertices it needs are appended to the disc
-    (shared, ``interface`` 1, ``edge_axis`` 3). The result is kept only if the whole disc is
-    still closed, manifold and consistently oriented; otherwise the disc is returned as is.
-
-    Steps: both triangulations in one numbering (:func:`_contact_patch`), the triangles
-    only one side has (:func:`_differing_triangles`), their edge-connected regions
-    (:func:`_edge_connected_regions`), the swaps per region (:func:`_region_swaps`), the
-    swapped faces (:func:`_swapped_faces`), the check, the appended vertices
-    (:func:`_with_appended_vertices`).
+    The smoothed-stage pass of :func:`spineflow.meshing.contact_faces.swap_contact_faces`
+    (the meshing stage has already conformed the raw meshes, so this finds differences only
+    where a raw swap was refused): no disc vertex may go, vertebra vertices a swapped region
+    needs are appended to the disc (shared, ``interface`` 1, ``edge_axis`` 3).
 
     Parameters
     ----------
@@ -768,24 +614,17 @@ def conform_contact_faces(
     -------
     (disc, partner, regions replaced, vertices appended); vertices ``0..n-1`` are unchanged.
     """
-    n = len(disc.vertices)
-    patch = _contact_patch(disc, disc_label, vertebra_label, vertebra, partner)
-    if patch is None:
+    shared = (disc.vertex_data["interface"] == 1) & (disc.vertex_data["interface_vertebra"] == vertebra_label)
+    facing = vertebra.vertex_data.get("outside_label")
+    if facing is None:
         return disc, partner, 0, 0
-    ours_only, theirs_only = _differing_triangles(patch)
-    if len(ours_only) == 0 and len(theirs_only) == 0:
+    swap = swap_contact_faces(
+        disc.faces, np.where(shared, partner, -1), vertebra.faces, np.asarray(facing) == disc_label
+    )
+    if swap is None:
         return disc, partner, 0, 0
-    candidates = np.concatenate([ours_only, theirs_only])
-    side = np.r_[np.zeros(len(ours_only), bool), np.ones(len(theirs_only), bool)]
-    remove, add = _region_swaps(candidates, side, _edge_connected_regions(candidates, patch.size))
-    if not add:
-        return disc, partner, 0, 0
-    faces, used = _swapped_faces(disc.faces, remove, add, n, patch.size)
-    if not closed_and_oriented(faces):
-        return disc, partner, 0, 0
-    appended = patch.extra[used - n]
-    mesh = _with_appended_vertices(disc, vertebra, faces, appended, vertebra_label)
-    return mesh, np.concatenate([partner, appended]), len(add), len(appended)
+    mesh = _with_appended_vertices(disc, vertebra, swap.faces, swap.appended, vertebra_label)
+    return mesh, np.concatenate([partner, swap.appended]), swap.regions, len(swap.appended)
 
 
 def smooth_disc(

@@ -22,6 +22,7 @@ from skimage import measure
 
 from ..io.labels import LabelMap, ordered_structures, structure_name
 from ..io.ply import SurfaceMesh
+from .contact_faces import conform_raw_contact
 
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 CUBE_CENTRE = 3  # edge_axis of a vertex Lewiner's marching cubes adds inside a cube
@@ -45,11 +46,14 @@ class MeshingParams:
     min_structure_voxels : structures with fewer voxels than this (after fragment removal)
         are not meshed.
     fill_cavities : fill cavities enclosed inside a structure before meshing.
+    conform_disc_contacts : give each disc the touching vertebra's triangulation of their
+        shared voxel faces (:func:`spineflow.meshing.contact_faces.conform_raw_contact`).
     """
 
     min_fragment_fraction: float
     min_structure_voxels: int
     fill_cavities: bool
+    conform_disc_contacts: bool
 
     @classmethod
     def from_config(cls, config: Mapping) -> "MeshingParams":
@@ -60,17 +64,22 @@ class MeshingParams:
             min_fragment_fraction=section["min_fragment_fraction"],
             min_structure_voxels=section["min_structure_voxels"],
             fill_cavities=section["fill_cavities"],
+            conform_disc_contacts=section["conform_disc_contacts"],
         )
 
 
 @dataclass
 class FragmentRecord:
-    """What the fragment policy kept and dropped for one structure (voxel counts)."""
+    """What meshing did to one structure: voxels the fragment policy kept and dropped, and
+    (discs) what :func:`spineflow.meshing.contact_faces.conform_raw_contact` changed."""
 
     kept_voxels: int
     dropped_voxels: int = 0
     dropped_components: int = 0
     filled_cavity_voxels: int = 0
+    contact_regions_conformed: int = 0
+    contact_vertices_removed: int = 0
+    contact_vertices_appended: int = 0
     touches_field_of_view: bool = False
     notes: list[str] = field(default_factory=list)
 
@@ -398,4 +407,32 @@ def structure_surfaces(
         around[tuple(slice(c.start - o, c.stop - o) for c, o in zip(crop, origin))] = labels[crop]
         np.copyto(around[1:-1, 1:-1, 1:-1], -1, where=mask)
         meshes[name] = _window_surface(volume, around, label_map.affine, origin, label, record.notes)
+    if params.conform_disc_contacts:
+        _conform_disc_contacts(meshes, records)
     return meshes, records
+
+
+def _conform_disc_contacts(meshes: dict[str, SurfaceMesh], records: dict[str, FragmentRecord]) -> None:
+    """Every disc of ``meshes`` (in place) with the triangulation of the vertebrae it
+    touches on their shared voxel faces; counts and notes into ``records``."""
+    for name, disc in list(meshes.items()):
+        if not name.startswith("disc-"):
+            continue
+        disc_label = int(name.split("-")[1])
+        touched = np.unique(disc.vertex_data["outside_label"])
+        for vertebra_label in touched[(touched > 0) & (touched < 100)].tolist():
+            vertebra = meshes.get(structure_name(vertebra_label))
+            if vertebra is None:
+                continue
+            disc, change = conform_raw_contact(disc, disc_label, vertebra, vertebra_label)
+            record = records[name]
+            record.contact_regions_conformed += change.regions
+            record.contact_vertices_removed += change.removed
+            record.contact_vertices_appended += change.appended
+            if change.regions:
+                record.notes.append(
+                    f"contact with vertebra {vertebra_label}: {change.regions} regions take the "
+                    f"vertebra's triangles ({change.removed} cube-centre vertices removed, "
+                    f"{change.appended} vertebra vertices added)"
+                )
+        meshes[name] = disc
