@@ -7,4 +7,5 @@ cd "$repo"
 # lint and format check first (configuration in pyproject.toml), then the tests
 .venv/bin/ruff check src tests benchmarks workflow/scripts
 .venv/bin/ruff format --check src tests benchmarks workflow/scripts
-exec .venv/bin/python -m pytest "$@"
+# test files spread over up to 4 cores (pytest-xdist), each file on one worker
+exec .venv/bin/python -m pytest -n auto --maxprocesses 4 --dist loadfile "$@"
