@@ -37,8 +37,8 @@ class ContactPatch:
 
     ``ours`` (a, 3): disc triangles whose corners are all shared with the vertebra or
     ``removable``; ``theirs`` (b, 3): vertebra triangles whose corners all face the disc or
-    are shared, reversed (so they face out of the disc), in this numbering; ``removable`` (n,) bool: disc
-    vertices a swapped region may leave unused."""
+    are shared with it, reversed (so they face out of the disc), in this numbering;
+    ``removable`` (n,) bool: disc vertices a swapped region may leave unused."""
 
     ours: np.ndarray
     theirs: np.ndarray
@@ -84,7 +84,7 @@ def contact_patch(
     to_disc = np.full(len(facing), -1, dtype=np.int64)
     to_disc[partner[shared]] = np.flatnonzero(shared)
     extra = np.flatnonzero(facing & (to_disc < 0))
-    # a vertex both meshes put in one cube's centre may face something else from the vertebra
+    # a cube-centre vertex both meshes have is shared but may face another label
     on_patch = facing | (to_disc >= 0)
     to_disc[extra] = n + np.arange(len(extra))
     ours = disc_faces[_all_corners(shared | removable, disc_faces)]
