@@ -7,15 +7,20 @@ looks at coordinates except :func:`merged_edge_counts`, which merges coincident 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from .coincidence import coordinate_groups
+
+if TYPE_CHECKING:  # scipy.sparse is imported where it is used: the mesh job has no use for it
+    import scipy.sparse as sp
 
 
 def face_edge_counts(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     """Symmetric (n, n) CSR: entry (a, b) counts the faces that hold the edge a-b."""
+    import scipy.sparse as sp
+
     faces = np.asarray(faces, dtype=np.int64)
     start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
     return sp.csr_matrix(

@@ -21,11 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from ..geometry.coincidence import exact_matches
-from ..geometry.topology import closed_and_oriented, in_sorted
+from ..geometry.topology import closed_and_oriented, face_edge_keys, in_sorted
 from ..io.ply import SurfaceMesh
 
 
@@ -106,18 +104,20 @@ def _differing_triangles(patch: ContactPatch) -> tuple[np.ndarray, np.ndarray]:
 def _edge_connected_regions(candidates: np.ndarray, size: int) -> np.ndarray:
     """(m,) region label of each triangle of ``candidates`` (m, 3): triangles sharing an edge,
     directly or through others, have one label (labels in order of the lowest triangle)."""
-    edges = np.sort(
-        np.concatenate([candidates[:, [0, 1]], candidates[:, [1, 2]], candidates[:, [2, 0]]]), axis=1
-    )
-    _, edge_id = np.unique(edges[:, 0] * size + edges[:, 1], return_inverse=True)
-    # faces and edges as nodes of one graph, faces first: components are labelled in order
-    # of their lowest node, so the faces get the labels of the face-adjacency graph
-    nodes = len(candidates) + int(edge_id.max()) + 1
+    _, edge_id = np.unique(face_edge_keys(candidates, size).T.ravel(), return_inverse=True)
     face_id = np.tile(np.arange(len(candidates)), 3)
-    incidence = coo_matrix(
-        (np.ones(len(face_id)), (face_id, len(candidates) + edge_id)), shape=(nodes, nodes)
-    )
-    return connected_components(incidence, directed=False)[1][: len(candidates)]
+    # each triangle takes the lowest triangle number over its edges until nothing changes
+    # (the regions are small); in numpy, so the mesh job needs no scipy.sparse
+    lowest = np.arange(len(candidates))
+    while True:
+        over_edge = np.full(int(edge_id.max()) + 1, len(candidates))
+        np.minimum.at(over_edge, edge_id, lowest[face_id])
+        reached = lowest.copy()
+        np.minimum.at(reached, face_id, over_edge[edge_id])
+        if np.array_equal(reached, lowest):
+            break
+        lowest = reached
+    return np.unique(lowest, return_inverse=True)[1]
 
 
 def _oriented_boundary(faces: np.ndarray) -> set[tuple[int, int]]:

@@ -20,6 +20,7 @@ import numpy as np
 from scipy import ndimage
 from skimage import measure
 
+from ..geometry.topology import face_edge_keys
 from ..io.labels import LabelMap, ordered_structures, structure_name
 from ..io.ply import SurfaceMesh
 from .contact_faces import conform_raw_contact
@@ -317,11 +318,9 @@ def _binary_marching_cubes(
 
 
 def _sorted_edge_keys(faces: np.ndarray) -> np.ndarray:
-    """(3m,) sorted int64 keys of the faces' undirected edges, one per face side (as
-    ``geometry.topology.face_edge_keys``, which would bring scipy.sparse into the mesh job)."""
+    """(3m,) sorted int64 keys of the faces' undirected edges, one per face side."""
     faces = np.asarray(faces, dtype=np.int64)
-    start, end = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    keys = np.minimum(start, end) * (int(faces.max(initial=0)) + 1) + np.maximum(start, end)
+    keys = face_edge_keys(faces, int(faces.max(initial=0)) + 1).ravel()
     keys.sort()
     return keys
 
