@@ -4,6 +4,7 @@ exactly, on the real samples, on phantoms and on meshes made to cross themselves
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import subprocess
 import sys
@@ -204,11 +205,20 @@ def test_embedded_fans_certify_only_fans_that_wind_once():
     assert crossing >= 2
 
 
+def _numpy_arctan2_is_libm() -> bool:
+    """Whether this numpy's ``np.arctan2`` gives the C library's ``atan2`` bits (the compiled
+    kernel's). On CPUs with AVX-512 numpy uses its own SIMD arctan2, which differs from libm
+    by up to 2 ulp in about 7 % of the values (measured on an AMD EPYC with AVX512_ICL)."""
+    y, x = np.random.default_rng(3).standard_normal((2, 4096))
+    return np.array_equal(np.arctan2(y, x), [math.atan2(a, b) for a, b in zip(y, x)])
+
+
 def test_triangle_quality_kernel_equals_the_numpy_reference(sample_meshes):
-    """Per face, the compiled smallest angle and aspect ratio are numpy's to the bit (where
-    numpy's einsum adds (x + z) + y; within 2 ulp elsewhere), degenerate faces included."""
+    """Per face, the compiled smallest angle and aspect ratio are numpy's to the bit where
+    numpy's einsum adds (x + z) + y and its arctan2 is libm's, within a few ulp elsewhere
+    (AVX-512 numpy), degenerate faces included."""
     compared = 0
-    exact = _kernels.einsum_order_matches()
+    exact = _kernels.einsum_order_matches() and _numpy_arctan2_is_libm()
     for name, mesh in sample_meshes.items():
         for variant, vertices in _variants(mesh).items():
             faces = np.asarray(mesh.faces, dtype=np.int64)
@@ -222,7 +232,7 @@ def test_triangle_quality_kernel_equals_the_numpy_reference(sample_meshes):
                 if exact:
                     assert np.array_equal(got, expected, equal_nan=True), f"{name} {variant}"
                 else:
-                    np.testing.assert_allclose(got, expected, rtol=5e-16, atol=0, err_msg=f"{name} {variant}")
+                    np.testing.assert_allclose(got, expected, rtol=1e-15, atol=0, err_msg=f"{name} {variant}")
             compared += len(faces)
     assert compared > 200_000
 

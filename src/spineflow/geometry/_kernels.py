@@ -646,7 +646,9 @@ def face_angle_quality(vertices, faces):
 
     The operations and their order are those of the numpy code that came before it in
     ``spineflow.qc.metrics.triangle_quality``: the same numbers to the bit wherever numpy's
-    einsum adds three products (x + z) + y (:func:`einsum_order_matches`), within an ulp else.
+    einsum adds three products (x + z) + y (:func:`einsum_order_matches`) and its arctan2 is
+    the C library's, within a few ulp else (numpy's AVX-512 arctan2 differs from libm by up to
+    2 ulp). The kernel calls libm, so its bits do not depend on the CPU's SIMD extensions.
 
     Parameters
     ----------
