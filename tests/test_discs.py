@@ -597,3 +597,44 @@ def test_a_fold_without_a_flipped_face_at_the_contact_border_is_unfolded():
     # the unfolding is what took the fold out: its four vertices (none moved before it also
     # tested crossings), before the relaxation
     assert info.unfolded_vertices == 4
+
+
+def test_a_vertex_put_on_the_vertebra_surface_is_moved_along_it_off_a_flipped_face(monkeypatch):
+    # tests/data/discs/pinned_flip/README.md: the disc's one contact vertex without a
+    # vertebra partner, put on the vertebra surface and held, ended as the corner of a face
+    # turned over against raw once the quality step had moved its free neighbours
+    from spineflow.geometry.measures import face_normals
+    from spineflow.io.ply import SurfaceMesh
+    from spineflow.smoothing.relaxation import smallest_angles
+
+    case = np.load(Path(__file__).parent / "data" / "discs" / "pinned_flip" / "case.npz")
+
+    def mesh(name: str, vertices: str = "raw") -> SurfaceMesh:
+        data = {key: case[f"{name}_{key}"] for key in ("outside_label", "edge_axis")}
+        return SurfaceMesh(case[f"{name}_{vertices}_vertices"], case[f"{name}_faces"].astype(np.int64), data)
+
+    raw = mesh("disc119")
+    vertebrae = {v: (mesh(f"vertebra{v}"), mesh(f"vertebra{v}", "smoothed")) for v in (19, 20)}
+    disc, records, info = smooth_disc(raw, 119, vertebrae, disc_params("default"), case["affine"])
+    assert info.surface_pinned_vertices == 1 and info.reseated_vertices == 1
+    n = len(raw.vertices)
+    reference = np.concatenate([raw.vertices, disc.vertices[n:]])
+    turned = np.einsum(
+        "ij,ij->i", face_normals(reference, disc.faces), face_normals(disc.vertices, disc.faces)
+    )
+    assert (turned > 0).all() and info.bad_faces == 0
+    assert smallest_angles(disc.vertices, disc.faces).min() > 5.0
+    lonely = np.flatnonzero((raw.vertex_data["outside_label"] == 20) & (disc.vertex_data["interface"] == 0))
+    assert len(lonely) == 1
+    assert surface_distance(disc.vertices[lonely], vertebrae[20][1])[0] < 1e-4
+    for record in records:
+        np.testing.assert_array_equal(
+            disc.vertices[record.disc_vertex],
+            vertebrae[record.vertebra_label][1].vertices[record.vertebra_vertex],
+        )
+    # without the reseating the face stays turned over (what the test is for)
+    from spineflow.discs import conforming
+
+    monkeypatch.setattr(conforming, "reseat_surface_vertices", lambda vertices, *args: (vertices, 0))
+    _, _, unreseated = smooth_disc(raw, 119, vertebrae, disc_params("default"), case["affine"])
+    assert unreseated.bad_faces == 1

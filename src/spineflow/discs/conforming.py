@@ -60,8 +60,14 @@ import numpy as np
 
 from ..geometry.coincidence import exact_matches
 from ..geometry.distance import SurfaceIndex, closest_points, in_box, inside_depth, surface_distance
-from ..geometry.intersection import crossing_faces_mask
-from ..geometry.measures import face_areas, face_normals, flipped_face_mask, zero_area_mask
+from ..geometry.intersection import crossing_faces_mask, faces_cross_surface, faces_intersect
+from ..geometry.measures import (
+    face_areas,
+    face_normals,
+    flipped_face_mask,
+    smallest_angles,
+    zero_area_mask,
+)
 from ..geometry.topology import vertex_adjacency
 from ..io.atomic import atomic_file
 from ..io.labels import disc_neighbours
@@ -358,6 +364,9 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     if on_surface.any():
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
     info.surface_pinned_vertices = int(on_surface.sum())
+    surface_of = np.zeros(n, dtype=np.int32)
+    for label, index in unmatched.items():
+        surface_of[index] = label
     projected = np.zeros(n, dtype=bool)
     rounds = 0
     while True:
@@ -375,7 +384,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     smoothed, info.unfolded_vertices, info.bad_faces = _unfold(
         smoothed, raw, average, ~pinned, params.unfold_steps
     )
-    return smoothed, interface, owner, partner, pinned
+    return smoothed, interface, owner, partner, pinned, surface_of
 
 
 def _shared_neighbour_means(
@@ -399,6 +408,108 @@ def _shared_neighbour_means(
     return means
 
 
+# the pattern search's steps, in units of the step length: the 26 directions to the
+# neighbours of a cube's centre at lengths 1, 1/2 and 1/4 (their closest surface points
+# are the candidates, so no surface normal is needed)
+_DIRECTIONS = np.array([d for d in itertools.product((-1.0, 0.0, 1.0), repeat=3) if any(d)], dtype=np.float64)
+_SEARCH_STEPS = np.concatenate(
+    [_DIRECTIONS / np.linalg.norm(_DIRECTIONS, axis=1)[:, None] * f for f in (1.0, 0.5, 0.25)]
+)
+
+
+def reseat_surface_vertices(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    surface_of: np.ndarray,
+    indexes: Mapping[int, SurfaceIndex],
+    raw_vertices: np.ndarray,
+    below_deg: float,
+    rounds: int = 6,
+) -> tuple[np.ndarray, int]:
+    """Move each vertex put on a vertebra surface along that surface to widen its fan's
+    smallest triangle angle where it is below ``below_deg``.
+
+    Such a vertex (a cube-centre contact vertex without a vertebra partner) is held while
+    the quality step moves its free neighbours, so a needle can form at it that no free
+    move widens, or a fan face turn over against its raw normal; or it lands where the
+    shared patch's own triangles are, and its fan folds over them. A pattern search on the
+    vertebra surface (the closest surface points of steps in 26 directions, of one, a half
+    and a quarter of the vertex's mean edge length, all halved whenever no step helps) takes
+    the best step that leaves fewer fan faces turned over, of zero area or crossing another
+    face of the disc, or as many and a wider smallest angle; a vertex whose new fan crosses
+    another face of the disc (where the old one did not) goes back.
+
+    Parameters
+    ----------
+    vertices : (n', 3) float64 the disc's vertices, world mm (n' >= n: appended vertebra
+        vertices follow the raw ones).
+    faces : (m, 3) int the disc's triangles.
+    surface_of : (n,) int vertebra label whose surface each raw vertex was put on, 0 else.
+    indexes : vertebra label -> :class:`SurfaceIndex` of the smoothed vertebra.
+    raw_vertices : (n, 3) the raw disc's vertices, world mm.
+    below_deg : fans whose smallest angle is at least this, none of their faces turned
+        over or crossing another face, are left alone.
+    rounds : pattern-search steps per vertex.
+
+    Returns
+    -------
+    (n', 3) vertices (a copy when one moved) and how many vertices moved.
+    """
+    candidates = np.flatnonzero(surface_of)
+    if not len(candidates):
+        return vertices, 0
+    n = len(raw_vertices)
+    raw_all = np.concatenate([raw_vertices, vertices[n:]])
+    current = vertices.copy()
+    moved = []
+    for vertex in candidates.tolist():
+        rows = np.flatnonzero((faces == vertex).any(axis=1))
+        fan = faces[rows]
+        raw_normals = face_normals(raw_all, fan)
+        ring = np.unique(fan[fan != vertex])
+        step = float(np.linalg.norm(current[ring] - current[vertex], axis=1).mean())
+        # the faces a fan face could cross: the vertex moves at most rounds x step
+        corners = current[faces]
+        low = current[fan].reshape(-1, 3).min(axis=0) - 2.0 * rounds * step
+        high = current[fan].reshape(-1, 3).max(axis=0) + 2.0 * rounds * step
+        near = np.flatnonzero(
+            np.all(corners.max(axis=1) >= low, axis=1) & np.all(corners.min(axis=1) <= high, axis=1)
+        )
+        first, second = np.repeat(rows, len(near)), np.tile(near, len(rows))
+        first, second = first[first != second], second[first != second]
+
+        def score(point: np.ndarray, to_beat: float = -np.inf) -> float:
+            """The fan's smallest angle (deg), less 1000 per fan face turned over, of zero
+            area or crossing another face (crossings tested only if it can beat ``to_beat``)."""
+            current[vertex] = point
+            bad = _bad_faces(raw_all, current, fan, raw_normals)
+            smallest = float(smallest_angles(current, fan).min(initial=180.0))
+            if smallest - 1000.0 * int(bad.sum()) > to_beat:
+                bad[np.searchsorted(rows, first[faces_intersect(current, faces, first, second)])] = True
+            return smallest - 1000.0 * int(bad.sum())
+
+        position = current[vertex].copy()
+        before = best = score(position)
+        if before >= below_deg:
+            continue
+        for _ in range(rounds):
+            trial = closest_points(position + step * _SEARCH_STEPS, indexes[int(surface_of[vertex])])
+            values = [score(point, best) for point in trial]
+            k = int(np.argmax(values))
+            if values[k] > best:
+                best, position = values[k], trial[k]
+            else:
+                step /= 2
+        current[vertex] = vertices[vertex]
+        crossed_before = faces_cross_surface(current, faces, rows)
+        current[vertex] = position
+        if best > before and (crossed_before or not faces_cross_surface(current, faces, rows)):
+            moved.append(vertex)
+        else:
+            current[vertex] = vertices[vertex]
+    return (current, len(moved)) if moved else (vertices, 0)
+
+
 def _relax_disc(
     mesh: SurfaceMesh,
     raw: SurfaceMesh,
@@ -406,20 +517,24 @@ def _relax_disc(
     params: DiscParams,
     info: "DiscRecord",
     indexes: Mapping[int, SurfaceIndex],
+    surface_of: np.ndarray,
 ) -> SurfaceMesh:
     """The quality step on the disc's free vertices; ``held`` (n,) (the shared nodes, the
     vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared.
     A free vertex the step moves more than half ``penetration_tolerance`` into one of the
-    vertebrae (``indexes``) goes back where it was (:func:`_undo_penetrations`)."""
+    vertebrae (``indexes``) goes back where it was (:func:`_undo_penetrations`). Then the
+    vertices put on a vertebra surface (``surface_of`` (n,), that vertebra's label, 0 else)
+    whose fans are poor are moved along it (:func:`reseat_surface_vertices`)."""
     n = len(raw.vertices)
     fixed = np.ones(len(mesh.vertices), dtype=bool)
     fixed[:n] = held[:n]
     reference_raw = np.concatenate([raw.vertices, mesh.vertices[n:]])
+    relax_params = RelaxParams.from_preset(params).for_raw_surface(raw.vertices, raw.faces)
     relaxed, relax_info = relax_surface(
         mesh.vertices,
         mesh.faces,
         mesh.vertex_data.get("outside_label"),
-        RelaxParams.from_preset(params).for_raw_surface(raw.vertices, raw.faces),
+        relax_params,
         fixed=fixed,
         raw_vertices=reference_raw,
     )
@@ -435,6 +550,9 @@ def _relax_disc(
         raw_normals,
     )
     info.relaxation.update(relax_info)
+    relaxed, info.reseated_vertices = reseat_surface_vertices(
+        relaxed, mesh.faces, surface_of, indexes, raw.vertices, relax_params.rescue_angle_deg
+    )
     info.bad_faces = int(_bad_faces(reference_raw, relaxed, mesh.faces, raw_normals).sum())
     return mesh.with_vertices(relaxed)
 
@@ -684,7 +802,7 @@ def smooth_disc(
     if params.method == "paper":
         vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, indexes, params, info)
     else:
-        vertices, interface, owner, partner, held = _conforming(
+        vertices, interface, owner, partner, held, surface_of = _conforming(
             raw_disc, disc_label, vertebrae, indexes, params, affine, info
         )
     mesh = raw_disc.with_vertices(
@@ -701,7 +819,7 @@ def smooth_disc(
         interface = mesh.vertex_data["interface"] == 1
         owner = mesh.vertex_data["interface_vertebra"]
     if params.method == "conforming" and params.relax_iterations:
-        mesh = _relax_disc(mesh, raw_disc, interface[: len(held)] | held, params, info, indexes)
+        mesh = _relax_disc(mesh, raw_disc, interface[: len(held)] | held, params, info, indexes, surface_of)
         vertices = mesh.vertices
     records = _interface_records(disc_label, sorted(vertebrae), vertices, interface, owner, partner, info)
     return mesh, records, info
@@ -719,7 +837,9 @@ class DiscRecord:
     interface_vertices : vertebra label -> shared disc vertices.
     unmatched_contact_vertices : (conforming) vertebra label -> contact vertices without a
         bit-identical vertebra vertex (put on the vertebra surface and pinned,
-        ``surface_pinned_vertices`` in all).
+        ``surface_pinned_vertices`` in all); ``reseated_vertices`` of them moved on that
+        surface after the quality step to widen a poor triangle of theirs
+        (:func:`reseat_surface_vertices`).
     collapsed_vertices : disc vertices sharing one vertebra vertex with another (paper).
     projected_vertices, repair_rounds : penetration repair (conforming).
     unfolded_vertices, bad_faces : flipped or zero-area faces undone / left (conforming).
@@ -743,6 +863,7 @@ class DiscRecord:
     unfolded_vertices: int = 0
     bad_faces: int = 0
     surface_pinned_vertices: int = 0
+    reseated_vertices: int = 0
     conformed_patches: int = 0
     appended_vertices: int = 0
     relaxation: dict = field(default_factory=dict)
