@@ -154,6 +154,7 @@ discs:
       relax_rescue_iterations: 3
       relax_rescue_angle_deg: 10.0
       relax_rescue_angle_max_deg: 10.0
+      relax_needle_angle_deg: 0.0
     default:
       method: conforming
       taubin_lambda: 0.5
@@ -176,6 +177,9 @@ discs:
       relax_rescue_iterations: 3
       relax_rescue_angle_deg: 10.0
       relax_rescue_angle_max_deg: 20.0
+      # after it, the free corners of triangles still below this angle (deg) move on the
+      # disc's smoothed surface to widen them (one vertex's move changes only its fan); 0: off
+      relax_needle_angle_deg: 5.0
 qc:
   thresholds:
     boundary_edges: {fail_above: 0}

@@ -638,3 +638,34 @@ def test_a_vertex_put_on_the_vertebra_surface_is_moved_along_it_off_a_flipped_fa
     monkeypatch.setattr(conforming, "reseat_surface_vertices", lambda vertices, *args: (vertices, 0))
     _, _, unreseated = smooth_disc(raw, 119, vertebrae, disc_params("default"), case["affine"])
     assert unreseated.bad_faces == 1
+
+
+def test_widen_fans_raises_a_needle_fan_without_lowering_anything():
+    """A vertex in line with two of its ring (a 0.5 deg needle) moves on its plane to a fan
+    whose smallest angle is far larger, no other fan face goes below the angle asked for,
+    the refused half-plane is never entered, and a fan already fine is left bit for bit."""
+    from spineflow.discs.fan_search import widen_fans
+    from spineflow.smoothing.relaxation import smallest_angles
+
+    angles = np.radians(np.arange(6) * 60.0)
+    ring = np.column_stack([np.cos(angles), np.sin(angles), np.zeros(6)])
+    centre = np.array([[0.0, 0.0, 0.0]])
+    vertices = np.vstack([centre, ring])
+    faces = np.array([[0, 1 + k, 1 + (k + 1) % 6] for k in range(6)])
+    raw = vertices.copy()
+    moved_in = vertices.copy()
+    moved_in[0] = [0.99, 0.0087, 0.0]  # next to ring vertex 1, almost on the edge to 2
+    on_plane = lambda vertex, points: points * [1.0, 1.0, 0.0]  # noqa: E731
+    before = smallest_angles(moved_in, faces)
+    assert before.min() < 1.0
+    widened, moved = widen_fans(moved_in, faces, np.array([0]), raw, 20.0, on_plane, count_below=True)
+    after = smallest_angles(widened, faces)
+    assert moved.tolist() == [0] and widened[0, 2] == 0.0
+    assert after.min() > 20.0 and (after < 20.0).sum() <= (before < 20.0).sum()
+    # candidates with y < 0 refused: it stays in y >= 0
+    refuse = lambda points: points[:, 1] >= 0.0087  # noqa: E731
+    kept, _ = widen_fans(moved_in, faces, np.array([0]), raw, 20.0, on_plane, refuse)
+    assert kept[0, 1] >= 0.0087 and smallest_angles(kept, faces).min() > before.min()
+    # the regular fan (all 60 deg) is left alone, the very same array returned
+    same, none = widen_fans(vertices, faces, np.array([0]), raw, 20.0, on_plane)
+    assert same is vertices and len(none) == 0

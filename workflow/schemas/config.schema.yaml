@@ -108,7 +108,7 @@ properties:
   discs:
     description: >-
       disc smoothing presets (schema from spineflow.discs.conforming.DISC_CONFIG_SCHEMA; the
-      same relax_* keys for the conforming method)
+      same relax_* keys for the conforming method, and relax_needle_angle_deg in [0, 60))
     type: object
   qc:
     type: object

@@ -60,7 +60,7 @@ import numpy as np
 
 from ..geometry.coincidence import exact_matches
 from ..geometry.distance import SurfaceIndex, closest_points, in_box, inside_depth, surface_distance
-from ..geometry.intersection import crossing_faces_mask, faces_cross_surface, faces_intersect
+from ..geometry.intersection import crossing_faces_mask
 from ..geometry.measures import (
     face_areas,
     face_normals,
@@ -76,6 +76,7 @@ from ..levels import contact_threshold_mm
 from ..meshing.contact_faces import swap_contact_faces
 from ..smoothing.kernels import taubin_smooth, uniform_laplacian
 from ..smoothing.relaxation import RelaxParams, relax_surface
+from .fan_search import widen_fans
 
 METHODS = ("paper", "conforming")
 
@@ -110,6 +111,9 @@ class DiscParams:
         :class:`~spineflow.smoothing.relaxation.RelaxParams`) on the disc's own vertices, last;
         the shared nodes (already relaxed on the vertebra) and
         the vertices put on a vertebra surface are held. ``relax_iterations`` 0: off.
+    relax_needle_angle_deg : ``conforming`` with the quality step only: after it, the free
+        corners of triangles below this angle (degrees) move on the disc's smoothed surface
+        to widen them (:func:`widen_free_needles`; 0: off).
     contact_threshold_table : the config's ``contact_threshold_mm`` level table, as
         ((first label, last label, mm), ...) rows; :meth:`threshold` reads it.
     """
@@ -132,6 +136,7 @@ class DiscParams:
     relax_rescue_iterations: int
     relax_rescue_angle_deg: float
     relax_rescue_angle_max_deg: float
+    relax_needle_angle_deg: float
     contact_threshold_table: tuple[tuple[int, int, float], ...]
 
     def __post_init__(self) -> None:
@@ -198,6 +203,7 @@ _PRESET_SCHEMA = {
         "relax_rescue_iterations": {"type": "integer", "minimum": 0},
         "relax_rescue_angle_deg": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
         "relax_rescue_angle_max_deg": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
+        "relax_needle_angle_deg": {"type": "number", "minimum": 0, "exclusiveMaximum": 60},
     },
 }
 _PRESET_KEYS = tuple(_PRESET_SCHEMA["properties"])
@@ -408,15 +414,6 @@ def _shared_neighbour_means(
     return means
 
 
-# the pattern search's steps, in units of the step length: the 26 directions to the
-# neighbours of a cube's centre at lengths 1, 1/2 and 1/4 (their closest surface points
-# are the candidates, so no surface normal is needed)
-_DIRECTIONS = np.array([d for d in itertools.product((-1.0, 0.0, 1.0), repeat=3) if any(d)], dtype=np.float64)
-_SEARCH_STEPS = np.concatenate(
-    [_DIRECTIONS / np.linalg.norm(_DIRECTIONS, axis=1)[:, None] * f for f in (1.0, 0.5, 0.25)]
-)
-
-
 def reseat_surface_vertices(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -424,20 +421,15 @@ def reseat_surface_vertices(
     indexes: Mapping[int, SurfaceIndex],
     raw_vertices: np.ndarray,
     below_deg: float,
-    rounds: int = 6,
 ) -> tuple[np.ndarray, int]:
     """Move each vertex put on a vertebra surface along that surface to widen its fan's
-    smallest triangle angle where it is below ``below_deg``.
+    smallest triangle angle where it is below ``below_deg``
+    (:func:`spineflow.discs.fan_search.widen_fans` over the closest points on that surface).
 
     Such a vertex (a cube-centre contact vertex without a vertebra partner) is held while
     the quality step moves its free neighbours, so a needle can form at it that no free
     move widens, or a fan face turn over against its raw normal; or it lands where the
-    shared patch's own triangles are, and its fan folds over them. A pattern search on the
-    vertebra surface (the closest surface points of steps in 26 directions, of one, a half
-    and a quarter of the vertex's mean edge length, all halved whenever no step helps) takes
-    the best step that leaves fewer fan faces turned over, of zero area or crossing another
-    face of the disc, or as many and a wider smallest angle; a vertex whose new fan crosses
-    another face of the disc (where the old one did not) goes back.
+    shared patch's own triangles are, and its fan folds over them.
 
     Parameters
     ----------
@@ -449,65 +441,76 @@ def reseat_surface_vertices(
     raw_vertices : (n, 3) the raw disc's vertices, world mm.
     below_deg : fans whose smallest angle is at least this, none of their faces turned
         over or crossing another face, are left alone.
-    rounds : pattern-search steps per vertex.
 
     Returns
     -------
-    (n', 3) vertices (a copy when one moved) and how many vertices moved.
+    (n', 3) vertices (``vertices`` itself when none moved) and how many vertices moved.
     """
-    candidates = np.flatnonzero(surface_of)
-    if not len(candidates):
+    movable = np.flatnonzero(surface_of)
+    if not len(movable):
         return vertices, 0
-    n = len(raw_vertices)
-    raw_all = np.concatenate([raw_vertices, vertices[n:]])
-    current = vertices.copy()
-    moved = []
-    for vertex in candidates.tolist():
-        rows = np.flatnonzero((faces == vertex).any(axis=1))
-        fan = faces[rows]
-        raw_normals = face_normals(raw_all, fan)
-        ring = np.unique(fan[fan != vertex])
-        step = float(np.linalg.norm(current[ring] - current[vertex], axis=1).mean())
-        # the faces a fan face could cross: the vertex moves at most rounds x step
-        corners = current[faces]
-        low = current[fan].reshape(-1, 3).min(axis=0) - 2.0 * rounds * step
-        high = current[fan].reshape(-1, 3).max(axis=0) + 2.0 * rounds * step
-        near = np.flatnonzero(
-            np.all(corners.max(axis=1) >= low, axis=1) & np.all(corners.min(axis=1) <= high, axis=1)
-        )
-        first, second = np.repeat(rows, len(near)), np.tile(near, len(rows))
-        first, second = first[first != second], second[first != second]
+    raw_all = np.concatenate([raw_vertices, vertices[len(raw_vertices) :]])
 
-        def score(point: np.ndarray, to_beat: float = -np.inf) -> float:
-            """The fan's smallest angle (deg), less 1000 per fan face turned over, of zero
-            area or crossing another face (crossings tested only if it can beat ``to_beat``)."""
-            current[vertex] = point
-            bad = _bad_faces(raw_all, current, fan, raw_normals)
-            smallest = float(smallest_angles(current, fan).min(initial=180.0))
-            if smallest - 1000.0 * int(bad.sum()) > to_beat:
-                bad[np.searchsorted(rows, first[faces_intersect(current, faces, first, second)])] = True
-            return smallest - 1000.0 * int(bad.sum())
+    def on_vertebra(vertex: int, points: np.ndarray) -> np.ndarray:
+        return closest_points(points, indexes[int(surface_of[vertex])])
 
-        position = current[vertex].copy()
-        before = best = score(position)
-        if before >= below_deg:
-            continue
-        for _ in range(rounds):
-            trial = closest_points(position + step * _SEARCH_STEPS, indexes[int(surface_of[vertex])])
-            values = [score(point, best) for point in trial]
-            k = int(np.argmax(values))
-            if values[k] > best:
-                best, position = values[k], trial[k]
-            else:
-                step /= 2
-        current[vertex] = vertices[vertex]
-        crossed_before = faces_cross_surface(current, faces, rows)
-        current[vertex] = position
-        if best > before and (crossed_before or not faces_cross_surface(current, faces, rows)):
-            moved.append(vertex)
-        else:
-            current[vertex] = vertices[vertex]
-    return (current, len(moved)) if moved else (vertices, 0)
+    reseated, moved = widen_fans(vertices, faces, movable, raw_all, below_deg, on_vertebra)
+    return reseated, len(moved)
+
+
+def widen_free_needles(
+    vertices: np.ndarray,
+    reference: SurfaceMesh,
+    free: np.ndarray,
+    indexes: Mapping[int, SurfaceIndex],
+    raw_vertices: np.ndarray,
+    needle_deg: float,
+    limit_mm: float,
+) -> tuple[np.ndarray, int]:
+    """Move the free corners of the disc's triangles below ``needle_deg`` on the disc's
+    smoothed surface to widen their fans (:func:`spineflow.discs.fan_search.widen_fans`).
+
+    The quality step keeps each vertex's smallest angle from falling below its guard, so a
+    needle whose widening narrows a neighbour triangle under the guard stays (0.24 deg on a
+    1 x 1 x 3.3 mm phantom's disc-110: a wall vertex in line with two shared rim nodes).
+    Moving one vertex changes only its own fan, so the fan's smallest angle is the measure.
+
+    Parameters
+    ----------
+    vertices : (n', 3) float64 the disc after the quality step, world mm.
+    reference : the smoothed disc before it (same faces): the surface the vertices stay on.
+    free : (n',) bool the vertices that may move.
+    indexes : vertebra label -> :class:`SurfaceIndex`: no vertex may go more than
+        ``limit_mm`` into one of them.
+    raw_vertices : (n', 3) the raw positions (appended vertices at their smoothed ones).
+    needle_deg : triangles below this angle are widened (0: none).
+
+    Returns
+    -------
+    (n', 3) vertices (``vertices`` itself when none moved) and how many vertices moved.
+    """
+    if not needle_deg > 0:
+        return vertices, 0
+    faces = reference.faces
+    corners = np.unique(faces[smallest_angles(vertices, faces) < needle_deg])
+    movable = corners[free[corners]]
+    if not len(movable):
+        return vertices, 0
+    surface = SurfaceIndex(reference)
+
+    def on_disc(vertex: int, points: np.ndarray) -> np.ndarray:
+        return closest_points(points, surface)
+
+    def outside_vertebrae(points: np.ndarray) -> np.ndarray:
+        keep = np.ones(len(points), dtype=bool)
+        for index in indexes.values():
+            keep &= inside_depth(points, index) <= limit_mm
+        return keep
+
+    widened, moved = widen_fans(
+        vertices, faces, movable, raw_vertices, needle_deg, on_disc, outside_vertebrae, count_below=True
+    )
+    return widened, len(moved)
 
 
 def _relax_disc(
@@ -524,7 +527,8 @@ def _relax_disc(
     A free vertex the step moves more than half ``penetration_tolerance`` into one of the
     vertebrae (``indexes``) goes back where it was (:func:`_undo_penetrations`). Then the
     vertices put on a vertebra surface (``surface_of`` (n,), that vertebra's label, 0 else)
-    whose fans are poor are moved along it (:func:`reseat_surface_vertices`)."""
+    whose fans are poor are moved along it (:func:`reseat_surface_vertices`), and the free
+    corners of needles along the disc's surface (:func:`widen_free_needles`)."""
     n = len(raw.vertices)
     fixed = np.ones(len(mesh.vertices), dtype=bool)
     fixed[:n] = held[:n]
@@ -552,6 +556,15 @@ def _relax_disc(
     info.relaxation.update(relax_info)
     relaxed, info.reseated_vertices = reseat_surface_vertices(
         relaxed, mesh.faces, surface_of, indexes, raw.vertices, relax_params.rescue_angle_deg
+    )
+    relaxed, info.widened_vertices = widen_free_needles(
+        relaxed,
+        mesh,
+        ~fixed,
+        indexes,
+        reference_raw,
+        params.relax_needle_angle_deg,
+        params.penetration_tolerance / 2,
     )
     info.bad_faces = int(_bad_faces(reference_raw, relaxed, mesh.faces, raw_normals).sum())
     return mesh.with_vertices(relaxed)
@@ -840,6 +853,8 @@ class DiscRecord:
         ``surface_pinned_vertices`` in all); ``reseated_vertices`` of them moved on that
         surface after the quality step to widen a poor triangle of theirs
         (:func:`reseat_surface_vertices`).
+    widened_vertices : free vertices moved on the disc's surface after the quality step to
+        widen a triangle below ``relax_needle_angle_deg`` (:func:`widen_free_needles`).
     collapsed_vertices : disc vertices sharing one vertebra vertex with another (paper).
     projected_vertices, repair_rounds : penetration repair (conforming).
     unfolded_vertices, bad_faces : flipped or zero-area faces undone / left (conforming).
@@ -864,6 +879,7 @@ class DiscRecord:
     bad_faces: int = 0
     surface_pinned_vertices: int = 0
     reseated_vertices: int = 0
+    widened_vertices: int = 0
     conformed_patches: int = 0
     appended_vertices: int = 0
     relaxation: dict = field(default_factory=dict)

@@ -1,0 +1,136 @@
+"""Widen the worst triangle of a vertex's fan by moving that one vertex on a surface.
+
+Moving one vertex changes only the triangles of its fan, so raising the fan's smallest angle
+never lowers any other triangle. Used by the disc smoothing after its quality step, for the
+vertices the step could not widen (:mod:`spineflow.discs.conforming`).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+
+import numpy as np
+
+from ..geometry.intersection import faces_cross_surface, faces_intersect
+from ..geometry.measures import face_normals, flipped_face_mask, smallest_angles, zero_area_mask
+
+# the pattern search's steps, in units of the step length: the 26 directions to the
+# neighbours of a cube's centre at lengths 1, 1/2 and 1/4 (their closest surface points
+# are the candidates, so no surface normal is needed)
+_DIRECTIONS = np.array([d for d in itertools.product((-1.0, 0.0, 1.0), repeat=3) if any(d)], dtype=np.float64)
+SEARCH_STEPS = np.concatenate(
+    [_DIRECTIONS / np.linalg.norm(_DIRECTIONS, axis=1)[:, None] * f for f in (1.0, 0.5, 0.25)]
+)
+# a fan's (faces turned over, of zero area or crossing; faces below the angle; smallest angle)
+_Score = tuple[int, int, float]
+
+
+def _better(new: _Score, old: _Score) -> bool:
+    """Fewer bad faces; or as many, and no more faces below the angle and no smaller
+    smallest angle, one of the two strictly better."""
+    if new[0] != old[0]:
+        return new[0] < old[0]
+    return new[1] <= old[1] and new[2] >= old[2] and (new[1] < old[1] or new[2] > old[2])
+
+
+def widen_fans(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    movable: np.ndarray,
+    raw_vertices: np.ndarray,
+    below_deg: float,
+    project: Callable[[int, np.ndarray], np.ndarray],
+    allowed: Callable[[np.ndarray], np.ndarray] | None = None,
+    rounds: int = 6,
+    count_below: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move each ``movable`` vertex, one after the other, to widen its fan's smallest angle.
+
+    A pattern search: the candidates are ``project``-ed steps in 26 directions, of one, a half
+    and a quarter of the vertex's mean edge length (all halved whenever no candidate helps),
+    ``rounds`` times; it moves to a candidate whose fan has fewer faces turned over against
+    ``raw_vertices``, of zero area or crossing another face of the mesh, or as many and a
+    smallest angle no smaller and (with ``count_below``) no more faces below ``below_deg``,
+    one of them better (the first such candidate that beats the ones before it, in
+    :data:`SEARCH_STEPS` order). A vertex whose fan already has its smallest angle at least
+    ``below_deg`` and no such face is left alone; one whose new fan crosses a face of the
+    mesh (where the old one did not) goes back.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64 world mm.
+    faces : (m, 3) int triangles.
+    movable : (k,) int the vertices to try, in this order.
+    raw_vertices : (n, 3) float64 world mm: the positions whose face normals say which way
+        each face must keep facing.
+    below_deg : the fans to widen have a triangle below this (degrees).
+    project : ``project(vertex, points (p, 3)) -> (p, 3)``: where candidate points of that
+        vertex land (e.g. their closest points on a surface), world mm.
+    allowed : ``allowed(points (p, 3)) -> (p,) bool``: candidates it refuses are skipped
+        (e.g. points inside another structure); None: every candidate.
+    rounds : search steps per vertex.
+    count_below : a candidate must not have more fan faces below ``below_deg`` either (so
+        that widening the worst face never takes another one below it).
+
+    Returns
+    -------
+    (n, 3) vertices (``vertices`` itself when none moved) and the (j,) int64 vertices moved.
+    """
+    current = vertices.copy()
+    moved = []
+    for vertex in np.asarray(movable, dtype=np.int64).tolist():
+        rows = np.flatnonzero((faces == vertex).any(axis=1))
+        fan = faces[rows]
+        raw_normals = face_normals(raw_vertices, fan)
+        ring = np.unique(fan[fan != vertex])
+        step = float(np.linalg.norm(current[ring] - current[vertex], axis=1).mean())
+        # the faces a fan face could cross: the vertex moves at most rounds x step
+        corners = current[faces]
+        low = current[fan].reshape(-1, 3).min(axis=0) - 2.0 * rounds * step
+        high = current[fan].reshape(-1, 3).max(axis=0) + 2.0 * rounds * step
+        near = np.flatnonzero(
+            np.all(corners.max(axis=1) >= low, axis=1) & np.all(corners.min(axis=1) <= high, axis=1)
+        )
+        first, second = np.repeat(rows, len(near)), np.tile(near, len(rows))
+        first, second = first[first != second], second[first != second]
+
+        def score(point: np.ndarray, to_beat: _Score | None = None) -> _Score:
+            """The fan at ``point``: its bad faces (crossings tested only if it can still
+            beat ``to_beat``), faces below ``below_deg`` (with ``count_below``), smallest angle."""
+            current[vertex] = point
+            normals = face_normals(current, fan)
+            bad = flipped_face_mask(raw_vertices, current, fan, raw_normals, normals)
+            bad |= zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
+            angles = smallest_angles(current, fan)
+            below = int((angles < below_deg).sum()) if count_below else 0
+            smallest = float(angles.min(initial=180.0))
+            if to_beat is None or _better((int(bad.sum()), below, smallest), to_beat):
+                bad[np.searchsorted(rows, first[faces_intersect(current, faces, first, second)])] = True
+            return int(bad.sum()), below, smallest
+
+        position = current[vertex].copy()
+        before = best = score(position)
+        if before[0] == 0 and before[2] >= below_deg:
+            continue
+        for _ in range(rounds):
+            trial = project(vertex, position + step * SEARCH_STEPS)
+            keep = np.ones(len(trial), dtype=bool) if allowed is None else allowed(trial)
+            found = None
+            for point, ok in zip(trial, keep):
+                if ok:
+                    value = score(point, best)
+                    if _better(value, best):
+                        best, found = value, point
+            if found is not None:
+                position = found
+            else:
+                step /= 2
+        current[vertex] = vertices[vertex]
+        crossed_before = faces_cross_surface(current, faces, rows)
+        current[vertex] = position
+        if best != before and (crossed_before or not faces_cross_surface(current, faces, rows)):
+            moved.append(vertex)
+        else:
+            current[vertex] = vertices[vertex]
+    return (current if moved else vertices), np.asarray(moved, dtype=np.int64)
