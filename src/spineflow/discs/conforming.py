@@ -471,9 +471,11 @@ def widen_free_needles(
     smoothed surface to widen their fans (:func:`spineflow.discs.fan_search.widen_fans`).
 
     The quality step keeps each vertex's smallest angle from falling below its guard, so a
-    needle whose widening narrows a neighbour triangle under the guard stays (0.24 deg on a
-    1 x 1 x 3.3 mm phantom's disc-110: a wall vertex in line with two shared rim nodes).
-    Moving one vertex changes only its own fan, so the fan's smallest angle is the measure.
+    needle whose widening narrows a neighbour triangle under the guard stays (2.05 deg on
+    disc-121 of a ragged 0.8 x 0.8 x 3.3 mm phantom; 4.89 deg after this). Moving one vertex
+    changes only its own fan, so the fan's smallest angle is the measure. Where the disc's
+    surface itself is that thin (a wall vertex in line with two shared rim nodes the
+    vertebra's smoothing moved), no position on it helps and the needle stays.
 
     Parameters
     ----------
