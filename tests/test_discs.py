@@ -669,3 +669,41 @@ def test_widen_fans_raises_a_needle_fan_without_lowering_anything():
     # the regular fan (all 60 deg) is left alone, the very same array returned
     same, none = widen_fans(vertices, faces, np.array([0]), raw, 20.0, on_plane)
     assert same is vertices and len(none) == 0
+
+
+def test_a_needle_the_disc_surface_cannot_widen_is_widened_within_the_raw_bound():
+    # tests/data/discs/rim_needle/README.md: a wall vertex in line with two shared rim nodes
+    # (0.24 deg); widened off the disc's smoothed surface, within half a voxel of raw
+    from dataclasses import replace
+
+    from spineflow.geometry.distance import SurfaceIndex, inside_depth
+    from spineflow.io.ply import SurfaceMesh
+    from spineflow.smoothing.relaxation import smallest_angles
+
+    case = np.load(Path(__file__).parent / "data" / "discs" / "rim_needle" / "case.npz")
+
+    def mesh(name: str, vertices: str = "raw") -> SurfaceMesh:
+        data = {key: case[f"{name}_{key}"] for key in ("outside_label", "edge_axis")}
+        return SurfaceMesh(case[f"{name}_{vertices}_vertices"], case[f"{name}_faces"].astype(np.int64), data)
+
+    raw = mesh("disc110")
+    vertebrae = {v: (mesh(f"vertebra{v}"), mesh(f"vertebra{v}", "smoothed")) for v in (10, 11)}
+    params = disc_params("default")
+    off = replace(params, relax_needle_angle_deg=0.0)
+    needle, _, _ = smooth_disc(raw, 110, vertebrae, off, case["affine"])
+    assert smallest_angles(needle.vertices, needle.faces).min() < 1.0  # what the test is for
+    disc, records, info = smooth_disc(raw, 110, vertebrae, params, case["affine"])
+    assert info.widened_vertices == 1 and info.bad_faces == 0
+    assert smallest_angles(disc.vertices, disc.faces).min() > 5.0
+    moved = np.flatnonzero((disc.vertices != needle.vertices).any(axis=1))
+    assert len(moved) == 1 and disc.vertex_data["interface"][moved[0]] == 0
+    offset = (disc.vertices[moved[0]] - raw.vertices[moved[0]]) @ np.linalg.inv(case["affine"][:3, :3]).T
+    assert np.abs(offset).max() <= params.max_displacement_voxels + 1e-9
+    for label in (10, 11):
+        depth = inside_depth(disc.vertices[moved], SurfaceIndex(vertebrae[label][1]))
+        assert depth.max() <= params.penetration_tolerance / 2
+    for record in records:
+        np.testing.assert_array_equal(
+            disc.vertices[record.disc_vertex],
+            vertebrae[record.vertebra_label][1].vertices[record.vertebra_vertex],
+        )

@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import itertools
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -113,7 +113,8 @@ class DiscParams:
         the vertices put on a vertebra surface are held. ``relax_iterations`` 0: off.
     relax_needle_angle_deg : ``conforming`` with the quality step only: after it, the free
         corners of triangles below this angle (degrees) move on the disc's smoothed surface
-        to widen them (:func:`widen_free_needles`; 0: off).
+        to widen them, and where that is not enough within ``max_displacement_voxels`` of raw
+        (:func:`widen_free_needles`; 0: off).
     contact_threshold_table : the config's ``contact_threshold_mm`` level table, as
         ((first label, last label, mm), ...) rows; :meth:`threshold` reads it.
     """
@@ -466,16 +467,21 @@ def widen_free_needles(
     raw_vertices: np.ndarray,
     needle_deg: float,
     limit_mm: float,
+    to_box: Callable[[int, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, int]:
-    """Move the free corners of the disc's triangles below ``needle_deg`` on the disc's
-    smoothed surface to widen their fans (:func:`spineflow.discs.fan_search.widen_fans`).
+    """Move the free corners of the disc's triangles below ``needle_deg`` to widen their
+    fans (:func:`spineflow.discs.fan_search.widen_fans`): first on the disc's smoothed
+    surface, then (where a fan is still below, with ``to_box``) anywhere within the disc's
+    displacement bound about raw.
 
     The quality step keeps each vertex's smallest angle from falling below its guard, so a
     needle whose widening narrows a neighbour triangle under the guard stays (2.05 deg on
     disc-121 of a ragged 0.8 x 0.8 x 3.3 mm phantom; 4.89 deg after this). Moving one vertex
     changes only its own fan, so the fan's smallest angle is the measure. Where the disc's
-    surface itself is that thin (a wall vertex in line with two shared rim nodes the
-    vertebra's smoothing moved), no position on it helps and the needle stays.
+    surface itself is that thin (a wall vertex in line with two shared rim nodes that the
+    vertebra's smoothing moved 1.3 mm along a 3.3 mm axis: 0.24 deg on disc-110 of a clean
+    1 x 1 x 3.3 mm phantom), no position on it helps; within half a voxel of raw, off that
+    surface, the vertex widens it (to 13.9 deg there).
 
     Parameters
     ----------
@@ -486,6 +492,8 @@ def widen_free_needles(
         ``limit_mm`` into one of them.
     raw_vertices : (n', 3) the raw positions (appended vertices at their smoothed ones).
     needle_deg : triangles below this angle are widened (0: none).
+    to_box : ``to_box(vertex, points (p, 3)) -> (p, 3)``: the points clipped to that vertex's
+        displacement bound, world mm; None: no second pass.
 
     Returns
     -------
@@ -494,8 +502,12 @@ def widen_free_needles(
     if not needle_deg > 0:
         return vertices, 0
     faces = reference.faces
-    corners = np.unique(faces[smallest_angles(vertices, faces) < needle_deg])
-    movable = corners[free[corners]]
+
+    def poor_free_corners(at: np.ndarray) -> np.ndarray:
+        corners = np.unique(faces[smallest_angles(at, faces) < needle_deg])
+        return corners[free[corners]]
+
+    movable = poor_free_corners(vertices)
     if not len(movable):
         return vertices, 0
     surface = SurfaceIndex(reference)
@@ -512,6 +524,13 @@ def widen_free_needles(
     widened, moved = widen_fans(
         vertices, faces, movable, raw_vertices, needle_deg, on_disc, outside_vertebrae, count_below=True
     )
+    if to_box is not None:
+        movable = poor_free_corners(widened)
+        if len(movable):
+            widened, boxed = widen_fans(
+                widened, faces, movable, raw_vertices, needle_deg, to_box, outside_vertebrae, count_below=True
+            )
+            moved = np.union1d(moved, boxed)
     return widened, len(moved)
 
 
@@ -523,6 +542,7 @@ def _relax_disc(
     info: "DiscRecord",
     indexes: Mapping[int, SurfaceIndex],
     surface_of: np.ndarray,
+    affine: np.ndarray | None = None,
 ) -> SurfaceMesh:
     """The quality step on the disc's free vertices; ``held`` (n,) (the shared nodes, the
     vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared.
@@ -559,6 +579,14 @@ def _relax_disc(
     relaxed, info.reseated_vertices = reseat_surface_vertices(
         relaxed, mesh.faces, surface_of, indexes, raw.vertices, relax_params.rescue_angle_deg
     )
+    to_box = None
+    if affine is not None and params.max_displacement_voxels is not None:
+        to_voxel, bound = np.linalg.inv(affine[:3, :3]), params.max_displacement_voxels
+
+        def to_box(vertex: int, points: np.ndarray) -> np.ndarray:
+            offset = np.clip((points - reference_raw[vertex]) @ to_voxel.T, -bound, bound)
+            return reference_raw[vertex] + offset @ affine[:3, :3].T
+
     relaxed, info.widened_vertices = widen_free_needles(
         relaxed,
         mesh,
@@ -567,6 +595,7 @@ def _relax_disc(
         reference_raw,
         params.relax_needle_angle_deg,
         params.penetration_tolerance / 2,
+        to_box,
     )
     info.bad_faces = int(_bad_faces(reference_raw, relaxed, mesh.faces, raw_normals).sum())
     return mesh.with_vertices(relaxed)
@@ -834,7 +863,9 @@ def smooth_disc(
         interface = mesh.vertex_data["interface"] == 1
         owner = mesh.vertex_data["interface_vertebra"]
     if params.method == "conforming" and params.relax_iterations:
-        mesh = _relax_disc(mesh, raw_disc, interface[: len(held)] | held, params, info, indexes, surface_of)
+        mesh = _relax_disc(
+            mesh, raw_disc, interface[: len(held)] | held, params, info, indexes, surface_of, affine
+        )
         vertices = mesh.vertices
     records = _interface_records(disc_label, sorted(vertebrae), vertices, interface, owner, partner, info)
     return mesh, records, info
