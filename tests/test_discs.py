@@ -67,6 +67,21 @@ def neighbours_of(disc_label, vertebrae):
     return {x: vertebrae[x] for x in disc_neighbours(disc_label) if x in vertebrae}
 
 
+def stored_disc_case(name: str, disc: int, vertebrae: tuple[int, int]):
+    """``tests/data/discs/{name}/case.npz`` (its README says what it is): the raw disc,
+    {vertebra label: (raw, smoothed)} and the voxel -> world mm affine."""
+    from spineflow.io.ply import SurfaceMesh
+
+    case = np.load(Path(__file__).parent / "data" / "discs" / name / "case.npz")
+
+    def mesh(key: str, vertices: str = "raw") -> SurfaceMesh:
+        data = {k: case[f"{key}_{k}"] for k in ("outside_label", "edge_axis")}
+        return SurfaceMesh(case[f"{key}_{vertices}_vertices"], case[f"{key}_faces"].astype(np.int64), data)
+
+    labels = {v: (mesh(f"vertebra{v}"), mesh(f"vertebra{v}", "smoothed")) for v in vertebrae}
+    return mesh(f"disc{disc}"), labels, case["affine"]
+
+
 def assert_valid_closed(mesh, raw):
     faces = mesh.faces
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
@@ -571,20 +586,12 @@ def test_a_fold_without_a_flipped_face_at_the_contact_border_is_unfolded():
     # (moved 0.57 mm by the vertebra's smoothing) and the bounded Taubin of the free ones
     # folded four faces over each other, none turned over against raw, so the unfolding
     # (flipped and zero-area faces only) left them; TetGen rejected the disc
-    from spineflow.io.ply import SurfaceMesh
     from spineflow.qc.metrics import self_intersecting_faces
     from spineflow.smoothing.relaxation import smallest_angles
 
-    case = np.load(Path(__file__).parent / "data" / "discs" / "folded_border" / "case.npz")
-
-    def mesh(name: str, vertices: str = "raw") -> SurfaceMesh:
-        data = {key: case[f"{name}_{key}"] for key in ("outside_label", "edge_axis")}
-        return SurfaceMesh(case[f"{name}_{vertices}_vertices"], case[f"{name}_faces"], data)
-
-    raw = mesh("disc110")
-    vertebrae = {v: (mesh(f"vertebra{v}"), mesh(f"vertebra{v}", "smoothed")) for v in (10, 11)}
+    raw, vertebrae, affine = stored_disc_case("folded_border", 110, (10, 11))
     params = disc_params("default")
-    disc, records, info = smooth_disc(raw, 110, vertebrae, params, case["affine"])
+    disc, records, info = smooth_disc(raw, 110, vertebrae, params, affine)
     assert self_intersecting_faces(disc.vertices, disc.faces) == 0
     assert info.bad_faces == 0
     assert smallest_angles(disc.vertices, disc.faces).min() > 5.0
@@ -604,18 +611,10 @@ def test_a_vertex_put_on_the_vertebra_surface_is_moved_along_it_off_a_flipped_fa
     # vertebra partner, put on the vertebra surface and held, ended as the corner of a face
     # turned over against raw once the quality step had moved its free neighbours
     from spineflow.geometry.measures import face_normals
-    from spineflow.io.ply import SurfaceMesh
     from spineflow.smoothing.relaxation import smallest_angles
 
-    case = np.load(Path(__file__).parent / "data" / "discs" / "pinned_flip" / "case.npz")
-
-    def mesh(name: str, vertices: str = "raw") -> SurfaceMesh:
-        data = {key: case[f"{name}_{key}"] for key in ("outside_label", "edge_axis")}
-        return SurfaceMesh(case[f"{name}_{vertices}_vertices"], case[f"{name}_faces"].astype(np.int64), data)
-
-    raw = mesh("disc119")
-    vertebrae = {v: (mesh(f"vertebra{v}"), mesh(f"vertebra{v}", "smoothed")) for v in (19, 20)}
-    disc, records, info = smooth_disc(raw, 119, vertebrae, disc_params("default"), case["affine"])
+    raw, vertebrae, affine = stored_disc_case("pinned_flip", 119, (19, 20))
+    disc, records, info = smooth_disc(raw, 119, vertebrae, disc_params("default"), affine)
     assert info.surface_pinned_vertices == 1 and info.reseated_vertices == 1
     n = len(raw.vertices)
     reference = np.concatenate([raw.vertices, disc.vertices[n:]])
@@ -636,7 +635,7 @@ def test_a_vertex_put_on_the_vertebra_surface_is_moved_along_it_off_a_flipped_fa
     from spineflow.discs import conforming
 
     monkeypatch.setattr(conforming, "reseat_surface_vertices", lambda vertices, *args: (vertices, 0))
-    _, _, unreseated = smooth_disc(raw, 119, vertebrae, disc_params("default"), case["affine"])
+    _, _, unreseated = smooth_disc(raw, 119, vertebrae, disc_params("default"), affine)
     assert unreseated.bad_faces == 1
 
 
@@ -677,27 +676,19 @@ def test_a_needle_the_disc_surface_cannot_widen_is_widened_within_the_raw_bound(
     from dataclasses import replace
 
     from spineflow.geometry.distance import SurfaceIndex, inside_depth
-    from spineflow.io.ply import SurfaceMesh
     from spineflow.smoothing.relaxation import smallest_angles
 
-    case = np.load(Path(__file__).parent / "data" / "discs" / "rim_needle" / "case.npz")
-
-    def mesh(name: str, vertices: str = "raw") -> SurfaceMesh:
-        data = {key: case[f"{name}_{key}"] for key in ("outside_label", "edge_axis")}
-        return SurfaceMesh(case[f"{name}_{vertices}_vertices"], case[f"{name}_faces"].astype(np.int64), data)
-
-    raw = mesh("disc110")
-    vertebrae = {v: (mesh(f"vertebra{v}"), mesh(f"vertebra{v}", "smoothed")) for v in (10, 11)}
+    raw, vertebrae, affine = stored_disc_case("rim_needle", 110, (10, 11))
     params = disc_params("default")
     off = replace(params, relax_needle_angle_deg=0.0)
-    needle, _, _ = smooth_disc(raw, 110, vertebrae, off, case["affine"])
+    needle, _, _ = smooth_disc(raw, 110, vertebrae, off, affine)
     assert smallest_angles(needle.vertices, needle.faces).min() < 1.0  # what the test is for
-    disc, records, info = smooth_disc(raw, 110, vertebrae, params, case["affine"])
+    disc, records, info = smooth_disc(raw, 110, vertebrae, params, affine)
     assert info.widened_vertices == 1 and info.bad_faces == 0
     assert smallest_angles(disc.vertices, disc.faces).min() > 5.0
     moved = np.flatnonzero((disc.vertices != needle.vertices).any(axis=1))
     assert len(moved) == 1 and disc.vertex_data["interface"][moved[0]] == 0
-    offset = (disc.vertices[moved[0]] - raw.vertices[moved[0]]) @ np.linalg.inv(case["affine"][:3, :3]).T
+    offset = (disc.vertices[moved[0]] - raw.vertices[moved[0]]) @ np.linalg.inv(affine[:3, :3]).T
     assert np.abs(offset).max() <= params.max_displacement_voxels + 1e-9
     for label in (10, 11):
         depth = inside_depth(disc.vertices[moved], SurfaceIndex(vertebrae[label][1]))
