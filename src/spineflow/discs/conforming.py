@@ -362,18 +362,16 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     adjacency = vertex_adjacency(raw.faces, n)
     average = uniform_laplacian(adjacency)
     smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
-    on_surface = np.zeros(n, dtype=bool)
+    surface_of = np.zeros(n, dtype=np.int32)  # the vertebra each vertex is put on, 0 else
     for label, index in unmatched.items():
         if len(index):
             start = _shared_neighbour_means(smoothed, index, adjacency, interface)
             positions[index] = closest_points(start, indexes[label])
-            on_surface[index] = pinned[index] = True
-    if on_surface.any():
+            surface_of[index] = label
+            pinned[index] = True
+    if surface_of.any():
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
-    info.surface_pinned_vertices = int(on_surface.sum())
-    surface_of = np.zeros(n, dtype=np.int32)
-    for label, index in unmatched.items():
-        surface_of[index] = label
+    info.surface_pinned_vertices = int((surface_of > 0).sum())
     projected = np.zeros(n, dtype=bool)
     rounds = 0
     while True:

@@ -92,8 +92,14 @@ def widen_fans(
         near = np.flatnonzero(
             np.all(corners.max(axis=1) >= low, axis=1) & np.all(corners.min(axis=1) <= high, axis=1)
         )
-        first, second = np.repeat(rows, len(near)), np.tile(near, len(rows))
-        first, second = first[first != second], second[first != second]
+        # pairs (fan face, near face) as positions in rows and near; the fan faces are near
+        pair_fan = np.repeat(np.arange(len(rows)), len(near))
+        pair_near = np.tile(np.arange(len(near)), len(rows))
+        distinct = rows[pair_fan] != near[pair_near]
+        pair_fan, pair_near = pair_fan[distinct], pair_near[distinct]
+        first, second = rows[pair_fan], near[pair_near]
+        near_low, near_high = corners[near].min(axis=1), corners[near].max(axis=1)
+        fan_in_near = np.searchsorted(near, rows)
 
         def score(point: np.ndarray, to_beat: _Score | None = None) -> _Score:
             """The fan at ``point``: its bad faces (crossings tested only if it can still
@@ -106,7 +112,14 @@ def widen_fans(
             below = int((angles < below_deg).sum()) if count_below else 0
             smallest = float(angles.min(initial=180.0))
             if to_beat is None or _better((int(bad.sum()), below, smallest), to_beat):
-                bad[np.searchsorted(rows, first[faces_intersect(current, faces, first, second)])] = True
+                # only pairs whose bounding boxes meet can cross
+                fan_corners = current[fan]
+                fan_low, fan_high = fan_corners.min(axis=1), fan_corners.max(axis=1)
+                near_low[fan_in_near], near_high[fan_in_near] = fan_low, fan_high
+                meet = np.all(fan_low[pair_fan] <= near_high[pair_near], axis=1)
+                meet &= np.all(fan_high[pair_fan] >= near_low[pair_near], axis=1)
+                crossing = faces_intersect(current, faces, first[meet], second[meet])
+                bad[pair_fan[meet][crossing]] = True
             return int(bad.sum()), below, smallest
 
         position = current[vertex].copy()
