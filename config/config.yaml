@@ -130,6 +130,9 @@ smoothing:
       relax_rescue_iterations: 3
       relax_rescue_angle_deg: 10.0
       relax_rescue_angle_max_deg: 20.0
+      # then the corners of triangles still below this angle that no disc shares move along
+      # the faired surface to widen their fans (ragged borders; 0: off)
+      relax_needle_angle_deg: 5.0
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
 discs:

@@ -643,7 +643,7 @@ def test_widen_fans_raises_a_needle_fan_without_lowering_anything():
     """A vertex in line with two of its ring (a 0.5 deg needle) moves on its plane to a fan
     whose smallest angle is far larger, no other fan face goes below the angle asked for,
     the refused half-plane is never entered, and a fan already fine is left bit for bit."""
-    from spineflow.discs.fan_search import widen_fans
+    from spineflow.smoothing.fan_search import widen_fans
     from spineflow.smoothing.relaxation import smallest_angles
 
     angles = np.radians(np.arange(6) * 60.0)

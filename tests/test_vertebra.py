@@ -265,3 +265,46 @@ def test_vertices_the_fairing_takes_to_one_voxel_centre_are_parted():
     moved = raw + parted[:, None] * directions
     assert np.linalg.norm(moved[0] - moved[1]) == pytest.approx(0.04 * spacing[0])
     assert part_coincident_edge_ends(raw, directions, np.array([-0.5, 0.4, 0.5, 0.3]), 0.5)[1] == 0
+
+
+def test_a_needle_the_relaxation_keeps_is_widened_by_its_unshared_corners():
+    """tests/data/vertebrae/ragged_needle/README.md: a voxel-sized bump of a ragged border,
+    which the fairing draws to one point, leaves a 1.37 deg needle after the quality step.
+    Its unshared corners move (and only they): every triangle then >= 5 deg, no face turned
+    over, each moved vertex within half a voxel of raw per voxel axis and not more than
+    NEEDLE_DISC_DEPTH_MM into a raw disc; the rest bit-identical."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from spineflow.geometry.distance import inside_depth, surface_distance
+    from spineflow.geometry.measures import smallest_angles
+    from spineflow.io.labels import DISC_LABELS
+    from spineflow.io.ply import SurfaceMesh
+    from spineflow.smoothing.vertebra import NEEDLE_DISC_DEPTH_MM
+
+    case = np.load(Path(__file__).parent / "data" / "vertebrae" / "ragged_needle" / "case.npz")
+
+    def mesh(key):
+        data = {k: case[f"{key}_{k}"] for k in ("outside_label", "edge_axis")}
+        return SurfaceMesh(case[f"{key}_raw_vertices"], case[f"{key}_faces"].astype(np.int64), data)
+
+    raw, discs, affine = mesh("vertebra21"), [mesh("disc120"), mesh("disc121")], case["affine"]
+    params = resolve_vertebra_params(None, 21, "default")
+    assert params.relax_needle_angle_deg == 5.0
+    kept, _ = smooth_vertebra(raw, 21, discs, replace(params, relax_needle_angle_deg=0.0), affine)
+    assert smallest_angles(kept.vertices, raw.faces).min() < 2.0  # what the test is for
+    widened, record = smooth_vertebra(raw, 21, discs, params, affine)
+    relaxation = next(p for p in record["passes"] if p["name"] == "relaxation")
+    moved = np.flatnonzero((widened.vertices != kept.vertices).any(axis=1))
+    assert 1 <= len(moved) == relaxation["widened_vertices"] <= 6
+    assert smallest_angles(widened.vertices, raw.faces).min() > 5.0
+    assert record["flipped_faces"] == 0
+    assert not np.isin(raw.vertex_data["outside_label"][moved], sorted(DISC_LABELS)).any()
+    # each moved vertex is on the faired surface, or within half a voxel of raw per axis
+    faired, _ = smooth_vertebra(raw, 21, discs, replace(params, relax_iterations=0), affine)
+    on_faired = surface_distance(widened.vertices[moved], SurfaceIndex(faired)) < 1e-4
+    offset = (widened.vertices[moved] - raw.vertices[moved]) @ np.linalg.inv(affine[:3, :3]).T
+    in_box = np.abs(offset).max(axis=1) <= params.bound_voxels + 1e-9
+    assert (on_faired | in_box).all()
+    for disc in discs:
+        assert inside_depth(widened.vertices[moved], SurfaceIndex(disc)).max() <= NEEDLE_DISC_DEPTH_MM

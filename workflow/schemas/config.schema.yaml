@@ -103,7 +103,7 @@ properties:
       the bounded_fairing method's quality step: relax_iterations and relax_rescue_iterations
       integers >= 0, relax_step in (0, 1], relax_feature_angle_deg, relax_guard_angle_deg,
       relax_rescue_angle_deg and relax_rescue_angle_max_deg in (0, 180), the max at least the
-      rescue angle)
+      rescue angle, relax_needle_angle_deg in [0, 60))
     type: object
   discs:
     description: >-

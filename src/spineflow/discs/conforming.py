@@ -65,7 +65,6 @@ from ..geometry.measures import (
     face_areas,
     face_normals,
     flipped_face_mask,
-    smallest_angles,
     zero_area_mask,
 )
 from ..geometry.topology import vertex_adjacency
@@ -75,8 +74,8 @@ from ..io.ply import SurfaceMesh
 from ..levels import contact_threshold_mm
 from ..meshing.contact_faces import swap_contact_faces
 from ..smoothing.kernels import taubin_smooth, uniform_laplacian
+from ..smoothing.fan_search import voxel_box, widen_fans, widen_needles
 from ..smoothing.relaxation import RelaxParams, relax_surface
-from .fan_search import widen_fans
 
 METHODS = ("paper", "conforming")
 
@@ -423,7 +422,7 @@ def reseat_surface_vertices(
 ) -> tuple[np.ndarray, int]:
     """Move each vertex put on a vertebra surface along that surface to widen its fan's
     smallest triangle angle where it is below ``below_deg``
-    (:func:`spineflow.discs.fan_search.widen_fans` over the closest points on that surface).
+    (:func:`spineflow.smoothing.fan_search.widen_fans` over the closest points on that surface).
 
     Such a vertex (a cube-centre contact vertex without a vertebra partner) is held while
     the quality step moves its free neighbours, so a needle can form at it that no free
@@ -468,7 +467,7 @@ def widen_free_needles(
     to_box: Callable[[int, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, int]:
     """Move the free corners of the disc's triangles below ``needle_deg`` to widen their
-    fans (:func:`spineflow.discs.fan_search.widen_fans`): first on the disc's smoothed
+    fans (:func:`spineflow.smoothing.fan_search.widen_needles`): first on the disc's smoothed
     surface, then (where a fan is still below, with ``to_box``) anywhere within the disc's
     displacement bound about raw.
 
@@ -497,21 +496,6 @@ def widen_free_needles(
     -------
     (n', 3) vertices (``vertices`` itself when none moved) and how many vertices moved.
     """
-    if not needle_deg > 0:
-        return vertices, 0
-    faces = reference.faces
-
-    def poor_free_corners(at: np.ndarray) -> np.ndarray:
-        corners = np.unique(faces[smallest_angles(at, faces) < needle_deg])
-        return corners[free[corners]]
-
-    movable = poor_free_corners(vertices)
-    if not len(movable):
-        return vertices, 0
-    surface = SurfaceIndex(reference)
-
-    def on_disc(vertex: int, points: np.ndarray) -> np.ndarray:
-        return closest_points(points, surface)
 
     def outside_vertebrae(points: np.ndarray) -> np.ndarray:
         keep = np.ones(len(points), dtype=bool)
@@ -519,16 +503,11 @@ def widen_free_needles(
             keep &= inside_depth(points, index) <= limit_mm
         return keep
 
-    widened, moved = widen_fans(
-        vertices, faces, movable, raw_vertices, needle_deg, on_disc, outside_vertebrae, count_below=True
+    if not needle_deg > 0:
+        return vertices, 0
+    widened, moved = widen_needles(
+        vertices, SurfaceIndex(reference), free, raw_vertices, needle_deg, outside_vertebrae, to_box
     )
-    if to_box is not None:
-        movable = poor_free_corners(widened)
-        if len(movable):
-            widened, boxed = widen_fans(
-                widened, faces, movable, raw_vertices, needle_deg, to_box, outside_vertebrae, count_below=True
-            )
-            moved = np.union1d(moved, boxed)
     return widened, len(moved)
 
 
@@ -579,12 +558,7 @@ def _relax_disc(
     )
     to_box = None
     if affine is not None and params.max_displacement_voxels is not None:
-        to_voxel, bound = np.linalg.inv(affine[:3, :3]), params.max_displacement_voxels
-
-        def to_box(vertex: int, points: np.ndarray) -> np.ndarray:
-            offset = np.clip((points - reference_raw[vertex]) @ to_voxel.T, -bound, bound)
-            return reference_raw[vertex] + offset @ affine[:3, :3].T
-
+        to_box = voxel_box(reference_raw, affine, params.max_displacement_voxels)
     relaxed, info.widened_vertices = widen_free_needles(
         relaxed,
         mesh,

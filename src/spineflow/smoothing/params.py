@@ -120,6 +120,11 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
             "angle",
             "the rescue angle rises to the raw mesh's smallest triangle angle, up to this (degrees)",
         ),
+        "relax_needle_angle_deg": (
+            "needle_angle",
+            "after the quality step, the unshared corners of triangles still below this angle"
+            " (degrees, [0, 60); 0: off) move along the faired surface to widen their fans",
+        ),
     },
     "hc_laplace": {
         "hc_iterations": ("count", "HC Laplace iterations (MeshLab's filter)"),
@@ -160,6 +165,9 @@ class VertebraParams:
     relax_rescue_iterations, relax_rescue_angle_deg, relax_rescue_angle_max_deg :
         ``bounded_fairing``: the tangential
         relaxation after fairing (:class:`spineflow.smoothing.relaxation.RelaxParams`).
+    relax_needle_angle_deg : ``bounded_fairing``: after the relaxation, triangles below this
+        angle (degrees; 0: off) are widened by moving their unshared corners along the faired
+        surface (:func:`spineflow.smoothing.fan_search.widen_needles`).
     hc_iterations : ``hc_laplace``: iterations.
     """
 
@@ -194,6 +202,7 @@ class VertebraParams:
     relax_rescue_iterations: int | None = None
     relax_rescue_angle_deg: float | None = None
     relax_rescue_angle_max_deg: float | None = None
+    relax_needle_angle_deg: float | None = None
     hc_iterations: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -234,6 +243,8 @@ def _check(kind: str, value: Any, where: str) -> Any:
         raise ValueError(f"{where}: must be in (0, 1], got {value}")
     if kind == "angle" and not 0 < value < 180:
         raise ValueError(f"{where}: must be in (0, 180) degrees, got {value}")
+    if kind == "needle_angle" and not 0 <= value < 60:
+        raise ValueError(f"{where}: must be in [0, 60) degrees, got {value}")
     if kind == "negative" and not value < 0:
         raise ValueError(f"{where}: must be < 0, got {value}")
     return value
@@ -365,6 +376,7 @@ def _value_schema(kind: str) -> dict[str, Any]:
         "fraction": {"type": "number", "minimum": 0, "exclusiveMaximum": 1},
         "negative": {"type": "number", "exclusiveMaximum": 0},
         "angle": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 180},
+        "needle_angle": {"type": "number", "minimum": 0, "exclusiveMaximum": 60},
     }[kind]
     if kind in ("method", "order", "patch_data_units"):
         return scalar

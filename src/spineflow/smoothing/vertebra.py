@@ -44,12 +44,13 @@ from typing import Any, Sequence
 import numpy as np
 
 from .contact import contact_mask
-from ..geometry.distance import SurfaceIndex
+from ..geometry.distance import SurfaceIndex, as_index, inside_depth
 from ..geometry.measures import face_normals, signed_volume, turned_face_mask, vertex_normals
 from ..geometry.topology import vertex_adjacency
 from ..io.labels import DISC_LABELS
 from ..io.ply import SurfaceMesh
 from .params import VertebraParams
+from .fan_search import voxel_box, widen_needles
 from .relaxation import RelaxParams, relax_surface
 from ..geometry.coincidence import exact_matches
 from .kernels import (
@@ -235,7 +236,7 @@ def smooth_vertebra(
         vertices = _selective_laplace(raw, endplate, params, record)
     elif params.method == "bounded_fairing":
         vertices = _bounded_fairing(raw, params, affine, record)
-        vertices = _relax(raw, vertices, params, discs, record)
+        vertices = _relax(raw, vertices, params, discs, affine, record)
     elif params.method == "hc_laplace":
         vertices = hc_laplace_smooth(raw.vertices, raw.faces, params.hc_iterations)
         record["passes"].append({"name": "hc_laplace", "vertices": "all", "iterations": params.hc_iterations})
@@ -249,11 +250,17 @@ def smooth_vertebra(
     return raw.with_vertices(vertices, endplate=endplate.astype(np.uint8)), record
 
 
+NEEDLE_DISC_DEPTH_MM = 0.025
+"""How far (mm) a vertex that widens a needle may go into an adjacent raw disc: half the
+default disc preset's ``penetration_tolerance``, as for the disc's own needles."""
+
+
 def _relax(
     raw: SurfaceMesh,
     vertices: np.ndarray,
     params: VertebraParams,
     discs: Sequence[SurfaceMesh | SurfaceIndex],
+    affine: np.ndarray,
     record: dict[str, Any],
 ) -> np.ndarray:
     """The quality step (:func:`spineflow.smoothing.relaxation.relax_surface`) on the faired surface.
@@ -264,6 +271,15 @@ def _relax(
     resolved differently on the two sides) are relaxed with the vertebra's own, and the
     disc triangles next to the patch border may not turn over, so the disc, which takes
     these nodes, stays valid. Off when ``relax_iterations`` is 0 or unset.
+
+    Then the corners of triangles still below ``relax_needle_angle_deg`` that a disc does
+    not share (not on a disc-facing patch) move to widen their fans
+    (:func:`spineflow.smoothing.fan_search.widen_needles`): along the faired surface, and
+    where that cannot help, within ``bound_voxels`` of raw along each voxel axis; never more
+    than :data:`NEEDLE_DISC_DEPTH_MM` into an adjacent raw disc. Where a ragged border left
+    a voxel-sized bump, the fairing draws three wall vertices to one point and the guards
+    of the relaxation keep a needle there (1.37 deg on vertebra-21 of a 0.6 x 0.6 x 2.5 mm
+    phantom with ragged borders; 6.62 deg after this).
     """
     if not params.relax_iterations:
         return vertices
@@ -279,10 +295,29 @@ def _relax(
         guard_triangles=guard,
         extra_faces=foreign,
     )
+    unshared = np.ones(len(raw.vertices), dtype=bool) if kind is None else ~np.isin(kind, sorted(DISC_LABELS))
+    disc_indexes = [as_index(disc) for disc in discs]
+
+    def outside_discs(points: np.ndarray) -> np.ndarray:
+        keep = np.ones(len(points), dtype=bool)
+        for index in disc_indexes:
+            keep &= inside_depth(points, index) <= NEEDLE_DISC_DEPTH_MM
+        return keep
+
+    relaxed, widened = widen_needles(
+        relaxed,
+        SurfaceIndex(raw.with_vertices(vertices)),
+        unshared,
+        raw.vertices,
+        params.relax_needle_angle_deg or 0.0,
+        outside_discs,
+        voxel_box(raw.vertices, affine, params.bound_voxels),
+    )
     record["passes"].append(
         {
             "name": "relaxation",
             **info,
+            "widened_vertices": int(len(widened)),
             "step": params.relax_step,
             "feature_angle_deg": params.relax_feature_angle_deg,
             "disc_only_patch_triangles": int(len(foreign)),

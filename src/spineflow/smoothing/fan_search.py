@@ -1,8 +1,9 @@
 """Widen the worst triangle of a vertex's fan by moving that one vertex on a surface.
 
 Moving one vertex changes only the triangles of its fan, so raising the fan's smallest angle
-never lowers any other triangle. Used by the disc smoothing after its quality step, for the
-vertices the step could not widen (:mod:`spineflow.discs.conforming`).
+never lowers any other triangle. Used after the quality step of the vertebra and disc
+smoothing, for the vertices that step could not widen (:mod:`spineflow.smoothing.vertebra`,
+:mod:`spineflow.discs.conforming`).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from ..geometry.distance import SurfaceIndex, closest_points
 from ..geometry.intersection import faces_cross_surface, faces_intersect
 from ..geometry.measures import face_normals, flipped_face_mask, smallest_angles, zero_area_mask
 
@@ -147,3 +149,77 @@ def widen_fans(
         else:
             current[vertex] = vertices[vertex]
     return (current if moved else vertices), np.asarray(moved, dtype=np.int64)
+
+
+def widen_needles(
+    vertices: np.ndarray,
+    reference: SurfaceIndex,
+    free: np.ndarray,
+    raw_vertices: np.ndarray,
+    needle_deg: float,
+    allowed: Callable[[np.ndarray], np.ndarray] | None = None,
+    to_box: Callable[[int, np.ndarray], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move the ``free`` corners of the triangles below ``needle_deg`` to widen their fans
+    (:func:`widen_fans`, no fan face taken below the angle): first on the ``reference``
+    surface (closest points), then, with ``to_box``, where a fan is still below, anywhere
+    ``to_box`` lets the vertex go.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64 the mesh after its quality step, world mm.
+    reference : the surface the vertices stay on (the same faces as the mesh, e.g. the
+        smoothed surface before the quality step).
+    free : (n,) bool the vertices that may move.
+    raw_vertices : (n, 3) float64 the raw positions (which way each face must keep facing).
+    needle_deg : triangles below this smallest angle are widened (degrees; 0: none).
+    allowed : ``allowed(points (p, 3)) -> (p,) bool``: candidates it refuses are skipped.
+    to_box : ``to_box(vertex, points (p, 3)) -> (p, 3)``: the points clipped to that
+        vertex's displacement bound, world mm; None: no second pass.
+
+    Returns
+    -------
+    (n, 3) vertices (``vertices`` itself when none moved) and the (j,) int64 vertices moved.
+    """
+    none = np.zeros(0, dtype=np.int64)
+    if not needle_deg > 0:
+        return vertices, none
+    faces = reference.mesh.faces
+
+    def poor_free_corners(at: np.ndarray) -> np.ndarray:
+        corners = np.unique(faces[smallest_angles(at, faces) < needle_deg])
+        return corners[free[corners]]
+
+    movable = poor_free_corners(vertices)
+    if not len(movable):
+        return vertices, none
+
+    def on_reference(vertex: int, points: np.ndarray) -> np.ndarray:
+        return closest_points(points, reference)
+
+    widened, moved = widen_fans(
+        vertices, faces, movable, raw_vertices, needle_deg, on_reference, allowed, count_below=True
+    )
+    if to_box is not None:
+        movable = poor_free_corners(widened)
+        if len(movable):
+            widened, boxed = widen_fans(
+                widened, faces, movable, raw_vertices, needle_deg, to_box, allowed, count_below=True
+            )
+            moved = np.union1d(moved, boxed)
+    return widened, moved
+
+
+def voxel_box(
+    centres: np.ndarray, affine: np.ndarray, bound_voxels: float
+) -> Callable[[int, np.ndarray], np.ndarray]:
+    """``to_box(vertex, points (p, 3)) -> (p, 3)``: the points clipped to the box of
+    ``bound_voxels`` voxels (along each voxel axis of ``affine``, (4, 4) voxel -> world mm)
+    about ``centres[vertex]`` ((n, 3) world mm, e.g. the raw positions), world mm."""
+    to_voxel = np.linalg.inv(affine[:3, :3])
+
+    def to_box(vertex: int, points: np.ndarray) -> np.ndarray:
+        offset = np.clip((points - centres[vertex]) @ to_voxel.T, -bound_voxels, bound_voxels)
+        return centres[vertex] + offset @ affine[:3, :3].T
+
+    return to_box
