@@ -82,6 +82,35 @@ def stored_disc_case(name: str, disc: int, vertebrae: tuple[int, int]):
     return mesh(f"disc{disc}"), labels, case["affine"]
 
 
+def with_and_without_widening(name: str, disc: int, vertebrae: tuple[int, int]):
+    """The stored case ``name`` smoothed by the default disc preset without and with the
+    widening of poor fans after the quality step (``relax_needle_angle_deg`` 0 and as set):
+    (raw, vertebrae, affine, params, smooth_disc's result without, with)."""
+    from dataclasses import replace
+
+    raw, neighbours, affine = stored_disc_case(name, disc, vertebrae)
+    params = disc_params("default")
+    without = smooth_disc(raw, disc, neighbours, replace(params, relax_needle_angle_deg=0.0), affine)
+    return raw, neighbours, affine, params, without, smooth_disc(raw, disc, neighbours, params, affine)
+
+
+def assert_shared_nodes_are_the_vertebrae(disc, records, vertebrae):
+    """Every shared disc vertex is bit-identical to its smoothed vertebra node."""
+    for record in records:
+        np.testing.assert_array_equal(
+            disc.vertices[record.disc_vertex],
+            vertebrae[record.vertebra_label][1].vertices[record.vertebra_vertex],
+        )
+
+
+def assert_outside_vertebrae(points, vertebrae, limit_mm):
+    """No point is more than ``limit_mm`` inside one of the smoothed ``vertebrae``."""
+    from spineflow.geometry.distance import SurfaceIndex, inside_depth
+
+    for _, smoothed in vertebrae.values():
+        assert inside_depth(points, SurfaceIndex(smoothed)).max() <= limit_mm
+
+
 def assert_valid_closed(mesh, raw):
     faces = mesh.faces
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
@@ -626,16 +655,18 @@ def test_a_vertex_put_on_the_vertebra_surface_is_moved_along_it_off_a_flipped_fa
     lonely = np.flatnonzero((raw.vertex_data["outside_label"] == 20) & (disc.vertex_data["interface"] == 0))
     assert len(lonely) == 1
     assert surface_distance(disc.vertices[lonely], vertebrae[20][1])[0] < 1e-4
-    for record in records:
-        np.testing.assert_array_equal(
-            disc.vertices[record.disc_vertex],
-            vertebrae[record.vertebra_label][1].vertices[record.vertebra_vertex],
-        )
-    # without the reseating the face stays turned over (what the test is for)
+    assert_shared_nodes_are_the_vertebrae(disc, records, vertebrae)
+    # the reseating alone turns the face back; without it (and without the free vertices'
+    # widening, which can turn it back too) the face stays turned over (what the test is for)
+    from dataclasses import replace
+
     from spineflow.discs import conforming
 
+    no_widening = replace(disc_params("default"), relax_needle_angle_deg=0.0)
+    _, _, reseated_only = smooth_disc(raw, 119, vertebrae, no_widening, affine)
+    assert reseated_only.bad_faces == 0 and reseated_only.reseated_vertices == 1
     monkeypatch.setattr(conforming, "reseat_surface_vertices", lambda vertices, *args: (vertices, 0))
-    _, _, unreseated = smooth_disc(raw, 119, vertebrae, disc_params("default"), affine)
+    _, _, unreseated = smooth_disc(raw, 119, vertebrae, no_widening, affine)
     assert unreseated.bad_faces == 1
 
 
@@ -673,28 +704,58 @@ def test_widen_fans_raises_a_needle_fan_without_lowering_anything():
 def test_a_needle_the_disc_surface_cannot_widen_is_widened_within_the_raw_bound():
     # tests/data/discs/rim_needle/README.md: a wall vertex in line with two shared rim nodes
     # (0.24 deg); widened off the disc's smoothed surface, within half a voxel of raw
-    from dataclasses import replace
 
-    from spineflow.geometry.distance import SurfaceIndex, inside_depth
     from spineflow.smoothing.relaxation import smallest_angles
 
-    raw, vertebrae, affine = stored_disc_case("rim_needle", 110, (10, 11))
-    params = disc_params("default")
-    off = replace(params, relax_needle_angle_deg=0.0)
-    needle, _, _ = smooth_disc(raw, 110, vertebrae, off, affine)
+    raw, vertebrae, affine, params, (needle, _, _), (disc, records, info) = with_and_without_widening(
+        "rim_needle", 110, (10, 11)
+    )
     assert smallest_angles(needle.vertices, needle.faces).min() < 1.0  # what the test is for
-    disc, records, info = smooth_disc(raw, 110, vertebrae, params, affine)
     assert info.widened_vertices == 1 and info.bad_faces == 0
     assert smallest_angles(disc.vertices, disc.faces).min() > 5.0
     moved = np.flatnonzero((disc.vertices != needle.vertices).any(axis=1))
     assert len(moved) == 1 and disc.vertex_data["interface"][moved[0]] == 0
     offset = (disc.vertices[moved[0]] - raw.vertices[moved[0]]) @ np.linalg.inv(affine[:3, :3]).T
     assert np.abs(offset).max() <= params.max_displacement_voxels + 1e-9
-    for label in (10, 11):
-        depth = inside_depth(disc.vertices[moved], SurfaceIndex(vertebrae[label][1]))
-        assert depth.max() <= params.penetration_tolerance / 2
-    for record in records:
-        np.testing.assert_array_equal(
-            disc.vertices[record.disc_vertex],
-            vertebrae[record.vertebra_label][1].vertices[record.vertebra_vertex],
-        )
+    assert_outside_vertebrae(disc.vertices[moved], vertebrae, params.penetration_tolerance / 2)
+    assert_shared_nodes_are_the_vertebrae(disc, records, vertebrae)
+
+
+def test_a_wall_vertex_put_on_a_vertebra_is_released_to_turn_its_flipped_fan_back():
+    # tests/data/discs/released_flip/README.md: a wall vertex that went more than 0.025 mm into
+    # vertebra 13 was put on its surface and held, and two of its faces stayed turned over
+
+    from spineflow.geometry.distance import SurfaceIndex
+
+    raw, vertebrae, _, params, (held, _, kept), (disc, records, info) = with_and_without_widening(
+        "released_flip", 112, (12, 13)
+    )
+    assert kept.bad_faces == 2 and kept.projected_vertices == 1  # what the test is for
+    assert info.bad_faces == 0 and info.widened_vertices == 1
+    n = len(raw.vertices)
+    assert not flipped_face_mask(raw.vertices, disc.vertices[:n], raw.faces).any()
+    moved = np.flatnonzero((disc.vertices != held.vertices).any(axis=1))
+    assert len(moved) == 1 and disc.vertex_data["interface"][moved[0]] == 0
+    # it had been put on vertebra 13, and stays out of both vertebrae
+    on_13 = SurfaceIndex(vertebrae[13][1])
+    assert surface_distance(held.vertices[moved], on_13)[0] < 1e-4
+    assert_outside_vertebrae(disc.vertices[moved], vertebrae, params.penetration_tolerance / 2)
+    assert_shared_nodes_are_the_vertebrae(disc, records, vertebrae)
+
+
+def test_faces_the_unfolding_left_crossing_and_turned_over_are_widened_back():
+    # tests/data/discs/unfold_crossing/README.md: the unfolding of the bounded Taubin's
+    # folds left 4 faces crossing each other, one turned over, which the quality step kept
+
+    from spineflow.geometry.intersection import crossing_faces_mask
+
+    raw, vertebrae, _, params, (folded, _, kept), (disc, records, info) = with_and_without_widening(
+        "unfold_crossing", 123, (23, 24)
+    )
+    assert crossing_faces_mask(folded.vertices, folded.faces).sum() == 4  # what the test is for
+    assert kept.bad_faces == 1 and kept.unfolded_vertices == 6
+    assert not crossing_faces_mask(disc.vertices, disc.faces).any()
+    assert info.bad_faces == 0 and info.widened_vertices >= 1
+    moved = np.flatnonzero((disc.vertices != folded.vertices).any(axis=1))
+    assert (disc.vertex_data["interface"][moved] == 0).all()
+    assert_shared_nodes_are_the_vertebrae(disc, records, vertebrae)

@@ -371,24 +371,27 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     if surface_of.any():
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
     info.surface_pinned_vertices = int((surface_of > 0).sum())
-    projected = np.zeros(n, dtype=bool)
+    projected = np.zeros(n, dtype=np.int32)  # the vertebra each offender was put on
     rounds = 0
     while True:
-        offenders = _project_offenders(smoothed, ~pinned, vertebrae, indexes, params)
+        put_on = _project_offenders(smoothed, ~pinned, vertebrae, indexes, params)
+        offenders = put_on > 0
+        projected[offenders] = put_on[offenders]
         if not offenders.any() or rounds == params.repair_rounds:
             break
         rounds += 1
-        projected |= offenders
         pinned |= offenders
         positions[offenders] = smoothed[offenders]
         smoothed = _bounded_taubin(positions, raw.vertices, average, params, ~pinned, affine)
-    projected |= offenders
     info.repair_rounds = rounds
-    info.projected_vertices = int(projected.sum())
+    info.projected_vertices = int((projected > 0).sum())
+    # put on a vertebra to end a penetration, then held by the quality step: such a wall
+    # vertex may leave that surface again to widen or turn back a poor fan of its own
+    released = pinned & (projected > 0) & (surface_of == 0) & ~interface
     smoothed, info.unfolded_vertices, info.bad_faces = _unfold(
         smoothed, raw, average, ~pinned, params.unfold_steps
     )
-    return smoothed, interface, owner, partner, pinned, surface_of
+    return smoothed, interface, owner, partner, pinned, surface_of, released
 
 
 def _shared_neighbour_means(
@@ -466,8 +469,9 @@ def widen_free_needles(
     limit_mm: float,
     to_box: Callable[[int, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, int]:
-    """Move the free corners of the disc's triangles below ``needle_deg`` to widen their
-    fans (:func:`spineflow.smoothing.fan_search.widen_needles`): first on the disc's smoothed
+    """Move the free corners of the disc's triangles below ``needle_deg``, turned over
+    against raw or of zero area, to widen their fans and turn them back
+    (:func:`spineflow.smoothing.fan_search.widen_needles`): first on the disc's smoothed
     surface, then (where a fan is still below, with ``to_box``) anywhere within the disc's
     displacement bound about raw.
 
@@ -520,6 +524,7 @@ def _relax_disc(
     indexes: Mapping[int, SurfaceIndex],
     surface_of: np.ndarray,
     affine: np.ndarray | None = None,
+    released: np.ndarray | None = None,
 ) -> SurfaceMesh:
     """The quality step on the disc's free vertices; ``held`` (n,) (the shared nodes, the
     vertices put on a vertebra surface) stay bit-identical. Appended vertices are shared.
@@ -527,10 +532,15 @@ def _relax_disc(
     vertebrae (``indexes``) goes back where it was (:func:`_undo_penetrations`). Then the
     vertices put on a vertebra surface (``surface_of`` (n,), that vertebra's label, 0 else)
     whose fans are poor are moved along it (:func:`reseat_surface_vertices`), and the free
-    corners of needles along the disc's surface (:func:`widen_free_needles`)."""
+    corners of needles or of faces turned over (:func:`widen_free_needles`), and the
+    ``released`` (n,) held vertices among them (wall vertices put on a vertebra to end a
+    penetration: free of that surface again, not of the vertebra)."""
     n = len(raw.vertices)
     fixed = np.ones(len(mesh.vertices), dtype=bool)
     fixed[:n] = held[:n]
+    widen = ~fixed
+    if released is not None:
+        widen[:n] |= released[:n]
     reference_raw = np.concatenate([raw.vertices, mesh.vertices[n:]])
     relax_params = RelaxParams.from_preset(params).for_raw_surface(raw.vertices, raw.faces)
     relaxed, relax_info = relax_surface(
@@ -562,7 +572,7 @@ def _relax_disc(
     relaxed, info.widened_vertices = widen_free_needles(
         relaxed,
         mesh,
-        ~fixed,
+        widen,
         indexes,
         reference_raw,
         params.relax_needle_angle_deg,
@@ -612,15 +622,16 @@ def _undo_penetrations(
 
 
 def _project_offenders(smoothed, free, vertebrae, indexes, params) -> np.ndarray:
-    """Move free vertices deeper than half the tolerance inside a vertebra onto its surface."""
-    offenders = np.zeros(len(smoothed), dtype=bool)
+    """Move free vertices deeper than half the tolerance inside a vertebra onto its surface;
+    returns (n,) int32 the label of the vertebra each was put on, 0 for the others."""
+    offenders = np.zeros(len(smoothed), dtype=np.int32)
     index = np.flatnonzero(free)
     for label in vertebrae:
         depth = inside_depth(smoothed[index], indexes[label])
         inside = index[depth > params.penetration_tolerance / 2]
         if len(inside):
             smoothed[inside] = closest_points(smoothed[inside], indexes[label])
-            offenders[inside] = True
+            offenders[inside] = label
     return offenders
 
 
@@ -818,7 +829,7 @@ def smooth_disc(
     if params.method == "paper":
         vertices, interface, owner, partner = _paper(raw_disc, disc_label, vertebrae, indexes, params, info)
     else:
-        vertices, interface, owner, partner, held, surface_of = _conforming(
+        vertices, interface, owner, partner, held, surface_of, released = _conforming(
             raw_disc, disc_label, vertebrae, indexes, params, affine, info
         )
     mesh = raw_disc.with_vertices(
@@ -836,7 +847,7 @@ def smooth_disc(
         owner = mesh.vertex_data["interface_vertebra"]
     if params.method == "conforming" and params.relax_iterations:
         mesh = _relax_disc(
-            mesh, raw_disc, interface[: len(held)] | held, params, info, indexes, surface_of, affine
+            mesh, raw_disc, interface[: len(held)] | held, params, info, indexes, surface_of, affine, released
         )
         vertices = mesh.vertices
     records = _interface_records(disc_label, sorted(vertebrae), vertices, interface, owner, partner, info)
@@ -858,8 +869,9 @@ class DiscRecord:
         ``surface_pinned_vertices`` in all); ``reseated_vertices`` of them moved on that
         surface after the quality step to widen a poor triangle of theirs
         (:func:`reseat_surface_vertices`).
-    widened_vertices : free vertices moved on the disc's surface after the quality step to
-        widen a triangle below ``relax_needle_angle_deg`` (:func:`widen_free_needles`).
+    widened_vertices : free vertices (and wall vertices the penetration repair put on a
+        vertebra) moved after the quality step to widen a triangle below
+        ``relax_needle_angle_deg`` or turn one back (:func:`widen_free_needles`).
     collapsed_vertices : disc vertices sharing one vertebra vertex with another (paper).
     projected_vertices, repair_rounds : penetration repair (conforming).
     unfolded_vertices, bad_faces : flipped or zero-area faces undone / left (conforming).

@@ -160,10 +160,10 @@ def widen_needles(
     allowed: Callable[[np.ndarray], np.ndarray] | None = None,
     to_box: Callable[[int, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Move the ``free`` corners of the triangles below ``needle_deg`` to widen their fans
-    (:func:`widen_fans`, no fan face taken below the angle): first on the ``reference``
-    surface (closest points), then, with ``to_box``, where a fan is still below, anywhere
-    ``to_box`` lets the vertex go.
+    """Move the ``free`` corners of the triangles below ``needle_deg``, turned over against
+    raw or of zero area, to widen their fans and turn them back (:func:`widen_fans`, no fan
+    face taken below the angle): first on the ``reference`` surface (closest points), then,
+    with ``to_box``, where a fan is still poor, anywhere ``to_box`` lets the vertex go.
 
     Parameters
     ----------
@@ -186,8 +186,14 @@ def widen_needles(
         return vertices, none
     faces = reference.mesh.faces
 
+    raw_normals = face_normals(raw_vertices, faces)
+
     def poor_free_corners(at: np.ndarray) -> np.ndarray:
-        corners = np.unique(faces[smallest_angles(at, faces) < needle_deg])
+        normals = face_normals(at, faces)
+        poor = smallest_angles(at, faces) < needle_deg
+        poor |= flipped_face_mask(raw_vertices, at, faces, raw_normals, normals)
+        poor |= zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
+        corners = np.unique(faces[poor])
         return corners[free[corners]]
 
     movable = poor_free_corners(vertices)
