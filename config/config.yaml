@@ -194,6 +194,9 @@ qc:
     zero_area_faces:
       fail_above: 0
       variants: [smoothed]
+    folded_faces:
+      fail_above: 0
+      variants: [smoothed]
     flipped_faces:
       fail_above: 0
       variants: [smoothed]

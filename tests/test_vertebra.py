@@ -267,6 +267,22 @@ def test_vertices_the_fairing_takes_to_one_voxel_centre_are_parted():
     assert part_coincident_edge_ends(raw, directions, np.array([-0.5, 0.4, 0.5, 0.3]), 0.5)[1] == 0
 
 
+def stored_vertebra_case(name: str, keys: tuple[str, ...]):
+    """``tests/data/vertebrae/{name}/case.npz`` (its README says what it is): the raw meshes
+    of ``keys`` (e.g. ``vertebra21``, ``disc120``) and the voxel -> world mm affine."""
+    from pathlib import Path
+
+    from spineflow.io.ply import SurfaceMesh
+
+    case = np.load(Path(__file__).parent / "data" / "vertebrae" / name / "case.npz")
+
+    def mesh(key):
+        data = {k: case[f"{key}_{k}"] for k in ("outside_label", "edge_axis")}
+        return SurfaceMesh(case[f"{key}_raw_vertices"], case[f"{key}_faces"].astype(np.int64), data)
+
+    return [mesh(key) for key in keys], case["affine"]
+
+
 def test_a_needle_the_relaxation_keeps_is_widened_by_its_unshared_corners():
     """tests/data/vertebrae/ragged_needle/README.md: a voxel-sized bump of a ragged border,
     which the fairing draws to one point, leaves a 1.37 deg needle after the quality step.
@@ -274,21 +290,13 @@ def test_a_needle_the_relaxation_keeps_is_widened_by_its_unshared_corners():
     over, each moved vertex within half a voxel of raw per voxel axis and not more than
     NEEDLE_DISC_DEPTH_MM into a raw disc; the rest bit-identical."""
     from dataclasses import replace
-    from pathlib import Path
 
     from spineflow.geometry.distance import inside_depth, surface_distance
     from spineflow.geometry.measures import smallest_angles
     from spineflow.io.labels import DISC_LABELS
-    from spineflow.io.ply import SurfaceMesh
     from spineflow.smoothing.vertebra import NEEDLE_DISC_DEPTH_MM
 
-    case = np.load(Path(__file__).parent / "data" / "vertebrae" / "ragged_needle" / "case.npz")
-
-    def mesh(key):
-        data = {k: case[f"{key}_{k}"] for k in ("outside_label", "edge_axis")}
-        return SurfaceMesh(case[f"{key}_raw_vertices"], case[f"{key}_faces"].astype(np.int64), data)
-
-    raw, discs, affine = mesh("vertebra21"), [mesh("disc120"), mesh("disc121")], case["affine"]
+    (raw, *discs), affine = stored_vertebra_case("ragged_needle", ("vertebra21", "disc120", "disc121"))
     params = resolve_vertebra_params(None, 21, "default")
     assert params.relax_needle_angle_deg == 5.0
     kept, _ = smooth_vertebra(raw, 21, discs, replace(params, relax_needle_angle_deg=0.0), affine)
@@ -308,3 +316,71 @@ def test_a_needle_the_relaxation_keeps_is_widened_by_its_unshared_corners():
     assert (on_faired | in_box).all()
     for disc in discs:
         assert inside_depth(widened.vertices[moved], SurfaceIndex(disc)).max() <= NEEDLE_DISC_DEPTH_MM
+
+
+def test_a_fin_the_fairing_folds_flat_is_opened_and_tetgen_takes_the_vertebra():
+    """tests/data/vertebrae/flat_fold/README.md: four faces of the disc-facing patch folded
+    flat (coplanar, facing opposite ways), which TetGen rejects; the needle search, which also
+    takes such faces and the patch's inner vertices, opens them: no fold, no crossing, no face
+    turned over, and TetGen meshes the vertebra keeping its surface."""
+    from dataclasses import replace
+
+    from spineflow.fe.tetra import tetrahedralise_structure
+    from spineflow.geometry.intersection import crossing_faces_mask
+    from spineflow.geometry.measures import coplanar_fold_mask
+
+    (raw, *discs), affine = stored_vertebra_case("flat_fold", ("vertebra23", "disc122", "disc123"))
+    params = resolve_vertebra_params(None, 23, "default")
+    folded, _ = smooth_vertebra(raw, 23, discs, replace(params, relax_needle_angle_deg=0.0), affine)
+    assert coplanar_fold_mask(folded.vertices, raw.faces).sum() == 4  # what the test is for
+    opened, record = smooth_vertebra(raw, 23, discs, params, affine)
+    assert not coplanar_fold_mask(opened.vertices, raw.faces).any()
+    assert not crossing_faces_mask(opened.vertices, raw.faces).any()
+    assert record["flipped_faces"] == 0
+    moved = np.flatnonzero((opened.vertices != folded.vertices).any(axis=1))
+    assert 1 <= len(moved) <= 4
+    nodes, tets = tetrahedralise_structure(opened.vertices, raw.faces, "vertebra-23")
+    assert len(tets) > 0 and np.array_equal(nodes[: len(raw.vertices)], opened.vertices)
+
+
+def test_coplanar_fold_mask_finds_faces_folded_flat_onto_a_neighbour_only():
+    """Two triangles on one edge, the far corner of the second in the first's plane on the
+    same side (folded flat, facing opposite ways): both marked, by the compiled pass and by
+    numpy on rows; lifted 1e-6 mm off that plane, or unfolded into one flat sheet, neither."""
+    from spineflow.geometry.measures import coplanar_fold_mask
+    from spineflow.geometry.topology import edge_neighbour_faces
+
+    faces = np.array([[0, 1, 2], [1, 0, 3]])
+    neighbours = edge_neighbour_faces(faces)
+    assert neighbours.tolist() == [[1, -1, -1], [0, -1, -1]]
+    flat_fold = np.array([[0.0, 0, 0], [1, 0, 0], [0.3, 1, 0], [0.6, 0.8, 0]])
+    lifted = flat_fold.copy()
+    lifted[3, 2] = 1e-6
+    sheet = flat_fold.copy()
+    sheet[3, 1] = -0.8
+    for vertices, expected in ((flat_fold, [True, True]), (lifted, [False, False]), (sheet, [False, False])):
+        assert coplanar_fold_mask(vertices, faces).tolist() == expected
+        assert coplanar_fold_mask(vertices, faces, np.array([0, 1]), neighbours).tolist() == expected
+    assert coplanar_fold_mask(flat_fold, faces, np.array([1]), neighbours).tolist() == [True]
+
+
+def test_coplanar_folds_compiled_equal_numpy_and_the_qc_counts_them():
+    # tests/data/vertebrae/flat_fold: the faired vertebra without the needle search has 4
+    # faces folded flat; the compiled pass and numpy over all rows mark the same faces
+    from dataclasses import replace
+
+    from spineflow.geometry.measures import coplanar_fold_mask
+    from spineflow.geometry.topology import edge_neighbour_faces
+
+    (raw, *discs), affine = stored_vertebra_case("flat_fold", ("vertebra23", "disc122", "disc123"))
+    params = replace(resolve_vertebra_params(None, 23, "default"), relax_needle_angle_deg=0.0)
+    folded, _ = smooth_vertebra(raw, 23, discs, params, affine)
+    every = np.arange(len(raw.faces))
+    compiled = coplanar_fold_mask(folded.vertices, raw.faces)
+    numpy_rows = coplanar_fold_mask(folded.vertices, raw.faces, every, edge_neighbour_faces(raw.faces))
+    assert compiled.sum() == 4 and np.array_equal(compiled, numpy_rows)
+    # the QC counts them (its crossing count does not)
+    from spineflow.qc.metrics import mesh_metrics
+
+    row = mesh_metrics(folded.vertices, raw.faces, raw)
+    assert row["folded_faces"] == 4 and row["self_intersecting_faces"] == 0

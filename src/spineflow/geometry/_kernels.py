@@ -375,14 +375,10 @@ def _turn(ax, ay, az, bx, by, bz, wx, wy, wz):
 
 
 @numba.njit(cache=True, nogil=True)
-def _embedded_fans(vertices, faces, normals):
-    """(n,) bool: the faces around each vertex form one closed, consistently wound fan that
-    projects without overlap onto the plane normal to their summed ``normals`` (m, 4): each
-    face's projected angle at the vertex positive (its sine above :data:`_FAN_ANGLE_MARGIN`)
-    and the faces winding round the vertex once. Two faces of such a fan that share only this
-    vertex project into disjoint sectors, and each projects one-to-one, so they meet only at
-    the vertex: they never cross."""
-    n = len(vertices)
+def _vertex_incidence(faces, n):
+    """The faces at each of the ``n`` vertices (CSR, in face order): entries
+    ``start[v]:start[v + 1]`` of ``incident`` (face) and ``corner`` (the vertex's position
+    0-2 in that face)."""
     m = len(faces)
     start = np.zeros(n + 1, dtype=np.int64)
     for f in range(m):
@@ -392,15 +388,31 @@ def _embedded_fans(vertices, faces, normals):
         start[v + 1] += start[v]
     fill = start[:-1].copy()
     incident = np.empty(3 * m, dtype=np.int64)
-    after = np.empty(3 * m, dtype=np.int64)  # the corner after the vertex in its face
-    before = np.empty(3 * m, dtype=np.int64)  # and the one before it
+    corner = np.empty(3 * m, dtype=np.int64)
     for f in range(m):
         for k in range(3):
             v = faces[f, k]
             incident[fill[v]] = f
-            after[fill[v]] = faces[f, (k + 1) % 3]
-            before[fill[v]] = faces[f, (k + 2) % 3]
+            corner[fill[v]] = k
             fill[v] += 1
+    return start, incident, corner
+
+
+@numba.njit(cache=True, nogil=True)
+def _embedded_fans(vertices, faces, normals):
+    """(n,) bool: the faces around each vertex form one closed, consistently wound fan that
+    projects without overlap onto the plane normal to their summed ``normals`` (m, 4): each
+    face's projected angle at the vertex positive (its sine above :data:`_FAN_ANGLE_MARGIN`)
+    and the faces winding round the vertex once. Two faces of such a fan that share only this
+    vertex project into disjoint sectors, and each projects one-to-one, so they meet only at
+    the vertex: they never cross."""
+    n = len(vertices)
+    start, incident, corner = _vertex_incidence(faces, n)
+    after = np.empty(len(incident), dtype=np.int64)  # the corner after the vertex in its face
+    before = np.empty(len(incident), dtype=np.int64)  # and the one before it
+    for p in range(len(incident)):
+        after[p] = faces[incident[p], (corner[p] + 1) % 3]
+        before[p] = faces[incident[p], (corner[p] + 2) % 3]
     embedded = np.zeros(n, dtype=np.bool_)
     for v in range(n):
         begin, end = start[v], start[v + 1]
@@ -857,3 +869,56 @@ def two_ring(faces, n):
                 total += 1
                 counts[i] += 1
     return neighbour[:total], counts
+
+
+# --- faces folded flat -----------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def coplanar_fold_faces(vertices, faces, tolerance):
+    """(m,) bool: :func:`spineflow.geometry.measures.coplanar_fold_mask` of every face, in one
+    compiled pass (the neighbour across each edge found through the faces at its first
+    corner): a face whose neighbour across an edge (the only other face on it) faces more
+    than 90 degrees away and has its far corner within ``tolerance`` times the pair's
+    longest edge of the face's plane."""
+    m = len(faces)
+    start, incident, _ = _vertex_incidence(faces, len(vertices))
+    normals = _face_normals(vertices, faces)
+    folded = np.zeros(m, dtype=np.bool_)
+    for f in range(m):
+        nx, ny, nz = normals[f, 0], normals[f, 1], normals[f, 2]
+        length = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if not length > 0.0:
+            continue
+        longest = 0.0
+        for k in range(3):
+            p, q = faces[f, k], faces[f, (k + 1) % 3]
+            side = 0.0
+            for axis in range(3):
+                side += (vertices[q, axis] - vertices[p, axis]) ** 2
+            longest = max(longest, np.sqrt(side))
+        for k in range(3):
+            a, b = faces[f, k], faces[f, (k + 1) % 3]
+            other, count = -1, 0
+            for e in range(start[a], start[a + 1]):
+                g = incident[e]
+                if g != f and (faces[g, 0] == b or faces[g, 1] == b or faces[g, 2] == b):
+                    other = g
+                    count += 1
+            if count != 1:
+                continue
+            if nx * normals[other, 0] + ny * normals[other, 1] + nz * normals[other, 2] >= 0.0:
+                continue
+            far = -1
+            for j in range(3):
+                if faces[other, j] != a and faces[other, j] != b:
+                    far = faces[other, j]
+            if far < 0:
+                continue
+            dx = vertices[far, 0] - vertices[a, 0]
+            dy = vertices[far, 1] - vertices[a, 1]
+            dz = vertices[far, 2] - vertices[a, 2]
+            scale = max(longest, np.sqrt(dx * dx + dy * dy + dz * dz))
+            if abs(nx * dx + ny * dy + nz * dz) / length <= tolerance * scale:
+                folded[f] = True
+    return folded

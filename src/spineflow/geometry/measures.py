@@ -113,3 +113,87 @@ def smallest_angles(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
     others = a * b * c / np.maximum(np.minimum(np.minimum(a, b), c), 1e-300)
     sine = np.linalg.norm(normals, axis=1) / np.sqrt(np.maximum(others, 1e-300))
     return np.degrees(np.arcsin(np.clip(sine, 0.0, 1.0)))
+
+
+COPLANAR_FOLD_TOLERANCE = 1e-9
+"""Relative distance (of the pair's longest edge) within which a face's far corner counts as
+in its neighbour's plane for :func:`coplanar_fold_mask`."""
+
+
+def coplanar_fold_mask(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    rows: np.ndarray | None = None,
+    neighbours: np.ndarray | None = None,
+) -> np.ndarray:
+    """(k,) bool: the faces ``rows`` (default all) folded flat onto a neighbour across an
+    edge: the two lie in one plane, facing opposite ways, so they overlap along that edge (a
+    one-voxel fin that the smoothing flattened; TetGen rejects it as two segments that
+    exactly intersect, while crossing tests count no edge through a face).
+
+    A neighbour counts when it is the only other face on the edge, faces more than 90
+    degrees away and has its far corner within :data:`COPLANAR_FOLD_TOLERANCE` times the
+    pair's longest edge of the face's plane. All faces at once run compiled
+    (:func:`spineflow.geometry._kernels.coplanar_fold_faces`); given ``rows``, numpy.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64, world mm.
+    faces : (m, 3) int.
+    rows : (k,) int the faces to test.
+    neighbours : (m, 3) :func:`spineflow.geometry.topology.edge_neighbour_faces` of
+        ``faces``; needed with ``rows``.
+    """
+    if rows is None:
+        from ._kernels import coplanar_fold_faces  # numba: compiled on first use
+
+        return coplanar_fold_faces(
+            np.ascontiguousarray(vertices, dtype=np.float64),
+            np.ascontiguousarray(faces, dtype=np.int64),
+            COPLANAR_FOLD_TOLERANCE,
+        )
+    if neighbours is None:
+        raise ValueError("coplanar_fold_mask needs the faces' edge neighbours with rows")
+    rows = np.asarray(rows, dtype=np.int64)
+    folded = np.zeros(len(rows), dtype=bool)
+    if not len(rows):
+        return folded
+    across = neighbours[rows]
+    own_normal = face_normals(vertices, faces[rows])
+    other_normal = face_normals(vertices, faces[np.maximum(across, 0).ravel()]).reshape(-1, 3, 3)
+    # only neighbours facing more than 90 degrees away can be folded flat onto the face
+    row, k = np.nonzero((across >= 0) & (np.einsum("ij,ikj->ik", own_normal, other_normal) < 0))
+    if not len(row):
+        return folded
+    face, other = faces[rows[row]], faces[across[row, k]]
+    a, b = face[np.arange(len(row)), k], face[np.arange(len(row)), (k + 1) % 3]
+    off_edge = (other != a[:, None]) & (other != b[:, None])
+    far = vertices[other[np.arange(len(row)), np.argmax(off_edge, axis=1)]]
+    normal = own_normal[row]
+    length = np.linalg.norm(normal, axis=1)
+    corners = vertices[face]
+    sides = [np.linalg.norm(corners[:, (j + 1) % 3] - corners[:, j], axis=1) for j in range(3)]
+    longest = np.max(sides, axis=0)
+    scale = np.maximum(longest, np.linalg.norm(far - vertices[a], axis=1))
+    height = np.abs(np.einsum("ij,ij->i", normal, far - vertices[a])) / np.where(length > 0, length, 1.0)
+    hit = (length > 0) & off_edge.any(axis=1) & (height <= COPLANAR_FOLD_TOLERANCE * scale)
+    folded[row[hit]] = True
+    return folded
+    own = faces[rows]
+    normal = face_normals(vertices, own)
+    length = np.linalg.norm(normal, axis=1)
+    edges = [vertices[own[:, (k + 1) % 3]] - vertices[own[:, k]] for k in range(3)]
+    longest = np.max([np.linalg.norm(edge, axis=1) for edge in edges], axis=0)
+    for k in range(3):
+        other = neighbours[rows, k]
+        across = faces[np.maximum(other, 0)]
+        a, b = own[:, k], own[:, (k + 1) % 3]
+        # the neighbour's corner off the shared edge (a, b)
+        off_edge = (across != a[:, None]) & (across != b[:, None])
+        far = vertices[across[np.arange(len(rows)), np.argmax(off_edge, axis=1)]]
+        opposite = np.einsum("ij,ij->i", normal, face_normals(vertices, across)) < 0
+        height = np.abs(np.einsum("ij,ij->i", normal, far - vertices[a])) / np.where(length > 0, length, 1.0)
+        scale = np.maximum(longest, np.linalg.norm(far - vertices[a], axis=1))
+        in_plane = height <= COPLANAR_FOLD_TOLERANCE * scale
+        folded |= (other >= 0) & off_edge.any(axis=1) & (length > 0) & opposite & in_plane
+    return folded

@@ -133,6 +133,26 @@ def face_edge_keys(faces: np.ndarray, size: int) -> np.ndarray:
     return np.minimum(a, b) * size + np.maximum(a, b)
 
 
+def edge_neighbour_faces(faces: np.ndarray) -> np.ndarray:
+    """(m, 3) int64: for each face (m, 3) the face across each of its edges (01, 12, 20);
+    -1 where the edge has no other face or more than one (open or non-manifold)."""
+    faces = np.asarray(faces, dtype=np.int64)
+    m = len(faces)
+    neighbours = np.full((m, 3), -1, dtype=np.int64)
+    if not m:
+        return neighbours
+    keys = face_edge_keys(faces, int(faces.max()) + 1).ravel()
+    order = np.argsort(keys, kind="stable")
+    ordered = keys[order]
+    first = np.r_[True, ordered[1:] != ordered[:-1]]
+    count = np.diff(np.r_[np.flatnonzero(first), len(ordered)])
+    start = np.flatnonzero(first)[count == 2]  # edges with exactly two faces
+    one, other = order[start], order[start + 1]
+    neighbours.ravel()[one] = other // 3
+    neighbours.ravel()[other] = one // 3
+    return neighbours
+
+
 def flip_edges_to_contain(
     faces: np.ndarray,
     targets: np.ndarray,

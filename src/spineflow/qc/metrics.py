@@ -47,6 +47,7 @@ from .curvature import mean_curvature as quadric_mean_curvature
 from .curvature import ring_neighbourhood
 from ..geometry.distance import SurfaceIndex, surface_distance
 from ..geometry.measures import (
+    coplanar_fold_mask,
     face_areas,
     face_normals,
     flipped_face_mask,
@@ -256,6 +257,7 @@ def mesh_metrics(
     row["area_mm2"] = float(areas.sum())
     row["self_intersecting_faces"] = self_intersecting_faces(vertices, faces)
     row["zero_area_faces"] = int(zero_area_mask(areas).sum())
+    row["folded_faces"] = int(coplanar_fold_mask(vertices, faces).sum())
     row.update(triangle_quality(vertices, faces))
     if curvature is None:
         curvature = mean_curvature(vertices, faces)

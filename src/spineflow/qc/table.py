@@ -98,6 +98,12 @@ METRICS: tuple[Metric, ...] = (
     ),
     Metric("zero_area_faces", "count", f"faces with area at most {ZERO_AREA_MM2:g} mm^2"),
     Metric(
+        "folded_faces",
+        "count",
+        "faces folded flat onto a neighbour across an edge (one plane, facing the other way: "
+        "they overlap, which the crossing test does not count; TetGen rejects such a surface)",
+    ),
+    Metric(
         "flipped_faces",
         "count",
         "faces whose normal points against the same face's normal on the raw mesh "

@@ -15,7 +15,14 @@ import numpy as np
 
 from ..geometry.distance import SurfaceIndex, closest_points
 from ..geometry.intersection import faces_cross_surface, faces_intersect
-from ..geometry.measures import face_normals, flipped_face_mask, smallest_angles, zero_area_mask
+from ..geometry.measures import (
+    coplanar_fold_mask,
+    face_normals,
+    flipped_face_mask,
+    smallest_angles,
+    zero_area_mask,
+)
+from ..geometry.topology import edge_neighbour_faces
 
 # the pattern search's steps, in units of the step length: the 26 directions to the
 # neighbours of a cube's centre at lengths 1, 1/2 and 1/4 (their closest surface points
@@ -24,7 +31,8 @@ _DIRECTIONS = np.array([d for d in itertools.product((-1.0, 0.0, 1.0), repeat=3)
 SEARCH_STEPS = np.concatenate(
     [_DIRECTIONS / np.linalg.norm(_DIRECTIONS, axis=1)[:, None] * f for f in (1.0, 0.5, 0.25)]
 )
-# a fan's (faces turned over, of zero area or crossing; faces below the angle; smallest angle)
+# a fan's (faces turned over, of zero area, crossing or folded flat; faces below the angle;
+# smallest angle)
 _Score = tuple[int, int, float]
 
 
@@ -52,7 +60,8 @@ def widen_fans(
     A pattern search: the candidates are ``project``-ed steps in 26 directions, of one, a half
     and a quarter of the vertex's mean edge length (all halved whenever no candidate helps),
     ``rounds`` times; it moves to a candidate whose fan has fewer faces turned over against
-    ``raw_vertices``, of zero area or crossing another face of the mesh, or as many and a
+    ``raw_vertices``, of zero area, crossing another face of the mesh or folded flat onto a
+    neighbour (:func:`spineflow.geometry.measures.coplanar_fold_mask`), or as many and a
     smallest angle no smaller and (with ``count_below``) no more faces below ``below_deg``,
     one of them better (the first such candidate that beats the ones before it, in
     :data:`SEARCH_STEPS` order). A vertex whose fan already has its smallest angle at least
@@ -81,6 +90,7 @@ def widen_fans(
     """
     current = vertices.copy()
     moved = []
+    neighbours = edge_neighbour_faces(faces)
     for vertex in np.asarray(movable, dtype=np.int64).tolist():
         rows = np.flatnonzero((faces == vertex).any(axis=1))
         fan = faces[rows]
@@ -110,6 +120,7 @@ def widen_fans(
             normals = face_normals(current, fan)
             bad = flipped_face_mask(raw_vertices, current, fan, raw_normals, normals)
             bad |= zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
+            bad |= coplanar_fold_mask(current, faces, rows, neighbours)
             angles = smallest_angles(current, fan)
             below = int((angles < below_deg).sum()) if count_below else 0
             smallest = float(angles.min(initial=180.0))
@@ -161,9 +172,10 @@ def widen_needles(
     to_box: Callable[[int, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Move the ``free`` corners of the triangles below ``needle_deg``, turned over against
-    raw or of zero area, to widen their fans and turn them back (:func:`widen_fans`, no fan
-    face taken below the angle): first on the ``reference`` surface (closest points), then,
-    with ``to_box``, where a fan is still poor, anywhere ``to_box`` lets the vertex go.
+    raw, of zero area or folded flat onto a neighbour, to widen their fans and turn them back
+    (:func:`widen_fans`, no fan face taken below the angle): first on the ``reference``
+    surface (closest points), then, with ``to_box``, where a fan is still poor, anywhere
+    ``to_box`` lets the vertex go.
 
     Parameters
     ----------
@@ -193,6 +205,7 @@ def widen_needles(
         poor = smallest_angles(at, faces) < needle_deg
         poor |= flipped_face_mask(raw_vertices, at, faces, raw_normals, normals)
         poor |= zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
+        poor |= coplanar_fold_mask(at, faces)
         corners = np.unique(faces[poor])
         return corners[free[corners]]
 

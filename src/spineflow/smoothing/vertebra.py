@@ -272,8 +272,9 @@ def _relax(
     disc triangles next to the patch border may not turn over, so the disc, which takes
     these nodes, stays valid. Off when ``relax_iterations`` is 0 or unset.
 
-    Then the corners of triangles still below ``relax_needle_angle_deg`` that a disc does
-    not share (not on a disc-facing patch) move to widen their fans
+    Then the corners of triangles still below ``relax_needle_angle_deg``, turned over or
+    folded flat, that a disc does not share or that are inner vertices of a disc-facing
+    patch (:func:`_widenable`) move to widen their fans
     (:func:`spineflow.smoothing.fan_search.widen_needles`): along the faired surface, and
     where that cannot help, within ``bound_voxels`` of raw along each voxel axis; never more
     than :data:`NEEDLE_DISC_DEPTH_MM` into an adjacent raw disc. Where a ragged border left
@@ -295,7 +296,7 @@ def _relax(
         guard_triangles=guard,
         extra_faces=foreign,
     )
-    unshared = np.ones(len(raw.vertices), dtype=bool) if kind is None else ~np.isin(kind, sorted(DISC_LABELS))
+    movable = _widenable(raw.faces, kind, foreign, guard)
     disc_indexes = [as_index(disc) for disc in discs]
 
     def outside_discs(points: np.ndarray) -> np.ndarray:
@@ -307,7 +308,7 @@ def _relax(
     relaxed, widened = widen_needles(
         relaxed,
         SurfaceIndex(raw.with_vertices(vertices)),
-        unshared,
+        movable,
         raw.vertices,
         params.relax_needle_angle_deg or 0.0,
         outside_discs,
@@ -324,6 +325,34 @@ def _relax(
         }
     )
     return relaxed
+
+
+def _widenable(
+    faces: np.ndarray,
+    kind: np.ndarray | None,
+    foreign: np.ndarray,
+    guard: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+) -> np.ndarray:
+    """(n,) bool: the vertices the needle search may move: those no disc shares, and the
+    disc-facing patch's inner vertices (their whole ring on that patch, and no corner of a
+    disc triangle the vertebra lacks or of one next to the patch border), whose disc
+    triangles are the vertebra's own, reversed, so the disc that takes them stays valid."""
+    n = int(faces.max(initial=-1)) + 1
+    if kind is None:
+        return np.ones(n, dtype=bool)
+    kind = np.asarray(kind)
+    facing_disc = np.isin(kind, sorted(DISC_LABELS))
+    # a vertex with a neighbour of another kind is on the patch border
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    border = np.zeros(n, dtype=bool)
+    other = kind[edges[:, 0]] != kind[edges[:, 1]]
+    border[edges[other].ravel()] = True
+    inner = facing_disc & ~border
+    inner[foreign.ravel()] = False
+    if guard is not None and len(guard[0]):
+        corners = guard[0].ravel()
+        inner[corners[corners < n]] = False
+    return ~facing_disc | inner
 
 
 def _disc_triangles(
