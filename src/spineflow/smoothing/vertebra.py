@@ -296,7 +296,7 @@ def _relax(
         guard_triangles=guard,
         extra_faces=foreign,
     )
-    movable = _widenable(raw.faces, kind, foreign, guard)
+    movable = _widenable(len(raw.vertices), raw.faces, kind, foreign, guard)
     disc_indexes = [as_index(disc) for disc in discs]
 
     def outside_discs(points: np.ndarray) -> np.ndarray:
@@ -328,16 +328,17 @@ def _relax(
 
 
 def _widenable(
+    n: int,
     faces: np.ndarray,
     kind: np.ndarray | None,
     foreign: np.ndarray,
     guard: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
 ) -> np.ndarray:
-    """(n,) bool: the vertices the needle search may move: those no disc shares, and the
-    disc-facing patch's inner vertices (their whole ring on that patch, and no corner of a
-    disc triangle the vertebra lacks or of one next to the patch border), whose disc
-    triangles are the vertebra's own, reversed, so the disc that takes them stays valid."""
-    n = int(faces.max(initial=-1)) + 1
+    """(n,) bool: which of the ``n`` vertices the needle search may move: those no disc
+    shares, and the disc-facing patch's inner vertices (their whole ring on that patch, and
+    no corner of a disc triangle the vertebra lacks, ``foreign``, or of one next to the patch
+    border, ``guard``: :func:`_disc_triangles`), whose disc triangles are the vertebra's own,
+    reversed, so the disc that takes them stays valid."""
     if kind is None:
         return np.ones(n, dtype=bool)
     kind = np.asarray(kind)
