@@ -2,7 +2,9 @@
 
 Mesh, smooth, QC and (unless ``--no-fe``) the FE stage, with the repository's config, on a
 phantom of the given levels, spacing, orientation and seed (``spineflow.testing.phantom``),
-for checking the pipeline on phantoms it was not tuned on. Run from the repository root::
+for checking the pipeline on phantoms it was not tuned on; or on a given label map
+(``--segmentation``, ``--scheme``, ``--discs``), with ragged borders added if asked. Run from
+the repository root::
 
     .venv/bin/python benchmarks/phantom_check.py --levels 3-24 --spacing 0.7 --orientation LPS \\
         --seed 11 --out /tmp/phantom-check
@@ -53,6 +55,14 @@ def main() -> None:
         help="fraction of the voxels on a label boundary that take a random face neighbour's "
         "label, as a segmentation network's ragged borders (0: none)",
     )
+    parser.add_argument(
+        "--segmentation",
+        type=Path,
+        help="a label map to run instead of a phantom (the other shape options are ignored; "
+        "--boundary-noise and --seed still apply), e.g. one of tests/data/real",
+    )
+    parser.add_argument("--scheme", default="spineps", help="label scheme of --segmentation")
+    parser.add_argument("--discs", type=Path, help="separate disc label map of --segmentation")
     args = parser.parse_args()
 
     import pandas as pd
@@ -67,22 +77,31 @@ def main() -> None:
     spacing = [float(x) for x in args.spacing.split(",")]
     spacing = tuple(spacing * 3 if len(spacing) == 1 else spacing)
     shutil.rmtree(args.out, ignore_errors=True)
-    phantom = make_spine_phantom(
-        levels=tuple(range(first, last + 1)),
-        spacing_mm=spacing,
-        orientation=args.orientation,
-        seed=args.seed,
-        lordosis_deg=args.lordosis_deg,
-        coronal_tilt_deg=args.coronal_tilt_deg,
-        osteophyte_mm=args.osteophyte_mm,
-    )
-    phantom.save(args.out / "src", truth=False)
+    discs = None
+    if args.segmentation is None:
+        phantom = make_spine_phantom(
+            levels=tuple(range(first, last + 1)),
+            spacing_mm=spacing,
+            orientation=args.orientation,
+            seed=args.seed,
+            lordosis_deg=args.lordosis_deg,
+            coronal_tilt_deg=args.coronal_tilt_deg,
+            osteophyte_mm=args.osteophyte_mm,
+        )
+        phantom.save(args.out / "src", truth=False)
+    else:
+        (args.out / "src").mkdir(parents=True)
+        shutil.copyfile(args.segmentation, args.out / "src" / "labels.nii.gz")
+        if args.discs is not None:
+            discs = args.out / "src" / "discs.nii.gz"
+            shutil.copyfile(args.discs, discs)
     if args.boundary_noise > 0:
         ragged_borders_in_place(args.out / "src" / "labels.nii.gz", args.boundary_noise, args.seed)
     config = workflow_config({"samples": "unused.tsv"}, Path(spineflow.__file__).resolve().parents[2])
     name, out = "phantom", args.out
+    scheme = "spineps" if args.segmentation is None else args.scheme
     started = time.perf_counter()
-    pipeline.mesh_subject(name, out / "src" / "labels.nii.gz", out / "raw", "spineps", None, config)
+    pipeline.mesh_subject(name, out / "src" / "labels.nii.gz", out / "raw", scheme, discs, config)
     pipeline.smooth_subject(
         name, out / "raw", out / "smoothed", out / "conventional", out / "interfaces", config
     )
@@ -97,6 +116,8 @@ def main() -> None:
             f"levels {args.levels}, {args.spacing} mm, {args.orientation}, seed {args.seed}, "
             f"osteophyte {args.osteophyte_mm} mm, lordosis {args.lordosis_deg} deg, "
             f"coronal tilt {args.coronal_tilt_deg} deg, boundary noise {args.boundary_noise}"
+            if args.segmentation is None
+            else f"{args.segmentation} ({scheme}), seed {args.seed}, boundary noise {args.boundary_noise}"
         ),
         "structures": int(len(smoothed)),
         "flags": {k: int(v) for k, v in smoothed.flag.value_counts().items()},
