@@ -121,7 +121,7 @@ def widen_fans(
             bad = flipped_face_mask(raw_vertices, current, fan, raw_normals, normals)
             bad |= zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
             bad |= coplanar_fold_mask(current, faces, rows, neighbours)
-            angles = smallest_angles(current, fan)
+            angles = smallest_angles(current, fan, normals)
             below = int((angles < below_deg).sum()) if count_below else 0
             smallest = float(angles.min(initial=180.0))
             if to_beat is None or _better((int(bad.sum()), below, smallest), to_beat):
@@ -202,7 +202,7 @@ def widen_needles(
 
     def poor_free_corners(at: np.ndarray) -> np.ndarray:
         normals = face_normals(at, faces)
-        poor = smallest_angles(at, faces) < needle_deg
+        poor = smallest_angles(at, faces, normals) < needle_deg
         poor |= flipped_face_mask(raw_vertices, at, faces, raw_normals, normals)
         poor |= zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
         poor |= coplanar_fold_mask(at, faces)
