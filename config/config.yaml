@@ -130,8 +130,9 @@ smoothing:
       relax_rescue_iterations: 3
       relax_rescue_angle_deg: 10.0
       relax_rescue_angle_max_deg: 20.0
-      # then the corners of triangles still below this angle that no disc shares move along
-      # the faired surface to widen their fans (ragged borders; 0: off)
+      # then the corners of triangles still below this angle, turned over or folded flat, move
+      # along the faired surface (then within bound_voxels of raw) to widen their fans: corners
+      # no disc shares and inner vertices of a disc-facing patch (ragged borders; 0: off)
       relax_needle_angle_deg: 5.0
     conventional: {method: hc_laplace, hc_iterations: 10}
   overrides: {}
@@ -180,8 +181,9 @@ discs:
       relax_rescue_iterations: 3
       relax_rescue_angle_deg: 10.0
       relax_rescue_angle_max_deg: 20.0
-      # after it, the free corners of triangles still below this angle (deg) move on the
-      # disc's smoothed surface to widen them (one vertex's move changes only its fan); 0: off
+      # after it, the free corners of triangles still below this angle (deg), turned over or
+      # folded flat, move on the disc's smoothed surface (then within max_displacement_voxels of
+      # raw) to widen them (one vertex's move changes only its fan); 0: off
       relax_needle_angle_deg: 5.0
 qc:
   thresholds:

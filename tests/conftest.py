@@ -57,3 +57,13 @@ def real_samples():
         "verse004": VERSE004,
         "verse014": VERSE014,
     }
+
+
+def stored_case_mesh(case, key: str, vertices: str = "raw"):
+    """The mesh ``key`` (e.g. ``disc110``) of a stored case (``tests/data/*/*/case.npz``,
+    loaded): its ``{key}_{vertices}_vertices`` (world mm), ``{key}_faces`` and vertex
+    properties ``outside_label`` and ``edge_axis``."""
+    from spineflow.io.ply import SurfaceMesh
+
+    data = {k: case[f"{key}_{k}"] for k in ("outside_label", "edge_axis")}
+    return SurfaceMesh(case[f"{key}_{vertices}_vertices"], case[f"{key}_faces"].astype(np.int64), data)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from conftest import signed_volume
+from conftest import signed_volume, stored_case_mesh
 from spineflow.config import default_config
 from spineflow.discs.conforming import (
     DISC_CONFIG_SCHEMA,
@@ -70,16 +70,12 @@ def neighbours_of(disc_label, vertebrae):
 def stored_disc_case(name: str, disc: int, vertebrae: tuple[int, int]):
     """``tests/data/discs/{name}/case.npz`` (its README says what it is): the raw disc,
     {vertebra label: (raw, smoothed)} and the voxel -> world mm affine."""
-    from spineflow.io.ply import SurfaceMesh
-
     case = np.load(Path(__file__).parent / "data" / "discs" / name / "case.npz")
-
-    def mesh(key: str, vertices: str = "raw") -> SurfaceMesh:
-        data = {k: case[f"{key}_{k}"] for k in ("outside_label", "edge_axis")}
-        return SurfaceMesh(case[f"{key}_{vertices}_vertices"], case[f"{key}_faces"].astype(np.int64), data)
-
-    labels = {v: (mesh(f"vertebra{v}"), mesh(f"vertebra{v}", "smoothed")) for v in vertebrae}
-    return mesh(f"disc{disc}"), labels, case["affine"]
+    labels = {
+        v: (stored_case_mesh(case, f"vertebra{v}"), stored_case_mesh(case, f"vertebra{v}", "smoothed"))
+        for v in vertebrae
+    }
+    return stored_case_mesh(case, f"disc{disc}"), labels, case["affine"]
 
 
 def with_and_without_widening(name: str, disc: int, vertebrae: tuple[int, int]):

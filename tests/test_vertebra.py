@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume
+from conftest import tilted_plane_grid, MRI, edge_counts, signed_volume, stored_case_mesh
 from spineflow.config import deep_merge, default_config
 from spineflow.geometry.distance import SurfaceIndex
 from spineflow.geometry.measures import face_normals, turned_face_mask
@@ -272,15 +272,8 @@ def stored_vertebra_case(name: str, keys: tuple[str, ...]):
     of ``keys`` (e.g. ``vertebra21``, ``disc120``) and the voxel -> world mm affine."""
     from pathlib import Path
 
-    from spineflow.io.ply import SurfaceMesh
-
     case = np.load(Path(__file__).parent / "data" / "vertebrae" / name / "case.npz")
-
-    def mesh(key):
-        data = {k: case[f"{key}_{k}"] for k in ("outside_label", "edge_axis")}
-        return SurfaceMesh(case[f"{key}_raw_vertices"], case[f"{key}_faces"].astype(np.int64), data)
-
-    return [mesh(key) for key in keys], case["affine"]
+    return [stored_case_mesh(case, key) for key in keys], case["affine"]
 
 
 def test_a_needle_the_relaxation_keeps_is_widened_by_its_unshared_corners():

@@ -61,12 +61,7 @@ import numpy as np
 from ..geometry.coincidence import exact_matches
 from ..geometry.distance import SurfaceIndex, closest_points, in_box, inside_depth, surface_distance
 from ..geometry.intersection import crossing_faces_mask
-from ..geometry.measures import (
-    face_areas,
-    face_normals,
-    flipped_face_mask,
-    zero_area_mask,
-)
+from ..geometry.measures import face_areas, face_normals, turned_or_degenerate_mask, zero_area_mask
 from ..geometry.topology import vertex_adjacency
 from ..io.atomic import atomic_file
 from ..io.labels import disc_neighbours
@@ -74,7 +69,7 @@ from ..io.ply import SurfaceMesh
 from ..levels import contact_threshold_mm
 from ..meshing.contact_faces import swap_contact_faces
 from ..smoothing.kernels import taubin_smooth, uniform_laplacian
-from ..smoothing.fan_search import voxel_box, widen_fans, widen_needles
+from ..smoothing.fan_search import not_deeper_than, voxel_box, widen_fans, widen_needles
 from ..smoothing.relaxation import RelaxParams, relax_surface
 
 METHODS = ("paper", "conforming")
@@ -111,9 +106,9 @@ class DiscParams:
         the shared nodes (already relaxed on the vertebra) and
         the vertices put on a vertebra surface are held. ``relax_iterations`` 0: off.
     relax_needle_angle_deg : ``conforming`` with the quality step only: after it, the free
-        corners of triangles below this angle (degrees) move on the disc's smoothed surface
-        to widen them, and where that is not enough within ``max_displacement_voxels`` of raw
-        (:func:`widen_free_needles`; 0: off).
+        corners of triangles below this angle (degrees), turned over or folded flat, move on
+        the disc's smoothed surface to widen them, and where that is not enough within
+        ``max_displacement_voxels`` of raw (:func:`widen_free_needles`; 0: off).
     contact_threshold_table : the config's ``contact_threshold_mm`` level table, as
         ((first label, last label, mm), ...) rows; :meth:`threshold` reads it.
     """
@@ -387,7 +382,7 @@ def _conforming(raw: SurfaceMesh, disc_label: int, vertebrae, indexes, params, a
     info.projected_vertices = int((projected > 0).sum())
     # put on a vertebra to end a penetration, then held by the quality step: such a wall
     # vertex may leave that surface again to widen or turn back a poor fan of its own
-    released = pinned & (projected > 0) & (surface_of == 0) & ~interface
+    released = pinned & (projected > 0)  # only free vertices were ever projected
     smoothed, info.unfolded_vertices, info.bad_faces = _unfold(
         smoothed, raw, average, ~pinned, params.unfold_steps
     )
@@ -500,15 +495,9 @@ def widen_free_needles(
     -------
     (n', 3) vertices (``vertices`` itself when none moved) and how many vertices moved.
     """
-
-    def outside_vertebrae(points: np.ndarray) -> np.ndarray:
-        keep = np.ones(len(points), dtype=bool)
-        for index in indexes.values():
-            keep &= inside_depth(points, index) <= limit_mm
-        return keep
-
     if not needle_deg > 0:
         return vertices, 0
+    outside_vertebrae = not_deeper_than(indexes.values(), limit_mm)
     widened, moved = widen_needles(
         vertices, SurfaceIndex(reference), free, raw_vertices, needle_deg, outside_vertebrae, to_box
     )
@@ -579,7 +568,7 @@ def _relax_disc(
         params.penetration_tolerance / 2,
         to_box,
     )
-    info.bad_faces = int(_bad_faces(reference_raw, relaxed, mesh.faces, raw_normals).sum())
+    info.bad_faces = int(turned_or_degenerate_mask(reference_raw, relaxed, mesh.faces, raw_normals).sum())
     return mesh.with_vertices(relaxed)
 
 
@@ -607,11 +596,11 @@ def _undo_penetrations(
     if not back.any():
         return relaxed, 0
     relaxed = relaxed.copy()
-    bad_before = _bad_faces(raw_vertices, before, faces, raw_normals)
+    bad_before = turned_or_degenerate_mask(raw_vertices, before, faces, raw_normals)
     reverted = back.copy()
     for _ in range(rounds):
         relaxed[back] = before[back]
-        worse = _bad_faces(raw_vertices, relaxed, faces, raw_normals) & ~bad_before
+        worse = turned_or_degenerate_mask(raw_vertices, relaxed, faces, raw_normals) & ~bad_before
         back = np.zeros(len(relaxed), dtype=bool)
         back[faces[worse].ravel()] = True
         back &= free & (relaxed != before).any(axis=1)
@@ -635,17 +624,6 @@ def _project_offenders(smoothed, free, vertebrae, indexes, params) -> np.ndarray
     return offenders
 
 
-def _bad_faces(
-    raw_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray, raw_normals: np.ndarray
-) -> np.ndarray:
-    """(m,) bool: faces flipped against the raw mesh (its ``raw_normals`` (m, 3)) or of zero
-    area."""
-    normals = face_normals(vertices, faces)
-    return flipped_face_mask(raw_vertices, vertices, faces, raw_normals, normals) | zero_area_mask(
-        0.5 * np.linalg.norm(normals, axis=1)
-    )
-
-
 def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int):
     """Undo flipped or zero-area faces, and faces crossing another face of the disc, by
     moving their free corners back toward raw.
@@ -664,9 +642,8 @@ def _unfold(smoothed, raw: SurfaceMesh, average, free, steps: int):
     raw_normals = face_normals(raw.vertices, raw.faces)
 
     def bad_faces(vertices: np.ndarray) -> np.ndarray:
-        return _bad_faces(raw.vertices, vertices, raw.faces, raw_normals) | crossing_faces_mask(
-            vertices, raw.faces
-        )
+        turned = turned_or_degenerate_mask(raw.vertices, vertices, raw.faces, raw_normals)
+        return turned | crossing_faces_mask(vertices, raw.faces)
 
     bad = bad_faces(smoothed)
     for step in range(steps):

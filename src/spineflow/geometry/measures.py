@@ -98,6 +98,21 @@ def turned_face_mask(
     ) <= min_area_ratio * np.einsum("ij,ij->i", reference_normals, reference_normals)
 
 
+def turned_or_degenerate_mask(
+    reference_vertices: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    reference_normals: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+) -> np.ndarray:
+    """(m,) bool: faces turned over against the reference (:func:`flipped_face_mask`) or of
+    zero area (:func:`zero_area_mask`); ``reference_normals`` / ``normals``: the (m, 3)
+    :func:`face_normals` of either, when already computed."""
+    normals = face_normals(vertices, faces) if normals is None else normals
+    turned = flipped_face_mask(reference_vertices, vertices, faces, reference_normals, normals)
+    return turned | zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
+
+
 def smallest_angles(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
     """(m,) smallest corner angle of each face, degrees (0 for a degenerate face).
 
@@ -178,22 +193,4 @@ def coplanar_fold_mask(
     height = np.abs(np.einsum("ij,ij->i", normal, far - vertices[a])) / np.where(length > 0, length, 1.0)
     hit = (length > 0) & off_edge.any(axis=1) & (height <= COPLANAR_FOLD_TOLERANCE * scale)
     folded[row[hit]] = True
-    return folded
-    own = faces[rows]
-    normal = face_normals(vertices, own)
-    length = np.linalg.norm(normal, axis=1)
-    edges = [vertices[own[:, (k + 1) % 3]] - vertices[own[:, k]] for k in range(3)]
-    longest = np.max([np.linalg.norm(edge, axis=1) for edge in edges], axis=0)
-    for k in range(3):
-        other = neighbours[rows, k]
-        across = faces[np.maximum(other, 0)]
-        a, b = own[:, k], own[:, (k + 1) % 3]
-        # the neighbour's corner off the shared edge (a, b)
-        off_edge = (across != a[:, None]) & (across != b[:, None])
-        far = vertices[across[np.arange(len(rows)), np.argmax(off_edge, axis=1)]]
-        opposite = np.einsum("ij,ij->i", normal, face_normals(vertices, across)) < 0
-        height = np.abs(np.einsum("ij,ij->i", normal, far - vertices[a])) / np.where(length > 0, length, 1.0)
-        scale = np.maximum(longest, np.linalg.norm(far - vertices[a], axis=1))
-        in_plane = height <= COPLANAR_FOLD_TOLERANCE * scale
-        folded |= (other >= 0) & off_edge.any(axis=1) & (length > 0) & opposite & in_plane
     return folded

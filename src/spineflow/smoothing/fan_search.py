@@ -9,19 +9,13 @@ smoothing, for the vertices that step could not widen (:mod:`spineflow.smoothing
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from ..geometry.distance import SurfaceIndex, closest_points
+from ..geometry.distance import SurfaceIndex, closest_points, inside_depth
 from ..geometry.intersection import faces_cross_surface, faces_intersect
-from ..geometry.measures import (
-    coplanar_fold_mask,
-    face_normals,
-    flipped_face_mask,
-    smallest_angles,
-    zero_area_mask,
-)
+from ..geometry.measures import coplanar_fold_mask, face_normals, smallest_angles, turned_or_degenerate_mask
 from ..geometry.topology import edge_neighbour_faces
 
 # the pattern search's steps, in units of the step length: the 26 directions to the
@@ -114,17 +108,22 @@ def widen_fans(
         fan_in_near = np.searchsorted(near, rows)
 
         def score(point: np.ndarray, to_beat: _Score | None = None) -> _Score:
-            """The fan at ``point``: its bad faces (crossings tested only if it can still
-            beat ``to_beat``), faces below ``below_deg`` (with ``count_below``), smallest angle."""
+            """The fan at ``point``: its bad faces (folds and crossings tested only if it can
+            still beat ``to_beat``: more bad faces never make it better), faces below
+            ``below_deg`` (with ``count_below``), smallest angle."""
             current[vertex] = point
             normals = face_normals(current, fan)
-            bad = flipped_face_mask(raw_vertices, current, fan, raw_normals, normals)
-            bad |= zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
-            bad |= coplanar_fold_mask(current, faces, rows, neighbours)
+            bad = turned_or_degenerate_mask(raw_vertices, current, fan, raw_normals, normals)
             angles = smallest_angles(current, fan, normals)
             below = int((angles < below_deg).sum()) if count_below else 0
             smallest = float(angles.min(initial=180.0))
-            if to_beat is None or _better((int(bad.sum()), below, smallest), to_beat):
+
+            def may_beat() -> bool:
+                return to_beat is None or _better((int(bad.sum()), below, smallest), to_beat)
+
+            if may_beat():
+                bad |= coplanar_fold_mask(current, faces, rows, neighbours)
+            if may_beat():
                 # only pairs whose bounding boxes meet can cross
                 fan_corners = current[fan]
                 fan_low, fan_high = fan_corners.min(axis=1), fan_corners.max(axis=1)
@@ -203,8 +202,7 @@ def widen_needles(
     def poor_free_corners(at: np.ndarray) -> np.ndarray:
         normals = face_normals(at, faces)
         poor = smallest_angles(at, faces, normals) < needle_deg
-        poor |= flipped_face_mask(raw_vertices, at, faces, raw_normals, normals)
-        poor |= zero_area_mask(0.5 * np.linalg.norm(normals, axis=1))
+        poor |= turned_or_degenerate_mask(raw_vertices, at, faces, raw_normals, normals)
         poor |= coplanar_fold_mask(at, faces)
         corners = np.unique(faces[poor])
         return corners[free[corners]]
@@ -242,3 +240,17 @@ def voxel_box(
         return centres[vertex] + offset @ affine[:3, :3].T
 
     return to_box
+
+
+def not_deeper_than(indexes: Iterable[SurfaceIndex], limit_mm: float) -> Callable[[np.ndarray], np.ndarray]:
+    """``allowed(points (p, 3)) -> (p,) bool``: the points (world mm) no more than
+    ``limit_mm`` inside any of the closed surfaces ``indexes``."""
+    indexes = list(indexes)
+
+    def allowed(points: np.ndarray) -> np.ndarray:
+        keep = np.ones(len(points), dtype=bool)
+        for index in indexes:
+            keep &= inside_depth(points, index) <= limit_mm
+        return keep
+
+    return allowed

@@ -122,8 +122,10 @@ _METHOD_PARAMETERS: dict[str, dict[str, tuple[str, str]]] = {
         ),
         "relax_needle_angle_deg": (
             "needle_angle",
-            "after the quality step, the unshared corners of triangles still below this angle"
-            " (degrees, [0, 60); 0: off) move along the faired surface to widen their fans",
+            "after the quality step, the corners of triangles still below this angle (degrees,"
+            " [0, 60); 0: off), turned over or folded flat, move along the faired surface (then"
+            " within the bound about raw) to widen their fans; only corners no disc shares or"
+            " inner vertices of a disc-facing patch",
         ),
     },
     "hc_laplace": {
@@ -166,8 +168,10 @@ class VertebraParams:
         ``bounded_fairing``: the tangential
         relaxation after fairing (:class:`spineflow.smoothing.relaxation.RelaxParams`).
     relax_needle_angle_deg : ``bounded_fairing``: after the relaxation, triangles below this
-        angle (degrees; 0: off) are widened by moving their unshared corners along the faired
-        surface (:func:`spineflow.smoothing.fan_search.widen_needles`).
+        angle (degrees; 0: off), turned over or folded flat, are widened by moving their
+        corners that no disc shares (or that are inner vertices of a disc-facing patch) along
+        the faired surface, then within ``bound_voxels`` of raw
+        (:func:`spineflow.smoothing.fan_search.widen_needles`).
     hc_iterations : ``hc_laplace``: iterations.
     """
 

@@ -44,13 +44,13 @@ from typing import Any, Sequence
 import numpy as np
 
 from .contact import contact_mask
-from ..geometry.distance import SurfaceIndex, as_index, inside_depth
+from ..geometry.distance import SurfaceIndex, as_index
 from ..geometry.measures import face_normals, signed_volume, turned_face_mask, vertex_normals
 from ..geometry.topology import vertex_adjacency
 from ..io.labels import DISC_LABELS
 from ..io.ply import SurfaceMesh
 from .params import VertebraParams
-from .fan_search import voxel_box, widen_needles
+from .fan_search import not_deeper_than, voxel_box, widen_needles
 from .relaxation import RelaxParams, relax_surface
 from ..geometry.coincidence import exact_matches
 from .kernels import (
@@ -296,22 +296,13 @@ def _relax(
         guard_triangles=guard,
         extra_faces=foreign,
     )
-    movable = _widenable(len(raw.vertices), raw.faces, kind, foreign, guard)
-    disc_indexes = [as_index(disc) for disc in discs]
-
-    def outside_discs(points: np.ndarray) -> np.ndarray:
-        keep = np.ones(len(points), dtype=bool)
-        for index in disc_indexes:
-            keep &= inside_depth(points, index) <= NEEDLE_DISC_DEPTH_MM
-        return keep
-
     relaxed, widened = widen_needles(
         relaxed,
         SurfaceIndex(raw.with_vertices(vertices)),
-        movable,
+        _widenable(len(raw.vertices), raw.faces, kind, foreign, guard),
         raw.vertices,
         params.relax_needle_angle_deg or 0.0,
-        outside_discs,
+        not_deeper_than((as_index(disc) for disc in discs), NEEDLE_DISC_DEPTH_MM),
         voxel_box(raw.vertices, affine, params.bound_voxels),
     )
     record["passes"].append(
